@@ -1,0 +1,1 @@
+"""Thin command-line entry points; nothing in the library imports this package."""

@@ -1,0 +1,87 @@
+"""``vstrong`` command: dispatches ``vstrong NAME [SUB] ...`` to one function per command.
+
+Each command is a plain function whose typed parameters (and config dataclasses) tyro
+turns into flags; its docstring is the ``--help`` text. Modules are imported only when
+their command runs, so ``vstrong --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+from collections.abc import Callable, Sequence
+
+import vstrong
+
+# name -> ("module:function", one-line help). Multi-word names are nested commands.
+COMMANDS: dict[str, tuple[str, str]] = {
+    "info": ("vstrong.cli.info:info", "versions, available encoders / proposers, weight locations"),
+    "logs check": ("vstrong.cli.logs:check", "validate a driving log folder and print a summary"),
+    "synth": ("vstrong.cli.synth:synth", "generate a synthetic off-road driving log"),
+    "labels": ("vstrong.cli.labels:labels", "compute footprint labels, mask proposals and samples"),
+}
+
+
+def _usage() -> str:
+    width = max(len(n) for n in COMMANDS) + 2
+    lines = [
+        f"vstrong {vstrong.__version__}: visual self-supervised traversability learning (V-STRONG)",
+        "",
+        "usage: vstrong COMMAND [options]     (vstrong COMMAND --help for its options)",
+        "",
+        "commands:",
+    ]
+    lines += [f"  {name:<{width}}{help_}" for name, (_, help_) in COMMANDS.items()]
+    lines += ["", "options:", "  -h, --help     show this message", "  --version      print the version"]
+    return "\n".join(lines)
+
+
+def _resolve(target: str) -> Callable[..., object]:
+    module, func = target.split(":")
+    return getattr(importlib.import_module(module), func)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``vstrong`` console script."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    if not args or args[0] in ("-h", "--help", "help"):
+        print(_usage())
+        return 0
+    if args[0] == "--version":
+        print(f"vstrong {vstrong.__version__}")
+        return 0
+    # Longest matching command name first ("logs check" before "logs").
+    for n_words in (2, 1):
+        name = " ".join(args[:n_words])
+        if len(args) >= n_words and name in COMMANDS:
+            return run(name, args[n_words:])
+    group = [n for n in COMMANDS if n.split()[0] == args[0]]
+    if group:
+        print(f"vstrong {args[0]}: choose one of: {', '.join(n.split()[1] for n in group)}",
+              file=sys.stderr)
+        return 2
+    print(f"vstrong: unknown command {args[0]!r}\n\n{_usage()}", file=sys.stderr)
+    return 2
+
+
+def run(name: str, args: Sequence[str]) -> int:
+    """Parse ``args`` for command ``name`` and run it; library errors become one line."""
+    import tyro
+
+    from vstrong.logs.errors import LogError
+
+    func = _resolve(COMMANDS[name][0])
+    try:
+        result = tyro.cli(func, args=list(args), prog=f"vstrong {name}")
+    except (LogError, FileExistsError, FileNotFoundError) as e:
+        print(f"vstrong {name}: error: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"vstrong {name}: interrupted; outputs are written atomically, rerun to resume",
+              file=sys.stderr)
+        return 130
+    return int(result) if isinstance(result, int) else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

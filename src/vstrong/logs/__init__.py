@@ -1,0 +1,57 @@
+"""The driving-log format (docs/log-format.md): reader, writer, validation, importers."""
+
+from vstrong.logs.errors import (
+    BevMapError,
+    FormatVersionError,
+    ImageSizeError,
+    LogError,
+    LogFormatError,
+    MissingFileError,
+    PathOutsideLogError,
+    PoseError,
+    TableError,
+    TimestampError,
+)
+from vstrong.logs.format import (
+    FORMAT_VERSION,
+    IGNORED,
+    NON_TRAVERSABLE,
+    TRAVERSABLE,
+    BevMap,
+    DepthSpec,
+    LogMeta,
+    Ontology,
+    OntologyClass,
+    VehicleGeometry,
+)
+from vstrong.logs.log import Frame, Log, ValidationReport, open_log, validate
+from vstrong.logs.writer import LogWriter
+
+__all__ = [
+    "FORMAT_VERSION",
+    "IGNORED",
+    "NON_TRAVERSABLE",
+    "TRAVERSABLE",
+    "BevMap",
+    "BevMapError",
+    "DepthSpec",
+    "FormatVersionError",
+    "Frame",
+    "ImageSizeError",
+    "Log",
+    "LogError",
+    "LogFormatError",
+    "LogMeta",
+    "LogWriter",
+    "MissingFileError",
+    "Ontology",
+    "OntologyClass",
+    "PathOutsideLogError",
+    "PoseError",
+    "TableError",
+    "TimestampError",
+    "ValidationReport",
+    "VehicleGeometry",
+    "open_log",
+    "validate",
+]

@@ -1,0 +1,149 @@
+"""Writing driving logs atomically: everything goes into a hidden temp folder beside the
+destination, is validated, and only then renamed into place."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+from dataclasses import replace
+from pathlib import Path
+from types import TracebackType
+from typing import Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from vstrong.geometry import rigidity_error
+from vstrong.logs.format import BevMap, LogMeta
+from vstrong.logs.imageio import encode_depth_png16, encode_jpeg, encode_png
+from vstrong.logs.log import META_FILE, Log
+from vstrong.logs.tables import FrameRecord, frames_to_csv, poses_to_csv
+from vstrong.utils.atomic import atomic_write_bytes, atomic_write_text, replace_dir
+
+
+class LogWriter:
+    """Write a log folder. Use as a context manager::
+
+        with LogWriter(out, meta) as w:
+            w.add_frame(t, rgb, depth, label)
+            w.set_poses(times, T_world_vehicle)
+
+    Nothing appears at ``out`` until the block exits without error and the result has
+    passed :meth:`Log.open`'s validation; an existing log there is replaced only with
+    ``overwrite=True``. On error the partial folder is deleted.
+    """
+
+    def __init__(self, path: str | os.PathLike[str], meta: LogMeta, overwrite: bool = False,
+                 image_format: Literal["png", "jpg"] = "png") -> None:
+        self.path = Path(path)
+        self.meta = meta
+        self.overwrite = overwrite
+        self.image_format = image_format
+        self._records: list[FrameRecord] = []
+        self._poses: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
+        self._tmp: Path | None = None
+
+    def __enter__(self) -> LogWriter:
+        if self.path.exists() and not self.overwrite:
+            raise FileExistsError(f"{self.path} already exists (pass overwrite=True to replace it)")
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        for stale in self.path.parent.glob(f".{self.path.name}.tmp-*"):
+            shutil.rmtree(stale, ignore_errors=True)  # left by an interrupted earlier run
+        self._tmp = Path(tempfile.mkdtemp(prefix=f".{self.path.name}.tmp-", dir=self.path.parent))
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        assert self._tmp is not None
+        try:
+            if exc_type is None:
+                self._finish()
+                replace_dir(self._tmp, self.path)
+        finally:
+            if self._tmp.exists():
+                shutil.rmtree(self._tmp, ignore_errors=True)
+
+    @property
+    def folder(self) -> Path:
+        """The temp folder being written (for callers adding extra files)."""
+        if self._tmp is None:
+            raise RuntimeError("LogWriter is used outside its with-block")
+        return self._tmp
+
+    def add_frame(self, timestamp: float, image: ArrayLike, depth: ArrayLike,
+                  label: ArrayLike | None = None) -> None:
+        """Add a frame: (H, W, 3) uint8 RGB, (H, W) depth metres (NaN unknown), optional
+        (H, W) integer labels. Timestamps must strictly increase."""
+        cam = self.meta.camera
+        image, depth = np.asarray(image), np.asarray(depth)
+        want = (cam.height, cam.width)
+        if image.shape != (*want, 3) or image.dtype != np.uint8:
+            raise ValueError(f"image must be uint8 {want[0]}x{want[1]}x3, got {image.dtype} {image.shape}")
+        if depth.shape != want:
+            raise ValueError(f"depth must be {want}, got {depth.shape}")
+        if self._records and not timestamp > self._records[-1].timestamp:
+            raise ValueError(f"timestamp {timestamp} does not increase (last {self._records[-1].timestamp})")
+        n = len(self._records)
+        stem = f"{n:06d}"
+        img_rel = f"images/{stem}.{self.image_format}"
+        data = encode_png(image) if self.image_format == "png" else encode_jpeg(image)
+        atomic_write_bytes(self.folder / img_rel, data)
+        if self.meta.depth.encoding == "png16":
+            depth_rel = f"depth/{stem}.png"
+            atomic_write_bytes(self.folder / depth_rel, encode_depth_png16(depth, self.meta.depth.scale))
+        else:
+            depth_rel = f"depth/{stem}.npy"
+            self._save_npy(self.folder / depth_rel, np.asarray(depth, dtype=np.float32))
+        label_rel = None
+        if label is not None:
+            label = np.asarray(label)
+            if label.shape != want or not np.issubdtype(label.dtype, np.integer):
+                raise ValueError(f"label must be an integer {want} array, got {label.dtype} {label.shape}")
+            label_rel = f"labels/{stem}.png"
+            dtype = np.uint8 if label.max(initial=0) < 256 else np.uint16
+            atomic_write_bytes(self.folder / label_rel, encode_png(label.astype(dtype)))
+        self._records.append(FrameRecord(n, float(timestamp), img_rel, depth_rel, label_rel, n + 2))
+
+    def set_poses(self, timestamps: ArrayLike, T_world_vehicle: ArrayLike) -> None:
+        """Set the pose table: (N,) strictly increasing times and (N, 4, 4) rigid poses."""
+        t = np.asarray(timestamps, dtype=np.float64)
+        T = np.asarray(T_world_vehicle, dtype=np.float64)
+        if t.ndim != 1 or T.shape != (t.shape[0], 4, 4):
+            raise ValueError(f"poses must be (N,) and (N, 4, 4), got {t.shape} and {T.shape}")
+        if np.any(np.diff(t) <= 0):
+            raise ValueError("pose timestamps must strictly increase")
+        if not np.all(np.isfinite(T)) or np.any(rigidity_error(T) > 1e-6):
+            raise ValueError("poses must be finite rigid transforms")
+        self._poses = (t, T)
+
+    def set_ego_mask(self, mask: ArrayLike) -> None:
+        """(H, W) bool, True on pixels of the own vehicle."""
+        cam = self.meta.camera
+        mask = np.asarray(mask, dtype=bool)
+        if mask.shape != (cam.height, cam.width):
+            raise ValueError(f"ego mask must be {(cam.height, cam.width)}, got {mask.shape}")
+        atomic_write_bytes(self.folder / "ego_mask.png", encode_png(mask.astype(np.uint8) * 255))
+        self.meta = replace(self.meta, ego_mask="ego_mask.png")
+
+    def set_bev_map(self, bev: BevMap) -> None:
+        bev.save(self.folder / "bev_map.npz")
+        self.meta = replace(self.meta, bev_map="bev_map.npz")
+
+    @staticmethod
+    def _save_npy(path: Path, array: np.ndarray) -> None:
+        import io
+
+        buf = io.BytesIO()
+        np.lib.format.write_array(buf, array, allow_pickle=False)
+        atomic_write_bytes(path, buf.getvalue())
+
+    def _finish(self) -> None:
+        if self._poses is None:
+            raise ValueError("set_poses() was never called; a log needs a pose table")
+        if not self._records:
+            raise ValueError("a log needs at least one frame")
+        atomic_write_text(self.folder / self.meta.frames, frames_to_csv(self._records))
+        atomic_write_text(self.folder / self.meta.poses, poses_to_csv(*self._poses))
+        atomic_write_text(self.folder / META_FILE, self.meta.to_yaml())
+        Log.open(self.folder)  # never publish a log that would not open
