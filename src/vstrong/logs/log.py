@@ -129,7 +129,10 @@ class Log:
             p = _resolve_inside(self.root, rel, table, line, what)
             if not p.is_file():
                 raise MissingFileError(table, f"{what} file {rel!r} does not exist", line)
-            size = image_size(p)
+            try:
+                size = image_size(p)
+            except LogError as e:
+                raise type(e)(table, f"{what} {rel!r}: {e.detail}", line) from e
             if size != want:
                 raise ImageSizeError(
                     table,

@@ -1,0 +1,142 @@
+"""Configuration of the self-supervision labels, with the paper's defaults.
+
+Every field is a plain Python value so that ``dataclasses.asdict(config)`` is
+YAML-serialisable; :meth:`LabelConfig.cache_key` hashes exactly the fields that change
+the labels, so cached labels are reused only when they would come out the same.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+HorizonUnit = Literal["samples", "metres", "seconds"]
+UnknownDepthRule = Literal["visible", "occluded"]
+ProposerName = Literal["classical", "sam", "none"]
+
+# Bump when the label algorithm changes in a way the config does not capture, so old
+# caches are not reused.
+LABELS_ALGORITHM_VERSION = 1
+
+
+@dataclass(frozen=True)
+class FootprintConfig:
+    """Footprint projection and occlusion filtering (DESIGN.md step 1)."""
+
+    horizon: float = 300
+    """Length of the future trajectory that is projected, in ``horizon_unit``."""
+    horizon_unit: HorizonUnit = "samples"
+    """samples: the next ``horizon`` pose-table samples after the frame time (the paper's
+    T = 300); metres: path length travelled; seconds: time after the frame."""
+    max_pose_gap_s: float = 1.0
+    """The horizon stops at the first pose-table gap longer than this (a pose dropout):
+    the trace is not interpolated across missing poses. A gap around the frame time
+    itself makes the frame fail with HorizonError."""
+    min_depth_m: float = 0.3
+    """Trace points closer than this to the camera plane (z) count as behind the camera."""
+    occlusion_abs_tol_m: float = 0.2
+    """Absolute part of the occlusion tolerance: keep p where p_z <= D(p) + tol."""
+    occlusion_rel_tol: float = 0.03
+    """Relative part: tol = max(abs_tol, rel_tol * D(p)), for depth noise growing with range."""
+    unknown_depth: UnknownDepthRule = "visible"
+    """Rule for trace points whose pixel has unknown depth (NaN / <= 0): "visible" keeps
+    them (unknown depth is treated as unoccluded, right for sparse LiDAR depth), "occluded"
+    drops them."""
+    longitudinal_offset_m: float = 0.0
+    """x offset (vehicle frame) of the wheel contact points from the vehicle origin."""
+
+
+@dataclass(frozen=True)
+class ProposerConfig:
+    """Mask proposals (DESIGN.md step 3)."""
+
+    name: ProposerName = "classical"
+    """classical: superpixel region growing, offline, no weights (default); sam: Segment
+    Anything from a local folder; none: trajectory labels only."""
+    sam_weights: str | None = None
+    """Folder holding a transformers SAM checkpoint (config.json, model weights and
+    preprocessor_config.json), e.g. a downloaded facebook/sam-vit-huge."""
+    sam_device: str = "cpu"
+    """torch device for SAM."""
+    num_prompt_points: int = 8
+    """How many trajectory positives prompt the segmenter."""
+    min_area_fraction: float = 0.01
+    """A proposal must cover at least this fraction of the image to be kept."""
+    max_area_fraction: float = 0.9
+    """Proposals covering more of the image than this are rejected (they are 'everything')."""
+    classical_scale: float = 0.5
+    """The classical proposer works on the image resized by this factor (speed)."""
+    classical_segments: int = 600
+    """Number of SLIC superpixels (at the working scale)."""
+    classical_thresholds: tuple[float, ...] = (0.6, 0.9, 1.2)
+    """Region-growing thresholds, in units of the seed region's own feature spread; one
+    proposal per threshold."""
+
+
+@dataclass(frozen=True)
+class SamplingConfig:
+    """Point samples (DESIGN.md steps 2 and 3)."""
+
+    traj_positives: int = 256
+    """Positives inside the trajectory mask."""
+    traj_negatives: int = 1024
+    """Negatives outside the trajectory mask."""
+    mask_positives: int = 512
+    """Positives inside the selected mask proposal."""
+    mask_negatives: int = 1024
+    """Negatives outside the selected mask proposal (and outside the trajectory mask)."""
+    min_positive_pixels: int = 64
+    """A frame whose trajectory mask has fewer usable pixels is skipped (and counted)."""
+    exclude_unknown_depth: bool = True
+    """Never sample on pixels of unknown depth (set False for sparse-depth logs)."""
+    seed: int = 0
+    """Samples of frame i come from default_rng([seed, i]): reproducible in any order."""
+
+
+@dataclass(frozen=True)
+class LabelConfig:
+    """Everything that determines a frame's self-supervision labels."""
+
+    footprint: FootprintConfig = field(default_factory=FootprintConfig)
+    proposer: ProposerConfig = field(default_factory=ProposerConfig)
+    sampling: SamplingConfig = field(default_factory=SamplingConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain nested dict (lists for tuples), safe for YAML / JSON."""
+        return json.loads(json.dumps(dataclasses.asdict(self)))
+
+    @staticmethod
+    def from_dict(doc: dict[str, Any]) -> LabelConfig:
+        """Inverse of :meth:`to_dict`; unknown keys raise ValueError."""
+        def build(cls: type, sub: dict[str, Any]) -> Any:
+            names = {f.name for f in dataclasses.fields(cls)}
+            extra = set(sub) - names
+            if extra:
+                raise ValueError(f"unknown {cls.__name__} fields: {sorted(extra)}")
+            kw = {k: tuple(v) if isinstance(v, list) else v for k, v in sub.items()}
+            return cls(**kw)
+
+        return LabelConfig(
+            footprint=build(FootprintConfig, doc.get("footprint", {})),
+            proposer=build(ProposerConfig, doc.get("proposer", {})),
+            sampling=build(SamplingConfig, doc.get("sampling", {})),
+        )
+
+    def cache_key(self) -> str:
+        """Stable 12-hex-digit hash of the fields that change the labels.
+
+        The SAM device does not change results meaningfully and is left out; the SAM
+        weights folder is included by its path (a different checkpoint in the same
+        folder is not detected — use a new folder).
+        """
+        doc = self.to_dict()
+        doc["proposer"].pop("sam_device", None)
+        if doc["proposer"]["name"] != "sam":
+            doc["proposer"]["sam_weights"] = None
+        doc["version"] = LABELS_ALGORITHM_VERSION
+        blob = json.dumps(doc, sort_keys=True, separators=(",", ":"))
+        name = doc["proposer"]["name"]
+        return f"{name}-{hashlib.sha256(blob.encode()).hexdigest()[:12]}"

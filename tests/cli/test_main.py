@@ -1,0 +1,56 @@
+import json
+import subprocess
+import sys
+
+import pytest
+
+from vstrong.cli.main import COMMANDS, main
+
+from ..logs.conftest import write_small_log
+
+
+def test_help_lists_every_command(capsys):
+    assert main(["--help"]) == 0
+    out = capsys.readouterr().out
+    for name in COMMANDS:
+        assert name in out
+
+
+def test_version(capsys):
+    import vstrong
+
+    assert main(["--version"]) == 0
+    assert vstrong.__version__ in capsys.readouterr().out
+
+
+def test_unknown_command(capsys):
+    assert main(["frobnicate"]) == 2
+    assert "unknown command" in capsys.readouterr().err
+    assert main(["logs"]) == 2
+    assert "check" in capsys.readouterr().err
+
+
+def test_logs_check_ok_and_bad(tmp_path, capsys):
+    log = write_small_log(tmp_path / "log")
+    assert main(["logs", "check", str(log)]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("OK") and "frames" in out
+    (log / "images" / "000001.png").unlink()
+    assert main(["logs", "check", str(log), "--json"]) == 1
+    report = json.loads(capsys.readouterr().out)
+    assert report["ok"] is False and "frames.csv, line 3" in report["error"]
+
+
+def test_info_json(capsys):
+    assert main(["info", "--json"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data["packages"]["numpy"] and "weights_dir" in data
+
+
+@pytest.mark.parametrize("name", [n for n in COMMANDS])
+def test_every_command_has_help(name):
+    # Commands whose module is not built yet are reported by the import, not hidden.
+    proc = subprocess.run([sys.executable, "-m", "vstrong.cli.main", *name.split(), "--help"],
+                          capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    assert "usage" in proc.stdout.lower() and len(proc.stdout) > 200
