@@ -19,6 +19,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "logs check": ("vstrong.cli.logs:check", "validate a driving log folder and print a summary"),
     "synth": ("vstrong.cli.synth:synth", "generate a synthetic off-road driving log"),
     "labels": ("vstrong.cli.labels:labels", "compute footprint labels, mask proposals and samples"),
+    "train": ("vstrong.cli.train:train", "train a traversability model on driving logs"),
+    "adapt": ("vstrong.cli.train:adapt", "few-shot adapt a trained model to a new log"),
 }
 
 

@@ -16,6 +16,7 @@ from typing import Any, Literal
 HorizonUnit = Literal["samples", "metres", "seconds"]
 UnknownDepthRule = Literal["visible", "occluded"]
 ProposerName = Literal["classical", "sam", "none"]
+ClassicalMethod = Literal["superpixels", "grabcut"]
 
 # Bump when the label algorithm changes in a way the config does not capture, so old
 # caches are not reused.
@@ -67,6 +68,10 @@ class ProposerConfig:
     """A proposal must cover at least this fraction of the image to be kept."""
     max_area_fraction: float = 0.9
     """Proposals covering more of the image than this are rejected (they are 'everything')."""
+    classical_method: ClassicalMethod = "superpixels"
+    """superpixels: SLIC superpixels grown from the seeds by colour / texture similarity;
+    grabcut: OpenCV GrabCut initialised from the trajectory mask (see docs/labels.md for
+    the measured comparison)."""
     classical_scale: float = 0.5
     """The classical proposer works on the image resized by this factor (speed)."""
     classical_segments: int = 600

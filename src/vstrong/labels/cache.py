@@ -1,0 +1,193 @@
+"""The label cache: compute per-frame labels once, reuse them, resume after interruption.
+
+Layout (``root`` defaults to ``<log>/cache/labels``)::
+
+    <root>/<cache_key>/
+        config.yaml           the LabelConfig that produced these labels
+        frames/000042.npz     FrameLabels of frame position 42 (atomic write)
+        skipped/000043.json   {"reason": ..., "detail": ...} for a frame without labels
+        summary.json          counts of the last ensure_labels run
+
+A frame counts as done when either of its files exists; an interrupted run therefore
+resumes where it stopped, and frames are independent (seeded per frame), so computing a
+subset (a rank's shard, a few-shot split) gives the same labels as a full run.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections import Counter
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+from vstrong.labels.config import LabelConfig
+from vstrong.labels.errors import HorizonError, LabelError, SkipFrame
+from vstrong.labels.frame import FrameLabels, compute_frame_labels
+from vstrong.labels.proposers import Proposer, create_proposer
+from vstrong.logs import Log
+from vstrong.utils.atomic import atomic_write_text
+
+
+@dataclass(frozen=True)
+class SkipInfo:
+    """Why a frame has no labels."""
+
+    reason: str
+    detail: str
+
+
+@dataclass
+class LabelSet:
+    """Labels of (a subset of) a log's frames, backed by the cache folder.
+
+    ``labels[i]`` / ``labels.get(i)`` loads the FrameLabels of frame position ``i``
+    (None when skipped; ``labels.skipped[i]`` says why).
+    """
+
+    config: LabelConfig
+    folder: Path
+    frames: list[int]
+    """Requested frame positions, ascending."""
+    labelled: list[int] = field(default_factory=list)
+    """Frame positions that have labels."""
+    skipped: dict[int, SkipInfo] = field(default_factory=dict)
+    computed: int = 0
+    """How many frames this run computed (the rest came from the cache)."""
+
+    def path(self, i: int) -> Path:
+        return self.folder / "frames" / f"{i:06d}.npz"
+
+    def get(self, i: int) -> FrameLabels | None:
+        if i in self.skipped:
+            return None
+        if i not in self.labelled:
+            raise KeyError(f"frame {i} was not requested from this LabelSet")
+        return FrameLabels.load(self.path(i))
+
+    def __getitem__(self, i: int) -> FrameLabels | None:
+        return self.get(i)
+
+    def __iter__(self) -> Iterator[FrameLabels]:
+        """Labelled frames in order (skipped frames are left out; see ``skipped``)."""
+        for i in self.labelled:
+            yield FrameLabels.load(self.path(i))
+
+    def __len__(self) -> int:
+        return len(self.labelled)
+
+    @property
+    def skip_counts(self) -> dict[str, int]:
+        return dict(Counter(s.reason for s in self.skipped.values()))
+
+    def summary(self) -> dict[str, object]:
+        return {
+            "cache": str(self.folder), "cache_key": self.config.cache_key(),
+            "requested": len(self.frames), "labelled": len(self.labelled),
+            "skipped": len(self.skipped), "skip_reasons": self.skip_counts,
+            "computed_this_run": self.computed,
+        }
+
+
+def cache_folder(log: Log, config: LabelConfig, cache_dir: str | os.PathLike[str] | None) -> Path:
+    """``<cache_dir or <log>/cache/labels>/<cache_key>``."""
+    root = Path(cache_dir) if cache_dir is not None else log.root / "cache" / "labels"
+    return root / config.cache_key()
+
+
+def _skip_path(folder: Path, i: int) -> Path:
+    return folder / "skipped" / f"{i:06d}.json"
+
+
+def ensure_labels(
+    log: Log,
+    config: LabelConfig | None = None,
+    cache_dir: str | os.PathLike[str] | None = None,
+    progress: bool = True,
+    frames: Iterable[int] | None = None,
+    proposer: Proposer | None = None,
+    strict: bool = False,
+) -> LabelSet:
+    """Compute the labels of ``frames`` (default all) or reuse them from the cache.
+
+    Args:
+        log: an open log.
+        config: label settings (default: the paper's).
+        cache_dir: cache root; default ``<log>/cache/labels``. Labels go to
+            ``<cache_dir>/<config.cache_key()>/``.
+        progress: show a tqdm progress bar.
+        frames: frame positions to compute (a shard or a few-shot subset).
+        proposer: reuse an already-built proposer (default: built from the config, only
+            when some frame needs computing).
+        strict: raise HorizonError for a frame with a missing pose instead of recording
+            it as skipped with reason "pose_missing".
+
+    Returns:
+        :class:`LabelSet`; every requested frame is either labelled or in ``skipped``.
+    """
+    config = config or LabelConfig()
+    folder = cache_folder(log, config, cache_dir)
+    wanted = sorted(set(range(len(log)) if frames is None else (int(i) for i in frames)))
+    bad = [i for i in wanted if not 0 <= i < len(log)]
+    if bad:
+        raise IndexError(f"frame positions {bad[:5]} out of range for a log of {len(log)} frames")
+    folder.mkdir(parents=True, exist_ok=True)
+    cfg_path = folder / "config.yaml"
+    if not cfg_path.exists():
+        atomic_write_text(cfg_path, yaml.safe_dump(config.to_dict(), sort_keys=False))
+    result = LabelSet(config=config, folder=folder, frames=wanted)
+    todo: list[int] = []
+    for i in wanted:
+        skip = _skip_path(folder, i)
+        if result.path(i).is_file():
+            result.labelled.append(i)
+        elif skip.is_file():
+            try:
+                doc = json.loads(skip.read_text(encoding="utf-8"))
+                result.skipped[i] = SkipInfo(str(doc["reason"]), str(doc["detail"]))
+            except (json.JSONDecodeError, KeyError):
+                todo.append(i)  # unreadable record: recompute
+        else:
+            todo.append(i)
+    if todo:
+        if proposer is None:
+            proposer = create_proposer(config.proposer)
+        it: Iterable[int] = todo
+        if progress:
+            from tqdm import tqdm
+
+            it = tqdm(todo, desc=f"labels {log.root.name}", unit="frame")
+        for i in it:
+            try:
+                labels = compute_frame_labels(log, i, config, proposer)
+            except SkipFrame as s:
+                _record_skip(result, folder, i, s.reason, s.detail)
+                continue
+            except HorizonError as e:
+                if strict:
+                    raise
+                _record_skip(result, folder, i, "pose_missing", str(e))
+                continue
+            labels.save(result.path(i))
+            result.labelled.append(i)
+            result.computed += 1
+        result.labelled.sort()
+    atomic_write_text(folder / "summary.json", json.dumps(result.summary(), indent=2))
+    return result
+
+
+def _record_skip(result: LabelSet, folder: Path, i: int, reason: str, detail: str) -> None:
+    atomic_write_text(_skip_path(folder, i), json.dumps({"reason": reason, "detail": detail}))
+    result.skipped[i] = SkipInfo(reason, detail)
+    result.computed += 1
+
+
+def load_config(folder: str | os.PathLike[str]) -> LabelConfig:
+    """The LabelConfig stored in a cache folder."""
+    path = Path(folder) / "config.yaml"
+    if not path.is_file():
+        raise LabelError(f"{path} is missing: not a label cache folder")
+    return LabelConfig.from_dict(yaml.safe_load(path.read_text(encoding="utf-8")))

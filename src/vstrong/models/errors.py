@@ -1,0 +1,22 @@
+"""Errors raised by the model layer, each saying what went wrong and what to do."""
+
+from __future__ import annotations
+
+
+class EncoderWeightsNotFoundError(FileNotFoundError):
+    """Pretrained weights for an encoder are not where vstrong looks for them."""
+
+
+class UnknownEncoderError(KeyError):
+    """An encoder name that is not in the registry."""
+
+    def __str__(self) -> str:  # KeyError would print the message with quotes around it
+        return str(self.args[0]) if self.args else ""
+
+
+class CheckpointError(RuntimeError):
+    """A model checkpoint is missing, corrupt or does not fit the requested model."""
+
+
+class EncoderMismatchError(CheckpointError):
+    """A checkpoint trained with one encoder is being loaded with another."""

@@ -1,0 +1,100 @@
+"""Training samples: per-frame label points (scaled to the model input) + cached features."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from vstrong.labels import LabelConfig, ensure_labels
+from vstrong.logs import Log
+from vstrong.training.distributed import DistContext
+from vstrong.training.features import FeatureCache
+
+
+@dataclass
+class Sample:
+    """One labelled frame, as the trainer needs it (points only; masks are not kept)."""
+
+    cache: FeatureCache
+    position: int
+    traj_pos: torch.Tensor
+    """(N, 2) uv in model-input pixels."""
+    traj_neg: torch.Tensor
+    mask_pos: torch.Tensor
+    """(K, 2), empty when the frame has no accepted mask."""
+    mask_neg: torch.Tensor
+
+    @property
+    def has_mask(self) -> bool:
+        return self.mask_pos.shape[0] >= 2 and self.mask_neg.shape[0] >= 1
+
+
+def scale_uv(uv: np.ndarray, sx: float, sy: float) -> torch.Tensor:
+    """Pixel coordinates after resizing an image by (sx, sy); pixel centres map exactly."""
+    uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+    out = np.empty_like(uv)
+    out[:, 0] = (uv[:, 0] + 0.5) * sx - 0.5
+    out[:, 1] = (uv[:, 1] + 0.5) * sy - 0.5
+    return torch.from_numpy(out.astype(np.float32))
+
+
+def evenly_spaced(items: list[int], n: int | None) -> list[int]:
+    """At most n items spread evenly over the list (all when n is None or large)."""
+    if n is None or n >= len(items):
+        return list(items)
+    if n <= 0:
+        return []
+    idx = np.round(np.linspace(0, len(items) - 1, n)).astype(int)
+    return [items[i] for i in idx]
+
+
+@dataclass
+class PreparedLog:
+    log: Log
+    samples: list[Sample]
+    skipped: dict[str, int]
+    """Skipped frames by reason."""
+
+
+def prepare_log(log: Log, labels: LabelConfig, feature_key: str, width: int, height: int,
+                encoder: torch.nn.Module, device: str, cache_dir: Path | None,
+                ctx: DistContext, max_frames: int | None = None,
+                frames: list[int] | None = None, progress: bool = True) -> PreparedLog:
+    """Labels and features for one log, computed on demand (sharded over ranks) and cached.
+
+    Args:
+        frames: frame positions to consider (default: all); ``max_frames`` then picks
+            evenly spaced ones among those that have labels.
+    """
+    positions = list(range(len(log))) if frames is None else list(frames)
+    label_cache = None if cache_dir is None else cache_dir
+    # Each rank labels its shard; then every rank reads the full, now cached, set.
+    ensure_labels(log, labels, cache_dir=label_cache, progress=progress and ctx.is_main,
+                  indices=ctx.shard(positions))
+    ctx.barrier()
+    labelset = ensure_labels(log, labels, cache_dir=label_cache, progress=False, indices=positions)
+    usable = [p for p in positions if labelset.labels.get(p) is not None]
+    usable = evenly_spaced(usable, max_frames)
+    cache = FeatureCache(log, feature_key, cache_dir)
+    cache.ensure(encoder, usable, width, height, device=device, ctx=ctx,
+                 progress=progress and ctx.is_main)
+    cam = log.meta.camera
+    sx, sy = width / cam.width, height / cam.height
+    samples = []
+    for p in usable:
+        fl = labelset.labels[p]
+        samples.append(Sample(
+            cache=cache, position=p,
+            traj_pos=scale_uv(fl.traj_pos, sx, sy), traj_neg=scale_uv(fl.traj_neg, sx, sy),
+            mask_pos=scale_uv(fl.mask_pos, sx, sy), mask_neg=scale_uv(fl.mask_neg, sx, sy),
+        ))
+    skipped: dict[str, int] = {}
+    for p in positions:
+        reason = labelset.skipped.get(p)
+        if reason is not None:
+            key = getattr(reason, "reason", str(reason))
+            skipped[key] = skipped.get(key, 0) + 1
+    return PreparedLog(log, samples, skipped)

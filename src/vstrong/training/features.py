@@ -1,0 +1,102 @@
+"""The feature cache: the encoder is frozen, so its features are computed once per frame
+and stored; later epochs, ablations and few-shot runs cost only the decoder.
+
+Layout: ``<cache root>/features/<key>/<frame index>.safetensors`` with one tensor per
+encoder scale (``s0``, ``s1``, ...) stored as float16. The key names the encoder, its
+weights and the model input size, so changing any of them never reuses stale features.
+Each file is written atomically; an interrupted run resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Sequence
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from safetensors import SafetensorsError
+from safetensors.torch import load as st_load
+from safetensors.torch import save as st_save
+from tqdm import tqdm
+
+from vstrong.logs import Log
+from vstrong.models.encoders import Encoder
+from vstrong.training.distributed import DistContext
+from vstrong.utils.atomic import atomic_write_bytes
+
+
+def resize_for_model(image: np.ndarray, width: int, height: int) -> np.ndarray:
+    """(H, W, 3) uint8 -> (height, width, 3) uint8, area-averaged when shrinking."""
+    if image.shape[1] == width and image.shape[0] == height:
+        return image
+    shrink = image.shape[1] > width
+    return cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+
+
+def to_input_tensor(images: Sequence[np.ndarray], encoder: Encoder, width: int, height: int) -> torch.Tensor:
+    """uint8 images (H, W, 3) -> normalised (B, 3, height, width) float32."""
+    batch = np.stack([resize_for_model(im, width, height) for im in images])
+    x = torch.from_numpy(batch).permute(0, 3, 1, 2).float().div_(255.0)
+    mean = torch.tensor(encoder.meta.mean).view(1, 3, 1, 1)
+    std = torch.tensor(encoder.meta.std).view(1, 3, 1, 1)
+    return (x - mean) / std
+
+
+def feature_key(encoder_name: str, encoder_weights: str | None, width: int, height: int) -> str:
+    weights = hashlib.sha1(str(encoder_weights or "packaged").encode()).hexdigest()[:8]
+    return f"{encoder_name}-{weights}-{width}x{height}"
+
+
+class FeatureCache:
+    """Per-frame cached encoder features of one log."""
+
+    def __init__(self, log: Log, key: str, cache_root: Path | None = None) -> None:
+        self.log = log
+        root = (cache_root / _log_id(log)) if cache_root is not None else log.root / "cache"
+        self.folder = root / "features" / key
+
+    def path(self, position: int) -> Path:
+        return self.folder / f"{self.log.records[position].index:06d}.safetensors"
+
+    def has(self, position: int) -> bool:
+        return self.path(position).is_file()
+
+    def load(self, position: int) -> list[torch.Tensor]:
+        """Features of frame ``position``: one (C_i, h_i, w_i) float32 tensor per scale."""
+        p = self.path(position)
+        try:
+            tensors = st_load(p.read_bytes())
+        except (OSError, SafetensorsError) as e:
+            raise RuntimeError(f"{p}: unreadable feature cache file ({e}); delete it and rerun") from e
+        return [tensors[f"s{i}"].float() for i in range(len(tensors))]
+
+    def store(self, position: int, features: Sequence[torch.Tensor]) -> None:
+        data = {f"s{i}": f.detach().to("cpu", torch.float16).contiguous() for i, f in enumerate(features)}
+        atomic_write_bytes(self.path(position), st_save(data))
+
+    def ensure(self, encoder: Encoder, positions: Sequence[int], width: int, height: int,
+               device: str = "cpu", batch_size: int = 4, ctx: DistContext | None = None,
+               progress: bool = True) -> None:
+        """Compute the missing features of ``positions`` (this rank's shard of them)."""
+        ctx = ctx or DistContext()
+        todo = [p for p in ctx.shard(list(positions)) if not self.has(p)]
+        bar = tqdm(total=len(todo), desc=f"features {self.log.root.name}", unit="frame",
+                   disable=not progress or not todo, leave=False)
+        encoder = encoder.to(device)
+        for start in range(0, len(todo), batch_size):
+            chunk = todo[start : start + batch_size]
+            x = to_input_tensor([self.log.load_image(p) for p in chunk], encoder, width, height)
+            with torch.no_grad():
+                feats = encoder(x.to(device))
+            for j, p in enumerate(chunk):
+                self.store(p, [f[j] for f in feats])
+            bar.update(len(chunk))
+        bar.close()
+        ctx.barrier()
+
+
+def _log_id(log: Log) -> str:
+    resolved = str(log.root.resolve())
+    return f"{log.root.name}-{hashlib.sha1(resolved.encode()).hexdigest()[:8]}"

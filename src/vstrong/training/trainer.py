@@ -1,0 +1,317 @@
+"""The V-STRONG training loop: frozen encoder (cached features), trainable decoder, pixel
+contrastive loss on trajectory and mask samples, EMA traversability vector.
+
+One process or many (torchrun / gloo / NCCL) run the same code: labels and features are
+computed sharded across ranks, each optimiser step sees ``batch_size`` frames in total,
+split evenly over the ranks, and the EMA update uses the all-reduced positive features, so
+N processes give the same weights as one process with the same global batch.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+import yaml
+from safetensors import SafetensorsError
+from safetensors.torch import load as st_load
+from safetensors.torch import save as st_save
+from torch.nn.parallel import DistributedDataParallel
+from tqdm import tqdm
+
+from vstrong.logs import Log
+from vstrong.losses import pixel_contrastive_loss
+from vstrong.models.checkpoint import load_model, save_model
+from vstrong.models.decoder import sample_points
+from vstrong.models.model import TraversabilityModel
+from vstrong.training.config import TrainConfig, config_from_dict
+from vstrong.training.data import PreparedLog, Sample, prepare_log
+from vstrong.training.distributed import DistContext, init_distributed
+from vstrong.training.features import feature_key
+from vstrong.utils.atomic import atomic_write_bytes, atomic_write_text
+
+STATE_DIR = "state"
+
+
+@dataclass
+class TrainResult:
+    run: Path
+    steps: int
+    frames: int
+    skipped: dict[str, int] = field(default_factory=dict)
+    final_loss: float = float("nan")
+    resumed_from: int = 0
+    seconds: float = 0.0
+
+
+class StopTraining(Exception):  # noqa: N818 - control flow for tests of interruption
+    """Raised by ``stop_after`` to simulate an interruption after a checkpoint."""
+
+
+def epoch_order(n: int, seed: int, epoch: int) -> list[int]:
+    """The frame order of an epoch: a permutation fixed by (seed, epoch)."""
+    g = torch.Generator().manual_seed(seed * 1_000_003 + epoch)
+    return torch.randperm(n, generator=g).tolist()
+
+
+def batches(order: list[int], batch_size: int, world_size: int) -> list[list[int]]:
+    """Global batches; a last batch that cannot be split evenly over ranks is dropped."""
+    out = [order[i : i + batch_size] for i in range(0, len(order), batch_size)]
+    if world_size > 1 and out and len(out[-1]) % world_size:
+        out.pop()
+    return out
+
+
+def frame_loss(dense: torch.Tensor, s: Sample, width: int, height: int, tau: float,
+               mask_weight: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """Loss of one frame from its decoded (1, D, h, w) map: (total, traj, mask or None)."""
+    parts = [s.traj_pos, s.traj_neg, s.mask_pos, s.mask_neg]
+    uv = torch.cat(parts).to(dense.device)
+    feats = sample_points(dense, uv[None], (width, height))[0]
+    f_tp, f_tn, f_mp, f_mn = torch.split(feats, [p.shape[0] for p in parts])
+    l_traj = pixel_contrastive_loss(f_tp, f_tn, tau)
+    l_mask = pixel_contrastive_loss(f_mp, f_mn, tau) if s.has_mask else None
+    # A frame without an accepted mask contributes no mask term (DESIGN.md step 3).
+    total = (1 - mask_weight) * l_traj + (mask_weight * l_mask if l_mask is not None else 0.0)
+    return total, l_traj, l_mask
+
+
+def _state_bytes(optimizer: torch.optim.Optimizer, step: int) -> bytes:
+    sd = optimizer.state_dict()
+    tensors: dict[str, torch.Tensor] = {}
+    scalars: dict[str, dict[str, float]] = {}
+    for pid, st in sd["state"].items():
+        for k, v in st.items():
+            if torch.is_tensor(v) and v.ndim > 0:
+                tensors[f"{pid}.{k}"] = v.detach().cpu().contiguous()
+            else:
+                scalars.setdefault(str(pid), {})[k] = float(v)
+    meta = {"step": str(step), "scalars": json.dumps(scalars),
+            "param_groups": json.dumps(sd["param_groups"])}
+    return st_save(tensors, metadata=meta)
+
+
+def _load_state(path: Path, optimizer: torch.optim.Optimizer) -> int:
+    from safetensors import safe_open
+
+    try:
+        data = st_load(path.read_bytes())
+        with safe_open(str(path), framework="pt") as f:
+            meta = f.metadata()
+    except (OSError, SafetensorsError) as e:
+        raise RuntimeError(f"{path}: unreadable training state ({e}); delete the run's state/ folder to restart") from e
+    scalars = json.loads(meta["scalars"])
+    state: dict[int, dict[str, torch.Tensor]] = {}
+    for key, v in data.items():
+        pid, name = key.split(".", 1)
+        state.setdefault(int(pid), {})[name] = v
+    for pid, st in scalars.items():
+        for k, v in st.items():
+            state.setdefault(int(pid), {})[k] = torch.tensor(v)
+    optimizer.load_state_dict({"state": state, "param_groups": json.loads(meta["param_groups"])})
+    return int(meta["step"])
+
+
+def _read_metrics(path: Path, upto: int) -> list[str]:
+    if not path.is_file():
+        return []
+    lines = []
+    for text in path.read_text().splitlines():
+        if text.strip() and json.loads(text).get("step", 0) <= upto:
+            lines.append(text)
+    return lines
+
+
+def train(config: TrainConfig, logs: Sequence[str | Path | Log], out: str | Path,
+          model: TraversabilityModel | None = None, frames: dict[int, list[int]] | None = None,
+          resume: bool = True, progress: bool = True, stop_after: int | None = None,
+          ctx: DistContext | None = None) -> TrainResult:
+    """Train (or continue training) a traversability model and write the run folder.
+
+    Args:
+        config: the run's configuration (paper defaults).
+        logs: log folders (or opened logs) to train on, together.
+        out: the run folder: ``model.safetensors`` + ``model.yaml`` (the model),
+            ``config.yaml``, ``metrics.jsonl``, ``state/`` (resumable checkpoint).
+        model: start from this model (few-shot adaptation) instead of a fresh decoder.
+        frames: per log (by position in ``logs``), the frame positions to use.
+        resume: continue from ``out/state`` when present and the config matches.
+        progress: show progress bars.
+        stop_after: stop (raising StopTraining) after this many steps, right after a
+            checkpoint; used to test interruption.
+        ctx: distributed context (default: from the environment, torchrun style).
+
+    Returns:
+        A :class:`TrainResult`.
+    """
+    t_start = time.perf_counter()
+    out = Path(out)
+    ctx = ctx or init_distributed(config.device)
+    opened = [lg if isinstance(lg, Log) else Log.open(lg) for lg in logs]
+    if not opened:
+        raise ValueError("train needs at least one log")
+    torch.manual_seed(config.seed)
+    if model is None:
+        model = TraversabilityModel(config.model)
+    model = model.to(config.device)
+    mc = config.model
+    width, height = mc.input_width, mc.input_height
+    key = feature_key(mc.encoder, mc.encoder_weights, width, height)
+
+    prepared: list[PreparedLog] = []
+    for li, log in enumerate(opened):
+        prepared.append(prepare_log(
+            log, config.labels, key, width, height, model.encoder, config.device,
+            config.cache_dir, ctx, max_frames=config.max_frames,
+            frames=None if frames is None else frames.get(li), progress=progress))
+    samples = [s for p in prepared for s in p.samples]
+    skipped: dict[str, int] = {}
+    for p in prepared:
+        for k, v in p.skipped.items():
+            skipped[k] = skipped.get(k, 0) + v
+    if not samples:
+        raise ValueError(
+            f"no labelled frames to train on (skipped: {skipped or 'none'}); check the logs' "
+            "poses and depth with `vstrong labels`"
+        )
+
+    params = [p for p in model.decoder.parameters() if p.requires_grad]
+    optimizer = torch.optim.Adam(params, lr=config.optim.lr, weight_decay=config.optim.weight_decay)
+    decoder: torch.nn.Module = model.decoder
+    if ctx.enabled:
+        decoder = DistributedDataParallel(model.decoder)
+
+    state_dir = out / STATE_DIR
+    metrics_path = out / "metrics.jsonl"
+    config_text = config.to_yaml()
+    start_step = 0
+    if resume and (state_dir / "trainer.safetensors").is_file():
+        saved = (state_dir / "config.yaml").read_text() if (state_dir / "config.yaml").is_file() else ""
+        if saved != config_text:
+            raise ValueError(
+                f"{out} holds a run with a different config; use another --out or delete {state_dir}"
+            )
+        restored = load_model(state_dir, encoder_weights=mc.encoder_weights, expect_encoder=mc.encoder)
+        model.decoder.load_state_dict(restored.decoder.state_dict())
+        model.z.copy_(restored.z)
+        model.z_initialised.copy_(restored.z_initialised)
+        start_step = _load_state(state_dir / "trainer.safetensors", optimizer)
+    metric_lines = _read_metrics(metrics_path, start_step) if start_step else []
+
+    plan: list[tuple[int, list[int]]] = []
+    for epoch in range(config.optim.epochs):
+        for b in batches(epoch_order(len(samples), config.seed, epoch), config.optim.batch_size,
+                         ctx.world_size):
+            plan.append((epoch, b))
+    total_steps = len(plan)
+
+    def checkpoint(step: int) -> None:
+        if ctx.is_main:
+            save_model(model, state_dir, config.to_dict())
+            atomic_write_bytes(state_dir / "trainer.safetensors", _state_bytes(optimizer, step))
+            atomic_write_text(state_dir / "config.yaml", config_text)
+            atomic_write_text(metrics_path, "".join(line + "\n" for line in metric_lines))
+        ctx.barrier()
+
+    if ctx.is_main:
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(out / "config.yaml", config_text)
+    bar = tqdm(total=total_steps, initial=start_step, desc="train", unit="step",
+               disable=not progress or not ctx.is_main)
+    last_loss = float("nan")
+    model.decoder.train()
+    for step in range(start_step, total_steps):
+        epoch, batch = plan[step]
+        local = [samples[i] for i in batch[ctx.rank :: ctx.world_size]]
+        feats = [torch.stack(level).to(config.device)
+                 for level in zip(*(s.cache.load(s.position) for s in local), strict=True)]
+        dense = decoder(feats)
+        losses = [frame_loss(dense[j : j + 1], s, width, height, config.loss.tau,
+                             config.loss.mask_weight) for j, s in enumerate(local)]
+        loss = torch.stack([t for t, _, _ in losses]).mean()
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+
+        with torch.no_grad():
+            # EMA input: the mean of the (normalised) trajectory-positive features of the
+            # whole global batch, from the decoder as it was for this step's loss.
+            pos_sum = torch.zeros(model.z.shape[0], device=dense.device)
+            count = torch.zeros((), device=dense.device)
+            for j, s in enumerate(local):
+                f = sample_points(dense[j : j + 1].detach(), s.traj_pos[None].to(dense.device),
+                                  (width, height))[0]
+                pos_sum += f.sum(0)
+                count += f.shape[0]
+            stats = torch.cat([pos_sum, count[None],
+                               torch.stack([loss.detach(),
+                                            torch.stack([t for _, t, _ in losses]).mean().detach()])])
+            ctx.all_reduce_sum(stats)
+            z_before = model.z.clone()
+            model.update_z((stats[:-3] / stats[-3].clamp_min(1))[None])
+            last_loss = float(stats[-2] / ctx.world_size)
+        masks = [m for _, _, m in losses if m is not None]
+        record = {
+            "step": step + 1, "epoch": epoch, "loss": round(last_loss, 6),
+            "loss_traj": round(float(stats[-1] / ctx.world_size), 6),
+            "loss_mask": round(float(torch.stack(masks).mean()), 6) if masks else None,
+            "frames": len(batch), "z_change": round(float((model.z - z_before).norm()), 8),
+        }
+        metric_lines.append(json.dumps(record))
+        bar.update(1)
+        bar.set_postfix(loss=f"{last_loss:.4f}")
+        done = step + 1
+        if done % config.checkpoint_every == 0 or done == total_steps:
+            checkpoint(done)
+        if stop_after is not None and done >= stop_after and done < total_steps:
+            if done % config.checkpoint_every:
+                checkpoint(done)
+            bar.close()
+            raise StopTraining(f"stopped after step {done}")
+    bar.close()
+    if start_step >= total_steps and ctx.is_main:
+        atomic_write_text(metrics_path, "".join(line + "\n" for line in metric_lines))
+    model.decoder.eval()
+    n_frames = len(samples)
+    result = TrainResult(out, total_steps, n_frames, skipped, last_loss, start_step,
+                         time.perf_counter() - t_start)
+    if ctx.is_main:
+        save_model(model, out, config.to_dict())
+        summary = {"steps": total_steps, "frames": n_frames, "skipped": skipped,
+                   "final_loss": last_loss, "resumed_from": start_step,
+                   "seconds": round(result.seconds, 2),
+                   "logs": [str(lg.root) for lg in opened], "world_size": ctx.world_size}
+        atomic_write_text(out / "train_summary.json", json.dumps(summary, indent=2))
+    ctx.barrier()
+    return result
+
+
+def load_run_config(run: str | Path) -> TrainConfig:
+    """The TrainConfig a run folder was trained with."""
+    path = Path(run) / "config.yaml"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: not a vstrong run folder (config.yaml is missing)")
+    return config_from_dict(yaml.safe_load(path.read_text()))
+
+
+def adapt(checkpoint: str | Path, log: str | Path | Log, out: str | Path, frames: int = 10,
+          epochs: int = 2, lr: float | None = None, progress: bool = True) -> TrainResult:
+    """Few-shot adaptation (paper: 10 frames, 2 epochs): continue training a model on a
+    few evenly spaced labelled frames of a new log. The traversability vector z continues
+    from the checkpoint's EMA; the optimiser starts fresh.
+    """
+    config = load_run_config(checkpoint)
+    config.optim.epochs = epochs
+    if lr is not None:
+        config.optim.lr = lr
+    config.max_frames = frames
+    model = load_model(Path(checkpoint), encoder_weights=config.model.encoder_weights,
+                       expect_encoder=config.model.encoder)
+    if not math.isfinite(frames) or frames <= 0:
+        raise ValueError(f"frames must be positive, got {frames}")
+    return train(config, [log], out, model=model, resume=True, progress=progress)
