@@ -18,9 +18,16 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "info": ("vstrong.cli.info:info", "versions, available encoders / proposers, weight locations"),
     "logs check": ("vstrong.cli.logs:check", "validate a driving log folder and print a summary"),
     "synth": ("vstrong.cli.synth:synth", "generate a synthetic off-road driving log"),
+    "import rellis3d": ("vstrong.cli.importers:rellis3d", "import a RELLIS-3D sequence as a log"),
+    "import rosbag": ("vstrong.cli.importers:rosbag", "import a ROS 1 / ROS 2 bag as a log"),
     "labels": ("vstrong.cli.labels:labels", "compute footprint labels, mask proposals and samples"),
     "train": ("vstrong.cli.train:train", "train a traversability model on driving logs"),
     "adapt": ("vstrong.cli.train:adapt", "few-shot adapt a trained model to a new log"),
+    "evaluate": ("vstrong.cli.evaluate:evaluate", "pixel metrics, costmaps, MPPI collision rate, report"),
+    "plan": ("vstrong.cli.evaluate:plan", "one frame's BEV costmap and MPPI plan, as a picture"),
+    "predict": ("vstrong.cli.predict:predict", "cost images (16-bit PNG, NPY, overlays) for image files"),
+    "export": ("vstrong.cli.predict:export", "export a model as ONNX (image to cost)"),
+    "demo": ("vstrong.cli.evaluate:demo", "the main job: synthesise, label, train, evaluate, report"),
 }
 
 

@@ -15,10 +15,11 @@ subset (a rank's shard, a few-shot split) gives the same labels as a full run.
 
 from __future__ import annotations
 
+import bisect
 import json
 import os
 from collections import Counter
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -38,6 +39,27 @@ class SkipInfo:
 
     reason: str
     detail: str
+
+
+class LazyLabels(Mapping[int, FrameLabels]):
+    """Read-only mapping frame position -> FrameLabels, loaded from the cache on access.
+
+    Keys are the labelled frames; ``get(i)`` is None for skipped or unrequested frames.
+    """
+
+    def __init__(self, owner: LabelSet) -> None:
+        self._owner = owner
+
+    def __getitem__(self, i: int) -> FrameLabels:
+        if not self._owner.has(i):
+            raise KeyError(i)
+        return FrameLabels.load(self._owner.path(i))
+
+    def __iter__(self) -> Iterator[int]:
+        return iter(self._owner.labelled)
+
+    def __len__(self) -> int:
+        return len(self._owner.labelled)
 
 
 @dataclass
@@ -61,10 +83,25 @@ class LabelSet:
     def path(self, i: int) -> Path:
         return self.folder / "frames" / f"{i:06d}.npz"
 
+    def has(self, i: int) -> bool:
+        """Whether frame position ``i`` has labels."""
+        k = bisect.bisect_left(self.labelled, i)  # labelled is kept sorted
+        return k < len(self.labelled) and self.labelled[k] == i
+
+    @property
+    def labels(self) -> LazyLabels:
+        """Mapping frame position -> FrameLabels of the labelled frames (lazy)."""
+        return LazyLabels(self)
+
     def get(self, i: int) -> FrameLabels | None:
+        """FrameLabels of frame ``i``, None when it was skipped (see ``skipped[i]``).
+
+        Raises:
+            KeyError: frame ``i`` was not requested.
+        """
         if i in self.skipped:
             return None
-        if i not in self.labelled:
+        if not self.has(i):
             raise KeyError(f"frame {i} was not requested from this LabelSet")
         return FrameLabels.load(self.path(i))
 
@@ -110,6 +147,7 @@ def ensure_labels(
     frames: Iterable[int] | None = None,
     proposer: Proposer | None = None,
     strict: bool = False,
+    indices: Iterable[int] | None = None,
 ) -> LabelSet:
     """Compute the labels of ``frames`` (default all) or reuse them from the cache.
 
@@ -124,10 +162,15 @@ def ensure_labels(
             when some frame needs computing).
         strict: raise HorizonError for a frame with a missing pose instead of recording
             it as skipped with reason "pose_missing".
+        indices: another name for ``frames`` (give one of the two).
 
     Returns:
         :class:`LabelSet`; every requested frame is either labelled or in ``skipped``.
     """
+    if indices is not None:
+        if frames is not None:
+            raise ValueError("give frames or indices, not both")
+        frames = indices
     config = config or LabelConfig()
     folder = cache_folder(log, config, cache_dir)
     wanted = sorted(set(range(len(log)) if frames is None else (int(i) for i in frames)))
@@ -160,7 +203,7 @@ def ensure_labels(
             from tqdm import tqdm
 
             it = tqdm(todo, desc=f"labels {log.root.name}", unit="frame")
-        for i in it:
+        for i in it:  # frames in ascending order, so labelled stays sorted
             try:
                 labels = compute_frame_labels(log, i, config, proposer)
             except SkipFrame as s:

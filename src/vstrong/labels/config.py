@@ -59,7 +59,8 @@ class ProposerConfig:
     Anything from a local folder; none: trajectory labels only."""
     sam_weights: str | None = None
     """Folder holding a transformers SAM checkpoint (config.json, model weights and
-    preprocessor_config.json), e.g. a downloaded facebook/sam-vit-huge."""
+    preprocessor_config.json), e.g. a downloaded facebook/sam-vit-huge; None means
+    <weights dir>/sam-vit-h ($VSTRONG_WEIGHTS, default ~/.cache/vstrong/weights)."""
     sam_device: str = "cpu"
     """torch device for SAM."""
     num_prompt_points: int = 8
@@ -72,11 +73,12 @@ class ProposerConfig:
     """superpixels: SLIC superpixels grown from the seeds by colour / texture similarity;
     grabcut: OpenCV GrabCut initialised from the trajectory mask (see docs/labels.md for
     the measured comparison)."""
-    classical_scale: float = 0.5
-    """The classical proposer works on the image resized by this factor (speed)."""
+    classical_long_side: int = 320
+    """The classical proposer works on the image resized so that its longer side has this
+    many pixels (never enlarged): its cost does not grow with the camera resolution."""
     classical_segments: int = 600
-    """Number of SLIC superpixels (at the working scale)."""
-    classical_thresholds: tuple[float, ...] = (0.6, 0.9, 1.2)
+    """Number of SLIC superpixels (at the working resolution)."""
+    classical_thresholds: tuple[float, ...] = (1.0, 1.5, 2.0, 3.0)
     """Region-growing thresholds, in units of the seed region's own feature spread; one
     proposal per threshold."""
 

@@ -89,7 +89,9 @@ def horizon_poses(
                 f"pose table ([{times[after - 1]:.6f}, {times[after]:.6f}]), longer than "
                 f"max_pose_gap_s={config.max_pose_gap_s}"
             )
-    T0 = interpolate_poses(times, T, np.array([t]))
+    # Interpolate from the two bracketing samples only: the full table can be long.
+    lo = max(after - 1, 0)
+    T0 = interpolate_poses(times[lo:lo + 2], T[lo:lo + 2], np.array([t]))
     fut_t, fut_T = times[after:], T[after:]
     # Stop before the first gap longer than allowed (t -> first future sample included).
     steps = np.diff(np.concatenate([[t], fut_t]))
@@ -177,14 +179,44 @@ def pixel_index(uv: ArrayLike) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
     return (np.floor(uv[..., 1] + 0.5).astype(np.intp), np.floor(uv[..., 0] + 0.5).astype(np.intp))
 
 
+def surface_depth(uv: ArrayLike, depth: NDArray[np.floating]) -> FloatArray:
+    """Depth of the seen surface at sub-pixel positions: the largest known depth of the
+    2x2 pixel centres around each point (NaN when all four are unknown).
+
+    Taking the largest of the bilinear support, not the nearest pixel, matters on
+    grazing ground: near the horizon one pixel of rounding changes the depth by metres,
+    which would mark far trace points as occluded. A real occluder covers the whole
+    support, so it is still found.
+
+    Args:
+        uv: (..., 2) pixel coordinates inside the image.
+        depth: (H, W) depth map.
+
+    Returns:
+        (...,) depth.
+    """
+    uv = np.asarray(uv, dtype=np.float64)
+    d = np.asarray(depth)
+    h, w = d.shape
+    cf = np.floor(uv[..., 0]).astype(np.intp)
+    rf = np.floor(uv[..., 1]).astype(np.intp)
+    c0, c1 = np.clip(cf, 0, w - 1), np.clip(cf + 1, 0, w - 1)
+    r0, r1 = np.clip(rf, 0, h - 1), np.clip(rf + 1, 0, h - 1)
+    # Gather first, then clean: only the few looked-up values are converted.
+    four = np.stack([d[r0, c0], d[r0, c1], d[r1, c0], d[r1, c1]]).astype(np.float64)
+    four = np.where(np.isfinite(four) & (four > 0), four, -np.inf)
+    best = four.max(axis=0)
+    return np.where(np.isfinite(best), best, np.nan)
+
+
 def occlusion_test(
     uv: ArrayLike, z: ArrayLike, depth: NDArray[np.floating], config: FootprintConfig
 ) -> BoolArray:
     """Which in-image points are hidden behind what the depth map saw.
 
     A point is kept (not occluded) where ``z <= D + max(abs_tol, rel_tol * D)``, with
-    ``D`` the depth of the pixel containing it. Unknown depth (NaN or <= 0) follows
-    ``config.unknown_depth``.
+    ``D`` the :func:`surface_depth` at the point. Unknown depth (all of the 2x2 support
+    NaN or <= 0) follows ``config.unknown_depth``.
 
     Args:
         uv: (..., 2) pixel coordinates, all inside the image.
@@ -195,9 +227,8 @@ def occlusion_test(
     Returns:
         (...,) True where the point is occluded.
     """
-    rows, cols = pixel_index(uv)
-    d = np.asarray(depth)[rows, cols].astype(np.float64)
-    known = np.isfinite(d) & (d > 0)
+    d = surface_depth(uv, depth)
+    known = np.isfinite(d)
     tol = np.maximum(config.occlusion_abs_tol_m, config.occlusion_rel_tol * np.where(known, d, 0))
     with np.errstate(invalid="ignore"):
         occluded = np.asarray(z) > d + tol
@@ -250,11 +281,19 @@ def rasterize_triangles(triangles: ArrayLike, height: int, width: int) -> BoolAr
     c0 = np.clip(np.ceil(lo), 0, width).astype(np.int64)
     c1 = np.clip(np.floor(hi), -1, width - 1).astype(np.int64)
     ok = c0 <= c1
-    row_i = row[ok].astype(np.int64)
-    stride = width + 1
-    diff = np.bincount(row_i * stride + c0[ok], minlength=height * stride).astype(np.int32)
-    diff -= np.bincount(row_i * stride + c1[ok] + 1, minlength=height * stride).astype(np.int32)
-    return np.cumsum(diff.reshape(height, stride), axis=1)[:, :width] > 0
+    out = np.zeros(out_shape, dtype=bool)
+    if not np.any(ok):
+        return out
+    row_i, c0, c1 = row[ok].astype(np.int64), c0[ok], c1[ok]
+    # Accumulate only inside the bounding box of the spans: the footprint usually covers
+    # a small part of the image, and the cumulative sum dominates the cost.
+    ra, rb, ca, cb = row_i.min(), row_i.max() + 1, c0.min(), c1.max() + 1
+    bw = cb - ca + 1
+    n = (rb - ra) * bw
+    rel = (row_i - ra) * bw
+    diff = np.bincount(rel + (c0 - ca), minlength=n) - np.bincount(rel + (c1 + 1 - ca), minlength=n)
+    out[ra:rb, ca:cb] = np.cumsum(diff.reshape(rb - ra, bw), axis=1)[:, : cb - ca] > 0
+    return out
 
 
 def segment_validity(visible: BoolArray) -> BoolArray:
@@ -335,7 +374,8 @@ def footprint_labels(
     if depth.shape != (H, W):
         raise DepthShapeError(f"depth map is {depth.shape} but the camera image is ({H}, {W})")
     if ego_mask is not None and np.shape(ego_mask) != (H, W):
-        raise DepthShapeError(f"ego mask is {np.shape(ego_mask)} but the camera image is ({H}, {W})")
+        raise DepthShapeError(
+            f"ego mask is {np.shape(ego_mask)} but the camera image is ({H}, {W})")
     traces = project_traces(horizon_T_world_vehicle, T_vehicle_camera, camera, track_width, config)
     seen = traces.state == VISIBLE
     if np.any(seen):

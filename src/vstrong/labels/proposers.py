@@ -35,6 +35,7 @@ from scipy.sparse.csgraph import connected_components
 
 from vstrong.labels.config import ProposerConfig
 from vstrong.labels.errors import ProposerWeightsError
+from vstrong.utils.paths import WEIGHTS_ENV, weights_dir
 
 BoolArray = NDArray[np.bool_]
 Masks = NDArray[np.bool_]
@@ -203,7 +204,7 @@ class ClassicalProposer:
     """Superpixel region growing (default) or GrabCut; needs no weights.
 
     Args:
-        config: proposer settings (working scale, superpixel count, thresholds, method).
+        config: proposer settings (working size, superpixel count, thresholds, method).
     """
 
     name = "classical"
@@ -214,7 +215,7 @@ class ClassicalProposer:
     def _working(self, image: NDArray[np.uint8], prior: BoolArray | None,
                  points: NDArray[np.floating]) -> tuple[NDArray[np.uint8], BoolArray]:
         h, w = image.shape[:2]
-        s = self.config.classical_scale
+        s = min(1.0, self.config.classical_long_side / max(h, w))
         ws, hs = max(8, round(w * s)), max(8, round(h * s))
         small = cv2.resize(image, (ws, hs), interpolation=cv2.INTER_AREA)
         seed = np.zeros((hs, ws), dtype=bool)
@@ -278,7 +279,7 @@ class ClassicalProposer:
         cv2.grabCut(bgr, gc, None, bgd, fgd, 3, cv2.GC_INIT_WITH_MASK)
         fg = (gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD)
         # Keep the connected parts touching the seeds.
-        n, comp = cv2.connectedComponents(fg.astype(np.uint8), connectivity=4)
+        _, comp = cv2.connectedComponents(fg.astype(np.uint8), connectivity=4)
         keep = np.unique(comp[seed & fg])
         fg = np.isin(comp, keep[keep > 0])
         return fg[None], np.ones(1, dtype=np.float32)
@@ -299,17 +300,31 @@ def _sam_help(folder: Path) -> str:
     )
 
 
+DEFAULT_SAM_FOLDER = "sam-vit-h"
+
+
+def default_sam_folder() -> Path:
+    """``<weights_dir>/sam-vit-h``: where the sam proposer looks without ``sam_weights``
+    (the same folder the ``sam-vit-h`` encoder uses; ``$VSTRONG_WEIGHTS`` moves it)."""
+    return weights_dir() / DEFAULT_SAM_FOLDER
+
+
 def check_sam_folder(folder: str | Path | None) -> Path:
     """Validate a local SAM checkpoint folder; raise ProposerWeightsError saying what to do.
 
     Checks: the folder exists, has config.json with ``model_type: sam``, a weights file
-    and an image-processor config.
+    and an image-processor config. ``None`` means :func:`default_sam_folder`.
     """
     if folder is None:
-        raise ProposerWeightsError(
-            "the sam proposer needs a weights folder (ProposerConfig.sam_weights / "
-            "--sam-weights); " + _sam_help(Path("weights/sam-vit-huge"))
-        )
+        folder = default_sam_folder()
+        if not folder.is_dir():
+            raise ProposerWeightsError(
+                "the sam proposer needs a weights folder: pass ProposerConfig.sam_weights / "
+                f"--sam-weights, or put a transformers SAM checkpoint (config.json, "
+                f"model.safetensors, preprocessor_config.json) in the default folder "
+                f"{folder} (${WEIGHTS_ENV} moves it), e.g. `huggingface-cli download "
+                f"facebook/sam-vit-huge --local-dir {folder}` on a machine with internet"
+            )
     folder = Path(folder)
     if not folder.is_dir():
         raise ProposerWeightsError(f"SAM weights folder {folder} does not exist; "
@@ -394,6 +409,23 @@ class SamProposer:
         )[0][0]
         scores = out.iou_scores[0, 0].float().cpu().numpy()
         return masks.numpy().astype(bool), scores.astype(np.float32)
+
+
+def available_proposers() -> list[tuple[str, bool, str]]:
+    """``(name, available, reason if not)`` for each proposer, without loading weights."""
+    import importlib.util
+
+    rows: list[tuple[str, bool, str]] = [("classical", True, ""), ("none", True, "")]
+    if importlib.util.find_spec("transformers") is None:
+        rows.append(("sam", False, "needs transformers: pip install 'vstrong[hf]'"))
+    else:
+        try:
+            check_sam_folder(None)
+            rows.append(("sam", True, ""))
+        except ProposerWeightsError:
+            rows.append(("sam", False, f"no SAM weights in {default_sam_folder()} "
+                                       "(or pass --sam-weights; see docs/labels.md)"))
+    return rows
 
 
 def create_proposer(config: ProposerConfig) -> Proposer:

@@ -181,8 +181,11 @@ class _Reader:
 
     def __init__(self, doc: Any, source: str, prefix: str) -> None:
         if not isinstance(doc, Mapping):
-            raise BiomeError(source, prefix.rstrip(".") or "(top level)",
-                             f"must be a mapping, got {type(doc).__name__}")
+            raise BiomeError(
+                source,
+                prefix.rstrip(".") or "(top level)",
+                f"must be a mapping, got {type(doc).__name__}",
+            )
         self.doc, self.source, self.prefix = doc, source, prefix
         self.used: set[str] = set()
 
@@ -200,8 +203,14 @@ class _Reader:
             raise self.err(k, "is required")
         return default
 
-    def number(self, k: str, default: Any = _MISSING, lo: float | None = None,
-               hi: float | None = None, open_lo: bool = False) -> float:
+    def number(
+        self,
+        k: str,
+        default: Any = _MISSING,
+        lo: float | None = None,
+        hi: float | None = None,
+        open_lo: bool = False,
+    ) -> float:
         v = self.get(k, default)
         if isinstance(v, bool) or not isinstance(v, int | float):
             raise self.err(k, f"must be a number, got {v!r}")
@@ -220,7 +229,9 @@ class _Reader:
             raise self.err(k, f"must be true or false, got {v!r}")
         return v
 
-    def string(self, k: str, default: Any = _MISSING, choices: tuple[str, ...] | None = None) -> str:
+    def string(
+        self, k: str, default: Any = _MISSING, choices: tuple[str, ...] | None = None
+    ) -> str:
         v = self.get(k, default)
         if not isinstance(v, str):
             raise self.err(k, f"must be a string, got {v!r}")
@@ -230,16 +241,21 @@ class _Reader:
 
     def color(self, k: str, default: Any = _MISSING) -> RGB:
         v = self.get(k, default)
-        if (not isinstance(v, list | tuple) or len(v) != 3
-                or not all(isinstance(c, int) and not isinstance(c, bool) and 0 <= c <= 255
-                           for c in v)):
+        if (
+            not isinstance(v, list | tuple)
+            or len(v) != 3
+            or not all(isinstance(c, int) and not isinstance(c, bool) and 0 <= c <= 255 for c in v)
+        ):
             raise self.err(k, f"must be an [r, g, b] list of integers 0..255, got {v!r}")
         return (int(v[0]), int(v[1]), int(v[2]))
 
     def range2(self, k: str, lo: float = 0.0) -> tuple[float, float]:
         v = self.get(k)
-        if (not isinstance(v, list | tuple) or len(v) != 2
-                or not all(isinstance(c, int | float) and not isinstance(c, bool) for c in v)):
+        if (
+            not isinstance(v, list | tuple)
+            or len(v) != 2
+            or not all(isinstance(c, int | float) and not isinstance(c, bool) for c in v)
+        ):
             raise self.err(k, f"must be a [min, max] pair of numbers, got {v!r}")
         a, b = float(v[0]), float(v[1])
         if not lo < a <= b:
@@ -264,7 +280,8 @@ class _Reader:
 def _material(r: _Reader) -> Material:
     color = r.color("color")
     m = Material(
-        color=color, color2=r.color("color2", default=list(color)),
+        color=color,
+        color2=r.color("color2", default=list(color)),
         texture=r.string("texture", default="dirt", choices=TEXTURES),
         texture_scale=r.number("texture_scale", default=1.0, lo=0.0, open_lo=True),
         contrast=r.number("contrast", default=1.0, lo=0.0, hi=3.0),
@@ -279,8 +296,7 @@ def _layer(r: _Reader, base: bool) -> GroundLayer:
     coverage = 1.0 if base else r.number("coverage", lo=0.0, hi=1.0)
     patch = r.number("patch_size", default=5.0, lo=0.0, open_lo=True)
     r.finish()
-    return GroundLayer(name=name, class_name=cls, material=mat, coverage=coverage,
-                       patch_size=patch)
+    return GroundLayer(name=name, class_name=cls, material=mat, coverage=coverage, patch_size=patch)
 
 
 def _object(r: _Reader) -> ObjectSpec:
@@ -309,7 +325,9 @@ def parse_biome(doc: Any, source: str) -> BiomeSpec:
     t = r.child("terrain")
     relief = []
     for o in t.items("relief"):
-        relief.append(Octave(o.number("wavelength", lo=1.0), o.number("amplitude", lo=0.0, hi=50.0)))
+        relief.append(
+            Octave(o.number("wavelength", lo=1.0), o.number("amplitude", lo=0.0, hi=50.0))
+        )
         o.finish()
     resolution = t.number("resolution", default=0.5, lo=0.1, hi=2.0)
     t.finish()
@@ -348,10 +366,13 @@ def parse_biome(doc: Any, source: str) -> BiomeSpec:
         # The wheels must stay on the trail: half width - edge noise - wander > half track.
         margin = trail.width / 2 - trail.edge_noise - driving.wander
         if margin < 1.2:
-            raise BiomeError(source, "trail.width",
-                             f"too narrow for trail driving: width/2 - edge_noise - "
-                             f"driving.wander = {margin:.2f} m, needs >= 1.2 m "
-                             "(half the track width plus a margin)")
+            raise BiomeError(
+                source,
+                "trail.width",
+                f"too narrow for trail driving: width/2 - edge_noise - "
+                f"driving.wander = {margin:.2f} m, needs >= 1.2 m "
+                "(half the track width plus a margin)",
+            )
     li = r.child("lighting", default={})
     defaults = LightingSpec()
     lighting = LightingSpec(
@@ -367,23 +388,38 @@ def parse_biome(doc: Any, source: str) -> BiomeSpec:
     )
     li.finish()
     h = r.child("haze", default={})
-    haze = HazeSpec(distance=h.number("distance", default=150.0, lo=1.0),
-                    color=h.color("color", default=list(HazeSpec().color)))
+    haze = HazeSpec(
+        distance=h.number("distance", default=150.0, lo=1.0),
+        color=h.color("color", default=list(HazeSpec().color)),
+    )
     h.finish()
     view = r.number("view_distance", default=70.0, lo=10.0, hi=120.0)
     r.finish()
-    return BiomeSpec(name=name, description=description, relief=tuple(relief),
-                     ground=tuple(layers), trail=trail, objects=objects, driving=driving,
-                     lighting=lighting, haze=haze, view_distance=view,
-                     terrain_resolution=resolution, source=source)
+    return BiomeSpec(
+        name=name,
+        description=description,
+        relief=tuple(relief),
+        ground=tuple(layers),
+        trail=trail,
+        objects=objects,
+        driving=driving,
+        lighting=lighting,
+        haze=haze,
+        view_distance=view,
+        terrain_resolution=resolution,
+        source=source,
+    )
 
 
 def r_mode(d: _Reader, trail_present: bool) -> str:
-    mode = d.string("mode", default="trail" if trail_present else "off_trail",
-                    choices=DRIVING_MODES)
+    mode = d.string(
+        "mode", default="trail" if trail_present else "off_trail", choices=DRIVING_MODES
+    )
     if mode == "trail" and not trail_present:
-        raise d.err("mode", "is 'trail' but the biome has no trail (set trail.present: true "
-                    "or mode: off_trail)")
+        raise d.err(
+            "mode",
+            "is 'trail' but the biome has no trail (set trail.present: true or mode: off_trail)",
+        )
     return mode
 
 
@@ -408,8 +444,12 @@ def load_biome(name_or_path: str | os.PathLike[str]) -> BiomeSpec:
     path = Path(text_name)
     looks_like_path = path.suffix in (".yaml", ".yml") or os.sep in text_name or "/" in text_name
     if not looks_like_path:
-        raise BiomeError(text_name, "", f"unknown biome; built-ins are {', '.join(BUILTIN_BIOMES)}, "
-                         "or pass the path of a .yaml spec")
+        raise BiomeError(
+            text_name,
+            "",
+            f"unknown biome; built-ins are {', '.join(BUILTIN_BIOMES)}, "
+            "or pass the path of a .yaml spec",
+        )
     if not path.is_file():
         raise BiomeError(str(path), "", "biome spec file does not exist")
     return _load_text(path.read_text(encoding="utf-8"), str(path))
@@ -424,7 +464,20 @@ def _load_text(text: str, source: str) -> BiomeSpec:
 
 
 __all__ = [
-    "BUILTIN_BIOMES", "CLASS_NAMES", "OBJECT_KINDS", "TEXTURES", "BiomeError", "BiomeSpec",
-    "DrivingSpec", "GroundLayer", "HazeSpec", "LightingSpec", "Material", "ObjectSpec",
-    "Octave", "TrailSpec", "load_biome", "parse_biome",
+    "BUILTIN_BIOMES",
+    "CLASS_NAMES",
+    "OBJECT_KINDS",
+    "TEXTURES",
+    "BiomeError",
+    "BiomeSpec",
+    "DrivingSpec",
+    "GroundLayer",
+    "HazeSpec",
+    "LightingSpec",
+    "Material",
+    "ObjectSpec",
+    "Octave",
+    "TrailSpec",
+    "load_biome",
+    "parse_biome",
 ]

@@ -43,8 +43,11 @@ def clip_near(tri_camera: FloatArray, near: float) -> tuple[FloatArray, NDArray[
         source: (T',) index of the input triangle each output triangle came from.
     """
     z = tri_camera[..., 2]
+    zmin = np.minimum(np.minimum(z[:, 0], z[:, 1]), z[:, 2])
+    if zmin.size == 0 or zmin.min() >= near:  # the common case: nothing to clip
+        return tri_camera, np.arange(len(tri_camera), dtype=np.int64)
     inside = z >= near
-    n_in = inside.sum(axis=1)
+    n_in = inside[:, 0].astype(np.int64) + inside[:, 1] + inside[:, 2]
     keep = np.nonzero(n_in == 3)[0]
     out = [tri_camera[keep]]
     src = [keep]
@@ -78,8 +81,9 @@ def clip_near(tri_camera: FloatArray, near: float) -> tuple[FloatArray, NDArray[
     return np.concatenate(out, axis=0), np.concatenate(src).astype(np.int64)
 
 
-def _raster_loop(uv: FloatArray, w: FloatArray, width: int, height: int,
-                 wbuf: FloatArray, tri: NDArray[np.int32]) -> None:
+def _raster_loop(
+    uv: FloatArray, w: FloatArray, width: int, height: int, wbuf: FloatArray, tri: NDArray[np.int32]
+) -> None:
     for t in range(uv.shape[0]):
         u0, v0 = uv[t, 0, 0], uv[t, 0, 1]
         u1, v1 = uv[t, 1, 0], uv[t, 1, 1]
@@ -115,8 +119,9 @@ def _raster_loop(uv: FloatArray, w: FloatArray, width: int, height: int,
 _raster_numba = numba.njit(cache=True, nogil=True)(_raster_loop) if _HAVE_NUMBA else None
 
 
-def _raster_numpy(uv: FloatArray, w: FloatArray, width: int, height: int,
-                  wbuf: FloatArray, tri: NDArray[np.int32]) -> None:
+def _raster_numpy(
+    uv: FloatArray, w: FloatArray, width: int, height: int, wbuf: FloatArray, tri: NDArray[np.int32]
+) -> None:
     u0, v0 = uv[:, 0, 0], uv[:, 0, 1]
     u1, v1 = uv[:, 1, 0], uv[:, 1, 1]
     u2, v2 = uv[:, 2, 0], uv[:, 2, 1]
@@ -183,8 +188,9 @@ def numba_available() -> bool:
     return _HAVE_NUMBA
 
 
-def rasterise(uv: FloatArray, w: FloatArray, width: int, height: int,
-              backend: Backend = "auto") -> tuple[FloatArray, NDArray[np.int32]]:
+def rasterise(
+    uv: FloatArray, w: FloatArray, width: int, height: int, backend: Backend = "auto"
+) -> tuple[FloatArray, NDArray[np.int32]]:
     """Rasterise screen-space triangles into an inverse-depth buffer and a triangle-id buffer.
 
     Args:

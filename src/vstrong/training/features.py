@@ -16,7 +16,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
-from safetensors import SafetensorsError
+from safetensors import SafetensorError
 from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 from tqdm import tqdm
@@ -68,7 +68,7 @@ class FeatureCache:
         p = self.path(position)
         try:
             tensors = st_load(p.read_bytes())
-        except (OSError, SafetensorsError) as e:
+        except (OSError, SafetensorError) as e:
             raise RuntimeError(f"{p}: unreadable feature cache file ({e}); delete it and rerun") from e
         return [tensors[f"s{i}"].float() for i in range(len(tensors))]
 

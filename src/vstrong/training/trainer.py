@@ -18,7 +18,7 @@ from pathlib import Path
 
 import torch
 import yaml
-from safetensors import SafetensorsError
+from safetensors import SafetensorError
 from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 from torch.nn.parallel import DistributedDataParallel
@@ -103,7 +103,7 @@ def _load_state(path: Path, optimizer: torch.optim.Optimizer) -> int:
         data = st_load(path.read_bytes())
         with safe_open(str(path), framework="pt") as f:
             meta = f.metadata()
-    except (OSError, SafetensorsError) as e:
+    except (OSError, SafetensorError) as e:
         raise RuntimeError(f"{path}: unreadable training state ({e}); delete the run's state/ folder to restart") from e
     scalars = json.loads(meta["scalars"])
     state: dict[int, dict[str, torch.Tensor]] = {}

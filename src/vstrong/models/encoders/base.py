@@ -98,7 +98,7 @@ class Encoder(nn.Module):
             p.requires_grad_(False)
         super().train(False)
 
-    def train(self, mode: bool = True) -> Encoder:  # noqa: ARG002 - always eval, see class doc
+    def train(self, mode: bool = True) -> Encoder:
         """Ignore ``mode``: a frozen encoder is always in eval mode."""
         return super().train(False)
 

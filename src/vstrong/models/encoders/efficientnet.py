@@ -48,7 +48,8 @@ class EfficientNetLiteEncoder(Encoder):
     def __init__(self, name: str = "efficientnet-lite0", weights: str | Path | None = None) -> None:
         super().__init__()
         if name not in VARIANTS:
-            raise ValueError(f"unknown EfficientNet-Lite variant {name!r}; known: {sorted(VARIANTS)}")
+            raise ValueError(f"unknown EfficientNet-Lite variant {name!r}; "
+                             f"known: {sorted(VARIANTS)}")
         from efficientnet_lite_pytorch import EfficientNet
 
         _, _, taps, channels = VARIANTS[name]
@@ -63,12 +64,12 @@ class EfficientNetLiteEncoder(Encoder):
         try:
             state = torch.load(path, map_location="cpu", weights_only=True)
         except Exception as e:  # a corrupt or pickled-object file: say which file
-            raise EncoderWeightsNotFoundError(f"{name}: cannot read weights file {path}: {e}") from e
+            raise EncoderWeightsNotFoundError(
+                f"{name}: cannot read weights file {path}: {e}") from e
         net.load_state_dict(state, strict=True)
         self._taps = taps
         self.stem = torch.nn.Sequential(net._conv_stem, net._bn0, net._swish)
         self.blocks = net._blocks[: taps[-1] + 1]
-        self.drop_connect_rate = 0.0  # eval mode: drop connect is off anyway
         self.freeze()
 
     def forward(self, x: Tensor) -> list[Tensor]:

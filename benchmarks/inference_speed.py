@@ -1,0 +1,103 @@
+"""Image-to-cost speed: 640x480 uint8 RGB in, 640x480 float32 cost out, default encoder.
+
+    .venv/bin/python benchmarks/inference_speed.py [--threads 2] [--frames 20] [--compile]
+        [--sizes 320x240,256x192,640x480]
+
+Every variant runs through ``vstrong.inference.Predictor`` (resize, normalise, encoder,
+decoder, upsampling, score, cost, back to numpy) in one process, one after another, so
+the figures are comparable; frames/s is 1 / median frame time. A stage breakdown of the
+default configuration follows. The decoder is random-initialised: its speed does not
+depend on the weights.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F  # noqa: N812
+from skimage import data
+
+from vstrong.inference import Predictor
+from vstrong.models import ModelConfig, TraversabilityModel
+from vstrong.models.encoders import create_encoder
+
+
+def camera_image(width: int = 640, height: int = 480) -> np.ndarray:
+    """A natural-looking RGB test image (skimage's astronaut photo, resized)."""
+    return cv2.resize(data.astronaut(), (width, height), interpolation=cv2.INTER_AREA)
+
+
+def median_time(fn, frames: int, warmup: int = 3) -> float:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(frames):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return statistics.median(times)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--frames", type=int, default=20)
+    ap.add_argument("--sizes", default="320x240,256x192,640x480",
+                    help="model input sizes WxH to compare (the image stays 640x480)")
+    ap.add_argument("--compile", action="store_true", help="also measure torch.compile")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    img = camera_image()
+    encoder = create_encoder("efficientnet-lite0")
+    sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes.split(",")]
+    print(f"image 640x480 uint8 -> cost 640x480 float32, efficientnet-lite0, "
+          f"torch {torch.__version__}, threads={torch.get_num_threads()}")
+    print(f"{'model input':>12} {'layout':>14} {'dtype':>6} {'compile':>8} {'ms/frame':>9} {'fps':>6}")
+    default = None
+    for W, H in sizes:
+        model = TraversabilityModel(ModelConfig(input_width=W, input_height=H), encoder=encoder)
+        model.update_z(F.normalize(torch.randn(8, model.dim), dim=1))
+        variants = [(cl, ac, False) for cl in (False, True) for ac in (False, True)]
+        if args.compile and (W, H) == sizes[0]:
+            variants += [(True, False, True), (True, True, True)]
+        for cl, ac, comp in variants:
+            pred = Predictor(model, channels_last=cl, autocast=ac, compile=comp)
+            t = median_time(lambda p=pred: p(img), args.frames, warmup=3 if not comp else 5)
+            print(f"{f'{W}x{H}':>12} {'channels_last' if cl else 'contiguous':>14} "
+                  f"{'bf16' if ac else 'fp32':>6} {str(comp):>8} {t * 1e3:9.1f} {1 / t:6.1f}")
+            if (W, H) == (320, 240) and cl and not ac and not comp:
+                default = (model, pred)
+            model = model.to(memory_format=torch.contiguous_format)
+
+    if default is None:
+        return
+    model, pred = default
+    model = model.to(memory_format=torch.channels_last)
+    print("\nstage breakdown, 320x240 channels_last fp32 (median ms):")
+    with torch.no_grad():
+        x = pred.preprocess([img])
+        feats = model.encode(x)
+        raw = model.decode(feats)
+        dense = model.dense_features(x)
+        score = model.score(dense)
+        stages = {
+            "resize + normalise": lambda: pred.preprocess([img]),
+            "encoder": lambda: model.encode(x),
+            "decoder": lambda: model.decode(feats),
+            "upsample to input + L2-normalise": lambda: F.normalize(F.interpolate(
+                raw, size=(240, 320), mode="bilinear", align_corners=False), dim=1),
+            "score": lambda: model.score(dense),
+            "upsample score to image + numpy": lambda: pred._to_image_size(score, [(480, 640)]),
+        }
+        for name, fn in stages.items():
+            print(f"  {name:<36}{median_time(fn, args.frames) * 1e3:8.1f}")
+
+
+if __name__ == "__main__":
+    main()

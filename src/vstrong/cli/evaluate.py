@@ -1,0 +1,95 @@
+"""``vstrong evaluate``, ``vstrong plan`` and ``vstrong demo``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from vstrong.evaluation.demo import DemoConfig, run_demo
+from vstrong.evaluation.evaluate import EvalConfig
+from vstrong.evaluation.evaluate import evaluate as evaluate_run
+
+
+def _headline(m: dict) -> str:
+    def f(key: str) -> str:
+        v = m.get(key)
+        return "n/a" if v is None else f"{v:.3f}"
+
+    return (f"AUROC {f('auroc')}  AP {f('ap')}  F1 {f('f1')}  "
+            f"collision rate {f('collision_rate')}  success rate {f('success_rate')}")
+
+
+def evaluate(checkpoint: Path, log: Path, out: Path,
+             config: EvalConfig = EvalConfig(),  # noqa: B008 - tyro reads the default as flags
+             quiet: bool = False) -> int:
+    """Evaluate a trained model on a log with ground-truth labels.
+
+    Writes metrics.json (auroc, ap, f1, fpr, fnr, precision, recall, threshold,
+    collision_rate, success_rate and counts) and report.html (ROC / PR curves, a frame grid,
+    BEV costmaps with the expert path in blue and the MPPI path in red) into --out.
+
+    Args:
+        checkpoint: run folder of the trained model.
+        log: log folder with ground-truth labels (and a BEV map for the planning protocol).
+        out: folder for metrics.json and report.html.
+        config: evaluation settings.
+        quiet: no progress bars.
+    """
+    m = evaluate_run(checkpoint, log, out, config, progress=not quiet)
+    print(_headline(m))
+    print(f"report: {out / 'report.html'}")
+    return 0
+
+
+def demo(out: Path = Path("demo-out"),
+         config: DemoConfig = DemoConfig(),  # noqa: B008 - tyro reads the default as flags
+         quiet: bool = False) -> int:
+    """The main job: synthesise train and validation logs, label, train, evaluate, report.
+
+    Every stage is cached in --out, so an interrupted demo resumes where it stopped.
+
+    Args:
+        out: output folder (logs/, run/, eval/report.html).
+        config: sizes of the demo.
+        quiet: no progress output.
+    """
+    m = run_demo(out, config, progress=not quiet)
+    print(_headline(m))
+    print(f"report: {out / 'eval' / 'report.html'}   ({m['demo_seconds']:.0f} s)")
+    return 0
+
+
+def plan(checkpoint: Path, log: Path, frame: int, out: Path | None = None,
+         config: EvalConfig = EvalConfig(),  # noqa: B008 - tyro reads the default as flags
+         ) -> int:
+    """Predict one frame's BEV costmap and plan over it with MPPI; save a picture.
+
+    The goal is the expert's position --config.planning.goal-distance metres ahead; the
+    picture shows the predicted costmap (vehicle frame), ground-truth lethal cells (white),
+    the expert path (blue) and the MPPI path (red).
+
+    Args:
+        checkpoint: run folder of the trained model.
+        log: log folder.
+        frame: frame position in the log (0-based).
+        out: PNG to write (default: plan_<frame>.png in the current folder).
+        config: costmap and planner settings.
+    """
+    from vstrong.costmap import vehicle_grid
+    from vstrong.evaluation.evaluate import plan_frame
+    from vstrong.evaluation.pictures import bev_png
+    from vstrong.inference import Predictor
+    from vstrong.logs import Log
+    from vstrong.utils.atomic import atomic_write_bytes
+
+    lg = Log.open(log)
+    predictor = Predictor.from_checkpoint(checkpoint, autocast=config.autocast)
+    r = plan_frame(lg, predictor, frame, config)
+    grid = vehicle_grid(config.costmap)
+    verdict = ("collision" if r.collided else "no collision") + (", reached goal" if r.reached else ", goal not reached")
+    png = bev_png(r.costmap, grid, r.lethal_vehicle, grid,
+                  {"expert": (r.expert_vehicle, "tab:blue"), "MPPI": (r.path_vehicle, "red")},
+                  goal=r.goal_vehicle, title=f"{lg.root.name} frame {frame}: {verdict}")
+    out = out or Path(f"plan_{frame}.png")
+    atomic_write_bytes(out, png)
+    print(f"{verdict}; path {r.path_length:.1f} m (expert {r.expert_length:.1f} m); picture: {out}")
+    return 0

@@ -1,0 +1,138 @@
+"""``vstrong import ...``: turn RELLIS-3D sequences and ROS bags into driving logs."""
+
+from __future__ import annotations
+
+import sys
+import warnings
+from collections.abc import Callable
+from pathlib import Path
+from typing import Annotated, Literal
+
+import tyro
+
+from vstrong.logs import validate
+
+
+def _run(importer: Callable[[], Path]) -> int:
+    """Run an importer, printing its warnings (dropped frames) as one line each, then the
+    imported log's summary."""
+    from vstrong.utils.optional import MissingDependencyError
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            out = importer()
+        except MissingDependencyError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 1
+        finally:
+            for w in caught:
+                print(f"warning: {w.message}", file=sys.stderr)
+    report = validate(out)
+    if report.error is not None:  # cannot happen for a log the writer published
+        print(f"FAIL {out}\n  {report.error}")
+        return 1
+    print(f"OK   {out}")
+    for key, value in report.summary.items():
+        print(f"  {key:<15}{value}")
+    return 0
+
+
+def rellis3d(
+    root: Path,
+    out: Path,
+    sequence: str = "00000",
+    split: str | None = None,
+    ontology: Path | None = None,
+    max_frames: int | None = None,
+    image_mode: Literal["copy", "link", "png"] = "copy",
+    resize: tuple[int, int] | None = None,
+    fill_radius_px: float = 13.0,
+    lidar_height: float | None = None,
+    sync_tolerance: float = 0.05,
+    overwrite: bool = False,
+    quiet: bool = False,
+) -> int:
+    """Import a RELLIS-3D sequence (images, label ids, LiDAR scans, SLAM poses,
+    calibration) as a vstrong driving log.
+
+    Occlusion depth comes from projecting each image's LiDAR scan into the camera; see
+    docs/reproduce-rellis3d.md for the conventions and the paper's evaluation.
+
+    Args:
+        root: RELLIS-3D root holding the sequence folders (00000 ... 00004).
+        out: output log folder.
+        sequence: sequence folder name.
+        split: only frames of a split list: train, val, test (ROOT/NAME.lst) or a list file.
+        ontology: YAML overriding the traversable / non-traversable / ignored / lethal table.
+        max_frames: import at most this many frames.
+        image_mode: copy the source JPEGs, hard-link them, or re-encode as PNG.
+        resize: WIDTH HEIGHT to resize images, labels and intrinsics to.
+        fill_radius_px: fill depth this many source pixels around each LiDAR return (0: sparse).
+        lidar_height: LiDAR height above the ground in metres (default: estimated from scans).
+        sync_tolerance: largest image-to-scan time difference in seconds.
+        overwrite: replace an existing log at OUT.
+        quiet: no progress bar.
+    """
+    from vstrong.logs.rellis3d import Rellis3DConfig, import_rellis3d
+
+    cfg = Rellis3DConfig(
+        root=root, sequence=sequence, split=split, ontology_yaml=ontology,
+        max_frames=max_frames, image_mode=image_mode, resize=resize,
+        fill_radius_px=fill_radius_px, lidar_height=lidar_height,
+        sync_tolerance=sync_tolerance, overwrite=overwrite,
+    )
+    return _run(lambda: import_rellis3d(cfg, out, progress=not quiet))
+
+
+def rosbag(
+    bag: Annotated[Path, tyro.conf.Positional],
+    image_topic: str,
+    camera_info_topic: str,
+    pose_source: str,
+    out: Path,
+    depth_topic: str | None = None,
+    camera_frame: str | None = None,
+    camera_frame_convention: Literal["optical", "body"] = "optical",
+    vehicle_frame: str | None = None,
+    sync_tolerance: float = 0.05,
+    max_pose_gap: float = 0.5,
+    max_frames: int | None = None,
+    image_format: Literal["png", "jpg"] = "png",
+    overwrite: bool = False,
+    quiet: bool = False,
+) -> int:
+    """Import a ROS 1 bag or a ROS 2 bag (sqlite3 or mcap) as a vstrong driving log.
+
+    Reads raw or compressed images, camera_info intrinsics and distortion, poses from
+    odometry or tf, T_vehicle_camera from /tf_static, and optional registered depth; images
+    are synchronised to poses and depth, and dropped images are counted. Needs the
+    optional 'rosbags' package (pip install 'vstrong[ros]').
+
+    Args:
+        bag: ROS 1 .bag file or ROS 2 bag folder.
+        image_topic: sensor_msgs/Image or CompressedImage topic.
+        camera_info_topic: sensor_msgs/CameraInfo topic of the camera.
+        pose_source: odom:TOPIC (nav_msgs/Odometry) or tf:PARENT:CHILD.
+        out: output log folder.
+        depth_topic: optional depth image topic (16UC1 mm, 32FC1 m), registered to the image.
+        camera_frame: tf frame of the camera (default: camera_info's header.frame_id).
+        camera_frame_convention: optical (z forward, ROS optical frame) or body (x forward).
+        vehicle_frame: tf frame used as vehicle frame (default: the pose's child frame).
+        sync_tolerance: largest image-to-depth time difference in seconds.
+        max_pose_gap: drop images between pose samples farther apart than this (s).
+        max_frames: import at most this many frames.
+        image_format: how the log stores images.
+        overwrite: replace an existing log at OUT.
+        quiet: no progress bar.
+    """
+    from vstrong.logs.rosbag import RosbagImportConfig, import_rosbag
+
+    cfg = RosbagImportConfig(
+        bag=bag, image_topic=image_topic, camera_info_topic=camera_info_topic,
+        pose_source=pose_source, depth_topic=depth_topic, camera_frame=camera_frame,
+        camera_frame_convention=camera_frame_convention, vehicle_frame=vehicle_frame,
+        sync_tolerance=sync_tolerance, max_pose_gap=max_pose_gap, max_frames=max_frames,
+        image_format=image_format, overwrite=overwrite,
+    )
+    return _run(lambda: import_rosbag(cfg, out, progress=not quiet))

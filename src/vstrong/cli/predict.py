@@ -1,0 +1,51 @@
+"""``vstrong predict`` and ``vstrong export``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import tyro
+
+
+def predict(
+    checkpoint: Path,
+    images: Annotated[list[Path], tyro.conf.arg(help="image files (PNG / JPEG)")],
+    out: Path,
+    autocast: bool = False,
+) -> int:
+    """Predict traversability cost for image files.
+
+    For each image writes <stem>_cost.png (16-bit, cost x 65535), <stem>_cost.npy (float32
+    cost in [0, 1]) and <stem>_overlay.png (cost in colour over the image) into --out.
+
+    Args:
+        checkpoint: run folder of the trained model.
+        images: image files (PNG / JPEG).
+        out: output folder.
+        autocast: bf16 autocast (faster on CPUs with AVX-512 / AMX and on GPUs).
+    """
+    from vstrong.inference import predict_images
+
+    written = predict_images(checkpoint, images, out, autocast=autocast)
+    print(f"wrote {len(written)} files for {len(images)} images into {out}")
+    return 0
+
+
+def export(checkpoint: Path, onnx: Path, opset: int = 17) -> int:
+    """Export encoder + decoder + traversability vector as one ONNX graph (image -> cost).
+
+    Input: a normalised (1, 3, H, W) float32 image at the model input size (mean / std of
+    the encoder, see docs/model.md); output: (1, H, W) cost in [0, 1].
+
+    Args:
+        checkpoint: run folder of the trained model.
+        onnx: the .onnx file to write.
+        opset: ONNX opset version.
+    """
+    from vstrong.inference import export_onnx
+    from vstrong.models import load_model
+
+    export_onnx(load_model(checkpoint), onnx, opset=opset)
+    print(f"wrote {onnx}")
+    return 0

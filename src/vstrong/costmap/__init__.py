@@ -1,0 +1,32 @@
+"""Pixel costs to bird's-eye costmaps: projection, nearest filling, fusion, export."""
+
+from vstrong.costmap.config import CostmapConfig, vehicle_grid
+from vstrong.costmap.export import (
+    UNKNOWN_PGM,
+    costmap_to_pgm_values,
+    load_map_server,
+    load_npz,
+    save_map_server,
+    save_npz,
+    to_occupancy_grid,
+)
+from vstrong.costmap.fill import fill_nearest
+from vstrong.costmap.fusion import RollingCostmap, resample_to_vehicle
+from vstrong.costmap.projection import BevProjector, project_to_bev
+
+__all__ = [
+    "UNKNOWN_PGM",
+    "BevProjector",
+    "CostmapConfig",
+    "RollingCostmap",
+    "costmap_to_pgm_values",
+    "fill_nearest",
+    "load_map_server",
+    "load_npz",
+    "project_to_bev",
+    "resample_to_vehicle",
+    "save_map_server",
+    "save_npz",
+    "to_occupancy_grid",
+    "vehicle_grid",
+]

@@ -1,0 +1,63 @@
+"""Costmap configuration and the vehicle-centred grid."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+from vstrong.geometry import GridSpec
+
+
+@dataclass(frozen=True)
+class CostmapConfig:
+    """How pixel costs become a bird's-eye costmap (vehicle frame: x forward, y left, z up)."""
+
+    extent_x: float = 40.0
+    """Grid length along the vehicle x axis (forward), metres."""
+    extent_y: float = 40.0
+    """Grid width along the vehicle y axis (left), metres."""
+    resolution: float = 0.2
+    """Cell side, metres."""
+    forward_offset: float = 0.0
+    """x of the grid centre in the vehicle frame. 0 (default) puts the vehicle at the
+    centre, which a rolling (fused) map needs when the vehicle turns; e.g. 15 with
+    extent_x 40 keeps 35 m ahead and 5 m behind for a single forward camera."""
+    aggregation: Literal["mean", "max"] = "mean"
+    """How the pixels falling into one cell combine: their mean cost, or the maximum
+    (pessimistic: one costly pixel makes the cell costly)."""
+    max_range: float = 30.0
+    """Pixels whose point is further than this horizontally from the vehicle origin are
+    dropped (stereo / learned costs degrade with range)."""
+    min_height: float = -1.5
+    """Lower edge of the height band (vehicle-frame z, metres) of points that are
+    projected; below it are depth outliers."""
+    max_height: float = 2.0
+    """Upper edge of the height band: points above it (canopy, overhangs the vehicle
+    passes under) say nothing about the ground cell."""
+
+    def __post_init__(self) -> None:
+        if not (self.extent_x > 0 and self.extent_y > 0 and self.resolution > 0):
+            raise ValueError("extent_x, extent_y and resolution must be positive")
+        if self.aggregation not in ("mean", "max"):
+            raise ValueError(f"aggregation must be 'mean' or 'max', got {self.aggregation!r}")
+        if not self.max_range > 0:
+            raise ValueError(f"max_range must be positive, got {self.max_range}")
+        if not self.min_height < self.max_height:
+            raise ValueError("min_height must be below max_height")
+
+
+def vehicle_grid(config: CostmapConfig | None = None) -> GridSpec:
+    """The vehicle-frame grid of a config.
+
+    Columns run along vehicle x (forward), rows along vehicle y (left); the grid is
+    centred at (forward_offset, 0), so with the defaults the vehicle origin sits at the
+    centre of a 200 x 200 grid of 0.2 m cells spanning [-20, 20) m on both axes.
+
+    Returns:
+        GridSpec with shape (round(extent_y / res), round(extent_x / res)).
+    """
+    c = config or CostmapConfig()
+    cols = max(1, round(c.extent_x / c.resolution))
+    rows = max(1, round(c.extent_y / c.resolution))
+    origin = (c.forward_offset - 0.5 * cols * c.resolution, -0.5 * rows * c.resolution)
+    return GridSpec(origin=origin, resolution=c.resolution, shape=(rows, cols))

@@ -1,0 +1,179 @@
+"""Costmap files: ROS map_server (PGM + YAML) and NPZ.
+
+**map_server** (ROS 1 ``map_server`` / ROS 2 ``nav2_map_server``): ``<stem>.pgm`` is an
+8-bit binary (P5) greyscale image whose *bottom-left* pixel is the cell at ``origin``
+(so grid row 0, the lowest y, is the last image row), and ``<stem>.yaml`` holds::
+
+    image: <stem>.pgm        # relative to the YAML
+    resolution: 0.2          # metres per pixel
+    origin: [x, y, 0.0]      # pose of the bottom-left pixel's outer corner (yaw 0)
+    negate: 0
+    occupied_thresh: 0.65
+    free_thresh: 0.196
+    mode: trinary
+
+With ``negate: 0`` map_server reads a pixel p (0..255) as occupancy (255 - p) / 255, so
+we write cost c in [0, 1] as p = round(255 (1 - c)): black = lethal, white = free, and
+a nav stack thresholds it with occupied_thresh / free_thresh. Unknown (NaN) cells are
+written as 205, map_saver's unknown value (occupancy 0.196, between the thresholds, so
+trinary mode reads it as unknown). To keep 205 unambiguous, a known cost that would
+round to 205 is written as 204 or 206, whichever is nearer; the round-trip error of a
+known cost is therefore at most 1.5 / 255 < 0.006. :func:`load_map_server` reads 205 back
+as NaN. :func:`to_occupancy_grid` gives the nav_msgs/OccupancyGrid values (0..100, -1
+unknown, row-major from the origin).
+
+**NPZ**: ``costmap`` float32 (rows, cols) with NaN unknown, ``origin`` (2,) float64,
+``resolution`` () float64, optional ``counts`` (rows, cols); rows grow with +y as in
+:class:`~vstrong.geometry.GridSpec`. Lossless. Both writers are atomic.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from vstrong.geometry import GridSpec
+from vstrong.utils.atomic import atomic_write_bytes, atomic_write_text
+
+UNKNOWN_PGM = 205
+PathLike = str | os.PathLike[str]
+
+
+def costmap_to_pgm_values(costmap: ArrayLike) -> NDArray[np.uint8]:
+    """(rows, cols) costs in [0, 1] (NaN unknown) to map_server pixel values, grid order
+    (not yet flipped)."""
+    c = np.clip(np.asarray(costmap, dtype=np.float64), 0.0, 1.0)
+    unknown = np.isnan(c)
+    exact = 255.0 * (1.0 - np.where(unknown, 0.0, c))
+    p = np.rint(exact)
+    clash = (p == UNKNOWN_PGM) & ~unknown
+    p = np.where(clash, np.where(exact < UNKNOWN_PGM, UNKNOWN_PGM - 1, UNKNOWN_PGM + 1), p)
+    p[unknown] = UNKNOWN_PGM
+    return p.astype(np.uint8)
+
+
+def to_occupancy_grid(costmap: ArrayLike) -> NDArray[np.int8]:
+    """nav_msgs/OccupancyGrid data: round(100 c) in 0..100, -1 unknown, (rows, cols)
+    row-major starting at the origin cell (no flip)."""
+    c = np.clip(np.asarray(costmap, dtype=np.float64), 0.0, 1.0)
+    out = np.rint(100.0 * np.nan_to_num(c, nan=0.0)).astype(np.int8)
+    out[np.isnan(c)] = -1
+    return out
+
+
+def save_map_server(costmap: ArrayLike, grid: GridSpec, path_stem: PathLike,
+                    occupied_thresh: float = 0.65, free_thresh: float = 0.196) -> tuple[Path, Path]:
+    """Write ``<stem>.pgm`` and ``<stem>.yaml`` (see the module doc).
+
+    Args:
+        costmap: (rows, cols) float cost in [0, 1], NaN unknown.
+        grid: its grid (shape must match).
+        path_stem: path without suffix.
+        occupied_thresh, free_thresh: written to the YAML for the consumer.
+
+    Returns:
+        (pgm path, yaml path).
+    """
+    c = np.asarray(costmap)
+    if c.shape != grid.shape:
+        raise ValueError(f"costmap {c.shape} does not match grid {grid.shape}")
+    stem = Path(path_stem)
+    pgm, yml = stem.with_name(stem.name + ".pgm"), stem.with_name(stem.name + ".yaml")
+    pixels = np.flipud(costmap_to_pgm_values(c))  # image row 0 is the top = highest y
+    rows, cols = grid.shape
+    header = f"P5\n# vstrong costmap, resolution {grid.resolution} m\n{cols} {rows}\n255\n"
+    atomic_write_bytes(pgm, header.encode("ascii") + np.ascontiguousarray(pixels).tobytes())
+    text = (
+        f"image: {pgm.name}\n"
+        f"resolution: {float(grid.resolution)!r}\n"
+        f"origin: [{float(grid.origin[0])!r}, {float(grid.origin[1])!r}, 0.0]\n"
+        "negate: 0\n"
+        f"occupied_thresh: {float(occupied_thresh)!r}\n"
+        f"free_thresh: {float(free_thresh)!r}\n"
+        "mode: trinary\n"
+    )
+    atomic_write_text(yml, text)
+    return pgm, yml
+
+
+def _read_pgm(path: Path) -> NDArray[np.uint8]:
+    data = path.read_bytes()
+    # Header: magic, width, height, maxval, separated by whitespace, '#' comments allowed.
+    tokens: list[bytes] = []
+    pos = 0
+    while len(tokens) < 4:
+        m = re.compile(rb"\s*(#[^\n]*\n)?").match(data, pos)
+        if m and m.end() > pos:
+            pos = m.end()
+            continue
+        m = re.compile(rb"\S+").match(data, pos)
+        if not m:
+            raise ValueError(f"{path}: truncated PGM header")
+        tokens.append(m.group())
+        pos = m.end()
+    if tokens[0] != b"P5":
+        raise ValueError(f"{path}: not a binary PGM (P5), magic {tokens[0]!r}")
+    width, height, maxval = (int(t) for t in tokens[1:])
+    if maxval > 255:
+        raise ValueError(f"{path}: 16-bit PGM is not supported")
+    pos += 1  # the single whitespace after maxval
+    pixels = np.frombuffer(data, dtype=np.uint8, count=width * height, offset=pos)
+    return pixels.reshape(height, width)
+
+
+def load_map_server(yaml_path: PathLike) -> tuple[NDArray[np.float32], GridSpec]:
+    """Read a map_server YAML + image back as (costmap (rows, cols) float32, grid).
+
+    Cost = occupancy = (255 - p) / 255 (p / 255 with ``negate: 1``); 205 is NaN (only
+    for ``negate: 0``, the value :func:`save_map_server` reserves). A non-zero origin yaw
+    is rejected (GridSpec is axis-aligned).
+    """
+    import yaml
+
+    yml = Path(yaml_path)
+    meta = yaml.safe_load(yml.read_text())
+    origin = [float(v) for v in meta["origin"]]
+    if len(origin) > 2 and origin[2] != 0:
+        raise ValueError(f"{yml}: rotated map origins (yaw {origin[2]}) are not supported")
+    pixels = np.flipud(_read_pgm(yml.parent / meta["image"]))
+    negate = int(meta.get("negate", 0))
+    p = pixels.astype(np.float32)
+    cost = p / 255.0 if negate else (255.0 - p) / 255.0
+    if not negate:
+        cost[pixels == UNKNOWN_PGM] = np.nan
+    grid = GridSpec(origin=(origin[0], origin[1]), resolution=float(meta["resolution"]),
+                    shape=pixels.shape)
+    return np.ascontiguousarray(cost, dtype=np.float32), grid
+
+
+def save_npz(costmap: ArrayLike, grid: GridSpec, path: PathLike,
+             counts: ArrayLike | None = None) -> Path:
+    """Write a costmap with its grid as NPZ (lossless, atomic, deterministic bytes)."""
+    from vstrong.logs.format import deterministic_npz
+
+    c = np.asarray(costmap, dtype=np.float32)
+    if c.shape != grid.shape:
+        raise ValueError(f"costmap {c.shape} does not match grid {grid.shape}")
+    arrays: dict[str, np.ndarray] = {
+        "costmap": c,
+        "origin": np.asarray(grid.origin, dtype=np.float64),
+        "resolution": np.asarray(grid.resolution, dtype=np.float64),
+    }
+    if counts is not None:
+        arrays["counts"] = np.asarray(counts)
+    return atomic_write_bytes(path, deterministic_npz(arrays))
+
+
+def load_npz(path: PathLike) -> tuple[NDArray[np.float32], GridSpec]:
+    """Read :func:`save_npz` output as (costmap (rows, cols) float32, grid); ``counts``,
+    if saved, is in the file under that name."""
+    with np.load(Path(path), allow_pickle=False) as z:
+        c = z["costmap"].astype(np.float32)
+        origin = z["origin"]
+        grid = GridSpec(origin=(float(origin[0]), float(origin[1])),
+                        resolution=float(z["resolution"]), shape=c.shape)
+    return c, grid

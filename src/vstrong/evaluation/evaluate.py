@@ -1,0 +1,233 @@
+"""``vstrong evaluate``: pixel metrics, BEV costmaps and the MPPI collision protocol for a
+trained model on a log, written as ``metrics.json`` and a self-contained ``report.html``."""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from tqdm import tqdm
+
+from vstrong.costmap import CostmapConfig, fill_nearest, project_to_bev, vehicle_grid
+from vstrong.evaluation.metrics import PixelMetricAccumulator
+from vstrong.geometry import GridSpec, transform_points, yaw_of
+from vstrong.logs import Log
+from vstrong.utils.atomic import atomic_write_text
+
+
+@dataclass
+class PlanningEvalConfig:
+    """The collision-rate protocol (DESIGN.md step 8)."""
+
+    runs: int = 8
+    """Start frames, evenly spaced over the frames with enough expert path ahead."""
+    goal_distance: float = 12.0
+    """Goal = the expert's position this far ahead along its path, metres."""
+    goal_tolerance: float = 1.5
+    """A run succeeds when it gets this close to the goal, metres."""
+    max_steps: int = 150
+    """Closed-loop steps before a run is declared unsuccessful."""
+    samples: int = 1000
+    """MPPI samples per command (paper-scale: 1000)."""
+    horizon: int = 30
+    """MPPI horizon steps."""
+
+
+@dataclass
+class EvalConfig:
+    """What ``vstrong evaluate`` measures and draws."""
+
+    max_frames: int | None = None
+    """Evaluate at most this many frames, evenly spaced (None: every frame)."""
+    report_frames: int = 6
+    """Frames shown in the report grid."""
+    autocast: bool = False
+    """bf16 autocast for inference."""
+    costmap: CostmapConfig = field(default_factory=CostmapConfig)
+    planning: PlanningEvalConfig = field(default_factory=PlanningEvalConfig)
+
+
+@dataclass
+class PlanRun:
+    frame: int
+    reached: bool
+    collided: bool
+    path_vehicle: NDArray[np.float64]
+    expert_vehicle: NDArray[np.float64]
+    goal_vehicle: NDArray[np.float64]
+    path_length: float
+    expert_length: float
+    costmap: NDArray[np.float32]
+    lethal_vehicle: NDArray[np.bool_] | None
+
+
+def evenly(n_total: int, n: int | None) -> list[int]:
+    if n is None or n >= n_total:
+        return list(range(n_total))
+    return sorted({int(round(x)) for x in np.linspace(0, n_total - 1, n)})
+
+
+def expert_ahead(log: Log, t: float, distance: float) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+    """The expert path from time t until it has covered ``distance`` metres.
+
+    Returns (path (N, 3) xy+yaw in the vehicle frame at t, goal (2,)), or None when the
+    log ends first.
+    """
+    T0 = log.pose_at(t)
+    after = log.pose_times > t
+    T = np.concatenate([T0[None], log.poses[after]])
+    xyz = T[:, :3, 3]
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xyz[:, :2], axis=0), axis=1))])
+    if arc[-1] < distance:
+        return None
+    end = int(np.searchsorted(arc, distance)) + 1
+    T0_inv = np.linalg.inv(T0)
+    local = transform_points(T0_inv, xyz[:end])
+    yaw = yaw_of(T0_inv @ T[:end])
+    return np.column_stack([local[:, :2], yaw]), local[-1, :2]
+
+
+def to_world(path_vehicle: NDArray[np.float64], T_world_vehicle: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(N, 3) x, y, yaw in the vehicle frame -> world x, y, yaw (planar)."""
+    p = np.column_stack([path_vehicle[:, :2], np.zeros(len(path_vehicle))])
+    w = transform_points(T_world_vehicle, p)
+    return np.column_stack([w[:, :2], path_vehicle[:, 2] + yaw_of(T_world_vehicle)])
+
+
+def lethal_in_vehicle_grid(log: Log, T_world_vehicle: NDArray[np.float64], grid: GridSpec) -> NDArray[np.bool_] | None:
+    """Ground-truth lethal cells resampled onto a vehicle-frame grid (for pictures)."""
+    bev = log.bev_map
+    if bev is None:
+        return None
+    c = grid.cell_centres()
+    pts = np.concatenate([c, np.zeros((*c.shape[:2], 1))], axis=-1)
+    w = transform_points(T_world_vehicle, pts)[..., :2]
+    rc, inside = bev.grid.world_to_cell(w)
+    return np.where(inside, bev.lethal[rc[..., 0], rc[..., 1]], False)
+
+
+def path_length(xy: NDArray[np.float64]) -> float:
+    return float(np.linalg.norm(np.diff(xy[:, :2], axis=0), axis=1).sum()) if len(xy) > 1 else 0.0
+
+
+def plan_frame(log: Log, predictor: Any, i: int, config: EvalConfig, seed: int | None = None) -> PlanRun:
+    """One run of the protocol from frame position ``i``: predicted BEV costmap, MPPI
+    towards the expert's position ``goal_distance`` ahead, judged on the GT BEV map."""
+    import torch
+
+    from vstrong.planning import MPPIConfig, MPPIPlanner, footprint_collides, rollout_closed_loop
+
+    pc = config.planning
+    meta = log.meta
+    bev = log.bev_map
+    t = log.records[i].timestamp
+    ahead = expert_ahead(log, t, pc.goal_distance)
+    if ahead is None:
+        raise ValueError(f"{log.root}: frame {i} has less than {pc.goal_distance} m of expert path ahead")
+    expert, goal = ahead
+    T_wv = log.pose_at(t)
+    grid = vehicle_grid(config.costmap)
+    pred = predictor.predict(log.load_image(i))
+    cost_bev, _ = project_to_bev(pred.cost, log.load_depth(i), meta.camera.K, meta.T_vehicle_camera,
+                                 grid, distortion=meta.camera.distortion or None, config=config.costmap)
+    filled = fill_nearest(cost_bev)
+    planner = MPPIPlanner(torch.from_numpy(filled.astype(np.float32)), grid, goal,
+                          MPPIConfig(num_samples=pc.samples, horizon=pc.horizon,
+                                     wheelbase=meta.vehicle.wheelbase), seed=i if seed is None else seed)
+    roll = rollout_closed_loop(planner, np.zeros(3), goal, max_steps=pc.max_steps,
+                               goal_tolerance=pc.goal_tolerance)
+    collided = False
+    if bev is not None:
+        path_w = to_world(roll.path, T_wv)
+        collided = bool(footprint_collides(path_w, bev.lethal, bev.grid, meta.vehicle.length,
+                                           meta.vehicle.width, meta.vehicle.rear_overhang))
+    return PlanRun(i, bool(roll.reached), collided, roll.path, expert, goal,
+                   path_length(roll.path), path_length(expert), filled.astype(np.float32),
+                   lethal_in_vehicle_grid(log, T_wv, grid))
+
+
+def run_planning(log: Log, predictor: Any, config: EvalConfig, progress: bool = True) -> list[PlanRun]:
+    """The paper's closed-loop protocol from ``planning.runs`` evenly spaced start frames."""
+    pc = config.planning
+    if log.bev_map is None or pc.runs <= 0:
+        return []
+    candidates = [i for i in range(len(log))
+                  if expert_ahead(log, log.records[i].timestamp, pc.goal_distance) is not None]
+    starts = [candidates[j] for j in evenly(len(candidates), pc.runs)] if candidates else []
+    return [plan_frame(log, predictor, i, config)
+            for i in tqdm(starts, desc="planning", unit="run", disable=not progress, leave=False)]
+
+
+def evaluate(checkpoint: str | Path, log_dir: str | Path, out: str | Path,
+             config: EvalConfig | None = None, progress: bool = True) -> dict[str, Any]:
+    """Evaluate a trained model on a log with ground-truth labels.
+
+    Writes ``metrics.json`` and ``report.html`` into ``out`` and returns the metrics.
+    """
+    from vstrong.evaluation.report import write_report
+    from vstrong.inference import Predictor
+
+    config = config or EvalConfig()
+    out = Path(out)
+    log = Log.open(log_dir)
+    if not log.has_labels:
+        raise ValueError(f"{log.root}: the log has no ground-truth label images; pixel metrics need them")
+    predictor = Predictor.from_checkpoint(Path(checkpoint), autocast=config.autocast)
+    onto = log.meta.ontology
+    acc = PixelMetricAccumulator()
+    positions = evenly(len(log), config.max_frames)
+    shown = set(positions[j] for j in evenly(len(positions), config.report_frames))
+    grid_frames = []
+    not_ego = ~log.ego_mask
+    for i in tqdm(positions, desc="predict", unit="frame", disable=not progress, leave=False):
+        image = log.load_image(i)
+        pred = predictor.predict(image)
+        trav = onto.traversability(log.load_label(i))
+        acc.update(pred.score, trav, valid=not_ego)
+        if i in shown:
+            grid_frames.append((i, image, trav, pred.cost))
+    pixel = acc.compute()
+    runs = run_planning(log, predictor, config, progress=progress)
+    successes = [r for r in runs if r.reached]
+    collisions = [r for r in successes if r.collided]
+    ratios = [r.path_length / r.expert_length for r in successes if r.expert_length > 0]
+    metrics: dict[str, Any] = {
+        **pixel.to_dict(),
+        # The paper's definition: collisions among successful runs / successful runs.
+        "collision_rate": (len(collisions) / len(successes)) if successes else None,
+        "success_rate": (len(successes) / len(runs)) if runs else None,
+        "path_length_ratio": float(np.mean(ratios)) if ratios else None,
+        "planning_runs": len(runs),
+        "planning_successes": len(successes),
+        "planning_collisions": len(collisions),
+        "collisions_any_run": sum(r.collided for r in runs),
+        "frames_evaluated": len(positions),
+        "checkpoint": str(checkpoint),
+        "log": str(log.root),
+        "config": _plain(asdict(config)),
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2))
+    write_report(out / "report.html", metrics, pixel, grid_frames, runs, log,
+                 grid=vehicle_grid(config.costmap))
+    return metrics
+
+
+def _plain(v: Any) -> Any:
+    if isinstance(v, dict):
+        return {k: _plain(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_plain(x) for x in v]
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    if isinstance(v, Path):
+        return str(v)
+    return v
+
+
+__all__ = ["EvalConfig", "PlanningEvalConfig", "evaluate"]

@@ -1,0 +1,103 @@
+"""Pictures for reports: colour maps, overlays, curves and BEV plots as PNG bytes."""
+
+from __future__ import annotations
+
+import io
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from vstrong.geometry import GridSpec
+
+
+def colorize(values: NDArray[np.floating], vmin: float = 0.0, vmax: float = 1.0,
+             cmap: int = cv2.COLORMAP_TURBO) -> NDArray[np.uint8]:
+    """(H, W) floats -> (H, W, 3) RGB via an OpenCV colour map; NaN drawn black."""
+    v = np.asarray(values, dtype=np.float32)
+    scaled = np.clip((v - vmin) / max(vmax - vmin, 1e-12), 0, 1)
+    u8 = np.nan_to_num(scaled * 255, nan=0).astype(np.uint8)
+    rgb = cv2.applyColorMap(u8, cmap)[..., ::-1].copy()
+    rgb[~np.isfinite(v)] = 0
+    return rgb
+
+
+def traversability_rgb(trav: NDArray[np.integer]) -> NDArray[np.uint8]:
+    """1 traversable green, 0 non-traversable red, -1 ignored grey."""
+    out = np.full((*trav.shape, 3), 90, np.uint8)
+    out[trav == 1] = (60, 200, 80)
+    out[trav == 0] = (220, 50, 40)
+    return out
+
+
+def png_bytes(rgb: NDArray[np.uint8]) -> bytes:
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(rgb[..., ::-1]))
+    if not ok:
+        raise ValueError("PNG encoding failed")
+    return buf.tobytes()
+
+
+def _figure_png(fig) -> bytes:  # noqa: ANN001 - a matplotlib Figure
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def curves_png(roc_fpr: np.ndarray, roc_tpr: np.ndarray, pr_recall: np.ndarray,
+               pr_precision: np.ndarray, auroc: float, ap: float, title: str = "") -> bytes:
+    """ROC and precision-recall curves side by side."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a, b) = plt.subplots(1, 2, figsize=(9, 4))
+    a.plot(roc_fpr, roc_tpr, color="tab:blue", lw=2)
+    a.plot([0, 1], [0, 1], color="grey", lw=1, ls="--")
+    a.set(xlabel="false positive rate", ylabel="true positive rate", title=f"ROC (AUROC {auroc:.3f})",
+          xlim=(0, 1), ylim=(0, 1.01))
+    b.plot(pr_recall, pr_precision, color="tab:orange", lw=2)
+    b.set(xlabel="recall", ylabel="precision", title=f"PR (AP {ap:.3f})", xlim=(0, 1), ylim=(0, 1.01))
+    for ax in (a, b):
+        ax.grid(alpha=0.3)
+    if title:
+        fig.suptitle(title)
+    return _figure_png(fig)
+
+
+def bev_png(costmap: np.ndarray, grid: GridSpec, lethal: np.ndarray | None,
+            lethal_grid: GridSpec | None, paths: dict[str, tuple[np.ndarray, str]],
+            goal: np.ndarray | None = None, title: str = "") -> bytes:
+    """A costmap (vehicle frame) with paths drawn on it, like the paper's Fig. 6.
+
+    Args:
+        costmap: (rows, cols) cost in [0, 1] on ``grid``.
+        lethal: optional ground-truth lethal cells (on ``lethal_grid``, same frame as grid),
+            outlined in white.
+        paths: label -> ((N, 2) xy in the grid's frame, matplotlib colour).
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(4.6, 4.6))
+    x0, x1, y0, y1 = grid.extent
+    ax.imshow(costmap, origin="lower", extent=(x0, x1, y0, y1), cmap="turbo", vmin=0, vmax=1)
+    if lethal is not None and lethal_grid is not None and lethal.any():
+        lx0, lx1, ly0, ly1 = lethal_grid.extent
+        ax.contour(lethal.astype(float), levels=[0.5], colors="white", linewidths=0.8,
+                   origin="lower", extent=(lx0, lx1, ly0, ly1))
+    for label, (xy, color) in paths.items():
+        if len(xy):
+            ax.plot(xy[:, 0], xy[:, 1], color=color, lw=2.2, label=label)
+    if goal is not None:
+        ax.plot(goal[0], goal[1], marker="*", color="yellow", ms=12, mec="black")
+    ax.set(xlim=(x0, x1), ylim=(y0, y1), xlabel="x (m)", ylabel="y (m)")
+    ax.legend(loc="upper left", fontsize=8)
+    if title:
+        ax.set_title(title, fontsize=9)
+    return _figure_png(fig)

@@ -1,0 +1,140 @@
+"""``Predictor``: uint8 RGB images in, score and cost maps at the image size out."""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F  # noqa: N812 - the usual torch idiom
+from numpy.typing import NDArray
+from torch import Tensor
+
+from vstrong.models import TraversabilityModel, load_model
+
+
+@dataclass
+class Prediction:
+    """Per-pixel outputs for one image, at the image's own size.
+
+    Attributes:
+        score: ``(H, W)`` float32 traversability score ``F . z`` in [-1, 1] (high =
+            traversable).
+        cost: ``(H, W)`` float32 cost ``(1 - score) / 2`` in [0, 1].
+    """
+
+    score: NDArray[np.float32]
+    cost: NDArray[np.float32]
+
+
+class Predictor:
+    """Wraps a :class:`TraversabilityModel` for images as they come from a camera.
+
+    Each image is resized to the model input size (area interpolation when shrinking),
+    normalised with the encoder's mean/std, batched; the score is computed at the model
+    input size and bilinearly upsampled to the image size (cost follows from it).
+
+    Args:
+        model: the model (moved to ``device``, put in eval mode).
+        device: torch device string.
+        autocast: run encoder and decoder under bf16 autocast (CPU with AVX-512/AMX, or
+            GPU); the normalisation, score and outputs stay float32.
+        compile: wrap the model in ``torch.compile`` (first call is slow).
+        channels_last: use the channels-last memory format (faster convolutions on CPU).
+        batch_size: images per forward pass.
+    """
+
+    def __init__(self, model: TraversabilityModel, device: str = "cpu", autocast: bool = False,
+                 compile: bool = False, channels_last: bool = True, batch_size: int = 8) -> None:
+        self.device = torch.device(device)
+        self.model = model.to(self.device).eval()
+        self.channels_last = channels_last
+        if channels_last:
+            self.model = self.model.to(memory_format=torch.channels_last)
+        self.autocast = autocast
+        self.batch_size = max(1, int(batch_size))
+        self._forward = torch.compile(self.model) if compile else self.model
+        meta = model.encoder.meta
+        self._mean = torch.tensor(meta.mean, device=self.device).view(1, 3, 1, 1) * 255.0
+        self._inv_std = 1.0 / (torch.tensor(meta.std, device=self.device).view(1, 3, 1, 1) * 255.0)
+
+    @classmethod
+    def from_checkpoint(cls, folder: Path, encoder_weights: str | Path | None = None,
+                        **kwargs: object) -> Predictor:
+        """Load a checkpoint folder (see ``vstrong.models.load_model``) and wrap it."""
+        return cls(load_model(Path(folder), encoder_weights=encoder_weights), **kwargs)  # type: ignore[arg-type]
+
+    @property
+    def input_size(self) -> tuple[int, int]:
+        """``(W, H)`` the images are resized to."""
+        return self.model.input_size
+
+    def preprocess(self, images: Sequence[NDArray[np.uint8]]) -> Tensor:
+        """uint8 ``(H, W, 3)`` RGB images → ``(B, 3, h, w)`` normalised model input."""
+        W, H = self.input_size
+        resized = []
+        for img in images:
+            if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
+                raise ValueError(f"expected a uint8 (H, W, 3) RGB image, got {img.dtype} "
+                                 f"{img.shape}")
+            if img.shape[:2] != (H, W):
+                shrink = img.shape[0] > H or img.shape[1] > W
+                img = cv2.resize(img, (W, H), interpolation=cv2.INTER_AREA if shrink
+                                 else cv2.INTER_LINEAR)
+            resized.append(img)
+        # (B, H, W, 3) permuted to NCHW is already channels-last in memory
+        x = torch.from_numpy(np.stack(resized)).to(self.device).permute(0, 3, 1, 2)
+        x = (x.float() - self._mean) * self._inv_std
+        return x.contiguous(memory_format=torch.channels_last if self.channels_last
+                            else torch.contiguous_format)
+
+    @torch.no_grad()
+    def scores(self, x: Tensor) -> Tensor:
+        """``(B, 3, h, w)`` normalised input → ``(B, h, w)`` float32 score."""
+        ctx = (torch.autocast(self.device.type, dtype=torch.bfloat16) if self.autocast
+               else contextlib.nullcontext())
+        with ctx:
+            s = self._forward(x)
+        return s.float()
+
+    def __call__(self, images: NDArray[np.uint8] | Sequence[NDArray[np.uint8]]
+                 ) -> Prediction | list[Prediction]:
+        """Predict.
+
+        Args:
+            images: one ``(H, W, 3)`` uint8 RGB image, a ``(B, H, W, 3)`` array, or a list
+                of images (sizes may differ).
+
+        Returns:
+            a :class:`Prediction` for a single image, else a list of them.
+        """
+        single = isinstance(images, np.ndarray) and images.ndim == 3
+        batch = [images] if single else list(images)  # type: ignore[list-item]
+        out: list[Prediction] = []
+        for start in range(0, len(batch), self.batch_size):
+            chunk = batch[start : start + self.batch_size]
+            s = self.scores(self.preprocess(chunk))
+            out.extend(self._to_image_size(s, [img.shape[:2] for img in chunk]))
+        return out[0] if single else out
+
+    predict = __call__
+
+    @staticmethod
+    def _to_image_size(score: Tensor, sizes: list[tuple[int, ...]]) -> list[Prediction]:
+        preds = []
+        same = all(sz == sizes[0] for sz in sizes)
+        if same and tuple(score.shape[-2:]) != sizes[0]:
+            score = F.interpolate(score[:, None], size=sizes[0], mode="bilinear",
+                                  align_corners=False)[:, 0]
+        for b, sz in enumerate(sizes):
+            s = score[b]
+            if tuple(s.shape) != tuple(sz):
+                s = F.interpolate(s[None, None], size=tuple(sz), mode="bilinear",
+                                  align_corners=False)[0, 0]
+            s_np = s.clamp(-1.0, 1.0).cpu().numpy().astype(np.float32, copy=False)
+            preds.append(Prediction(score=s_np, cost=((1.0 - s_np) * 0.5).astype(np.float32)))
+        return preds

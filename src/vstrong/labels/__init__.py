@@ -1,0 +1,106 @@
+"""Self-supervision labels (DESIGN.md steps 1-3): footprint projection with occlusion
+handling, promptable mask proposals, point sampling, and their cache.
+
+Typical use::
+
+    from vstrong.labels import LabelConfig, ensure_labels
+    labels = ensure_labels(log, LabelConfig())          # cached under <log>/cache/labels
+    for fl in labels:                                     # FrameLabels of labelled frames
+        fl.traj_pos, fl.traj_neg, fl.mask_pos, fl.mask_neg
+    labels.skipped                                        # {frame: SkipInfo(reason, detail)}
+
+See docs/labels.md for every rule and default.
+"""
+
+from vstrong.labels.cache import (
+    LabelSet,
+    LazyLabels,
+    SkipInfo,
+    cache_folder,
+    ensure_labels,
+    load_config,
+)
+from vstrong.labels.config import FootprintConfig, LabelConfig, ProposerConfig, SamplingConfig
+from vstrong.labels.errors import (
+    DepthShapeError,
+    HorizonError,
+    LabelError,
+    ProposerWeightsError,
+    SkipFrame,
+)
+from vstrong.labels.footprint import (
+    BEHIND,
+    OCCLUDED,
+    OUTSIDE,
+    VISIBLE,
+    Footprint,
+    Traces,
+    fill_trace_segments,
+    footprint_labels,
+    horizon_poses,
+    occlusion_test,
+    project_traces,
+    rasterize_triangles,
+    segment_validity,
+)
+from vstrong.labels.frame import FrameLabels, allowed_pixels, compute_frame_labels
+from vstrong.labels.overlay import overlay_panels
+from vstrong.labels.proposers import (
+    ClassicalProposer,
+    NoneProposer,
+    Proposer,
+    SamProposer,
+    available_proposers,
+    check_sam_folder,
+    create_proposer,
+    select_mask,
+)
+from vstrong.labels.quality import label_quality
+from vstrong.labels.sampling import frame_rng, sample_inside_outside, sample_pixels
+
+__all__ = [
+    "BEHIND",
+    "OCCLUDED",
+    "OUTSIDE",
+    "VISIBLE",
+    "ClassicalProposer",
+    "DepthShapeError",
+    "Footprint",
+    "FootprintConfig",
+    "FrameLabels",
+    "HorizonError",
+    "LabelConfig",
+    "LabelError",
+    "LabelSet",
+    "LazyLabels",
+    "NoneProposer",
+    "Proposer",
+    "ProposerConfig",
+    "ProposerWeightsError",
+    "SamProposer",
+    "SamplingConfig",
+    "SkipFrame",
+    "SkipInfo",
+    "Traces",
+    "allowed_pixels",
+    "available_proposers",
+    "cache_folder",
+    "check_sam_folder",
+    "compute_frame_labels",
+    "create_proposer",
+    "ensure_labels",
+    "fill_trace_segments",
+    "footprint_labels",
+    "frame_rng",
+    "horizon_poses",
+    "label_quality",
+    "load_config",
+    "occlusion_test",
+    "overlay_panels",
+    "project_traces",
+    "rasterize_triangles",
+    "sample_inside_outside",
+    "sample_pixels",
+    "segment_validity",
+    "select_mask",
+]

@@ -1,0 +1,85 @@
+"""Fig. 2-style overlay pictures of a frame's labels."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from vstrong.labels.footprint import OCCLUDED, VISIBLE
+from vstrong.labels.frame import FrameLabels
+
+RGB = NDArray[np.uint8]
+GREEN, RED, YELLOW = (40, 220, 40), (230, 30, 30), (255, 230, 0)
+BLUE, MAGENTA = (40, 120, 255), (230, 0, 230)
+
+
+def _tint(image: RGB, mask: NDArray[np.bool_], color: tuple[int, int, int], alpha: float) -> RGB:
+    out = image.astype(np.float32)
+    out[mask] = (1 - alpha) * out[mask] + alpha * np.asarray(color, np.float32)
+    return out.astype(np.uint8)
+
+
+def _dots(image: RGB, uv: NDArray[np.floating], color: tuple[int, int, int], r: int = 1) -> RGB:
+    """Squares of side 2r+1 at each point (vectorised; no per-point drawing calls)."""
+    if len(uv) == 0:
+        return image
+    h, w = image.shape[:2]
+    c = np.rint(uv[:, 0]).astype(int)
+    rr = np.rint(uv[:, 1]).astype(int)
+    d = np.arange(-r, r + 1)
+    R = np.clip(rr[:, None, None] + d[None, :, None], 0, h - 1)
+    C = np.clip(c[:, None, None] + d[None, None, :], 0, w - 1)
+    image[R, C] = color
+    return image
+
+
+def _trace(image: RGB, uv: NDArray[np.floating], keep: NDArray[np.bool_],
+           color: tuple[int, int, int]) -> RGB:
+    ok = keep[:-1] & keep[1:]
+    a, b = uv[:-1][ok], uv[1:][ok]
+    lines = np.stack([a, b], axis=1).round().astype(np.int32)
+    cv2.polylines(image, list(lines), False, color, 1, cv2.LINE_AA)
+    return image
+
+
+def overlay_panels(image: RGB, labels: FrameLabels) -> RGB:
+    """Three panels side by side, as in the paper's Fig. 2:
+
+    (a) the projected traces before occlusion filtering (red: occluded points) and after
+        (yellow); (b) the trajectory mask (green) with its positive (green) and negative
+        (red) samples; (c) the selected mask (blue) with its samples (or the image with
+        the reason there is none).
+
+    Args:
+        image: (H, W, 3) uint8 RGB.
+        labels: the frame's labels.
+
+    Returns:
+        (H, 3W, 3) uint8 RGB.
+    """
+    r = 0 if image.shape[1] < 240 else 1  # dot half-size: small images would drown in dots
+    a = image.copy()
+    for s in range(labels.trace_state.shape[0]):
+        st, uv = labels.trace_state[s], labels.trace_uv[s]
+        _trace(a, uv, (st == VISIBLE) | (st == OCCLUDED), RED)
+        _trace(a, uv, st == VISIBLE, YELLOW)
+        _dots(a, uv[st == OCCLUDED], RED, r)
+    b = _tint(image, labels.traj_mask, GREEN, 0.45)
+    _dots(b, labels.traj_neg, RED, r)
+    _dots(b, labels.traj_pos, GREEN, r)
+    if labels.mask is not None:
+        c = _tint(image, labels.mask, BLUE, 0.45)
+        _dots(c, labels.mask_neg, RED, r)
+        _dots(c, labels.mask_pos, MAGENTA, r)
+        caption = f"mask score {labels.mask_score:.2f}"
+    else:
+        c = (image * 0.5).astype(np.uint8)
+        caption = f"no mask: {labels.mask_reason}"
+    scale = max(0.25, min(0.6, image.shape[1] / 800))  # legible from 160 to 1920 px wide
+    y = int(10 + 25 * scale)
+    for panel, text in ((a, "traces (red: occluded)"), (b, "trajectory mask + samples"),
+                        (c, caption)):
+        cv2.putText(panel, text, (4, y), cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 2)
+        cv2.putText(panel, text, (4, y), cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 1)
+    return np.concatenate([a, b, c], axis=1)

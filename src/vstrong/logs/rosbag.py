@@ -1,0 +1,636 @@
+"""Import a ROS 1 or ROS 2 bag as a vstrong driving log, with the ``rosbags`` package
+(no ROS install). ``rosbags`` is optional (``pip install 'vstrong[ros]'``).
+
+Read: ROS 1 ``.bag`` files and ROS 2 bag folders (sqlite3 ``.db3`` or ``.mcap``), through
+``rosbags.highlevel.AnyReader``:
+
+- images: ``sensor_msgs/Image`` (rgb8, bgr8, rgba8, bgra8, mono8, mono16, bayer_*8) or
+  ``sensor_msgs/CompressedImage`` (JPEG / PNG);
+- intrinsics: the first ``sensor_msgs/CameraInfo`` (K, size, ``plumb_bob`` /
+  ``rational_polynomial`` distortion: the first five coefficients, the rest must be zero);
+- poses: ``odom:TOPIC`` (``nav_msgs/Odometry``: ``T_<header.frame_id>_<child_frame_id>``) or
+  ``tf:PARENT:CHILD`` (the chain PARENT -> CHILD through ``/tf`` and ``/tf_static``);
+- ``T_vehicle_camera``: the tf chain from the vehicle frame (the odometry child frame or
+  CHILD, or ``vehicle_frame``) to the camera frame (the camera_info / image
+  ``header.frame_id``, or ``camera_frame``), from ``/tf_static`` (dynamic ``/tf`` links on
+  that chain are taken at their first sample, with a warning). The camera frame is taken to be
+  the optical frame (REP-103: z forward, x right), as ``camera_info``'s frame is; set
+  ``camera_frame_convention="body"`` for an x-forward camera link;
+- optional depth: ``sensor_msgs/Image`` 16UC1 (millimetres, REP-118) or 32FC1 (metres), or
+  ``CompressedImage`` ``compressedDepth`` PNG; registered to the colour image (same size).
+
+Timestamps are ``header.stamp`` (the bag's receive time where the stamp is zero). Each image
+is kept when the pose table brackets it with samples at most ``max_pose_gap`` apart
+(poses are interpolated), and, with a depth topic, a depth image lies within
+``sync_tolerance``; the rest are dropped and counted in a :class:`RosbagSyncWarning`.
+Without a depth topic the depth is unknown (NaN) everywhere.
+"""
+
+from __future__ import annotations
+
+import sys
+import warnings
+from collections import deque
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from vstrong.geometry import CameraIntrinsics, interpolate_poses, se3_from_quat_trans, se3_inverse
+from vstrong.logs.errors import LogError
+from vstrong.logs.format import DepthSpec, LogMeta, Ontology, VehicleGeometry
+from vstrong.logs.writer import LogWriter
+from vstrong.utils.optional import require
+
+# REP-103: T_body_optical for a camera link with x forward, y left, z up.
+_T_BODY_OPTICAL = np.array([[0.0, 0.0, 1.0, 0.0], [-1.0, 0.0, 0.0, 0.0],
+                            [0.0, -1.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
+
+
+class RosbagImportError(LogError):
+    """The bag cannot be imported: unreadable, a topic or tf frame is missing, bad data."""
+
+
+class RosbagSyncWarning(UserWarning):
+    """Some images were dropped because no pose or depth was close enough in time."""
+
+
+@dataclass(frozen=True)
+class RosbagImportConfig:
+    """What to read from a bag, and how."""
+
+    bag: Path
+    """A ROS 1 ``.bag`` file or a ROS 2 bag folder (or its ``.db3`` / ``.mcap`` file)."""
+    image_topic: str
+    """sensor_msgs/Image or sensor_msgs/CompressedImage topic of the camera."""
+    camera_info_topic: str
+    """sensor_msgs/CameraInfo topic of that camera."""
+    pose_source: str
+    """``odom:TOPIC`` (nav_msgs/Odometry) or ``tf:PARENT:CHILD`` (tf chain)."""
+    depth_topic: str | None = None
+    """Optional registered depth images (16UC1 mm, 32FC1 m, or compressedDepth)."""
+    camera_frame: str | None = None
+    """tf frame of the camera; default: camera_info's (or the image's) header.frame_id."""
+    camera_frame_convention: Literal["optical", "body"] = "optical"
+    """optical: the camera frame is z forward, x right (ROS optical frame); body: x forward."""
+    vehicle_frame: str | None = None
+    """tf frame used as the log's vehicle frame (ideally on the ground, e.g. base_footprint);
+    default: the pose's child frame. Poses are moved to it through /tf_static."""
+    sync_tolerance: float = 0.05
+    """Largest image-to-depth time difference (s)."""
+    max_pose_gap: float = 0.5
+    """Drop images whose bracketing pose samples are farther apart than this (s)."""
+    max_frames: int | None = None
+    """Import at most this many frames (the first ones)."""
+    depth_scale_16u: float = 0.001
+    """Metres per unit of 16UC1 depth (REP-118: millimetres)."""
+    image_format: Literal["png", "jpg"] = "png"
+    """How the log stores images."""
+    depth: DepthSpec = field(default_factory=lambda: DepthSpec(encoding="png16", scale=0.001))
+    """Depth encoding of the log."""
+    vehicle: VehicleGeometry = field(default_factory=VehicleGeometry)
+    """Vehicle geometry written to log.yaml."""
+    ontology: Ontology = field(default_factory=Ontology)
+    """Bags carry no labels; an ontology only documents later labels."""
+    overwrite: bool = False
+    """Replace an existing log at the output path."""
+
+
+# -- pose source -------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class PoseSource:
+    """A parsed ``--pose-source``."""
+
+    kind: Literal["odom", "tf"]
+    topic: str = ""
+    parent: str = ""
+    child: str = ""
+
+    @staticmethod
+    def parse(text: str) -> PoseSource:
+        kind, _, rest = text.partition(":")
+        if kind == "odom" and rest:
+            return PoseSource("odom", topic=rest)
+        if kind == "tf":
+            parent, _, child = rest.partition(":")
+            if parent and child:
+                return PoseSource("tf", parent=_frame(parent), child=_frame(child))
+        raise ValueError(f"pose source must be odom:TOPIC or tf:PARENT:CHILD, got {text!r}")
+
+
+def _frame(name: str) -> str:
+    # ROS 1 frame ids may carry a leading slash; tf2 ignores it.
+    return name.strip().lstrip("/")
+
+
+def _stamp(msg: Any, fallback_ns: int) -> float:
+    st = msg.header.stamp
+    t = float(st.sec) + float(st.nanosec) * 1e-9
+    return t if t > 0 else fallback_ns * 1e-9
+
+
+def _transform(tr: Any) -> NDArray[np.float64]:
+    q, p = tr.rotation, tr.translation
+    return se3_from_quat_trans([q.w, q.x, q.y, q.z], [p.x, p.y, p.z])
+
+
+def _pose(pose: Any) -> NDArray[np.float64]:
+    q, p = pose.orientation, pose.position
+    return se3_from_quat_trans([q.w, q.x, q.y, q.z], [p.x, p.y, p.z])
+
+
+# -- tf tree -----------------------------------------------------------------------------
+
+
+@dataclass
+class TfTree:
+    """Static transforms and dynamic transform time series, keyed (parent, child)."""
+
+    static: dict[tuple[str, str], NDArray[np.float64]] = field(default_factory=dict)
+    dynamic: dict[tuple[str, str], list[tuple[float, NDArray[np.float64]]]] = field(
+        default_factory=dict)
+
+    def add(self, msg: Any, fallback_ns: int, is_static: bool) -> None:
+        for ts in msg.transforms:
+            key = (_frame(ts.header.frame_id), _frame(ts.child_frame_id))
+            T = _transform(ts.transform)
+            if is_static:
+                self.static[key] = T
+            else:
+                self.dynamic.setdefault(key, []).append((_stamp(ts, fallback_ns), T))
+
+    def frames(self) -> list[str]:
+        return sorted({f for key in (*self.static, *self.dynamic) for f in key})
+
+    def path(self, a: str, b: str) -> list[tuple[str, str, bool]] | None:
+        """Edges (parent, child, forward) from frame a to frame b, or None."""
+        edges: dict[str, list[tuple[str, tuple[str, str], bool]]] = {}
+        for p, c in (*self.static, *self.dynamic):
+            edges.setdefault(p, []).append((c, (p, c), True))
+            edges.setdefault(c, []).append((p, (p, c), False))
+        prev: dict[str, tuple[str, tuple[str, str], bool] | None] = {a: None}
+        todo = deque([a])
+        while todo:
+            f = todo.popleft()
+            if f == b:
+                out = []
+                while prev[f] is not None:
+                    g, key, fwd = prev[f]  # type: ignore[misc]
+                    out.append((*key, fwd))
+                    f = g
+                return out[::-1]
+            for g, key, fwd in edges.get(f, []):
+                if g not in prev:
+                    prev[g] = (f, key, fwd)
+                    todo.append(g)
+        return None
+
+    def _series(self, key: tuple[str, str]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        items = sorted(self.dynamic[key], key=lambda s: s[0])
+        t = np.array([s[0] for s in items])
+        T = np.stack([s[1] for s in items])
+        keep = np.append(np.diff(t) > 0, True)  # duplicate stamps: keep the last
+        return t[keep], T[keep]
+
+    def static_chain(self, a: str, b: str, where: Path) -> tuple[NDArray[np.float64], list[str]]:
+        """``T_a_b`` through the tree; dynamic links at their first sample (named in the
+        second return value)."""
+        edges = self.path(a, b)
+        if edges is None:
+            raise RosbagImportError(where, f"no tf chain from {a!r} to {b!r}; frames in /tf and "
+                                           f"/tf_static: {', '.join(self.frames()) or 'none'}")
+        T = np.eye(4)
+        dynamic_links = []
+        for p, c, fwd in edges:
+            if (p, c) in self.static:
+                E = self.static[(p, c)]
+            else:
+                E = self._series((p, c))[1][0]
+                dynamic_links.append(f"{p}->{c}")
+            T = T @ (E if fwd else se3_inverse(E))
+        return T, dynamic_links
+
+    def dynamic_chain(self, a: str, b: str,
+                      where: Path) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Time series of ``T_a_b``: at the samples of the chain's busiest dynamic link, within
+        the time range all dynamic links cover; the other links are interpolated."""
+        edges = self.path(a, b)
+        if edges is None:
+            raise RosbagImportError(where, f"no tf chain from {a!r} to {b!r}; frames in /tf and "
+                                           f"/tf_static: {', '.join(self.frames()) or 'none'}")
+        series = {(p, c): self._series((p, c)) for p, c, _ in edges if (p, c) not in self.static}
+        if not series:
+            raise RosbagImportError(where, f"the tf chain {a!r} -> {b!r} is static: no motion")
+        busiest = max(series, key=lambda k: len(series[k][0]))
+        t = series[busiest][0]
+        lo = max(s[0][0] for s in series.values())
+        hi = min(s[0][-1] for s in series.values())
+        t = t[(t >= lo) & (t <= hi)]
+        if t.size == 0:
+            raise RosbagImportError(where, f"the dynamic links of {a!r} -> {b!r} never overlap "
+                                           "in time")
+        T = np.broadcast_to(np.eye(4), (t.size, 4, 4)).copy()
+        for p, c, fwd in edges:
+            if (p, c) in self.static:
+                E = np.broadcast_to(self.static[(p, c)], (t.size, 4, 4))
+            else:
+                st, sT = series[(p, c)]
+                # The busiest link is sampled at its own times; the others interpolated.
+                E = (sT[np.searchsorted(st, t)] if (p, c) == busiest
+                     else interpolate_poses(st, sT, t))
+            T = T @ (E if fwd else se3_inverse(E))
+        return t, T
+
+
+# -- message decoding --------------------------------------------------------------------
+
+
+# ROS Bayer names -> OpenCV codes. OpenCV names a pattern by the second row's first two
+# pixels, so ROS rggb is OpenCV's BayerBG (the mapping cv_bridge uses).
+_BAYER = {"bayer_rggb8": cv2.COLOR_BayerBG2RGB, "bayer_bggr8": cv2.COLOR_BayerRG2RGB,
+          "bayer_gbrg8": cv2.COLOR_BayerGR2RGB, "bayer_grbg8": cv2.COLOR_BayerGB2RGB}
+_RGB_ENCODINGS = ("rgb8", "bgr8", "rgba8", "bgra8", "mono8", "mono16", "8uc1", "8uc3", *_BAYER)
+
+
+def decode_image(msg: Any, msgtype: str, where: str) -> NDArray[np.uint8]:
+    """(H, W, 3) uint8 RGB from a sensor_msgs Image or CompressedImage."""
+    if msgtype.endswith("CompressedImage"):
+        bgr = cv2.imdecode(np.frombuffer(bytes(msg.data), np.uint8), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise ValueError(f"{where}: cannot decode compressed image (format {msg.format!r})")
+        return np.ascontiguousarray(bgr[..., ::-1])
+    enc = msg.encoding.lower()
+    if enc not in _RGB_ENCODINGS:
+        raise ValueError(f"{where}: image encoding {msg.encoding!r} is not supported "
+                         f"(supported: {', '.join(_RGB_ENCODINGS)})")
+    if enc in _BAYER:
+        return cv2.cvtColor(_raw_array(msg, ("u1", 1))[..., 0], _BAYER[enc])
+    arr = _raw_array(msg, {"mono16": (">u2" if msg.is_bigendian else "<u2", 1)}.get(
+        enc, ("u1", {"rgb8": 3, "bgr8": 3, "8uc3": 3, "rgba8": 4, "bgra8": 4}.get(enc, 1))))
+    if enc == "mono16":
+        arr = (arr >> 8).astype(np.uint8)
+    if arr.shape[2] == 1:
+        arr = np.repeat(arr, 3, axis=2)
+    if enc in ("bgr8", "bgra8", "8uc3"):
+        arr = arr[..., 2::-1]
+    return np.ascontiguousarray(arr[..., :3])
+
+
+def decode_depth(msg: Any, msgtype: str, scale_16u: float, where: str) -> NDArray[np.float32]:
+    """(H, W) float32 metres (NaN unknown) from a depth Image (16UC1 / 32FC1) or a
+    compressedDepth CompressedImage."""
+    if msgtype.endswith("CompressedImage"):
+        raw = bytes(msg.data)
+        fmt = msg.format.lower()
+        if "compresseddepth" in fmt:
+            if "16uc1" not in fmt and "mono16" not in fmt:
+                raise ValueError(f"{where}: only 16UC1 compressedDepth is supported, "
+                                 f"got {msg.format!r}")
+            raw = raw[12:]  # compressedDepth prefixes a 12-byte config header
+        img = cv2.imdecode(np.frombuffer(raw, np.uint8), cv2.IMREAD_UNCHANGED)
+        if img is None or img.ndim != 2 or img.dtype != np.uint16:
+            raise ValueError(f"{where}: compressed depth is not a 16-bit single-channel PNG")
+        d = img.astype(np.float32) * np.float32(scale_16u)
+    else:
+        enc = msg.encoding.upper()
+        if enc in ("16UC1", "MONO16"):
+            d = _raw_array(msg, (">u2" if msg.is_bigendian else "<u2", 1))[..., 0]
+            d = d.astype(np.float32) * np.float32(scale_16u)
+        elif enc == "32FC1":
+            d = _raw_array(msg, (">f4" if msg.is_bigendian else "<f4", 1))[..., 0]
+            d = d.astype(np.float32)
+        else:
+            raise ValueError(f"{where}: depth encoding {msg.encoding!r} is not 16UC1 or 32FC1")
+    d = np.array(d, dtype=np.float32)
+    d[~np.isfinite(d) | (d <= 0)] = np.nan
+    return d
+
+
+def _raw_array(msg: Any, dtype_channels: tuple[str, int]) -> np.ndarray:
+    dtype, ch = np.dtype(dtype_channels[0]), dtype_channels[1]
+    h, w, step = int(msg.height), int(msg.width), int(msg.step)
+    data = np.frombuffer(bytes(msg.data), np.uint8)
+    row = w * ch * dtype.itemsize
+    if step < row or data.size < step * h:
+        raise ValueError(f"image data too short: {data.size} bytes for {w}x{h}, step {step}")
+    # Rows may be padded to `step` bytes.
+    rows = data[: step * h].reshape(h, step)[:, :row]
+    return np.ascontiguousarray(rows).view(dtype).reshape(h, w, ch)
+
+
+def camera_from_info(msg: Any, where: str) -> CameraIntrinsics:
+    """Intrinsics from a sensor_msgs/CameraInfo (ROS 1 ``K``/``D`` or ROS 2 ``k``/``d``)."""
+    K = np.asarray(msg.k if hasattr(msg, "k") else msg.K, dtype=np.float64)
+    D = [float(v) for v in (msg.d if hasattr(msg, "d") else msg.D)]
+    model = (msg.distortion_model or "plumb_bob").lower()
+    if model not in ("plumb_bob", "rational_polynomial", ""):
+        if any(D):
+            raise ValueError(f"{where}: distortion model {msg.distortion_model!r} is not supported "
+                             "(plumb_bob / rational_polynomial)")
+        D = []
+    if any(D[5:]):
+        raise ValueError(f"{where}: rational_polynomial coefficients k4..k6 {D[5:]} are not "
+                         "supported (only k1 k2 p1 p2 k3)")
+    D = (D + [0.0] * 5)[:5] if any(D) else []
+    K = K.reshape(3, 3)
+    return CameraIntrinsics(int(msg.width), int(msg.height), float(K[0, 0]), float(K[1, 1]),
+                            float(K[0, 2]), float(K[1, 2]), tuple(D))
+
+
+# -- the importer ------------------------------------------------------------------------
+
+
+def _bag_paths(bag: Path) -> list[Path]:
+    bag = Path(bag)
+    if not bag.exists():
+        raise RosbagImportError(bag, "bag does not exist")
+    ros2_file = bag.is_file() and bag.suffix in (".db3", ".mcap")
+    if ros2_file and (bag.parent / "metadata.yaml").is_file():
+        return [bag.parent]  # a ROS 2 bag is its folder
+    return [bag]
+
+
+def _topics_summary(reader: Any) -> str:
+    rows = sorted((c.topic, c.msgtype, c.msgcount) for c in reader.connections)
+    return "; ".join(f"{t} ({ty}, {n} msgs)" for t, ty, n in rows) or "none"
+
+
+def import_rosbag(config: RosbagImportConfig, out: Path, progress: bool = True) -> Path:
+    """Import a bag as a vstrong log at ``out``; returns ``out``.
+
+    Raises:
+        RosbagImportError: unreadable bag, a missing topic (the message lists the topics the
+            bag has, with their types), no tf chain, no camera_info, bad image data.
+        FileExistsError: ``out`` exists and ``overwrite`` is off.
+    """
+    require("rosbags", "ROS bag import")
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    bag = Path(config.bag)
+    try:
+        src = PoseSource.parse(config.pose_source)
+    except ValueError as e:
+        raise RosbagImportError(bag, str(e)) from None
+    try:
+        reader = AnyReader(_bag_paths(bag), default_typestore=get_typestore(Stores.LATEST))
+        reader.open()
+    except RosbagImportError:
+        raise
+    except Exception as e:  # rosbags raises several unrelated types for unreadable bags
+        raise RosbagImportError(bag, f"cannot open bag: {e}") from e
+    try:
+        return _import(reader, config, src, bag, Path(out), progress)
+    finally:
+        reader.close()
+
+
+def _connections(reader: Any, topic: str, bag: Path, what: str,
+                 types: Sequence[str]) -> list[Any]:
+    conns = [c for c in reader.connections if c.topic == topic]
+    if not conns:
+        raise RosbagImportError(bag, f"{what} topic {topic!r} is not in the bag; topics: "
+                                     f"{_topics_summary(reader)}")
+    bad = [c.msgtype for c in conns if not any(c.msgtype.endswith(t) for t in types)]
+    if bad:
+        raise RosbagImportError(bag, f"{what} topic {topic!r} has type {bad[0]}, expected "
+                                     f"{' or '.join(types)}")
+    return conns
+
+
+def _import(reader: Any, config: RosbagImportConfig, src: PoseSource, bag: Path, out: Path,
+            progress: bool) -> Path:
+    img_conns = _connections(reader, config.image_topic, bag, "image",
+                             ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage"))
+    info_conns = _connections(reader, config.camera_info_topic, bag, "camera_info",
+                              ("sensor_msgs/msg/CameraInfo",))
+    depth_conns = [] if config.depth_topic is None else _connections(
+        reader, config.depth_topic, bag, "depth",
+        ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage"))
+    odom_conns = [] if src.kind != "odom" else _connections(
+        reader, src.topic, bag, "odometry", ("nav_msgs/msg/Odometry",))
+    tf_conns = [c for c in reader.connections if c.topic in ("/tf", "tf")]
+    static_conns = [c for c in reader.connections if c.topic in ("/tf_static", "tf_static")]
+    if src.kind == "tf" and not tf_conns:
+        raise RosbagImportError(bag, f"pose source {config.pose_source!r} needs /tf, which is "
+                                     f"not in the bag; topics: {_topics_summary(reader)}")
+
+    # Pass 1: everything but pixels (camera_info, poses, tf) and the image / depth times.
+    tree = TfTree()
+    info: Any = None
+    odom: list[tuple[float, NDArray[np.float64]]] = []
+    odom_frames: tuple[str, str] | None = None
+    img_times: list[float] = []
+    img_frame = ""
+    depth_times: list[float] = []
+    img_ids = {c.id for c in img_conns}
+    depth_ids = {c.id for c in depth_conns}
+    info_ids = {c.id for c in info_conns}
+    odom_ids = {c.id for c in odom_conns}
+    static_ids = {c.id for c in static_conns}
+    conns = [*info_conns, *odom_conns, *tf_conns, *static_conns, *img_conns, *depth_conns]
+    for conn, t_ns, raw in reader.messages(connections=conns):
+        msg = reader.deserialize(raw, conn.msgtype)
+        if conn.id in img_ids:
+            img_times.append(_stamp(msg, t_ns))
+            img_frame = img_frame or _frame(msg.header.frame_id)
+        elif conn.id in depth_ids:
+            depth_times.append(_stamp(msg, t_ns))
+        elif conn.id in info_ids:
+            info = info or msg
+        elif conn.id in odom_ids:
+            odom.append((_stamp(msg, t_ns), _pose(msg.pose.pose)))
+            odom_frames = odom_frames or (_frame(msg.header.frame_id), _frame(msg.child_frame_id))
+        else:
+            tree.add(msg, t_ns, is_static=conn.id in static_ids)
+    if not img_times:
+        raise RosbagImportError(bag, f"image topic {config.image_topic!r} has no messages")
+    if info is None:
+        raise RosbagImportError(bag, f"camera_info topic {config.camera_info_topic!r} has "
+                                     "no messages")
+    try:
+        camera = camera_from_info(info, config.camera_info_topic)
+    except ValueError as e:
+        raise RosbagImportError(bag, str(e)) from None
+
+    # Poses in the pose source's child frame, then in the vehicle frame.
+    if src.kind == "odom":
+        if not odom:
+            raise RosbagImportError(bag, f"odometry topic {src.topic!r} has no messages")
+        odom.sort(key=lambda s: s[0])
+        pose_t = np.array([s[0] for s in odom])
+        pose_T = np.stack([s[1] for s in odom])
+        keep = np.append(np.diff(pose_t) > 0, True)
+        pose_t, pose_T = pose_t[keep], pose_T[keep]
+        world, child = odom_frames or ("odom", "base_link")
+    else:
+        pose_t, pose_T = tree.dynamic_chain(src.parent, src.child, bag)
+        world, child = src.parent, src.child
+    vehicle = _frame(config.vehicle_frame) if config.vehicle_frame else child
+    if vehicle != child:
+        T_child_vehicle, _ = tree.static_chain(child, vehicle, bag)
+        pose_T = pose_T @ T_child_vehicle
+    camera_frame = _frame(config.camera_frame or info.header.frame_id or img_frame)
+    if not camera_frame:
+        raise RosbagImportError(bag, "camera frame unknown: camera_info and images have no "
+                                     "header.frame_id; set camera_frame")
+    T_vehicle_camera, dyn = tree.static_chain(vehicle, camera_frame, bag)
+    if dyn:
+        warnings.warn(f"T_vehicle_camera uses dynamic tf links at their first sample: "
+                      f"{', '.join(dyn)}", RosbagSyncWarning, stacklevel=3)
+    if config.camera_frame_convention == "body":
+        T_vehicle_camera = T_vehicle_camera @ _T_BODY_OPTICAL
+
+    # Synchronisation: which images to keep, and their depth.
+    img_t = np.array(img_times)
+    order = np.argsort(img_t, kind="stable")
+    dropped = {"outside the pose times": 0, "pose gap too long": 0,
+               "no depth within tolerance": 0, "duplicate timestamp": 0}
+    keep_idx: list[int] = []
+    depth_for: dict[int, int] = {}
+    dt = np.array(depth_times)
+    last = -np.inf
+    for i in order:
+        t = img_t[i]
+        if not pose_t[0] <= t <= pose_t[-1]:
+            dropped["outside the pose times"] += 1
+            continue
+        j = int(np.searchsorted(pose_t, t))
+        gap = 0.0 if pose_t[min(j, len(pose_t) - 1)] == t else pose_t[j] - pose_t[j - 1]
+        if gap > config.max_pose_gap:
+            dropped["pose gap too long"] += 1
+            continue
+        if depth_conns:
+            k = int(np.argmin(np.abs(dt - t))) if dt.size else -1
+            if k < 0 or abs(dt[k] - t) > config.sync_tolerance:
+                dropped["no depth within tolerance"] += 1
+                continue
+            depth_for[int(i)] = k
+        if not t > last:
+            dropped["duplicate timestamp"] += 1
+            continue
+        last = t
+        keep_idx.append(int(i))
+    if config.max_frames is not None:
+        keep_idx = keep_idx[: config.max_frames]
+    n_drop = sum(dropped.values())
+    if n_drop:
+        detail = ", ".join(f"{v} {k}" for k, v in dropped.items() if v)
+        warnings.warn(f"{bag.name}: dropped {n_drop} of {len(img_t)} images ({detail}); images "
+                      f"{img_t.min():.3f}..{img_t.max():.3f} s, poses {pose_t[0]:.3f}.."
+                      f"{pose_t[-1]:.3f} s" + (f", depth {dt.min():.3f}..{dt.max():.3f} s"
+                                                if dt.size else ""),
+                      RosbagSyncWarning, stacklevel=3)
+    if not keep_idx:
+        raise RosbagImportError(bag, f"no image could be synchronised ({dropped})")
+
+    meta = LogMeta(
+        camera=camera, T_vehicle_camera=T_vehicle_camera, ontology=config.ontology,
+        vehicle=config.vehicle, depth=config.depth, name=bag.stem,
+        source={
+            "importer": "vstrong.logs.rosbag", "bag": str(bag.resolve()),
+            "image_topic": config.image_topic, "camera_info_topic": config.camera_info_topic,
+            "pose_source": config.pose_source, "depth_topic": config.depth_topic,
+            "world_frame": world, "vehicle_frame": vehicle, "camera_frame": camera_frame,
+            "dropped": dropped,
+        },
+    )
+    # Pass 2: decode pixels of the kept images (and their depth) and write in time order.
+    wanted = {i: n for n, i in enumerate(keep_idx)}
+    wanted_depth = {depth_for[i] for i in keep_idx if i in depth_for}
+    last_use = {depth_for[i]: n for n, i in enumerate(keep_idx) if i in depth_for}
+    images: dict[int, NDArray[np.uint8]] = {}
+    depths: dict[int, NDArray[np.float32]] = {}
+    bar = _progress(len(keep_idx), progress, f"rosbag {bag.name}")
+    n_img = n_depth = 0
+    next_out = 0
+    with LogWriter(out, meta, overwrite=config.overwrite, image_format=config.image_format) as w:
+        for conn, t_ns, raw in reader.messages(connections=[*img_conns, *depth_conns]):
+            where = f"{conn.topic} message at {t_ns * 1e-9:.3f} s"
+            if conn.id in img_ids:
+                i, n_img = n_img, n_img + 1
+                if i not in wanted:
+                    continue
+                msg = reader.deserialize(raw, conn.msgtype)
+                try:
+                    rgb = decode_image(msg, conn.msgtype, where)
+                except ValueError as e:
+                    raise RosbagImportError(bag, str(e)) from None
+                if rgb.shape[:2] != (camera.height, camera.width):
+                    raise RosbagImportError(
+                        bag, f"{where}: image is {rgb.shape[1]}x{rgb.shape[0]} but camera_info "
+                             f"says {camera.width}x{camera.height}")
+                images[wanted[i]] = rgb
+            else:
+                k, n_depth = n_depth, n_depth + 1
+                if k not in wanted_depth:
+                    continue
+                msg = reader.deserialize(raw, conn.msgtype)
+                try:
+                    d = decode_depth(msg, conn.msgtype, config.depth_scale_16u, where)
+                except ValueError as e:
+                    raise RosbagImportError(bag, str(e)) from None
+                if d.shape != (camera.height, camera.width):
+                    raise RosbagImportError(
+                        bag, f"{where}: depth is {d.shape[1]}x{d.shape[0]}, the camera "
+                             f"{camera.width}x{camera.height}: depth must be registered to the "
+                             "colour image")
+                depths[k] = d
+            # Write every frame whose pixels (and depth) have arrived, in time order.
+            while next_out in images:
+                i = keep_idx[next_out]
+                if i in depth_for and depth_for[i] not in depths:
+                    break
+                depth = (depths[depth_for[i]] if i in depth_for
+                         else np.full((camera.height, camera.width), np.nan, np.float32))
+                w.add_frame(float(img_t[i]), images.pop(next_out), depth)
+                # Free the depth image once its last frame is written.
+                if i in depth_for and last_use[depth_for[i]] == next_out:
+                    del depths[depth_for[i]]
+                next_out += 1
+                bar.update(1)
+            if next_out == len(keep_idx):
+                break
+        bar.close()
+        if next_out != len(keep_idx):
+            raise RosbagImportError(bag, f"only {next_out} of {len(keep_idx)} selected images "
+                                         "could be read back")
+        w.set_poses(pose_t, pose_T)
+    if progress:
+        print(f"rosbag {bag.name}: wrote {next_out} frames, {len(pose_t)} poses to {out} "
+              f"(dropped {n_drop}; vehicle frame {vehicle!r}, camera frame {camera_frame!r})",
+              file=sys.stderr)
+    return out
+
+
+class _NoBar:
+    def update(self, n: int) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+def _progress(total: int, enabled: bool, desc: str) -> Any:
+    if not enabled:
+        return _NoBar()
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit="frame")
+
+
+def topics(bag: Path) -> list[Mapping[str, Any]]:
+    """The topics of a bag: ``[{topic, type, count}]`` (for a quick look before importing)."""
+    require("rosbags", "ROS bag import")
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    with AnyReader(_bag_paths(bag), default_typestore=get_typestore(Stores.LATEST)) as r:
+        return [{"topic": c.topic, "type": c.msgtype, "count": c.msgcount}
+                for c in sorted(r.connections, key=lambda c: c.topic)]

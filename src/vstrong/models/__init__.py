@@ -1,0 +1,42 @@
+"""The V-STRONG model: frozen encoders, the traversability decoder, the EMA vector z.
+
+Tensors only; images are handled by :mod:`vstrong.inference`. Imports nothing from
+labels/, training/ or cli/.
+"""
+
+from vstrong.models.checkpoint import load_model, read_checkpoint, save_model
+from vstrong.models.decoder import DecoderConfig, TraversabilityDecoder, sample_points
+from vstrong.models.encoders import (
+    Encoder,
+    EncoderMeta,
+    available_encoders,
+    create_encoder,
+    list_encoders,
+)
+from vstrong.models.errors import (
+    CheckpointError,
+    EncoderMismatchError,
+    EncoderWeightsNotFoundError,
+    UnknownEncoderError,
+)
+from vstrong.models.model import ModelConfig, TraversabilityModel
+
+__all__ = [
+    "CheckpointError",
+    "DecoderConfig",
+    "Encoder",
+    "EncoderMeta",
+    "EncoderMismatchError",
+    "EncoderWeightsNotFoundError",
+    "ModelConfig",
+    "TraversabilityDecoder",
+    "TraversabilityModel",
+    "UnknownEncoderError",
+    "available_encoders",
+    "create_encoder",
+    "list_encoders",
+    "load_model",
+    "read_checkpoint",
+    "sample_points",
+    "save_model",
+]

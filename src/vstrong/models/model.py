@@ -1,0 +1,177 @@
+"""``TraversabilityModel``: frozen encoder ``g``, trainable decoder ``h``, EMA vector ``z``."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields
+from typing import Any
+
+import torch
+import torch.nn.functional as F  # noqa: N812 - the usual torch idiom
+from torch import Tensor, nn
+
+from vstrong.models.decoder import DecoderConfig, TraversabilityDecoder, sample_points
+from vstrong.models.encoders import Encoder, create_encoder
+
+
+@dataclass
+class ModelConfig:
+    """The V-STRONG model: encoder, decoder, traversability vector and input size."""
+
+    encoder: str = "efficientnet-lite0"
+    """Encoder registry name (see ``vstrong info``)."""
+    encoder_weights: str | None = None
+    """Encoder weights file/folder; None for the default location."""
+    decoder: DecoderConfig = field(default_factory=DecoderConfig)
+    """Decoder settings."""
+    ema_alpha: float = 0.999
+    """EMA factor of the traversability vector z (paper: 0.999)."""
+    input_width: int = 320
+    """Model input width. 320x240 (half of a 640x480 camera) keeps image-to-cost above
+    10 frames/s on 2 CPU cores with EfficientNet-Lite0 while the stride-8 decoder still
+    gives a 40x30 feature grid; SAM encoders resize internally to 1024 anyway."""
+    input_height: int = 240
+    """Model input height (see input_width)."""
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-data form, as written into ``model.yaml``."""
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> ModelConfig:
+        """Inverse of :meth:`to_dict`; unknown keys raise ``ValueError`` naming them."""
+        data = dict(data)
+        known = {f.name for f in fields(cls)}
+        unknown = set(data) - known
+        if unknown:
+            raise ValueError(f"unknown ModelConfig keys: {sorted(unknown)}")
+        dec = data.pop("decoder", None) or {}
+        dec_known = {f.name for f in fields(DecoderConfig)}
+        if set(dec) - dec_known:
+            raise ValueError(f"unknown DecoderConfig keys: {sorted(set(dec) - dec_known)}")
+        return cls(decoder=DecoderConfig(**dec), **data)
+
+
+class TraversabilityModel(nn.Module):
+    """``f(x) = normalise(h(g(x)))`` and the traversability vector ``z``.
+
+    A plain module working on tensors: ``x`` is a ``(B, 3, H, W)`` image normalised with
+    ``encoder.meta`` (see ``encoder.normalise``), H x W the configured input size.
+
+    Buffers ``z`` (D,) and ``z_initialised`` (bool scalar) travel with ``state_dict`` and
+    the checkpoint. Until :meth:`update_z` has been called, ``z`` is zero, so the score is
+    0 (cost 0.5) everywhere.
+    """
+
+    z: Tensor
+    z_initialised: Tensor
+
+    def __init__(self, config: ModelConfig | None = None, encoder: Encoder | None = None) -> None:
+        """Build the model; ``encoder`` overrides ``create_encoder(config.encoder, ...)``
+        (its ``meta.name`` must equal ``config.encoder``)."""
+        super().__init__()
+        self.config = config = config if config is not None else ModelConfig()
+        if encoder is None:
+            encoder = create_encoder(config.encoder, config.encoder_weights)
+        elif encoder.meta.name != config.encoder:
+            raise ValueError(f"encoder {encoder.meta.name!r} given for a config with "
+                             f"encoder {config.encoder!r}")
+        m = encoder.meta.input_multiple
+        if config.input_width % m or config.input_height % m:
+            raise ValueError(
+                f"input size {config.input_width}x{config.input_height} is not a multiple of "
+                f"{m}, which encoder {config.encoder!r} needs")
+        self.encoder = encoder
+        self.decoder = TraversabilityDecoder(encoder.meta.channels, encoder.meta.strides,
+                                             config.decoder)
+        self.register_buffer("z", torch.zeros(config.decoder.dim))
+        self.register_buffer("z_initialised", torch.tensor(False))
+
+    @property
+    def dim(self) -> int:
+        """Feature dimension D."""
+        return self.config.decoder.dim
+
+    @property
+    def input_size(self) -> tuple[int, int]:
+        """``(W, H)`` of the model input."""
+        return (self.config.input_width, self.config.input_height)
+
+    @torch.no_grad()
+    def encode(self, x: Tensor) -> list[Tensor]:
+        """Frozen encoder features (no autograd graph; cacheable).
+
+        ``(B, 3, H, W)`` normalised → one ``(B, C_i, ceil(H/s_i), ceil(W/s_i))`` per stride.
+        """
+        return self.encoder(x)
+
+    def decode(self, features: list[Tensor]) -> Tensor:
+        """Encoder features → ``(B, D, H/output_stride, W/output_stride)`` raw features."""
+        return self.decoder(features)
+
+    def point_features(self, features: list[Tensor], uv: Tensor,
+                       image_size: tuple[int, int]) -> Tensor:
+        """Unit features at pixel coordinates (training path; see ``sample_points``).
+
+        Args:
+            features: encoder output for the batch.
+            uv: ``(B, N, 2)`` pixel coordinates (u = col, v = row) in the model input.
+            image_size: ``(W, H)`` of the model input.
+
+        Returns:
+            ``(B, N, D)`` L2-normalised features.
+        """
+        return sample_points(self.decode(features), uv, image_size)
+
+    def dense_features(self, x: Tensor) -> Tensor:
+        """``(B, 3, H, W)`` normalised image → ``(B, D, H, W)`` unit features at input size.
+
+        Bilinear upsampling of the raw map then normalisation: the same features
+        ``point_features`` reads at integer pixels.
+        """
+        raw = self.decode(self.encode(x))
+        raw = F.interpolate(raw, size=x.shape[-2:], mode="bilinear", align_corners=False)
+        return F.normalize(raw, dim=1, eps=1e-6)
+
+    @torch.no_grad()
+    def update_z(self, positive_features: Tensor) -> None:
+        """EMA update of ``z`` with trajectory-positive features.
+
+        ``m = normalise(mean_k F_k)``; the first call sets ``z = m`` (initialising from
+        zeros would leave z almost at zero after one epoch with alpha 0.999); later calls
+        ``z = normalise(alpha * normalise(z) + (1 - alpha) * m)``. An empty batch (K = 0)
+        changes nothing.
+
+        Args:
+            positive_features: ``(K, D)`` (unit) features of trajectory positives; any
+                leading dims are flattened.
+        """
+        f = positive_features.detach().reshape(-1, self.dim).to(self.z)
+        if f.shape[0] == 0:
+            return
+        m = F.normalize(F.normalize(f, dim=-1, eps=1e-6).mean(0), dim=0, eps=1e-6)
+        if not bool(self.z_initialised):
+            self.z.copy_(m)
+            self.z_initialised.fill_(True)
+            return
+        a = self.config.ema_alpha
+        z = F.normalize(self.z, dim=0, eps=1e-6)
+        self.z.copy_(F.normalize(a * z + (1.0 - a) * m, dim=0, eps=1e-6))
+
+    def score(self, dense: Tensor) -> Tensor:
+        """``(B, D, H, W)`` unit features → ``(B, H, W)`` score ``F . z`` in [-1, 1]
+        (high = traversable)."""
+        s = torch.einsum("bdhw,d->bhw", dense, self.z.to(dense.dtype))
+        return s.clamp(-1.0, 1.0)
+
+    def cost(self, dense: Tensor) -> Tensor:
+        """``(B, D, H, W)`` unit features → ``(B, H, W)`` cost ``(1 - s) / 2`` in [0, 1]."""
+        return (1.0 - self.score(dense)) * 0.5
+
+    def forward(self, x: Tensor) -> Tensor:
+        """``(B, 3, H, W)`` normalised image → ``(B, H, W)`` score. No side effects."""
+        return self.score(self.dense_features(x))
+
+    def trainable_state_dict(self) -> dict[str, Tensor]:
+        """What a checkpoint stores: ``decoder.*`` weights, ``z`` and ``z_initialised``
+        (the frozen encoder is rebuilt from its own weights)."""
+        return {k: v for k, v in self.state_dict().items() if not k.startswith("encoder.")}

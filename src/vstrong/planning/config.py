@@ -1,0 +1,91 @@
+"""MPPI planner configuration (defaults: the paper-scale K=1000, T=30)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class MPPIConfig:
+    """MPPI over a costmap with a kinematic bicycle model."""
+
+    num_samples: int = 1000
+    """K, sampled control sequences per command."""
+    horizon: int = 30
+    """T, steps per sampled sequence (T * dt = 3 s look-ahead by default)."""
+    dt: float = 0.1
+    """Control step, seconds."""
+    wheelbase: float = 2.5
+    """Vehicle wheelbase, metres."""
+    min_speed: float = 0.0
+    """Lowest commanded speed, m/s."""
+    max_speed: float = 3.0
+    """Highest commanded speed, m/s."""
+    max_steering: float = 0.5
+    """Steering bound, radians."""
+    cruise_speed: float = 2.0
+    """Speed of the initial nominal sequence (and of the new last step after each shift)."""
+    noise_std: tuple[float, float] = (1.0, 0.3)
+    """Standard deviation of the sampled (speed, steering) perturbations; pytorch-mppi
+    gets the covariance diag(std^2)."""
+    lambda_: float = 1.0
+    """MPPI temperature: larger explores more (weights exp(-cost / lambda))."""
+    cost_weight: float = 10.0
+    """Weight of the costmap term, per step: cost_weight * mean cost under the body."""
+    goal_weight: float = 1.0
+    """Weight of the progress term, per step: goal_weight * distance to the goal (m)."""
+    terminal_weight: float = 5.0
+    """Extra weight on the distance to the goal at the last state of a sample (makes
+    progress beyond the horizon count); 0 disables it."""
+    lethal_threshold: float = 0.8
+    """Cells with cost >= this are lethal for the planner."""
+    lethal_penalty: float = 1000.0
+    """Per-step penalty when the body's circles overlap a (inflated) lethal cell."""
+    outside_cost: float = 0.7
+    """Cost of any point outside the costmap (bilinear lookups blend towards it at the
+    border). The default treats the unknown as costly but, being below
+    ``lethal_threshold``, not lethal; a value >= the threshold makes leaving the map
+    lethal too."""
+    vehicle_length: float = 3.5
+    """Body length, metres (``VehicleGeometry.length``)."""
+    vehicle_width: float = 1.9
+    """Body width, metres."""
+    rear_overhang: float = 0.5
+    """Body extent behind the state's origin (the rear axle), metres."""
+    footprint_circles: int = 3
+    """The body is covered by this many equal circles along its length; the costmap is
+    read at their centres and lethal cells are inflated by their radius."""
+    safety_margin: float = 0.2
+    """Added to the circle radius when inflating lethal cells, metres."""
+    arc_steps: int = 4
+    """Structured extra samples (see ``ArcSampler``): 2 * arc_steps + 1 steering angles
+    from -max to +max, as arcs and swerves at two speeds (4 gives 34 of the K samples);
+    0 disables them (plain MPPI)."""
+    seed: int = 0
+    """Seed of the planner's private random stream (the global torch RNG is untouched)."""
+    num_threads: int | None = 1
+    """torch threads inside ``command()`` (restored after); small-tensor work runs
+    steadier on one thread. None leaves the setting alone."""
+
+    def __post_init__(self) -> None:
+        if self.num_samples < 1 or self.horizon < 1:
+            raise ValueError("num_samples and horizon must be >= 1")
+        if self.footprint_circles < 1:
+            raise ValueError("footprint_circles must be >= 1")
+        if not self.lambda_ > 0:
+            raise ValueError("lambda_ must be positive")
+        if len(self.noise_std) != 2 or min(self.noise_std) <= 0:
+            raise ValueError("noise_std must be two positive numbers")
+
+    @property
+    def circle_offsets(self) -> tuple[float, ...]:
+        """x offsets (vehicle frame) of the footprint circle centres."""
+        n = self.footprint_circles
+        return tuple(-self.rear_overhang + self.vehicle_length * (2 * k + 1) / (2 * n)
+                     for k in range(n))
+
+    @property
+    def circle_radius(self) -> float:
+        """Radius of the circles covering the body rectangle."""
+        half_seg = self.vehicle_length / (2 * self.footprint_circles)
+        return float((half_seg**2 + (self.vehicle_width / 2) ** 2) ** 0.5)

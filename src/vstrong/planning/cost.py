@@ -1,0 +1,159 @@
+"""Running cost over a costmap: bilinear lookup (torch grid_sample) plus goal progress."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import numpy as np
+import torch
+from numpy.typing import ArrayLike
+from scipy.ndimage import distance_transform_edt
+from torch.nn.functional import grid_sample
+
+from vstrong.geometry import GridSpec
+from vstrong.planning.config import MPPIConfig
+
+
+def _normaliser(grid: GridSpec) -> tuple[float, float, float, float]:
+    """(sx, bx, sy, by) with grid_sample coordinates gx = sx * x + bx, gy = sy * y + by.
+
+    grid_sample with align_corners=False puts -1 / +1 at the outer edges of the first /
+    last cells, which is exactly GridSpec's layout (columns along x, rows along y)."""
+    rows, cols = grid.shape
+    sx = 2.0 / (grid.resolution * cols)
+    sy = 2.0 / (grid.resolution * rows)
+    return sx, -1.0 - sx * grid.origin[0], sy, -1.0 - sy * grid.origin[1]
+
+
+def bilinear_lookup(maps: torch.Tensor, grid: GridSpec, xy: torch.Tensor,
+                    outside: float | Sequence[float] = 1.0) -> torch.Tensor:
+    """Bilinear values of grid maps at world points.
+
+    Cell values sit at cell centres; between centres values blend linearly; beyond the
+    outermost centres they blend towards ``outside``, and further than half a cell
+    outside the grid the value is ``outside`` itself.
+
+    Args:
+        maps: (rows, cols) or (C, rows, cols) float tensor on ``grid``.
+        grid: the maps' grid.
+        xy: (..., 2) world points.
+        outside: value(s) outside the grid (one per channel, or one for all).
+
+    Returns:
+        (...,) for a 2-D ``maps``, else (..., C); dtype of ``maps``.
+    """
+    single = maps.dim() == 2
+    m = maps[None] if single else maps
+    c = m.shape[0]
+    out = torch.as_tensor(outside, dtype=m.dtype).reshape(-1)
+    out = out.expand(c) if out.numel() == 1 else out
+    sx, bx, sy, by = _normaliser(grid)
+    lead = xy.shape[:-1]
+    g = xy.reshape(1, 1, -1, 2).to(m.dtype)
+    g = torch.stack((g[..., 0] * sx + bx, g[..., 1] * sy + by), dim=-1)
+    # Zero padding of (map - outside), plus outside, = padding with the outside value.
+    shifted = (m - out[:, None, None])[None]
+    v = grid_sample(shifted, g, mode="bilinear", padding_mode="zeros", align_corners=False)
+    v = v[0, :, 0].T + out  # (N, C)
+    v = v.reshape(*lead, c)
+    return v[..., 0] if single else v
+
+
+def inflate_lethal(lethal: ArrayLike, grid: GridSpec, radius: float) -> np.ndarray:
+    """(rows, cols) float32 1 where a cell centre is within ``radius`` metres of a lethal
+    cell's centre (the cell itself included), else 0."""
+    lethal = np.asarray(lethal, dtype=bool)
+    if not lethal.any():
+        return np.zeros(lethal.shape, dtype=np.float32)
+    dist = distance_transform_edt(~lethal) * grid.resolution
+    return (dist <= radius).astype(np.float32)
+
+
+class CostmapCost:
+    """The planner's running cost, a callable ``(state (K, 3), control (K, 2)) -> (K,)``.
+
+    For each sampled state the body is covered by ``config.footprint_circles`` (n)
+    circles along its length, centred at p_1..p_n; the cost is::
+
+        cost_weight * (1/n) sum_k c(p_k)          # mean costmap value under the body
+      + lethal_penalty * sum_k L(p_k)             # per circle touching a lethal zone
+      + goal_weight * |(x, y) - goal|             # progress towards the goal
+      (+ terminal_weight * |(x, y) - goal| at the last horizon step)
+
+    where c is the bilinear costmap (``outside_cost`` off the map; NaN cells count as
+    ``outside_cost``) and L the bilinear inflated-lethal indicator (lethal = cost >=
+    ``lethal_threshold``, inflated by the circle radius + ``safety_margin``, so keeping
+    the circle centres out of it keeps the body rectangle off lethal cells).
+
+    The two maps are pre-combined into one weighted layer
+    ``cost_weight / n * c + lethal_penalty * L`` (bilinear interpolation is linear), so
+    each step costs one ``grid_sample`` over the K n circle centres.
+    """
+
+    def __init__(self, costmap: torch.Tensor | ArrayLike, grid: GridSpec, goal_xy: ArrayLike,
+                 config: MPPIConfig | None = None) -> None:
+        self.config = config or MPPIConfig()
+        self._offsets_col = torch.tensor(self.config.circle_offsets,
+                                         dtype=torch.float32)[None, :, None]  # (1, n, 1)
+        self.set_goal(goal_xy)
+        self.set_costmap(costmap, grid)
+
+    def set_goal(self, goal_xy: ArrayLike) -> None:
+        """Change the goal (world x, y)."""
+        self.goal = torch.as_tensor(np.asarray(goal_xy, dtype=np.float32)[:2])
+
+    def set_costmap(self, costmap: torch.Tensor | ArrayLike, grid: GridSpec) -> None:
+        """Replace the costmap (rows, cols) and its grid (e.g. a new frame)."""
+        cfg = self.config
+        c = costmap.detach().cpu().numpy() if torch.is_tensor(costmap) else np.asarray(costmap)
+        c = np.where(np.isnan(c), cfg.outside_cost, c).astype(np.float32)
+        if c.shape != grid.shape:
+            raise ValueError(f"costmap {c.shape} does not match grid {grid.shape}")
+        self.grid = grid
+        self.costmap = torch.from_numpy(c)
+        """(rows, cols) the costmap as used (NaN replaced)."""
+        self.inflated_lethal = torch.from_numpy(
+            inflate_lethal(c >= cfg.lethal_threshold, grid, cfg.circle_radius + cfg.safety_margin))
+        """(rows, cols) 1 inside the inflated lethal zone."""
+        n = cfg.footprint_circles
+        layer = cfg.cost_weight / n * self.costmap + cfg.lethal_penalty * self.inflated_lethal
+        # Off the map: outside_cost, and lethal only if outside_cost is.
+        outside = (cfg.cost_weight / n * cfg.outside_cost
+                   + cfg.lethal_penalty * float(cfg.outside_cost >= cfg.lethal_threshold))
+        # grid_sample reads (layer - outside) with zero padding; the outside value comes
+        # back as one constant per sample (n circles).
+        self._layer = (layer - outside)[None, None].contiguous()
+        self._const = float(n * outside)
+        sx, bx, sy, by = _normaliser(grid)
+        self._scale = torch.tensor([sx, sy], dtype=torch.float32)
+        self._bias = torch.tensor([bx, by], dtype=torch.float32)
+
+    def __call__(self, state: torch.Tensor, control: torch.Tensor | None = None,
+                 t: int | None = None) -> torch.Tensor:
+        """(K,) running cost of states (K, 3). ``control`` is unused (pytorch-mppi adds
+        its own control cost); at the last horizon step ``t == horizon - 1`` the
+        terminal term is added (folded in here so pytorch-mppi need not store every
+        sampled state)."""
+        cfg = self.config
+        k = state.shape[0]
+        yaw = state[:, 2:3]
+        # Circle centres straight in grid_sample coordinates, (K, n, 2) -> (1, 1, K n, 2).
+        heading = torch.cat((torch.cos(yaw), torch.sin(yaw)), dim=1)  # (K, 2)
+        centres = torch.addcmul(state[:, None, :2], heading[:, None, :], self._offsets_col)
+        g = torch.addcmul(self._bias, centres, self._scale).view(1, 1, -1, 2)
+        v = grid_sample(self._layer, g, mode="bilinear", padding_mode="zeros",
+                        align_corners=False).view(k, -1)
+        dist = torch.linalg.vector_norm(state[:, :2] - self.goal, dim=1)
+        w_goal = cfg.goal_weight
+        if t is not None and t == cfg.horizon - 1:
+            w_goal += cfg.terminal_weight
+        out = v.sum(dim=1)
+        out.add_(dist, alpha=w_goal)
+        return out.add_(self._const)
+
+
+def make_running_cost(costmap: torch.Tensor | ArrayLike, grid: GridSpec, goal_xy: ArrayLike,
+                      config: MPPIConfig | None = None
+                      ) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
+    """The running cost ``(state (K, 3), control (K, 2)) -> (K,)`` of :class:`CostmapCost`."""
+    return CostmapCost(costmap, grid, goal_xy, config)

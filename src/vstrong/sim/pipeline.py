@@ -1,0 +1,332 @@
+"""``synthesize``: generate a world, drive it, render every frame and write a driving log."""
+
+from __future__ import annotations
+
+import os
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Literal
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from vstrong.geometry import interpolate_poses
+from vstrong.logs import DepthSpec, LogMeta, LogWriter, VehicleGeometry
+from vstrong.logs.imageio import encode_png
+from vstrong.sim import textures
+from vstrong.sim.biome import BiomeSpec, load_biome
+from vstrong.sim.classes import SIM_ONTOLOGY
+from vstrong.sim.drive import vehicle_poses
+from vstrong.sim.raster import Backend
+from vstrong.sim.render import Renderer, camera_mount, default_intrinsics
+from vstrong.sim.world import World, generate_world
+from vstrong.utils.atomic import atomic_write_bytes
+
+DEPTH_SCALE = 0.002  # png16 depth: 2 mm steps, 131 m range (view distances are <= 120 m)
+PREVIEW_FILE = "preview.png"
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """A synthetic driving log: which world, how it is driven and how it is sensed."""
+
+    biome: str = "forest-trail"
+    """Built-in biome name (forest-trail, desert, grass-hills) or path of a YAML spec."""
+    frames: int = 100
+    """Number of camera frames."""
+    seed: int = 0
+    """World and sensor-noise seed; the same config gives a byte-identical log."""
+    width: int = 320
+    """Image width, pixels."""
+    height: int = 240
+    """Image height, pixels."""
+    hfov_deg: float = 80.0
+    """Horizontal field of view, degrees."""
+    frame_rate: float = 10.0
+    """Camera frames per second."""
+    pose_rate: float = 50.0
+    """Vehicle poses per second (>= frame_rate)."""
+    speed: float = 3.0
+    """Driving speed, m/s."""
+    future_s: float = 6.0
+    """Seconds of poses after the last frame (footprint labels look this far ahead)."""
+    camera_x: float = 2.0
+    """Camera position ahead of the rear axle, metres."""
+    camera_height: float = 1.8
+    """Camera height above the ground, metres."""
+    camera_pitch_deg: float = 12.0
+    """Downward pitch of the camera, degrees."""
+    ego_hood: bool = True
+    """Render the own vehicle's bonnet at the bottom of the image (and write its mask)."""
+    depth_noise_px: float = 0.0
+    """Stereo disparity noise (std, pixels); depth noise grows as depth^2. 0 = exact depth."""
+    stereo_baseline: float = 0.25
+    """Baseline of the simulated stereo pair, metres (scales the depth noise)."""
+    depth_dropout: float = 0.0
+    """Fraction of pixels with no depth (NaN), in blobs and at occlusion edges."""
+    image_noise: float = 2.0
+    """Sensor noise of the RGB image (std, 8-bit levels)."""
+    bev_resolution: float = 0.25
+    """Cell size of the ground-truth BEV map, metres."""
+    backend: Backend = "auto"
+    """Rasteriser: auto, numba or numpy (identical results)."""
+    preview_frames: int = 4
+    """Frames shown in the preview contact sheet (preview.png)."""
+    image_format: Literal["png", "jpg"] = "png"
+    """RGB file format: png (lossless) or jpg (quality 95: smaller, faster to write)."""
+    workers: int = 2
+    """Render threads (the output does not depend on it)."""
+
+    def check(self) -> None:
+        """Raise ValueError with a readable message for out-of-range values."""
+        if self.frames <= 0:
+            raise ValueError(f"frames must be positive, got {self.frames}")
+        if self.width < 16 or self.height < 16 or self.width > 4096 or self.height > 4096:
+            raise ValueError(
+                f"image size must be 16..4096 pixels a side, got {self.width}x{self.height}"
+            )
+        if not 10 <= self.hfov_deg <= 150:
+            raise ValueError(f"hfov_deg must be in 10..150, got {self.hfov_deg}")
+        if not self.frame_rate > 0:
+            raise ValueError(f"frame_rate must be positive, got {self.frame_rate}")
+        if not self.pose_rate >= self.frame_rate:
+            raise ValueError(
+                f"pose_rate ({self.pose_rate}) must be >= frame_rate ({self.frame_rate})"
+            )
+        if not 0.2 <= self.speed <= 20:
+            raise ValueError(f"speed must be in 0.2..20 m/s, got {self.speed}")
+        if not self.future_s >= 0:
+            raise ValueError(f"future_s must be >= 0, got {self.future_s}")
+        if not 1.0 <= self.camera_height <= 4.0:
+            raise ValueError(f"camera_height must be in 1..4 m, got {self.camera_height}")
+        if not -10 <= self.camera_pitch_deg <= 60:
+            raise ValueError(f"camera_pitch_deg must be in -10..60, got {self.camera_pitch_deg}")
+        if self.depth_noise_px < 0 or self.stereo_baseline <= 0:
+            raise ValueError("depth_noise_px must be >= 0 and stereo_baseline > 0")
+        if not 0 <= self.depth_dropout < 1:
+            raise ValueError(f"depth_dropout must be in [0, 1), got {self.depth_dropout}")
+        if self.image_noise < 0:
+            raise ValueError(f"image_noise must be >= 0, got {self.image_noise}")
+        if not 0.05 <= self.bev_resolution <= 2.0:
+            raise ValueError(f"bev_resolution must be in 0.05..2 m, got {self.bev_resolution}")
+        if self.backend not in ("auto", "numba", "numpy"):
+            raise ValueError(f"backend must be auto, numba or numpy, got {self.backend!r}")
+        if self.image_format not in ("png", "jpg"):
+            raise ValueError(f"image_format must be png or jpg, got {self.image_format!r}")
+        if self.workers < 1:
+            raise ValueError(f"workers must be >= 1, got {self.workers}")
+        if self.preview_frames < 0:
+            raise ValueError(f"preview_frames must be >= 0, got {self.preview_frames}")
+
+    @property
+    def duration(self) -> float:
+        """Seconds from the first to the last frame."""
+        return (self.frames - 1) / self.frame_rate
+
+
+@dataclass
+class Simulation:
+    """A generated world with its drive, ready to render (what :func:`synthesize` writes)."""
+
+    config: SimConfig
+    spec: BiomeSpec
+    world: World
+    renderer: Renderer
+    vehicle: VehicleGeometry
+    pose_times: NDArray[np.float64]
+    poses: NDArray[np.float64]
+    """(N, 4, 4) T_world_vehicle at pose_times."""
+    frame_times: NDArray[np.float64]
+
+    def frame_pose(self, i: int) -> NDArray[np.float64]:
+        """T_world_vehicle of frame i, interpolated exactly as a log reader does."""
+        return interpolate_poses(self.pose_times, self.poses, self.frame_times[i])
+
+
+def build_simulation(config: SimConfig) -> Simulation:
+    """Load the biome, generate the world and the drive (no rendering yet)."""
+    config.check()
+    spec = load_biome(config.biome)
+    vehicle = VehicleGeometry()
+    frame_times = np.arange(config.frames) / config.frame_rate
+    t_end = config.duration + config.future_s
+    n_poses = int(np.floor(t_end * config.pose_rate + 1e-9)) + 1
+    pose_times = np.arange(n_poses) / config.pose_rate
+    if pose_times[-1] < frame_times[-1]:
+        pose_times = np.append(pose_times, frame_times[-1])
+    path_length = config.speed * pose_times[-1] + vehicle.wheelbase + 2.0
+    world = generate_world(spec, config.seed, path_length, vehicle, config.bev_resolution)
+    poses = vehicle_poses(
+        world.path,
+        pose_times,
+        config.speed,
+        world.terrain.height,
+        vehicle.wheelbase,
+        vehicle.track_width,
+    )
+    camera = default_intrinsics(config.width, config.height, config.hfov_deg)
+    T_vc = camera_mount(config.camera_x, config.camera_height, config.camera_pitch_deg)
+    renderer = Renderer(
+        world,
+        camera,
+        T_vc,
+        vehicle,
+        ego_hood=config.ego_hood,
+        backend=config.backend,
+        image_noise=config.image_noise,
+        noise_seed=config.seed,
+    )
+    return Simulation(config, spec, world, renderer, vehicle, pose_times, poses, frame_times)
+
+
+def stereo_depth(
+    depth: NDArray[np.float32],
+    rng: np.random.Generator,
+    fx: float,
+    baseline: float,
+    noise_px: float,
+    dropout: float,
+) -> NDArray[np.float32]:
+    """Stereo-like depth (H, W): disparity noise (depth error ~ z^2 / (fx b) * noise_px) and
+    NaN dropouts in blobs and at occlusion edges. Returns a copy; NaN stays NaN."""
+    d = depth.astype(np.float64)
+    # Occlusion edges come from the true geometry, before noise makes every pixel jumpy.
+    jump = np.zeros(d.shape, bool)
+    with np.errstate(invalid="ignore"):
+        jump[:, 1:] = (d[:, 1:] - d[:, :-1]) > 0.15 * d[:, :-1]
+    if noise_px > 0:
+        d = d + d * d / (fx * baseline) * noise_px * rng.standard_normal(d.shape)
+        d[d <= 0] = np.nan
+    if dropout > 0:
+        H, W = d.shape
+        coarse = rng.uniform(size=(max(H // 12, 2), max(W // 12, 2))).astype(np.float32)
+        blobs = cv2.resize(coarse, (W, H), interpolation=cv2.INTER_CUBIC)
+        holes = blobs > np.quantile(blobs, 1.0 - 0.8 * dropout)
+        # Left-occlusion shadow of a stereo pair: pixels right of a near-to-far jump.
+        jump = cv2.dilate(jump.astype(np.uint8), np.ones((1, 5), np.uint8), anchor=(0, 0)) > 0
+        speckle = rng.uniform(size=d.shape) < 0.2 * dropout
+        d[holes | jump | speckle] = np.nan
+    return d.astype(np.float32)
+
+
+def _preview(
+    frames: list[tuple[NDArray[np.uint8], NDArray[np.float32], NDArray[np.uint8]]], max_depth: float
+) -> NDArray[np.uint8]:
+    """Contact sheet: one row per frame, RGB | depth (turbo colour map) | labels."""
+    pal = SIM_ONTOLOGY.palette()
+    rows = []
+    for rgb, depth, label in frames:
+        with np.errstate(invalid="ignore"):
+            q = np.clip(np.nan_to_num(depth / max_depth, nan=1.0) * 255, 0, 255).astype(np.uint8)
+        dcol = cv2.applyColorMap(q, cv2.COLORMAP_TURBO)[..., ::-1].copy()
+        dcol[~np.isfinite(depth)] = 0
+        sep = np.full((rgb.shape[0], 4, 3), 255, np.uint8)
+        rows.append(np.concatenate([rgb, sep, dcol, sep, pal[label]], axis=1))
+        rows.append(np.full((4, rows[-1].shape[1], 3), 255, np.uint8))
+    return np.concatenate(rows[:-1], axis=0)
+
+
+def synthesize(
+    config: SimConfig, out: str | os.PathLike[str], overwrite: bool = False, progress: bool = True
+) -> Path:
+    """Generate a synthetic driving log folder at ``out`` and return its path.
+
+    The log holds RGB, depth (png16, 2 mm) and label images for every frame, poses at
+    ``pose_rate`` covering the frames plus ``future_s``, the ego mask (with the hood),
+    the ground-truth BEV map and ``preview.png``. The same config gives identical bytes.
+
+    Raises:
+        ValueError: bad config values. BiomeError (a ValueError): unknown or bad biome.
+        FileExistsError: ``out`` exists and ``overwrite`` is False.
+    """
+    out = Path(out)
+    if out.exists() and not overwrite:
+        raise FileExistsError(f"{out} already exists (pass overwrite=True to replace it)")
+    return write_log(build_simulation(config), out, overwrite=overwrite, progress=progress)
+
+
+def write_log(
+    sim: Simulation, out: str | os.PathLike[str], overwrite: bool = False, progress: bool = True
+) -> Path:
+    """Render every frame of a built :class:`Simulation` and write the log (see
+    :func:`synthesize`, which is ``write_log(build_simulation(config), out)``)."""
+    from tqdm import tqdm
+
+    out = Path(out)
+    config = sim.config
+    cam = sim.renderer.camera
+    meta = LogMeta(
+        camera=cam,
+        T_vehicle_camera=sim.renderer.T_vehicle_camera,
+        ontology=SIM_ONTOLOGY,
+        vehicle=sim.vehicle,
+        depth=DepthSpec("png16", DEPTH_SCALE),
+        name=f"sim-{sim.spec.name}-seed{config.seed}",
+        source={
+            "simulator": "vstrong.sim",
+            "biome": sim.spec.name,
+            "biome_source": sim.spec.source,
+            # Execution settings that cannot change the output are left out, so a log
+            # is byte-identical whichever backend or thread count wrote it.
+            "config": {k: v for k, v in asdict(config).items() if k not in ("backend", "workers")},
+            "objects": len(sim.world.objects.centre),
+        },
+    )
+    n_prev = min(config.preview_frames, config.frames)
+    preview_idx = (
+        set(np.linspace(0, config.frames - 1, n_prev).round().astype(int).tolist())
+        if n_prev
+        else set()
+    )
+    shown = []
+    # Frames render on a small thread pool (numpy and the numba kernel release the GIL)
+    # while this thread encodes and writes; results are consumed in frame order and each
+    # frame's randomness comes from its own seed, so the log does not depend on timing.
+    for name in {m.texture for m in sim.renderer.materials} | {"smooth"}:
+        textures.texture_pyramid(name)  # build the shared caches before the threads start
+
+    def frame(i: int) -> tuple[NDArray[np.uint8], NDArray[np.float32], NDArray[np.uint8]]:
+        r = sim.renderer.render(sim.frame_pose(i), frame_seed=config.seed * 1_000_003 + i)
+        depth = r.depth
+        if config.depth_noise_px > 0 or config.depth_dropout > 0:
+            rng = np.random.default_rng(np.random.SeedSequence([config.seed, 0xD3, i]))
+            depth = stereo_depth(
+                depth,
+                rng,
+                cam.fx,
+                config.stereo_baseline,
+                config.depth_noise_px,
+                config.depth_dropout,
+            )
+        return r.rgb, depth, r.label
+
+    workers = max(1, min(config.workers, config.frames))
+    with (
+        LogWriter(out, meta, overwrite=overwrite, image_format=config.image_format) as w,
+        ThreadPoolExecutor(max_workers=workers) as pool,
+    ):
+        bar = tqdm(
+            total=config.frames, desc=f"synth {sim.spec.name}", unit="frame", disable=not progress
+        )
+        ahead = 2 * workers
+        pending = {i: pool.submit(frame, i) for i in range(min(ahead, config.frames))}
+        for i in range(config.frames):
+            rgb, depth, label = pending.pop(i).result()
+            if i + ahead < config.frames:
+                pending[i + ahead] = pool.submit(frame, i + ahead)
+            w.add_frame(float(sim.frame_times[i]), rgb, depth, label)
+            if i in preview_idx:
+                shown.append((rgb, depth, label))
+            bar.update(1)
+        bar.close()
+        w.set_poses(sim.pose_times, sim.poses)
+        if config.ego_hood:
+            w.set_ego_mask(sim.renderer.ego_mask())
+        w.set_bev_map(sim.world.bev)
+        if shown:
+            atomic_write_bytes(
+                w.folder / PREVIEW_FILE, encode_png(_preview(shown, sim.spec.view_distance))
+            )
+    return out

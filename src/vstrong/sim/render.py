@@ -1,0 +1,410 @@
+"""Rendering a world from a camera pose: RGB (textured, lit, hazed), depth and labels.
+
+The rasteriser (raster.py) decides which triangle each pixel sees; everything after that
+(depth, world position, class, shading) is shared numpy code, so the numba and numpy
+backends give identical images.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from vstrong.geometry import CameraIntrinsics, make_se3, se3_inverse
+from vstrong.logs import VehicleGeometry
+from vstrong.sim import textures
+from vstrong.sim.biome import Material
+from vstrong.sim.classes import EGO, SKY
+from vstrong.sim.raster import Backend, clip_near, rasterise
+from vstrong.sim.world import CHUNK, World
+
+FloatArray = NDArray[np.float64]
+NEAR = 0.05
+HOOD_MATERIAL = Material(
+    color=(38, 44, 40), color2=(58, 64, 60), texture="smooth", texture_scale=3.0, contrast=0.3
+)
+
+
+def default_intrinsics(width: int, height: int, hfov_deg: float = 80.0) -> CameraIntrinsics:
+    """A distortion-free pinhole with square pixels and the given horizontal field of view."""
+    fx = 0.5 * width / np.tan(np.radians(hfov_deg) / 2)
+    return CameraIntrinsics(width, height, float(fx), float(fx), (width - 1) / 2, (height - 1) / 2)
+
+
+def camera_mount(x: float, height: float, pitch_deg: float) -> FloatArray:
+    """T_vehicle_camera (4, 4) of an OpenCV camera at (x, 0, height), looking forward and
+    pitched down by ``pitch_deg``."""
+    p = np.radians(pitch_deg)
+    c, s = np.cos(p), np.sin(p)
+    # Columns: camera x (right), y (down), z (forward) expressed in the vehicle frame.
+    R = np.array([[0.0, -s, c], [-1.0, 0.0, 0.0], [0.0, -c, -s]])
+    return make_se3(R, np.array([x, 0.0, height]))
+
+
+def hood_triangles(vehicle: VehicleGeometry, x_start: float) -> FloatArray:
+    """(T, 3, 3) triangles of the ego vehicle's bonnet in the vehicle frame: a gently
+    domed surface from ``x_start`` to the front of the body, narrowing at the nose."""
+    front = vehicle.length - vehicle.rear_overhang
+    nx, ny = 8, 10
+    a = np.linspace(0.0, 1.0, nx + 1)
+    b = np.linspace(-1.0, 1.0, ny + 1)
+    A, B = np.meshgrid(a, b, indexing="ij")
+    half = 0.5 * vehicle.width * (0.92 - 0.12 * A**3)
+    X = x_start + (front - x_start) * A
+    Y = B * half
+    Z = 1.15 - 0.17 * A**2 - 0.10 * np.abs(B) ** 3
+    V = np.stack([X, Y, Z], -1)
+    quads = []
+    for i in range(nx):
+        for j in range(ny):
+            p00, p01, p10, p11 = V[i, j], V[i, j + 1], V[i + 1, j], V[i + 1, j + 1]
+            quads += [[p00, p10, p11], [p00, p11, p01]]
+    return np.array(quads)
+
+
+def _xform(p: FloatArray, R: FloatArray, t: FloatArray | None = None) -> FloatArray:
+    """R p + t for points (..., 3) (numpy's matmul is ~30x slower with a transposed view)."""
+    shp = p.shape
+    out = np.ascontiguousarray(p).reshape(-1, 3) @ np.ascontiguousarray(np.asarray(R).T)
+    if t is not None:
+        out += t
+    return out.reshape(shp)
+
+
+def _lin(rgb: tuple[int, int, int] | NDArray[np.floating]) -> FloatArray:
+    return (np.asarray(rgb, dtype=np.float64) / 255.0) ** 2.2
+
+
+_SRGB_LUT = np.clip(np.rint(255.0 * np.linspace(0, 1, 4096) ** (1 / 2.2)), 0, 255).astype(np.uint8)
+
+
+@dataclass
+class RenderOutput:
+    rgb: NDArray[np.uint8]
+    """(H, W, 3) sRGB."""
+    depth: NDArray[np.float32]
+    """(H, W) metres along the optical axis; NaN where nothing is seen (sky)."""
+    label: NDArray[np.uint8]
+    """(H, W) class ids (classes.SIM_ONTOLOGY)."""
+
+
+class Renderer:
+    """Renders a :class:`World` through a camera rigidly mounted on the vehicle."""
+
+    def __init__(
+        self,
+        world: World,
+        camera: CameraIntrinsics,
+        T_vehicle_camera: FloatArray,
+        vehicle: VehicleGeometry,
+        ego_hood: bool = True,
+        backend: Backend = "auto",
+        image_noise: float = 2.0,
+        noise_seed: int = 0,
+    ) -> None:
+        if camera.has_distortion:
+            raise ValueError("the simulator renders distortion-free pinhole images")
+        self.world, self.camera, self.backend = world, camera, backend
+        self.T_vehicle_camera = np.asarray(T_vehicle_camera, dtype=np.float64)
+        spec = world.spec
+        W, H = camera.width, camera.height
+        u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+        self.rays = np.stack(
+            [(u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy, np.ones_like(u)], -1
+        )
+        self.ray_norm = np.linalg.norm(self.rays, axis=-1)
+        # Terrain chunks: a vertex template and a triangle template shared by all chunks.
+        ter = world.terrain
+        R, C = ter.heights.shape
+        self.vertices = ter.vertices
+        self.n_cr, self.n_cc = (R - 1) // CHUNK, (C - 1) // CHUNK
+        ii, jj = np.meshgrid(np.arange(CHUNK + 1), np.arange(CHUNK + 1), indexing="ij")
+        self.v_template = (ii * C + jj).reshape(-1)
+        li, lj = np.meshgrid(np.arange(CHUNK), np.arange(CHUNK), indexing="ij")
+        a = (li * (CHUNK + 1) + lj).reshape(-1)
+        b, c, d = a + 1, a + CHUNK + 2, a + CHUNK + 1
+        self.t_template = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+        ci, cj = np.meshgrid(np.arange(self.n_cr), np.arange(self.n_cc), indexing="ij")
+        self.chunk_base = (ci * CHUNK * C + cj * CHUNK).reshape(-1)
+        hv = ter.heights[: self.n_cr * CHUNK + 1, : self.n_cc * CHUNK + 1]
+        zc = np.array(
+            [
+                [
+                    hv[i * CHUNK : (i + 1) * CHUNK + 1, j * CHUNK : (j + 1) * CHUNK + 1].mean()
+                    for j in range(self.n_cc)
+                ]
+                for i in range(self.n_cr)
+            ]
+        ).reshape(-1)
+        zr = np.array(
+            [
+                [
+                    np.ptp(hv[i * CHUNK : (i + 1) * CHUNK + 1, j * CHUNK : (j + 1) * CHUNK + 1])
+                    for j in range(self.n_cc)
+                ]
+                for i in range(self.n_cr)
+            ]
+        ).reshape(-1)
+        half = 0.5 * CHUNK * ter.res
+        self.chunk_sphere = np.stack(
+            [
+                ter.x0 + (cj.reshape(-1) * CHUNK) * ter.res + half,
+                ter.y0 + (ci.reshape(-1) * CHUNK) * ter.res + half,
+                zc,
+                np.sqrt(2 * half**2 + (0.5 * zr) ** 2),
+            ],
+            1,
+        )
+        self.hood_cam = np.zeros((0, 3, 3))
+        if ego_hood:
+            T_cv = se3_inverse(self.T_vehicle_camera)
+            hv_ = hood_triangles(vehicle, self.T_vehicle_camera[0, 3] - 0.1)
+            self.hood_cam = _xform(hv_, T_cv[:3, :3], T_cv[:3, 3])
+        # Frustum side planes (camera frame, inward normals) for sphere culling.
+        W_, H_ = camera.width, camera.height
+        planes = np.array(
+            [
+                [camera.fx, 0, camera.cx + 0.5],
+                [-camera.fx, 0, W_ - 0.5 - camera.cx],
+                [0, camera.fy, camera.cy + 0.5],
+                [0, -camera.fy, H_ - 0.5 - camera.cy],
+            ]
+        )
+        self.planes = planes / np.linalg.norm(planes, axis=1, keepdims=True)
+        li_ = spec.lighting
+        el, az = np.radians(li_.sun_elevation), np.radians(li_.sun_azimuth)
+        self.sun = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+        self.sun_lin = (_lin(li_.sun_color) * li_.sun_intensity).astype(np.float32)
+        self.ambient_lin = (
+            li_.ambient
+            * (0.5 * _lin(li_.sky_zenith) + 0.5 * _lin(li_.sky_horizon))
+            / max(float(np.mean(0.5 * _lin(li_.sky_zenith) + 0.5 * _lin(li_.sky_horizon))), 1e-6)
+        )
+        self.haze_lin = _lin(spec.haze.color).astype(np.float32)
+        self.ambient_lin = self.ambient_lin.astype(np.float32)
+        self.materials = (*world.materials, HOOD_MATERIAL)
+        self._mat_lin = [
+            (_lin(m.color).astype(np.float32), _lin(m.color2).astype(np.float32))
+            for m in self.materials
+        ]
+        self.hood_material = len(self.materials) - 1
+        rng = np.random.default_rng(np.random.SeedSequence([noise_seed, 0x1A6E]))
+        self.noise_field = (
+            np.rint(rng.normal(0, image_noise, (H + 32, W + 32, 3))).astype(np.int16)
+            if image_noise > 0
+            else None
+        )
+
+    # -- geometry ----------------------------------------------------------------------
+    def _visible_spheres(self, spheres: FloatArray, T_cw: FloatArray) -> NDArray[np.bool_]:
+        c = _xform(spheres[:, :3], T_cw[:3, :3], T_cw[:3, 3])
+        r = spheres[:, 3]
+        ok = (c[:, 2] > -r) & (np.linalg.norm(c, axis=1) < self.world.spec.view_distance + r)
+        for p in self.planes:
+            ok &= c @ p > -r
+        return ok
+
+    def triangles(
+        self, T_world_camera: FloatArray
+    ) -> tuple[FloatArray, NDArray[np.int64], int, int]:
+        """Camera-frame triangles (T, 3, 3) of everything possibly visible: terrain, then
+        objects, then the hood; with the object triangle indices and the two counts."""
+        T_cw = se3_inverse(T_world_camera)
+        R, t = T_cw[:3, :3], T_cw[:3, 3]
+        chunks = np.nonzero(self._visible_spheres(self.chunk_sphere, T_cw))[0]
+        vidx = self.chunk_base[chunks][:, None] + self.v_template[None]
+        vc = _xform(np.take(self.vertices, vidx, axis=0), R, t)  # (n, 289, 3)
+        ter = np.take(vc, self.t_template, axis=1).reshape(-1, 3, 3)
+        obj = self.world.objects
+        vis = self._visible_spheres(obj.sphere, T_cw) if len(obj.sphere) else np.zeros(0, bool)
+        oidx = np.nonzero(vis[obj.tri_object])[0] if len(obj.tri_object) else np.zeros(0, np.int64)
+        oc = _xform(np.take(obj.tris, oidx, axis=0), R, t)
+        return np.concatenate([ter, oc, self.hood_cam]), oidx, len(ter), len(oc)
+
+    def rasterise(
+        self, T_world_camera: FloatArray
+    ) -> tuple[FloatArray, NDArray[np.int64], NDArray[np.int64], int, int]:
+        """Inverse depth (H, W) and, per pixel, the index into :meth:`triangles`' list (-1 none)."""
+        cam = self.camera
+        tris, oidx, n_ter, n_obj = self.triangles(T_world_camera)
+        tris, src = clip_near(tris, NEAR)
+        z = tris[..., 2]
+        u = cam.fx * tris[..., 0] / z + cam.cx
+        v = cam.fy * tris[..., 1] / z + cam.cy
+        # Reductions over a length-3 axis are slow in numpy; pairwise max / min are not.
+        umax = np.maximum(np.maximum(u[:, 0], u[:, 1]), u[:, 2])
+        umin = np.minimum(np.minimum(u[:, 0], u[:, 1]), u[:, 2])
+        vmax = np.maximum(np.maximum(v[:, 0], v[:, 1]), v[:, 2])
+        vmin = np.minimum(np.minimum(v[:, 0], v[:, 1]), v[:, 2])
+        on = np.nonzero(
+            (umax >= -0.5) & (umin <= cam.width - 0.5) & (vmax >= -0.5) & (vmin <= cam.height - 0.5)
+        )[0]
+        uv = np.empty((len(on), 3, 2))
+        uv[..., 0] = np.take(u, on, axis=0)
+        uv[..., 1] = np.take(v, on, axis=0)
+        wbuf, tri = rasterise(uv, 1.0 / np.take(z, on, axis=0), cam.width, cam.height, self.backend)
+        src_on = src[on]
+        pix_src = np.where(tri >= 0, src_on[np.maximum(tri, 0)], -1)
+        return wbuf, pix_src, oidx, n_ter, n_obj
+
+    # -- shading -----------------------------------------------------------------------
+    def _albedo(
+        self,
+        mat: NDArray[np.int64],
+        st: NDArray[np.float32],
+        texels: NDArray[np.float32],
+        macro_too: NDArray[np.bool_],
+    ) -> NDArray[np.float32]:
+        """Linear albedo (N, 3) of points with material ids (N,) and tile coordinates in
+        metres (N, 2); ``macro_too`` (N,) adds a second, larger sample (for the ground)."""
+        out = np.empty((len(mat), 3), np.float32)
+        for m in np.unique(mat):
+            sel = np.nonzero(mat == m)[0]
+            M = self.materials[m]
+            inv = np.float32(1.0 / M.texture_scale)
+            s, t = st[sel, 0] * inv, st[sel, 1] * inv
+            tp = texels[sel] * np.float32(textures.SIZE / M.texture_scale)
+            k = textures.sample(M.texture, s, t, tp) - np.float32(0.5)
+            mac = np.nonzero(macro_too[sel])[0]
+            if mac.size:
+                # A second, rotated and larger sample breaks up the tiling.
+                sm, tm = s[mac], t[mac]
+                macro = textures.sample(
+                    M.texture,
+                    0.23 * (0.8 * sm - 0.6 * tm) + 0.37,
+                    0.23 * (0.6 * sm + 0.8 * tm) + 0.11,
+                    tp[mac] * 0.23,
+                )
+                k[mac] = 0.7 * k[mac] + 0.5 * (macro - 0.5)
+            k = np.clip(0.5 + M.contrast * k, 0.0, 1.0)
+            c1, c2 = self._mat_lin[m]
+            out[sel] = (c1[None] + (c2 - c1)[None] * k[:, None]) * (0.75 + 0.5 * k)[:, None]
+        return out
+
+    def render(self, T_world_vehicle: FloatArray, frame_seed: int = 0) -> RenderOutput:
+        """Render one frame at vehicle pose T_world_vehicle (4, 4).
+
+        Thread-safe: reads the renderer's state only (frames can render in parallel)."""
+        world, cam, spec = self.world, self.camera, self.world.spec
+        T_wc = np.asarray(T_world_vehicle, dtype=np.float64) @ self.T_vehicle_camera
+        wbuf, src, oidx, n_ter, n_obj = self.rasterise(T_wc)
+        H, W = wbuf.shape
+        with np.errstate(divide="ignore"):
+            z = np.where(src >= 0, 1.0 / wbuf, np.nan)
+        with np.errstate(invalid="ignore"):
+            far = z * self.ray_norm > spec.view_distance
+        src = np.where(far, -1, src)
+        z[far] = np.nan
+        flat_src = src.reshape(-1)
+        zf = z.reshape(-1)
+        rays = self.rays.reshape(-1, 3)
+        Rwc, twc = T_wc[:3, :3], T_wc[:3, 3]
+
+        surf = np.nonzero(flat_src >= 0)[0]
+        rays_s = np.take(rays, surf, axis=0)
+        z_s = np.take(zf, surf)
+        p_cam = rays_s * z_s[:, None]
+        p_w = _xform(p_cam, Rwc, twc)
+        s_idx = np.take(flat_src, surf)
+        n = len(surf)
+        kind = np.where(s_idx < n_ter, 0, np.where(s_idx < n_ter + n_obj, 1, 2))
+        n_w = np.empty((n, 3), np.float32)
+        mat = np.empty(n, np.int64)
+        cls = np.empty(n, np.int64)
+        st = np.empty((n, 2), np.float32)
+        tint = np.ones((n, 3), np.float32)
+        shadow = np.ones(n, np.float32)
+        # Terrain: class and material from the ground layers at the pixel's ground point.
+        tp = np.nonzero(kind == 0)[0]
+        xy = p_w[tp, :2]
+        layer, shadow[tp], n_w[tp] = world.ground_sample(xy)
+        cls[tp] = world.layer_class[layer]
+        mat[tp] = world.layer_material[layer]
+        st[tp] = xy
+        # Objects: per-triangle attributes.
+        op = np.nonzero(kind == 1)[0]
+        ot = np.take(oidx, s_idx[op] - n_ter)
+        obj = world.objects
+        cls[op] = np.take(obj.tri_class, ot)
+        mat[op] = np.take(obj.tri_material, ot)
+        no = np.take(obj.tri_normal, ot, axis=0)
+        n_w[op] = no
+        tint[op] = np.take(obj.tint, np.take(obj.tri_object, ot), axis=0)
+        nh = np.maximum(np.hypot(no[:, 0], no[:, 1]), 1e-9)
+        pw_o = p_w[op]
+        side = (-no[:, 1] * pw_o[:, 0] + no[:, 0] * pw_o[:, 1]) / nh
+        top = np.abs(no[:, 2]) > 0.7
+        st[op, 0] = np.where(top, pw_o[:, 0], side)
+        st[op, 1] = np.where(top, pw_o[:, 1], pw_o[:, 2])
+        # Hood.
+        hp = np.nonzero(kind == 2)[0]
+        cls[hp] = EGO
+        mat[hp] = self.hood_material
+        n_w[hp] = Rwc @ np.array([0.0, -0.97, -0.25])  # roughly up in the camera's view
+        st[hp] = p_cam[hp, :2] * 3.0
+        # Lighting (float32 from here: colours need no more).
+        n_cam = _xform(n_w, Rwc.T.astype(np.float32))
+        inv_norm = (1.0 / np.take(self.ray_norm.reshape(-1), surf)).astype(np.float32)
+        cos_view = (
+            np.abs(n_cam[:, 0] * rays_s[:, 0] + n_cam[:, 1] * rays_s[:, 1] + n_cam[:, 2]) * inv_norm
+        )
+        texels = (z_s / cam.fx).astype(np.float32) / np.maximum(cos_view, np.float32(0.2))
+        albedo = self._albedo(mat, st, texels, kind == 0)
+        albedo *= tint
+        ndl = n_w @ self.sun.astype(np.float32)
+        soft = (cls == 10) | (cls == 12)  # foliage scatters light: wrap lighting
+        diffuse = np.where(soft, np.clip((ndl + 0.35) / 1.35, 0, 1), np.clip(ndl, 0, 1)) * shadow
+        sky_fac = 0.55 + 0.45 * np.clip(n_w[:, 2], -1, 1)
+        light = diffuse[:, None] * self.sun_lin[None] + sky_fac[:, None] * self.ambient_lin[None]
+        c = albedo * light
+        if hp.size:  # a faint sky reflection on the paint
+            c[hp] += 0.08 * self.haze_lin[None]
+        fog = (1.0 - np.exp(-(z_s / inv_norm) / spec.haze.distance)).astype(np.float32)[:, None]
+        c += (self.haze_lin[None] - c) * fog
+        colour = np.empty((H * W, 3), np.float32)
+        colour[surf] = c
+        label = np.full(H * W, SKY, np.uint8)
+        label[surf] = cls.astype(np.uint8)
+        # Sky.
+        sky = np.nonzero(flat_src < 0)[0]
+        d = _xform(np.take(rays, sky, axis=0), Rwc)
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        colour[sky] = self._sky(d)
+        q = np.clip((colour * np.float32(4095.0)).astype(np.int32), 0, 4095)
+        rgb = _SRGB_LUT[q].reshape(H, W, 3)
+        if self.noise_field is not None:
+            r = np.random.default_rng(frame_seed)
+            oy, ox = (int(v) for v in r.integers(0, 32, 2))
+            rgb = np.clip(
+                rgb.astype(np.int16) + self.noise_field[oy : oy + H, ox : ox + W], 0, 255
+            ).astype(np.uint8)
+        return RenderOutput(rgb=rgb, depth=z.astype(np.float32), label=label.reshape(H, W))
+
+    def _sky(self, d: FloatArray) -> FloatArray:
+        li = self.world.spec.lighting
+        e = np.clip(d[:, 2], 0.0, 1.0)
+        t = np.sqrt(e)[:, None]
+        c = self.haze_lin[None] * (1 - t) + _lin(li.sky_zenith)[None] * t
+        c = 0.6 * c + 0.4 * (_lin(li.sky_horizon)[None] * (1 - t) + _lin(li.sky_zenith)[None] * t)
+        if li.clouds > 0:
+            k = 0.35 / (d[:, 2] + 0.08)
+            s, tt = d[:, 0] * k, d[:, 1] * k
+            n = textures.sample("smooth", s, tt, np.ones_like(s))
+            cover = np.clip((n - (1.0 - li.clouds) * 0.8 - 0.2) * 4.0, 0, 1) * np.clip(e * 8, 0, 1)
+            cloud = 0.85 * _lin(li.sun_color)[None] * (0.8 + 0.4 * n[:, None])
+            c = c * (1 - cover[:, None]) + cloud * cover[:, None]
+        glow = np.exp((d @ self.sun - 1.0) * 60.0)
+        return c + 0.4 * glow[:, None] * self.sun_lin[None]
+
+    def ego_mask(self) -> NDArray[np.bool_]:
+        """(H, W) True on pixels of the own vehicle (the hood alone, rasterised)."""
+        cam = self.camera
+        if len(self.hood_cam) == 0:
+            return np.zeros((cam.height, cam.width), bool)
+        tris, _ = clip_near(self.hood_cam, NEAR)
+        z = tris[..., 2]
+        uv = np.stack([cam.fx * tris[..., 0] / z + cam.cx, cam.fy * tris[..., 1] / z + cam.cy], -1)
+        _, tri = rasterise(uv, 1.0 / z, cam.width, cam.height, self.backend)
+        return tri >= 0

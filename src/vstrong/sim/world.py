@@ -1,0 +1,873 @@
+"""Procedural worlds: terrain, ground materials, trail, obstacles, the driven path and the
+ground-truth BEV map, all generated from a biome spec and a seed.
+
+Everything random is drawn from one ``numpy.random.Generator`` in a fixed order, so a
+(spec, seed, path length) triple always gives the same world.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
+
+from vstrong.geometry import GridSpec
+from vstrong.logs import BevMap, VehicleGeometry
+from vstrong.sim.biome import BiomeSpec, GroundLayer, Material, ObjectSpec
+from vstrong.sim.classes import SIM_ONTOLOGY
+from vstrong.sim.drive import (
+    arc_length,
+    guide_curve,
+    plan_route,
+    resample,
+    smooth_path,
+    wander_offsets,
+)
+
+FloatArray = NDArray[np.float64]
+CHUNK = 16  # terrain cells per chunk side (culling unit)
+VEHICLE_HEIGHT = 2.5  # object parts below this height above their base are obstacles
+START_BACK = 30.0  # metres of guide curve behind the start (visible terrain behind)
+
+
+def smooth_noise(
+    rng: np.random.Generator, shape: tuple[int, int], cell: float, feature: float
+) -> FloatArray:
+    """Zero-mean, unit-std smooth noise on a grid of ``cell`` metres with features about
+    ``feature`` metres across (cubic upsampling of coarse white noise; fast on big grids)."""
+    coarse_cell = max(feature / 3.0, cell)
+    cshape = (
+        int(np.ceil(shape[0] * cell / coarse_cell)) + 4,
+        int(np.ceil(shape[1] * cell / coarse_cell)) + 4,
+    )
+    coarse = rng.standard_normal(cshape).astype(np.float32)
+    coarse = cv2.GaussianBlur(coarse, (0, 0), 0.8, borderType=cv2.BORDER_REFLECT)
+    scale = coarse_cell / cell
+    up = cv2.resize(
+        coarse,
+        (int(cshape[1] * scale) + 1, int(cshape[0] * scale) + 1),
+        interpolation=cv2.INTER_CUBIC,
+    )[: shape[0], : shape[1]].astype(np.float64)
+    return (up - up.mean()) / (up.std() + 1e-12)
+
+
+def bilinear(grid: NDArray[np.floating], rc: FloatArray) -> FloatArray:
+    """Sample (..., R, C) grids at fractional (row, col) points (N, 2) -> (..., N), clamped."""
+    R, C = grid.shape[-2:]
+    r = np.clip(rc[:, 0], 0, R - 1.000001)
+    c = np.clip(rc[:, 1], 0, C - 1.000001)
+    r0, c0 = r.astype(np.int64), c.astype(np.int64)
+    fr, fc = r - r0, c - c0
+    flat = grid.reshape(*grid.shape[:-2], R * C)
+    i00 = r0 * C + c0
+    g00, g01 = flat[..., i00], flat[..., i00 + 1]
+    g10, g11 = flat[..., i00 + C], flat[..., i00 + C + 1]
+    return (g00 * (1 - fc) + g01 * fc) * (1 - fr) + (g10 * (1 - fc) + g11 * fc) * fr
+
+
+def bilinear_rows(grid: NDArray[np.floating], rc: FloatArray) -> NDArray[np.floating]:
+    """Sample a channel-last grid (R, C, K) at fractional (row, col) points (N, 2) -> (N, K).
+
+    Gathers whole rows of K values at once (much faster than K separate lookups)."""
+    R, C, K = grid.shape
+    r = np.clip(rc[:, 0], 0, R - 1.000001)
+    c = np.clip(rc[:, 1], 0, C - 1.000001)
+    r0, c0 = r.astype(np.int64), c.astype(np.int64)
+    fr = (r - r0).astype(grid.dtype)[:, None]
+    fc = (c - c0).astype(grid.dtype)[:, None]
+    flat = grid.reshape(R * C, K)
+    i00 = r0 * C + c0
+    # np.take is several times faster than fancy indexing for row gathers.
+    top = np.take(flat, i00, axis=0) * (1 - fc) + np.take(flat, i00 + 1, axis=0) * fc
+    bot = np.take(flat, i00 + C, axis=0) * (1 - fc) + np.take(flat, i00 + C + 1, axis=0) * fc
+    return top * (1 - fr) + bot * fr
+
+
+@dataclass
+class Terrain:
+    """A heightfield mesh: vertex (i, j) at (x0 + j*res, y0 + i*res, heights[i, j]).
+
+    Cell (i, j) is split along its (i, j)-(i+1, j+1) diagonal; :meth:`height` interpolates
+    on exactly these triangles, so poses computed from it sit on the rendered surface.
+    """
+
+    x0: float
+    y0: float
+    res: float
+    heights: FloatArray
+    """(R, C) vertex heights; R and C are multiples of CHUNK plus one."""
+    normals: NDArray[np.float32]
+    """(3, R, C) smooth vertex normals."""
+
+    def height(self, xy: FloatArray) -> FloatArray:
+        """Ground height (...,) at world points (..., 2)."""
+        xy = np.asarray(xy, dtype=np.float64)
+        shp = xy.shape[:-1]
+        xy = xy.reshape(-1, 2)
+        R, C = self.heights.shape
+        fx = np.clip((xy[:, 0] - self.x0) / self.res, 0, C - 1.000001)
+        fy = np.clip((xy[:, 1] - self.y0) / self.res, 0, R - 1.000001)
+        j, i = fx.astype(np.int64), fy.astype(np.int64)
+        u, v = fx - j, fy - i
+        h = self.heights
+        ha, hb, hc, hd = h[i, j], h[i, j + 1], h[i + 1, j + 1], h[i + 1, j]
+        upper = u >= v  # triangle (a, b, c)
+        out = np.where(
+            upper, ha + u * (hb - ha) + v * (hc - hb), ha + v * (hd - ha) + u * (hc - hd)
+        )
+        return out.reshape(shp)
+
+    def normal(self, xy: FloatArray) -> FloatArray:
+        """(3, N) smooth unit normals at world points (N, 2)."""
+        rc = np.stack([(xy[:, 1] - self.y0) / self.res, (xy[:, 0] - self.x0) / self.res], 1)
+        n = bilinear(self.normals, rc)
+        return n / np.linalg.norm(n, axis=0, keepdims=True)
+
+    @property
+    def vertices(self) -> FloatArray:
+        """(R*C, 3) vertex positions."""
+        R, C = self.heights.shape
+        jj, ii = np.meshgrid(np.arange(C), np.arange(R))
+        return np.stack(
+            [self.x0 + jj * self.res, self.y0 + ii * self.res, self.heights], -1
+        ).reshape(-1, 3)
+
+
+@dataclass
+class ObjectMeshes:
+    """All obstacle triangles of the world, grouped by object."""
+
+    tris: FloatArray
+    """(T, 3, 3) world vertices."""
+    tri_class: NDArray[np.int32]
+    """(T,) ontology class id."""
+    tri_material: NDArray[np.int32]
+    """(T,) index into World.materials."""
+    tri_object: NDArray[np.int32]
+    """(T,) object index."""
+    tri_normal: FloatArray
+    """(T, 3) unit face normals (outward)."""
+    centre: FloatArray
+    """(N, 3) base point of each object (on the ground)."""
+    sphere: FloatArray
+    """(N, 4) bounding sphere (x, y, z, r) of each object, for culling."""
+    footprint: FloatArray
+    """(N,) horizontal radius of the object's parts below VEHICLE_HEIGHT."""
+    footprint_class: NDArray[np.int32]
+    """(N,) class id of each object's ground-level part (BEV)."""
+    tint: NDArray[np.float32]
+    """(N, 3) per-object colour multiplier."""
+
+
+@dataclass
+class World:
+    """A generated world, ready to render and drive."""
+
+    spec: BiomeSpec
+    terrain: Terrain
+    ground_grid: GridSpec
+    """Grid of the ground fields, the shadow map and the BEV map (cell centres = nodes)."""
+    ground_fields: NDArray[np.float32]
+    """(L, R, C) signed fields of the ground layers above the base (last = trail, when
+    present); a layer covers the ground where its field is > 0, later layers on top."""
+    ground_layers: tuple[GroundLayer, ...]
+    """The layers of ``ground_fields``, plus the base layer first (len L + 1)."""
+    shadow: NDArray[np.float32]
+    """(R, C) sun visibility on the ground, 0..1."""
+    objects: ObjectMeshes
+    materials: tuple[Material, ...]
+    layer_material: NDArray[np.int32]
+    """(L + 1,) material index of each ground layer (base first)."""
+    layer_class: NDArray[np.int32]
+    """(L + 1,) class id of each ground layer."""
+    path: FloatArray
+    """(M, 2) the driven path, 0.1 m spacing, starting at the vehicle's start."""
+    trail: FloatArray | None
+    """(K, 2) trail centre line, if the biome has a trail."""
+    bev: BevMap
+    ground_stack: NDArray[np.float32]
+    """(R, C, L + 3) channel-last copy of [ground fields..., shadow, normal x, normal y]
+    on the ground grid, so the renderer samples everything with one lookup."""
+
+    def ground_sample(self, xy: FloatArray) -> tuple[NDArray[np.int64], FloatArray, FloatArray]:
+        """Top ground layer (N,), sun visibility (N,) and terrain normal (N, 3) at points (N, 2)."""
+        g = bilinear_rows(self.ground_stack, self.ground_grid.world_to_continuous(xy))
+        L = self.ground_fields.shape[0]
+        layer = np.zeros(len(xy), dtype=np.int64)
+        for k in range(L):
+            layer[g[:, k] > 0] = k + 1
+        nxy = g[:, L + 1 : L + 3].astype(np.float64)
+        nz = np.sqrt(np.clip(1.0 - (nxy * nxy).sum(1), 0.01, 1.0))
+        return layer, g[:, L].astype(np.float64), np.concatenate([nxy, nz[:, None]], 1)
+
+    def ground_layer_at(self, xy: FloatArray) -> tuple[NDArray[np.int64], FloatArray]:
+        """Top ground layer index (N,) at world points (N, 2), and its field value (N,)
+        (metres-like distance inside its patch; small near an edge)."""
+        rc = self.ground_grid.world_to_continuous(xy)
+        f = (
+            bilinear(self.ground_fields, rc)
+            if self.ground_fields.shape[0]
+            else np.zeros((0, len(xy)))
+        )
+        layer = np.zeros(len(xy), dtype=np.int64)
+        edge = np.full(len(xy), 10.0)
+        for k in range(f.shape[0]):
+            on = f[k] > 0
+            layer[on] = k + 1
+            edge[on] = f[k][on]
+        return layer, edge
+
+
+# -- meshes ----------------------------------------------------------------------------
+@lru_cache(maxsize=1)
+def _icosphere() -> tuple[FloatArray, NDArray[np.int64]]:
+    """Unit icosphere subdivided once: (42, 3) vertices, (80, 3) faces (outward, ccw)."""
+    t = (1 + 5**0.5) / 2
+    v = [
+        [-1, t, 0],
+        [1, t, 0],
+        [-1, -t, 0],
+        [1, -t, 0],
+        [0, -1, t],
+        [0, 1, t],
+        [0, -1, -t],
+        [0, 1, -t],
+        [t, 0, -1],
+        [t, 0, 1],
+        [-t, 0, -1],
+        [-t, 0, 1],
+    ]
+    f = [
+        [0, 11, 5],
+        [0, 5, 1],
+        [0, 1, 7],
+        [0, 7, 10],
+        [0, 10, 11],
+        [1, 5, 9],
+        [5, 11, 4],
+        [11, 10, 2],
+        [10, 7, 6],
+        [7, 1, 8],
+        [3, 9, 4],
+        [3, 4, 2],
+        [3, 2, 6],
+        [3, 6, 8],
+        [3, 8, 9],
+        [4, 9, 5],
+        [2, 4, 11],
+        [6, 2, 10],
+        [8, 6, 7],
+        [9, 8, 1],
+    ]
+    verts = [np.array(p, float) / np.linalg.norm(p) for p in v]
+    cache: dict[tuple[int, int], int] = {}
+
+    def mid(a: int, b: int) -> int:
+        key = (min(a, b), max(a, b))
+        if key not in cache:
+            m = verts[a] + verts[b]
+            verts.append(m / np.linalg.norm(m))
+            cache[key] = len(verts) - 1
+        return cache[key]
+
+    faces = []
+    for a, b, c in f:
+        ab, bc, ca = mid(a, b), mid(b, c), mid(c, a)
+        faces += [[a, ab, ca], [b, bc, ab], [c, ca, bc], [ab, bc, ca]]
+    return np.array(verts), np.array(faces, dtype=np.int64)
+
+
+def _blob(
+    rng: np.random.Generator,
+    centre: FloatArray,
+    radii: FloatArray,
+    bumpiness: float,
+    spikes: float = 0.0,
+) -> FloatArray:
+    """A displaced ellipsoid: (80, 3, 3) triangles."""
+    v, f = _icosphere()
+    r = np.ones(len(v))
+    for _ in range(4):
+        d = rng.standard_normal(3)
+        d /= np.linalg.norm(d)
+        r += bumpiness * 0.5 * np.sin(rng.uniform(1.5, 4.0) * (v @ d) + rng.uniform(0, 6.3))
+    if spikes:
+        r[12::2] *= 1 + spikes  # every other subdivision vertex pushed out: spiky crowns
+    p = centre + v * r[:, None] * radii
+    return p[f]
+
+
+def _frustum(
+    p0: FloatArray,
+    p1: FloatArray,
+    r0: float,
+    r1: float,
+    sides: int = 8,
+    cap: bool = False,
+    rot: float = 0.0,
+) -> FloatArray:
+    """A truncated cone from p0 (radius r0) to p1 (radius r1): (T, 3, 3) triangles."""
+    axis = p1 - p0
+    axis = axis / np.linalg.norm(axis)
+    ref = np.array([0.0, 0.0, 1.0]) if abs(axis[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    e1 = np.cross(axis, ref)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(axis, e1)
+    ang = rot + np.arange(sides) * 2 * np.pi / sides
+    ring = np.cos(ang)[:, None] * e1 + np.sin(ang)[:, None] * e2
+    a, b = p0 + r0 * ring, p1 + r1 * ring
+    a2, b2 = np.roll(a, -1, 0), np.roll(b, -1, 0)
+    tris = [np.stack([a, a2, b2], 1), np.stack([a, b2, b], 1)]
+    if cap:
+        tris.append(np.stack([np.repeat(p1[None], sides, 0), b, b2], 1))
+        tris.append(np.stack([np.repeat(p0[None], sides, 0), a2, a], 1))
+    return np.concatenate(tris)
+
+
+def _object_parts(
+    rng: np.random.Generator, spec: ObjectSpec, base: FloatArray, height: float, radius: float
+) -> list[tuple[FloatArray, str, str]]:
+    """Triangles of one object as (tris, class name, part) with part in {"body", "trunk"}."""
+    yaw = rng.uniform(0, 2 * np.pi)
+    up = np.array([0.0, 0.0, 1.0])
+    k = spec.kind
+    if k == "tree":
+        # Crowns start above the vehicle's height: a car can pass under a tree's branches.
+        crown_h = min(height * rng.uniform(0.45, 0.6), height - VEHICLE_HEIGHT - 0.6)
+        trunk_top = base + up * (height - 0.5 * crown_h)
+        rt = max(0.12, 0.035 * height)
+        parts = [
+            (_frustum(base - 0.3 * up, trunk_top, rt, 0.6 * rt, rot=yaw), "tree_trunk", "trunk")
+        ]
+        for _ in range(3):
+            off = rng.normal(0, 0.3 * radius, 3) * np.array([1, 1, 0.5])
+            c = base + up * (height - 0.5 * crown_h) + off
+            rr = (
+                radius * rng.uniform(0.65, 0.9) * np.array([1.0, 1.0, crown_h / (2 * radius) * 1.1])
+            )
+            parts.append((_blob(rng, c, rr, 0.35), "foliage", "body"))
+        return parts
+    if k == "conifer":
+        rt = max(0.1, 0.03 * height)
+        parts = [
+            (
+                _frustum(base - 0.3 * up, base + up * height * 0.9, rt, 0.3 * rt, rot=yaw),
+                "tree_trunk",
+                "trunk",
+            )
+        ]
+        lo = height * rng.uniform(0.08, 0.2)
+        levels = 4
+        for i in range(levels):
+            z0 = lo + (height - lo) * i / levels * 0.85
+            r = radius * (1 - i / (levels + 0.5))
+            tip = base + up * (z0 + (height - lo) * 0.45)
+            parts.append(
+                (
+                    _frustum(base + up * z0, tip, r, 0.05, sides=9, cap=True, rot=yaw + i),
+                    "foliage",
+                    "body",
+                )
+            )
+        return parts
+    if k == "bush":
+        parts = []
+        for _ in range(int(rng.integers(1, 4))):
+            off = rng.normal(0, 0.35 * radius, 3) * np.array([1, 1, 0])
+            rr = radius * rng.uniform(0.6, 0.95) * np.array([1.0, 1.0, height / radius * 0.55])
+            parts.append((_blob(rng, base + off + up * rr[2] * 0.7, rr, 0.45), "bush", "body"))
+        return parts
+    if k == "rock":
+        rr = radius * np.array([1.0, rng.uniform(0.6, 1.0), height / radius])
+        return [(_blob(rng, base + up * rr[2] * 0.45, rr, 0.5), "rock", "body")]
+    if k == "log":
+        d = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+        L = height
+        r = radius
+        p0, p1 = base - 0.5 * L * d + up * r * 0.8, base + 0.5 * L * d + up * r * 0.8
+        parts = [(_frustum(p0, p1, r, 0.85 * r, sides=9, cap=True), "log", "body")]
+        stub = base + rng.uniform(-0.3, 0.3) * L * d + up * r
+        parts.append(
+            (
+                _frustum(
+                    stub,
+                    stub + 0.5 * r * 4 * np.array([-d[1], d[0], 0.6]),
+                    0.3 * r,
+                    0.2 * r,
+                    sides=6,
+                    cap=True,
+                ),
+                "log",
+                "body",
+            )
+        )
+        return parts
+    if k == "cactus":
+        r = radius * 0.35
+        parts = [
+            (
+                _frustum(
+                    base - 0.2 * up, base + up * height, r, 0.8 * r, sides=10, cap=True, rot=yaw
+                ),
+                "cactus",
+                "body",
+            )
+        ]
+        for _ in range(int(rng.integers(0, 3))):
+            a = rng.uniform(0, 2 * np.pi)
+            d = np.array([np.cos(a), np.sin(a), 0.0])
+            z = height * rng.uniform(0.35, 0.6)
+            elbow = base + up * z + d * radius * 0.8
+            parts.append(
+                (_frustum(base + up * z, elbow, 0.6 * r, 0.6 * r, sides=8), "cactus", "body")
+            )
+            parts.append(
+                (
+                    _frustum(
+                        elbow,
+                        elbow + up * height * rng.uniform(0.2, 0.35),
+                        0.6 * r,
+                        0.5 * r,
+                        sides=8,
+                        cap=True,
+                    ),
+                    "cactus",
+                    "body",
+                )
+            )
+        return parts
+    if k == "joshua_tree":
+        rt = max(0.12, 0.05 * height)
+        fork = base + up * height * rng.uniform(0.35, 0.5)
+        parts = [(_frustum(base - 0.2 * up, fork, rt, 0.8 * rt, rot=yaw), "tree_trunk", "trunk")]
+        for _ in range(int(rng.integers(2, 5))):
+            a = rng.uniform(0, 2 * np.pi)
+            tip = base + np.array(
+                [
+                    np.cos(a) * radius * rng.uniform(0.5, 0.9),
+                    np.sin(a) * radius * rng.uniform(0.5, 0.9),
+                    height * rng.uniform(0.75, 0.95),
+                ]
+            )
+            parts.append((_frustum(fork, tip, 0.7 * rt, 0.45 * rt, sides=6), "tree_trunk", "trunk"))
+            parts.append(
+                (
+                    _blob(rng, tip, np.full(3, 0.35 * radius + 0.2), 0.2, spikes=0.9),
+                    "foliage",
+                    "body",
+                )
+            )
+        return parts
+    raise ValueError(f"unknown object kind {k!r}")
+
+
+# -- generation ------------------------------------------------------------------------
+def _terrain(
+    rng: np.random.Generator, spec: BiomeSpec, x0: float, y0: float, rows: int, cols: int
+) -> Terrain:
+    res = spec.terrain_resolution
+    h = np.zeros((rows, cols))
+    for o in spec.relief:
+        h += o.amplitude * smooth_noise(rng, (rows, cols), res, o.wavelength)
+    gy, gx = np.gradient(h, res)
+    n = np.stack([-gx, -gy, np.ones_like(h)])
+    n /= np.linalg.norm(n, axis=0, keepdims=True)
+    return Terrain(x0, y0, res, h, n.astype(np.float32))
+
+
+def _polyline_distance(points: FloatArray, query: FloatArray, cap: float) -> FloatArray:
+    """Distance (N,) from query points (N, 2) to a densely sampled polyline, capped."""
+    d, _ = cKDTree(points).query(query, distance_upper_bound=cap)
+    return np.minimum(d, cap)
+
+
+def _grid_polyline_distance(points: FloatArray, grid: GridSpec, cap: float) -> FloatArray:
+    """Distance (R, C) from every cell centre of ``grid`` to a dense polyline, capped.
+
+    A Euclidean distance transform of the rasterised polyline finds the cells near it
+    cheaply; only those get the exact nearest-point distance."""
+    from scipy.ndimage import distance_transform_edt
+
+    rc, inside = grid.world_to_cell(points)
+    occupied = np.zeros(grid.shape, bool)
+    occupied[rc[inside, 0], rc[inside, 1]] = True
+    if not occupied.any():
+        return np.full(grid.shape, cap)
+    approx = distance_transform_edt(~occupied) * grid.resolution
+    out = np.full(grid.shape, cap)
+    near = approx < cap + grid.resolution
+    out[near] = _polyline_distance(points, grid.cell_centres()[near], cap)
+    return out
+
+
+def generate_world(
+    spec: BiomeSpec,
+    seed: int,
+    path_length: float,
+    vehicle: VehicleGeometry | None = None,
+    bev_resolution: float = 0.25,
+) -> World:
+    """Generate a world with a driven path of at least ``path_length`` metres.
+
+    ``vehicle`` (default: VehicleGeometry()) sets the body width kept clear of obstacles.
+
+    Raises:
+        RuntimeError: when no collision-free path can be found (a spec with obstacles so
+            dense that the driver cannot pass).
+    """
+    vehicle = VehicleGeometry() if vehicle is None else vehicle
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 0x5157]))
+    view = spec.view_distance
+    total = START_BACK + path_length + view + 20.0
+    guide = guide_curve(rng, total, spec.trail.curviness)
+    lo = guide.min(0) - view - 10.0
+    hi = guide.max(0) + view + 10.0
+    res = spec.terrain_resolution
+    span = CHUNK * res
+    n_chunks = np.ceil((hi - lo) / span).astype(int)
+    cols, rows = int(n_chunks[0]) * CHUNK + 1, int(n_chunks[1]) * CHUNK + 1
+    terrain = _terrain(rng, spec, float(lo[0]), float(lo[1]), rows, cols)
+
+    # Ground fields on the BEV grid: nodes at cell centres.
+    g_shape = (
+        int(np.ceil((rows - 1) * res / bev_resolution)),
+        int(np.ceil((cols - 1) * res / bev_resolution)),
+    )
+    grid = GridSpec((float(lo[0]), float(lo[1])), bev_resolution, g_shape)
+    centres = grid.cell_centres().reshape(-1, 2)
+    layers: list[GroundLayer] = [spec.ground[0]]
+    fields = []
+    for layer in spec.ground[1:]:
+        n = smooth_noise(rng, g_shape, bev_resolution, layer.patch_size)
+        thr = np.quantile(n, 1.0 - layer.coverage) if layer.coverage < 1 else -np.inf
+        # Scale so the field is roughly metres from the patch edge (used for soft edges).
+        fields.append(((n - thr) * layer.patch_size * 0.25).astype(np.float32))
+        layers.append(layer)
+    trail_pts = None
+    dense_guide = resample(guide, 0.1)
+    if spec.trail.present:
+        assert spec.trail.layer is not None
+        trail_pts = dense_guide
+        d = _grid_polyline_distance(trail_pts, grid, spec.trail.width * 3)
+        edge = (
+            spec.trail.edge_noise
+            * np.clip(smooth_noise(rng, g_shape, bev_resolution, 2.0), -2, 2)
+            / 2
+        )
+        fields.append((0.5 * spec.trail.width + edge - d).astype(np.float32))
+        layers.append(spec.trail.layer)
+    ground_fields = np.stack(fields) if fields else np.zeros((0, *g_shape), np.float32)
+
+    materials: list[Material] = [layer.material for layer in layers]
+    layer_material = np.arange(len(layers), dtype=np.int32)
+    layer_class = np.array(
+        [SIM_ONTOLOGY.id_of(layer.class_name) for layer in layers], dtype=np.int32
+    )
+
+    # Obstacles: candidates over the whole world, thinned by a clumping field.
+    s_guide = arc_length(dense_guide)
+    start_xy = np.array(
+        [
+            np.interp(START_BACK, s_guide, dense_guide[:, 0]),
+            np.interp(START_BACK, s_guide, dense_guide[:, 1]),
+        ]
+    )
+    area = (hi[0] - lo[0]) * (hi[1] - lo[1])
+    half_body = 0.5 * vehicle.width
+    clearance = spec.driving.clearance
+    placements: list[tuple[int, FloatArray, float, float]] = []
+    for kind_i, ospec in enumerate(spec.objects):
+        n = int(rng.poisson(ospec.density / 100.0 * area))
+        xy = rng.uniform(lo, hi, size=(n, 2))
+        clump = smooth_noise(rng, (64, 64), 1.0, 6.0)
+        rc = ((xy - lo) / (hi - lo) * 63).astype(int)
+        p_keep = (1 - ospec.clumping) + ospec.clumping * np.clip(
+            0.5 + 0.5 * clump[rc[:, 1], rc[:, 0]], 0, 1
+        ) ** 2
+        keep = rng.uniform(size=n) < p_keep
+        heights = rng.uniform(*ospec.height, size=n)
+        radii = rng.uniform(*ospec.radius, size=n)
+        # Only objects that can ever be seen are built: near the guide curve.
+        near = _polyline_distance(guide, xy, 1e4) < view + 15.0
+        keep &= near
+        for p, hgt, rad in zip(xy[keep], heights[keep], radii[keep], strict=True):
+            placements.append((kind_i, p, float(hgt), float(rad)))
+    rng_obj = np.random.default_rng(np.random.SeedSequence([seed, 0x0B1E]))
+
+    def build(kind_i: int, p: FloatArray, hgt: float, rad: float) -> tuple:
+        ospec = spec.objects[kind_i]
+        base = np.array([p[0], p[1], float(terrain.height(p[None])[0])])
+        parts = _object_parts(rng_obj, ospec, base, hgt, rad)
+        allv = np.concatenate([t.reshape(-1, 3) for t, _, _ in parts])
+        low = np.concatenate(
+            [t[(t[:, :, 2] < base[2] + VEHICLE_HEIGHT).any(1)].reshape(-1, 3) for t, _, _ in parts]
+            or [base[None]]
+        )
+        foot = float(np.max(np.linalg.norm(low[:, :2] - base[:2], axis=1), initial=0.1))
+        return (kind_i, base, parts, allv, max(foot, 0.1))
+
+    built = [build(*pl) for pl in placements]
+    if trail_pts is not None:
+        keep_out = 0.5 * spec.trail.width + spec.trail.edge_noise + 0.3
+        d = _polyline_distance(trail_pts, np.array([b[1][:2] for b in built]).reshape(-1, 2), 1e3)
+        built = [b for b, di in zip(built, d, strict=True) if di > keep_out + b[4]]
+    d0 = np.array([np.linalg.norm(b[1][:2] - start_xy) for b in built])
+    built = [b for b, di in zip(built, d0, strict=True) if di > b[4] + 6.0]
+
+    # The driver's path.
+    path_total = path_length + 15.0
+    if spec.driving.mode == "trail":
+        sel = (s_guide >= START_BACK) & (s_guide <= START_BACK + path_total)
+        centre = dense_guide[sel]
+        tangent = np.gradient(centre, axis=0)
+        tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
+        normal = np.stack([-tangent[:, 1], tangent[:, 0]], 1)
+        off = wander_offsets(rng, len(centre), 0.1, spec.driving.wander)
+        off -= off[0]  # start on the centre line
+        off = np.clip(off, -spec.driving.wander, spec.driving.wander)
+        path = smooth_path(centre + off[:, None] * normal, 2.0)
+    else:
+        inflate = half_body + clearance
+        try:
+            path = _plan_off_trail(
+                spec, built, dense_guide, s_guide, trail_pts, lo, hi, inflate, path_total
+            )
+        except RuntimeError:
+            # Blocked: clear a lane along the guide curve (always passable) and replan.
+            d = _polyline_distance(dense_guide, np.array([b[1][:2] for b in built]), 1e3)
+            built = [b for b, di in zip(built, d, strict=True) if di > b[4] + inflate + 1.0]
+            path = _plan_off_trail(
+                spec, built, dense_guide, s_guide, trail_pts, lo, hi, inflate, path_total
+            )
+    # Guarantee: remove any obstacle the (smoothed) path passes too close to.
+    if built:
+        d = _polyline_distance(path, np.array([b[1][:2] for b in built]), 1e3)
+        built = [b for b, di in zip(built, d, strict=True) if di > b[4] + half_body + clearance]
+    # Obstacles lining the path, so every frame shows some near the vehicle.
+    side: list[tuple] = []
+    s_path = arc_length(path)
+    for kind_i, ospec in enumerate(spec.objects):
+        if ospec.path_side <= 0:
+            continue
+        n = int(rng.poisson(ospec.path_side * s_path[-1] / 10.0))
+        s = rng.uniform(0, s_path[-1], n)
+        sgn = rng.choice([-1.0, 1.0], n)
+        heights = rng.uniform(*ospec.height, size=n)
+        radii = rng.uniform(*ospec.radius, size=n)
+        extra = rng.uniform(0.3, 4.0, n)
+        for si, sg, hg, rd, ex in zip(s, sgn, heights, radii, extra, strict=True):
+            i = min(int(np.searchsorted(s_path, si)), len(path) - 2)
+            t = path[i + 1] - path[i]
+            t /= np.linalg.norm(t)
+            nrm = np.array([-t[1], t[0]])
+            lateral = half_body + clearance + rd * 1.3 + ex
+            if trail_pts is not None and spec.driving.mode == "trail":
+                lateral = max(
+                    lateral, 0.5 * spec.trail.width + spec.trail.edge_noise + 0.3 + rd * 1.3 + ex
+                )
+            side.append(build(kind_i, path[i] + sg * lateral * nrm, float(hg), float(rd)))
+    if side:
+        d = _polyline_distance(path, np.array([b[1][:2] for b in side]), 1e3)
+        built += [b for b, di in zip(side, d, strict=True) if di > b[4] + half_body + clearance]
+
+    objects = _pack_objects(rng, spec, built, materials)
+    shadow = _shadow_map(spec, grid, objects)
+    bev = _bev(grid, terrain, ground_fields, layer_class, objects)
+    n_rows = np.ascontiguousarray(terrain.normals[:2].transpose(1, 2, 0))
+    rc = np.stack([(centres[:, 1] - terrain.y0) / res, (centres[:, 0] - terrain.x0) / res], 1)
+    nrm = bilinear_rows(n_rows, rc).T.reshape(2, *g_shape)
+    stack = np.concatenate([ground_fields, shadow[None], nrm.astype(np.float32)])
+    return World(
+        spec=spec,
+        terrain=terrain,
+        ground_grid=grid,
+        ground_fields=ground_fields,
+        ground_layers=tuple(layers),
+        shadow=shadow,
+        objects=objects,
+        materials=tuple(materials),
+        layer_material=layer_material,
+        layer_class=layer_class,
+        path=path,
+        trail=trail_pts,
+        bev=bev,
+        ground_stack=np.ascontiguousarray(stack.transpose(1, 2, 0)),
+    )
+
+
+def _plan_off_trail(
+    spec: BiomeSpec,
+    built: list,
+    guide: FloatArray,
+    s_guide: FloatArray,
+    trail_pts: FloatArray | None,
+    lo: FloatArray,
+    hi: FloatArray,
+    inflate: float,
+    path_total: float,
+) -> FloatArray:
+    res = 0.5
+    shape = (int(np.ceil((hi[1] - lo[1]) / res)), int(np.ceil((hi[0] - lo[0]) / res)))
+    grid = GridSpec((float(lo[0]), float(lo[1])), res, shape)
+    d_guide = _grid_polyline_distance(guide, grid, 40.0)
+    cost = 1.0 + 0.03 * np.minimum(d_guide, 30.0) ** 2
+    cost[d_guide >= 25.0] = np.inf  # a corridor keeps the route near the guide
+    free = np.full(shape, 1e3)
+    for _, base, _, _, foot in built:
+        reach = foot + inflate + 6.0
+        r0, c0 = grid.world_to_cell(base[:2] - reach)[0]
+        r1, c1 = grid.world_to_cell(base[:2] + reach)[0] + 1
+        if r1 <= r0 or c1 <= c0:
+            continue
+        ys = grid.origin[1] + (np.arange(r0, r1) + 0.5) * res
+        xs = grid.origin[0] + (np.arange(c0, c1) + 0.5) * res
+        d = np.hypot(xs[None, :] - base[0], ys[:, None] - base[1]) - foot
+        free[r0:r1, c0:c1] = np.minimum(free[r0:r1, c0:c1], d)
+    cost = cost + 4.0 * np.exp(-np.maximum(free - inflate, 0.0) / 1.5)
+    cost[free < inflate + 0.5] = np.inf
+    if trail_pts is not None and spec.driving.trail_preference > 0:
+        d_trail = _grid_polyline_distance(trail_pts, grid, 10.0)
+        on = d_trail < 0.5 * spec.trail.width - 1.0
+        cost[on] *= 1.0 - 0.7 * spec.driving.trail_preference
+    start = np.array(
+        [np.interp(START_BACK, s_guide, guide[:, 0]), np.interp(START_BACK, s_guide, guide[:, 1])]
+    )
+    s_end = START_BACK + path_total * 1.05
+    end = np.array([np.interp(s_end, s_guide, guide[:, 0]), np.interp(s_end, s_guide, guide[:, 1])])
+    rc0 = tuple(int(v) for v in grid.world_to_cell(start)[0])
+    rc1 = tuple(int(v) for v in grid.world_to_cell(end)[0])
+    cost[rc0] = 1.0
+    cost[rc1] = 1.0
+    route = plan_route(cost, rc0, rc1)  # type: ignore[arg-type]
+    xy = np.stack(
+        [grid.origin[0] + (route[:, 1] + 0.5) * res, grid.origin[1] + (route[:, 0] + 0.5) * res], 1
+    )
+    xy[0] = start
+    # Start heading along the guide: prepend nothing, but smooth like a driver (~3 m).
+    path = smooth_path(xy, 3.0)
+    return path
+
+
+def _pack_objects(
+    rng: np.random.Generator, spec: BiomeSpec, built: list, materials: list[Material]
+) -> ObjectMeshes:
+    body_mat, trunk_mat = [], []
+    for ospec in spec.objects:
+        materials.append(ospec.material)
+        body_mat.append(len(materials) - 1)
+        if ospec.trunk is not None:
+            materials.append(ospec.trunk)
+            trunk_mat.append(len(materials) - 1)
+        else:
+            trunk_mat.append(body_mat[-1])
+    tris, cls, mat, obj = [], [], [], []
+    centre, sphere, foot, fclass = [], [], [], []
+    for i, (kind_i, base, parts, allv, fp) in enumerate(built):
+        for t, cname, part in parts:
+            tris.append(t)
+            cls.append(np.full(len(t), SIM_ONTOLOGY.id_of(cname), np.int32))
+            mat.append(
+                np.full(
+                    len(t), trunk_mat[kind_i] if part == "trunk" else body_mat[kind_i], np.int32
+                )
+            )
+            obj.append(np.full(len(t), i, np.int32))
+        c = 0.5 * (allv.min(0) + allv.max(0))
+        centre.append(base)
+        sphere.append([*c, float(np.max(np.linalg.norm(allv - c, axis=1)))])
+        foot.append(fp)
+        fclass.append(SIM_ONTOLOGY.id_of(parts[0][1]))
+    n = len(built)
+    tint = (1.0 + rng.normal(0, 0.08, (n, 3)) + rng.normal(0, 0.12, (n, 1))).astype(np.float32)
+    if tris:
+        T = np.concatenate(tris)
+        nrm = np.cross(T[:, 1] - T[:, 0], T[:, 2] - T[:, 0])
+        nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
+        return ObjectMeshes(
+            T,
+            np.concatenate(cls),
+            np.concatenate(mat),
+            np.concatenate(obj),
+            nrm,
+            np.array(centre),
+            np.array(sphere),
+            np.array(foot),
+            np.array(fclass, np.int32),
+            tint,
+        )
+    z = np.zeros
+    return ObjectMeshes(
+        z((0, 3, 3)),
+        z(0, np.int32),
+        z(0, np.int32),
+        z(0, np.int32),
+        z((0, 3)),
+        z((0, 3)),
+        z((0, 4)),
+        z(0),
+        z(0, np.int32),
+        z((0, 3), np.float32),
+    )
+
+
+def _disc_cells(grid: GridSpec, xy: FloatArray, radius: float) -> tuple[slice, slice, FloatArray]:
+    """Window of grid cells around a disc and the distance of their centres to its centre."""
+    res = grid.resolution
+    c0 = max(int(np.floor((xy[0] - radius - grid.origin[0]) / res)), 0)
+    c1 = min(int(np.ceil((xy[0] + radius - grid.origin[0]) / res)) + 1, grid.shape[1])
+    r0 = max(int(np.floor((xy[1] - radius - grid.origin[1]) / res)), 0)
+    r1 = min(int(np.ceil((xy[1] + radius - grid.origin[1]) / res)) + 1, grid.shape[0])
+    xs = grid.origin[0] + (np.arange(c0, max(c1, c0)) + 0.5) * res
+    ys = grid.origin[1] + (np.arange(r0, max(r1, r0)) + 0.5) * res
+    d = np.hypot(xs[None, :] - xy[0], ys[:, None] - xy[1])
+    return slice(r0, max(r1, r0)), slice(c0, max(c1, c0)), d
+
+
+def _shadow_map(spec: BiomeSpec, grid: GridSpec, objects: ObjectMeshes) -> NDArray[np.float32]:
+    """Soft object shadows and contact darkening on the ground (1 = fully lit)."""
+    li = spec.lighting
+    elev, azim = np.radians(li.sun_elevation), np.radians(li.sun_azimuth)
+    away = -np.array([np.cos(azim), np.sin(azim)]) / np.tan(elev)
+    occ = np.zeros(grid.shape, np.float32)
+    for (cx, cy, cz, r), base, foot in zip(
+        objects.sphere, objects.centre, objects.footprint, strict=True
+    ):
+        h = cz - base[2]
+        sc = np.array([cx, cy]) + away * h
+        rr = 0.8 * r
+        rs, cs, d = _disc_cells(grid, sc, rr * 1.5)
+        occ[rs, cs] = np.maximum(occ[rs, cs], np.clip(1.2 - d / rr, 0, 1))
+        rs, cs, d = _disc_cells(grid, base[:2], foot * 2 + 0.5)
+        occ[rs, cs] = np.maximum(occ[rs, cs], 0.5 * np.clip(1 - (d - foot) / (foot + 0.5), 0, 1))
+    occ = cv2.GaussianBlur(occ, (0, 0), 1.5)
+    return (1.0 - li.shadow_strength * np.clip(occ, 0, 1)).astype(np.float32)
+
+
+def _bev(
+    grid: GridSpec,
+    terrain: Terrain,
+    fields: NDArray[np.float32],
+    layer_class: NDArray[np.int32],
+    objects: ObjectMeshes,
+) -> BevMap:
+    top = np.zeros(grid.shape, np.int64)
+    for k in range(fields.shape[0]):
+        top[fields[k] > 0] = k + 1
+    classes = layer_class[top].astype(np.uint8)
+    lethal = np.zeros(grid.shape, bool)
+    # A cell is lethal when any part of an object's footprint disc overlaps it: cell
+    # centres within radius + half a cell diagonal.
+    pad = grid.resolution * 0.7072
+    for base, foot, fc in zip(
+        objects.centre, objects.footprint, objects.footprint_class, strict=True
+    ):
+        rs, cs, d = _disc_cells(grid, base[:2], foot + pad)
+        hit = d <= foot + pad
+        classes[rs, cs][hit] = fc
+        lethal[rs, cs] |= hit
+    elevation = terrain.height(grid.cell_centres()).astype(np.float32)
+    return BevMap(grid=grid, classes=classes, lethal=lethal, elevation=elevation)

@@ -1,0 +1,30 @@
+"""Session-scoped synthetic fixtures made with the project's own simulator (nothing is
+downloaded). Logs are small (96x72 px, a few frames) so the suite stays fast."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+
+def make_sim_log(root: Path, biome: str = "forest-trail", frames: int = 8, seed: int = 0,
+                 width: int = 96, height: int = 72) -> Path:
+    from vstrong.sim import SimConfig, synthesize
+
+    out = root / f"{biome}-s{seed}-{frames}f-{width}x{height}"
+    if not out.exists():
+        synthesize(SimConfig(biome=biome, frames=frames, seed=seed, width=width, height=height),
+                   out, progress=False)
+    return out
+
+
+@pytest.fixture(scope="session")
+def sim_root(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("sim")
+
+
+@pytest.fixture(scope="session")
+def tiny_forest_log(sim_root) -> Path:
+    """A 12-frame forest-trail log at 96x72 with labels, depth, poses and a BEV map."""
+    return make_sim_log(sim_root, "forest-trail", frames=12, seed=0)

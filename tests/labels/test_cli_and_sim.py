@@ -1,0 +1,67 @@
+"""The ``vstrong labels`` command and labels on a small synthetic log."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from vstrong.cli.main import main
+from vstrong.labels import LabelConfig, ensure_labels, label_quality
+from vstrong.logs import Log
+
+
+def test_cli_writes_cache_overlays_and_quality(flat_log, tmp_path, capsys):
+    out = tmp_path / "out"
+    rc = main(["labels", "--log", str(flat_log.root), "--out", str(out),
+               "--cache-dir", str(tmp_path / "cache"), "--no-progress", "--overlays", "2"])
+    assert rc == 0
+    printed = capsys.readouterr().out
+    assert "3 of 3 frames labelled" in printed and "trajectory mask: precision" in printed
+    overlays = sorted((out / "overlays").glob("*.png"))
+    assert len(overlays) == 2
+    from vstrong.logs.imageio import read_rgb
+
+    pic = read_rgb(overlays[0])
+    assert pic.shape == (120, 3 * 160, 3)
+    q = json.loads((out / "label_quality.json").read_text())
+    assert q["frames"] == 3 and q["trajectory_mask"]["precision"] == 1.0
+    assert q["proposer_mask"]["precision"] > 0.95 and q["mask_over_traj_area"] > 2
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["labelled"] == 3 and summary["skipped"] == 0
+    # Rerun: everything comes from the cache.
+    assert main(["labels", "--log", str(flat_log.root), "--out", str(out), "--cache-dir",
+                 str(tmp_path / "cache"), "--no-progress", "--proposer", "none"]) == 0
+    assert "proposer mask" not in capsys.readouterr().out
+
+
+def test_cli_sam_without_weights_fails_with_a_clear_message(flat_log, tmp_path, capsys):
+    rc = main(["labels", "--log", str(flat_log.root), "--out", str(tmp_path / "o"),
+               "--cache-dir", str(tmp_path / "c"), "--proposer", "sam", "--sam-weights",
+               str(tmp_path / "missing"), "--no-progress"])
+    assert rc == 1
+    err = capsys.readouterr().err
+    assert "does not exist" in err and "sam-vit-huge" in err
+
+
+def test_labels_on_a_small_synthetic_log(tmp_path):
+    try:
+        from vstrong.sim import SimConfig, synthesize
+    except ImportError:
+        pytest.skip("vstrong.sim is not available")
+    out = tmp_path / "forest"
+    synthesize(SimConfig(biome="forest-trail", frames=3, seed=1, width=160, height=120), out)
+    log = Log.open(out)
+    ls = ensure_labels(log, LabelConfig(), progress=False)
+    assert len(ls) + len(ls.skipped) == 3 and len(ls) >= 2
+    q = label_quality(log, ls)
+    # The issue's bars (measured on 30-frame logs in docs/labels.md), with a margin for
+    # three tiny frames: trajectory precision >= 0.97, classical mask >= 2x at >= 0.9.
+    assert q["trajectory_mask"]["precision"] >= 0.97
+    assert q["proposer_mask"]["precision"] >= 0.9 and q["mask_over_traj_area"] >= 2.0
+    for fl in ls:
+        assert not (fl.traj_mask & log.ego_mask).any()
+        ego_hit = log.ego_mask[fl.traj_neg[:, 1].astype(int), fl.traj_neg[:, 0].astype(int)]
+        assert not ego_hit.any()
+        assert np.isfinite(fl.trace_uv[fl.trace_state == 0]).all()

@@ -1,0 +1,307 @@
+"""ROS bag import: bags written here with ``rosbags`` (ROS 1, ROS 2 sqlite3 and mcap)."""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+pytest.importorskip("rosbags", reason="rosbags (the 'ros' extra) is not installed")
+
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+from vstrong.cli.main import main
+from vstrong.geometry import (
+    make_se3,
+    rotation_about_z,
+    rotation_to_quat,
+    se3_from_quat_trans,
+)
+from vstrong.logs import Log, validate
+from vstrong.logs.rosbag import (
+    RosbagImportConfig,
+    RosbagImportError,
+    RosbagSyncWarning,
+    decode_image,
+    import_rosbag,
+)
+
+W, H = 32, 24
+FX, FY, CX, CY = 20.0, 21.0, 15.5, 11.5
+DIST = [-0.1, 0.01, 0.001, -0.002, 0.0]
+IMAGE_T = 100.0 + 0.2 * np.arange(1, 10)  # 9 images, inside the poses' 100..102 s
+POSE_T = 100.0 + 0.05 * np.arange(41)
+# base_link -> camera_link (x forward body frame), then the REP-103 optical rotation.
+T_BASE_CAMLINK = make_se3(rotation_about_z(0.1), [0.5, 0.1, 1.2])
+T_BODY_OPTICAL = np.array([[0.0, 0.0, 1.0, 0.0], [-1.0, 0.0, 0.0, 0.0],
+                           [0.0, -1.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
+T_BASE_FOOTPRINT = make_se3(np.eye(3), [0.0, 0.0, -0.3])
+
+# ROS 1 (RELLIS-3D) topic names.
+IMAGE = "/pylon_camera_node/image_raw"
+INFO = "/pylon_camera_node/camera_info"
+ODOM = "/odometry/filtered"
+DEPTH = "/depth/image_raw"
+
+
+def world_vehicle(t: np.ndarray) -> np.ndarray:
+    """(N, 4, 4) T_odom_base_link: 2 m/s forward while turning at 0.2 rad/s."""
+    s = t - 100.0
+    return make_se3(rotation_about_z(0.2 * s), np.stack([2.0 * s, 0.1 * s, 0 * s], axis=1))
+
+
+def image_at(i: int) -> np.ndarray:
+    rng = np.random.default_rng(i)
+    return rng.integers(0, 256, (H, W, 3), dtype=np.uint8)
+
+
+def depth_at(i: int) -> np.ndarray:
+    d = np.full((H, W), 3.0 + 0.5 * i, np.float32)
+    d[:4] = np.nan  # unknown (0 in 16UC1)
+    return d
+
+
+def typestore(ros1: bool):
+    ts = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
+    if "tf2_msgs/msg/TFMessage" not in ts.types:
+        ts.register(get_types_from_msg("geometry_msgs/TransformStamped[] transforms",
+                                       "tf2_msgs/msg/TFMessage"))
+    return ts
+
+
+def write_bag(path: Path, kind: str, *, compressed: bool = False, depth: bool = False,
+              image_times: np.ndarray = IMAGE_T, pose_times: np.ndarray = POSE_T,
+              tf_dynamic: bool = True, depth_dt: float = 0.01) -> Path:
+    """A bag with images, camera_info, odometry, /tf (odom -> base_link) and /tf_static
+    (base_link -> camera_link -> camera_optical, base_link -> base_footprint)."""
+    ros1 = kind == "ros1"
+    ts = typestore(ros1)
+    T = ts.types
+    ser = ts.serialize_ros1 if ros1 else ts.serialize_cdr
+
+    def stamp(t: float):
+        sec = int(np.floor(t))
+        return T["builtin_interfaces/msg/Time"](sec=sec, nanosec=round((t - sec) * 1e9))
+
+    def header(t: float, frame: str):
+        kw = {"seq": 0} if ros1 else {}
+        return T["std_msgs/msg/Header"](**kw, stamp=stamp(t), frame_id=frame)
+
+    def tfs(t: float, parent: str, child: str, M: np.ndarray):
+        q = rotation_to_quat(M[:3, :3])
+        return T["geometry_msgs/msg/TransformStamped"](
+            header=header(t, parent), child_frame_id=child,
+            transform=T["geometry_msgs/msg/Transform"](
+                translation=T["geometry_msgs/msg/Vector3"](x=M[0, 3], y=M[1, 3], z=M[2, 3]),
+                rotation=T["geometry_msgs/msg/Quaternion"](x=q[1], y=q[2], z=q[3], w=q[0])))
+
+    if ros1:
+        from rosbags.rosbag1 import Writer
+
+        writer = Writer(path)
+    else:
+        from rosbags.rosbag2 import StoragePlugin, Writer
+
+        plugin = StoragePlugin.MCAP if kind == "ros2-mcap" else StoragePlugin.SQLITE3
+        writer = Writer(path, version=9, storage_plugin=plugin)
+    msgs: list[tuple[float, str, str, object]] = []
+    img_type = "sensor_msgs/msg/CompressedImage" if compressed else "sensor_msgs/msg/Image"
+    for i, t in enumerate(image_times):
+        rgb = image_at(i)
+        if compressed:
+            _, buf = cv2.imencode(".png", rgb[..., ::-1])
+            m = T[img_type](header=header(t, "camera_optical"), format="png",
+                            data=np.frombuffer(buf.tobytes(), np.uint8))
+        else:
+            m = T[img_type](header=header(t, "camera_optical"), height=H, width=W,
+                            encoding="rgb8", is_bigendian=0, step=W * 3, data=rgb.ravel())
+        msgs.append((t, IMAGE, img_type, m))
+        if depth:
+            mm = np.nan_to_num(depth_at(i) * 1000.0, nan=0.0).astype("<u2")
+            msgs.append((t + depth_dt, DEPTH, "sensor_msgs/msg/Image", T["sensor_msgs/msg/Image"](
+                header=header(t + depth_dt, "camera_optical"), height=H, width=W, encoding="16UC1",
+                is_bigendian=0, step=W * 2, data=mm.view(np.uint8).ravel())))
+        K = np.array([FX, 0, CX, 0, FY, CY, 0, 0, 1], dtype=np.float64)
+        P = np.array([FX, 0, CX, 0, 0, FY, CY, 0, 0, 0, 1, 0], dtype=np.float64)
+        kw = ({"D": np.array(DIST), "K": K, "R": np.eye(3).ravel(), "P": P} if ros1 else
+              {"d": np.array(DIST), "k": K, "r": np.eye(3).ravel(), "p": P})
+        msgs.append((t, INFO, "sensor_msgs/msg/CameraInfo", T["sensor_msgs/msg/CameraInfo"](
+            header=header(t, "camera_optical"), height=H, width=W, distortion_model="plumb_bob",
+            **kw, binning_x=0, binning_y=0, roi=T["sensor_msgs/msg/RegionOfInterest"](
+                x_offset=0, y_offset=0, height=0, width=0, do_rectify=False))))
+    cov = np.zeros(36)
+    for t, M in zip(pose_times, world_vehicle(pose_times), strict=True):
+        q = rotation_to_quat(M[:3, :3])
+        pose = T["geometry_msgs/msg/Pose"](
+            position=T["geometry_msgs/msg/Point"](x=M[0, 3], y=M[1, 3], z=M[2, 3]),
+            orientation=T["geometry_msgs/msg/Quaternion"](x=q[1], y=q[2], z=q[3], w=q[0]))
+        zero = T["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.0)
+        msgs.append((t, ODOM, "nav_msgs/msg/Odometry", T["nav_msgs/msg/Odometry"](
+            header=header(t, "odom"), child_frame_id="base_link",
+            pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=cov),
+            twist=T["geometry_msgs/msg/TwistWithCovariance"](
+                twist=T["geometry_msgs/msg/Twist"](linear=zero, angular=zero), covariance=cov))))
+        if tf_dynamic:
+            msgs.append((t, "/tf", "tf2_msgs/msg/TFMessage", T["tf2_msgs/msg/TFMessage"](
+                transforms=[tfs(t, "odom", "base_link", M)])))
+    msgs.append((pose_times[0] - 0.01, "/tf_static", "tf2_msgs/msg/TFMessage",
+                 T["tf2_msgs/msg/TFMessage"](transforms=[
+                     tfs(0.0, "/base_link", "camera_link", T_BASE_CAMLINK),
+                     tfs(0.0, "camera_link", "camera_optical", T_BODY_OPTICAL),
+                     tfs(0.0, "base_link", "base_footprint", T_BASE_FOOTPRINT)])))
+    msgs.sort(key=lambda m: m[0])
+    with writer:
+        conns = {}
+        for _, topic, msgtype, _ in msgs:
+            if topic not in conns:
+                conns[topic] = writer.add_connection(topic, msgtype, typestore=ts)
+        for t, topic, msgtype, m in msgs:
+            writer.write(conns[topic], round(t * 1e9), ser(m, msgtype))
+    return path
+
+
+def config(bag: Path, **kw) -> RosbagImportConfig:
+    kw.setdefault("pose_source", f"odom:{ODOM}")
+    return RosbagImportConfig(bag=bag, image_topic=IMAGE, camera_info_topic=INFO, **kw)
+
+
+def check_log(out: Path, n: int = len(IMAGE_T)) -> Log:
+    report = validate(out, deep=True)
+    assert report.ok, report.error
+    log = Log.open(out)
+    assert len(log) == n
+    cam = log.meta.camera
+    assert (cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy) == (W, H, FX, FY, CX, CY)
+    np.testing.assert_allclose(cam.distortion, DIST)
+    np.testing.assert_allclose(log.timestamps, IMAGE_T[:n], atol=1e-6)
+    np.testing.assert_allclose(log.meta.T_vehicle_camera, T_BASE_CAMLINK @ T_BODY_OPTICAL,
+                               atol=1e-9)
+    # Poses at the frame times match the generating trajectory (interpolated between samples:
+    # rotation slerp is exact for constant yaw rate, translation linear is exact here).
+    for i, f in enumerate(log):
+        np.testing.assert_allclose(f.T_world_vehicle, world_vehicle(np.array([IMAGE_T[i]]))[0],
+                                   atol=1e-6)
+        np.testing.assert_array_equal(f.image, image_at(i))
+    return log
+
+
+@pytest.mark.parametrize("kind", ["ros1", "ros2-sqlite3", "ros2-mcap"])
+def test_bag_imports_to_expected_log(tmp_path, kind) -> None:
+    bag = write_bag(tmp_path / ("drive.bag" if kind == "ros1" else "drive"), kind,
+                    compressed=kind == "ros2-mcap")
+    out = import_rosbag(config(bag), tmp_path / "log", progress=False)
+    log = check_log(out)
+    assert np.all(np.isnan(log[0].depth)), "without a depth topic depth is unknown"
+    assert log.meta.source["vehicle_frame"] == "base_link"
+    assert log.meta.source["camera_frame"] == "camera_optical"
+
+
+def test_tf_pose_source_depth_and_vehicle_frame(tmp_path) -> None:
+    bag = write_bag(tmp_path / "drive.bag", "ros1", depth=True)
+    out = import_rosbag(config(bag, pose_source="tf:odom:base_link", depth_topic=DEPTH),
+                        tmp_path / "log", progress=False)
+    log = check_log(out)
+    for i in (0, 5):
+        d = log[i].depth
+        np.testing.assert_allclose(d[4:], depth_at(i)[4:], atol=1e-3)
+        assert np.all(np.isnan(d[:4]))
+    # The vehicle frame moved to base_footprint through /tf_static.
+    out2 = import_rosbag(config(bag, vehicle_frame="base_footprint"), tmp_path / "log2",
+                         progress=False)
+    log2 = Log.open(out2)
+    # Depth that arrives before its image (buffered the other way round).
+    early = write_bag(tmp_path / "early.bag", "ros1", depth=True, depth_dt=-0.02)
+    log3 = Log.open(import_rosbag(config(early, depth_topic=DEPTH), tmp_path / "log3",
+                                  progress=False))
+    np.testing.assert_allclose(log3[8].depth[4:], depth_at(8)[4:], atol=1e-3)
+    np.testing.assert_allclose(log2.meta.T_vehicle_camera,
+                               np.linalg.inv(T_BASE_FOOTPRINT) @ T_BASE_CAMLINK @ T_BODY_OPTICAL,
+                               atol=1e-9)
+    np.testing.assert_allclose(log2[2].T_world_vehicle,
+                               world_vehicle(IMAGE_T[2:3])[0] @ T_BASE_FOOTPRINT, atol=1e-6)
+
+
+def test_unknown_topic_lists_existing_topics(tmp_path) -> None:
+    bag = write_bag(tmp_path / "drive.bag", "ros1")
+    with pytest.raises(RosbagImportError) as e:
+        import_rosbag(RosbagImportConfig(bag, "/camera/image", INFO, f"odom:{ODOM}"),
+                      tmp_path / "log", progress=False)
+    msg = str(e.value)
+    assert "'/camera/image' is not in the bag" in msg and str(bag) in msg
+    for topic, msgtype in ((IMAGE, "sensor_msgs/msg/Image"), (ODOM, "nav_msgs/msg/Odometry"),
+                           ("/tf_static", "tf2_msgs/msg/TFMessage")):
+        assert f"{topic} ({msgtype}" in msg
+    with pytest.raises(RosbagImportError, match="odometry topic '/odom' is not in the bag"):
+        import_rosbag(config(bag, pose_source="odom:/odom"), tmp_path / "log", progress=False)
+    with pytest.raises(RosbagImportError,
+                       match=r"no tf chain from 'base_link' to 'cam'.*camera_link"):
+        import_rosbag(config(bag, camera_frame="cam"), tmp_path / "log", progress=False)
+    with pytest.raises(RosbagImportError, match="odom:TOPIC or tf:PARENT:CHILD"):
+        import_rosbag(config(bag, pose_source="gps"), tmp_path / "log", progress=False)
+    with pytest.raises(RosbagImportError, match="bag does not exist"):
+        import_rosbag(config(tmp_path / "nope.bag"), tmp_path / "log", progress=False)
+    assert not (tmp_path / "log").exists()
+
+
+def test_unsynchronised_streams_warn_with_counts(tmp_path) -> None:
+    # Odometry covers only the first half of the images.
+    bag = write_bag(tmp_path / "drive.bag", "ros1", pose_times=100.0 + 0.05 * np.arange(21))
+    with pytest.warns(RosbagSyncWarning,
+                      match=r"dropped 4 of 9 images \(4 outside the pose times\)"):
+        out = import_rosbag(config(bag), tmp_path / "log", progress=False)
+    assert len(Log.open(out)) == 5
+    # No overlap at all: an error, not an empty log.
+    bag2 = write_bag(tmp_path / "late.bag", "ros1", pose_times=200.0 + 0.05 * np.arange(21))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RosbagSyncWarning)
+        with pytest.raises(RosbagImportError, match="no image could be synchronised"):
+            import_rosbag(config(bag2), tmp_path / "log2", progress=False)
+
+
+def test_tf_chain_poses_match_odometry(tmp_path) -> None:
+    bag = write_bag(tmp_path / "drive", "ros2-sqlite3")
+    a = Log.open(import_rosbag(config(bag), tmp_path / "a", progress=False))
+    b = Log.open(import_rosbag(config(bag, pose_source="tf:odom:base_link", max_frames=4),
+                               tmp_path / "b", progress=False))
+    assert len(b) == 4
+    np.testing.assert_allclose(a.poses, b.poses, atol=1e-9)
+    # A sanity check of the quaternion convention used to write the bag.
+    q = rotation_to_quat(a.poses[10, :3, :3])
+    np.testing.assert_allclose(se3_from_quat_trans(q, a.poses[10, :3, 3]), a.poses[10], atol=1e-9)
+
+
+def test_bayer_and_padded_rows_decode() -> None:
+    class Msg:  # the fields of a sensor_msgs/Image
+        def __init__(self, data: np.ndarray, encoding: str, step: int) -> None:
+            self.height, self.width = 8, 10
+            self.data, self.encoding, self.step, self.is_bigendian = data, encoding, step, 0
+
+    colour = np.array([200, 100, 50], np.uint8)
+    mosaic = np.empty((8, 10), np.uint8)  # RGGB: R at (even, even), B at (odd, odd)
+    mosaic[0::2, 0::2], mosaic[1::2, 1::2] = colour[0], colour[2]
+    mosaic[0::2, 1::2] = mosaic[1::2, 0::2] = colour[1]
+    rgb = decode_image(Msg(mosaic.ravel(), "bayer_rggb8", 10), "sensor_msgs/msg/Image", "t")
+    np.testing.assert_array_equal(rgb[2:-2, 2:-2], np.broadcast_to(colour, (4, 6, 3)))
+    # bgr8 with 4 bytes of row padding
+    img = np.random.default_rng(1).integers(0, 256, (8, 10, 3), dtype=np.uint8)
+    padded = np.zeros((8, 34), np.uint8)
+    padded[:, :30] = img[..., ::-1].reshape(8, 30)
+    out = decode_image(Msg(padded.ravel(), "bgr8", 34), "sensor_msgs/msg/Image", "t")
+    np.testing.assert_array_equal(out, img)
+
+
+def test_cli_import_rosbag(tmp_path, capsys) -> None:
+    bag = write_bag(tmp_path / "drive.bag", "ros1")
+    out = tmp_path / "log"
+    args = ["import", "rosbag", str(bag), "--image-topic", IMAGE, "--camera-info-topic", INFO,
+            "--pose-source", f"odom:{ODOM}", "--out", str(out), "--quiet"]
+    assert main(args) == 0
+    assert "OK" in capsys.readouterr().out and len(Log.open(out)) == len(IMAGE_T)
+    bad = [a if a != IMAGE else "/camera/image" for a in args]
+    bad[bad.index(str(out))] = str(tmp_path / "log2")
+    assert main(bad) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "'/camera/image' is not in the bag" in err[0] and IMAGE in err[0]

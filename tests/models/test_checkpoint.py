@@ -1,0 +1,94 @@
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+import torch.nn.functional as F  # noqa: N812
+import yaml
+
+import vstrong
+from vstrong.models import (
+    CheckpointError,
+    EncoderMismatchError,
+    load_model,
+    read_checkpoint,
+    save_model,
+)
+
+
+@pytest.fixture
+def saved(small_model, tmp_path):
+    small_model.update_z(F.normalize(torch.randn(6, 64), dim=1))
+    with torch.no_grad():
+        for p in small_model.decoder.parameters():
+            p.add_(0.01 * torch.randn_like(p))
+    save_model(small_model, tmp_path / "run", config={"lr": 1e-3, "epochs": 1})
+    return small_model, tmp_path / "run"
+
+
+def test_round_trip(saved):
+    model, folder = saved
+    assert (folder / "model.safetensors").is_file() and (folder / "model.yaml").is_file()
+    assert not list(folder.glob(".*tmp"))  # atomic writes leave no temp files
+    loaded = load_model(folder)
+    assert loaded.config == model.config
+    torch.testing.assert_close(loaded.z, model.z)
+    assert bool(loaded.z_initialised)
+    x = torch.randn(1, 3, 64, 96)
+    model.eval()
+    torch.testing.assert_close(loaded(x), model(x))
+    _, tensors, meta = read_checkpoint(folder / "model.safetensors")
+    assert meta["encoder"] == "efficientnet-lite0" and meta["dim"] == "64"
+    assert (meta["input_width"], meta["input_height"]) == ("96", "64")
+    assert meta["vstrong_version"] == vstrong.__version__
+    assert not any(k.startswith("encoder.") for k in tensors)
+    doc = yaml.safe_load((folder / "model.yaml").read_text())
+    assert doc["config"] == {"lr": 1e-3, "epochs": 1}
+    assert doc["model"]["decoder"]["dim"] == 64
+
+
+def test_refuses_another_encoder(saved):
+    _, folder = saved
+    with pytest.raises(EncoderMismatchError, match=r"'efficientnet-lite0'.*'sam-vit-h'"):
+        load_model(folder, expect_encoder="sam-vit-h")
+    load_model(folder, expect_encoder="efficientnet-lite0")
+
+
+def test_mixed_folder_is_detected(saved):
+    _, folder = saved
+    doc = yaml.safe_load((folder / "model.yaml").read_text())
+    doc["model"]["encoder"] = "dinov2-small"
+    (folder / "model.yaml").write_text(yaml.safe_dump(doc))
+    with pytest.raises(CheckpointError, match="dinov2-small"):
+        load_model(folder)
+
+
+def test_missing_and_corrupt_files_are_named(saved, tmp_path):
+    _, folder = saved
+    with pytest.raises(CheckpointError, match=r"model\.yaml"):
+        load_model(tmp_path / "nowhere")
+    good = (folder / "model.safetensors").read_bytes()
+    (folder / "model.safetensors").write_bytes(good[: len(good) // 2])
+    with pytest.raises(CheckpointError, match=r"model\.safetensors.*corrupt"):
+        load_model(folder)
+    (folder / "model.safetensors").write_bytes(good)
+    (folder / "model.yaml").write_text("model: [unclosed")
+    with pytest.raises(CheckpointError, match=r"model\.yaml.*corrupt"):
+        load_model(folder)
+
+
+def test_weights_that_do_not_fit_the_config(saved):
+    _, folder = saved
+    doc = yaml.safe_load((folder / "model.yaml").read_text())
+    doc["model"]["decoder"]["hidden"] = 64
+    (folder / "model.yaml").write_text(yaml.safe_dump(doc))
+    with pytest.raises(CheckpointError, match="does not fit"):
+        load_model(folder)
+
+
+def test_metadata_is_plain_json_header(saved):
+    _, folder = saved
+    raw = (folder / "model.safetensors").read_bytes()
+    header = json.loads(raw[8 : 8 + int.from_bytes(raw[:8], "little")])
+    assert header["__metadata__"]["format"] == "1"

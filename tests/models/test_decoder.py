@@ -1,0 +1,88 @@
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+import torch.nn.functional as F  # noqa: N812
+
+from vstrong.models import DecoderConfig, TraversabilityDecoder, sample_points
+
+
+def naive_bilinear(fmap: torch.Tensor, u: float, v: float, W: int, H: int) -> torch.Tensor:
+    """Per-point reference: a pixel centre u maps to feature coordinate
+    (u + 0.5) * w / W - 0.5, clamped to the map (border padding)."""
+    _, h, w = fmap.shape
+    x = min(max((u + 0.5) * w / W - 0.5, 0.0), w - 1)
+    y = min(max((v + 0.5) * h / H - 0.5, 0.0), h - 1)
+    x0, y0 = math.floor(x), math.floor(y)
+    x1, y1 = min(x0 + 1, w - 1), min(y0 + 1, h - 1)
+    ax, ay = x - x0, y - y0
+    return ((1 - ax) * (1 - ay) * fmap[:, y0, x0] + ax * (1 - ay) * fmap[:, y0, x1]
+            + (1 - ax) * ay * fmap[:, y1, x0] + ax * ay * fmap[:, y1, x1])
+
+
+def test_sample_points_matches_naive_bilinear():
+    g = torch.Generator().manual_seed(0)
+    B, D, h, w, s = 2, 5, 6, 8, 8
+    W, H = w * s, h * s
+    fmap = torch.randn(B, D, h, w, generator=g, dtype=torch.float64)
+    uv = torch.rand(B, 40, 2, generator=g, dtype=torch.float64) * torch.tensor([W, H]) - 0.5
+    uv[:, :4] = torch.tensor([[0.0, 0.0], [W - 1.0, H - 1.0], [3.5, 3.5], [W - 1.0, 0.0]])
+    out = sample_points(fmap, uv, (W, H))
+    assert out.shape == (B, 40, D)
+    for b in range(B):
+        for n in range(40):
+            ref = naive_bilinear(fmap[b], float(uv[b, n, 0]), float(uv[b, n, 1]), W, H)
+            torch.testing.assert_close(out[b, n], ref / ref.norm())
+    torch.testing.assert_close(out.norm(dim=-1), torch.ones(B, 40, dtype=torch.float64))
+
+
+def test_sample_points_known_answer_for_a_ramp():
+    # feature cell j of a stride-4 map is centred at pixel 4j + 1.5
+    w, s = 5, 4
+    ramp = torch.arange(w, dtype=torch.float64).view(1, 1, 1, w).expand(1, 1, 2, w)
+    fmap = torch.cat([ramp, torch.ones_like(ramp)], dim=1)  # (1, 2, 2, 5): [j, 1]
+    u = torch.tensor([1.5, 5.5, 7.5, 0.0, 19.0], dtype=torch.float64)
+    uv = torch.stack([u, torch.full_like(u, 3.0)], -1)[None]
+    out = sample_points(fmap, uv, (w * s, 2 * s))
+    j = torch.tensor([0.0, 1.0, 1.5, 0.0, 4.0], dtype=torch.float64)  # clamped at borders
+    ref = F.normalize(torch.stack([j, torch.ones_like(j)], -1), dim=-1)
+    torch.testing.assert_close(out[0], ref)
+
+
+def test_sample_points_equals_dense_upsampling_at_pixels():
+    fmap = torch.randn(1, 4, 3, 5)
+    W, H = 40, 24
+    dense = F.normalize(F.interpolate(fmap, size=(H, W), mode="bilinear", align_corners=False),
+                        dim=1)
+    vv, uu = torch.meshgrid(torch.arange(H), torch.arange(W), indexing="ij")
+    uv = torch.stack([uu, vv], -1).reshape(1, -1, 2).float()
+    out = sample_points(fmap, uv, (W, H))
+    torch.testing.assert_close(out[0], dense[0].reshape(4, -1).T, rtol=1e-5, atol=1e-5)
+
+
+def test_sample_points_shape_errors():
+    with pytest.raises(ValueError, match="uv must be"):
+        sample_points(torch.zeros(2, 4, 3, 3), torch.zeros(1, 5, 2), (24, 24))
+
+
+def test_decoder_shapes_and_stride():
+    cfg = DecoderConfig(dim=16, hidden=32)
+    dec = TraversabilityDecoder((40, 112, 320), (8, 16, 32), cfg)
+    assert dec.output_stride == 8
+    feats = [torch.randn(2, 40, 30, 40), torch.randn(2, 112, 15, 20), torch.randn(2, 320, 8, 10)]
+    out = dec(feats)
+    assert out.shape == (2, 16, 30, 40)
+    assert out.norm(dim=1).std() > 0  # raw, not normalised
+    with pytest.raises(ValueError, match="3 feature maps"):
+        dec(feats[:2])
+    with pytest.raises(ValueError, match="divisible"):
+        TraversabilityDecoder((4,), (8,), DecoderConfig(hidden=30, groups=8))
+
+
+def test_decoder_uses_every_scale():
+    dec = TraversabilityDecoder((3, 5), (8, 16), DecoderConfig(dim=4, hidden=8))
+    feats = [torch.randn(1, 3, 4, 4), torch.randn(1, 5, 2, 2, requires_grad=True)]
+    dec(feats).sum().backward()
+    assert feats[1].grad is not None and feats[1].grad.abs().sum() > 0

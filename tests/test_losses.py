@@ -1,0 +1,96 @@
+from __future__ import annotations
+
+import pytest
+import torch
+import torch.nn.functional as F  # noqa: N812
+
+from vstrong.losses import (
+    batched_pixel_contrastive_loss,
+    combined_loss,
+    naive_pixel_contrastive_loss,
+    pixel_contrastive_loss,
+    pixel_contrastive_loss_list,
+)
+
+
+def unit(n: int, d: int, seed: int, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    return F.normalize(torch.randn(n, d, generator=g, dtype=dtype), dim=1)
+
+
+@pytest.mark.parametrize(("n", "m", "tau"), [(2, 1, 0.05), (6, 9, 0.05), (12, 20, 0.1),
+                                             (5, 30, 1.0)])
+def test_equals_the_naive_loop(n, m, tau):
+    for dtype in (torch.float32, torch.float64):
+        P, Q = unit(n, 8, 1, dtype), unit(m, 8, 2, dtype)
+        fast = pixel_contrastive_loss(P, Q, tau)
+        slow = naive_pixel_contrastive_loss(P, Q, tau)
+        torch.testing.assert_close(fast, slow, rtol=1e-5, atol=1e-5)
+
+
+def test_known_answer_two_positives_one_negative():
+    # P1 = P2 = e1, Q = e2: each pair gives -log(exp(1/tau) / exp(0)) = -1/tau
+    P = torch.tensor([[1.0, 0.0], [1.0, 0.0]])
+    Q = torch.tensor([[0.0, 1.0]])
+    torch.testing.assert_close(pixel_contrastive_loss(P, Q, 0.05), torch.tensor(-20.0))
+
+
+def test_gradient_matches_naive():
+    P, Q = unit(5, 4, 3, torch.float64), unit(7, 4, 4, torch.float64)
+    P1, Q1 = P.clone().requires_grad_(), Q.clone().requires_grad_()
+    P2, Q2 = P.clone().requires_grad_(), Q.clone().requires_grad_()
+    pixel_contrastive_loss(P1, Q1).backward()
+    naive_pixel_contrastive_loss(P2, Q2).backward()
+    torch.testing.assert_close(P1.grad, P2.grad)
+    torch.testing.assert_close(Q1.grad, Q2.grad)
+
+
+def test_degenerate_inputs_give_a_zero_with_a_graph():
+    for P, Q in ((unit(1, 4, 0), unit(5, 4, 1)), (unit(4, 4, 0), torch.empty(0, 4))):
+        P.requires_grad_()
+        loss = pixel_contrastive_loss(P, Q)
+        assert loss.item() == 0.0 and loss.requires_grad
+        loss.backward()
+        assert torch.count_nonzero(P.grad) == 0
+        assert naive_pixel_contrastive_loss(P, Q).item() == 0.0
+    with pytest.raises(ValueError, match="expected"):
+        pixel_contrastive_loss(unit(3, 4, 0), unit(3, 5, 0))
+
+
+def test_batched_equals_a_loop_over_frames():
+    B, N, M, D = 3, 10, 14, 6
+    P = torch.stack([unit(N, D, b) for b in range(B)])
+    Q = torch.stack([unit(M, D, 10 + b) for b in range(B)])
+    pm = torch.ones(B, N, dtype=torch.bool)
+    nm = torch.ones(B, M, dtype=torch.bool)
+    pm[1, 6:] = False
+    nm[1, 3:] = False
+    pm[2, 1:] = False  # one positive: frame 2 contributes nothing
+    ref = (pixel_contrastive_loss(P[0], Q[0]) + pixel_contrastive_loss(P[1, :6], Q[1, :3])) / 2
+    out = batched_pixel_contrastive_loss(P, Q, pm, nm)
+    torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-5)
+    lst = pixel_contrastive_loss_list([P[0], P[1, :6], P[2, :1]], [Q[0], Q[1, :3], Q[2]])
+    torch.testing.assert_close(lst, ref, rtol=1e-5, atol=1e-5)
+    full = batched_pixel_contrastive_loss(P, Q)
+    ref_full = sum(pixel_contrastive_loss(P[b], Q[b]) for b in range(B)) / B
+    torch.testing.assert_close(full, ref_full, rtol=1e-5, atol=1e-5)
+    none_valid = batched_pixel_contrastive_loss(P.requires_grad_(), Q, pm & False, nm)
+    assert none_valid.item() == 0.0 and none_valid.requires_grad
+
+
+def test_combined_loss_weights():
+    t, m = torch.tensor(2.0), torch.tensor(4.0)
+    torch.testing.assert_close(combined_loss(t, m), torch.tensor(0.95 * 2 + 0.05 * 4))
+    torch.testing.assert_close(combined_loss(t, m, 0.0), t)  # "w/o mask"
+    torch.testing.assert_close(combined_loss(t, m, 1.0), m)  # "solely mask"
+    torch.testing.assert_close(combined_loss(t, None), torch.tensor(0.95 * 2))
+    torch.testing.assert_close(combined_loss(t, None, 1.0), torch.tensor(0.0))
+    with pytest.raises(ValueError, match="mask_weight"):
+        combined_loss(t, m, 1.5)
+
+
+def test_loss_prefers_separated_features():
+    # positives clustered away from negatives score lower than mixed ones
+    P = F.normalize(torch.tensor([[1.0, 0.1], [1.0, -0.1], [1.0, 0.0]]), dim=1)
+    Q = F.normalize(torch.tensor([[-1.0, 0.2], [-1.0, -0.2]]), dim=1)
+    assert pixel_contrastive_loss(P, Q) < pixel_contrastive_loss(P, torch.cat([Q, P[:1]]))

@@ -1,0 +1,164 @@
+import json
+import os
+import shutil
+import socket
+
+import pytest
+import torch
+import torch.multiprocessing as mp
+from safetensors.torch import load_file
+
+from vstrong.labels import LabelConfig, SamplingConfig
+from vstrong.models.decoder import DecoderConfig
+from vstrong.models.model import ModelConfig
+from vstrong.training import (
+    StopTraining,
+    TrainConfig,
+    adapt,
+    config_from_dict,
+    load_run_config,
+    train,
+)
+from vstrong.training.trainer import batches, epoch_order
+
+
+def small_config(**kw) -> TrainConfig:
+    labels = LabelConfig(sampling=SamplingConfig(traj_positives=32, traj_negatives=64,
+                                                 mask_positives=32, mask_negatives=64))
+    cfg = TrainConfig(
+        model=ModelConfig(input_width=128, input_height=96, decoder=DecoderConfig(dim=16, hidden=32)),
+        labels=labels, checkpoint_every=3, **kw,
+    )
+    return cfg
+
+
+def weights(run):
+    return load_file(str(run / "model.safetensors"))
+
+
+@pytest.fixture(scope="module")
+def cached_log(tiny_forest_log, tmp_path_factory):
+    """The tiny log with labels and features already cached (so tests time the decoder)."""
+    log = tmp_path_factory.mktemp("train") / "log"
+    shutil.copytree(tiny_forest_log, log)
+    train(small_config(), [log], log.parent / "warmup", progress=False)
+    return log
+
+
+def test_config_round_trip():
+    cfg = small_config(seed=3)
+    again = config_from_dict(cfg.to_dict())
+    assert again == cfg
+    with pytest.raises(ValueError, match="unknown"):
+        config_from_dict({"optim": {"nope": 1}})
+
+
+def test_epoch_order_and_batches():
+    assert sorted(epoch_order(10, 0, 0)) == list(range(10))
+    assert epoch_order(10, 0, 0) == epoch_order(10, 0, 0)
+    assert epoch_order(10, 0, 0) != epoch_order(10, 0, 1)
+    assert batches(list(range(5)), 2, 1) == [[0, 1], [2, 3], [4]]
+    assert batches(list(range(5)), 2, 2) == [[0, 1], [2, 3]]
+
+
+def test_train_writes_run_and_learns(cached_log, tmp_path):
+    run = tmp_path / "run"
+    result = train(small_config(), [cached_log], run, progress=False)
+    assert result.steps >= 4 and result.frames >= 8
+    for name in ("model.safetensors", "model.yaml", "config.yaml", "metrics.jsonl", "train_summary.json"):
+        assert (run / name).is_file(), name
+    lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [x["step"] for x in lines] == list(range(1, result.steps + 1))
+    assert all(torch.isfinite(torch.tensor(x["loss"])) for x in lines)
+    assert load_run_config(run) == small_config()
+    w = weights(run)
+    assert abs(float(w["z"].norm()) - 1.0) < 1e-5
+
+
+def test_resume_equals_uninterrupted(cached_log, tmp_path):
+    cfg = small_config()
+    cfg.optim.epochs = 2
+    full = tmp_path / "full"
+    train(cfg, [cached_log], full, progress=False)
+    part = tmp_path / "part"
+    with pytest.raises(StopTraining):
+        train(cfg, [cached_log], part, progress=False, stop_after=4)
+    assert not (part / "model.safetensors").exists()
+    resumed = train(cfg, [cached_log], part, progress=False)
+    assert resumed.resumed_from == 4
+    a, b = weights(full), weights(part)
+    assert a.keys() == b.keys()
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, msg=k)
+    steps = [json.loads(x)["step"] for x in (part / "metrics.jsonl").read_text().splitlines()]
+    assert steps == list(range(1, len(steps) + 1))
+
+
+def test_resume_refuses_other_config(cached_log, tmp_path):
+    run = tmp_path / "run"
+    with pytest.raises(StopTraining):
+        train(small_config(), [cached_log], run, progress=False, stop_after=3)
+    other = small_config()
+    other.loss.mask_weight = 0.5
+    with pytest.raises(ValueError, match="different config"):
+        train(other, [cached_log], run, progress=False)
+
+
+def test_feature_cache_is_reused(cached_log, tmp_path, monkeypatch):
+    from vstrong.models.encoders import Encoder
+
+    calls = []
+    original = Encoder.__call__
+
+    def counting(self, *a, **k):
+        calls.append(1)
+        return original(self, *a, **k)
+
+    monkeypatch.setattr(Encoder, "__call__", counting)
+    train(small_config(), [cached_log], tmp_path / "again", progress=False)
+    assert calls == []
+
+
+def test_adapt_few_shot(cached_log, tmp_path, tiny_forest_log):
+    base = tmp_path / "base"
+    train(small_config(), [cached_log], base, progress=False)
+    res = adapt(base, cached_log, tmp_path / "fs", frames=4, epochs=2, progress=False)
+    assert res.frames == 4 and res.steps == 4
+    a, b = weights(base), weights(tmp_path / "fs")
+    assert any(not torch.equal(a[k], b[k]) for k in a if k != "z_initialised")
+    with pytest.raises(ValueError, match="positive"):
+        adapt(base, cached_log, tmp_path / "bad", frames=0, progress=False)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _ddp_worker(rank, world, port, log, run, cfg_dict):
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank),
+                      WORLD_SIZE=str(world), LOCAL_RANK=str(rank))
+    torch.set_num_threads(1)
+    from vstrong.training import config_from_dict as build
+    from vstrong.training import train as run_train
+
+    try:
+        run_train(build(cfg_dict), [log], run, progress=False)
+    finally:
+        import torch.distributed as dist
+
+        if dist.is_initialized():
+            dist.destroy_process_group()
+
+
+def test_ddp_two_gloo_processes_equal_one_process(cached_log, tmp_path):
+    cfg = small_config()
+    single = tmp_path / "single"
+    train(cfg, [cached_log], single, progress=False)
+    ddp = tmp_path / "ddp"
+    mp.start_processes(_ddp_worker, args=(2, _free_port(), cached_log, ddp, cfg.to_dict()),
+                       nprocs=2, join=True, start_method="spawn")
+    a, b = weights(single), weights(ddp)
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=1e-5, atol=1e-6, msg=k)
