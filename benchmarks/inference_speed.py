@@ -13,6 +13,7 @@ depend on the weights.
 from __future__ import annotations
 
 import argparse
+import copy
 import statistics
 import time
 
@@ -58,27 +59,42 @@ def main() -> None:
     sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes.split(",")]
     print(f"image 640x480 uint8 -> cost 640x480 float32, efficientnet-lite0, "
           f"torch {torch.__version__}, threads={torch.get_num_threads()}")
-    print(f"{'model input':>12} {'layout':>14} {'dtype':>6} {'compile':>8} {'ms/frame':>9} {'fps':>6}")
+    print(f"{'model input':>12} {'layout':>14} {'dtype':>6} {'compile':>8} {'ms/frame':>9} "
+          f"{'fps':>6}")
+    variants = []  # (label, predictor)
     default = None
     for W, H in sizes:
         model = TraversabilityModel(ModelConfig(input_width=W, input_height=H), encoder=encoder)
         model.update_z(F.normalize(torch.randn(8, model.dim), dim=1))
-        variants = [(cl, ac, False) for cl in (False, True) for ac in (False, True)]
-        if args.compile and (W, H) == sizes[0]:
-            variants += [(True, False, True), (True, True, True)]
-        for cl, ac, comp in variants:
-            pred = Predictor(model, channels_last=cl, autocast=ac, compile=comp)
-            t = median_time(lambda p=pred: p(img), args.frames, warmup=3 if not comp else 5)
-            print(f"{f'{W}x{H}':>12} {'channels_last' if cl else 'contiguous':>14} "
-                  f"{'bf16' if ac else 'fp32':>6} {str(comp):>8} {t * 1e3:9.1f} {1 / t:6.1f}")
+        combos = [(cl, ac, False) for cl in (False, True) for ac in (False, True)]
+        if args.compile and sizes[0] == (W, H):
+            combos += [(True, False, True), (True, True, True)]
+        for cl, ac, comp in combos:
+            # each predictor gets its own copy: the memory format is set on the module
+            m = copy.deepcopy(model)
+            pred = Predictor(m, channels_last=cl, autocast=ac, compile=comp)
+            label = (f"{f'{W}x{H}':>12} {'channels_last' if cl else 'contiguous':>14} "
+                     f"{'bf16' if ac else 'fp32':>6} {comp!s:>8}")
+            for _ in range(5 if comp else 3):  # warm-up (compile happens here)
+                pred(img)
+            variants.append((label, pred))
             if (W, H) == (320, 240) and cl and not ac and not comp:
-                default = (model, pred)
-            model = model.to(memory_format=torch.contiguous_format)
+                default = (m, pred)
+    # round-robin: one frame of each variant per round, so load from other processes on a
+    # shared machine hits all variants alike; the median over rounds is reported
+    times: dict[str, list[float]] = {label: [] for label, _ in variants}
+    for _ in range(args.frames):
+        for label, pred in variants:
+            t = time.perf_counter()
+            pred(img)
+            times[label].append(time.perf_counter() - t)
+    for label, _ in variants:
+        t = statistics.median(times[label])
+        print(f"{label} {t * 1e3:9.1f} {1 / t:6.1f}")
 
     if default is None:
         return
     model, pred = default
-    model = model.to(memory_format=torch.channels_last)
     print("\nstage breakdown, 320x240 channels_last fp32 (median ms):")
     with torch.no_grad():
         x = pred.preprocess([img])

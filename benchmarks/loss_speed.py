@@ -56,7 +56,8 @@ def main() -> None:
     with torch.no_grad():
         t_naive_sub = best_of(lambda: naive_pixel_contrastive_loss(Ps, Q), 1)
         # correctness on the subset, in the same run
-        diff = abs(float(naive_pixel_contrastive_loss(Ps, Q)) - float(pixel_contrastive_loss(Ps, Q)))
+        diff = abs(float(naive_pixel_contrastive_loss(Ps, Q))
+                   - float(pixel_contrastive_loss(Ps, Q)))
     t_naive = t_naive_sub * (N * (N - 1)) / (n * (n - 1))
 
     print(f"pixel contrastive loss, {N} positives x {M} negatives, D={D}, "

@@ -8,14 +8,23 @@ from pathlib import Path
 import pytest
 
 
-def make_sim_log(root: Path, biome: str = "forest-trail", frames: int = 8, seed: int = 0,
-                 width: int = 96, height: int = 72) -> Path:
+def make_sim_log(
+    root: Path,
+    biome: str = "forest-trail",
+    frames: int = 8,
+    seed: int = 0,
+    width: int = 96,
+    height: int = 72,
+) -> Path:
     from vstrong.sim import SimConfig, synthesize
 
     out = root / f"{biome}-s{seed}-{frames}f-{width}x{height}"
     if not out.exists():
-        synthesize(SimConfig(biome=biome, frames=frames, seed=seed, width=width, height=height),
-                   out, progress=False)
+        synthesize(
+            SimConfig(biome=biome, frames=frames, seed=seed, width=width, height=height),
+            out,
+            progress=False,
+        )
     return out
 
 

@@ -74,6 +74,14 @@ def test_batched_equals_a_loop_over_frames():
     full = batched_pixel_contrastive_loss(P, Q)
     ref_full = sum(pixel_contrastive_loss(P[b], Q[b]) for b in range(B)) / B
     torch.testing.assert_close(full, ref_full, rtol=1e-5, atol=1e-5)
+    # a frame without negatives must not poison the gradient of the others
+    nm2 = nm.clone()
+    nm2[2] = False
+    pm2 = torch.ones_like(pm)
+    Pg = P.clone().requires_grad_()
+    loss = batched_pixel_contrastive_loss(Pg, Q, pm2, nm2)
+    loss.backward()
+    assert torch.isfinite(Pg.grad).all() and torch.count_nonzero(Pg.grad[2]) == 0
     none_valid = batched_pixel_contrastive_loss(P.requires_grad_(), Q, pm & False, nm)
     assert none_valid.item() == 0.0 and none_valid.requires_grad
 

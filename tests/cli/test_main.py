@@ -50,7 +50,10 @@ def test_info_json(capsys):
 @pytest.mark.parametrize("name", [n for n in COMMANDS])
 def test_every_command_has_help(name):
     # Commands whose module is not built yet are reported by the import, not hidden.
-    proc = subprocess.run([sys.executable, "-m", "vstrong.cli.main", *name.split(), "--help"],
-                          capture_output=True, text=True)
+    proc = subprocess.run(
+        [sys.executable, "-m", "vstrong.cli.main", *name.split(), "--help"],
+        capture_output=True,
+        text=True,
+    )
     assert proc.returncode == 0, proc.stderr
     assert "usage" in proc.stdout.lower() and len(proc.stdout) > 200

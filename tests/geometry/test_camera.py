@@ -4,11 +4,11 @@ import pytest
 from vstrong.geometry import (
     CameraIntrinsics,
     distort_normalised,
+    make_se3,
     max_monotonic_radius,
     project,
     rotation_from_rpy,
     se3_inverse,
-    make_se3,
     transform_points,
     undistort_normalised,
     unproject,
@@ -48,7 +48,7 @@ def test_points_behind_camera_never_valid():
     p[:, 2] = -np.abs(p[:, 2])  # all behind
     # Points far behind whose naive projection would land in the image:
     p[:10] = [[0.1, 0.1, -5.0]] * 10
-    uv, valid = project(p, CAM.K, CAM.size)
+    _, valid = project(p, CAM.K, CAM.size)
     assert not valid.any()
     _, valid_d = project(p, CAM.K, CAM.size, distortion=RELLIS_DIST)
     assert not valid_d.any()
@@ -59,12 +59,14 @@ def test_points_behind_camera_never_valid():
 def test_image_bounds():
     # Pixel centres of the corner pixels are valid, half a pixel further is not.
     z = 10.0
-    pts = np.array([
-        [(-0.5 - CAM.cx) * z / CAM.fx, 0, z],          # u = -0.5: valid
-        [(-0.5001 - CAM.cx) * z / CAM.fx, 0, z],       # just outside
-        [(CAM.width - 0.5001 - CAM.cx) * z / CAM.fx, 0, z],
-        [(CAM.width - 0.5 - CAM.cx) * z / CAM.fx, 0, z],
-    ])
+    pts = np.array(
+        [
+            [(-0.5 - CAM.cx) * z / CAM.fx, 0, z],  # u = -0.5: valid
+            [(-0.5001 - CAM.cx) * z / CAM.fx, 0, z],  # just outside
+            [(CAM.width - 0.5001 - CAM.cx) * z / CAM.fx, 0, z],
+            [(CAM.width - 0.5 - CAM.cx) * z / CAM.fx, 0, z],
+        ]
+    )
     _, valid = project(pts, CAM.K, CAM.size)
     assert valid.tolist() == [True, False, True, False]
 

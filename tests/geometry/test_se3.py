@@ -28,7 +28,9 @@ def test_inverse_and_compose_identities():
     eye = np.eye(4)
     np.testing.assert_allclose(se3_compose(A, se3_inverse(A)), eye, atol=1e-12)
     np.testing.assert_allclose(se3_compose(se3_inverse(A), A), eye, atol=1e-12)
-    np.testing.assert_allclose(se3_inverse(se3_compose(A, B)), se3_inverse(B) @ se3_inverse(A), atol=1e-12)
+    np.testing.assert_allclose(
+        se3_inverse(se3_compose(A, B)), se3_inverse(B) @ se3_inverse(A), atol=1e-12
+    )
     np.testing.assert_allclose(se3_compose(A, B, C), A @ B @ C, atol=1e-12)
     np.testing.assert_allclose(se3_inverse(se3_inverse(A)), A, atol=1e-12)
 

@@ -3,9 +3,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vstrong.geometry import CameraIntrinsics, make_se3, rotation_about_z
+from vstrong.geometry import CameraIntrinsics, GridSpec, make_se3, rotation_about_z
 from vstrong.logs import BevMap, LogMeta, LogWriter, Ontology, OntologyClass
-from vstrong.geometry import GridSpec
 
 W, H = 32, 24
 
@@ -13,17 +12,27 @@ W, H = 32, 24
 def small_meta(**kw) -> LogMeta:
     cam = CameraIntrinsics(width=W, height=H, fx=20.0, fy=20.0, cx=15.5, cy=11.5)
     R = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
-    onto = Ontology((
-        OntologyClass(0, "sky", "ignored"),
-        OntologyClass(1, "dirt", "traversable", color=(140, 110, 80)),
-        OntologyClass(2, "tree", "non_traversable", lethal=True),
-        OntologyClass(3, "tall grass", "non_traversable"),
-    ))
-    return LogMeta(camera=cam, T_vehicle_camera=make_se3(R, [0.0, 0.0, 1.5]), ontology=onto,
-                   name="tiny", source={"made_by": "test"}, **kw)
+    onto = Ontology(
+        (
+            OntologyClass(0, "sky", "ignored"),
+            OntologyClass(1, "dirt", "traversable", color=(140, 110, 80)),
+            OntologyClass(2, "tree", "non_traversable", lethal=True),
+            OntologyClass(3, "tall grass", "non_traversable"),
+        )
+    )
+    return LogMeta(
+        camera=cam,
+        T_vehicle_camera=make_se3(R, [0.0, 0.0, 1.5]),
+        ontology=onto,
+        name="tiny",
+        source={"made_by": "test"},
+        **kw,
+    )
 
 
-def write_small_log(path: Path, frames: int = 4, seed: int = 0, meta: LogMeta | None = None) -> Path:
+def write_small_log(
+    path: Path, frames: int = 4, seed: int = 0, meta: LogMeta | None = None
+) -> Path:
     rng = np.random.default_rng(seed)
     meta = meta or small_meta()
     with LogWriter(path, meta) as w:

@@ -41,7 +41,7 @@ def test_missing_folder_and_yaml(tmp_path):
     with pytest.raises(MissingFileError, match="does not exist"):
         Log.open(tmp_path / "nope")
     (tmp_path / "empty").mkdir()
-    with pytest.raises(MissingFileError, match="log.yaml is missing"):
+    with pytest.raises(MissingFileError, match=r"log\.yaml is missing"):
         Log.open(tmp_path / "empty")
 
 
@@ -68,7 +68,7 @@ def test_missing_bev_map(small_log):
 def test_corrupt_bev_map(small_log):
     (small_log / "bev_map.npz").write_bytes(b"not a zip")
     log = Log.open(small_log)
-    with pytest.raises(BevMapError, match="bev_map.npz"):
+    with pytest.raises(BevMapError, match=r"bev_map\.npz"):
         _ = log.bev_map
 
 
@@ -154,7 +154,7 @@ def test_bad_yaml_fields(small_log):
     y = small_log / "log.yaml"
     original = y.read_text()
     y.write_text(original.replace("fx: 20.0", "fx: fast"))
-    with pytest.raises(LogFormatError, match="camera.fx must be a finite number"):
+    with pytest.raises(LogFormatError, match=r"camera\.fx must be a finite number"):
         Log.open(small_log)
     y.write_text(original + "\n: [unclosed\n")
     with pytest.raises(LogFormatError, match="not valid YAML"):
@@ -193,8 +193,13 @@ def test_validate_reports_instead_of_raising(small_log, tmp_path):
 
 
 def test_deep_check_finds_corrupt_file(small_log):
-    (small_log / "labels" / "000001.png").write_bytes(b"\x89PNG\r\n\x1a\n" + b"\0" * 4 + b"IHDR"
-                                                    + (32).to_bytes(4, "big") + (24).to_bytes(4, "big"))
+    (small_log / "labels" / "000001.png").write_bytes(
+        b"\x89PNG\r\n\x1a\n"
+        + b"\0" * 4
+        + b"IHDR"
+        + (32).to_bytes(4, "big")
+        + (24).to_bytes(4, "big")
+    )
     assert validate(small_log).ok  # header looks fine
     report = validate(small_log, deep=True)
     assert not report.ok and report.error.line == 3

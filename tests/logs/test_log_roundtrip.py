@@ -33,7 +33,9 @@ def test_write_then_read_round_trip(tmp_path):
         np.testing.assert_allclose(frame.depth, depths[i], atol=5e-4, equal_nan=True)
         assert frame.timestamp == 0.5 * i + 0.25
         np.testing.assert_allclose(frame.T_world_vehicle[0, 3], 3.0 * frame.timestamp, atol=1e-12)
-        np.testing.assert_allclose(frame.T_world_camera, frame.T_world_vehicle @ meta.T_vehicle_camera)
+        np.testing.assert_allclose(
+            frame.T_world_camera, frame.T_world_vehicle @ meta.T_vehicle_camera
+        )
     assert np.isnan(log[1].depth[2, 3])
     assert log[-1].index == 2
     with pytest.raises(IndexError):

@@ -279,3 +279,15 @@ def test_cost_update_callable_is_used():
                                max_steps=12, goal_tolerance=0.5)
     assert not roll.reached and roll.steps == 12 and len(seen) == 12
     np.testing.assert_array_equal(seen[3][1], roll.path[3])
+
+
+def test_planning_imports_no_perception_code():
+    import subprocess
+    import sys
+
+    code = ("import sys, vstrong.planning, vstrong.costmap; "
+            "bad = [m for m in sys.modules if m.split('.')[:2] in (['vstrong', 'models'], "
+            "['vstrong', 'labels'], ['vstrong', 'training'], ['vstrong', 'inference'])]; "
+            "print(bad); sys.exit(1 if bad else 0)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0, out.stdout + out.stderr

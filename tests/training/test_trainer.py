@@ -23,11 +23,18 @@ from vstrong.training.trainer import batches, epoch_order
 
 
 def small_config(**kw) -> TrainConfig:
-    labels = LabelConfig(sampling=SamplingConfig(traj_positives=32, traj_negatives=64,
-                                                 mask_positives=32, mask_negatives=64))
+    labels = LabelConfig(
+        sampling=SamplingConfig(
+            traj_positives=32, traj_negatives=64, mask_positives=32, mask_negatives=64
+        )
+    )
     cfg = TrainConfig(
-        model=ModelConfig(input_width=128, input_height=96, decoder=DecoderConfig(dim=16, hidden=32)),
-        labels=labels, checkpoint_every=3, **kw,
+        model=ModelConfig(
+            input_width=128, input_height=96, decoder=DecoderConfig(dim=16, hidden=32)
+        ),
+        labels=labels,
+        checkpoint_every=3,
+        **kw,
     )
     return cfg
 
@@ -65,7 +72,13 @@ def test_train_writes_run_and_learns(cached_log, tmp_path):
     run = tmp_path / "run"
     result = train(small_config(), [cached_log], run, progress=False)
     assert result.steps >= 4 and result.frames >= 8
-    for name in ("model.safetensors", "model.yaml", "config.yaml", "metrics.jsonl", "train_summary.json"):
+    for name in (
+        "model.safetensors",
+        "model.yaml",
+        "config.yaml",
+        "metrics.jsonl",
+        "train_summary.json",
+    ):
         assert (run / name).is_file(), name
     lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     assert [x["step"] for x in lines] == list(range(1, result.steps + 1))
@@ -137,8 +150,13 @@ def _free_port() -> int:
 
 
 def _ddp_worker(rank, world, port, log, run, cfg_dict):
-    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank),
-                      WORLD_SIZE=str(world), LOCAL_RANK=str(rank))
+    os.environ.update(
+        MASTER_ADDR="127.0.0.1",
+        MASTER_PORT=str(port),
+        RANK=str(rank),
+        WORLD_SIZE=str(world),
+        LOCAL_RANK=str(rank),
+    )
     torch.set_num_threads(1)
     from vstrong.training import config_from_dict as build
     from vstrong.training import train as run_train
@@ -157,8 +175,13 @@ def test_ddp_two_gloo_processes_equal_one_process(cached_log, tmp_path):
     single = tmp_path / "single"
     train(cfg, [cached_log], single, progress=False)
     ddp = tmp_path / "ddp"
-    mp.start_processes(_ddp_worker, args=(2, _free_port(), cached_log, ddp, cfg.to_dict()),
-                       nprocs=2, join=True, start_method="spawn")
+    mp.start_processes(
+        _ddp_worker,
+        args=(2, _free_port(), cached_log, ddp, cfg.to_dict()),
+        nprocs=2,
+        join=True,
+        start_method="spawn",
+    )
     a, b = weights(single), weights(ddp)
     for k in a:
         torch.testing.assert_close(a[k], b[k], rtol=1e-5, atol=1e-6, msg=k)

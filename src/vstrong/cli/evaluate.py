@@ -14,13 +14,19 @@ def _headline(m: dict) -> str:
         v = m.get(key)
         return "n/a" if v is None else f"{v:.3f}"
 
-    return (f"AUROC {f('auroc')}  AP {f('ap')}  F1 {f('f1')}  "
-            f"collision rate {f('collision_rate')}  success rate {f('success_rate')}")
+    return (
+        f"AUROC {f('auroc')}  AP {f('ap')}  F1 {f('f1')}  "
+        f"collision rate {f('collision_rate')}  success rate {f('success_rate')}"
+    )
 
 
-def evaluate(checkpoint: Path, log: Path, out: Path,
-             config: EvalConfig = EvalConfig(),  # noqa: B008 - tyro reads the default as flags
-             quiet: bool = False) -> int:
+def evaluate(
+    checkpoint: Path,
+    log: Path,
+    out: Path,
+    config: EvalConfig = EvalConfig(),  # noqa: B008 - tyro reads the default as flags
+    quiet: bool = False,
+) -> int:
     """Evaluate a trained model on a log with ground-truth labels.
 
     Writes metrics.json (auroc, ap, f1, fpr, fnr, precision, recall, threshold,
@@ -40,9 +46,11 @@ def evaluate(checkpoint: Path, log: Path, out: Path,
     return 0
 
 
-def demo(out: Path = Path("demo-out"),
-         config: DemoConfig = DemoConfig(),  # noqa: B008 - tyro reads the default as flags
-         quiet: bool = False) -> int:
+def demo(
+    out: Path = Path("demo-out"),
+    config: DemoConfig = DemoConfig(),  # noqa: B008 - tyro reads the default as flags
+    quiet: bool = False,
+) -> int:
     """The main job: synthesise train and validation logs, label, train, evaluate, report.
 
     Every stage is cached in --out, so an interrupted demo resumes where it stopped.
@@ -58,9 +66,13 @@ def demo(out: Path = Path("demo-out"),
     return 0
 
 
-def plan(checkpoint: Path, log: Path, frame: int, out: Path | None = None,
-         config: EvalConfig = EvalConfig(),  # noqa: B008 - tyro reads the default as flags
-         ) -> int:
+def plan(
+    checkpoint: Path,
+    log: Path,
+    frame: int,
+    out: Path | None = None,
+    config: EvalConfig = EvalConfig(),  # noqa: B008 - tyro reads the default as flags
+) -> int:
     """Predict one frame's BEV costmap and plan over it with MPPI; save a picture.
 
     The goal is the expert's position --config.planning.goal-distance metres ahead; the
@@ -85,10 +97,18 @@ def plan(checkpoint: Path, log: Path, frame: int, out: Path | None = None,
     predictor = Predictor.from_checkpoint(checkpoint, autocast=config.autocast)
     r = plan_frame(lg, predictor, frame, config)
     grid = vehicle_grid(config.costmap)
-    verdict = ("collision" if r.collided else "no collision") + (", reached goal" if r.reached else ", goal not reached")
-    png = bev_png(r.costmap, grid, r.lethal_vehicle, grid,
-                  {"expert": (r.expert_vehicle, "tab:blue"), "MPPI": (r.path_vehicle, "red")},
-                  goal=r.goal_vehicle, title=f"{lg.root.name} frame {frame}: {verdict}")
+    verdict = ("collision" if r.collided else "no collision") + (
+        ", reached goal" if r.reached else ", goal not reached"
+    )
+    png = bev_png(
+        r.costmap,
+        grid,
+        r.lethal_vehicle,
+        grid,
+        {"expert": (r.expert_vehicle, "tab:blue"), "MPPI": (r.path_vehicle, "red")},
+        goal=r.goal_vehicle,
+        title=f"{lg.root.name} frame {frame}: {verdict}",
+    )
     out = out or Path(f"plan_{frame}.png")
     atomic_write_bytes(out, png)
     print(f"{verdict}; path {r.path_length:.1f} m (expert {r.expert_length:.1f} m); picture: {out}")

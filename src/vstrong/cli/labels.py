@@ -12,7 +12,6 @@ import yaml
 
 from vstrong.labels import LabelConfig, LabelSet, ensure_labels, label_quality, overlay_panels
 from vstrong.labels.config import FootprintConfig, ProposerConfig, SamplingConfig
-from vstrong.labels.errors import LabelError
 from vstrong.logs import Log
 from vstrong.utils.atomic import atomic_write_bytes, atomic_write_text
 
@@ -61,8 +60,8 @@ def labels(
     try:
         result = ensure_labels(lg, config, cache_dir=cache_dir, progress=progress,
                                frames=list(frames) or None)
-    except (LabelError, IndexError) as e:
-        # The dispatcher only turns log errors into one line; label errors get the same.
+    except IndexError as e:
+        # Label errors are UserErrors (the dispatcher prints them); a bad --frames is not.
         print(f"vstrong labels: error: {e}", file=sys.stderr)
         return 1
     out.mkdir(parents=True, exist_ok=True)

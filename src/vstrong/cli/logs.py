@@ -30,11 +30,18 @@ def check(
     """
     report = validate(log, deep=deep)
     if json_output:
-        print(json.dumps({
-            "path": str(report.path), "ok": report.ok,
-            "error": None if report.error is None else str(report.error),
-            "warnings": report.warnings, "summary": report.summary,
-        }, indent=2))
+        print(
+            json.dumps(
+                {
+                    "path": str(report.path),
+                    "ok": report.ok,
+                    "error": None if report.error is None else str(report.error),
+                    "warnings": report.warnings,
+                    "summary": report.summary,
+                },
+                indent=2,
+            )
+        )
         return 0 if report.ok else 1
     if report.error is not None:
         print(f"FAIL {log}\n  {report.error}")

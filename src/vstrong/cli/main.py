@@ -23,11 +23,20 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "labels": ("vstrong.cli.labels:labels", "compute footprint labels, mask proposals and samples"),
     "train": ("vstrong.cli.train:train", "train a traversability model on driving logs"),
     "adapt": ("vstrong.cli.train:adapt", "few-shot adapt a trained model to a new log"),
-    "evaluate": ("vstrong.cli.evaluate:evaluate", "pixel metrics, costmaps, MPPI collision rate, report"),
+    "evaluate": (
+        "vstrong.cli.evaluate:evaluate",
+        "pixel metrics, costmaps, MPPI collision rate, report",
+    ),
     "plan": ("vstrong.cli.evaluate:plan", "one frame's BEV costmap and MPPI plan, as a picture"),
-    "predict": ("vstrong.cli.predict:predict", "cost images (16-bit PNG, NPY, overlays) for image files"),
+    "predict": (
+        "vstrong.cli.predict:predict",
+        "cost images (16-bit PNG, NPY, overlays) for image files",
+    ),
     "export": ("vstrong.cli.predict:export", "export a model as ONNX (image to cost)"),
-    "demo": ("vstrong.cli.evaluate:demo", "the main job: synthesise, label, train, evaluate, report"),
+    "demo": (
+        "vstrong.cli.evaluate:demo",
+        "the main job: synthesise, label, train, evaluate, report",
+    ),
 }
 
 
@@ -41,7 +50,12 @@ def _usage() -> str:
         "commands:",
     ]
     lines += [f"  {name:<{width}}{help_}" for name, (_, help_) in COMMANDS.items()]
-    lines += ["", "options:", "  -h, --help     show this message", "  --version      print the version"]
+    lines += [
+        "",
+        "options:",
+        "  -h, --help     show this message",
+        "  --version      print the version",
+    ]
     return "\n".join(lines)
 
 
@@ -66,8 +80,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             return run(name, args[n_words:])
     group = [n for n in COMMANDS if n.split()[0] == args[0]]
     if group:
-        print(f"vstrong {args[0]}: choose one of: {', '.join(n.split()[1] for n in group)}",
-              file=sys.stderr)
+        print(
+            f"vstrong {args[0]}: choose one of: {', '.join(n.split()[1] for n in group)}",
+            file=sys.stderr,
+        )
         return 2
     print(f"vstrong: unknown command {args[0]!r}\n\n{_usage()}", file=sys.stderr)
     return 2
@@ -77,17 +93,19 @@ def run(name: str, args: Sequence[str]) -> int:
     """Parse ``args`` for command ``name`` and run it; library errors become one line."""
     import tyro
 
-    from vstrong.logs.errors import LogError
+    from vstrong.utils.errors import UserError
 
     func = _resolve(COMMANDS[name][0])
     try:
         result = tyro.cli(func, args=list(args), prog=f"vstrong {name}")
-    except (LogError, FileExistsError, FileNotFoundError) as e:
+    except (UserError, FileExistsError, FileNotFoundError) as e:
         print(f"vstrong {name}: error: {e}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
-        print(f"vstrong {name}: interrupted; outputs are written atomically, rerun to resume",
-              file=sys.stderr)
+        print(
+            f"vstrong {name}: interrupted; outputs are written atomically, rerun to resume",
+            file=sys.stderr,
+        )
         return 130
     return int(result) if isinstance(result, int) else 0
 

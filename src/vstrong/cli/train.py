@@ -55,17 +55,29 @@ def train(
         no_resume: refuse to continue an interrupted run in --out (start over instead).
         quiet: no progress bars.
     """
-    cfg = _override(config, encoder=encoder, mask_weight=mask_weight, epochs=epochs, lr=lr,
-                    batch_size=batch_size, proposer=proposer, device=device,
-                    cache_dir=cache_dir, max_frames=max_frames, seed=seed)
+    cfg = _override(
+        config,
+        encoder=encoder,
+        mask_weight=mask_weight,
+        epochs=epochs,
+        lr=lr,
+        batch_size=batch_size,
+        proposer=proposer,
+        device=device,
+        cache_dir=cache_dir,
+        max_frames=max_frames,
+        seed=seed,
+    )
     if no_resume and (out / "state").exists():
         import shutil
 
         shutil.rmtree(out / "state")
     result = train_run(cfg, log, out, resume=not no_resume, progress=not quiet)
-    print(f"trained {result.steps} steps on {result.frames} frames "
-          f"(skipped {sum(result.skipped.values())}: {result.skipped or 'none'}) "
-          f"in {result.seconds:.1f} s; final loss {result.final_loss:.4f}")
+    print(
+        f"trained {result.steps} steps on {result.frames} frames "
+        f"(skipped {sum(result.skipped.values())}: {result.skipped or 'none'}) "
+        f"in {result.seconds:.1f} s; final loss {result.final_loss:.4f}"
+    )
     print(f"model: {out / 'model.safetensors'}")
     return 0
 
@@ -93,9 +105,13 @@ def adapt(
         lr: learning rate (default: the checkpoint's).
         quiet: no progress bars.
     """
-    result = adapt_run(checkpoint, log, out, frames=frames, epochs=epochs, lr=lr, progress=not quiet)
-    print(f"adapted on {result.frames} frames, {result.steps} steps, "
-          f"final loss {result.final_loss:.4f}; model: {out / 'model.safetensors'}")
+    result = adapt_run(
+        checkpoint, log, out, frames=frames, epochs=epochs, lr=lr, progress=not quiet
+    )
+    print(
+        f"adapted on {result.frames} frames, {result.steps} steps, "
+        f"final loss {result.final_loss:.4f}; model: {out / 'model.safetensors'}"
+    )
     return 0
 
 
@@ -105,7 +121,8 @@ def _override(config: TrainConfig, **kw: object) -> TrainConfig:
         cfg.model = dataclasses.replace(cfg.model, encoder=str(kw["encoder"]))
     if kw.get("proposer") is not None:
         cfg.labels = dataclasses.replace(
-            cfg.labels, proposer=dataclasses.replace(cfg.labels.proposer, name=str(kw["proposer"])))
+            cfg.labels, proposer=dataclasses.replace(cfg.labels.proposer, name=str(kw["proposer"]))
+        )
     for name in ("mask_weight",):
         if kw.get(name) is not None:
             cfg.loss = dataclasses.replace(cfg.loss, **{name: kw[name]})

@@ -28,7 +28,9 @@ class DemoConfig:
     eval: EvalConfig = field(default_factory=EvalConfig)
 
 
-def run_demo(out: str | Path, config: DemoConfig | None = None, progress: bool = True) -> dict[str, Any]:
+def run_demo(
+    out: str | Path, config: DemoConfig | None = None, progress: bool = True
+) -> dict[str, Any]:
     """Run the whole pipeline into ``out``; returns the evaluation metrics.
 
     Layout: ``out/logs/{train,val}`` (synthetic logs), ``out/run`` (the model),
@@ -41,13 +43,28 @@ def run_demo(out: str | Path, config: DemoConfig | None = None, progress: bool =
     out = Path(out)
     t0 = time.perf_counter()
     logs = {}
-    for name, frames, seed in (("train", config.train_frames, config.seed),
-                               ("val", config.val_frames, config.seed + 1)):
+    for name, frames, seed in (
+        ("train", config.train_frames, config.seed),
+        ("val", config.val_frames, config.seed + 1),
+    ):
         path = out / "logs" / name
         if not (path / "log.yaml").is_file():
-            _say(progress, f"[demo] synthesising {name} log: {config.biome}, {frames} frames, seed {seed}")
-            synthesize(SimConfig(biome=config.biome, frames=frames, seed=seed, width=config.width,
-                                 height=config.height), path, overwrite=True, progress=progress)
+            _say(
+                progress,
+                f"[demo] synthesising {name} log: {config.biome}, {frames} frames, seed {seed}",
+            )
+            synthesize(
+                SimConfig(
+                    biome=config.biome,
+                    frames=frames,
+                    seed=seed,
+                    width=config.width,
+                    height=config.height,
+                ),
+                path,
+                overwrite=True,
+                progress=progress,
+            )
         logs[name] = path
     run = out / "run"
     if not (run / "train_summary.json").is_file():
@@ -56,9 +73,15 @@ def run_demo(out: str | Path, config: DemoConfig | None = None, progress: bool =
     _say(progress, "[demo] evaluating on the held-out log")
     metrics = evaluate(run, logs["val"], out / "eval", config.eval, progress=progress)
     metrics["demo_seconds"] = round(time.perf_counter() - t0, 1)
-    (out / "eval" / "demo_summary.json").write_text(json.dumps(
-        {k: metrics[k] for k in ("auroc", "ap", "f1", "collision_rate", "success_rate", "demo_seconds")},
-        indent=2))
+    (out / "eval" / "demo_summary.json").write_text(
+        json.dumps(
+            {
+                k: metrics[k]
+                for k in ("auroc", "ap", "f1", "collision_rate", "success_rate", "demo_seconds")
+            },
+            indent=2,
+        )
+    )
     return metrics
 
 

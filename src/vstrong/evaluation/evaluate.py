@@ -69,10 +69,12 @@ class PlanRun:
 def evenly(n_total: int, n: int | None) -> list[int]:
     if n is None or n >= n_total:
         return list(range(n_total))
-    return sorted({int(round(x)) for x in np.linspace(0, n_total - 1, n)})
+    return sorted({round(x) for x in np.linspace(0, n_total - 1, n)})
 
 
-def expert_ahead(log: Log, t: float, distance: float) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+def expert_ahead(
+    log: Log, t: float, distance: float
+) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
     """The expert path from time t until it has covered ``distance`` metres.
 
     Returns (path (N, 3) xy+yaw in the vehicle frame at t, goal (2,)), or None when the
@@ -92,14 +94,18 @@ def expert_ahead(log: Log, t: float, distance: float) -> tuple[NDArray[np.float6
     return np.column_stack([local[:, :2], yaw]), local[-1, :2]
 
 
-def to_world(path_vehicle: NDArray[np.float64], T_world_vehicle: NDArray[np.float64]) -> NDArray[np.float64]:
+def to_world(
+    path_vehicle: NDArray[np.float64], T_world_vehicle: NDArray[np.float64]
+) -> NDArray[np.float64]:
     """(N, 3) x, y, yaw in the vehicle frame -> world x, y, yaw (planar)."""
     p = np.column_stack([path_vehicle[:, :2], np.zeros(len(path_vehicle))])
     w = transform_points(T_world_vehicle, p)
     return np.column_stack([w[:, :2], path_vehicle[:, 2] + yaw_of(T_world_vehicle)])
 
 
-def lethal_in_vehicle_grid(log: Log, T_world_vehicle: NDArray[np.float64], grid: GridSpec) -> NDArray[np.bool_] | None:
+def lethal_in_vehicle_grid(
+    log: Log, T_world_vehicle: NDArray[np.float64], grid: GridSpec
+) -> NDArray[np.bool_] | None:
     """Ground-truth lethal cells resampled onto a vehicle-frame grid (for pictures)."""
     bev = log.bev_map
     if bev is None:
@@ -115,7 +121,9 @@ def path_length(xy: NDArray[np.float64]) -> float:
     return float(np.linalg.norm(np.diff(xy[:, :2], axis=0), axis=1).sum()) if len(xy) > 1 else 0.0
 
 
-def plan_frame(log: Log, predictor: Any, i: int, config: EvalConfig, seed: int | None = None) -> PlanRun:
+def plan_frame(
+    log: Log, predictor: Any, i: int, config: EvalConfig, seed: int | None = None
+) -> PlanRun:
     """One run of the protocol from frame position ``i``: predicted BEV costmap, MPPI
     towards the expert's position ``goal_distance`` ahead, judged on the GT BEV map."""
     import torch
@@ -128,43 +136,86 @@ def plan_frame(log: Log, predictor: Any, i: int, config: EvalConfig, seed: int |
     t = log.records[i].timestamp
     ahead = expert_ahead(log, t, pc.goal_distance)
     if ahead is None:
-        raise ValueError(f"{log.root}: frame {i} has less than {pc.goal_distance} m of expert path ahead")
+        raise ValueError(
+            f"{log.root}: frame {i} has less than {pc.goal_distance} m of expert path ahead"
+        )
     expert, goal = ahead
     T_wv = log.pose_at(t)
     grid = vehicle_grid(config.costmap)
     pred = predictor.predict(log.load_image(i))
-    cost_bev, _ = project_to_bev(pred.cost, log.load_depth(i), meta.camera.K, meta.T_vehicle_camera,
-                                 grid, distortion=meta.camera.distortion or None, config=config.costmap)
+    cost_bev, _ = project_to_bev(
+        pred.cost,
+        log.load_depth(i),
+        meta.camera.K,
+        meta.T_vehicle_camera,
+        grid,
+        distortion=meta.camera.distortion or None,
+        config=config.costmap,
+    )
     filled = fill_nearest(cost_bev)
-    planner = MPPIPlanner(torch.from_numpy(filled.astype(np.float32)), grid, goal,
-                          MPPIConfig(num_samples=pc.samples, horizon=pc.horizon,
-                                     wheelbase=meta.vehicle.wheelbase), seed=i if seed is None else seed)
-    roll = rollout_closed_loop(planner, np.zeros(3), goal, max_steps=pc.max_steps,
-                               goal_tolerance=pc.goal_tolerance)
+    planner = MPPIPlanner(
+        torch.from_numpy(filled.astype(np.float32)),
+        grid,
+        goal,
+        MPPIConfig(num_samples=pc.samples, horizon=pc.horizon, wheelbase=meta.vehicle.wheelbase),
+        seed=i if seed is None else seed,
+    )
+    roll = rollout_closed_loop(
+        planner, np.zeros(3), goal, max_steps=pc.max_steps, goal_tolerance=pc.goal_tolerance
+    )
     collided = False
     if bev is not None:
         path_w = to_world(roll.path, T_wv)
-        collided = bool(footprint_collides(path_w, bev.lethal, bev.grid, meta.vehicle.length,
-                                           meta.vehicle.width, meta.vehicle.rear_overhang))
-    return PlanRun(i, bool(roll.reached), collided, roll.path, expert, goal,
-                   path_length(roll.path), path_length(expert), filled.astype(np.float32),
-                   lethal_in_vehicle_grid(log, T_wv, grid))
+        collided = bool(
+            footprint_collides(
+                path_w,
+                bev.lethal,
+                bev.grid,
+                meta.vehicle.length,
+                meta.vehicle.width,
+                meta.vehicle.rear_overhang,
+            )
+        )
+    return PlanRun(
+        i,
+        bool(roll.reached),
+        collided,
+        roll.path,
+        expert,
+        goal,
+        path_length(roll.path),
+        path_length(expert),
+        filled.astype(np.float32),
+        lethal_in_vehicle_grid(log, T_wv, grid),
+    )
 
 
-def run_planning(log: Log, predictor: Any, config: EvalConfig, progress: bool = True) -> list[PlanRun]:
+def run_planning(
+    log: Log, predictor: Any, config: EvalConfig, progress: bool = True
+) -> list[PlanRun]:
     """The paper's closed-loop protocol from ``planning.runs`` evenly spaced start frames."""
     pc = config.planning
     if log.bev_map is None or pc.runs <= 0:
         return []
-    candidates = [i for i in range(len(log))
-                  if expert_ahead(log, log.records[i].timestamp, pc.goal_distance) is not None]
+    candidates = [
+        i
+        for i in range(len(log))
+        if expert_ahead(log, log.records[i].timestamp, pc.goal_distance) is not None
+    ]
     starts = [candidates[j] for j in evenly(len(candidates), pc.runs)] if candidates else []
-    return [plan_frame(log, predictor, i, config)
-            for i in tqdm(starts, desc="planning", unit="run", disable=not progress, leave=False)]
+    return [
+        plan_frame(log, predictor, i, config)
+        for i in tqdm(starts, desc="planning", unit="run", disable=not progress, leave=False)
+    ]
 
 
-def evaluate(checkpoint: str | Path, log_dir: str | Path, out: str | Path,
-             config: EvalConfig | None = None, progress: bool = True) -> dict[str, Any]:
+def evaluate(
+    checkpoint: str | Path,
+    log_dir: str | Path,
+    out: str | Path,
+    config: EvalConfig | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
     """Evaluate a trained model on a log with ground-truth labels.
 
     Writes ``metrics.json`` and ``report.html`` into ``out`` and returns the metrics.
@@ -176,7 +227,9 @@ def evaluate(checkpoint: str | Path, log_dir: str | Path, out: str | Path,
     out = Path(out)
     log = Log.open(log_dir)
     if not log.has_labels:
-        raise ValueError(f"{log.root}: the log has no ground-truth label images; pixel metrics need them")
+        raise ValueError(
+            f"{log.root}: the log has no ground-truth label images; pixel metrics need them"
+        )
     predictor = Predictor.from_checkpoint(Path(checkpoint), autocast=config.autocast)
     onto = log.meta.ontology
     acc = PixelMetricAccumulator()
@@ -213,8 +266,15 @@ def evaluate(checkpoint: str | Path, log_dir: str | Path, out: str | Path,
     }
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2))
-    write_report(out / "report.html", metrics, pixel, grid_frames, runs, log,
-                 grid=vehicle_grid(config.costmap))
+    write_report(
+        out / "report.html",
+        metrics,
+        pixel,
+        grid_frames,
+        runs,
+        log,
+        grid=vehicle_grid(config.costmap),
+    )
     return metrics
 
 

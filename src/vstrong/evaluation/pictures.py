@@ -11,8 +11,12 @@ from numpy.typing import NDArray
 from vstrong.geometry import GridSpec
 
 
-def colorize(values: NDArray[np.floating], vmin: float = 0.0, vmax: float = 1.0,
-             cmap: int = cv2.COLORMAP_TURBO) -> NDArray[np.uint8]:
+def colorize(
+    values: NDArray[np.floating],
+    vmin: float = 0.0,
+    vmax: float = 1.0,
+    cmap: int = cv2.COLORMAP_TURBO,
+) -> NDArray[np.uint8]:
     """(H, W) floats -> (H, W, 3) RGB via an OpenCV colour map; NaN drawn black."""
     v = np.asarray(values, dtype=np.float32)
     scaled = np.clip((v - vmin) / max(vmax - vmin, 1e-12), 0, 1)
@@ -46,8 +50,15 @@ def _figure_png(fig) -> bytes:  # noqa: ANN001 - a matplotlib Figure
     return buf.getvalue()
 
 
-def curves_png(roc_fpr: np.ndarray, roc_tpr: np.ndarray, pr_recall: np.ndarray,
-               pr_precision: np.ndarray, auroc: float, ap: float, title: str = "") -> bytes:
+def curves_png(
+    roc_fpr: np.ndarray,
+    roc_tpr: np.ndarray,
+    pr_recall: np.ndarray,
+    pr_precision: np.ndarray,
+    auroc: float,
+    ap: float,
+    title: str = "",
+) -> bytes:
     """ROC and precision-recall curves side by side."""
     import matplotlib
 
@@ -57,10 +68,17 @@ def curves_png(roc_fpr: np.ndarray, roc_tpr: np.ndarray, pr_recall: np.ndarray,
     fig, (a, b) = plt.subplots(1, 2, figsize=(9, 4))
     a.plot(roc_fpr, roc_tpr, color="tab:blue", lw=2)
     a.plot([0, 1], [0, 1], color="grey", lw=1, ls="--")
-    a.set(xlabel="false positive rate", ylabel="true positive rate", title=f"ROC (AUROC {auroc:.3f})",
-          xlim=(0, 1), ylim=(0, 1.01))
+    a.set(
+        xlabel="false positive rate",
+        ylabel="true positive rate",
+        title=f"ROC (AUROC {auroc:.3f})",
+        xlim=(0, 1),
+        ylim=(0, 1.01),
+    )
     b.plot(pr_recall, pr_precision, color="tab:orange", lw=2)
-    b.set(xlabel="recall", ylabel="precision", title=f"PR (AP {ap:.3f})", xlim=(0, 1), ylim=(0, 1.01))
+    b.set(
+        xlabel="recall", ylabel="precision", title=f"PR (AP {ap:.3f})", xlim=(0, 1), ylim=(0, 1.01)
+    )
     for ax in (a, b):
         ax.grid(alpha=0.3)
     if title:
@@ -68,9 +86,15 @@ def curves_png(roc_fpr: np.ndarray, roc_tpr: np.ndarray, pr_recall: np.ndarray,
     return _figure_png(fig)
 
 
-def bev_png(costmap: np.ndarray, grid: GridSpec, lethal: np.ndarray | None,
-            lethal_grid: GridSpec | None, paths: dict[str, tuple[np.ndarray, str]],
-            goal: np.ndarray | None = None, title: str = "") -> bytes:
+def bev_png(
+    costmap: np.ndarray,
+    grid: GridSpec,
+    lethal: np.ndarray | None,
+    lethal_grid: GridSpec | None,
+    paths: dict[str, tuple[np.ndarray, str]],
+    goal: np.ndarray | None = None,
+    title: str = "",
+) -> bytes:
     """A costmap (vehicle frame) with paths drawn on it, like the paper's Fig. 6.
 
     Args:
@@ -89,8 +113,14 @@ def bev_png(costmap: np.ndarray, grid: GridSpec, lethal: np.ndarray | None,
     ax.imshow(costmap, origin="lower", extent=(x0, x1, y0, y1), cmap="turbo", vmin=0, vmax=1)
     if lethal is not None and lethal_grid is not None and lethal.any():
         lx0, lx1, ly0, ly1 = lethal_grid.extent
-        ax.contour(lethal.astype(float), levels=[0.5], colors="white", linewidths=0.8,
-                   origin="lower", extent=(lx0, lx1, ly0, ly1))
+        ax.contour(
+            lethal.astype(float),
+            levels=[0.5],
+            colors="white",
+            linewidths=0.8,
+            origin="lower",
+            extent=(lx0, lx1, ly0, ly1),
+        )
     for label, (xy, color) in paths.items():
         if len(xy):
             ax.plot(xy[:, 0], xy[:, 1], color=color, lw=2.2, label=label)

@@ -42,7 +42,8 @@ class CameraIntrinsics:
             raise ValueError(f"focal lengths must be positive, got fx={self.fx} fy={self.fy}")
         if len(self.distortion) not in (0, 4, 5):
             raise ValueError(
-                f"distortion needs 4 or 5 coefficients (k1 k2 p1 p2 [k3]), got {len(self.distortion)}"
+                "distortion needs 4 or 5 coefficients (k1 k2 p1 p2 [k3]), "
+                f"got {len(self.distortion)}"
             )
 
     @property
@@ -64,8 +65,13 @@ class CameraIntrinsics:
         sx, sy = width / self.width, height / self.height
         # Pixel centres map as u' = (u + 0.5) * s - 0.5.
         return replace(
-            self, width=width, height=height, fx=self.fx * sx, fy=self.fy * sy,
-            cx=(self.cx + 0.5) * sx - 0.5, cy=(self.cy + 0.5) * sy - 0.5,
+            self,
+            width=width,
+            height=height,
+            fx=self.fx * sx,
+            fy=self.fy * sy,
+            cx=(self.cx + 0.5) * sx - 0.5,
+            cy=(self.cy + 0.5) * sy - 0.5,
         )
 
 
@@ -187,9 +193,7 @@ def pixel_grid(width: int, height: int) -> FloatArray:
     return np.stack([u, v], axis=-1)
 
 
-def pixel_rays(
-    uv: ArrayLike, K: ArrayLike, distortion: ArrayLike | None = None
-) -> FloatArray:
+def pixel_rays(uv: ArrayLike, K: ArrayLike, distortion: ArrayLike | None = None) -> FloatArray:
     """Camera-frame ray directions with z = 1 for pixel coordinates.
 
     Args:
@@ -208,9 +212,7 @@ def pixel_rays(
     return np.concatenate([xy, np.ones((*xy.shape[:-1], 1))], axis=-1)
 
 
-def unproject(
-    depth: ArrayLike, K: ArrayLike, distortion: ArrayLike | None = None
-) -> FloatArray:
+def unproject(depth: ArrayLike, K: ArrayLike, distortion: ArrayLike | None = None) -> FloatArray:
     """Camera-frame points of every pixel of a depth map.
 
     Depth is the z coordinate (distance along the optical axis), as stereo and

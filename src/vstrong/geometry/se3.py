@@ -95,9 +95,15 @@ def quat_to_rotation(q: ArrayLike) -> FloatArray:
     w, x, y, z = np.moveaxis(q / norm, -1, 0)
     R = np.stack(
         [
-            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+            1 - 2 * (y * y + z * z),
+            2 * (x * y - w * z),
+            2 * (x * z + w * y),
+            2 * (x * y + w * z),
+            1 - 2 * (x * x + z * z),
+            2 * (y * z - w * x),
+            2 * (x * z - w * y),
+            2 * (y * z + w * x),
+            1 - 2 * (x * x + y * y),
         ],
         axis=-1,
     )
@@ -128,8 +134,14 @@ def rotation_to_quat(R: ArrayLike) -> FloatArray:
         if c == 0:
             r = np.sqrt(1.0 + tr[sel]) * 2
             q[sel] = np.stack(
-                [0.25 * r, (s[:, 2, 1] - s[:, 1, 2]) / r, (s[:, 0, 2] - s[:, 2, 0]) / r,
-                 (s[:, 1, 0] - s[:, 0, 1]) / r], axis=1)
+                [
+                    0.25 * r,
+                    (s[:, 2, 1] - s[:, 1, 2]) / r,
+                    (s[:, 0, 2] - s[:, 2, 0]) / r,
+                    (s[:, 1, 0] - s[:, 0, 1]) / r,
+                ],
+                axis=1,
+            )
         else:
             i = c - 1
             j, k = (i + 1) % 3, (i + 2) % 3
@@ -216,9 +228,15 @@ def rotation_from_rpy(roll: ArrayLike, pitch: ArrayLike, yaw: ArrayLike) -> Floa
     cy, sy = np.cos(yaw), np.sin(yaw)
     R = np.stack(
         [
-            cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr,
-            sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr,
-            -sp, cp * sr, cp * cr,
+            cy * cp,
+            cy * sp * sr - sy * cr,
+            cy * sp * cr + sy * sr,
+            sy * cp,
+            sy * sp * sr + cy * cr,
+            sy * sp * cr - cy * sr,
+            -sp,
+            cp * sr,
+            cp * cr,
         ],
         axis=-1,
     )
@@ -269,15 +287,15 @@ def interpolate_poses(times: ArrayLike, T: ArrayLike, query: ArrayLike) -> Float
     T = np.asarray(T, dtype=np.float64)
     query = np.asarray(query, dtype=np.float64)
     if query.size and (np.nanmin(query) < times[0] or np.nanmax(query) > times[-1]):
-        raise ValueError(
-            f"query time outside the pose range [{times[0]:.6f}, {times[-1]:.6f}]"
-        )
+        raise ValueError(f"query time outside the pose range [{times[0]:.6f}, {times[-1]:.6f}]")
     if times.shape[0] == 1:
         return np.broadcast_to(T[0], (*query.shape, 4, 4)).copy()
     i1 = np.clip(np.searchsorted(times, query, side="right"), 1, times.shape[0] - 1)
     i0 = i1 - 1
     u = (query - times[i0]) / (times[i1] - times[i0])
-    q = rotation_to_quat(T[:, :3, :3])
-    R = quat_to_rotation(quat_slerp(q[i0], q[i1], u))
+    # Only the bracketing samples are converted: long pose tables stay cheap per query.
+    q0 = rotation_to_quat(T[i0, :3, :3])
+    q1 = rotation_to_quat(T[i1, :3, :3])
+    R = quat_to_rotation(quat_slerp(q0, q1, u))
     t = T[i0, :3, 3] * (1.0 - u[..., None]) + T[i1, :3, 3] * u[..., None]
     return make_se3(R, t)

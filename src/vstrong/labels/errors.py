@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+from vstrong.utils.errors import UserError
 
-class LabelError(ValueError):
+
+class LabelError(UserError, ValueError):
     """Bad input to the label stage (the log, a frame, or the proposer setup)."""
 
 

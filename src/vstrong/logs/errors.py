@@ -4,8 +4,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from vstrong.utils.errors import UserError
 
-class LogError(Exception):
+
+class LogError(UserError):
     """A driving log is unreadable or inconsistent.
 
     Attributes:

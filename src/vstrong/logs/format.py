@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import io
 import zipfile
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -120,8 +120,9 @@ class Ontology:
 
     def traversability(self, label: NDArray[np.integer]) -> NDArray[np.int8]:
         """Map a class-id image (H, W) to 1 traversable / 0 non-traversable / -1 ignored."""
-        lut = self._lut({"traversable": TRAVERSABLE, "non_traversable": NON_TRAVERSABLE,
-                         "ignored": IGNORED})
+        lut = self._lut(
+            {"traversable": TRAVERSABLE, "non_traversable": NON_TRAVERSABLE, "ignored": IGNORED}
+        )
         label = np.asarray(label)
         out = np.full(label.shape, IGNORED, dtype=np.int8)
         known = label < lut.shape[0]
@@ -175,12 +176,17 @@ class LogMeta:
             "format_version": self.format_version,
             "name": self.name,
             "camera": {
-                "width": cam.width, "height": cam.height,
-                "fx": float(cam.fx), "fy": float(cam.fy),
-                "cx": float(cam.cx), "cy": float(cam.cy),
+                "width": cam.width,
+                "height": cam.height,
+                "fx": float(cam.fx),
+                "fy": float(cam.fy),
+                "cx": float(cam.cx),
+                "cy": float(cam.cy),
                 "distortion": [float(c) for c in cam.distortion],
             },
-            "T_vehicle_camera": [[float(v) for v in row] for row in np.asarray(self.T_vehicle_camera)],
+            "T_vehicle_camera": [
+                [float(v) for v in row] for row in np.asarray(self.T_vehicle_camera)
+            ],
             "vehicle": {
                 "track_width": self.vehicle.track_width,
                 "wheelbase": self.vehicle.wheelbase,
@@ -191,7 +197,9 @@ class LogMeta:
             "depth": {"encoding": self.depth.encoding, "scale": self.depth.scale},
             "ontology": [
                 {
-                    "id": c.id, "name": c.name, "traversability": c.traversability,
+                    "id": c.id,
+                    "name": c.name,
+                    "traversability": c.traversability,
                     "lethal": c.lethal,
                     **({"color": list(c.color)} if c.color is not None else {}),
                 }
@@ -231,8 +239,12 @@ class LogMeta:
         cf = _Fields(cam_doc, path, "camera.")
         try:
             camera = CameraIntrinsics(
-                width=cf.integer("width"), height=cf.integer("height"),
-                fx=cf.number("fx"), fy=cf.number("fy"), cx=cf.number("cx"), cy=cf.number("cy"),
+                width=cf.integer("width"),
+                height=cf.integer("height"),
+                fx=cf.number("fx"),
+                fy=cf.number("fy"),
+                cx=cf.number("cx"),
+                cy=cf.number("cy"),
                 distortion=tuple(float(c) for c in cf.sequence("distortion", default=[])),
             )
         except (ValueError, TypeError) as e:
@@ -241,11 +253,15 @@ class LogMeta:
         vf = _Fields(f.mapping("vehicle", default={}), path, "vehicle.")
         defaults = VehicleGeometry()
         vehicle = VehicleGeometry(
-            **{k: vf.number(k, default=getattr(defaults, k)) for k in (
-                "track_width", "wheelbase", "length", "width", "rear_overhang")}
+            **{
+                k: vf.number(k, default=getattr(defaults, k))
+                for k in ("track_width", "wheelbase", "length", "width", "rear_overhang")
+            }
         )
         if not vehicle.track_width > 0:
-            raise LogFormatError(path, f"vehicle.track_width must be positive, got {vehicle.track_width}")
+            raise LogFormatError(
+                path, f"vehicle.track_width must be positive, got {vehicle.track_width}"
+            )
         df = _Fields(f.mapping("depth", default={}), path, "depth.")
         encoding = df.string("encoding", default="png16")
         if encoding not in ("png16", "npy"):
@@ -259,19 +275,26 @@ class LogMeta:
                 raise LogFormatError(path, f"ontology[{i}] must be a mapping")
             ef = _Fields(entry, path, f"ontology[{i}].")
             color = ef.sequence("color", default=None)
-            classes.append(OntologyClass(
-                id=ef.integer("id"), name=ef.string("name"),
-                traversability=ef.string("traversability"),  # type: ignore[arg-type]
-                lethal=bool(entry.get("lethal", False)),
-                color=tuple(int(c) for c in color) if color is not None else None,  # type: ignore[arg-type]
-            ))
+            classes.append(
+                OntologyClass(
+                    id=ef.integer("id"),
+                    name=ef.string("name"),
+                    traversability=ef.string("traversability"),  # type: ignore[arg-type]
+                    lethal=bool(entry.get("lethal", False)),
+                    color=tuple(int(c) for c in color) if color is not None else None,  # type: ignore[arg-type]
+                )
+            )
         try:
             ontology = Ontology(tuple(classes))
         except ValueError as e:
             raise LogFormatError(path, f"ontology: {e}") from e
         source = doc.get("source", {})
         return LogMeta(
-            camera=camera, T_vehicle_camera=T, ontology=ontology, vehicle=vehicle, depth=depth,
+            camera=camera,
+            T_vehicle_camera=T,
+            ontology=ontology,
+            vehicle=vehicle,
+            depth=depth,
             name=str(doc.get("name", "")),
             ego_mask=f.string("ego_mask", default=None),
             bev_map=f.string("bev_map", default=None),
@@ -402,17 +425,21 @@ class BevMap:
                     raise BevMapError(path, f"missing arrays: {', '.join(missing)}")
                 classes, lethal = z["classes"], z["lethal"].astype(bool)
                 origin, res = z["origin"], float(z["resolution"])
-                elevation = z["elevation"] if "elevation" in z else None
+                elevation = z.get("elevation")
         except FileNotFoundError as e:
             raise BevMapError(path, "file is missing") from e
         except (ValueError, OSError, zipfile.BadZipFile) as e:
             raise BevMapError(path, f"not a valid .npz file: {e}") from e
         if classes.ndim != 2 or origin.shape != (2,):
-            raise BevMapError(path, f"classes must be 2-D and origin (2,), got {classes.shape}, {origin.shape}")
+            raise BevMapError(
+                path, f"classes must be 2-D and origin (2,), got {classes.shape}, {origin.shape}"
+            )
         try:
             return BevMap(
                 grid=GridSpec((float(origin[0]), float(origin[1])), res, tuple(classes.shape)),  # type: ignore[arg-type]
-                classes=classes, lethal=lethal, elevation=elevation,
+                classes=classes,
+                lethal=lethal,
+                elevation=elevation,
             )
         except ValueError as e:
             raise BevMapError(path, str(e)) from e

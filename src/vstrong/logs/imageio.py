@@ -110,7 +110,9 @@ def read_depth(path: Path, encoding: str, scale: float) -> NDArray[np.float32]:
     if encoding == "npy":
         arr = _load_npy(path)
         if arr.ndim != 2 or not np.issubdtype(arr.dtype, np.floating):
-            raise LogError(path, f"depth .npy must be a 2-D float array, got {arr.dtype} {arr.shape}")
+            raise LogError(
+                path, f"depth .npy must be a 2-D float array, got {arr.dtype} {arr.shape}"
+            )
         d = arr.astype(np.float32, copy=True)
         d[~(d > 0) | ~np.isfinite(d)] = np.nan
         return d
@@ -118,7 +120,9 @@ def read_depth(path: Path, encoding: str, scale: float) -> NDArray[np.float32]:
     if raw is None:
         raise LogError(path, "not a readable depth image")
     if raw.ndim != 2 or raw.dtype != np.uint16:
-        raise LogError(path, f"png16 depth must be single-channel uint16, got {raw.dtype} {raw.shape}")
+        raise LogError(
+            path, f"png16 depth must be single-channel uint16, got {raw.dtype} {raw.shape}"
+        )
     d = raw.astype(np.float32) * np.float32(scale)
     d[raw == 0] = np.nan
     return d

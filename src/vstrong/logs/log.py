@@ -59,12 +59,16 @@ class ValidationReport:
 
 def _resolve_inside(root: Path, rel: str, table: Path, line: int | None, what: str) -> Path:
     if os.path.isabs(rel):
-        raise PathOutsideLogError(table, f"{what} path {rel!r} is absolute; paths are relative to the log folder", line)
+        raise PathOutsideLogError(
+            table, f"{what} path {rel!r} is absolute; paths are relative to the log folder", line
+        )
     path = (root / rel).resolve()
     try:
         path.relative_to(root.resolve())
     except ValueError:
-        raise PathOutsideLogError(table, f"{what} path {rel!r} points outside the log folder", line) from None
+        raise PathOutsideLogError(
+            table, f"{what} path {rel!r} points outside the log folder", line
+        ) from None
     return path
 
 
@@ -75,8 +79,14 @@ class Log:
     column) as a :class:`Frame`; ``len(log)`` the number of frames.
     """
 
-    def __init__(self, root: Path, meta: LogMeta, records: list[FrameRecord],
-                 pose_times: NDArray[np.float64], poses: NDArray[np.float64]) -> None:
+    def __init__(
+        self,
+        root: Path,
+        meta: LogMeta,
+        records: list[FrameRecord],
+        pose_times: NDArray[np.float64],
+        poses: NDArray[np.float64],
+    ) -> None:
         self.root = root
         self.meta = meta
         self.records = records
@@ -142,7 +152,9 @@ class Log:
         if self.meta.bev_map is not None:
             p = _resolve_inside(self.root, self.meta.bev_map, meta_path, None, "bev_map")
             if not p.is_file():
-                raise MissingFileError(meta_path, f"bev_map file {self.meta.bev_map!r} does not exist")
+                raise MissingFileError(
+                    meta_path, f"bev_map file {self.meta.bev_map!r} does not exist"
+                )
 
     # -- frames --------------------------------------------------------------------
     def __len__(self) -> int:
@@ -180,8 +192,11 @@ class Log:
 
     def load_depth(self, i: int) -> NDArray[np.float32]:
         """(H, W) float32 depth of frame position i, metres, NaN unknown."""
-        return read_depth(self._path(self.records[self._position(i)].depth),
-                          self.meta.depth.encoding, self.meta.depth.scale)
+        return read_depth(
+            self._path(self.records[self._position(i)].depth),
+            self.meta.depth.encoding,
+            self.meta.depth.scale,
+        )
 
     def load_label(self, i: int) -> NDArray[np.integer] | None:
         """(H, W) class ids of frame position i, or None when the log has no labels."""
@@ -238,10 +253,10 @@ class Log:
             "duration_s": round(duration, 3),
             "frame_rate_hz": round(1.0 / float(np.median(frame_dt)), 3) if frame_dt.size else None,
             "pose_rate_hz": round(1.0 / float(np.median(pose_dt)), 3) if pose_dt.size else None,
-            "poses": int(len(self.pose_times)),
+            "poses": len(self.pose_times),
             "path_length_m": round(path_len, 2),
             "camera": f"{cam.width}x{cam.height} fx={cam.fx:.1f} fy={cam.fy:.1f}"
-                      + (" distorted" if cam.has_distortion else ""),
+            + (" distorted" if cam.has_distortion else ""),
             "depth": self.meta.depth.encoding,
             "labels": self.has_labels,
             "classes": len(self.meta.ontology.classes),

@@ -20,9 +20,18 @@ from vstrong.logs.errors import MissingFileError, PoseError, TableError, Timesta
 FRAME_COLUMNS = ("index", "timestamp", "image", "depth", "label")
 POSE_COLUMNS = (
     "timestamp",
-    "r00", "r01", "r02", "tx",
-    "r10", "r11", "r12", "ty",
-    "r20", "r21", "r22", "tz",
+    "r00",
+    "r01",
+    "r02",
+    "tx",
+    "r10",
+    "r11",
+    "r12",
+    "ty",
+    "r20",
+    "r21",
+    "r22",
+    "tz",
 )
 # Rotations written by other tools (float32 SLAM output, say) are orthonormal to ~1e-6.
 ROTATION_TOLERANCE = 1e-4
@@ -92,8 +101,11 @@ def read_frames_csv(path: Path) -> list[FrameRecord]:
             )
         if not row[2].strip() or not row[3].strip():
             raise TableError(path, "image and depth paths are required", line)
-        records.append(FrameRecord(index, timestamp, row[2].strip(), row[3].strip(),
-                                   row[4].strip() or None, line))
+        records.append(
+            FrameRecord(
+                index, timestamp, row[2].strip(), row[3].strip(), row[4].strip() or None, line
+            )
+        )
     if not records:
         raise TableError(path, "frame table has no frames")
     return records
@@ -127,7 +139,9 @@ def read_poses_csv(path: Path) -> tuple[NDArray[np.float64], NDArray[np.float64]
                 continue
             parts = text.split(",")
             if len(parts) != len(POSE_COLUMNS):
-                raise TableError(path, f"expected {len(POSE_COLUMNS)} columns, got {len(parts)}", i) from None
+                raise TableError(
+                    path, f"expected {len(POSE_COLUMNS)} columns, got {len(parts)}", i
+                ) from None
             try:
                 [float(p) for p in parts]
             except ValueError:
@@ -147,14 +161,17 @@ def read_poses_csv(path: Path) -> tuple[NDArray[np.float64], NDArray[np.float64]
     if order.size:
         i = order[0] + 1
         kind = "duplicate" if t[i] == t[i - 1] else "decreasing"
-        raise TimestampError(path, f"{kind} pose timestamp {t[i]:.9f}; timestamps must strictly increase", line_of[i])
+        raise TimestampError(
+            path, f"{kind} pose timestamp {t[i]:.9f}; timestamps must strictly increase", line_of[i]
+        )
     m = data[:, 1:].reshape(-1, 3, 4)
     T = make_se3(m[:, :, :3], m[:, :, 3])
     err = rigidity_error(T)
     bad = np.nonzero(err > ROTATION_TOLERANCE)[0]
     if bad.size:
         raise PoseError(
-            path, f"rotation is not orthonormal (error {err[bad[0]]:.2e} > {ROTATION_TOLERANCE:g})",
+            path,
+            f"rotation is not orthonormal (error {err[bad[0]]:.2e} > {ROTATION_TOLERANCE:g})",
             line_of[bad[0]],
         )
     return t, T

@@ -34,8 +34,13 @@ class LogWriter:
     ``overwrite=True``. On error the partial folder is deleted.
     """
 
-    def __init__(self, path: str | os.PathLike[str], meta: LogMeta, overwrite: bool = False,
-                 image_format: Literal["png", "jpg"] = "png") -> None:
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        meta: LogMeta,
+        overwrite: bool = False,
+        image_format: Literal["png", "jpg"] = "png",
+    ) -> None:
         self.path = Path(path)
         self.meta = meta
         self.overwrite = overwrite
@@ -53,8 +58,12 @@ class LogWriter:
         self._tmp = Path(tempfile.mkdtemp(prefix=f".{self.path.name}.tmp-", dir=self.path.parent))
         return self
 
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
         assert self._tmp is not None
         try:
             if exc_type is None:
@@ -71,19 +80,24 @@ class LogWriter:
             raise RuntimeError("LogWriter is used outside its with-block")
         return self._tmp
 
-    def add_frame(self, timestamp: float, image: ArrayLike, depth: ArrayLike,
-                  label: ArrayLike | None = None) -> None:
+    def add_frame(
+        self, timestamp: float, image: ArrayLike, depth: ArrayLike, label: ArrayLike | None = None
+    ) -> None:
         """Add a frame: (H, W, 3) uint8 RGB, (H, W) depth metres (NaN unknown), optional
         (H, W) integer labels. Timestamps must strictly increase."""
         cam = self.meta.camera
         image, depth = np.asarray(image), np.asarray(depth)
         want = (cam.height, cam.width)
         if image.shape != (*want, 3) or image.dtype != np.uint8:
-            raise ValueError(f"image must be uint8 {want[0]}x{want[1]}x3, got {image.dtype} {image.shape}")
+            raise ValueError(
+                f"image must be uint8 {want[0]}x{want[1]}x3, got {image.dtype} {image.shape}"
+            )
         if depth.shape != want:
             raise ValueError(f"depth must be {want}, got {depth.shape}")
         if self._records and not timestamp > self._records[-1].timestamp:
-            raise ValueError(f"timestamp {timestamp} does not increase (last {self._records[-1].timestamp})")
+            raise ValueError(
+                f"timestamp {timestamp} does not increase (last {self._records[-1].timestamp})"
+            )
         n = len(self._records)
         stem = f"{n:06d}"
         img_rel = f"images/{stem}.{self.image_format}"
@@ -91,7 +105,9 @@ class LogWriter:
         atomic_write_bytes(self.folder / img_rel, data)
         if self.meta.depth.encoding == "png16":
             depth_rel = f"depth/{stem}.png"
-            atomic_write_bytes(self.folder / depth_rel, encode_depth_png16(depth, self.meta.depth.scale))
+            atomic_write_bytes(
+                self.folder / depth_rel, encode_depth_png16(depth, self.meta.depth.scale)
+            )
         else:
             depth_rel = f"depth/{stem}.npy"
             self._save_npy(self.folder / depth_rel, np.asarray(depth, dtype=np.float32))
@@ -99,7 +115,9 @@ class LogWriter:
         if label is not None:
             label = np.asarray(label)
             if label.shape != want or not np.issubdtype(label.dtype, np.integer):
-                raise ValueError(f"label must be an integer {want} array, got {label.dtype} {label.shape}")
+                raise ValueError(
+                    f"label must be an integer {want} array, got {label.dtype} {label.shape}"
+                )
             label_rel = f"labels/{stem}.png"
             dtype = np.uint8 if label.max(initial=0) < 256 else np.uint16
             atomic_write_bytes(self.folder / label_rel, encode_png(label.astype(dtype)))

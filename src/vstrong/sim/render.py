@@ -22,6 +22,7 @@ from vstrong.sim.world import CHUNK, World
 
 FloatArray = NDArray[np.float64]
 NEAR = 0.05
+SHADE_BLOCK = 16384  # pixels shaded at once
 HOOD_MATERIAL = Material(
     color=(38, 44, 40), color2=(58, 64, 60), texture="smooth", texture_scale=3.0, contrast=0.3
 )
@@ -65,11 +66,19 @@ def hood_triangles(vehicle: VehicleGeometry, x_start: float) -> FloatArray:
 
 
 def _xform(p: FloatArray, R: FloatArray, t: FloatArray | None = None) -> FloatArray:
-    """R p + t for points (..., 3) (numpy's matmul is ~30x slower with a transposed view)."""
+    """R p + t for points (..., 3).
+
+    In blocks of rows with a contiguous R^T: numpy's matmul is ~30x slower with a
+    transposed view, and large blocks fall out of the cache."""
     shp = p.shape
-    out = np.ascontiguousarray(p).reshape(-1, 3) @ np.ascontiguousarray(np.asarray(R).T)
-    if t is not None:
-        out += t
+    flat = np.ascontiguousarray(p).reshape(-1, 3)
+    Rt = np.ascontiguousarray(np.asarray(R, dtype=flat.dtype).T)
+    out = np.empty_like(flat)
+    for b0 in range(0, len(flat), SHADE_BLOCK):
+        blk = flat[b0 : b0 + SHADE_BLOCK] @ Rt
+        if t is not None:
+            blk += t
+        out[b0 : b0 + SHADE_BLOCK] = blk
     return out.reshape(shp)
 
 
@@ -287,7 +296,7 @@ class Renderer:
         """Render one frame at vehicle pose T_world_vehicle (4, 4).
 
         Thread-safe: reads the renderer's state only (frames can render in parallel)."""
-        world, cam, spec = self.world, self.camera, self.world.spec
+        spec = self.world.spec
         T_wc = np.asarray(T_world_vehicle, dtype=np.float64) @ self.T_vehicle_camera
         wbuf, src, oidx, n_ter, n_obj = self.rasterise(T_wc)
         H, W = wbuf.shape
@@ -300,9 +309,45 @@ class Renderer:
         flat_src = src.reshape(-1)
         zf = z.reshape(-1)
         rays = self.rays.reshape(-1, 3)
-        Rwc, twc = T_wc[:3, :3], T_wc[:3, 3]
+        Rwc = T_wc[:3, :3]
 
-        surf = np.nonzero(flat_src >= 0)[0]
+        colour = np.empty((H * W, 3), np.float32)
+        label = np.full(H * W, SKY, np.uint8)
+        surf_all = np.nonzero(flat_src >= 0)[0]
+        # Shade in blocks of pixels: the temporaries then stay in cache, which matters
+        # more than anything else at 640x480 (elementwise, so the result is the same).
+        for b0 in range(0, len(surf_all), SHADE_BLOCK):
+            surf = surf_all[b0 : b0 + SHADE_BLOCK]
+            colour[surf], label[surf] = self._shade(surf, flat_src, zf, T_wc, oidx, n_ter, n_obj)
+        # Sky.
+        sky = np.nonzero(flat_src < 0)[0]
+        d = _xform(np.take(rays, sky, axis=0), Rwc)
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        colour[sky] = self._sky(d)
+        q = np.clip((colour * np.float32(4095.0)).astype(np.int32), 0, 4095)
+        rgb = _SRGB_LUT[q].reshape(H, W, 3)
+        if self.noise_field is not None:
+            r = np.random.default_rng(frame_seed)
+            oy, ox = (int(v) for v in r.integers(0, 32, 2))
+            rgb = np.clip(
+                rgb.astype(np.int16) + self.noise_field[oy : oy + H, ox : ox + W], 0, 255
+            ).astype(np.uint8)
+        return RenderOutput(rgb=rgb, depth=z.astype(np.float32), label=label.reshape(H, W))
+
+    def _shade(
+        self,
+        surf: NDArray[np.int64],
+        flat_src: NDArray[np.int64],
+        zf: FloatArray,
+        T_wc: FloatArray,
+        oidx: NDArray[np.int64],
+        n_ter: int,
+        n_obj: int,
+    ) -> tuple[NDArray[np.float32], NDArray[np.uint8]]:
+        """Linear colour (N, 3) and class (N,) of the surface pixels ``surf`` (flat indices)."""
+        world, cam, spec = self.world, self.camera, self.world.spec
+        rays = self.rays.reshape(-1, 3)
+        Rwc, twc = T_wc[:3, :3], T_wc[:3, 3]
         rays_s = np.take(rays, surf, axis=0)
         z_s = np.take(zf, surf)
         p_cam = rays_s * z_s[:, None]
@@ -363,24 +408,7 @@ class Renderer:
             c[hp] += 0.08 * self.haze_lin[None]
         fog = (1.0 - np.exp(-(z_s / inv_norm) / spec.haze.distance)).astype(np.float32)[:, None]
         c += (self.haze_lin[None] - c) * fog
-        colour = np.empty((H * W, 3), np.float32)
-        colour[surf] = c
-        label = np.full(H * W, SKY, np.uint8)
-        label[surf] = cls.astype(np.uint8)
-        # Sky.
-        sky = np.nonzero(flat_src < 0)[0]
-        d = _xform(np.take(rays, sky, axis=0), Rwc)
-        d /= np.linalg.norm(d, axis=1, keepdims=True)
-        colour[sky] = self._sky(d)
-        q = np.clip((colour * np.float32(4095.0)).astype(np.int32), 0, 4095)
-        rgb = _SRGB_LUT[q].reshape(H, W, 3)
-        if self.noise_field is not None:
-            r = np.random.default_rng(frame_seed)
-            oy, ox = (int(v) for v in r.integers(0, 32, 2))
-            rgb = np.clip(
-                rgb.astype(np.int16) + self.noise_field[oy : oy + H, ox : ox + W], 0, 255
-            ).astype(np.uint8)
-        return RenderOutput(rgb=rgb, depth=z.astype(np.float32), label=label.reshape(H, W))
+        return c, cls.astype(np.uint8)
 
     def _sky(self, d: FloatArray) -> FloatArray:
         li = self.world.spec.lighting

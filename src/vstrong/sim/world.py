@@ -32,6 +32,7 @@ FloatArray = NDArray[np.float64]
 CHUNK = 16  # terrain cells per chunk side (culling unit)
 VEHICLE_HEIGHT = 2.5  # object parts below this height above their base are obstacles
 START_BACK = 30.0  # metres of guide curve behind the start (visible terrain behind)
+EDGE_JITTER = 0.25  # metres: how ragged ground-layer edges are in the images
 
 
 def smooth_noise(
@@ -194,32 +195,30 @@ class World:
     on the ground grid, so the renderer samples everything with one lookup."""
 
     def ground_sample(self, xy: FloatArray) -> tuple[NDArray[np.int64], FloatArray, FloatArray]:
-        """Top ground layer (N,), sun visibility (N,) and terrain normal (N, 3) at points (N, 2)."""
+        """Top ground layer (N,), sun visibility (N,) and terrain normal (N, 3) at world
+        points (N, 2).
+
+        Layer edges are roughened by a fine texture (up to EDGE_JITTER metres), as grass
+        straggles over a trail's edge; the BEV map classifies its cell centres without
+        that sub-cell detail (all ground classes are traversable, so lethal cells agree).
+        """
         g = bilinear_rows(self.ground_stack, self.ground_grid.world_to_continuous(xy))
         L = self.ground_fields.shape[0]
         layer = np.zeros(len(xy), dtype=np.int64)
-        for k in range(L):
-            layer[g[:, k] > 0] = k + 1
+        if L:
+            from vstrong.sim import textures
+
+            one = np.ones(len(xy), np.float32)
+            jitter = (
+                EDGE_JITTER
+                * 2.0
+                * (textures.sample("dirt", xy[:, 0] / 0.7, xy[:, 1] / 0.7, one) - 0.5)
+            )
+            for k in range(L):
+                layer[g[:, k] + jitter > 0] = k + 1
         nxy = g[:, L + 1 : L + 3].astype(np.float64)
         nz = np.sqrt(np.clip(1.0 - (nxy * nxy).sum(1), 0.01, 1.0))
         return layer, g[:, L].astype(np.float64), np.concatenate([nxy, nz[:, None]], 1)
-
-    def ground_layer_at(self, xy: FloatArray) -> tuple[NDArray[np.int64], FloatArray]:
-        """Top ground layer index (N,) at world points (N, 2), and its field value (N,)
-        (metres-like distance inside its patch; small near an edge)."""
-        rc = self.ground_grid.world_to_continuous(xy)
-        f = (
-            bilinear(self.ground_fields, rc)
-            if self.ground_fields.shape[0]
-            else np.zeros((0, len(xy)))
-        )
-        layer = np.zeros(len(xy), dtype=np.int64)
-        edge = np.full(len(xy), 10.0)
-        for k in range(f.shape[0]):
-            on = f[k] > 0
-            layer[on] = k + 1
-            edge[on] = f[k][on]
-        return layer, edge
 
 
 # -- meshes ----------------------------------------------------------------------------

@@ -59,10 +59,20 @@ class PreparedLog:
     """Skipped frames by reason."""
 
 
-def prepare_log(log: Log, labels: LabelConfig, feature_key: str, width: int, height: int,
-                encoder: torch.nn.Module, device: str, cache_dir: Path | None,
-                ctx: DistContext, max_frames: int | None = None,
-                frames: list[int] | None = None, progress: bool = True) -> PreparedLog:
+def prepare_log(
+    log: Log,
+    labels: LabelConfig,
+    feature_key: str,
+    width: int,
+    height: int,
+    encoder: torch.nn.Module,
+    device: str,
+    cache_dir: Path | None,
+    ctx: DistContext,
+    max_frames: int | None = None,
+    frames: list[int] | None = None,
+    progress: bool = True,
+) -> PreparedLog:
     """Labels and features for one log, computed on demand (sharded over ranks) and cached.
 
     Args:
@@ -72,25 +82,36 @@ def prepare_log(log: Log, labels: LabelConfig, feature_key: str, width: int, hei
     positions = list(range(len(log))) if frames is None else list(frames)
     label_cache = None if cache_dir is None else cache_dir
     # Each rank labels its shard; then every rank reads the full, now cached, set.
-    ensure_labels(log, labels, cache_dir=label_cache, progress=progress and ctx.is_main,
-                  indices=ctx.shard(positions))
+    ensure_labels(
+        log,
+        labels,
+        cache_dir=label_cache,
+        progress=progress and ctx.is_main,
+        indices=ctx.shard(positions),
+    )
     ctx.barrier()
     labelset = ensure_labels(log, labels, cache_dir=label_cache, progress=False, indices=positions)
     usable = [p for p in positions if labelset.labels.get(p) is not None]
     usable = evenly_spaced(usable, max_frames)
     cache = FeatureCache(log, feature_key, cache_dir)
-    cache.ensure(encoder, usable, width, height, device=device, ctx=ctx,
-                 progress=progress and ctx.is_main)
+    cache.ensure(
+        encoder, usable, width, height, device=device, ctx=ctx, progress=progress and ctx.is_main
+    )
     cam = log.meta.camera
     sx, sy = width / cam.width, height / cam.height
     samples = []
     for p in usable:
         fl = labelset.labels[p]
-        samples.append(Sample(
-            cache=cache, position=p,
-            traj_pos=scale_uv(fl.traj_pos, sx, sy), traj_neg=scale_uv(fl.traj_neg, sx, sy),
-            mask_pos=scale_uv(fl.mask_pos, sx, sy), mask_neg=scale_uv(fl.mask_neg, sx, sy),
-        ))
+        samples.append(
+            Sample(
+                cache=cache,
+                position=p,
+                traj_pos=scale_uv(fl.traj_pos, sx, sy),
+                traj_neg=scale_uv(fl.traj_neg, sx, sy),
+                mask_pos=scale_uv(fl.mask_pos, sx, sy),
+                mask_neg=scale_uv(fl.mask_neg, sx, sy),
+            )
+        )
     skipped: dict[str, int] = {}
     for p in positions:
         reason = labelset.skipped.get(p)

@@ -32,10 +32,14 @@ def resize_for_model(image: np.ndarray, width: int, height: int) -> np.ndarray:
     if image.shape[1] == width and image.shape[0] == height:
         return image
     shrink = image.shape[1] > width
-    return cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+    return cv2.resize(
+        image, (width, height), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR
+    )
 
 
-def to_input_tensor(images: Sequence[np.ndarray], encoder: Encoder, width: int, height: int) -> torch.Tensor:
+def to_input_tensor(
+    images: Sequence[np.ndarray], encoder: Encoder, width: int, height: int
+) -> torch.Tensor:
     """uint8 images (H, W, 3) -> normalised (B, 3, height, width) float32."""
     batch = np.stack([resize_for_model(im, width, height) for im in images])
     x = torch.from_numpy(batch).permute(0, 3, 1, 2).float().div_(255.0)
@@ -69,21 +73,39 @@ class FeatureCache:
         try:
             tensors = st_load(p.read_bytes())
         except (OSError, SafetensorError) as e:
-            raise RuntimeError(f"{p}: unreadable feature cache file ({e}); delete it and rerun") from e
+            raise RuntimeError(
+                f"{p}: unreadable feature cache file ({e}); delete it and rerun"
+            ) from e
         return [tensors[f"s{i}"].float() for i in range(len(tensors))]
 
     def store(self, position: int, features: Sequence[torch.Tensor]) -> None:
-        data = {f"s{i}": f.detach().to("cpu", torch.float16).contiguous() for i, f in enumerate(features)}
+        data = {
+            f"s{i}": f.detach().to("cpu", torch.float16).contiguous()
+            for i, f in enumerate(features)
+        }
         atomic_write_bytes(self.path(position), st_save(data))
 
-    def ensure(self, encoder: Encoder, positions: Sequence[int], width: int, height: int,
-               device: str = "cpu", batch_size: int = 4, ctx: DistContext | None = None,
-               progress: bool = True) -> None:
+    def ensure(
+        self,
+        encoder: Encoder,
+        positions: Sequence[int],
+        width: int,
+        height: int,
+        device: str = "cpu",
+        batch_size: int = 4,
+        ctx: DistContext | None = None,
+        progress: bool = True,
+    ) -> None:
         """Compute the missing features of ``positions`` (this rank's shard of them)."""
         ctx = ctx or DistContext()
         todo = [p for p in ctx.shard(list(positions)) if not self.has(p)]
-        bar = tqdm(total=len(todo), desc=f"features {self.log.root.name}", unit="frame",
-                   disable=not progress or not todo, leave=False)
+        bar = tqdm(
+            total=len(todo),
+            desc=f"features {self.log.root.name}",
+            unit="frame",
+            disable=not progress or not todo,
+            leave=False,
+        )
         encoder = encoder.to(device)
         for start in range(0, len(todo), batch_size):
             chunk = todo[start : start + batch_size]

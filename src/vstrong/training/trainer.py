@@ -67,8 +67,9 @@ def batches(order: list[int], batch_size: int, world_size: int) -> list[list[int
     return out
 
 
-def frame_loss(dense: torch.Tensor, s: Sample, width: int, height: int, tau: float,
-               mask_weight: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+def frame_loss(
+    dense: torch.Tensor, s: Sample, width: int, height: int, tau: float, mask_weight: float
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
     """Loss of one frame from its decoded (1, D, h, w) map: (total, traj, mask or None)."""
     parts = [s.traj_pos, s.traj_neg, s.mask_pos, s.mask_neg]
     uv = torch.cat(parts).to(dense.device)
@@ -91,8 +92,11 @@ def _state_bytes(optimizer: torch.optim.Optimizer, step: int) -> bytes:
                 tensors[f"{pid}.{k}"] = v.detach().cpu().contiguous()
             else:
                 scalars.setdefault(str(pid), {})[k] = float(v)
-    meta = {"step": str(step), "scalars": json.dumps(scalars),
-            "param_groups": json.dumps(sd["param_groups"])}
+    meta = {
+        "step": str(step),
+        "scalars": json.dumps(scalars),
+        "param_groups": json.dumps(sd["param_groups"]),
+    }
     return st_save(tensors, metadata=meta)
 
 
@@ -104,7 +108,9 @@ def _load_state(path: Path, optimizer: torch.optim.Optimizer) -> int:
         with safe_open(str(path), framework="pt") as f:
             meta = f.metadata()
     except (OSError, SafetensorError) as e:
-        raise RuntimeError(f"{path}: unreadable training state ({e}); delete the run's state/ folder to restart") from e
+        raise RuntimeError(
+            f"{path}: unreadable training state ({e}); delete the run's state/ folder to restart"
+        ) from e
     scalars = json.loads(meta["scalars"])
     state: dict[int, dict[str, torch.Tensor]] = {}
     for key, v in data.items():
@@ -127,10 +133,17 @@ def _read_metrics(path: Path, upto: int) -> list[str]:
     return lines
 
 
-def train(config: TrainConfig, logs: Sequence[str | Path | Log], out: str | Path,
-          model: TraversabilityModel | None = None, frames: dict[int, list[int]] | None = None,
-          resume: bool = True, progress: bool = True, stop_after: int | None = None,
-          ctx: DistContext | None = None) -> TrainResult:
+def train(
+    config: TrainConfig,
+    logs: Sequence[str | Path | Log],
+    out: str | Path,
+    model: TraversabilityModel | None = None,
+    frames: dict[int, list[int]] | None = None,
+    resume: bool = True,
+    progress: bool = True,
+    stop_after: int | None = None,
+    ctx: DistContext | None = None,
+) -> TrainResult:
     """Train (or continue training) a traversability model and write the run folder.
 
     Args:
@@ -165,10 +178,22 @@ def train(config: TrainConfig, logs: Sequence[str | Path | Log], out: str | Path
 
     prepared: list[PreparedLog] = []
     for li, log in enumerate(opened):
-        prepared.append(prepare_log(
-            log, config.labels, key, width, height, model.encoder, config.device,
-            config.cache_dir, ctx, max_frames=config.max_frames,
-            frames=None if frames is None else frames.get(li), progress=progress))
+        prepared.append(
+            prepare_log(
+                log,
+                config.labels,
+                key,
+                width,
+                height,
+                model.encoder,
+                config.device,
+                config.cache_dir,
+                ctx,
+                max_frames=config.max_frames,
+                frames=None if frames is None else frames.get(li),
+                progress=progress,
+            )
+        )
     samples = [s for p in prepared for s in p.samples]
     skipped: dict[str, int] = {}
     for p in prepared:
@@ -191,12 +216,17 @@ def train(config: TrainConfig, logs: Sequence[str | Path | Log], out: str | Path
     config_text = config.to_yaml()
     start_step = 0
     if resume and (state_dir / "trainer.safetensors").is_file():
-        saved = (state_dir / "config.yaml").read_text() if (state_dir / "config.yaml").is_file() else ""
+        saved = (
+            (state_dir / "config.yaml").read_text() if (state_dir / "config.yaml").is_file() else ""
+        )
         if saved != config_text:
             raise ValueError(
-                f"{out} holds a run with a different config; use another --out or delete {state_dir}"
+                f"{out} holds a run with a different config; "
+                f"use another --out or delete {state_dir}"
             )
-        restored = load_model(state_dir, encoder_weights=mc.encoder_weights, expect_encoder=mc.encoder)
+        restored = load_model(
+            state_dir, encoder_weights=mc.encoder_weights, expect_encoder=mc.encoder
+        )
         model.decoder.load_state_dict(restored.decoder.state_dict())
         model.z.copy_(restored.z)
         model.z_initialised.copy_(restored.z_initialised)
@@ -205,8 +235,9 @@ def train(config: TrainConfig, logs: Sequence[str | Path | Log], out: str | Path
 
     plan: list[tuple[int, list[int]]] = []
     for epoch in range(config.optim.epochs):
-        for b in batches(epoch_order(len(samples), config.seed, epoch), config.optim.batch_size,
-                         ctx.world_size):
+        for b in batches(
+            epoch_order(len(samples), config.seed, epoch), config.optim.batch_size, ctx.world_size
+        ):
             plan.append((epoch, b))
     total_steps = len(plan)
 
@@ -221,18 +252,27 @@ def train(config: TrainConfig, logs: Sequence[str | Path | Log], out: str | Path
     if ctx.is_main:
         out.mkdir(parents=True, exist_ok=True)
         atomic_write_text(out / "config.yaml", config_text)
-    bar = tqdm(total=total_steps, initial=start_step, desc="train", unit="step",
-               disable=not progress or not ctx.is_main)
+    bar = tqdm(
+        total=total_steps,
+        initial=start_step,
+        desc="train",
+        unit="step",
+        disable=not progress or not ctx.is_main,
+    )
     last_loss = float("nan")
     model.decoder.train()
     for step in range(start_step, total_steps):
         epoch, batch = plan[step]
         local = [samples[i] for i in batch[ctx.rank :: ctx.world_size]]
-        feats = [torch.stack(level).to(config.device)
-                 for level in zip(*(s.cache.load(s.position) for s in local), strict=True)]
+        feats = [
+            torch.stack(level).to(config.device)
+            for level in zip(*(s.cache.load(s.position) for s in local), strict=True)
+        ]
         dense = decoder(feats)
-        losses = [frame_loss(dense[j : j + 1], s, width, height, config.loss.tau,
-                             config.loss.mask_weight) for j, s in enumerate(local)]
+        losses = [
+            frame_loss(dense[j : j + 1], s, width, height, config.loss.tau, config.loss.mask_weight)
+            for j, s in enumerate(local)
+        ]
         loss = torch.stack([t for t, _, _ in losses]).mean()
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -244,23 +284,33 @@ def train(config: TrainConfig, logs: Sequence[str | Path | Log], out: str | Path
             pos_sum = torch.zeros(model.z.shape[0], device=dense.device)
             count = torch.zeros((), device=dense.device)
             for j, s in enumerate(local):
-                f = sample_points(dense[j : j + 1].detach(), s.traj_pos[None].to(dense.device),
-                                  (width, height))[0]
+                f = sample_points(
+                    dense[j : j + 1].detach(), s.traj_pos[None].to(dense.device), (width, height)
+                )[0]
                 pos_sum += f.sum(0)
                 count += f.shape[0]
-            stats = torch.cat([pos_sum, count[None],
-                               torch.stack([loss.detach(),
-                                            torch.stack([t for _, t, _ in losses]).mean().detach()])])
+            stats = torch.cat(
+                [
+                    pos_sum,
+                    count[None],
+                    torch.stack(
+                        [loss.detach(), torch.stack([t for _, t, _ in losses]).mean().detach()]
+                    ),
+                ]
+            )
             ctx.all_reduce_sum(stats)
             z_before = model.z.clone()
             model.update_z((stats[:-3] / stats[-3].clamp_min(1))[None])
             last_loss = float(stats[-2] / ctx.world_size)
         masks = [m for _, _, m in losses if m is not None]
         record = {
-            "step": step + 1, "epoch": epoch, "loss": round(last_loss, 6),
+            "step": step + 1,
+            "epoch": epoch,
+            "loss": round(last_loss, 6),
             "loss_traj": round(float(stats[-1] / ctx.world_size), 6),
-            "loss_mask": round(float(torch.stack(masks).mean()), 6) if masks else None,
-            "frames": len(batch), "z_change": round(float((model.z - z_before).norm()), 8),
+            "loss_mask": round(float(torch.stack(masks).detach().mean()), 6) if masks else None,
+            "frames": len(batch),
+            "z_change": round(float((model.z - z_before).norm()), 8),
         }
         metric_lines.append(json.dumps(record))
         bar.update(1)
@@ -278,14 +328,21 @@ def train(config: TrainConfig, logs: Sequence[str | Path | Log], out: str | Path
         atomic_write_text(metrics_path, "".join(line + "\n" for line in metric_lines))
     model.decoder.eval()
     n_frames = len(samples)
-    result = TrainResult(out, total_steps, n_frames, skipped, last_loss, start_step,
-                         time.perf_counter() - t_start)
+    result = TrainResult(
+        out, total_steps, n_frames, skipped, last_loss, start_step, time.perf_counter() - t_start
+    )
     if ctx.is_main:
         save_model(model, out, config.to_dict())
-        summary = {"steps": total_steps, "frames": n_frames, "skipped": skipped,
-                   "final_loss": last_loss, "resumed_from": start_step,
-                   "seconds": round(result.seconds, 2),
-                   "logs": [str(lg.root) for lg in opened], "world_size": ctx.world_size}
+        summary = {
+            "steps": total_steps,
+            "frames": n_frames,
+            "skipped": skipped,
+            "final_loss": last_loss,
+            "resumed_from": start_step,
+            "seconds": round(result.seconds, 2),
+            "logs": [str(lg.root) for lg in opened],
+            "world_size": ctx.world_size,
+        }
         atomic_write_text(out / "train_summary.json", json.dumps(summary, indent=2))
     ctx.barrier()
     return result
@@ -299,8 +356,15 @@ def load_run_config(run: str | Path) -> TrainConfig:
     return config_from_dict(yaml.safe_load(path.read_text()))
 
 
-def adapt(checkpoint: str | Path, log: str | Path | Log, out: str | Path, frames: int = 10,
-          epochs: int = 2, lr: float | None = None, progress: bool = True) -> TrainResult:
+def adapt(
+    checkpoint: str | Path,
+    log: str | Path | Log,
+    out: str | Path,
+    frames: int = 10,
+    epochs: int = 2,
+    lr: float | None = None,
+    progress: bool = True,
+) -> TrainResult:
     """Few-shot adaptation (paper: 10 frames, 2 epochs): continue training a model on a
     few evenly spaced labelled frames of a new log. The traversability vector z continues
     from the checkpoint's EMA; the optimiser starts fresh.
@@ -310,8 +374,11 @@ def adapt(checkpoint: str | Path, log: str | Path | Log, out: str | Path, frames
     if lr is not None:
         config.optim.lr = lr
     config.max_frames = frames
-    model = load_model(Path(checkpoint), encoder_weights=config.model.encoder_weights,
-                       expect_encoder=config.model.encoder)
+    model = load_model(
+        Path(checkpoint),
+        encoder_weights=config.model.encoder_weights,
+        expect_encoder=config.model.encoder,
+    )
     if not math.isfinite(frames) or frames <= 0:
         raise ValueError(f"frames must be positive, got {frames}")
     return train(config, [log], out, model=model, resume=True, progress=progress)

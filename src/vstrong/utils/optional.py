@@ -6,10 +6,12 @@ import importlib
 from importlib.metadata import PackageNotFoundError, version
 from types import ModuleType
 
+from vstrong.utils.errors import UserError
+
 EXTRAS = {"transformers": "hf", "rosbags": "ros", "onnxruntime": "onnx", "onnx": "onnx"}
 
 
-class MissingDependencyError(ImportError):
+class MissingDependencyError(UserError, ImportError):
     """An optional dependency is not installed."""
 
 

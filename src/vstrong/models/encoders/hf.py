@@ -70,7 +70,8 @@ class SamEncoder(Encoder):
         super().__init__()
         transformers = require("transformers", f"the {name} encoder")
         folder = weights_folder(name, weights)
-        sam = transformers.SamModel.from_pretrained(str(folder))
+        # .float(): transformers may keep a half-precision checkpoint's dtype
+        sam = transformers.SamModel.from_pretrained(str(folder)).float()
         self.vision = sam.vision_encoder
         cfg = self.vision.config
         self.image_size = int(cfg.image_size)
@@ -110,7 +111,7 @@ class Dinov2Encoder(Encoder):
         super().__init__()
         transformers = require("transformers", f"the {name} encoder")
         folder = weights_folder(name, weights)
-        self.vit = transformers.Dinov2Model.from_pretrained(str(folder))
+        self.vit = transformers.Dinov2Model.from_pretrained(str(folder)).float()
         cfg = self.vit.config
         self.patch = int(cfg.patch_size)
         mean, std = _normalisation(folder)

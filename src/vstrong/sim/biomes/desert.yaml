@@ -34,7 +34,7 @@ objects:
     radius: [0.5, 1.1]
     clumping: 0.3
     path_side: 1.5
-    material: {color: [62, 72, 36], color2: [122, 128, 70], texture: leaves, texture_scale: 0.5, contrast: 1.4}
+    material: {color: [62, 72, 36], color2: [122, 128, 70], texture: leaves, texture_scale: 0.9, contrast: 2.0}
   - kind: cactus
     density: 0.4
     height: [1.5, 3.5]
@@ -46,7 +46,7 @@ objects:
     height: [3.5, 7.0]
     radius: [1.2, 2.5]
     clumping: 0.5
-    material: {color: [58, 78, 40], color2: [120, 140, 70], texture: leaves, texture_scale: 0.4, contrast: 1.5}
+    material: {color: [58, 78, 40], color2: [120, 140, 70], texture: leaves, texture_scale: 0.7, contrast: 2.0}
     trunk: {color: [82, 70, 58], color2: [138, 120, 100], texture: bark, texture_scale: 0.6, contrast: 1.2}
 driving:
   mode: off_trail

@@ -25,14 +25,14 @@ objects:
     height: [7, 14]
     radius: [1.8, 3.2]
     clumping: 0.5
-    material: {color: [28, 62, 22], color2: [72, 110, 40], texture: leaves, texture_scale: 0.8, contrast: 1.3}
+    material: {color: [28, 62, 22], color2: [72, 110, 40], texture: leaves, texture_scale: 1.4, contrast: 2.0}
     trunk: {color: [58, 42, 30], color2: [98, 78, 58], texture: bark, texture_scale: 0.8, contrast: 1.2}
   - kind: conifer
     density: 1.0
     height: [8, 16]
     radius: [1.5, 2.8]
     clumping: 0.6
-    material: {color: [18, 48, 24], color2: [46, 82, 40], texture: leaves, texture_scale: 0.6, contrast: 1.2}
+    material: {color: [18, 48, 24], color2: [46, 82, 40], texture: leaves, texture_scale: 1.1, contrast: 2.0}
     trunk: {color: [62, 44, 32], color2: [92, 70, 52], texture: bark, texture_scale: 0.8}
   - kind: bush
     density: 3.0
@@ -40,7 +40,7 @@ objects:
     radius: [0.6, 1.4]
     clumping: 0.7
     path_side: 2.5
-    material: {color: [34, 70, 26], color2: [90, 126, 48], texture: leaves, texture_scale: 0.5, contrast: 1.3}
+    material: {color: [34, 70, 26], color2: [90, 126, 48], texture: leaves, texture_scale: 0.9, contrast: 2.0}
   - kind: log
     density: 0.15
     height: [3, 7]

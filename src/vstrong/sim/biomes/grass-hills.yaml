@@ -23,7 +23,7 @@ objects:
     height: [6, 11]
     radius: [2.5, 4.5]
     clumping: 0.7
-    material: {color: [38, 62, 28], color2: [88, 112, 50], texture: leaves, texture_scale: 0.9, contrast: 1.3}
+    material: {color: [38, 62, 28], color2: [88, 112, 50], texture: leaves, texture_scale: 1.6, contrast: 2.0}
     trunk: {color: [60, 48, 38], color2: [104, 88, 70], texture: bark, texture_scale: 0.8}
   - kind: bush
     density: 1.0
@@ -31,7 +31,7 @@ objects:
     radius: [0.7, 1.6]
     clumping: 0.6
     path_side: 1.5
-    material: {color: [46, 70, 30], color2: [104, 124, 58], texture: leaves, texture_scale: 0.5, contrast: 1.3}
+    material: {color: [46, 70, 30], color2: [104, 124, 58], texture: leaves, texture_scale: 0.9, contrast: 2.0}
   - kind: log
     density: 0.15
     height: [3, 8]
