@@ -1,7 +1,8 @@
 """BEV projection speed: a 640x480 cost + depth frame into the default 40 m x 40 m, 0.2 m
-grid. Prints the cached-ray ``BevProjector`` (target < 10 ms), the one-shot
-``project_to_bev`` (rays rebuilt each call), the world-frame path used by fusion, max
-aggregation, and ``fill_nearest``; all measured in one run.
+grid. Prints the cached-ray ``BevProjector`` with both backends (target < 10 ms), max
+aggregation, the world-frame path used by fusion (numba), ``project_to_bev`` (which
+caches the projector), building a projector (rays, once per camera) and
+``fill_nearest``; all measured in one run, round-robin, median and min.
 
     .venv/bin/python benchmarks/bev_speed.py [--repeats 50]
 """
@@ -58,19 +59,27 @@ def main() -> None:
     K, T_vc, cost, depth = scene()
     cfg = CostmapConfig()
     grid = vehicle_grid(cfg)
-    proj = BevProjector(K, T_vc, grid, (640, 480), config=cfg)
-    proj_max = BevProjector(K, T_vc, grid, (640, 480), config=CostmapConfig(aggregation="max"))
+    proj = BevProjector(K, T_vc, grid, (640, 480), config=cfg, backend="numba")
+    proj_np = BevProjector(K, T_vc, grid, (640, 480), config=cfg, backend="numpy")
+    proj_max = BevProjector(K, T_vc, grid, (640, 480), config=CostmapConfig(aggregation="max"),
+                            backend="numba")
+    proj_max_np = BevProjector(K, T_vc, grid, (640, 480),
+                               config=CostmapConfig(aggregation="max"), backend="numpy")
     roll = RollingCostmap(proj)
     T_wv = make_se3(rotation_about_z(0.4), [3.0, 1.0, 0.0])
     cm, counts = proj(cost, depth)
     print(f"frame 640x480, grid {grid.shape} at {grid.resolution} m, "
           f"{int(counts.sum())} pixels in {int((counts > 0).sum())} cells")
     rows = [
-        ("BevProjector (cached rays), mean", lambda: proj(cost, depth)),
-        ("BevProjector, max aggregation", lambda: proj_max(cost, depth)),
+        ("BevProjector numba (default), mean", lambda: proj(cost, depth)),
+        ("BevProjector numpy backend, mean", lambda: proj_np(cost, depth)),
+        ("BevProjector numba, max aggregation", lambda: proj_max(cost, depth)),
+        ("BevProjector numpy, max aggregation", lambda: proj_max_np(cost, depth)),
         ("RollingCostmap.update (world frame)", lambda: roll.update(cost, depth, T_wv)),
-        ("project_to_bev (one-shot, rays rebuilt)", lambda: project_to_bev(cost, depth, K, T_vc,
-                                                                           grid, config=cfg)),
+        ("project_to_bev (projector cached)", lambda: project_to_bev(cost, depth, K, T_vc,
+                                                                     grid, config=cfg)),
+        ("BevProjector construction (once/camera)", lambda: BevProjector(K, T_vc, grid,
+                                                                         (640, 480), config=cfg)),
         ("fill_nearest 200x200", lambda: fill_nearest(cm)),
     ]
     stats = interleaved([fn for _, fn in rows], args.repeats)

@@ -1,6 +1,7 @@
 """Image-to-cost speed: 640x480 uint8 RGB in, 640x480 float32 cost out, default encoder.
 
     .venv/bin/python benchmarks/inference_speed.py [--threads 2] [--frames 20] [--compile]
+        [--extra-threads 1]
         [--sizes 320x240,256x192,640x480]
 
 Every variant runs through ``vstrong.inference.Predictor`` (resize, normalise, encoder,
@@ -51,6 +52,8 @@ def main() -> None:
     ap.add_argument("--sizes", default="320x240,256x192,640x480",
                     help="model input sizes WxH to compare (the image stays 640x480)")
     ap.add_argument("--compile", action="store_true", help="also measure torch.compile")
+    ap.add_argument("--extra-threads", type=int, default=0,
+                    help="also measure the default configuration with this many threads")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -59,38 +62,45 @@ def main() -> None:
     sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes.split(",")]
     print(f"image 640x480 uint8 -> cost 640x480 float32, efficientnet-lite0, "
           f"torch {torch.__version__}, threads={torch.get_num_threads()}")
-    print(f"{'model input':>12} {'layout':>14} {'dtype':>6} {'compile':>8} {'ms/frame':>9} "
-          f"{'fps':>6}")
+    print(f"{'model input':>12} {'layout':>14} {'dtype':>6} {'compile':>8} {'threads':>7} "
+          f"{'ms/frame':>9} {'fps':>6}")
     variants = []  # (label, predictor)
     default = None
     for W, H in sizes:
         model = TraversabilityModel(ModelConfig(input_width=W, input_height=H), encoder=encoder)
         model.update_z(F.normalize(torch.randn(8, model.dim), dim=1))
-        combos = [(cl, ac, False) for cl in (False, True) for ac in (False, True)]
+        nt = args.threads
+        combos = [(cl, ac, False, nt) for cl in (False, True) for ac in (False, True)]
         if args.compile and sizes[0] == (W, H):
-            combos += [(True, False, True), (True, True, True)]
-        for cl, ac, comp in combos:
+            combos += [(True, False, True, nt), (True, True, True, nt)]
+        if args.extra_threads and sizes[0] == (W, H):
+            combos += [(True, False, False, args.extra_threads),
+                       (True, True, False, args.extra_threads)]
+        for cl, ac, comp, threads in combos:
             # each predictor gets its own copy: the memory format is set on the module
             m = copy.deepcopy(model)
             pred = Predictor(m, channels_last=cl, autocast=ac, compile=comp)
             label = (f"{f'{W}x{H}':>12} {'channels_last' if cl else 'contiguous':>14} "
-                     f"{'bf16' if ac else 'fp32':>6} {comp!s:>8}")
+                     f"{'bf16' if ac else 'fp32':>6} {comp!s:>8} {threads:>7}")
+            torch.set_num_threads(threads)
             for _ in range(5 if comp else 3):  # warm-up (compile happens here)
                 pred(img)
-            variants.append((label, pred))
-            if (W, H) == (320, 240) and cl and not ac and not comp:
+            variants.append((label, pred, threads))
+            if (W, H) == (320, 240) and cl and not ac and not comp and threads == nt:
                 default = (m, pred)
     # round-robin: one frame of each variant per round, so load from other processes on a
     # shared machine hits all variants alike; the median over rounds is reported
-    times: dict[str, list[float]] = {label: [] for label, _ in variants}
+    times: dict[str, list[float]] = {label: [] for label, _, _ in variants}
     for _ in range(args.frames):
-        for label, pred in variants:
+        for label, pred, threads in variants:
+            torch.set_num_threads(threads)
             t = time.perf_counter()
             pred(img)
             times[label].append(time.perf_counter() - t)
-    for label, _ in variants:
+    for label, _, _ in variants:
         t = statistics.median(times[label])
         print(f"{label} {t * 1e3:9.1f} {1 / t:6.1f}")
+    torch.set_num_threads(args.threads)
 
     if default is None:
         return

@@ -2,10 +2,13 @@
 costmap (target < 10 ms on 2 cores). Rows are timed round-robin in one run (so load
 from other processes hits them alike) and printed as median and min:
 
-* the planner as configured by default (arcs on, one torch thread inside command());
+* the planner as configured by default (vectorised rollout, arcs on, one torch thread
+  inside command());
+* pytorch-mppi's own per-step rollout loop (vectorised_rollout=False);
 * plain MPPI (no arc samples);
 * the default planner with torch's default thread count (num_threads=None);
-* the running cost alone (K x T lookups) and the dynamics alone, per command.
+* the per-step running cost alone (T calls of K lookups) and the per-step dynamics
+  alone, as pytorch-mppi's loop calls them; and the vectorised rollout + batched cost.
 
     .venv/bin/python benchmarks/mppi_speed.py [--repeats 50] [--samples 1000] [--horizon 30]
 """
@@ -48,6 +51,7 @@ def main() -> None:
     goal = (15.0, 0.0)
     base = dict(num_samples=args.samples, horizon=args.horizon)
     default = MPPIPlanner(costmap, grid, goal, MPPIConfig(**base))
+    looped = MPPIPlanner(costmap, grid, goal, MPPIConfig(**base, vectorised_rollout=False))
     plain = MPPIPlanner(costmap, grid, goal, MPPIConfig(**base, arc_steps=0))
     threads = MPPIPlanner(costmap, grid, goal, MPPIConfig(**base, num_threads=None))
     state = np.zeros(3, dtype=np.float32)
@@ -58,24 +62,33 @@ def main() -> None:
 
     def cost_only():
         torch.set_num_threads(1)
-        with torch.inference_mode():
+        with torch.no_grad():
             for t in range(T):
                 cost(states, controls, t)
 
     def dynamics_only():
         torch.set_num_threads(1)
-        with torch.inference_mode():
+        with torch.no_grad():
             s = states
             for _ in range(T):
                 s = model(s, controls)
 
+    U = torch.rand(K, T, 2)
+
+    def batched():
+        torch.set_num_threads(1)
+        with torch.no_grad():
+            cost.total_components(*model.rollout_components(torch.zeros(3), U))
+
     n0 = torch.get_num_threads()
     rows = [
         (f"command() K={K} T={T} (default)", lambda: default.command(state)),
+        ("command(), per-step loop (pytorch-mppi)", lambda: looped.command(state)),
         ("command(), plain MPPI (arc_steps=0)", lambda: plain.command(state)),
         (f"command(), torch threads = {n0}", lambda: threads.command(state)),
         (f"running cost only, {T} calls", cost_only),
         (f"dynamics only, {T} calls", dynamics_only),
+        ("vectorised rollout + batched cost", batched),
     ]
     stats = interleaved([fn for _, fn in rows], args.repeats)
     torch.set_num_threads(n0)

@@ -5,7 +5,8 @@ rendering, writing the log), and 640x480 under 150 ms per frame.
 
 For each size this prints
   - end to end: ``synthesize`` wall time for the whole log (including world generation,
-    numba start-up, PNG encoding and fsync), and frames/s over it;
+    numba start-up, image encoding and fsync), and frames/s over it, with RGB as PNG
+    (the default) and as JPEG;
   - render only: ``Renderer.render`` per frame on one thread (no writing);
   - CPU seconds of the process, which tells a busy shared machine from a slow simulator.
 
@@ -23,12 +24,14 @@ from pathlib import Path
 from vstrong.sim import SimConfig, build_simulation, synthesize
 
 
-def end_to_end(biome: str, frames: int, width: int, height: int, root: Path) -> None:
-    cfg = SimConfig(biome=biome, frames=frames, width=width, height=height, seed=0)
+def end_to_end(biome: str, frames: int, width: int, height: int, root: Path,
+               image_format: str = "png") -> None:
+    cfg = SimConfig(biome=biome, frames=frames, width=width, height=height, seed=0,
+                    image_format=image_format)  # type: ignore[arg-type]
     wall, cpu = time.perf_counter(), time.process_time()
-    synthesize(cfg, root / f"{biome}-{width}x{height}", progress=False)
+    synthesize(cfg, root / f"{biome}-{width}x{height}-{image_format}", progress=False)
     wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
-    print(f"{width}x{height} end to end: {frames} frames in {wall:.2f} s "
+    print(f"{width}x{height} {image_format} end to end: {frames} frames in {wall:.2f} s "
           f"({frames / wall:.1f} frames/s, {1000 * wall / frames:.1f} ms/frame; "
           f"CPU {cpu:.1f} s over {os.cpu_count()} cores)")
 
@@ -53,6 +56,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
         end_to_end(a.biome, a.frames, 320, 240, root)
+        end_to_end(a.biome, a.frames, 320, 240, root, "jpg")
         end_to_end(a.biome, a.big_frames, 640, 480, root)
     render_only(a.biome, min(a.frames, 60), 320, 240)
     render_only(a.biome, min(a.big_frames, 30), 640, 480)

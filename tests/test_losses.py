@@ -74,7 +74,7 @@ def test_batched_equals_a_loop_over_frames():
     full = batched_pixel_contrastive_loss(P, Q)
     ref_full = sum(pixel_contrastive_loss(P[b], Q[b]) for b in range(B)) / B
     torch.testing.assert_close(full, ref_full, rtol=1e-5, atol=1e-5)
-    # a frame without negatives must not poison the gradient of the others
+    # a frame without negatives (an all -inf logsumexp row) must not poison the gradient
     nm2 = nm.clone()
     nm2[2] = False
     pm2 = torch.ones_like(pm)

@@ -86,9 +86,6 @@ def batched_pixel_contrastive_loss(positives: Tensor, negatives: Tensor,
     pmf = pm.to(positives.dtype)
     neg_logits = torch.einsum("bnd,bmd->bnm", positives, negatives) / tau
     neg_logits = neg_logits.masked_fill(~nm[:, None, :], -math.inf)
-    # a frame without negatives would give logsumexp(-inf, ...) = -inf and NaN gradients
-    # even where its value is discarded; give it finite dummy logits instead
-    neg_logits = torch.where((n_neg > 0)[:, None, None], neg_logits, torch.zeros_like(neg_logits))
     lse = torch.logsumexp(neg_logits, dim=2)  # (B, N); -inf rows only in invalid frames
     lse = torch.where(pm & valid[:, None], lse, torch.zeros_like(lse))
     # sum over ordered pairs of distinct real positives: |sum P|^2 - sum |P|^2 (masked)

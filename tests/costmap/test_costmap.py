@@ -62,8 +62,9 @@ def test_vehicle_grid_layout():
         CostmapConfig(aggregation="median")  # type: ignore[arg-type]
 
 
+@pytest.mark.parametrize("backend", ["numpy", "numba"])
 @pytest.mark.parametrize("aggregation", ["mean", "max"])
-def test_projection_matches_naive_loop(aggregation):
+def test_projection_matches_naive_loop(aggregation, backend):
     rng = np.random.default_rng(0)
     K, T = camera_K(W, H), T_vehicle_camera()
     depth = flat_ground_depth(K, T, W, H)
@@ -75,9 +76,11 @@ def test_projection_matches_naive_loop(aggregation):
     cfg = CostmapConfig(extent_x=30, extent_y=20, resolution=0.5, aggregation=aggregation,
                         max_range=12.0, min_height=-0.5, max_height=0.5)
     grid = vehicle_grid(cfg)
-    got, cnt = project_to_bev(cost, depth, K, T, grid, config=cfg)
+    got, cnt = BevProjector(K, T, grid, (W, H), config=cfg, backend=backend)(cost, depth)
     ref, ref_cnt = _naive_project(cost, depth, K, T, grid, cfg)
     assert cnt.sum() > 100
+    one_shot = project_to_bev(cost, depth, K, T, grid, config=cfg)
+    np.testing.assert_array_equal(one_shot[1], cnt)
     np.testing.assert_array_equal(cnt, ref_cnt)
     np.testing.assert_allclose(got, ref, rtol=1e-5, atol=1e-6, equal_nan=True)
     assert got.dtype == np.float32
@@ -101,6 +104,35 @@ def test_flat_ground_stripe_lands_in_expected_cells():
     np.testing.assert_array_equal(cm[known & ~inside], 0.0)
     # Nothing lands behind the camera's first visible ground point.
     assert not known[centres_x < 0].any()
+
+
+@pytest.mark.parametrize("aggregation", ["mean", "max"])
+def test_numba_and_numpy_backends_are_identical(aggregation):
+    rng = np.random.default_rng(7)
+    K, T = camera_K(320, 240), T_vehicle_camera(pitch_down=0.15)
+    depth = flat_ground_depth(K, T, 320, 240) * rng.uniform(0.7, 1.3, (240, 320))
+    depth[rng.random(depth.shape) < 0.05] = np.nan
+    cost = rng.random((240, 320)).astype(np.float32)
+    cost[rng.random(cost.shape) < 0.02] = np.nan
+    cfg = CostmapConfig(aggregation=aggregation, max_range=18.0)
+    grid = vehicle_grid(cfg)
+    a = BevProjector(K, T, grid, (320, 240), config=cfg, backend="numba")(cost, depth)
+    b = BevProjector(K, T, grid, (320, 240), config=cfg, backend="numpy")(cost, depth)
+    assert a[1].sum() > 1000
+    np.testing.assert_array_equal(a[1], b[1])
+    np.testing.assert_array_equal(a[0], b[0])  # NaN == NaN for assert_array_equal
+    # Into a world grid through a vehicle pose (the fusion path).
+    T_wv = make_se3(rotation_about_z(0.7), [3.0, -2.0, 0.1])
+    world = GridSpec(origin=(-15.3, -22.1), resolution=0.25, shape=(160, 170))
+    pa = BevProjector(K, T, grid, (320, 240), config=cfg, backend="numba")
+    pb = BevProjector(K, T, grid, (320, 240), config=cfg, backend="numpy")
+    a = pa.accumulate(cost, depth, T_grid_vehicle=T_wv, grid=world)
+    b = pb.accumulate(cost, depth, T_grid_vehicle=T_wv, grid=world)
+    assert a[1].sum() > 1000
+    np.testing.assert_array_equal(a[1], b[1])
+    np.testing.assert_array_equal(a[0], b[0])
+    with pytest.raises(ValueError):
+        BevProjector(K, T, grid, (320, 240), backend="cuda")  # type: ignore[arg-type]
 
 
 def test_projector_with_distortion_matches_geometry_unproject():

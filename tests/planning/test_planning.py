@@ -52,6 +52,24 @@ def test_bicycle_straight_and_arc():
     assert st.dtype == torch.float64
 
 
+def test_vectorised_rollout_equals_stepping():
+    m = BicycleModel(wheelbase=2.5, dt=0.1)
+    g = torch.Generator().manual_seed(0)
+    u = torch.rand(64, 30, 2, generator=g) * torch.tensor([4.0, 1.4]) - torch.tensor([0.5, 0.7])
+    s0 = torch.tensor([1.0, -2.0, 0.4])
+    fast = m.rollout(s0, u)
+    s, ref = s0.expand(64, 3), []
+    for t in range(30):
+        s = m(s, u[:, t])
+        ref.append(s)
+    torch.testing.assert_close(fast, torch.stack(ref, dim=1), atol=1e-5, rtol=0)
+    grid = GridSpec(origin=(-20.0, -20.0), resolution=0.2, shape=(200, 200))
+    c = np.random.default_rng(0).random(grid.shape).astype(np.float32)
+    cost = CostmapCost(c, grid, (5.0, 1.0), MPPIConfig(horizon=30))
+    per_step = sum(cost(fast[:, t], None, t) for t in range(30))
+    torch.testing.assert_close(cost.total(fast), per_step, rtol=1e-5, atol=1e-3)
+
+
 # ---------------------------------------------------------------- bilinear lookup
 
 
@@ -226,9 +244,11 @@ def _block_world(with_block: bool):
 FAST = MPPIConfig(num_samples=256, horizon=30)
 
 
-def test_mppi_goes_around_a_lethal_block():
+@pytest.mark.parametrize("vectorised", [True, False])
+def test_mppi_goes_around_a_lethal_block(vectorised):
     grid, costmap, block = _block_world(True)
-    planner = MPPIPlanner(costmap, grid, (20.0, 0.0), FAST)
+    cfg = MPPIConfig(num_samples=256, horizon=30, vectorised_rollout=vectorised)
+    planner = MPPIPlanner(costmap, grid, (20.0, 0.0), cfg)
     roll = rollout_closed_loop(planner, np.zeros(3), (20.0, 0.0), max_steps=200,
                                goal_tolerance=1.5)
     assert roll.reached and roll.steps < 200

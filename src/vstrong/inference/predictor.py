@@ -7,7 +7,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F  # noqa: N812 - the usual torch idiom
@@ -15,6 +14,7 @@ from numpy.typing import NDArray
 from torch import Tensor
 
 from vstrong.models import TraversabilityModel, load_model
+from vstrong.models.preprocess import prepare_images
 
 
 @dataclass
@@ -58,9 +58,6 @@ class Predictor:
         self.autocast = autocast
         self.batch_size = max(1, int(batch_size))
         self._forward = torch.compile(self.model) if compile else self.model
-        meta = model.encoder.meta
-        self._mean = torch.tensor(meta.mean, device=self.device).view(1, 3, 1, 1) * 255.0
-        self._inv_std = 1.0 / (torch.tensor(meta.std, device=self.device).view(1, 3, 1, 1) * 255.0)
 
     @classmethod
     def from_checkpoint(cls, folder: Path, encoder_weights: str | Path | None = None,
@@ -75,22 +72,9 @@ class Predictor:
 
     def preprocess(self, images: Sequence[NDArray[np.uint8]]) -> Tensor:
         """uint8 ``(H, W, 3)`` RGB images → ``(B, 3, h, w)`` normalised model input."""
-        W, H = self.input_size
-        resized = []
-        for img in images:
-            if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
-                raise ValueError(f"expected a uint8 (H, W, 3) RGB image, got {img.dtype} "
-                                 f"{img.shape}")
-            if img.shape[:2] != (H, W):
-                shrink = img.shape[0] > H or img.shape[1] > W
-                img = cv2.resize(img, (W, H), interpolation=cv2.INTER_AREA if shrink
-                                 else cv2.INTER_LINEAR)
-            resized.append(img)
-        # (B, H, W, 3) permuted to NCHW is already channels-last in memory
-        x = torch.from_numpy(np.stack(resized)).to(self.device).permute(0, 3, 1, 2)
-        x = (x.float() - self._mean) * self._inv_std
-        return x.contiguous(memory_format=torch.channels_last if self.channels_last
-                            else torch.contiguous_format)
+        meta = self.model.encoder.meta
+        return prepare_images(images, self.input_size, meta.mean, meta.std, self.device,
+                              self.channels_last)
 
     @torch.no_grad()
     def scores(self, x: Tensor) -> Tensor:

@@ -20,6 +20,7 @@ from vstrong.models.errors import (
     UnknownEncoderError,
 )
 from vstrong.models.model import ModelConfig, TraversabilityModel
+from vstrong.models.preprocess import prepare_images, resize_images, scale_uv
 
 __all__ = [
     "CheckpointError",
@@ -36,7 +37,10 @@ __all__ = [
     "create_encoder",
     "list_encoders",
     "load_model",
+    "prepare_images",
     "read_checkpoint",
+    "resize_images",
     "sample_points",
     "save_model",
+    "scale_uv",
 ]

@@ -61,6 +61,10 @@ class MPPIConfig:
     """Structured extra samples (see ``ArcSampler``): 2 * arc_steps + 1 steering angles
     from -max to +max, as arcs and swerves at two speeds (4 gives 34 of the K samples);
     0 disables them (plain MPPI)."""
+    vectorised_rollout: bool = True
+    """Roll all K x T states out in closed form and cost them in one batch instead of
+    pytorch-mppi's per-step loop (several times faster on a CPU; same result up to
+    float rounding)."""
     seed: int = 0
     """Seed of the planner's private random stream (the global torch RNG is untouched)."""
     num_threads: int | None = 1

@@ -93,8 +93,8 @@ class CostmapCost:
     def __init__(self, costmap: torch.Tensor | ArrayLike, grid: GridSpec, goal_xy: ArrayLike,
                  config: MPPIConfig | None = None) -> None:
         self.config = config or MPPIConfig()
-        self._offsets_col = torch.tensor(self.config.circle_offsets,
-                                         dtype=torch.float32)[None, :, None]  # (1, n, 1)
+        self._offsets = torch.tensor(self.config.circle_offsets, dtype=torch.float32)
+        self._gbuf: dict[int, torch.Tensor] = {}
         self.set_goal(goal_xy)
         self.set_costmap(costmap, grid)
 
@@ -125,8 +125,10 @@ class CostmapCost:
         self._layer = (layer - outside)[None, None].contiguous()
         self._const = float(n * outside)
         sx, bx, sy, by = _normaliser(grid)
-        self._scale = torch.tensor([sx, sy], dtype=torch.float32)
-        self._bias = torch.tensor([bx, by], dtype=torch.float32)
+        self._sxy, self._bxy = (sx, sy), (bx, by)
+        # Circle offsets pre-scaled into grid_sample units, (n, 1) per axis.
+        self._offsets_x = (self._offsets * sx)[:, None]
+        self._offsets_y = (self._offsets * sy)[:, None]
 
     def __call__(self, state: torch.Tensor, control: torch.Tensor | None = None,
                  t: int | None = None) -> torch.Tensor:
@@ -135,21 +137,60 @@ class CostmapCost:
         terminal term is added (folded in here so pytorch-mppi need not store every
         sampled state)."""
         cfg = self.config
-        k = state.shape[0]
-        yaw = state[:, 2:3]
-        # Circle centres straight in grid_sample coordinates, (K, n, 2) -> (1, 1, K n, 2).
-        heading = torch.cat((torch.cos(yaw), torch.sin(yaw)), dim=1)  # (K, 2)
-        centres = torch.addcmul(state[:, None, :2], heading[:, None, :], self._offsets_col)
-        g = torch.addcmul(self._bias, centres, self._scale).view(1, 1, -1, 2)
-        v = grid_sample(self._layer, g, mode="bilinear", padding_mode="zeros",
-                        align_corners=False).view(k, -1)
-        dist = torch.linalg.vector_norm(state[:, :2] - self.goal, dim=1)
         w_goal = cfg.goal_weight
         if t is not None and t == cfg.horizon - 1:
             w_goal += cfg.terminal_weight
-        out = v.sum(dim=1)
-        out.add_(dist, alpha=w_goal)
+        return self._cost(state, w_goal)
+
+    def total(self, states: torch.Tensor) -> torch.Tensor:
+        """(K,) summed running cost of whole trajectories (K, T, 3), the terminal term
+        at the last step included: the same as calling the cost at every step t."""
+        return self.total_components(states[..., 0], states[..., 1], states[..., 2])
+
+    def total_components(self, x: torch.Tensor, y: torch.Tensor, yaw: torch.Tensor
+                         ) -> torch.Tensor:
+        """:meth:`total` from (K, T) x, y, yaw (e.g. ``BicycleModel.rollout_components``)."""
+        k, T = x.shape
+        cfg = self.config
+        c = self._cost_flat(x.reshape(-1), y.reshape(-1), yaw.reshape(-1), cfg.goal_weight)
+        c = c.view(k, T).sum(dim=1)
+        if cfg.terminal_weight:
+            last = torch.hypot(x[:, -1] - self.goal[0], y[:, -1] - self.goal[1])
+            c.add_(last, alpha=cfg.terminal_weight)
+        return c
+
+    def _cost(self, state: torch.Tensor, w_goal: float) -> torch.Tensor:
+        return self._cost_flat(state[:, 0], state[:, 1], state[:, 2], w_goal)
+
+    def _cost_flat(self, x: torch.Tensor, y: torch.Tensor, yaw: torch.Tensor,
+                   w_goal: float) -> torch.Tensor:
+        """(N,) cost of N states given as (N,) x, y, yaw (computed in float32)."""
+        if x.dtype != torch.float32:
+            x, y, yaw = x.float(), y.float(), yaw.float()
+        N = x.shape[0]
+        n = self._offsets.shape[0]
+        sx, sy = self._sxy
+        bx, by = self._bxy
+        # grid_sample coordinates of the circle centres, written straight into an
+        # (1, n, N, 2) buffer: the contiguous N axis keeps every op vectorised.
+        g = self._grid_buffer(N)
+        torch.addcmul(x.mul(sx).add_(bx)[None], self._offsets_x, torch.cos(yaw)[None],
+                      out=g[0, :, :, 0])
+        torch.addcmul(y.mul(sy).add_(by)[None], self._offsets_y, torch.sin(yaw)[None],
+                      out=g[0, :, :, 1])
+        v = grid_sample(self._layer, g, mode="bilinear", padding_mode="zeros",
+                        align_corners=False)[0, 0]  # (n, N)
+        out = v.sum(dim=0) if n > 1 else v[0].clone()
+        out.add_(torch.hypot(x - self.goal[0], y - self.goal[1]), alpha=w_goal)
         return out.add_(self._const)
+
+    def _grid_buffer(self, N: int) -> torch.Tensor:
+        buf = self._gbuf.get(N)
+        if buf is None:
+            if len(self._gbuf) > 4:
+                self._gbuf.clear()
+            buf = self._gbuf[N] = torch.empty(1, self._offsets.shape[0], N, 2)
+        return buf
 
 
 def make_running_cost(costmap: torch.Tensor | ArrayLike, grid: GridSpec, goal_xy: ArrayLike,

@@ -71,3 +71,38 @@ class BicycleModel:
         return torch.stack((torch.addcmul(state[:, 0], vdt, torch.cos(heading)),
                             torch.addcmul(state[:, 1], vdt, torch.sin(heading)),
                             state[:, 2] + dyaw), dim=1)
+
+    def rollout(self, state: torch.Tensor, controls: torch.Tensor) -> torch.Tensor:
+        """All states of control sequences at once, without a loop over time.
+
+        The model's step is integrable in closed form along a sequence: the yaw after
+        step t is ``yaw0 + cumsum(dyaw)``, the mid-step heading is that minus
+        ``dyaw / 2``, and the position is ``p0 + cumsum(v dt [cos, sin](heading))``.
+        Equal to iterating :meth:`__call__` up to float rounding of the cumulative
+        sums (about 1e-6 relative in float32).
+
+        Args:
+            state: (K, 3) or (3,) start states.
+            controls: (K, T, 2) speed, steering; clamped to the bounds.
+
+        Returns:
+            (K, T, 3) the states after each step.
+        """
+        return torch.stack(self.rollout_components(state, controls), dim=-1)
+
+    def rollout_components(self, state: torch.Tensor, controls: torch.Tensor
+                           ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """:meth:`rollout` as three contiguous (K, T) tensors x, y, yaw (no interleaving
+        copy, which costs more than the arithmetic at K x T = 30000)."""
+        lo, hi = self._bounds
+        if lo.dtype != controls.dtype:
+            lo, hi = lo.to(controls.dtype), hi.to(controls.dtype)
+        u = torch.clamp(controls, lo, hi)
+        vdt = u[..., 0] * self.dt
+        dyaw = torch.tan(u[..., 1]).mul_(vdt).mul_(1.0 / self.wheelbase)
+        s0 = state.reshape(-1, 3)
+        yaw = torch.cumsum(dyaw, dim=1).add_(s0[:, 2:3])
+        heading = torch.add(yaw, dyaw, alpha=-0.5)
+        x = torch.cumsum(vdt * torch.cos(heading), dim=1).add_(s0[:, 0:1])
+        y = torch.cumsum(vdt.mul_(torch.sin(heading)), dim=1).add_(s0[:, 1:2])
+        return x, y, yaw

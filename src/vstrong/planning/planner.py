@@ -49,11 +49,38 @@ class ArcSampler(SpecificActionSampler):
         return self.actions
 
 
+class _VectorisedMPPI(MPPI):
+    """pytorch-mppi's MPPI (sampling, bounding, control cost, weighting, update, shift)
+    with the rollout replaced by the bicycle's closed-form sequence rollout and one
+    batched cost over all K x T states: a handful of tensor ops per command instead of
+    about 25 per horizon step, which is what dominates at K=1000, T=30 on a CPU."""
+
+    def __init__(self, *args: object, model: BicycleModel, cost: CostmapCost,
+                 **kwargs: object) -> None:
+        super().__init__(*args, **kwargs)
+        self._model = model
+        self._cost_fn = cost
+
+    def _compute_rollout_costs(self, perturbed_actions: torch.Tensor
+                               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        K = perturbed_actions.shape[0]
+        state = self.state if self.state.shape == (K, self.nx) else \
+            self.state.view(1, -1).expand(K, -1)
+        actions = self.u_scale * perturbed_actions
+        x, y, yaw = self._model.rollout_components(state, actions)
+        # No (M, K, T, nx) states tensor: interleaving them costs more than the rollout;
+        # pytorch-mppi keeps None then, as it does without a terminal cost.
+        return self._cost_fn.total_components(x, y, yaw), None, None
+
+
 class MPPIPlanner:
     """Model-predictive path integral control of a bicycle over a costmap.
 
     A thin owner of a ``pytorch_mppi.MPPI``: the dynamics is :class:`BicycleModel`, the
-    running cost :class:`CostmapCost`, float32 on the CPU. Its random stream is private
+    running cost :class:`CostmapCost`, float32 on the CPU. With
+    ``config.vectorised_rollout`` (default) the per-step rollout loop is replaced by the
+    model's closed-form :meth:`BicycleModel.rollout` and one batched cost; False keeps
+    pytorch-mppi's own loop (same result up to float rounding). Its random stream is private
     (seeded by ``seed`` or ``config.seed``), so runs are reproducible and the global
     torch RNG is left as it was.
 
@@ -78,7 +105,11 @@ class MPPIPlanner:
             torch.set_rng_state(gen.get_state())
             std = torch.tensor(cfg.noise_std, dtype=torch.float32)
             u_init = torch.tensor([cfg.cruise_speed, 0.0], dtype=torch.float32)
-            self.mppi = MPPI(
+            cls = MPPI
+            extra: dict[str, object] = {}
+            if cfg.vectorised_rollout:
+                cls, extra = _VectorisedMPPI, {"model": self.model, "cost": self.cost}
+            self.mppi = cls(
                 self._dynamics, self.cost, nx=3, noise_sigma=torch.diag(std**2),
                 num_samples=cfg.num_samples, horizon=cfg.horizon, lambda_=cfg.lambda_,
                 u_min=self.model.u_min, u_max=self.model.u_max, u_init=u_init,
@@ -87,6 +118,7 @@ class MPPIPlanner:
                 # does not have to store all K x T states.
                 step_dependent_dynamics=True,
                 specific_action_sampler=ArcSampler(cfg) if cfg.arc_steps > 0 else None,
+                **extra,
             )
             self._rng_state = torch.get_rng_state()
 

@@ -26,6 +26,7 @@ from vstrong.utils.atomic import atomic_write_bytes
 
 DEPTH_SCALE = 0.002  # png16 depth: 2 mm steps, 131 m range (view distances are <= 120 m)
 PREVIEW_FILE = "preview.png"
+MAX_DRIVE_M = 2000.0  # world memory grows with the drive's extent
 
 
 @dataclass(frozen=True)
@@ -83,6 +84,8 @@ class SimConfig:
         """Raise ValueError with a readable message for out-of-range values."""
         if self.frames <= 0:
             raise ValueError(f"frames must be positive, got {self.frames}")
+        if self.seed < 0:
+            raise ValueError(f"seed must be >= 0, got {self.seed}")
         if self.width < 16 or self.height < 16 or self.width > 4096 or self.height > 4096:
             raise ValueError(
                 f"image size must be 16..4096 pixels a side, got {self.width}x{self.height}"
@@ -119,6 +122,13 @@ class SimConfig:
             raise ValueError(f"workers must be >= 1, got {self.workers}")
         if self.preview_frames < 0:
             raise ValueError(f"preview_frames must be >= 0, got {self.preview_frames}")
+        drive = self.speed * (self.duration + self.future_s)
+        if drive > MAX_DRIVE_M:
+            raise ValueError(
+                f"the drive would be {drive:.0f} m (speed x (duration + future_s)); one world "
+                f"holds at most {MAX_DRIVE_M:.0f} m: use fewer frames, a lower frame_rate "
+                "or several logs with different seeds"
+            )
 
     @property
     def duration(self) -> float:

@@ -138,24 +138,17 @@ class Renderer:
         ci, cj = np.meshgrid(np.arange(self.n_cr), np.arange(self.n_cc), indexing="ij")
         self.chunk_base = (ci * CHUNK * C + cj * CHUNK).reshape(-1)
         hv = ter.heights[: self.n_cr * CHUNK + 1, : self.n_cc * CHUNK + 1]
-        zc = np.array(
-            [
-                [
-                    hv[i * CHUNK : (i + 1) * CHUNK + 1, j * CHUNK : (j + 1) * CHUNK + 1].mean()
-                    for j in range(self.n_cc)
-                ]
-                for i in range(self.n_cr)
-            ]
-        ).reshape(-1)
-        zr = np.array(
-            [
-                [
-                    np.ptp(hv[i * CHUNK : (i + 1) * CHUNK + 1, j * CHUNK : (j + 1) * CHUNK + 1])
-                    for j in range(self.n_cc)
-                ]
-                for i in range(self.n_cr)
-            ]
-        ).reshape(-1)
+        # Chunk height ranges (blocks share their border rows / columns).
+        zmin = np.empty((self.n_cr, self.n_cc))
+        zmax = np.empty((self.n_cr, self.n_cc))
+        for i in range(self.n_cr):
+            rows = hv[i * CHUNK : (i + 1) * CHUNK + 1]
+            for j in range(self.n_cc):
+                block = rows[:, j * CHUNK : (j + 1) * CHUNK + 1]
+                zmin[i, j], zmax[i, j] = block.min(), block.max()
+        # The sphere is centred at mid-range height, so it bounds every vertex.
+        zc = (0.5 * (zmin + zmax)).reshape(-1)
+        zr = (zmax - zmin).reshape(-1)
         half = 0.5 * CHUNK * ter.res
         self.chunk_sphere = np.stack(
             [
@@ -325,7 +318,7 @@ class Renderer:
         d /= np.linalg.norm(d, axis=1, keepdims=True)
         colour[sky] = self._sky(d)
         q = np.clip((colour * np.float32(4095.0)).astype(np.int32), 0, 4095)
-        rgb = _SRGB_LUT[q].reshape(H, W, 3)
+        rgb = np.take(_SRGB_LUT, q).reshape(H, W, 3)
         if self.noise_field is not None:
             r = np.random.default_rng(frame_seed)
             oy, ox = (int(v) for v in r.integers(0, 32, 2))

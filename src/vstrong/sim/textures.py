@@ -77,9 +77,11 @@ def _make(name: str) -> FloatArray:
         cracks = np.abs(_noise(rng, (4.0,), (1.0,), aspect=8.0)) < 0.25
         return _normalise(n - 1.5 * cracks)
     if name == "leaves":
-        n = _noise(rng, (1.2, 3.5, 10.0), (1.0, 0.9, 0.6))
-        blobs = np.tanh(2.0 * n)
-        return _normalise(blobs + 0.4 * _noise(rng, (0.6,), (1.0,)))
+        # Leaf clusters with dark gaps between them: structure at several scales, so
+        # foliage stays textured at the coarser mip levels seen from a distance.
+        n = _noise(rng, (3.0, 8.0, 20.0), (0.6, 1.0, 0.8))
+        blobs = np.tanh(2.5 * n)
+        return _normalise(blobs + 0.35 * _noise(rng, (0.8,), (1.0,)))
     if name == "smooth":
         return _normalise(_noise(rng, (60.0, 20.0), (1.0, 0.5)))
     raise ValueError(f"unknown texture {name!r}; known: {', '.join(TEXTURES)}")

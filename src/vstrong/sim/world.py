@@ -7,6 +7,7 @@ Everything random is drawn from one ``numpy.random.Generator`` in a fixed order,
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -521,7 +522,8 @@ def generate_world(
     vehicle = VehicleGeometry() if vehicle is None else vehicle
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0x5157]))
     view = spec.view_distance
-    total = START_BACK + path_length + view + 20.0
+    # Off-trail routes cut the guide's corners, so the guide runs well past the goal.
+    total = START_BACK + 1.5 * (path_length + 15.0) + view + 20.0
     guide = guide_curve(rng, total, spec.trail.curviness)
     lo = guide.min(0) - view - 10.0
     hi = guide.max(0) + view + 10.0
@@ -642,6 +644,12 @@ def generate_world(
             path = _plan_off_trail(
                 spec, built, dense_guide, s_guide, trail_pts, lo, hi, inflate, path_total
             )
+    s_path = arc_length(path)
+    if s_path[-1] < path_total - 1.0:
+        raise RuntimeError(
+            f"driven path is {s_path[-1]:.0f} m, shorter than the {path_total:.0f} m needed"
+        )
+    path = path[: int(np.searchsorted(s_path, path_total)) + 1]
     # Guarantee: remove any obstacle the (smoothed) path passes too close to.
     if built:
         d = _polyline_distance(path, np.array([b[1][:2] for b in built]), 1e3)
@@ -732,23 +740,43 @@ def _plan_off_trail(
         d_trail = _grid_polyline_distance(trail_pts, grid, 10.0)
         on = d_trail < 0.5 * spec.trail.width - 1.0
         cost[on] *= 1.0 - 0.7 * spec.driving.trail_preference
-    start = np.array(
-        [np.interp(START_BACK, s_guide, guide[:, 0]), np.interp(START_BACK, s_guide, guide[:, 1])]
-    )
-    s_end = START_BACK + path_total * 1.05
-    end = np.array([np.interp(s_end, s_guide, guide[:, 0]), np.interp(s_end, s_guide, guide[:, 1])])
-    rc0 = tuple(int(v) for v in grid.world_to_cell(start)[0])
-    rc1 = tuple(int(v) for v in grid.world_to_cell(end)[0])
-    cost[rc0] = 1.0
-    cost[rc1] = 1.0
-    route = plan_route(cost, rc0, rc1)  # type: ignore[arg-type]
-    xy = np.stack(
-        [grid.origin[0] + (route[:, 1] + 0.5) * res, grid.origin[1] + (route[:, 0] + 0.5) * res], 1
-    )
-    xy[0] = start
-    # Start heading along the guide: prepend nothing, but smooth like a driver (~3 m).
-    path = smooth_path(xy, 3.0)
-    return path
+    # Route between waypoints along the guide, each leg in a window around its stretch of
+    # the guide: a long, looping guide then cannot be short-cut where it passes itself,
+    # and each leg's search stays small.
+    leg = 40.0
+    s_stop = min(START_BACK + path_total * 1.4, s_guide[-1] - 1.0)
+    s_way = np.append(np.arange(START_BACK, s_stop, leg), s_stop)
+    way_idx = []
+    for k, sw in enumerate(s_way):
+        i = int(np.searchsorted(s_guide, sw))
+        if k > 0:  # a waypoint inside an obstacle's inflation moves along the guide
+            j_end = min(int(np.searchsorted(s_guide, sw + 20.0)), len(guide) - 1)
+            while i < j_end and not np.isfinite(cost[tuple(grid.world_to_cell(guide[i])[0])]):
+                i += 1
+        way_idx.append(min(i, len(guide) - 1))
+    pieces = [guide[way_idx[0]][None]]
+    for a, b in itertools.pairwise(way_idx):
+        seg = guide[a : b + 1]
+        lo_rc = np.floor((seg.min(0)[::-1] - 30.0 - np.array(grid.origin)[::-1]) / res)
+        hi_rc = np.ceil((seg.max(0)[::-1] + 30.0 - np.array(grid.origin)[::-1]) / res)
+        r0, c0 = (int(v) for v in np.maximum(lo_rc, 0))
+        r1, c1 = (int(v) for v in np.minimum(hi_rc, np.array(shape)))
+        sub = cost[r0:r1, c0:c1].copy()
+        rc_a = tuple(int(v) for v in grid.world_to_cell(guide[a])[0] - (r0, c0))
+        rc_b = tuple(int(v) for v in grid.world_to_cell(guide[b])[0] - (r0, c0))
+        sub[rc_a] = sub[rc_b] = 1.0
+        route = plan_route(sub, rc_a, rc_b) + np.array([r0, c0])  # type: ignore[arg-type]
+        xy = np.stack(
+            [
+                grid.origin[0] + (route[:, 1] + 0.5) * res,
+                grid.origin[1] + (route[:, 0] + 0.5) * res,
+            ],
+            1,
+        )
+        pieces.append(xy[1:])
+    xy = np.concatenate(pieces)
+    # Smooth like a driver (~3 m).
+    return smooth_path(xy, 3.0)
 
 
 def _pack_objects(
