@@ -24,16 +24,20 @@ from pathlib import Path
 from vstrong.sim import SimConfig, build_simulation, synthesize
 
 
-def end_to_end(biome: str, frames: int, width: int, height: int, root: Path,
-               image_format: str = "png") -> None:
-    cfg = SimConfig(biome=biome, frames=frames, width=width, height=height, seed=0,
-                    image_format=image_format)  # type: ignore[arg-type]
+def end_to_end(
+    biome: str, frames: int, width: int, height: int, root: Path, image_format: str = "png"
+) -> None:
+    cfg = SimConfig(
+        biome=biome, frames=frames, width=width, height=height, seed=0, image_format=image_format
+    )  # type: ignore[arg-type]
     wall, cpu = time.perf_counter(), time.process_time()
     synthesize(cfg, root / f"{biome}-{width}x{height}-{image_format}", progress=False)
     wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
-    print(f"{width}x{height} {image_format} end to end: {frames} frames in {wall:.2f} s "
-          f"({frames / wall:.1f} frames/s, {1000 * wall / frames:.1f} ms/frame; "
-          f"CPU {cpu:.1f} s over {os.cpu_count()} cores)")
+    print(
+        f"{width}x{height} {image_format} end to end: {frames} frames in {wall:.2f} s "
+        f"({frames / wall:.1f} frames/s, {1000 * wall / frames:.1f} ms/frame; "
+        f"CPU {cpu:.1f} s over {os.cpu_count()} cores)"
+    )
 
 
 def render_only(biome: str, frames: int, width: int, height: int) -> None:
@@ -43,8 +47,10 @@ def render_only(biome: str, frames: int, width: int, height: int) -> None:
     for i in range(frames):
         sim.renderer.render(sim.frame_pose(i), frame_seed=i)
     wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
-    print(f"{width}x{height} render only (1 thread): {1000 * wall / frames:.1f} ms/frame "
-          f"({frames / wall:.1f} frames/s; CPU {1000 * cpu / frames:.1f} ms/frame)")
+    print(
+        f"{width}x{height} render only (1 thread): {1000 * wall / frames:.1f} ms/frame "
+        f"({frames / wall:.1f} frames/s; CPU {1000 * cpu / frames:.1f} ms/frame)"
+    )
 
 
 def main() -> None:

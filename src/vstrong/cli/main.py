@@ -33,6 +33,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "cost images (16-bit PNG, NPY, overlays) for image files",
     ),
     "export": ("vstrong.cli.predict:export", "export a model as ONNX (image to cost)"),
+    "experiment paper": (
+        "vstrong.cli.experiment:paper",
+        "the paper's Tables I-IV on the synthetic biomes",
+    ),
     "demo": (
         "vstrong.cli.evaluate:demo",
         "the main job: synthesise, label, train, evaluate, report",

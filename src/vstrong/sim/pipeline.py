@@ -294,8 +294,10 @@ def write_log(
     # Frames render on a small thread pool (numpy and the numba kernel release the GIL)
     # while this thread encodes and writes; results are consumed in frame order and each
     # frame's randomness comes from its own seed, so the log does not depend on timing.
-    for name in {m.texture for m in sim.renderer.materials} | {"smooth"}:
-        textures.texture_pyramid(name)  # build the shared caches before the threads start
+    for name in {m.texture for m in sim.renderer.materials} | {"smooth", "dirt"}:
+        textures.texture_pyramid(
+            name
+        )  # sky and ground-edge textures too: build caches before threads
 
     def frame(i: int) -> tuple[NDArray[np.uint8], NDArray[np.float32], NDArray[np.uint8]]:
         r = sim.renderer.render(sim.frame_pose(i), frame_seed=config.seed * 1_000_003 + i)

@@ -130,11 +130,3 @@ def sample(
     lvl = np.clip(e - 1, 0, LEVELS - 1)
     size = np.take(sizes, lvl)
     return np.take(flat, offsets[lvl] + _mirror_index(t, size) * size + _mirror_index(s, size))
-
-
-def value_noise_grid(
-    rng: np.random.Generator, shape: tuple[int, int], sigma_cells: float
-) -> NDArray[np.float64]:
-    """Smooth zero-mean unit-std noise on a grid (features about 2.5 sigma cells wide)."""
-    n = ndimage.gaussian_filter(rng.standard_normal(shape), sigma_cells, mode="reflect")
-    return (n - n.mean()) / (n.std() + 1e-12)

@@ -1,0 +1,98 @@
+"""End to end: train a tiny model, evaluate it, check metrics.json and the report."""
+
+import base64
+import dataclasses
+import json
+import re
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from vstrong.evaluation.evaluate import EvalConfig, PlanningEvalConfig, evaluate, expert_ahead
+from vstrong.logs import Log
+from vstrong.training import train
+
+from ..training.test_trainer import small_config
+
+KEYS = ("auroc", "ap", "f1", "fpr", "fnr", "precision", "recall", "threshold",
+        "collision_rate", "success_rate")
+
+
+@pytest.fixture(scope="module")
+def evaluated(tiny_forest_log, sim_root, tmp_path_factory):
+    from tests.conftest import make_sim_log
+
+    root = tmp_path_factory.mktemp("eval")
+    log = root / "train"
+    shutil.copytree(tiny_forest_log, log)
+    run = root / "run"
+    train(small_config(), [log], run, progress=False)
+    test_log = make_sim_log(sim_root, "forest-trail", frames=10, seed=5)
+    cfg = EvalConfig(report_frames=2, planning=PlanningEvalConfig(runs=2, samples=200, horizon=20,
+                                                                  goal_distance=6.0, max_steps=60))
+    metrics = evaluate(run, test_log, root / "out", cfg, progress=False)
+    return metrics, root / "out", test_log
+
+
+def test_metrics_json(evaluated):
+    metrics, out, _ = evaluated
+    on_disk = json.loads((out / "metrics.json").read_text())
+    for key in KEYS:
+        assert key in on_disk
+    assert 0.5 < on_disk["auroc"] <= 1.0  # better than chance even when tiny
+    assert on_disk["n_pixels"] == on_disk["n_positive"] + on_disk["n_negative"] > 0
+    assert on_disk["planning_runs"] == 2
+    assert on_disk["frames_evaluated"] == 10
+    assert metrics["auroc"] == on_disk["auroc"]
+
+
+def test_report_embeds_pngs(evaluated):
+    _, out, _ = evaluated
+    page = (out / "report.html").read_text()
+    images = re.findall(r'src="data:image/png;base64,([^"]+)"', page)
+    # curves + 2 frames x 4 panels + 2 BEV plans
+    assert len(images) == 1 + 2 * 4 + 2
+    for b64 in images:
+        assert base64.b64decode(b64)[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "MPPI" in page and "ROC" in page
+
+
+@pytest.mark.skipif(shutil.which("chromium") is None, reason="Debian's chromium is not installed")
+def test_report_renders_in_chromium(evaluated):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "scripts"))
+    from check_report import check
+
+    total, ok = check(evaluated[1] / "report.html")
+    assert total == ok == 11
+
+
+def test_expert_ahead_known_answer(evaluated):
+    _, _, test_log = evaluated
+    log = Log.open(test_log)
+    t = log.records[0].timestamp
+    path, goal = expert_ahead(log, t, 3.0)
+    assert np.allclose(path[0], 0, atol=1e-9)  # starts at the vehicle, heading 0
+    steps = np.linalg.norm(np.diff(path[:, :2], axis=0), axis=1)
+    # Arc length is measured on the world xy plane; the path is in the (tilted) vehicle
+    # frame, so lengths agree to the terrain's slope.
+    assert steps.sum() >= 3.0 * 0.99 and steps[:-1].sum() < 3.0 * 1.01
+    assert goal[0] > 2.0  # mostly ahead of the vehicle
+    assert expert_ahead(log, log.records[-1].timestamp, 1000.0) is None
+
+
+def test_evaluate_needs_labels(evaluated, tmp_path):
+    _, out, test_log = evaluated
+    from vstrong.logs import LogWriter
+
+    log = Log.open(test_log)
+    unlabelled = tmp_path / "nolabels"
+    meta = dataclasses.replace(log.meta, ego_mask=None, bev_map=None)
+    with LogWriter(unlabelled, meta) as w:
+        f = log[0]
+        w.add_frame(f.timestamp, f.image, f.depth)
+        w.set_poses(log.pose_times, log.poses)
+    with pytest.raises(ValueError, match="no ground-truth label"):
+        evaluate(Path(str(out).replace("out", "run")), unlabelled, tmp_path / "o", progress=False)
