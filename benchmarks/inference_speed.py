@@ -9,6 +9,10 @@ decoder, upsampling, score, cost, back to numpy) in one process, one after anoth
 the figures are comparable; frames/s is 1 / median frame time. A stage breakdown of the
 default configuration follows. The decoder is random-initialised: its speed does not
 depend on the weights.
+
+On a shared machine where other processes compete for the 2 cores, OpenMP threads that
+spin-wait slow each other down badly: compare ``--extra-threads 1`` and run with
+``OMP_WAIT_POLICY=PASSIVE`` in the environment (it must be set before torch starts).
 """
 
 from __future__ import annotations

@@ -142,7 +142,9 @@ def encode_png(array: np.ndarray) -> bytes:
     arr = np.ascontiguousarray(array)
     if arr.ndim == 3:
         arr = np.ascontiguousarray(arr[..., ::-1])
-    ok, buf = cv2.imencode(".png", arr, [cv2.IMWRITE_PNG_COMPRESSION, 3])
+    # Level 1: about 40% faster than OpenCV's default 3 for ~5% larger files; log writing
+    # is on the simulator's and importers' hot path.
+    ok, buf = cv2.imencode(".png", arr, [cv2.IMWRITE_PNG_COMPRESSION, 1])
     if not ok:
         raise ValueError(f"cannot encode array of {arr.dtype} {arr.shape} as PNG")
     return buf.tobytes()

@@ -3,6 +3,7 @@ destination, is validated, and only then renamed into place."""
 
 from __future__ import annotations
 
+import io
 import os
 import shutil
 import tempfile
@@ -102,15 +103,15 @@ class LogWriter:
         stem = f"{n:06d}"
         img_rel = f"images/{stem}.{self.image_format}"
         data = encode_png(image) if self.image_format == "png" else encode_jpeg(image)
-        atomic_write_bytes(self.folder / img_rel, data)
+        self._write(img_rel, data)
         if self.meta.depth.encoding == "png16":
             depth_rel = f"depth/{stem}.png"
-            atomic_write_bytes(
-                self.folder / depth_rel, encode_depth_png16(depth, self.meta.depth.scale)
-            )
+            self._write(depth_rel, encode_depth_png16(depth, self.meta.depth.scale))
         else:
             depth_rel = f"depth/{stem}.npy"
-            self._save_npy(self.folder / depth_rel, np.asarray(depth, dtype=np.float32))
+            buf = io.BytesIO()
+            np.lib.format.write_array(buf, np.asarray(depth, dtype=np.float32), allow_pickle=False)
+            self._write(depth_rel, buf.getvalue())
         label_rel = None
         if label is not None:
             label = np.asarray(label)
@@ -120,7 +121,7 @@ class LogWriter:
                 )
             label_rel = f"labels/{stem}.png"
             dtype = np.uint8 if label.max(initial=0) < 256 else np.uint16
-            atomic_write_bytes(self.folder / label_rel, encode_png(label.astype(dtype)))
+            self._write(label_rel, encode_png(label.astype(dtype)))
         self._records.append(FrameRecord(n, float(timestamp), img_rel, depth_rel, label_rel, n + 2))
 
     def set_poses(self, timestamps: ArrayLike, T_world_vehicle: ArrayLike) -> None:
@@ -148,13 +149,12 @@ class LogWriter:
         bev.save(self.folder / "bev_map.npz")
         self.meta = replace(self.meta, bev_map="bev_map.npz")
 
-    @staticmethod
-    def _save_npy(path: Path, array: np.ndarray) -> None:
-        import io
-
-        buf = io.BytesIO()
-        np.lib.format.write_array(buf, array, allow_pickle=False)
-        atomic_write_bytes(path, buf.getvalue())
+    def _write(self, rel: str, data: bytes) -> None:
+        # The whole folder is a temp folder that is renamed into place only when complete,
+        # so per-file temp-rename and fsync would buy nothing; _finish syncs once.
+        path = self.folder / rel
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(data)
 
     def _finish(self) -> None:
         if self._poses is None:
@@ -165,3 +165,4 @@ class LogWriter:
         atomic_write_text(self.folder / self.meta.poses, poses_to_csv(*self._poses))
         atomic_write_text(self.folder / META_FILE, self.meta.to_yaml())
         Log.open(self.folder)  # never publish a log that would not open
+        os.sync()  # one flush for every file, before the rename publishes them

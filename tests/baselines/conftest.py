@@ -1,0 +1,12 @@
+"""Baseline fixtures: the shared real EfficientNet-Lite0 encoder."""
+
+from __future__ import annotations
+
+import pytest
+
+from vstrong.models.encoders import Encoder, create_encoder
+
+
+@pytest.fixture(scope="session")
+def effnet() -> Encoder:
+    return create_encoder("efficientnet-lite0")
