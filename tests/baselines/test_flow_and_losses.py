@@ -43,7 +43,8 @@ def test_density_of_a_2d_flow_integrates_to_one():
     flow = _randomised_flow(dim=2, layers=4, seed=1, scale=0.2)
     g = torch.linspace(-12, 12, 801, dtype=torch.float64)
     xx, yy = torch.meshgrid(g, g, indexing="ij")
-    p = flow.log_prob(torch.stack([xx, yy], -1)).exp()
+    with torch.no_grad():
+        p = flow.log_prob(torch.stack([xx, yy], -1)).exp()
     step = float(g[1] - g[0])
     assert float(p.sum()) * step * step == pytest.approx(1.0, abs=1e-3)
 

@@ -27,7 +27,7 @@ from vstrong.baselines import (
 )
 from vstrong.baselines.config import BaselineConfig
 from vstrong.inference.predictor import Predictor
-from vstrong.labels import LabelConfig
+from vstrong.labels import LabelConfig, ProposerConfig
 from vstrong.logs import Log
 from vstrong.models import CheckpointError, ModelConfig, TraversabilityModel, save_model
 from vstrong.training import TrainConfig
@@ -36,8 +36,8 @@ SMALL = ModelConfig(input_width=128, input_height=96)
 
 
 def _config(cache: Path) -> TrainConfig:
-    labels = LabelConfig()
-    labels.proposer.name = "none"  # the baselines use no mask proposals; skip them
+    # the baselines use no mask proposals: skip them to keep the test fast
+    labels = LabelConfig(proposer=ProposerConfig(name="none"))
     return TrainConfig(model=SMALL, labels=labels, cache_dir=cache)
 
 

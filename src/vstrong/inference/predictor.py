@@ -72,9 +72,14 @@ class Predictor:
 
     def preprocess(self, images: Sequence[NDArray[np.uint8]]) -> Tensor:
         """uint8 ``(H, W, 3)`` RGB images → ``(B, 3, h, w)`` normalised model input."""
+        for img in images:
+            if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
+                raise ValueError(f"expected a uint8 (H, W, 3) RGB image, got {img.dtype} "
+                                 f"{img.shape}")
+        # The same resize + normalisation as the training feature cache (one function).
         meta = self.model.encoder.meta
-        return prepare_images(images, self.input_size, meta.mean, meta.std, self.device,
-                              self.channels_last)
+        return prepare_images(images, self.input_size, meta.mean, meta.std, device=self.device,
+                              channels_last=self.channels_last)
 
     @torch.no_grad()
     def scores(self, x: Tensor) -> Tensor:

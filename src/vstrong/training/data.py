@@ -10,6 +10,7 @@ import torch
 
 from vstrong.labels import LabelConfig, ensure_labels
 from vstrong.logs import Log
+from vstrong.models.preprocess import scale_uv
 from vstrong.training.distributed import DistContext
 from vstrong.training.features import FeatureCache
 
@@ -32,13 +33,10 @@ class Sample:
         return self.mask_pos.shape[0] >= 2 and self.mask_neg.shape[0] >= 1
 
 
-def scale_uv(uv: np.ndarray, sx: float, sy: float) -> torch.Tensor:
-    """Pixel coordinates after resizing an image by (sx, sy); pixel centres map exactly."""
-    uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
-    out = np.empty_like(uv)
-    out[:, 0] = (uv[:, 0] + 0.5) * sx - 0.5
-    out[:, 1] = (uv[:, 1] + 0.5) * sy - 0.5
-    return torch.from_numpy(out.astype(np.float32))
+def _points(uv: np.ndarray, from_size: tuple[int, int], to_size: tuple[int, int]) -> torch.Tensor:
+    """(N, 2) label pixels of the log image -> float32 pixels of the model input."""
+    t = torch.from_numpy(np.asarray(uv, dtype=np.float32).reshape(-1, 2))
+    return scale_uv(t, from_size, to_size)
 
 
 def evenly_spaced(items: list[int], n: int | None) -> list[int]:
@@ -97,8 +95,7 @@ def prepare_log(
     cache.ensure(
         encoder, usable, width, height, device=device, ctx=ctx, progress=progress and ctx.is_main
     )
-    cam = log.meta.camera
-    sx, sy = width / cam.width, height / cam.height
+    src, dst = log.meta.camera.size, (width, height)
     samples = []
     for p in usable:
         fl = labelset.labels[p]
@@ -106,10 +103,10 @@ def prepare_log(
             Sample(
                 cache=cache,
                 position=p,
-                traj_pos=scale_uv(fl.traj_pos, sx, sy),
-                traj_neg=scale_uv(fl.traj_neg, sx, sy),
-                mask_pos=scale_uv(fl.mask_pos, sx, sy),
-                mask_neg=scale_uv(fl.mask_neg, sx, sy),
+                traj_pos=_points(fl.traj_pos, src, dst),
+                traj_neg=_points(fl.traj_neg, src, dst),
+                mask_pos=_points(fl.mask_pos, src, dst),
+                mask_neg=_points(fl.mask_neg, src, dst),
             )
         )
     skipped: dict[str, int] = {}

@@ -13,8 +13,6 @@ import hashlib
 from collections.abc import Sequence
 from pathlib import Path
 
-import cv2
-import numpy as np
 import torch
 from safetensors import SafetensorError
 from safetensors.torch import load as st_load
@@ -23,29 +21,9 @@ from tqdm import tqdm
 
 from vstrong.logs import Log
 from vstrong.models.encoders import Encoder
+from vstrong.models.preprocess import prepare_images
 from vstrong.training.distributed import DistContext
 from vstrong.utils.atomic import atomic_write_bytes
-
-
-def resize_for_model(image: np.ndarray, width: int, height: int) -> np.ndarray:
-    """(H, W, 3) uint8 -> (height, width, 3) uint8, area-averaged when shrinking."""
-    if image.shape[1] == width and image.shape[0] == height:
-        return image
-    shrink = image.shape[1] > width
-    return cv2.resize(
-        image, (width, height), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR
-    )
-
-
-def to_input_tensor(
-    images: Sequence[np.ndarray], encoder: Encoder, width: int, height: int
-) -> torch.Tensor:
-    """uint8 images (H, W, 3) -> normalised (B, 3, height, width) float32."""
-    batch = np.stack([resize_for_model(im, width, height) for im in images])
-    x = torch.from_numpy(batch).permute(0, 3, 1, 2).float().div_(255.0)
-    mean = torch.tensor(encoder.meta.mean).view(1, 3, 1, 1)
-    std = torch.tensor(encoder.meta.std).view(1, 3, 1, 1)
-    return (x - mean) / std
 
 
 def feature_key(encoder_name: str, encoder_weights: str | None, width: int, height: int) -> str:
@@ -109,7 +87,8 @@ class FeatureCache:
         encoder = encoder.to(device)
         for start in range(0, len(todo), batch_size):
             chunk = todo[start : start + batch_size]
-            x = to_input_tensor([self.log.load_image(p) for p in chunk], encoder, width, height)
+            x = prepare_images([self.log.load_image(p) for p in chunk], (width, height),
+                               encoder.meta.mean, encoder.meta.std)
             with torch.no_grad():
                 feats = encoder(x.to(device))
             for j, p in enumerate(chunk):
