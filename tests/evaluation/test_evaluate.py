@@ -17,8 +17,18 @@ from vstrong.training import train
 
 from ..training.test_trainer import small_config
 
-KEYS = ("auroc", "ap", "f1", "fpr", "fnr", "precision", "recall", "threshold",
-        "collision_rate", "success_rate")
+KEYS = (
+    "auroc",
+    "ap",
+    "f1",
+    "fpr",
+    "fnr",
+    "precision",
+    "recall",
+    "threshold",
+    "collision_rate",
+    "success_rate",
+)
 
 
 @pytest.fixture(scope="module")
@@ -31,8 +41,12 @@ def evaluated(tiny_forest_log, sim_root, tmp_path_factory):
     run = root / "run"
     train(small_config(), [log], run, progress=False)
     test_log = make_sim_log(sim_root, "forest-trail", frames=10, seed=5)
-    cfg = EvalConfig(report_frames=2, planning=PlanningEvalConfig(runs=2, samples=200, horizon=20,
-                                                                  goal_distance=6.0, max_steps=60))
+    cfg = EvalConfig(
+        report_frames=2,
+        planning=PlanningEvalConfig(
+            runs=2, samples=200, horizon=20, goal_distance=6.0, max_steps=60
+        ),
+    )
     metrics = evaluate(run, test_log, root / "out", cfg, progress=False)
     return metrics, root / "out", test_log
 

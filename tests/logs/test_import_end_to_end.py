@@ -27,15 +27,28 @@ def test_labels_train_evaluate_on_imported_log(imported, tmp_path, capsys):
     log = Log.open(imported)
     assert log.has_labels and log.bev_map is None
     labels_out = tmp_path / "labels"
-    rc = main(["labels", "--log", str(imported), "--out", str(labels_out), "--horizon", "6",
-               "--horizon-unit", "metres", "--no-progress"])
+    rc = main(
+        [
+            "labels",
+            "--log",
+            str(imported),
+            "--out",
+            str(labels_out),
+            "--horizon",
+            "6",
+            "--horizon-unit",
+            "metres",
+            "--no-progress",
+        ]
+    )
     assert rc == 0, capsys.readouterr().err
     summary = json.loads((labels_out / "summary.json").read_text())
     assert summary["labelled"] >= 20
 
     cfg = small_config()
     cfg.labels = dataclasses.replace(
-        cfg.labels, footprint=FootprintConfig(horizon=6, horizon_unit="metres"))
+        cfg.labels, footprint=FootprintConfig(horizon=6, horizon_unit="metres")
+    )
     from vstrong.training import train
 
     run = tmp_path / "run"
@@ -44,7 +57,9 @@ def test_labels_train_evaluate_on_imported_log(imported, tmp_path, capsys):
 
     from vstrong.evaluation.evaluate import evaluate
 
-    metrics = evaluate(run, imported, tmp_path / "eval", EvalConfig(report_frames=2), progress=False)
+    metrics = evaluate(
+        run, imported, tmp_path / "eval", EvalConfig(report_frames=2), progress=False
+    )
     assert 0.0 <= metrics["auroc"] <= 1.0 and metrics["n_pixels"] > 0
     # No ground-truth BEV map in RELLIS-3D: the planning protocol is skipped, not faked.
     assert metrics["planning_runs"] == 0 and metrics["collision_rate"] is None
