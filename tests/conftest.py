@@ -3,6 +3,11 @@ downloaded). Logs are small (96x72 px, a few frames) so the suite stays fast."""
 
 from __future__ import annotations
 
+import os
+
+# As in the CLI (vstrong.cli.main): passive OpenMP waiting, before torch is imported.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 from pathlib import Path
 
 import pytest

@@ -40,8 +40,9 @@ class SchmidConfig:
     calibration_quantile: float = 0.95
     """The error scale e_q is this quantile of the error over the training trajectory
     pixels; cost = 1 - 2**(-e / e_q), so e = e_q gives cost 0.5."""
-    epochs: int = 15
-    """Passes over the labelled frames (trained from scratch, so more than V-STRONG's 1)."""
+    epochs: int = 8
+    """Passes over the labelled frames (trained from scratch, so more than V-STRONG's 1;
+    8 keeps a 120-frame 320x240 run near two minutes on 2 CPU cores)."""
     flip: bool = True
     """Random horizontal flips of the training frames (cheap augmentation for few frames)."""
 

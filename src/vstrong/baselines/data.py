@@ -17,9 +17,10 @@ from vstrong.baselines.config import BaselineConfig
 from vstrong.labels import ensure_labels
 from vstrong.logs import Log
 from vstrong.models.encoders import Encoder
+from vstrong.models.preprocess import resize_images
 from vstrong.training.data import PreparedLog, Sample, prepare_log
 from vstrong.training.distributed import DistContext
-from vstrong.training.features import feature_key, resize_for_model
+from vstrong.training.features import feature_key
 
 
 @dataclass
@@ -81,7 +82,7 @@ def load_baseline_data(logs: Sequence[str | Path | Log], config: BaselineConfig,
                 data.masks.append(torch.from_numpy(m.astype(bool)))
     if with_images:
         for s in data.samples:
-            img = resize_for_model(s.cache.log.load_image(s.position), w, h)
+            img = resize_images([s.cache.log.load_image(s.position)], (w, h))[0]
             data.images.append(torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1))
     return data
 

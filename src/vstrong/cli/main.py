@@ -8,7 +8,13 @@ their command runs, so ``vstrong --help`` stays fast.
 from __future__ import annotations
 
 import importlib
+import os
 import sys
+
+# Idle OpenMP threads spin by default and steal the other core on a shared 2-core machine:
+# a decoder training step measured 1.75 s spinning vs 0.12 s passive under load. Must be
+# set before torch initialises OpenMP, i.e. before any command module is imported.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 from collections.abc import Callable, Sequence
 
 import vstrong
@@ -105,6 +111,10 @@ def run(name: str, args: Sequence[str]) -> int:
     except (UserError, FileExistsError, FileNotFoundError) as e:
         print(f"vstrong {name}: error: {e}", file=sys.stderr)
         return 1
+    except BrokenPipeError:
+        # Output piped into `head` and the like: stop quietly, as Unix tools do.
+        sys.stdout = open(os.devnull, "w")  # noqa: SIM115 - replaces the closed stream
+        return 0
     except KeyboardInterrupt:
         print(
             f"vstrong {name}: interrupted; outputs are written atomically, rerun to resume",

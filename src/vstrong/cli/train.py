@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import tyro
 
@@ -16,6 +16,7 @@ from vstrong.training import train as train_run
 def train(
     log: Annotated[list[Path], tyro.conf.arg(help="log folder(s) to train on, together")],
     out: Path,
+    method: Literal["vstrong", "schmid", "seo"] = "vstrong",
     encoder: str | None = None,
     mask_weight: float | None = None,
     epochs: int | None = None,
@@ -41,6 +42,9 @@ def train(
     Args:
         log: log folder(s) to train on, together.
         out: run folder to write.
+        method: vstrong (the paper's method), or a baseline: schmid (reconstruction
+            autoencoder, Schmid et al. 2022) or seo (PU learning with a normalising flow,
+            Seo et al. 2023); see docs/baselines.md.
         encoder: frozen image encoder (vstrong info lists them); default efficientnet-lite0.
         mask_weight: w in (1-w) L(traj) + w L(mask); 0 = w/o mask, 1 = solely mask. Paper: 0.05.
         epochs: passes over the labelled frames (paper: 1).
@@ -72,7 +76,12 @@ def train(
         import shutil
 
         shutil.rmtree(out / "state")
-    result = train_run(cfg, log, out, resume=not no_resume, progress=not quiet)
+    if method == "vstrong":
+        result = train_run(cfg, log, out, resume=not no_resume, progress=not quiet)
+    else:
+        from vstrong.baselines import train_method
+
+        result = train_method(method, cfg, log, out, progress=not quiet)
     print(
         f"trained {result.steps} steps on {result.frames} frames "
         f"(skipped {sum(result.skipped.values())}: {result.skipped or 'none'}) "

@@ -11,9 +11,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F  # noqa: N812 - the usual torch idiom
 from numpy.typing import NDArray
-from torch import Tensor
+from torch import Tensor, nn
 
-from vstrong.models import TraversabilityModel, load_model
 from vstrong.models.preprocess import prepare_images
 
 
@@ -32,7 +31,7 @@ class Prediction:
 
 
 class Predictor:
-    """Wraps a :class:`TraversabilityModel` for images as they come from a camera.
+    """Wraps a traversability model (V-STRONG or a baseline) for camera images.
 
     Each image is resized to the model input size (area interpolation when shrinking),
     normalised with the encoder's mean/std, batched; the score is computed at the model
@@ -48,7 +47,7 @@ class Predictor:
         batch_size: images per forward pass.
     """
 
-    def __init__(self, model: TraversabilityModel, device: str = "cpu", autocast: bool = False,
+    def __init__(self, model: nn.Module, device: str = "cpu", autocast: bool = False,
                  compile: bool = False, channels_last: bool = True, batch_size: int = 8) -> None:
         self.device = torch.device(device)
         self.model = model.to(self.device).eval()
@@ -62,8 +61,11 @@ class Predictor:
     @classmethod
     def from_checkpoint(cls, folder: Path, encoder_weights: str | Path | None = None,
                         **kwargs: object) -> Predictor:
-        """Load a checkpoint folder (see ``vstrong.models.load_model``) and wrap it."""
-        return cls(load_model(Path(folder), encoder_weights=encoder_weights), **kwargs)  # type: ignore[arg-type]
+        """Load a checkpoint folder of any method (V-STRONG or a baseline) and wrap it."""
+        from vstrong.baselines import load_checkpoint
+
+        model = load_checkpoint(Path(folder), encoder_weights=encoder_weights)
+        return cls(model, **kwargs)  # type: ignore[arg-type]
 
     @property
     def input_size(self) -> tuple[int, int]:

@@ -83,9 +83,14 @@ def read_checkpoint(folder: Path) -> tuple[ModelConfig, dict[str, torch.Tensor],
         doc = yaml.safe_load(cpath.read_text())
         if not isinstance(doc, dict) or not isinstance(doc.get("model"), dict):
             raise ValueError("no 'model:' mapping")
+        method = doc.get("method", "vstrong")
         cfg = ModelConfig.from_dict(doc["model"])
     except (yaml.YAMLError, ValueError, TypeError, UnicodeDecodeError) as e:
         raise CheckpointError(f"checkpoint config {cpath} is corrupt: {e}") from e
+    if method != "vstrong":
+        raise CheckpointError(f"{folder} holds a {method!r} baseline, not a V-STRONG model; "
+                              "load it with vstrong.baselines.load_checkpoint "
+                              "(predict / evaluate do)")
     try:
         raw = wpath.read_bytes()
         tensors = st_load(raw)
