@@ -95,7 +95,7 @@ def test_nnpu_negative_branch_is_gradient_ascent():
     assert float(r_neg) < 0
     loss, risk = nnpu_risk(gp, gu, pi, beta=0.0, gamma=2.0)
     assert float(risk) == pytest.approx(float(r_pos), abs=1e-6)
-    assert float(loss) == pytest.approx(-2.0 * float(r_neg), abs=1e-6)
+    assert float(loss.detach()) == pytest.approx(-2.0 * float(r_neg), abs=1e-6)
     loss.backward()
     # minimising -(E_U l(g,-1) - pi E_P l(g,-1)) lowers E_P sigmoid(g_p), i.e. pushes the
     # positives' logits down: the step undoes the over-fit instead of deepening it

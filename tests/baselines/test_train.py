@@ -41,8 +41,8 @@ def _config(cache: Path) -> TrainConfig:
     return TrainConfig(model=SMALL, labels=labels, cache_dir=cache)
 
 
-SCHMID = SchmidConfig(epochs=25)
-SEO = SeoConfig(epochs=8, crop_size=(64, 48))
+SCHMID = SchmidConfig(epochs=20)
+SEO = SeoConfig(epochs=6, crop_size=(64, 48))
 
 
 @pytest.fixture(scope="module")
@@ -179,3 +179,15 @@ def test_load_checkpoint_dispatches_vstrong_and_rejects_bad_folders(runs, tmp_pa
         method_of(unknown)
     with pytest.raises(UnknownMethodError):
         train_method("magic", _config(tmp_path), [], tmp_path / "x")
+
+
+def test_seo_flow_stays_float32_under_autocast(runs):
+    model = load_checkpoint(runs["seo"])
+    x = torch.randn(1, 3, 96, 128)
+    with torch.no_grad():
+        ref = model(x)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            low = model(x)
+    assert low.dtype == torch.float32
+    # only the encoder/projection run in bf16; the score stays close
+    assert float((low - ref).abs().mean()) < 0.1

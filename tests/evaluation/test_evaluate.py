@@ -48,11 +48,11 @@ def evaluated(tiny_forest_log, sim_root, tmp_path_factory):
         ),
     )
     metrics = evaluate(run, test_log, root / "out", cfg, progress=False)
-    return metrics, root / "out", test_log
+    return metrics, root / "out", test_log, run
 
 
 def test_metrics_json(evaluated):
-    metrics, out, _ = evaluated
+    metrics, out, _, _ = evaluated
     on_disk = json.loads((out / "metrics.json").read_text())
     for key in KEYS:
         assert key in on_disk
@@ -64,7 +64,7 @@ def test_metrics_json(evaluated):
 
 
 def test_report_embeds_pngs(evaluated):
-    _, out, _ = evaluated
+    _, out, _, _ = evaluated
     page = (out / "report.html").read_text()
     images = re.findall(r'src="data:image/png;base64,([^"]+)"', page)
     # curves + 2 frames x 4 panels + 2 BEV plans
@@ -84,7 +84,7 @@ def test_report_renders_in_chromium(evaluated):
 
 
 def test_expert_ahead_known_answer(evaluated):
-    _, _, test_log = evaluated
+    _, _, test_log, _ = evaluated
     log = Log.open(test_log)
     t = log.records[0].timestamp
     path, goal = expert_ahead(log, t, 3.0)
@@ -98,7 +98,7 @@ def test_expert_ahead_known_answer(evaluated):
 
 
 def test_evaluate_needs_labels(evaluated, tmp_path):
-    _, out, test_log = evaluated
+    _, _, test_log, run = evaluated
     from vstrong.logs import LogWriter
 
     log = Log.open(test_log)
@@ -109,4 +109,19 @@ def test_evaluate_needs_labels(evaluated, tmp_path):
         w.add_frame(f.timestamp, f.image, f.depth)
         w.set_poses(log.pose_times, log.poses)
     with pytest.raises(ValueError, match="no ground-truth label"):
-        evaluate(Path(str(out).replace("out", "run")), unlabelled, tmp_path / "o", progress=False)
+        evaluate(run, unlabelled, tmp_path / "o", progress=False)
+
+
+def test_plan_command_writes_picture(evaluated, tmp_path, capsys):
+    from vstrong.cli.main import main
+
+    _, _, test_log, run = evaluated
+    png = tmp_path / "plan.png"
+    rc = main(["plan", "--checkpoint", str(run), "--log", str(test_log), "--frame", "0",
+               "--out", str(png), "--config.planning.samples", "200",
+               "--config.planning.goal-distance", "6", "--config.planning.max-steps", "60"])
+    assert rc == 0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "picture" in capsys.readouterr().out
+    assert main(["plan", "--checkpoint", str(run), "--log", str(test_log), "--frame", "9",
+                 "--config.planning.goal-distance", "500"]) == 1

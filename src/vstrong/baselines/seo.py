@@ -96,8 +96,11 @@ class SeoModel(nn.Module):
             feats = self.encoder(x)
         raw = F.interpolate(self.project(feats), size=x.shape[-2:], mode="bilinear",
                             align_corners=False)
-        f = raw.permute(0, 2, 3, 1).float()  # (B, H, W, D); the flow runs in float32
-        return torch.tanh(0.5 * self.logit(self.log_likelihood(f))).clamp(-1.0, 1.0)
+        f = raw.permute(0, 2, 3, 1).float()  # (B, H, W, D)
+        # the flow runs in float32 even under the Predictor's bf16 autocast: log-dets and
+        # squared norms summed over D lose too much in bf16
+        with torch.autocast(device_type=x.device.type, enabled=False):
+            return torch.tanh(0.5 * self.logit(self.log_likelihood(f))).clamp(-1.0, 1.0)
 
     def trainable_state_dict(self) -> dict[str, Tensor]:
         """Everything but the frozen encoder (rebuilt from its own weights on load)."""

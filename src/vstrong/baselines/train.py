@@ -72,7 +72,9 @@ def train_baseline(method: str, config: BaselineConfig, logs: Sequence[str | Pat
         step_fn, epochs = _schmid_steps(model, data, config), config.schmid.epochs
     else:
         model = SeoModel(config.model, config.seo)
-        data = load_baseline_data(logs, config, model.encoder, with_images=True,
+        # images only feed the contrastive term's augmented views
+        data = load_baseline_data(logs, config, model.encoder,
+                                  with_images=config.seo.contrastive_weight > 0,
                                   with_masks=False, progress=progress)
         step_fn, epochs = _seo_steps(model, data, config), config.seo.epochs
     model = model.to(config.device)

@@ -88,7 +88,6 @@ def plan(
     """
     from vstrong.costmap import vehicle_grid
     from vstrong.evaluation.evaluate import plan_frame
-    from vstrong.evaluation.pictures import bev_png
     from vstrong.inference import Predictor
     from vstrong.logs import Log
     from vstrong.utils.atomic import atomic_write_bytes
@@ -96,20 +95,12 @@ def plan(
     lg = Log.open(log)
     predictor = Predictor.from_checkpoint(checkpoint, autocast=config.autocast)
     r = plan_frame(lg, predictor, frame, config)
-    grid = vehicle_grid(config.costmap)
-    verdict = ("collision" if r.collided else "no collision") + (
-        ", reached goal" if r.reached else ", goal not reached"
-    )
-    png = bev_png(
-        r.costmap,
-        grid,
-        r.lethal_vehicle,
-        grid,
-        {"expert": (r.expert_vehicle, "tab:blue"), "MPPI": (r.path_vehicle, "red")},
-        goal=r.goal_vehicle,
-        title=f"{lg.root.name} frame {frame}: {verdict}",
+    png = r.picture(
+        vehicle_grid(config.costmap), title=f"{lg.root.name} frame {frame}: {r.verdict}"
     )
     out = out or Path(f"plan_{frame}.png")
     atomic_write_bytes(out, png)
-    print(f"{verdict}; path {r.path_length:.1f} m (expert {r.expert_length:.1f} m); picture: {out}")
+    print(
+        f"{r.verdict}; path {r.path_length:.1f} m (expert {r.expert_length:.1f} m); picture: {out}"
+    )
     return 0

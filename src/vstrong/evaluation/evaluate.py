@@ -18,6 +18,11 @@ from vstrong.evaluation.metrics import PixelMetricAccumulator
 from vstrong.geometry import GridSpec, transform_points, yaw_of
 from vstrong.logs import Log
 from vstrong.utils.atomic import atomic_write_text
+from vstrong.utils.errors import UserError
+
+
+class EvaluationError(UserError, ValueError):
+    """The log cannot be evaluated as asked (no labels, too little path ahead ...)."""
 
 
 @dataclass
@@ -64,6 +69,26 @@ class PlanRun:
     expert_length: float
     costmap: NDArray[np.float32]
     lethal_vehicle: NDArray[np.bool_] | None
+
+    @property
+    def verdict(self) -> str:
+        return ("collision" if self.collided else "no collision") + (
+            ", reached goal" if self.reached else ", goal not reached"
+        )
+
+    def picture(self, grid: GridSpec, title: str = "") -> bytes:
+        """PNG of the predicted costmap with GT lethal cells, expert (blue) and MPPI (red)."""
+        from vstrong.evaluation.pictures import bev_png
+
+        return bev_png(
+            self.costmap,
+            grid,
+            self.lethal_vehicle,
+            grid,
+            {"expert": (self.expert_vehicle, "tab:blue"), "MPPI": (self.path_vehicle, "red")},
+            goal=self.goal_vehicle,
+            title=title or self.verdict,
+        )
 
 
 def evenly(n_total: int, n: int | None) -> list[int]:
@@ -136,7 +161,7 @@ def plan_frame(
     t = log.records[i].timestamp
     ahead = expert_ahead(log, t, pc.goal_distance)
     if ahead is None:
-        raise ValueError(
+        raise EvaluationError(
             f"{log.root}: frame {i} has less than {pc.goal_distance} m of expert path ahead"
         )
     expert, goal = ahead
@@ -227,7 +252,7 @@ def evaluate(
     out = Path(out)
     log = Log.open(log_dir)
     if not log.has_labels:
-        raise ValueError(
+        raise EvaluationError(
             f"{log.root}: the log has no ground-truth label images; pixel metrics need them"
         )
     predictor = Predictor.from_checkpoint(Path(checkpoint), autocast=config.autocast)

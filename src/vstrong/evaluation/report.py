@@ -10,7 +10,6 @@ from typing import Any
 import numpy as np
 
 from vstrong.evaluation.pictures import (
-    bev_png,
     colorize,
     curves_png,
     png_bytes,
@@ -130,25 +129,8 @@ def write_report(
             "MPPI path red, goal star.</p><div class='bev'>"
         )
         for r in runs:
-            verdict = ("collision" if r.collided else "clear") + (
-                ", reached" if r.reached else ", not reached"
-            )
-            parts.append(
-                "<div>"
-                + _img(
-                    bev_png(
-                        r.costmap,
-                        grid,
-                        r.lethal_vehicle,
-                        grid,
-                        {"expert": (r.expert_vehicle, "tab:blue"), "MPPI": (r.path_vehicle, "red")},
-                        goal=r.goal_vehicle,
-                        title=f"frame {r.frame}: {verdict}",
-                    ),
-                    f"BEV frame {r.frame}",
-                )
-                + "</div>"
-            )
+            pic = r.picture(grid, title=f"frame {r.frame}: {r.verdict}")
+            parts.append("<div>" + _img(pic, f"BEV frame {r.frame}") + "</div>")
         parts.append("</div>")
     parts.append("</body></html>")
     atomic_write_text(path, "\n".join(parts))
