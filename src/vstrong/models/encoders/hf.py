@@ -68,8 +68,10 @@ class SamEncoder(Encoder):
 
     def __init__(self, name: str, weights: str | Path | None = None) -> None:
         super().__init__()
-        transformers = require("transformers", f"the {name} encoder")
+        # The weights folder first: it is the more likely thing to be missing, and its
+        # message says what to download.
         folder = weights_folder(name, weights)
+        transformers = require("transformers", f"the {name} encoder")
         # .float(): transformers may keep a half-precision checkpoint's dtype
         sam = transformers.SamModel.from_pretrained(str(folder)).float()
         self.vision = sam.vision_encoder
@@ -109,8 +111,10 @@ class Dinov2Encoder(Encoder):
 
     def __init__(self, name: str, weights: str | Path | None = None) -> None:
         super().__init__()
-        transformers = require("transformers", f"the {name} encoder")
+        # The weights folder first: it is the more likely thing to be missing, and its
+        # message says what to download.
         folder = weights_folder(name, weights)
+        transformers = require("transformers", f"the {name} encoder")
         self.vit = transformers.Dinov2Model.from_pretrained(str(folder)).float()
         cfg = self.vit.config
         self.patch = int(cfg.patch_size)
