@@ -2,19 +2,21 @@
 
 from __future__ import annotations
 
+from vstrong.utils.errors import UserError
 
-class EncoderWeightsNotFoundError(FileNotFoundError):
+
+class EncoderWeightsNotFoundError(UserError, FileNotFoundError):
     """Pretrained weights for an encoder are not where vstrong looks for them."""
 
 
-class UnknownEncoderError(KeyError):
+class UnknownEncoderError(UserError, KeyError):
     """An encoder name that is not in the registry."""
 
     def __str__(self) -> str:  # KeyError would print the message with quotes around it
         return str(self.args[0]) if self.args else ""
 
 
-class CheckpointError(RuntimeError):
+class CheckpointError(UserError, RuntimeError):
     """A model checkpoint is missing, corrupt or does not fit the requested model."""
 
 

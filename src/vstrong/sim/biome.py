@@ -17,6 +17,7 @@ from typing import Any
 import yaml
 
 from vstrong.sim.classes import CLASS_NAMES, GROUND_CLASSES
+from vstrong.utils.errors import UserError
 
 BUILTIN_BIOMES: tuple[str, ...] = ("forest-trail", "desert", "grass-hills")
 TEXTURES: tuple[str, ...] = ("grass", "gravel", "sand", "dirt", "bark", "leaves", "rock", "smooth")
@@ -26,7 +27,7 @@ DRIVING_MODES: tuple[str, ...] = ("trail", "off_trail")
 RGB = tuple[int, int, int]
 
 
-class BiomeError(ValueError):
+class BiomeError(UserError, ValueError):
     """A biome spec is missing, unreadable, or has a bad value; names the file and key."""
 
     def __init__(self, source: str, key: str, detail: str) -> None:

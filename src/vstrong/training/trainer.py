@@ -369,6 +369,8 @@ def adapt(
     few evenly spaced labelled frames of a new log. The traversability vector z continues
     from the checkpoint's EMA; the optimiser starts fresh.
     """
+    if not math.isfinite(frames) or frames <= 0:
+        raise ValueError(f"frames must be positive, got {frames}")
     config = load_run_config(checkpoint)
     config.optim.epochs = epochs
     if lr is not None:
@@ -379,6 +381,4 @@ def adapt(
         encoder_weights=config.model.encoder_weights,
         expect_encoder=config.model.encoder,
     )
-    if not math.isfinite(frames) or frames <= 0:
-        raise ValueError(f"frames must be positive, got {frames}")
     return train(config, [log], out, model=model, resume=True, progress=progress)
