@@ -43,9 +43,9 @@ def export(checkpoint: Path, onnx: Path, opset: int = 17) -> int:
         onnx: the .onnx file to write.
         opset: ONNX opset version.
     """
+    from vstrong.baselines import load_checkpoint
     from vstrong.inference import export_onnx
-    from vstrong.models import load_model
 
-    export_onnx(load_model(checkpoint), onnx, opset=opset)
+    export_onnx(load_checkpoint(checkpoint), onnx, opset=opset)
     print(f"wrote {onnx}")
     return 0

@@ -8,23 +8,22 @@ from pathlib import Path
 import torch
 from torch import Tensor, nn
 
-from vstrong.models import TraversabilityModel
 from vstrong.utils.atomic import atomic_write_bytes
 
 
 class CostModule(nn.Module):
     """``(B, 3, H, W)`` normalised image → ``(B, H, W)`` cost in [0, 1] (the exported graph)."""
 
-    def __init__(self, model: TraversabilityModel) -> None:
+    def __init__(self, model: nn.Module) -> None:
         super().__init__()
         self.model = model
 
     def forward(self, x: Tensor) -> Tensor:
-        """Cost at the input resolution."""
-        return self.model.cost(self.model.dense_features(x))
+        """Cost at the input resolution: every method's forward gives the score in [-1, 1]."""
+        return (1.0 - self.model(x)) * 0.5
 
 
-def export_onnx(model: TraversabilityModel, path: str | Path, opset: int = 17,
+def export_onnx(model: nn.Module, path: str | Path, opset: int = 17,
                 dynamic_batch: bool = True) -> Path:
     """Write an ONNX model computing the cost map from a normalised image.
 
