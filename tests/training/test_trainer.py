@@ -185,3 +185,28 @@ def test_ddp_two_gloo_processes_equal_one_process(cached_log, tmp_path):
     a, b = weights(single), weights(ddp)
     for k in a:
         torch.testing.assert_close(a[k], b[k], rtol=1e-5, atol=1e-6, msg=k)
+
+
+def test_update_z_alpha_override_and_warmup_config(cached_log, tmp_path):
+    from vstrong.models.model import TraversabilityModel
+
+    m = TraversabilityModel(small_config().model)
+    a = torch.nn.functional.normalize(torch.tensor([[1.0] + [0.0] * 15]), dim=1)
+    b = torch.nn.functional.normalize(torch.tensor([[0.0, 1.0] + [0.0] * 14]), dim=1)
+    m.update_z(a)
+    m.update_z(b)  # paper alpha 0.999: z barely moves
+    assert float(m.z @ a[0]) > 0.99
+    m.update_z(b, alpha=0.0)  # a warm-up step with alpha 0 takes the new mean
+    torch.testing.assert_close(m.z, b[0])
+
+    def z_changes(run, warmup):
+        cfg = small_config()
+        cfg.ema_warmup_steps = warmup
+        train(cfg, [cached_log], run, progress=False)
+        lines = (run / "metrics.jsonl").read_text().splitlines()
+        return [json.loads(x)["z_change"] for x in lines]
+
+    warm, paper = z_changes(tmp_path / "warm", 10), z_changes(tmp_path / "paper", 0)
+    # Step 2 is the first EMA update: alpha 2/11 with warm-up vs 0.999 without.
+    assert warm[1] > 50 * paper[1]
+    assert abs(float(weights(tmp_path / "warm")["z"].norm()) - 1) < 1e-5

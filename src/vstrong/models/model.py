@@ -133,7 +133,7 @@ class TraversabilityModel(nn.Module):
         return F.normalize(raw, dim=1, eps=1e-6)
 
     @torch.no_grad()
-    def update_z(self, positive_features: Tensor) -> None:
+    def update_z(self, positive_features: Tensor, alpha: float | None = None) -> None:
         """EMA update of ``z`` with trajectory-positive features.
 
         ``m = normalise(mean_k F_k)``; the first call sets ``z = m`` (initialising from
@@ -144,6 +144,8 @@ class TraversabilityModel(nn.Module):
         Args:
             positive_features: ``(K, D)`` (unit) features of trajectory positives; any
                 leading dims are flattened.
+            alpha: this update's EMA coefficient (default ``config.ema_alpha``); the
+                trainer's optional warm-up passes smaller values early on.
         """
         f = positive_features.detach().reshape(-1, self.dim).to(self.z)
         if f.shape[0] == 0:
@@ -153,7 +155,7 @@ class TraversabilityModel(nn.Module):
             self.z.copy_(m)
             self.z_initialised.fill_(True)
             return
-        a = self.config.ema_alpha
+        a = self.config.ema_alpha if alpha is None else float(alpha)
         z = F.normalize(self.z, dim=0, eps=1e-6)
         self.z.copy_(F.normalize(a * z + (1.0 - a) * m, dim=0, eps=1e-6))
 

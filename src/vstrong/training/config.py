@@ -53,6 +53,9 @@ class TrainConfig:
     """Where label and feature caches go; default: inside each log folder (``<log>/cache``)."""
     checkpoint_every: int = 200
     """Steps between resumable checkpoints (the final one is always written)."""
+    ema_warmup_steps: int = 0
+    """EMA warm-up: step t uses alpha_t = min(alpha, (1 + t) / (warmup + t)) so z can follow
+    the decoder early in short runs; 0 = the paper's constant alpha."""
     max_frames: int | None = None
     """Use at most this many labelled frames per log, evenly spaced (None: all)."""
 

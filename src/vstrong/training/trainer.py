@@ -300,7 +300,10 @@ def train(
             )
             ctx.all_reduce_sum(stats)
             z_before = model.z.clone()
-            model.update_z((stats[:-3] / stats[-3].clamp_min(1))[None])
+            alpha = mc.ema_alpha
+            if config.ema_warmup_steps > 0:
+                alpha = min(alpha, (1 + step) / (config.ema_warmup_steps + step))
+            model.update_z((stats[:-3] / stats[-3].clamp_min(1))[None], alpha=alpha)
             last_loss = float(stats[-2] / ctx.world_size)
         masks = [m for _, _, m in losses if m is not None]
         record = {
