@@ -10,10 +10,10 @@ from typing import Literal
 
 import yaml
 
-from vstrong.labels import LabelConfig, LabelSet, ensure_labels, label_quality, overlay_panels
+from vstrong.labels import LabelConfig, ensure_labels, label_quality, write_overlays
 from vstrong.labels.config import FootprintConfig, ProposerConfig, SamplingConfig
 from vstrong.logs import Log
-from vstrong.utils.atomic import atomic_write_bytes, atomic_write_text
+from vstrong.utils.atomic import atomic_write_text
 
 
 def labels(
@@ -52,14 +52,18 @@ def labels(
     """
     config = LabelConfig(
         footprint=replace(FootprintConfig(), horizon=horizon, horizon_unit=horizon_unit),
-        proposer=replace(ProposerConfig(), name=proposer,
-                         sam_weights=None if sam_weights is None else str(sam_weights)),
+        proposer=replace(
+            ProposerConfig(),
+            name=proposer,
+            sam_weights=None if sam_weights is None else str(sam_weights),
+        ),
         sampling=replace(SamplingConfig(), seed=seed),
     )
     lg = Log.open(log)
     try:
-        result = ensure_labels(lg, config, cache_dir=cache_dir, progress=progress,
-                               frames=list(frames) or None)
+        result = ensure_labels(
+            lg, config, cache_dir=cache_dir, progress=progress, frames=list(frames) or None
+        )
     except IndexError as e:
         # Label errors are UserErrors (the dispatcher prints them); a bad --frames is not.
         print(f"vstrong labels: error: {e}", file=sys.stderr)
@@ -67,12 +71,15 @@ def labels(
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "config.yaml", yaml.safe_dump(config.to_dict(), sort_keys=False))
     summary = result.summary()
-    summary["skipped_frames"] = {str(i): {"reason": s.reason, "detail": s.detail}
-                                 for i, s in sorted(result.skipped.items())}
+    summary["skipped_frames"] = {
+        str(i): {"reason": s.reason, "detail": s.detail} for i, s in sorted(result.skipped.items())
+    }
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
-    _write_overlays(lg, result, out / "overlays", overlays)
-    print(f"labels: {len(result)} of {len(result.frames)} frames labelled "
-          f"({result.computed} computed, cache {result.folder})")
+    write_overlays(lg, result, out / "overlays", overlays)
+    print(
+        f"labels: {len(result)} of {len(result.frames)} frames labelled "
+        f"({result.computed} computed, cache {result.folder})"
+    )
     for reason, n in sorted(result.skip_counts.items()):
         print(f"  skipped {n} frame(s): {reason}")
     if lg.has_labels and len(result):
@@ -81,23 +88,9 @@ def labels(
         t, m = q["trajectory_mask"], q["proposer_mask"]
         print(f"  trajectory mask: precision {t['precision']} coverage {t['coverage']}")  # type: ignore[index]
         if m is not None:
-            print(f"  proposer mask:   precision {m['precision']} iou {m['iou']} coverage "  # type: ignore[index]
-                  f"{m['coverage']} ({q['frames_with_mask']} frames, "  # type: ignore[index]
-                  f"{q['mask_over_traj_area']}x the trajectory's traversable area)")
+            print(
+                f"  proposer mask:   precision {m['precision']} iou {m['iou']} coverage "  # type: ignore[index]
+                f"{m['coverage']} ({q['frames_with_mask']} frames, "  # type: ignore[index]
+                f"{q['mask_over_traj_area']}x the trajectory's traversable area)"
+            )
     return 0
-
-
-def _write_overlays(lg: Log, result: LabelSet, folder: Path, count: int) -> None:
-    import numpy as np
-
-    from vstrong.logs.imageio import encode_png
-
-    if count <= 0 or not result.labelled:
-        return
-    pick = np.unique(np.linspace(0, len(result.labelled) - 1, count).round().astype(int))
-    for k in pick:
-        i = result.labelled[int(k)]
-        fl = result.get(i)
-        assert fl is not None
-        picture = overlay_panels(lg.load_image(i), fl)
-        atomic_write_bytes(folder / f"{i:06d}.png", encode_png(picture))

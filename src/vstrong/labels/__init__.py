@@ -44,7 +44,7 @@ from vstrong.labels.footprint import (
     segment_validity,
 )
 from vstrong.labels.frame import FrameLabels, allowed_pixels, compute_frame_labels
-from vstrong.labels.overlay import overlay_panels
+from vstrong.labels.overlay import overlay_panels, write_overlays
 from vstrong.labels.proposers import (
     ClassicalProposer,
     NoneProposer,
@@ -103,4 +103,5 @@ __all__ = [
     "sample_pixels",
     "segment_validity",
     "select_mask",
+    "write_overlays",
 ]

@@ -2,12 +2,18 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from vstrong.labels.cache import LabelSet
 from vstrong.labels.footprint import OCCLUDED, VISIBLE
 from vstrong.labels.frame import FrameLabels
+from vstrong.logs import Log
+from vstrong.logs.imageio import encode_png
+from vstrong.utils.atomic import atomic_write_bytes
 
 RGB = NDArray[np.uint8]
 GREEN, RED, YELLOW = (40, 220, 40), (230, 30, 30), (255, 230, 0)
@@ -83,3 +89,21 @@ def overlay_panels(image: RGB, labels: FrameLabels) -> RGB:
         cv2.putText(panel, text, (4, y), cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 2)
         cv2.putText(panel, text, (4, y), cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 1)
     return np.concatenate([a, b, c], axis=1)
+
+
+def write_overlays(log: Log, result: LabelSet, folder: Path, count: int) -> list[Path]:
+    """Write ``count`` overlay pictures (evenly spread over the labelled frames) as PNGs
+    named by frame position into ``folder``; returns their paths."""
+    if count <= 0 or not result.labelled:
+        return []
+    pick = np.unique(np.linspace(0, len(result.labelled) - 1, count).round().astype(int))
+    written = []
+    for k in pick:
+        i = result.labelled[int(k)]
+        fl = result.get(i)
+        if fl is None:
+            continue
+        path = folder / f"{i:06d}.png"
+        atomic_write_bytes(path, encode_png(overlay_panels(log.load_image(i), fl)))
+        written.append(path)
+    return written
