@@ -210,3 +210,17 @@ def test_update_z_alpha_override_and_warmup_config(cached_log, tmp_path):
     # Step 2 is the first EMA update: alpha 2/11 with warm-up vs 0.999 without.
     assert warm[1] > 50 * paper[1]
     assert abs(float(weights(tmp_path / "warm")["z"].norm()) - 1) < 1e-5
+
+
+def test_adapt_reinitialises_z_unless_kept(cached_log, tmp_path):
+    base = tmp_path / "base"
+    train(small_config(), [cached_log], base, progress=False)
+
+    def first_z_change(out, reset):
+        adapt(base, cached_log, out, frames=4, epochs=1, progress=False, reset_z=reset)
+        return json.loads((out / "metrics.jsonl").read_text().splitlines()[0])["z_change"]
+
+    kept = first_z_change(tmp_path / "kept", reset=False)
+    fresh = first_z_change(tmp_path / "fresh", reset=True)
+    assert kept < 0.01  # one EMA step with alpha 0.999
+    assert fresh > 10 * kept  # z replaced by the new log's first-batch mean

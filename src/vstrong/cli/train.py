@@ -98,6 +98,7 @@ def adapt(
     frames: int = 10,
     epochs: int = 2,
     lr: float | None = None,
+    keep_z: bool = False,
     quiet: bool = False,
 ) -> int:
     """Few-shot adaptation: continue training a model on a few frames of a new log.
@@ -112,11 +113,12 @@ def adapt(
         frames: number of labelled frames to adapt on.
         epochs: passes over those frames.
         lr: learning rate (default: the checkpoint's).
+        keep_z: continue the checkpoint's traversability vector instead of re-initialising
+            it from the new log's first batch (the default).
         quiet: no progress bars.
     """
-    result = adapt_run(
-        checkpoint, log, out, frames=frames, epochs=epochs, lr=lr, progress=not quiet
-    )
+    result = adapt_run(checkpoint, log, out, frames=frames, epochs=epochs, lr=lr,
+                       progress=not quiet, reset_z=not keep_z)
     print(
         f"adapted on {result.frames} frames, {result.steps} steps, "
         f"final loss {result.final_loss:.4f}; model: {out / 'model.safetensors'}"

@@ -367,10 +367,16 @@ def adapt(
     epochs: int = 2,
     lr: float | None = None,
     progress: bool = True,
+    reset_z: bool = True,
 ) -> TrainResult:
     """Few-shot adaptation (paper: 10 frames, 2 epochs): continue training a model on a
-    few evenly spaced labelled frames of a new log. The traversability vector z continues
-    from the checkpoint's EMA; the optimiser starts fresh.
+    few evenly spaced labelled frames of a new log, with a fresh optimiser.
+
+    With ``reset_z`` (default) the traversability vector is re-initialised from the new
+    log's first batch: with alpha 0.999, the handful of adaptation steps cannot move the
+    old environment's z, while the decoder does move, and the scores drift (measured on
+    forest-trail -> desert / grass-hills: AUROC 0.788 / 0.405 keeping z, see the closing
+    note of issue 5). ``reset_z=False`` continues the checkpoint's EMA.
     """
     if not math.isfinite(frames) or frames <= 0:
         raise ValueError(f"frames must be positive, got {frames}")
@@ -384,4 +390,6 @@ def adapt(
         encoder_weights=config.model.encoder_weights,
         expect_encoder=config.model.encoder,
     )
+    if reset_z:
+        model.z_initialised.fill_(False)
     return train(config, [log], out, model=model, resume=True, progress=progress)
