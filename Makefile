@@ -33,7 +33,7 @@ lint: $(STAMP)
 	$(BIN)/ruff check .
 
 bench: $(STAMP)
-	for f in benchmarks/*.py; do echo "== $$f"; OMP_WAIT_POLICY=PASSIVE $(BIN)/python $$f || exit 1; done
+	for f in benchmarks/[a-z]*.py; do echo "== $$f"; OMP_WAIT_POLICY=PASSIVE $(BIN)/python $$f || exit 1; done
 
 clean-venv:
 	rm -rf $(VENV)

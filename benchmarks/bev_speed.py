@@ -10,10 +10,10 @@ caches the projector), building a projector (rays, once per camera) and
 from __future__ import annotations
 
 import argparse
-import time
 
 import numpy as np
 
+from _timing import interleaved
 from vstrong.costmap import (
     BevProjector,
     CostmapConfig,
@@ -36,20 +36,6 @@ def scene(width: int = 640, height: int = 480):
     depth = np.where(s > 0, s, np.nan).astype(np.float32)  # flat ground, NaN sky
     cost = np.random.default_rng(0).random((height, width), dtype=np.float32)
     return K, T_vc, cost, depth
-
-
-def interleaved(fns, repeats: int) -> list[tuple[float, float]]:
-    """(median, min) ms of each callable, timed round-robin so that load from other
-    processes on a shared machine hits every row alike."""
-    for fn in fns:
-        fn()  # warm up
-    times = [[] for _ in fns]
-    for _ in range(repeats):
-        for i, fn in enumerate(fns):
-            t0 = time.perf_counter()
-            fn()
-            times[i].append(time.perf_counter() - t0)
-    return [(1e3 * float(np.median(t)), 1e3 * float(np.min(t))) for t in times]
 
 
 def main() -> None:

@@ -16,26 +16,13 @@ from other processes hits them alike) and printed as median and min:
 from __future__ import annotations
 
 import argparse
-import time
 
 import numpy as np
 import torch
 
+from _timing import interleaved
 from vstrong.geometry import GridSpec
 from vstrong.planning import MPPIConfig, MPPIPlanner
-
-
-def interleaved(fns, repeats: int) -> list[tuple[float, float]]:
-    for fn in fns:
-        for _ in range(3):
-            fn()  # warm up
-    times = [[] for _ in fns]
-    for _ in range(repeats):
-        for i, fn in enumerate(fns):
-            t0 = time.perf_counter()
-            fn()
-            times[i].append(time.perf_counter() - t0)
-    return [(1e3 * float(np.median(t)), 1e3 * float(np.min(t))) for t in times]
 
 
 def main() -> None:

@@ -14,8 +14,8 @@ import torch.nn.functional as F  # noqa: N812 - the usual torch idiom
 from torch import Tensor, nn
 
 from vstrong.baselines.config import SchmidConfig
-from vstrong.models.encoders import Encoder, create_encoder
-from vstrong.models.model import ModelConfig
+from vstrong.models.encoders import Encoder
+from vstrong.models.model import ModelConfig, encoder_for
 
 
 def _gn(c: int) -> nn.GroupNorm:
@@ -98,13 +98,7 @@ class SchmidModel(nn.Module):
                  encoder: Encoder | None = None) -> None:
         super().__init__()
         self.config, self.model_config = config, model_config
-        if encoder is None:
-            encoder = create_encoder(model_config.encoder, model_config.encoder_weights)
-        self.encoder = encoder
-        m = encoder.meta.input_multiple
-        if model_config.input_width % m or model_config.input_height % m:
-            raise ValueError(f"input size {model_config.input_width}x{model_config.input_height}"
-                             f" is not a multiple of {m}, which {encoder.meta.name!r} needs")
+        self.encoder = encoder = encoder_for(model_config, encoder)
         if config.input == "pixels":
             k = 2 ** len(config.channels)
             if model_config.input_width % k or model_config.input_height % k:

@@ -17,8 +17,8 @@ from torch import Tensor, nn
 from vstrong.baselines.config import SeoConfig
 from vstrong.baselines.flow import RealNVP
 from vstrong.models.decoder import DecoderConfig, TraversabilityDecoder, pixel_to_grid
-from vstrong.models.encoders import Encoder, create_encoder
-from vstrong.models.model import ModelConfig
+from vstrong.models.encoders import Encoder
+from vstrong.models.model import ModelConfig, encoder_for
 
 
 def sample_raw(feature_map: Tensor, uv: Tensor, image_size: tuple[int, int]) -> Tensor:
@@ -53,13 +53,7 @@ class SeoModel(nn.Module):
                  encoder: Encoder | None = None) -> None:
         super().__init__()
         self.config, self.model_config = config, model_config
-        if encoder is None:
-            encoder = create_encoder(model_config.encoder, model_config.encoder_weights)
-        self.encoder = encoder
-        m = encoder.meta.input_multiple
-        if model_config.input_width % m or model_config.input_height % m:
-            raise ValueError(f"input size {model_config.input_width}x{model_config.input_height}"
-                             f" is not a multiple of {m}, which {encoder.meta.name!r} needs")
+        self.encoder = encoder = encoder_for(model_config, encoder)
         self.projection = TraversabilityDecoder(
             encoder.meta.channels, encoder.meta.strides,
             DecoderConfig(dim=config.dim, hidden=config.hidden, groups=8, head_layers=1))

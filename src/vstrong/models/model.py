@@ -51,6 +51,22 @@ class ModelConfig:
         return cls(decoder=DecoderConfig(**dec), **data)
 
 
+def encoder_for(config: ModelConfig, encoder: Encoder | None = None) -> Encoder:
+    """The frozen encoder of a model config (created unless given), checked against the
+    config's encoder name and input size. Shared by V-STRONG and the baselines."""
+    if encoder is None:
+        encoder = create_encoder(config.encoder, config.encoder_weights)
+    elif encoder.meta.name != config.encoder:
+        raise ValueError(f"encoder {encoder.meta.name!r} given for a config with "
+                         f"encoder {config.encoder!r}")
+    m = encoder.meta.input_multiple
+    if config.input_width % m or config.input_height % m:
+        raise ValueError(
+            f"input size {config.input_width}x{config.input_height} is not a multiple of "
+            f"{m}, which encoder {config.encoder!r} needs")
+    return encoder
+
+
 class TraversabilityModel(nn.Module):
     """``f(x) = normalise(h(g(x)))`` and the traversability vector ``z``.
 
@@ -70,17 +86,7 @@ class TraversabilityModel(nn.Module):
         (its ``meta.name`` must equal ``config.encoder``)."""
         super().__init__()
         self.config = config = config if config is not None else ModelConfig()
-        if encoder is None:
-            encoder = create_encoder(config.encoder, config.encoder_weights)
-        elif encoder.meta.name != config.encoder:
-            raise ValueError(f"encoder {encoder.meta.name!r} given for a config with "
-                             f"encoder {config.encoder!r}")
-        m = encoder.meta.input_multiple
-        if config.input_width % m or config.input_height % m:
-            raise ValueError(
-                f"input size {config.input_width}x{config.input_height} is not a multiple of "
-                f"{m}, which encoder {config.encoder!r} needs")
-        self.encoder = encoder
+        self.encoder = encoder = encoder_for(config, encoder)
         self.decoder = TraversabilityDecoder(encoder.meta.channels, encoder.meta.strides,
                                              config.decoder)
         self.register_buffer("z", torch.zeros(config.decoder.dim))
