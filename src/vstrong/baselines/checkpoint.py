@@ -32,7 +32,7 @@ from vstrong.baselines.seo import SeoModel
 from vstrong.models.checkpoint import CONFIG_FILE, WEIGHTS_FILE, load_model
 from vstrong.models.errors import CheckpointError
 from vstrong.models.model import ModelConfig
-from vstrong.training.config import _build
+from vstrong.training.config import build_dataclass
 from vstrong.utils.atomic import atomic_write_bytes, atomic_write_text
 
 METHODS: tuple[str, ...] = ("vstrong", "schmid", "seo")
@@ -88,9 +88,9 @@ def save_baseline(model: BaselineModel, folder: Path, config: dict[str, Any] | N
 def _plain_cfg(cfg: SchmidConfig | SeoConfig) -> dict[str, Any]:
     import dataclasses
 
-    from vstrong.training.config import _plain
+    from vstrong.utils.plain import to_plain
 
-    return _plain(dataclasses.asdict(cfg))
+    return to_plain(dataclasses.asdict(cfg))
 
 
 def _folder(folder: Path) -> Path:
@@ -171,7 +171,7 @@ def load_checkpoint(folder: Path, encoder_weights: str | Path | None = None) -> 
     try:
         mc = ModelConfig.from_dict(doc["model"])
         cls_cfg = SchmidConfig if method == "schmid" else SeoConfig
-        mcfg = _build(cls_cfg, doc.get("baseline") or {})
+        mcfg = build_dataclass(cls_cfg, doc.get("baseline") or {})
     except (ValueError, TypeError) as e:
         raise CheckpointError(f"checkpoint config {cpath} is corrupt: {e}") from e
     tensors, meta = _weights(wpath)

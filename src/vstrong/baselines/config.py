@@ -14,7 +14,8 @@ import yaml
 
 from vstrong.labels import LabelConfig
 from vstrong.models.model import ModelConfig
-from vstrong.training.config import OptimConfig, TrainConfig, _build, _plain
+from vstrong.training.config import OptimConfig, TrainConfig, build_dataclass
+from vstrong.utils.plain import to_plain
 
 SchmidInput = Literal["pixels", "features"]
 
@@ -124,7 +125,7 @@ class BaselineConfig:
 
     def to_dict(self) -> dict[str, Any]:
         """Plain data (YAML-safe)."""
-        return _plain(dataclasses.asdict(self))
+        return to_plain(dataclasses.asdict(self))
 
     def to_yaml(self) -> str:
         return yaml.safe_dump(self.to_dict(), sort_keys=False)
@@ -132,4 +133,4 @@ class BaselineConfig:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> BaselineConfig:
         """Inverse of :meth:`to_dict` (unknown keys raise ``ValueError``)."""
-        return _build(cls, data)
+        return build_dataclass(cls, data)

@@ -4,7 +4,6 @@ trained model on a log, written as ``metrics.json`` and a self-contained ``repor
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -17,8 +16,10 @@ from vstrong.costmap import CostmapConfig, fill_nearest, project_to_bev, vehicle
 from vstrong.evaluation.metrics import PixelMetricAccumulator
 from vstrong.geometry import GridSpec, transform_points, yaw_of
 from vstrong.logs import Log
+from vstrong.training.data import evenly_spaced
 from vstrong.utils.atomic import atomic_write_text
 from vstrong.utils.errors import UserError
+from vstrong.utils.plain import to_plain
 
 
 class EvaluationError(UserError, ValueError):
@@ -89,12 +90,6 @@ class PlanRun:
             goal=self.goal_vehicle,
             title=title or self.verdict,
         )
-
-
-def evenly(n_total: int, n: int | None) -> list[int]:
-    if n is None or n >= n_total:
-        return list(range(n_total))
-    return sorted({round(x) for x in np.linspace(0, n_total - 1, n)})
 
 
 def expert_ahead(
@@ -227,7 +222,11 @@ def run_planning(
         for i in range(len(log))
         if expert_ahead(log, log.records[i].timestamp, pc.goal_distance) is not None
     ]
-    starts = [candidates[j] for j in evenly(len(candidates), pc.runs)] if candidates else []
+    starts = (
+        [candidates[j] for j in evenly_spaced(list(range(len(candidates))), pc.runs)]
+        if candidates
+        else []
+    )
     return [
         plan_frame(log, predictor, i, config)
         for i in tqdm(starts, desc="planning", unit="run", disable=not progress, leave=False)
@@ -258,8 +257,10 @@ def evaluate(
     predictor = Predictor.from_checkpoint(Path(checkpoint), autocast=config.autocast)
     onto = log.meta.ontology
     acc = PixelMetricAccumulator()
-    positions = evenly(len(log), config.max_frames)
-    shown = set(positions[j] for j in evenly(len(positions), config.report_frames))
+    positions = evenly_spaced(list(range(len(log))), config.max_frames)
+    shown = set(
+        positions[j] for j in evenly_spaced(list(range(len(positions))), config.report_frames)
+    )
     grid_frames = []
     not_ego = ~log.ego_mask
     for i in tqdm(positions, desc="predict", unit="frame", disable=not progress, leave=False):
@@ -287,7 +288,7 @@ def evaluate(
         "frames_evaluated": len(positions),
         "checkpoint": str(checkpoint),
         "log": str(log.root),
-        "config": _plain(asdict(config)),
+        "config": to_plain(asdict(config)),
     }
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2))
@@ -301,18 +302,6 @@ def evaluate(
         grid=vehicle_grid(config.costmap),
     )
     return metrics
-
-
-def _plain(v: Any) -> Any:
-    if isinstance(v, dict):
-        return {k: _plain(x) for k, x in v.items()}
-    if isinstance(v, list | tuple):
-        return [_plain(x) for x in v]
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    if isinstance(v, Path):
-        return str(v)
-    return v
 
 
 __all__ = ["EvalConfig", "PlanningEvalConfig", "evaluate"]

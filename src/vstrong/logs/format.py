@@ -19,6 +19,7 @@ from numpy.typing import NDArray
 from vstrong.geometry import CameraIntrinsics, GridSpec, rigidity_error
 from vstrong.logs.errors import BevMapError, FormatVersionError, LogFormatError
 from vstrong.utils.atomic import atomic_write_bytes
+from vstrong.utils.plain import to_plain
 
 FORMAT_NAME = "vstrong-log"
 FORMAT_VERSION = 1
@@ -213,7 +214,7 @@ class LogMeta:
         if self.bev_map is not None:
             doc["bev_map"] = self.bev_map
         if self.source:
-            doc["source"] = _plain(self.source)
+            doc["source"] = to_plain(self.source)
         return yaml.safe_dump(doc, sort_keys=False, default_flow_style=None, width=100)
 
     @staticmethod
@@ -303,21 +304,6 @@ class LogMeta:
             source=source if isinstance(source, dict) else {},
             format_version=int(version),
         )
-
-
-def _plain(value: Any) -> Any:
-    """Convert numpy scalars / arrays / tuples into YAML-safe Python types."""
-    if isinstance(value, Mapping):
-        return {str(k): _plain(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_plain(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return _plain(value.tolist())
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, Path):
-        return str(value)
-    return value
 
 
 _MISSING = object()

@@ -12,6 +12,7 @@ import yaml
 
 from vstrong.labels import LabelConfig
 from vstrong.models.model import ModelConfig
+from vstrong.utils.plain import to_plain
 
 
 @dataclass
@@ -60,28 +61,19 @@ class TrainConfig:
     """Use at most this many labelled frames per log, evenly spaced (None: all)."""
 
     def to_dict(self) -> dict[str, Any]:
-        return _plain(dataclasses.asdict(self))
+        return to_plain(dataclasses.asdict(self))
 
     def to_yaml(self) -> str:
         return yaml.safe_dump(self.to_dict(), sort_keys=False)
 
 
-def _plain(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {k: _plain(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_plain(v) for v in value]
-    if isinstance(value, Path):
-        return str(value)
-    return value
-
-
 def config_from_dict(data: dict[str, Any]) -> TrainConfig:
     """Rebuild a TrainConfig from :meth:`TrainConfig.to_dict` output (unknown keys rejected)."""
-    return _build(TrainConfig, data)
+    return build_dataclass(TrainConfig, data)
 
 
-def _build(cls: Any, data: Any) -> Any:
+def build_dataclass(cls: Any, data: Any) -> Any:
+    """Rebuild dataclass ``cls`` from nested plain data (unknown keys rejected)."""
     if not dataclasses.is_dataclass(cls) or not isinstance(data, dict):
         return data
     hints = {f.name: f for f in dataclasses.fields(cls)}
@@ -95,7 +87,7 @@ def _build(cls: Any, data: Any) -> Any:
         default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default  # type: ignore[misc]
         value = data[name]
         if dataclasses.is_dataclass(default):
-            value = _build(type(default), value)
+            value = build_dataclass(type(default), value)
         elif isinstance(default, tuple) and isinstance(value, list):
             value = tuple(value)
         elif name == "cache_dir" and value is not None:

@@ -78,17 +78,17 @@ def prepare_log(
             evenly spaced ones among those that have labels.
     """
     positions = list(range(len(log))) if frames is None else list(frames)
-    label_cache = None if cache_dir is None else cache_dir
+
     # Each rank labels its shard; then every rank reads the full, now cached, set.
     ensure_labels(
         log,
         labels,
-        cache_dir=label_cache,
+        cache_dir=cache_dir,
         progress=progress and ctx.is_main,
         indices=ctx.shard(positions),
     )
     ctx.barrier()
-    labelset = ensure_labels(log, labels, cache_dir=label_cache, progress=False, indices=positions)
+    labelset = ensure_labels(log, labels, cache_dir=cache_dir, progress=False, indices=positions)
     usable = [p for p in positions if labelset.labels.get(p) is not None]
     usable = evenly_spaced(usable, max_frames)
     cache = FeatureCache(log, feature_key, cache_dir)
