@@ -6,8 +6,9 @@ DESIGN.md step 5 is, over the N(N-1) ordered pairs of distinct positives (i, j):
     L = mean_{i != j} -log( exp(P_i.P_j / tau) / sum_k exp(P_i.Q_k / tau) )
       = mean_{i != j} [ lse_k(P_i.Q_k / tau) - P_i.P_j / tau ]
 
-Vectorised: one log-sum-exp over negatives per anchor (N x M matrix) and the positive
-similarities as an N x N matrix without its diagonal. Features are expected to be
+Vectorised: one log-sum-exp over negatives per anchor (an N x M matrix); the positive
+term needs only the sum over ordered pairs, ``|sum_i P_i|^2 - sum_i |P_i|^2``, so the
+N x N similarity matrix (diagonal removed) is never built. Features are expected to be
 L2-normalised already (``TraversabilityModel.point_features`` returns them so); the loss
 does not normalise them.
 """
@@ -46,9 +47,12 @@ def pixel_contrastive_loss(positives: Tensor, negatives: Tensor, tau: float = 0.
     N, M = positives.shape[0], negatives.shape[0]
     if N < 2 or M == 0:
         return _zero_like_graph(positives, negatives)
-    lse = torch.logsumexp(positives @ negatives.T / tau, dim=1)  # (N,) one per anchor
-    sim = positives @ positives.T / tau  # (N, N)
-    off_diag = sim.sum() - sim.diagonal().sum()
+    scaled = positives / tau  # (N, D): dividing here is N*D work, not N*M
+    lse = torch.logsumexp(scaled @ negatives.T, dim=1)  # (N,) one per anchor
+    # sum over ordered pairs i != j of P_i.P_j = |sum_i P_i|^2 - sum_i |P_i|^2: O(N D), no
+    # N x N matrix
+    total = positives.sum(0)
+    off_diag = ((scaled.sum(0) * total).sum() - (scaled * positives).sum())
     # each anchor i is in N-1 pairs, so mean over pairs of lse_i is mean_i lse_i
     return lse.mean() - off_diag / (N * (N - 1))
 

@@ -20,6 +20,7 @@ def test_tiny_paper_run(tmp_path):
         fewshot_epochs=1,
         ablation_weights=(0.0, 0.05),
         planning_runs=0,
+        seeds=(0, 1),
         train=small_config(),
     )
     result = run_paper(tmp_path, cfg, progress=False)
@@ -29,10 +30,19 @@ def test_tiny_paper_run(tmp_path):
     assert set(result["table4"]) == {"w=0", "w=0.05"}
     # The default weight is not trained twice: Table IV reuses Table I's run.
     assert result["table4"]["w=0.05"]["forest-trail"] is t1["forest-trail"]
+    # Seed spread: seed 0 is Table I's run, seed 1 a run of its own (other weights).
+    spread = result["seed_spread"]
+    assert spread["desert"]["0"] == t1["desert"]["auroc"]
+    assert (tmp_path / "runs" / "vstrong-desert-s1" / "model.safetensors").is_file()
+    w0 = (tmp_path / "runs" / "vstrong-desert" / "model.safetensors").read_bytes()
+    w1 = (tmp_path / "runs" / "vstrong-desert-s1" / "model.safetensors").read_bytes()
+    assert w0 != w1
     on_disk = json.loads((tmp_path / "tables.json").read_text())
+    assert on_disk["seed_spread"]["desert"]["1"] == spread["desert"]["1"]
     assert on_disk["table1"]["vstrong"]["desert"]["auroc"] == t1["desert"]["auroc"]
     md = (tmp_path / "tables.md").read_text()
     assert "Table I" in md and "Table III" in md and "w/o mask (w=0)" in md
+    assert "| seed 0 | seed 1 | mean | min |" in md
     assert md == render_markdown(result, cfg)
     page = (tmp_path / "index.html").read_text()
     assert "eval/vstrong-desert/report.html" in page

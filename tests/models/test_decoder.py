@@ -68,7 +68,7 @@ def test_sample_points_shape_errors():
 
 
 def test_decoder_shapes_and_stride():
-    cfg = DecoderConfig(dim=16, hidden=32)
+    cfg = DecoderConfig(dim=16, hidden=32, scales=0)
     dec = TraversabilityDecoder((40, 112, 320), (8, 16, 32), cfg)
     assert dec.output_stride == 8
     feats = [torch.randn(2, 40, 30, 40), torch.randn(2, 112, 15, 20), torch.randn(2, 320, 8, 10)]
@@ -86,3 +86,30 @@ def test_decoder_uses_every_scale():
     feats = [torch.randn(1, 3, 4, 4), torch.randn(1, 5, 2, 2, requires_grad=True)]
     dec(feats).sum().backward()
     assert feats[1].grad is not None and feats[1].grad.abs().sum() > 0
+
+
+def test_decoder_scales_reads_only_the_finest():
+    dec = TraversabilityDecoder((3, 5, 7), (8, 16, 32), DecoderConfig(dim=4, hidden=8, scales=2))
+    assert dec.strides == (8, 16) and len(dec.lateral) == 2
+    feats = [torch.randn(1, c, n, n, requires_grad=True) for c, n in ((3, 8), (5, 4), (7, 2))]
+    dec(feats).sum().backward()
+    assert feats[1].grad is not None and feats[1].grad.abs().sum() > 0
+    assert feats[2].grad is None  # the coarsest scale is not read at all
+    # more scales requested than the encoder has: all of them, no error
+    one = TraversabilityDecoder((3,), (16,), DecoderConfig(dim=4, hidden=8, scales=2))
+    assert one(feats[:1]).shape == (1, 4, 8, 8)
+    with pytest.raises(ValueError, match="scales"):
+        TraversabilityDecoder((3,), (8,), DecoderConfig(scales=-1))
+
+
+def test_separable_head_is_depthwise_and_matches_output_shape():
+    cfg = DecoderConfig(dim=16, hidden=32, head="separable")
+    dec = TraversabilityDecoder((40, 112), (8, 16), cfg)
+    convs = [m for m in dec.head.modules() if isinstance(m, torch.nn.Conv2d)]
+    assert [m.groups for m in convs] == [32, 1, 32, 1]
+    full = TraversabilityDecoder((40, 112), (8, 16), DecoderConfig(dim=16, hidden=32))
+    n_sep = sum(p.numel() for p in dec.head.parameters())
+    n_full = sum(p.numel() for p in full.head.parameters())
+    assert n_sep * 6 < n_full
+    out = dec([torch.randn(2, 40, 30, 40), torch.randn(2, 112, 15, 20)])
+    assert out.shape == (2, 16, 30, 40)

@@ -224,3 +224,52 @@ def test_adapt_reinitialises_z_unless_kept(cached_log, tmp_path):
     fresh = first_z_change(tmp_path / "fresh", reset=True)
     assert kept < 0.01  # one EMA step with alpha 0.999
     assert fresh > 10 * kept  # z replaced by the new log's first-batch mean
+
+
+def test_encode_images_is_the_encoder_on_prepared_images(cached_log):
+    from vstrong.logs import Log
+    from vstrong.models.encoders import create_encoder
+    from vstrong.models.preprocess import prepare_images
+    from vstrong.training.features import encode_images
+
+    log = Log.open(cached_log)
+    images = [log.load_image(0), log.load_image(1)]
+    encoder = create_encoder("efficientnet-lite0")
+    with torch.no_grad():
+        reference = encoder(prepare_images(images, (128, 96), encoder.meta.mean, encoder.meta.std))
+    out = encode_images(encoder, images, (128, 96))
+    assert [f.shape for f in out] == [f.shape for f in reference]
+    for f, r in zip(out, reference, strict=True):
+        assert f.is_contiguous()  # stored as-is in the cache
+        torch.testing.assert_close(f, r, rtol=1e-4, atol=1e-4)  # only the memory layout differs
+
+
+def test_decoder_step_is_the_mean_frame_loss_and_moves_only_the_decoder(cached_log):
+    from vstrong.logs import Log
+    from vstrong.models.model import TraversabilityModel
+    from vstrong.training.data import prepare_log
+    from vstrong.training.distributed import DistContext
+    from vstrong.training.features import feature_key
+    from vstrong.training.trainer import decoder_step, frame_loss
+
+    cfg = small_config()
+    mc = cfg.model
+    torch.manual_seed(0)
+    model = TraversabilityModel(mc)
+    key = feature_key(mc.encoder, mc.encoder_weights, 128, 96)
+    samples = prepare_log(Log.open(cached_log), cfg.labels, key, 128, 96, model.encoder, "cpu",
+                          None, DistContext(), progress=False).samples[:2]
+    feats = [torch.stack(x) for x in zip(*(s.cache.load(s.position) for s in samples), strict=True)]
+    with torch.no_grad():
+        dense = model.decoder(feats)
+        expected = torch.stack([frame_loss(dense[j : j + 1], s, 128, 96, 0.05, 0.05).total
+                                for j, s in enumerate(samples)]).mean()
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    opt = torch.optim.Adam(model.decoder.parameters(), lr=1e-3)
+    loss, losses = decoder_step(model.decoder, opt, feats, samples, 128, 96, 0.05, 0.05)
+    torch.testing.assert_close(loss, expected)
+    assert not loss.requires_grad and len(losses) == 2
+    assert losses[0].traj_features.shape == (samples[0].traj_pos.shape[0], 16)
+    after = model.state_dict()
+    assert all(torch.equal(before[k], after[k]) for k in before if k.startswith("encoder."))
+    assert any(not torch.equal(before[k], after[k]) for k in before if k.startswith("decoder."))

@@ -18,7 +18,8 @@ class DemoConfig:
     """Sizes of the demo (defaults finish in a few minutes on 2 cores)."""
 
     biome: str = "forest-trail"
-    train_frames: int = 160
+    train_frames: int = 400
+    """400 frames at 10 Hz: a 120 m drive, 200 training steps (see PaperConfig.train_frames)."""
     val_frames: int = 60
     width: int = 320
     height: int = 240

@@ -37,7 +37,10 @@ class PaperConfig:
 
     biomes: tuple[str, ...] = ("forest-trail", "desert", "grass-hills")
     methods: tuple[str, ...] = ("vstrong", "schmid", "seo")
-    train_frames: int = 120
+    train_frames: int = 400
+    """Frames of each training log (400 at 10 Hz and 3 m/s: a 120 m drive, 200 steps of
+    batch 2 in the paper's one epoch; 120 frames gave 60 steps and a much larger spread
+    over seeds)."""
     test_frames: int = 60
     width: int = 320
     height: int = 240
@@ -48,17 +51,21 @@ class PaperConfig:
     fewshot_frames: int = 10
     fewshot_epochs: int = 2
     ablation_weights: tuple[float, ...] = (0.0, 0.05, 1.0)
+    seeds: tuple[int, ...] = (0, 1, 2)
+    """Training seeds of the in-domain V-STRONG runs behind the seed-spread table (pixel
+    metrics only; ``train.seed``'s run is the Table I one, every other table uses it)."""
     planning_runs: int = 8
     train: TrainConfig = field(default_factory=TrainConfig)
 
     @staticmethod
     def quick() -> PaperConfig:
         """A few minutes: small logs, few planning runs."""
-        return PaperConfig(train_frames=40, test_frames=20, planning_runs=3)
+        return PaperConfig(train_frames=40, test_frames=20, planning_runs=3, seeds=(0,))
 
 
-def _eval_config(cfg: PaperConfig) -> EvalConfig:
-    return EvalConfig(report_frames=4, planning=PlanningEvalConfig(runs=cfg.planning_runs))
+def _eval_config(cfg: PaperConfig, planning: bool = True) -> EvalConfig:
+    runs = cfg.planning_runs if planning else 0
+    return EvalConfig(report_frames=4, planning=PlanningEvalConfig(runs=runs))
 
 
 class _Runner:
@@ -88,26 +95,38 @@ class _Runner:
             )
         return path
 
-    def trained(self, method: str, biome: str, mask_weight: float | None = None) -> Path:
+    def trained(
+        self, method: str, biome: str, mask_weight: float | None = None, seed: int | None = None
+    ) -> Path:
         from vstrong.baselines import train_method
 
         tag = "" if mask_weight is None else f"-w{mask_weight:g}"
+        if seed is not None and seed != self.cfg.train.seed:
+            tag += f"-s{seed}"
         run = self.out / "runs" / f"{method}-{biome}{tag}"
         if not (run / "train_summary.json").is_file():
             tc = dataclasses.replace(self.cfg.train)
             if mask_weight is not None:
                 tc.loss = dataclasses.replace(tc.loss, mask_weight=mask_weight)
+            if seed is not None:
+                tc.seed = seed
             self.say(f"training {method} on {biome}{tag}")
             train_method(method, tc, [self.log(biome, "train")], run, progress=self.progress)
         return run
 
-    def evaluated(self, run: Path, biome: str, name: str) -> dict[str, Any]:
+    def evaluated(
+        self, run: Path, biome: str, name: str, planning: bool = True
+    ) -> dict[str, Any]:
         folder = self.out / "eval" / name
         path = folder / "metrics.json"
         if not path.is_file():
             self.say(f"evaluating {name}")
             evaluate(
-                run, self.log(biome, "test"), folder, _eval_config(self.cfg), progress=self.progress
+                run,
+                self.log(biome, "test"),
+                folder,
+                _eval_config(self.cfg, planning),
+                progress=self.progress,
             )
         m = json.loads(path.read_text())
         m["report"] = str(Path("eval") / name / "report.html")
@@ -169,10 +188,27 @@ def run_paper(
                     table4.setdefault(f"w={w:g}", {})[biome] = r.evaluated(
                         r.trained("vstrong", biome, mask_weight=w), biome, f"vstrong-{biome}-w{w:g}"
                     )
+    # The spread over training seeds: one number per seed would hide how much of a
+    # difference between two rows is the seed (issue 5: up to 0.08 AUROC on 120 frames).
+    spread: dict[str, dict[str, float]] = {}
+    if "vstrong" in cfg.methods:
+        for biome in cfg.biomes:
+            for seed in cfg.seeds:
+                if seed == cfg.train.seed:
+                    m = table1["vstrong"][biome]
+                else:
+                    m = r.evaluated(
+                        r.trained("vstrong", biome, seed=seed),
+                        biome,
+                        f"vstrong-{biome}-s{seed}",
+                        planning=False,
+                    )
+                spread.setdefault(biome, {})[str(seed)] = m["auroc"]
     result = {
         "table1": table1,
         "table3": table3,
         "table4": table4,
+        "seed_spread": spread,
         "config": json.loads(json.dumps(dataclasses.asdict(cfg), default=str)),
         "seconds": round(time.perf_counter() - t0, 1),
         "paper_rellis3d": PAPER_RELLIS,
@@ -279,6 +315,21 @@ def render_markdown(result: dict[str, Any], cfg: PaperConfig) -> str:
             ]
             lines.append(
                 f"| {names.get(key, 'with mask (' + key + ')')} | " + " | ".join(cells) + " |"
+            )
+    spread = result.get("seed_spread") or {}
+    if spread and len(cfg.seeds) > 1:
+        lines += [
+            "",
+            "## Seed spread: V-STRONG in-domain AUROC per training seed",
+            "",
+            "| biome | " + " | ".join(f"seed {s}" for s in cfg.seeds) + " | mean | min |",
+            "|---|" + "---|" * (len(cfg.seeds) + 2),
+        ]
+        for biome, per in spread.items():
+            vals = [per[str(s)] for s in cfg.seeds]
+            lines.append(
+                f"| {biome} | " + " | ".join(_f(v) for v in vals)
+                + f" | {_f(sum(vals) / len(vals))} | {_f(min(vals))} |"
             )
     lines += ["", f"Total time: {result['seconds']:.0f} s."]
     return "\n".join(lines) + "\n"

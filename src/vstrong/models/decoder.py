@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import torch
 import torch.nn.functional as F  # noqa: N812 - the usual torch idiom
@@ -22,10 +23,24 @@ class DecoderConfig:
     because the paper's batch size is 2 images."""
     head_layers: int = 2
     """Number of 3x3 conv + norm + ReLU layers after the fusion, before the 1x1 projection."""
+    head: Literal["conv", "separable"] = "conv"
+    """3x3 layers of the head: full convolutions, or depthwise 3x3 + pointwise 1x1."""
+    scales: int = 2
+    """Fuse only the finest this many encoder scales (0: all of them). 2 = strides 8 and 16
+    of EfficientNet-Lite0: the stride-32 map (a receptive field of most of a 320x240 image)
+    let the decoder learn "where in the image" instead of "what it looks like": the far
+    sand and grass, never driven on, scored like obstacles. Measured (issue 5 note): mean
+    AUROC over 3 seeds on 400-frame logs, forest / desert / grass-hills, 0.963 / 0.954 /
+    0.965 with all three scales, 0.961 / 0.966 / 0.984 with two. Single-scale encoders
+    (SAM, DINOv2) are unaffected."""
 
 
-def _conv_block(cin: int, cout: int, groups: int) -> nn.Sequential:
-    layers: list[nn.Module] = [nn.Conv2d(cin, cout, 3, padding=1, bias=groups == 0)]
+def _conv_block(cin: int, cout: int, groups: int, kind: str = "conv") -> nn.Sequential:
+    if kind == "separable":
+        layers: list[nn.Module] = [nn.Conv2d(cin, cin, 3, padding=1, groups=cin, bias=False),
+                                   nn.Conv2d(cin, cout, 1, bias=groups == 0)]
+    else:
+        layers = [nn.Conv2d(cin, cout, 3, padding=1, bias=groups == 0)]
     if groups:
         layers.append(nn.GroupNorm(groups, cout))
     layers.append(nn.ReLU(inplace=True))
@@ -50,13 +65,19 @@ class TraversabilityDecoder(nn.Module):
             raise ValueError(f"channels {channels} and strides {strides} must match in length")
         if config.groups and config.hidden % config.groups:
             raise ValueError(f"hidden={config.hidden} is not divisible by groups={config.groups}")
+        if config.scales < 0:
+            raise ValueError(f"scales must be >= 0, got {config.scales}")
         self.config = config
-        self.channels = tuple(channels)
-        self.strides = tuple(strides)
+        used = len(channels) if config.scales == 0 else min(config.scales, len(channels))
+        self.used = used  # the encoder's finest `used` scales are read; the rest ignored
+        channels, strides = tuple(channels)[:used], tuple(strides)[:used]
+        self.channels = channels
+        self.strides = strides
         self.output_stride: int = int(min(strides))
         self.lateral = nn.ModuleList(nn.Conv2d(c, config.hidden, 1) for c in channels)
-        self.head = nn.Sequential(*[_conv_block(config.hidden, config.hidden, config.groups)
-                                    for _ in range(config.head_layers)])
+        self.head = nn.Sequential(*[
+            _conv_block(config.hidden, config.hidden, config.groups, config.head)
+            for _ in range(config.head_layers)])
         self.proj = nn.Conv2d(config.hidden, config.dim, 1)
 
     def forward(self, features: list[Tensor]) -> Tensor:
@@ -68,8 +89,9 @@ class TraversabilityDecoder(nn.Module):
         Returns:
             ``(B, dim, h_0, w_0)`` raw (not normalised) features at ``output_stride``.
         """
-        if len(features) != len(self.lateral):
+        if len(features) < len(self.lateral):
             raise ValueError(f"expected {len(self.lateral)} feature maps, got {len(features)}")
+        features = list(features)[: self.used]
         x = self.lateral[-1](features[-1])
         for i in range(len(features) - 2, -1, -1):
             lat = self.lateral[i](features[i])

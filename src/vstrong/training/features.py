@@ -13,6 +13,7 @@ import hashlib
 from collections.abc import Sequence
 from pathlib import Path
 
+import numpy as np
 import torch
 from safetensors import SafetensorError
 from safetensors.torch import load as st_load
@@ -87,15 +88,30 @@ class FeatureCache:
         encoder = encoder.to(device)
         for start in range(0, len(todo), batch_size):
             chunk = todo[start : start + batch_size]
-            x = prepare_images([self.log.load_image(p) for p in chunk], (width, height),
-                               encoder.meta.mean, encoder.meta.std)
-            with torch.no_grad():
-                feats = encoder(x.to(device))
+            feats = encode_images(encoder, [self.log.load_image(p) for p in chunk],
+                                  (width, height), device)
             for j, p in enumerate(chunk):
                 self.store(p, [f[j] for f in feats])
             bar.update(len(chunk))
         bar.close()
         ctx.barrier()
+
+
+def encode_images(encoder: Encoder, images: Sequence[np.ndarray], size: tuple[int, int],
+                  device: str = "cpu") -> list[torch.Tensor]:
+    """uint8 ``(H, W, 3)`` RGB images → the frozen encoder's features at model input
+    ``size`` = ``(W, H)``: one ``(B, C_i, h_i, w_i)`` float32 tensor per scale.
+
+    The cache's (and the cache benchmark's) one way of running the encoder. Inputs go in
+    channels-last, which oneDNN convolutions run about 20% faster on CPU; the encoder's
+    weights are converted in place the first time (a no-op afterwards).
+    """
+    x = prepare_images(list(images), size, encoder.meta.mean, encoder.meta.std).to(device)
+    if x.device.type == "cpu":
+        encoder.to(memory_format=torch.channels_last)
+        x = x.contiguous(memory_format=torch.channels_last)
+    with torch.no_grad():
+        return [f.contiguous() for f in encoder(x)]
 
 
 def _log_id(log: Log) -> str:

@@ -67,10 +67,22 @@ def batches(order: list[int], batch_size: int, world_size: int) -> list[list[int
     return out
 
 
+@dataclass
+class FrameLoss:
+    """The loss terms of one frame, and what the EMA update of z needs from it."""
+
+    total: torch.Tensor
+    traj: torch.Tensor
+    mask: torch.Tensor | None
+    """None when the frame has no accepted mask proposal."""
+    traj_features: torch.Tensor
+    """(N, D) unit features of the trajectory positives (detached)."""
+
+
 def frame_loss(
     dense: torch.Tensor, s: Sample, width: int, height: int, tau: float, mask_weight: float
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
-    """Loss of one frame from its decoded (1, D, h, w) map: (total, traj, mask or None)."""
+) -> FrameLoss:
+    """Loss of one frame from its decoded (1, D, h, w) map."""
     parts = [s.traj_pos, s.traj_neg, s.mask_pos, s.mask_neg]
     uv = torch.cat(parts).to(dense.device)
     feats = sample_points(dense, uv[None], (width, height))[0]
@@ -79,7 +91,38 @@ def frame_loss(
     l_mask = pixel_contrastive_loss(f_mp, f_mn, tau) if s.has_mask else None
     # A frame without an accepted mask contributes no mask term (DESIGN.md step 3).
     total = (1 - mask_weight) * l_traj + (mask_weight * l_mask if l_mask is not None else 0.0)
-    return total, l_traj, l_mask
+    return FrameLoss(total, l_traj, l_mask, f_tp.detach())
+
+
+def decoder_step(
+    decoder: torch.nn.Module,
+    optimizer: torch.optim.Optimizer,
+    features: list[torch.Tensor],
+    batch: Sequence[Sample],
+    width: int,
+    height: int,
+    tau: float,
+    mask_weight: float,
+) -> tuple[torch.Tensor, list[FrameLoss]]:
+    """One optimiser step of the decoder on a batch of encoder features.
+
+    Args:
+        features: one ``(B, C_i, h_i, w_i)`` tensor per encoder scale, B = ``len(batch)``.
+        batch: the frames' label samples, in the order of the feature batch.
+
+    Returns:
+        The (detached) mean loss over the frames and each frame's :class:`FrameLoss`.
+    """
+    dense = decoder(features)
+    losses = [
+        frame_loss(dense[j : j + 1], s, width, height, tau, mask_weight)
+        for j, s in enumerate(batch)
+    ]
+    loss = torch.stack([fl.total for fl in losses]).mean()
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    optimizer.step()
+    return loss.detach(), losses
 
 
 def _state_bytes(optimizer: torch.optim.Optimizer, step: int) -> bytes:
@@ -268,34 +311,24 @@ def train(
             torch.stack(level).to(config.device)
             for level in zip(*(s.cache.load(s.position) for s in local), strict=True)
         ]
-        dense = decoder(feats)
-        losses = [
-            frame_loss(dense[j : j + 1], s, width, height, config.loss.tau, config.loss.mask_weight)
-            for j, s in enumerate(local)
-        ]
-        loss = torch.stack([t for t, _, _ in losses]).mean()
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
+        loss, losses = decoder_step(
+            decoder, optimizer, feats, local, width, height, config.loss.tau,
+            config.loss.mask_weight,
+        )
 
         with torch.no_grad():
             # EMA input: the mean of the (normalised) trajectory-positive features of the
             # whole global batch, from the decoder as it was for this step's loss.
-            pos_sum = torch.zeros(model.z.shape[0], device=dense.device)
-            count = torch.zeros((), device=dense.device)
-            for j, s in enumerate(local):
-                f = sample_points(
-                    dense[j : j + 1].detach(), s.traj_pos[None].to(dense.device), (width, height)
-                )[0]
-                pos_sum += f.sum(0)
-                count += f.shape[0]
+            pos_sum = torch.zeros(model.z.shape[0], device=loss.device)
+            count = torch.zeros((), device=loss.device)
+            for fl in losses:
+                pos_sum += fl.traj_features.sum(0)
+                count += fl.traj_features.shape[0]
             stats = torch.cat(
                 [
                     pos_sum,
                     count[None],
-                    torch.stack(
-                        [loss.detach(), torch.stack([t for _, t, _ in losses]).mean().detach()]
-                    ),
+                    torch.stack([loss, torch.stack([fl.traj for fl in losses]).mean().detach()]),
                 ]
             )
             ctx.all_reduce_sum(stats)
@@ -305,7 +338,7 @@ def train(
                 alpha = min(alpha, (1 + step) / (config.ema_warmup_steps + step))
             model.update_z((stats[:-3] / stats[-3].clamp_min(1))[None], alpha=alpha)
             last_loss = float(stats[-2] / ctx.world_size)
-        masks = [m for _, _, m in losses if m is not None]
+        masks = [fl.mask for fl in losses if fl.mask is not None]
         record = {
             "step": step + 1,
             "epoch": epoch,
