@@ -16,6 +16,11 @@ def test_config_defaults_are_the_papers():
     assert ModelConfig.from_dict(cfg.to_dict()) == cfg
     with pytest.raises(ValueError, match="bogus"):
         ModelConfig.from_dict({"bogus": 1})
+    assert cfg.decoder.scales == 2
+    # a model.yaml from before `scales` existed describes a decoder over every scale
+    old = cfg.to_dict()
+    del old["decoder"]["scales"]
+    assert ModelConfig.from_dict(old).decoder.scales == 0
 
 
 def test_input_size_must_fit_the_encoder(effnet):

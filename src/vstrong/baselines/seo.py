@@ -56,7 +56,8 @@ class SeoModel(nn.Module):
         self.encoder = encoder = encoder_for(model_config, encoder)
         self.projection = TraversabilityDecoder(
             encoder.meta.channels, encoder.meta.strides,
-            DecoderConfig(dim=config.dim, hidden=config.hidden, groups=8, head_layers=1))
+            DecoderConfig(dim=config.dim, hidden=config.hidden, groups=8, head_layers=1,
+                          scales=0))
         self.flow = RealNVP(config.dim, config.flow_layers, config.flow_hidden)
         self.pu_log_gain = nn.Parameter(torch.tensor(0.0))
         self.pu_bias = nn.Parameter(torch.tensor(0.0))

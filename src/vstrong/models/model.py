@@ -44,7 +44,9 @@ class ModelConfig:
         unknown = set(data) - known
         if unknown:
             raise ValueError(f"unknown ModelConfig keys: {sorted(unknown)}")
-        dec = data.pop("decoder", None) or {}
+        dec = dict(data.pop("decoder", None) or {})
+        # Checkpoints written before `scales` existed fused every encoder scale.
+        dec.setdefault("scales", 0)
         dec_known = {f.name for f in fields(DecoderConfig)}
         if set(dec) - dec_known:
             raise ValueError(f"unknown DecoderConfig keys: {sorted(set(dec) - dec_known)}")
