@@ -51,8 +51,7 @@ def pixel_contrastive_loss(positives: Tensor, negatives: Tensor, tau: float = 0.
     lse = torch.logsumexp(scaled @ negatives.T, dim=1)  # (N,) one per anchor
     # sum over ordered pairs i != j of P_i.P_j = |sum_i P_i|^2 - sum_i |P_i|^2: O(N D), no
     # N x N matrix
-    total = positives.sum(0)
-    off_diag = ((scaled.sum(0) * total).sum() - (scaled * positives).sum())
+    off_diag = scaled.sum(0) @ positives.sum(0) - (scaled * positives).sum()
     # each anchor i is in N-1 pairs, so mean over pairs of lse_i is mean_i lse_i
     return lse.mean() - off_diag / (N * (N - 1))
 

@@ -16,10 +16,10 @@ def paper(
     """Run the V-STRONG paper's experiments on the synthetic biomes.
 
     Table I (pixel metrics per method and biome), Table II (collision rate), Table III
-    (in-domain vs zero-shot vs few-shot from forest-trail) and Table IV (mask ablation),
-    written as tables.md, tables.json and index.html (linking every evaluation report)
-    into --out. About 30 minutes on 2 cores; --quick takes a few minutes. Interrupted runs
-    resume from what is cached in --out.
+    (in-domain vs zero-shot vs few-shot from forest-trail), Table IV (mask ablation) and the
+    spread of V-STRONG's AUROC over training seeds, written as tables.md, tables.json and
+    index.html (linking every evaluation report) into --out. About 35 minutes on 2 cores;
+    --quick takes a few minutes. Interrupted runs resume from what is cached in --out.
 
     Args:
         out: output folder.

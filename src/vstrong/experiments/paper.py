@@ -5,7 +5,8 @@ Table I   pixel metrics per method and biome (train and test logs of the same bi
 Table II  collision rate (and success rate) per method and biome;
 Table III in-domain vs zero-shot (train on forest-trail, test on the other biomes) vs
           few-shot (the forest-trail model adapted on 10 frames for 2 epochs);
-Table IV  the mask ablation: w/o mask (w = 0), with mask (w = 0.05), solely mask (w = 1).
+Table IV  the mask ablation: w/o mask (w = 0), with mask (w = 0.05), solely mask (w = 1);
+and the seed spread: V-STRONG's in-domain AUROC for several training seeds.
 
 Every stage is cached in the output folder, so an interrupted run resumes.
 """
@@ -33,7 +34,7 @@ PAPER_RELLIS = {  # Table I of the paper (RELLIS-3D), for comparison
 
 @dataclass
 class PaperConfig:
-    """Sizes of the experiment (defaults: about 30 minutes on 2 cores)."""
+    """Sizes of the experiment (defaults: about 35 minutes on 2 cores)."""
 
     biomes: tuple[str, ...] = ("forest-trail", "desert", "grass-hills")
     methods: tuple[str, ...] = ("vstrong", "schmid", "seo")
@@ -188,8 +189,8 @@ def run_paper(
                     table4.setdefault(f"w={w:g}", {})[biome] = r.evaluated(
                         r.trained("vstrong", biome, mask_weight=w), biome, f"vstrong-{biome}-w{w:g}"
                     )
-    # The spread over training seeds: one number per seed would hide how much of a
-    # difference between two rows is the seed (issue 5: up to 0.08 AUROC on 120 frames).
+    # The spread over training seeds: a single seed hides how much of a difference between
+    # two rows is the seed (issue 5: up to 0.08 AUROC on 120-frame logs).
     spread: dict[str, dict[str, float]] = {}
     if "vstrong" in cfg.methods:
         for biome in cfg.biomes:
