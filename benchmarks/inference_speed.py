@@ -112,13 +112,14 @@ def main() -> None:
     print("\nstage breakdown, 320x240 channels_last fp32 (median ms):")
     with torch.no_grad():
         x = pred.preprocess([img])
-        feats = model.encode(x)
+        feats = model.encode(x, levels=model.decoder.used)
         raw = model.decode(feats)
         dense = model.dense_features(x)
         score = model.score(dense)
         stages = {
             "resize + normalise": lambda: pred.preprocess([img]),
-            "encoder": lambda: model.encode(x),
+            "encoder (the scales the decoder reads)": lambda: model.encode(
+                x, levels=model.decoder.used),
             "decoder": lambda: model.decode(feats),
             "upsample to input + L2-normalise": lambda: F.normalize(F.interpolate(
                 raw, size=(240, 320), mode="bilinear", align_corners=False), dim=1),

@@ -133,3 +133,16 @@ def test_model_with_tiny_hf_encoders(tiny_sam_dir, tiny_dinov2_dir):
         s = model(torch.randn(1, 3, 48, 64))
         assert s.shape == (1, 48, 64)
         assert model.decoder.output_stride == model.encoder.meta.strides[0]
+
+
+def test_efficientnet_levels_are_a_prefix_of_the_full_output():
+    enc = create_encoder("efficientnet-lite0")
+    x = torch.randn(1, 3, 96, 128)
+    with torch.no_grad():
+        full = enc(x)
+        two = enc(x, levels=2)
+        one = enc(x, levels=1)
+    assert len(full) == 3 and len(two) == 2 and len(one) == 1
+    for a, b in zip(two, full, strict=False):
+        assert torch.equal(a, b)
+    assert torch.equal(one[0], full[0])

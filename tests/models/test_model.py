@@ -106,3 +106,15 @@ def test_trainable_state_dict_excludes_the_encoder(small_model):
     keys = set(small_model.trainable_state_dict())
     assert {"z", "z_initialised"} <= keys
     assert keys and all(k.startswith("decoder.") or k in ("z", "z_initialised") for k in keys)
+
+
+def test_dense_features_skip_unread_scales_without_changing_the_result(small_model):
+    m = small_model
+    assert m.decoder.used == 2 < len(m.encoder.meta.strides)
+    x = torch.randn(1, 3, 64, 96)
+    with torch.no_grad():
+        full = m.encode(x)  # every scale, as the feature cache stores them
+        ref = F.normalize(F.interpolate(m.decode(full), size=(64, 96), mode="bilinear",
+                                        align_corners=False), dim=1, eps=1e-6)
+        assert len(m.encode(x, levels=m.decoder.used)) == 2
+        torch.testing.assert_close(m.dense_features(x), ref)

@@ -105,12 +105,13 @@ class TraversabilityModel(nn.Module):
         return (self.config.input_width, self.config.input_height)
 
     @torch.no_grad()
-    def encode(self, x: Tensor) -> list[Tensor]:
+    def encode(self, x: Tensor, levels: int | None = None) -> list[Tensor]:
         """Frozen encoder features (no autograd graph; cacheable).
 
-        ``(B, 3, H, W)`` normalised → one ``(B, C_i, ceil(H/s_i), ceil(W/s_i))`` per stride.
+        ``(B, 3, H, W)`` normalised → one ``(B, C_i, ceil(H/s_i), ceil(W/s_i))`` per stride
+        (only the finest ``levels`` of them if given; the cache stores all).
         """
-        return self.encoder(x)
+        return self.encoder(x, levels=levels)
 
     def decode(self, features: list[Tensor]) -> Tensor:
         """Encoder features → ``(B, D, H/output_stride, W/output_stride)`` raw features."""
@@ -136,7 +137,8 @@ class TraversabilityModel(nn.Module):
         Bilinear upsampling of the raw map then normalisation: the same features
         ``point_features`` reads at integer pixels.
         """
-        raw = self.decode(self.encode(x))
+        # Only the scales the decoder reads: the encoder skips the coarser stages.
+        raw = self.decode(self.encode(x, levels=self.decoder.used))
         raw = F.interpolate(raw, size=x.shape[-2:], mode="bilinear", align_corners=False)
         return F.normalize(raw, dim=1, eps=1e-6)
 

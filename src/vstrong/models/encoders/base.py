@@ -124,11 +124,13 @@ class Encoder(nn.Module):
             raise ValueError(f"{self.meta.name}: input height and width must be multiples of "
                              f"{m}, got {x.shape[-2]}x{x.shape[-1]}")
 
-    def forward(self, x: Tensor) -> list[Tensor]:
+    def forward(self, x: Tensor, levels: int | None = None) -> list[Tensor]:
         """Multi-scale features.
 
         Args:
             x: ``(B, 3, H, W)`` float, RGB in [0, 1] normalised with ``meta.mean/std``.
+            levels: return only the finest this many maps (None: all); an encoder may
+                then skip the work of the coarser ones.
 
         Returns:
             one ``(B, C_i, ceil(H / s_i), ceil(W / s_i))`` tensor per ``s_i`` in

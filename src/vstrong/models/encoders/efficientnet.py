@@ -72,14 +72,17 @@ class EfficientNetLiteEncoder(Encoder):
         self.blocks = net._blocks[: taps[-1] + 1]
         self.freeze()
 
-    def forward(self, x: Tensor) -> list[Tensor]:
+    def forward(self, x: Tensor, levels: int | None = None) -> list[Tensor]:
         """``(B, 3, H, W)`` normalised → ``[(B, 40, H/8, W/8), (B, 112, H/16, W/16),
-        (B, 320, ceil(H/32), ceil(W/32))]`` for lite0."""
+        (B, 320, ceil(H/32), ceil(W/32))]`` for lite0; with ``levels`` the finest that
+        many, and the blocks after the last of them are not run (the stride-32 stage is
+        about a fifth of the trunk's time)."""
         self.check_input(x)
+        taps = self._taps if levels is None else self._taps[: max(1, levels)]
         x = self.stem(x)
         out: list[Tensor] = []
-        for i, block in enumerate(self.blocks):
+        for i, block in enumerate(self.blocks[: taps[-1] + 1]):
             x = block(x)
-            if i in self._taps:
+            if i in taps:
                 out.append(x)
         return out

@@ -83,8 +83,9 @@ class SamEncoder(Encoder):
                                 channels=(int(cfg.output_channels),), input_multiple=self.patch)
         self.freeze()
 
-    def forward(self, x: Tensor) -> list[Tensor]:
-        """``(B, 3, H, W)`` normalised → ``[(B, 256, H/16, W/16)]``."""
+    def forward(self, x: Tensor, levels: int | None = None) -> list[Tensor]:
+        """``(B, 3, H, W)`` normalised → ``[(B, 256, H/16, W/16)]`` (one level, so
+        ``levels`` changes nothing)."""
         self.check_input(x)
         H, W = x.shape[-2:]
         S = self.image_size
@@ -123,8 +124,9 @@ class Dinov2Encoder(Encoder):
                                 channels=(int(cfg.hidden_size),), input_multiple=1)
         self.freeze()
 
-    def forward(self, x: Tensor) -> list[Tensor]:
-        """``(B, 3, H, W)`` normalised → ``[(B, C, ceil(H/14), ceil(W/14))]``."""
+    def forward(self, x: Tensor, levels: int | None = None) -> list[Tensor]:
+        """``(B, 3, H, W)`` normalised → ``[(B, C, ceil(H/14), ceil(W/14))]`` (one level,
+        so ``levels`` changes nothing)."""
         self.check_input(x)
         B, _, H, W = x.shape
         h, w = math.ceil(H / self.patch), math.ceil(W / self.patch)
