@@ -3,7 +3,8 @@
 
 Both loops run the trainer's own decoder step (forward, loss on the label samples, backward,
 Adam step); they differ only in where the encoder features come from: the cache files, or
-the images decoded and run through the encoder the way the cache computes them.
+the images decoded and run through the encoder the way the cache computes them (only the
+scales the decoder reads, as a trainer without a cache would).
 
     .venv/bin/python benchmarks/train_cache_speed.py [--frames 24] [--rounds 2] [--vit-frames 8]
 
@@ -51,7 +52,8 @@ def epoch(
             ]
         else:
             images = [s.cache.log.load_image(s.position) for s in batch]
-            feats = encode_images(model.encoder, images, (w, h))
+            # without a cache a trainer would run only the scales its decoder reads
+            feats = encode_images(model.encoder, images, (w, h), levels=model.decoder.used)
         decoder_step(model.decoder, opt, feats, batch, w, h, cfg.loss.tau, cfg.loss.mask_weight)
     return time.perf_counter() - t0
 

@@ -242,6 +242,8 @@ def test_encode_images_is_the_encoder_on_prepared_images(cached_log):
     for f, r in zip(out, reference, strict=True):
         assert f.is_contiguous()  # stored as-is in the cache
         torch.testing.assert_close(f, r, rtol=1e-4, atol=1e-4)  # only the memory layout differs
+    (finest,) = encode_images(encoder, images, (128, 96), levels=1)
+    torch.testing.assert_close(finest, reference[0], rtol=1e-4, atol=1e-4)
 
 
 def test_decoder_step_is_the_mean_frame_loss_and_moves_only_the_decoder(cached_log):

@@ -98,9 +98,10 @@ class FeatureCache:
 
 
 def encode_images(encoder: Encoder, images: Sequence[np.ndarray], size: tuple[int, int],
-                  device: str = "cpu") -> list[torch.Tensor]:
+                  device: str = "cpu", levels: int | None = None) -> list[torch.Tensor]:
     """uint8 ``(H, W, 3)`` RGB images → the frozen encoder's features at model input
-    ``size`` = ``(W, H)``: one ``(B, C_i, h_i, w_i)`` float32 tensor per scale.
+    ``size`` = ``(W, H)``: one ``(B, C_i, h_i, w_i)`` float32 tensor per scale (the finest
+    ``levels`` only, if given; the cache stores all of them).
 
     The cache's (and the cache benchmark's) one way of running the encoder. Inputs go in
     channels-last, which oneDNN convolutions run about 20% faster on CPU; the encoder's
@@ -111,7 +112,7 @@ def encode_images(encoder: Encoder, images: Sequence[np.ndarray], size: tuple[in
         encoder.to(memory_format=torch.channels_last)
         x = x.contiguous(memory_format=torch.channels_last)
     with torch.no_grad():
-        return [f.contiguous() for f in encoder(x)]
+        return [f.contiguous() for f in encoder(x, levels=levels)]
 
 
 def _log_id(log: Log) -> str:
