@@ -69,16 +69,19 @@ class TraversabilityDecoder(nn.Module):
             raise ValueError(f"scales must be >= 0, got {config.scales}")
         self.config = config
         used = len(channels) if config.scales == 0 else min(config.scales, len(channels))
-        self.used = used  # the encoder's finest `used` scales are read; the rest ignored
-        channels, strides = tuple(channels)[:used], tuple(strides)[:used]
-        self.channels = channels
-        self.strides = strides
-        self.output_stride: int = int(min(strides))
-        self.lateral = nn.ModuleList(nn.Conv2d(c, config.hidden, 1) for c in channels)
+        self.channels = tuple(channels)[:used]
+        self.strides = tuple(strides)[:used]
+        self.output_stride: int = int(min(self.strides))
+        self.lateral = nn.ModuleList(nn.Conv2d(c, config.hidden, 1) for c in self.channels)
         self.head = nn.Sequential(*[
             _conv_block(config.hidden, config.hidden, config.groups, config.head)
             for _ in range(config.head_layers)])
         self.proj = nn.Conv2d(config.hidden, config.dim, 1)
+
+    @property
+    def used(self) -> int:
+        """How many of the encoder's scales (finest first) the decoder reads."""
+        return len(self.lateral)
 
     def forward(self, features: list[Tensor]) -> Tensor:
         """Fuse the scales.
