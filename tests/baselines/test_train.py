@@ -147,6 +147,8 @@ def test_schmid_feature_variant_trains_and_loads(tiny_forest_log, tmp_path):
 
 def test_load_checkpoint_dispatches_vstrong_and_rejects_bad_folders(runs, tmp_path, effnet):
     v = TraversabilityModel(SMALL, encoder=effnet)
+    # a model whose z was never set is refused on load: give it one
+    v.update_z(torch.nn.functional.normalize(torch.randn(4, v.dim), dim=1))
     save_model(v, tmp_path / "v")
     assert method_of(tmp_path / "v") == "vstrong"
     assert isinstance(load_checkpoint(tmp_path / "v"), TraversabilityModel)
@@ -191,3 +193,22 @@ def test_seo_flow_stays_float32_under_autocast(runs):
     assert low.dtype == torch.float32
     # only the encoder/projection run in bf16; the score stays close
     assert float((low - ref).abs().mean()) < 0.1
+
+
+def test_load_checkpoint_refuses_non_finite_baseline_tensors(runs, tmp_path):
+    from safetensors import safe_open
+    from safetensors.torch import load_file, save_file
+
+    for method in ("schmid", "seo"):
+        bad = tmp_path / method
+        shutil.copytree(runs[method], bad)
+        with safe_open(str(bad / "model.safetensors"), framework="pt") as f:
+            meta = f.metadata()
+        w = load_file(str(bad / "model.safetensors"))
+        name = next(k for k, v in w.items() if v.is_floating_point())
+        w[name] = w[name].clone()
+        w[name].view(-1)[0] = float("nan")
+        save_file(w, str(bad / "model.safetensors"), metadata=meta)
+        with pytest.raises(CheckpointError, match=rf"{bad.name}/model\.safetensors.*NaN") as err:
+            load_checkpoint(bad)
+        assert "\n" not in str(err.value)

@@ -125,3 +125,55 @@ def test_plan_command_writes_picture(evaluated, tmp_path, capsys):
     assert "picture" in capsys.readouterr().out
     assert main(["plan", "--checkpoint", str(run), "--log", str(test_log), "--frame", "9",
                  "--config.planning.goal-distance", "500"]) == 1
+
+
+class _FlatPredictor:
+    """Cost 0.1 everywhere: enough to plan without a trained model."""
+
+    def predict(self, image):
+        from types import SimpleNamespace
+
+        return SimpleNamespace(cost=np.full(image.shape[:2], 0.1, np.float32))
+
+
+def _without_bev(tiny_forest_log, tmp_path) -> Path:
+    log = tmp_path / "nobev"
+    shutil.copytree(tiny_forest_log, log)
+    y = log / "log.yaml"
+    y.write_text("".join(s for s in y.read_text().splitlines(True) if not s.startswith("bev_map")))
+    (log / "bev_map.npz").unlink()
+    return log
+
+
+def test_plan_without_ground_truth_is_unknown_not_safe(tiny_forest_log, tmp_path) -> None:
+    from vstrong.evaluation.evaluate import plan_frame
+
+    log = Log.open(_without_bev(tiny_forest_log, tmp_path))
+    cfg = EvalConfig(planning=PlanningEvalConfig(samples=64, horizon=10, max_steps=5))
+    r = plan_frame(log, _FlatPredictor(), 0, cfg)
+    assert r.collided is None
+    assert "no collision" not in r.verdict and "no ground truth" in r.verdict
+
+
+def test_plan_frame_out_of_range(tiny_forest_log) -> None:
+    from vstrong.evaluation.evaluate import EvaluationError, plan_frame
+
+    log = Log.open(tiny_forest_log)
+    with pytest.raises(EvaluationError, match=r"frame 999 is out of range \(0\.\.11\)"):
+        plan_frame(log, _FlatPredictor(), 999, EvalConfig())
+
+
+def test_plan_command_says_there_is_no_ground_truth(tiny_forest_log, tmp_path, capsys,
+                                                    monkeypatch) -> None:
+    from vstrong.cli.main import main
+    from vstrong.inference import Predictor
+
+    flat = staticmethod(lambda *a, **k: _FlatPredictor())
+    monkeypatch.setattr(Predictor, "from_checkpoint", flat)
+    log = _without_bev(tiny_forest_log, tmp_path)
+    rc = main(["plan", "--checkpoint", str(tmp_path), "--log", str(log), "--frame", "0",
+               "--out", str(tmp_path / "p.png"), "--config.planning.samples", "64",
+               "--config.planning.horizon", "10", "--config.planning.max-steps", "5"])
+    assert rc == 0
+    out = capsys.readouterr().out
+    assert "no ground truth" in out and "no collision" not in out

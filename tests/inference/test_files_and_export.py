@@ -45,3 +45,46 @@ def test_onnx_export_matches_torch(model, tmp_path):
     assert out.shape == (2, 64, 96)
     assert ref.std() > 1e-3  # a real map, not the constant 0.5 of an unset z
     np.testing.assert_allclose(out, ref, atol=1e-4)
+
+
+def test_nan_cost_is_unknown_in_every_file_never_the_cheapest(rgb, tmp_path):
+    from vstrong.inference import COST_PNG_UNKNOWN, Prediction, cost_from_png16, write_prediction
+    from vstrong.inference.files import UNKNOWN_RGB
+
+    h, w = rgb.shape[:2]
+    cost = np.linspace(0, 1, h * w, dtype=np.float32).reshape(h, w)
+    cost[0, 0], cost[-1, -1], cost[5, 7] = 1.0, 0.0, np.nan
+    cost[10:20, 30:40] = np.nan
+    pred = Prediction(score=1 - 2 * cost, cost=cost)
+    write_prediction(pred, rgb, tmp_path, "f")
+    png = cv2.imread(str(tmp_path / "f_cost.png"), cv2.IMREAD_UNCHANGED)
+    unknown = np.isnan(cost)
+    assert COST_PNG_UNKNOWN == 65535 and COST_PNG_SCALE == 65534
+    assert (png[unknown] == COST_PNG_UNKNOWN).all()
+    assert png[~unknown].max() == COST_PNG_SCALE and png[-1, -1] == 0  # cost 1 stays below
+    back = cost_from_png16(png)
+    assert np.isnan(back[unknown]).all()
+    np.testing.assert_allclose(back[~unknown], cost[~unknown], atol=0.5 / COST_PNG_SCALE)
+    npy = np.load(tmp_path / "f_cost.npy")
+    assert np.isnan(npy[unknown]).all() and np.array_equal(npy[~unknown], cost[~unknown])
+    overlay = cv2.imread(str(tmp_path / "f_overlay.png"))[..., ::-1].astype(int)
+    expected = (0.5 * rgb[unknown] + 0.5 * np.array(UNKNOWN_RGB)).round()
+    assert np.abs(overlay[unknown] - expected).max() <= 1
+
+
+def test_export_refuses_a_broken_model_and_writes_nothing(model, tmp_path):
+    from vstrong.models import CheckpointError
+
+    path = tmp_path / "model.onnx"
+    with torch.no_grad():
+        model.z.fill_(float("nan"))
+    with pytest.raises(CheckpointError, match=r"ONNX export .*'z' holds"):
+        export_onnx(model, path)
+    with torch.no_grad():
+        model.z.zero_()
+    with pytest.raises(CheckpointError, match="z is zero"):
+        export_onnx(model, path)
+    model.z_initialised.fill_(False)
+    with pytest.raises(CheckpointError, match="never initialised"):
+        export_onnx(model, path)
+    assert not list(tmp_path.iterdir())

@@ -45,6 +45,44 @@ def test_cli_sam_without_weights_fails_with_a_clear_message(flat_log, tmp_path, 
     assert "does not exist" in err and "sam-vit-huge" in err
 
 
+def test_interrupted_cli_leaves_the_old_output_or_none(flat_log, tmp_path, capsys, monkeypatch):
+    import vstrong.cli.labels as cli_labels
+
+    out = tmp_path / "out"
+    args = ["labels", "--log", str(flat_log.root), "--out", str(out), "--cache-dir",
+            str(tmp_path / "cache"), "--no-progress", "--proposer", "none", "--overlays", "1"]
+    real = cli_labels.write_overlays
+
+    def interrupted(*a, **kw):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli_labels, "write_overlays", interrupted)
+    assert main(args) == 130
+    assert not out.exists()  # no half-written output folder
+    assert not list(tmp_path.glob(".out.tmp-*"))
+    monkeypatch.setattr(cli_labels, "write_overlays", real)
+    assert main(args) == 0
+    first = json.loads((out / "summary.json").read_text())
+    assert len(list((out / "overlays").glob("*.png"))) == 1
+    monkeypatch.setattr(cli_labels, "write_overlays", interrupted)
+    assert main([*args[:-1], "3", "--seed", "4"]) == 130
+    assert json.loads((out / "summary.json").read_text()) == first  # the old output, whole
+    assert len(list((out / "overlays").glob("*.png"))) == 1
+    capsys.readouterr()
+
+
+def test_cli_refuses_to_replace_a_folder_it_did_not_write(flat_log, tmp_path, capsys):
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "notes.txt").write_text("keep me")
+    rc = main(["labels", "--log", str(flat_log.root), "--out", str(out), "--cache-dir",
+               str(tmp_path / "cache"), "--no-progress", "--proposer", "none"])
+    assert rc == 1
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "--out" in err and "notes.txt" in err
+    assert (out / "notes.txt").read_text() == "keep me"
+
+
 def test_labels_on_a_small_synthetic_log(tmp_path):
     try:
         from vstrong.sim import SimConfig, synthesize

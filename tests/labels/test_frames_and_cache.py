@@ -22,6 +22,7 @@ from vstrong.labels import (
     sample_inside_outside,
     sample_pixels,
 )
+from vstrong.labels.cache import data_key
 from vstrong.labels.config import FootprintConfig, ProposerConfig
 
 NONE = LabelConfig(proposer=ProposerConfig(name="none"))
@@ -171,7 +172,8 @@ def test_cache_reuses_resumes_and_subsets(flat_log, tmp_path):
 
 def test_default_cache_lives_in_the_log(flat_log):
     ls = ensure_labels(flat_log, NONE, frames=[0], progress=False)
-    assert ls.folder == flat_log.root / "cache" / "labels" / NONE.cache_key()
+    key = f"{NONE.cache_key()}-{data_key(flat_log, NONE)}"
+    assert ls.folder == flat_log.root / "cache" / "labels" / key
 
 
 def test_config_is_yaml_serialisable_and_key_is_stable():
@@ -188,3 +190,113 @@ def test_config_is_yaml_serialisable_and_key_is_stable():
             cfg.sampling.mask_positives, cfg.sampling.mask_negatives) == (300, 256, 1024, 512, 1024)
     with pytest.raises(ValueError, match="unknown"):
         LabelConfig.from_dict({"footprint": {"horizn": 3}})
+
+
+# ---------------------------------------------------------------- what the cache is keyed on
+def _edit(path, old: str, new: str) -> None:
+    text = path.read_text()
+    assert old in text, (old, text)
+    path.write_text(text.replace(old, new, 1))
+
+
+def _traj_area(labels) -> int:
+    return int(sum(fl.traj_mask.sum() for fl in labels))
+
+
+@pytest.fixture
+def own_flat_log(tmp_path):
+    """A writable copy of the flat drive (camera 1.5 m up, track 1.6 m): tests edit it."""
+    from labels_scenes import Scene, straight_poses, write_log
+
+    t, T = straight_poses(420)
+    return write_log(tmp_path / "log", Scene(ego_rows=6), t, T, [0.0, 1.0, 2.0])
+
+
+@pytest.mark.parametrize(
+    ("old", "new"),
+    [
+        ("- [0.0, -1.0, 0.0, 1.5]", "- [0.0, -1.0, 0.0, 0.6]"),  # camera height 1.5 -> 0.6 m
+        ("track_width: 1.6", "track_width: 0.4"),
+    ],
+    ids=["camera height", "track width"],
+)
+def test_editing_log_yaml_recomputes_the_labels(own_flat_log, tmp_path, old, new):
+    from vstrong.logs import Log
+
+    cache = tmp_path / "cache"
+    before = ensure_labels(Log.open(own_flat_log), NONE, cache_dir=cache, progress=False)
+    assert before.computed == 3
+    area = _traj_area(before)
+    _edit(own_flat_log / "log.yaml", old, new)
+    log = Log.open(own_flat_log)
+    after = ensure_labels(log, NONE, cache_dir=cache, progress=False)
+    assert after.computed == 3 and after.folder != before.folder
+    assert _traj_area(after) != area
+    # The new labels are those of the edited log, as computed from scratch.
+    fresh = ensure_labels(log, NONE, cache_dir=tmp_path / "fresh", progress=False)
+    for i in fresh.labelled:
+        np.testing.assert_array_equal(after[i].traj_mask, fresh[i].traj_mask)
+    # Unchanged log: reused.
+    assert ensure_labels(log, NONE, cache_dir=cache, progress=False).computed == 0
+
+
+def test_edited_frame_files_and_tables_recompute_only_what_they_feed(own_flat_log, tmp_path):
+    import os
+
+    from vstrong.logs import Log
+
+    def computed() -> int:
+        log = Log.open(own_flat_log)
+        return ensure_labels(log, NONE, cache_dir=tmp_path / "cache", progress=False).computed
+
+    assert computed() == 3
+    # An image the `none` proposer never reads: reused.
+    img = own_flat_log / "images" / "000001.png"
+    st = img.stat()
+    os.utime(img, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+    assert computed() == 0
+    # A rewritten depth map: recomputed.
+    depth = own_flat_log / "depth" / "000001.npy"
+    depth.write_bytes(depth.read_bytes())
+    os.utime(depth, ns=(st.st_atime_ns, st.st_mtime_ns + 2 * 10**9))
+    assert computed() == 3
+    # The pose table: recomputed.
+    _edit(own_flat_log / "poses.csv", "\n", "\n\n")
+    assert computed() == 3
+
+
+def test_logs_sharing_a_cache_dir_do_not_share_labels(flat_log, box_log, tmp_path):
+    ensure_labels(flat_log, NONE, cache_dir=tmp_path, progress=False)
+    box = ensure_labels(box_log, NONE, cache_dir=tmp_path, progress=False)
+    assert box.computed == 1  # not frame 0 of the flat drive
+    expected = compute_frame_labels(box_log, 0, NONE, None).traj_mask
+    np.testing.assert_array_equal(box[0].traj_mask, expected)
+
+
+def test_bad_cache_dir_and_frames_are_one_line_user_errors(flat_log, tmp_path):
+    from vstrong.labels import CacheDirError, FrameIndexError
+    from vstrong.utils.errors import UserError
+
+    afile = tmp_path / "afile"
+    afile.write_text("not a folder")
+    for bad in (afile, afile / "below"):
+        with pytest.raises(CacheDirError, match=r"--cache-dir") as e:
+            ensure_labels(flat_log, NONE, cache_dir=bad, progress=False)
+        assert str(afile) in str(e.value) and "\n" not in str(e.value)
+    with pytest.raises(FrameIndexError, match=r"\[7\] out of range .* 3 frames") as e:
+        ensure_labels(flat_log, NONE, cache_dir=tmp_path / "c", frames=[7], progress=False)
+    assert isinstance(e.value, UserError) and isinstance(e.value, IndexError)
+
+
+def test_stored_config_is_read_strictly(flat_log, tmp_path):
+    from vstrong.labels import load_config
+    from vstrong.utils.errors import ConfigError
+
+    ls = ensure_labels(flat_log, NONE, cache_dir=tmp_path, frames=[0], progress=False)
+    assert load_config(ls.folder) == NONE
+    _edit(ls.folder / "config.yaml", "exclude_unknown_depth: true", "exclude_unknown_depth: 'no'")
+    with pytest.raises(
+        ConfigError,
+        match=r"config\.yaml: sampling\.exclude_unknown_depth: expected true or false, got 'no'",
+    ):
+        load_config(ls.folder)

@@ -31,11 +31,15 @@ def small_meta(**kw) -> LogMeta:
 
 
 def write_small_log(
-    path: Path, frames: int = 4, seed: int = 0, meta: LogMeta | None = None
+    path: Path,
+    frames: int = 4,
+    seed: int = 0,
+    meta: LogMeta | None = None,
+    image_format: str = "png",
 ) -> Path:
     rng = np.random.default_rng(seed)
     meta = meta or small_meta()
-    with LogWriter(path, meta) as w:
+    with LogWriter(path, meta, image_format=image_format) as w:
         for i in range(frames):
             img = rng.integers(0, 256, size=(H, W, 3), dtype=np.uint8)
             depth = rng.uniform(1, 30, size=(H, W)).astype(np.float32)

@@ -154,7 +154,7 @@ def test_bad_yaml_fields(small_log):
     y = small_log / "log.yaml"
     original = y.read_text()
     y.write_text(original.replace("fx: 20.0", "fx: fast"))
-    with pytest.raises(LogFormatError, match=r"camera\.fx must be a finite number"):
+    with pytest.raises(LogFormatError, match=r"camera\.fx: expected a finite number, got 'fast'"):
         Log.open(small_log)
     y.write_text(original + "\n: [unclosed\n")
     with pytest.raises(LogFormatError, match="not valid YAML"):
@@ -163,7 +163,7 @@ def test_bad_yaml_fields(small_log):
     with pytest.raises(LogFormatError, match="mapping"):
         Log.open(small_log)
     y.write_text("format_version: 1\n")
-    with pytest.raises(LogFormatError, match="missing field camera"):
+    with pytest.raises(LogFormatError, match="camera: missing key"):
         Log.open(small_log)
 
 
@@ -178,8 +178,99 @@ def test_non_rigid_camera_extrinsic(small_log):
     y = small_log / "log.yaml"
     text = y.read_text()
     y.write_text(text.replace("- [0.0, 0.0, 1.0, 0.0]", "- [0.0, 0.0, 2.0, 0.0]", 1))
-    with pytest.raises(LogFormatError, match="T_vehicle_camera is not a rigid transform"):
+    with pytest.raises(LogFormatError, match="T_vehicle_camera: not a rigid transform"):
         Log.open(small_log)
+
+
+# (what log.yaml says, what it is edited to, what the one-line error must contain).
+# Each of these was accepted before log.yaml went through the strict builder: a quoted
+# 'false' made the class lethal, negative sizes reached the planner, a misspelt key fell
+# back to the default, and a bad colour raised a bare int() ValueError.
+STRICT_YAML = [
+    (
+        "name: tall grass, traversability: non_traversable, lethal: false",
+        "name: tall grass, traversability: non_traversable, lethal: 'false'",
+        "ontology[3].lethal: expected true or false, got 'false' (class 'tall grass')",
+    ),
+    ("lethal: true}", "lethal: 1}", "ontology[2].lethal: expected true or false, got 1"),
+    ("wheelbase: 2.5", "wheelbase: -2.5", "vehicle.wheelbase: must be positive, got -2.5"),
+    ("length: 3.5", "length: -3.5", "vehicle.length: must be positive, got -3.5"),
+    ("track_width: 1.6", "track_width: 0", "vehicle.track_width: must be positive, got 0"),
+    ("width: 1.9", "width: '1.9'", "vehicle.width: expected a finite number, got '1.9'"),
+    ("rear_overhang: 0.5", "rear_overhang: 9.0", "vehicle.rear_overhang: must be between 0"),
+    (
+        "track_width: 1.6",
+        "track_widht: 0.4",
+        "vehicle.track_widht: unknown key (did you mean "
+        "track_width? known: track_width, wheelbase, length, width, rear_overhang)",
+    ),
+    (
+        "color: [140, 110, 80]",
+        "color: [red, 1]",
+        "ontology[1].color: expected a list of 3 integers or null, got ['red', 1] (class 'dirt')",
+    ),
+    (
+        "color: [140, 110, 80]",
+        "color: [140, 110, 300]",
+        "ontology[1].color: expected three integers in 0..255, got [140, 110, 300] (class 'dirt')",
+    ),
+    ("color: [140, 110, 80]", "colour: [140, 110, 80]", "ontology[1].colour: unknown key"),
+    ("width: 32", "width: '32'", "camera.width: expected an integer, got '32'"),
+    ("width: 32", "width: 32.0", "camera.width: expected an integer, got 32.0"),
+    ("fy: 20.0", "fy: -20.0", "camera: focal lengths must be positive"),
+    ("distortion: []", "distortion: [0.1]", "camera: distortion needs 4 or 5 coefficients"),
+    ("distortion: []", "distortion: [a, b, c, d]", "camera.distortion[0]: expected a finite"),
+    ("scale: 0.001", "scale: 0", "depth.scale: must be positive, got 0"),
+    ("encoding: png16", "encoding: png", "depth.encoding: expected one of 'png16', 'npy'"),
+    ("- [0.0, 0.0, 1.0, 0.0]", "- [0.0, 0.0, one, 0.0]", "T_vehicle_camera[0][2]: expected a "),
+    ("- [0.0, 0.0, 1.0, 0.0]\n", "", "T_vehicle_camera: expected a 4x4 matrix"),
+    ("name: tiny", "nmae: tiny", "nmae: unknown key (did you mean name?"),
+    ("name: tiny", "name: 7", "name: expected a string, got 7"),
+    ("frames: frames.csv", "frames: [frames.csv]", "frames: expected a string"),
+    ("ego_mask: ego_mask.png", "ego_mask: 3", "ego_mask: expected a string or null, got 3"),
+    ("format_version: 1", "format_version: 1.0", "format_version: expected an integer, got 1.0"),
+    ("{id: 0, name: sky,", "{id: '0', name: sky,", "ontology[0].id: expected an integer"),
+    ("{id: 0, name: sky,", "{name: sky,", "ontology[0].id: missing key (class 'sky')"),
+    (
+        "traversability: ignored",
+        "traversability: unknown",
+        "ontology[0].traversability: expected one of 'traversable', 'non_traversable', 'ignored'",
+    ),
+    (
+        "{id: 2, name: tree, traversability: non_traversable, lethal: true}",
+        "{id: 2, name: tree, traversability: traversable, lethal: true}",
+        "ontology: class 2 (tree) is lethal but not non_traversable",
+    ),
+]
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "message"),
+    STRICT_YAML,
+    ids=[row[1].strip() or "short matrix" for row in STRICT_YAML],
+)
+def test_log_yaml_is_parsed_strictly(small_log, old, new, message):
+    y = small_log / "log.yaml"
+    text = y.read_text()
+    assert old in text, old
+    y.write_text(text.replace(old, new, 1))
+    with pytest.raises(LogFormatError) as e:
+        Log.open(small_log)
+    line = str(e.value)
+    assert line.startswith(str(y) + ": ") and message in line, line
+    assert "\n" not in line
+
+
+def test_vehicle_and_ontology_checks_hold_for_code_too():
+    from vstrong.logs import DepthSpec, OntologyClass, VehicleGeometry
+    from vstrong.utils.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="wheelbase: must be positive"):
+        VehicleGeometry(wheelbase=-2.5)
+    with pytest.raises(ConfigError, match="scale: must be positive"):
+        DepthSpec(scale=0.0)
+    with pytest.raises(ConfigError, match="color: expected three integers"):
+        OntologyClass(1, "dirt", "traversable", color=(1, 2, 256))
 
 
 def test_validate_reports_instead_of_raising(small_log, tmp_path):

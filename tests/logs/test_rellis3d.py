@@ -286,6 +286,14 @@ def test_synthetic_ontology_default_and_override(tmp_path) -> None:
     bad.write_text("traversable: [lava]\n")
     with pytest.raises(Rellis3DError, match=r"bad\.yaml.*'lava'"):
         load_ontology_override(bad)
+    # The list form is parsed like log.yaml's ontology: a quoted 'false' is not True.
+    quoted = tmp_path / "quoted.yaml"
+    quoted.write_text("- {id: 4, name: tree, traversability: non_traversable, lethal: 'false'}\n")
+    with pytest.raises(
+        Rellis3DError,
+        match=r"quoted\.yaml: \[0\]\.lethal: expected true or false, got 'false' \(class 'tree'\)",
+    ):
+        load_ontology_override(quoted)
 
 
 def test_synthetic_split_list_and_max_frames(tmp_path) -> None:

@@ -74,9 +74,11 @@ def typestore(ros1: bool):
 
 def write_bag(path: Path, kind: str, *, compressed: bool = False, depth: bool = False,
               image_times: np.ndarray = IMAGE_T, pose_times: np.ndarray = POSE_T,
-              tf_dynamic: bool = True, depth_dt: float = 0.01) -> Path:
+              tf_dynamic: bool = True, depth_dt: float = 0.01,
+              zero_quat_at: int | None = None) -> Path:
     """A bag with images, camera_info, odometry, /tf (odom -> base_link) and /tf_static
-    (base_link -> camera_link -> camera_optical, base_link -> base_footprint)."""
+    (base_link -> camera_link -> camera_optical, base_link -> base_footprint).
+    ``zero_quat_at``: that odometry message gets the invalid quaternion (0, 0, 0, 0)."""
     ros1 = kind == "ros1"
     ts = typestore(ros1)
     T = ts.types
@@ -133,8 +135,8 @@ def write_bag(path: Path, kind: str, *, compressed: bool = False, depth: bool = 
             **kw, binning_x=0, binning_y=0, roi=T["sensor_msgs/msg/RegionOfInterest"](
                 x_offset=0, y_offset=0, height=0, width=0, do_rectify=False))))
     cov = np.zeros(36)
-    for t, M in zip(pose_times, world_vehicle(pose_times), strict=True):
-        q = rotation_to_quat(M[:3, :3])
+    for k, (t, M) in enumerate(zip(pose_times, world_vehicle(pose_times), strict=True)):
+        q = np.zeros(4) if k == zero_quat_at else rotation_to_quat(M[:3, :3])
         pose = T["geometry_msgs/msg/Pose"](
             position=T["geometry_msgs/msg/Point"](x=M[0, 3], y=M[1, 3], z=M[2, 3]),
             orientation=T["geometry_msgs/msg/Quaternion"](x=q[1], y=q[2], z=q[3], w=q[0]))
@@ -305,3 +307,28 @@ def test_cli_import_rosbag(tmp_path, capsys) -> None:
     assert main(bad) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "'/camera/image' is not in the bag" in err[0] and IMAGE in err[0]
+
+
+def test_zero_quaternion_names_bag_topic_and_message(tmp_path) -> None:
+    bag = write_bag(tmp_path / "drive.bag", "ros1", zero_quat_at=3)
+    with pytest.raises(RosbagImportError) as e:
+        import_rosbag(config(bag), tmp_path / "log", progress=False)
+    msg = str(e.value)
+    assert e.value.path == bag and ODOM in msg and "message 3" in msg
+    assert f"{POSE_T[3]:.3f} s" in msg and "quaternion" in msg and "\n" not in msg
+    assert not (tmp_path / "log").exists()
+
+
+def test_corrupt_compressed_image_names_the_message(tmp_path, monkeypatch) -> None:
+    real = cv2.imencode
+
+    def truncating(ext, img, *a):
+        ok, buf = real(ext, img, *a)
+        return ok, buf[: len(buf) // 2]
+
+    monkeypatch.setattr(cv2, "imencode", truncating)
+    bag = write_bag(tmp_path / "drive", "ros2-mcap", compressed=True)
+    monkeypatch.undo()
+    with pytest.raises(RosbagImportError) as e:
+        import_rosbag(config(bag), tmp_path / "log", progress=False)
+    assert IMAGE in str(e.value) and "truncated PNG" in str(e.value)

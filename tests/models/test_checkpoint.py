@@ -92,3 +92,55 @@ def test_metadata_is_plain_json_header(saved):
     raw = (folder / "model.safetensors").read_bytes()
     header = json.loads(raw[8 : 8 + int.from_bytes(raw[:8], "little")])
     assert header["__metadata__"]["format"] == "1"
+
+
+def _rewrite(folder, **changes):
+    """Rewrite ``model.safetensors`` with some tensors replaced (metadata kept)."""
+    from safetensors import safe_open
+    from safetensors.torch import load_file, save_file
+
+    path = folder / "model.safetensors"
+    with safe_open(str(path), framework="pt") as f:
+        meta = f.metadata()
+    tensors = load_file(str(path))
+    for name, edit in changes.items():
+        tensors[name] = edit(tensors[name].clone())
+    save_file(tensors, str(path), metadata=meta)
+
+
+def _nan_first(t):
+    t.view(-1)[0] = float("nan")
+    return t
+
+
+@pytest.mark.parametrize(
+    ("tensor", "edit", "reason"),
+    [
+        ("z", _nan_first, r"'z' holds 1 NaN"),
+        ("decoder", _nan_first, r"'decoder\..*' holds 1 NaN"),
+        ("decoder", lambda t: t.fill_(float("inf")), r"NaN / infinite"),
+        ("z", torch.zeros_like, r"z is zero"),
+        ("z_initialised", torch.zeros_like, r"z was never initialised"),
+    ],
+)
+def test_load_refuses_a_broken_model_naming_the_file(saved, tensor, edit, reason):
+    from safetensors.torch import load_file
+
+    _, folder = saved
+    if tensor == "decoder":  # the first decoder weight, whatever the decoder calls it
+        tensor = next(k for k in load_file(str(folder / "model.safetensors")) if "weight" in k)
+    _rewrite(folder, **{tensor: edit})
+    match = rf"model\.safetensors is not a usable model: .*{reason}"
+    with pytest.raises(CheckpointError, match=match) as err:
+        load_model(folder)
+    assert str(folder) in str(err.value) and "\n" not in str(err.value)
+
+
+def test_save_refuses_non_finite_tensors_and_writes_nothing(small_model, tmp_path):
+    small_model.update_z(F.normalize(torch.randn(6, 64), dim=1))
+    with torch.no_grad():
+        next(small_model.decoder.parameters()).view(-1)[0] = float("nan")
+    with pytest.raises(CheckpointError, match="refusing to save"):
+        save_model(small_model, tmp_path / "run")
+    assert not (tmp_path / "run" / "model.safetensors").exists()
+    assert not (tmp_path / "run" / "model.yaml").exists()

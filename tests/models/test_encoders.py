@@ -146,3 +146,39 @@ def test_efficientnet_levels_are_a_prefix_of_the_full_output():
     for a, b in zip(two, full, strict=False):
         assert torch.equal(a, b)
     assert torch.equal(one[0], full[0])
+
+
+class _RunsCode:
+    def __reduce__(self):  # unpickling this calls a function: what a hostile file does
+        return (_ran.append, ("unpickled",))
+
+
+_ran: list[str] = []
+
+
+@pytest.mark.parametrize("name", ["dinov2-small", "sam-vit-b"])
+def test_hf_weights_as_a_pickle_are_refused_without_unpickling(
+    name, tiny_dinov2_dir, tiny_sam_dir, tmp_path
+):
+    import pickle
+    import shutil
+
+    from vstrong.models import EncoderWeightsFormatError
+    from vstrong.utils.errors import UserError
+
+    src = tiny_dinov2_dir if name.startswith("dinov2") else tiny_sam_dir
+    folder = tmp_path / "weights"
+    shutil.copytree(src, folder)
+    (folder / "model.safetensors").unlink()
+    (folder / "pytorch_model.bin").write_bytes(pickle.dumps(_RunsCode()))
+    with pytest.raises(EncoderWeightsFormatError, match=r"pytorch_model\.bin") as err:
+        create_encoder(name, weights=folder)
+    assert isinstance(err.value, UserError)
+    assert str(folder) in str(err.value) and "\n" not in str(err.value)
+    assert _ran == []
+
+    (folder / "model.safetensors").write_bytes(b"\x10\x00\x00\x00\x00\x00\x00\x00garbage")
+    with pytest.raises(EncoderWeightsFormatError, match="do not load") as err:
+        create_encoder(name, weights=folder)
+    assert str(folder) in str(err.value) and "\n" not in str(err.value)
+    assert _ran == []

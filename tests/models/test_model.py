@@ -24,10 +24,38 @@ def test_config_defaults_are_the_papers():
 
 
 def test_input_size_must_fit_the_encoder(effnet):
-    with pytest.raises(ValueError, match="multiple of 16"):
+    from vstrong.utils.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="input_width: 100 is not a multiple of 16"):
         TraversabilityModel(ModelConfig(input_width=100, input_height=64), encoder=effnet)
+    with pytest.raises(ConfigError, match="input_height: 66 is not a multiple of 16"):
+        TraversabilityModel(ModelConfig(input_width=96, input_height=66), encoder=effnet)
     with pytest.raises(ValueError, match="encoder"):
         TraversabilityModel(ModelConfig(encoder="sam-vit-h"), encoder=effnet)
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "message"),
+    [
+        ("input_width", "320", "input_width: expected an integer, got '320'"),
+        ("input_width", 320.0, "input_width: expected an integer, got 320.0"),
+        ("input_width", 0, "input_width: must be a positive integer, got 0"),
+        ("ema_alpha", 1.5, "ema_alpha: must be in (0, 1], got 1.5"),
+        ("ema_alpha", "0.999", "ema_alpha: expected a finite number, got '0.999'"),
+        ("encoder_weights", 3, "encoder_weights: expected a string or null, got 3"),
+        ("decoder", {"hiden": 8}, "decoder.hiden: unknown key (did you mean hidden?"),
+        ("decoder", {"groups": 3}, "decoder.groups: must divide decoder.hidden (128), got 3"),
+        ("decoder", {"head": "deep"}, "decoder.head: expected one of 'conv', 'separable'"),
+    ],
+)
+def test_model_yaml_is_read_strictly(key, value, message):
+    from vstrong.utils.errors import ConfigError
+
+    doc = ModelConfig().to_dict()
+    doc[key] = value
+    with pytest.raises(ConfigError) as e:
+        ModelConfig.from_dict(doc, source="model.yaml", key="model")
+    assert str(e.value).startswith(f"model.yaml: model.{message}"), str(e.value)
 
 
 def test_shapes_and_score_range(small_model):

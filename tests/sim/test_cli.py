@@ -32,7 +32,7 @@ def test_synth_command_writes_a_log(tmp_path, capsys):
 
 def test_synth_unknown_biome_is_one_line(tmp_path, capsys):
     rc = main(["synth", "--biome", "moon", "--frames", "3", "--out", str(tmp_path / "x")])
-    assert rc == 2
+    assert rc == 1
     err = capsys.readouterr().err
     assert "unknown biome" in err and "forest-trail, desert, grass-hills" in err
     assert "Traceback" not in err
@@ -42,5 +42,5 @@ def test_synth_bad_spec_names_file_and_key(tmp_path, capsys):
     spec = tmp_path / "bad.yaml"
     spec.write_text("name: x\nterrain: {relief: [{wavelength: 10, amplitude: foo}]}\n")
     rc = main(["synth", "--biome", str(spec), "--frames", "2", "--out", str(tmp_path / "x")])
-    assert rc == 2
+    assert rc == 1
     assert f"{spec}: terrain.relief[0].amplitude: must be a number" in capsys.readouterr().err

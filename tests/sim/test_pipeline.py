@@ -158,14 +158,20 @@ def test_depth_noise_and_dropouts(tmp_path):
     ],
 )
 def test_bad_config_is_a_clear_error(tmp_path, field, value, match):
-    with pytest.raises(ValueError, match=match):
+    from vstrong.utils.errors import UserError
+
+    with pytest.raises(ValueError, match=match) as e:
         synthesize(SimConfig(**{field: value}), tmp_path / "x", progress=False)
+    assert isinstance(e.value, UserError)  # printed by the CLI as one line
     assert not (tmp_path / "x").exists()
 
 
 def test_existing_output_needs_overwrite(biome_logs):
-    with pytest.raises(FileExistsError):
+    from vstrong.utils.errors import UserError
+
+    with pytest.raises(FileExistsError, match="--overwrite") as e:
         synthesize(SimConfig(biome="desert", seed=1, **SMALL), biome_logs["desert"], progress=False)
+    assert isinstance(e.value, UserError)
 
 
 def test_640x480_works(tmp_path):

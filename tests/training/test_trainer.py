@@ -1,5 +1,6 @@
 import json
 import os
+import re
 import shutil
 import socket
 
@@ -275,3 +276,166 @@ def test_decoder_step_is_the_mean_frame_loss_and_moves_only_the_decoder(cached_l
     after = model.state_dict()
     assert all(torch.equal(before[k], after[k]) for k in before if k.startswith("encoder."))
     assert any(not torch.equal(before[k], after[k]) for k in before if k.startswith("decoder."))
+
+
+# --- refusing nonsense hyper-parameters and stopping on divergence ---------------------
+
+
+@pytest.mark.parametrize(
+    ("edit", "flag"),
+    [
+        (lambda c: setattr(c.optim, "lr", float("nan")), "--lr"),
+        (lambda c: setattr(c.optim, "lr", -1.0), "--lr"),
+        (lambda c: setattr(c.optim, "lr", float("inf")), "--lr"),
+        (lambda c: setattr(c.optim, "weight_decay", -1.0), "--config.optim.weight-decay"),
+        (lambda c: setattr(c.optim, "epochs", 0), "--epochs"),
+        (lambda c: setattr(c.optim, "epochs", -1), "--epochs"),
+        (lambda c: setattr(c.optim, "batch_size", 0), "--batch-size"),
+        (lambda c: setattr(c.optim, "batch_size", -2), "--batch-size"),
+        (lambda c: setattr(c.loss, "tau", 0.0), "--config.loss.tau"),
+        (lambda c: setattr(c.loss, "tau", -0.05), "--config.loss.tau"),
+        (lambda c: setattr(c.loss, "mask_weight", float("nan")), "--mask-weight"),
+        (lambda c: setattr(c.loss, "mask_weight", 1.5), "--mask-weight"),
+        (lambda c: setattr(c.loss, "mask_weight", -0.1), "--mask-weight"),
+        (lambda c: setattr(c, "checkpoint_every", 0), "--config.checkpoint-every"),
+        (lambda c: setattr(c, "max_frames", 0), "--max-frames"),
+        (lambda c: setattr(c, "ema_warmup_steps", -1), "--config.ema-warmup-steps"),
+        (lambda c: setattr(c, "device", "banana"), "--device"),
+        (lambda c: setattr(c, "device", "meta"), "--device"),
+    ],
+)
+def test_train_refuses_nonsense_config_before_any_work(edit, flag, tmp_path, monkeypatch):
+    from vstrong.training import trainer
+    from vstrong.utils.errors import ConfigError
+
+    def no_work(*a, **k):
+        raise AssertionError("a bad config must be refused before the logs are opened")
+
+    monkeypatch.setattr(trainer.Log, "open", no_work)
+    cfg = small_config()
+    edit(cfg)
+    with pytest.raises(ConfigError, match=re.escape(flag)) as err:
+        train(cfg, [tmp_path / "log"], tmp_path / "run", progress=False)
+    assert "\n" not in str(err.value)
+    assert not (tmp_path / "run").exists()
+
+
+def test_train_refuses_unknown_proposer_and_missing_cuda(tmp_path):
+    import dataclasses
+
+    from vstrong.training.config import check_can_train
+    from vstrong.utils.errors import ConfigError
+
+    cfg = small_config()
+    cfg.labels = dataclasses.replace(
+        cfg.labels, proposer=dataclasses.replace(cfg.labels.proposer, name="nope")
+    )
+    with pytest.raises(ConfigError, match=r"--proposer .*classical.*'nope'"):
+        check_can_train(cfg)
+    if not torch.cuda.is_available():
+        with pytest.raises(ConfigError, match="--device cuda: CUDA is not available"):
+            check_can_train(small_config(device="cuda"))
+    check_can_train(small_config())  # the defaults are fine
+
+
+def test_train_without_logs_or_labelled_frames_is_a_user_error(cached_log, tmp_path):
+    from vstrong.training.errors import NoTrainingDataError
+    from vstrong.utils.errors import UserError
+
+    assert issubclass(NoTrainingDataError, UserError)
+    with pytest.raises(NoTrainingDataError, match="at least one log"):
+        train(small_config(), [], tmp_path / "run", progress=False)
+    with pytest.raises(NoTrainingDataError, match="no labelled frames"):
+        train(small_config(), [cached_log], tmp_path / "run", frames={0: []}, progress=False)
+
+
+def _nan_at_step(monkeypatch, bad_step: int, what: str) -> None:
+    """Make step ``bad_step`` of the next training produce a NaN loss or weight."""
+    from vstrong.training import trainer
+
+    real = trainer.decoder_step
+    calls = []
+
+    def step(decoder, optimizer, *a, **k):
+        loss, losses = real(decoder, optimizer, *a, **k)
+        calls.append(1)
+        if len(calls) == bad_step:
+            if what == "loss":
+                loss = torch.full_like(loss, float("nan"))
+            else:
+                with torch.no_grad():
+                    next(decoder.parameters()).view(-1)[0] = float("inf")
+        return loss, losses
+
+    monkeypatch.setattr(trainer, "decoder_step", step)
+
+
+@pytest.mark.parametrize("what", ["loss", "weight"])
+def test_train_stops_at_the_first_non_finite_step_and_saves_nothing_of_it(
+    cached_log, tmp_path, monkeypatch, what
+):
+    from vstrong.training.errors import TrainingDivergedError
+
+    # Step 3 is a checkpoint step (checkpoint_every=3): the broken model must not reach
+    # state/ either, and the step-3 checkpoint must not be written.
+    _nan_at_step(monkeypatch, 3, what)
+    run = tmp_path / "run"
+    with pytest.raises(TrainingDivergedError) as err:
+        train(small_config(), [cached_log], run, progress=False)
+    msg = str(err.value)
+    assert err.value.step == 3 and "step 3 of" in msg and "\n" not in msg
+    assert ("loss is nan" if what == "loss" else "decoder weight") in msg
+    assert "--lr" in msg and "--config.loss.tau" in msg and "--mask-weight" in msg
+    assert not (run / "model.safetensors").exists()
+    assert not (run / "train_summary.json").exists()
+    assert not (run / "state").exists()
+
+
+def test_train_with_a_huge_learning_rate_diverges_with_a_hint(cached_log, tmp_path):
+    from vstrong.training.errors import TrainingDivergedError
+
+    cfg = small_config()
+    cfg.optim.lr = 1e12
+    cfg.checkpoint_every = 1  # a checkpoint after every good step: none may be broken
+    run = tmp_path / "run"
+    with pytest.raises(TrainingDivergedError, match=r"--lr 1e\+12 is far above") as err:
+        train(cfg, [cached_log], run, progress=False)
+    assert not (run / "model.safetensors").exists()
+    if (run / "state" / "model.safetensors").exists():
+        w = load_file(str(run / "state" / "model.safetensors"))
+        assert all(torch.isfinite(v).all() for v in w.values() if v.is_floating_point())
+        assert err.value.step > 1
+
+
+def test_adapt_refuses_a_broken_checkpoint_and_stops_on_divergence(cached_log, tmp_path):
+    from safetensors.torch import save_file
+
+    from vstrong.models import CheckpointError
+    from vstrong.training.errors import TrainingDivergedError
+    from vstrong.utils.errors import ConfigError
+
+    base = tmp_path / "base"
+    train(small_config(), [cached_log], base, progress=False)
+    with pytest.raises(TrainingDivergedError):
+        adapt(base, cached_log, tmp_path / "fs", frames=4, lr=1e12, progress=False)
+    assert not (tmp_path / "fs" / "model.safetensors").exists()
+    with pytest.raises(ConfigError, match="--epochs"):
+        adapt(base, cached_log, tmp_path / "fs0", frames=4, epochs=0, progress=False)
+    with pytest.raises(ConfigError, match="--frames"):
+        adapt(base, cached_log, tmp_path / "fs0", frames=0, progress=False)
+
+    broken = tmp_path / "broken"
+    shutil.copytree(base, broken)
+    w = load_file(str(broken / "model.safetensors"))
+    w["z"] = torch.full_like(w["z"], float("nan"))
+    save_file(w, str(broken / "model.safetensors"), metadata=_metadata(base))
+    with pytest.raises(CheckpointError, match=r"broken.*model\.safetensors.*'z'.*NaN"):
+        adapt(broken, cached_log, tmp_path / "fs2", frames=4, progress=False)
+    assert not (tmp_path / "fs2").exists()
+
+
+def _metadata(run):
+    from safetensors import safe_open
+
+    with safe_open(str(run / "model.safetensors"), framework="pt") as f:
+        return f.metadata()

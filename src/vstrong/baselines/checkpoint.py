@@ -29,7 +29,7 @@ import vstrong
 from vstrong.baselines.config import SchmidConfig, SeoConfig
 from vstrong.baselines.schmid import SchmidModel
 from vstrong.baselines.seo import SeoModel
-from vstrong.models.checkpoint import CONFIG_FILE, WEIGHTS_FILE, load_model
+from vstrong.models.checkpoint import CONFIG_FILE, WEIGHTS_FILE, broken_reason, load_model
 from vstrong.models.errors import CheckpointError
 from vstrong.models.model import ModelConfig
 from vstrong.training.config import build_dataclass
@@ -145,6 +145,11 @@ def _weights(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
         meta = dict(json.loads(raw[8:8 + n]).get("__metadata__") or {})
     except (SafetensorError, ValueError, OSError) as e:
         raise CheckpointError(f"checkpoint weights {path} are corrupt: {e}") from e
+    reason = broken_reason(tensors)
+    if reason is not None:
+        raise CheckpointError(
+            f"checkpoint {path} is not a usable model: {reason}; retrain it (see docs/training.md)"
+        )
     return tensors, meta
 
 
@@ -160,7 +165,9 @@ def load_checkpoint(folder: Path, encoder_weights: str | Path | None = None) -> 
 
     Raises:
         CheckpointError: missing or corrupt files, files of two different checkpoints,
-            weights that do not fit; UnknownMethodError for an unknown method.
+            weights that do not fit, a broken model (NaN / infinite tensors; for
+            V-STRONG also ``z`` zero or never initialised); UnknownMethodError for an
+            unknown method.
     """
     folder = _folder(folder)
     method = method_of(folder)

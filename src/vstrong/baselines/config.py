@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -15,6 +16,7 @@ import yaml
 from vstrong.labels import LabelConfig
 from vstrong.models.model import ModelConfig
 from vstrong.training.config import OptimConfig, TrainConfig, build_dataclass
+from vstrong.utils.config import ConfigFieldError
 from vstrong.utils.plain import to_plain
 
 SchmidInput = Literal["pixels", "features"]
@@ -46,6 +48,16 @@ class SchmidConfig:
     8 keeps a 120-frame 320x240 run near two minutes on 2 CPU cores)."""
     flip: bool = True
     """Random horizontal flips of the training frames (cheap augmentation for few frames)."""
+
+    def __post_init__(self) -> None:
+        if not self.channels or min(self.channels) < 1:
+            raise ConfigFieldError("channels", f"must be positive integers, got {self.channels}")
+        for name in ("bottleneck", "error_window", "epochs"):
+            _at_least(self, name, 1)
+        if not 0.0 < self.calibration_quantile <= 1.0:
+            raise ConfigFieldError(
+                "calibration_quantile", f"must be in (0, 1], got {self.calibration_quantile}"
+            )
 
 
 @dataclass
@@ -92,6 +104,32 @@ class SeoConfig:
     epochs: int = 4
     """Passes over the labelled frames."""
 
+    def __post_init__(self) -> None:
+        for name in ("dim", "hidden", "flow_layers", "flow_hidden", "epochs"):
+            _at_least(self, name, 1)
+        _at_least(self, "contrastive_images", 2)  # NT-Xent needs another image to contrast
+        if not 0.0 < self.class_prior < 1.0:
+            raise ConfigFieldError("class_prior", f"must be in (0, 1), got {self.class_prior}")
+        if not self.contrastive_tau > 0:
+            raise ConfigFieldError(
+                "contrastive_tau", f"must be positive, got {self.contrastive_tau}"
+            )
+        lo, hi = self.crop_scale
+        if not 0.0 < lo <= hi <= 1.0:
+            raise ConfigFieldError(
+                "crop_scale", f"must be (low, high) with 0 < low <= high <= 1, got {lo, hi}"
+            )
+        if min(self.crop_size) < 1:
+            raise ConfigFieldError("crop_size", f"must be positive, got {self.crop_size}")
+        if not 0.0 <= self.jitter < 1.0:
+            raise ConfigFieldError("jitter", f"must be in [0, 1), got {self.jitter}")
+
+
+def _at_least(config: object, name: str, low: int) -> None:
+    value = getattr(config, name)
+    if value < low:
+        raise ConfigFieldError(name, f"must be >= {low}, got {value}")
+
 
 @dataclass
 class BaselineConfig:
@@ -114,14 +152,21 @@ class BaselineConfig:
     seo: SeoConfig = field(default_factory=SeoConfig)
 
     @classmethod
-    def from_train_config(cls, config: TrainConfig, schmid: SchmidConfig | None = None,
-                          seo: SeoConfig | None = None) -> BaselineConfig:
+    def from_train_config(
+        cls, config: TrainConfig, schmid: SchmidConfig | None = None, seo: SeoConfig | None = None
+    ) -> BaselineConfig:
         """The shared fields of ``config`` (deep-copied) plus method settings."""
-        return cls(model=copy.deepcopy(config.model), labels=copy.deepcopy(config.labels),
-                   optim=copy.deepcopy(config.optim), seed=config.seed, device=config.device,
-                   cache_dir=config.cache_dir, max_frames=config.max_frames,
-                   schmid=schmid if schmid is not None else SchmidConfig(),
-                   seo=seo if seo is not None else SeoConfig())
+        return cls(
+            model=copy.deepcopy(config.model),
+            labels=copy.deepcopy(config.labels),
+            optim=copy.deepcopy(config.optim),
+            seed=config.seed,
+            device=config.device,
+            cache_dir=config.cache_dir,
+            max_frames=config.max_frames,
+            schmid=schmid if schmid is not None else SchmidConfig(),
+            seo=seo if seo is not None else SeoConfig(),
+        )
 
     def to_dict(self) -> dict[str, Any]:
         """Plain data (YAML-safe)."""
@@ -131,6 +176,9 @@ class BaselineConfig:
         return yaml.safe_dump(self.to_dict(), sort_keys=False)
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> BaselineConfig:
-        """Inverse of :meth:`to_dict` (unknown keys raise ``ValueError``)."""
-        return build_dataclass(cls, data)
+    def from_dict(
+        cls, data: dict[str, Any], source: str | os.PathLike[str] | None = None
+    ) -> BaselineConfig:
+        """Inverse of :meth:`to_dict`, strict: unknown keys and wrongly typed or impossible
+        values raise ``ConfigError`` naming ``source`` and the dotted key."""
+        return build_dataclass(cls, data, source=source)

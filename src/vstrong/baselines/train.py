@@ -32,7 +32,8 @@ from vstrong.baselines.losses import nnpu_risk, nt_xent
 from vstrong.baselines.schmid import SchmidModel, fuse_scales
 from vstrong.baselines.seo import SeoModel, sample_raw
 from vstrong.logs import Log
-from vstrong.training.config import TrainConfig
+from vstrong.training.config import TrainConfig, check_can_train
+from vstrong.training.runfolder import claim_run_folder
 from vstrong.training.trainer import TrainResult, batches, epoch_order
 from vstrong.training.trainer import train as train_vstrong
 from vstrong.utils.atomic import atomic_write_text
@@ -50,13 +51,24 @@ def train_method(method: str, config: TrainConfig, logs: Sequence[str | Path | L
     check_method(method)
     if method == "vstrong":
         return train_vstrong(config, logs, out, progress=progress)
+    check_can_train(config)
     bc = BaselineConfig.from_train_config(config, schmid=schmid, seo=seo)
     return train_baseline(method, bc, logs, out, progress=progress)
 
 
 def train_baseline(method: str, config: BaselineConfig, logs: Sequence[str | Path | Log],
                    out: Path, progress: bool = True) -> TrainResult:
-    """Train the baseline ``"schmid"`` or ``"seo"`` from a :class:`BaselineConfig`."""
+    """Train the baseline ``"schmid"`` or ``"seo"`` from a :class:`BaselineConfig`.
+
+    As for V-STRONG, the run folder is locked for the whole run and refused if it holds
+    files a run does not write (:mod:`vstrong.training.runfolder`).
+    """
+    with claim_run_folder(Path(out)):
+        return _train_baseline(method, config, logs, out, progress)
+
+
+def _train_baseline(method: str, config: BaselineConfig, logs: Sequence[str | Path | Log],
+                    out: Path, progress: bool = True) -> TrainResult:
     if method not in ("schmid", "seo"):
         check_method(method)
         raise ValueError(f"{method!r} is not a baseline; use train_method")

@@ -77,22 +77,28 @@ def plan(
 
     The goal is the expert's position --config.planning.goal-distance metres ahead; the
     picture shows the predicted costmap (vehicle frame), ground-truth lethal cells (white),
-    the expert path (blue) and the MPPI path (red).
+    the expert path (blue) and the MPPI path (red). Without a ground-truth BEV map in the
+    log, whether the path collides is reported as unknown.
 
     Args:
         checkpoint: run folder of the trained model.
         log: log folder.
-        frame: frame position in the log (0-based).
+        frame: frame position in the log (0 .. frames - 1).
         out: PNG to write (default: plan_<frame>.png in the current folder).
         config: costmap and planner settings.
     """
     from vstrong.costmap import vehicle_grid
-    from vstrong.evaluation.evaluate import plan_frame
+    from vstrong.evaluation.evaluate import EvaluationError, plan_frame
     from vstrong.inference import Predictor
     from vstrong.logs import Log
     from vstrong.utils.atomic import atomic_write_bytes
 
     lg = Log.open(log)
+    if not 0 <= frame < len(lg):  # before loading the model: a typo should fail at once
+        raise EvaluationError(
+            f"--frame {frame} is out of range: {lg.root} has {len(lg)} frames, "
+            f"valid --frame values are 0..{len(lg) - 1}"
+        )
     predictor = Predictor.from_checkpoint(checkpoint, autocast=config.autocast)
     r = plan_frame(lg, predictor, frame, config)
     png = r.picture(

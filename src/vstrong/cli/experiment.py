@@ -1,10 +1,11 @@
-"""``vstrong experiment paper``."""
+"""``vstrong experiment paper`` and ``vstrong experiment real``."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 from vstrong.experiments import PaperConfig, run_paper
+from vstrong.experiments.real import RealConfig, run_real
 
 
 def paper(
@@ -31,4 +32,33 @@ def paper(
     result = run_paper(out, cfg, progress=not quiet)
     print((out / "tables.md").read_text())
     print(f"tables: {out / 'tables.md'}  page: {out / 'index.html'}  ({result['seconds']:.0f} s)")
+    return 0
+
+
+def real(
+    data: Path,
+    out: Path,
+    config: RealConfig = RealConfig(),  # noqa: B008 - tyro reads the default as flags
+    quiet: bool = False,
+) -> int:
+    """Measure labels and models on real labelled frames.
+
+    For each frame folder (RELLIS-3D example layout: frameNNNNNN-S_MS.jpg, its label-id
+    .png, the scan NNNNNN.bin, camera_info.txt, transforms.yaml and a KITTI pose file with a
+    future path, poses_future_path.txt or poses.txt) under DATA: the trajectory and
+    proposer mask quality against the human labels, the AUROC / AP of V-STRONG trained on
+    that frame for each mask weight, of any --config.checkpoints (models trained
+    elsewhere, e.g. demo-out/run) and of the row-index reference. Writes tables.md,
+    results.json and per frame scores.png (image, ground truth, each model's score) to
+    OUT. About 4 minutes per frame on 2 cores; reruns reuse the trained models.
+
+    Args:
+        data: folder holding the frame folders (e.g. ../shared/data).
+        out: output folder.
+        config: frames, import size, horizon, epochs, mask weights, extra checkpoints.
+        quiet: no progress output.
+    """
+    result = run_real(data, out, config, progress=not quiet)
+    print((out / "tables.md").read_text())
+    print(f"results: {out / 'results.json'}  ({result['seconds']:.0f} s)")
     return 0

@@ -1,4 +1,5 @@
-"""``vstrong import ...``: turn RELLIS-3D sequences and ROS bags into driving logs."""
+"""``vstrong import ...``: turn RELLIS-3D sequences, ROS bags and image folders into driving
+logs."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ from typing import Annotated, Literal
 
 import tyro
 
-from vstrong.logs import validate
+from vstrong.logs import VehicleGeometry, validate
 
 
 def _run(importer: Callable[[], Path]) -> int:
@@ -77,10 +78,17 @@ def rellis3d(
     from vstrong.logs.rellis3d import Rellis3DConfig, import_rellis3d
 
     cfg = Rellis3DConfig(
-        root=root, sequence=sequence, split=split, ontology_yaml=ontology,
-        max_frames=max_frames, image_mode=image_mode, resize=resize,
-        fill_radius_px=fill_radius_px, lidar_height=lidar_height,
-        sync_tolerance=sync_tolerance, overwrite=overwrite,
+        root=root,
+        sequence=sequence,
+        split=split,
+        ontology_yaml=ontology,
+        max_frames=max_frames,
+        image_mode=image_mode,
+        resize=resize,
+        fill_radius_px=fill_radius_px,
+        lidar_height=lidar_height,
+        sync_tolerance=sync_tolerance,
+        overwrite=overwrite,
     )
     return _run(lambda: import_rellis3d(cfg, out, progress=not quiet))
 
@@ -129,10 +137,126 @@ def rosbag(
     from vstrong.logs.rosbag import RosbagImportConfig, import_rosbag
 
     cfg = RosbagImportConfig(
-        bag=bag, image_topic=image_topic, camera_info_topic=camera_info_topic,
-        pose_source=pose_source, depth_topic=depth_topic, camera_frame=camera_frame,
-        camera_frame_convention=camera_frame_convention, vehicle_frame=vehicle_frame,
-        sync_tolerance=sync_tolerance, max_pose_gap=max_pose_gap, max_frames=max_frames,
-        image_format=image_format, overwrite=overwrite,
+        bag=bag,
+        image_topic=image_topic,
+        camera_info_topic=camera_info_topic,
+        pose_source=pose_source,
+        depth_topic=depth_topic,
+        camera_frame=camera_frame,
+        camera_frame_convention=camera_frame_convention,
+        vehicle_frame=vehicle_frame,
+        sync_tolerance=sync_tolerance,
+        max_pose_gap=max_pose_gap,
+        max_frames=max_frames,
+        image_format=image_format,
+        overwrite=overwrite,
     )
     return _run(lambda: import_rosbag(cfg, out, progress=not quiet))
+
+
+def folder(
+    images: Path,
+    camera_info: Path,
+    extrinsics: Path,
+    poses: Path,
+    out: Path,
+    extrinsics_key: str | None = None,
+    poses_frame: str | None = None,
+    pose_format: Literal["auto", "csv", "tum", "kitti"] = "auto",
+    pose_stamps: Path | None = None,
+    pose_rate_hz: float | None = None,
+    pose_start: float | None = None,
+    frames_csv: Path | None = None,
+    clouds: Path | None = None,
+    lidar_key: str | None = None,
+    vehicle_key: str | None = None,
+    base_height: float | None = None,
+    camera_height: float | None = None,
+    vehicle: VehicleGeometry = VehicleGeometry(),  # noqa: B008 - frozen, tyro reads it
+    resize: tuple[int, int] | None = None,
+    fill_radius_px: float = 13.0,
+    ground_range: tuple[float, float] | None = None,
+    sync_tolerance: float = 0.05,
+    max_pose_gap: float = 0.5,
+    resample_hz: float | None = None,
+    max_frames: int | None = None,
+    image_format: Literal["png", "jpg"] = "png",
+    ego_mask: Path | None = None,
+    name: str | None = None,
+    overwrite: bool = False,
+    quiet: bool = False,
+) -> int:
+    """Import an image folder with a camera_info YAML, extrinsics and a pose file (and
+    optionally one LiDAR cloud per image, for occlusion depth) as a vstrong driving log.
+
+    Image stamps come from --frames-csv or from the file names (<sec>_<nsec>_*.png or
+    <sec>.<frac>.jpg). Poses are T_world_<frame> of --poses-frame (an extrinsics key; the
+    base frame when not given), as CSV (stamp, T00..T23), TUM or KITTI. The vehicle frame
+    is the base frame moved down to the ground: by --base-height, --camera-height,
+    --vehicle-key, or else a RANSAC ground fit of the clouds. See docs/import-folder.md.
+
+    Args:
+        images: folder of the camera images (.png, .jpg).
+        camera_info: ROS camera_info YAML of the camera.
+        extrinsics: YAML with T_base_camera (a plain 4x4, or under --extrinsics-key).
+        poses: pose file (csv, tum or kitti).
+        out: output log folder.
+        extrinsics_key: key of T_base_camera in the extrinsics YAML.
+        poses_frame: extrinsics key of the frame the poses are of (T_base_sensor).
+        pose_format: auto (by extension / column count), csv, tum or kitti.
+        pose_stamps: KITTI: file with one stamp per pose row.
+        pose_rate_hz: KITTI without stamps: the pose rate.
+        pose_start: KITTI with a rate: time of the first pose (default: first image).
+        frames_csv: stamp,filename table of the images (default: stamps from the names).
+        clouds: folder of LiDAR clouds (.npz .npy .bin .pcd) named by their stamps.
+        lidar_key: extrinsics key of the LiDAR (T_base_lidar; default --poses-frame).
+        vehicle_key: extrinsics key of a frame on the ground (e.g. base_footprint).
+        base_height: height of the base frame above the ground, metres.
+        camera_height: height of the camera above the ground, metres.
+        vehicle: vehicle geometry for log.yaml (track width for the footprints).
+        resize: WIDTH HEIGHT to resize images and intrinsics to.
+        fill_radius_px: fill depth this many source pixels around each return (0: sparse).
+        ground_range: MIN MAX horizontal distance (m) of the ground fit around the base.
+        sync_tolerance: largest image-to-pose / image-to-cloud time difference (s).
+        max_pose_gap: keep images between pose samples at most this far apart (s).
+        resample_hz: resample the poses at this rate (for sparse key-frame poses).
+        max_frames: import at most this many frames.
+        image_format: how the log stores images.
+        ego_mask: PNG, non-zero on the own vehicle's pixels.
+        name: log name (default: the image folder's name).
+        overwrite: replace an existing log at OUT.
+        quiet: no progress bar.
+    """
+    from vstrong.logs.folder import FolderImportConfig, import_folder
+
+    cfg = FolderImportConfig(
+        images=images,
+        camera_info=camera_info,
+        extrinsics=extrinsics,
+        poses=poses,
+        extrinsics_key=extrinsics_key,
+        poses_frame=poses_frame,
+        pose_format=pose_format,
+        pose_stamps=pose_stamps,
+        pose_rate_hz=pose_rate_hz,
+        pose_start=pose_start,
+        frames_csv=frames_csv,
+        clouds=clouds,
+        lidar_key=lidar_key,
+        vehicle_key=vehicle_key,
+        base_height=base_height,
+        camera_height=camera_height,
+        vehicle=vehicle,
+        resize=resize,
+        fill_radius_px=fill_radius_px,
+        ground_range=ground_range,
+        sync_tolerance=sync_tolerance,
+        max_pose_gap=max_pose_gap,
+        resample_hz=resample_hz,
+        max_frames=max_frames,
+        image_format=image_format,
+        ego_mask=ego_mask,
+        name=name,
+        overwrite=overwrite,
+    )
+    return _run(lambda: import_folder(cfg, out, progress=not quiet))

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import json
-import sys
+import os
+import shutil
 from dataclasses import replace
 from pathlib import Path
 from typing import Literal
@@ -13,7 +14,12 @@ import yaml
 from vstrong.labels import LabelConfig, ensure_labels, label_quality, write_overlays
 from vstrong.labels.config import FootprintConfig, ProposerConfig, SamplingConfig
 from vstrong.logs import Log
-from vstrong.utils.atomic import atomic_write_text
+from vstrong.utils.atomic import atomic_write_text, make_temp_dir, replace_dir
+from vstrong.utils.errors import ConfigError
+
+OUTPUT_NAMES = frozenset({"config.yaml", "summary.json", "overlays", "label_quality.json"})
+"""Everything ``vstrong labels`` writes into --out; a folder holding anything else is not
+replaced."""
 
 
 def labels(
@@ -31,11 +37,13 @@ def labels(
 ) -> int:
     """Compute footprint labels, mask proposals and point samples of a driving log.
 
-    Labels are cached per frame under <log>/cache/labels/<config hash>/ (or --cache-dir)
-    and reused on the next run; an interrupted run resumes. OUT receives config.yaml,
-    summary.json (counts and skip reasons), overlays/NNNNNN.png (traces before / after
-    occlusion filtering, samples, selected mask) and, when the log has ground-truth
-    labels, label_quality.json.
+    Labels are cached per frame under <log>/cache/labels/<config hash>-<log hash>/ (or
+    --cache-dir), keyed by the label settings and the log's content, and reused on the
+    next run; an interrupted run resumes. OUT receives config.yaml, summary.json (counts
+    and skip reasons), overlays/NNNNNN.png (traces before / after occlusion filtering,
+    samples, selected mask) and, when the log has ground-truth labels,
+    label_quality.json. OUT is written as a whole (into a hidden folder beside it, then
+    renamed): an interrupted run leaves the previous OUT, never half of a new one.
 
     Args:
         log: the log folder.
@@ -59,32 +67,36 @@ def labels(
         ),
         sampling=replace(SamplingConfig(), seed=seed),
     )
+    _check_out(out)
     lg = Log.open(log)
+    result = ensure_labels(
+        lg, config, cache_dir=cache_dir, progress=progress, frames=list(frames) or None
+    )
+    tmp = _temp_out(out)
     try:
-        result = ensure_labels(
-            lg, config, cache_dir=cache_dir, progress=progress, frames=list(frames) or None
-        )
-    except IndexError as e:
-        # Label errors are UserErrors (the dispatcher prints them); a bad --frames is not.
-        print(f"vstrong labels: error: {e}", file=sys.stderr)
-        return 1
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out / "config.yaml", yaml.safe_dump(config.to_dict(), sort_keys=False))
-    summary = result.summary()
-    summary["skipped_frames"] = {
-        str(i): {"reason": s.reason, "detail": s.detail} for i, s in sorted(result.skipped.items())
-    }
-    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
-    write_overlays(lg, result, out / "overlays", overlays)
+        atomic_write_text(tmp / "config.yaml", yaml.safe_dump(config.to_dict(), sort_keys=False))
+        summary = result.summary()
+        summary["skipped_frames"] = {
+            str(i): {"reason": s.reason, "detail": s.detail}
+            for i, s in sorted(result.skipped.items())
+        }
+        atomic_write_text(tmp / "summary.json", json.dumps(summary, indent=2))
+        write_overlays(lg, result, tmp / "overlays", overlays)
+        q = label_quality(lg, result) if lg.has_labels and len(result) else None
+        if q is not None:
+            atomic_write_text(tmp / "label_quality.json", json.dumps(q, indent=2))
+        _check_out(out)  # still ours to replace (nothing was put there meanwhile)
+        replace_dir(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
     print(
         f"labels: {len(result)} of {len(result.frames)} frames labelled "
         f"({result.computed} computed, cache {result.folder})"
     )
     for reason, n in sorted(result.skip_counts.items()):
         print(f"  skipped {n} frame(s): {reason}")
-    if lg.has_labels and len(result):
-        q = label_quality(lg, result)
-        atomic_write_text(out / "label_quality.json", json.dumps(q, indent=2))
+    if q is not None:
         t, m = q["trajectory_mask"], q["proposer_mask"]
         print(f"  trajectory mask: precision {t['precision']} coverage {t['coverage']}")  # type: ignore[index]
         if m is not None:
@@ -94,3 +106,43 @@ def labels(
                 f"{q['mask_over_traj_area']}x the trajectory's traversable area)"
             )
     return 0
+
+
+def _check_out(out: Path) -> None:
+    """Refuse an --out that is a file, or a folder with anything but a previous output
+    (it is replaced as a whole)."""
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out}: is a file, not a folder")
+    if out.is_dir():
+        other = sorted(p.name for p in out.iterdir() if p.name not in OUTPUT_NAMES)
+        if other:
+            shown = ", ".join(other[:3]) + (", ..." if len(other) > 3 else "")
+            raise ConfigError(
+                f"--out {out}: exists and holds files vstrong labels did not write ({shown}); "
+                "the output folder is replaced as a whole, so choose a new or empty folder"
+            )
+
+
+def _temp_out(out: Path) -> Path:
+    """A fresh hidden folder beside ``out`` (same file system, so the rename is atomic);
+    folders left by killed runs are removed first."""
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ConfigError(f"--out {out}: cannot create its parent folder ({e.strerror})") from e
+    prefix = f".{out.name}.tmp-"
+    for stale in out.parent.glob(prefix + "*"):
+        pid = stale.name[len(prefix) :].split("-", 1)[0]
+        if pid.isdigit() and not _alive(int(pid)):
+            shutil.rmtree(stale, ignore_errors=True)
+    return make_temp_dir(out.parent, f"{prefix}{os.getpid()}-")
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True

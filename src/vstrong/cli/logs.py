@@ -20,7 +20,7 @@ def check(
 
     Runs the same checks as opening the log (log.yaml fields and format version, frame
     and pose tables, timestamps, poses, file existence and image sizes). Exits 1 and
-    names the file and line of the first problem when the log is bad.
+    names the file and line of the first problem (on stderr) when the log is bad.
 
     Args:
         log: the log folder (holding log.yaml).
@@ -44,8 +44,10 @@ def check(
         )
         return 0 if report.ok else 1
     if report.error is not None:
-        print(f"FAIL {log}\n  {report.error}")
-        return 1
+        print(f"FAIL {log}")
+        # The dispatcher prints it as the one stderr line every command gives for bad
+        # input, so scripts see the reason on stderr and the verdict on stdout.
+        raise report.error
     print(f"OK   {log}")
     for key, value in report.summary.items():
         print(f"  {key:<15}{value}")

@@ -26,6 +26,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("vstrong.cli.synth:synth", "generate a synthetic off-road driving log"),
     "import rellis3d": ("vstrong.cli.importers:rellis3d", "import a RELLIS-3D sequence as a log"),
     "import rosbag": ("vstrong.cli.importers:rosbag", "import a ROS 1 / ROS 2 bag as a log"),
+    "import folder": ("vstrong.cli.importers:folder", "import an image folder with poses as a log"),
     "labels": ("vstrong.cli.labels:labels", "compute footprint labels, mask proposals and samples"),
     "train": ("vstrong.cli.train:train", "train a traversability model on driving logs"),
     "adapt": ("vstrong.cli.train:adapt", "few-shot adapt a trained model to a new log"),
@@ -42,6 +43,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "experiment paper": (
         "vstrong.cli.experiment:paper",
         "the paper's Tables I-IV on the synthetic biomes",
+    ),
+    "experiment real": (
+        "vstrong.cli.experiment:real",
+        "label quality and AUROC on real labelled frames (RELLIS-3D example layout)",
     ),
     "demo": (
         "vstrong.cli.evaluate:demo",

@@ -16,8 +16,10 @@ def predict(
 ) -> int:
     """Predict traversability cost for image files.
 
-    For each image writes <stem>_cost.png (16-bit, cost x 65535), <stem>_cost.npy (float32
-    cost in [0, 1]) and <stem>_overlay.png (cost in colour over the image) into --out.
+    For each image writes <stem>_cost.png (16-bit, cost x 65534; 65535 = unknown),
+    <stem>_cost.npy (float32 cost in [0, 1], NaN = unknown) and <stem>_overlay.png (cost in
+    colour over the image, unknown in grey) into --out. A checkpoint with NaN weights or
+    an untrained z is refused.
 
     Args:
         checkpoint: run folder of the trained model.
@@ -25,6 +27,11 @@ def predict(
         out: output folder.
         autocast: bf16 autocast (faster on CPUs with AVX-512 / AMX and on GPUs).
     """
+    from vstrong.utils.errors import ConfigError
+
+    if not images:
+        # tyro accepts a bare --images; writing nothing and exiting 0 would look like success
+        raise ConfigError("--images needs at least one image file (PNG / JPEG)")
     from vstrong.inference import predict_images
 
     written = predict_images(checkpoint, images, out, autocast=autocast)
@@ -36,7 +43,8 @@ def export(checkpoint: Path, onnx: Path, opset: int = 17) -> int:
     """Export encoder + decoder + traversability vector as one ONNX graph (image -> cost).
 
     Input: a normalised (1, 3, H, W) float32 image at the model input size (mean / std of
-    the encoder, see docs/model.md); output: (1, H, W) cost in [0, 1].
+    the encoder, see docs/model.md); output: (1, H, W) cost in [0, 1]. A checkpoint with
+    NaN / infinite weights or an untrained (zero) z is refused.
 
     Args:
         checkpoint: run folder of the trained model.

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 from typing import Annotated
 
@@ -27,19 +26,13 @@ def synth(
     Args:
         out: the log folder to write.
         config: what to simulate (biome: forest-trail, desert, grass-hills or a YAML spec).
-        overwrite: replace an existing log at OUT.
+        overwrite: replace an existing vstrong log (or empty folder) at OUT; any other
+            folder or file there is never replaced.
         progress: show a progress bar.
     """
-    from vstrong.sim.biome import BiomeError
-
-    try:
-        path = synthesize(config, out, overwrite=overwrite, progress=progress)
-    except BiomeError as e:
-        print(f"vstrong synth: error: {e}", file=sys.stderr)
-        return 2
-    except (ValueError, RuntimeError) as e:
-        print(f"vstrong synth: error: {e}", file=sys.stderr)
-        return 2
+    # Input mistakes (bad config values or biome, an output that may not be replaced or
+    # is busy) are UserErrors, which the dispatcher prints as one line.
+    path = synthesize(config, out, overwrite=overwrite, progress=progress)
     print(
         f"wrote {path} ({config.frames} frames, biome {config.biome}, seed {config.seed}); "
         f"preview: {path / 'preview.png'}"

@@ -56,7 +56,8 @@ def train(
         max_frames: use at most this many labelled frames per log, evenly spaced.
         seed: seed of decoder initialisation and frame order.
         config: the full configuration; the flags above override it.
-        no_resume: refuse to continue an interrupted run in --out (start over instead).
+        no_resume: start over instead of continuing an interrupted run in --out: its
+            state/ is deleted, but only if vstrong wrote it (baselines never resume).
         quiet: no progress bars.
     """
     cfg = _override(
@@ -72,10 +73,8 @@ def train(
         max_frames=max_frames,
         seed=seed,
     )
-    if no_resume and (out / "state").exists():
-        import shutil
-
-        shutil.rmtree(out / "state")
+    # Starting over (deleting out/state, and only a state vstrong wrote) happens inside
+    # the run, under the run folder's lock; baselines never resume and leave state/ alone.
     if method == "vstrong":
         result = train_run(cfg, log, out, resume=not no_resume, progress=not quiet)
     else:

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Literal
 
 from vstrong.geometry import GridSpec
+from vstrong.utils.config import ConfigFieldError
 
 
 @dataclass(frozen=True)
@@ -36,14 +38,24 @@ class CostmapConfig:
     passes under) say nothing about the ground cell."""
 
     def __post_init__(self) -> None:
-        if not (self.extent_x > 0 and self.extent_y > 0 and self.resolution > 0):
-            raise ValueError("extent_x, extent_y and resolution must be positive")
+        # ConfigFieldError (a UserError and a ValueError) names the key of the bad value.
+        for name in ("extent_x", "extent_y", "resolution", "max_range"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ConfigFieldError(name, f"must be a positive number, got {value}")
         if self.aggregation not in ("mean", "max"):
-            raise ValueError(f"aggregation must be 'mean' or 'max', got {self.aggregation!r}")
-        if not self.max_range > 0:
-            raise ValueError(f"max_range must be positive, got {self.max_range}")
+            raise ConfigFieldError(
+                "aggregation", f"must be 'mean' or 'max', got {self.aggregation!r}"
+            )
+        if not math.isfinite(self.forward_offset):
+            raise ConfigFieldError(
+                "forward_offset", f"must be a finite number, got {self.forward_offset}"
+            )
         if not self.min_height < self.max_height:
-            raise ValueError("min_height must be below max_height")
+            raise ConfigFieldError(
+                "min_height",
+                f"must be below max_height ({self.max_height}), got {self.min_height}",
+            )
 
 
 def vehicle_grid(config: CostmapConfig | None = None) -> GridSpec:

@@ -62,7 +62,8 @@ class EvalConfig:
 class PlanRun:
     frame: int
     reached: bool
-    collided: bool
+    collided: bool | None
+    """None when the log has no ground-truth BEV map to check the path against."""
     path_vehicle: NDArray[np.float64]
     expert_vehicle: NDArray[np.float64]
     goal_vehicle: NDArray[np.float64]
@@ -73,9 +74,11 @@ class PlanRun:
 
     @property
     def verdict(self) -> str:
-        return ("collision" if self.collided else "no collision") + (
-            ", reached goal" if self.reached else ", goal not reached"
-        )
+        if self.collided is None:
+            collision = "collision unknown (no ground truth to check against: no bev_map)"
+        else:
+            collision = "collision" if self.collided else "no collision"
+        return collision + (", reached goal" if self.reached else ", goal not reached")
 
     def picture(self, grid: GridSpec, title: str = "") -> bytes:
         """PNG of the predicted costmap with GT lethal cells, expert (blue) and MPPI (red)."""
@@ -152,6 +155,11 @@ def plan_frame(
 
     pc = config.planning
     meta = log.meta
+    if not 0 <= i < len(log):
+        raise EvaluationError(
+            f"{log.root}: frame {i} is out of range (0..{len(log) - 1}); the log has "
+            f"{len(log)} frames"
+        )
     bev = log.bev_map
     t = log.records[i].timestamp
     ahead = expert_ahead(log, t, pc.goal_distance)
@@ -183,7 +191,7 @@ def plan_frame(
     roll = rollout_closed_loop(
         planner, np.zeros(3), goal, max_steps=pc.max_steps, goal_tolerance=pc.goal_tolerance
     )
-    collided = False
+    collided: bool | None = None  # unknown without ground truth, not "safe"
     if bev is not None:
         path_w = to_world(roll.path, T_wv)
         collided = bool(
@@ -273,7 +281,7 @@ def evaluate(
     pixel = acc.compute()
     runs = run_planning(log, predictor, config, progress=progress)
     successes = [r for r in runs if r.reached]
-    collisions = [r for r in successes if r.collided]
+    collisions = [r for r in successes if r.collided is True]
     ratios = [r.path_length / r.expert_length for r in successes if r.expert_length > 0]
     metrics: dict[str, Any] = {
         **pixel.to_dict(),
@@ -284,7 +292,7 @@ def evaluate(
         "planning_runs": len(runs),
         "planning_successes": len(successes),
         "planning_collisions": len(collisions),
-        "collisions_any_run": sum(r.collided for r in runs),
+        "collisions_any_run": sum(r.collided is True for r in runs),
         "frames_evaluated": len(positions),
         "checkpoint": str(checkpoint),
         "log": str(log.root),

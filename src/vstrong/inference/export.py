@@ -8,6 +8,7 @@ from pathlib import Path
 import torch
 from torch import Tensor, nn
 
+from vstrong.models.checkpoint import check_model
 from vstrong.utils.atomic import atomic_write_bytes
 
 
@@ -32,8 +33,14 @@ def export_onnx(model: nn.Module, path: str | Path, opset: int = 17,
     Output ``cost``: ``(B, H, W)`` float32. ``z`` is baked in as a constant. Written
     atomically. Uses the TorchScript-based exporter (``dynamo=False``), which needs only
     the ``onnx`` package.
+
+    Raises:
+        CheckpointError: the model is broken (NaN / infinite weights, ``z`` zero or never
+            initialised; see :func:`vstrong.models.checkpoint.broken_reason`): a graph
+            baking it in would give NaN or 0.5 everywhere. Nothing is written.
     """
     path = Path(path)
+    check_model(model, f"ONNX export to {path}")
     W, H = model.input_size
     module = CostModule(model).eval().to("cpu", memory_format=torch.contiguous_format)
     example = torch.zeros(1, 3, H, W)

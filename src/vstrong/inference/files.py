@@ -1,4 +1,15 @@
-"""Write predictions as files: cost as 16-bit PNG and float32 NPY, plus colour overlays."""
+"""Write predictions as files: cost as 16-bit PNG and float32 NPY, plus colour overlays.
+
+Unknown cost (NaN: a pixel the model cannot score) is never written as a real cost, and
+never as 0, the cheapest one:
+
+- ``<stem>_cost.png`` (uint16): a known cost c in [0, 1] is ``round(c * 65534)``
+  (:data:`COST_PNG_SCALE`), so real costs lie in 0..65534; **65535**
+  (:data:`COST_PNG_UNKNOWN`) means unknown. :func:`cost_from_png16` reads it back.
+- ``<stem>_cost.npy`` (float32): the cost as computed, NaN stays NaN.
+- ``<stem>_overlay.png``: unknown pixels are drawn in neutral grey (a colour the TURBO
+  map never produces), not in a cost colour.
+"""
 
 from __future__ import annotations
 
@@ -13,8 +24,33 @@ from vstrong.inference.predictor import Prediction, Predictor
 from vstrong.logs.imageio import read_rgb
 from vstrong.utils.atomic import atomic_write_bytes
 
-COST_PNG_SCALE = 65535
-"""A 16-bit cost PNG stores ``round(cost * 65535)``; divide by 65535 to read it back."""
+COST_PNG_SCALE = 65534
+"""A 16-bit cost PNG stores a known cost as ``round(cost * 65534)``; divide by 65534 to
+read it back. One below the uint16 maximum, which is reserved for unknown."""
+COST_PNG_UNKNOWN = 65535
+"""The 16-bit cost PNG value of an unknown (NaN) cost."""
+UNKNOWN_RGB = (128, 128, 128)
+"""Overlay colour of unknown (NaN) cost pixels."""
+
+
+def cost_to_png16(cost: NDArray[np.floating]) -> NDArray[np.uint16]:
+    """Cost in [0, 1] (NaN unknown) to 16-bit PNG values: 0..65534, 65535 unknown."""
+    c = np.asarray(cost, dtype=np.float64)
+    unknown = np.isnan(c)
+    # nan_to_num before the cast: NaN cast to an integer is undefined (0 on x86), which
+    # would mark unknown ground as the cheapest.
+    out = np.round(np.clip(np.nan_to_num(c, nan=0.0), 0.0, 1.0) * COST_PNG_SCALE)
+    out = out.astype(np.uint16)
+    out[unknown] = COST_PNG_UNKNOWN
+    return out
+
+
+def cost_from_png16(values: NDArray[np.integer]) -> NDArray[np.float32]:
+    """16-bit cost PNG values back to float32 cost, 65535 (unknown) as NaN."""
+    v = np.asarray(values)
+    cost = v.astype(np.float32) / COST_PNG_SCALE
+    cost[v == COST_PNG_UNKNOWN] = np.nan
+    return cost
 
 
 def _png(array: np.ndarray) -> bytes:
@@ -27,17 +63,21 @@ def _png(array: np.ndarray) -> bytes:
 def cost_overlay(rgb: NDArray[np.uint8], cost: NDArray[np.float32],
                  alpha: float = 0.5) -> NDArray[np.uint8]:
     """``(H, W, 3)`` RGB blended with the cost in the TURBO colour map (blue = low cost,
-    red = high); returns RGB uint8."""
-    cmap = cv2.applyColorMap(np.round(np.clip(cost, 0, 1) * 255).astype(np.uint8),
-                             cv2.COLORMAP_TURBO)[..., ::-1]  # BGR → RGB
+    red = high), unknown (NaN) cost in grey (:data:`UNKNOWN_RGB`); returns RGB uint8."""
+    c = np.asarray(cost, dtype=np.float32)
+    unknown = np.isnan(c)
+    u8 = np.round(np.clip(np.nan_to_num(c, nan=0.0), 0, 1) * 255).astype(np.uint8)
+    cmap = cv2.applyColorMap(u8, cv2.COLORMAP_TURBO)[..., ::-1].copy()  # BGR → RGB
+    cmap[unknown] = UNKNOWN_RGB
     return cv2.addWeighted(rgb, 1.0 - alpha, cmap, alpha, 0.0)
 
 
 def write_prediction(pred: Prediction, rgb: NDArray[np.uint8], out: Path, stem: str) -> list[Path]:
-    """Write ``{stem}_cost.png`` (uint16), ``{stem}_cost.npy`` (float32) and
-    ``{stem}_overlay.png`` under ``out``, each atomically; returns the paths."""
+    """Write ``{stem}_cost.png`` (uint16, 65535 unknown), ``{stem}_cost.npy`` (float32,
+    NaN unknown) and ``{stem}_overlay.png`` under ``out``, each atomically; returns the
+    paths (see the module doc for the encoding)."""
     out = Path(out)
-    png16 = np.round(np.clip(pred.cost, 0, 1) * COST_PNG_SCALE).astype(np.uint16)
+    png16 = cost_to_png16(pred.cost)
     buf = io.BytesIO()
     np.save(buf, pred.cost.astype(np.float32))
     paths = [out / f"{stem}_cost.png", out / f"{stem}_cost.npy", out / f"{stem}_overlay.png"]

@@ -2,11 +2,19 @@
 
 Layout (``root`` defaults to ``<log>/cache/labels``)::
 
-    <root>/<cache_key>/
+    <root>/<cache_key>-<data_key>/
         config.yaml           the LabelConfig that produced these labels
         frames/000042.npz     FrameLabels of frame position 42 (atomic write)
         skipped/000043.json   {"reason": ..., "detail": ...} for a frame without labels
         summary.json          counts of the last ensure_labels run
+
+The folder name is the key of everything the labels are computed from: ``cache_key`` the
+label config (:meth:`LabelConfig.cache_key`), ``data_key`` (:func:`data_key`) the log's
+content as the labels read it (log.yaml: calibration, vehicle; the frame and pose tables;
+the ego mask; the depth files and, when the proposer looks at images, the image files; the
+SAM weights' content for the sam proposer). Any change to those gives a new folder, so a
+stale label is never reused; the old folder is left alone (another process may still read
+it) and can be deleted. Several logs can share one ``cache_dir``: their data keys differ.
 
 A frame counts as done when either of its files exists; an interrupted run therefore
 resumes where it stopped, and frames are independent (seeded per frame), so computing a
@@ -16,6 +24,7 @@ subset (a rank's shard, a few-shot split) gives the same labels as a full run.
 from __future__ import annotations
 
 import bisect
+import hashlib
 import json
 import os
 from collections import Counter
@@ -26,11 +35,18 @@ from pathlib import Path
 import yaml
 
 from vstrong.labels.config import LabelConfig
-from vstrong.labels.errors import HorizonError, LabelError, SkipFrame
+from vstrong.labels.errors import (
+    CacheDirError,
+    FrameIndexError,
+    HorizonError,
+    LabelError,
+    SkipFrame,
+)
 from vstrong.labels.frame import FrameLabels, compute_frame_labels
-from vstrong.labels.proposers import Proposer, create_proposer
-from vstrong.logs import Log
+from vstrong.labels.proposers import Proposer, create_proposer, default_sam_folder
+from vstrong.logs import Log, log_fingerprint
 from vstrong.utils.atomic import atomic_write_text
+from vstrong.utils.hashing import tree_digest
 
 
 @dataclass(frozen=True)
@@ -123,6 +139,7 @@ class LabelSet:
     def summary(self) -> dict[str, object]:
         return {
             "cache": str(self.folder), "cache_key": self.config.cache_key(),
+            "data_key": self.folder.name.rsplit("-", 1)[-1],
             "requested": len(self.frames), "labelled": len(self.labelled),
             "skipped": len(self.skipped), "skip_reasons": self.skip_counts,
             "computed_this_run": self.computed,
@@ -130,9 +147,52 @@ class LabelSet:
 
 
 def cache_folder(log: Log, config: LabelConfig, cache_dir: str | os.PathLike[str] | None) -> Path:
-    """``<cache_dir or <log>/cache/labels>/<cache_key>``."""
+    """``<cache_dir or <log>/cache/labels>/<config.cache_key()>-<data_key(log, config)>``.
+
+    Raises:
+        CacheDirError: ``cache_dir`` exists and is not a folder.
+    """
     root = Path(cache_dir) if cache_dir is not None else log.root / "cache" / "labels"
-    return root / config.cache_key()
+    check_cache_root(root)
+    return root / f"{config.cache_key()}-{data_key(log, config)}"
+
+
+def data_key(log: Log, config: LabelConfig) -> str:
+    """12 hex digits of what the labels of ``log`` read besides the config: log.yaml, the
+    frame and pose tables, the ego mask and the depth files (by size and modification
+    time; :func:`vstrong.logs.log_fingerprint`), the image files when the proposer reads
+    images, and the SAM weights' content for the sam proposer."""
+    parts = ["meta", "frames", "poses", "ego_mask", "depth"]
+    if config.proposer.name != "none":
+        parts.append("images")
+    h = hashlib.sha256(log_fingerprint(log, parts).encode())
+    if config.proposer.name == "sam":
+        folder = Path(config.proposer.sam_weights or default_sam_folder()).expanduser()
+        # A missing folder is reported by the proposer when it is built, with advice.
+        h.update((tree_digest(folder) if folder.is_dir() else f"missing {folder}").encode())
+    return h.hexdigest()[:12]
+
+
+def check_cache_root(root: str | os.PathLike[str]) -> Path:
+    """Refuse a cache root that exists but is not a folder (or lies below a file), with
+    one line naming it; returns it as a Path. Nothing is created."""
+    root = Path(root)
+    for p in (root, *root.parents):
+        if p.exists():
+            if not p.is_dir():
+                what = "is a file" if p == root else f"lies below the file {p}"
+                raise CacheDirError(
+                    f"cache folder {root} {what}, not a folder (check --cache-dir / cache_dir)"
+                )
+            break
+    return root
+
+
+def _make_dirs(folder: Path) -> None:
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise CacheDirError(f"cannot create cache folder {folder}: {e.strerror or e}") from e
 
 
 def _skip_path(folder: Path, i: int) -> Path:
@@ -155,7 +215,8 @@ def ensure_labels(
         log: an open log.
         config: label settings (default: the paper's).
         cache_dir: cache root; default ``<log>/cache/labels``. Labels go to
-            ``<cache_dir>/<config.cache_key()>/``.
+            ``<cache_dir>/<config.cache_key()>-<data_key(log, config)>/`` (see
+            :func:`cache_folder`), so a changed log never reuses old labels.
         progress: show a tqdm progress bar.
         frames: frame positions to compute (a shard or a few-shot subset).
         proposer: reuse an already-built proposer (default: built from the config, only
@@ -176,8 +237,11 @@ def ensure_labels(
     wanted = sorted(set(range(len(log)) if frames is None else (int(i) for i in frames)))
     bad = [i for i in wanted if not 0 <= i < len(log)]
     if bad:
-        raise IndexError(f"frame positions {bad[:5]} out of range for a log of {len(log)} frames")
-    folder.mkdir(parents=True, exist_ok=True)
+        raise FrameIndexError(
+            f"frame positions {bad[:5]} out of range for {log.root} with {len(log)} frames "
+            f"(positions 0..{len(log) - 1})"
+        )
+    _make_dirs(folder)
     cfg_path = folder / "config.yaml"
     if not cfg_path.exists():
         atomic_write_text(cfg_path, yaml.safe_dump(config.to_dict(), sort_keys=False))
@@ -233,4 +297,8 @@ def load_config(folder: str | os.PathLike[str]) -> LabelConfig:
     path = Path(folder) / "config.yaml"
     if not path.is_file():
         raise LabelError(f"{path} is missing: not a label cache folder")
-    return LabelConfig.from_dict(yaml.safe_load(path.read_text(encoding="utf-8")))
+    try:
+        doc = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except yaml.YAMLError as e:
+        raise LabelError(f"{path}: not valid YAML: {' '.join(str(e).split())}") from None
+    return LabelConfig.from_dict(doc, source=path)

@@ -10,8 +10,11 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import os
 from dataclasses import dataclass, field
 from typing import Any, Literal
+
+from vstrong.utils.config import from_plain
 
 HorizonUnit = Literal["samples", "metres", "seconds"]
 UnknownDepthRule = Literal["visible", "occluded"]
@@ -20,7 +23,7 @@ ClassicalMethod = Literal["superpixels", "grabcut"]
 
 # Bump when the label algorithm changes in a way the config does not capture, so old
 # caches are not reused.
-LABELS_ALGORITHM_VERSION = 1
+LABELS_ALGORITHM_VERSION = 2
 
 
 @dataclass(frozen=True)
@@ -81,6 +84,23 @@ class ProposerConfig:
     classical_thresholds: tuple[float, ...] = (1.0, 1.5, 2.0, 3.0)
     """Region-growing thresholds, in units of the seed region's own feature spread; one
     proposal per threshold."""
+    ground_bounded: bool = True
+    """Bound proposals by the driven ground where the frame has depth: a superpixel that
+    stands up from the plane of the future wheel positions (see ``obstacle_height_m``) or
+    lies above the horizon is never part of a proposal, and superpixels that lie on the
+    ground join it even when their colour differs from the trail's (grass beside a muddy
+    track); appearance alone decides only where depth is unknown. Measured on a real
+    RELLIS-3D frame: proposal precision 0.38 -> 0.93 (docs/real-images.md)."""
+    obstacle_height_m: float = 0.2
+    """A pixel whose 3-D point lies more than this above the driven-ground plane stands
+    up from the ground (bush, trunk, person, rock)."""
+    obstacle_fraction: float = 0.2
+    """A superpixel is an obstacle when more than this fraction of its known-depth pixels
+    stand up from the ground."""
+    ground_colour_threshold: float = 5.0
+    """Ground superpixels (known depth, not obstacles) join a proposal only within this
+    colour / texture distance of the seed model (seed spread units): flat ground that
+    looks nothing like the trail (open water) stays out."""
 
 
 @dataclass(frozen=True)
@@ -95,6 +115,12 @@ class SamplingConfig:
     """Positives inside the selected mask proposal."""
     mask_negatives: int = 1024
     """Negatives outside the selected mask proposal (and outside the trajectory mask)."""
+    traj_negatives_outside_mask: bool = True
+    """On frames with an accepted mask, draw the trajectory negatives outside the mask too:
+    the mask says its region looks like the driven ground, so pushing it away from the
+    trajectory contradicts the mask term (with w = 0.05 the trajectory term dominates and
+    the model learns "the footprint" instead of "ground like the footprint"). Off: the
+    paper's negatives anywhere outside the footprint."""
     min_positive_pixels: int = 64
     """A frame whose trajectory mask has fewer usable pixels is skipped (and counted)."""
     exclude_unknown_depth: bool = True
@@ -116,30 +142,25 @@ class LabelConfig:
         return json.loads(json.dumps(dataclasses.asdict(self)))
 
     @staticmethod
-    def from_dict(doc: dict[str, Any]) -> LabelConfig:
-        """Inverse of :meth:`to_dict`; unknown keys raise ValueError."""
-        def build(cls: type, sub: dict[str, Any]) -> Any:
-            names = {f.name for f in dataclasses.fields(cls)}
-            extra = set(sub) - names
-            if extra:
-                raise ValueError(f"unknown {cls.__name__} fields: {sorted(extra)}")
-            kw = {k: tuple(v) if isinstance(v, list) else v for k, v in sub.items()}
-            return cls(**kw)
-
-        return LabelConfig(
-            footprint=build(FootprintConfig, doc.get("footprint", {})),
-            proposer=build(ProposerConfig, doc.get("proposer", {})),
-            sampling=build(SamplingConfig, doc.get("sampling", {})),
-        )
+    def from_dict(
+        doc: dict[str, Any], source: str | os.PathLike[str] | None = None, key: str = ""
+    ) -> LabelConfig:
+        """Inverse of :meth:`to_dict`, strict (``vstrong.utils.config.from_plain``):
+        unknown keys and wrongly typed values raise ``ConfigError`` naming ``source``
+        and the dotted key."""
+        return from_plain(LabelConfig, doc, source=source, key=key)
 
     def cache_key(self) -> str:
         """Stable 12-hex-digit hash of the fields that change the labels.
 
         The SAM device does not change results meaningfully and is left out; the SAM
-        weights folder is included by its path (a different checkpoint in the same
-        folder is not detected — use a new folder).
+        weights folder is included by its path here, and by its content in the cache
+        folder's data key (``vstrong.labels.cache.cache_folder``), which also covers the
+        log the labels come from.
         """
-        doc = self.to_dict()
+        # Canonical types first: horizon 300 (the default, an int) and 300.0 (a flag, or
+        # the value read back from YAML) are the same config and must give one key.
+        doc = LabelConfig.from_dict(self.to_dict()).to_dict()
         doc["proposer"].pop("sam_device", None)
         if doc["proposer"]["name"] != "sam":
             doc["proposer"]["sam_weights"] = None

@@ -22,6 +22,15 @@ class ProposerWeightsError(LabelError):
     """The SAM weights folder is missing, incomplete or holds another kind of model."""
 
 
+class FrameIndexError(LabelError, IndexError):
+    """Requested frame positions are outside the log (an IndexError too, for callers that
+    catch that)."""
+
+
+class CacheDirError(LabelError):
+    """A cache root (``cache_dir`` / ``--cache-dir``) is not a usable folder."""
+
+
 class SkipFrame(Exception):  # noqa: N818 - a signal, not an error: skipped frames are normal
     """A frame yields no usable labels; ``reason`` is a short code, ``detail`` a sentence.
 

@@ -21,8 +21,9 @@ from vstrong.labels.footprint import (
     footprint_labels,
     horizon_poses,
 )
-from vstrong.labels.proposers import Proposer, select_mask
-from vstrong.labels.sampling import frame_rng, sample_inside_outside
+from vstrong.labels.ground import ground_context
+from vstrong.labels.proposers import Proposer, bound_by_ground, select_mask
+from vstrong.labels.sampling import frame_rng, sample_inside_outside, sample_pixels
 from vstrong.logs import Log
 from vstrong.logs.format import deterministic_npz
 from vstrong.utils.atomic import atomic_write_bytes
@@ -150,6 +151,14 @@ def allowed_pixels(ego_mask: BoolArray, depth: NDArray[np.floating],
     return allowed
 
 
+def has_depth(depth: NDArray[np.floating], min_fraction: float = 0.01) -> bool:
+    """Whether a depth map knows enough pixels to say where the ground is (a log without
+    depth stores an all-unknown map)."""
+    d = np.asarray(depth)
+    with np.errstate(invalid="ignore"):
+        return bool(np.mean(np.isfinite(d) & (d > 0)) >= min_fraction)
+
+
 def compute_frame_labels(
     log: Log, i: int, config: LabelConfig, proposer: Proposer | None,
     image_embeddings: Any = None,
@@ -217,11 +226,15 @@ def compute_frame_labels(
     pc = config.proposer
     image = log.load_image(i)
     prompt = traj_pos[: pc.num_prompt_points]
+    ground = (ground_context(depth, cam, log.meta.T_vehicle_camera, T)
+              if pc.ground_bounded and has_depth(depth) else None)
     if image_embeddings is not None:
-        masks, scores = proposer.propose(image, prompt, prior=fp.traj_mask,  # type: ignore[call-arg]
+        masks, scores = proposer.propose(image, prompt, prior=fp.traj_mask, ground=ground,  # type: ignore[call-arg]
                                          image_embeddings=image_embeddings)
     else:
-        masks, scores = proposer.propose(image, prompt, prior=fp.traj_mask)
+        masks, scores = proposer.propose(image, prompt, prior=fp.traj_mask, ground=ground)
+    if ground is not None:
+        masks, scores = bound_by_ground(masks, scores, ground, pc)
     masks = masks & ~ego[None]
     n_px = cam.width * cam.height
     k, reason = select_mask(masks, scores, int(pc.min_area_fraction * n_px),
@@ -234,4 +247,7 @@ def compute_frame_labels(
     labels.mask_pos, labels.mask_neg = sample_inside_outside(
         labels.mask, allowed, sc.mask_positives, sc.mask_negatives, rng,
         outside=~(labels.mask | fp.traj_mask))
+    if sc.traj_negatives_outside_mask:
+        labels.traj_neg = sample_pixels(~(labels.mask | fp.traj_mask) & allowed,
+                                        sc.traj_negatives, rng)
     return labels

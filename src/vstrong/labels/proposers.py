@@ -35,6 +35,7 @@ from scipy.sparse.csgraph import connected_components
 
 from vstrong.labels.config import ProposerConfig
 from vstrong.labels.errors import ProposerWeightsError
+from vstrong.labels.ground import GroundContext
 from vstrong.utils.paths import WEIGHTS_ENV, weights_dir
 
 BoolArray = NDArray[np.bool_]
@@ -50,7 +51,7 @@ class Proposer(Protocol):
 
     def propose(
         self, image: NDArray[np.uint8], points: NDArray[np.floating],
-        prior: BoolArray | None = None,
+        prior: BoolArray | None = None, ground: GroundContext | None = None,
     ) -> tuple[Masks, Scores]:
         """Candidate masks for the region containing ``points``.
 
@@ -59,6 +60,8 @@ class Proposer(Protocol):
             points: (P, 2) positive prompt points (u, v), P >= 1.
             prior: optional (H, W) bool region known to be inside (the trajectory mask);
                 proposers may use it as a stronger prompt.
+            ground: optional per-pixel ground geometry of the frame (height above the
+                driven ground, below-horizon mask); proposers may bound masks by it.
 
         Returns:
             masks (K, H, W) bool, scores (K,) float32 (higher is better); K may be 0.
@@ -77,9 +80,32 @@ class NoneProposer:
 
     def propose(
         self, image: NDArray[np.uint8], points: NDArray[np.floating],
-        prior: BoolArray | None = None,
+        prior: BoolArray | None = None, ground: GroundContext | None = None,
     ) -> tuple[Masks, Scores]:
         return _empty(*image.shape[:2])
+
+
+def bound_by_ground(masks: Masks, scores: Scores, ground: GroundContext,
+                    config: ProposerConfig) -> tuple[Masks, Scores]:
+    """Drop proposals that climb onto what stands up from the ground, and cut every
+    proposal at the horizon; for any proposer (SAM masks follow visual edges only).
+
+    Args:
+        masks: (K, H, W) proposals at the image resolution of ``ground``.
+        scores: (K,) their scores.
+
+    Returns:
+        The kept masks (K', H, W), cut to ``ground.below_horizon``, and their scores.
+    """
+    if masks.shape[0] == 0:
+        return masks, scores
+    cut = masks & ground.below_horizon[None]
+    known = np.isfinite(ground.height)[None] & cut
+    high = known & (np.nan_to_num(ground.height, nan=0.0) > config.obstacle_height_m)[None]
+    n_known = known.reshape(len(cut), -1).sum(axis=1)
+    n_high = high.reshape(len(cut), -1).sum(axis=1)
+    keep = n_high <= config.obstacle_fraction * np.maximum(n_known, 1)
+    return cut[keep], scores[keep]
 
 
 def select_mask(
@@ -141,6 +167,8 @@ def superpixel_adjacency(segments: NDArray[np.integer]) -> sparse.csr_matrix:
 def grow_regions(
     features: NDArray[np.float64], adjacency: sparse.csr_matrix, seeds: BoolArray,
     thresholds: tuple[float, ...], seed_weights: NDArray[np.float64] | None = None,
+    blocked: BoolArray | None = None, joinable: BoolArray | None = None,
+    joinable_threshold: float = np.inf,
 ) -> tuple[BoolArray, NDArray[np.float64]]:
     """Superpixels connected to the seeds through similar superpixels.
 
@@ -156,6 +184,9 @@ def grow_regions(
         seeds: (S,) bool.
         thresholds: distances, in units of the seed spread.
         seed_weights: (S,) weights of the seeds in the model (e.g. pixel counts).
+        blocked: (S,) bool superpixels that are never accepted (nor grown through).
+        joinable: (S,) bool superpixels accepted at every threshold when within
+            ``joinable_threshold`` of the seed model (known ground).
 
     Returns:
         regions (len(thresholds), S) bool, distance (S,).
@@ -171,7 +202,12 @@ def grow_regions(
     coo = adjacency.tocoo()
     regions = np.zeros((len(thresholds), features.shape[0]), dtype=bool)
     for j, thr in enumerate(thresholds):  # a few thresholds, not per superpixel
-        ok = (dist <= thr) | seeds
+        ok = dist <= thr
+        if joinable is not None:
+            ok |= joinable & (dist <= joinable_threshold)
+        if blocked is not None:
+            ok &= ~blocked
+        ok |= seeds
         keep = ok[coo.row] & ok[coo.col]
         g = sparse.coo_matrix((np.ones(int(keep.sum()), dtype=bool),
                                (coo.row[keep], coo.col[keep])), shape=adjacency.shape)
@@ -179,6 +215,39 @@ def grow_regions(
         seeded = np.unique(comp[seeds])
         regions[j] = ok & np.isin(comp, seeded)
     return regions, dist
+
+
+def ground_superpixels(
+    segments: NDArray[np.integer], ground: GroundContext, config: ProposerConfig
+) -> tuple[BoolArray, BoolArray]:
+    """Which superpixels stand up from the driven ground and which lie on it.
+
+    Args:
+        segments: (h, w) superpixel labels 0..S-1 at the working resolution.
+        ground: the frame's ground geometry at any resolution (resized to ``segments``).
+        config: obstacle height and fraction.
+
+    Returns:
+        blocked (S,): obstacles (more than ``obstacle_fraction`` of the known-depth pixels
+        higher than ``obstacle_height_m``) or mostly above the horizon; on_ground (S,):
+        enough known depth (a fifth of the pixels) and not blocked.
+    """
+    h, w = segments.shape
+    height = cv2.resize(ground.height, (w, h), interpolation=cv2.INTER_NEAREST)
+    below = cv2.resize(ground.below_horizon.astype(np.uint8), (w, h),
+                       interpolation=cv2.INTER_NEAREST).astype(np.float64)
+    s = segments.ravel()
+    n = int(s.max()) + 1
+    size = np.maximum(np.bincount(s, minlength=n), 1).astype(np.float64)
+    known_px = np.isfinite(height).ravel()
+    high_px = known_px & (np.nan_to_num(height, nan=0.0).ravel() > config.obstacle_height_m)
+    known = np.bincount(s, weights=known_px.astype(np.float64), minlength=n)
+    high = np.bincount(s, weights=high_px.astype(np.float64), minlength=n)
+    below_frac = np.bincount(s, weights=below.ravel(), minlength=n) / size
+    has_depth = known >= 0.2 * size
+    obstacle = has_depth & (high > config.obstacle_fraction * np.maximum(known, 1.0))
+    blocked = obstacle | (below_frac < 0.5)
+    return blocked, has_depth & ~blocked
 
 
 def boundary_contrast(
@@ -231,7 +300,7 @@ class ClassicalProposer:
 
     def propose(
         self, image: NDArray[np.uint8], points: NDArray[np.floating],
-        prior: BoolArray | None = None,
+        prior: BoolArray | None = None, ground: GroundContext | None = None,
     ) -> tuple[Masks, Scores]:
         h, w = image.shape[:2]
         small, seed = self._working(image, prior, points)
@@ -240,14 +309,16 @@ class ClassicalProposer:
         if self.config.classical_method == "grabcut":
             masks_small, scores = self._grabcut(small, seed)
         else:
-            masks_small, scores = self._superpixels(small, seed)
+            use_ground = ground is not None and self.config.ground_bounded
+            masks_small, scores = self._superpixels(small, seed, ground if use_ground else None)
         masks = np.stack([
             cv2.resize(m.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST).astype(bool)
             for m in masks_small
         ]) if len(masks_small) else _empty(h, w)[0]
         return masks, scores
 
-    def _superpixels(self, small: NDArray[np.uint8], seed: BoolArray) -> tuple[Masks, Scores]:
+    def _superpixels(self, small: NDArray[np.uint8], seed: BoolArray,
+                     ground: GroundContext | None = None) -> tuple[Masks, Scores]:
         from skimage.segmentation import slic
 
         seg = slic(small, n_segments=self.config.classical_segments, compactness=10.0,
@@ -263,8 +334,16 @@ class ClassicalProposer:
         seeds = frac >= 0.5 if seed.sum() > 0.02 * seed.size else in_seed > 0
         if not np.any(seeds):
             seeds = in_seed > 0
-        regions, _ = grow_regions(feats, adj, seeds, tuple(self.config.classical_thresholds),
-                                  seed_weights=np.maximum(in_seed, 1.0))
+        blocked = joinable = None
+        if ground is not None:
+            blocked, on_ground = ground_superpixels(seg, ground, self.config)
+            # Seeds stay seeds: the footprint itself is on the ground by construction.
+            blocked &= ~seeds
+            joinable = on_ground
+        regions, _dist = grow_regions(feats, adj, seeds, tuple(self.config.classical_thresholds),
+                                     seed_weights=np.maximum(in_seed, 1.0), blocked=blocked,
+                                     joinable=joinable,
+                                     joinable_threshold=self.config.ground_colour_threshold)
         masks = regions[:, seg]
         scores = np.array([boundary_contrast(feats, adj, r) for r in regions], dtype=np.float32)
         return masks, scores
@@ -389,7 +468,8 @@ class SamProposer:
 
     def propose(
         self, image: NDArray[np.uint8], points: NDArray[np.floating],
-        prior: BoolArray | None = None, image_embeddings: Any = None,
+        prior: BoolArray | None = None, ground: GroundContext | None = None,
+        image_embeddings: Any = None,
     ) -> tuple[Masks, Scores]:
         """As :meth:`Proposer.propose`; ``image_embeddings`` from :meth:`embed` (or from
         the training model's SAM encoder) skips the image encoder."""

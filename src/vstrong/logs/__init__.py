@@ -12,6 +12,7 @@ from vstrong.logs.errors import (
     TableError,
     TimestampError,
 )
+from vstrong.logs.fingerprint import log_fingerprint
 from vstrong.logs.format import (
     FORMAT_VERSION,
     IGNORED,
@@ -24,6 +25,7 @@ from vstrong.logs.format import (
     OntologyClass,
     VehicleGeometry,
 )
+from vstrong.logs.ground import GroundFitConfig, GroundPlane, fit_ground_plane
 from vstrong.logs.log import Frame, Log, ValidationReport, open_log, validate
 from vstrong.logs.writer import LogWriter
 
@@ -37,6 +39,8 @@ __all__ = [
     "DepthSpec",
     "FormatVersionError",
     "Frame",
+    "GroundFitConfig",
+    "GroundPlane",
     "ImageSizeError",
     "Log",
     "LogError",
@@ -52,6 +56,8 @@ __all__ = [
     "TimestampError",
     "ValidationReport",
     "VehicleGeometry",
+    "fit_ground_plane",
+    "log_fingerprint",
     "open_log",
     "validate",
 ]

@@ -58,3 +58,25 @@ class TableError(LogError):
 
 class BevMapError(LogError):
     """The ground-truth BEV map file is malformed."""
+
+
+class CorruptImageError(LogError):
+    """An image, depth or label file is truncated or its data is corrupt.
+
+    Raised instead of returning the partly grey picture a decoder makes of such a file.
+    """
+
+
+class OutputExistsError(UserError, FileExistsError):
+    """A log writer's output exists and may not be replaced: overwrite is off, or it is
+    not a vstrong log (nor an empty folder). Also a ``FileExistsError`` for older callers.
+
+    Attributes:
+        path: the output path.
+        detail: what is wrong, without the path.
+    """
+
+    def __init__(self, path: str | Path, detail: str) -> None:
+        self.path = Path(path)
+        self.detail = detail
+        super().__init__(f"{self.path}: {detail}")

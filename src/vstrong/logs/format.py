@@ -19,6 +19,7 @@ from numpy.typing import NDArray
 from vstrong.geometry import CameraIntrinsics, GridSpec, rigidity_error
 from vstrong.logs.errors import BevMapError, FormatVersionError, LogFormatError
 from vstrong.utils.atomic import atomic_write_bytes
+from vstrong.utils.config import ConfigFieldError, from_plain
 from vstrong.utils.plain import to_plain
 
 FORMAT_NAME = "vstrong-log"
@@ -48,6 +49,18 @@ class VehicleGeometry:
     rear_overhang: float = 0.5
     """Body extent behind the vehicle-frame origin."""
 
+    def __post_init__(self) -> None:
+        # A negative or zero size passes every later stage silently (a mirrored wheel
+        # trace, an inverted collision box) or crashes the planner, so it stops here.
+        for name in ("track_width", "wheelbase", "length", "width"):
+            _check_number(self, name, positive=True)
+        _check_number(self, "rear_overhang")
+        if not 0.0 <= self.rear_overhang <= self.length:
+            raise ConfigFieldError(
+                "rear_overhang",
+                f"must be between 0 and length ({self.length}), got {self.rear_overhang}",
+            )
+
 
 @dataclass(frozen=True)
 class DepthSpec:
@@ -57,6 +70,13 @@ class DepthSpec:
     """png16: uint16 PNG, metres = value * scale, 0 unknown. npy: float32 metres, NaN unknown."""
     scale: float = 0.001
     """Metres per unit for png16 (0.001 = millimetres, range 65.5 m)."""
+
+    def __post_init__(self) -> None:
+        if self.encoding not in ("png16", "npy"):
+            raise ConfigFieldError(
+                "encoding", f"expected one of 'png16', 'npy', got {self.encoding!r}"
+            )
+        _check_number(self, "scale", positive=True)
 
 
 @dataclass(frozen=True)
@@ -70,6 +90,22 @@ class OntologyClass:
     """Entering this class is a collision (only for non_traversable classes)."""
     color: tuple[int, int, int] | None = None
     """RGB for pictures; a default palette is used when absent."""
+
+    def __post_init__(self) -> None:
+        if self.color is not None and (
+            len(self.color) != 3 or not all(0 <= int(c) <= 255 for c in self.color)
+        ):
+            raise ConfigFieldError(
+                "color", f"expected three integers in 0..255, got {list(self.color)}"
+            )
+
+
+def _check_number(obj: object, name: str, positive: bool = False) -> None:
+    value = getattr(obj, name)
+    if isinstance(value, bool) or not isinstance(value, int | float) or not np.isfinite(value):
+        raise ConfigFieldError(name, f"expected a finite number, got {value!r}")
+    if positive and not value > 0:
+        raise ConfigFieldError(name, f"must be positive, got {value}")
 
 
 @dataclass(frozen=True)
@@ -223,7 +259,8 @@ class LogMeta:
         try:
             doc = yaml.safe_load(text)
         except yaml.YAMLError as e:
-            raise LogFormatError(path, f"not valid YAML: {e}") from e
+            # One line: the CLI prints an error as one line, and YAML's spans several.
+            raise LogFormatError(path, f"not valid YAML: {' '.join(str(e).split())}") from e
         if not isinstance(doc, dict):
             raise LogFormatError(path, "must be a YAML mapping")
         if doc.get("format", FORMAT_NAME) != FORMAT_NAME:
@@ -235,140 +272,83 @@ class LogMeta:
                 f"unknown format_version {version!r}; this vstrong reads "
                 f"{', '.join(map(str, SUPPORTED_VERSIONS))}",
             )
-        f = _Fields(doc, path)
-        cam_doc = f.mapping("camera")
-        cf = _Fields(cam_doc, path, "camera.")
         try:
-            camera = CameraIntrinsics(
-                width=cf.integer("width"),
-                height=cf.integer("height"),
-                fx=cf.number("fx"),
-                fy=cf.number("fy"),
-                cx=cf.number("cx"),
-                cy=cf.number("cy"),
-                distortion=tuple(float(c) for c in cf.sequence("distortion", default=[])),
-            )
-        except (ValueError, TypeError) as e:
-            raise LogFormatError(path, f"camera: {e}") from e
-        T = f.matrix4("T_vehicle_camera")
-        vf = _Fields(f.mapping("vehicle", default={}), path, "vehicle.")
-        defaults = VehicleGeometry()
-        vehicle = VehicleGeometry(
-            **{
-                k: vf.number(k, default=getattr(defaults, k))
-                for k in ("track_width", "wheelbase", "length", "width", "rear_overhang")
-            }
-        )
-        if not vehicle.track_width > 0:
-            raise LogFormatError(
-                path, f"vehicle.track_width must be positive, got {vehicle.track_width}"
-            )
-        df = _Fields(f.mapping("depth", default={}), path, "depth.")
-        encoding = df.string("encoding", default="png16")
-        if encoding not in ("png16", "npy"):
-            raise LogFormatError(path, f"depth.encoding must be png16 or npy, got {encoding!r}")
-        depth = DepthSpec(encoding=encoding, scale=df.number("scale", default=0.001))  # type: ignore[arg-type]
-        if not depth.scale > 0:
-            raise LogFormatError(path, f"depth.scale must be positive, got {depth.scale}")
-        classes = []
-        for i, entry in enumerate(f.sequence("ontology", default=[])):
-            if not isinstance(entry, dict):
-                raise LogFormatError(path, f"ontology[{i}] must be a mapping")
-            ef = _Fields(entry, path, f"ontology[{i}].")
-            color = ef.sequence("color", default=None)
-            classes.append(
-                OntologyClass(
-                    id=ef.integer("id"),
-                    name=ef.string("name"),
-                    traversability=ef.string("traversability"),  # type: ignore[arg-type]
-                    lethal=bool(entry.get("lethal", False)),
-                    color=tuple(int(c) for c in color) if color is not None else None,  # type: ignore[arg-type]
-                )
-            )
+            return _meta_from_doc(doc, int(version))
+        except ConfigFieldError as e:
+            raise LogFormatError(path, e.located()) from None
+
+
+@dataclass(frozen=True)
+class _LogYaml:
+    """The keys of ``log.yaml`` and their types, for the strict builder; the ontology and
+    the extrinsic are checked by :func:`_meta_from_doc` (per-class messages, rigidity)."""
+
+    format_version: int
+    camera: CameraIntrinsics
+    T_vehicle_camera: list[list[float]]
+    format: str = FORMAT_NAME
+    name: str = ""
+    vehicle: VehicleGeometry = field(default_factory=VehicleGeometry)
+    depth: DepthSpec = field(default_factory=DepthSpec)
+    ontology: list[Any] = field(default_factory=list)
+    frames: str = "frames.csv"
+    poses: str = "poses.csv"
+    ego_mask: str | None = None
+    bev_map: str | None = None
+    source: dict[str, Any] = field(default_factory=dict)
+
+
+def _meta_from_doc(doc: Mapping[str, Any], version: int) -> LogMeta:
+    d = from_plain(_LogYaml, doc)
+    return LogMeta(
+        camera=d.camera,
+        T_vehicle_camera=_rigid_matrix(d.T_vehicle_camera, "T_vehicle_camera"),
+        ontology=ontology_from_plain(d.ontology),
+        vehicle=d.vehicle,
+        depth=d.depth,
+        name=d.name,
+        ego_mask=d.ego_mask,
+        bev_map=d.bev_map,
+        frames=d.frames,
+        poses=d.poses,
+        source=d.source,
+        format_version=version,
+    )
+
+
+def ontology_from_plain(entries: Any, key: str = "ontology") -> Ontology:
+    """An :class:`Ontology` from its plain-data form (the ``ontology:`` list of ``log.yaml``),
+    strictly: ``lethal`` must be a YAML boolean, ``color`` three integers 0..255, and unknown
+    keys are errors.
+
+    Raises:
+        ConfigFieldError: one line naming the key (``ontology[2].lethal``) and the class.
+    """
+    if not isinstance(entries, list | tuple):
+        raise ConfigFieldError(key, f"expected a list of classes, got {entries!r}")
+    classes = []
+    for i, entry in enumerate(entries):
         try:
-            ontology = Ontology(tuple(classes))
-        except ValueError as e:
-            raise LogFormatError(path, f"ontology: {e}") from e
-        source = doc.get("source", {})
-        return LogMeta(
-            camera=camera,
-            T_vehicle_camera=T,
-            ontology=ontology,
-            vehicle=vehicle,
-            depth=depth,
-            name=str(doc.get("name", "")),
-            ego_mask=f.string("ego_mask", default=None),
-            bev_map=f.string("bev_map", default=None),
-            frames=f.string("frames", default="frames.csv"),
-            poses=f.string("poses", default="poses.csv"),
-            source=source if isinstance(source, dict) else {},
-            format_version=int(version),
-        )
+            classes.append(from_plain(OntologyClass, entry, key=f"{key}[{i}]"))
+        except ConfigFieldError as e:
+            name = entry.get("name") if isinstance(entry, Mapping) else None
+            if not isinstance(name, str) or not name:
+                raise
+            raise ConfigFieldError(e.key, f"{e.problem} (class {name!r})") from None
+    try:
+        return Ontology(tuple(classes))
+    except ValueError as e:
+        raise ConfigFieldError(key, str(e)) from None
 
 
-_MISSING = object()
-
-
-class _Fields:
-    """Typed access to a YAML mapping with errors that name the file and key."""
-
-    def __init__(self, doc: Mapping[str, Any], path: Path, prefix: str = "") -> None:
-        self.doc, self.path, self.prefix = doc, path, prefix
-
-    def _get(self, key: str, default: Any) -> Any:
-        if key in self.doc and self.doc[key] is not None:
-            return self.doc[key]
-        if default is _MISSING:
-            raise LogFormatError(self.path, f"missing field {self.prefix}{key}")
-        return default
-
-    def _bad(self, key: str, want: str, got: Any) -> LogFormatError:
-        return LogFormatError(self.path, f"{self.prefix}{key} must be {want}, got {got!r}")
-
-    def number(self, key: str, default: Any = _MISSING) -> float:
-        v = self._get(key, default)
-        if isinstance(v, bool) or not isinstance(v, int | float) or not np.isfinite(v):
-            raise self._bad(key, "a finite number", v)
-        return float(v)
-
-    def integer(self, key: str, default: Any = _MISSING) -> int:
-        v = self._get(key, default)
-        if isinstance(v, bool) or not isinstance(v, int):
-            raise self._bad(key, "an integer", v)
-        return int(v)
-
-    def string(self, key: str, default: Any = _MISSING) -> Any:
-        v = self._get(key, default)
-        if v is not None and not isinstance(v, str):
-            raise self._bad(key, "a string", v)
-        return v
-
-    def mapping(self, key: str, default: Any = _MISSING) -> Mapping[str, Any]:
-        v = self._get(key, default)
-        if not isinstance(v, dict):
-            raise self._bad(key, "a mapping", v)
-        return v
-
-    def sequence(self, key: str, default: Any = _MISSING) -> Any:
-        v = self._get(key, default)
-        if v is not None and not isinstance(v, list):
-            raise self._bad(key, "a list", v)
-        return v
-
-    def matrix4(self, key: str) -> NDArray[np.float64]:
-        v = self._get(key, _MISSING)
-        try:
-            T = np.asarray(v, dtype=np.float64)
-        except (TypeError, ValueError) as e:
-            raise self._bad(key, "a 4x4 matrix of numbers", v) from e
-        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-            raise self._bad(key, "a finite 4x4 matrix", v)
-        err = float(rigidity_error(T))
-        if err > 1e-5:
-            raise LogFormatError(
-                self.path, f"{self.prefix}{key} is not a rigid transform (error {err:.2e})"
-            )
-        return T
+def _rigid_matrix(rows: list[list[float]], key: str) -> NDArray[np.float64]:
+    T = np.asarray(rows, dtype=np.float64) if rows and len({len(r) for r in rows}) == 1 else None
+    if T is None or T.shape != (4, 4):
+        raise ConfigFieldError(key, f"expected a 4x4 matrix (4 rows of 4 numbers), got {rows!r}")
+    err = float(rigidity_error(T))
+    if err > 1e-5:
+        raise ConfigFieldError(key, f"not a rigid transform (error {err:.2e})")
+    return T
 
 
 @dataclass(frozen=True)

@@ -3,21 +3,33 @@
 Encodings: RGB as PNG (lossless) or JPEG; depth as 16-bit PNG with a scale (0 = unknown)
 or as float32 ``.npy`` (NaN = unknown); labels and masks as 8- or 16-bit PNG. All are
 readable by any image tool or by numpy.
+
+Every decode goes through :func:`decode_image_bytes`: a truncated or corrupt PNG / JPEG
+raises :class:`CorruptImageError` naming the file, instead of the partly grey image that
+libjpeg makes of it, and nothing the C decoders print reaches the terminal.
 """
 
 from __future__ import annotations
 
+import os
+import re
 import struct
+import sys
+import tempfile
+import threading
+import zlib
 from pathlib import Path
+from typing import IO
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from vstrong.logs.errors import LogError
+from vstrong.logs.errors import CorruptImageError, LogError, MissingFileError
 from vstrong.utils.atomic import atomic_write_bytes
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+JPEG_SOI = b"\xff\xd8"
 
 
 def image_size(path: Path) -> tuple[int, int]:
@@ -45,9 +57,7 @@ def image_size(path: Path) -> tuple[int, int]:
         raise LogError(path, f"cannot read: {e.strerror or e}") from e
     except ValueError as e:
         raise LogError(path, f"not a valid array file: {e}") from e
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise LogError(path, "not a readable image")
+    img = read_image_file(path, cv2.IMREAD_UNCHANGED)
     return int(img.shape[1]), int(img.shape[0])
 
 
@@ -72,11 +82,200 @@ def _jpeg_size(f) -> tuple[int, int] | None:  # noqa: ANN001 - a binary file obj
         f.seek(length - 2, 1)
 
 
+# -- checked decoding ------------------------------------------------------------------
+
+
+def check_png_complete(data: bytes | memoryview, name: str | Path) -> None:
+    """Raise :class:`CorruptImageError` unless every PNG chunk is whole, its CRC matches and
+    the IEND chunk is reached: libpng would otherwise print on stderr (and libjpeg-style
+    decoders fill the rest grey)."""
+    view = memoryview(data)
+    n = len(view)
+    pos = len(PNG_MAGIC)
+    while pos + 8 <= n:
+        length, ctype = struct.unpack(">I4s", view[pos : pos + 8])
+        kind = ctype.decode("latin-1")
+        end = pos + 12 + length
+        if end > n:
+            raise CorruptImageError(
+                name,
+                f"truncated PNG: the {kind} chunk at byte {pos} ends at byte {end}, "
+                f"past the end of the file ({n} bytes)",
+            )
+        (crc,) = struct.unpack(">I", view[end - 4 : end])
+        if zlib.crc32(view[pos + 4 : end - 4]) != crc:
+            raise CorruptImageError(
+                name, f"corrupt PNG: the {kind} chunk at byte {pos} fails its CRC check"
+            )
+        if ctype == b"IEND":
+            return  # bytes after IEND are ignored, as every decoder does
+        pos = end
+    raise CorruptImageError(name, f"truncated PNG: the file ({n} bytes) ends before IEND")
+
+
+def check_jpeg_complete(data: bytes, name: str | Path) -> None:
+    """Raise :class:`CorruptImageError` unless the JPEG's marker segments are whole and its
+    end-of-image marker (FFD9) is reached: libjpeg decodes a truncated file with the
+    missing rows grey and only a warning on stderr."""
+    n = len(data)
+    pos = 2
+    while True:
+        if pos >= n:
+            raise _jpeg_truncated(name, data)
+        if data[pos] != 0xFF:
+            raise CorruptImageError(name, f"corrupt JPEG: no marker at byte {pos}")
+        while pos < n and data[pos] == 0xFF:  # fill bytes may precede a marker
+            pos += 1
+        if pos >= n:
+            raise _jpeg_truncated(name, data)
+        code = data[pos]
+        pos += 1
+        if code == 0xD9:
+            return  # EOI; trailers after it (some cameras add them) are ignored
+        if code == 0x01 or 0xD0 <= code <= 0xD8:
+            continue  # markers without a length
+        if pos + 2 > n:
+            raise _jpeg_truncated(name, data)
+        length = (data[pos] << 8) | data[pos + 1]
+        if length < 2:
+            raise CorruptImageError(name, f"corrupt JPEG: bad segment length at byte {pos}")
+        pos += length
+        if pos > n:
+            raise _jpeg_truncated(name, data)
+        if code == 0xDA:
+            pos = _skip_entropy_data(data, pos, name)
+            after = data[pos + 1]
+            if not (after in _AFTER_SCAN or 0xE0 <= after <= 0xEF):
+                raise CorruptImageError(
+                    name,
+                    f"corrupt JPEG: unexpected marker FF{after:02X} in the image data "
+                    f"at byte {pos}",
+                )
+
+
+def _skip_entropy_data(data: bytes, pos: int, name: str | Path) -> int:
+    # Scan data runs to the next marker other than a stuffed 0xFF00 or a restart marker.
+    n = len(data)
+    while True:
+        k = data.find(b"\xff", pos)
+        if k < 0 or k + 1 >= n:
+            raise _jpeg_truncated(name, data)
+        nxt = data[k + 1]
+        if nxt == 0x00 or 0xD0 <= nxt <= 0xD7:
+            pos = k + 2
+        elif nxt == 0xFF:
+            pos = k + 1
+        else:
+            return k
+
+
+# Markers that may follow a scan: DHT, DAC, SOS, DQT, DNL, DRI, EOI, COM (and APPn).
+_AFTER_SCAN = frozenset((0xC4, 0xCC, 0xDA, 0xDB, 0xDC, 0xDD, 0xD9, 0xFE))
+
+
+def _jpeg_truncated(name: str | Path, data: bytes) -> CorruptImageError:
+    if data.rstrip(b"\0").endswith(b"\xff\xd9"):
+        # The end is there, so a segment length or marker in between is damaged.
+        return CorruptImageError(name, "corrupt JPEG: a segment runs past the end-of-image")
+    return CorruptImageError(
+        name,
+        f"truncated JPEG: the file ({len(data)} bytes) ends before the end-of-image marker FFD9",
+    )
+
+
+# What libjpeg and libpng print on stderr while decoding. The first group means the data
+# is damaged (libjpeg then fills in grey); the rest is chatter about files that decode fine.
+_DAMAGED = re.compile(
+    r"Corrupt JPEG data|Premature end of JPEG file|Invalid SOS parameters|"
+    r"Inconsistent progression sequence|libpng error"
+)
+_CHATTER = re.compile(
+    r"libpng warning|Warning: unknown JFIF revision|Unknown Adobe color transform|"
+    r"Application transferred too many scanlines|^\[ ?(WARN|ERROR|INFO)"
+)
+_stderr_guard = threading.Lock()
+_capture: tuple[int, IO[bytes]] | None = None  # (pid, file) so a forked child makes its own
+
+
+def _decode_watching_stderr(buf: NDArray[np.uint8], flags: int) -> tuple[np.ndarray | None, str]:
+    """cv2.imdecode with file descriptor 2 sent to a temp file; returns the image and what
+    the decoders printed. libjpeg and libpng print with fprintf(stderr), which neither
+    OpenCV's log level nor Python's sys.stderr controls."""
+    global _capture
+    with _stderr_guard:
+        try:
+            if _capture is None or _capture[0] != os.getpid():
+                # Kept open for the life of the process, reused by every decode.
+                _capture = (os.getpid(), tempfile.TemporaryFile())  # noqa: SIM115
+            f = _capture[1]
+            f.seek(0)
+            f.truncate()
+            if sys.stderr is not None:
+                sys.stderr.flush()
+            saved = os.dup(2)
+        except (OSError, ValueError):  # no usable fd 2 (a daemon): decode as is
+            return cv2.imdecode(buf, flags), ""
+        try:
+            os.dup2(f.fileno(), 2)
+            try:
+                img = cv2.imdecode(buf, flags)
+            finally:
+                os.dup2(saved, 2)
+        finally:
+            os.close(saved)
+        f.seek(0)
+        text = f.read().decode("utf-8", "replace")
+    return img, text
+
+
+def decode_image_bytes(
+    data: bytes, flags: int, name: str | Path, what: str = "image"
+) -> np.ndarray:
+    """Decode an encoded image (PNG, JPEG or anything OpenCV reads) with ``cv2`` flags.
+
+    Raises :class:`CorruptImageError` (naming ``name``) for a truncated or corrupt PNG or
+    JPEG and :class:`LogError` for data that is no image; prints nothing.
+    """
+    head = data[:8]
+    if head == PNG_MAGIC:
+        check_png_complete(data, name)
+    elif head[:2] == JPEG_SOI:
+        check_jpeg_complete(data, name)
+    img, text = _decode_watching_stderr(np.frombuffer(data, np.uint8), flags)
+    damaged, passed_on = [], []
+    for line in text.splitlines():
+        if _DAMAGED.search(line):
+            damaged.append(line.strip())
+        elif line.strip() and not _CHATTER.search(line):
+            passed_on.append(line)  # not the decoder's: some other thread's output
+    if passed_on:
+        os.write(2, ("\n".join(passed_on) + "\n").encode())
+    if damaged:
+        kind = "JPEG" if head[:2] == JPEG_SOI else "PNG" if head == PNG_MAGIC else "image"
+        said = re.sub(r"^(Corrupt JPEG data: |libpng error: )", "", damaged[0])
+        lib = "libjpeg" if kind == "JPEG" else "libpng" if kind == "PNG" else "decoder"
+        raise CorruptImageError(name, f"corrupt {kind} data ({lib}: {said})")
+    if img is None:
+        raise LogError(name, f"not a readable {what}")
+    return img
+
+
+def read_image_file(path: Path, flags: int, what: str = "image") -> np.ndarray:
+    """Read and decode one image file (see :func:`decode_image_bytes`); the single reader
+    behind :func:`read_rgb`, :func:`read_label`, :func:`read_mask` and :func:`read_depth`."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise MissingFileError(path, "file is missing") from None
+    except OSError as e:
+        raise LogError(path, f"cannot read: {e.strerror or e}") from e
+    return decode_image_bytes(data, flags, path, what)
+
+
 def read_rgb(path: Path) -> NDArray[np.uint8]:
     """(H, W, 3) uint8 RGB image (grayscale is expanded, alpha dropped)."""
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise LogError(path, "not a readable image" if Path(path).exists() else "file is missing")
+    img = read_image_file(path, cv2.IMREAD_COLOR)
     return np.ascontiguousarray(img[..., ::-1])
 
 
@@ -86,9 +285,7 @@ def read_label(path: Path) -> NDArray[np.integer]:
     if path.suffix.lower() == ".npy":
         arr = _load_npy(path)
     else:
-        arr = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-        if arr is None:
-            raise LogError(path, "not a readable label image")
+        arr = read_image_file(path, cv2.IMREAD_UNCHANGED, "label image")
     if arr.ndim == 3:
         raise LogError(path, f"label image must be single-channel, got {arr.shape[2]} channels")
     if not np.issubdtype(arr.dtype, np.integer):
@@ -98,10 +295,7 @@ def read_label(path: Path) -> NDArray[np.integer]:
 
 def read_mask(path: Path) -> NDArray[np.bool_]:
     """(H, W) bool mask from a PNG (non-zero = True)."""
-    arr = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-    if arr is None:
-        raise LogError(path, "not a readable mask image")
-    return arr > 0
+    return read_image_file(path, cv2.IMREAD_GRAYSCALE, "mask image") > 0
 
 
 def read_depth(path: Path, encoding: str, scale: float) -> NDArray[np.float32]:
@@ -116,9 +310,7 @@ def read_depth(path: Path, encoding: str, scale: float) -> NDArray[np.float32]:
         d = arr.astype(np.float32, copy=True)
         d[~(d > 0) | ~np.isfinite(d)] = np.nan
         return d
-    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if raw is None:
-        raise LogError(path, "not a readable depth image")
+    raw = read_image_file(path, cv2.IMREAD_UNCHANGED, "depth image")
     if raw.ndim != 2 or raw.dtype != np.uint16:
         raise LogError(
             path, f"png16 depth must be single-channel uint16, got {raw.dtype} {raw.shape}"

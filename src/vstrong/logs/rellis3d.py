@@ -34,8 +34,9 @@ Conventions, each a choice this importer makes and states:
 - **Vehicle frame.** The log's vehicle frame is the LiDAR frame turned about its z axis so
   that x points where the camera looks (the Ouster's own x points backwards on the Warthog:
   the camera's optical axis is about -x in the scan frame) and moved down to the ground by
-  the LiDAR height (``lidar_height``, estimated from the scans when not given: the 10th
-  percentile of the height of returns 3-10 m away). z stays the LiDAR's z (up). So
+  the LiDAR height (``lidar_height``, estimated from the scans when not given: a RANSAC
+  ground-plane fit of the returns 2-10 m around the vehicle and below the LiDAR, see
+  :mod:`vstrong.logs.ground`; the median over up to 20 scans). z stays the LiDAR's z (up). So
   ``T_world_vehicle = T_world_lidar @ T_lidar_vehicle`` and
   ``T_vehicle_camera = T_vehicle_lidar @ T_lidar_camera``, with ``T_lidar_camera`` the
   ``transforms.yaml`` matrix (``os1_cloud_node-pylon_camera_node``: q w,x,y,z and t), whose
@@ -87,7 +88,16 @@ from vstrong.geometry import (
     transform_points,
 )
 from vstrong.logs.errors import LogError
-from vstrong.logs.format import DepthSpec, LogMeta, Ontology, OntologyClass, VehicleGeometry
+from vstrong.logs.format import (
+    DepthSpec,
+    LogMeta,
+    Ontology,
+    OntologyClass,
+    VehicleGeometry,
+    ontology_from_plain,
+)
+from vstrong.logs.ground import GroundFitConfig, fit_ground_plane
+from vstrong.logs.imageio import read_image_file
 from vstrong.logs.writer import LogWriter
 from vstrong.utils.atomic import atomic_write_text
 
@@ -229,17 +239,8 @@ def load_ontology_override(path: Path, base: Ontology | None = None) -> Ontology
         raise Rellis3DError(path, f"not valid YAML: {e}") from e
     try:
         if isinstance(doc, list):
-            classes = []
-            for i, entry in enumerate(doc):
-                need = {"id", "name", "traversability"}
-                if not isinstance(entry, dict) or not need <= set(entry):
-                    raise Rellis3DError(path, f"entry {i} needs id, name and traversability")
-                color = entry.get("color")
-                classes.append(OntologyClass(
-                    int(entry["id"]), str(entry["name"]), entry["traversability"],
-                    bool(entry.get("lethal", False)),
-                    tuple(int(c) for c in color) if color is not None else None))  # type: ignore[arg-type]
-            return Ontology(tuple(classes))
+            # The log.yaml ontology parser: `lethal: 'false'` is an error, not True.
+            return ontology_from_plain(doc, key="")
         if not isinstance(doc, dict):
             raise Rellis3DError(path, "must be a list of classes or a mapping of "
                                       "traversable / non_traversable / ignored / lethal lists")
@@ -414,15 +415,18 @@ def scan_depth(points_camera: NDArray[np.floating], camera: CameraIntrinsics,
     return np.where(np.isfinite(depth), depth, np.nan).astype(np.float32)
 
 
+#: Ground region of the LiDAR height estimate: all around the Warthog (its body hides the
+#: ground under it, so a ring gives the height at the origin by interpolation), below the
+#: LiDAR. A percentile of return heights read grass and bushes as ground (1.419 m on the
+#: example scan, 11 cm above this fit's 1.307 m).
+LIDAR_GROUND = GroundFitConfig(min_range=2.0, max_range=10.0, max_z=0.0)
+
+
 def estimate_lidar_height(points_lidar: NDArray[np.floating]) -> float | None:
-    """Height of the LiDAR above the ground: minus the 10th percentile of the z of returns
-    3-10 m away horizontally (robust to a few returns below ground), or None without any."""
-    p = np.asarray(points_lidar, dtype=np.float64)
-    r = np.hypot(p[:, 0], p[:, 1])
-    sel = (r > 3.0) & (r < 10.0)
-    if sel.sum() < 20:
-        return None
-    return float(-np.percentile(p[sel, 2], 10))
+    """Height of the LiDAR above the ground along its z axis: a RANSAC ground-plane fit
+    (:data:`LIDAR_GROUND`) of (N, 3) LiDAR-frame points; None when no plane is found."""
+    plane = fit_ground_plane(np.asarray(points_lidar, dtype=np.float64)[:, :3], LIDAR_GROUND)
+    return None if plane is None else plane.height_along_z
 
 
 def vehicle_from_lidar(T_lidar_camera: NDArray[np.float64],
@@ -524,6 +528,15 @@ def _scan_times(seq_dir: Path, n_scans: int, frames: Sequence[_Frame],
     return out, "image names (frame number = scan index)"
 
 
+def _imread(path: Path, flags: int) -> np.ndarray:
+    # The log reader's decoder: a truncated source JPEG is an error, not grey rows that
+    # the import would copy or re-encode into the log.
+    try:
+        return read_image_file(path, flags)
+    except LogError as e:
+        raise Rellis3DError(e.path, e.detail) from None
+
+
 def import_rellis3d(config: Rellis3DConfig, out: Path, progress: bool = True) -> Path:
     """Import one RELLIS-3D sequence as a vstrong log at ``out``; returns ``out``.
 
@@ -571,7 +584,7 @@ def import_rellis3d(config: Rellis3DConfig, out: Path, progress: bool = True) ->
     scan_t, time_source = _scan_times(seq_dir, len(T_world_lidar), frames, config.lidar_rate_hz)
 
     # Camera from the first image (its size) and the requested resize.
-    first = cv2.imread(str(frames[0].image), cv2.IMREAD_COLOR)
+    first = _imread(frames[0].image, cv2.IMREAD_COLOR)
     if first is None:
         raise Rellis3DError(frames[0].image, "not a readable image")
     src_h, src_w = first.shape[:2]
@@ -612,8 +625,8 @@ def import_rellis3d(config: Rellis3DConfig, out: Path, progress: bool = True) ->
         est = [estimate_lidar_height(read_scan(scan_dir / f"{k:06d}.bin")[:, :3]) for k in picks]
         good = [e for e in est if e is not None]
         if not good:
-            raise Rellis3DError(scan_dir, "cannot estimate the LiDAR height (no returns 3-10 m "
-                                          "away); set lidar_height")
+            raise Rellis3DError(scan_dir, "cannot estimate the LiDAR height (no ground plane in "
+                                          "the returns 2-10 m away); set lidar_height")
         height = float(np.median(good))
     T_lidar_vehicle = vehicle_from_lidar(T_lidar_camera, height)
     T_vehicle_lidar = se3_inverse(T_lidar_vehicle)
@@ -640,7 +653,7 @@ def import_rellis3d(config: Rellis3DConfig, out: Path, progress: bool = True) ->
     with LogWriter(out, meta, overwrite=config.overwrite,
                    image_format="png" if reencode else "jpg") as w:
         for n, (f, k) in enumerate(bar):
-            bgr = cv2.imread(str(f.image), cv2.IMREAD_COLOR)
+            bgr = _imread(f.image, cv2.IMREAD_COLOR)
             if bgr is None:
                 raise Rellis3DError(f.image, "not a readable image")
             if bgr.shape[:2] != (src_h, src_w):
@@ -648,7 +661,7 @@ def import_rellis3d(config: Rellis3DConfig, out: Path, progress: bool = True) ->
                                              f"is {src_w}x{src_h}")
             label = None
             if f.label is not None:
-                label = cv2.imread(str(f.label), cv2.IMREAD_UNCHANGED)
+                label = _imread(f.label, cv2.IMREAD_UNCHANGED)
                 if label is None or label.ndim != 2 or label.shape != (src_h, src_w):
                     raise Rellis3DError(f.label, "not a single-channel label image of the "
                                                  f"image's size {src_w}x{src_h}")

@@ -43,7 +43,9 @@ from numpy.typing import NDArray
 from vstrong.geometry import CameraIntrinsics, interpolate_poses, se3_from_quat_trans, se3_inverse
 from vstrong.logs.errors import LogError
 from vstrong.logs.format import DepthSpec, LogMeta, Ontology, VehicleGeometry
-from vstrong.logs.writer import LogWriter
+from vstrong.logs.imageio import decode_image_bytes
+from vstrong.logs.writer import LogWriter, check_output
+from vstrong.utils.atomic import output_lock
 from vstrong.utils.optional import require
 
 # REP-103: T_body_optical for a camera link with x forward, y left, z up.
@@ -135,14 +137,29 @@ def _stamp(msg: Any, fallback_ns: int) -> float:
     return t if t > 0 else fallback_ns * 1e-9
 
 
-def _transform(tr: Any) -> NDArray[np.float64]:
-    q, p = tr.rotation, tr.translation
-    return se3_from_quat_trans([q.w, q.x, q.y, q.z], [p.x, p.y, p.z])
+def _rigid(q: Any, p: Any, bag: Path, where: str) -> NDArray[np.float64]:
+    """T from a geometry_msgs quaternion and point / vector; a zero or non-finite one is
+    an error naming the message, not a traceback from the maths."""
+    quat = np.array([q.w, q.x, q.y, q.z], dtype=np.float64)
+    trans = np.array([p.x, p.y, p.z], dtype=np.float64)
+    if not (np.isfinite(quat).all() and np.isfinite(trans).all()):
+        raise RosbagImportError(
+            bag, f"{where}: non-finite pose (quaternion w, x, y, z = {quat.tolist()}, "
+            f"translation {trans.tolist()})"
+        )
+    if not np.linalg.norm(quat) > 1e-9:
+        raise RosbagImportError(
+            bag, f"{where}: orientation quaternion is (0, 0, 0, 0), which is no rotation"
+        )
+    return se3_from_quat_trans(quat, trans)
 
 
-def _pose(pose: Any) -> NDArray[np.float64]:
-    q, p = pose.orientation, pose.position
-    return se3_from_quat_trans([q.w, q.x, q.y, q.z], [p.x, p.y, p.z])
+def _transform(tr: Any, bag: Path, where: str) -> NDArray[np.float64]:
+    return _rigid(tr.rotation, tr.translation, bag, where)
+
+
+def _pose(pose: Any, bag: Path, where: str) -> NDArray[np.float64]:
+    return _rigid(pose.orientation, pose.position, bag, where)
 
 
 # -- tf tree -----------------------------------------------------------------------------
@@ -156,10 +173,10 @@ class TfTree:
     dynamic: dict[tuple[str, str], list[tuple[float, NDArray[np.float64]]]] = field(
         default_factory=dict)
 
-    def add(self, msg: Any, fallback_ns: int, is_static: bool) -> None:
+    def add(self, msg: Any, fallback_ns: int, is_static: bool, bag: Path, where: str) -> None:
         for ts in msg.transforms:
             key = (_frame(ts.header.frame_id), _frame(ts.child_frame_id))
-            T = _transform(ts.transform)
+            T = _transform(ts.transform, bag, f"{where}, transform {key[0]} -> {key[1]}")
             if is_static:
                 self.static[key] = T
             else:
@@ -261,9 +278,12 @@ _RGB_ENCODINGS = ("rgb8", "bgr8", "rgba8", "bgra8", "mono8", "mono16", "8uc1", "
 def decode_image(msg: Any, msgtype: str, where: str) -> NDArray[np.uint8]:
     """(H, W, 3) uint8 RGB from a sensor_msgs Image or CompressedImage."""
     if msgtype.endswith("CompressedImage"):
-        bgr = cv2.imdecode(np.frombuffer(bytes(msg.data), np.uint8), cv2.IMREAD_COLOR)
-        if bgr is None:
-            raise ValueError(f"{where}: cannot decode compressed image (format {msg.format!r})")
+        try:
+            bgr = decode_image_bytes(bytes(msg.data), cv2.IMREAD_COLOR, where)
+        except LogError as e:
+            raise ValueError(
+                f"{where}: cannot decode compressed image (format {msg.format!r}): {e.detail}"
+            ) from None
         return np.ascontiguousarray(bgr[..., ::-1])
     enc = msg.encoding.lower()
     if enc not in _RGB_ENCODINGS:
@@ -293,8 +313,11 @@ def decode_depth(msg: Any, msgtype: str, scale_16u: float, where: str) -> NDArra
                 raise ValueError(f"{where}: only 16UC1 compressedDepth is supported, "
                                  f"got {msg.format!r}")
             raw = raw[12:]  # compressedDepth prefixes a 12-byte config header
-        img = cv2.imdecode(np.frombuffer(raw, np.uint8), cv2.IMREAD_UNCHANGED)
-        if img is None or img.ndim != 2 or img.dtype != np.uint16:
+        try:
+            img = decode_image_bytes(raw, cv2.IMREAD_UNCHANGED, where)
+        except LogError as e:
+            raise ValueError(f"{where}: cannot decode compressed depth: {e.detail}") from None
+        if img.ndim != 2 or img.dtype != np.uint16:
             raise ValueError(f"{where}: compressed depth is not a 16-bit single-channel PNG")
         d = img.astype(np.float32) * np.float32(scale_16u)
     else:
@@ -366,8 +389,10 @@ def import_rosbag(config: RosbagImportConfig, out: Path, progress: bool = True) 
 
     Raises:
         RosbagImportError: unreadable bag, a missing topic (the message lists the topics the
-            bag has, with their types), no tf chain, no camera_info, bad image data.
-        FileExistsError: ``out`` exists and ``overwrite`` is off.
+            bag has, with their types), no tf chain, no camera_info, bad image data, a zero
+            or non-finite pose (naming the topic, message number and stamp).
+        OutputExistsError (a FileExistsError): ``out`` exists and ``overwrite`` is off, or
+            it is not a vstrong log. OutputBusyError: another writer holds ``out``.
     """
     require("rosbags", "ROS bag import")
     from rosbags.highlevel import AnyReader
@@ -386,7 +411,11 @@ def import_rosbag(config: RosbagImportConfig, out: Path, progress: bool = True) 
     except Exception as e:  # rosbags raises several unrelated types for unreadable bags
         raise RosbagImportError(bag, f"cannot open bag: {e}") from e
     try:
-        return _import(reader, config, src, bag, Path(out), progress)
+        check_output(out, config.overwrite)
+        # Held for the whole import, so a second import into the same folder stops now
+        # rather than after reading the bag.
+        with output_lock(out):
+            return _import(reader, config, src, bag, Path(out), progress)
     finally:
         reader.close()
 
@@ -435,7 +464,10 @@ def _import(reader: Any, config: RosbagImportConfig, src: PoseSource, bag: Path,
     odom_ids = {c.id for c in odom_conns}
     static_ids = {c.id for c in static_conns}
     conns = [*info_conns, *odom_conns, *tf_conns, *static_conns, *img_conns, *depth_conns]
+    seen: dict[str, int] = {}  # messages read per topic, to name a bad one
     for conn, t_ns, raw in reader.messages(connections=conns):
+        n_msg = seen.get(conn.topic, 0)
+        seen[conn.topic] = n_msg + 1
         msg = reader.deserialize(raw, conn.msgtype)
         if conn.id in img_ids:
             img_times.append(_stamp(msg, t_ns))
@@ -445,10 +477,13 @@ def _import(reader: Any, config: RosbagImportConfig, src: PoseSource, bag: Path,
         elif conn.id in info_ids:
             info = info or msg
         elif conn.id in odom_ids:
-            odom.append((_stamp(msg, t_ns), _pose(msg.pose.pose)))
+            t = _stamp(msg, t_ns)
+            where = f"odometry topic {conn.topic} message {n_msg} (stamp {t:.3f} s)"
+            odom.append((t, _pose(msg.pose.pose, bag, where)))
             odom_frames = odom_frames or (_frame(msg.header.frame_id), _frame(msg.child_frame_id))
         else:
-            tree.add(msg, t_ns, is_static=conn.id in static_ids)
+            where = f"{conn.topic} message {n_msg} (received at {t_ns * 1e-9:.3f} s)"
+            tree.add(msg, t_ns, conn.id in static_ids, bag, where)
     if not img_times:
         raise RosbagImportError(bag, f"image topic {config.image_topic!r} has no messages")
     if info is None:

@@ -35,6 +35,13 @@ POSE_COLUMNS = (
 )
 # Rotations written by other tools (float32 SLAM output, say) are orthonormal to ~1e-6.
 ROTATION_TOLERANCE = 1e-4
+# Timestamps are seconds; 1e11 s is the year 5138. Larger values are Unix time in a finer
+# unit (ROS and most loggers store nanoseconds), which would parse but break every time
+# difference downstream.
+MAX_SECONDS = 1e11
+# utf-8-sig also reads files without a byte-order mark; spreadsheets (Excel's "CSV UTF-8")
+# write one, and it would otherwise hide inside the first header cell.
+TABLE_ENCODING = "utf-8-sig"
 
 
 @dataclass(frozen=True)
@@ -63,11 +70,27 @@ def frames_to_csv(records: list[FrameRecord]) -> str:
     return out.getvalue()
 
 
+_UNITS = (("nanoseconds", 1e17, "1e9"), ("microseconds", 1e14, "1e6"), ("milliseconds", 0, "1e3"))
+
+
+def _check_seconds(path: Path, text: str, t: float, line: int, column: int) -> None:
+    """Raise TimestampError when ``t`` is too large to be seconds, naming the likely unit."""
+    if not abs(t) >= MAX_SECONDS:
+        return
+    unit, divisor = next((u, d) for u, lo, d in _UNITS if abs(t) >= lo)
+    raise TimestampError(
+        path,
+        f"column {column} (timestamp): {text.strip()} is too large for seconds; it looks "
+        f"like {unit} (timestamps are in seconds: divide by {divisor})",
+        line,
+    )
+
+
 def read_frames_csv(path: Path) -> list[FrameRecord]:
-    """Parse frames.csv; checks the header, numbers and timestamp order."""
+    """Parse frames.csv; checks the header, numbers, units and timestamp order."""
     if not path.is_file():
         raise MissingFileError(path, "frame table is missing")
-    with open(path, newline="", encoding="utf-8") as f:
+    with open(path, newline="", encoding=TABLE_ENCODING) as f:
         rows = list(csv.reader(f))
     if not rows or tuple(c.strip() for c in rows[0]) != FRAME_COLUMNS:
         raise TableError(path, f"header must be {','.join(FRAME_COLUMNS)}", line=1)
@@ -88,6 +111,7 @@ def read_frames_csv(path: Path) -> list[FrameRecord]:
             raise TableError(path, f"timestamp {row[1]!r} is not a number", line) from None
         if not np.isfinite(timestamp):
             raise TimestampError(path, f"timestamp {row[1]!r} is not finite", line)
+        _check_seconds(path, row[1], timestamp, line, 2)
         if index in seen:
             raise TableError(path, f"index {index} already used on line {seen[index]}", line)
         seen[index] = line
@@ -124,12 +148,15 @@ def read_poses_csv(path: Path) -> tuple[NDArray[np.float64], NDArray[np.float64]
     """Parse poses.csv into timestamps (N,) and T_world_vehicle (N, 4, 4), checked."""
     if not path.is_file():
         raise MissingFileError(path, "pose table is missing")
-    with open(path, encoding="utf-8") as f:
+    with open(path, encoding=TABLE_ENCODING) as f:
         header = f.readline()
         body = f.read()
     if tuple(c.strip() for c in header.strip().split(",")) != POSE_COLUMNS:
         raise TableError(path, f"header must be {','.join(POSE_COLUMNS)}", line=1)
     lines = body.splitlines()
+    if not any(text.strip() for text in lines):
+        # Checked before loadtxt, which would warn about the empty input on stderr.
+        raise TableError(path, "pose table has no poses")
     try:
         data = np.loadtxt(io.StringIO(body), delimiter=",", ndmin=2, dtype=np.float64)
     except ValueError:
@@ -157,6 +184,10 @@ def read_poses_csv(path: Path) -> tuple[NDArray[np.float64], NDArray[np.float64]
     bad = np.nonzero(~np.isfinite(data).all(axis=1))[0]
     if bad.size:
         raise PoseError(path, "pose has NaN or infinite values", line_of[bad[0]])
+    big = np.nonzero(np.abs(t) >= MAX_SECONDS)[0]
+    if big.size:
+        i = int(big[0])
+        _check_seconds(path, lines[line_of[i] - 2].split(",")[0], float(t[i]), line_of[i], 1)
     order = np.nonzero(np.diff(t) <= 0)[0]
     if order.size:
         i = order[0] + 1

@@ -1,26 +1,90 @@
 """Writing driving logs atomically: everything goes into a hidden temp folder beside the
-destination, is validated, and only then renamed into place."""
+destination, is validated, and only then renamed into place.
+
+What may be replaced: with ``overwrite`` only a folder that is recognisably a vstrong log
+(its ``log.yaml`` says ``format: vstrong-log``, or parses as a log) or an empty folder;
+anything else (a user's folder, a file, a link) is refused, overwrite or not. One writer
+per output at a time: the output's lock (``.<name>.lock`` beside it) is held from the
+check to the final rename.
+"""
 
 from __future__ import annotations
 
 import io
 import os
 import shutil
-import tempfile
+from contextlib import ExitStack
 from dataclasses import replace
 from pathlib import Path
 from types import TracebackType
 from typing import Literal
 
 import numpy as np
+import yaml
 from numpy.typing import ArrayLike, NDArray
 
 from vstrong.geometry import rigidity_error
-from vstrong.logs.format import BevMap, LogMeta
+from vstrong.logs.errors import OutputExistsError
+from vstrong.logs.format import FORMAT_NAME, BevMap, LogMeta
 from vstrong.logs.imageio import encode_depth_png16, encode_jpeg, encode_png
 from vstrong.logs.log import META_FILE, Log
 from vstrong.logs.tables import FrameRecord, frames_to_csv, poses_to_csv
-from vstrong.utils.atomic import atomic_write_bytes, atomic_write_text, replace_dir
+from vstrong.utils.atomic import (
+    OutputBusyError,
+    atomic_write_bytes,
+    atomic_write_text,
+    make_temp_dir,
+    output_lock,
+    replace_dir,
+)
+
+# Outputs a LogWriter of this process is writing (absolute paths). The output lock lets
+# one thread nest (synthesize holds it around its LogWriter), so a second LogWriter on
+# the same output in that thread is caught here instead.
+_writing: set[str] = set()
+
+
+def is_vstrong_log(path: str | os.PathLike[str]) -> bool:
+    """True when folder ``path`` holds a ``log.yaml`` that declares ``format: vstrong-log``
+    or parses as a vstrong log (one whose other fields are broken still counts)."""
+    meta = Path(path) / META_FILE
+    if not meta.is_file():
+        return False
+    try:
+        text = meta.read_text(encoding="utf-8")
+        doc = yaml.safe_load(text)
+    except (OSError, UnicodeDecodeError, yaml.YAMLError):
+        return False
+    if isinstance(doc, dict) and doc.get("format") == FORMAT_NAME:
+        return True
+    try:
+        LogMeta.from_yaml(text, meta)
+    except Exception:  # any failure to parse means it is not recognisably a log
+        return False
+    return True
+
+
+def check_output(path: str | os.PathLike[str], overwrite: bool) -> None:
+    """Raise :class:`OutputExistsError` unless a log may be written at ``path``: nothing is
+    there, or ``overwrite`` is set and it is a vstrong log or an empty folder."""
+    path = Path(path)
+    if not os.path.lexists(path):
+        return
+    if path.is_symlink() or not path.is_dir():
+        kind = "a symbolic link" if path.is_symlink() else "a file"
+        raise OutputExistsError(
+            path, f"exists and is {kind}, not a folder; a log is never written over it"
+        )
+    if not overwrite:
+        raise OutputExistsError(
+            path, "already exists (--overwrite / overwrite=True replaces a vstrong log)"
+        )
+    if not is_vstrong_log(path) and any(path.iterdir()):
+        raise OutputExistsError(
+            path,
+            f"is not a vstrong log (no {META_FILE} with format: {FORMAT_NAME}) and not "
+            "empty; --overwrite replaces only a vstrong log or an empty folder",
+        )
 
 
 class LogWriter:
@@ -32,7 +96,9 @@ class LogWriter:
 
     Nothing appears at ``out`` until the block exits without error and the result has
     passed :meth:`Log.open`'s validation; an existing log there is replaced only with
-    ``overwrite=True``. On error the partial folder is deleted.
+    ``overwrite=True``, and never anything else (see :func:`check_output`). On error the
+    partial folder is deleted. Entering raises :class:`OutputExistsError` or
+    :class:`~vstrong.utils.atomic.OutputBusyError` (another writer holds the output).
     """
 
     def __init__(
@@ -49,14 +115,26 @@ class LogWriter:
         self._records: list[FrameRecord] = []
         self._poses: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
         self._tmp: Path | None = None
+        self._held = ExitStack()
 
     def __enter__(self) -> LogWriter:
-        if self.path.exists() and not self.overwrite:
-            raise FileExistsError(f"{self.path} already exists (pass overwrite=True to replace it)")
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        for stale in self.path.parent.glob(f".{self.path.name}.tmp-*"):
-            shutil.rmtree(stale, ignore_errors=True)  # left by an interrupted earlier run
-        self._tmp = Path(tempfile.mkdtemp(prefix=f".{self.path.name}.tmp-", dir=self.path.parent))
+        check_output(self.path, self.overwrite)  # before creating anything
+        key = os.path.abspath(self.path)
+        with ExitStack() as stack:
+            stack.enter_context(output_lock(self.path))
+            if key in _writing:
+                raise OutputBusyError(
+                    f"{self.path} is being written by another LogWriter of this process "
+                    f"(PID {os.getpid()})"
+                )
+            _writing.add(key)
+            stack.callback(_writing.discard, key)
+            check_output(self.path, self.overwrite)  # again, now that no writer can race
+            # Under the lock no other writer is running, so these are truly left over.
+            for stale in self.path.parent.glob(f".{self.path.name}.tmp-*"):
+                shutil.rmtree(stale, ignore_errors=True)
+            self._tmp = make_temp_dir(self.path.parent, f".{self.path.name}.tmp-")
+            self._held = stack.pop_all()
         return self
 
     def __exit__(
@@ -66,13 +144,17 @@ class LogWriter:
         tb: TracebackType | None,
     ) -> None:
         assert self._tmp is not None
-        try:
-            if exc_type is None:
-                self._finish()
-                replace_dir(self._tmp, self.path)
-        finally:
-            if self._tmp.exists():
-                shutil.rmtree(self._tmp, ignore_errors=True)
+        with self._held:
+            try:
+                if exc_type is None:
+                    self._finish()
+                    # Whatever appeared at the output meanwhile (by hand, by a tool that
+                    # takes no lock) is checked once more right before it is replaced.
+                    check_output(self.path, self.overwrite)
+                    replace_dir(self._tmp, self.path)
+            finally:
+                if self._tmp.exists():
+                    shutil.rmtree(self._tmp, ignore_errors=True)
 
     @property
     def folder(self) -> Path:

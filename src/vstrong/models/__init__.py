@@ -16,6 +16,7 @@ from vstrong.models.encoders import (
 from vstrong.models.errors import (
     CheckpointError,
     EncoderMismatchError,
+    EncoderWeightsFormatError,
     EncoderWeightsNotFoundError,
     UnknownEncoderError,
 )
@@ -28,6 +29,7 @@ __all__ = [
     "Encoder",
     "EncoderMeta",
     "EncoderMismatchError",
+    "EncoderWeightsFormatError",
     "EncoderWeightsNotFoundError",
     "ModelConfig",
     "TraversabilityDecoder",

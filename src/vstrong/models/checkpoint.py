@@ -11,10 +11,15 @@ Format (version 1), in one folder:
 
 Each file is written atomically (temp file + rename); the YAML is written first and the
 safetensors file last, and loading cross-checks them.
+
+A broken model is never used: :func:`save_model` refuses NaN / infinite tensors, and
+loading refuses them too, as well as a ``z`` that was never initialised or is zero (such
+a model scores every pixel alike: cost 0.5, or NaN, everywhere). See :func:`broken_reason`.
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +39,51 @@ CONFIG_FILE = "model.yaml"
 FORMAT_VERSION = "1"
 
 
+def non_finite_reason(tensors: Mapping[str, torch.Tensor]) -> str | None:
+    """Which floating-point tensor holds NaN / infinite values, as a phrase, or None."""
+    for name, t in tensors.items():
+        if t.is_floating_point() and not bool(torch.isfinite(t).all()):
+            bad = int((~torch.isfinite(t)).sum())
+            return (
+                f"tensor {name!r} holds {bad} NaN / infinite value(s) of {t.numel()} "
+                "(a diverged training run)"
+            )
+    return None
+
+
+def broken_reason(tensors: Mapping[str, torch.Tensor]) -> str | None:
+    """Why a model's (non-encoder) tensors cannot give meaningful costs, or None if they can.
+
+    Refused: any NaN / infinite value (a diverged training run: the cost would be NaN),
+    ``z_initialised`` false (``z`` never set from data: the model was not trained) and a
+    zero ``z`` (the score is 0 and the cost 0.5 everywhere). Baselines have no ``z``;
+    only the finiteness check applies to them.
+    """
+    reason = non_finite_reason(tensors)
+    if reason is not None:
+        return reason
+    if "z_initialised" in tensors and not bool(tensors["z_initialised"]):
+        return "its traversability vector z was never initialised (the model was not trained)"
+    if "z" in tensors and float(tensors["z"].float().norm()) < 1e-6:
+        return "its traversability vector z is zero (every pixel would get cost 0.5)"
+    return None
+
+
+def check_model(model: torch.nn.Module, where: str) -> None:
+    """Raise :class:`CheckpointError` if ``model`` is broken (see :func:`broken_reason`);
+    ``where`` names it in the message (a file, a folder)."""
+    reason = broken_reason(_own_tensors(model))
+    if reason is not None:
+        raise CheckpointError(f"{where}: refusing a broken model: {reason}")
+
+
+def _own_tensors(model: torch.nn.Module) -> dict[str, torch.Tensor]:
+    trainable = getattr(model, "trainable_state_dict", None)
+    if callable(trainable):
+        return dict(trainable())
+    return {k: v for k, v in model.state_dict().items() if not k.startswith("encoder.")}
+
+
 def save_model(model: TraversabilityModel, folder: Path, config: dict | None = None) -> None:
     """Write ``folder/model.yaml`` and ``folder/model.safetensors`` atomically.
 
@@ -42,15 +92,24 @@ def save_model(model: TraversabilityModel, folder: Path, config: dict | None = N
         folder: created if missing; other files in it are left alone.
         config: optional extra plain-data config (e.g. the training config) stored under
             ``config:`` in ``model.yaml``.
+
+    Raises:
+        CheckpointError: a tensor is NaN / infinite (nothing is written). A model whose
+            ``z`` is not initialised yet is saved (a checkpoint may be taken before any
+            data is seen) but will not load.
     """
     folder = Path(folder)
+    tensors = {
+        k: v.detach().to("cpu").contiguous() for k, v in model.trainable_state_dict().items()
+    }
+    reason = non_finite_reason(tensors)
+    if reason is not None:
+        raise CheckpointError(f"{folder / WEIGHTS_FILE}: refusing to save a broken model: {reason}")
     cfg = model.config
     doc: dict[str, Any] = {"model": cfg.to_dict()}
     if config is not None:
         doc["config"] = config
     atomic_write_text(folder / CONFIG_FILE, yaml.safe_dump(doc, sort_keys=False))
-    tensors = {k: v.detach().to("cpu").contiguous()
-               for k, v in model.trainable_state_dict().items()}
     metadata = {
         "format": FORMAT_VERSION,
         "encoder": cfg.encoder,
@@ -69,7 +128,9 @@ def read_checkpoint(folder: Path) -> tuple[ModelConfig, dict[str, torch.Tensor],
         ``(ModelConfig, tensors, safetensors metadata)``.
 
     Raises:
-        CheckpointError: a file is missing, unreadable, or the two disagree.
+        CheckpointError: a file is missing, unreadable, or the two disagree; or the weights
+            are a broken model (:func:`broken_reason`: NaN / infinite values, ``z`` zero or
+            never initialised).
     """
     folder = Path(folder)
     if folder.is_file() and folder.name == WEIGHTS_FILE:
@@ -103,6 +164,11 @@ def read_checkpoint(folder: Path) -> tuple[ModelConfig, dict[str, torch.Tensor],
     for key in ("z", "z_initialised"):
         if key not in tensors:
             raise CheckpointError(f"checkpoint weights {wpath} lack the tensor {key!r}")
+    reason = broken_reason(tensors)
+    if reason is not None:
+        raise CheckpointError(
+            f"checkpoint {wpath} is not a usable model: {reason}; retrain it (see docs/training.md)"
+        )
     return cfg, tensors, metadata
 
 

@@ -9,6 +9,11 @@ class EncoderWeightsNotFoundError(UserError, FileNotFoundError):
     """Pretrained weights for an encoder are not where vstrong looks for them."""
 
 
+class EncoderWeightsFormatError(UserError, ValueError):
+    """An encoder weights folder holds no safetensors weights (e.g. only a pickled
+    ``pytorch_model.bin``, which vstrong never loads) or weights that do not load."""
+
+
 class UnknownEncoderError(UserError, KeyError):
     """An encoder name that is not in the registry."""
 

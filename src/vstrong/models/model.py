@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, fields
+import os
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import torch
@@ -11,6 +13,7 @@ from torch import Tensor, nn
 
 from vstrong.models.decoder import DecoderConfig, TraversabilityDecoder, sample_points
 from vstrong.models.encoders import Encoder, create_encoder
+from vstrong.utils.config import ConfigFieldError, from_plain
 
 
 @dataclass
@@ -37,20 +40,47 @@ class ModelConfig:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> ModelConfig:
-        """Inverse of :meth:`to_dict`; unknown keys raise ``ValueError`` naming them."""
-        data = dict(data)
-        known = {f.name for f in fields(cls)}
-        unknown = set(data) - known
-        if unknown:
-            raise ValueError(f"unknown ModelConfig keys: {sorted(unknown)}")
-        dec = dict(data.pop("decoder", None) or {})
-        # Checkpoints written before `scales` existed fused every encoder scale.
-        dec.setdefault("scales", 0)
-        dec_known = {f.name for f in fields(DecoderConfig)}
-        if set(dec) - dec_known:
-            raise ValueError(f"unknown DecoderConfig keys: {sorted(set(dec) - dec_known)}")
-        return cls(decoder=DecoderConfig(**dec), **data)
+    def from_dict(
+        cls, data: dict[str, Any], source: str | os.PathLike[str] | None = None, key: str = ""
+    ) -> ModelConfig:
+        """Inverse of :meth:`to_dict`, strict (``vstrong.utils.config.from_plain``): unknown
+        keys, wrongly typed values (``input_width: "320"``) and impossible ones (a size or
+        ``ema_alpha`` out of range) raise ``ConfigError`` naming ``source`` and the key.
+
+        Whether the input size suits the encoder's stride needs the encoder, so
+        :func:`encoder_for` checks that, with the same kind of error.
+        """
+        doc = data
+        if isinstance(data, Mapping):
+            doc = dict(data)
+            dec = doc.get("decoder", {})
+            if isinstance(dec, Mapping) and "scales" not in dec:
+                # Checkpoints written before `scales` existed fused every encoder scale.
+                doc["decoder"] = {**dec, "scales": 0}
+        config = from_plain(cls, doc, source=source, key=key)
+        d = config.decoder
+        checks = [
+            ("input_width", config.input_width >= 1, "must be a positive integer"),
+            ("input_height", config.input_height >= 1, "must be a positive integer"),
+            ("ema_alpha", 0.0 < config.ema_alpha <= 1.0, "must be in (0, 1]"),
+            ("decoder.dim", d.dim >= 1, "must be a positive integer"),
+            ("decoder.hidden", d.hidden >= 1, "must be a positive integer"),
+            ("decoder.groups", d.groups >= 0, "must be >= 0 (0: no normalisation)"),
+            (
+                "decoder.groups",
+                d.groups == 0 or d.hidden % d.groups == 0,
+                f"must divide decoder.hidden ({d.hidden})",
+            ),
+            ("decoder.head_layers", d.head_layers >= 0, "must be >= 0"),
+            ("decoder.scales", d.scales >= 0, "must be >= 0 (0: every scale)"),
+        ]
+        for name, ok, problem in checks:
+            if not ok:
+                value = config.decoder if name.startswith("decoder.") else config
+                got = getattr(value, name.rsplit(".", 1)[-1])
+                err = ConfigFieldError(name, f"{problem}, got {got!r}").with_prefix(key)
+                raise err.with_source(source)
+        return config
 
 
 def encoder_for(config: ModelConfig, encoder: Encoder | None = None) -> Encoder:
@@ -62,10 +92,15 @@ def encoder_for(config: ModelConfig, encoder: Encoder | None = None) -> Encoder:
         raise ValueError(f"encoder {encoder.meta.name!r} given for a config with "
                          f"encoder {config.encoder!r}")
     m = encoder.meta.input_multiple
-    if config.input_width % m or config.input_height % m:
-        raise ValueError(
-            f"input size {config.input_width}x{config.input_height} is not a multiple of "
-            f"{m}, which encoder {config.encoder!r} needs")
+    for name in ("input_width", "input_height"):
+        value = getattr(config, name)
+        if value % m:
+            # A config error (one line, no traceback), not a crash in the first convolution.
+            raise ConfigFieldError(
+                name,
+                f"{value} is not a multiple of {m}, which encoder {config.encoder!r} "
+                f"needs (input size {config.input_width}x{config.input_height})",
+            )
     return encoder
 
 

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+
+from vstrong.utils.config import ConfigFieldError
 
 
 @dataclass(frozen=True)
@@ -72,21 +75,50 @@ class MPPIConfig:
     steadier on one thread. None leaves the setting alone."""
 
     def __post_init__(self) -> None:
-        if self.num_samples < 1 or self.horizon < 1:
-            raise ValueError("num_samples and horizon must be >= 1")
-        if self.footprint_circles < 1:
-            raise ValueError("footprint_circles must be >= 1")
-        if not self.lambda_ > 0:
-            raise ValueError("lambda_ must be positive")
-        if len(self.noise_std) != 2 or min(self.noise_std) <= 0:
-            raise ValueError("noise_std must be two positive numbers")
+        # ConfigFieldError is a UserError: the vehicle values come from log.yaml, and a bad
+        # one must be reported as one line naming the key, not crash inside the rollout.
+        for name in ("num_samples", "horizon", "footprint_circles"):
+            if getattr(self, name) < 1:
+                raise ConfigFieldError(name, f"must be >= 1, got {getattr(self, name)}")
+        for name in (
+            "dt",
+            "wheelbase",
+            "lambda_",
+            "max_steering",
+            "vehicle_length",
+            "vehicle_width",
+        ):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ConfigFieldError(name, f"must be a positive number, got {value}")
+        if not self.min_speed <= self.max_speed:
+            raise ConfigFieldError(
+                "min_speed", f"must not exceed max_speed ({self.max_speed}), got {self.min_speed}"
+            )
+        if not 0.0 <= self.rear_overhang <= self.vehicle_length:
+            raise ConfigFieldError(
+                "rear_overhang",
+                f"must be between 0 and vehicle_length ({self.vehicle_length}), "
+                f"got {self.rear_overhang}",
+            )
+        if not self.safety_margin >= 0:
+            raise ConfigFieldError("safety_margin", f"must be >= 0, got {self.safety_margin}")
+        if len(self.noise_std) != 2 or not min(self.noise_std) > 0:
+            raise ConfigFieldError(
+                "noise_std", f"must be two positive numbers, got {self.noise_std}"
+            )
+        if self.arc_steps < 0:
+            raise ConfigFieldError("arc_steps", f"must be >= 0, got {self.arc_steps}")
+        if self.num_threads is not None and self.num_threads < 1:
+            raise ConfigFieldError("num_threads", f"must be >= 1 or None, got {self.num_threads}")
 
     @property
     def circle_offsets(self) -> tuple[float, ...]:
         """x offsets (vehicle frame) of the footprint circle centres."""
         n = self.footprint_circles
-        return tuple(-self.rear_overhang + self.vehicle_length * (2 * k + 1) / (2 * n)
-                     for k in range(n))
+        return tuple(
+            -self.rear_overhang + self.vehicle_length * (2 * k + 1) / (2 * n) for k in range(n)
+        )
 
     @property
     def circle_radius(self) -> float:

@@ -15,14 +15,16 @@ from numpy.typing import NDArray
 from vstrong.geometry import interpolate_poses
 from vstrong.logs import DepthSpec, LogMeta, LogWriter, VehicleGeometry
 from vstrong.logs.imageio import encode_png
+from vstrong.logs.writer import check_output
 from vstrong.sim import textures
-from vstrong.sim.biome import BiomeSpec, load_biome
+from vstrong.sim.biome import BiomeError, BiomeSpec, load_biome
 from vstrong.sim.classes import SIM_ONTOLOGY
 from vstrong.sim.drive import vehicle_poses
-from vstrong.sim.raster import Backend
+from vstrong.sim.raster import Backend, numba_available
 from vstrong.sim.render import Renderer, camera_mount, default_intrinsics
 from vstrong.sim.world import World, generate_world
-from vstrong.utils.atomic import atomic_write_bytes
+from vstrong.utils.atomic import atomic_write_bytes, output_lock
+from vstrong.utils.errors import ConfigError
 
 DEPTH_SCALE = 0.002  # png16 depth: 2 mm steps, 131 m range (view distances are <= 120 m)
 PREVIEW_FILE = "preview.png"
@@ -81,50 +83,53 @@ class SimConfig:
     """Render threads (the output does not depend on it)."""
 
     def check(self) -> None:
-        """Raise ValueError with a readable message for out-of-range values."""
+        """Raise :class:`ConfigError` (a ValueError) naming the field of an out-of-range
+        value."""
         if self.frames <= 0:
-            raise ValueError(f"frames must be positive, got {self.frames}")
+            raise ConfigError(f"frames must be positive, got {self.frames}")
         if self.seed < 0:
-            raise ValueError(f"seed must be >= 0, got {self.seed}")
+            raise ConfigError(f"seed must be >= 0, got {self.seed}")
         if self.width < 16 or self.height < 16 or self.width > 4096 or self.height > 4096:
-            raise ValueError(
+            raise ConfigError(
                 f"image size must be 16..4096 pixels a side, got {self.width}x{self.height}"
             )
         if not 10 <= self.hfov_deg <= 150:
-            raise ValueError(f"hfov_deg must be in 10..150, got {self.hfov_deg}")
+            raise ConfigError(f"hfov_deg must be in 10..150, got {self.hfov_deg}")
         if not self.frame_rate > 0:
-            raise ValueError(f"frame_rate must be positive, got {self.frame_rate}")
+            raise ConfigError(f"frame_rate must be positive, got {self.frame_rate}")
         if not self.pose_rate >= self.frame_rate:
-            raise ValueError(
+            raise ConfigError(
                 f"pose_rate ({self.pose_rate}) must be >= frame_rate ({self.frame_rate})"
             )
         if not 0.2 <= self.speed <= 20:
-            raise ValueError(f"speed must be in 0.2..20 m/s, got {self.speed}")
+            raise ConfigError(f"speed must be in 0.2..20 m/s, got {self.speed}")
         if not self.future_s >= 0:
-            raise ValueError(f"future_s must be >= 0, got {self.future_s}")
+            raise ConfigError(f"future_s must be >= 0, got {self.future_s}")
         if not 1.0 <= self.camera_height <= 4.0:
-            raise ValueError(f"camera_height must be in 1..4 m, got {self.camera_height}")
+            raise ConfigError(f"camera_height must be in 1..4 m, got {self.camera_height}")
         if not -10 <= self.camera_pitch_deg <= 60:
-            raise ValueError(f"camera_pitch_deg must be in -10..60, got {self.camera_pitch_deg}")
+            raise ConfigError(f"camera_pitch_deg must be in -10..60, got {self.camera_pitch_deg}")
         if self.depth_noise_px < 0 or self.stereo_baseline <= 0:
-            raise ValueError("depth_noise_px must be >= 0 and stereo_baseline > 0")
+            raise ConfigError("depth_noise_px must be >= 0 and stereo_baseline > 0")
         if not 0 <= self.depth_dropout < 1:
-            raise ValueError(f"depth_dropout must be in [0, 1), got {self.depth_dropout}")
+            raise ConfigError(f"depth_dropout must be in [0, 1), got {self.depth_dropout}")
         if self.image_noise < 0:
-            raise ValueError(f"image_noise must be >= 0, got {self.image_noise}")
+            raise ConfigError(f"image_noise must be >= 0, got {self.image_noise}")
         if not 0.05 <= self.bev_resolution <= 2.0:
-            raise ValueError(f"bev_resolution must be in 0.05..2 m, got {self.bev_resolution}")
+            raise ConfigError(f"bev_resolution must be in 0.05..2 m, got {self.bev_resolution}")
         if self.backend not in ("auto", "numba", "numpy"):
-            raise ValueError(f"backend must be auto, numba or numpy, got {self.backend!r}")
+            raise ConfigError(f"backend must be auto, numba or numpy, got {self.backend!r}")
+        if self.backend == "numba" and not numba_available():
+            raise ConfigError("backend is numba but numba is not installed (use auto or numpy)")
         if self.image_format not in ("png", "jpg"):
-            raise ValueError(f"image_format must be png or jpg, got {self.image_format!r}")
+            raise ConfigError(f"image_format must be png or jpg, got {self.image_format!r}")
         if self.workers < 1:
-            raise ValueError(f"workers must be >= 1, got {self.workers}")
+            raise ConfigError(f"workers must be >= 1, got {self.workers}")
         if self.preview_frames < 0:
-            raise ValueError(f"preview_frames must be >= 0, got {self.preview_frames}")
+            raise ConfigError(f"preview_frames must be >= 0, got {self.preview_frames}")
         drive = self.speed * (self.duration + self.future_s)
         if drive > MAX_DRIVE_M:
-            raise ValueError(
+            raise ConfigError(
                 f"the drive would be {drive:.0f} m (speed x (duration + future_s)); one world "
                 f"holds at most {MAX_DRIVE_M:.0f} m: use fewer frames, a lower frame_rate "
                 "or several logs with different seeds"
@@ -167,7 +172,17 @@ def build_simulation(config: SimConfig) -> Simulation:
     if pose_times[-1] < frame_times[-1]:
         pose_times = np.append(pose_times, frame_times[-1])
     path_length = config.speed * pose_times[-1] + vehicle.wheelbase + 2.0
-    world = generate_world(spec, config.seed, path_length, vehicle, config.bev_resolution)
+    try:
+        world = generate_world(spec, config.seed, path_length, vehicle, config.bev_resolution)
+    except RuntimeError as e:
+        # Only the spec and seed decide whether a drivable route exists, so this is the
+        # user's input, reported like any other bad biome value.
+        raise BiomeError(
+            spec.source or f"biome {spec.name}",
+            "",
+            f"cannot generate a drivable world with seed {config.seed}: {e} "
+            "(try another seed, fewer obstacles or a shorter drive)",
+        ) from e
     poses = vehicle_poses(
         world.path,
         pose_times,
@@ -248,13 +263,18 @@ def synthesize(
     the ground-truth BEV map and ``preview.png``. The same config gives identical bytes.
 
     Raises:
-        ValueError: bad config values. BiomeError (a ValueError): unknown or bad biome.
-        FileExistsError: ``out`` exists and ``overwrite`` is False.
+        ConfigError (a ValueError): bad config values. BiomeError (a ValueError): unknown or
+        bad biome. OutputExistsError (a FileExistsError): ``out`` exists and ``overwrite``
+        is False, or it is not a vstrong log. OutputBusyError: another process is writing
+        ``out``. All are UserErrors, checked before the world is built.
     """
     out = Path(out)
-    if out.exists() and not overwrite:
-        raise FileExistsError(f"{out} already exists (pass overwrite=True to replace it)")
-    return write_log(build_simulation(config), out, overwrite=overwrite, progress=progress)
+    config.check()
+    check_output(out, overwrite)
+    # Held from here, not only while writing, so a second run into the same folder stops
+    # at once instead of after building its world.
+    with output_lock(out):
+        return write_log(build_simulation(config), out, overwrite=overwrite, progress=progress)
 
 
 def write_log(

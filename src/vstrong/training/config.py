@@ -4,15 +4,99 @@ tau 0.05, mask weight 0.05)."""
 from __future__ import annotations
 
 import dataclasses
+import math
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
+import torch
 import yaml
 
 from vstrong.labels import LabelConfig
 from vstrong.models.model import ModelConfig
+from vstrong.utils.config import from_plain
+from vstrong.utils.errors import ConfigError
 from vstrong.utils.plain import to_plain
+
+T = TypeVar("T")
+
+# Device types training can run on; torch.device() also parses "meta", "xla", ... which
+# the trainer cannot use.
+DEVICE_TYPES = ("cpu", "cuda", "mps")
+
+
+def _bad(flag: str, key: str, what: str, value: object) -> ConfigError:
+    # The CLI spelling first (what the user typed), then the key of config.yaml, since
+    # the same check runs for flags and for values read from a file.
+    return ConfigError(f"{flag} must be {what}, got {value!r} (config key {key})")
+
+
+def _is_int(value: object) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _is_number(value: object) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)
+
+
+def _check_positive_int(value: object, flag: str, key: str) -> None:
+    if not _is_int(value) or value < 1:  # type: ignore[operator]
+        raise _bad(flag, key, "a positive integer", value)
+
+
+def _check_finite(
+    value: object,
+    flag: str,
+    key: str,
+    what: str,
+    lo: float,
+    hi: float = math.inf,
+    lo_open: bool = False,
+) -> None:
+    ok = _is_number(value) and math.isfinite(value)  # type: ignore[arg-type]
+    if ok:
+        v = float(value)  # type: ignore[arg-type]
+        ok = (v > lo if lo_open else v >= lo) and v <= hi
+    if not ok:
+        raise _bad(flag, key, what, value)
+
+
+def check_device(device: object, flag: str = "--device", key: str = "device") -> str:
+    """Refuse a device string torch cannot parse or training cannot use (syntax only;
+    :func:`check_device_available` asks the machine)."""
+    what = "cpu, cuda, cuda:N or mps"
+    if not isinstance(device, str):
+        raise _bad(flag, key, what, device)
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, ValueError):
+        raise _bad(flag, key, what, device) from None
+    if dev.type not in DEVICE_TYPES:
+        raise _bad(flag, key, what, device)
+    return device
+
+
+def check_device_available(device: str, flag: str = "--device") -> None:
+    """Refuse a device this machine does not have, before any work is done on it."""
+    dev = torch.device(check_device(device, flag))
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            build = "a CPU-only build" if torch.version.cuda is None else "no GPU visible"
+            raise ConfigError(
+                f"{flag} {device}: CUDA is not available on this machine "
+                f"(torch {torch.__version__}, {build}); use --device cpu"
+            )
+        count = torch.cuda.device_count()
+        if dev.index is not None and dev.index >= count:
+            raise ConfigError(
+                f"{flag} {device}: this machine has {count} CUDA device(s) "
+                f"(cuda:0 .. cuda:{count - 1})"
+            )
+    elif dev.type == "mps" and not torch.backends.mps.is_available():
+        raise ConfigError(
+            f"{flag} {device}: MPS is not available on this machine; use --device cpu"
+        )
 
 
 @dataclass
@@ -27,6 +111,19 @@ class OptimConfig:
     epochs: int = 1
     """Passes over the labelled frames (paper: 1)."""
 
+    def validate(self) -> None:
+        """Raise :class:`ConfigError` (naming the flag) for a value training cannot use."""
+        _check_finite(self.lr, "--lr", "optim.lr", "a positive finite number", 0.0, lo_open=True)
+        _check_finite(
+            self.weight_decay,
+            "--config.optim.weight-decay",
+            "optim.weight_decay",
+            "a finite number >= 0",
+            0.0,
+        )
+        _check_positive_int(self.batch_size, "--batch-size", "optim.batch_size")
+        _check_positive_int(self.epochs, "--epochs", "optim.epochs")
+
 
 @dataclass
 class LossConfig:
@@ -36,6 +133,17 @@ class LossConfig:
     """Temperature (paper: 0.05)."""
     mask_weight: float = 0.05
     """w in (1 - w) L(traj) + w L(mask); 0 = "w/o mask", 1 = "solely mask" (paper: 0.05)."""
+
+    def validate(self) -> None:
+        """Raise :class:`ConfigError` (naming the flag) for a value training cannot use."""
+        # tau divides the similarities: 0 gives inf / NaN logits, a negative one rewards
+        # pulling negatives closer.
+        _check_finite(
+            self.tau, "--config.loss.tau", "loss.tau", "a positive finite number", 0.0, lo_open=True
+        )
+        _check_finite(
+            self.mask_weight, "--mask-weight", "loss.mask_weight", "a number in [0, 1]", 0.0, 1.0
+        )
 
 
 @dataclass
@@ -60,6 +168,29 @@ class TrainConfig:
     max_frames: int | None = None
     """Use at most this many labelled frames per log, evenly spaced (None: all)."""
 
+    def validate(self) -> None:
+        """Check every value (nested configs too) without touching the machine; raises
+        :class:`ConfigError` naming the flag.
+
+        Called at the start of training rather than from ``__post_init__``: tyro turns a
+        ValueError raised while it builds a nested config into a multi-line usage box
+        (exit 2), and callers may assign fields after construction anyway."""
+        self.optim.validate()
+        self.loss.validate()
+        if not _is_int(self.seed):
+            raise _bad("--seed", "seed", "an integer", self.seed)
+        check_device(self.device)
+        _check_positive_int(self.checkpoint_every, "--config.checkpoint-every", "checkpoint_every")
+        if not _is_int(self.ema_warmup_steps) or self.ema_warmup_steps < 0:
+            raise _bad(
+                "--config.ema-warmup-steps",
+                "ema_warmup_steps",
+                "an integer >= 0",
+                self.ema_warmup_steps,
+            )
+        if self.max_frames is not None:
+            _check_positive_int(self.max_frames, "--max-frames", "max_frames")
+
     def to_dict(self) -> dict[str, Any]:
         return to_plain(dataclasses.asdict(self))
 
@@ -67,30 +198,33 @@ class TrainConfig:
         return yaml.safe_dump(self.to_dict(), sort_keys=False)
 
 
-def config_from_dict(data: dict[str, Any]) -> TrainConfig:
-    """Rebuild a TrainConfig from :meth:`TrainConfig.to_dict` output (unknown keys rejected)."""
-    return build_dataclass(TrainConfig, data)
+def check_can_train(config: TrainConfig) -> None:
+    """Everything a run checks before it does any work: :meth:`TrainConfig.validate`, the
+    device on this machine, and the mask proposer's name in the proposer registry.
+
+    Raises:
+        ConfigError: naming the flag, on one line.
+    """
+    from vstrong.labels.proposers import available_proposers
+
+    config.validate()
+    check_device_available(config.device)
+    name = config.labels.proposer.name
+    known = sorted(row[0] for row in available_proposers())
+    if name not in known:
+        raise _bad("--proposer", "labels.proposer.name", f"one of {', '.join(known)}", name)
 
 
-def build_dataclass(cls: Any, data: Any) -> Any:
-    """Rebuild dataclass ``cls`` from nested plain data (unknown keys rejected)."""
-    if not dataclasses.is_dataclass(cls) or not isinstance(data, dict):
-        return data
-    hints = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = set(data) - set(hints)
-    if unknown:
-        raise ValueError(f"unknown {cls.__name__} keys: {sorted(unknown)}")
-    kwargs = {}
-    for name, f in hints.items():
-        if name not in data:
-            continue
-        default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default  # type: ignore[misc]
-        value = data[name]
-        if dataclasses.is_dataclass(default):
-            value = build_dataclass(type(default), value)
-        elif isinstance(default, tuple) and isinstance(value, list):
-            value = tuple(value)
-        elif name == "cache_dir" and value is not None:
-            value = Path(value)
-        kwargs[name] = value
-    return cls(**kwargs)
+def config_from_dict(
+    data: dict[str, Any], source: str | os.PathLike[str] | None = None
+) -> TrainConfig:
+    """Rebuild a TrainConfig from :meth:`TrainConfig.to_dict` output, strictly: unknown keys
+    at any depth and wrongly typed values raise ``ConfigError`` naming ``source`` (e.g. the
+    run's ``config.yaml``) and the dotted key."""
+    return build_dataclass(TrainConfig, data, source=source)
+
+
+def build_dataclass(cls: type[T], data: Any, source: str | os.PathLike[str] | None = None) -> T:
+    """Rebuild dataclass ``cls`` from nested plain data with the project's one strict
+    builder (:func:`vstrong.utils.config.from_plain`)."""
+    return from_plain(cls, data, source=source)

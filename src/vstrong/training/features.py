@@ -1,10 +1,15 @@
 """The feature cache: the encoder is frozen, so its features are computed once per frame
 and stored; later epochs, ablations and few-shot runs cost only the decoder.
 
-Layout: ``<cache root>/features/<key>/<frame index>.safetensors`` with one tensor per
-encoder scale (``s0``, ``s1``, ...) stored as float16. The key names the encoder, its
-weights and the model input size, so changing any of them never reuses stale features.
-Each file is written atomically; an interrupted run resumes where it stopped.
+Layout: ``<cache root>/features/<key>-<images>/<frame index>.safetensors`` with one tensor
+per encoder scale (``s0``, ``s1``, ...) stored as float16. ``key`` (:func:`feature_key`)
+names the encoder, the *content* of its weights (a SHA-256 of the weights file or folder,
+computed once per file and remembered: ``vstrong.utils.hashing``) and the model input size;
+``images`` digests the log's image files (index, path, size, modification time;
+``vstrong.logs.log_fingerprint``). Changing any of them gives a new folder, so stale
+features are never reused: not for other weights saved under the same name, nor for an
+edited image. Old folders are left alone and can be deleted. Each file is written
+atomically; an interrupted run resumes where it stopped.
 """
 
 from __future__ import annotations
@@ -20,16 +25,59 @@ from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 from tqdm import tqdm
 
-from vstrong.logs import Log
+from vstrong.labels import check_cache_root
+from vstrong.logs import Log, log_fingerprint
 from vstrong.models.encoders import Encoder
+from vstrong.models.encoders.efficientnet import VARIANTS, default_weights_file
+from vstrong.models.encoders.hf import HUB_IDS
 from vstrong.models.preprocess import prepare_images
 from vstrong.training.distributed import DistContext
 from vstrong.utils.atomic import atomic_write_bytes
+from vstrong.utils.hashing import tree_digest
+from vstrong.utils.paths import weights_dir
+
+# Bump when the way features are computed or stored changes (preprocessing, dtype), so
+# old caches are not reused.
+FEATURES_VERSION = 1
 
 
-def feature_key(encoder_name: str, encoder_weights: str | None, width: int, height: int) -> str:
-    weights = hashlib.sha1(str(encoder_weights or "packaged").encode()).hexdigest()[:8]
-    return f"{encoder_name}-{weights}-{width}x{height}"
+def feature_key(
+    encoder_name: str, encoder_weights: str | Path | None, width: int, height: int
+) -> str:
+    """``<encoder>-<12 hex digits of the weights' content>-<W>x<H>``.
+
+    The weights are found as :func:`vstrong.models.encoders.create_encoder` finds them
+    (``encoder_weights``, else the file in the pip package for EfficientNet, else
+    ``<weights dir>/<encoder>`` for Hugging Face models) and hashed by content, so other
+    weights saved under the same path never reuse these features.
+    """
+    return f"{encoder_name}-{weights_digest(encoder_name, encoder_weights)[:12]}-{width}x{height}"
+
+
+def weights_location(encoder_name: str, encoder_weights: str | Path | None) -> Path | None:
+    """The weights file / folder an encoder loads (None: an encoder registered without
+    one, e.g. a test's random encoder)."""
+    if encoder_weights is not None:
+        return Path(encoder_weights).expanduser()
+    if encoder_name in VARIANTS:
+        return default_weights_file(encoder_name)
+    if encoder_name in HUB_IDS:
+        return weights_dir() / encoder_name
+    return None
+
+
+def weights_digest(encoder_name: str, encoder_weights: str | Path | None) -> str:
+    """SHA-256 (hex) of the encoder name, the feature format version and the content of
+    the encoder's weights (see :func:`weights_location`)."""
+    path = weights_location(encoder_name, encoder_weights)
+    h = hashlib.sha256(f"vstrong-features-{FEATURES_VERSION}\n{encoder_name}\n".encode())
+    if path is None:
+        h.update(b"no weights file")
+    elif path.exists():
+        h.update(tree_digest(path).encode())
+    else:  # the encoder cannot be built either; keep the key well defined
+        h.update(f"missing {path}".encode())
+    return h.hexdigest()
 
 
 class FeatureCache:
@@ -37,8 +85,13 @@ class FeatureCache:
 
     def __init__(self, log: Log, key: str, cache_root: Path | None = None) -> None:
         self.log = log
+        if cache_root is not None:
+            check_cache_root(cache_root)
         root = (cache_root / _log_id(log)) if cache_root is not None else log.root / "cache"
-        self.folder = root / "features" / key
+        images = log_fingerprint(log, ("images",))[:12]
+        self.key = f"{key}-{images}"
+        """The folder name: the encoder key and the digest of the log's image files."""
+        self.folder = root / "features" / self.key
 
     def path(self, position: int) -> Path:
         return self.folder / f"{self.log.records[position].index:06d}.safetensors"

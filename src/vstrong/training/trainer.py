@@ -10,7 +10,6 @@ N processes give the same weights as one process with the same global batch.
 from __future__ import annotations
 
 import json
-import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -26,14 +25,33 @@ from tqdm import tqdm
 
 from vstrong.logs import Log
 from vstrong.losses import pixel_contrastive_loss
-from vstrong.models.checkpoint import load_model, save_model
+from vstrong.models.checkpoint import check_model, load_model, save_model
 from vstrong.models.decoder import sample_points
+from vstrong.models.errors import CheckpointError
 from vstrong.models.model import TraversabilityModel
-from vstrong.training.config import TrainConfig, config_from_dict
+from vstrong.training.config import TrainConfig, check_can_train, config_from_dict
 from vstrong.training.data import PreparedLog, Sample, prepare_log
 from vstrong.training.distributed import DistContext, init_distributed
+from vstrong.training.errors import (
+    NoTrainingDataError,
+    TrainingDivergedError,
+    TrainingStateError,
+)
 from vstrong.training.features import feature_key
+from vstrong.training.runfolder import (
+    check_resumable,
+    claim_run_folder,
+    new_run_id,
+    precheck_state,
+    prepare_state,
+    safetensors_metadata,
+    stamp_safetensors,
+    training_data,
+    write_manifest,
+    write_state,
+)
 from vstrong.utils.atomic import atomic_write_bytes, atomic_write_text
+from vstrong.utils.errors import ConfigError
 
 STATE_DIR = "state"
 
@@ -125,7 +143,9 @@ def decoder_step(
     return loss.detach(), losses
 
 
-def _state_bytes(optimizer: torch.optim.Optimizer, step: int) -> bytes:
+def _state_bytes(optimizer: torch.optim.Optimizer, step: int, run_id: str = "") -> bytes:
+    """The optimiser state as safetensors; the step and run id go in the metadata so a
+    resume can check this file belongs with ``state/model.safetensors``."""
     sd = optimizer.state_dict()
     tensors: dict[str, torch.Tensor] = {}
     scalars: dict[str, dict[str, float]] = {}
@@ -137,6 +157,7 @@ def _state_bytes(optimizer: torch.optim.Optimizer, step: int) -> bytes:
                 scalars.setdefault(str(pid), {})[k] = float(v)
     meta = {
         "step": str(step),
+        "run_id": run_id,
         "scalars": json.dumps(scalars),
         "param_groups": json.dumps(sd["param_groups"]),
     }
@@ -144,26 +165,80 @@ def _state_bytes(optimizer: torch.optim.Optimizer, step: int) -> bytes:
 
 
 def _load_state(path: Path, optimizer: torch.optim.Optimizer) -> int:
-    from safetensors import safe_open
+    """Load the optimiser state written by :func:`_state_bytes`; returns its step.
+
+    Raises:
+        TrainingStateError: naming the file, for anything that is not such a file.
+    """
+
+    def unreadable(why: str) -> TrainingStateError:
+        return TrainingStateError(
+            f"{path}: unreadable training state ({why}); rerun with --no-resume to start "
+            "over, or use another --out"
+        )
 
     try:
         data = st_load(path.read_bytes())
-        with safe_open(str(path), framework="pt") as f:
-            meta = f.metadata()
-    except (OSError, SafetensorError) as e:
-        raise RuntimeError(
-            f"{path}: unreadable training state ({e}); delete the run's state/ folder to restart"
-        ) from e
-    scalars = json.loads(meta["scalars"])
-    state: dict[int, dict[str, torch.Tensor]] = {}
-    for key, v in data.items():
-        pid, name = key.split(".", 1)
-        state.setdefault(int(pid), {})[name] = v
-    for pid, st in scalars.items():
-        for k, v in st.items():
-            state.setdefault(int(pid), {})[k] = torch.tensor(v)
-    optimizer.load_state_dict({"state": state, "param_groups": json.loads(meta["param_groups"])})
-    return int(meta["step"])
+    except (OSError, SafetensorError, ValueError) as e:
+        raise unreadable((str(e).splitlines() or [type(e).__name__])[0]) from None
+    meta = safetensors_metadata(path)
+    try:
+        scalars = json.loads(meta["scalars"])
+        state: dict[int, dict[str, torch.Tensor]] = {}
+        for key, v in data.items():
+            pid, name = key.split(".", 1)
+            state.setdefault(int(pid), {})[name] = v
+        for pid, st in scalars.items():
+            for k, v in st.items():
+                state.setdefault(int(pid), {})[k] = torch.tensor(v)
+        groups = json.loads(meta["param_groups"])
+        optimizer.load_state_dict({"state": state, "param_groups": groups})
+        return int(meta["step"])
+    except KeyError as e:
+        raise unreadable(f"missing {e}") from None
+    except (ValueError, TypeError, AttributeError) as e:
+        raise unreadable((str(e).splitlines() or [type(e).__name__])[0]) from None
+
+
+def _non_finite(stats: torch.Tensor, model: TraversabilityModel) -> str | None:
+    """What of a training step is NaN / infinite (the loss, a weight, z), or None.
+
+    ``stats`` holds the step's reduced positive-feature sum, count, loss and trajectory
+    loss. One device sync when everything is finite, which is every step of a sane run.
+    """
+    weights = list(model.decoder.parameters())
+    finite = torch.stack(
+        [torch.isfinite(stats).all(), torch.isfinite(model.z).all()]
+        + [torch.isfinite(p).all() for p in weights]
+    )
+    if bool(finite.all()):
+        return None
+    if not bool(torch.isfinite(stats[-2:]).all()):
+        return f"the loss is {float(stats[-2]):g}"
+    if not bool(finite[0]):
+        return "the decoder's features are NaN / infinite"
+    for name, p in model.decoder.named_parameters():
+        if not bool(torch.isfinite(p).all()):
+            return f"the decoder weight {name} is NaN / infinite after the update"
+    return "the traversability vector z is NaN / infinite"
+
+
+def _diverged(problem: str, step: int, total: int, config: TrainConfig) -> TrainingDivergedError:
+    lr, tau, w = config.optim.lr, config.loss.tau, config.loss.mask_weight
+    hints = []
+    if lr > 1e-2:
+        hints.append(f"--lr {lr:g} is far above the paper's 1e-3")
+    if tau < 1e-2:
+        hints.append(f"--config.loss.tau {tau:g} is far below the paper's 0.05")
+    cause = "; ".join(hints) or (
+        f"the learning rate is too high for this data (--lr {lr:g}; try 10x lower), or "
+        f"check --config.loss.tau ({tau:g}) and --mask-weight ({w:g})"
+    )
+    return TrainingDivergedError(
+        f"training diverged at step {step} of {total}: {problem}. Likely cause: {cause}. "
+        "Nothing of the diverged model was saved; fix the cause and rerun into a new --out",
+        step,
+    )
 
 
 def _read_metrics(path: Path, upto: int) -> list[str]:
@@ -189,6 +264,10 @@ def train(
 ) -> TrainResult:
     """Train (or continue training) a traversability model and write the run folder.
 
+    The run folder is locked for the whole run (rank 0 holds ``out/.lock``; a second run
+    into it fails at once), and refused if it holds files a run does not write
+    (:mod:`vstrong.training.runfolder`).
+
     Args:
         config: the run's configuration (paper defaults).
         logs: log folders (or opened logs) to train on, together.
@@ -196,7 +275,9 @@ def train(
             ``config.yaml``, ``metrics.jsonl``, ``state/`` (resumable checkpoint).
         model: start from this model (few-shot adaptation) instead of a fresh decoder.
         frames: per log (by position in ``logs``), the frame positions to use.
-        resume: continue from ``out/state`` when present and the config matches.
+        resume: continue from ``out/state`` when present (refused unless it was made
+            with the same config and data, see :func:`runfolder.check_resumable`);
+            False starts over, deleting ``out/state`` only if vstrong wrote it.
         progress: show progress bars.
         stop_after: stop (raising StopTraining) after this many steps, right after a
             checkpoint; used to test interruption.
@@ -204,13 +285,46 @@ def train(
 
     Returns:
         A :class:`TrainResult`.
+
+    Raises:
+        ConfigError: a value that makes no sense (``check_can_train``), before any work.
+        NoTrainingDataError: no logs, or no labelled frame in them.
+        TrainingDivergedError: the loss, a decoder weight or z became NaN / infinite; the
+            run stops at that step and saves nothing of it (no model, no checkpoint).
     """
+    # Before any work and before the run folder is claimed: a bad flag must cost neither
+    # a label / feature pass nor leave a run folder behind.
+    check_can_train(config)
+    if not logs:
+        raise NoTrainingDataError("train needs at least one log (--log LOG [LOG ...])")
+    ctx = ctx or init_distributed(config.device)
+    if config.optim.batch_size % ctx.world_size:
+        raise ConfigError(
+            f"--batch-size {config.optim.batch_size} cannot be split evenly over "
+            f"{ctx.world_size} processes; use a multiple of {ctx.world_size}"
+        )
+    with claim_run_folder(Path(out), main=ctx.is_main):
+        # What can be checked of state/ without the data, before the label / feature pass.
+        precheck_state(Path(out) / STATE_DIR, resume, yaml.safe_load(config.to_yaml()))
+        return _train(config, logs, out, model, frames, resume, progress, stop_after, ctx)
+
+
+def _train(
+    config: TrainConfig,
+    logs: Sequence[str | Path | Log],
+    out: str | Path,
+    model: TraversabilityModel | None = None,
+    frames: dict[int, list[int]] | None = None,
+    resume: bool = True,
+    progress: bool = True,
+    stop_after: int | None = None,
+    ctx: DistContext | None = None,
+) -> TrainResult:
+    """:func:`train` itself, run while the run folder is locked."""
     t_start = time.perf_counter()
     out = Path(out)
     ctx = ctx or init_distributed(config.device)
     opened = [lg if isinstance(lg, Log) else Log.open(lg) for lg in logs]
-    if not opened:
-        raise ValueError("train needs at least one log")
     torch.manual_seed(config.seed)
     if model is None:
         model = TraversabilityModel(config.model)
@@ -243,7 +357,7 @@ def train(
         for k, v in p.skipped.items():
             skipped[k] = skipped.get(k, 0) + v
     if not samples:
-        raise ValueError(
+        raise NoTrainingDataError(
             f"no labelled frames to train on (skipped: {skipped or 'none'}); check the logs' "
             "poses and depth with `vstrong labels`"
         )
@@ -258,22 +372,28 @@ def train(
     metrics_path = out / "metrics.jsonl"
     config_text = config.to_yaml()
     start_step = 0
-    if resume and (state_dir / "trainer.safetensors").is_file():
-        saved = (
-            (state_dir / "config.yaml").read_text() if (state_dir / "config.yaml").is_file() else ""
-        )
-        if saved != config_text:
-            raise ValueError(
-                f"{out} holds a run with a different config; "
-                f"use another --out or delete {state_dir}"
+    # What this run trains on, recorded in the state: resuming on other data would give a
+    # model of two data sets that its summary calls one.
+    data = training_data(prepared)
+    run_id = new_run_id()
+    if ctx.is_main:
+        prepare_state(out, resume)
+    ctx.barrier()
+    if resume and (state_dir.exists() or state_dir.is_symlink()):
+        manifest = check_resumable(state_dir, yaml.safe_load(config_text), data)
+        try:
+            restored = load_model(
+                state_dir, encoder_weights=mc.encoder_weights, expect_encoder=mc.encoder
             )
-        restored = load_model(
-            state_dir, encoder_weights=mc.encoder_weights, expect_encoder=mc.encoder
-        )
+        except CheckpointError as e:
+            raise TrainingStateError(
+                f"{e}; rerun with --no-resume to start over, or use another --out"
+            ) from None
         model.decoder.load_state_dict(restored.decoder.state_dict())
         model.z.copy_(restored.z)
         model.z_initialised.copy_(restored.z_initialised)
         start_step = _load_state(state_dir / "trainer.safetensors", optimizer)
+        run_id = str(manifest["run_id"])
     metric_lines = _read_metrics(metrics_path, start_step) if start_step else []
 
     plan: list[tuple[int, list[int]]] = []
@@ -284,12 +404,20 @@ def train(
             plan.append((epoch, b))
     total_steps = len(plan)
 
+    def fill_state(folder: Path, step: int) -> None:
+        save_model(model, folder, config.to_dict())
+        stamp_safetensors(folder / "model.safetensors", run_id, step)
+        atomic_write_bytes(folder / "trainer.safetensors", _state_bytes(optimizer, step, run_id))
+        atomic_write_text(folder / "config.yaml", config_text)
+        write_manifest(folder, run_id, step, data)  # last: it marks the folder complete
+
     def checkpoint(step: int) -> None:
         if ctx.is_main:
-            save_model(model, state_dir, config.to_dict())
-            atomic_write_bytes(state_dir / "trainer.safetensors", _state_bytes(optimizer, step))
-            atomic_write_text(state_dir / "config.yaml", config_text)
+            # Metrics first: lines past the state's step are dropped on resume, while lines
+            # missing up to it would be lost.
             atomic_write_text(metrics_path, "".join(line + "\n" for line in metric_lines))
+            # The whole state as one unit, so its files always belong to one step.
+            write_state(out, lambda folder: fill_state(folder, step))
         ctx.barrier()
 
     if ctx.is_main:
@@ -338,6 +466,12 @@ def train(
                 alpha = min(alpha, (1 + step) / (config.ema_warmup_steps + step))
             model.update_z((stats[:-3] / stats[-3].clamp_min(1))[None], alpha=alpha)
             last_loss = float(stats[-2] / ctx.world_size)
+            # Checked on the all-reduced stats and the (replicated) weights, so every rank
+            # stops at the same step instead of one waiting for the others in a barrier.
+            problem = _non_finite(stats, model)
+        if problem is not None:
+            bar.close()
+            raise _diverged(problem, step + 1, total_steps, config)
         masks = [fl.mask for fl in losses if fl.mask is not None]
         record = {
             "step": step + 1,
@@ -362,6 +496,14 @@ def train(
     bar.close()
     if start_step >= total_steps and ctx.is_main:
         atomic_write_text(metrics_path, "".join(line + "\n" for line in metric_lines))
+    if not bool(model.z_initialised):
+        raise NoTrainingDataError(
+            f"no batch had a trajectory-positive pixel, so the traversability vector z was "
+            f"never set and nothing was saved to {out}; check the logs with `vstrong labels`"
+        )
+    # The step loop stops on the first non-finite value; this guards the resumed and
+    # adapted paths too, so a broken model never reaches model.safetensors.
+    check_model(model, str(out))
     model.decoder.eval()
     n_frames = len(samples)
     result = TrainResult(
@@ -411,13 +553,16 @@ def adapt(
     forest-trail -> desert / grass-hills: AUROC 0.788 / 0.405 keeping z, see the closing
     note of issue 5). ``reset_z=False`` continues the checkpoint's EMA.
     """
-    if not math.isfinite(frames) or frames <= 0:
-        raise ValueError(f"frames must be positive, got {frames}")
+    if isinstance(frames, bool) or not isinstance(frames, int) or frames <= 0:
+        raise ConfigError(f"--frames must be a positive integer, got {frames!r}")
     config = load_run_config(checkpoint)
     config.optim.epochs = epochs
     if lr is not None:
         config.optim.lr = lr
     config.max_frames = frames
+    # Refuse bad --epochs / --lr before the checkpoint's encoder is built; train() checks
+    # again (a broken checkpoint is refused by load_model, divergence by the step loop).
+    check_can_train(config)
     model = load_model(
         Path(checkpoint),
         encoder_weights=config.model.encoder_weights,

@@ -9,12 +9,14 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
+from typing import Any
 
 import torch.nn.functional as F  # noqa: N812 - the usual torch idiom
+from safetensors import SafetensorError
 from torch import Tensor
 
 from vstrong.models.encoders.base import IMAGENET_MEAN, IMAGENET_STD, Encoder, EncoderMeta
-from vstrong.models.errors import EncoderWeightsNotFoundError
+from vstrong.models.errors import EncoderWeightsFormatError, EncoderWeightsNotFoundError
 from vstrong.utils.optional import require
 from vstrong.utils.paths import WEIGHTS_ENV, weights_dir
 
@@ -45,6 +47,35 @@ def weights_folder(name: str, weights: str | Path | None) -> Path:
     return folder
 
 
+SAFETENSORS_FILES = ("model.safetensors", "model.safetensors.index.json")
+PICKLE_SUFFIXES = (".bin", ".pt", ".pth", ".ckpt", ".pkl", ".pickle")
+
+
+def _from_pretrained(cls: Any, name: str, folder: Path) -> Any:
+    """``cls.from_pretrained(folder)`` reading safetensors only.
+
+    Pickled weights (``pytorch_model.bin``) are never opened: unpickling runs code from
+    the file, and torch's weights-only unpickler fails on some of them with a traceback.
+    """
+    if not any((folder / f).is_file() for f in SAFETENSORS_FILES):
+        pickles = sorted(p.name for p in folder.iterdir() if p.suffix in PICKLE_SUFFIXES)
+        found = f" (it has {', '.join(pickles)}: pickled weights)" if pickles else ""
+        raise EncoderWeightsFormatError(
+            f"encoder {name!r}: {folder} holds no model.safetensors{found}; vstrong loads "
+            "only safetensors weights, which cannot run code. Download the hub folder with "
+            f"its model.safetensors (`huggingface-cli download {HUB_IDS.get(name, '<hub id>')}"
+            f" --local-dir {folder}`), or convert the file with transformers' "
+            "save_pretrained(..., safe_serialization=True) where you trust it"
+        )
+    try:
+        return cls.from_pretrained(str(folder), use_safetensors=True)
+    except (OSError, ValueError, SafetensorError) as e:
+        detail = " ".join(str(e).split())  # the CLI prints errors on one line
+        raise EncoderWeightsFormatError(
+            f"encoder {name!r}: the weights in {folder} do not load: {detail}"
+        ) from e
+
+
 def _normalisation(folder: Path) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
     """Mean/std from the folder's ``preprocessor_config.json``, ImageNet's if absent."""
     pre = folder / "preprocessor_config.json"
@@ -73,7 +104,7 @@ class SamEncoder(Encoder):
         folder = weights_folder(name, weights)
         transformers = require("transformers", f"the {name} encoder")
         # .float(): transformers may keep a half-precision checkpoint's dtype
-        sam = transformers.SamModel.from_pretrained(str(folder)).float()
+        sam = _from_pretrained(transformers.SamModel, name, folder).float()
         self.vision = sam.vision_encoder
         cfg = self.vision.config
         self.image_size = int(cfg.image_size)
@@ -116,7 +147,7 @@ class Dinov2Encoder(Encoder):
         # message says what to download.
         folder = weights_folder(name, weights)
         transformers = require("transformers", f"the {name} encoder")
-        self.vit = transformers.Dinov2Model.from_pretrained(str(folder)).float()
+        self.vit = _from_pretrained(transformers.Dinov2Model, name, folder).float()
         cfg = self.vit.config
         self.patch = int(cfg.patch_size)
         mean, std = _normalisation(folder)

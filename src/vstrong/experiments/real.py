@@ -1,0 +1,328 @@
+"""``vstrong experiment real``: every stage measured on real labelled frames.
+
+The synthetic worlds are a test harness; users train on real drives. This experiment
+reads real frames from a folder (their licences keep them out of the repository) and,
+for each frame in the RELLIS-3D example layout (one camera image, its label-id image, the
+LiDAR scan of the same index, ``camera_info.txt``, ``transforms.yaml`` and a KITTI pose
+file with a future path through the frame), reports:
+
+- label quality against the human labels: trajectory-mask and proposer-mask precision /
+  coverage, and the proposer's traversable area over the trajectory's;
+- pixel AUROC / AP of V-STRONG trained on that frame alone (a one-frame log, many epochs),
+  for each mask weight (the paper's mask ablation: w = 0, 0.05, 1);
+- AUROC / AP of models trained elsewhere (``--checkpoints``, e.g. the demo's synthetic
+  model) on the same frame;
+- the trivial reference "lower in the image = more drivable" (row index as the score).
+
+Metrics are computed at the label image's full resolution, sky and void ignored, as the
+RELLIS-3D ontology's default split says (traversable = dirt, grass, asphalt, concrete,
+puddle, mud). Every stage is cached in the output folder, so a rerun only redoes what
+changed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import re
+import shutil
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from vstrong.labels import ensure_labels, label_quality
+from vstrong.logs import Log
+from vstrong.logs.errors import LogError
+from vstrong.logs.imageio import read_label, read_rgb
+from vstrong.training import TrainConfig
+from vstrong.utils.atomic import atomic_write_bytes, atomic_write_text
+from vstrong.utils.errors import UserError
+from vstrong.utils.plain import to_plain
+
+POSE_FILES = ("poses_future_path.txt", "poses.txt")
+
+
+class RealDataError(LogError):
+    """A real-frame folder is not in the expected layout."""
+
+
+@dataclass
+class RealConfig:
+    """What the real-frame experiment measures (defaults: the paper's training settings,
+    with many epochs because the log has one frame)."""
+
+    frames: tuple[str, ...] = ("rellis3d-example",)
+    """Frame folders in the RELLIS-3D example layout, relative to the data folder (or
+    absolute)."""
+    resize: tuple[int, int] = (640, 400)
+    """Log resolution (width, height) the frames are imported at."""
+    horizon_m: float = 20.0
+    """Footprint horizon, metres of future path."""
+    epochs: int = 150
+    """Training epochs over the one-frame log (one step per epoch)."""
+    mask_weights: tuple[float, ...] = (0.0, 0.05, 1.0)
+    """The mask ablation: w/o mask, with mask (paper default), solely mask."""
+    checkpoints: tuple[Path, ...] = ()
+    """Run folders of models trained elsewhere (e.g. ``demo-out/run``) to score as well."""
+    train: TrainConfig = field(default_factory=TrainConfig)
+    """Everything else of training (model, labels, optimiser); epochs, mask weight and the
+    footprint horizon are set from the fields above."""
+
+
+@dataclass
+class FrameFiles:
+    """The files of one real frame in the RELLIS-3D example layout."""
+
+    name: str
+    image: Path
+    label: Path
+    scan: Path
+    poses: Path
+    camera_info: Path
+    transforms: Path
+    index: int
+
+
+def find_frame_files(folder: Path) -> FrameFiles:
+    """The files of a RELLIS-3D example folder (``frameNNNNNN-S_MS.jpg`` + ``.png``,
+    ``NNNNNN.bin``, ``camera_info.txt``, ``transforms.yaml``, a KITTI pose file)."""
+    if not folder.is_dir():
+        raise RealDataError(folder, "real-frame folder does not exist")
+    images = sorted(folder.glob("frame*.jpg")) + sorted(folder.glob("frame*.png"))
+    images = [p for p in images if re.match(r"frame\d+-\d+_\d+\.(jpg|png)$", p.name)]
+    jpgs = [p for p in images if p.suffix == ".jpg"]
+    if not jpgs:
+        raise RealDataError(folder, "no camera image frameNNNNNN-SECONDS_MILLIS.jpg")
+    image = jpgs[0]
+    label = image.with_suffix(".png")
+    index = int(re.match(r"frame(\d+)-", image.name).group(1))  # type: ignore[union-attr]
+    scan = folder / f"{index:06d}.bin"
+    poses = next((folder / n for n in POSE_FILES if (folder / n).is_file()), None)
+    for path, what in (
+        (label, "label-id image"),
+        (scan, "LiDAR scan"),
+        (folder / "camera_info.txt", "camera_info.txt"),
+        (folder / "transforms.yaml", "transforms.yaml"),
+    ):
+        if not path.is_file():
+            raise RealDataError(path, f"{what} is missing")
+    if poses is None:
+        raise RealDataError(folder, f"no pose file ({' or '.join(POSE_FILES)})")
+    return FrameFiles(
+        folder.name,
+        image,
+        label,
+        scan,
+        poses,
+        folder / "camera_info.txt",
+        folder / "transforms.yaml",
+        index,
+    )
+
+
+def import_frame(files: FrameFiles, work: Path, resize: tuple[int, int]) -> Log:
+    """A one-frame vstrong log of ``files`` (built once, reused when present)."""
+    from vstrong.logs.rellis3d import Rellis3DConfig, import_rellis3d
+
+    log_dir = work / "log"
+    if (log_dir / "log.yaml").is_file():
+        return Log.open(log_dir)
+    root = work / "rellis"
+    seq = root / "00000"
+    if root.exists():
+        shutil.rmtree(root)
+    for sub, src in (
+        ("pylon_camera_node", files.image),
+        ("pylon_camera_node_label_id", files.label),
+        ("os1_cloud_node_kitti_bin", files.scan),
+    ):
+        (seq / sub).mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(src, seq / sub / src.name)
+    shutil.copyfile(files.poses, seq / "poses.txt")
+    shutil.copyfile(files.camera_info, seq / "camera_info.txt")
+    shutil.copyfile(files.transforms, seq / "transforms.yaml")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # scans without an image are expected here
+        import_rellis3d(Rellis3DConfig(root=root, resize=resize), log_dir, progress=False)
+    shutil.rmtree(root)
+    return Log.open(log_dir)
+
+
+def row_reference(shape: tuple[int, int]) -> NDArray[np.float64]:
+    """The "lower in the image = more drivable" score: the row index, (H, W)."""
+    h, w = shape
+    return np.broadcast_to(np.arange(h, dtype=np.float64)[:, None], (h, w))
+
+
+def score_metrics(
+    score: NDArray[np.floating], traversability: NDArray[np.integer]
+) -> dict[str, float]:
+    """AUROC / AP of a traversability score (high = drivable) against 1 / 0 / -1 labels."""
+    from vstrong.evaluation.metrics import pixel_metrics
+
+    m = pixel_metrics(np.asarray(score, dtype=np.float64), traversability)
+    return {"auroc": round(float(m.auroc), 4), "ap": round(float(m.ap), 4)}
+
+
+def _train_config(cfg: RealConfig, mask_weight: float) -> TrainConfig:
+    t = cfg.train
+    labels = dataclasses.replace(
+        t.labels,
+        footprint=dataclasses.replace(
+            t.labels.footprint, horizon=cfg.horizon_m, horizon_unit="metres"
+        ),
+    )
+    return dataclasses.replace(
+        t,
+        labels=labels,
+        optim=dataclasses.replace(t.optim, epochs=cfg.epochs),
+        loss=dataclasses.replace(t.loss, mask_weight=mask_weight),
+    )
+
+
+def _model_scores(run: Path, image: NDArray[np.uint8]) -> NDArray[np.float32]:
+    from vstrong.inference.predictor import Predictor
+
+    return Predictor.from_checkpoint(run)(image).score
+
+
+def evaluate_frame(
+    files: FrameFiles, out: Path, cfg: RealConfig, progress: bool = False
+) -> dict[str, Any]:
+    """Every measurement of one real frame; models and the log are cached under ``out``."""
+    from vstrong.training import train
+
+    log = import_frame(files, out, cfg.resize)
+    image = read_rgb(files.image)
+    label_ids = read_label(files.label)
+    trav = log.meta.ontology.traversability(label_ids)
+    result: dict[str, Any] = {
+        "frame": files.name,
+        "image": files.image.name,
+        "size": list(image.shape[1::-1]),
+    }
+
+    label_cfg = _train_config(cfg, cfg.train.loss.mask_weight).labels
+    labels = ensure_labels(log, label_cfg, progress=False)
+    result["label_quality"] = label_quality(log, labels) if len(labels) else None
+    result["reference_rows"] = score_metrics(row_reference(trav.shape), trav)
+
+    scores: dict[str, NDArray[np.float32]] = {}
+    models: dict[str, dict[str, float]] = {}
+    for w in cfg.mask_weights:
+        run = out / f"run-w{w:g}"
+        tc = _train_config(cfg, w)
+        if not (run / "model.safetensors").is_file():
+            train(tc, [log], run, progress=progress)
+        key = f"self-supervised w={w:g}"
+        scores[key] = _model_scores(run, image)
+        models[key] = score_metrics(scores[key], trav)
+    for ck in cfg.checkpoints:
+        key = f"checkpoint {Path(ck).name}"
+        scores[key] = _model_scores(Path(ck), image)
+        models[key] = score_metrics(scores[key], trav)
+    result["models"] = models
+    atomic_write_bytes(out / "scores.png", _picture(image, trav, scores))
+    return result
+
+
+def _picture(
+    image: NDArray[np.uint8], trav: NDArray[np.integer], scores: dict[str, NDArray[np.float32]]
+) -> bytes:
+    """Image, ground truth and each model's score side by side (PNG bytes)."""
+    h = 240
+    w = round(image.shape[1] * h / image.shape[0])
+
+    def tile(rgb: NDArray[np.uint8], title: str) -> NDArray[np.uint8]:
+        t = cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA).copy()
+        cv2.putText(t, title, (6, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (255, 255, 255), 2)
+        return t
+
+    gt = np.zeros((*trav.shape, 3), np.uint8)
+    gt[trav == 1] = (40, 200, 40)
+    gt[trav == 0] = (200, 40, 40)
+    tiles = [tile(image, "image"), tile(gt, "ground truth (green drivable)")]
+    for name, s in scores.items():
+        v = np.clip((np.asarray(s) + 1) * 127.5, 0, 255).astype(np.uint8)
+        rgb = cv2.applyColorMap(v, cv2.COLORMAP_VIRIDIS)[..., ::-1]
+        tiles.append(tile(np.ascontiguousarray(rgb), name))
+    while len(tiles) % 2:
+        tiles.append(np.zeros_like(tiles[0]))
+    grid = np.concatenate([np.concatenate(tiles[i : i + 2], 1) for i in range(0, len(tiles), 2)])
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(grid[..., ::-1]))
+    assert ok
+    return buf.tobytes()
+
+
+def tables_markdown(results: list[dict[str, Any]]) -> str:
+    """The experiment's tables: label quality and AUROC / AP per frame."""
+    lines = [
+        "## Label quality against the human labels",
+        "",
+        "| frame | trajectory precision / coverage | proposer precision / coverage "
+        "| proposer area / trajectory area |",
+        "|---|---|---|---|",
+    ]
+    for r in results:
+        q = r["label_quality"]
+        if q is None:
+            lines.append(f"| {r['frame']} | no labels | | |")
+            continue
+        t, m = q["trajectory_mask"], q["proposer_mask"]
+        mp = "no mask" if m is None else f"{m['precision']} / {m['coverage']}"
+        lines.append(
+            f"| {r['frame']} | {t['precision']} / {t['coverage']} | {mp} | "
+            f"{q['mask_over_traj_area']} |"
+        )
+    lines += [
+        "",
+        "## Pixel AUROC / AP (sky and void ignored)",
+        "",
+        "| frame | what | AUROC | AP |",
+        "|---|---|---|---|",
+    ]
+    for r in results:
+        ref = r["reference_rows"]
+        lines.append(f"| {r['frame']} | reference: row index | {ref['auroc']} | {ref['ap']} |")
+        for name, m in r["models"].items():
+            lines.append(f"| {r['frame']} | {name} | {m['auroc']} | {m['ap']} |")
+    return "\n".join(lines) + "\n"
+
+
+def run_real(
+    data: Path, out: Path, cfg: RealConfig | None = None, progress: bool = True
+) -> dict[str, Any]:
+    """Run the experiment on every frame folder of ``cfg.frames`` under ``data``; writes
+    ``tables.md``, ``results.json`` and, per frame, ``<frame>/scores.png``.
+
+    Raises:
+        RealDataError: a frame folder is missing or incomplete.
+    """
+    cfg = cfg or RealConfig()
+    if not cfg.mask_weights and not cfg.checkpoints:
+        raise UserError("nothing to score: give mask weights or checkpoints")
+    t0 = time.perf_counter()
+    results = []
+    for name in cfg.frames:
+        folder = Path(name) if Path(name).is_absolute() else Path(data) / name
+        files = find_frame_files(folder)
+        if progress:
+            print(
+                f"[real] {files.name}: import, labels, {len(cfg.mask_weights)} trainings",
+                flush=True,
+            )
+        results.append(evaluate_frame(files, Path(out) / files.name, cfg, progress))
+    doc = {
+        "results": results,
+        "config": to_plain(dataclasses.asdict(cfg)),
+        "seconds": round(time.perf_counter() - t0, 1),
+    }
+    atomic_write_text(Path(out) / "results.json", json.dumps(to_plain(doc), indent=2))
+    atomic_write_text(Path(out) / "tables.md", tables_markdown(results))
+    return doc

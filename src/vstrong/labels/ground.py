@@ -1,0 +1,112 @@
+"""Where the driven ground is, seen from one frame: height of every pixel above it, and
+which pixels can be ground at all.
+
+The future poses of the label horizon are where the vehicle's wheels will be, so they lie
+on the ground by construction. A plane fitted to them, in the frame's own vehicle frame,
+is the local driven ground; with the frame's depth, every pixel with a known depth gets
+its height above that plane. Bushes, trunks, people and rocks stand well above it, while
+grass, mud and puddles beside the trail lie on it (measured on a real RELLIS-3D frame:
+traversable pixels 5-95 % heights -0.08 .. 0.16 m, 83 % of non-traversable pixels above
+0.3 m). Mask proposers use this as the boundary a promptable segmenter would find
+visually: a proposal must not climb onto what stands up from the ground, nor reach above
+the horizon, where no camera ray can meet the ground.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from vstrong.geometry import CameraIntrinsics
+from vstrong.geometry.camera import pixel_grid, pixel_rays
+from vstrong.geometry.se3 import se3_inverse
+
+FloatArray = NDArray[np.float64]
+
+# Below this much driven path the plane's slope is not observable: level ground instead.
+MIN_PLANE_EXTENT_M = 2.0
+
+
+@dataclass
+class GroundContext:
+    """Per-pixel ground geometry of one frame, at the image resolution.
+
+    Attributes:
+        height: (H, W) float32 height in metres above the driven-ground plane; NaN where
+            the depth is unknown.
+        below_horizon: (H, W) bool: the pixel's ray points down onto the ground plane
+            (pixels above the horizon can never be ground).
+        plane: (3,) ``(a, b, c)`` of the plane ``z = a + b x + c y`` in the frame's vehicle
+            frame.
+    """
+
+    height: NDArray[np.float32]
+    below_horizon: NDArray[np.bool_]
+    plane: FloatArray
+
+
+def driven_ground_plane(T_world_vehicle: ArrayLike) -> FloatArray:
+    """Plane through the horizon poses, in the vehicle frame of the first one.
+
+    Args:
+        T_world_vehicle: (M, 4, 4) the frame's pose followed by its future poses.
+
+    Returns:
+        (3,) ``(a, b, c)`` with ground height ``z = a + b x + c y``. Fitted by least
+        squares to the pose positions when they span at least ``MIN_PLANE_EXTENT_M``;
+        the lateral slope ``c`` only when the path also turns by that much sideways
+        (a straight path does not constrain it); otherwise level ground ``z = 0``.
+    """
+    T = np.asarray(T_world_vehicle, dtype=np.float64)
+    if T.ndim != 3 or T.shape[1:] != (4, 4) or T.shape[0] < 1:
+        raise ValueError(f"T_world_vehicle must be (M, 4, 4), got {T.shape}")
+    p = (se3_inverse(T[0]) @ T)[:, :3, 3]
+    plane = np.zeros(3)
+    x, y, z = p[:, 0], p[:, 1], p[:, 2]
+    if np.ptp(x) < MIN_PLANE_EXTENT_M or len(p) < 3:
+        return plane
+    if np.ptp(y) >= MIN_PLANE_EXTENT_M:
+        A = np.stack([np.ones_like(x), x, y], axis=1)
+        plane[:] = np.linalg.lstsq(A, z, rcond=None)[0]
+    else:
+        A = np.stack([np.ones_like(x), x], axis=1)
+        plane[:2] = np.linalg.lstsq(A, z, rcond=None)[0]
+    return plane
+
+
+def ground_context(
+    depth: ArrayLike,
+    camera: CameraIntrinsics,
+    T_vehicle_camera: ArrayLike,
+    T_world_vehicle: ArrayLike,
+) -> GroundContext:
+    """Height above the driven ground and the below-horizon mask of one frame.
+
+    Args:
+        depth: (H, W) depth (camera z) in metres, NaN / <= 0 unknown.
+        camera: intrinsics of the (H, W) image.
+        T_vehicle_camera: (4, 4) camera extrinsics.
+        T_world_vehicle: (M, 4, 4) the frame's pose and its future (horizon) poses.
+
+    Returns:
+        :class:`GroundContext`.
+    """
+    d = np.asarray(depth, dtype=np.float64)
+    h, w = d.shape
+    plane = driven_ground_plane(T_world_vehicle)
+    T = np.asarray(T_vehicle_camera, dtype=np.float64)
+    R, t = T[:3, :3], T[:3, 3]
+    rays = pixel_rays(pixel_grid(w, h), camera.K, camera.distortion)  # (H, W, 3), z = 1
+    dirs = rays @ R.T  # ray directions in the vehicle frame
+    # Plane z - b x - c y - a = 0 has the (upward) normal n = (-b, -c, 1).
+    n = np.array([-plane[1], -plane[2], 1.0])
+    below = (dirs @ n) < 0.0
+    with np.errstate(invalid="ignore"):
+        known = np.isfinite(d) & (d > 0)
+    pts = t + dirs * np.where(known, d, np.nan)[..., None]
+    height = pts[..., 2] - plane[0] - plane[1] * pts[..., 0] - plane[2] * pts[..., 1]
+    # The normal distance to the plane: the vertical one divided by |n|.
+    height = height / np.linalg.norm(n)
+    return GroundContext(height.astype(np.float32), below, plane)
