@@ -2,11 +2,13 @@
 
     .venv/bin/python benchmarks/inference_speed.py [--threads 2] [--frames 20] [--compile]
         [--extra-threads 1]
-        [--sizes 320x240,256x192,640x480]
+        [--sizes 320x240,256x192,640x480] [--scales 0,2]
 
 Every variant runs through ``vstrong.inference.Predictor`` (resize, normalise, encoder,
 decoder, upsampling, score, cost, back to numpy) in one process, one after another, so
-the figures are comparable; frames/s is 1 / median frame time. A stage breakdown of the
+the figures are comparable; frames/s is 1 / median frame time. ``--scales`` compares
+decoders over every encoder scale (0, the default: strides 8, 16, 32) and over the two
+finest (2: the encoder then skips its stride-32 stage). A stage breakdown of the
 default configuration follows. The decoder is random-initialised: its speed does not
 depend on the weights.
 
@@ -19,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import dataclasses
 import statistics
 import time
 
@@ -55,6 +58,8 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=20)
     ap.add_argument("--sizes", default="320x240,256x192,640x480",
                     help="model input sizes WxH to compare (the image stays 640x480)")
+    ap.add_argument("--scales", default="0,2",
+                    help="decoder scales to compare (0: every encoder scale, the default)")
     ap.add_argument("--compile", action="store_true", help="also measure torch.compile")
     ap.add_argument("--extra-threads", type=int, default=0,
                     help="also measure the default configuration with this many threads")
@@ -66,31 +71,37 @@ def main() -> None:
     sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes.split(",")]
     print(f"image 640x480 uint8 -> cost 640x480 float32, efficientnet-lite0, "
           f"torch {torch.__version__}, threads={torch.get_num_threads()}")
-    print(f"{'model input':>12} {'layout':>14} {'dtype':>6} {'compile':>8} {'threads':>7} "
-          f"{'ms/frame':>9} {'fps':>6}")
+    scales = [int(v) for v in args.scales.split(",")]
+    print(f"{'model input':>12} {'scales':>6} {'layout':>14} {'dtype':>6} {'compile':>8} "
+          f"{'threads':>7} {'ms/frame':>9} {'fps':>6}")
     variants = []  # (label, predictor)
     default = None
-    for W, H in sizes:
-        model = TraversabilityModel(ModelConfig(input_width=W, input_height=H), encoder=encoder)
+    for (W, H), sc in [(size, sc) for size in sizes for sc in scales]:
+        cfg = ModelConfig(input_width=W, input_height=H)
+        cfg = dataclasses.replace(cfg, decoder=dataclasses.replace(cfg.decoder, scales=sc))
+        model = TraversabilityModel(cfg, encoder=encoder)
         model.update_z(F.normalize(torch.randn(8, model.dim), dim=1))
         nt = args.threads
         combos = [(cl, ac, False, nt) for cl in (False, True) for ac in (False, True)]
-        if args.compile and sizes[0] == (W, H):
+        if sc != scales[0]:  # the other decoders: the default layout only
+            combos = [(True, False, False, nt), (True, True, False, nt)]
+        if args.compile and sizes[0] == (W, H) and sc == scales[0]:
             combos += [(True, False, True, nt), (True, True, True, nt)]
-        if args.extra_threads and sizes[0] == (W, H):
+        if args.extra_threads and sizes[0] == (W, H) and sc == scales[0]:
             combos += [(True, False, False, args.extra_threads),
                        (True, True, False, args.extra_threads)]
         for cl, ac, comp, threads in combos:
             # each predictor gets its own copy: the memory format is set on the module
             m = copy.deepcopy(model)
             pred = Predictor(m, channels_last=cl, autocast=ac, compile=comp)
-            label = (f"{f'{W}x{H}':>12} {'channels_last' if cl else 'contiguous':>14} "
+            label = (f"{f'{W}x{H}':>12} {sc:>6} {'channels_last' if cl else 'contiguous':>14} "
                      f"{'bf16' if ac else 'fp32':>6} {comp!s:>8} {threads:>7}")
             torch.set_num_threads(threads)
             for _ in range(5 if comp else 3):  # warm-up (compile happens here)
                 pred(img)
             variants.append((label, pred, threads))
-            if (W, H) == (320, 240) and cl and not ac and not comp and threads == nt:
+            if ((W, H) == (320, 240) and sc == scales[0] and cl and not ac and not comp
+                    and threads == nt):
                 default = (m, pred)
     # round-robin: one frame of each variant per round, so load from other processes on a
     # shared machine hits all variants alike; the median over rounds is reported

@@ -127,3 +127,27 @@ def test_bound_by_ground_drops_masks_on_obstacles_and_cuts_the_sky():
     # the path beside it is dropped.
     assert kept_scores.tolist() == [1.0, 3.0]
     assert not (kept[1] & (cls == SKY)).any() and (kept[0] == (cls == PATH)).all()
+
+
+def test_footprint_pixels_put_the_plane_back_on_the_ground():
+    # Poses 11 cm above the real ground (an estimated sensor height that is off): the
+    # pose plane floats, the footprint pixels' depth does not.
+    scene = Scene(pitch=0.1)
+    _, T = straight_poses(60, speed=2.0)
+    _, depth, cls = scene.render(T[0])
+    floating = T.copy()
+    floating[:, 2, 3] += 0.11
+    T_vc = scene.T_vehicle_camera.copy()
+    T_vc[2, 3] -= 0.11  # the camera is where it is; the vehicle origin is what moved up
+    ground = np.isin(cls, [PATH, 2])
+    off = ground_context(depth, scene.camera, T_vc, floating)
+    np.testing.assert_allclose(off.height[ground], -0.11, atol=1e-6)
+    footprint = np.zeros_like(ground)
+    footprint[80:, 60:100] = True
+    fixed = ground_context(depth, scene.camera, T_vc, floating, footprint=footprint & ground)
+    np.testing.assert_allclose(fixed.height[ground], 0.0, atol=1e-6)
+    # Too few footprint pixels with depth: the pose plane is kept.
+    few = np.zeros_like(ground)
+    few[100, 70:80] = True
+    kept = ground_context(depth, scene.camera, T_vc, floating, footprint=few)
+    np.testing.assert_allclose(kept.plane, off.plane)

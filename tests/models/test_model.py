@@ -7,6 +7,8 @@ import torch.nn.functional as F  # noqa: N812
 from vstrong.losses import pixel_contrastive_loss
 from vstrong.models import ModelConfig, TraversabilityModel
 
+from .conftest import SMALL
+
 
 def test_config_defaults_are_the_papers():
     cfg = ModelConfig()
@@ -16,11 +18,14 @@ def test_config_defaults_are_the_papers():
     assert ModelConfig.from_dict(cfg.to_dict()) == cfg
     with pytest.raises(ValueError, match="bogus"):
         ModelConfig.from_dict({"bogus": 1})
-    assert cfg.decoder.scales == 2
-    # a model.yaml from before `scales` existed describes a decoder over every scale
+    # every encoder scale by default; a model.yaml from before `scales` existed describes
+    # a decoder over every scale too, and a two-scale one keeps its two
+    assert cfg.decoder.scales == 0
     old = cfg.to_dict()
     del old["decoder"]["scales"]
     assert ModelConfig.from_dict(old).decoder.scales == 0
+    old["decoder"]["scales"] = 2
+    assert ModelConfig.from_dict(old).decoder.scales == 2
 
 
 def test_input_size_must_fit_the_encoder(effnet):
@@ -136,8 +141,12 @@ def test_trainable_state_dict_excludes_the_encoder(small_model):
     assert keys and all(k.startswith("decoder.") or k in ("z", "z_initialised") for k in keys)
 
 
-def test_dense_features_skip_unread_scales_without_changing_the_result(small_model):
-    m = small_model
+def test_dense_features_skip_unread_scales_without_changing_the_result(effnet):
+    from dataclasses import replace
+
+    torch.manual_seed(0)
+    cfg = ModelConfig(**SMALL)
+    m = TraversabilityModel(replace(cfg, decoder=replace(cfg.decoder, scales=2)), encoder=effnet)
     assert m.decoder.used == 2 < len(m.encoder.meta.strides)
     x = torch.randn(1, 3, 64, 96)
     with torch.no_grad():

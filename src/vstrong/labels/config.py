@@ -23,7 +23,7 @@ ClassicalMethod = Literal["superpixels", "grabcut"]
 
 # Bump when the label algorithm changes in a way the config does not capture, so old
 # caches are not reused.
-LABELS_ALGORITHM_VERSION = 2
+LABELS_ALGORITHM_VERSION = 3
 
 
 @dataclass(frozen=True)

@@ -226,7 +226,7 @@ def compute_frame_labels(
     pc = config.proposer
     image = log.load_image(i)
     prompt = traj_pos[: pc.num_prompt_points]
-    ground = (ground_context(depth, cam, log.meta.T_vehicle_camera, T)
+    ground = (ground_context(depth, cam, log.meta.T_vehicle_camera, T, footprint=fp.traj_mask)
               if pc.ground_bounded and has_depth(depth) else None)
     if image_embeddings is not None:
         masks, scores = proposer.propose(image, prompt, prior=fp.traj_mask, ground=ground,  # type: ignore[call-arg]

@@ -76,11 +76,61 @@ def driven_ground_plane(T_world_vehicle: ArrayLike) -> FloatArray:
     return plane
 
 
+def fit_plane(points: ArrayLike, lateral: bool) -> FloatArray:
+    """Least-squares ``(a, b, c)`` of ``z = a + b x + c y`` through (N, 3) points; ``c`` is
+    fitted only when ``lateral`` (else 0)."""
+    p = np.asarray(points, dtype=np.float64)
+    cols = [np.ones(len(p)), p[:, 0]] + ([p[:, 1]] if lateral else [])
+    coef = np.linalg.lstsq(np.stack(cols, axis=1), p[:, 2], rcond=None)[0]
+    return np.concatenate([coef, np.zeros(3 - len(coef))])
+
+
+# Footprint pixels with depth that refine the plane (fewer: the pose plane is kept), and
+# the residual beyond which a footprint point is not ground (a leaf, a depth edge).
+MIN_FOOTPRINT_POINTS = 50
+FOOTPRINT_INLIER_M = 0.15
+
+
+def refine_on_footprint(plane: FloatArray, points: ArrayLike) -> FloatArray:
+    """The driven-ground plane moved onto the surface the camera sees under the footprint.
+
+    The pose plane is only as good as the poses' height: a pose table whose vehicle origin
+    sits a few centimetres off the ground (an estimated sensor height, SLAM drift, a made
+    path) moves every height by as much. The footprint pixels' depth sees the real ground
+    along the path, so the plane is refitted to those points (after moving the pose plane
+    by their median residual, points farther than ``FOOTPRINT_INLIER_M`` from it are left
+    out); the slope is refitted only where the points span ``MIN_PLANE_EXTENT_M``.
+
+    Args:
+        plane: (3,) the pose plane.
+        points: (N, 3) vehicle-frame points of the footprint pixels with known depth.
+    """
+    p = np.asarray(points, dtype=np.float64)
+    p = p[np.all(np.isfinite(p), axis=1)]
+    if len(p) < MIN_FOOTPRINT_POINTS:
+        return plane
+    res = p[:, 2] - plane[0] - plane[1] * p[:, 0] - plane[2] * p[:, 1]
+    inliers = np.abs(res - np.median(res)) <= FOOTPRINT_INLIER_M
+    p = p[inliers]
+    if len(p) < MIN_FOOTPRINT_POINTS:
+        return plane
+    if np.ptp(p[:, 0]) < MIN_PLANE_EXTENT_M:
+        shifted = plane.copy()
+        shifted[0] += float(np.median(res[inliers]))
+        return shifted
+    refined = fit_plane(p, lateral=np.ptp(p[:, 1]) >= MIN_PLANE_EXTENT_M)
+    if np.ptp(p[:, 1]) < MIN_PLANE_EXTENT_M:
+        refined[2] = plane[2]
+        refined[:2] = fit_plane(p - np.outer(p[:, 1] * plane[2], [0, 0, 1]), lateral=False)[:2]
+    return refined
+
+
 def ground_context(
     depth: ArrayLike,
     camera: CameraIntrinsics,
     T_vehicle_camera: ArrayLike,
     T_world_vehicle: ArrayLike,
+    footprint: NDArray[np.bool_] | None = None,
 ) -> GroundContext:
     """Height above the driven ground and the below-horizon mask of one frame.
 
@@ -89,6 +139,8 @@ def ground_context(
         camera: intrinsics of the (H, W) image.
         T_vehicle_camera: (4, 4) camera extrinsics.
         T_world_vehicle: (M, 4, 4) the frame's pose and its future (horizon) poses.
+        footprint: optional (H, W) trajectory mask: the plane is refined onto the surface
+            its pixels see (:func:`refine_on_footprint`).
 
     Returns:
         :class:`GroundContext`.
@@ -100,12 +152,15 @@ def ground_context(
     R, t = T[:3, :3], T[:3, 3]
     rays = pixel_rays(pixel_grid(w, h), camera.K, camera.distortion)  # (H, W, 3), z = 1
     dirs = rays @ R.T  # ray directions in the vehicle frame
-    # Plane z - b x - c y - a = 0 has the (upward) normal n = (-b, -c, 1).
-    n = np.array([-plane[1], -plane[2], 1.0])
-    below = (dirs @ n) < 0.0
     with np.errstate(invalid="ignore"):
         known = np.isfinite(d) & (d > 0)
     pts = t + dirs * np.where(known, d, np.nan)[..., None]
+    if footprint is not None:
+        plane = refine_on_footprint(plane, pts[np.asarray(footprint, dtype=bool) & known])
+    # Plane z - b x - c y - a = 0 has the (upward) normal n = (-b, -c, 1). The camera sits
+    # above the plane, so a ray meets it ahead exactly when it points against n.
+    n = np.array([-plane[1], -plane[2], 1.0])
+    below = (dirs @ n) < 0.0
     height = pts[..., 2] - plane[0] - plane[1] * pts[..., 0] - plane[2] * pts[..., 1]
     # The normal distance to the plane: the vertical one divided by |n|.
     height = height / np.linalg.norm(n)

@@ -25,14 +25,15 @@ class DecoderConfig:
     """Number of 3x3 conv + norm + ReLU layers after the fusion, before the 1x1 projection."""
     head: Literal["conv", "separable"] = "conv"
     """3x3 layers of the head: full convolutions, or depthwise 3x3 + pointwise 1x1."""
-    scales: int = 2
-    """Fuse only the finest this many encoder scales (0: all of them). 2 = strides 8 and 16
-    of EfficientNet-Lite0: the stride-32 map (a receptive field of most of a 320x240 image)
-    let the decoder learn "where in the image" instead of "what it looks like": the far
-    sand and grass, never driven on, scored like obstacles. Measured (issue 5 note): mean
-    AUROC over 3 seeds on 400-frame logs, forest / desert / grass-hills, 0.963 / 0.954 /
-    0.965 with all three scales, 0.961 / 0.966 / 0.984 with two. Single-scale encoders
-    (SAM, DINOv2) are unaffected."""
+    scales: int = 0
+    """Fuse only the finest this many encoder scales (0: all of them, strides 8, 16 and 32
+    of EfficientNet-Lite0). All three, because the stride-32 features are the ones that
+    transfer across a real image: on a real RELLIS-3D frame a linear probe on frozen
+    features scored AUROC 0.755 with strides 8+16 and 0.904 with 8+16+32, and V-STRONG
+    trained on that frame 0.872 -> 0.911 (docs/real-images.md). Two scales (strides 8+16)
+    had been chosen on the synthetic worlds, where the stride-32 context let the decoder
+    learn image position in the desert (docs/model.md); the synthetic biomes stay above
+    in-domain AUROC 0.95 with three. Single-scale encoders (SAM, DINOv2) are unaffected."""
 
 
 def _conv_block(cin: int, cout: int, groups: int, kind: str = "conv") -> nn.Sequential:

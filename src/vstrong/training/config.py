@@ -162,9 +162,14 @@ class TrainConfig:
     """Where label and feature caches go; default: inside each log folder (``<log>/cache``)."""
     checkpoint_every: int = 200
     """Steps between resumable checkpoints (the final one is always written)."""
-    ema_warmup_steps: int = 0
-    """EMA warm-up: step t uses alpha_t = min(alpha, (1 + t) / (warmup + t)) so z can follow
-    the decoder early in short runs; 0 = the paper's constant alpha."""
+    ema_warmup_steps: int = 50
+    """EMA warm-up: step t uses alpha_t = min(alpha, (1 + t) / (warmup + t)) so z follows
+    the decoder while it changes fast; 0 = the paper's constant alpha. With the constant
+    0.999 a run of a few hundred steps keeps most of z's first-batch value, computed by
+    the random initial decoder (0.999^150 = 0.86): on a real RELLIS-3D frame (150 steps)
+    AUROC over seeds 0 / 1 / 2 went 0.911 / 0.904 / 0.803 -> 0.930 / 0.980 / 0.883 with 50
+    (docs/real-images.md). The effective averaging window grows as t / (warmup - 1) and
+    reaches the paper's 1 / (1 - alpha) = 1000 steps after about 50 000 steps."""
     max_frames: int | None = None
     """Use at most this many labelled frames per log, evenly spaced (None: all)."""
 

@@ -570,4 +570,8 @@ def adapt(
     )
     if reset_z:
         model.z_initialised.fill_(False)
+    else:
+        # Continuing the checkpoint's EMA means its constant alpha: a warm-up would let the
+        # first adaptation steps overwrite the z that was asked to be kept.
+        config.ema_warmup_steps = 0
     return train(config, [log], out, model=model, resume=True, progress=progress)
