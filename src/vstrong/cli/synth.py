@@ -13,7 +13,9 @@ from vstrong.sim import SimConfig, synthesize
 
 def synth(
     out: Path,
-    config: Annotated[SimConfig, tyro.conf.OmitArgPrefixes] = SimConfig(),  # noqa: B008 - frozen
+    # name="" (not OmitArgPrefixes) keeps the nested randomisation flags prefixed:
+    # --frames, --seed ..., but --randomisation.overcast, not a bare --overcast.
+    config: Annotated[SimConfig, tyro.conf.arg(name="")] = SimConfig(),  # noqa: B008 - frozen
     overwrite: bool = False,
     progress: bool = True,
 ) -> int:

@@ -13,6 +13,20 @@ from vstrong.evaluation.evaluate import EvalConfig, evaluate
 from vstrong.training import TrainConfig, train
 
 
+def _demo_train_config() -> TrainConfig:
+    """The paper's training defaults with a three-scale decoder (strides 8, 16 and 32).
+
+    The demo model is what a user starts from before the first real drive, and the
+    stride-32 context is what carries over from the simulator to a real camera: on a real
+    RELLIS-3D frame (docs/training.md, "From synthetic to real") the forest-trail demo
+    model scored pixel AUROC 0.63 with two scales and 0.81 with three (seed 0), while
+    in-domain AUROC stayed above 0.98. Not the DecoderConfig default: on grass-hills the
+    third scale cost in-domain AUROC (docs/model.md)."""
+    config = TrainConfig()
+    config.model.decoder.scales = 3
+    return config
+
+
 @dataclass
 class DemoConfig:
     """Sizes of the demo (defaults finish in a few minutes on 2 cores)."""
@@ -25,7 +39,11 @@ class DemoConfig:
     height: int = 240
     seed: int = 0
     """Train log seed; the validation log uses seed + 1 (a different world)."""
-    train: TrainConfig = field(default_factory=TrainConfig)
+    ego_hood: bool = False
+    """Render the own bonnet in the synthetic logs. Off: most real cameras see no bonnet,
+    and a model that never saw the ground at the bottom of the image transferred worse
+    (real-frame AUROC 0.70 with the hood, 0.81 without; docs/training.md)."""
+    train: TrainConfig = field(default_factory=_demo_train_config)
     eval: EvalConfig = field(default_factory=EvalConfig)
 
 
@@ -61,6 +79,7 @@ def run_demo(
                     seed=seed,
                     width=config.width,
                     height=config.height,
+                    ego_hood=config.ego_hood,
                 ),
                 path,
                 overwrite=True,

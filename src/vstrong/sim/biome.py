@@ -88,6 +88,14 @@ class TrailSpec:
     curviness: float = 0.03
     """Standard deviation of the curvature, 1/m (larger = twistier)."""
     layer: GroundLayer | None = None
+    puddles: float = 0.0
+    """Fraction of the trail under standing water that mirrors the sky (still the
+    trail's class: a vehicle drives through puddles)."""
+    overgrown: float = 0.0
+    """Fraction of the trail in patches where the base ground (grass) grows over it."""
+    two_track: float = 0.0
+    """> 0: the trail is two wheel ruts of this half-width (metres) with the base ground
+    between and beside them, as on a farm track. 0: bare across its width."""
 
 
 @dataclass(frozen=True)
@@ -347,9 +355,20 @@ def parse_biome(doc: Any, source: str) -> BiomeSpec:
             edge_noise=tr.number("edge_noise", default=0.25, lo=0.0, hi=1.0),
             curviness=tr.number("curviness", default=0.03, lo=0.0, hi=0.15),
             layer=_layer_from_material(mat_reader),
+            puddles=tr.number("puddles", default=0.0, lo=0.0, hi=0.8),
+            overgrown=tr.number("overgrown", default=0.0, lo=0.0, hi=0.8),
+            two_track=tr.number("two_track", default=0.0, lo=0.0, hi=1.0),
         )
     else:
-        for k in ("width", "edge_noise", "curviness", "material"):
+        for k in (
+            "width",
+            "edge_noise",
+            "curviness",
+            "material",
+            "puddles",
+            "overgrown",
+            "two_track",
+        ):
             tr.get(k, None)
     tr.finish()
     objects = tuple(_object(o) for o in r.items("objects"))

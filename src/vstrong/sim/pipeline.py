@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import os
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Literal
 
@@ -19,6 +19,14 @@ from vstrong.sim import textures
 from vstrong.sim.biome import BiomeSpec, load_biome
 from vstrong.sim.classes import SIM_ONTOLOGY
 from vstrong.sim.drive import vehicle_poses
+from vstrong.sim.randomise import (
+    Randomisation,
+    camera_look,
+    camera_response,
+    frame_rng,
+    randomise_biome,
+    segment_of,
+)
 from vstrong.sim.raster import Backend
 from vstrong.sim.render import Renderer, camera_mount, default_intrinsics
 from vstrong.sim.world import World, generate_world
@@ -79,6 +87,9 @@ class SimConfig:
     """RGB file format: png (lossless) or jpg (quality 95: smaller, faster to write)."""
     workers: int = 2
     """Render threads (the output does not depend on it)."""
+    randomisation: Randomisation = field(default_factory=Randomisation)
+    """Domain randomisation of the world's look and the camera (seeded by ``seed``; see
+    docs/biomes.md). ``--randomisation.no-enabled`` renders the biome exactly as written."""
 
     def check(self) -> None:
         """Raise ValueError with a readable message for out-of-range values."""
@@ -122,6 +133,7 @@ class SimConfig:
             raise ValueError(f"workers must be >= 1, got {self.workers}")
         if self.preview_frames < 0:
             raise ValueError(f"preview_frames must be >= 0, got {self.preview_frames}")
+        self.randomisation.check()
         drive = self.speed * (self.duration + self.future_s)
         if drive > MAX_DRIVE_M:
             raise ValueError(
@@ -158,7 +170,7 @@ class Simulation:
 def build_simulation(config: SimConfig) -> Simulation:
     """Load the biome, generate the world and the drive (no rendering yet)."""
     config.check()
-    spec = load_biome(config.biome)
+    spec = randomise_biome(load_biome(config.biome), config.seed, config.randomisation)
     vehicle = VehicleGeometry()
     frame_times = np.arange(config.frames) / config.frame_rate
     t_end = config.duration + config.future_s
@@ -187,6 +199,7 @@ def build_simulation(config: SimConfig) -> Simulation:
         backend=config.backend,
         image_noise=config.image_noise,
         noise_seed=config.seed,
+        patch_tint=config.randomisation.patch_tint if config.randomisation.enabled else 0.0,
     )
     return Simulation(config, spec, world, renderer, vehicle, pose_times, poses, frame_times)
 
@@ -299,8 +312,22 @@ def write_log(
             name
         )  # sky and ground-edge textures too: build caches before threads
 
+    rand = config.randomisation
+    base_spec = load_biome(config.biome) if rand.enabled else sim.spec
+
     def frame(i: int) -> tuple[NDArray[np.uint8], NDArray[np.float32], NDArray[np.uint8]]:
-        r = sim.renderer.render(sim.frame_pose(i), frame_seed=config.seed * 1_000_003 + i)
+        seg = segment_of(i, rand)
+        look = (
+            sim.renderer.look(randomise_biome(base_spec, config.seed, rand, seg))
+            if rand.enabled and seg > 0
+            else None
+        )
+        r = sim.renderer.render(
+            sim.frame_pose(i), frame_seed=config.seed * 1_000_003 + i, look=look
+        )
+        rgb = camera_response(
+            r.rgb, camera_look(config.seed, rand, seg), frame_rng(config.seed, i), rand
+        )
         depth = r.depth
         if config.depth_noise_px > 0 or config.depth_dropout > 0:
             rng = np.random.default_rng(np.random.SeedSequence([config.seed, 0xD3, i]))
@@ -312,7 +339,7 @@ def write_log(
                 config.depth_noise_px,
                 config.depth_dropout,
             )
-        return r.rgb, depth, r.label
+        return rgb, depth, r.label
 
     workers = max(1, min(config.workers, config.frames))
     with (

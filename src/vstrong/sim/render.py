@@ -15,7 +15,7 @@ from numpy.typing import NDArray
 from vstrong.geometry import CameraIntrinsics, make_se3, se3_inverse
 from vstrong.logs import VehicleGeometry
 from vstrong.sim import textures
-from vstrong.sim.biome import Material
+from vstrong.sim.biome import BiomeSpec, Material
 from vstrong.sim.classes import EGO, SKY
 from vstrong.sim.raster import Backend, clip_near, rasterise
 from vstrong.sim.world import CHUNK, World
@@ -23,6 +23,8 @@ from vstrong.sim.world import CHUNK, World
 FloatArray = NDArray[np.float64]
 NEAR = 0.05
 SHADE_BLOCK = 16384  # pixels shaded at once
+PUDDLE_TILE = 14.0  # metres per tile of the puddle field: puddles of a few metres
+PATCH_TILE = 23.0  # metres per tile of the ground's colour variation
 HOOD_MATERIAL = Material(
     color=(38, 44, 40), color2=(58, 64, 60), texture="smooth", texture_scale=3.0, contrast=0.3
 )
@@ -99,6 +101,27 @@ class RenderOutput:
     """(H, W) class ids (classes.SIM_ONTOLOGY)."""
 
 
+@dataclass(frozen=True)
+class Look:
+    """Everything about a frame's appearance that is not geometry: light, sky, haze,
+    material colours and puddles (built by :meth:`Renderer.look` from a biome spec of the
+    same world, so domain randomisation can vary it from frame to frame)."""
+
+    spec: BiomeSpec
+    sun_lin: NDArray[np.float32]
+    ambient_lin: NDArray[np.float32]
+    haze_lin: NDArray[np.float32]
+    mat_lin: tuple[tuple[NDArray[np.float32], NDArray[np.float32]], ...]
+    puddle_threshold: float
+    """Puddle-field value above which the trail is under water (inf: no puddles)."""
+    shadow_scale: float
+    """This look's shadow strength relative to the one baked into the world's shadows."""
+    overgrown_threshold: float = float("inf")
+    """Overgrowth-field value above which the trail shows the base ground."""
+    two_track: float = 0.0
+    """Rut half-width of a two-track trail, metres (0: none)."""
+
+
 class Renderer:
     """Renders a :class:`World` through a camera rigidly mounted on the vehicle."""
 
@@ -112,6 +135,7 @@ class Renderer:
         backend: Backend = "auto",
         image_noise: float = 2.0,
         noise_seed: int = 0,
+        patch_tint: float = 0.0,
     ) -> None:
         if camera.has_distortion:
             raise ValueError("the simulator renders distortion-free pinhole images")
@@ -177,26 +201,52 @@ class Renderer:
         self.planes = planes / np.linalg.norm(planes, axis=1, keepdims=True)
         li_ = spec.lighting
         el, az = np.radians(li_.sun_elevation), np.radians(li_.sun_azimuth)
+        # The sun's direction is the world's (its shadows are baked into the ground).
         self.sun = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
-        self.sun_lin = (_lin(li_.sun_color) * li_.sun_intensity).astype(np.float32)
-        self.ambient_lin = (
-            li_.ambient
-            * (0.5 * _lin(li_.sky_zenith) + 0.5 * _lin(li_.sky_horizon))
-            / max(float(np.mean(0.5 * _lin(li_.sky_zenith) + 0.5 * _lin(li_.sky_horizon))), 1e-6)
-        )
-        self.haze_lin = _lin(spec.haze.color).astype(np.float32)
-        self.ambient_lin = self.ambient_lin.astype(np.float32)
         self.materials = (*world.materials, HOOD_MATERIAL)
-        self._mat_lin = [
-            (_lin(m.color).astype(np.float32), _lin(m.color2).astype(np.float32))
-            for m in self.materials
-        ]
         self.hood_material = len(self.materials) - 1
+        self.patch_tint = float(patch_tint)
+        self.rut_offset = 0.5 * vehicle.track_width  # the trail driver keeps near the centre
+        self.trail_layer = len(world.ground_layers) - 1 if spec.trail.present else -1
+        self.default_look = self.look(spec)
         rng = np.random.default_rng(np.random.SeedSequence([noise_seed, 0x1A6E]))
         self.noise_field = (
             np.rint(rng.normal(0, image_noise, (H + 32, W + 32, 3))).astype(np.int16)
             if image_noise > 0
             else None
+        )
+
+    def look(self, spec: BiomeSpec) -> Look:
+        """The appearance of ``spec``, which must be this world's spec or a re-coloured
+        copy of it (same ground layers and object kinds: only colours and light differ)."""
+        li_ = spec.lighting
+        sky = 0.5 * _lin(li_.sky_zenith) + 0.5 * _lin(li_.sky_horizon)
+        mats = [g.material for g in spec.ground[: len(self.world.ground_layers)]]
+        if spec.trail.present and spec.trail.layer is not None:
+            mats = [*mats[: len(self.world.ground_layers) - 1], spec.trail.layer.material]
+        for o in spec.objects:
+            mats += [o.material] + ([o.trunk] if o.trunk is not None else [])
+        mats.append(HOOD_MATERIAL)
+        if len(mats) != len(self.materials):
+            raise ValueError("a look's spec must have the world's ground layers and objects")
+        # The puddle field is ~N(0.5, 0.18) (textures._normalise): this threshold puts the
+        # asked-for fraction of the trail under water.
+        from scipy.special import ndtri
+
+        p, og = spec.trail.puddles, spec.trail.overgrown
+        baked = self.world.spec.lighting.shadow_strength
+        return Look(
+            spec=spec,
+            sun_lin=(_lin(li_.sun_color) * li_.sun_intensity).astype(np.float32),
+            ambient_lin=(li_.ambient * sky / max(float(np.mean(sky)), 1e-6)).astype(np.float32),
+            haze_lin=_lin(spec.haze.color).astype(np.float32),
+            mat_lin=tuple(
+                (_lin(m.color).astype(np.float32), _lin(m.color2).astype(np.float32)) for m in mats
+            ),
+            puddle_threshold=float(0.5 + 0.18 * ndtri(1.0 - p)) if p > 0 else float("inf"),
+            shadow_scale=li_.shadow_strength / baked if baked > 0 else 1.0,
+            overgrown_threshold=float(0.5 + 0.18 * ndtri(1.0 - og)) if og > 0 else float("inf"),
+            two_track=spec.trail.two_track if spec.trail.present else 0.0,
         )
 
     # -- geometry ----------------------------------------------------------------------
@@ -258,6 +308,7 @@ class Renderer:
         st: NDArray[np.float32],
         texels: NDArray[np.float32],
         macro_too: NDArray[np.bool_],
+        look: Look,
     ) -> NDArray[np.float32]:
         """Linear albedo (N, 3) of points with material ids (N,) and tile coordinates in
         metres (N, 2); ``macro_too`` (N,) adds a second, larger sample (for the ground)."""
@@ -281,15 +332,19 @@ class Renderer:
                 )
                 k[mac] = 0.7 * k[mac] + 0.5 * (macro - 0.5)
             k = np.clip(0.5 + M.contrast * k, 0.0, 1.0)
-            c1, c2 = self._mat_lin[m]
+            c1, c2 = look.mat_lin[m]
             out[sel] = (c1[None] + (c2 - c1)[None] * k[:, None]) * (0.75 + 0.5 * k)[:, None]
         return out
 
-    def render(self, T_world_vehicle: FloatArray, frame_seed: int = 0) -> RenderOutput:
-        """Render one frame at vehicle pose T_world_vehicle (4, 4).
+    def render(
+        self, T_world_vehicle: FloatArray, frame_seed: int = 0, look: Look | None = None
+    ) -> RenderOutput:
+        """Render one frame at vehicle pose T_world_vehicle (4, 4), in ``look`` (default:
+        the world's spec as it is).
 
         Thread-safe: reads the renderer's state only (frames can render in parallel)."""
-        spec = self.world.spec
+        look = self.default_look if look is None else look
+        spec = look.spec
         T_wc = np.asarray(T_world_vehicle, dtype=np.float64) @ self.T_vehicle_camera
         wbuf, src, oidx, n_ter, n_obj = self.rasterise(T_wc)
         H, W = wbuf.shape
@@ -311,12 +366,14 @@ class Renderer:
         # more than anything else at 640x480 (elementwise, so the result is the same).
         for b0 in range(0, len(surf_all), SHADE_BLOCK):
             surf = surf_all[b0 : b0 + SHADE_BLOCK]
-            colour[surf], label[surf] = self._shade(surf, flat_src, zf, T_wc, oidx, n_ter, n_obj)
+            colour[surf], label[surf] = self._shade(
+                surf, flat_src, zf, T_wc, oidx, n_ter, n_obj, look
+            )
         # Sky.
         sky = np.nonzero(flat_src < 0)[0]
         d = _xform(np.take(rays, sky, axis=0), Rwc)
         d /= np.linalg.norm(d, axis=1, keepdims=True)
-        colour[sky] = self._sky(d)
+        colour[sky] = self._sky(d, look)
         q = np.clip((colour * np.float32(4095.0)).astype(np.int32), 0, 4095)
         rgb = np.take(_SRGB_LUT, q).reshape(H, W, 3)
         if self.noise_field is not None:
@@ -336,9 +393,10 @@ class Renderer:
         oidx: NDArray[np.int64],
         n_ter: int,
         n_obj: int,
+        look: Look,
     ) -> tuple[NDArray[np.float32], NDArray[np.uint8]]:
         """Linear colour (N, 3) and class (N,) of the surface pixels ``surf`` (flat indices)."""
-        world, cam, spec = self.world, self.camera, self.world.spec
+        world, cam, spec = self.world, self.camera, look.spec
         rays = self.rays.reshape(-1, 3)
         Rwc, twc = T_wc[:3, :3], T_wc[:3, 3]
         rays_s = np.take(rays, surf, axis=0)
@@ -358,8 +416,12 @@ class Renderer:
         tp = np.nonzero(kind == 0)[0]
         xy = p_w[tp, :2]
         layer, shadow[tp], n_w[tp] = world.ground_sample(xy)
+        if look.shadow_scale != 1.0:
+            shadow[tp] = 1.0 - np.minimum(look.shadow_scale * (1.0 - shadow[tp]), 1.0)
         cls[tp] = world.layer_class[layer]
         mat[tp] = world.layer_material[layer]
+        if self.trail_layer >= 0 and (look.two_track > 0 or np.isfinite(look.overgrown_threshold)):
+            self._grassy_trail(mat, tp, xy, layer, look)
         st[tp] = xy
         # Objects: per-triangle attributes.
         op = np.nonzero(kind == 1)[0]
@@ -389,25 +451,100 @@ class Renderer:
             np.abs(n_cam[:, 0] * rays_s[:, 0] + n_cam[:, 1] * rays_s[:, 1] + n_cam[:, 2]) * inv_norm
         )
         texels = (z_s / cam.fx).astype(np.float32) / np.maximum(cos_view, np.float32(0.2))
-        albedo = self._albedo(mat, st, texels, kind == 0)
+        if self.patch_tint > 0 and tp.size:
+            # Low-frequency colour drift over the ground (wetter, drier, greener patches),
+            # so no ground class has one exact colour.
+            one = np.ones(tp.size, np.float32)
+            a = np.float32(2.0 * self.patch_tint)
+            v1 = textures.sample("smooth", xy[:, 0] / PATCH_TILE, xy[:, 1] / PATCH_TILE, one)
+            v2 = textures.sample(
+                "smooth", xy[:, 1] / PATCH_TILE + 0.41, 0.63 - xy[:, 0] / PATCH_TILE, one
+            )
+            bright = a * (v1 - np.float32(0.5))
+            warm = a * (v2 - np.float32(0.5))
+            tint[tp] *= np.exp(
+                np.stack([bright + warm, bright + 0.2 * warm, bright - warm], 1)
+            ).astype(np.float32)
+        albedo = self._albedo(mat, st, texels, kind == 0, look)
         albedo *= tint
         ndl = n_w @ self.sun.astype(np.float32)
         soft = (cls == 10) | (cls == 12)  # foliage scatters light: wrap lighting
         diffuse = np.where(soft, np.clip((ndl + 0.35) / 1.35, 0, 1), np.clip(ndl, 0, 1)) * shadow
         sky_fac = 0.55 + 0.45 * np.clip(n_w[:, 2], -1, 1)
-        light = diffuse[:, None] * self.sun_lin[None] + sky_fac[:, None] * self.ambient_lin[None]
+        light = diffuse[:, None] * look.sun_lin[None] + sky_fac[:, None] * look.ambient_lin[None]
         c = albedo * light
+        if np.isfinite(look.puddle_threshold) and tp.size:
+            self._puddles(c, tp, xy, layer, rays_s[tp], Rwc, look)
         if hp.size:  # a faint sky reflection on the paint
-            c[hp] += 0.08 * self.haze_lin[None]
+            c[hp] += 0.08 * look.haze_lin[None]
         fog = (1.0 - np.exp(-(z_s / inv_norm) / spec.haze.distance)).astype(np.float32)[:, None]
-        c += (self.haze_lin[None] - c) * fog
+        c += (look.haze_lin[None] - c) * fog
         return c, cls.astype(np.uint8)
 
-    def _sky(self, d: FloatArray) -> FloatArray:
-        li = self.world.spec.lighting
+    def _grassy_trail(
+        self,
+        mat: NDArray[np.int64],
+        tp: NDArray[np.int64],
+        xy: FloatArray,
+        layer: NDArray[np.int64],
+        look: Look,
+    ) -> None:
+        """The base ground's material (grass) on parts of the trail (in place on ``mat``):
+        overgrown patches and, on a two-track, everywhere but the wheel ruts. The class
+        stays the trail's: the vehicle drives there, so grass too is seen as driven on."""
+        on = np.nonzero(layer == self.trail_layer)[0]
+        if not on.size:
+            return
+        pts = xy[on]
+        grass = np.zeros(on.size, bool)
+        if np.isfinite(look.overgrown_threshold):
+            one = np.ones(on.size, np.float32)
+            f = textures.sample("smooth", 0.71 - pts[:, 1] / 19.0, pts[:, 0] / 19.0, one)
+            grass |= f > look.overgrown_threshold
+        if look.two_track > 0:
+            off = self.world.trail_offset(pts)
+            grass |= np.abs(np.abs(off) - self.rut_offset) > look.two_track
+        mat[tp[on[grass]]] = self.world.layer_material[0]
+
+    def _puddles(
+        self,
+        c: NDArray[np.float32],
+        tp: NDArray[np.int64],
+        xy: FloatArray,
+        layer: NDArray[np.int64],
+        rays_s: FloatArray,
+        Rwc: FloatArray,
+        look: Look,
+    ) -> None:
+        """Standing water on the trail pixels ``tp`` (in place on ``c``; ``xy``, ``layer``
+        and ``rays_s`` are per terrain pixel): flat, muddy, and mirroring the
+        sky, more so at grazing angles (Fresnel); a dark rim of wet mud around it."""
+        on = layer == self.trail_layer
+        if not on.any():
+            return
+        one = np.ones(len(xy), np.float32)
+        f = textures.sample("smooth", xy[:, 0] / PUDDLE_TILE, xy[:, 1] / PUDDLE_TILE, one)
+        f = f + 0.25 * (textures.sample("dirt", xy[:, 0] / 2.3, xy[:, 1] / 2.3, one) - 0.5)
+        wet = on & (f > look.puddle_threshold)
+        rim = on & ~wet & (f > look.puddle_threshold - 0.04)
+        if rim.any():
+            c[tp[rim]] *= np.float32(0.55)
+        if not wet.any():
+            return
+        idx = tp[wet]
+        d = _xform(rays_s[wet], Rwc)
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        cos = np.clip(-d[:, 2], 0.0, 1.0)
+        d[:, 2] = np.abs(d[:, 2])  # the mirror image of the view ray in flat water
+        k = np.clip(0.45 + 0.55 * (1.0 - cos) ** 2, 0.0, 0.95).astype(np.float32)[:, None]
+        refl = self._sky(d, look).astype(np.float32)
+        c[idx] = (1.0 - k) * np.float32(0.3) * c[idx] + k * refl
+
+    def _sky(self, d: FloatArray, look: Look) -> FloatArray:
+        li = look.spec.lighting
         e = np.clip(d[:, 2], 0.0, 1.0)
         t = np.sqrt(e)[:, None]
-        c = self.haze_lin[None] * (1 - t) + _lin(li.sky_zenith)[None] * t
+        c = look.haze_lin[None] * (1 - t) + _lin(li.sky_zenith)[None] * t
         c = 0.6 * c + 0.4 * (_lin(li.sky_horizon)[None] * (1 - t) + _lin(li.sky_zenith)[None] * t)
         if li.clouds > 0:
             k = 0.35 / (d[:, 2] + 0.08)
@@ -417,7 +554,7 @@ class Renderer:
             cloud = 0.85 * _lin(li.sun_color)[None] * (0.8 + 0.4 * n[:, None])
             c = c * (1 - cover[:, None]) + cloud * cover[:, None]
         glow = np.exp((d @ self.sun - 1.0) * 60.0)
-        return c + 0.4 * glow[:, None] * self.sun_lin[None]
+        return c + 0.4 * glow[:, None] * look.sun_lin[None]
 
     def ego_mask(self) -> NDArray[np.bool_]:
         """(H, W) True on pixels of the own vehicle (the hood alone, rasterised)."""

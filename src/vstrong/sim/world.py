@@ -221,6 +221,13 @@ class World:
         nz = np.sqrt(np.clip(1.0 - (nxy * nxy).sum(1), 0.01, 1.0))
         return layer, g[:, L].astype(np.float64), np.concatenate([nxy, nz[:, None]], 1)
 
+    def trail_offset(self, xy: FloatArray) -> FloatArray:
+        """Approximate lateral distance (N,) of world points (N, 2) from the trail's centre
+        line, metres (the trail field without its edge noise); needs a trail."""
+        L = self.ground_fields.shape[0]
+        g = bilinear_rows(self.ground_stack, self.ground_grid.world_to_continuous(xy))
+        return 0.5 * self.spec.trail.width - g[:, L - 1].astype(np.float64)
+
 
 # -- meshes ----------------------------------------------------------------------------
 @lru_cache(maxsize=1)
