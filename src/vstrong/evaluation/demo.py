@@ -25,6 +25,15 @@ class DemoConfig:
     height: int = 240
     seed: int = 0
     """Train log seed; the validation log uses seed + 1 (a different world)."""
+    ego_hood: bool = False
+    """Render the own bonnet in the synthetic logs. Off: most real cameras see no bonnet,
+    and a model that never saw the ground at the bottom of the image transferred worse
+    (real-frame AUROC 0.70 with the hood, 0.81 without; docs/training.md)."""
+    randomise_train: bool = True
+    """Domain-randomise the training log's look (``SimConfig.randomisation``; the held-out
+    log is the biome as written): the demo model is what a user starts from before the
+    first real drive, and without it the forest-trail model ranked a real RELLIS-3D frame
+    worse than chance (AUROC 0.35; docs/real-images.md)."""
     train: TrainConfig = field(default_factory=TrainConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
 
@@ -39,6 +48,7 @@ def run_demo(
     interrupted run already finished.
     """
     from vstrong.sim import SimConfig, synthesize
+    from vstrong.sim.randomise import Randomisation
 
     config = config or DemoConfig()
     out = Path(out)
@@ -61,6 +71,8 @@ def run_demo(
                     seed=seed,
                     width=config.width,
                     height=config.height,
+                    ego_hood=config.ego_hood,
+                    randomisation=Randomisation(enabled=config.randomise_train and name == "train"),
                 ),
                 path,
                 overwrite=True,
