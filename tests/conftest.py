@@ -8,9 +8,15 @@ import os
 # As in the CLI (vstrong.cli.main): passive OpenMP waiting, before torch is imported.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
+import tempfile
 from pathlib import Path
 
 import pytest
+
+# Content hashes of weights are remembered under $XDG_CACHE_HOME; tests (and the CLI
+# subprocesses they start, which inherit the environment) must not write into the user's
+# home cache.
+os.environ["XDG_CACHE_HOME"] = tempfile.mkdtemp(prefix="vstrong-tests-xdg-")
 
 
 def make_sim_log(

@@ -184,8 +184,12 @@ def test_ddp_two_gloo_processes_equal_one_process(cached_log, tmp_path):
         start_method="spawn",
     )
     a, b = weights(single), weights(ddp)
+    # Equal up to float rounding: one process sums the batch's gradients in one pass, two
+    # processes all-reduce their halves, and Adam's 1 / sqrt(v) scales the last-bit
+    # difference of a weight whose gradient is nearly zero (seen: one of 3584 stride-16
+    # lateral weights 3e-6 apart after 8 steps).
     for k in a:
-        torch.testing.assert_close(a[k], b[k], rtol=1e-5, atol=1e-6, msg=k)
+        torch.testing.assert_close(a[k], b[k], rtol=1e-5, atol=1e-5, msg=k)
 
 
 def test_update_z_alpha_override_and_warmup_config(cached_log, tmp_path):

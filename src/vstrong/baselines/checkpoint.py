@@ -34,6 +34,7 @@ from vstrong.models.errors import CheckpointError
 from vstrong.models.model import ModelConfig
 from vstrong.training.config import build_dataclass
 from vstrong.utils.atomic import atomic_write_bytes, atomic_write_text
+from vstrong.utils.errors import ConfigError
 
 METHODS: tuple[str, ...] = ("vstrong", "schmid", "seo")
 FORMAT_VERSION = "1"
@@ -176,9 +177,11 @@ def load_checkpoint(folder: Path, encoder_weights: str | Path | None = None) -> 
     doc = _read_yaml(folder)
     cpath, wpath = folder / CONFIG_FILE, folder / WEIGHTS_FILE
     try:
-        mc = ModelConfig.from_dict(doc["model"])
+        mc = ModelConfig.from_dict(doc["model"], source=cpath, key="model")
         cls_cfg = SchmidConfig if method == "schmid" else SeoConfig
         mcfg = build_dataclass(cls_cfg, doc.get("baseline") or {})
+    except ConfigError:
+        raise  # already names the file and the dotted key
     except (ValueError, TypeError) as e:
         raise CheckpointError(f"checkpoint config {cpath} is corrupt: {e}") from e
     tensors, meta = _weights(wpath)

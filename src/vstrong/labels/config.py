@@ -115,12 +115,15 @@ class SamplingConfig:
     """Positives inside the selected mask proposal."""
     mask_negatives: int = 1024
     """Negatives outside the selected mask proposal (and outside the trajectory mask)."""
-    traj_negatives_outside_mask: bool = True
-    """On frames with an accepted mask, draw the trajectory negatives outside the mask too:
-    the mask says its region looks like the driven ground, so pushing it away from the
-    trajectory contradicts the mask term (with w = 0.05 the trajectory term dominates and
-    the model learns "the footprint" instead of "ground like the footprint"). Off: the
-    paper's negatives anywhere outside the footprint."""
+    traj_negatives_outside_mask: bool = False
+    """On frames with an accepted mask, draw the trajectory negatives outside the mask too.
+    The mask says its region looks like the driven ground, and with w = 0.05 the trajectory
+    term pushes exactly that region away from the trajectory: on the real RELLIS-3D frame
+    this option lifts AUROC from about 0.7 to 0.96 (docs/real-images.md). Off by default
+    (the paper's negatives anywhere outside the footprint) because on the synthetic desert
+    it cost in-domain AUROC (0.968 -> 0.921) and everywhere it drives the cost of ground
+    off the trail towards the planner's lethal threshold (the demo's MPPI runs then stop
+    short of their goals)."""
     min_positive_pixels: int = 64
     """A frame whose trajectory mask has fewer usable pixels is skipped (and counted)."""
     exclude_unknown_depth: bool = True

@@ -85,6 +85,7 @@ from vstrong.geometry import (
 from vstrong.logs.errors import LogError
 from vstrong.logs.format import DepthSpec, LogMeta, Ontology, VehicleGeometry
 from vstrong.logs.ground import GroundFitConfig, GroundPlane, fit_ground_plane
+from vstrong.logs.imageio import read_image_file
 from vstrong.logs.rellis3d import scan_depth
 from vstrong.logs.writer import LogWriter
 from vstrong.utils.atomic import atomic_write_text
@@ -833,9 +834,8 @@ def _read_poses(
 
 
 def _read_rgb(path: Path, size: tuple[int, int]) -> NDArray[np.uint8]:
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise FolderImportError(path, "not a readable image")
+    # The one checked reader: a truncated or corrupt image is an error naming the file.
+    bgr = read_image_file(path, cv2.IMREAD_COLOR)
     if (bgr.shape[1], bgr.shape[0]) != size:
         raise FolderImportError(
             path, f"image is {bgr.shape[1]}x{bgr.shape[0]} but camera_info says {size[0]}x{size[1]}"
@@ -997,9 +997,7 @@ def import_folder(config: FolderImportConfig, out: Path, progress: bool = True) 
     T_camera_lidar = se3_inverse(T_base_camera) @ T_base_lidar if T_base_lidar is not None else None
     ego = None
     if config.ego_mask is not None:
-        m = cv2.imread(str(config.ego_mask), cv2.IMREAD_GRAYSCALE)
-        if m is None:
-            raise FolderImportError(config.ego_mask, "ego mask is not a readable image")
+        m = read_image_file(config.ego_mask, cv2.IMREAD_GRAYSCALE, what="ego mask")
         if (m.shape[1], m.shape[0]) != src_cam.size:
             raise FolderImportError(
                 config.ego_mask,

@@ -33,6 +33,7 @@ import vstrong
 from vstrong.models.errors import CheckpointError, EncoderMismatchError
 from vstrong.models.model import ModelConfig, TraversabilityModel
 from vstrong.utils.atomic import atomic_write_bytes, atomic_write_text
+from vstrong.utils.errors import ConfigError
 
 WEIGHTS_FILE = "model.safetensors"
 CONFIG_FILE = "model.yaml"
@@ -145,7 +146,9 @@ def read_checkpoint(folder: Path) -> tuple[ModelConfig, dict[str, torch.Tensor],
         if not isinstance(doc, dict) or not isinstance(doc.get("model"), dict):
             raise ValueError("no 'model:' mapping")
         method = doc.get("method", "vstrong")
-        cfg = ModelConfig.from_dict(doc["model"])
+        cfg = ModelConfig.from_dict(doc["model"], source=cpath, key="model")
+    except ConfigError:
+        raise  # already names the file and the dotted key
     except (yaml.YAMLError, ValueError, TypeError, UnicodeDecodeError) as e:
         raise CheckpointError(f"checkpoint config {cpath} is corrupt: {e}") from e
     if method != "vstrong":

@@ -32,8 +32,9 @@ class DecoderConfig:
     features scored AUROC 0.755 with strides 8+16 and 0.904 with 8+16+32, and V-STRONG
     trained on that frame 0.872 -> 0.911 (docs/real-images.md). Two scales (strides 8+16)
     had been chosen on the synthetic worlds, where the stride-32 context let the decoder
-    learn image position in the desert (docs/model.md); the synthetic biomes stay above
-    in-domain AUROC 0.95 with three. Single-scale encoders (SAM, DINOv2) are unaffected."""
+    learn image position in the desert (docs/model.md); with the ground-bounded labels the
+    synthetic biomes gain with three (in-domain 0.986 / 0.968 / 0.993). Single-scale
+    encoders (SAM, DINOv2) are unaffected."""
 
 
 def _conv_block(cin: int, cout: int, groups: int, kind: str = "conv") -> nn.Sequential:

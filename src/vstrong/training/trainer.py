@@ -531,7 +531,7 @@ def load_run_config(run: str | Path) -> TrainConfig:
     path = Path(run) / "config.yaml"
     if not path.is_file():
         raise FileNotFoundError(f"{path}: not a vstrong run folder (config.yaml is missing)")
-    return config_from_dict(yaml.safe_load(path.read_text()))
+    return config_from_dict(yaml.safe_load(path.read_text()), source=path)
 
 
 def adapt(
