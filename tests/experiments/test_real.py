@@ -34,7 +34,9 @@ def test_real_frame_label_floors_with_the_defaults(tmp_path):
     # bushes and the person (colour alone: precision 0.38).
     assert q["proposer_mask"]["precision"] >= 0.9
     assert q["mask_over_traj_area"] >= 2.0
-    assert 0.0 <= frame["models"]["self-supervised w=0.05"]["auroc"] <= 1.0
+    # Well above the paper's negatives (0.659) with the default share; the 0.93 target
+    # is open (docs/real-images.md).
+    assert frame["models"]["self-supervised w=0.05"]["auroc"] >= 0.85
     assert frame["reference_rows"]["auroc"] == pytest.approx(0.9326, abs=1e-3)
     assert (tmp_path / "tables.md").is_file()
     assert (tmp_path / "rellis3d-example" / "scores.png").is_file()
@@ -43,14 +45,15 @@ def test_real_frame_label_floors_with_the_defaults(tmp_path):
 
 @needs_rellis
 @pytest.mark.slow
-def test_real_frame_auroc_with_negatives_outside_the_mask(tmp_path):
-    # Trajectory negatives kept off the accepted mask: on the real frame the model then
-    # learns "ground like the footprint" and passes the row-index reference (not the
-    # default: it costs the synthetic desert and the planner, docs/real-images.md).
+def test_real_frame_auroc_with_all_negatives_outside_the_mask(tmp_path):
+    # Every trajectory negative kept off the accepted mask: on the real frame the model then
+    # learns "ground like the footprint", passes the row-index reference and "with mask"
+    # beats "w/o mask" (not the default share: all of them cost the synthetic desert and
+    # the planner, docs/real-images.md).
     cfg = RealConfig(mask_weights=(0.0, 0.05))
     labels = cfg.train.labels
     cfg.train.labels = dataclasses.replace(
-        labels, sampling=dataclasses.replace(labels.sampling, traj_negatives_outside_mask=True)
+        labels, sampling=dataclasses.replace(labels.sampling, traj_negatives_outside_mask=1.0)
     )
     result = run_real(DATA, tmp_path, cfg, progress=False)
     models = result["results"][0]["models"]

@@ -175,3 +175,34 @@ def test_sam_weights_errors_say_what_to_do(tmp_path, monkeypatch):
     (noweights / "config.json").write_text(json.dumps({"model_type": "sam"}))
     with pytest.raises(ProposerWeightsError, match="no weights"):
         check_sam_folder(noweights)
+
+
+@pytest.mark.parametrize("share", [0.0, 0.8, 1.0])
+def test_trajectory_negatives_outside_the_mask_by_share(flat_log, share):
+    from dataclasses import replace
+
+    from vstrong.labels.footprint import pixel_index
+
+    cfg = LabelConfig()
+    cfg = replace(cfg, sampling=replace(cfg.sampling, traj_negatives_outside_mask=share))
+    fl = compute_frame_labels(flat_log, 0, cfg, create_proposer(cfg.proposer))
+    assert fl.mask is not None and len(fl.traj_neg) == cfg.sampling.traj_negatives
+    r, c = pixel_index(fl.traj_neg)
+    in_mask = fl.mask[r, c].mean()
+    assert not fl.traj_mask[r, c].any()
+    if share == 0.0:
+        # the paper's negatives: anywhere outside the footprint, the mask included
+        assert in_mask > 0.2
+    else:
+        # exactly the share is drawn outside the mask; the rest may land anywhere
+        outside = round(share * len(fl.traj_neg))
+        assert not fl.mask[r[:outside], c[:outside]].any()
+        assert in_mask <= 1 - share + 1e-9
+
+
+def test_negative_share_out_of_range_is_refused():
+    from vstrong.labels.config import SamplingConfig, SamplingConfigError
+
+    for bad in (-0.1, 1.5, True):
+        with pytest.raises(SamplingConfigError, match="traj_negatives_outside_mask"):
+            SamplingConfig(traj_negatives_outside_mask=bad)

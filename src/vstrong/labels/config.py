@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 from vstrong.utils.config import from_plain
+from vstrong.utils.errors import UserError
 
 HorizonUnit = Literal["samples", "metres", "seconds"]
 UnknownDepthRule = Literal["visible", "occluded"]
@@ -23,7 +24,7 @@ ClassicalMethod = Literal["superpixels", "grabcut"]
 
 # Bump when the label algorithm changes in a way the config does not capture, so old
 # caches are not reused.
-LABELS_ALGORITHM_VERSION = 3
+LABELS_ALGORITHM_VERSION = 4
 
 
 @dataclass(frozen=True)
@@ -103,6 +104,10 @@ class ProposerConfig:
     looks nothing like the trail (open water) stays out."""
 
 
+class SamplingConfigError(UserError):
+    """A sampling setting is out of range."""
+
+
 @dataclass(frozen=True)
 class SamplingConfig:
     """Point samples (DESIGN.md steps 2 and 3)."""
@@ -115,15 +120,26 @@ class SamplingConfig:
     """Positives inside the selected mask proposal."""
     mask_negatives: int = 1024
     """Negatives outside the selected mask proposal (and outside the trajectory mask)."""
-    traj_negatives_outside_mask: bool = False
-    """On frames with an accepted mask, draw the trajectory negatives outside the mask too.
+    traj_negatives_outside_mask: float = 0.8
+    """On frames with an accepted mask, the share of the trajectory negatives drawn outside
+    the mask too (the rest anywhere outside the footprint, as in the paper; 0 = the paper).
     The mask says its region looks like the driven ground, and with w = 0.05 the trajectory
-    term pushes exactly that region away from the trajectory: on the real RELLIS-3D frame
-    this option lifts AUROC from about 0.7 to 0.96 (docs/real-images.md). Off by default
-    (the paper's negatives anywhere outside the footprint) because on the synthetic desert
-    it cost in-domain AUROC (0.968 -> 0.921) and everywhere it drives the cost of ground
-    off the trail towards the planner's lethal threshold (the demo's MPPI runs then stop
-    short of their goals)."""
+    term pushes whatever negatives fall in it away from the trajectory: the model learns
+    "the footprint" instead of "ground like the footprint". Measured (docs/real-images.md),
+    real RELLIS-3D frame, seeds 0 / 1 / 2: 0 -> 0.659 / 0.788 / 0.639, 0.5 -> 0.844 / 0.823 /
+    0.784, 0.8 -> 0.911 / 0.863 / 0.858, 1 -> 0.959 / 0.942 / 0.931; synthetic desert
+    in-domain 0.968 / 0.971 / 0.958 / 0.916 for 0 / 0.5 / 0.8 / 1. All of them outside (1)
+    also drives the cost of off-trail ground to the planner's lethal threshold (the demo's
+    MPPI runs stop short of their goals); 0.8 keeps it calibrated."""
+
+    def __post_init__(self) -> None:
+        share = self.traj_negatives_outside_mask
+        if isinstance(share, bool) or not 0.0 <= share <= 1.0:
+            # Not a ValueError: tyro would turn that into a usage box instead of one line.
+            raise SamplingConfigError(
+                "labels.sampling.traj_negatives_outside_mask must be a share in [0, 1], "
+                f"got {share!r}"
+            )
     min_positive_pixels: int = 64
     """A frame whose trajectory mask has fewer usable pixels is skipped (and counted)."""
     exclude_unknown_depth: bool = True

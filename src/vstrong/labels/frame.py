@@ -247,7 +247,11 @@ def compute_frame_labels(
     labels.mask_pos, labels.mask_neg = sample_inside_outside(
         labels.mask, allowed, sc.mask_positives, sc.mask_negatives, rng,
         outside=~(labels.mask | fp.traj_mask))
-    if sc.traj_negatives_outside_mask:
-        labels.traj_neg = sample_pixels(~(labels.mask | fp.traj_mask) & allowed,
-                                        sc.traj_negatives, rng)
+    if sc.traj_negatives_outside_mask > 0:
+        # Redrawn after the mask is known: a share outside the mask, the rest anywhere
+        # outside the footprint as the paper does.
+        n_out = round(sc.traj_negatives_outside_mask * sc.traj_negatives)
+        out = sample_pixels(~(labels.mask | fp.traj_mask) & allowed, n_out, rng)
+        anywhere = sample_pixels(~fp.traj_mask & allowed, sc.traj_negatives - n_out, rng)
+        labels.traj_neg = np.concatenate([out, anywhere])
     return labels

@@ -33,7 +33,7 @@ class DecoderConfig:
     trained on that frame 0.872 -> 0.911 (docs/real-images.md). Two scales (strides 8+16)
     had been chosen on the synthetic worlds, where the stride-32 context let the decoder
     learn image position in the desert (docs/model.md); with the ground-bounded labels the
-    synthetic biomes gain with three (in-domain 0.986 / 0.968 / 0.993). Single-scale
+    synthetic biomes stay high with three (in-domain 0.994 / 0.958 / 0.988). Single-scale
     encoders (SAM, DINOv2) are unaffected."""
 
 
