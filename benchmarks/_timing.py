@@ -8,8 +8,9 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 
-def interleaved(fns: Sequence[Callable[[], object]], repeats: int,
-                warmup: int = 3) -> list[tuple[float, float]]:
+def interleaved(
+    fns: Sequence[Callable[[], object]], repeats: int, warmup: int = 3
+) -> list[tuple[float, float]]:
     """(median, min) ms of each callable, timed round-robin so that load from other
     processes on a shared machine hits every row alike."""
     for fn in fns:

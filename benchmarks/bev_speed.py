@@ -47,25 +47,33 @@ def main() -> None:
     grid = vehicle_grid(cfg)
     proj = BevProjector(K, T_vc, grid, (640, 480), config=cfg, backend="numba")
     proj_np = BevProjector(K, T_vc, grid, (640, 480), config=cfg, backend="numpy")
-    proj_max = BevProjector(K, T_vc, grid, (640, 480), config=CostmapConfig(aggregation="max"),
-                            backend="numba")
-    proj_max_np = BevProjector(K, T_vc, grid, (640, 480),
-                               config=CostmapConfig(aggregation="max"), backend="numpy")
+    proj_max = BevProjector(
+        K, T_vc, grid, (640, 480), config=CostmapConfig(aggregation="max"), backend="numba"
+    )
+    proj_max_np = BevProjector(
+        K, T_vc, grid, (640, 480), config=CostmapConfig(aggregation="max"), backend="numpy"
+    )
     roll = RollingCostmap(proj)
     T_wv = make_se3(rotation_about_z(0.4), [3.0, 1.0, 0.0])
     cm, counts = proj(cost, depth)
-    print(f"frame 640x480, grid {grid.shape} at {grid.resolution} m, "
-          f"{int(counts.sum())} pixels in {int((counts > 0).sum())} cells")
+    print(
+        f"frame 640x480, grid {grid.shape} at {grid.resolution} m, "
+        f"{int(counts.sum())} pixels in {int((counts > 0).sum())} cells"
+    )
     rows = [
         ("BevProjector numba (default), mean", lambda: proj(cost, depth)),
         ("BevProjector numpy backend, mean", lambda: proj_np(cost, depth)),
         ("BevProjector numba, max aggregation", lambda: proj_max(cost, depth)),
         ("BevProjector numpy, max aggregation", lambda: proj_max_np(cost, depth)),
         ("RollingCostmap.update (world frame)", lambda: roll.update(cost, depth, T_wv)),
-        ("project_to_bev (projector cached)", lambda: project_to_bev(cost, depth, K, T_vc,
-                                                                     grid, config=cfg)),
-        ("BevProjector construction (once/camera)", lambda: BevProjector(K, T_vc, grid,
-                                                                         (640, 480), config=cfg)),
+        (
+            "project_to_bev (projector cached)",
+            lambda: project_to_bev(cost, depth, K, T_vc, grid, config=cfg),
+        ),
+        (
+            "BevProjector construction (once/camera)",
+            lambda: BevProjector(K, T_vc, grid, (640, 480), config=cfg),
+        ),
         ("fill_nearest 200x200", lambda: fill_nearest(cm)),
     ]
     stats = interleaved([fn for _, fn in rows], args.repeats)

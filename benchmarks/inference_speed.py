@@ -56,24 +56,38 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--frames", type=int, default=20)
-    ap.add_argument("--sizes", default="320x240,256x192,640x480",
-                    help="model input sizes WxH to compare (the image stays 640x480)")
-    ap.add_argument("--scales", default="0,2",
-                    help="decoder scales to compare (0: every encoder scale, the default)")
+    ap.add_argument(
+        "--sizes",
+        default="320x240,256x192,640x480",
+        help="model input sizes WxH to compare (the image stays 640x480)",
+    )
+    ap.add_argument(
+        "--scales",
+        default="0,2",
+        help="decoder scales to compare (0: every encoder scale, the default)",
+    )
     ap.add_argument("--compile", action="store_true", help="also measure torch.compile")
-    ap.add_argument("--extra-threads", type=int, default=0,
-                    help="also measure the default configuration with this many threads")
+    ap.add_argument(
+        "--extra-threads",
+        type=int,
+        default=0,
+        help="also measure the default configuration with this many threads",
+    )
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     img = camera_image()
     encoder = create_encoder("efficientnet-lite0")
     sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes.split(",")]
-    print(f"image 640x480 uint8 -> cost 640x480 float32, efficientnet-lite0, "
-          f"torch {torch.__version__}, threads={torch.get_num_threads()}")
+    print(
+        f"image 640x480 uint8 -> cost 640x480 float32, efficientnet-lite0, "
+        f"torch {torch.__version__}, threads={torch.get_num_threads()}"
+    )
     scales = [int(v) for v in args.scales.split(",")]
-    print(f"{'model input':>12} {'scales':>6} {'layout':>14} {'dtype':>6} {'compile':>8} "
-          f"{'threads':>7} {'ms/frame':>9} {'fps':>6}")
+    print(
+        f"{'model input':>12} {'scales':>6} {'layout':>14} {'dtype':>6} {'compile':>8} "
+        f"{'threads':>7} {'ms/frame':>9} {'fps':>6}"
+    )
     variants = []  # (label, predictor)
     default = None
     for (W, H), sc in [(size, sc) for size in sizes for sc in scales]:
@@ -88,20 +102,30 @@ def main() -> None:
         if args.compile and sizes[0] == (W, H) and sc == scales[0]:
             combos += [(True, False, True, nt), (True, True, True, nt)]
         if args.extra_threads and sizes[0] == (W, H) and sc == scales[0]:
-            combos += [(True, False, False, args.extra_threads),
-                       (True, True, False, args.extra_threads)]
+            combos += [
+                (True, False, False, args.extra_threads),
+                (True, True, False, args.extra_threads),
+            ]
         for cl, ac, comp, threads in combos:
             # each predictor gets its own copy: the memory format is set on the module
             m = copy.deepcopy(model)
             pred = Predictor(m, channels_last=cl, autocast=ac, compile=comp)
-            label = (f"{f'{W}x{H}':>12} {sc:>6} {'channels_last' if cl else 'contiguous':>14} "
-                     f"{'bf16' if ac else 'fp32':>6} {comp!s:>8} {threads:>7}")
+            label = (
+                f"{f'{W}x{H}':>12} {sc:>6} {'channels_last' if cl else 'contiguous':>14} "
+                f"{'bf16' if ac else 'fp32':>6} {comp!s:>8} {threads:>7}"
+            )
             torch.set_num_threads(threads)
             for _ in range(5 if comp else 3):  # warm-up (compile happens here)
                 pred(img)
             variants.append((label, pred, threads))
-            if ((W, H) == (320, 240) and sc == scales[0] and cl and not ac and not comp
-                    and threads == nt):
+            if (
+                (W, H) == (320, 240)
+                and sc == scales[0]
+                and cl
+                and not ac
+                and not comp
+                and threads == nt
+            ):
                 default = (m, pred)
     # round-robin: one frame of each variant per round, so load from other processes on a
     # shared machine hits all variants alike; the median over rounds is reported
@@ -130,10 +154,12 @@ def main() -> None:
         stages = {
             "resize + normalise": lambda: pred.preprocess([img]),
             "encoder (the scales the decoder reads)": lambda: model.encode(
-                x, levels=model.decoder.used),
+                x, levels=model.decoder.used
+            ),
             "decoder": lambda: model.decode(feats),
-            "upsample to input + L2-normalise": lambda: F.normalize(F.interpolate(
-                raw, size=(240, 320), mode="bilinear", align_corners=False), dim=1),
+            "upsample to input + L2-normalise": lambda: F.normalize(
+                F.interpolate(raw, size=(240, 320), mode="bilinear", align_corners=False), dim=1
+            ),
             "score": lambda: model.score(dense),
             "upsample score to image + numpy": lambda: pred._to_image_size(score, [(480, 640)]),
         }

@@ -139,8 +139,11 @@ def bench_proposer(frames: list, repeats: int, method: str) -> dict[str, float]:
             tp += int((m & (trav == 1)).sum())
             pred += int(m.sum())
             traj_tp += int((prior & (trav == 1)).sum())
-    return {"ms": 1e3 * float(np.median(times)), "precision": tp / max(pred, 1),
-            "growth": tp / max(traj_tp, 1)}
+    return {
+        "ms": 1e3 * float(np.median(times)),
+        "precision": tp / max(pred, 1),
+        "growth": tp / max(traj_tp, 1),
+    }
 
 
 def main() -> None:
@@ -149,17 +152,23 @@ def main() -> None:
     ap.add_argument("--proposer-repeats", type=int, default=3)
     args = ap.parse_args()
     load = os.getloadavg()[0]
-    print(f"{os.cpu_count()} cores, load average {load:.2f} (timings stretch when other "
-          "processes share the cores)")
+    print(
+        f"{os.cpu_count()} cores, load average {load:.2f} (timings stretch when other "
+        "processes share the cores)"
+    )
     ms = bench_footprint(args.repeats)
-    print(f"footprint+occlusion+fill+sampling 640x480, T=300: {ms:.2f} ms/frame "
-          f"(target < 5 ms) {'OK' if ms < 5 else 'SLOW'}")
+    print(
+        f"footprint+occlusion+fill+sampling 640x480, T=300: {ms:.2f} ms/frame "
+        f"(target < 5 ms) {'OK' if ms < 5 else 'SLOW'}"
+    )
     frames = proposer_frames()
     for method in ("superpixels", "grabcut"):
         r = bench_proposer(frames, args.proposer_repeats, method)
-        print(f"classical proposer ({method}) 640x480: {r['ms']:.1f} ms/frame "
-              f"(target < 150 ms) {'OK' if r['ms'] < 150 else 'SLOW'}; selected mask precision "
-              f"{r['precision']:.3f}, traversable area {r['growth']:.2f}x the trajectory mask's")
+        print(
+            f"classical proposer ({method}) 640x480: {r['ms']:.1f} ms/frame "
+            f"(target < 150 ms) {'OK' if r['ms'] < 150 else 'SLOW'}; selected mask precision "
+            f"{r['precision']:.3f}, traversable area {r['growth']:.2f}x the trajectory mask's"
+        )
 
 
 if __name__ == "__main__":

@@ -36,8 +36,12 @@ def main() -> None:
     ap.add_argument("--negatives", type=int, default=1024)
     ap.add_argument("--dim", type=int, default=64)
     ap.add_argument("--naive-positives", type=int, default=12)
-    ap.add_argument("--threads", type=int, default=1,
-                    help="torch threads (1: steadiest on a shared 2-core machine)")
+    ap.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch threads (1: steadiest on a shared 2-core machine)",
+    )
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     g = torch.Generator().manual_seed(0)
@@ -56,16 +60,21 @@ def main() -> None:
     with torch.no_grad():
         t_naive_sub = best_of(lambda: naive_pixel_contrastive_loss(Ps, Q), 1)
         # correctness on the subset, in the same run
-        diff = abs(float(naive_pixel_contrastive_loss(Ps, Q))
-                   - float(pixel_contrastive_loss(Ps, Q)))
+        diff = abs(
+            float(naive_pixel_contrastive_loss(Ps, Q)) - float(pixel_contrastive_loss(Ps, Q))
+        )
     t_naive = t_naive_sub * (N * (N - 1)) / (n * (n - 1))
 
-    print(f"pixel contrastive loss, {N} positives x {M} negatives, D={D}, "
-          f"torch threads={args.threads}")
+    print(
+        f"pixel contrastive loss, {N} positives x {M} negatives, D={D}, "
+        f"torch threads={args.threads}"
+    )
     print(f"  vectorised forward          {t_fast * 1e3:10.3f} ms")
     print(f"  vectorised forward+backward {t_fast_bw * 1e3:10.3f} ms")
-    print(f"  naive loop, measured on {n} positives x {M} negatives: {t_naive_sub:.2f} s "
-          f"(|naive - vectorised| = {diff:.1e})")
+    print(
+        f"  naive loop, measured on {n} positives x {M} negatives: {t_naive_sub:.2f} s "
+        f"(|naive - vectorised| = {diff:.1e})"
+    )
     print(f"  naive loop, extrapolated to {N} x {M} by pair count: {t_naive:.1f} s")
     print(f"  speed-up (forward): {t_naive / t_fast:,.0f}x  (target >= 50x)")
 

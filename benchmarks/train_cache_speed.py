@@ -63,8 +63,14 @@ def random_vit(folder: Path) -> Path:
     costs what the real one costs, and nothing is downloaded."""
     transformers = require("transformers", "the ViT part of this benchmark")
     transformers.utils.logging.disable_progress_bar()
-    cfg = transformers.Dinov2Config(hidden_size=384, num_hidden_layers=12, num_attention_heads=6,
-                                    intermediate_size=1536, image_size=518, patch_size=14)
+    cfg = transformers.Dinov2Config(
+        hidden_size=384,
+        num_hidden_layers=12,
+        num_attention_heads=6,
+        intermediate_size=1536,
+        image_size=518,
+        patch_size=14,
+    )
     torch.manual_seed(0)
     transformers.Dinov2Model(cfg).save_pretrained(folder)
     return folder
@@ -75,8 +81,19 @@ def measure(log: Log, cfg: TrainConfig, rounds: int) -> tuple[int, float, float]
     model = TraversabilityModel(cfg.model)
     mc = cfg.model
     key = feature_key(mc.encoder, mc.encoder_weights, mc.input_width, mc.input_height)
-    prepared = prepare_log(log, cfg.labels, key, mc.input_width, mc.input_height, model.encoder,
-                           "cpu", None, DistContext(), max_frames=cfg.max_frames, progress=False)
+    prepared = prepare_log(
+        log,
+        cfg.labels,
+        key,
+        mc.input_width,
+        mc.input_height,
+        model.encoder,
+        "cpu",
+        None,
+        DistContext(),
+        max_frames=cfg.max_frames,
+        progress=False,
+    )
     samples = prepared.samples
     opt = torch.optim.Adam(model.decoder.parameters(), lr=cfg.optim.lr)
     cached, recomputed = [], []
@@ -97,18 +114,25 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=24)
     ap.add_argument("--rounds", type=int, default=2)
-    ap.add_argument("--vit-frames", type=int, default=8,
-                    help="frames for the ViT (dinov2-small-sized) run; 0 skips it")
+    ap.add_argument(
+        "--vit-frames",
+        type=int,
+        default=8,
+        help="frames for the ViT (dinov2-small-sized) run; 0 skips it",
+    )
     args = ap.parse_args()
     cfg = TrainConfig()
     mc = cfg.model
-    print(f"model input {mc.input_width}x{mc.input_height}, batch {cfg.optim.batch_size}, "
-          f"threads {torch.get_num_threads()}")
+    print(
+        f"model input {mc.input_width}x{mc.input_height}, batch {cfg.optim.batch_size}, "
+        f"threads {torch.get_num_threads()}"
+    )
     with tempfile.TemporaryDirectory() as tmp:
         log_dir = Path(tmp) / "log"
         synthesize(
             SimConfig(biome="forest-trail", frames=max(args.frames, args.vit_frames), seed=0),
-            log_dir, progress=False,
+            log_dir,
+            progress=False,
         )
         log = Log.open(log_dir)
         cfg.max_frames = args.frames
@@ -117,8 +141,10 @@ def main() -> None:
         if args.vit_frames > 0:
             vit = dataclasses.replace(cfg, max_frames=args.vit_frames)
             vit.model = dataclasses.replace(
-                mc, encoder="dinov2-small",
-                encoder_weights=str(random_vit(Path(tmp) / "dinov2-small")))
+                mc,
+                encoder="dinov2-small",
+                encoder_weights=str(random_vit(Path(tmp) / "dinov2-small")),
+            )
             n, c, r = measure(log, vit, args.rounds)
             report("dinov2-small (ViT-S/14, random weights: same cost as the real one)", n, c, r)
 

@@ -24,9 +24,17 @@ window.addEventListener('load', () => {
   document.body.setAttribute('data-images', imgs.length + '/' + ok);
 });
 </script>"""
-FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-         "--disable-background-networking", "--disable-component-update", "--disable-sync",
-         "--virtual-time-budget=10000"]
+FLAGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--virtual-time-budget=10000",
+]
 
 
 def check(report: Path, screenshot: Path | None = None) -> tuple[int, int]:
@@ -38,11 +46,15 @@ def check(report: Path, screenshot: Path | None = None) -> tuple[int, int]:
         page = Path(tmp) / report.name
         page.write_text(report.read_text().replace("</body>", PROBE + "</body>"))
         base = [chromium, *FLAGS, f"--user-data-dir={tmp}/profile"]
-        dom = subprocess.run([*base, "--dump-dom", page.as_uri()], capture_output=True,
-                             text=True, timeout=120).stdout
+        dom = subprocess.run(
+            [*base, "--dump-dom", page.as_uri()], capture_output=True, text=True, timeout=120
+        ).stdout
         if screenshot is not None:
-            subprocess.run([*base, f"--screenshot={screenshot}", "--window-size=1400,2000",
-                            page.as_uri()], capture_output=True, timeout=120)
+            subprocess.run(
+                [*base, f"--screenshot={screenshot}", "--window-size=1400,2000", page.as_uri()],
+                capture_output=True,
+                timeout=120,
+            )
     m = re.search(r'data-images="(\d+)/(\d+)"', dom)
     if m is None:
         raise RuntimeError(f"{report}: the page did not finish loading in Chromium")

@@ -18,8 +18,9 @@ def unit(n: int, d: int, seed: int, dtype: torch.dtype = torch.float32) -> torch
     return F.normalize(torch.randn(n, d, generator=g, dtype=dtype), dim=1)
 
 
-@pytest.mark.parametrize(("n", "m", "tau"), [(2, 1, 0.05), (6, 9, 0.05), (12, 20, 0.1),
-                                             (5, 30, 1.0)])
+@pytest.mark.parametrize(
+    ("n", "m", "tau"), [(2, 1, 0.05), (6, 9, 0.05), (12, 20, 0.1), (5, 30, 1.0)]
+)
 def test_equals_the_naive_loop(n, m, tau):
     for dtype in (torch.float32, torch.float64):
         P, Q = unit(n, 8, 1, dtype), unit(m, 8, 2, dtype)

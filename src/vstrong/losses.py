@@ -24,8 +24,10 @@ from torch import Tensor
 def _zero_like_graph(*tensors: Tensor) -> Tensor:
     """A scalar 0 that is connected to the inputs' autograd graph (so ``backward`` works
     and gives zero gradients instead of failing on a constant)."""
-    return sum((t.sum() * 0.0 for t in tensors), torch.zeros((), device=tensors[0].device,
-                                                             dtype=tensors[0].dtype))
+    return sum(
+        (t.sum() * 0.0 for t in tensors),
+        torch.zeros((), device=tensors[0].device, dtype=tensors[0].dtype),
+    )
 
 
 def pixel_contrastive_loss(positives: Tensor, negatives: Tensor, tau: float = 0.05) -> Tensor:
@@ -42,8 +44,9 @@ def pixel_contrastive_loss(positives: Tensor, negatives: Tensor, tau: float = 0.
         returned, so callers need no special case and such frames teach nothing.
     """
     if positives.ndim != 2 or negatives.ndim != 2 or positives.shape[1] != negatives.shape[1]:
-        raise ValueError(f"expected (N, D) and (M, D), got {tuple(positives.shape)} and "
-                         f"{tuple(negatives.shape)}")
+        raise ValueError(
+            f"expected (N, D) and (M, D), got {tuple(positives.shape)} and {tuple(negatives.shape)}"
+        )
     N, M = positives.shape[0], negatives.shape[0]
     if N < 2 or M == 0:
         return _zero_like_graph(positives, negatives)
@@ -56,10 +59,13 @@ def pixel_contrastive_loss(positives: Tensor, negatives: Tensor, tau: float = 0.
     return lse.mean() - off_diag / (N * (N - 1))
 
 
-def batched_pixel_contrastive_loss(positives: Tensor, negatives: Tensor,
-                                   positive_mask: Tensor | None = None,
-                                   negative_mask: Tensor | None = None,
-                                   tau: float = 0.05) -> Tensor:
+def batched_pixel_contrastive_loss(
+    positives: Tensor,
+    negatives: Tensor,
+    positive_mask: Tensor | None = None,
+    negative_mask: Tensor | None = None,
+    tau: float = 0.05,
+) -> Tensor:
     """Per-frame loss averaged over the frames that have one, for padded batches.
 
     Equals ``mean(pixel_contrastive_loss(P_b[mask_b], Q_b[mask_b]) for valid frames b)``,
@@ -77,10 +83,16 @@ def batched_pixel_contrastive_loss(positives: Tensor, negatives: Tensor,
     """
     B, N, _ = positives.shape
     M = negatives.shape[1]
-    pm = (positive_mask if positive_mask is not None
-          else torch.ones(B, N, dtype=torch.bool, device=positives.device))
-    nm = (negative_mask if negative_mask is not None
-          else torch.ones(B, M, dtype=torch.bool, device=negatives.device))
+    pm = (
+        positive_mask
+        if positive_mask is not None
+        else torch.ones(B, N, dtype=torch.bool, device=positives.device)
+    )
+    nm = (
+        negative_mask
+        if negative_mask is not None
+        else torch.ones(B, M, dtype=torch.bool, device=negatives.device)
+    )
     n_pos = pm.sum(1)  # (B,)
     n_neg = nm.sum(1)
     valid = (n_pos >= 2) & (n_neg >= 1)
@@ -102,8 +114,9 @@ def batched_pixel_contrastive_loss(positives: Tensor, negatives: Tensor,
     return per_frame[valid].mean()
 
 
-def pixel_contrastive_loss_list(positives: list[Tensor], negatives: list[Tensor],
-                                tau: float = 0.05) -> Tensor:
+def pixel_contrastive_loss_list(
+    positives: list[Tensor], negatives: list[Tensor], tau: float = 0.05
+) -> Tensor:
     """:func:`batched_pixel_contrastive_loss` for lists of per-frame ``(N_b, D)`` /
     ``(M_b, D)`` tensors of different lengths (padded and masked internally)."""
     if len(positives) != len(negatives) or not positives:
@@ -118,8 +131,7 @@ def pixel_contrastive_loss_list(positives: list[Tensor], negatives: list[Tensor]
     return batched_pixel_contrastive_loss(P, Q, pm, nm, tau)
 
 
-def naive_pixel_contrastive_loss(positives: Tensor, negatives: Tensor,
-                                 tau: float = 0.05) -> Tensor:
+def naive_pixel_contrastive_loss(positives: Tensor, negatives: Tensor, tau: float = 0.05) -> Tensor:
     """Reference implementation: the formula as a triple Python loop (slow; tests and
     benchmarks only). Same conventions as :func:`pixel_contrastive_loss`."""
     N, M = positives.shape[0], negatives.shape[0]

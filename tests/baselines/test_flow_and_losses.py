@@ -35,7 +35,8 @@ def test_log_prob_equals_change_of_variables_with_brute_force_jacobian():
         assert float(lp[i]) == pytest.approx(expected, abs=1e-9)
         # the layers' own log-det matches the brute-force one
         assert float(flow(x[i : i + 1])[1][0].detach()) == pytest.approx(
-            float(torch.linalg.slogdet(jac)[1]), abs=1e-9)
+            float(torch.linalg.slogdet(jac)[1]), abs=1e-9
+        )
 
 
 def test_density_of_a_2d_flow_integrates_to_one():
@@ -130,8 +131,9 @@ def test_augmentations_are_reproducible_and_in_range():
     assert v1.shape == (3, 16, 32)
     assert torch.equal(v1, v2)
     assert float(v1.min()) >= 0.0 and float(v1.max()) <= 1.0
-    full = random_resized_crop(img, (64, 48), (1.0, 1.0), torch.Generator().manual_seed(0),
-                               ratio=(64 / 48, 64 / 48))
+    full = random_resized_crop(
+        img, (64, 48), (1.0, 1.0), torch.Generator().manual_seed(0), ratio=(64 / 48, 64 / 48)
+    )
     assert torch.allclose(full, img, atol=1e-5)  # the whole image, not resized
     grey = torch.full((3, 4, 4), 0.5)
     assert torch.allclose(colour_jitter(grey, 0.0, torch.Generator()), grey)

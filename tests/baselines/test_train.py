@@ -84,8 +84,13 @@ def test_baseline_separates_the_toy_scene(runs, tiny_forest_log, method):
 @pytest.mark.parametrize("method", ["schmid", "seo"])
 def test_run_folder_layout_and_recorded_method(runs, method):
     run = runs[method]
-    for name in ("model.safetensors", "model.yaml", "config.yaml", "metrics.jsonl",
-                 "train_summary.json"):
+    for name in (
+        "model.safetensors",
+        "model.yaml",
+        "config.yaml",
+        "metrics.jsonl",
+        "train_summary.json",
+    ):
         assert (run / name).is_file(), name
     assert method_of(run) == method
     doc = yaml.safe_load((run / "model.yaml").read_text())
@@ -137,8 +142,14 @@ def test_schmid_calibration_puts_training_trajectory_at_low_cost(runs):
 def test_schmid_feature_variant_trains_and_loads(tiny_forest_log, tmp_path):
     cfg = _config(tmp_path / "cache")
     out = tmp_path / "feat"
-    train_method("schmid", cfg, [tiny_forest_log], out, progress=False,
-                 schmid=SchmidConfig(input="features", epochs=10))
+    train_method(
+        "schmid",
+        cfg,
+        [tiny_forest_log],
+        out,
+        progress=False,
+        schmid=SchmidConfig(input="features", epochs=10),
+    )
     model = load_checkpoint(out)
     assert isinstance(model, SchmidModel) and model.config.input == "features"
     assert float(model.feat_std.min()) > 0

@@ -20,8 +20,9 @@ def T_vehicle_camera(height: float = 1.5, pitch_down: float = 0.3) -> np.ndarray
     return make_se3(R, [0.5, 0.0, height])
 
 
-def flat_ground_depth(K: np.ndarray, T_vc: np.ndarray, width: int, height: int,
-                      ground_z: float = 0.0) -> np.ndarray:
+def flat_ground_depth(
+    K: np.ndarray, T_vc: np.ndarray, width: int, height: int, ground_z: float = 0.0
+) -> np.ndarray:
     """(H, W) z-depth of the plane z = ground_z in the vehicle frame; NaN above horizon."""
     rays_c = pixel_rays(pixel_grid(width, height), K)
     rays_v = rays_c @ T_vc[:3, :3].T

@@ -73,8 +73,15 @@ def test_projection_matches_naive_loop(aggregation, backend):
     depth *= 1 + 0.3 * rng.standard_normal(depth.shape) * (rng.random(depth.shape) < 0.1)
     cost = rng.random((H, W))
     cost[rng.random(cost.shape) < 0.05] = np.nan
-    cfg = CostmapConfig(extent_x=30, extent_y=20, resolution=0.5, aggregation=aggregation,
-                        max_range=12.0, min_height=-0.5, max_height=0.5)
+    cfg = CostmapConfig(
+        extent_x=30,
+        extent_y=20,
+        resolution=0.5,
+        aggregation=aggregation,
+        max_range=12.0,
+        min_height=-0.5,
+        max_height=0.5,
+    )
     grid = vehicle_grid(cfg)
     got, cnt = BevProjector(K, T, grid, (W, H), config=cfg, backend=backend)(cost, depth)
     ref, ref_cnt = _naive_project(cost, depth, K, T, grid, cfg)
@@ -224,7 +231,8 @@ def test_rolling_costmap_two_moving_frames_agree_on_overlap():
     ov = (np.nan_to_num(w1) > 0) & (w2 > 0)
     with np.errstate(invalid="ignore"):
         pooled = (np.nan_to_num(m1_on_f) * np.nan_to_num(w1) + np.nan_to_num(m2) * w2) / (
-            np.nan_to_num(w1) + w2)
+            np.nan_to_num(w1) + w2
+        )
     np.testing.assert_allclose(mf[ov], pooled[ov], atol=1e-5)
 
 
@@ -290,5 +298,7 @@ def test_npz_round_trip(tmp_path):
     np.testing.assert_array_equal(back, c)
     with np.load(p) as z:
         np.testing.assert_array_equal(z["counts"], np.arange(20).reshape(4, 5))
-    assert save_npz(c, grid, tmp_path / "b.npz").read_bytes() == \
-        save_npz(c, grid, tmp_path / "c.npz").read_bytes()
+    assert (
+        save_npz(c, grid, tmp_path / "b.npz").read_bytes()
+        == save_npz(c, grid, tmp_path / "c.npz").read_bytes()
+    )

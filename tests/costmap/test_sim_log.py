@@ -17,9 +17,14 @@ def test_projected_lethal_labels_match_bev_map(tiny_forest_log):
     # The default height band (the terrain has relief, so a tight band around z = 0
     # would drop the ground on slopes).
     cfg = CostmapConfig(aggregation="max", max_range=25)
-    proj = BevProjector(meta.camera.K, meta.T_vehicle_camera, bev.grid,
-                        (meta.camera.width, meta.camera.height),
-                        meta.camera.distortion or None, cfg)
+    proj = BevProjector(
+        meta.camera.K,
+        meta.T_vehicle_camera,
+        bev.grid,
+        (meta.camera.width, meta.camera.height),
+        meta.camera.distortion or None,
+        cfg,
+    )
     for i in (0, 6):
         cost = lut[log.load_label(i)]
         T_world_vehicle = log.pose_at(log.records[i].timestamp)

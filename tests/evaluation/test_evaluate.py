@@ -117,14 +117,44 @@ def test_plan_command_writes_picture(evaluated, tmp_path, capsys):
 
     _, _, test_log, run = evaluated
     png = tmp_path / "plan.png"
-    rc = main(["plan", "--checkpoint", str(run), "--log", str(test_log), "--frame", "0",
-               "--out", str(png), "--config.planning.samples", "200",
-               "--config.planning.goal-distance", "6", "--config.planning.max-steps", "60"])
+    rc = main(
+        [
+            "plan",
+            "--checkpoint",
+            str(run),
+            "--log",
+            str(test_log),
+            "--frame",
+            "0",
+            "--out",
+            str(png),
+            "--config.planning.samples",
+            "200",
+            "--config.planning.goal-distance",
+            "6",
+            "--config.planning.max-steps",
+            "60",
+        ]
+    )
     assert rc == 0
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "picture" in capsys.readouterr().out
-    assert main(["plan", "--checkpoint", str(run), "--log", str(test_log), "--frame", "9",
-                 "--config.planning.goal-distance", "500"]) == 1
+    assert (
+        main(
+            [
+                "plan",
+                "--checkpoint",
+                str(run),
+                "--log",
+                str(test_log),
+                "--frame",
+                "9",
+                "--config.planning.goal-distance",
+                "500",
+            ]
+        )
+        == 1
+    )
 
 
 class _FlatPredictor:
@@ -163,17 +193,34 @@ def test_plan_frame_out_of_range(tiny_forest_log) -> None:
         plan_frame(log, _FlatPredictor(), 999, EvalConfig())
 
 
-def test_plan_command_says_there_is_no_ground_truth(tiny_forest_log, tmp_path, capsys,
-                                                    monkeypatch) -> None:
+def test_plan_command_says_there_is_no_ground_truth(
+    tiny_forest_log, tmp_path, capsys, monkeypatch
+) -> None:
     from vstrong.cli.main import main
     from vstrong.inference import Predictor
 
     flat = staticmethod(lambda *a, **k: _FlatPredictor())
     monkeypatch.setattr(Predictor, "from_checkpoint", flat)
     log = _without_bev(tiny_forest_log, tmp_path)
-    rc = main(["plan", "--checkpoint", str(tmp_path), "--log", str(log), "--frame", "0",
-               "--out", str(tmp_path / "p.png"), "--config.planning.samples", "64",
-               "--config.planning.horizon", "10", "--config.planning.max-steps", "5"])
+    rc = main(
+        [
+            "plan",
+            "--checkpoint",
+            str(tmp_path),
+            "--log",
+            str(log),
+            "--frame",
+            "0",
+            "--out",
+            str(tmp_path / "p.png"),
+            "--config.planning.samples",
+            "64",
+            "--config.planning.horizon",
+            "10",
+            "--config.planning.max-steps",
+            "5",
+        ]
+    )
     assert rc == 0
     out = capsys.readouterr().out
     assert "no ground truth" in out and "no collision" not in out

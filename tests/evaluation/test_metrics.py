@@ -113,8 +113,9 @@ def test_ignored_and_invalid_pixels_are_excluded():
     valid = np.array([[True, True, True]])
     base = pixel_metrics(s, t, valid)
     assert base.n_pixels == 2
-    flipped = pixel_metrics(np.array([[0.9, -0.9, -1.0]]), np.array([[1, 0, 1]]),
-                            np.array([[True, True, False]]))
+    flipped = pixel_metrics(
+        np.array([[0.9, -0.9, -1.0]]), np.array([[1, 0, 1]]), np.array([[True, True, False]])
+    )
     assert flipped.n_pixels == 2 and flipped.auroc == 1.0
     acc = PixelMetricAccumulator()
     acc.update(np.array([[np.nan, 0.5, -0.5]]), np.array([[1, 1, 0]]))
@@ -166,8 +167,19 @@ def test_curves_and_to_dict():
     assert np.all(np.diff(m.roc_fpr) >= 0) and np.all(np.diff(m.pr_recall) >= 0)
     assert m.pr_precision[0] == 1.0 and m.pr_recall[-1] == 1.0
     d = m.to_dict()
-    assert set(d) >= {"auroc", "ap", "f1", "fpr", "fnr", "precision", "recall", "threshold",
-                      "n_pixels", "n_positive", "n_negative"}
+    assert set(d) >= {
+        "auroc",
+        "ap",
+        "f1",
+        "fpr",
+        "fnr",
+        "precision",
+        "recall",
+        "threshold",
+        "n_pixels",
+        "n_positive",
+        "n_negative",
+    }
     assert "roc_fpr" not in d
     json.dumps(d, allow_nan=False)
 

@@ -18,8 +18,9 @@ def test_predict_images_writes_png16_npy_and_overlays(checkpoint, rgb, tmp_path)
     out = tmp_path / "out"
     written = predict_images(checkpoint, paths, out)
     names = sorted(p.name for p in written)
-    assert names == sorted(f"{s}_{k}" for s in ("a", "a-1", "c")
-                           for k in ("cost.png", "cost.npy", "overlay.png"))
+    assert names == sorted(
+        f"{s}_{k}" for s in ("a", "a-1", "c") for k in ("cost.png", "cost.npy", "overlay.png")
+    )
     assert all(p.is_file() for p in written)
     cost = np.load(out / "a_cost.npy")
     png = cv2.imread(str(out / "a_cost.png"), cv2.IMREAD_UNCHANGED)
@@ -34,8 +35,9 @@ def test_predict_images_writes_png16_npy_and_overlays(checkpoint, rgb, tmp_path)
 
 def test_onnx_export_matches_torch(model, tmp_path):
     pytest.importorskip("onnx", reason="ONNX export needs `pip install 'vstrong[onnx]'`")
-    ort = pytest.importorskip("onnxruntime",
-                              reason="parity check needs `pip install 'vstrong[onnx]'`")
+    ort = pytest.importorskip(
+        "onnxruntime", reason="parity check needs `pip install 'vstrong[onnx]'`"
+    )
     path = export_onnx(model, tmp_path / "model.onnx")
     x = torch.randn(2, 3, 64, 96)
     with torch.no_grad():

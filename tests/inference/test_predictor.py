@@ -47,8 +47,12 @@ def test_upsampling_is_bilinear_of_the_input_size_score(model):
     big = np.repeat(np.repeat(img, 2, axis=0), 2, axis=1)  # 128x192, area-resizes back to img
     p = Predictor(model)
     small, large = p(img), p(big)
-    ref = F.interpolate(torch.from_numpy(small.score)[None, None], size=(128, 192),
-                        mode="bilinear", align_corners=False)[0, 0].numpy()
+    ref = F.interpolate(
+        torch.from_numpy(small.score)[None, None],
+        size=(128, 192),
+        mode="bilinear",
+        align_corners=False,
+    )[0, 0].numpy()
     np.testing.assert_allclose(large.score, ref, atol=1e-4)
 
 

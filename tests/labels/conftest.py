@@ -14,8 +14,9 @@ def flat_log(tmp_path_factory) -> Log:
     """Straight drive at 2 m/s, poses at 10 Hz (0.2 m apart), 3 frames at 1 s spacing."""
     scene = Scene(ego_rows=6)
     t, T = straight_poses(420)
-    return Log.open(write_log(tmp_path_factory.mktemp("flat") / "log", scene, t, T,
-                              [0.0, 1.0, 2.0]))
+    return Log.open(
+        write_log(tmp_path_factory.mktemp("flat") / "log", scene, t, T, [0.0, 1.0, 2.0])
+    )
 
 
 @pytest.fixture(scope="session")

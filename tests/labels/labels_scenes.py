@@ -29,12 +29,14 @@ from vstrong.logs import (
 )
 
 PATH, GRASS, BOX, SKY = 1, 2, 3, 4
-ONTOLOGY = Ontology((
-    OntologyClass(PATH, "dirt", "traversable"),
-    OntologyClass(GRASS, "grass", "non_traversable"),
-    OntologyClass(BOX, "rock", "non_traversable", lethal=True),
-    OntologyClass(SKY, "sky", "ignored"),
-))
+ONTOLOGY = Ontology(
+    (
+        OntologyClass(PATH, "dirt", "traversable"),
+        OntologyClass(GRASS, "grass", "non_traversable"),
+        OntologyClass(BOX, "rock", "non_traversable", lethal=True),
+        OntologyClass(SKY, "sky", "ignored"),
+    )
+)
 
 
 def level_camera_extrinsics(height: float, x: float = 0.0, pitch: float = 0.0) -> np.ndarray:
@@ -66,21 +68,29 @@ class Scene:
 
     @property
     def camera(self) -> CameraIntrinsics:
-        return CameraIntrinsics(self.width, self.height, self.fx, self.fy,
-                                (self.width - 1) / 2 + 0.13, (self.height - 1) / 2 + 0.07,
-                                self.distortion)
+        return CameraIntrinsics(
+            self.width,
+            self.height,
+            self.fx,
+            self.fy,
+            (self.width - 1) / 2 + 0.13,
+            (self.height - 1) / 2 + 0.07,
+            self.distortion,
+        )
 
     @property
     def T_vehicle_camera(self) -> np.ndarray:
         return level_camera_extrinsics(self.cam_height, self.cam_x, self.pitch)
 
-    def render(self, T_world_vehicle: np.ndarray, seed: int = 0
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def render(
+        self, T_world_vehicle: np.ndarray, seed: int = 0
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """RGB, depth (NaN sky) and class labels seen from a vehicle pose."""
         cam = self.camera
         T_wc = T_world_vehicle @ self.T_vehicle_camera
-        rays_c = pixel_rays(pixel_grid(cam.width, cam.height), cam.K,
-                            cam.distortion if cam.has_distortion else None)
+        rays_c = pixel_rays(
+            pixel_grid(cam.width, cam.height), cam.K, cam.distortion if cam.has_distortion else None
+        )
         d = rays_c @ T_wc[:3, :3].T  # world directions for camera depth s: p = o + s d
         o = T_wc[:3, 3]
         s = np.full(d.shape[:2], np.inf)
@@ -103,30 +113,38 @@ class Scene:
             cls[box_hit] = BOX
         depth = np.where(np.isfinite(s), s, np.nan).astype(np.float32)
         rng = np.random.default_rng(seed)
-        colours = np.array([[0, 0, 0], [150, 110, 70], [60, 140, 50], [120, 120, 125],
-                            [150, 190, 240]], dtype=np.float64)
+        colours = np.array(
+            [[0, 0, 0], [150, 110, 70], [60, 140, 50], [120, 120, 125], [150, 190, 240]],
+            dtype=np.float64,
+        )
         img = colours[cls] + rng.normal(0, 6, (*cls.shape, 3))
         return np.clip(img, 0, 255).astype(np.uint8), depth, cls
 
     def ego_mask(self) -> np.ndarray:
         m = np.zeros((self.height, self.width), dtype=bool)
         if self.ego_rows:
-            m[-self.ego_rows:] = True
+            m[-self.ego_rows :] = True
         return m
 
     def meta(self) -> LogMeta:
-        return LogMeta(camera=self.camera, T_vehicle_camera=self.T_vehicle_camera,
-                       ontology=ONTOLOGY,
-                       vehicle=VehicleGeometry(track_width=self.track_width),
-                       depth=DepthSpec("npy"))
+        return LogMeta(
+            camera=self.camera,
+            T_vehicle_camera=self.T_vehicle_camera,
+            ontology=ONTOLOGY,
+            vehicle=VehicleGeometry(track_width=self.track_width),
+            depth=DepthSpec("npy"),
+        )
 
 
-def straight_poses(n: int, speed: float = 2.0, rate: float = 10.0, x0: float = 0.0
-                   ) -> tuple[np.ndarray, np.ndarray]:
+def straight_poses(
+    n: int, speed: float = 2.0, rate: float = 10.0, x0: float = 0.0
+) -> tuple[np.ndarray, np.ndarray]:
     """(n,) times and (n, 4, 4) poses of a straight drive along world +x."""
     t = np.arange(n) / rate
-    T = make_se3(np.broadcast_to(np.eye(3), (n, 3, 3)),
-                 np.stack([x0 + speed * t, np.zeros(n), np.zeros(n)], axis=1))
+    T = make_se3(
+        np.broadcast_to(np.eye(3), (n, 3, 3)),
+        np.stack([x0 + speed * t, np.zeros(n), np.zeros(n)], axis=1),
+    )
     return t, T
 
 
@@ -138,8 +156,14 @@ def path_poses(xy: np.ndarray, rate: float = 10.0) -> tuple[np.ndarray, np.ndarr
     return np.arange(len(xy)) / rate, T
 
 
-def write_log(path: Path, scene: Scene, times: np.ndarray, poses: np.ndarray,
-              frame_times: list[float], labels: bool = True) -> Path:
+def write_log(
+    path: Path,
+    scene: Scene,
+    times: np.ndarray,
+    poses: np.ndarray,
+    frame_times: list[float],
+    labels: bool = True,
+) -> Path:
     """Render frames at ``frame_times`` (poses interpolated from the table) into a log."""
     with LogWriter(path, scene.meta()) as w:
         for k, ft in enumerate(frame_times):
@@ -157,4 +181,3 @@ def project_by_hand(scene: Scene, x: float, y: float) -> tuple[float, float]:
     cam = scene.camera
     Z, X, Y = x - scene.cam_x, -y, scene.cam_height
     return cam.cx + cam.fx * X / Z, cam.cy + cam.fy * Y / Z
-

@@ -14,8 +14,20 @@ from vstrong.logs import Log
 
 def test_cli_writes_cache_overlays_and_quality(flat_log, tmp_path, capsys):
     out = tmp_path / "out"
-    rc = main(["labels", "--log", str(flat_log.root), "--out", str(out),
-               "--cache-dir", str(tmp_path / "cache"), "--no-progress", "--overlays", "2"])
+    rc = main(
+        [
+            "labels",
+            "--log",
+            str(flat_log.root),
+            "--out",
+            str(out),
+            "--cache-dir",
+            str(tmp_path / "cache"),
+            "--no-progress",
+            "--overlays",
+            "2",
+        ]
+    )
     assert rc == 0
     printed = capsys.readouterr().out
     assert "3 of 3 frames labelled" in printed and "trajectory mask: precision" in printed
@@ -31,15 +43,43 @@ def test_cli_writes_cache_overlays_and_quality(flat_log, tmp_path, capsys):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["labelled"] == 3 and summary["skipped"] == 0
     # Rerun: everything comes from the cache.
-    assert main(["labels", "--log", str(flat_log.root), "--out", str(out), "--cache-dir",
-                 str(tmp_path / "cache"), "--no-progress", "--proposer", "none"]) == 0
+    assert (
+        main(
+            [
+                "labels",
+                "--log",
+                str(flat_log.root),
+                "--out",
+                str(out),
+                "--cache-dir",
+                str(tmp_path / "cache"),
+                "--no-progress",
+                "--proposer",
+                "none",
+            ]
+        )
+        == 0
+    )
     assert "proposer mask" not in capsys.readouterr().out
 
 
 def test_cli_sam_without_weights_fails_with_a_clear_message(flat_log, tmp_path, capsys):
-    rc = main(["labels", "--log", str(flat_log.root), "--out", str(tmp_path / "o"),
-               "--cache-dir", str(tmp_path / "c"), "--proposer", "sam", "--sam-weights",
-               str(tmp_path / "missing"), "--no-progress"])
+    rc = main(
+        [
+            "labels",
+            "--log",
+            str(flat_log.root),
+            "--out",
+            str(tmp_path / "o"),
+            "--cache-dir",
+            str(tmp_path / "c"),
+            "--proposer",
+            "sam",
+            "--sam-weights",
+            str(tmp_path / "missing"),
+            "--no-progress",
+        ]
+    )
     assert rc == 1
     err = capsys.readouterr().err
     assert "does not exist" in err and "sam-vit-huge" in err
@@ -49,8 +89,20 @@ def test_interrupted_cli_leaves_the_old_output_or_none(flat_log, tmp_path, capsy
     import vstrong.cli.labels as cli_labels
 
     out = tmp_path / "out"
-    args = ["labels", "--log", str(flat_log.root), "--out", str(out), "--cache-dir",
-            str(tmp_path / "cache"), "--no-progress", "--proposer", "none", "--overlays", "1"]
+    args = [
+        "labels",
+        "--log",
+        str(flat_log.root),
+        "--out",
+        str(out),
+        "--cache-dir",
+        str(tmp_path / "cache"),
+        "--no-progress",
+        "--proposer",
+        "none",
+        "--overlays",
+        "1",
+    ]
     real = cli_labels.write_overlays
 
     def interrupted(*a, **kw):
@@ -75,8 +127,20 @@ def test_cli_refuses_to_replace_a_folder_it_did_not_write(flat_log, tmp_path, ca
     out = tmp_path / "mine"
     out.mkdir()
     (out / "notes.txt").write_text("keep me")
-    rc = main(["labels", "--log", str(flat_log.root), "--out", str(out), "--cache-dir",
-               str(tmp_path / "cache"), "--no-progress", "--proposer", "none"])
+    rc = main(
+        [
+            "labels",
+            "--log",
+            str(flat_log.root),
+            "--out",
+            str(out),
+            "--cache-dir",
+            str(tmp_path / "cache"),
+            "--no-progress",
+            "--proposer",
+            "none",
+        ]
+    )
     assert rc == 1
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "--out" in err and "notes.txt" in err

@@ -30,9 +30,16 @@ def _footprint(log, i=0, config=CFG, depth=None, ego=True):
     t = log.records[i].timestamp
     times, T = horizon_poses(log.pose_times, log.poses, t, config)
     d = log.load_depth(i) if depth is None else depth
-    return footprint_labels(T, log.meta.T_vehicle_camera, log.meta.camera,
-                            log.meta.vehicle.track_width, d, log.ego_mask if ego else None,
-                            config, horizon_times=times)
+    return footprint_labels(
+        T,
+        log.meta.T_vehicle_camera,
+        log.meta.camera,
+        log.meta.vehicle.track_width,
+        d,
+        log.ego_mask if ego else None,
+        config,
+        horizon_times=times,
+    )
 
 
 # ------------------------------------------------------------------------- horizon
@@ -93,9 +100,13 @@ def test_flat_straight_drive_gives_the_hand_computed_trapezoid(flat_log):
     np.testing.assert_allclose(fp.traces.uv[0, 2:, 0], uL[2:], rtol=1e-5)
     v_near, v_far = vL[k0], vL[-1]
     slope = cam.fx * half / (cam.fy * scene.cam_height)  # du/dv of the trace lines
-    r, c = np.mgrid[0:cam.height, 0:cam.width]
-    expected = ((r >= v_far) & (r <= v_near) & (c >= cam.cx - slope * (r - cam.cy))
-                & (c <= cam.cx + slope * (r - cam.cy)))
+    r, c = np.mgrid[0 : cam.height, 0 : cam.width]
+    expected = (
+        (r >= v_far)
+        & (r <= v_near)
+        & (c >= cam.cx - slope * (r - cam.cy))
+        & (c <= cam.cx + slope * (r - cam.cy))
+    )
     assert expected.sum() > 300
     np.testing.assert_array_equal(fp.traj_mask, expected)
     # The ego mask is removed from the same trapezoid.
@@ -148,12 +159,12 @@ def test_trace_leaving_the_view_does_not_fill_across_the_gap(detour_log):
     gap = np.arange(runs[0][-1] + 2, runs[1][0])
     assert (st[0, gap] == OUTSIDE).any()
     uv = fp.traces.uv
-    near_top = np.nanmin(uv[:, runs[0][0]:runs[0][-1] + 2, 1])
-    far_bottom = np.nanmax(uv[:, runs[1][0]:runs[1][-1] + 2, 1])
+    near_top = np.nanmin(uv[:, runs[0][0] : runs[0][-1] + 2, 1])
+    far_bottom = np.nanmax(uv[:, runs[1][0] : runs[1][-1] + 2, 1])
     band = slice(int(np.ceil(far_bottom)) + 1, int(np.floor(near_top)))
     assert band.stop - band.start >= 3
     assert not fp.traj_mask[band].any()  # nothing between the two visible pieces
-    assert fp.traj_mask[int(near_top) + 1:].any() and fp.traj_mask[:band.start].any()
+    assert fp.traj_mask[int(near_top) + 1 :].any() and fp.traj_mask[: band.start].any()
     # A single polygon over all in-view points (no segments) would bridge the gap.
     import cv2
 
@@ -215,8 +226,11 @@ def test_occlusion_test_matches_naive_loop():
         got = occlusion_test(uv, z, depth, cfg)
         for k in range(len(z)):
             c0, r0 = int(np.floor(uv[k, 0])), int(np.floor(uv[k, 1]))
-            ds = [depth[min(max(r, 0), 23), min(max(c, 0), 31)]
-                  for r in (r0, r0 + 1) for c in (c0, c0 + 1)]
+            ds = [
+                depth[min(max(r, 0), 23), min(max(c, 0), 31)]
+                for r in (r0, r0 + 1)
+                for c in (c0, c0 + 1)
+            ]
             ds = [d for d in ds if np.isfinite(d) and d > 0]
             if not ds:
                 assert got[k] == (rule == "occluded")

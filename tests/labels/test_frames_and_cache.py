@@ -131,8 +131,16 @@ def test_frame_labels_round_trip(flat_log, tmp_path):
     cfg = LabelConfig()
     fl = compute_frame_labels(flat_log, 0, cfg, create_proposer(cfg.proposer))
     back = FrameLabels.load(fl.save(tmp_path / "f.npz"))
-    for name in ("traj_mask", "mask", "traj_pos", "traj_neg", "mask_pos", "mask_neg",
-                 "trace_uv", "trace_state"):
+    for name in (
+        "traj_mask",
+        "mask",
+        "traj_pos",
+        "traj_neg",
+        "mask_pos",
+        "mask_neg",
+        "trace_uv",
+        "trace_state",
+    ):
         np.testing.assert_array_equal(getattr(back, name), getattr(fl, name))
     assert back.mask_score == pytest.approx(fl.mask_score) and back.counts == fl.counts
     nomask = compute_frame_labels(flat_log, 0, NONE, None)
@@ -186,8 +194,13 @@ def test_config_is_yaml_serialisable_and_key_is_stable():
     assert changed.cache_key() != cfg.cache_key()
     dev = dataclasses.replace(cfg, proposer=ProposerConfig(sam_device="cuda"))
     assert dev.cache_key() == cfg.cache_key()
-    assert (cfg.footprint.horizon, cfg.sampling.traj_positives, cfg.sampling.traj_negatives,
-            cfg.sampling.mask_positives, cfg.sampling.mask_negatives) == (300, 256, 1024, 512, 1024)
+    assert (
+        cfg.footprint.horizon,
+        cfg.sampling.traj_positives,
+        cfg.sampling.traj_negatives,
+        cfg.sampling.mask_positives,
+        cfg.sampling.mask_negatives,
+    ) == (300, 256, 1024, 512, 1024)
     with pytest.raises(ValueError, match="unknown"):
         LabelConfig.from_dict({"footprint": {"horizn": 3}})
 

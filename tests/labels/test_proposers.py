@@ -26,7 +26,7 @@ def test_select_mask_rule():
     masks = np.zeros((3, 10, 10), dtype=bool)
     masks[0, :2] = True  # area 20
     masks[1, :5] = True  # area 50
-    masks[2] = True      # area 100
+    masks[2] = True  # area 100
     scores = np.array([0.9, 0.5, 0.99], np.float32)
     assert select_mask(masks, scores, 30, 90) == (1, "")
     assert select_mask(masks, scores, 10, 100) == (2, "")
@@ -93,19 +93,39 @@ def _tiny_sam(folder):
         SamVisionConfig,
     )
 
-    vc = SamVisionConfig(hidden_size=32, num_hidden_layers=2, num_attention_heads=2,
-                         intermediate_size=64, image_size=256, patch_size=16, output_channels=32,
-                         global_attn_indexes=[1], window_size=4, mlp_dim=64, num_pos_feats=16)
-    pc = SamPromptEncoderConfig(hidden_size=32, image_size=256, patch_size=16,
-                                mask_input_channels=4)
-    mc = SamMaskDecoderConfig(hidden_size=32, num_hidden_layers=2, num_attention_heads=2,
-                              mlp_dim=64, iou_head_hidden_dim=32)
-    cfg = transformers.SamConfig(vision_config=vc.to_dict(), prompt_encoder_config=pc.to_dict(),
-                                 mask_decoder_config=mc.to_dict())
+    vc = SamVisionConfig(
+        hidden_size=32,
+        num_hidden_layers=2,
+        num_attention_heads=2,
+        intermediate_size=64,
+        image_size=256,
+        patch_size=16,
+        output_channels=32,
+        global_attn_indexes=[1],
+        window_size=4,
+        mlp_dim=64,
+        num_pos_feats=16,
+    )
+    pc = SamPromptEncoderConfig(
+        hidden_size=32, image_size=256, patch_size=16, mask_input_channels=4
+    )
+    mc = SamMaskDecoderConfig(
+        hidden_size=32,
+        num_hidden_layers=2,
+        num_attention_heads=2,
+        mlp_dim=64,
+        iou_head_hidden_dim=32,
+    )
+    cfg = transformers.SamConfig(
+        vision_config=vc.to_dict(),
+        prompt_encoder_config=pc.to_dict(),
+        mask_decoder_config=mc.to_dict(),
+    )
     torch.manual_seed(0)
     transformers.SamModel(cfg).eval().save_pretrained(folder)
-    ip = transformers.SamImageProcessor(size={"longest_edge": 256},
-                                        pad_size={"height": 256, "width": 256})
+    ip = transformers.SamImageProcessor(
+        size={"longest_edge": 256}, pad_size={"height": 256, "width": 256}
+    )
     transformers.SamProcessor(image_processor=ip).save_pretrained(folder)
     return folder
 
@@ -116,8 +136,9 @@ def tiny_sam(tmp_path_factory):
 
 
 def test_sam_proposer_from_a_local_folder(tiny_sam, flat_log):
-    pc = ProposerConfig(name="sam", sam_weights=str(tiny_sam), min_area_fraction=0.0,
-                        max_area_fraction=1.0)
+    pc = ProposerConfig(
+        name="sam", sam_weights=str(tiny_sam), min_area_fraction=0.0, max_area_fraction=1.0
+    )
     prop = create_proposer(pc)
     img = flat_log.load_image(0)
     pts = np.array([[80.0, 100.0], [82.0, 110.0]])

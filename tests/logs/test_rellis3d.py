@@ -33,9 +33,12 @@ from vstrong.logs.rellis3d import (
 
 # The real frame lives outside the project (licence: CC BY-NC-SA 3.0): ../shared beside the
 # repository, or wherever $VSTRONG_RELLIS3D_EXAMPLE points.
-EXAMPLE = Path(os.environ.get(
-    "VSTRONG_RELLIS3D_EXAMPLE",
-    Path(__file__).resolve().parents[3] / "shared" / "data" / "rellis3d-example"))
+EXAMPLE = Path(
+    os.environ.get(
+        "VSTRONG_RELLIS3D_EXAMPLE",
+        Path(__file__).resolve().parents[3] / "shared" / "data" / "rellis3d-example",
+    )
+)
 STEM = "frame000104-1581624663_149"
 SKY, VOID = 7, 0
 
@@ -63,8 +66,10 @@ def arrange_example(tmp: Path) -> Path:
     for dst, src in links.items():
         (seq / dst).parent.mkdir(parents=True, exist_ok=True)
         os.symlink(EXAMPLE / src, seq / dst)
-    rows = [_kitti_row(make_se3(rotation_about_z(0.001 * k), [-0.3 * k, 0.01 * k, 0.0]))
-            for k in range(105)]
+    rows = [
+        _kitti_row(make_se3(rotation_about_z(0.001 * k), [-0.3 * k, 0.01 * k, 0.0]))
+        for k in range(105)
+    ]
     (seq / "poses.txt").write_text("\n".join(rows) + "\n")
     return seq.parent
 
@@ -122,8 +127,11 @@ def test_real_frame_depth_is_plausible(real, tmp_path) -> None:
     # The LiDAR sits ~1.4 m above the grass on the Warthog.
     assert 1.2 < log.meta.source["lidar_height"] < 1.7
     # Sparse returns only: virtually no sky pixel has a return.
-    sparse = import_rellis3d(Rellis3DConfig(root=root, fill_radius_px=0, image_mode="png"),
-                             tmp_path / "sparse", progress=False)
+    sparse = import_rellis3d(
+        Rellis3DConfig(root=root, fill_radius_px=0, image_mode="png"),
+        tmp_path / "sparse",
+        progress=False,
+    )
     d0 = Log.open(sparse).load_depth(0)
     assert np.isfinite(d0[sky]).mean() < 1e-3
     assert 0.001 < np.isfinite(d0).mean() < 0.01
@@ -142,8 +150,9 @@ def test_real_frame_files_poses_and_vehicle_frame(real) -> None:
     assert log.pose_times[104] == pytest.approx(1581624663.149)
     T_vehicle_lidar = np.array(log.meta.source["T_vehicle_lidar"])
     rows = np.loadtxt(seq / "poses.txt")
-    np.testing.assert_allclose(log[0].T_world_vehicle,
-                               se3_from_kitti(rows[104]) @ se3_inverse(T_vehicle_lidar), atol=1e-6)
+    np.testing.assert_allclose(
+        log[0].T_world_vehicle, se3_from_kitti(rows[104]) @ se3_inverse(T_vehicle_lidar), atol=1e-6
+    )
     # Vehicle frame: x is where the camera looks, z up, and the drive goes forward.
     R_vc = log.meta.T_vehicle_camera[:3, :3]
     assert R_vc[0, 2] > 0.99 and R_vc[2, 1] < -0.99
@@ -176,8 +185,9 @@ def _labels() -> np.ndarray:
     return lab
 
 
-def make_synthetic(root: Path, *, frames: int = 4, label_missing: tuple[int, ...] = (3,),
-                   pitch: float = 0.0) -> Path:
+def make_synthetic(
+    root: Path, *, frames: int = 4, label_missing: tuple[int, ...] = (3,), pitch: float = 0.0
+) -> Path:
     """<root>/00000 with ``frames`` images (10 Hz from 1000 s), labels for all but
     ``label_missing``, ``frames + 1`` scans and poses (1 m per scan). ``pitch`` tilts the
     camera down (radians) so the path ahead is in view, for label / training runs on the
@@ -197,9 +207,12 @@ def make_synthetic(root: Path, *, frames: int = 4, label_missing: tuple[int, ...
     # Scans: flat ground 1.5 m below the LiDAR (a ring 3..10 m), the object, and a
     # farther point on the object's ray that the object hides.
     ang = np.linspace(0, 2 * np.pi, 720, endpoint=False)
-    ground = np.concatenate([
-        np.stack([r * np.cos(ang), r * np.sin(ang), np.full_like(ang, -LIDAR_H)], axis=1)
-        for r in np.arange(3.0, 10.0, 0.5)])
+    ground = np.concatenate(
+        [
+            np.stack([r * np.cos(ang), r * np.sin(ang), np.full_like(ang, -LIDAR_H)], axis=1)
+            for r in np.arange(3.0, 10.0, 0.5)
+        ]
+    )
     obj = transform_points(T_lc, OBJECT_CAM)
     hidden = transform_points(T_lc, 2.0 * OBJECT_CAM)
     scan = np.concatenate([ground, [obj, hidden], np.zeros((5, 3))])  # zeros: no return
@@ -207,8 +220,10 @@ def make_synthetic(root: Path, *, frames: int = 4, label_missing: tuple[int, ...
     for k in range(frames + 1):
         xyzi.tofile(seq / "os1_cloud_node_kitti_bin" / f"{k:06d}.bin")
     # Poses: 1 m per scan along the LiDAR's -x (forward), slowly turning.
-    rows = [_kitti_row(make_se3(rotation_about_z(0.01 * k), [-1.0 * k, 0.0, 0.0]))
-            for k in range(frames + 1)]
+    rows = [
+        _kitti_row(make_se3(rotation_about_z(0.01 * k), [-1.0 * k, 0.0, 0.0]))
+        for k in range(frames + 1)
+    ]
     (seq / "poses.txt").write_text("\n".join(rows) + "\n")
     (seq / "camera_info.txt").write_text(f"{SF} {SF} {SC[0]} {SC[1]}\n")
     q = rotation_to_quat(T_lc[:3, :3])
@@ -216,7 +231,8 @@ def make_synthetic(root: Path, *, frames: int = 4, label_missing: tuple[int, ...
     (seq / "transforms.yaml").write_text(
         "os1_cloud_node-pylon_camera_node:\n"
         f"  q: {{w: {q[0]:.17g}, x: {q[1]:.17g}, y: {q[2]:.17g}, z: {q[3]:.17g}}}\n"
-        f"  t: {{x: {t[0]:.17g}, y: {t[1]:.17g}, z: {t[2]:.17g}}}\n")
+        f"  t: {{x: {t[0]:.17g}, y: {t[1]:.17g}, z: {t[2]:.17g}}}\n"
+    )
     return root
 
 
@@ -253,8 +269,9 @@ def test_synthetic_point_lands_on_hand_computed_pixel(tmp_path) -> None:
     assert se3_inverse(log.poses[0])[0] @ np.append(log.poses[1][:3, 3], 1) > 0.99
     # Projecting the object through the imported calibration hits the same pixel.
     T_vehicle_lidar = np.array(log.meta.source["T_vehicle_lidar"])
-    p_cam = transform_points(se3_inverse(log.meta.T_vehicle_camera) @ T_vehicle_lidar,
-                             transform_points(T_LC, OBJECT_CAM))
+    p_cam = transform_points(
+        se3_inverse(log.meta.T_vehicle_camera) @ T_vehicle_lidar, transform_points(T_LC, OBJECT_CAM)
+    )
     uv, ok = project(p_cam, log.meta.camera.K, log.meta.camera.size)
     assert ok and tuple(np.floor(uv[::-1] + 0.5).astype(int)) == OBJECT_PIXEL
 
@@ -264,23 +281,28 @@ def test_synthetic_ontology_default_and_override(tmp_path) -> None:
     log = Log.open(import_rellis3d(synth_config(root), tmp_path / "log", progress=False))
     onto = log.meta.ontology
     ids = np.array([0, 1, 3, 4, 7, 10, 19, 23, 29, 30, 31, 32, 33, 34, 99])
-    np.testing.assert_array_equal(onto.traversability(ids),
-                                  [-1, 1, 1, 0, -1, 1, 0, 1, 1, 1, 1, 0, 1, 0, -1])
+    np.testing.assert_array_equal(
+        onto.traversability(ids), [-1, 1, 1, 0, -1, 1, 0, 1, 1, 1, 1, 0, 1, 0, -1]
+    )
     np.testing.assert_array_equal(onto.lethal(np.array([4, 19, 32, 3])), [True, False, True, False])
     t = onto.traversability(log.load_label(0))
     assert (t[:16] == -1).all() and (t[20, 55] == 0) and (t[45, 2] == 1) and (t[45, 60] == 0)
     # Override: grass is non-traversable, id 29 ignored, bush lethal.
     over = tmp_path / "onto.yaml"
     over.write_text("non_traversable: [grass]\nignored: [29]\nlethal: [bush]\n")
-    log2 = Log.open(import_rellis3d(synth_config(root, ontology_yaml=over), tmp_path / "log2",
-                                    progress=False))
-    np.testing.assert_array_equal(log2.meta.ontology.traversability(np.array([3, 29, 1])),
-                                  [0, -1, 1])
+    log2 = Log.open(
+        import_rellis3d(synth_config(root, ontology_yaml=over), tmp_path / "log2", progress=False)
+    )
+    np.testing.assert_array_equal(
+        log2.meta.ontology.traversability(np.array([3, 29, 1])), [0, -1, 1]
+    )
     assert log2.meta.ontology.lethal(np.array([19]))[0]
     # The list form replaces the table.
     full = tmp_path / "full.yaml"
-    full.write_text("- {id: 3, name: grass, traversability: traversable}\n"
-                    "- {id: 4, name: tree, traversability: non_traversable, lethal: true}\n")
+    full.write_text(
+        "- {id: 3, name: grass, traversability: traversable}\n"
+        "- {id: 4, name: tree, traversability: non_traversable, lethal: true}\n"
+    )
     assert [c.id for c in load_ontology_override(full).classes] == [3, 4]
     bad = tmp_path / "bad.yaml"
     bad.write_text("traversable: [lava]\n")
@@ -299,17 +321,23 @@ def test_synthetic_ontology_default_and_override(tmp_path) -> None:
 def test_synthetic_split_list_and_max_frames(tmp_path) -> None:
     root = make_synthetic(tmp_path / "r3d", label_missing=())
     names = sorted(p.name for p in (root / "00000" / "pylon_camera_node").iterdir())
-    lines = [f"00000/pylon_camera_node/{n} 00000/pylon_camera_node_label_id/{n[:-4]}.png"
-             for n in (names[2], names[0])]
+    lines = [
+        f"00000/pylon_camera_node/{n} 00000/pylon_camera_node_label_id/{n[:-4]}.png"
+        for n in (names[2], names[0])
+    ]
     lines.append("00001/pylon_camera_node/frame000000-1_000.jpg 00001/x.png")  # other sequence
     (root / "val.lst").write_text("\n".join(lines) + "\n")
-    log = Log.open(import_rellis3d(synth_config(root, split="val"), tmp_path / "log",
-                                   progress=False))
+    log = Log.open(
+        import_rellis3d(synth_config(root, split="val"), tmp_path / "log", progress=False)
+    )
     np.testing.assert_allclose(log.timestamps, [1000.0, 1000.2])
     table = (log.root / "rellis3d_frames.csv").read_text().splitlines()
     assert [r.split(",")[1] for r in table[1:]] == ["0", "2"]
-    log2 = Log.open(import_rellis3d(synth_config(root, max_frames=2, image_mode="link"),
-                                    tmp_path / "log2", progress=False))
+    log2 = Log.open(
+        import_rellis3d(
+            synth_config(root, max_frames=2, image_mode="link"), tmp_path / "log2", progress=False
+        )
+    )
     assert len(log2) == 2
     src = root / "00000" / "pylon_camera_node" / names[1]
     assert (log2.root / log2.records[1].image).read_bytes() == src.read_bytes()
@@ -317,8 +345,9 @@ def test_synthetic_split_list_and_max_frames(tmp_path) -> None:
 
 def test_synthetic_resize_scales_camera_and_labels(tmp_path) -> None:
     root = make_synthetic(tmp_path / "r3d", label_missing=())
-    log = Log.open(import_rellis3d(synth_config(root, resize=(32, 24)), tmp_path / "log",
-                                   progress=False))
+    log = Log.open(
+        import_rellis3d(synth_config(root, resize=(32, 24)), tmp_path / "log", progress=False)
+    )
     cam = log.meta.camera
     assert cam.size == (32, 24) and cam.fx == pytest.approx(25.0)
     assert log.load_label(0).shape == (24, 32) and log.load_image(0).shape == (24, 32, 3)
@@ -351,8 +380,9 @@ def test_unsynchronised_scans_warn_and_fail(tmp_path) -> None:
     # images 0..2 take scans 2..4, image 3 (1000.3 s) is 0.1 s from the last scan.
     for k, name in enumerate(("999_800", "999_900", "1000_000", "1000_100", "1000_200")):
         (ply / f"frame{k:06d}-{name}.ply").write_bytes(b"")
-    with pytest.warns(Rellis3DSyncWarning,
-                      match=r"dropped 1 of 4 images \(1 no scan within tolerance\)"):
+    with pytest.warns(
+        Rellis3DSyncWarning, match=r"dropped 1 of 4 images \(1 no scan within tolerance\)"
+    ):
         log = Log.open(import_rellis3d(synth_config(root), tmp_path / "log", progress=False))
     assert log.meta.source["scan_time_source"] == "ply names"
     table = (log.root / "rellis3d_frames.csv").read_text().splitlines()
@@ -367,17 +397,36 @@ def test_unsynchronised_scans_warn_and_fail(tmp_path) -> None:
         warnings.simplefilter("always")
         with pytest.raises(Rellis3DError, match=r"00000.*no frame could be imported"):
             import_rellis3d(synth_config(root), tmp_path / "log2", progress=False)
-    assert any("dropped 4 of 4 images (4 no scan within tolerance)" in str(w.message)
-               for w in caught)
+    assert any(
+        "dropped 4 of 4 images (4 no scan within tolerance)" in str(w.message) for w in caught
+    )
 
 
 def test_cli_import_rellis3d(tmp_path, capsys) -> None:
     root = make_synthetic(tmp_path / "r3d", label_missing=())
     out = tmp_path / "log"
-    assert main(["import", "rellis3d", "--root", str(root), "--sequence", "00000", "--out",
-                 str(out), "--fill-radius-px", "0", "--quiet"]) == 0
+    assert (
+        main(
+            [
+                "import",
+                "rellis3d",
+                "--root",
+                str(root),
+                "--sequence",
+                "00000",
+                "--out",
+                str(out),
+                "--fill-radius-px",
+                "0",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     assert "OK" in capsys.readouterr().out and len(Log.open(out)) == 4
-    assert main(["import", "rellis3d", "--root", str(tmp_path / "nope"), "--out",
-                 str(tmp_path / "x")]) == 1
+    assert (
+        main(["import", "rellis3d", "--root", str(tmp_path / "nope"), "--out", str(tmp_path / "x")])
+        == 1
+    )
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "nope" in err[0] and "root does not exist" in err[0]

@@ -36,8 +36,9 @@ IMAGE_T = 100.0 + 0.2 * np.arange(1, 10)  # 9 images, inside the poses' 100..102
 POSE_T = 100.0 + 0.05 * np.arange(41)
 # base_link -> camera_link (x forward body frame), then the REP-103 optical rotation.
 T_BASE_CAMLINK = make_se3(rotation_about_z(0.1), [0.5, 0.1, 1.2])
-T_BODY_OPTICAL = np.array([[0.0, 0.0, 1.0, 0.0], [-1.0, 0.0, 0.0, 0.0],
-                           [0.0, -1.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
+T_BODY_OPTICAL = np.array(
+    [[0.0, 0.0, 1.0, 0.0], [-1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
+)
 T_BASE_FOOTPRINT = make_se3(np.eye(3), [0.0, 0.0, -0.3])
 
 # ROS 1 (RELLIS-3D) topic names.
@@ -67,15 +68,26 @@ def depth_at(i: int) -> np.ndarray:
 def typestore(ros1: bool):
     ts = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
     if "tf2_msgs/msg/TFMessage" not in ts.types:
-        ts.register(get_types_from_msg("geometry_msgs/TransformStamped[] transforms",
-                                       "tf2_msgs/msg/TFMessage"))
+        ts.register(
+            get_types_from_msg(
+                "geometry_msgs/TransformStamped[] transforms", "tf2_msgs/msg/TFMessage"
+            )
+        )
     return ts
 
 
-def write_bag(path: Path, kind: str, *, compressed: bool = False, depth: bool = False,
-              image_times: np.ndarray = IMAGE_T, pose_times: np.ndarray = POSE_T,
-              tf_dynamic: bool = True, depth_dt: float = 0.01,
-              zero_quat_at: int | None = None) -> Path:
+def write_bag(
+    path: Path,
+    kind: str,
+    *,
+    compressed: bool = False,
+    depth: bool = False,
+    image_times: np.ndarray = IMAGE_T,
+    pose_times: np.ndarray = POSE_T,
+    tf_dynamic: bool = True,
+    depth_dt: float = 0.01,
+    zero_quat_at: int | None = None,
+) -> Path:
     """A bag with images, camera_info, odometry, /tf (odom -> base_link) and /tf_static
     (base_link -> camera_link -> camera_optical, base_link -> base_footprint).
     ``zero_quat_at``: that odometry message gets the invalid quaternion (0, 0, 0, 0)."""
@@ -95,10 +107,13 @@ def write_bag(path: Path, kind: str, *, compressed: bool = False, depth: bool = 
     def tfs(t: float, parent: str, child: str, M: np.ndarray):
         q = rotation_to_quat(M[:3, :3])
         return T["geometry_msgs/msg/TransformStamped"](
-            header=header(t, parent), child_frame_id=child,
+            header=header(t, parent),
+            child_frame_id=child,
             transform=T["geometry_msgs/msg/Transform"](
                 translation=T["geometry_msgs/msg/Vector3"](x=M[0, 3], y=M[1, 3], z=M[2, 3]),
-                rotation=T["geometry_msgs/msg/Quaternion"](x=q[1], y=q[2], z=q[3], w=q[0])))
+                rotation=T["geometry_msgs/msg/Quaternion"](x=q[1], y=q[2], z=q[3], w=q[0]),
+            ),
+        )
 
     if ros1:
         from rosbags.rosbag1 import Writer
@@ -115,45 +130,113 @@ def write_bag(path: Path, kind: str, *, compressed: bool = False, depth: bool = 
         rgb = image_at(i)
         if compressed:
             _, buf = cv2.imencode(".png", rgb[..., ::-1])
-            m = T[img_type](header=header(t, "camera_optical"), format="png",
-                            data=np.frombuffer(buf.tobytes(), np.uint8))
+            m = T[img_type](
+                header=header(t, "camera_optical"),
+                format="png",
+                data=np.frombuffer(buf.tobytes(), np.uint8),
+            )
         else:
-            m = T[img_type](header=header(t, "camera_optical"), height=H, width=W,
-                            encoding="rgb8", is_bigendian=0, step=W * 3, data=rgb.ravel())
+            m = T[img_type](
+                header=header(t, "camera_optical"),
+                height=H,
+                width=W,
+                encoding="rgb8",
+                is_bigendian=0,
+                step=W * 3,
+                data=rgb.ravel(),
+            )
         msgs.append((t, IMAGE, img_type, m))
         if depth:
             mm = np.nan_to_num(depth_at(i) * 1000.0, nan=0.0).astype("<u2")
-            msgs.append((t + depth_dt, DEPTH, "sensor_msgs/msg/Image", T["sensor_msgs/msg/Image"](
-                header=header(t + depth_dt, "camera_optical"), height=H, width=W, encoding="16UC1",
-                is_bigendian=0, step=W * 2, data=mm.view(np.uint8).ravel())))
+            msgs.append(
+                (
+                    t + depth_dt,
+                    DEPTH,
+                    "sensor_msgs/msg/Image",
+                    T["sensor_msgs/msg/Image"](
+                        header=header(t + depth_dt, "camera_optical"),
+                        height=H,
+                        width=W,
+                        encoding="16UC1",
+                        is_bigendian=0,
+                        step=W * 2,
+                        data=mm.view(np.uint8).ravel(),
+                    ),
+                )
+            )
         K = np.array([FX, 0, CX, 0, FY, CY, 0, 0, 1], dtype=np.float64)
         P = np.array([FX, 0, CX, 0, 0, FY, CY, 0, 0, 0, 1, 0], dtype=np.float64)
-        kw = ({"D": np.array(DIST), "K": K, "R": np.eye(3).ravel(), "P": P} if ros1 else
-              {"d": np.array(DIST), "k": K, "r": np.eye(3).ravel(), "p": P})
-        msgs.append((t, INFO, "sensor_msgs/msg/CameraInfo", T["sensor_msgs/msg/CameraInfo"](
-            header=header(t, "camera_optical"), height=H, width=W, distortion_model="plumb_bob",
-            **kw, binning_x=0, binning_y=0, roi=T["sensor_msgs/msg/RegionOfInterest"](
-                x_offset=0, y_offset=0, height=0, width=0, do_rectify=False))))
+        kw = (
+            {"D": np.array(DIST), "K": K, "R": np.eye(3).ravel(), "P": P}
+            if ros1
+            else {"d": np.array(DIST), "k": K, "r": np.eye(3).ravel(), "p": P}
+        )
+        msgs.append(
+            (
+                t,
+                INFO,
+                "sensor_msgs/msg/CameraInfo",
+                T["sensor_msgs/msg/CameraInfo"](
+                    header=header(t, "camera_optical"),
+                    height=H,
+                    width=W,
+                    distortion_model="plumb_bob",
+                    **kw,
+                    binning_x=0,
+                    binning_y=0,
+                    roi=T["sensor_msgs/msg/RegionOfInterest"](
+                        x_offset=0, y_offset=0, height=0, width=0, do_rectify=False
+                    ),
+                ),
+            )
+        )
     cov = np.zeros(36)
     for k, (t, M) in enumerate(zip(pose_times, world_vehicle(pose_times), strict=True)):
         q = np.zeros(4) if k == zero_quat_at else rotation_to_quat(M[:3, :3])
         pose = T["geometry_msgs/msg/Pose"](
             position=T["geometry_msgs/msg/Point"](x=M[0, 3], y=M[1, 3], z=M[2, 3]),
-            orientation=T["geometry_msgs/msg/Quaternion"](x=q[1], y=q[2], z=q[3], w=q[0]))
+            orientation=T["geometry_msgs/msg/Quaternion"](x=q[1], y=q[2], z=q[3], w=q[0]),
+        )
         zero = T["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.0)
-        msgs.append((t, ODOM, "nav_msgs/msg/Odometry", T["nav_msgs/msg/Odometry"](
-            header=header(t, "odom"), child_frame_id="base_link",
-            pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=cov),
-            twist=T["geometry_msgs/msg/TwistWithCovariance"](
-                twist=T["geometry_msgs/msg/Twist"](linear=zero, angular=zero), covariance=cov))))
+        msgs.append(
+            (
+                t,
+                ODOM,
+                "nav_msgs/msg/Odometry",
+                T["nav_msgs/msg/Odometry"](
+                    header=header(t, "odom"),
+                    child_frame_id="base_link",
+                    pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=cov),
+                    twist=T["geometry_msgs/msg/TwistWithCovariance"](
+                        twist=T["geometry_msgs/msg/Twist"](linear=zero, angular=zero),
+                        covariance=cov,
+                    ),
+                ),
+            )
+        )
         if tf_dynamic:
-            msgs.append((t, "/tf", "tf2_msgs/msg/TFMessage", T["tf2_msgs/msg/TFMessage"](
-                transforms=[tfs(t, "odom", "base_link", M)])))
-    msgs.append((pose_times[0] - 0.01, "/tf_static", "tf2_msgs/msg/TFMessage",
-                 T["tf2_msgs/msg/TFMessage"](transforms=[
-                     tfs(0.0, "/base_link", "camera_link", T_BASE_CAMLINK),
-                     tfs(0.0, "camera_link", "camera_optical", T_BODY_OPTICAL),
-                     tfs(0.0, "base_link", "base_footprint", T_BASE_FOOTPRINT)])))
+            msgs.append(
+                (
+                    t,
+                    "/tf",
+                    "tf2_msgs/msg/TFMessage",
+                    T["tf2_msgs/msg/TFMessage"](transforms=[tfs(t, "odom", "base_link", M)]),
+                )
+            )
+    msgs.append(
+        (
+            pose_times[0] - 0.01,
+            "/tf_static",
+            "tf2_msgs/msg/TFMessage",
+            T["tf2_msgs/msg/TFMessage"](
+                transforms=[
+                    tfs(0.0, "/base_link", "camera_link", T_BASE_CAMLINK),
+                    tfs(0.0, "camera_link", "camera_optical", T_BODY_OPTICAL),
+                    tfs(0.0, "base_link", "base_footprint", T_BASE_FOOTPRINT),
+                ]
+            ),
+        )
+    )
     msgs.sort(key=lambda m: m[0])
     with writer:
         conns = {}
@@ -179,21 +262,26 @@ def check_log(out: Path, n: int = len(IMAGE_T)) -> Log:
     assert (cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy) == (W, H, FX, FY, CX, CY)
     np.testing.assert_allclose(cam.distortion, DIST)
     np.testing.assert_allclose(log.timestamps, IMAGE_T[:n], atol=1e-6)
-    np.testing.assert_allclose(log.meta.T_vehicle_camera, T_BASE_CAMLINK @ T_BODY_OPTICAL,
-                               atol=1e-9)
+    np.testing.assert_allclose(
+        log.meta.T_vehicle_camera, T_BASE_CAMLINK @ T_BODY_OPTICAL, atol=1e-9
+    )
     # Poses at the frame times match the generating trajectory (interpolated between samples:
     # rotation slerp is exact for constant yaw rate, translation linear is exact here).
     for i, f in enumerate(log):
-        np.testing.assert_allclose(f.T_world_vehicle, world_vehicle(np.array([IMAGE_T[i]]))[0],
-                                   atol=1e-6)
+        np.testing.assert_allclose(
+            f.T_world_vehicle, world_vehicle(np.array([IMAGE_T[i]]))[0], atol=1e-6
+        )
         np.testing.assert_array_equal(f.image, image_at(i))
     return log
 
 
 @pytest.mark.parametrize("kind", ["ros1", "ros2-sqlite3", "ros2-mcap"])
 def test_bag_imports_to_expected_log(tmp_path, kind) -> None:
-    bag = write_bag(tmp_path / ("drive.bag" if kind == "ros1" else "drive"), kind,
-                    compressed=kind == "ros2-mcap")
+    bag = write_bag(
+        tmp_path / ("drive.bag" if kind == "ros1" else "drive"),
+        kind,
+        compressed=kind == "ros2-mcap",
+    )
     out = import_rosbag(config(bag), tmp_path / "log", progress=False)
     log = check_log(out)
     assert np.all(np.isnan(log[0].depth)), "without a depth topic depth is unknown"
@@ -203,43 +291,58 @@ def test_bag_imports_to_expected_log(tmp_path, kind) -> None:
 
 def test_tf_pose_source_depth_and_vehicle_frame(tmp_path) -> None:
     bag = write_bag(tmp_path / "drive.bag", "ros1", depth=True)
-    out = import_rosbag(config(bag, pose_source="tf:odom:base_link", depth_topic=DEPTH),
-                        tmp_path / "log", progress=False)
+    out = import_rosbag(
+        config(bag, pose_source="tf:odom:base_link", depth_topic=DEPTH),
+        tmp_path / "log",
+        progress=False,
+    )
     log = check_log(out)
     for i in (0, 5):
         d = log[i].depth
         np.testing.assert_allclose(d[4:], depth_at(i)[4:], atol=1e-3)
         assert np.all(np.isnan(d[:4]))
     # The vehicle frame moved to base_footprint through /tf_static.
-    out2 = import_rosbag(config(bag, vehicle_frame="base_footprint"), tmp_path / "log2",
-                         progress=False)
+    out2 = import_rosbag(
+        config(bag, vehicle_frame="base_footprint"), tmp_path / "log2", progress=False
+    )
     log2 = Log.open(out2)
     # Depth that arrives before its image (buffered the other way round).
     early = write_bag(tmp_path / "early.bag", "ros1", depth=True, depth_dt=-0.02)
-    log3 = Log.open(import_rosbag(config(early, depth_topic=DEPTH), tmp_path / "log3",
-                                  progress=False))
+    log3 = Log.open(
+        import_rosbag(config(early, depth_topic=DEPTH), tmp_path / "log3", progress=False)
+    )
     np.testing.assert_allclose(log3[8].depth[4:], depth_at(8)[4:], atol=1e-3)
-    np.testing.assert_allclose(log2.meta.T_vehicle_camera,
-                               np.linalg.inv(T_BASE_FOOTPRINT) @ T_BASE_CAMLINK @ T_BODY_OPTICAL,
-                               atol=1e-9)
-    np.testing.assert_allclose(log2[2].T_world_vehicle,
-                               world_vehicle(IMAGE_T[2:3])[0] @ T_BASE_FOOTPRINT, atol=1e-6)
+    np.testing.assert_allclose(
+        log2.meta.T_vehicle_camera,
+        np.linalg.inv(T_BASE_FOOTPRINT) @ T_BASE_CAMLINK @ T_BODY_OPTICAL,
+        atol=1e-9,
+    )
+    np.testing.assert_allclose(
+        log2[2].T_world_vehicle, world_vehicle(IMAGE_T[2:3])[0] @ T_BASE_FOOTPRINT, atol=1e-6
+    )
 
 
 def test_unknown_topic_lists_existing_topics(tmp_path) -> None:
     bag = write_bag(tmp_path / "drive.bag", "ros1")
     with pytest.raises(RosbagImportError) as e:
-        import_rosbag(RosbagImportConfig(bag, "/camera/image", INFO, f"odom:{ODOM}"),
-                      tmp_path / "log", progress=False)
+        import_rosbag(
+            RosbagImportConfig(bag, "/camera/image", INFO, f"odom:{ODOM}"),
+            tmp_path / "log",
+            progress=False,
+        )
     msg = str(e.value)
     assert "'/camera/image' is not in the bag" in msg and str(bag) in msg
-    for topic, msgtype in ((IMAGE, "sensor_msgs/msg/Image"), (ODOM, "nav_msgs/msg/Odometry"),
-                           ("/tf_static", "tf2_msgs/msg/TFMessage")):
+    for topic, msgtype in (
+        (IMAGE, "sensor_msgs/msg/Image"),
+        (ODOM, "nav_msgs/msg/Odometry"),
+        ("/tf_static", "tf2_msgs/msg/TFMessage"),
+    ):
         assert f"{topic} ({msgtype}" in msg
     with pytest.raises(RosbagImportError, match="odometry topic '/odom' is not in the bag"):
         import_rosbag(config(bag, pose_source="odom:/odom"), tmp_path / "log", progress=False)
-    with pytest.raises(RosbagImportError,
-                       match=r"no tf chain from 'base_link' to 'cam'.*camera_link"):
+    with pytest.raises(
+        RosbagImportError, match=r"no tf chain from 'base_link' to 'cam'.*camera_link"
+    ):
         import_rosbag(config(bag, camera_frame="cam"), tmp_path / "log", progress=False)
     with pytest.raises(RosbagImportError, match="odom:TOPIC or tf:PARENT:CHILD"):
         import_rosbag(config(bag, pose_source="gps"), tmp_path / "log", progress=False)
@@ -251,8 +354,9 @@ def test_unknown_topic_lists_existing_topics(tmp_path) -> None:
 def test_unsynchronised_streams_warn_with_counts(tmp_path) -> None:
     # Odometry covers only the first half of the images.
     bag = write_bag(tmp_path / "drive.bag", "ros1", pose_times=100.0 + 0.05 * np.arange(21))
-    with pytest.warns(RosbagSyncWarning,
-                      match=r"dropped 4 of 9 images \(4 outside the pose times\)"):
+    with pytest.warns(
+        RosbagSyncWarning, match=r"dropped 4 of 9 images \(4 outside the pose times\)"
+    ):
         out = import_rosbag(config(bag), tmp_path / "log", progress=False)
     assert len(Log.open(out)) == 5
     # No overlap at all: an error, not an empty log.
@@ -266,8 +370,13 @@ def test_unsynchronised_streams_warn_with_counts(tmp_path) -> None:
 def test_tf_chain_poses_match_odometry(tmp_path) -> None:
     bag = write_bag(tmp_path / "drive", "ros2-sqlite3")
     a = Log.open(import_rosbag(config(bag), tmp_path / "a", progress=False))
-    b = Log.open(import_rosbag(config(bag, pose_source="tf:odom:base_link", max_frames=4),
-                               tmp_path / "b", progress=False))
+    b = Log.open(
+        import_rosbag(
+            config(bag, pose_source="tf:odom:base_link", max_frames=4),
+            tmp_path / "b",
+            progress=False,
+        )
+    )
     assert len(b) == 4
     np.testing.assert_allclose(a.poses, b.poses, atol=1e-9)
     # A sanity check of the quaternion convention used to write the bag.
@@ -298,8 +407,20 @@ def test_bayer_and_padded_rows_decode() -> None:
 def test_cli_import_rosbag(tmp_path, capsys) -> None:
     bag = write_bag(tmp_path / "drive.bag", "ros1")
     out = tmp_path / "log"
-    args = ["import", "rosbag", str(bag), "--image-topic", IMAGE, "--camera-info-topic", INFO,
-            "--pose-source", f"odom:{ODOM}", "--out", str(out), "--quiet"]
+    args = [
+        "import",
+        "rosbag",
+        str(bag),
+        "--image-topic",
+        IMAGE,
+        "--camera-info-topic",
+        INFO,
+        "--pose-source",
+        f"odom:{ODOM}",
+        "--out",
+        str(out),
+        "--quiet",
+    ]
     assert main(args) == 0
     assert "OK" in capsys.readouterr().out and len(Log.open(out)) == len(IMAGE_T)
     bad = [a if a != IMAGE else "/camera/image" for a in args]

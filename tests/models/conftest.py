@@ -28,9 +28,17 @@ def small_model(effnet) -> TraversabilityModel:
 
 def save_tiny_sam(folder: Path) -> Path:
     transformers = pytest.importorskip("transformers")
-    vision = {"hidden_size": 32, "output_channels": 16, "num_hidden_layers": 2,
-              "num_attention_heads": 2, "image_size": 64, "patch_size": 16, "mlp_dim": 64,
-              "window_size": 2, "global_attn_indexes": [1]}
+    vision = {
+        "hidden_size": 32,
+        "output_channels": 16,
+        "num_hidden_layers": 2,
+        "num_attention_heads": 2,
+        "image_size": 64,
+        "patch_size": 16,
+        "mlp_dim": 64,
+        "window_size": 2,
+        "global_attn_indexes": [1],
+    }
     torch.manual_seed(0)
     transformers.SamModel(transformers.SamConfig(vision_config=vision)).save_pretrained(folder)
     return folder
@@ -38,8 +46,14 @@ def save_tiny_sam(folder: Path) -> Path:
 
 def save_tiny_dinov2(folder: Path) -> Path:
     transformers = pytest.importorskip("transformers")
-    cfg = transformers.Dinov2Config(hidden_size=32, num_hidden_layers=2, num_attention_heads=2,
-                                    intermediate_size=64, image_size=28, patch_size=14)
+    cfg = transformers.Dinov2Config(
+        hidden_size=32,
+        num_hidden_layers=2,
+        num_attention_heads=2,
+        intermediate_size=64,
+        image_size=28,
+        patch_size=14,
+    )
     torch.manual_seed(0)
     transformers.Dinov2Model(cfg).save_pretrained(folder)
     return folder

@@ -18,8 +18,12 @@ def naive_bilinear(fmap: torch.Tensor, u: float, v: float, W: int, H: int) -> to
     x0, y0 = math.floor(x), math.floor(y)
     x1, y1 = min(x0 + 1, w - 1), min(y0 + 1, h - 1)
     ax, ay = x - x0, y - y0
-    return ((1 - ax) * (1 - ay) * fmap[:, y0, x0] + ax * (1 - ay) * fmap[:, y0, x1]
-            + (1 - ax) * ay * fmap[:, y1, x0] + ax * ay * fmap[:, y1, x1])
+    return (
+        (1 - ax) * (1 - ay) * fmap[:, y0, x0]
+        + ax * (1 - ay) * fmap[:, y0, x1]
+        + (1 - ax) * ay * fmap[:, y1, x0]
+        + ax * ay * fmap[:, y1, x1]
+    )
 
 
 def test_sample_points_matches_naive_bilinear():
@@ -54,8 +58,9 @@ def test_sample_points_known_answer_for_a_ramp():
 def test_sample_points_equals_dense_upsampling_at_pixels():
     fmap = torch.randn(1, 4, 3, 5)
     W, H = 40, 24
-    dense = F.normalize(F.interpolate(fmap, size=(H, W), mode="bilinear", align_corners=False),
-                        dim=1)
+    dense = F.normalize(
+        F.interpolate(fmap, size=(H, W), mode="bilinear", align_corners=False), dim=1
+    )
     vv, uu = torch.meshgrid(torch.arange(H), torch.arange(W), indexing="ij")
     uv = torch.stack([uu, vv], -1).reshape(1, -1, 2).float()
     out = sample_points(fmap, uv, (W, H))

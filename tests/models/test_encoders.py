@@ -20,8 +20,15 @@ from vstrong.models.errors import UnknownEncoderError
 
 def test_registry_lists_all_encoders():
     names = list_encoders()
-    for n in ("efficientnet-lite0", "sam-vit-b", "sam-vit-l", "sam-vit-h", "dinov2-small",
-              "dinov2-base", "dinov2-large"):
+    for n in (
+        "efficientnet-lite0",
+        "sam-vit-b",
+        "sam-vit-l",
+        "sam-vit-h",
+        "dinov2-small",
+        "dinov2-base",
+        "dinov2-large",
+    ):
         assert n in names
     with pytest.raises(UnknownEncoderError, match="efficientnet-lite0"):
         create_encoder("resnet-9000")
@@ -45,8 +52,9 @@ def test_efficientnet_meta_and_shapes(effnet):
 def test_efficientnet_loads_the_shipped_imagenet_weights(effnet):
     state = torch.load(default_weights_file("efficientnet-lite0"), weights_only=True)
     torch.testing.assert_close(effnet.stem[0].weight, state["_conv_stem.weight"])
-    torch.testing.assert_close(effnet.blocks[15]._project_conv.weight,
-                               state["_blocks.15._project_conv.weight"])
+    torch.testing.assert_close(
+        effnet.blocks[15]._project_conv.weight, state["_blocks.15._project_conv.weight"]
+    )
     torch.testing.assert_close(effnet.stem[1].running_var, state["_bn0.running_var"])
 
 
@@ -127,8 +135,9 @@ def test_tiny_dinov2_encoder(tiny_dinov2_dir):
 
 def test_model_with_tiny_hf_encoders(tiny_sam_dir, tiny_dinov2_dir):
     for name, folder in (("sam-vit-b", tiny_sam_dir), ("dinov2-small", tiny_dinov2_dir)):
-        cfg = ModelConfig(encoder=name, encoder_weights=str(folder), input_width=64,
-                          input_height=48)
+        cfg = ModelConfig(
+            encoder=name, encoder_weights=str(folder), input_width=64, input_height=48
+        )
         model = TraversabilityModel(cfg)
         s = model(torch.randn(1, 3, 48, 64))
         assert s.shape == (1, 48, 64)

@@ -115,8 +115,7 @@ def test_update_z_initialises_then_follows_the_ema(small_model):
     small_model.config.ema_alpha = 0.5
     for _ in range(40):
         small_model.update_z(b)
-    torch.testing.assert_close(small_model.z, F.normalize(b.mean(0), dim=0), atol=1e-5,
-                               rtol=1e-5)
+    torch.testing.assert_close(small_model.z, F.normalize(b.mean(0), dim=0), atol=1e-5, rtol=1e-5)
 
 
 def test_gradients_flow_only_into_the_decoder(small_model):
@@ -151,7 +150,10 @@ def test_dense_features_skip_unread_scales_without_changing_the_result(effnet):
     x = torch.randn(1, 3, 64, 96)
     with torch.no_grad():
         full = m.encode(x)  # every scale, as the feature cache stores them
-        ref = F.normalize(F.interpolate(m.decode(full), size=(64, 96), mode="bilinear",
-                                        align_corners=False), dim=1, eps=1e-6)
+        ref = F.normalize(
+            F.interpolate(m.decode(full), size=(64, 96), mode="bilinear", align_corners=False),
+            dim=1,
+            eps=1e-6,
+        )
         assert len(m.encode(x, levels=m.decoder.used)) == 2
         torch.testing.assert_close(m.dense_features(x), ref)

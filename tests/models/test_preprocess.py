@@ -10,8 +10,10 @@ from vstrong.models.encoders import IMAGENET_MEAN, IMAGENET_STD
 
 def test_prepare_images_resizes_and_normalises():
     g = np.random.default_rng(0)
-    imgs = [g.integers(0, 256, (48, 64, 3), dtype=np.uint8),
-            g.integers(0, 256, (96, 128, 3), dtype=np.uint8)]
+    imgs = [
+        g.integers(0, 256, (48, 64, 3), dtype=np.uint8),
+        g.integers(0, 256, (96, 128, 3), dtype=np.uint8),
+    ]
     x = prepare_images(imgs, (32, 24), IMAGENET_MEAN, IMAGENET_STD)
     assert x.shape == (2, 3, 24, 32) and x.dtype == torch.float32
     ref = (resize_images(imgs[:1], (32, 24))[0, ..., 2] / 255 - IMAGENET_MEAN[2]) / IMAGENET_STD[2]
@@ -35,6 +37,7 @@ def test_scale_uv_maps_pixel_centres():
     # sampling a map at scaled points equals sampling it at the original points
     fmap = torch.randn(1, 3, 30, 40)
     pts = torch.rand(1, 20, 2) * torch.tensor([639.0, 479.0])
-    torch.testing.assert_close(sample_points(fmap, pts, (640, 480)),
-                               sample_points(fmap, scale_uv(pts, (640, 480), (320, 240)),
-                                             (320, 240)))
+    torch.testing.assert_close(
+        sample_points(fmap, pts, (640, 480)),
+        sample_points(fmap, scale_uv(pts, (640, 480), (320, 240)), (320, 240)),
+    )

@@ -29,8 +29,10 @@ def _clip(poly, x_lo, x_hi, y_lo, y_hi):
 
     pts = list(poly)
     for inside, cross in (
-        (lambda p: p[0] >= x_lo, at_x(x_lo)), (lambda p: p[0] <= x_hi, at_x(x_hi)),
-        (lambda p: p[1] >= y_lo, at_y(y_lo)), (lambda p: p[1] <= y_hi, at_y(y_hi)),
+        (lambda p: p[0] >= x_lo, at_x(x_lo)),
+        (lambda p: p[0] <= x_hi, at_x(x_hi)),
+        (lambda p: p[1] >= y_lo, at_y(y_lo)),
+        (lambda p: p[1] <= y_hi, at_y(y_hi)),
     ):
         pts = clip_edge(pts, inside, cross)
         if not pts:
@@ -39,15 +41,20 @@ def _clip(poly, x_lo, x_hi, y_lo, y_hi):
 
 
 def _area(pts):
-    return 0.5 * abs(sum(pts[i - 1][0] * pts[i][1] - pts[i][0] * pts[i - 1][1]
-                         for i in range(len(pts))))
+    return 0.5 * abs(
+        sum(pts[i - 1][0] * pts[i][1] - pts[i][0] * pts[i - 1][1] for i in range(len(pts)))
+    )
 
 
 def rect_hits_cell(pose, lethal, grid, length, width, rear_overhang) -> bool:
     x, y, yaw = pose
     c, s = math.cos(yaw), math.sin(yaw)
-    corners = [(-rear_overhang, -width / 2), (length - rear_overhang, -width / 2),
-               (length - rear_overhang, width / 2), (-rear_overhang, width / 2)]
+    corners = [
+        (-rear_overhang, -width / 2),
+        (length - rear_overhang, -width / 2),
+        (length - rear_overhang, width / 2),
+        (-rear_overhang, width / 2),
+    ]
     poly = [(x + c * u - s * v, y + s * u + c * v) for u, v in corners]
     res = grid.resolution
     for r, col in np.argwhere(lethal):

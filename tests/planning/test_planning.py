@@ -76,14 +76,16 @@ def test_vectorised_rollout_equals_stepping():
 def test_bilinear_lookup_known_answers():
     grid = GridSpec(origin=(0.0, 0.0), resolution=1.0, shape=(2, 3))
     m = torch.tensor([[0.0, 1.0, 2.0], [10.0, 11.0, 12.0]])
-    xy = torch.tensor([
-        [0.5, 0.5],   # centre of cell (0, 0)
-        [2.5, 1.5],   # centre of cell (1, 2)
-        [1.0, 0.5],   # midway between (0, 0) and (0, 1)
-        [1.0, 1.0],   # centre of the four cells (0,0),(0,1),(1,0),(1,1)
-        [10.0, 10.0],  # far outside
-        [0.0, 0.5],   # on the left edge: half cell (0, 0), half outside
-    ])
+    xy = torch.tensor(
+        [
+            [0.5, 0.5],  # centre of cell (0, 0)
+            [2.5, 1.5],  # centre of cell (1, 2)
+            [1.0, 0.5],  # midway between (0, 0) and (0, 1)
+            [1.0, 1.0],  # centre of the four cells (0,0),(0,1),(1,0),(1,1)
+            [10.0, 10.0],  # far outside
+            [0.0, 0.5],  # on the left edge: half cell (0, 0), half outside
+        ]
+    )
     v = bilinear_lookup(m, grid, xy, outside=100.0)
     torch.testing.assert_close(v, torch.tensor([0.0, 12.0, 0.5, 5.5, 100.0, 50.0]))
     # Multi-channel with per-channel outside values.
@@ -101,8 +103,12 @@ def test_bilinear_matches_naive_interpolation():
     rc = grid.world_to_continuous(pts)
     r0, c0 = np.floor(rc).astype(int).T
     fr, fc = (rc - np.floor(rc)).T
-    ref = (m[r0, c0] * (1 - fr) * (1 - fc) + m[r0, c0 + 1] * (1 - fr) * fc
-           + m[r0 + 1, c0] * fr * (1 - fc) + m[r0 + 1, c0 + 1] * fr * fc)
+    ref = (
+        m[r0, c0] * (1 - fr) * (1 - fc)
+        + m[r0, c0 + 1] * (1 - fr) * fc
+        + m[r0 + 1, c0] * fr * (1 - fc)
+        + m[r0 + 1, c0 + 1] * fr * fc
+    )
     np.testing.assert_allclose(got, ref, atol=1e-5)
 
 
@@ -115,8 +121,9 @@ def test_running_cost_terms():
     assert isinstance(cost, CostmapCost)
     s = torch.tensor([[0.0, 0.0, 0.0], [0.0, 4.0, 0.0], [7.0, 0.0, 0.0]])
     out = cost(s, torch.zeros(3, 2))
-    torch.testing.assert_close(out, torch.tensor([5.0, 3.0, 2 * 0.5 + math.hypot(4, 4)]),
-                               atol=1e-4, rtol=0)
+    torch.testing.assert_close(
+        out, torch.tensor([5.0, 3.0, 2 * 0.5 + math.hypot(4, 4)]), atol=1e-4, rtol=0
+    )
     # Terminal term at the last step.
     cfg2 = MPPIConfig(terminal_weight=5.0, goal_weight=1.0, horizon=10)
     cost2 = CostmapCost(c, grid, (3.0, 4.0), cfg2)
@@ -130,8 +137,7 @@ def test_running_cost_terms():
     # Off the map: outside_cost (0.7 by default, not lethal) for every circle.
     far = torch.tensor([[100.0, 4.0, 0.0]])
     assert cost3(far).item() == pytest.approx(2.0 * 0.7 + 97.0, abs=1e-3)
-    lethal_out = CostmapCost(c3, grid, (3.0, 4.0), MPPIConfig(outside_cost=0.9,
-                                                               terminal_weight=0))
+    lethal_out = CostmapCost(c3, grid, (3.0, 4.0), MPPIConfig(outside_cost=0.9, terminal_weight=0))
     assert lethal_out(far).item() > 3000
 
 
@@ -249,8 +255,7 @@ def test_mppi_goes_around_a_lethal_block(vectorised):
     grid, costmap, block = _block_world(True)
     cfg = MPPIConfig(num_samples=256, horizon=30, vectorised_rollout=vectorised)
     planner = MPPIPlanner(costmap, grid, (20.0, 0.0), cfg)
-    roll = rollout_closed_loop(planner, np.zeros(3), (20.0, 0.0), max_steps=200,
-                               goal_tolerance=1.5)
+    roll = rollout_closed_loop(planner, np.zeros(3), (20.0, 0.0), max_steps=200, goal_tolerance=1.5)
     assert roll.reached and roll.steps < 200
     assert roll.path.shape == (roll.steps + 1, 3) and roll.controls.shape == (roll.steps, 2)
     assert not footprint_collides(roll.path, block, grid, L, WID, REAR)
@@ -260,8 +265,7 @@ def test_mppi_goes_around_a_lethal_block(vectorised):
 def test_mppi_without_block_goes_nearly_straight():
     grid, costmap, block = _block_world(False)
     planner = MPPIPlanner(costmap, grid, (20.0, 0.0), FAST)
-    roll = rollout_closed_loop(planner, np.zeros(3), (20.0, 0.0), max_steps=200,
-                               goal_tolerance=1.5)
+    roll = rollout_closed_loop(planner, np.zeros(3), (20.0, 0.0), max_steps=200, goal_tolerance=1.5)
     assert roll.reached
     assert np.abs(roll.path[:, 1]).max() < 0.5
     assert path_length_ratio(roll.path, np.array([[0.0, 0.0], [20.0, 0.0]])) < 1.02
@@ -295,8 +299,9 @@ def test_cost_update_callable_is_used():
         seen.append((step, state.copy()))
         return (costmap, grid) if step % 5 == 0 else None
 
-    roll = rollout_closed_loop(planner, np.zeros(3), (20.0, 0.0), cost_update=update,
-                               max_steps=12, goal_tolerance=0.5)
+    roll = rollout_closed_loop(
+        planner, np.zeros(3), (20.0, 0.0), cost_update=update, max_steps=12, goal_tolerance=0.5
+    )
     assert not roll.reached and roll.steps == 12 and len(seen) == 12
     np.testing.assert_array_equal(seen[3][1], roll.path[3])
 
@@ -305,9 +310,11 @@ def test_planning_imports_no_perception_code():
     import subprocess
     import sys
 
-    code = ("import sys, vstrong.planning, vstrong.costmap; "
-            "bad = [m for m in sys.modules if m.split('.')[:2] in (['vstrong', 'models'], "
-            "['vstrong', 'labels'], ['vstrong', 'training'], ['vstrong', 'inference'])]; "
-            "print(bad); sys.exit(1 if bad else 0)")
+    code = (
+        "import sys, vstrong.planning, vstrong.costmap; "
+        "bad = [m for m in sys.modules if m.split('.')[:2] in (['vstrong', 'models'], "
+        "['vstrong', 'labels'], ['vstrong', 'training'], ['vstrong', 'inference'])]; "
+        "print(bad); sys.exit(1 if bad else 0)"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert out.returncode == 0, out.stdout + out.stderr

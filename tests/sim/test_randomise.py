@@ -26,7 +26,7 @@ NOTHING = Randomisation(
         f.name: 0.0
         for f in dataclasses.fields(Randomisation)
         if f.name not in ("enabled", "segment_frames", "puddle_cover")
-    }
+    },
 )
 TINY = dict(biome="forest-trail", width=96, height=72, frames=4, frame_rate=2.0)
 

@@ -264,13 +264,27 @@ def test_decoder_step_is_the_mean_frame_loss_and_moves_only_the_decoder(cached_l
     torch.manual_seed(0)
     model = TraversabilityModel(mc)
     key = feature_key(mc.encoder, mc.encoder_weights, 128, 96)
-    samples = prepare_log(Log.open(cached_log), cfg.labels, key, 128, 96, model.encoder, "cpu",
-                          None, DistContext(), progress=False).samples[:2]
+    samples = prepare_log(
+        Log.open(cached_log),
+        cfg.labels,
+        key,
+        128,
+        96,
+        model.encoder,
+        "cpu",
+        None,
+        DistContext(),
+        progress=False,
+    ).samples[:2]
     feats = [torch.stack(x) for x in zip(*(s.cache.load(s.position) for s in samples), strict=True)]
     with torch.no_grad():
         dense = model.decoder(feats)
-        expected = torch.stack([frame_loss(dense[j : j + 1], s, 128, 96, 0.05, 0.05).total
-                                for j, s in enumerate(samples)]).mean()
+        expected = torch.stack(
+            [
+                frame_loss(dense[j : j + 1], s, 128, 96, 0.05, 0.05).total
+                for j, s in enumerate(samples)
+            ]
+        ).mean()
     before = {k: v.clone() for k, v in model.state_dict().items()}
     opt = torch.optim.Adam(model.decoder.parameters(), lr=1e-3)
     loss, losses = decoder_step(model.decoder, opt, feats, samples, 128, 96, 0.05, 0.05)

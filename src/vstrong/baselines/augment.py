@@ -10,8 +10,13 @@ import torch.nn.functional as F  # noqa: N812 - the usual torch idiom
 from torch import Tensor
 
 
-def random_resized_crop(img: Tensor, size: tuple[int, int], scale: tuple[float, float],
-                        g: torch.Generator, ratio: tuple[float, float] = (3 / 4, 4 / 3)) -> Tensor:
+def random_resized_crop(
+    img: Tensor,
+    size: tuple[int, int],
+    scale: tuple[float, float],
+    g: torch.Generator,
+    ratio: tuple[float, float] = (3 / 4, 4 / 3),
+) -> Tensor:
     """Crop a random box of area fraction in ``scale`` and aspect ratio in ``ratio``
     (log-uniform), resized bilinearly to ``size``.
 
@@ -27,8 +32,9 @@ def random_resized_crop(img: Tensor, size: tuple[int, int], scale: tuple[float, 
     area = h * w
     for _ in range(10):  # as torchvision: try a few boxes, else fall back to the whole image
         a = area * float(torch.empty(1).uniform_(scale[0], scale[1], generator=g))
-        r = math.exp(float(torch.empty(1).uniform_(math.log(ratio[0]), math.log(ratio[1]),
-                                                   generator=g)))
+        r = math.exp(
+            float(torch.empty(1).uniform_(math.log(ratio[0]), math.log(ratio[1]), generator=g))
+        )
         cw, ch = round(math.sqrt(a * r)), round(math.sqrt(a / r))
         if 0 < cw <= w and 0 < ch <= h:
             x0 = int(torch.randint(0, w - cw + 1, (1,), generator=g))
@@ -36,9 +42,10 @@ def random_resized_crop(img: Tensor, size: tuple[int, int], scale: tuple[float, 
             break
     else:
         x0, y0, cw, ch = 0, 0, w, h
-    crop = img[:, y0:y0 + ch, x0:x0 + cw]
-    return F.interpolate(crop[None], size=(size[1], size[0]), mode="bilinear",
-                         align_corners=False)[0]
+    crop = img[:, y0 : y0 + ch, x0 : x0 + cw]
+    return F.interpolate(crop[None], size=(size[1], size[0]), mode="bilinear", align_corners=False)[
+        0
+    ]
 
 
 def colour_jitter(img: Tensor, strength: float, g: torch.Generator) -> Tensor:
@@ -65,8 +72,13 @@ def colour_jitter(img: Tensor, strength: float, g: torch.Generator) -> Tensor:
     return img
 
 
-def augment_view(img: Tensor, size: tuple[int, int], scale: tuple[float, float],
-                 jitter: float, g: torch.Generator) -> Tensor:
+def augment_view(
+    img: Tensor,
+    size: tuple[int, int],
+    scale: tuple[float, float],
+    jitter: float,
+    g: torch.Generator,
+) -> Tensor:
     """One SimCLR view: crop + flip (p = 0.5) + colour jitter. ``(3, H, W)`` in [0, 1] →
     ``(3, size[1], size[0])`` in [0, 1]."""
     v = random_resized_crop(img, size, scale, g)

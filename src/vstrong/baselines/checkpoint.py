@@ -61,8 +61,7 @@ def _method_name(model: nn.Module) -> str:
     raise TypeError(f"not a baseline model: {type(model).__name__}")
 
 
-def save_baseline(model: BaselineModel, folder: Path, config: dict[str, Any] | None = None
-                  ) -> None:
+def save_baseline(model: BaselineModel, folder: Path, config: dict[str, Any] | None = None) -> None:
     """Write ``folder/model.yaml`` and ``folder/model.safetensors`` for a baseline model.
 
     Args:
@@ -73,16 +72,26 @@ def save_baseline(model: BaselineModel, folder: Path, config: dict[str, Any] | N
     folder = Path(folder)
     method = _method_name(model)
     mc = model.model_config
-    doc: dict[str, Any] = {"method": method, "format": FORMAT_VERSION, "model": mc.to_dict(),
-                           "baseline": _plain_cfg(model.config)}
+    doc: dict[str, Any] = {
+        "method": method,
+        "format": FORMAT_VERSION,
+        "model": mc.to_dict(),
+        "baseline": _plain_cfg(model.config),
+    }
     if config is not None:
         doc["config"] = config
     atomic_write_text(folder / CONFIG_FILE, yaml.safe_dump(doc, sort_keys=False))
-    tensors = {k: v.detach().to("cpu").contiguous()
-               for k, v in model.trainable_state_dict().items()}
-    metadata = {"format": FORMAT_VERSION, "method": method, "encoder": mc.encoder,
-                "input_width": str(mc.input_width), "input_height": str(mc.input_height),
-                "vstrong_version": vstrong.__version__}
+    tensors = {
+        k: v.detach().to("cpu").contiguous() for k, v in model.trainable_state_dict().items()
+    }
+    metadata = {
+        "format": FORMAT_VERSION,
+        "method": method,
+        "encoder": mc.encoder,
+        "input_width": str(mc.input_width),
+        "input_height": str(mc.input_height),
+        "vstrong_version": vstrong.__version__,
+    }
     atomic_write_bytes(folder / WEIGHTS_FILE, st_save(tensors, metadata=metadata))
 
 
@@ -104,8 +113,10 @@ def _folder(folder: Path) -> Path:
 def _read_yaml(folder: Path) -> dict[str, Any]:
     cpath = folder / CONFIG_FILE
     if not cpath.is_file():
-        raise CheckpointError(f"checkpoint file {cpath} is missing (is {folder} a model folder "
-                              "written by vstrong train?)")
+        raise CheckpointError(
+            f"checkpoint file {cpath} is missing (is {folder} a model folder "
+            "written by vstrong train?)"
+        )
     try:
         doc = yaml.safe_load(cpath.read_text())
     except (yaml.YAMLError, UnicodeDecodeError) as e:
@@ -127,13 +138,13 @@ def method_of(folder: Path) -> str:
     doc = _read_yaml(folder)
     method = doc.get("method", "vstrong")
     if not isinstance(method, str):
-        raise CheckpointError(f"{folder / CONFIG_FILE}: 'method' must be a string, "
-                              f"got {method!r}")
+        raise CheckpointError(f"{folder / CONFIG_FILE}: 'method' must be a string, got {method!r}")
     try:
         return check_method(method)
     except UnknownMethodError as e:
-        raise UnknownMethodError(f"{folder / CONFIG_FILE}: {e} (written by a newer vstrong?)"
-                                 ) from None
+        raise UnknownMethodError(
+            f"{folder / CONFIG_FILE}: {e} (written by a newer vstrong?)"
+        ) from None
 
 
 def _weights(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
@@ -143,7 +154,7 @@ def _weights(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
         raw = path.read_bytes()
         tensors = st_load(raw)
         n = int.from_bytes(raw[:8], "little")
-        meta = dict(json.loads(raw[8:8 + n]).get("__metadata__") or {})
+        meta = dict(json.loads(raw[8 : 8 + n]).get("__metadata__") or {})
     except (SafetensorError, ValueError, OSError) as e:
         raise CheckpointError(f"checkpoint weights {path} are corrupt: {e}") from e
     reason = broken_reason(tensors)
@@ -189,16 +200,19 @@ def load_checkpoint(folder: Path, encoder_weights: str | Path | None = None) -> 
         raise CheckpointError(
             f"{wpath} holds a {meta.get('method', 'vstrong')!r} model with encoder "
             f"{meta.get('encoder')!r} but {cpath} says {method!r} with {mc.encoder!r}; the "
-            "folder mixes two checkpoints")
+            "folder mixes two checkpoints"
+        )
     if encoder_weights is not None:
         mc.encoder_weights = str(encoder_weights)
-    model: BaselineModel = (SchmidModel(mc, mcfg) if method == "schmid" else SeoModel(mc, mcfg))
+    model: BaselineModel = SchmidModel(mc, mcfg) if method == "schmid" else SeoModel(mc, mcfg)
     try:
         missing, unexpected = model.load_state_dict(tensors, strict=False)
     except RuntimeError as e:
         raise CheckpointError(f"checkpoint {folder} does not fit its own config: {e}") from e
     missing = [k for k in missing if not k.startswith("encoder.")]
     if missing or unexpected:
-        raise CheckpointError(f"checkpoint {wpath} does not fit the {method} model: "
-                              f"missing {missing}, unexpected {list(unexpected)}")
+        raise CheckpointError(
+            f"checkpoint {wpath} does not fit the {method} model: "
+            f"missing {missing}, unexpected {list(unexpected)}"
+        )
     return model.eval()

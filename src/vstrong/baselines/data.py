@@ -43,9 +43,14 @@ class BaselineData:
     logs: list[Log] = field(default_factory=list)
 
 
-def load_baseline_data(logs: Sequence[str | Path | Log], config: BaselineConfig, encoder: Encoder,
-                       with_images: bool, with_masks: bool, progress: bool = True
-                       ) -> BaselineData:
+def load_baseline_data(
+    logs: Sequence[str | Path | Log],
+    config: BaselineConfig,
+    encoder: Encoder,
+    with_images: bool,
+    with_masks: bool,
+    progress: bool = True,
+) -> BaselineData:
     """Labels (cached), encoder features (cached) and optionally images / masks.
 
     Args:
@@ -60,21 +65,36 @@ def load_baseline_data(logs: Sequence[str | Path | Log], config: BaselineConfig,
     key = feature_key(mc.encoder, mc.encoder_weights, w, h)
     ctx = DistContext()
     prepared: list[PreparedLog] = [
-        prepare_log(log, config.labels, key, w, h, encoder, config.device, config.cache_dir,
-                    ctx, max_frames=config.max_frames, progress=progress)
-        for log in opened]
+        prepare_log(
+            log,
+            config.labels,
+            key,
+            w,
+            h,
+            encoder,
+            config.device,
+            config.cache_dir,
+            ctx,
+            max_frames=config.max_frames,
+            progress=progress,
+        )
+        for log in opened
+    ]
     data = BaselineData(samples=[s for p in prepared for s in p.samples], logs=opened)
     for p in prepared:
         for k, v in p.skipped.items():
             data.skipped[k] = data.skipped.get(k, 0) + v
     if not data.samples:
-        raise ValueError(f"no labelled frames to train on (skipped: {data.skipped or 'none'}); "
-                         "check the logs' poses and depth with `vstrong labels`")
+        raise ValueError(
+            f"no labelled frames to train on (skipped: {data.skipped or 'none'}); "
+            "check the logs' poses and depth with `vstrong labels`"
+        )
     if with_masks:
         for p in prepared:
             positions = [s.position for s in p.samples]
-            labelset = ensure_labels(p.log, config.labels, cache_dir=config.cache_dir,
-                                     progress=False, indices=positions)
+            labelset = ensure_labels(
+                p.log, config.labels, cache_dir=config.cache_dir, progress=False, indices=positions
+            )
             for pos in positions:
                 m = labelset.labels[pos].traj_mask.astype(np.uint8)
                 # nearest: a mask stays a mask; the ego vehicle is already removed from it
@@ -97,5 +117,7 @@ def normalise_uint8(images: Tensor, mean: Sequence[float], std: Sequence[float])
 
 def stack_features(samples: Sequence[Sample], device: str) -> list[Tensor]:
     """Cached encoder features of a batch of frames: one ``(B, C_i, h_i, w_i)`` per scale."""
-    return [torch.stack(level).to(device)
-            for level in zip(*(s.cache.load(s.position) for s in samples), strict=True)]
+    return [
+        torch.stack(level).to(device)
+        for level in zip(*(s.cache.load(s.position) for s in samples), strict=True)
+    ]

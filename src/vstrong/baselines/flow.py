@@ -27,8 +27,13 @@ class AffineCoupling(nn.Module):
     def __init__(self, dim: int, hidden: int, mask: Tensor) -> None:
         super().__init__()
         self.register_buffer("mask", mask.float().reshape(dim))
-        self.net = nn.Sequential(nn.Linear(dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden),
-                                 nn.ReLU(), nn.Linear(hidden, 2 * dim))
+        self.net = nn.Sequential(
+            nn.Linear(dim, hidden),
+            nn.ReLU(),
+            nn.Linear(hidden, hidden),
+            nn.ReLU(),
+            nn.Linear(hidden, 2 * dim),
+        )
         nn.init.zeros_(self.net[-1].weight)
         nn.init.zeros_(self.net[-1].bias)
         self.s_scale = nn.Parameter(torch.ones(dim))
@@ -95,8 +100,9 @@ class RealNVP(nn.Module):
             raise ValueError(f"a coupling flow needs dim >= 2, got {dim}")
         self.dim = dim
         self.affine = ElementwiseAffine(dim)
-        self.couplings = nn.ModuleList(AffineCoupling(dim, hidden, m)
-                                       for m in coupling_masks(dim, layers))
+        self.couplings = nn.ModuleList(
+            AffineCoupling(dim, hidden, m) for m in coupling_masks(dim, layers)
+        )
 
     def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """``x (N, D)`` → ``(z (N, D), log|det dz/dx| (N,))``."""

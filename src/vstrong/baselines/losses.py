@@ -12,8 +12,9 @@ def sigmoid_loss(g: Tensor, y: float) -> Tensor:
     return torch.sigmoid(-y * g)
 
 
-def nnpu_risk(g_pos: Tensor, g_unl: Tensor, prior: float, beta: float = 0.0,
-              gamma: float = 1.0) -> tuple[Tensor, Tensor]:
+def nnpu_risk(
+    g_pos: Tensor, g_unl: Tensor, prior: float, beta: float = 0.0, gamma: float = 1.0
+) -> tuple[Tensor, Tensor]:
     """Non-negative PU risk (Kiryo et al. 2017) with the sigmoid loss.
 
     ``R = pi * E_P[l(g, +1)] + max(0, E_U[l(g, -1)] - pi * E_P[l(g, -1)])``. When the

@@ -39,8 +39,11 @@ class PixelAutoencoder(nn.Module):
             cin = c
         enc += [nn.Conv2d(cin, bottleneck, 1)]
         self.encoder = nn.Sequential(*enc)
-        dec: list[nn.Module] = [nn.Conv2d(bottleneck, channels[-1], 3, padding=1),
-                                _gn(channels[-1]), nn.ReLU(inplace=True)]
+        dec: list[nn.Module] = [
+            nn.Conv2d(bottleneck, channels[-1], 3, padding=1),
+            _gn(channels[-1]),
+            nn.ReLU(inplace=True),
+        ]
         rev = list(reversed(channels))
         for i in range(len(rev)):
             cout = rev[i + 1] if i + 1 < len(rev) else None
@@ -62,9 +65,14 @@ class FeatureAutoencoder(nn.Module):
     def __init__(self, cin: int, hidden: int, bottleneck: int) -> None:
         super().__init__()
         self.net = nn.Sequential(
-            nn.Conv2d(cin, hidden, 1), nn.ReLU(inplace=True), nn.Conv2d(hidden, bottleneck, 1),
-            nn.ReLU(inplace=True), nn.Conv2d(bottleneck, hidden, 1), nn.ReLU(inplace=True),
-            nn.Conv2d(hidden, cin, 1))
+            nn.Conv2d(cin, hidden, 1),
+            nn.ReLU(inplace=True),
+            nn.Conv2d(hidden, bottleneck, 1),
+            nn.ReLU(inplace=True),
+            nn.Conv2d(bottleneck, hidden, 1),
+            nn.ReLU(inplace=True),
+            nn.Conv2d(hidden, cin, 1),
+        )
 
     def forward(self, x: Tensor) -> Tensor:
         return self.net(x)
@@ -74,9 +82,11 @@ def fuse_scales(features: list[Tensor]) -> Tensor:
     """Multi-scale encoder features → one ``(B, sum C_i, h_0, w_0)`` map at the finest
     stride (coarser maps bilinearly upsampled)."""
     size = features[0].shape[-2:]
-    return torch.cat([features[0]] + [F.interpolate(f, size=size, mode="bilinear",
-                                                    align_corners=False) for f in features[1:]],
-                     dim=1)
+    return torch.cat(
+        [features[0]]
+        + [F.interpolate(f, size=size, mode="bilinear", align_corners=False) for f in features[1:]],
+        dim=1,
+    )
 
 
 class SchmidModel(nn.Module):
@@ -94,25 +104,29 @@ class SchmidModel(nn.Module):
     feat_mean: Tensor
     feat_std: Tensor
 
-    def __init__(self, model_config: ModelConfig, config: SchmidConfig,
-                 encoder: Encoder | None = None) -> None:
+    def __init__(
+        self, model_config: ModelConfig, config: SchmidConfig, encoder: Encoder | None = None
+    ) -> None:
         super().__init__()
         self.config, self.model_config = config, model_config
         self.encoder = encoder = encoder_for(model_config, encoder)
         if config.input == "pixels":
             k = 2 ** len(config.channels)
             if model_config.input_width % k or model_config.input_height % k:
-                raise ValueError(f"the pixel autoencoder needs the input size to be a multiple "
-                                 f"of {k}, got {model_config.input_width}x"
-                                 f"{model_config.input_height}")
+                raise ValueError(
+                    f"the pixel autoencoder needs the input size to be a multiple "
+                    f"of {k}, got {model_config.input_width}x"
+                    f"{model_config.input_height}"
+                )
             self.ae: nn.Module = PixelAutoencoder(tuple(config.channels), config.bottleneck)
             nfeat = 1
         elif config.input == "features":
             nfeat = encoder.meta.total_features
             self.ae = FeatureAutoencoder(nfeat, config.channels[0] * 2, config.bottleneck)
         else:
-            raise ValueError(f"SchmidConfig.input must be 'pixels' or 'features', "
-                             f"got {config.input!r}")
+            raise ValueError(
+                f"SchmidConfig.input must be 'pixels' or 'features', got {config.input!r}"
+            )
         self.register_buffer("error_scale", torch.tensor(1.0))
         self.register_buffer("feat_mean", torch.zeros(nfeat))
         self.register_buffer("feat_std", torch.ones(nfeat))

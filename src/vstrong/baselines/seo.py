@@ -32,8 +32,9 @@ def sample_raw(feature_map: Tensor, uv: Tensor, image_size: tuple[int, int]) -> 
         ``(B, N, D)``, equal to ``F.interpolate(feature_map, (H, W))`` at integer pixels.
     """
     grid = pixel_to_grid(uv.to(feature_map.dtype), image_size).unsqueeze(2)
-    out = F.grid_sample(feature_map, grid, mode="bilinear", padding_mode="border",
-                        align_corners=False)
+    out = F.grid_sample(
+        feature_map, grid, mode="bilinear", padding_mode="border", align_corners=False
+    )
     return out.squeeze(-1).transpose(1, 2)
 
 
@@ -49,20 +50,23 @@ class SeoModel(nn.Module):
     (SimCLR's MLP projection head, used only in training but kept in the checkpoint).
     """
 
-    def __init__(self, model_config: ModelConfig, config: SeoConfig,
-                 encoder: Encoder | None = None) -> None:
+    def __init__(
+        self, model_config: ModelConfig, config: SeoConfig, encoder: Encoder | None = None
+    ) -> None:
         super().__init__()
         self.config, self.model_config = config, model_config
         self.encoder = encoder = encoder_for(model_config, encoder)
         self.projection = TraversabilityDecoder(
-            encoder.meta.channels, encoder.meta.strides,
-            DecoderConfig(dim=config.dim, hidden=config.hidden, groups=8, head_layers=1,
-                          scales=0))
+            encoder.meta.channels,
+            encoder.meta.strides,
+            DecoderConfig(dim=config.dim, hidden=config.hidden, groups=8, head_layers=1, scales=0),
+        )
         self.flow = RealNVP(config.dim, config.flow_layers, config.flow_hidden)
         self.pu_log_gain = nn.Parameter(torch.tensor(0.0))
         self.pu_bias = nn.Parameter(torch.tensor(0.0))
-        self.contrastive_head = nn.Sequential(nn.Linear(config.dim, 64), nn.ReLU(),
-                                              nn.Linear(64, 32))
+        self.contrastive_head = nn.Sequential(
+            nn.Linear(config.dim, 64), nn.ReLU(), nn.Linear(64, 32)
+        )
 
     @property
     def input_size(self) -> tuple[int, int]:
@@ -89,8 +93,9 @@ class SeoModel(nn.Module):
         """``(B, 3, H, W)`` normalised image → ``(B, H, W)`` score. No side effects."""
         with torch.no_grad():
             feats = self.encoder(x)
-        raw = F.interpolate(self.project(feats), size=x.shape[-2:], mode="bilinear",
-                            align_corners=False)
+        raw = F.interpolate(
+            self.project(feats), size=x.shape[-2:], mode="bilinear", align_corners=False
+        )
         f = raw.permute(0, 2, 3, 1).float()  # (B, H, W, D)
         # the flow runs in float32 even under the Predictor's bf16 autocast: log-dets and
         # squared norms summed over D lose too much in bf16

@@ -39,9 +39,15 @@ from vstrong.training.trainer import train as train_vstrong
 from vstrong.utils.atomic import atomic_write_text
 
 
-def train_method(method: str, config: TrainConfig, logs: Sequence[str | Path | Log],
-                 out: Path, progress: bool = True, schmid: SchmidConfig | None = None,
-                 seo: SeoConfig | None = None) -> TrainResult:
+def train_method(
+    method: str,
+    config: TrainConfig,
+    logs: Sequence[str | Path | Log],
+    out: Path,
+    progress: bool = True,
+    schmid: SchmidConfig | None = None,
+    seo: SeoConfig | None = None,
+) -> TrainResult:
     """Train ``method`` (one of ``METHODS``) on ``logs`` into the run folder ``out``.
 
     ``"vstrong"`` is :func:`vstrong.training.train` with ``config``; the baselines take
@@ -56,8 +62,13 @@ def train_method(method: str, config: TrainConfig, logs: Sequence[str | Path | L
     return train_baseline(method, bc, logs, out, progress=progress)
 
 
-def train_baseline(method: str, config: BaselineConfig, logs: Sequence[str | Path | Log],
-                   out: Path, progress: bool = True) -> TrainResult:
+def train_baseline(
+    method: str,
+    config: BaselineConfig,
+    logs: Sequence[str | Path | Log],
+    out: Path,
+    progress: bool = True,
+) -> TrainResult:
     """Train the baseline ``"schmid"`` or ``"seo"`` from a :class:`BaselineConfig`.
 
     As for V-STRONG, the run folder is locked for the whole run and refused if it holds
@@ -67,8 +78,13 @@ def train_baseline(method: str, config: BaselineConfig, logs: Sequence[str | Pat
         return _train_baseline(method, config, logs, out, progress)
 
 
-def _train_baseline(method: str, config: BaselineConfig, logs: Sequence[str | Path | Log],
-                    out: Path, progress: bool = True) -> TrainResult:
+def _train_baseline(
+    method: str,
+    config: BaselineConfig,
+    logs: Sequence[str | Path | Log],
+    out: Path,
+    progress: bool = True,
+) -> TrainResult:
     if method not in ("schmid", "seo"):
         check_method(method)
         raise ValueError(f"{method!r} is not a baseline; use train_method")
@@ -79,44 +95,69 @@ def _train_baseline(method: str, config: BaselineConfig, logs: Sequence[str | Pa
     if method == "schmid":
         model = SchmidModel(config.model, config.schmid)
         pixels = config.schmid.input == "pixels"
-        data = load_baseline_data(logs, config, model.encoder, with_images=pixels,
-                                  with_masks=True, progress=progress)
+        data = load_baseline_data(
+            logs, config, model.encoder, with_images=pixels, with_masks=True, progress=progress
+        )
         step_fn, epochs = _schmid_steps(model, data, config), config.schmid.epochs
     else:
         model = SeoModel(config.model, config.seo)
         # images only feed the contrastive term's augmented views
-        data = load_baseline_data(logs, config, model.encoder,
-                                  with_images=config.seo.contrastive_weight > 0,
-                                  with_masks=False, progress=progress)
+        data = load_baseline_data(
+            logs,
+            config,
+            model.encoder,
+            with_images=config.seo.contrastive_weight > 0,
+            with_masks=False,
+            progress=progress,
+        )
         step_fn, epochs = _seo_steps(model, data, config), config.seo.epochs
     model = model.to(config.device)
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "config.yaml", config.to_yaml())
 
-    plan = [b for e in range(epochs)
-            for b in batches(epoch_order(len(data.samples), config.seed, e),
-                             config.optim.batch_size, 1)]
+    plan = [
+        b
+        for e in range(epochs)
+        for b in batches(epoch_order(len(data.samples), config.seed, e), config.optim.batch_size, 1)
+    ]
     lines: list[str] = []
     last = float("nan")
     model.train()
-    for step, batch in enumerate(tqdm(plan, desc=f"train {method}", unit="step",
-                                      disable=not progress)):
+    for step, batch in enumerate(
+        tqdm(plan, desc=f"train {method}", unit="step", disable=not progress)
+    ):
         record = step_fn(step, batch)
         last = record["loss"]
-        lines.append(json.dumps({"step": step + 1, **{k: round(v, 6) for k, v in
-                                                      record.items()}, "frames": len(batch)}))
+        lines.append(
+            json.dumps(
+                {
+                    "step": step + 1,
+                    **{k: round(v, 6) for k, v in record.items()},
+                    "frames": len(batch),
+                }
+            )
+        )
     model.eval()
     calib: dict[str, float] = {}
     if isinstance(model, SchmidModel):
         calib = calibrate_schmid(model, data, config)
     atomic_write_text(out / "metrics.jsonl", "".join(line + "\n" for line in lines))
     save_baseline(model, out, config.to_dict())
-    result = TrainResult(out, len(plan), len(data.samples), data.skipped, last, 0,
-                         time.perf_counter() - t0)
-    summary = {"method": method, "steps": len(plan), "frames": len(data.samples),
-               "skipped": data.skipped, "final_loss": last, "resumed_from": 0,
-               "seconds": round(result.seconds, 2), "logs": [str(lg.root) for lg in data.logs],
-               "world_size": 1, **calib}
+    result = TrainResult(
+        out, len(plan), len(data.samples), data.skipped, last, 0, time.perf_counter() - t0
+    )
+    summary = {
+        "method": method,
+        "steps": len(plan),
+        "frames": len(data.samples),
+        "skipped": data.skipped,
+        "final_loss": last,
+        "resumed_from": 0,
+        "seconds": round(result.seconds, 2),
+        "logs": [str(lg.root) for lg in data.logs],
+        "world_size": 1,
+        **calib,
+    }
     atomic_write_text(out / "train_summary.json", json.dumps(summary, indent=2))
     return result
 
@@ -137,8 +178,9 @@ def _schmid_steps(model: SchmidModel, data: BaselineData, config: BaselineConfig
     def step(_: int, batch: list[int]) -> dict[str, float]:
         masks = torch.stack([data.masks[i] for i in batch]).float().to(dev)[:, None]
         if sc.input == "pixels":
-            target = normalise_uint8(torch.stack([data.images[i] for i in batch]).to(dev),
-                                     meta.mean, meta.std)
+            target = normalise_uint8(
+                torch.stack([data.images[i] for i in batch]).to(dev), meta.mean, meta.std
+            )
         else:
             target = model.target(features=stack_features([data.samples[i] for i in batch], dev))
             # the mask's coverage of each feature cell weighs that cell's error
@@ -177,8 +219,9 @@ def _set_feature_stats(model: SchmidModel, data: BaselineData, dev: str) -> None
 
 
 @torch.no_grad()
-def calibrate_schmid(model: SchmidModel, data: BaselineData, config: BaselineConfig
-                     ) -> dict[str, float]:
+def calibrate_schmid(
+    model: SchmidModel, data: BaselineData, config: BaselineConfig
+) -> dict[str, float]:
     """Set ``error_scale`` to the configured quantile of the test-time error over the
     training trajectory pixels (pixels subsampled to bound memory)."""
     dev, sc, meta = config.device, config.schmid, model.encoder.meta
@@ -210,21 +253,32 @@ def _seo_steps(model: SeoModel, data: BaselineData, config: BaselineConfig) -> S
     g = torch.Generator().manual_seed(config.seed + 1)
     w, h = model.input_size
     mult = meta.input_multiple
-    crop = (max(mult, round(sc.crop_size[0] / mult) * mult),
-            max(mult, round(sc.crop_size[1] / mult) * mult))
+    crop = (
+        max(mult, round(sc.crop_size[0] / mult) * mult),
+        max(mult, round(sc.crop_size[1] / mult) * mult),
+    )
     n_all = len(data.samples)
 
     def step(_: int, batch: list[int]) -> dict[str, float]:
         local = [data.samples[i] for i in batch]
         dense = model.project(stack_features(local, dev))
-        pos = torch.cat([sample_raw(dense[j:j + 1], s.traj_pos[None].to(dev), (w, h))[0]
-                         for j, s in enumerate(local)])
-        unl = torch.cat([sample_raw(dense[j:j + 1], s.traj_neg[None].to(dev), (w, h))[0]
-                         for j, s in enumerate(local)])
+        pos = torch.cat(
+            [
+                sample_raw(dense[j : j + 1], s.traj_pos[None].to(dev), (w, h))[0]
+                for j, s in enumerate(local)
+            ]
+        )
+        unl = torch.cat(
+            [
+                sample_raw(dense[j : j + 1], s.traj_neg[None].to(dev), (w, h))[0]
+                for j, s in enumerate(local)
+            ]
+        )
         nll = -model.log_likelihood(pos.detach()).mean()
         ll_pos, ll_unl = model.log_likelihood(pos), model.log_likelihood(unl)
-        pu_loss, risk = nnpu_risk(model.logit(ll_pos), model.logit(ll_unl), sc.class_prior,
-                                  sc.nnpu_beta, sc.nnpu_gamma)
+        pu_loss, risk = nnpu_risk(
+            model.logit(ll_pos), model.logit(ll_unl), sc.class_prior, sc.nnpu_beta, sc.nnpu_gamma
+        )
         loss = sc.nll_weight * nll + sc.pu_weight * pu_loss
         con = torch.zeros(())
         if sc.contrastive_weight > 0 and sc.contrastive_images >= 2:
@@ -244,8 +298,13 @@ def _seo_steps(model: SeoModel, data: BaselineData, config: BaselineConfig) -> S
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-        return {"loss": float(loss.detach()), "nll": float(nll.detach()),
-                "pu_risk": float(risk), "contrastive": float(con.detach()),
-                "ll_pos": float(ll_pos.detach().mean()), "ll_unl": float(ll_unl.detach().mean())}
+        return {
+            "loss": float(loss.detach()),
+            "nll": float(nll.detach()),
+            "pu_risk": float(risk),
+            "contrastive": float(con.detach()),
+            "ll_pos": float(ll_pos.detach().mean()),
+            "ll_unl": float(ll_unl.detach().mean()),
+        }
 
     return step

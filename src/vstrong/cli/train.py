@@ -116,8 +116,16 @@ def adapt(
             it from the new log's first batch (the default).
         quiet: no progress bars.
     """
-    result = adapt_run(checkpoint, log, out, frames=frames, epochs=epochs, lr=lr,
-                       progress=not quiet, reset_z=not keep_z)
+    result = adapt_run(
+        checkpoint,
+        log,
+        out,
+        frames=frames,
+        epochs=epochs,
+        lr=lr,
+        progress=not quiet,
+        reset_z=not keep_z,
+    )
     print(
         f"adapted on {result.frames} frames, {result.steps} steps, "
         f"final loss {result.final_loss:.4f}; model: {out / 'model.safetensors'}"

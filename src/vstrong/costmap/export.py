@@ -65,8 +65,13 @@ def to_occupancy_grid(costmap: ArrayLike) -> NDArray[np.int8]:
     return out
 
 
-def save_map_server(costmap: ArrayLike, grid: GridSpec, path_stem: PathLike,
-                    occupied_thresh: float = 0.65, free_thresh: float = 0.196) -> tuple[Path, Path]:
+def save_map_server(
+    costmap: ArrayLike,
+    grid: GridSpec,
+    path_stem: PathLike,
+    occupied_thresh: float = 0.65,
+    free_thresh: float = 0.196,
+) -> tuple[Path, Path]:
     """Write ``<stem>.pgm`` and ``<stem>.yaml`` (see the module doc).
 
     Args:
@@ -145,13 +150,15 @@ def load_map_server(yaml_path: PathLike) -> tuple[NDArray[np.float32], GridSpec]
     cost = p / 255.0 if negate else (255.0 - p) / 255.0
     if not negate:
         cost[pixels == UNKNOWN_PGM] = np.nan
-    grid = GridSpec(origin=(origin[0], origin[1]), resolution=float(meta["resolution"]),
-                    shape=pixels.shape)
+    grid = GridSpec(
+        origin=(origin[0], origin[1]), resolution=float(meta["resolution"]), shape=pixels.shape
+    )
     return np.ascontiguousarray(cost, dtype=np.float32), grid
 
 
-def save_npz(costmap: ArrayLike, grid: GridSpec, path: PathLike,
-             counts: ArrayLike | None = None) -> Path:
+def save_npz(
+    costmap: ArrayLike, grid: GridSpec, path: PathLike, counts: ArrayLike | None = None
+) -> Path:
     """Write a costmap with its grid as NPZ (lossless, atomic, deterministic bytes)."""
     from vstrong.logs.format import deterministic_npz
 
@@ -174,6 +181,9 @@ def load_npz(path: PathLike) -> tuple[NDArray[np.float32], GridSpec]:
     with np.load(Path(path), allow_pickle=False) as z:
         c = z["costmap"].astype(np.float32)
         origin = z["origin"]
-        grid = GridSpec(origin=(float(origin[0]), float(origin[1])),
-                        resolution=float(z["resolution"]), shape=c.shape)
+        grid = GridSpec(
+            origin=(float(origin[0]), float(origin[1])),
+            resolution=float(z["resolution"]),
+            shape=c.shape,
+        )
     return c, grid

@@ -57,8 +57,10 @@ class RollingCostmap:
         self.decay = float(decay)
         cfg = projector.config
         self.resolution = cfg.resolution
-        self.shape = (max(1, round(cfg.extent_y / cfg.resolution)),
-                      max(1, round(cfg.extent_x / cfg.resolution)))
+        self.shape = (
+            max(1, round(cfg.extent_y / cfg.resolution)),
+            max(1, round(cfg.extent_x / cfg.resolution)),
+        )
         self._sum = np.zeros(self.shape)
         self._weight = np.zeros(self.shape)
         self._offset: tuple[int, int] | None = None  # (row, col) of cell (0, 0) in the lattice
@@ -70,8 +72,11 @@ class RollingCostmap:
         if self._offset is None:
             return None
         i0, j0 = self._offset
-        return GridSpec(origin=(j0 * self.resolution, i0 * self.resolution),
-                        resolution=self.resolution, shape=self.shape)
+        return GridSpec(
+            origin=(j0 * self.resolution, i0 * self.resolution),
+            resolution=self.resolution,
+            shape=self.shape,
+        )
 
     def _recentre(self, xy: tuple[float, float]) -> None:
         rows, cols = self.shape
@@ -94,8 +99,11 @@ class RollingCostmap:
         T = np.asarray(T_world_vehicle, dtype=np.float64)
         self._recentre((float(T[0, 3]), float(T[1, 3])))
         values, counts = self.projector.accumulate(cost, depth, T_grid_vehicle=T, grid=self.grid)
-        w = counts.astype(np.float64) if self.projector.config.aggregation == "mean" \
+        w = (
+            counts.astype(np.float64)
+            if self.projector.config.aggregation == "mean"
             else (counts > 0).astype(np.float64)
+        )
         if self.decay != 1.0:
             self._sum *= self.decay
             self._weight *= self.decay
@@ -117,8 +125,9 @@ class RollingCostmap:
         return self._weight.copy()
 
 
-def resample_to_vehicle(costmap: ArrayLike, grid: GridSpec, T_world_vehicle: ArrayLike,
-                        vehicle_grid: GridSpec) -> NDArray[np.float32]:
+def resample_to_vehicle(
+    costmap: ArrayLike, grid: GridSpec, T_world_vehicle: ArrayLike, vehicle_grid: GridSpec
+) -> NDArray[np.float32]:
     """Nearest-cell lookup of a world-grid costmap into a vehicle-frame grid.
 
     Args:

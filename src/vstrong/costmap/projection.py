@@ -32,10 +32,26 @@ F32 = NDArray[np.float32]
 Backend = Literal["auto", "numba", "numpy"]
 
 
-def _bev_loop(d: F32, c: F32, rz: F32, rcol: F32, rrow: F32, tz: np.float32,
-              col0: np.float32, row0: np.float32, zmin: np.float32, zmax: np.float32,
-              vc: np.float32, vr: np.float32, r2: np.float32, rows: int, cols: int,
-              use_max: bool, acc: np.ndarray, counts: NDArray[np.int64]) -> None:
+def _bev_loop(
+    d: F32,
+    c: F32,
+    rz: F32,
+    rcol: F32,
+    rrow: F32,
+    tz: np.float32,
+    col0: np.float32,
+    row0: np.float32,
+    zmin: np.float32,
+    zmax: np.float32,
+    vc: np.float32,
+    vr: np.float32,
+    r2: np.float32,
+    rows: int,
+    cols: int,
+    use_max: bool,
+    acc: np.ndarray,
+    counts: NDArray[np.int64],
+) -> None:
     """One pass over the pixels: the numpy path's arithmetic, in the same float32
     operations and order, so both backends give identical cells and values.
 
@@ -69,10 +85,27 @@ def _bev_loop(d: F32, c: F32, rz: F32, rcol: F32, rrow: F32, tz: np.float32,
             acc[k] += ci
 
 
-def _bev_loop_posed(d: F32, c: F32, rx: F32, ry: F32, rz: F32, t: F32, R: F32, tg: F32,
-                    ox: np.float32, oy: np.float32, inv: np.float32, zmin: np.float32,
-                    zmax: np.float32, r2: np.float32, rows: int, cols: int, use_max: bool,
-                    acc: np.ndarray, counts: NDArray[np.int64]) -> None:
+def _bev_loop_posed(
+    d: F32,
+    c: F32,
+    rx: F32,
+    ry: F32,
+    rz: F32,
+    t: F32,
+    R: F32,
+    tg: F32,
+    ox: np.float32,
+    oy: np.float32,
+    inv: np.float32,
+    zmin: np.float32,
+    zmax: np.float32,
+    r2: np.float32,
+    rows: int,
+    cols: int,
+    use_max: bool,
+    acc: np.ndarray,
+    counts: NDArray[np.int64],
+) -> None:
     """:func:`_bev_loop` into another frame's grid (R (2, 3), tg (2,): rows 0-1 of
     T_grid_vehicle); band and range in the vehicle frame, as the numpy path."""
     for i in range(d.shape[0]):
@@ -127,15 +160,25 @@ class BevProjector:
     It keeps per-pixel work buffers between calls, so give each thread its own.
     """
 
-    def __init__(self, K: ArrayLike, T_vehicle_camera: ArrayLike, grid: GridSpec,
-                 size: tuple[int, int], distortion: ArrayLike | None = None,
-                 config: CostmapConfig | None = None, backend: Backend = "auto") -> None:
+    def __init__(
+        self,
+        K: ArrayLike,
+        T_vehicle_camera: ArrayLike,
+        grid: GridSpec,
+        size: tuple[int, int],
+        distortion: ArrayLike | None = None,
+        config: CostmapConfig | None = None,
+        backend: Backend = "auto",
+    ) -> None:
         if backend not in ("auto", "numba", "numpy"):
             raise ValueError(f"backend must be auto, numba or numpy, got {backend!r}")
         if backend == "numba" and not _HAVE_NUMBA:
             raise RuntimeError("backend 'numba' requested but numba is not installed")
-        self.backend = "numba" if backend == "auto" and _HAVE_NUMBA else (
-            "numpy" if backend == "auto" else backend)
+        self.backend = (
+            "numba"
+            if backend == "auto" and _HAVE_NUMBA
+            else ("numpy" if backend == "auto" else backend)
+        )
         self.grid = grid
         self.size = (int(size[0]), int(size[1]))
         self.config = config or CostmapConfig()
@@ -153,8 +196,13 @@ class BevProjector:
         self._buf = tuple(np.empty(npx, dtype=np.float32) for _ in range(4))
         self._mask = (np.empty(npx, dtype=bool), np.empty(npx, dtype=bool))
 
-    def accumulate(self, cost: ArrayLike, depth: ArrayLike, T_grid_vehicle: ArrayLike | None = None,
-                   grid: GridSpec | None = None) -> tuple[F32, NDArray[np.int64]]:
+    def accumulate(
+        self,
+        cost: ArrayLike,
+        depth: ArrayLike,
+        T_grid_vehicle: ArrayLike | None = None,
+        grid: GridSpec | None = None,
+    ) -> tuple[F32, NDArray[np.int64]]:
         """Per-cell aggregated cost and pixel count of one frame.
 
         Args:
@@ -254,8 +302,9 @@ class BevProjector:
         values[counts == 0] = np.nan
         return values.reshape(rows, cols), counts.reshape(rows, cols)
 
-    def _accumulate_numba(self, c: F32, d: F32, g: GridSpec,
-                          T_grid_vehicle: ArrayLike | None) -> tuple[F32, NDArray[np.int64]]:
+    def _accumulate_numba(
+        self, c: F32, d: F32, g: GridSpec, T_grid_vehicle: ArrayLike | None
+    ) -> tuple[F32, NDArray[np.int64]]:
         cfg = self.config
         rows, cols = g.shape
         n = rows * cols
@@ -271,18 +320,47 @@ class BevProjector:
             if self._scaled is None or self._scaled[0] is not g:
                 self._scaled = (g, self._rays[0] * inv, self._rays[1] * inv)
             _, rcol, rrow = self._scaled
-            _bev_numba(d, c, self._rays[2], rcol, rrow, tz,
-                       f32((tx - f32(g.origin[0])) * inv), f32((ty - f32(g.origin[1])) * inv),
-                       f32(cfg.min_height), f32(cfg.max_height), f32(f32(g.origin[0]) * inv),
-                       f32(f32(g.origin[1]) * inv), f32((cfg.max_range * inv) ** 2),
-                       rows, cols, use_max, acc, counts)
+            _bev_numba(
+                d,
+                c,
+                self._rays[2],
+                rcol,
+                rrow,
+                tz,
+                f32((tx - f32(g.origin[0])) * inv),
+                f32((ty - f32(g.origin[1])) * inv),
+                f32(cfg.min_height),
+                f32(cfg.max_height),
+                f32(f32(g.origin[0]) * inv),
+                f32(f32(g.origin[1]) * inv),
+                f32((cfg.max_range * inv) ** 2),
+                rows,
+                cols,
+                use_max,
+                acc,
+                counts,
+            )
         else:
             Tg = np.asarray(T_grid_vehicle, dtype=np.float64)
-            _bev_posed_numba(d, c, *self._rays, self._t.astype(np.float32),
-                             np.ascontiguousarray(Tg[:2, :3], dtype=np.float32),
-                             Tg[:2, 3].astype(np.float32), f32(g.origin[0]), f32(g.origin[1]),
-                             inv, f32(cfg.min_height), f32(cfg.max_height),
-                             f32(cfg.max_range**2), rows, cols, use_max, acc, counts)
+            _bev_posed_numba(
+                d,
+                c,
+                *self._rays,
+                self._t.astype(np.float32),
+                np.ascontiguousarray(Tg[:2, :3], dtype=np.float32),
+                Tg[:2, 3].astype(np.float32),
+                f32(g.origin[0]),
+                f32(g.origin[1]),
+                inv,
+                f32(cfg.min_height),
+                f32(cfg.max_height),
+                f32(cfg.max_range**2),
+                rows,
+                cols,
+                use_max,
+                acc,
+                counts,
+            )
         if use_max:
             values = acc
         else:
@@ -300,9 +378,15 @@ _PROJECTORS: dict[tuple[object, ...], BevProjector] = {}
 _MAX_CACHED = 8
 
 
-def project_to_bev(cost: ArrayLike, depth: ArrayLike, K: ArrayLike, T_vehicle_camera: ArrayLike,
-                   grid: GridSpec, distortion: ArrayLike | None = None,
-                   config: CostmapConfig | None = None) -> tuple[F32, NDArray[np.int64]]:
+def project_to_bev(
+    cost: ArrayLike,
+    depth: ArrayLike,
+    K: ArrayLike,
+    T_vehicle_camera: ArrayLike,
+    grid: GridSpec,
+    distortion: ArrayLike | None = None,
+    config: CostmapConfig | None = None,
+) -> tuple[F32, NDArray[np.int64]]:
     """Project one cost image into a vehicle-frame grid.
 
     Args:

@@ -86,13 +86,27 @@ class PixelMetrics:
     def to_dict(self) -> dict[str, float | int | str | bool | None]:
         """JSON-friendly scalars (no curves); NaN becomes ``None``."""
         out: dict[str, float | int | str | bool | None] = {}
-        for name in ("auroc", "ap", "f1", "fpr", "fnr", "precision", "recall", "threshold",
-                     "auroc_error_bound", "ap_error_bound"):
+        for name in (
+            "auroc",
+            "ap",
+            "f1",
+            "fpr",
+            "fnr",
+            "precision",
+            "recall",
+            "threshold",
+            "auroc_error_bound",
+            "ap_error_bound",
+        ):
             v = float(getattr(self, name))
             out[name] = None if math.isnan(v) else v
-        out.update(n_pixels=int(self.n_pixels), n_positive=int(self.n_positive),
-                   n_negative=int(self.n_negative), mode=self.mode,
-                   degenerate=bool(self.degenerate))
+        out.update(
+            n_pixels=int(self.n_pixels),
+            n_positive=int(self.n_positive),
+            n_negative=int(self.n_negative),
+            mode=self.mode,
+            degenerate=bool(self.degenerate),
+        )
         return out
 
 
@@ -137,8 +151,23 @@ def metrics_from_counts(
         if strict:
             raise ValueError(f"no {what} pixels: AUROC / AP / F1 are undefined")
         nan = float("nan")
-        return PixelMetrics(nan, nan, nan, nan, nan, nan, nan, nan, P + N, P, N, mode=mode,
-                            auroc_error_bound=nan, ap_error_bound=nan, degenerate=True)
+        return PixelMetrics(
+            nan,
+            nan,
+            nan,
+            nan,
+            nan,
+            nan,
+            nan,
+            nan,
+            P + N,
+            P,
+            N,
+            mode=mode,
+            auroc_error_bound=nan,
+            ap_error_bound=nan,
+            degenerate=True,
+        )
     tp = np.cumsum(pos).astype(np.float64)
     fp = np.cumsum(neg).astype(np.float64)
     tpr, fpr = tp / P, fp / N
@@ -158,10 +187,21 @@ def metrics_from_counts(
     ir = _downsample(roc_x.size, max_curve_points)
     ip = _downsample(pr_r.size, max_curve_points)
     return PixelMetrics(
-        auroc=auroc, ap=ap, f1=float(f1_all[best]), precision=float(precision[best]),
-        recall=float(recall[best]), fpr=float(fpr[best]), fnr=float(1.0 - recall[best]),
-        threshold=float(thresholds[best]), n_pixels=P + N, n_positive=P, n_negative=N,
-        mode=mode, roc_fpr=roc_x[ir], roc_tpr=roc_y[ir], pr_precision=pr_p[ip],
+        auroc=auroc,
+        ap=ap,
+        f1=float(f1_all[best]),
+        precision=float(precision[best]),
+        recall=float(recall[best]),
+        fpr=float(fpr[best]),
+        fnr=float(1.0 - recall[best]),
+        threshold=float(thresholds[best]),
+        n_pixels=P + N,
+        n_positive=P,
+        n_negative=N,
+        mode=mode,
+        roc_fpr=roc_x[ir],
+        roc_tpr=roc_y[ir],
+        pr_precision=pr_p[ip],
         pr_recall=pr_r[ip],
     )
 
@@ -175,8 +215,12 @@ class PixelMetricAccumulator:
         max_curve_points: points kept in each returned curve.
     """
 
-    def __init__(self, mode: Literal["histogram", "exact"] = "histogram", bins: int = 8192,
-                 max_curve_points: int = 512) -> None:
+    def __init__(
+        self,
+        mode: Literal["histogram", "exact"] = "histogram",
+        bins: int = 8192,
+        max_curve_points: int = 512,
+    ) -> None:
         if mode not in ("histogram", "exact"):
             raise ValueError(f"mode must be 'histogram' or 'exact', got {mode!r}")
         if bins < 2:
@@ -197,8 +241,9 @@ class PixelMetricAccumulator:
             return int(self._pos_hist.sum() + self._neg_hist.sum())
         return int(sum(s.size for s in self._scores))
 
-    def update(self, score: np.ndarray, traversability: np.ndarray,
-               valid: np.ndarray | None = None) -> None:
+    def update(
+        self, score: np.ndarray, traversability: np.ndarray, valid: np.ndarray | None = None
+    ) -> None:
         """Add one frame.
 
         Args:
@@ -255,19 +300,34 @@ class PixelMetricAccumulator:
             order = np.argsort(-s, kind="stable")
             s, y = s[order], y[order]
             # Group equal scores: one threshold per distinct value.
-            starts = np.flatnonzero(np.concatenate([[True], s[1:] != s[:-1]])) if s.size else \
-                np.zeros(0, dtype=np.intp)
+            starts = (
+                np.flatnonzero(np.concatenate([[True], s[1:] != s[:-1]]))
+                if s.size
+                else np.zeros(0, dtype=np.intp)
+            )
             pos = np.add.reduceat(y.astype(np.int64), starts) if s.size else np.zeros(0)
             cnt = np.diff(np.concatenate([starts, [s.size]]))
-            return metrics_from_counts(s[starts], pos, cnt - pos, mode="exact",
-                                       max_curve_points=self.max_curve_points, strict=strict)
+            return metrics_from_counts(
+                s[starts],
+                pos,
+                cnt - pos,
+                mode="exact",
+                max_curve_points=self.max_curve_points,
+                strict=strict,
+            )
         # Histogram: thresholds are bin lower edges, from the top bin down; empty bins
         # are dropped (they add no threshold that changes any count).
         pos_h, neg_h = self._pos_hist[::-1], self._neg_hist[::-1]
         edges = (SCORE_MIN + np.arange(self.bins) * (SCORE_MAX - SCORE_MIN) / self.bins)[::-1]
         used = (pos_h + neg_h) > 0
-        m = metrics_from_counts(edges[used], pos_h[used], neg_h[used], mode="histogram",
-                                max_curve_points=self.max_curve_points, strict=strict)
+        m = metrics_from_counts(
+            edges[used],
+            pos_h[used],
+            neg_h[used],
+            mode="histogram",
+            max_curve_points=self.max_curve_points,
+            strict=strict,
+        )
         if m.degenerate:
             return m
         auroc_bound, ap_bound = self._error_bounds(pos_h[used], neg_h[used])
@@ -298,10 +358,17 @@ class PixelMetricAccumulator:
         return auroc_bound, ap_bound
 
 
-def pixel_metrics(score: np.ndarray, traversability: np.ndarray, valid: np.ndarray | None = None,
-                  mode: Literal["histogram", "exact"] = "exact") -> PixelMetrics:
+def pixel_metrics(
+    score: np.ndarray,
+    traversability: np.ndarray,
+    valid: np.ndarray | None = None,
+    mode: Literal["histogram", "exact"] = "exact",
+) -> PixelMetrics:
     """One-shot metrics of a single array (any shape); see :class:`PixelMetricAccumulator`."""
     acc = PixelMetricAccumulator(mode=mode)
-    acc.update(np.asarray(score).reshape(1, -1), np.asarray(traversability).reshape(1, -1),
-               None if valid is None else np.asarray(valid).reshape(1, -1))
+    acc.update(
+        np.asarray(score).reshape(1, -1),
+        np.asarray(traversability).reshape(1, -1),
+        None if valid is None else np.asarray(valid).reshape(1, -1),
+    )
     return acc.compute()

@@ -115,9 +115,7 @@ class _Runner:
             train_method(method, tc, [self.log(biome, "train")], run, progress=self.progress)
         return run
 
-    def evaluated(
-        self, run: Path, biome: str, name: str, planning: bool = True
-    ) -> dict[str, Any]:
+    def evaluated(self, run: Path, biome: str, name: str, planning: bool = True) -> dict[str, Any]:
         folder = self.out / "eval" / name
         path = folder / "metrics.json"
         if not path.is_file():
@@ -329,7 +327,8 @@ def render_markdown(result: dict[str, Any], cfg: PaperConfig) -> str:
         for biome, per in spread.items():
             vals = [per[str(s)] for s in cfg.seeds]
             lines.append(
-                f"| {biome} | " + " | ".join(_f(v) for v in vals)
+                f"| {biome} | "
+                + " | ".join(_f(v) for v in vals)
                 + f" | {_f(sum(vals) / len(vals))} | {_f(min(vals))} |"
             )
     lines += ["", f"Total time: {result['seconds']:.0f} s."]

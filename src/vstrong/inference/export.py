@@ -24,8 +24,9 @@ class CostModule(nn.Module):
         return (1.0 - self.model(x)) * 0.5
 
 
-def export_onnx(model: nn.Module, path: str | Path, opset: int = 17,
-                dynamic_batch: bool = True) -> Path:
+def export_onnx(
+    model: nn.Module, path: str | Path, opset: int = 17, dynamic_batch: bool = True
+) -> Path:
     """Write an ONNX model computing the cost map from a normalised image.
 
     Input ``image``: ``(B, 3, H, W)`` float32, RGB in [0, 1] normalised with
@@ -52,10 +53,16 @@ def export_onnx(model: nn.Module, path: str | Path, opset: int = 17,
             warnings.simplefilter("ignore", category=torch.jit.TracerWarning)
             warnings.simplefilter("ignore", category=DeprecationWarning)
             torch.onnx.export(
-                module, (example,), str(tmp), dynamo=False, opset_version=opset,
-                input_names=["image"], output_names=["cost"],
-                dynamic_axes=({"image": {0: "batch"}, "cost": {0: "batch"}}
-                              if dynamic_batch else None),
+                module,
+                (example,),
+                str(tmp),
+                dynamo=False,
+                opset_version=opset,
+                input_names=["image"],
+                output_names=["cost"],
+                dynamic_axes=(
+                    {"image": {0: "batch"}, "cost": {0: "batch"}} if dynamic_batch else None
+                ),
             )
         atomic_write_bytes(path, tmp.read_bytes())
     finally:

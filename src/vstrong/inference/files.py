@@ -60,8 +60,9 @@ def _png(array: np.ndarray) -> bytes:
     return buf.tobytes()
 
 
-def cost_overlay(rgb: NDArray[np.uint8], cost: NDArray[np.float32],
-                 alpha: float = 0.5) -> NDArray[np.uint8]:
+def cost_overlay(
+    rgb: NDArray[np.uint8], cost: NDArray[np.float32], alpha: float = 0.5
+) -> NDArray[np.uint8]:
     """``(H, W, 3)`` RGB blended with the cost in the TURBO colour map (blue = low cost,
     red = high), unknown (NaN) cost in grey (:data:`UNKNOWN_RGB`); returns RGB uint8."""
     c = np.asarray(cost, dtype=np.float32)
@@ -87,8 +88,9 @@ def write_prediction(pred: Prediction, rgb: NDArray[np.uint8], out: Path, stem: 
     return paths
 
 
-def predict_images(checkpoint: Path, images: list[Path], out: Path,
-                   autocast: bool = False) -> list[Path]:
+def predict_images(
+    checkpoint: Path, images: list[Path], out: Path, autocast: bool = False
+) -> list[Path]:
     """Predict cost for image files and write them (see :func:`write_prediction`).
 
     Output names come from the image file stems; repeated stems get ``-1``, ``-2``...

@@ -47,8 +47,15 @@ class Predictor:
         batch_size: images per forward pass.
     """
 
-    def __init__(self, model: nn.Module, device: str = "cpu", autocast: bool = False,
-                 compile: bool = False, channels_last: bool = True, batch_size: int = 8) -> None:
+    def __init__(
+        self,
+        model: nn.Module,
+        device: str = "cpu",
+        autocast: bool = False,
+        compile: bool = False,
+        channels_last: bool = True,
+        batch_size: int = 8,
+    ) -> None:
         self.device = torch.device(device)
         self.model = model.to(self.device).eval()
         self.channels_last = channels_last
@@ -59,8 +66,9 @@ class Predictor:
         self._forward = torch.compile(self.model) if compile else self.model
 
     @classmethod
-    def from_checkpoint(cls, folder: Path, encoder_weights: str | Path | None = None,
-                        **kwargs: object) -> Predictor:
+    def from_checkpoint(
+        cls, folder: Path, encoder_weights: str | Path | None = None, **kwargs: object
+    ) -> Predictor:
         """Load a checkpoint folder of any method (V-STRONG or a baseline) and wrap it."""
         from vstrong.baselines import load_checkpoint
 
@@ -76,24 +84,35 @@ class Predictor:
         """uint8 ``(H, W, 3)`` RGB images → ``(B, 3, h, w)`` normalised model input."""
         for img in images:
             if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
-                raise ValueError(f"expected a uint8 (H, W, 3) RGB image, got {img.dtype} "
-                                 f"{img.shape}")
+                raise ValueError(
+                    f"expected a uint8 (H, W, 3) RGB image, got {img.dtype} {img.shape}"
+                )
         # The same resize + normalisation as the training feature cache (one function).
         meta = self.model.encoder.meta
-        return prepare_images(images, self.input_size, meta.mean, meta.std, device=self.device,
-                              channels_last=self.channels_last)
+        return prepare_images(
+            images,
+            self.input_size,
+            meta.mean,
+            meta.std,
+            device=self.device,
+            channels_last=self.channels_last,
+        )
 
     @torch.no_grad()
     def scores(self, x: Tensor) -> Tensor:
         """``(B, 3, h, w)`` normalised input → ``(B, h, w)`` float32 score."""
-        ctx = (torch.autocast(self.device.type, dtype=torch.bfloat16) if self.autocast
-               else contextlib.nullcontext())
+        ctx = (
+            torch.autocast(self.device.type, dtype=torch.bfloat16)
+            if self.autocast
+            else contextlib.nullcontext()
+        )
         with ctx:
             s = self._forward(x)
         return s.float()
 
-    def __call__(self, images: NDArray[np.uint8] | Sequence[NDArray[np.uint8]]
-                 ) -> Prediction | list[Prediction]:
+    def __call__(
+        self, images: NDArray[np.uint8] | Sequence[NDArray[np.uint8]]
+    ) -> Prediction | list[Prediction]:
         """Predict.
 
         Args:
@@ -119,13 +138,15 @@ class Predictor:
         preds = []
         same = all(sz == sizes[0] for sz in sizes)
         if same and tuple(score.shape[-2:]) != sizes[0]:
-            score = F.interpolate(score[:, None], size=sizes[0], mode="bilinear",
-                                  align_corners=False)[:, 0]
+            score = F.interpolate(
+                score[:, None], size=sizes[0], mode="bilinear", align_corners=False
+            )[:, 0]
         for b, sz in enumerate(sizes):
             s = score[b]
             if tuple(s.shape) != tuple(sz):
-                s = F.interpolate(s[None, None], size=tuple(sz), mode="bilinear",
-                                  align_corners=False)[0, 0]
+                s = F.interpolate(
+                    s[None, None], size=tuple(sz), mode="bilinear", align_corners=False
+                )[0, 0]
             s_np = s.clamp(-1.0, 1.0).cpu().numpy().astype(np.float32, copy=False)
             preds.append(Prediction(score=s_np, cost=((1.0 - s_np) * 0.5).astype(np.float32)))
         return preds

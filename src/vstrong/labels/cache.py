@@ -138,10 +138,13 @@ class LabelSet:
 
     def summary(self) -> dict[str, object]:
         return {
-            "cache": str(self.folder), "cache_key": self.config.cache_key(),
+            "cache": str(self.folder),
+            "cache_key": self.config.cache_key(),
             "data_key": self.folder.name.rsplit("-", 1)[-1],
-            "requested": len(self.frames), "labelled": len(self.labelled),
-            "skipped": len(self.skipped), "skip_reasons": self.skip_counts,
+            "requested": len(self.frames),
+            "labelled": len(self.labelled),
+            "skipped": len(self.skipped),
+            "skip_reasons": self.skip_counts,
             "computed_this_run": self.computed,
         }
 

@@ -140,6 +140,7 @@ class SamplingConfig:
                 "labels.sampling.traj_negatives_outside_mask must be a share in [0, 1], "
                 f"got {share!r}"
             )
+
     min_positive_pixels: int = 64
     """A frame whose trajectory mask has fewer usable pixels is skipped (and counted)."""
     exclude_unknown_depth: bool = True

@@ -73,8 +73,9 @@ def horizon_poses(
     times = np.asarray(pose_times, dtype=np.float64)
     T = np.asarray(poses, dtype=np.float64)
     if times.ndim != 1 or T.shape != (times.shape[0], 4, 4) or times.size == 0:
-        raise HorizonError(f"pose table must be (N,) times and (N, 4, 4) poses, got "
-                           f"{times.shape} and {T.shape}")
+        raise HorizonError(
+            f"pose table must be (N,) times and (N, 4, 4) poses, got {times.shape} and {T.shape}"
+        )
     if not times[0] <= t <= times[-1]:
         raise HorizonError(
             f"no pose at frame time {t:.6f}: the pose table covers "
@@ -91,7 +92,7 @@ def horizon_poses(
             )
     # Interpolate from the two bracketing samples only: the full table can be long.
     lo = max(after - 1, 0)
-    T0 = interpolate_poses(times[lo:lo + 2], T[lo:lo + 2], np.array([t]))
+    T0 = interpolate_poses(times[lo : lo + 2], T[lo : lo + 2], np.array([t]))
     fut_t, fut_T = times[after:], T[after:]
     # Stop before the first gap longer than allowed (t -> first future sample included).
     steps = np.diff(np.concatenate([[t], fut_t]))
@@ -110,8 +111,9 @@ def horizon_poses(
         keep = dist[1:] <= config.horizon
         fut_t, fut_T = fut_t[keep], fut_T[keep]
     else:
-        raise ValueError(f"horizon_unit must be samples, metres or seconds, got "
-                         f"{config.horizon_unit!r}")
+        raise ValueError(
+            f"horizon_unit must be samples, metres or seconds, got {config.horizon_unit!r}"
+        )
     return np.concatenate([[t], fut_t]), np.concatenate([T0, fut_T])
 
 
@@ -307,9 +309,7 @@ def segment_validity(visible: BoolArray) -> BoolArray:
     return both[:-1] & both[1:]
 
 
-def fill_trace_segments(
-    uv: ArrayLike, seg_valid: ArrayLike, height: int, width: int
-) -> BoolArray:
+def fill_trace_segments(uv: ArrayLike, seg_valid: ArrayLike, height: int, width: int) -> BoolArray:
     """Fill the region between the left and right traces, segment by segment.
 
     Args:
@@ -375,7 +375,8 @@ def footprint_labels(
         raise DepthShapeError(f"depth map is {depth.shape} but the camera image is ({H}, {W})")
     if ego_mask is not None and np.shape(ego_mask) != (H, W):
         raise DepthShapeError(
-            f"ego mask is {np.shape(ego_mask)} but the camera image is ({H}, {W})")
+            f"ego mask is {np.shape(ego_mask)} but the camera image is ({H}, {W})"
+        )
     traces = project_traces(horizon_T_world_vehicle, T_vehicle_camera, camera, track_width, config)
     seen = traces.state == VISIBLE
     if np.any(seen):
@@ -387,6 +388,9 @@ def footprint_labels(
     mask = fill_trace_segments(traces.uv, seg, H, W)
     if ego_mask is not None:
         mask &= ~np.asarray(ego_mask, dtype=bool)
-    times = (np.asarray(horizon_times, dtype=np.float64) if horizon_times is not None
-             else np.zeros(traces.state.shape[1]))
+    times = (
+        np.asarray(horizon_times, dtype=np.float64)
+        if horizon_times is not None
+        else np.zeros(traces.state.shape[1])
+    )
     return Footprint(traces=traces, seg_valid=seg, traj_mask=mask, horizon_times=times)

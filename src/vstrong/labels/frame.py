@@ -86,8 +86,10 @@ class FrameLabels:
             "outside": int((st == OUTSIDE).sum()),
             "traj_pixels": int(self.traj_mask.sum()),
             "mask_pixels": int(self.mask.sum()) if self.mask is not None else 0,
-            "traj_pos": len(self.traj_pos), "traj_neg": len(self.traj_neg),
-            "mask_pos": len(self.mask_pos), "mask_neg": len(self.mask_neg),
+            "traj_pos": len(self.traj_pos),
+            "traj_neg": len(self.traj_neg),
+            "mask_pos": len(self.mask_pos),
+            "mask_neg": len(self.mask_neg),
         }
 
     # -- persistence ------------------------------------------------------------
@@ -99,7 +101,8 @@ class FrameLabels:
             "traj_mask": np.packbits(self.traj_mask.ravel()),
             "shape": np.asarray([h, w], dtype=np.int64),
             "has_mask": np.asarray(self.mask is not None),
-            "mask": np.packbits(self.mask.ravel()) if self.mask is not None
+            "mask": np.packbits(self.mask.ravel())
+            if self.mask is not None
             else np.zeros(0, np.uint8),
             "traj_pos": self.traj_pos.astype(np.float32),
             "traj_neg": self.traj_neg.astype(np.float32),
@@ -128,20 +131,26 @@ class FrameLabels:
             h, w = (int(x) for x in a["shape"])
             unpack = lambda bits: np.unpackbits(bits, count=h * w).reshape(h, w).astype(bool)  # noqa: E731
             return FrameLabels(
-                frame=int(a["frame"]), timestamp=float(a["timestamp"]),
+                frame=int(a["frame"]),
+                timestamp=float(a["timestamp"]),
                 traj_mask=unpack(a["traj_mask"]),
                 mask=unpack(a["mask"]) if bool(a["has_mask"]) else None,
-                traj_pos=a["traj_pos"], traj_neg=a["traj_neg"],
-                mask_pos=a["mask_pos"], mask_neg=a["mask_neg"],
-                mask_score=float(a["mask_score"]), mask_reason=str(a["mask_reason"]),
-                trace_uv=a["trace_uv"], trace_state=a["trace_state"],
+                traj_pos=a["traj_pos"],
+                traj_neg=a["traj_neg"],
+                mask_pos=a["mask_pos"],
+                mask_neg=a["mask_neg"],
+                mask_score=float(a["mask_score"]),
+                mask_reason=str(a["mask_reason"]),
+                trace_uv=a["trace_uv"],
+                trace_state=a["trace_state"],
             )
         except KeyError as e:
             raise LabelError(f"{path}: label file lacks array {e}") from e
 
 
-def allowed_pixels(ego_mask: BoolArray, depth: NDArray[np.floating],
-                   exclude_unknown_depth: bool) -> BoolArray:
+def allowed_pixels(
+    ego_mask: BoolArray, depth: NDArray[np.floating], exclude_unknown_depth: bool
+) -> BoolArray:
     """(H, W) pixels where samples may fall: not the ego vehicle, and (by default) of
     known depth."""
     allowed = ~np.asarray(ego_mask, dtype=bool)
@@ -160,7 +169,10 @@ def has_depth(depth: NDArray[np.floating], min_fraction: float = 0.01) -> bool:
 
 
 def compute_frame_labels(
-    log: Log, i: int, config: LabelConfig, proposer: Proposer | None,
+    log: Log,
+    i: int,
+    config: LabelConfig,
+    proposer: Proposer | None,
     image_embeddings: Any = None,
 ) -> FrameLabels:
     """Labels of frame position ``i`` of ``log``.
@@ -191,13 +203,24 @@ def compute_frame_labels(
     except HorizonError as e:
         raise HorizonError(f"frame {i} (t={rec.timestamp:.6f}): {e}") from None
     if len(times) < 2:
-        raise SkipFrame("short_horizon", f"frame {i}: no pose sample follows the frame time "
-                        "(end of the log), so there is no trajectory to project")
+        raise SkipFrame(
+            "short_horizon",
+            f"frame {i}: no pose sample follows the frame time "
+            "(end of the log), so there is no trajectory to project",
+        )
     depth = log.load_depth(i)
     ego = log.ego_mask
     try:
-        fp = footprint_labels(T, log.meta.T_vehicle_camera, cam, log.meta.vehicle.track_width,
-                              depth, ego, config.footprint, horizon_times=times)
+        fp = footprint_labels(
+            T,
+            log.meta.T_vehicle_camera,
+            cam,
+            log.meta.vehicle.track_width,
+            depth,
+            ego,
+            config.footprint,
+            horizon_times=times,
+        )
     except LabelError as e:
         raise type(e)(f"frame {i}: {e}") from None
     sc = config.sampling
@@ -214,11 +237,16 @@ def compute_frame_labels(
         )
     rng = frame_rng(sc.seed, i)
     traj_pos, traj_neg = sample_inside_outside(
-        fp.traj_mask, allowed, sc.traj_positives, sc.traj_negatives, rng)
+        fp.traj_mask, allowed, sc.traj_positives, sc.traj_negatives, rng
+    )
     labels = FrameLabels(
-        frame=i, timestamp=rec.timestamp, traj_mask=fp.traj_mask,
-        traj_pos=traj_pos, traj_neg=traj_neg,
-        trace_uv=fp.traces.uv, trace_state=fp.traces.state,
+        frame=i,
+        timestamp=rec.timestamp,
+        traj_mask=fp.traj_mask,
+        traj_pos=traj_pos,
+        traj_neg=traj_neg,
+        trace_uv=fp.traces.uv,
+        trace_state=fp.traces.state,
         mask_reason="proposer_none",
     )
     if proposer is None or proposer.name == "none":
@@ -226,27 +254,41 @@ def compute_frame_labels(
     pc = config.proposer
     image = log.load_image(i)
     prompt = traj_pos[: pc.num_prompt_points]
-    ground = (ground_context(depth, cam, log.meta.T_vehicle_camera, T, footprint=fp.traj_mask)
-              if pc.ground_bounded and has_depth(depth) else None)
+    ground = (
+        ground_context(depth, cam, log.meta.T_vehicle_camera, T, footprint=fp.traj_mask)
+        if pc.ground_bounded and has_depth(depth)
+        else None
+    )
     if image_embeddings is not None:
-        masks, scores = proposer.propose(image, prompt, prior=fp.traj_mask, ground=ground,  # type: ignore[call-arg]
-                                         image_embeddings=image_embeddings)
+        masks, scores = proposer.propose(
+            image,
+            prompt,
+            prior=fp.traj_mask,
+            ground=ground,  # type: ignore[call-arg]
+            image_embeddings=image_embeddings,
+        )
     else:
         masks, scores = proposer.propose(image, prompt, prior=fp.traj_mask, ground=ground)
     if ground is not None:
         masks, scores = bound_by_ground(masks, scores, ground, pc)
     masks = masks & ~ego[None]
     n_px = cam.width * cam.height
-    k, reason = select_mask(masks, scores, int(pc.min_area_fraction * n_px),
-                            int(pc.max_area_fraction * n_px))
+    k, reason = select_mask(
+        masks, scores, int(pc.min_area_fraction * n_px), int(pc.max_area_fraction * n_px)
+    )
     labels.mask_reason = reason
     if k is None:
         return labels
     labels.mask = masks[k]
     labels.mask_score = float(scores[k])
     labels.mask_pos, labels.mask_neg = sample_inside_outside(
-        labels.mask, allowed, sc.mask_positives, sc.mask_negatives, rng,
-        outside=~(labels.mask | fp.traj_mask))
+        labels.mask,
+        allowed,
+        sc.mask_positives,
+        sc.mask_negatives,
+        rng,
+        outside=~(labels.mask | fp.traj_mask),
+    )
     if sc.traj_negatives_outside_mask > 0:
         # Redrawn after the mask is known: a share outside the mask, the rest anywhere
         # outside the footprint as the paper does.

@@ -40,8 +40,9 @@ def _dots(image: RGB, uv: NDArray[np.floating], color: tuple[int, int, int], r: 
     return image
 
 
-def _trace(image: RGB, uv: NDArray[np.floating], keep: NDArray[np.bool_],
-           color: tuple[int, int, int]) -> RGB:
+def _trace(
+    image: RGB, uv: NDArray[np.floating], keep: NDArray[np.bool_], color: tuple[int, int, int]
+) -> RGB:
     ok = keep[:-1] & keep[1:]
     a, b = uv[:-1][ok], uv[1:][ok]
     lines = np.stack([a, b], axis=1).round().astype(np.int32)
@@ -84,8 +85,11 @@ def overlay_panels(image: RGB, labels: FrameLabels) -> RGB:
         caption = f"no mask: {labels.mask_reason}"
     scale = max(0.25, min(0.6, image.shape[1] / 800))  # legible from 160 to 1920 px wide
     y = int(10 + 25 * scale)
-    for panel, text in ((a, "traces (red: occluded)"), (b, "trajectory mask + samples"),
-                        (c, caption)):
+    for panel, text in (
+        (a, "traces (red: occluded)"),
+        (b, "trajectory mask + samples"),
+        (c, caption),
+    ):
         cv2.putText(panel, text, (4, y), cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 2)
         cv2.putText(panel, text, (4, y), cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 1)
     return np.concatenate([a, b, c], axis=1)

@@ -50,8 +50,11 @@ class Proposer(Protocol):
     name: str
 
     def propose(
-        self, image: NDArray[np.uint8], points: NDArray[np.floating],
-        prior: BoolArray | None = None, ground: GroundContext | None = None,
+        self,
+        image: NDArray[np.uint8],
+        points: NDArray[np.floating],
+        prior: BoolArray | None = None,
+        ground: GroundContext | None = None,
     ) -> tuple[Masks, Scores]:
         """Candidate masks for the region containing ``points``.
 
@@ -79,14 +82,18 @@ class NoneProposer:
     name = "none"
 
     def propose(
-        self, image: NDArray[np.uint8], points: NDArray[np.floating],
-        prior: BoolArray | None = None, ground: GroundContext | None = None,
+        self,
+        image: NDArray[np.uint8],
+        points: NDArray[np.floating],
+        prior: BoolArray | None = None,
+        ground: GroundContext | None = None,
     ) -> tuple[Masks, Scores]:
         return _empty(*image.shape[:2])
 
 
-def bound_by_ground(masks: Masks, scores: Scores, ground: GroundContext,
-                    config: ProposerConfig) -> tuple[Masks, Scores]:
+def bound_by_ground(
+    masks: Masks, scores: Scores, ground: GroundContext, config: ProposerConfig
+) -> tuple[Masks, Scores]:
     """Drop proposals that climb onto what stands up from the ground, and cut every
     proposal at the horizon; for any proposer (SAM masks follow visual edges only).
 
@@ -165,9 +172,13 @@ def superpixel_adjacency(segments: NDArray[np.integer]) -> sparse.csr_matrix:
 
 
 def grow_regions(
-    features: NDArray[np.float64], adjacency: sparse.csr_matrix, seeds: BoolArray,
-    thresholds: tuple[float, ...], seed_weights: NDArray[np.float64] | None = None,
-    blocked: BoolArray | None = None, joinable: BoolArray | None = None,
+    features: NDArray[np.float64],
+    adjacency: sparse.csr_matrix,
+    seeds: BoolArray,
+    thresholds: tuple[float, ...],
+    seed_weights: NDArray[np.float64] | None = None,
+    blocked: BoolArray | None = None,
+    joinable: BoolArray | None = None,
     joinable_threshold: float = np.inf,
 ) -> tuple[BoolArray, NDArray[np.float64]]:
     """Superpixels connected to the seeds through similar superpixels.
@@ -209,8 +220,10 @@ def grow_regions(
             ok &= ~blocked
         ok |= seeds
         keep = ok[coo.row] & ok[coo.col]
-        g = sparse.coo_matrix((np.ones(int(keep.sum()), dtype=bool),
-                               (coo.row[keep], coo.col[keep])), shape=adjacency.shape)
+        g = sparse.coo_matrix(
+            (np.ones(int(keep.sum()), dtype=bool), (coo.row[keep], coo.col[keep])),
+            shape=adjacency.shape,
+        )
         _, comp = connected_components(g, directed=False)
         seeded = np.unique(comp[seeds])
         regions[j] = ok & np.isin(comp, seeded)
@@ -234,8 +247,9 @@ def ground_superpixels(
     """
     h, w = segments.shape
     height = cv2.resize(ground.height, (w, h), interpolation=cv2.INTER_NEAREST)
-    below = cv2.resize(ground.below_horizon.astype(np.uint8), (w, h),
-                       interpolation=cv2.INTER_NEAREST).astype(np.float64)
+    below = cv2.resize(
+        ground.below_horizon.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST
+    ).astype(np.float64)
     s = segments.ravel()
     n = int(s.max()) + 1
     size = np.maximum(np.bincount(s, minlength=n), 1).astype(np.float64)
@@ -281,16 +295,18 @@ class ClassicalProposer:
     def __init__(self, config: ProposerConfig) -> None:
         self.config = config
 
-    def _working(self, image: NDArray[np.uint8], prior: BoolArray | None,
-                 points: NDArray[np.floating]) -> tuple[NDArray[np.uint8], BoolArray]:
+    def _working(
+        self, image: NDArray[np.uint8], prior: BoolArray | None, points: NDArray[np.floating]
+    ) -> tuple[NDArray[np.uint8], BoolArray]:
         h, w = image.shape[:2]
         s = min(1.0, self.config.classical_long_side / max(h, w))
         ws, hs = max(8, round(w * s)), max(8, round(h * s))
         small = cv2.resize(image, (ws, hs), interpolation=cv2.INTER_AREA)
         seed = np.zeros((hs, ws), dtype=bool)
         if prior is not None and np.any(prior):
-            seed = cv2.resize(prior.astype(np.uint8), (ws, hs),
-                              interpolation=cv2.INTER_NEAREST).astype(bool)
+            seed = cv2.resize(
+                prior.astype(np.uint8), (ws, hs), interpolation=cv2.INTER_NEAREST
+            ).astype(bool)
         if not np.any(seed) and len(points):
             p = np.asarray(points, dtype=np.float64)
             c = np.clip(np.floor((p[:, 0] + 0.5) * ws / w), 0, ws - 1).astype(int)
@@ -299,8 +315,11 @@ class ClassicalProposer:
         return small, seed
 
     def propose(
-        self, image: NDArray[np.uint8], points: NDArray[np.floating],
-        prior: BoolArray | None = None, ground: GroundContext | None = None,
+        self,
+        image: NDArray[np.uint8],
+        points: NDArray[np.floating],
+        prior: BoolArray | None = None,
+        ground: GroundContext | None = None,
     ) -> tuple[Masks, Scores]:
         h, w = image.shape[:2]
         small, seed = self._working(image, prior, points)
@@ -311,18 +330,33 @@ class ClassicalProposer:
         else:
             use_ground = ground is not None and self.config.ground_bounded
             masks_small, scores = self._superpixels(small, seed, ground if use_ground else None)
-        masks = np.stack([
-            cv2.resize(m.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST).astype(bool)
-            for m in masks_small
-        ]) if len(masks_small) else _empty(h, w)[0]
+        masks = (
+            np.stack(
+                [
+                    cv2.resize(m.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST).astype(
+                        bool
+                    )
+                    for m in masks_small
+                ]
+            )
+            if len(masks_small)
+            else _empty(h, w)[0]
+        )
         return masks, scores
 
-    def _superpixels(self, small: NDArray[np.uint8], seed: BoolArray,
-                     ground: GroundContext | None = None) -> tuple[Masks, Scores]:
+    def _superpixels(
+        self, small: NDArray[np.uint8], seed: BoolArray, ground: GroundContext | None = None
+    ) -> tuple[Masks, Scores]:
         from skimage.segmentation import slic
 
-        seg = slic(small, n_segments=self.config.classical_segments, compactness=10.0,
-                   start_label=0, convert2lab=True, enforce_connectivity=True)
+        seg = slic(
+            small,
+            n_segments=self.config.classical_segments,
+            compactness=10.0,
+            start_label=0,
+            convert2lab=True,
+            enforce_connectivity=True,
+        )
         n = int(seg.max()) + 1
         feats = superpixel_features(small, seg)
         adj = superpixel_adjacency(seg)
@@ -340,10 +374,16 @@ class ClassicalProposer:
             # Seeds stay seeds: the footprint itself is on the ground by construction.
             blocked &= ~seeds
             joinable = on_ground
-        regions, _dist = grow_regions(feats, adj, seeds, tuple(self.config.classical_thresholds),
-                                     seed_weights=np.maximum(in_seed, 1.0), blocked=blocked,
-                                     joinable=joinable,
-                                     joinable_threshold=self.config.ground_colour_threshold)
+        regions, _dist = grow_regions(
+            feats,
+            adj,
+            seeds,
+            tuple(self.config.classical_thresholds),
+            seed_weights=np.maximum(in_seed, 1.0),
+            blocked=blocked,
+            joinable=joinable,
+            joinable_threshold=self.config.ground_colour_threshold,
+        )
         masks = regions[:, seg]
         scores = np.array([boundary_contrast(feats, adj, r) for r in regions], dtype=np.float32)
         return masks, scores
@@ -365,8 +405,12 @@ class ClassicalProposer:
 
 
 # ------------------------------------------------------------------------------- SAM
-SAM_WEIGHT_FILES = ("model.safetensors", "pytorch_model.bin", "model.safetensors.index.json",
-                    "pytorch_model.bin.index.json")
+SAM_WEIGHT_FILES = (
+    "model.safetensors",
+    "pytorch_model.bin",
+    "model.safetensors.index.json",
+    "pytorch_model.bin.index.json",
+)
 SAM_PROCESSOR_FILES = ("preprocessor_config.json", "processor_config.json")
 
 
@@ -406,12 +450,15 @@ def check_sam_folder(folder: str | Path | None) -> Path:
             )
     folder = Path(folder)
     if not folder.is_dir():
-        raise ProposerWeightsError(f"SAM weights folder {folder} does not exist; "
-                                   + _sam_help(folder))
+        raise ProposerWeightsError(
+            f"SAM weights folder {folder} does not exist; " + _sam_help(folder)
+        )
     cfg = folder / "config.json"
     if not cfg.is_file():
-        raise ProposerWeightsError(f"{folder} has no config.json, so it is not a "
-                                   "transformers checkpoint; " + _sam_help(folder))
+        raise ProposerWeightsError(
+            f"{folder} has no config.json, so it is not a "
+            "transformers checkpoint; " + _sam_help(folder)
+        )
     try:
         model_type = json.loads(cfg.read_text(encoding="utf-8")).get("model_type")
     except (json.JSONDecodeError, AttributeError) as e:
@@ -422,11 +469,15 @@ def check_sam_folder(folder: str | Path | None) -> Path:
             "be 'sam'); " + _sam_help(folder)
         )
     if not any((folder / f).is_file() for f in SAM_WEIGHT_FILES):
-        raise ProposerWeightsError(f"{folder} has a SAM config.json but no weights "
-                                   f"({' / '.join(SAM_WEIGHT_FILES[:2])}); " + _sam_help(folder))
+        raise ProposerWeightsError(
+            f"{folder} has a SAM config.json but no weights "
+            f"({' / '.join(SAM_WEIGHT_FILES[:2])}); " + _sam_help(folder)
+        )
     if not any((folder / f).is_file() for f in SAM_PROCESSOR_FILES):
-        raise ProposerWeightsError(f"{folder} has no preprocessor_config.json (the SAM image "
-                                   "processor settings); " + _sam_help(folder))
+        raise ProposerWeightsError(
+            f"{folder} has no preprocessor_config.json (the SAM image "
+            "processor settings); " + _sam_help(folder)
+        )
     return folder
 
 
@@ -456,8 +507,10 @@ class SamProposer:
     def _inputs(self, image: NDArray[np.uint8], points: NDArray[np.floating]) -> Any:
         pts = np.asarray(points, dtype=np.float64)
         return self.processor(
-            images=image, input_points=[[pts.tolist()]],
-            input_labels=[[[1] * len(pts)]], return_tensors="pt",
+            images=image,
+            input_points=[[pts.tolist()]],
+            input_labels=[[[1] * len(pts)]],
+            return_tensors="pt",
         ).to(self.config.sam_device)
 
     def embed(self, image: NDArray[np.uint8]) -> Any:
@@ -467,8 +520,11 @@ class SamProposer:
             return self.model.get_image_embeddings(inputs["pixel_values"])
 
     def propose(
-        self, image: NDArray[np.uint8], points: NDArray[np.floating],
-        prior: BoolArray | None = None, ground: GroundContext | None = None,
+        self,
+        image: NDArray[np.uint8],
+        points: NDArray[np.floating],
+        prior: BoolArray | None = None,
+        ground: GroundContext | None = None,
         image_embeddings: Any = None,
     ) -> tuple[Masks, Scores]:
         """As :meth:`Proposer.propose`; ``image_embeddings`` from :meth:`embed` (or from
@@ -480,11 +536,15 @@ class SamProposer:
         with self._torch.no_grad():
             if image_embeddings is None:
                 image_embeddings = self.model.get_image_embeddings(inputs["pixel_values"])
-            out = self.model(image_embeddings=image_embeddings,
-                             input_points=inputs["input_points"],
-                             input_labels=inputs["input_labels"], multimask_output=True)
+            out = self.model(
+                image_embeddings=image_embeddings,
+                input_points=inputs["input_points"],
+                input_labels=inputs["input_labels"],
+                multimask_output=True,
+            )
         masks = self.processor.image_processor.post_process_masks(
-            out.pred_masks.cpu(), inputs["original_sizes"].cpu(),
+            out.pred_masks.cpu(),
+            inputs["original_sizes"].cpu(),
             inputs["reshaped_input_sizes"].cpu(),
         )[0][0]
         scores = out.iou_scores[0, 0].float().cpu().numpy()
@@ -503,8 +563,14 @@ def available_proposers() -> list[tuple[str, bool, str]]:
             check_sam_folder(None)
             rows.append(("sam", True, ""))
         except ProposerWeightsError:
-            rows.append(("sam", False, f"no SAM weights in {default_sam_folder()} "
-                                       "(or pass --sam-weights; see docs/labels.md)"))
+            rows.append(
+                (
+                    "sam",
+                    False,
+                    f"no SAM weights in {default_sam_folder()} "
+                    "(or pass --sam-weights; see docs/labels.md)",
+                )
+            )
     return rows
 
 

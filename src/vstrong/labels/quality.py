@@ -26,20 +26,28 @@ def mask_counts(pred: BoolArray, traversable: BoolArray, valid: BoolArray) -> di
         union (pred or traversable, on valid pixels).
     """
     p, t = pred & valid, traversable & valid
-    return {"tp": int((p & t).sum()), "pred": int(p.sum()), "gt": int(t.sum()),
-            "union": int((p | t).sum())}
+    return {
+        "tp": int((p & t).sum()),
+        "pred": int(p.sum()),
+        "gt": int(t.sum()),
+        "union": int((p | t).sum()),
+    }
 
 
 def _ratios(c: dict[str, int]) -> dict[str, float | None]:
     def div(a: int, b: int) -> float | None:
         return round(a / b, 4) if b else None
 
-    return {"precision": div(c["tp"], c["pred"]), "iou": div(c["tp"], c["union"]),
-            "coverage": div(c["tp"], c["gt"])}
+    return {
+        "precision": div(c["tp"], c["pred"]),
+        "iou": div(c["tp"], c["union"]),
+        "coverage": div(c["tp"], c["gt"]),
+    }
 
 
-def frame_quality(labels: FrameLabels, label: NDArray[np.integer], log: Log
-                  ) -> dict[str, dict[str, int]]:
+def frame_quality(
+    labels: FrameLabels, label: NDArray[np.integer], log: Log
+) -> dict[str, dict[str, int]]:
     """Counts for the trajectory mask and the selected mask of one frame."""
     trav = log.meta.ontology.traversability(label)
     valid = (trav >= 0) & ~log.ego_mask
@@ -63,8 +71,11 @@ def label_quality(log: Log, labels: Iterable[FrameLabels]) -> dict[str, object]:
     if not log.has_labels:
         raise ValueError(f"{log.root} has no ground-truth labels")
     keys = ("tp", "pred", "gt", "union")
-    tot = {"traj": dict.fromkeys(keys, 0), "mask": dict.fromkeys(keys, 0),
-           "traj_on_mask_frames": dict.fromkeys(keys, 0)}
+    tot = {
+        "traj": dict.fromkeys(keys, 0),
+        "mask": dict.fromkeys(keys, 0),
+        "traj_on_mask_frames": dict.fromkeys(keys, 0),
+    }
     per_frame = []
     n = n_mask = 0
     for fl in labels:

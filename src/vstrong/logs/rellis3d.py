@@ -195,8 +195,10 @@ class Rellis3DConfig:
     depth: DepthSpec = field(default_factory=lambda: DepthSpec(encoding="png16", scale=0.002))
     """Depth encoding of the log."""
     vehicle: VehicleGeometry = field(
-        default_factory=lambda: VehicleGeometry(track_width=1.1, wheelbase=1.0, length=1.52,
-                                                width=1.38, rear_overhang=0.76))
+        default_factory=lambda: VehicleGeometry(
+            track_width=1.1, wheelbase=1.0, length=1.52, width=1.38, rear_overhang=0.76
+        )
+    )
     """Clearpath Warthog (approximate): 1.52 x 1.38 m body, wheel centres ~1.1 m apart
     (outer width minus a tyre); the vehicle origin, below the LiDAR, is taken as the body's
     centre (skid steer: no reference axle)."""
@@ -242,8 +244,11 @@ def load_ontology_override(path: Path, base: Ontology | None = None) -> Ontology
             # The log.yaml ontology parser: `lethal: 'false'` is an error, not True.
             return ontology_from_plain(doc, key="")
         if not isinstance(doc, dict):
-            raise Rellis3DError(path, "must be a list of classes or a mapping of "
-                                      "traversable / non_traversable / ignored / lethal lists")
+            raise Rellis3DError(
+                path,
+                "must be a list of classes or a mapping of "
+                "traversable / non_traversable / ignored / lethal lists",
+            )
         known = {"traversable", "non_traversable", "ignored", "lethal", "not_lethal"}
         unknown = set(doc) - known
         if unknown:
@@ -259,15 +264,21 @@ def load_ontology_override(path: Path, base: Ontology | None = None) -> Ontology
                 elif isinstance(v, str) and v in names:
                     out.append(names[v])
                 else:
-                    raise Rellis3DError(path, f"{key}: {v!r} is neither a class id nor a name "
-                                              f"({', '.join(sorted(names))})")
+                    raise Rellis3DError(
+                        path,
+                        f"{key}: {v!r} is neither a class id nor a name "
+                        f"({', '.join(sorted(names))})",
+                    )
             return out
 
         for kind in ("traversable", "non_traversable", "ignored"):
             for i in ids(kind):
                 c = by_id.get(i, OntologyClass(i, f"id {i}", kind))  # type: ignore[arg-type]
-                by_id[i] = replace(c, traversability=kind,  # type: ignore[arg-type]
-                                   lethal=c.lethal and kind == "non_traversable")
+                by_id[i] = replace(
+                    c,
+                    traversability=kind,  # type: ignore[arg-type]
+                    lethal=c.lethal and kind == "non_traversable",
+                )
         for i in ids("not_lethal"):
             if i in by_id:
                 by_id[i] = replace(by_id[i], lethal=False)
@@ -386,8 +397,9 @@ def read_scan(path: Path) -> NDArray[np.float32]:
 # -- geometry --------------------------------------------------------------------------
 
 
-def scan_depth(points_camera: NDArray[np.floating], camera: CameraIntrinsics,
-               fill_radius_px: float = 0.0) -> NDArray[np.float32]:
+def scan_depth(
+    points_camera: NDArray[np.floating], camera: CameraIntrinsics, fill_radius_px: float = 0.0
+) -> NDArray[np.float32]:
     """Occlusion depth from camera-frame points.
 
     Args:
@@ -408,8 +420,9 @@ def scan_depth(points_camera: NDArray[np.floating], camera: CameraIntrinsics,
         # ~2% of the Euclidean distance) is 6x faster than scipy's exact one at 1920x1200;
         # DIST_LABEL_PIXEL numbers the returns in raster order, as boolean indexing does.
         src = np.where(known, 0, 255).astype(np.uint8)
-        dist, nearest = cv2.distanceTransformWithLabels(src, cv2.DIST_L2, 5,
-                                                        labelType=cv2.DIST_LABEL_PIXEL)
+        dist, nearest = cv2.distanceTransformWithLabels(
+            src, cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL
+        )
         lut = np.concatenate([[np.inf], depth[known]])
         depth = np.where(dist <= fill_radius_px, lut[nearest], np.inf)
     return np.where(np.isfinite(depth), depth, np.nan).astype(np.float32)
@@ -429,8 +442,9 @@ def estimate_lidar_height(points_lidar: NDArray[np.floating]) -> float | None:
     return None if plane is None else plane.height_along_z
 
 
-def vehicle_from_lidar(T_lidar_camera: NDArray[np.float64],
-                       lidar_height: float) -> NDArray[np.float64]:
+def vehicle_from_lidar(
+    T_lidar_camera: NDArray[np.float64], lidar_height: float
+) -> NDArray[np.float64]:
     """``T_lidar_vehicle``: LiDAR axes yawed so x follows the camera's optical axis
     (projected on the LiDAR x-y plane), origin ``lidar_height`` below the LiDAR."""
     axis = np.asarray(T_lidar_camera)[:3, 2]
@@ -458,8 +472,10 @@ def _find(config: Rellis3DConfig, name: str, given: Path | None) -> Path:
     for p in tried:
         if p.is_file():
             return p
-    raise Rellis3DError(tried[0], f"missing calibration: {name} not found in "
-                                  + ", ".join(str(p.parent) for p in tried))
+    raise Rellis3DError(
+        tried[0],
+        f"missing calibration: {name} not found in " + ", ".join(str(p.parent) for p in tried),
+    )
 
 
 def _frames(config: Rellis3DConfig, seq_dir: Path) -> list[_Frame]:
@@ -500,8 +516,9 @@ def _frames(config: Rellis3DConfig, seq_dir: Path) -> list[_Frame]:
     return frames
 
 
-def _scan_times(seq_dir: Path, n_scans: int, frames: Sequence[_Frame],
-                rate_hz: float) -> tuple[NDArray[np.float64], str]:
+def _scan_times(
+    seq_dir: Path, n_scans: int, frames: Sequence[_Frame], rate_hz: float
+) -> tuple[NDArray[np.float64], str]:
     ply = sorted((seq_dir / "os1_cloud_node_color_ply").glob("*.ply"))
     if len(ply) >= n_scans:
         return np.array([parse_frame_name(p)[1] for p in ply[:n_scans]]), "ply names"
@@ -513,8 +530,9 @@ def _scan_times(seq_dir: Path, n_scans: int, frames: Sequence[_Frame],
     # Images are numbered by scan: scan k has the time of image frame k.
     known = sorted({f.number: f.time for f in frames if 0 <= f.number < n_scans}.items())
     if not known:
-        raise Rellis3DError(seq_dir / "poses.txt",
-                            f"no image frame number is a scan index (0..{n_scans - 1})")
+        raise Rellis3DError(
+            seq_dir / "poses.txt", f"no image frame number is a scan index (0..{n_scans - 1})"
+        )
     idx = np.array([k for k, _ in known], dtype=np.float64)
     t = np.array([v for _, v in known])
     k = np.arange(n_scans, dtype=np.float64)
@@ -523,8 +541,9 @@ def _scan_times(seq_dir: Path, n_scans: int, frames: Sequence[_Frame],
     out = np.where(k < idx[0], t[0] + (k - idx[0]) * period, out)
     out = np.where(k > idx[-1], t[-1] + (k - idx[-1]) * period, out)
     if np.any(np.diff(out) <= 0):
-        raise Rellis3DError(seq_dir / "pylon_camera_node",
-                            "image timestamps do not increase with the frame number")
+        raise Rellis3DError(
+            seq_dir / "pylon_camera_node", "image timestamps do not increase with the frame number"
+        )
     return out, "image names (frame number = scan index)"
 
 
@@ -593,8 +612,12 @@ def import_rellis3d(config: Rellis3DConfig, out: Path, progress: bool = True) ->
     fill = config.fill_radius_px * cam.width / src_w
 
     # Associate images with scans; count what is dropped and why.
-    dropped = {"no scan within tolerance": 0, "scan file missing": 0, "no label": 0,
-               "outside pose times": 0}
+    dropped = {
+        "no scan within tolerance": 0,
+        "scan file missing": 0,
+        "no label": 0,
+        "outside pose times": 0,
+    }
     kept: list[tuple[_Frame, int]] = []
     for f in frames:
         k = int(np.argmin(np.abs(scan_t - f.time)))
@@ -613,8 +636,11 @@ def import_rellis3d(config: Rellis3DConfig, out: Path, progress: bool = True) ->
     n_dropped = sum(dropped.values())
     if n_dropped:
         detail = ", ".join(f"{v} {k}" for k, v in dropped.items() if v)
-        warnings.warn(f"RELLIS-3D {config.sequence}: dropped {n_dropped} of {len(frames)} "
-                      f"images ({detail})", Rellis3DSyncWarning, stacklevel=2)
+        warnings.warn(
+            f"RELLIS-3D {config.sequence}: dropped {n_dropped} of {len(frames)} images ({detail})",
+            Rellis3DSyncWarning,
+            stacklevel=2,
+        )
     if not kept:
         raise Rellis3DError(seq_dir, f"no frame could be imported ({dropped})")
 
@@ -625,8 +651,11 @@ def import_rellis3d(config: Rellis3DConfig, out: Path, progress: bool = True) ->
         est = [estimate_lidar_height(read_scan(scan_dir / f"{k:06d}.bin")[:, :3]) for k in picks]
         good = [e for e in est if e is not None]
         if not good:
-            raise Rellis3DError(scan_dir, "cannot estimate the LiDAR height (no ground plane in "
-                                          "the returns 2-10 m away); set lidar_height")
+            raise Rellis3DError(
+                scan_dir,
+                "cannot estimate the LiDAR height (no ground plane in "
+                "the returns 2-10 m away); set lidar_height",
+            )
         height = float(np.median(good))
     T_lidar_vehicle = vehicle_from_lidar(T_lidar_camera, height)
     T_vehicle_lidar = se3_inverse(T_lidar_vehicle)
@@ -635,36 +664,47 @@ def import_rellis3d(config: Rellis3DConfig, out: Path, progress: bool = True) ->
     _check_motion(T_world_vehicle)
 
     meta = LogMeta(
-        camera=cam, T_vehicle_camera=T_vehicle_camera, ontology=ontology,
-        vehicle=config.vehicle, depth=config.depth,
+        camera=cam,
+        T_vehicle_camera=T_vehicle_camera,
+        ontology=ontology,
+        vehicle=config.vehicle,
+        depth=config.depth,
         name=f"rellis3d-{config.sequence}",
         source={
-            "importer": "vstrong.logs.rellis3d", "root": str(root.resolve()),
-            "sequence": config.sequence, "split": config.split,
-            "scan_time_source": time_source, "lidar_height": height,
+            "importer": "vstrong.logs.rellis3d",
+            "root": str(root.resolve()),
+            "sequence": config.sequence,
+            "split": config.split,
+            "scan_time_source": time_source,
+            "lidar_height": height,
             "T_vehicle_lidar": T_vehicle_lidar,
             "image_mode": config.image_mode if config.resize is None else "png",
-            "fill_radius_px": config.fill_radius_px, "dropped": dropped,
+            "fill_radius_px": config.fill_radius_px,
+            "dropped": dropped,
         },
     )
     reencode = config.image_mode == "png" or config.resize is not None
     rows: list[tuple[int, int, int, float, str, str]] = []
     bar = _progress(kept, progress, f"rellis3d {config.sequence}")
-    with LogWriter(out, meta, overwrite=config.overwrite,
-                   image_format="png" if reencode else "jpg") as w:
+    with LogWriter(
+        out, meta, overwrite=config.overwrite, image_format="png" if reencode else "jpg"
+    ) as w:
         for n, (f, k) in enumerate(bar):
             bgr = _imread(f.image, cv2.IMREAD_COLOR)
             if bgr is None:
                 raise Rellis3DError(f.image, "not a readable image")
             if bgr.shape[:2] != (src_h, src_w):
-                raise Rellis3DError(f.image, f"is {bgr.shape[1]}x{bgr.shape[0]}, the first image "
-                                             f"is {src_w}x{src_h}")
+                raise Rellis3DError(
+                    f.image, f"is {bgr.shape[1]}x{bgr.shape[0]}, the first image is {src_w}x{src_h}"
+                )
             label = None
             if f.label is not None:
                 label = _imread(f.label, cv2.IMREAD_UNCHANGED)
                 if label is None or label.ndim != 2 or label.shape != (src_h, src_w):
-                    raise Rellis3DError(f.label, "not a single-channel label image of the "
-                                                 f"image's size {src_w}x{src_h}")
+                    raise Rellis3DError(
+                        f.label,
+                        f"not a single-channel label image of the image's size {src_w}x{src_h}",
+                    )
             rgb = np.ascontiguousarray(bgr[..., ::-1])
             if config.resize is not None:
                 rgb = cv2.resize(rgb, cam.size, interpolation=cv2.INTER_AREA)
@@ -677,14 +717,25 @@ def import_rellis3d(config: Rellis3DConfig, out: Path, progress: bool = True) ->
             w.add_frame(f.time, rgb, depth, label)
             if not reencode:
                 _replace_image(w.folder / f"images/{n:06d}.jpg", f.image, config.image_mode)
-            rows.append((n, f.number, k, f.time - scan_t[k], _rel(f.image, root),
-                         _rel(f.label, root) if f.label else ""))
+            rows.append(
+                (
+                    n,
+                    f.number,
+                    k,
+                    f.time - scan_t[k],
+                    _rel(f.image, root),
+                    _rel(f.label, root) if f.label else "",
+                )
+            )
         w.set_poses(scan_t, T_world_vehicle)
         atomic_write_text(w.folder / "rellis3d_frames.csv", _frames_csv(rows))
     if progress:
-        print(f"rellis3d {config.sequence}: wrote {len(kept)} frames, {len(scan_t)} poses "
-              f"to {out} (dropped {n_dropped}; scan times from {time_source}; "
-              f"LiDAR height {height:.3f} m)", file=sys.stderr)
+        print(
+            f"rellis3d {config.sequence}: wrote {len(kept)} frames, {len(scan_t)} poses "
+            f"to {out} (dropped {n_dropped}; scan times from {time_source}; "
+            f"LiDAR height {height:.3f} m)",
+            file=sys.stderr,
+        )
     return Path(out)
 
 
@@ -711,9 +762,12 @@ def _check_motion(T_world_vehicle: NDArray[np.float64]) -> None:
     step = T_world_vehicle[1:, :3, 3] - T_world_vehicle[:-1, :3, 3]
     fwd = np.einsum("nij,ni->nj", T_world_vehicle[:-1, :3, :3], step)[:, 0]
     if np.abs(fwd).sum() > 1.0 and fwd.sum() < -0.5 * np.abs(fwd).sum():
-        warnings.warn("the vehicle drives backwards in the imported vehicle frame (x = camera "
-                      "direction): check the poses and transforms.yaml", Rellis3DSyncWarning,
-                      stacklevel=3)
+        warnings.warn(
+            "the vehicle drives backwards in the imported vehicle frame (x = camera "
+            "direction): check the poses and transforms.yaml",
+            Rellis3DSyncWarning,
+            stacklevel=3,
+        )
 
 
 def _rel(path: Path, root: Path) -> str:
@@ -742,5 +796,7 @@ def _progress(items: Sequence[Any], enabled: bool, desc: str) -> Iterable[Any]:
 
 def ontology_table(ontology: Ontology) -> list[Mapping[str, Any]]:
     """The ontology as printable rows (id, name, traversability, lethal)."""
-    return [{"id": c.id, "name": c.name, "traversability": c.traversability, "lethal": c.lethal}
-            for c in ontology.classes]
+    return [
+        {"id": c.id, "name": c.name, "traversability": c.traversability, "lethal": c.lethal}
+        for c in ontology.classes
+    ]

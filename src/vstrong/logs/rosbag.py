@@ -49,8 +49,9 @@ from vstrong.utils.atomic import output_lock
 from vstrong.utils.optional import require
 
 # REP-103: T_body_optical for a camera link with x forward, y left, z up.
-_T_BODY_OPTICAL = np.array([[0.0, 0.0, 1.0, 0.0], [-1.0, 0.0, 0.0, 0.0],
-                            [0.0, -1.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
+_T_BODY_OPTICAL = np.array(
+    [[0.0, 0.0, 1.0, 0.0], [-1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
+)
 
 
 class RosbagImportError(LogError):
@@ -144,8 +145,9 @@ def _rigid(q: Any, p: Any, bag: Path, where: str) -> NDArray[np.float64]:
     trans = np.array([p.x, p.y, p.z], dtype=np.float64)
     if not (np.isfinite(quat).all() and np.isfinite(trans).all()):
         raise RosbagImportError(
-            bag, f"{where}: non-finite pose (quaternion w, x, y, z = {quat.tolist()}, "
-            f"translation {trans.tolist()})"
+            bag,
+            f"{where}: non-finite pose (quaternion w, x, y, z = {quat.tolist()}, "
+            f"translation {trans.tolist()})",
         )
     if not np.linalg.norm(quat) > 1e-9:
         raise RosbagImportError(
@@ -171,7 +173,8 @@ class TfTree:
 
     static: dict[tuple[str, str], NDArray[np.float64]] = field(default_factory=dict)
     dynamic: dict[tuple[str, str], list[tuple[float, NDArray[np.float64]]]] = field(
-        default_factory=dict)
+        default_factory=dict
+    )
 
     def add(self, msg: Any, fallback_ns: int, is_static: bool, bag: Path, where: str) -> None:
         for ts in msg.transforms:
@@ -220,8 +223,11 @@ class TfTree:
         second return value)."""
         edges = self.path(a, b)
         if edges is None:
-            raise RosbagImportError(where, f"no tf chain from {a!r} to {b!r}; frames in /tf and "
-                                           f"/tf_static: {', '.join(self.frames()) or 'none'}")
+            raise RosbagImportError(
+                where,
+                f"no tf chain from {a!r} to {b!r}; frames in /tf and "
+                f"/tf_static: {', '.join(self.frames()) or 'none'}",
+            )
         T = np.eye(4)
         dynamic_links = []
         for p, c, fwd in edges:
@@ -233,14 +239,18 @@ class TfTree:
             T = T @ (E if fwd else se3_inverse(E))
         return T, dynamic_links
 
-    def dynamic_chain(self, a: str, b: str,
-                      where: Path) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    def dynamic_chain(
+        self, a: str, b: str, where: Path
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Time series of ``T_a_b``: at the samples of the chain's busiest dynamic link, within
         the time range all dynamic links cover; the other links are interpolated."""
         edges = self.path(a, b)
         if edges is None:
-            raise RosbagImportError(where, f"no tf chain from {a!r} to {b!r}; frames in /tf and "
-                                           f"/tf_static: {', '.join(self.frames()) or 'none'}")
+            raise RosbagImportError(
+                where,
+                f"no tf chain from {a!r} to {b!r}; frames in /tf and "
+                f"/tf_static: {', '.join(self.frames()) or 'none'}",
+            )
         series = {(p, c): self._series((p, c)) for p, c, _ in edges if (p, c) not in self.static}
         if not series:
             raise RosbagImportError(where, f"the tf chain {a!r} -> {b!r} is static: no motion")
@@ -250,8 +260,9 @@ class TfTree:
         hi = min(s[0][-1] for s in series.values())
         t = t[(t >= lo) & (t <= hi)]
         if t.size == 0:
-            raise RosbagImportError(where, f"the dynamic links of {a!r} -> {b!r} never overlap "
-                                           "in time")
+            raise RosbagImportError(
+                where, f"the dynamic links of {a!r} -> {b!r} never overlap in time"
+            )
         T = np.broadcast_to(np.eye(4), (t.size, 4, 4)).copy()
         for p, c, fwd in edges:
             if (p, c) in self.static:
@@ -259,8 +270,11 @@ class TfTree:
             else:
                 st, sT = series[(p, c)]
                 # The busiest link is sampled at its own times; the others interpolated.
-                E = (sT[np.searchsorted(st, t)] if (p, c) == busiest
-                     else interpolate_poses(st, sT, t))
+                E = (
+                    sT[np.searchsorted(st, t)]
+                    if (p, c) == busiest
+                    else interpolate_poses(st, sT, t)
+                )
             T = T @ (E if fwd else se3_inverse(E))
         return t, T
 
@@ -270,8 +284,12 @@ class TfTree:
 
 # ROS Bayer names -> OpenCV codes. OpenCV names a pattern by the second row's first two
 # pixels, so ROS rggb is OpenCV's BayerBG (the mapping cv_bridge uses).
-_BAYER = {"bayer_rggb8": cv2.COLOR_BayerBG2RGB, "bayer_bggr8": cv2.COLOR_BayerRG2RGB,
-          "bayer_gbrg8": cv2.COLOR_BayerGR2RGB, "bayer_grbg8": cv2.COLOR_BayerGB2RGB}
+_BAYER = {
+    "bayer_rggb8": cv2.COLOR_BayerBG2RGB,
+    "bayer_bggr8": cv2.COLOR_BayerRG2RGB,
+    "bayer_gbrg8": cv2.COLOR_BayerGR2RGB,
+    "bayer_grbg8": cv2.COLOR_BayerGB2RGB,
+}
 _RGB_ENCODINGS = ("rgb8", "bgr8", "rgba8", "bgra8", "mono8", "mono16", "8uc1", "8uc3", *_BAYER)
 
 
@@ -287,12 +305,18 @@ def decode_image(msg: Any, msgtype: str, where: str) -> NDArray[np.uint8]:
         return np.ascontiguousarray(bgr[..., ::-1])
     enc = msg.encoding.lower()
     if enc not in _RGB_ENCODINGS:
-        raise ValueError(f"{where}: image encoding {msg.encoding!r} is not supported "
-                         f"(supported: {', '.join(_RGB_ENCODINGS)})")
+        raise ValueError(
+            f"{where}: image encoding {msg.encoding!r} is not supported "
+            f"(supported: {', '.join(_RGB_ENCODINGS)})"
+        )
     if enc in _BAYER:
         return cv2.cvtColor(_raw_array(msg, ("u1", 1))[..., 0], _BAYER[enc])
-    arr = _raw_array(msg, {"mono16": (">u2" if msg.is_bigendian else "<u2", 1)}.get(
-        enc, ("u1", {"rgb8": 3, "bgr8": 3, "8uc3": 3, "rgba8": 4, "bgra8": 4}.get(enc, 1))))
+    arr = _raw_array(
+        msg,
+        {"mono16": (">u2" if msg.is_bigendian else "<u2", 1)}.get(
+            enc, ("u1", {"rgb8": 3, "bgr8": 3, "8uc3": 3, "rgba8": 4, "bgra8": 4}.get(enc, 1))
+        ),
+    )
     if enc == "mono16":
         arr = (arr >> 8).astype(np.uint8)
     if arr.shape[2] == 1:
@@ -310,8 +334,9 @@ def decode_depth(msg: Any, msgtype: str, scale_16u: float, where: str) -> NDArra
         fmt = msg.format.lower()
         if "compresseddepth" in fmt:
             if "16uc1" not in fmt and "mono16" not in fmt:
-                raise ValueError(f"{where}: only 16UC1 compressedDepth is supported, "
-                                 f"got {msg.format!r}")
+                raise ValueError(
+                    f"{where}: only 16UC1 compressedDepth is supported, got {msg.format!r}"
+                )
             raw = raw[12:]  # compressedDepth prefixes a 12-byte config header
         try:
             img = decode_image_bytes(raw, cv2.IMREAD_UNCHANGED, where)
@@ -354,16 +379,27 @@ def camera_from_info(msg: Any, where: str) -> CameraIntrinsics:
     model = (msg.distortion_model or "plumb_bob").lower()
     if model not in ("plumb_bob", "rational_polynomial", ""):
         if any(D):
-            raise ValueError(f"{where}: distortion model {msg.distortion_model!r} is not supported "
-                             "(plumb_bob / rational_polynomial)")
+            raise ValueError(
+                f"{where}: distortion model {msg.distortion_model!r} is not supported "
+                "(plumb_bob / rational_polynomial)"
+            )
         D = []
     if any(D[5:]):
-        raise ValueError(f"{where}: rational_polynomial coefficients k4..k6 {D[5:]} are not "
-                         "supported (only k1 k2 p1 p2 k3)")
+        raise ValueError(
+            f"{where}: rational_polynomial coefficients k4..k6 {D[5:]} are not "
+            "supported (only k1 k2 p1 p2 k3)"
+        )
     D = (D + [0.0] * 5)[:5] if any(D) else []
     K = K.reshape(3, 3)
-    return CameraIntrinsics(int(msg.width), int(msg.height), float(K[0, 0]), float(K[1, 1]),
-                            float(K[0, 2]), float(K[1, 2]), tuple(D))
+    return CameraIntrinsics(
+        int(msg.width),
+        int(msg.height),
+        float(K[0, 0]),
+        float(K[1, 1]),
+        float(K[0, 2]),
+        float(K[1, 2]),
+        tuple(D),
+    )
 
 
 # -- the importer ------------------------------------------------------------------------
@@ -420,35 +456,57 @@ def import_rosbag(config: RosbagImportConfig, out: Path, progress: bool = True) 
         reader.close()
 
 
-def _connections(reader: Any, topic: str, bag: Path, what: str,
-                 types: Sequence[str]) -> list[Any]:
+def _connections(reader: Any, topic: str, bag: Path, what: str, types: Sequence[str]) -> list[Any]:
     conns = [c for c in reader.connections if c.topic == topic]
     if not conns:
-        raise RosbagImportError(bag, f"{what} topic {topic!r} is not in the bag; topics: "
-                                     f"{_topics_summary(reader)}")
+        raise RosbagImportError(
+            bag, f"{what} topic {topic!r} is not in the bag; topics: {_topics_summary(reader)}"
+        )
     bad = [c.msgtype for c in conns if not any(c.msgtype.endswith(t) for t in types)]
     if bad:
-        raise RosbagImportError(bag, f"{what} topic {topic!r} has type {bad[0]}, expected "
-                                     f"{' or '.join(types)}")
+        raise RosbagImportError(
+            bag, f"{what} topic {topic!r} has type {bad[0]}, expected {' or '.join(types)}"
+        )
     return conns
 
 
-def _import(reader: Any, config: RosbagImportConfig, src: PoseSource, bag: Path, out: Path,
-            progress: bool) -> Path:
-    img_conns = _connections(reader, config.image_topic, bag, "image",
-                             ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage"))
-    info_conns = _connections(reader, config.camera_info_topic, bag, "camera_info",
-                              ("sensor_msgs/msg/CameraInfo",))
-    depth_conns = [] if config.depth_topic is None else _connections(
-        reader, config.depth_topic, bag, "depth",
-        ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage"))
-    odom_conns = [] if src.kind != "odom" else _connections(
-        reader, src.topic, bag, "odometry", ("nav_msgs/msg/Odometry",))
+def _import(
+    reader: Any, config: RosbagImportConfig, src: PoseSource, bag: Path, out: Path, progress: bool
+) -> Path:
+    img_conns = _connections(
+        reader,
+        config.image_topic,
+        bag,
+        "image",
+        ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage"),
+    )
+    info_conns = _connections(
+        reader, config.camera_info_topic, bag, "camera_info", ("sensor_msgs/msg/CameraInfo",)
+    )
+    depth_conns = (
+        []
+        if config.depth_topic is None
+        else _connections(
+            reader,
+            config.depth_topic,
+            bag,
+            "depth",
+            ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage"),
+        )
+    )
+    odom_conns = (
+        []
+        if src.kind != "odom"
+        else _connections(reader, src.topic, bag, "odometry", ("nav_msgs/msg/Odometry",))
+    )
     tf_conns = [c for c in reader.connections if c.topic in ("/tf", "tf")]
     static_conns = [c for c in reader.connections if c.topic in ("/tf_static", "tf_static")]
     if src.kind == "tf" and not tf_conns:
-        raise RosbagImportError(bag, f"pose source {config.pose_source!r} needs /tf, which is "
-                                     f"not in the bag; topics: {_topics_summary(reader)}")
+        raise RosbagImportError(
+            bag,
+            f"pose source {config.pose_source!r} needs /tf, which is "
+            f"not in the bag; topics: {_topics_summary(reader)}",
+        )
 
     # Pass 1: everything but pixels (camera_info, poses, tf) and the image / depth times.
     tree = TfTree()
@@ -487,8 +545,9 @@ def _import(reader: Any, config: RosbagImportConfig, src: PoseSource, bag: Path,
     if not img_times:
         raise RosbagImportError(bag, f"image topic {config.image_topic!r} has no messages")
     if info is None:
-        raise RosbagImportError(bag, f"camera_info topic {config.camera_info_topic!r} has "
-                                     "no messages")
+        raise RosbagImportError(
+            bag, f"camera_info topic {config.camera_info_topic!r} has no messages"
+        )
     try:
         camera = camera_from_info(info, config.camera_info_topic)
     except ValueError as e:
@@ -513,20 +572,30 @@ def _import(reader: Any, config: RosbagImportConfig, src: PoseSource, bag: Path,
         pose_T = pose_T @ T_child_vehicle
     camera_frame = _frame(config.camera_frame or info.header.frame_id or img_frame)
     if not camera_frame:
-        raise RosbagImportError(bag, "camera frame unknown: camera_info and images have no "
-                                     "header.frame_id; set camera_frame")
+        raise RosbagImportError(
+            bag,
+            "camera frame unknown: camera_info and images have no "
+            "header.frame_id; set camera_frame",
+        )
     T_vehicle_camera, dyn = tree.static_chain(vehicle, camera_frame, bag)
     if dyn:
-        warnings.warn(f"T_vehicle_camera uses dynamic tf links at their first sample: "
-                      f"{', '.join(dyn)}", RosbagSyncWarning, stacklevel=3)
+        warnings.warn(
+            f"T_vehicle_camera uses dynamic tf links at their first sample: {', '.join(dyn)}",
+            RosbagSyncWarning,
+            stacklevel=3,
+        )
     if config.camera_frame_convention == "body":
         T_vehicle_camera = T_vehicle_camera @ _T_BODY_OPTICAL
 
     # Synchronisation: which images to keep, and their depth.
     img_t = np.array(img_times)
     order = np.argsort(img_t, kind="stable")
-    dropped = {"outside the pose times": 0, "pose gap too long": 0,
-               "no depth within tolerance": 0, "duplicate timestamp": 0}
+    dropped = {
+        "outside the pose times": 0,
+        "pose gap too long": 0,
+        "no depth within tolerance": 0,
+        "duplicate timestamp": 0,
+    }
     keep_idx: list[int] = []
     depth_for: dict[int, int] = {}
     dt = np.array(depth_times)
@@ -557,22 +626,34 @@ def _import(reader: Any, config: RosbagImportConfig, src: PoseSource, bag: Path,
     n_drop = sum(dropped.values())
     if n_drop:
         detail = ", ".join(f"{v} {k}" for k, v in dropped.items() if v)
-        warnings.warn(f"{bag.name}: dropped {n_drop} of {len(img_t)} images ({detail}); images "
-                      f"{img_t.min():.3f}..{img_t.max():.3f} s, poses {pose_t[0]:.3f}.."
-                      f"{pose_t[-1]:.3f} s" + (f", depth {dt.min():.3f}..{dt.max():.3f} s"
-                                                if dt.size else ""),
-                      RosbagSyncWarning, stacklevel=3)
+        warnings.warn(
+            f"{bag.name}: dropped {n_drop} of {len(img_t)} images ({detail}); images "
+            f"{img_t.min():.3f}..{img_t.max():.3f} s, poses {pose_t[0]:.3f}.."
+            f"{pose_t[-1]:.3f} s"
+            + (f", depth {dt.min():.3f}..{dt.max():.3f} s" if dt.size else ""),
+            RosbagSyncWarning,
+            stacklevel=3,
+        )
     if not keep_idx:
         raise RosbagImportError(bag, f"no image could be synchronised ({dropped})")
 
     meta = LogMeta(
-        camera=camera, T_vehicle_camera=T_vehicle_camera, ontology=config.ontology,
-        vehicle=config.vehicle, depth=config.depth, name=bag.stem,
+        camera=camera,
+        T_vehicle_camera=T_vehicle_camera,
+        ontology=config.ontology,
+        vehicle=config.vehicle,
+        depth=config.depth,
+        name=bag.stem,
         source={
-            "importer": "vstrong.logs.rosbag", "bag": str(bag.resolve()),
-            "image_topic": config.image_topic, "camera_info_topic": config.camera_info_topic,
-            "pose_source": config.pose_source, "depth_topic": config.depth_topic,
-            "world_frame": world, "vehicle_frame": vehicle, "camera_frame": camera_frame,
+            "importer": "vstrong.logs.rosbag",
+            "bag": str(bag.resolve()),
+            "image_topic": config.image_topic,
+            "camera_info_topic": config.camera_info_topic,
+            "pose_source": config.pose_source,
+            "depth_topic": config.depth_topic,
+            "world_frame": world,
+            "vehicle_frame": vehicle,
+            "camera_frame": camera_frame,
             "dropped": dropped,
         },
     )
@@ -599,8 +680,10 @@ def _import(reader: Any, config: RosbagImportConfig, src: PoseSource, bag: Path,
                     raise RosbagImportError(bag, str(e)) from None
                 if rgb.shape[:2] != (camera.height, camera.width):
                     raise RosbagImportError(
-                        bag, f"{where}: image is {rgb.shape[1]}x{rgb.shape[0]} but camera_info "
-                             f"says {camera.width}x{camera.height}")
+                        bag,
+                        f"{where}: image is {rgb.shape[1]}x{rgb.shape[0]} but camera_info "
+                        f"says {camera.width}x{camera.height}",
+                    )
                 images[wanted[i]] = rgb
             else:
                 k, n_depth = n_depth, n_depth + 1
@@ -613,17 +696,22 @@ def _import(reader: Any, config: RosbagImportConfig, src: PoseSource, bag: Path,
                     raise RosbagImportError(bag, str(e)) from None
                 if d.shape != (camera.height, camera.width):
                     raise RosbagImportError(
-                        bag, f"{where}: depth is {d.shape[1]}x{d.shape[0]}, the camera "
-                             f"{camera.width}x{camera.height}: depth must be registered to the "
-                             "colour image")
+                        bag,
+                        f"{where}: depth is {d.shape[1]}x{d.shape[0]}, the camera "
+                        f"{camera.width}x{camera.height}: depth must be registered to the "
+                        "colour image",
+                    )
                 depths[k] = d
             # Write every frame whose pixels (and depth) have arrived, in time order.
             while next_out in images:
                 i = keep_idx[next_out]
                 if i in depth_for and depth_for[i] not in depths:
                     break
-                depth = (depths[depth_for[i]] if i in depth_for
-                         else np.full((camera.height, camera.width), np.nan, np.float32))
+                depth = (
+                    depths[depth_for[i]]
+                    if i in depth_for
+                    else np.full((camera.height, camera.width), np.nan, np.float32)
+                )
                 w.add_frame(float(img_t[i]), images.pop(next_out), depth)
                 # Free the depth image once its last frame is written.
                 if i in depth_for and last_use[depth_for[i]] == next_out:
@@ -634,13 +722,16 @@ def _import(reader: Any, config: RosbagImportConfig, src: PoseSource, bag: Path,
                 break
         bar.close()
         if next_out != len(keep_idx):
-            raise RosbagImportError(bag, f"only {next_out} of {len(keep_idx)} selected images "
-                                         "could be read back")
+            raise RosbagImportError(
+                bag, f"only {next_out} of {len(keep_idx)} selected images could be read back"
+            )
         w.set_poses(pose_t, pose_T)
     if progress:
-        print(f"rosbag {bag.name}: wrote {next_out} frames, {len(pose_t)} poses to {out} "
-              f"(dropped {n_drop}; vehicle frame {vehicle!r}, camera frame {camera_frame!r})",
-              file=sys.stderr)
+        print(
+            f"rosbag {bag.name}: wrote {next_out} frames, {len(pose_t)} poses to {out} "
+            f"(dropped {n_drop}; vehicle frame {vehicle!r}, camera frame {camera_frame!r})",
+            file=sys.stderr,
+        )
     return out
 
 
@@ -667,5 +758,7 @@ def topics(bag: Path) -> list[Mapping[str, Any]]:
     from rosbags.typesys import Stores, get_typestore
 
     with AnyReader(_bag_paths(bag), default_typestore=get_typestore(Stores.LATEST)) as r:
-        return [{"topic": c.topic, "type": c.msgtype, "count": c.msgcount}
-                for c in sorted(r.connections, key=lambda c: c.topic)]
+        return [
+            {"topic": c.topic, "type": c.msgtype, "count": c.msgcount}
+            for c in sorted(r.connections, key=lambda c: c.topic)
+        ]

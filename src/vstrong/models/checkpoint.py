@@ -139,8 +139,10 @@ def read_checkpoint(folder: Path) -> tuple[ModelConfig, dict[str, torch.Tensor],
     wpath, cpath = folder / WEIGHTS_FILE, folder / CONFIG_FILE
     for p in (cpath, wpath):
         if not p.is_file():
-            raise CheckpointError(f"checkpoint file {p} is missing (is {folder} a vstrong "
-                                  "model folder written by save_model / vstrong train?)")
+            raise CheckpointError(
+                f"checkpoint file {p} is missing (is {folder} a vstrong "
+                "model folder written by save_model / vstrong train?)"
+            )
     try:
         doc = yaml.safe_load(cpath.read_text())
         if not isinstance(doc, dict) or not isinstance(doc.get("model"), dict):
@@ -152,9 +154,11 @@ def read_checkpoint(folder: Path) -> tuple[ModelConfig, dict[str, torch.Tensor],
     except (yaml.YAMLError, ValueError, TypeError, UnicodeDecodeError) as e:
         raise CheckpointError(f"checkpoint config {cpath} is corrupt: {e}") from e
     if method != "vstrong":
-        raise CheckpointError(f"{folder} holds a {method!r} baseline, not a V-STRONG model; "
-                              "load it with vstrong.baselines.load_checkpoint "
-                              "(predict / evaluate do)")
+        raise CheckpointError(
+            f"{folder} holds a {method!r} baseline, not a V-STRONG model; "
+            "load it with vstrong.baselines.load_checkpoint "
+            "(predict / evaluate do)"
+        )
     try:
         raw = wpath.read_bytes()
         tensors = st_load(raw)
@@ -162,8 +166,10 @@ def read_checkpoint(folder: Path) -> tuple[ModelConfig, dict[str, torch.Tensor],
     except (SafetensorError, ValueError, OSError) as e:
         raise CheckpointError(f"checkpoint weights {wpath} are corrupt: {e}") from e
     if metadata.get("encoder") != cfg.encoder:
-        raise CheckpointError(f"{wpath} was trained with encoder {metadata.get('encoder')!r} but "
-                              f"{cpath} says {cfg.encoder!r}; the folder mixes two checkpoints")
+        raise CheckpointError(
+            f"{wpath} was trained with encoder {metadata.get('encoder')!r} but "
+            f"{cpath} says {cfg.encoder!r}; the folder mixes two checkpoints"
+        )
     for key in ("z", "z_initialised"):
         if key not in tensors:
             raise CheckpointError(f"checkpoint weights {wpath} lack the tensor {key!r}")
@@ -184,8 +190,9 @@ def _metadata(raw: bytes) -> dict[str, str]:
     return dict(header.get("__metadata__") or {})
 
 
-def load_model(folder: Path, encoder_weights: str | Path | None = None,
-               expect_encoder: str | None = None) -> TraversabilityModel:
+def load_model(
+    folder: Path, encoder_weights: str | Path | None = None, expect_encoder: str | None = None
+) -> TraversabilityModel:
     """Rebuild a :class:`TraversabilityModel` from a checkpoint folder (on CPU, eval mode).
 
     Args:
@@ -202,7 +209,8 @@ def load_model(folder: Path, encoder_weights: str | Path | None = None,
         raise EncoderMismatchError(
             f"checkpoint {folder} was trained with encoder {cfg.encoder!r}; it cannot be used "
             f"with encoder {expect_encoder!r} (its decoder expects {cfg.encoder}'s features). "
-            f"Use --encoder {cfg.encoder} or train a new model.")
+            f"Use --encoder {cfg.encoder} or train a new model."
+        )
     if encoder_weights is not None:
         cfg.encoder_weights = str(encoder_weights)
     model = TraversabilityModel(cfg)
@@ -212,6 +220,8 @@ def load_model(folder: Path, encoder_weights: str | Path | None = None,
         raise CheckpointError(f"checkpoint {folder} does not fit its own config: {e}") from e
     missing = [k for k in missing if not k.startswith("encoder.")]
     if missing or unexpected:
-        raise CheckpointError(f"checkpoint {folder / WEIGHTS_FILE} does not fit the model: "
-                              f"missing {missing}, unexpected {list(unexpected)}")
+        raise CheckpointError(
+            f"checkpoint {folder / WEIGHTS_FILE} does not fit the model: "
+            f"missing {missing}, unexpected {list(unexpected)}"
+        )
     return model.eval()

@@ -39,8 +39,10 @@ class DecoderConfig:
 
 def _conv_block(cin: int, cout: int, groups: int, kind: str = "conv") -> nn.Sequential:
     if kind == "separable":
-        layers: list[nn.Module] = [nn.Conv2d(cin, cin, 3, padding=1, groups=cin, bias=False),
-                                   nn.Conv2d(cin, cout, 1, bias=groups == 0)]
+        layers: list[nn.Module] = [
+            nn.Conv2d(cin, cin, 3, padding=1, groups=cin, bias=False),
+            nn.Conv2d(cin, cout, 1, bias=groups == 0),
+        ]
     else:
         layers = [nn.Conv2d(cin, cout, 3, padding=1, bias=groups == 0)]
     if groups:
@@ -60,8 +62,9 @@ class TraversabilityDecoder(nn.Module):
     does only at the sample points.
     """
 
-    def __init__(self, channels: tuple[int, ...], strides: tuple[int, ...],
-                 config: DecoderConfig) -> None:
+    def __init__(
+        self, channels: tuple[int, ...], strides: tuple[int, ...], config: DecoderConfig
+    ) -> None:
         super().__init__()
         if len(channels) != len(strides) or not channels:
             raise ValueError(f"channels {channels} and strides {strides} must match in length")
@@ -75,9 +78,12 @@ class TraversabilityDecoder(nn.Module):
         self.strides = tuple(strides)[:used]
         self.output_stride: int = int(min(self.strides))
         self.lateral = nn.ModuleList(nn.Conv2d(c, config.hidden, 1) for c in self.channels)
-        self.head = nn.Sequential(*[
-            _conv_block(config.hidden, config.hidden, config.groups, config.head)
-            for _ in range(config.head_layers)])
+        self.head = nn.Sequential(
+            *[
+                _conv_block(config.hidden, config.hidden, config.groups, config.head)
+                for _ in range(config.head_layers)
+            ]
+        )
         self.proj = nn.Conv2d(config.hidden, config.dim, 1)
 
     @property
@@ -124,8 +130,9 @@ def pixel_to_grid(uv: Tensor, image_size: tuple[int, int]) -> Tensor:
     return (uv + 0.5) * scale - 1.0
 
 
-def sample_points(feature_map: Tensor, uv: Tensor, image_size: tuple[int, int],
-                  eps: float = 1e-6) -> Tensor:
+def sample_points(
+    feature_map: Tensor, uv: Tensor, image_size: tuple[int, int], eps: float = 1e-6
+) -> Tensor:
     """Bilinearly sample features at pixel coordinates and L2-normalise them.
 
     Args:
@@ -142,9 +149,11 @@ def sample_points(feature_map: Tensor, uv: Tensor, image_size: tuple[int, int],
         integer pixels, so training and dense inference see the same features.
     """
     if uv.ndim != 3 or uv.shape[-1] != 2 or uv.shape[0] != feature_map.shape[0]:
-        raise ValueError(f"uv must be (B, N, 2) with B={feature_map.shape[0]}, "
-                         f"got {tuple(uv.shape)}")
+        raise ValueError(
+            f"uv must be (B, N, 2) with B={feature_map.shape[0]}, got {tuple(uv.shape)}"
+        )
     grid = pixel_to_grid(uv.to(feature_map.dtype), image_size).unsqueeze(2)  # (B, N, 1, 2)
-    out = F.grid_sample(feature_map, grid, mode="bilinear", padding_mode="border",
-                        align_corners=False)  # (B, D, N, 1)
+    out = F.grid_sample(
+        feature_map, grid, mode="bilinear", padding_mode="border", align_corners=False
+    )  # (B, D, N, 1)
     return F.normalize(out.squeeze(-1).transpose(1, 2), dim=-1, eps=eps)

@@ -89,8 +89,9 @@ def encoder_for(config: ModelConfig, encoder: Encoder | None = None) -> Encoder:
     if encoder is None:
         encoder = create_encoder(config.encoder, config.encoder_weights)
     elif encoder.meta.name != config.encoder:
-        raise ValueError(f"encoder {encoder.meta.name!r} given for a config with "
-                         f"encoder {config.encoder!r}")
+        raise ValueError(
+            f"encoder {encoder.meta.name!r} given for a config with encoder {config.encoder!r}"
+        )
     m = encoder.meta.input_multiple
     for name in ("input_width", "input_height"):
         value = getattr(config, name)
@@ -124,8 +125,9 @@ class TraversabilityModel(nn.Module):
         super().__init__()
         self.config = config = config if config is not None else ModelConfig()
         self.encoder = encoder = encoder_for(config, encoder)
-        self.decoder = TraversabilityDecoder(encoder.meta.channels, encoder.meta.strides,
-                                             config.decoder)
+        self.decoder = TraversabilityDecoder(
+            encoder.meta.channels, encoder.meta.strides, config.decoder
+        )
         self.register_buffer("z", torch.zeros(config.decoder.dim))
         self.register_buffer("z_initialised", torch.tensor(False))
 
@@ -152,8 +154,9 @@ class TraversabilityModel(nn.Module):
         """Encoder features → ``(B, D, H/output_stride, W/output_stride)`` raw features."""
         return self.decoder(features)
 
-    def point_features(self, features: list[Tensor], uv: Tensor,
-                       image_size: tuple[int, int]) -> Tensor:
+    def point_features(
+        self, features: list[Tensor], uv: Tensor, image_size: tuple[int, int]
+    ) -> Tensor:
         """Unit features at pixel coordinates (training path; see ``sample_points``).
 
         Args:

@@ -30,15 +30,21 @@ def resize_images(images: Sequence[NDArray[np.uint8]], size: tuple[int, int]) ->
             raise ValueError(f"expected a uint8 (H, W, 3) RGB image, got {img.dtype} {img.shape}")
         if img.shape[:2] != (H, W):
             shrink = img.shape[0] > H or img.shape[1] > W
-            img = cv2.resize(img, (W, H), interpolation=cv2.INTER_AREA if shrink
-                             else cv2.INTER_LINEAR)
+            img = cv2.resize(
+                img, (W, H), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR
+            )
         out.append(img)
     return np.stack(out)
 
 
-def prepare_images(images: Sequence[NDArray[np.uint8]], size: tuple[int, int],
-                   mean: tuple[float, float, float], std: tuple[float, float, float],
-                   device: torch.device | str = "cpu", channels_last: bool = False) -> Tensor:
+def prepare_images(
+    images: Sequence[NDArray[np.uint8]],
+    size: tuple[int, int],
+    mean: tuple[float, float, float],
+    std: tuple[float, float, float],
+    device: torch.device | str = "cpu",
+    channels_last: bool = False,
+) -> Tensor:
     """uint8 RGB images → ``(B, 3, H, W)`` float32 model input (resized, normalised).
 
     Args:
@@ -53,8 +59,9 @@ def prepare_images(images: Sequence[NDArray[np.uint8]], size: tuple[int, int],
     m = torch.tensor(mean, device=x.device).view(1, 3, 1, 1) * 255.0
     inv = 1.0 / (torch.tensor(std, device=x.device).view(1, 3, 1, 1) * 255.0)
     x = (x - m) * inv
-    return x.contiguous(memory_format=torch.channels_last if channels_last
-                        else torch.contiguous_format)
+    return x.contiguous(
+        memory_format=torch.channels_last if channels_last else torch.contiguous_format
+    )
 
 
 def scale_uv(uv: Tensor, from_size: tuple[int, int], to_size: tuple[int, int]) -> Tensor:
@@ -65,6 +72,7 @@ def scale_uv(uv: Tensor, from_size: tuple[int, int], to_size: tuple[int, int]) -
     Args:
         uv: ``(..., 2)`` (u = column, v = row).
     """
-    s = torch.tensor([to_size[0] / from_size[0], to_size[1] / from_size[1]],
-                     dtype=uv.dtype, device=uv.device)
+    s = torch.tensor(
+        [to_size[0] / from_size[0], to_size[1] / from_size[1]], dtype=uv.dtype, device=uv.device
+    )
     return (uv + 0.5) * s - 0.5

@@ -53,8 +53,14 @@ def densify_path(path: ArrayLike, max_step: float) -> tuple[NDArray[np.float64],
     return dense, source
 
 
-def _first_hit(path: ArrayLike, lethal: ArrayLike, grid: GridSpec, length: float, width: float,
-               rear_overhang: float) -> int | None:
+def _first_hit(
+    path: ArrayLike,
+    lethal: ArrayLike,
+    grid: GridSpec,
+    length: float,
+    width: float,
+    rear_overhang: float,
+) -> int | None:
     p = np.asarray(path, dtype=np.float64).reshape(-1, 3)
     lethal = np.asarray(lethal, dtype=bool)
     if lethal.shape != grid.shape:
@@ -70,8 +76,10 @@ def _first_hit(path: ArrayLike, lethal: ArrayLike, grid: GridSpec, length: float
     fwd = 0.5 * length - rear_overhang  # rectangle centre ahead of the pose origin
     cos, sin = np.cos(dense[:, 2]), np.sin(dense[:, 2])
     centre = dense[:, :2] + fwd * np.stack([cos, sin], axis=1)
-    cell_xy = np.stack([grid.origin[0] + (cells[:, 1] + 0.5) * res,
-                        grid.origin[1] + (cells[:, 0] + 0.5) * res], axis=1)
+    cell_xy = np.stack(
+        [grid.origin[0] + (cells[:, 1] + 0.5) * res, grid.origin[1] + (cells[:, 0] + 0.5) * res],
+        axis=1,
+    )
     h = 0.5 * res
     # Candidate pairs: cells whose centre is within the rectangle's circumradius plus a
     # cell's half diagonal of the rectangle centre; SAT decides exactly.
@@ -96,8 +104,14 @@ def _first_hit(path: ArrayLike, lethal: ArrayLike, grid: GridSpec, length: float
     return int(source[pi[hit].min()])
 
 
-def first_collision(path: ArrayLike, lethal: ArrayLike, grid: GridSpec, length: float,
-                    width: float, rear_overhang: float) -> int | None:
+def first_collision(
+    path: ArrayLike,
+    lethal: ArrayLike,
+    grid: GridSpec,
+    length: float,
+    width: float,
+    rear_overhang: float,
+) -> int | None:
     """Index of the first path pose whose footprint (or the motion from it to the next
     pose) overlaps a lethal cell, or None.
 
@@ -110,8 +124,14 @@ def first_collision(path: ArrayLike, lethal: ArrayLike, grid: GridSpec, length: 
     return _first_hit(path, lethal, grid, length, width, rear_overhang)
 
 
-def footprint_collides(path: ArrayLike, lethal: ArrayLike, grid: GridSpec, length: float,
-                       width: float, rear_overhang: float) -> bool:
+def footprint_collides(
+    path: ArrayLike,
+    lethal: ArrayLike,
+    grid: GridSpec,
+    length: float,
+    width: float,
+    rear_overhang: float,
+) -> bool:
     """Whether the footprint along ``path`` (N, 3) ever overlaps a lethal cell; see
     :func:`first_collision` for the index."""
     return _first_hit(path, lethal, grid, length, width, rear_overhang) is not None

@@ -25,8 +25,9 @@ def _normaliser(grid: GridSpec) -> tuple[float, float, float, float]:
     return sx, -1.0 - sx * grid.origin[0], sy, -1.0 - sy * grid.origin[1]
 
 
-def bilinear_lookup(maps: torch.Tensor, grid: GridSpec, xy: torch.Tensor,
-                    outside: float | Sequence[float] = 1.0) -> torch.Tensor:
+def bilinear_lookup(
+    maps: torch.Tensor, grid: GridSpec, xy: torch.Tensor, outside: float | Sequence[float] = 1.0
+) -> torch.Tensor:
     """Bilinear values of grid maps at world points.
 
     Cell values sit at cell centres; between centres values blend linearly; beyond the
@@ -90,8 +91,13 @@ class CostmapCost:
     each step costs one ``grid_sample`` over the K n circle centres.
     """
 
-    def __init__(self, costmap: torch.Tensor | ArrayLike, grid: GridSpec, goal_xy: ArrayLike,
-                 config: MPPIConfig | None = None) -> None:
+    def __init__(
+        self,
+        costmap: torch.Tensor | ArrayLike,
+        grid: GridSpec,
+        goal_xy: ArrayLike,
+        config: MPPIConfig | None = None,
+    ) -> None:
         self.config = config or MPPIConfig()
         self._offsets = torch.tensor(self.config.circle_offsets, dtype=torch.float32)
         self._gbuf: dict[int, torch.Tensor] = {}
@@ -113,13 +119,15 @@ class CostmapCost:
         self.costmap = torch.from_numpy(c)
         """(rows, cols) the costmap as used (NaN replaced)."""
         self.inflated_lethal = torch.from_numpy(
-            inflate_lethal(c >= cfg.lethal_threshold, grid, cfg.circle_radius + cfg.safety_margin))
+            inflate_lethal(c >= cfg.lethal_threshold, grid, cfg.circle_radius + cfg.safety_margin)
+        )
         """(rows, cols) 1 inside the inflated lethal zone."""
         n = cfg.footprint_circles
         layer = cfg.cost_weight / n * self.costmap + cfg.lethal_penalty * self.inflated_lethal
         # Off the map: outside_cost, and lethal only if outside_cost is.
-        outside = (cfg.cost_weight / n * cfg.outside_cost
-                   + cfg.lethal_penalty * float(cfg.outside_cost >= cfg.lethal_threshold))
+        outside = cfg.cost_weight / n * cfg.outside_cost + cfg.lethal_penalty * float(
+            cfg.outside_cost >= cfg.lethal_threshold
+        )
         # grid_sample reads (layer - outside) with zero padding; the outside value comes
         # back as one constant per sample (n circles).
         self._layer = (layer - outside)[None, None].contiguous()
@@ -130,8 +138,9 @@ class CostmapCost:
         self._offsets_x = (self._offsets * sx)[:, None]
         self._offsets_y = (self._offsets * sy)[:, None]
 
-    def __call__(self, state: torch.Tensor, control: torch.Tensor | None = None,
-                 t: int | None = None) -> torch.Tensor:
+    def __call__(
+        self, state: torch.Tensor, control: torch.Tensor | None = None, t: int | None = None
+    ) -> torch.Tensor:
         """(K,) running cost of states (K, 3). ``control`` is unused (pytorch-mppi adds
         its own control cost); at the last horizon step ``t == horizon - 1`` the
         terminal term is added (folded in here so pytorch-mppi need not store every
@@ -147,8 +156,7 @@ class CostmapCost:
         at the last step included: the same as calling the cost at every step t."""
         return self.total_components(states[..., 0], states[..., 1], states[..., 2])
 
-    def total_components(self, x: torch.Tensor, y: torch.Tensor, yaw: torch.Tensor
-                         ) -> torch.Tensor:
+    def total_components(self, x: torch.Tensor, y: torch.Tensor, yaw: torch.Tensor) -> torch.Tensor:
         """:meth:`total` from (K, T) x, y, yaw (e.g. ``BicycleModel.rollout_components``)."""
         k, T = x.shape
         cfg = self.config
@@ -162,8 +170,9 @@ class CostmapCost:
     def _cost(self, state: torch.Tensor, w_goal: float) -> torch.Tensor:
         return self._cost_flat(state[:, 0], state[:, 1], state[:, 2], w_goal)
 
-    def _cost_flat(self, x: torch.Tensor, y: torch.Tensor, yaw: torch.Tensor,
-                   w_goal: float) -> torch.Tensor:
+    def _cost_flat(
+        self, x: torch.Tensor, y: torch.Tensor, yaw: torch.Tensor, w_goal: float
+    ) -> torch.Tensor:
         """(N,) cost of N states given as (N,) x, y, yaw (computed in float32)."""
         if x.dtype != torch.float32:
             x, y, yaw = x.float(), y.float(), yaw.float()
@@ -174,12 +183,15 @@ class CostmapCost:
         # grid_sample coordinates of the circle centres, written straight into an
         # (1, n, N, 2) buffer: the contiguous N axis keeps every op vectorised.
         g = self._grid_buffer(N)
-        torch.addcmul(x.mul(sx).add_(bx)[None], self._offsets_x, torch.cos(yaw)[None],
-                      out=g[0, :, :, 0])
-        torch.addcmul(y.mul(sy).add_(by)[None], self._offsets_y, torch.sin(yaw)[None],
-                      out=g[0, :, :, 1])
-        v = grid_sample(self._layer, g, mode="bilinear", padding_mode="zeros",
-                        align_corners=False)[0, 0]  # (n, N)
+        torch.addcmul(
+            x.mul(sx).add_(bx)[None], self._offsets_x, torch.cos(yaw)[None], out=g[0, :, :, 0]
+        )
+        torch.addcmul(
+            y.mul(sy).add_(by)[None], self._offsets_y, torch.sin(yaw)[None], out=g[0, :, :, 1]
+        )
+        v = grid_sample(self._layer, g, mode="bilinear", padding_mode="zeros", align_corners=False)[
+            0, 0
+        ]  # (n, N)
         out = v.sum(dim=0) if n > 1 else v[0].clone()
         out.add_(torch.hypot(x - self.goal[0], y - self.goal[1]), alpha=w_goal)
         return out.add_(self._const)
@@ -193,8 +205,11 @@ class CostmapCost:
         return buf
 
 
-def make_running_cost(costmap: torch.Tensor | ArrayLike, grid: GridSpec, goal_xy: ArrayLike,
-                      config: MPPIConfig | None = None
-                      ) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
+def make_running_cost(
+    costmap: torch.Tensor | ArrayLike,
+    grid: GridSpec,
+    goal_xy: ArrayLike,
+    config: MPPIConfig | None = None,
+) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
     """The running cost ``(state (K, 3), control (K, 2)) -> (K,)`` of :class:`CostmapCost`."""
     return CostmapCost(costmap, grid, goal_xy, config)

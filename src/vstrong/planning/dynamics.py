@@ -68,9 +68,14 @@ class BicycleModel:
         dyaw = torch.tan(delta).mul_(vdt).mul_(1.0 / self.wheelbase)
         heading = torch.add(state[:, 2], dyaw, alpha=0.5)
         # Fewer, fused ops: this runs K x T times per command.
-        return torch.stack((torch.addcmul(state[:, 0], vdt, torch.cos(heading)),
-                            torch.addcmul(state[:, 1], vdt, torch.sin(heading)),
-                            state[:, 2] + dyaw), dim=1)
+        return torch.stack(
+            (
+                torch.addcmul(state[:, 0], vdt, torch.cos(heading)),
+                torch.addcmul(state[:, 1], vdt, torch.sin(heading)),
+                state[:, 2] + dyaw,
+            ),
+            dim=1,
+        )
 
     def rollout(self, state: torch.Tensor, controls: torch.Tensor) -> torch.Tensor:
         """All states of control sequences at once, without a loop over time.
@@ -90,8 +95,9 @@ class BicycleModel:
         """
         return torch.stack(self.rollout_components(state, controls), dim=-1)
 
-    def rollout_components(self, state: torch.Tensor, controls: torch.Tensor
-                           ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def rollout_components(
+        self, state: torch.Tensor, controls: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """:meth:`rollout` as three contiguous (K, T) tensors x, y, yaw (no interleaving
         copy, which costs more than the arithmetic at K x T = 30000)."""
         lo, hi = self._bounds

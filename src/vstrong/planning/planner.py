@@ -43,7 +43,8 @@ class ArcSampler(SpecificActionSampler):
                     seqs.append(swerve)
         # Never more than half the samples: the rest stay random.
         self.actions = torch.tensor(np.asarray(seqs), dtype=torch.float32)[
-            : config.num_samples // 2]
+            : config.num_samples // 2
+        ]
 
     def sample_trajectories(self, state: torch.Tensor, info: object) -> torch.Tensor:
         return self.actions
@@ -55,17 +56,20 @@ class _VectorisedMPPI(MPPI):
     batched cost over all K x T states: a handful of tensor ops per command instead of
     about 25 per horizon step, which is what dominates at K=1000, T=30 on a CPU."""
 
-    def __init__(self, *args: object, model: BicycleModel, cost: CostmapCost,
-                 **kwargs: object) -> None:
+    def __init__(
+        self, *args: object, model: BicycleModel, cost: CostmapCost, **kwargs: object
+    ) -> None:
         super().__init__(*args, **kwargs)
         self._model = model
         self._cost_fn = cost
 
-    def _compute_rollout_costs(self, perturbed_actions: torch.Tensor
-                               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def _compute_rollout_costs(
+        self, perturbed_actions: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         K = perturbed_actions.shape[0]
-        state = self.state if self.state.shape == (K, self.nx) else \
-            self.state.view(1, -1).expand(K, -1)
+        state = (
+            self.state if self.state.shape == (K, self.nx) else self.state.view(1, -1).expand(K, -1)
+        )
         actions = self.u_scale * perturbed_actions
         x, y, yaw = self._model.rollout_components(state, actions)
         # No (M, K, T, nx) states tensor: interleaving them costs more than the rollout;
@@ -92,11 +96,22 @@ class MPPIPlanner:
         seed: overrides ``config.seed``.
     """
 
-    def __init__(self, costmap: torch.Tensor | ArrayLike, grid: GridSpec, goal_xy: ArrayLike,
-                 config: MPPIConfig | None = None, seed: int | None = None) -> None:
+    def __init__(
+        self,
+        costmap: torch.Tensor | ArrayLike,
+        grid: GridSpec,
+        goal_xy: ArrayLike,
+        config: MPPIConfig | None = None,
+        seed: int | None = None,
+    ) -> None:
         self.config = cfg = config or MPPIConfig()
-        self.model = BicycleModel(wheelbase=cfg.wheelbase, dt=cfg.dt, min_speed=cfg.min_speed,
-                                  max_speed=cfg.max_speed, max_steering=cfg.max_steering)
+        self.model = BicycleModel(
+            wheelbase=cfg.wheelbase,
+            dt=cfg.dt,
+            min_speed=cfg.min_speed,
+            max_speed=cfg.max_speed,
+            max_steering=cfg.max_steering,
+        )
         self.cost = CostmapCost(costmap, grid, goal_xy, cfg)
         gen = torch.Generator().manual_seed(cfg.seed if seed is None else int(seed))
         # Private stream: pytorch-mppi draws from the global RNG, so command() swaps this
@@ -110,9 +125,16 @@ class MPPIPlanner:
             if cfg.vectorised_rollout:
                 cls, extra = _VectorisedMPPI, {"model": self.model, "cost": self.cost}
             self.mppi = cls(
-                self._dynamics, self.cost, nx=3, noise_sigma=torch.diag(std**2),
-                num_samples=cfg.num_samples, horizon=cfg.horizon, lambda_=cfg.lambda_,
-                u_min=self.model.u_min, u_max=self.model.u_max, u_init=u_init,
+                self._dynamics,
+                self.cost,
+                nx=3,
+                noise_sigma=torch.diag(std**2),
+                num_samples=cfg.num_samples,
+                horizon=cfg.horizon,
+                lambda_=cfg.lambda_,
+                u_min=self.model.u_min,
+                u_max=self.model.u_max,
+                u_init=u_init,
                 U_init=u_init.repeat(cfg.horizon, 1),
                 # The terminal term lives in the step-dependent running cost, so MPPI
                 # does not have to store all K x T states.
@@ -191,14 +213,20 @@ class Rollout:
 
 
 CostUpdate = Callable[
-    [int, NDArray[np.float64]], "tuple[torch.Tensor | ArrayLike, GridSpec] | None"]
+    [int, NDArray[np.float64]], "tuple[torch.Tensor | ArrayLike, GridSpec] | None"
+]
 """``(step, state) -> (costmap, grid)`` to replace the planner's costmap before that
 step's command, or None to keep it."""
 
 
-def rollout_closed_loop(planner: MPPIPlanner, start_state: ArrayLike, goal_xy: ArrayLike,
-                        cost_update: CostUpdate | None = None, max_steps: int = 300,
-                        goal_tolerance: float = 1.0) -> Rollout:
+def rollout_closed_loop(
+    planner: MPPIPlanner,
+    start_state: ArrayLike,
+    goal_xy: ArrayLike,
+    cost_update: CostUpdate | None = None,
+    max_steps: int = 300,
+    goal_tolerance: float = 1.0,
+) -> Rollout:
     """Drive: command, apply the first control through the planner's model, replan.
 
     Stops when the (x, y) of the state is within ``goal_tolerance`` of the goal
@@ -233,6 +261,9 @@ def rollout_closed_loop(planner: MPPIPlanner, start_state: ArrayLike, goal_xy: A
         path.append(state.copy())
         controls.append(u)
         reached = bool(np.hypot(*(state[:2] - goal)) <= goal_tolerance)
-    return Rollout(path=np.asarray(path),
-                   controls=np.asarray(controls, dtype=np.float32).reshape(-1, 2),
-                   reached=reached, steps=len(controls))
+    return Rollout(
+        path=np.asarray(path),
+        controls=np.asarray(controls, dtype=np.float32).reshape(-1, 2),
+        reached=reached,
+        steps=len(controls),
+    )

@@ -141,8 +141,9 @@ class FeatureCache:
         encoder = encoder.to(device)
         for start in range(0, len(todo), batch_size):
             chunk = todo[start : start + batch_size]
-            feats = encode_images(encoder, [self.log.load_image(p) for p in chunk],
-                                  (width, height), device)
+            feats = encode_images(
+                encoder, [self.log.load_image(p) for p in chunk], (width, height), device
+            )
             for j, p in enumerate(chunk):
                 self.store(p, [f[j] for f in feats])
             bar.update(len(chunk))
@@ -150,8 +151,13 @@ class FeatureCache:
         ctx.barrier()
 
 
-def encode_images(encoder: Encoder, images: Sequence[np.ndarray], size: tuple[int, int],
-                  device: str = "cpu", levels: int | None = None) -> list[torch.Tensor]:
+def encode_images(
+    encoder: Encoder,
+    images: Sequence[np.ndarray],
+    size: tuple[int, int],
+    device: str = "cpu",
+    levels: int | None = None,
+) -> list[torch.Tensor]:
     """uint8 ``(H, W, 3)`` RGB images → the frozen encoder's features at model input
     ``size`` = ``(W, H)``: one ``(B, C_i, h_i, w_i)`` float32 tensor per scale (the finest
     ``levels`` only, if given; the cache stores all of them).

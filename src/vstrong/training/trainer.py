@@ -440,7 +440,13 @@ def _train(
             for level in zip(*(s.cache.load(s.position) for s in local), strict=True)
         ]
         loss, losses = decoder_step(
-            decoder, optimizer, feats, local, width, height, config.loss.tau,
+            decoder,
+            optimizer,
+            feats,
+            local,
+            width,
+            height,
+            config.loss.tau,
             config.loss.mask_weight,
         )
 

@@ -35,8 +35,10 @@ class EncoderMeta:
 
     def __post_init__(self) -> None:
         if len(self.strides) != len(self.channels) or not self.strides:
-            raise ValueError(f"{self.name}: strides {self.strides} and channels {self.channels} "
-                             "must be non-empty and of equal length")
+            raise ValueError(
+                f"{self.name}: strides {self.strides} and channels {self.channels} "
+                "must be non-empty and of equal length"
+            )
         if list(self.strides) != sorted(self.strides):
             raise ValueError(f"{self.name}: strides {self.strides} must be finest first")
 
@@ -54,8 +56,9 @@ class EncoderMeta:
         return sum(self.channels)
 
 
-def normalise_images(images: Tensor | np.ndarray, mean: tuple[float, float, float],
-                     std: tuple[float, float, float]) -> Tensor:
+def normalise_images(
+    images: Tensor | np.ndarray, mean: tuple[float, float, float], std: tuple[float, float, float]
+) -> Tensor:
     """Convert images to the normalised float input of an encoder.
 
     Args:
@@ -121,8 +124,10 @@ class Encoder(nn.Module):
             raise ValueError(f"{self.meta.name}: expected (B, 3, H, W), got {tuple(x.shape)}")
         m = self.meta.input_multiple
         if x.shape[-2] % m or x.shape[-1] % m:
-            raise ValueError(f"{self.meta.name}: input height and width must be multiples of "
-                             f"{m}, got {x.shape[-2]}x{x.shape[-1]}")
+            raise ValueError(
+                f"{self.meta.name}: input height and width must be multiples of "
+                f"{m}, got {x.shape[-2]}x{x.shape[-1]}"
+            )
 
     def forward(self, x: Tensor, levels: int | None = None) -> list[Tensor]:
         """Multi-scale features.

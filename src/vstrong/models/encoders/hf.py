@@ -110,8 +110,14 @@ class SamEncoder(Encoder):
         self.image_size = int(cfg.image_size)
         self.patch = int(cfg.patch_size)
         mean, std = _normalisation(folder)
-        self.meta = EncoderMeta(name=name, mean=mean, std=std, strides=(self.patch,),
-                                channels=(int(cfg.output_channels),), input_multiple=self.patch)
+        self.meta = EncoderMeta(
+            name=name,
+            mean=mean,
+            std=std,
+            strides=(self.patch,),
+            channels=(int(cfg.output_channels),),
+            input_multiple=self.patch,
+        )
         self.freeze()
 
     def forward(self, x: Tensor, levels: int | None = None) -> list[Tensor]:
@@ -151,8 +157,14 @@ class Dinov2Encoder(Encoder):
         cfg = self.vit.config
         self.patch = int(cfg.patch_size)
         mean, std = _normalisation(folder)
-        self.meta = EncoderMeta(name=name, mean=mean, std=std, strides=(self.patch,),
-                                channels=(int(cfg.hidden_size),), input_multiple=1)
+        self.meta = EncoderMeta(
+            name=name,
+            mean=mean,
+            std=std,
+            strides=(self.patch,),
+            channels=(int(cfg.hidden_size),),
+            input_multiple=1,
+        )
         self.freeze()
 
     def forward(self, x: Tensor, levels: int | None = None) -> list[Tensor]:
@@ -162,8 +174,9 @@ class Dinov2Encoder(Encoder):
         B, _, H, W = x.shape
         h, w = math.ceil(H / self.patch), math.ceil(W / self.patch)
         if (h * self.patch, w * self.patch) != (H, W):
-            x = F.interpolate(x, size=(h * self.patch, w * self.patch), mode="bilinear",
-                              align_corners=False)
+            x = F.interpolate(
+                x, size=(h * self.patch, w * self.patch), mode="bilinear", align_corners=False
+            )
         tokens = self.vit(pixel_values=x).last_hidden_state  # (B, 1 + h*w, C), CLS first
-        patches = tokens[:, tokens.shape[1] - h * w:, :]
+        patches = tokens[:, tokens.shape[1] - h * w :, :]
         return [patches.transpose(1, 2).reshape(B, -1, h, w)]

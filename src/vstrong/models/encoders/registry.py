@@ -50,7 +50,8 @@ def create_encoder(name: str, weights: str | Path | None = None) -> Encoder:
     """
     if name not in _REGISTRY:
         raise UnknownEncoderError(
-            f"unknown encoder {name!r}; known encoders: {', '.join(_REGISTRY)}")
+            f"unknown encoder {name!r}; known encoders: {', '.join(_REGISTRY)}"
+        )
     return _REGISTRY[name](name, weights)
 
 
