@@ -13,30 +13,12 @@ from pathlib import Path
 
 import pytest
 
+from tests.support.sim import make_sim_log
+
 # Content hashes of weights are remembered under $XDG_CACHE_HOME; tests (and the CLI
 # subprocesses they start, which inherit the environment) must not write into the user's
 # home cache.
 os.environ["XDG_CACHE_HOME"] = tempfile.mkdtemp(prefix="vstrong-tests-xdg-")
-
-
-def make_sim_log(
-    root: Path,
-    biome: str = "forest-trail",
-    frames: int = 8,
-    seed: int = 0,
-    width: int = 96,
-    height: int = 72,
-) -> Path:
-    from vstrong.sim import SimConfig, synthesize
-
-    out = root / f"{biome}-s{seed}-{frames}f-{width}x{height}"
-    if not out.exists():
-        synthesize(
-            SimConfig(biome=biome, frames=frames, seed=seed, width=width, height=height),
-            out,
-            progress=False,
-        )
-    return out
 
 
 @pytest.fixture(scope="session")

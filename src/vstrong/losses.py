@@ -1,7 +1,7 @@
 """The V-STRONG pixel contrastive loss and the trajectory/mask combination (pure).
 
-For unit features, positives ``P`` (N, D) and negatives ``Q`` (M, D), the loss of
-DESIGN.md step 5 is, over the N(N-1) ordered pairs of distinct positives (i, j)::
+For unit features, positives ``P`` (N, D) and negatives ``Q`` (M, D), the paper's loss
+is, over the N(N-1) ordered pairs of distinct positives (i, j)::
 
     L = mean_{i != j} -log( exp(P_i.P_j / tau) / sum_k exp(P_i.Q_k / tau) )
       = mean_{i != j} [ lse_k(P_i.Q_k / tau) - P_i.P_j / tau ]

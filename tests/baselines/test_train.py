@@ -14,21 +14,19 @@ import torch
 import yaml
 from sklearn.metrics import roc_auc_score
 
-from vstrong.baselines import (
-    METHODS,
-    SchmidConfig,
-    SchmidModel,
-    SeoConfig,
-    SeoModel,
-    UnknownMethodError,
-    load_checkpoint,
-    method_of,
-    train_method,
-)
+from vstrong.baselines import SchmidConfig, SchmidModel, SeoConfig, SeoModel
 from vstrong.baselines.config import BaselineConfig
 from vstrong.inference.predictor import Predictor
 from vstrong.labels import LabelConfig, ProposerConfig
 from vstrong.logs import Log
+from vstrong.methods import (
+    METHODS,
+    UnknownMethodError,
+    load_checkpoint,
+    method_names,
+    method_of,
+    train_method,
+)
 from vstrong.models import CheckpointError, ModelConfig, TraversabilityModel, save_model
 from vstrong.training import TrainConfig
 
@@ -74,6 +72,7 @@ def _auroc(model: torch.nn.Module, log_path: Path) -> float:
 
 
 @pytest.mark.parametrize("method", ["schmid", "seo"])
+@pytest.mark.slow
 def test_baseline_separates_the_toy_scene(runs, tiny_forest_log, method):
     model = load_checkpoint(runs[method])
     auroc = _auroc(model, tiny_forest_log)
@@ -82,6 +81,7 @@ def test_baseline_separates_the_toy_scene(runs, tiny_forest_log, method):
 
 
 @pytest.mark.parametrize("method", ["schmid", "seo"])
+@pytest.mark.slow
 def test_run_folder_layout_and_recorded_method(runs, method):
     run = runs[method]
     for name in (
@@ -95,9 +95,10 @@ def test_run_folder_layout_and_recorded_method(runs, method):
     assert method_of(run) == method
     doc = yaml.safe_load((run / "model.yaml").read_text())
     assert doc["method"] == method and doc["model"]["input_width"] == 128
-    raw = (run / "model.safetensors").read_bytes()
-    meta = json.loads(raw[8 : 8 + int.from_bytes(raw[:8], "little")])["__metadata__"]
-    assert meta["method"] == method
+    from safetensors import safe_open
+
+    with safe_open(str(run / "model.safetensors"), framework="pt") as f:
+        assert f.metadata()["method"] == method
     cfg = BaselineConfig.from_dict(yaml.safe_load((run / "config.yaml").read_text()))
     assert cfg.model.input_height == 96 and cfg.labels.proposer.name == "none"
     lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
@@ -109,6 +110,7 @@ def test_run_folder_layout_and_recorded_method(runs, method):
 
 
 @pytest.mark.parametrize("method", ["schmid", "seo"])
+@pytest.mark.slow
 def test_checkpoint_round_trip_gives_identical_outputs(runs, tmp_path, method):
     model = load_checkpoint(runs[method])
     assert isinstance(model, SchmidModel if method == "schmid" else SeoModel)
@@ -130,6 +132,7 @@ def test_checkpoint_round_trip_gives_identical_outputs(runs, tmp_path, method):
     assert torch.allclose(cl, a, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_schmid_calibration_puts_training_trajectory_at_low_cost(runs):
     model = load_checkpoint(runs["schmid"])
     summary = json.loads((runs["schmid"] / "train_summary.json").read_text())
@@ -139,6 +142,7 @@ def test_schmid_calibration_puts_training_trajectory_at_low_cost(runs):
     assert torch.allclose(s, torch.tensor([1.0, 0.0, -1.0]), atol=1e-6)
 
 
+@pytest.mark.slow
 def test_schmid_feature_variant_trains_and_loads(tiny_forest_log, tmp_path):
     cfg = _config(tmp_path / "cache")
     out = tmp_path / "feat"
@@ -156,6 +160,7 @@ def test_schmid_feature_variant_trains_and_loads(tiny_forest_log, tmp_path):
     assert _auroc(model, tiny_forest_log) > 0.5
 
 
+@pytest.mark.slow
 def test_load_checkpoint_dispatches_vstrong_and_rejects_bad_folders(runs, tmp_path, effnet):
     v = TraversabilityModel(SMALL, encoder=effnet)
     # a model whose z was never set is refused on load: give it one
@@ -163,7 +168,7 @@ def test_load_checkpoint_dispatches_vstrong_and_rejects_bad_folders(runs, tmp_pa
     save_model(v, tmp_path / "v")
     assert method_of(tmp_path / "v") == "vstrong"
     assert isinstance(load_checkpoint(tmp_path / "v"), TraversabilityModel)
-    assert METHODS == ("vstrong", "schmid", "seo")
+    assert METHODS == ("vstrong", "schmid", "seo") == method_names()[:3]
 
     with pytest.raises(CheckpointError, match="missing"):
         load_checkpoint(tmp_path / "nothing-here")
@@ -194,6 +199,7 @@ def test_load_checkpoint_dispatches_vstrong_and_rejects_bad_folders(runs, tmp_pa
         train_method("magic", _config(tmp_path), [], tmp_path / "x")
 
 
+@pytest.mark.slow
 def test_seo_flow_stays_float32_under_autocast(runs):
     model = load_checkpoint(runs["seo"])
     x = torch.randn(1, 3, 96, 128)
@@ -206,6 +212,7 @@ def test_seo_flow_stays_float32_under_autocast(runs):
     assert float((low - ref).abs().mean()) < 0.1
 
 
+@pytest.mark.slow
 def test_load_checkpoint_refuses_non_finite_baseline_tensors(runs, tmp_path):
     from safetensors import safe_open
     from safetensors.torch import load_file, save_file

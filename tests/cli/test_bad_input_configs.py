@@ -12,7 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from ..logs.conftest import write_small_log
+from tests.support.logs import write_small_log
+
 from .bad_input import assert_one_line_error, run_vstrong
 
 
@@ -58,7 +59,7 @@ def _edited(src: Path, dst: Path, name: str, old: str, new: str) -> Path:
 def _log_yaml(old: str, new: str) -> Callable[[Files, Path], list[str]]:
     def make(f: Files, tmp: Path) -> list[str]:
         log = _edited(f.log, tmp / "log", "log.yaml", old, new)
-        return ["labels", "--log", log, "--out", tmp / "out", "--no-progress"]
+        return ["labels", "--log", log, "--out", tmp / "out", "--quiet"]
 
     return make
 
@@ -100,7 +101,7 @@ def _plan_on(old: str, new: str) -> Callable[[Files, Path], list[str]]:
 def _labels(*extra: str | Path) -> Callable[[Files, Path], list[str]]:
     def make(f: Files, tmp: Path) -> list[str]:
         args = [str(a).replace("AFILE", str(f.afile)) for a in extra]
-        return ["labels", "--log", f.log, "--out", tmp / "out", "--no-progress", *args]
+        return ["labels", "--log", f.log, "--out", tmp / "out", "--quiet", *args]
 
     return make
 
@@ -151,6 +152,7 @@ CASES = [
 
 
 @pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])
+@pytest.mark.slow
 def test_bad_config_is_one_line(case: Case, files: Files, tmp_path: Path) -> None:
     result = run_vstrong(case.args(files, tmp_path))
     names = [str(files.afile) if n == "AFILE" else n for n in case.names]

@@ -8,7 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from ..logs.test_folder_import import TRADR, make_folder
+from tests.support.folder import TRADR, make_folder
+
 from .bad_input import assert_one_line_error, run_vstrong
 
 
@@ -68,6 +69,7 @@ def test_pose_csv_with_11_columns(tmp_path) -> None:
     assert not (tmp_path / "log").exists()
 
 
+@pytest.mark.slow
 def test_camera_info_without_k_and_unstamped_image(tmp_path) -> None:
     paths = make_folder(tmp_path / "src")
     no_k = tmp_path / "camera.yaml"
@@ -79,6 +81,7 @@ def test_camera_info_without_k_and_unstamped_image(tmp_path) -> None:
     assert_one_line_error(res, "images", "carry no timestamp", "left.png")
 
 
+@pytest.mark.slow
 def test_tradr_sample_imports(tmp_path) -> None:
     if not TRADR.is_dir():
         pytest.skip(f"the real TRADR sample is not available at {TRADR}")

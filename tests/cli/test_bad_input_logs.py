@@ -12,7 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from ..logs.conftest import write_small_log
+from tests.support.logs import write_small_log
+
 from .bad_input import assert_one_line_error, run_vstrong
 
 THESIS = "chapter 1: why my robot drives into trees\n"
@@ -39,7 +40,7 @@ def thesis_kept(tmp: Path) -> dict[Path, str]:
     return {tmp / "thesis" / "thesis.txt": THESIS}
 
 
-SYNTH = ["synth", "--frames", "2", "--width", "32", "--height", "24", "--no-progress"]
+SYNTH = ["synth", "--frames", "2", "--width", "32", "--height", "24", "--quiet"]
 
 
 def truncated(path: Path) -> Path:
@@ -78,7 +79,7 @@ def ns_table(path: Path, column: int) -> None:
 
 
 def rosbag_args(bag: Path, out: Path) -> list[str]:
-    from ..logs.test_rosbag import IMAGE, INFO, ODOM
+    from tests.support.rosbag import IMAGE, INFO, ODOM
 
     return [
         "import",
@@ -98,13 +99,13 @@ def rosbag_args(bag: Path, out: Path) -> list[str]:
 
 def make_bag(tmp: Path, **kw: object) -> Path:
     pytest.importorskip("rosbags")
-    from ..logs.test_rosbag import write_bag
+    from tests.support.rosbag import write_bag
 
     return write_bag(tmp / "drive.bag", "ros1", **kw)
 
 
 def rellis_root(tmp: Path) -> Path:
-    from ..logs.test_rellis3d import make_synthetic
+    from tests.support.rellis3d import make_synthetic
 
     return make_synthetic(tmp / "r3d", label_missing=())
 
@@ -213,7 +214,7 @@ CASES: dict[str, Case] = {
                 str(fx["truncate"](fx["sim_jpeg_log"](tmp), "images/000001.jpg")),
                 "--out",
                 str(tmp / "labels"),
-                "--no-progress",
+                "--quiet",
             ],
             ("000001.jpg", "truncated JPEG"),
         ),
@@ -279,7 +280,7 @@ CASES: dict[str, Case] = {
                 str(fx["delete"](png_log(tmp), "log.yaml")),
                 "--out",
                 str(tmp / "labels"),
-                "--no-progress",
+                "--quiet",
             ],
             ("log.yaml", "missing"),
         ),
@@ -403,6 +404,7 @@ def _fixtures(request: pytest.FixtureRequest, names: tuple[str, ...]) -> dict:
 
 
 @pytest.mark.parametrize("name", list(CASES))
+@pytest.mark.slow
 def test_bad_input_is_one_line(name: str, tmp_path: Path, request: pytest.FixtureRequest) -> None:
     case = CASES[name]
     fx = _fixtures(request, case.fixtures)
@@ -414,6 +416,7 @@ def test_bad_input_is_one_line(name: str, tmp_path: Path, request: pytest.Fixtur
         assert path.read_text() == text, f"{path} was changed or deleted"
 
 
+@pytest.mark.slow
 def test_overwrite_replaces_a_vstrong_log_and_an_empty_folder(tmp_path: Path) -> None:
     log = png_log(tmp_path)
     (log / "cache").mkdir()

@@ -111,6 +111,7 @@ def pickled(path: Path) -> None:
 class Case:
     build: Callable[[Path, Base], tuple[list[str], tuple[str, ...]]]
     kept: Callable[[Path], dict[Path, str]] = field(default=lambda tmp: {})
+    flags: list[str] = field(default_factory=lambda: TINY)
 
 
 CASES = {
@@ -121,7 +122,10 @@ CASES = {
         user_folder, kept=lambda tmp: {tmp / "thesis" / "thesis.txt": THESIS}
     ),
     "baseline-out-is-a-user-folder": Case(
-        baseline_into_user_folder, kept=lambda tmp: {tmp / "thesis" / "thesis.txt": THESIS}
+        baseline_into_user_folder,
+        kept=lambda tmp: {tmp / "thesis" / "thesis.txt": THESIS},
+        # a baseline has no V-STRONG decoder: its --config.model.decoder.* are refused
+        flags=[*TINY[:7], *TINY[-2:]],
     ),
     "resume-with-another-log": Case(other_log),
     "resume-with-another-config": Case(other_config),
@@ -131,12 +135,13 @@ CASES = {
 
 
 @pytest.mark.parametrize("name", list(CASES))
+@pytest.mark.slow
 def test_bad_run_folder_is_one_line(name: str, base: Base, tmp_path: Path) -> None:
     case = CASES[name]
     args, names = case.build(tmp_path, base)
     kept = case.kept(tmp_path)
     before = {p: sorted(x.name for x in p.parent.iterdir()) for p in kept}
-    assert_one_line_error(run_vstrong(["train", *TINY, *args]), *names)
+    assert_one_line_error(run_vstrong(["train", *case.flags, *args]), *names)
     for path, text in kept.items():
         assert path.read_text() == text, path
         # nothing was added beside the user's files either (no .lock, no config.yaml)
@@ -153,6 +158,7 @@ time.sleep(120)
 """
 
 
+@pytest.mark.slow
 def test_second_run_into_one_out_fails_naming_the_holder(base: Base, tmp_path: Path) -> None:
     out = run_copy(tmp_path, base)
     config = (out / "config.yaml").read_text()
@@ -169,6 +175,7 @@ def test_second_run_into_one_out_fails_naming_the_holder(base: Base, tmp_path: P
     assert (out / "config.yaml").read_text() == config  # the holder's run is left alone
 
 
+@pytest.mark.slow
 def test_no_resume_starts_over_from_a_vstrong_state(base: Base, tmp_path: Path) -> None:
     out = run_copy(tmp_path, base)
     result = run_vstrong(

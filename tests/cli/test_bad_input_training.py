@@ -95,6 +95,7 @@ TRAIN_FLAGS = [
 
 
 @pytest.mark.parametrize(("args", "flag"), TRAIN_FLAGS, ids=[" ".join(a) for a, _ in TRAIN_FLAGS])
+@pytest.mark.slow
 def test_train_refuses_nonsense_flags(args: list[str], flag: str, log: Path, tmp_path: Path):
     out = tmp_path / "run"
     result = run_vstrong(["train", "--log", log, "--out", out, "--quiet", *args])
@@ -104,6 +105,7 @@ def test_train_refuses_nonsense_flags(args: list[str], flag: str, log: Path, tmp
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")
+@pytest.mark.slow
 def test_train_refuses_cuda_without_cuda(log: Path, tmp_path: Path):
     out = tmp_path / "run"
     result = run_vstrong(["train", "--log", log, "--out", out, "--device", "cuda"])
@@ -111,6 +113,7 @@ def test_train_refuses_cuda_without_cuda(log: Path, tmp_path: Path):
     assert not out.exists()
 
 
+@pytest.mark.slow
 def test_train_refuses_no_logs(tmp_path: Path):
     out = tmp_path / "run"
     result = run_vstrong(["train", "--log", "--out", out])
@@ -118,6 +121,7 @@ def test_train_refuses_no_logs(tmp_path: Path):
     assert not out.exists()
 
 
+@pytest.mark.slow
 def test_train_stops_on_divergence_and_saves_no_model(log: Path, run: Path, tmp_path: Path):
     out = tmp_path / "run"
     result = run_vstrong(
@@ -128,10 +132,11 @@ def test_train_stops_on_divergence_and_saves_no_model(log: Path, run: Path, tmp_
     assert not (out / "state").exists()
 
 
+@pytest.mark.slow
 def test_train_refuses_pickled_dinov2_weights(log: Path, tmp_path: Path):
     import pickle
 
-    from ..models.conftest import save_tiny_dinov2
+    from tests.support.models import save_tiny_dinov2
 
     weights = save_tiny_dinov2(tmp_path / "dinov2-small")
     (weights / "model.safetensors").unlink()
@@ -150,6 +155,7 @@ def test_train_refuses_pickled_dinov2_weights(log: Path, tmp_path: Path):
     ("args", "flag"),
     [(["--epochs", "0"], "--epochs"), (["--frames", "0"], "--frames"), (["--lr", "nan"], "--lr")],
 )
+@pytest.mark.slow
 def test_adapt_refuses_nonsense_flags(
     args: list[str], flag: str, run: Path, log: Path, tmp_path: Path
 ):
@@ -159,6 +165,7 @@ def test_adapt_refuses_nonsense_flags(
     assert not out.exists()
 
 
+@pytest.mark.slow
 def test_adapt_stops_on_divergence(run: Path, log: Path, tmp_path: Path):
     out = tmp_path / "fs"
     result = run_vstrong(
@@ -183,6 +190,7 @@ def test_adapt_stops_on_divergence(run: Path, log: Path, tmp_path: Path):
 
 # adapt loads through the same checks as predict (every kind is a predict row below)
 @pytest.mark.parametrize("kind", ["nan-weight", "untrained"])
+@pytest.mark.slow
 def test_adapt_refuses_a_broken_checkpoint(
     kind: str, broken: dict[str, Path], log: Path, tmp_path: Path
 ):
@@ -195,6 +203,7 @@ def test_adapt_refuses_a_broken_checkpoint(
 # --- predict / export -------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_predict_refuses_no_images(run: Path, tmp_path: Path):
     out = tmp_path / "pred"
     result = run_vstrong(["predict", "--checkpoint", run, "--images", "--out", out])
@@ -203,6 +212,7 @@ def test_predict_refuses_no_images(run: Path, tmp_path: Path):
 
 
 @pytest.mark.parametrize("kind", list(BROKEN))
+@pytest.mark.slow
 def test_predict_refuses_a_broken_checkpoint(
     kind: str, broken: dict[str, Path], log: Path, tmp_path: Path
 ):
@@ -214,6 +224,7 @@ def test_predict_refuses_a_broken_checkpoint(
 
 
 @pytest.mark.parametrize("kind", ["nan-weight", "zero-z"])
+@pytest.mark.slow
 def test_export_refuses_a_broken_checkpoint(kind: str, broken: dict[str, Path], tmp_path: Path):
     onnx = tmp_path / "model.onnx"
     result = run_vstrong(["export", "--checkpoint", broken[kind], "--onnx", onnx])

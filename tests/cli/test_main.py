@@ -4,9 +4,8 @@ import sys
 
 import pytest
 
+from tests.support.logs import write_small_log
 from vstrong.cli.main import COMMANDS, main
-
-from ..logs.conftest import write_small_log
 
 
 def test_help_lists_every_command(capsys):
@@ -48,6 +47,7 @@ def test_info_json(capsys):
 
 
 @pytest.mark.parametrize("name", [n for n in COMMANDS])
+@pytest.mark.slow
 def test_every_command_has_help(name):
     # Commands whose module is not built yet are reported by the import, not hidden.
     proc = subprocess.run(

@@ -11,11 +11,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tests.support.training import small_config
 from vstrong.evaluation.evaluate import EvalConfig, PlanningEvalConfig, evaluate, expert_ahead
 from vstrong.logs import Log
 from vstrong.training import train
-
-from ..training.test_trainer import small_config
 
 KEYS = (
     "auroc",
@@ -33,7 +32,7 @@ KEYS = (
 
 @pytest.fixture(scope="module")
 def evaluated(tiny_forest_log, sim_root, tmp_path_factory):
-    from tests.conftest import make_sim_log
+    from tests.support.sim import make_sim_log
 
     root = tmp_path_factory.mktemp("eval")
     log = root / "train"
@@ -51,6 +50,7 @@ def evaluated(tiny_forest_log, sim_root, tmp_path_factory):
     return metrics, root / "out", test_log, run
 
 
+@pytest.mark.slow
 def test_metrics_json(evaluated):
     metrics, out, _, _ = evaluated
     on_disk = json.loads((out / "metrics.json").read_text())
@@ -63,6 +63,7 @@ def test_metrics_json(evaluated):
     assert metrics["auroc"] == on_disk["auroc"]
 
 
+@pytest.mark.slow
 def test_report_embeds_pngs(evaluated):
     _, out, _, _ = evaluated
     page = (out / "report.html").read_text()
@@ -75,6 +76,7 @@ def test_report_embeds_pngs(evaluated):
 
 
 @pytest.mark.skipif(shutil.which("chromium") is None, reason="Debian's chromium is not installed")
+@pytest.mark.slow
 def test_report_renders_in_chromium(evaluated):
     sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "scripts"))
     from check_report import check
@@ -83,6 +85,7 @@ def test_report_renders_in_chromium(evaluated):
     assert total == ok == 11
 
 
+@pytest.mark.slow
 def test_expert_ahead_known_answer(evaluated):
     _, _, test_log, _ = evaluated
     log = Log.open(test_log)
@@ -97,6 +100,7 @@ def test_expert_ahead_known_answer(evaluated):
     assert expert_ahead(log, log.records[-1].timestamp, 1000.0) is None
 
 
+@pytest.mark.slow
 def test_evaluate_needs_labels(evaluated, tmp_path):
     _, _, test_log, run = evaluated
     from vstrong.logs import LogWriter
@@ -112,6 +116,7 @@ def test_evaluate_needs_labels(evaluated, tmp_path):
         evaluate(run, unlabelled, tmp_path / "o", progress=False)
 
 
+@pytest.mark.slow
 def test_plan_command_writes_picture(evaluated, tmp_path, capsys):
     from vstrong.cli.main import main
 

@@ -2,12 +2,14 @@
 
 import json
 
+import pytest
+
+from tests.support.training import small_config
 from vstrong.experiments import PaperConfig, run_paper
 from vstrong.experiments.paper import render_markdown
 
-from ..training.test_trainer import small_config
 
-
+@pytest.mark.slow
 def test_tiny_paper_run(tmp_path):
     cfg = PaperConfig(
         biomes=("forest-trail", "desert"),

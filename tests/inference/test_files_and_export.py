@@ -33,6 +33,7 @@ def test_predict_images_writes_png16_npy_and_overlays(checkpoint, rgb, tmp_path)
     assert not list(out.glob(".*"))  # no temp files left behind
 
 
+@pytest.mark.slow
 def test_onnx_export_matches_torch(model, tmp_path):
     pytest.importorskip("onnx", reason="ONNX export needs `pip install 'vstrong[onnx]'`")
     ort = pytest.importorskip(

@@ -23,7 +23,7 @@ def test_cli_writes_cache_overlays_and_quality(flat_log, tmp_path, capsys):
             str(out),
             "--cache-dir",
             str(tmp_path / "cache"),
-            "--no-progress",
+            "--quiet",
             "--overlays",
             "2",
         ]
@@ -53,7 +53,7 @@ def test_cli_writes_cache_overlays_and_quality(flat_log, tmp_path, capsys):
                 str(out),
                 "--cache-dir",
                 str(tmp_path / "cache"),
-                "--no-progress",
+                "--quiet",
                 "--proposer",
                 "none",
             ]
@@ -77,7 +77,7 @@ def test_cli_sam_without_weights_fails_with_a_clear_message(flat_log, tmp_path, 
             "sam",
             "--sam-weights",
             str(tmp_path / "missing"),
-            "--no-progress",
+            "--quiet",
         ]
     )
     assert rc == 1
@@ -97,7 +97,7 @@ def test_interrupted_cli_leaves_the_old_output_or_none(flat_log, tmp_path, capsy
         str(out),
         "--cache-dir",
         str(tmp_path / "cache"),
-        "--no-progress",
+        "--quiet",
         "--proposer",
         "none",
         "--overlays",
@@ -136,7 +136,7 @@ def test_cli_refuses_to_replace_a_folder_it_did_not_write(flat_log, tmp_path, ca
             str(out),
             "--cache-dir",
             str(tmp_path / "cache"),
-            "--no-progress",
+            "--quiet",
             "--proposer",
             "none",
         ]
@@ -147,6 +147,7 @@ def test_cli_refuses_to_replace_a_folder_it_did_not_write(flat_log, tmp_path, ca
     assert (out / "notes.txt").read_text() == "keep me"
 
 
+@pytest.mark.slow
 def test_labels_on_a_small_synthetic_log(tmp_path):
     try:
         from vstrong.sim import SimConfig, synthesize
@@ -158,7 +159,7 @@ def test_labels_on_a_small_synthetic_log(tmp_path):
     ls = ensure_labels(log, LabelConfig(), progress=False)
     assert len(ls) + len(ls.skipped) == 3 and len(ls) >= 2
     q = label_quality(log, ls)
-    # The bars (measured on 30-frame logs in docs/labels.md), with a margin for
+    # The label-quality bars (measured on 30-frame logs in docs/labels.md), with a margin for
     # three tiny frames: trajectory precision >= 0.97, classical mask >= 2x at >= 0.9.
     assert q["trajectory_mask"]["precision"] >= 0.97
     assert q["proposer_mask"]["precision"] >= 0.9 and q["mask_over_traj_area"] >= 2.0
@@ -167,3 +168,16 @@ def test_labels_on_a_small_synthetic_log(tmp_path):
         ego_hit = log.ego_mask[fl.traj_neg[:, 1].astype(int), fl.traj_neg[:, 0].astype(int)]
         assert not ego_hit.any()
         assert np.isfinite(fl.trace_uv[fl.trace_state == 0]).all()
+
+
+def test_cli_quiet_turns_the_progress_off(flat_log, tmp_path, capsys):
+    # The same flag as every other command: progress lines on stderr unless --quiet.
+    base = ["labels", "--log", str(flat_log.root), "--proposer", "none", "--overlays", "0"]
+    for quiet in (False, True):
+        run = tmp_path / ("quiet" if quiet else "loud")
+        extra = ["--quiet"] if quiet else []
+        args = [*base, "--out", str(run / "out"), "--cache-dir", str(run / "cache"), *extra]
+        assert main(args) == 0
+        err = capsys.readouterr().err
+        progress_lines = [line for line in err.splitlines() if line.startswith("labels ")]
+        assert bool(progress_lines) is not quiet, err

@@ -135,6 +135,7 @@ def tiny_sam(tmp_path_factory):
     return _tiny_sam(tmp_path_factory.mktemp("sam") / "tiny-sam")
 
 
+@pytest.mark.slow
 def test_sam_proposer_from_a_local_folder(tiny_sam, flat_log):
     pc = ProposerConfig(
         name="sam", sam_weights=str(tiny_sam), min_area_fraction=0.0, max_area_fraction=1.0

@@ -9,7 +9,12 @@ import numpy as np
 import pytest
 
 from vstrong.geometry import rotation_from_rpy
-from vstrong.logs.ground import GroundFitConfig, fit_ground_plane, ground_region
+from vstrong.logs.ground import (
+    GroundFitConfig,
+    fit_ground_plane,
+    fit_height_plane,
+    ground_region,
+)
 from vstrong.logs.rellis3d import LIDAR_GROUND, estimate_lidar_height, read_scan
 
 DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
@@ -136,3 +141,17 @@ def test_real_rellis3d_scan_height_and_pitch() -> None:
         for s in range(1, 4)
     ]
     assert max(hs) - min(hs) < 0.02
+
+
+def test_height_plane_known_answer_with_and_without_the_lateral_slope() -> None:
+    rng = np.random.default_rng(3)
+    x, y = rng.uniform(-5, 5, 200), rng.uniform(-2, 2, 200)
+    pts = np.stack([x, y, 0.3 + 0.1 * x - 0.05 * y], axis=1)
+    np.testing.assert_allclose(fit_height_plane(pts, lateral=True), [0.3, 0.1, -0.05], atol=1e-12)
+    # Without the lateral term the slope along y is not fitted: c is 0 and a, b are the
+    # least-squares answer of z = a + b x alone (y is symmetric noise about 0 here).
+    flat = fit_height_plane(pts, lateral=False)
+    assert flat[2] == 0.0
+    A = np.stack([np.ones_like(x), x], axis=1)
+    np.testing.assert_allclose(flat[:2], np.linalg.lstsq(A, pts[:, 2], rcond=None)[0])
+    np.testing.assert_allclose(flat[:2], [0.3, 0.1], atol=0.02)

@@ -1,18 +1,18 @@
-"""An imported RELLIS-3D-layout log goes through labels, train and evaluate (issue 8)."""
+"""An imported RELLIS-3D-layout log goes through labels, train and evaluate: an importer's
+log must serve every later stage, not only pass validation."""
 
 import dataclasses
 import json
 
 import pytest
 
+from tests.support.rellis3d import make_synthetic
+from tests.support.training import small_config
 from vstrong.cli.main import main
 from vstrong.evaluation.evaluate import EvalConfig
 from vstrong.labels import FootprintConfig
 from vstrong.logs import Log, validate
 from vstrong.logs.rellis3d import Rellis3DConfig, import_rellis3d
-
-from ..training.test_trainer import small_config
-from .test_rellis3d import make_synthetic
 
 
 @pytest.fixture(scope="module")
@@ -22,6 +22,7 @@ def imported(tmp_path_factory):
     return import_rellis3d(Rellis3DConfig(root=root), root / "log", progress=False)
 
 
+@pytest.mark.slow
 def test_labels_train_evaluate_on_imported_log(imported, tmp_path, capsys):
     assert validate(imported, deep=True).ok
     log = Log.open(imported)
@@ -38,7 +39,7 @@ def test_labels_train_evaluate_on_imported_log(imported, tmp_path, capsys):
             "6",
             "--horizon-unit",
             "metres",
-            "--no-progress",
+            "--quiet",
         ]
     )
     assert rc == 0, capsys.readouterr().err

@@ -3,11 +3,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tests.support.logs import H, W, small_meta, write_small_log
 from vstrong.geometry import se3_inverse
 from vstrong.logs import BevMap, Log, LogWriter, validate
 from vstrong.logs.format import LogMeta
-
-from .conftest import H, W, small_meta, write_small_log
 
 
 def test_write_then_read_round_trip(tmp_path):

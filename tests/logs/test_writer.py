@@ -14,10 +14,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tests.support.logs import small_meta, write_small_log
 from vstrong.logs import Log, LogWriter
 from vstrong.utils.errors import UserError
-
-from .conftest import small_meta, write_small_log
 
 THESIS = "chapter 1\n"
 

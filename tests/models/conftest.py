@@ -8,10 +8,9 @@ from pathlib import Path
 import pytest
 import torch
 
+from tests.support.models import SMALL, save_tiny_dinov2, save_tiny_sam
 from vstrong.models import ModelConfig, TraversabilityModel
 from vstrong.models.encoders import Encoder, create_encoder
-
-SMALL = {"input_width": 96, "input_height": 64}
 
 
 @pytest.fixture(scope="session")
@@ -24,39 +23,6 @@ def small_model(effnet) -> TraversabilityModel:
     """A fresh model on the shared (frozen, so safely shared) encoder, 96x64 input."""
     torch.manual_seed(0)
     return TraversabilityModel(ModelConfig(**SMALL), encoder=effnet)
-
-
-def save_tiny_sam(folder: Path) -> Path:
-    transformers = pytest.importorskip("transformers")
-    vision = {
-        "hidden_size": 32,
-        "output_channels": 16,
-        "num_hidden_layers": 2,
-        "num_attention_heads": 2,
-        "image_size": 64,
-        "patch_size": 16,
-        "mlp_dim": 64,
-        "window_size": 2,
-        "global_attn_indexes": [1],
-    }
-    torch.manual_seed(0)
-    transformers.SamModel(transformers.SamConfig(vision_config=vision)).save_pretrained(folder)
-    return folder
-
-
-def save_tiny_dinov2(folder: Path) -> Path:
-    transformers = pytest.importorskip("transformers")
-    cfg = transformers.Dinov2Config(
-        hidden_size=32,
-        num_hidden_layers=2,
-        num_attention_heads=2,
-        intermediate_size=64,
-        image_size=28,
-        patch_size=14,
-    )
-    torch.manual_seed(0)
-    transformers.Dinov2Model(cfg).save_pretrained(folder)
-    return folder
 
 
 @pytest.fixture(scope="session")

@@ -15,6 +15,7 @@ from vstrong.models import (
     read_checkpoint,
     save_model,
 )
+from vstrong.models.checkpoint import read_checkpoint_files
 
 
 @pytest.fixture
@@ -144,3 +145,47 @@ def test_save_refuses_non_finite_tensors_and_writes_nothing(small_model, tmp_pat
         save_model(small_model, tmp_path / "run")
     assert not (tmp_path / "run" / "model.safetensors").exists()
     assert not (tmp_path / "run" / "model.yaml").exists()
+
+
+def test_checkpoints_of_the_older_layout_still_load(saved, tmp_path):
+    """V-STRONG checkpoints written before the one format for every method had no
+    ``method`` / ``format`` keys in ``model.yaml`` and no ``method`` metadata."""
+    from safetensors.torch import load_file, save_file
+
+    from vstrong.methods import load_checkpoint, method_of
+
+    model, folder = saved
+    old = tmp_path / "old"
+    old.mkdir()
+    doc = yaml.safe_load((folder / "model.yaml").read_text())
+    assert (doc["method"], doc["format"]) == ("vstrong", "1")
+    (old / "model.yaml").write_text(
+        yaml.safe_dump({"model": doc["model"], "config": doc["config"]})
+    )
+    from safetensors import safe_open
+
+    with safe_open(str(folder / "model.safetensors"), framework="pt") as f:
+        meta = {k: v for k, v in f.metadata().items() if k != "method"}
+    save_file(load_file(str(folder / "model.safetensors")), str(old / "model.safetensors"), meta)
+    assert method_of(old) == "vstrong"
+    for loaded in (load_model(old), load_checkpoint(old)):
+        torch.testing.assert_close(loaded.z, model.z, rtol=0, atol=0)
+        assert loaded.config == model.config
+    # a folder whose YAML says one method and whose weights say another is refused
+    doc["method"] = "schmid"
+    (old / "model.yaml").write_text(yaml.safe_dump(doc))
+    with pytest.raises(CheckpointError, match="mixes two checkpoints"):
+        read_checkpoint_files(old)
+
+
+def test_read_checkpoint_files_refuses_a_broken_model_of_any_method(saved, tmp_path):
+    from safetensors.torch import load_file, save_file
+
+    _, folder = saved
+    files = read_checkpoint_files(folder)
+    assert files.method == "vstrong" and files.metadata["method"] == "vstrong"
+    tensors = load_file(str(folder / "model.safetensors"))
+    tensors["z"] = torch.full_like(tensors["z"], float("inf"))
+    save_file(tensors, str(folder / "model.safetensors"), files.metadata)
+    with pytest.raises(CheckpointError, match=r"run/model\.safetensors.*NaN / infinite"):
+        read_checkpoint_files(folder)

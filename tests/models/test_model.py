@@ -4,10 +4,9 @@ import pytest
 import torch
 import torch.nn.functional as F  # noqa: N812
 
+from tests.support.models import SMALL
 from vstrong.losses import pixel_contrastive_loss
 from vstrong.models import ModelConfig, TraversabilityModel
-
-from .conftest import SMALL
 
 
 def test_config_defaults_are_the_papers():

@@ -251,6 +251,7 @@ FAST = MPPIConfig(num_samples=256, horizon=30)
 
 
 @pytest.mark.parametrize("vectorised", [True, False])
+@pytest.mark.slow
 def test_mppi_goes_around_a_lethal_block(vectorised):
     grid, costmap, block = _block_world(True)
     cfg = MPPIConfig(num_samples=256, horizon=30, vectorised_rollout=vectorised)
@@ -306,15 +307,4 @@ def test_cost_update_callable_is_used():
     np.testing.assert_array_equal(seen[3][1], roll.path[3])
 
 
-def test_planning_imports_no_perception_code():
-    import subprocess
-    import sys
-
-    code = (
-        "import sys, vstrong.planning, vstrong.costmap; "
-        "bad = [m for m in sys.modules if m.split('.')[:2] in (['vstrong', 'models'], "
-        "['vstrong', 'labels'], ['vstrong', 'training'], ['vstrong', 'inference'])]; "
-        "print(bad); sys.exit(1 if bad else 0)"
-    )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
-    assert out.returncode == 0, out.stdout + out.stderr
+# planning/'s import rules (its layer and "no perception code") are tests/test_architecture.py.

@@ -1,7 +1,10 @@
+import pytest
+
 from vstrong.cli.main import main
 from vstrong.logs import Log
 
 
+@pytest.mark.slow
 def test_synth_command_writes_a_log(tmp_path, capsys):
     out = tmp_path / "log"
     rc = main(
@@ -19,7 +22,7 @@ def test_synth_command_writes_a_log(tmp_path, capsys):
             "96",
             "--height",
             "72",
-            "--no-progress",
+            "--quiet",
         ]
     )
     assert rc == 0

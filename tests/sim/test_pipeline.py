@@ -5,12 +5,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tests.support.sim import SMALL, wheel_points_on_traversable
 from vstrong.geometry import wheel_contact_points
 from vstrong.logs import Log, validate
 from vstrong.sim import BUILTIN_BIOMES, SimConfig, numba_available, synthesize
 from vstrong.sim.classes import EGO, SKY
-
-from .conftest import SMALL, wheel_points_on_traversable
 
 
 def _digest(folder: Path) -> dict[str, str]:
@@ -22,6 +21,7 @@ def _digest(folder: Path) -> dict[str, str]:
 
 
 @pytest.mark.parametrize("biome", BUILTIN_BIOMES)
+@pytest.mark.slow
 def test_logs_validate(biome_logs, biome):
     report = validate(biome_logs[biome], deep=True)
     assert report.ok, report.error
@@ -32,6 +32,7 @@ def test_logs_validate(biome_logs, biome):
     assert (biome_logs[biome] / "preview.png").is_file()
 
 
+@pytest.mark.slow
 def test_same_seed_same_bytes_other_seed_other_world(tmp_path):
     cfg = dict(
         biome="desert",
@@ -58,6 +59,7 @@ def test_same_seed_same_bytes_other_seed_other_world(tmp_path):
 
 
 @pytest.mark.parametrize("biome", BUILTIN_BIOMES)
+@pytest.mark.slow
 def test_labels_agree_with_depth(biome_logs, biome):
     log = Log.open(biome_logs[biome])
     ego = log.ego_mask
@@ -71,6 +73,7 @@ def test_labels_agree_with_depth(biome_logs, biome):
 
 
 @pytest.mark.parametrize("biome", BUILTIN_BIOMES)
+@pytest.mark.slow
 def test_frames_mix_traversable_ground_and_obstacles(biome_logs, biome):
     log = Log.open(biome_logs[biome])
     mixed = 0
@@ -81,6 +84,7 @@ def test_frames_mix_traversable_ground_and_obstacles(biome_logs, biome):
 
 
 @pytest.mark.parametrize("biome", BUILTIN_BIOMES)
+@pytest.mark.slow
 def test_future_wheel_points_land_on_traversable_pixels(biome_logs, biome):
     on, n = wheel_points_on_traversable(Log.open(biome_logs[biome]))
     assert n > 1000
@@ -88,6 +92,7 @@ def test_future_wheel_points_land_on_traversable_pixels(biome_logs, biome):
 
 
 @pytest.mark.parametrize("biome", BUILTIN_BIOMES)
+@pytest.mark.slow
 def test_bev_marks_objects_and_path_avoids_them(biome_logs, biome_sims, biome):
     log = Log.open(biome_logs[biome])
     bev = log.bev_map
@@ -113,6 +118,7 @@ def test_bev_marks_objects_and_path_avoids_them(biome_logs, biome_sims, biome):
 
 
 @pytest.mark.skipif(not numba_available(), reason="numba missing")
+@pytest.mark.slow
 def test_numba_and_numpy_render_identical_frames(biome_sims):
     sim = biome_sims["forest-trail"]
     renderer = copy.copy(sim.renderer)
@@ -126,6 +132,7 @@ def test_numba_and_numpy_render_identical_frames(biome_sims):
         assert a.label.tobytes() == b.label.tobytes()
 
 
+@pytest.mark.slow
 def test_depth_noise_and_dropouts(tmp_path):
     cfg = dict(biome="grass-hills", seed=3, width=96, height=72, frames=2, preview_frames=0)
     clean = Log.open(synthesize(SimConfig(**cfg), tmp_path / "clean", progress=False))
@@ -166,6 +173,7 @@ def test_bad_config_is_a_clear_error(tmp_path, field, value, match):
     assert not (tmp_path / "x").exists()
 
 
+@pytest.mark.slow
 def test_existing_output_needs_overwrite(biome_logs):
     from vstrong.utils.errors import UserError
 
@@ -174,6 +182,7 @@ def test_existing_output_needs_overwrite(biome_logs):
     assert isinstance(e.value, UserError)
 
 
+@pytest.mark.slow
 def test_640x480_works(tmp_path):
     log = Log.open(
         synthesize(

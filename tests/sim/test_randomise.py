@@ -49,6 +49,7 @@ def test_same_seed_same_look_other_seed_other_look():
     assert camera_look(3, OFF) == CameraLook()
 
 
+@pytest.mark.slow
 def test_only_the_look_changes_geometry_and_labels_stay():
     on = _frame(SimConfig(**TINY, seed=2, randomisation=Randomisation(enabled=True)))
     off = _frame(SimConfig(**TINY, seed=2, randomisation=OFF))
@@ -85,6 +86,7 @@ def test_bare_foliage_moves_crowns_towards_brown_grey():
         assert (g1 - r1) < (g0 - r0)
 
 
+@pytest.mark.slow
 def test_puddles_mirror_the_sky_on_the_trail_only():
     dry = SimConfig(**TINY, seed=1, randomisation=OFF)
     wet_cfg = dataclasses.replace(NOTHING, puddles=1.0, puddle_cover=(0.6, 0.6))
@@ -101,6 +103,7 @@ def test_puddles_mirror_the_sky_on_the_trail_only():
     assert b[changed].mean() > a[changed].mean()
 
 
+@pytest.mark.slow
 def test_zero_amounts_render_the_spec_as_written():
     off = _frame(SimConfig(**TINY, seed=2, randomisation=OFF))
     zero = _frame(SimConfig(**TINY, seed=2, randomisation=NOTHING))
@@ -151,6 +154,7 @@ def test_bad_randomisation_is_a_clear_error(field, value, match):
     "field,value",
     [("overgrown", {"overgrown": 1.0}), ("two_track", {"two_track": 1.0})],
 )
+@pytest.mark.slow
 def test_grassy_trails_change_the_trail_look_not_its_class(field, value):
     dry = SimConfig(**TINY, seed=1, randomisation=OFF)
     grassy = SimConfig(**TINY, seed=1, randomisation=dataclasses.replace(NOTHING, **value))

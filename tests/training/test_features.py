@@ -9,11 +9,10 @@ from pathlib import Path
 import pytest
 import torch
 
+from tests.support.logs import write_small_log
 from vstrong.logs import Log
 from vstrong.models.encoders import create_encoder
 from vstrong.training.features import FeatureCache, encode_images, feature_key
-
-from ..logs.conftest import write_small_log
 
 NAME = "efficientnet-lite0"
 SIZE = (64, 48)

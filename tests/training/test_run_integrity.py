@@ -20,10 +20,10 @@ import torch
 from safetensors.torch import load_file
 from safetensors.torch import save as st_save
 
+from tests.support.training import small_config
 from vstrong.training import StopTraining, TrainConfig, train
+from vstrong.training.trainer import Trainer, stop_after
 from vstrong.utils.errors import UserError
-
-from .test_trainer import small_config
 
 
 @pytest.fixture(scope="module")
@@ -43,7 +43,9 @@ def two_epochs() -> TrainConfig:
 
 def interrupted(log: Path, run: Path, cfg: TrainConfig | None = None, at: int = 3) -> Path:
     with pytest.raises(StopTraining):
-        train(cfg or small_config(), [log], run, progress=False, stop_after=at)
+        trainer = Trainer(cfg or small_config(), [log], run, progress=False)
+        trainer.after_step = stop_after(at)
+        trainer.run()
     return run
 
 
@@ -134,6 +136,7 @@ def test_out_that_is_a_finished_run_or_empty_is_fine(log: Path, tmp_path: Path) 
 # --- resume checks: data, config ------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_resume_refuses_other_training_data(log: Path, tmp_path: Path) -> None:
     run = interrupted(log, tmp_path / "run")
     other = tmp_path / "other-log"
@@ -234,6 +237,7 @@ class Killed(BaseException):
     """The process dying mid-checkpoint (nothing catches a BaseException subclass)."""
 
 
+@pytest.mark.slow
 def test_kill_between_checkpoint_files_resumes_a_consistent_state(
     log: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:

@@ -9,9 +9,7 @@ import torch
 import torch.multiprocessing as mp
 from safetensors.torch import load_file
 
-from vstrong.labels import LabelConfig, SamplingConfig
-from vstrong.models.decoder import DecoderConfig
-from vstrong.models.model import ModelConfig
+from tests.support.training import small_config
 from vstrong.training import (
     StopTraining,
     TrainConfig,
@@ -20,24 +18,14 @@ from vstrong.training import (
     load_run_config,
     train,
 )
-from vstrong.training.trainer import batches, epoch_order
+from vstrong.training.trainer import Trainer, batches, epoch_order, stop_after
 
 
-def small_config(**kw) -> TrainConfig:
-    labels = LabelConfig(
-        sampling=SamplingConfig(
-            traj_positives=32, traj_negatives=64, mask_positives=32, mask_negatives=64
-        )
-    )
-    cfg = TrainConfig(
-        model=ModelConfig(
-            input_width=128, input_height=96, decoder=DecoderConfig(dim=16, hidden=32)
-        ),
-        labels=labels,
-        checkpoint_every=3,
-        **kw,
-    )
-    return cfg
+def interrupted(cfg: TrainConfig, log, run, steps: int) -> None:
+    """Train into ``run`` until the :func:`stop_after` hook interrupts it after ``steps``."""
+    trainer = Trainer(cfg, [log], run, progress=False)
+    trainer.after_step = stop_after(steps)
+    trainer.run()
 
 
 def weights(run):
@@ -89,6 +77,7 @@ def test_train_writes_run_and_learns(cached_log, tmp_path):
     assert abs(float(w["z"].norm()) - 1.0) < 1e-5
 
 
+@pytest.mark.slow
 def test_resume_equals_uninterrupted(cached_log, tmp_path):
     cfg = small_config()
     cfg.optim.epochs = 2
@@ -96,7 +85,7 @@ def test_resume_equals_uninterrupted(cached_log, tmp_path):
     train(cfg, [cached_log], full, progress=False)
     part = tmp_path / "part"
     with pytest.raises(StopTraining):
-        train(cfg, [cached_log], part, progress=False, stop_after=4)
+        interrupted(cfg, cached_log, part, 4)
     assert not (part / "model.safetensors").exists()
     resumed = train(cfg, [cached_log], part, progress=False)
     assert resumed.resumed_from == 4
@@ -111,7 +100,7 @@ def test_resume_equals_uninterrupted(cached_log, tmp_path):
 def test_resume_refuses_other_config(cached_log, tmp_path):
     run = tmp_path / "run"
     with pytest.raises(StopTraining):
-        train(small_config(), [cached_log], run, progress=False, stop_after=3)
+        interrupted(small_config(), cached_log, run, 3)
     other = small_config()
     other.loss.mask_weight = 0.5
     with pytest.raises(ValueError, match="different config"):
@@ -171,6 +160,7 @@ def _ddp_worker(rank, world, port, log, run, cfg_dict):
             dist.destroy_process_group()
 
 
+@pytest.mark.slow
 def test_ddp_two_gloo_processes_equal_one_process(cached_log, tmp_path):
     cfg = small_config()
     single = tmp_path / "single"
@@ -192,6 +182,7 @@ def test_ddp_two_gloo_processes_equal_one_process(cached_log, tmp_path):
         torch.testing.assert_close(a[k], b[k], rtol=1e-5, atol=1e-5, msg=k)
 
 
+@pytest.mark.slow
 def test_update_z_alpha_override_and_warmup_config(cached_log, tmp_path):
     from vstrong.models.model import TraversabilityModel
 
@@ -217,6 +208,7 @@ def test_update_z_alpha_override_and_warmup_config(cached_log, tmp_path):
     assert abs(float(weights(tmp_path / "warm")["z"].norm()) - 1) < 1e-5
 
 
+@pytest.mark.slow
 def test_adapt_reinitialises_z_unless_kept(cached_log, tmp_path):
     base = tmp_path / "base"
     train(small_config(), [cached_log], base, progress=False)
@@ -457,3 +449,48 @@ def _metadata(run):
 
     with safe_open(str(run / "model.safetensors"), framework="pt") as f:
         return f.metadata()
+
+
+def test_step_stats_reduce_every_field_in_one_collective():
+    from vstrong.training.trainer import FrameLoss, StepStats
+
+    class Twice:
+        """A fake two-rank group whose other rank holds the same numbers."""
+
+        calls = 0
+
+        def all_reduce_sum(self, t):
+            Twice.calls += 1
+            return t.mul_(2)
+
+    f = torch.nn.functional.normalize(torch.tensor([[1.0, 0.0], [1.0, 1.0], [0.0, 1.0]]), dim=1)
+    frames = [
+        FrameLoss(torch.tensor(1.0), torch.tensor(0.5), None, f[:2]),
+        FrameLoss(torch.tensor(3.0), torch.tensor(1.5), torch.tensor(2.0), f[2:]),
+    ]
+    stats = StepStats.of(torch.tensor(2.0), frames, 2).all_reduced(Twice())
+    assert Twice.calls == 1
+    torch.testing.assert_close(stats.positive_sum, 2 * f.sum(0))
+    assert float(stats.positive_count) == 6 and float(stats.loss) == 4.0
+    assert float(stats.loss_traj) == 2.0  # twice the mean of 0.5 and 1.5
+    torch.testing.assert_close(stats.positive_mean(), f.sum(0) / 3)
+    assert bool(stats.finite())
+
+
+def test_frame_loss_weighs_its_terms_as_the_paper():
+    from vstrong.training.data import Sample
+    from vstrong.training.trainer import frame_loss
+
+    torch.manual_seed(0)
+    dense = torch.nn.functional.normalize(torch.randn(1, 16, 12, 16), dim=1)
+    uv = torch.rand(24, 2) * torch.tensor([127.0, 95.0])
+    with_mask = Sample(None, 0, uv[:8], uv[8:16], uv[16:20], uv[20:])  # type: ignore[arg-type]
+    fl = frame_loss(dense, with_mask, 128, 96, 0.05, 0.3)
+    assert fl.mask is not None
+    torch.testing.assert_close(fl.total, 0.7 * fl.traj + 0.3 * fl.mask)
+    # no accepted mask: the mask term is absent, the trajectory term keeps its (1 - w)
+    none = torch.zeros(0, 2)
+    no_mask = Sample(None, 0, uv[:8], uv[8:16], none, none)  # type: ignore[arg-type]
+    fl = frame_loss(dense, no_mask, 128, 96, 0.05, 0.3)
+    assert fl.mask is None
+    torch.testing.assert_close(fl.total, 0.7 * fl.traj)

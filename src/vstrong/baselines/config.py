@@ -7,6 +7,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import os
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -15,8 +16,8 @@ import yaml
 
 from vstrong.labels import LabelConfig
 from vstrong.models.model import ModelConfig
-from vstrong.training.config import OptimConfig, TrainConfig, build_dataclass
-from vstrong.utils.config import ConfigFieldError
+from vstrong.training.config import OptimConfig, TrainConfig
+from vstrong.utils.config import ConfigFieldError, from_plain
 from vstrong.utils.plain import to_plain
 
 SchmidInput = Literal["pixels", "features"]
@@ -148,6 +149,8 @@ class BaselineConfig:
     """Label and feature cache root (default: inside each log folder), as TrainConfig."""
     max_frames: int | None = None
     """At most this many labelled frames per log, evenly spaced (None: all)."""
+    checkpoint_every: int = 200
+    """Steps between resumable checkpoints (the final one is always written)."""
     schmid: SchmidConfig = field(default_factory=SchmidConfig)
     seo: SeoConfig = field(default_factory=SeoConfig)
 
@@ -164,8 +167,23 @@ class BaselineConfig:
             device=config.device,
             cache_dir=config.cache_dir,
             max_frames=config.max_frames,
+            checkpoint_every=config.checkpoint_every,
             schmid=schmid if schmid is not None else SchmidConfig(),
             seo=seo if seo is not None else SeoConfig(),
+        )
+
+    def shared_train_config(self) -> TrainConfig:
+        """The parts shared with V-STRONG as a ``TrainConfig`` (its other fields at their
+        defaults), so the same checks (``check_can_train``) refuse the same values."""
+        return TrainConfig(
+            model=copy.deepcopy(self.model),
+            labels=copy.deepcopy(self.labels),
+            optim=copy.deepcopy(self.optim),
+            seed=self.seed,
+            device=self.device,
+            cache_dir=self.cache_dir,
+            max_frames=self.max_frames,
+            checkpoint_every=self.checkpoint_every,
         )
 
     def to_dict(self) -> dict[str, Any]:
@@ -181,4 +199,35 @@ class BaselineConfig:
     ) -> BaselineConfig:
         """Inverse of :meth:`to_dict`, strict: unknown keys and wrongly typed or impossible
         values raise ``ConfigError`` naming ``source`` and the dotted key."""
-        return build_dataclass(cls, data, source=source)
+        return from_plain(cls, data, source=source)
+
+
+BASELINE_SETTINGS = ("schmid", "seo")
+"""The per-method fields of :class:`BaselineConfig`."""
+
+
+def method_config_class(method: str) -> type:
+    """:class:`BaselineConfig` with only ``method``'s own settings (the other baselines'
+    dropped): what ``vstrong train METHOD`` offers as ``--config.*`` flags, so no flag of
+    another method is accepted and ignored. :func:`to_baseline_config` turns an instance
+    into the stored :class:`BaselineConfig`."""
+    if method not in BASELINE_SETTINGS:
+        raise ValueError(f"{method!r} is not a baseline (one of {', '.join(BASELINE_SETTINGS)})")
+    hints = typing.get_type_hints(BaselineConfig)
+    fields = []
+    for f in dataclasses.fields(BaselineConfig):
+        if f.name in BASELINE_SETTINGS and f.name != method:
+            continue
+        default = (
+            dataclasses.field(default_factory=f.default_factory)
+            if f.default_factory is not dataclasses.MISSING
+            else dataclasses.field(default=f.default)
+        )
+        fields.append((f.name, hints[f.name], default))
+    return dataclasses.make_dataclass(f"{method.capitalize()}RunConfig", fields)
+
+
+def to_baseline_config(config: object) -> BaselineConfig:
+    """The :class:`BaselineConfig` of an instance of :func:`method_config_class` (the
+    other baselines' settings at their defaults)."""
+    return BaselineConfig(**{f.name: getattr(config, f.name) for f in dataclasses.fields(config)})  # type: ignore[arg-type]

@@ -41,6 +41,8 @@ class BaselineData:
     masks: list[Tensor] = field(default_factory=list)
     skipped: dict[str, int] = field(default_factory=dict)
     logs: list[Log] = field(default_factory=list)
+    prepared: list[PreparedLog] = field(default_factory=list)
+    """Per log, what was prepared (its samples; recorded in a resumable state)."""
 
 
 def load_baseline_data(
@@ -80,7 +82,9 @@ def load_baseline_data(
         )
         for log in opened
     ]
-    data = BaselineData(samples=[s for p in prepared for s in p.samples], logs=opened)
+    data = BaselineData(
+        samples=[s for p in prepared for s in p.samples], logs=opened, prepared=prepared
+    )
     for p in prepared:
         for k, v in p.skipped.items():
             data.skipped[k] = data.skipped.get(k, 0) + v
@@ -105,14 +109,6 @@ def load_baseline_data(
             img = resize_images([s.cache.log.load_image(s.position)], (w, h))[0]
             data.images.append(torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1))
     return data
-
-
-def normalise_uint8(images: Tensor, mean: Sequence[float], std: Sequence[float]) -> Tensor:
-    """``(B, 3, H, W)`` uint8 (or float in [0, 1]) → float normalised with mean / std."""
-    x = images.float() / 255.0 if images.dtype == torch.uint8 else images.float()
-    m = torch.tensor(mean, dtype=x.dtype, device=x.device).view(1, 3, 1, 1)
-    s = torch.tensor(std, dtype=x.dtype, device=x.device).view(1, 3, 1, 1)
-    return (x - m) / s
 
 
 def stack_features(samples: Sequence[Sample], device: str) -> list[Tensor]:

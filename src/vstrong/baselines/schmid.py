@@ -9,6 +9,8 @@ trajectory pixels): ``cost = 1 - 2**(-e / e_q)`` in [0, 1), ``score = 1 - 2 cost
 
 from __future__ import annotations
 
+from typing import ClassVar
+
 import torch
 import torch.nn.functional as F  # noqa: N812 - the usual torch idiom
 from torch import Tensor, nn
@@ -100,6 +102,8 @@ class SchmidModel(nn.Module):
     ``feat_std`` (C,) for the features variant (ones / zeros for pixels).
     """
 
+    method: ClassVar[str] = "schmid"
+    """The method's registry name (recorded in its checkpoints)."""
     error_scale: Tensor
     feat_mean: Tensor
     feat_std: Tensor
@@ -154,15 +158,17 @@ class SchmidModel(nn.Module):
         over channels (the training loss is its masked mean)."""
         return (self.ae(target) - target).pow(2).mean(1)
 
-    def error_map(self, target: Tensor, size: tuple[int, int]) -> Tensor:
-        """Test-time error at the model input size ``(H, W)``: the raw error box-filtered
-        (pixels) or bilinearly upsampled from the feature grid (features)."""
+    def error_map(self, target: Tensor, image_size: tuple[int, int]) -> Tensor:
+        """``(B, H, W)`` test-time error at ``image_size`` = ``(W, H)`` (the model input
+        size, the project's convention): the raw error box-filtered (pixels) or bilinearly
+        upsampled from the feature grid (features)."""
         e = self.raw_error(target)[:, None]
         k = self.config.error_window
         if self.config.input == "pixels" and k > 1:
             e = F.avg_pool2d(e, k, stride=1, padding=k // 2, count_include_pad=False)
-        if tuple(e.shape[-2:]) != tuple(size):
-            e = F.interpolate(e, size=size, mode="bilinear", align_corners=False)
+        w, h = image_size
+        if tuple(e.shape[-2:]) != (h, w):
+            e = F.interpolate(e, size=(h, w), mode="bilinear", align_corners=False)
         return e[:, 0]
 
     def score_from_error(self, e: Tensor) -> Tensor:
@@ -173,7 +179,8 @@ class SchmidModel(nn.Module):
     def forward(self, x: Tensor) -> Tensor:
         """``(B, 3, H, W)`` normalised image → ``(B, H, W)`` score. No side effects."""
         x = x.contiguous()
-        return self.score_from_error(self.error_map(self.target(x), tuple(x.shape[-2:])))
+        size = (x.shape[-1], x.shape[-2])
+        return self.score_from_error(self.error_map(self.target(x), size))
 
     def trainable_state_dict(self) -> dict[str, Tensor]:
         """Everything but the frozen encoder (rebuilt from its own weights on load)."""

@@ -10,6 +10,8 @@ the PU decision itself) and ``score = 2 sigmoid(g) - 1 = tanh(g / 2)`` in (-1, 1
 
 from __future__ import annotations
 
+from typing import ClassVar
+
 import torch
 import torch.nn.functional as F  # noqa: N812 - the usual torch idiom
 from torch import Tensor, nn
@@ -49,6 +51,9 @@ class SeoModel(nn.Module):
     (the PU classifier on the flow's per-dimension log-likelihood) and ``contrastive_head``
     (SimCLR's MLP projection head, used only in training but kept in the checkpoint).
     """
+
+    method: ClassVar[str] = "seo"
+    """The method's registry name (recorded in its checkpoints)."""
 
     def __init__(
         self, model_config: ModelConfig, config: SeoConfig, encoder: Encoder | None = None

@@ -1,65 +1,61 @@
-"""Training loops of the baselines and :func:`train_method`, which trains any method.
+"""Training of the baselines on the V-STRONG :class:`~vstrong.training.trainer.Trainer`.
 
-Both loops read the same label cache and feature cache as V-STRONG (via
-``vstrong.training.data.prepare_log``) and write the same run-folder layout:
+A baseline run reads the same label cache and feature cache as V-STRONG (via
+``vstrong.training.data.prepare_log``) and gets the Trainer's run folder: the lock,
 ``model.safetensors`` + ``model.yaml`` (with ``method``), ``config.yaml`` (the
-BaselineConfig), ``metrics.jsonl`` (one line per step) and ``train_summary.json``.
-Single process; no resumable state (a baseline run takes minutes: rerun it).
+BaselineConfig), ``metrics.jsonl`` (one line per step), ``train_summary.json`` and a
+resumable ``state/`` (optimiser and the steps' random generators included, so a resumed
+run equals an uninterrupted one). Single process.
 """
 
 from __future__ import annotations
 
-import json
-import time
+import dataclasses
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
 import torch.nn.functional as F  # noqa: N812 - the usual torch idiom
-from tqdm import tqdm
 
 from vstrong.baselines.augment import augment_view
-from vstrong.baselines.checkpoint import check_method, save_baseline
-from vstrong.baselines.config import BaselineConfig, SchmidConfig, SeoConfig
-from vstrong.baselines.data import (
-    BaselineData,
-    load_baseline_data,
-    normalise_uint8,
-    stack_features,
-)
+from vstrong.baselines.config import BaselineConfig
+from vstrong.baselines.data import BaselineData, load_baseline_data, stack_features
 from vstrong.baselines.losses import nnpu_risk, nt_xent
 from vstrong.baselines.schmid import SchmidModel, fuse_scales
 from vstrong.baselines.seo import SeoModel, sample_raw
 from vstrong.logs import Log
-from vstrong.training.config import TrainConfig, check_can_train
-from vstrong.training.runfolder import claim_run_folder
-from vstrong.training.trainer import TrainResult, batches, epoch_order
-from vstrong.training.trainer import train as train_vstrong
-from vstrong.utils.atomic import atomic_write_text
+from vstrong.models.checkpoint import write_checkpoint
+from vstrong.models.encoders import normalise_images
+from vstrong.training.config import check_can_train
+from vstrong.training.distributed import DistContext
+from vstrong.training.errors import NoTrainingDataError
+from vstrong.training.trainer import Trainer, TrainResult, plan_steps
+from vstrong.utils.plain import to_plain
+
+BaselineModel = SchmidModel | SeoModel
 
 
-def train_method(
-    method: str,
-    config: TrainConfig,
-    logs: Sequence[str | Path | Log],
-    out: Path,
-    progress: bool = True,
-    schmid: SchmidConfig | None = None,
-    seo: SeoConfig | None = None,
-) -> TrainResult:
-    """Train ``method`` (one of ``METHODS``) on ``logs`` into the run folder ``out``.
+def save_baseline(
+    model: BaselineModel, folder: Path, config: dict[str, object] | None = None
+) -> None:
+    """Write a baseline model's checkpoint (the one format of every method:
+    :func:`vstrong.models.checkpoint.write_checkpoint`).
 
-    ``"vstrong"`` is :func:`vstrong.training.train` with ``config``; the baselines take
-    ``config``'s model input, labels, optimiser (lr, weight decay, batch size), seed,
-    device, caches and max_frames, plus their own settings (defaults when None).
+    Args:
+        model: a :class:`SchmidModel` or :class:`SeoModel`.
+        folder: created if missing; other files are left alone.
+        config: optional plain-data run config stored under ``config:``.
     """
-    check_method(method)
-    if method == "vstrong":
-        return train_vstrong(config, logs, out, progress=progress)
-    check_can_train(config)
-    bc = BaselineConfig.from_train_config(config, schmid=schmid, seo=seo)
-    return train_baseline(method, bc, logs, out, progress=progress)
+    write_checkpoint(
+        Path(folder),
+        model.method,
+        model.model_config,
+        model.trainable_state_dict(),
+        settings=to_plain(dataclasses.asdict(model.config)),
+        config=config,
+    )
 
 
 def train_baseline(
@@ -68,104 +64,131 @@ def train_baseline(
     logs: Sequence[str | Path | Log],
     out: Path,
     progress: bool = True,
+    resume: bool = True,
 ) -> TrainResult:
     """Train the baseline ``"schmid"`` or ``"seo"`` from a :class:`BaselineConfig`.
 
-    As for V-STRONG, the run folder is locked for the whole run and refused if it holds
-    files a run does not write (:mod:`vstrong.training.runfolder`).
+    As for V-STRONG, the run folder is locked for the whole run, refused if it holds
+    files a run does not write (:mod:`vstrong.training.runfolder`), and an interrupted
+    run continues from ``out/state`` (``resume=False`` starts over).
     """
-    with claim_run_folder(Path(out)):
-        return _train_baseline(method, config, logs, out, progress)
-
-
-def _train_baseline(
-    method: str,
-    config: BaselineConfig,
-    logs: Sequence[str | Path | Log],
-    out: Path,
-    progress: bool = True,
-) -> TrainResult:
-    if method not in ("schmid", "seo"):
-        check_method(method)
-        raise ValueError(f"{method!r} is not a baseline; use train_method")
-    t0 = time.perf_counter()
-    out = Path(out)
-    torch.manual_seed(config.seed)
-    model: SchmidModel | SeoModel
-    if method == "schmid":
-        model = SchmidModel(config.model, config.schmid)
-        pixels = config.schmid.input == "pixels"
-        data = load_baseline_data(
-            logs, config, model.encoder, with_images=pixels, with_masks=True, progress=progress
-        )
-        step_fn, epochs = _schmid_steps(model, data, config), config.schmid.epochs
-    else:
-        model = SeoModel(config.model, config.seo)
-        # images only feed the contrastive term's augmented views
-        data = load_baseline_data(
-            logs,
-            config,
-            model.encoder,
-            with_images=config.seo.contrastive_weight > 0,
-            with_masks=False,
-            progress=progress,
-        )
-        step_fn, epochs = _seo_steps(model, data, config), config.seo.epochs
-    model = model.to(config.device)
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out / "config.yaml", config.to_yaml())
-
-    plan = [
-        b
-        for e in range(epochs)
-        for b in batches(epoch_order(len(data.samples), config.seed, e), config.optim.batch_size, 1)
-    ]
-    lines: list[str] = []
-    last = float("nan")
-    model.train()
-    for step, batch in enumerate(
-        tqdm(plan, desc=f"train {method}", unit="step", disable=not progress)
-    ):
-        record = step_fn(step, batch)
-        last = record["loss"]
-        lines.append(
-            json.dumps(
-                {
-                    "step": step + 1,
-                    **{k: round(v, 6) for k, v in record.items()},
-                    "frames": len(batch),
-                }
-            )
-        )
-    model.eval()
-    calib: dict[str, float] = {}
-    if isinstance(model, SchmidModel):
-        calib = calibrate_schmid(model, data, config)
-    atomic_write_text(out / "metrics.jsonl", "".join(line + "\n" for line in lines))
-    save_baseline(model, out, config.to_dict())
-    result = TrainResult(
-        out, len(plan), len(data.samples), data.skipped, last, 0, time.perf_counter() - t0
-    )
-    summary = {
-        "method": method,
-        "steps": len(plan),
-        "frames": len(data.samples),
-        "skipped": data.skipped,
-        "final_loss": last,
-        "resumed_from": 0,
-        "seconds": round(result.seconds, 2),
-        "logs": [str(lg.root) for lg in data.logs],
-        "world_size": 1,
-        **calib,
-    }
-    atomic_write_text(out / "train_summary.json", json.dumps(summary, indent=2))
-    return result
+    return BaselineTrainer(method, config, logs, out, resume=resume, progress=progress).run()
 
 
 StepFn = Callable[[int, list[int]], dict[str, float]]
 
 
-def _schmid_steps(model: SchmidModel, data: BaselineData, config: BaselineConfig) -> StepFn:
+@dataclass
+class Recipe:
+    """How a baseline takes one step: its optimiser, the step, the random generators the
+    step draws from (saved in the resumable state), and what runs on the trained model
+    before it is saved (returning extra ``train_summary.json`` entries)."""
+
+    optimizer: torch.optim.Optimizer
+    step: StepFn
+    generators: dict[str, torch.Generator] = field(default_factory=dict)
+    finish: Callable[[], dict[str, float]] = dict
+
+
+class BaselineTrainer(Trainer):
+    """The Trainer with a baseline's model, data and step (see :class:`Trainer`)."""
+
+    def __init__(
+        self,
+        method: str,
+        config: BaselineConfig,
+        logs: Sequence[str | Path | Log],
+        out: str | Path,
+        resume: bool = True,
+        progress: bool = True,
+    ) -> None:
+        if method not in _BASELINES:
+            raise ValueError(f"{method!r} is not a baseline (one of {', '.join(_BASELINES)})")
+        super().__init__(config, logs, out, resume=resume, progress=progress)  # type: ignore[arg-type]
+        self.bconfig = config
+        self.method = method
+        self.desc = f"train {method}"
+
+    @property
+    def checkpoint_every(self) -> int:
+        return self.bconfig.checkpoint_every
+
+    def config_text(self) -> str:
+        return self.bconfig.to_yaml()
+
+    def check(self) -> DistContext:
+        check_can_train(self.bconfig.shared_train_config())
+        if not self.logs:
+            raise NoTrainingDataError("training needs at least one log (--log LOG [LOG ...])")
+        return DistContext()
+
+    def setup(self) -> None:
+        config = self.bconfig
+        torch.manual_seed(config.seed)
+        model, data, recipe, epochs = _BASELINES[self.method](config, self.logs, self.progress)
+        self.model = model.to(config.device)
+        self.recipe = recipe
+        self.optimizer, self.generators = recipe.optimizer, recipe.generators
+        self.prepared, self.skipped = data.prepared, dict(data.skipped)
+        self.frame_count = len(data.samples)
+        bs = config.optim.batch_size
+        self.plan = plan_steps(len(data.samples), config.seed, epochs, bs, 1)
+
+    def step(self, step: int) -> dict[str, object]:
+        _, batch = self.plan[step]
+        record = self.recipe.step(step, batch)
+        self.last_loss = record["loss"]
+        return {
+            "step": step + 1,
+            **{k: round(v, 6) for k, v in record.items()},
+            "frames": len(batch),
+        }
+
+    def train_mode(self, on: bool) -> None:
+        assert self.model is not None
+        self.model.train(on)
+
+    def save_model(self, folder: Path) -> None:
+        assert isinstance(self.model, SchmidModel | SeoModel)
+        save_baseline(self.model, folder, self.bconfig.to_dict())
+
+    def finish(self) -> dict[str, object]:
+        return dict(self.recipe.finish())
+
+    def summary_head(self) -> dict[str, object]:
+        return {"method": self.method}
+
+
+Built = tuple[BaselineModel, BaselineData, Recipe, int]
+"""A baseline's model, training data, step recipe and number of epochs."""
+
+
+Logs = Sequence[str | Path | Log]
+
+
+def _build_schmid(config: BaselineConfig, logs: Logs, progress: bool) -> Built:
+    model = SchmidModel(config.model, config.schmid)
+    pixels = config.schmid.input == "pixels"
+    data = load_baseline_data(
+        logs, config, model.encoder, with_images=pixels, with_masks=True, progress=progress
+    )
+    recipe = _schmid_steps(model, data, config)
+    # the error scale is calibrated on the trained model (eval mode), before it is saved
+    recipe.finish = lambda: calibrate_schmid(model, data, config)
+    return model, data, recipe, config.schmid.epochs
+
+
+def _build_seo(config: BaselineConfig, logs: Logs, progress: bool) -> Built:
+    model = SeoModel(config.model, config.seo)
+    # images only feed the contrastive term's augmented views
+    with_images = config.seo.contrastive_weight > 0
+    data = load_baseline_data(
+        logs, config, model.encoder, with_images=with_images, with_masks=False, progress=progress
+    )
+    return model, data, _seo_steps(model, data, config), config.seo.epochs
+
+
+def _schmid_steps(model: SchmidModel, data: BaselineData, config: BaselineConfig) -> Recipe:
     """The Schmid step: masked mean squared reconstruction error over trajectory pixels."""
     sc, dev = config.schmid, config.device
     meta = model.encoder.meta
@@ -178,7 +201,7 @@ def _schmid_steps(model: SchmidModel, data: BaselineData, config: BaselineConfig
     def step(_: int, batch: list[int]) -> dict[str, float]:
         masks = torch.stack([data.masks[i] for i in batch]).float().to(dev)[:, None]
         if sc.input == "pixels":
-            target = normalise_uint8(
+            target = normalise_images(
                 torch.stack([data.images[i] for i in batch]).to(dev), meta.mean, meta.std
             )
         else:
@@ -198,7 +221,7 @@ def _schmid_steps(model: SchmidModel, data: BaselineData, config: BaselineConfig
         opt.step()
         return {"loss": float(loss.detach())}
 
-    return step
+    return Recipe(opt, step, {"flip": g})
 
 
 @torch.no_grad()
@@ -227,13 +250,12 @@ def calibrate_schmid(
     dev, sc, meta = config.device, config.schmid, model.encoder.meta
     g = np.random.default_rng(config.seed)
     errs: list[np.ndarray] = []
-    w, h = model.input_size
     for i, s in enumerate(data.samples):
         if sc.input == "pixels":
-            target = normalise_uint8(data.images[i][None].to(dev), meta.mean, meta.std)
+            target = normalise_images(data.images[i][None].to(dev), meta.mean, meta.std)
         else:
             target = model.target(features=stack_features([s], dev))
-        e = model.error_map(target, (h, w))[0].cpu().numpy()[data.masks[i].numpy()]
+        e = model.error_map(target, model.input_size)[0].cpu().numpy()[data.masks[i].numpy()]
         if e.size > 4096:
             e = g.choice(e, 4096, replace=False)
         errs.append(e)
@@ -243,7 +265,7 @@ def calibrate_schmid(
     return {"error_scale": q, "error_median": float(np.median(allerr))}
 
 
-def _seo_steps(model: SeoModel, data: BaselineData, config: BaselineConfig) -> StepFn:
+def _seo_steps(model: SeoModel, data: BaselineData, config: BaselineConfig) -> Recipe:
     """The Seo step: flow NLL of positives (features detached) + nnPU risk on the PU
     classifier of the flow's log-likelihood + SimCLR NT-Xent on augmented images."""
     sc, dev = config.seo, config.device
@@ -290,7 +312,7 @@ def _seo_steps(model: SeoModel, data: BaselineData, config: BaselineConfig) -> S
             imgs = [data.images[i].float() / 255.0 for i in ids]
             views = [augment_view(im, crop, sc.crop_scale, sc.jitter, g) for im in imgs]
             views += [augment_view(im, crop, sc.crop_scale, sc.jitter, g) for im in imgs]
-            x = normalise_uint8(torch.stack(views).to(dev), meta.mean, meta.std)
+            x = normalise_images(torch.stack(views).to(dev), meta.mean, meta.std)
             with torch.no_grad():
                 feats = model.encoder(x)
             con = nt_xent(model.embed(feats), sc.contrastive_tau)
@@ -307,4 +329,11 @@ def _seo_steps(model: SeoModel, data: BaselineData, config: BaselineConfig) -> S
             "ll_unl": float(ll_unl.detach().mean()),
         }
 
-    return step
+    return Recipe(opt, step, {"augment": g})
+
+
+_BASELINES: dict[str, Callable[[BaselineConfig, Logs, bool], Built]] = {
+    "schmid": _build_schmid,
+    "seo": _build_seo,
+}
+"""Model, data and step of each baseline."""

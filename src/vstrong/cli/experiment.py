@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from vstrong.experiments import PaperConfig, run_paper
+from vstrong.experiments.online import OnlineExperimentConfig
 from vstrong.experiments.real import RealConfig, run_real
 
 
@@ -20,16 +21,49 @@ def paper(
     (in-domain vs zero-shot vs few-shot from forest-trail), Table IV (mask ablation) and the
     spread of V-STRONG's AUROC over training seeds, written as tables.md, tables.json and
     index.html (linking every evaluation report) into --out. About 35 minutes on 2 cores;
-    --quick takes a few minutes. Interrupted runs resume from what is cached in --out.
+    --quick takes a few minutes. Interrupted runs resume from what is cached in --out; a
+    stage whose settings changed (a --quick run followed by a full one) is recomputed.
 
     Args:
         out: output folder.
-        quick: small logs and few planning runs (a few minutes).
-        config: sizes of the experiment (ignored where --quick sets them).
+        quick: small logs and few planning runs (a few minutes): sets
+            --config.train-frames 40, --config.test-frames 20, --config.planning-runs 3 and
+            --config.seeds 0, overriding those four; every other --config field is used.
+        config: sizes of the experiment.
         quiet: no progress output.
     """
-    cfg = PaperConfig.quick() if quick else config
+    cfg = PaperConfig.quick(config) if quick else config
     result = run_paper(out, cfg, progress=not quiet)
+    print((out / "tables.md").read_text())
+    print(f"tables: {out / 'tables.md'}  page: {out / 'index.html'}  ({result['seconds']:.0f} s)")
+    return 0
+
+
+def online(
+    out: Path,
+    quick: bool = False,
+    config: OnlineExperimentConfig = OnlineExperimentConfig(),  # noqa: B008 - tyro flags
+    quiet: bool = False,
+) -> int:
+    """Learn online on synthetic drives: held-out AUROC against seconds of driving.
+
+    Curves for the forest-trail model driving desert and grass-hills and for a model from
+    nothing driving forest-trail, each scored every --config.score-every-s seconds on a
+    held-out world of the same biome, beside the offline zero-shot, few-shot and in-domain
+    numbers; tables.md, tables.json and index.html (with the plot) in --out. The default
+    run drives in real time (about 15 minutes on a quiet 2-core machine, docs/online.md);
+    --quick processes every frame of tiny drives in well under a minute.
+
+    Args:
+        out: output folder.
+        quick: tiny images and drives, every frame processed (for tests).
+        config: sizes of the experiment.
+        quiet: no progress output.
+    """
+    from vstrong.experiments.online import run_online
+
+    cfg = OnlineExperimentConfig.quick(config) if quick else config
+    result = run_online(out, cfg, progress=not quiet)
     print((out / "tables.md").read_text())
     print(f"tables: {out / 'tables.md'}  page: {out / 'index.html'}  ({result['seconds']:.0f} s)")
     return 0
@@ -53,7 +87,7 @@ def real(
     OUT. About 4 minutes per frame on 2 cores; reruns reuse the trained models.
 
     Args:
-        data: folder holding the frame folders (e.g. ../shared/data).
+        data: folder holding the frame folders.
         out: output folder.
         config: frames, import size, horizon, epochs, mask weights, extra checkpoints.
         quiet: no progress output.

@@ -3,11 +3,12 @@ logs."""
 
 from __future__ import annotations
 
+import importlib
 import sys
 import warnings
 from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 import tyro
 
@@ -37,6 +38,30 @@ def _run(importer: Callable[[], Path]) -> int:
     for key, value in report.summary.items():
         print(f"  {key:<15}{value}")
     return 0
+
+
+# command -> (module, config dataclass, import function). Every flag of an import command
+# but OUT and --quiet is the config field of the same name (or of the name in _RENAMED).
+_IMPORTERS = {
+    "rellis3d": ("vstrong.logs.rellis3d", "Rellis3DConfig", "import_rellis3d"),
+    "rosbag": ("vstrong.logs.rosbag", "RosbagImportConfig", "import_rosbag"),
+    "folder": ("vstrong.logs.folder", "FolderImportConfig", "import_folder"),
+}
+_RENAMED = {"rellis3d": {"ontology": "ontology_yaml"}}
+
+
+def _import(command: str, flags: dict[str, Any]) -> int:
+    """Build the importer's config from the command's flags and import into ``out``
+    (progress unless ``quiet``); the module is imported only now so that ``--help`` of
+    another command does not load it."""
+    module_name, config_name, function_name = _IMPORTERS[command]
+    module = importlib.import_module(module_name)
+    fields = dict(flags)
+    out, quiet = fields.pop("out"), fields.pop("quiet")
+    renamed = _RENAMED.get(command, {})
+    config = getattr(module, config_name)(**{renamed.get(k, k): v for k, v in fields.items()})
+    importer = getattr(module, function_name)
+    return _run(lambda: importer(config, out, progress=not quiet))
 
 
 def rellis3d(
@@ -75,22 +100,7 @@ def rellis3d(
         overwrite: replace an existing log at OUT.
         quiet: no progress bar.
     """
-    from vstrong.logs.rellis3d import Rellis3DConfig, import_rellis3d
-
-    cfg = Rellis3DConfig(
-        root=root,
-        sequence=sequence,
-        split=split,
-        ontology_yaml=ontology,
-        max_frames=max_frames,
-        image_mode=image_mode,
-        resize=resize,
-        fill_radius_px=fill_radius_px,
-        lidar_height=lidar_height,
-        sync_tolerance=sync_tolerance,
-        overwrite=overwrite,
-    )
-    return _run(lambda: import_rellis3d(cfg, out, progress=not quiet))
+    return _import("rellis3d", locals())
 
 
 def rosbag(
@@ -134,24 +144,7 @@ def rosbag(
         overwrite: replace an existing log at OUT.
         quiet: no progress bar.
     """
-    from vstrong.logs.rosbag import RosbagImportConfig, import_rosbag
-
-    cfg = RosbagImportConfig(
-        bag=bag,
-        image_topic=image_topic,
-        camera_info_topic=camera_info_topic,
-        pose_source=pose_source,
-        depth_topic=depth_topic,
-        camera_frame=camera_frame,
-        camera_frame_convention=camera_frame_convention,
-        vehicle_frame=vehicle_frame,
-        sync_tolerance=sync_tolerance,
-        max_pose_gap=max_pose_gap,
-        max_frames=max_frames,
-        image_format=image_format,
-        overwrite=overwrite,
-    )
-    return _run(lambda: import_rosbag(cfg, out, progress=not quiet))
+    return _import("rosbag", locals())
 
 
 def folder(
@@ -227,36 +220,4 @@ def folder(
         overwrite: replace an existing log at OUT.
         quiet: no progress bar.
     """
-    from vstrong.logs.folder import FolderImportConfig, import_folder
-
-    cfg = FolderImportConfig(
-        images=images,
-        camera_info=camera_info,
-        extrinsics=extrinsics,
-        poses=poses,
-        extrinsics_key=extrinsics_key,
-        poses_frame=poses_frame,
-        pose_format=pose_format,
-        pose_stamps=pose_stamps,
-        pose_rate_hz=pose_rate_hz,
-        pose_start=pose_start,
-        frames_csv=frames_csv,
-        clouds=clouds,
-        lidar_key=lidar_key,
-        vehicle_key=vehicle_key,
-        base_height=base_height,
-        camera_height=camera_height,
-        vehicle=vehicle,
-        resize=resize,
-        fill_radius_px=fill_radius_px,
-        ground_range=ground_range,
-        sync_tolerance=sync_tolerance,
-        max_pose_gap=max_pose_gap,
-        resample_hz=resample_hz,
-        max_frames=max_frames,
-        image_format=image_format,
-        ego_mask=ego_mask,
-        name=name,
-        overwrite=overwrite,
-    )
-    return _run(lambda: import_folder(cfg, out, progress=not quiet))
+    return _import("folder", locals())

@@ -11,7 +11,7 @@ from typing import Literal
 
 import yaml
 
-from vstrong.labels import LabelConfig, ensure_labels, label_quality, write_overlays
+from vstrong.labels import LabelConfig, LabelSet, ensure_labels, label_quality, write_overlays
 from vstrong.labels.config import FootprintConfig, ProposerConfig, SamplingConfig
 from vstrong.logs import Log
 from vstrong.utils.atomic import atomic_write_text, make_temp_dir, replace_dir
@@ -33,7 +33,7 @@ def labels(
     seed: int = SamplingConfig.seed,
     overlays: int = 20,
     frames: tuple[int, ...] = (),
-    progress: bool = True,
+    quiet: bool = False,
 ) -> int:
     """Compute footprint labels, mask proposals and point samples of a driving log.
 
@@ -56,7 +56,7 @@ def labels(
         seed: sampling seed.
         overlays: number of overlay pictures (evenly spread over the labelled frames).
         frames: compute only these frame positions (default: all).
-        progress: show a progress bar.
+        quiet: no progress bar.
     """
     config = LabelConfig(
         footprint=replace(FootprintConfig(), horizon=horizon, horizon_unit=horizon_unit),
@@ -70,10 +70,19 @@ def labels(
     _check_out(out)
     lg = Log.open(log)
     result = ensure_labels(
-        lg, config, cache_dir=cache_dir, progress=progress, frames=list(frames) or None
+        lg, config, cache_dir=cache_dir, progress=not quiet, frames=list(frames) or None
     )
+    q = _write_out(out, lg, result, overlays)
+    _print_summary(result, q)
+    return 0
+
+
+def _write_out(out: Path, lg: Log, result: LabelSet, overlays: int) -> dict[str, object] | None:
+    """Write --out as one unit (a hidden folder beside it, then renamed); returns the
+    label quality when the log has ground-truth labels."""
     tmp = _temp_out(out)
     try:
+        config = result.config
         atomic_write_text(tmp / "config.yaml", yaml.safe_dump(config.to_dict(), sort_keys=False))
         summary = result.summary()
         summary["skipped_frames"] = {
@@ -90,6 +99,10 @@ def labels(
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+    return q
+
+
+def _print_summary(result: LabelSet, q: dict[str, object] | None) -> None:
     print(
         f"labels: {len(result)} of {len(result.frames)} frames labelled "
         f"({result.computed} computed, cache {result.folder})"
@@ -105,7 +118,6 @@ def labels(
                 f"{m['coverage']} ({q['frames_with_mask']} frames, "  # type: ignore[index]
                 f"{q['mask_over_traj_area']}x the trajectory's traversable area)"
             )
-    return 0
 
 
 def _check_out(out: Path) -> None:

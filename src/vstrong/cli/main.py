@@ -40,14 +40,23 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "cost images (16-bit PNG, NPY, overlays) for image files",
     ),
     "export": ("vstrong.cli.predict:export", "export a model as ONNX (image to cost)"),
+    "replay": (
+        "vstrong.cli.replay:replay",
+        "run the live runtime over a log / bag into a ROS 2 MCAP bag of costmaps",
+    ),
     "experiment paper": (
         "vstrong.cli.experiment:paper",
         "the paper's Tables I-IV on the synthetic biomes",
+    ),
+    "experiment online": (
+        "vstrong.cli.experiment:online",
+        "held-out AUROC against seconds of driving while learning online",
     ),
     "experiment real": (
         "vstrong.cli.experiment:real",
         "label quality and AUROC on real labelled frames (RELLIS-3D example layout)",
     ),
+    "ros1": ("vstrong.cli.ros1:ros1", "live ROS 1 node: camera + odometry in, costmap out"),
     "demo": (
         "vstrong.cli.evaluate:demo",
         "the main job: synthesise, label, train, evaluate, report",
@@ -112,6 +121,11 @@ def run(name: str, args: Sequence[str]) -> int:
 
     func = _resolve(COMMANDS[name][0])
     try:
+        # A command may pick its function from its arguments (`vstrong train schmid ...`
+        # trains the method its first word names).
+        select = getattr(func, "select", None)
+        if select is not None:
+            func, args = select(list(args))
         result = tyro.cli(func, args=list(args), prog=f"vstrong {name}")
     except (UserError, FileExistsError, FileNotFoundError) as e:
         print(f"vstrong {name}: error: {e}", file=sys.stderr)

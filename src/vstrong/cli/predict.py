@@ -51,8 +51,8 @@ def export(checkpoint: Path, onnx: Path, opset: int = 17) -> int:
         onnx: the .onnx file to write.
         opset: ONNX opset version.
     """
-    from vstrong.baselines import load_checkpoint
     from vstrong.inference import export_onnx
+    from vstrong.methods import load_checkpoint
 
     export_onnx(load_checkpoint(checkpoint), onnx, opset=opset)
     print(f"wrote {onnx}")

@@ -16,7 +16,7 @@ def synth(
     # --frames, --seed ..., but --randomisation.overcast, not a bare --overcast.
     config: Annotated[SimConfig, tyro.conf.arg(name="")] = SimConfig(),  # noqa: B008 - frozen
     overwrite: bool = False,
-    progress: bool = True,
+    quiet: bool = False,
 ) -> int:
     """Generate a synthetic off-road driving log (RGB, depth, labels, poses, BEV map).
 
@@ -30,11 +30,11 @@ def synth(
         config: what to simulate (biome: forest-trail, desert, grass-hills or a YAML spec).
         overwrite: replace an existing vstrong log (or empty folder) at OUT; any other
             folder or file there is never replaced.
-        progress: show a progress bar.
+        quiet: no progress output.
     """
     # Input mistakes (bad config values or biome, an output that may not be replaced or
     # is busy) are UserErrors, which the dispatcher prints as one line.
-    path = synthesize(config, out, overwrite=overwrite, progress=progress)
+    path = synthesize(config, out, overwrite=overwrite, progress=not quiet)
     print(
         f"wrote {path} ({config.frames} frames, biome {config.biome}, seed {config.seed}); "
         f"preview: {path / 'preview.png'}"

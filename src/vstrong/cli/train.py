@@ -1,93 +1,161 @@
-"""``vstrong train`` and ``vstrong adapt``."""
+"""``vstrong train [METHOD]`` and ``vstrong adapt``.
 
-from __future__ import annotations
+Every method of the registry (:mod:`vstrong.methods`) is trained the same way: ``vstrong
+train METHOD --log L --out R`` (METHOD defaults to ``vstrong``), its flags are the fields
+of the method's own config (``--config.*``), and a few short flags (``--lr``,
+``--epochs`` ...) stand for the config keys the method's registry entry names, so a flag
+either sets something the method uses or is refused; none is ignored.
+"""
 
 import dataclasses
+from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Any
 
 import tyro
 
-from vstrong.training import TrainConfig
+from vstrong.methods import Method, get_method, method_names
 from vstrong.training import adapt as adapt_run
-from vstrong.training import train as train_run
+from vstrong.utils.errors import ConfigError
+from vstrong.utils.plain import to_plain
+
+Logs = Annotated[list[Path], tyro.conf.arg(help="log folder(s) to train on, together")]
 
 
-def train(
-    log: Annotated[list[Path], tyro.conf.arg(help="log folder(s) to train on, together")],
-    out: Path,
-    method: Literal["vstrong", "schmid", "seo"] = "vstrong",
-    encoder: str | None = None,
-    mask_weight: float | None = None,
-    epochs: int | None = None,
-    lr: float | None = None,
-    batch_size: int | None = None,
-    proposer: str | None = None,
-    device: str | None = None,
-    cache_dir: Path | None = None,
-    max_frames: int | None = None,
-    seed: int | None = None,
-    config: TrainConfig = TrainConfig(),  # noqa: B008 - tyro reads the default as flags
-    no_resume: bool = False,
-    quiet: bool = False,
-) -> int:
-    """Train a V-STRONG traversability model on driving logs.
+def _shortcut_flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
 
-    Labels (footprints, mask proposals, samples) and encoder features are computed on
-    demand and cached in each log folder (or --cache-dir), then reused by later runs.
-    The run folder gets model.safetensors + model.yaml, config.yaml, metrics.jsonl and a
-    resumable state/; rerunning the same command after an interruption resumes it. For
-    several GPUs or nodes launch with torchrun (see docs/training.md).
 
-    Args:
-        log: log folder(s) to train on, together.
-        out: run folder to write.
-        method: vstrong (the paper's method), or a baseline: schmid (reconstruction
-            autoencoder, Schmid et al. 2022) or seo (PU learning with a normalising flow,
-            Seo et al. 2023); see docs/baselines.md.
-        encoder: frozen image encoder (vstrong info lists them); default efficientnet-lite0.
-        mask_weight: w in (1-w) L(traj) + w L(mask); 0 = w/o mask, 1 = solely mask. Paper: 0.05.
-        epochs: passes over the labelled frames (paper: 1).
-        lr: Adam learning rate (paper: 1e-3).
-        batch_size: frames per step over all processes (paper: 2).
-        proposer: mask proposer: classical, sam or none.
-        device: torch device (cpu, cuda, ...).
-        cache_dir: where label / feature caches go (default: inside each log folder).
-        max_frames: use at most this many labelled frames per log, evenly spaced.
-        seed: seed of decoder initialisation and frame order.
-        config: the full configuration; the flags above override it.
-        no_resume: start over instead of continuing an interrupted run in --out: its
-            state/ is deleted, but only if vstrong wrote it (baselines never resume).
-        quiet: no progress bars.
-    """
-    cfg = _override(
-        config,
-        encoder=encoder,
-        mask_weight=mask_weight,
-        epochs=epochs,
-        lr=lr,
-        batch_size=batch_size,
-        proposer=proposer,
-        device=device,
-        cache_dir=cache_dir,
-        max_frames=max_frames,
-        seed=seed,
-    )
-    # Starting over (deleting out/state, and only a state vstrong wrote) happens inside
-    # the run, under the run folder's lock; baselines never resume and leave state/ alone.
-    if method == "vstrong":
-        result = train_run(cfg, log, out, resume=not no_resume, progress=not quiet)
-    else:
-        from vstrong.baselines import train_method
+def _config_flag(key: str) -> str:
+    return "--config." + key.replace("_", "-")
 
-        result = train_method(method, cfg, log, out, progress=not quiet)
+
+def _expand(method: Method, args: list[str]) -> list[str]:
+    """``--lr 0.01`` -> ``--config.optim.lr 0.01`` for the method's short flags."""
+    table = {
+        _shortcut_flag(k): _config_flag(v) for k, v in method.flags.items() if k not in _CHECKED
+    }
+    out = []
+    for a in args:
+        name, eq, value = a.partition("=")
+        if name in table:
+            out.append(table[name] + eq + value)
+        else:
+            out.append(a)
+    return out
+
+
+_CHECKED = ("proposer",)
+"""Short flags kept as plain strings and set after parsing, so that a wrong value is the
+one-line error of ``check_can_train`` (naming the flag and the known proposers) rather
+than tyro's usage box for a Literal."""
+
+
+def _with_key(config: Any, key: str, value: object) -> Any:
+    """A copy of ``config`` with the dotted ``key`` set (nested configs may be frozen)."""
+    head, _, rest = key.partition(".")
+    new = _with_key(getattr(config, head), rest, value) if rest else value
+    return dataclasses.replace(config, **{head: new})
+
+
+def _refuse_ignored(method: Method, config: Any) -> None:
+    """A value other than the default for a config key the method does not use."""
+    now = to_plain(dataclasses.asdict(config))
+    default = to_plain(dataclasses.asdict(method.config_class()))
+    for key in method.ignored:
+        a, b = now, default
+        for part in key.split("."):
+            a, b = a[part], b[part]
+        if a != b:
+            own = (
+                f"; its epochs are --epochs ({_config_flag(method.flags['epochs'])})"
+                if (key == "optim.epochs" and "epochs" in method.flags)
+                else ""
+            )
+            raise ConfigError(f"{_config_flag(key)} is not used by method {method.name!r}{own}")
+
+
+def _report(result: Any, out: Path) -> None:
     print(
         f"trained {result.steps} steps on {result.frames} frames "
         f"(skipped {sum(result.skipped.values())}: {result.skipped or 'none'}) "
         f"in {result.seconds:.1f} s; final loss {result.final_loss:.4f}"
     )
     print(f"model: {out / 'model.safetensors'}")
-    return 0
+
+
+def _help(method: Method) -> str:
+    shortcuts = ", ".join(
+        f"{_shortcut_flag(k)} = {_config_flag(v)}" for k, v in method.flags.items()
+    )
+    return (
+        f"Train {method.label} ({method.name}) on driving logs.\n\n"
+        "Labels (footprints, mask proposals, samples) and encoder features are computed on "
+        "demand and cached in each log folder (or --config.cache-dir), then reused by later "
+        "runs. The run folder gets model.safetensors + model.yaml, config.yaml, "
+        "metrics.jsonl and a resumable state/; rerunning the same command after an "
+        "interruption resumes it. For several GPUs or nodes launch with torchrun (see "
+        f"docs/training.md). Other methods: vstrong train METHOD --help, METHOD one of "
+        f"{', '.join(method_names())} (docs/baselines.md).\n\n"
+        f"Short flags: {shortcuts}.\n\n"
+        "Args:\n"
+        "    log: log folder(s) to train on, together.\n"
+        "    out: run folder to write.\n"
+        "    config: the method's full configuration (its defaults are the paper's).\n"
+        "    proposer: mask proposer: classical, sam or none (--config.labels.proposer.name).\n"
+        "    no_resume: start over instead of continuing an interrupted run in --out: its "
+        "state/ is deleted, but only if vstrong wrote it.\n"
+        "    quiet: no progress bars.\n"
+    )
+
+
+def _command(method: Method) -> Callable[..., int]:
+    """The ``vstrong train METHOD`` function: its flags are ``method.config_class``'s."""
+    cls = method.config_class
+
+    def command(
+        log: Logs,
+        out: Path,
+        config: cls = cls(),  # type: ignore[valid-type]  # noqa: B008 - tyro reads the default as flags
+        proposer: str | None = None,
+        no_resume: bool = False,
+        quiet: bool = False,
+    ) -> int:
+        _refuse_ignored(method, config)
+        if proposer is not None:
+            if "proposer" not in method.flags:
+                raise ConfigError(f"--proposer is not used by method {method.name!r}")
+            config = _with_key(config, method.flags["proposer"], proposer)
+        # Starting over (deleting out/state, and only a state vstrong wrote) happens inside
+        # the run, under the run folder's lock.
+        result = method.fit(config, log, out, resume=not no_resume, progress=not quiet)
+        _report(result, out)
+        return 0
+
+    command.__doc__ = _help(method)
+    command.__name__ = f"train_{method.name}"
+    return command
+
+
+def _select(args: list[str]) -> tuple[Callable[..., int], list[str]]:
+    """The method's command and the remaining arguments: ``vstrong train METHOD ...`` or
+    (the older spelling) ``vstrong train ... --method METHOD``; V-STRONG by default."""
+    name = "vstrong"
+    if args and not args[0].startswith("-"):
+        name, args = args[0], args[1:]
+    elif "--method" in args:
+        i = args.index("--method")
+        if i + 1 < len(args):
+            name, args = args[i + 1], args[:i] + args[i + 2 :]
+    elif any(a.startswith("--method=") for a in args):
+        i = next(i for i, a in enumerate(args) if a.startswith("--method="))
+        name, args = args[i].partition("=")[2], args[:i] + args[i + 1 :]
+    method = get_method(name)  # UnknownMethodError (a user error) names the known ones
+    return _command(method), _expand(method, args)
+
+
+train = _command(get_method("vstrong"))
+train.select = _select  # type: ignore[attr-defined]
 
 
 def adapt(
@@ -103,7 +171,10 @@ def adapt(
     """Few-shot adaptation: continue training a model on a few frames of a new log.
 
     The paper adapts with 10 frames for 2 epochs. Frames are evenly spaced over the log's
-    labelled frames; z continues from the checkpoint.
+    labelled frames. The decoder continues from the checkpoint; the traversability vector
+    z is re-initialised from the new log's first batch (with the paper's EMA alpha 0.999 a
+    few adaptation steps cannot move the old environment's z while the decoder moves)
+    unless --keep-z continues the checkpoint's z.
 
     Args:
         checkpoint: run folder of the trained model.
@@ -112,8 +183,8 @@ def adapt(
         frames: number of labelled frames to adapt on.
         epochs: passes over those frames.
         lr: learning rate (default: the checkpoint's).
-        keep_z: continue the checkpoint's traversability vector instead of re-initialising
-            it from the new log's first batch (the default).
+        keep_z: continue the checkpoint's traversability vector (with the constant EMA
+            alpha, no warm-up) instead of re-initialising it (the default).
         quiet: no progress bars.
     """
     result = adapt_run(
@@ -131,23 +202,3 @@ def adapt(
         f"final loss {result.final_loss:.4f}; model: {out / 'model.safetensors'}"
     )
     return 0
-
-
-def _override(config: TrainConfig, **kw: object) -> TrainConfig:
-    cfg = dataclasses.replace(config)
-    if kw.get("encoder") is not None:
-        cfg.model = dataclasses.replace(cfg.model, encoder=str(kw["encoder"]))
-    if kw.get("proposer") is not None:
-        cfg.labels = dataclasses.replace(
-            cfg.labels, proposer=dataclasses.replace(cfg.labels.proposer, name=str(kw["proposer"]))
-        )
-    for name in ("mask_weight",):
-        if kw.get(name) is not None:
-            cfg.loss = dataclasses.replace(cfg.loss, **{name: kw[name]})
-    for name in ("epochs", "lr", "batch_size"):
-        if kw.get(name) is not None:
-            cfg.optim = dataclasses.replace(cfg.optim, **{name: kw[name]})
-    for name in ("device", "cache_dir", "max_frames", "seed"):
-        if kw.get(name) is not None:
-            setattr(cfg, name, kw[name])
-    return cfg

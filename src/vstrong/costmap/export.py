@@ -22,6 +22,17 @@ known cost is therefore at most 1.5 / 255 < 0.006. :func:`load_map_server` reads
 as NaN. :func:`to_occupancy_grid` gives the nav_msgs/OccupancyGrid values (0..100, -1
 unknown, row-major from the origin).
 
+**nav_msgs/OccupancyGrid** (ROS 1 and 2, what Nav2 / costmap_2d consume): ``info.origin``
+is the pose of the outer (bottom-left) corner of cell (0, 0), the same corner as
+:class:`~vstrong.geometry.GridSpec` ``origin``; ``data[row * width + col]`` is the cell
+whose lower-left corner is ``origin + (col, row) * resolution``, so rows grow with +y,
+which is GridSpec's row order: the message needs **no flip**, only ``reshape(-1)``
+(only the map_server *image* is flipped, because image row 0 is the top). Values are
+round(100 c) in 0..100 and -1 for unknown; a non-finite cost is unknown, never free.
+Nav2's StaticLayer reads a cell value v as :func:`nav2_static_layer_cost` does (254
+lethal, 255 no information); with ``trinary_costmap: false`` the graded cost survives as
+``v / lethal_cost_threshold * 254``.
+
 **NPZ**: ``costmap`` float32 (rows, cols) with NaN unknown, ``origin`` (2,) float64,
 ``resolution`` () float64, optional ``counts`` (rows, cols); rows grow with +y as in
 :class:`~vstrong.geometry.GridSpec`. Lossless. Both writers are atomic.
@@ -57,12 +68,58 @@ def costmap_to_pgm_values(costmap: ArrayLike) -> NDArray[np.uint8]:
 
 
 def to_occupancy_grid(costmap: ArrayLike) -> NDArray[np.int8]:
-    """nav_msgs/OccupancyGrid data: round(100 c) in 0..100, -1 unknown, (rows, cols)
-    row-major starting at the origin cell (no flip)."""
-    c = np.clip(np.asarray(costmap, dtype=np.float64), 0.0, 1.0)
-    out = np.rint(100.0 * np.nan_to_num(c, nan=0.0)).astype(np.int8)
-    out[np.isnan(c)] = -1
+    """nav_msgs/OccupancyGrid data: round(100 c) in 0..100, -1 unknown (NaN or any other
+    non-finite cost), (rows, cols) row-major starting at the origin cell (no flip;
+    ``.reshape(-1)`` is the message's ``data``)."""
+    raw = np.asarray(costmap, dtype=np.float64)
+    unknown = ~np.isfinite(raw)
+    c = np.clip(np.where(unknown, 0.0, raw), 0.0, 1.0)
+    out = np.rint(100.0 * c).astype(np.int8)
+    out[unknown] = -1
     return out
+
+
+NAV2_LETHAL = 254
+"""Nav2 / costmap_2d ``LETHAL_OBSTACLE``."""
+NAV2_NO_INFORMATION = 255
+"""Nav2 / costmap_2d ``NO_INFORMATION`` (unknown)."""
+NAV2_FREE = 0
+"""Nav2 / costmap_2d ``FREE_SPACE``."""
+
+
+def nav2_static_layer_cost(
+    occupancy: ArrayLike,
+    lethal_cost_threshold: int = 100,
+    trinary_costmap: bool = False,
+    track_unknown_space: bool = True,
+    unknown_cost_value: int = -1,
+) -> NDArray[np.uint8]:
+    """The Nav2 costmap cell values a StaticLayer makes of OccupancyGrid data.
+
+    Mirrors ``nav2_costmap_2d::StaticLayer::interpretValue`` (the same rule as ROS 1
+    costmap_2d): the int8 value is read as an unsigned char (-1 -> 255), then
+
+    - ``unknown_cost_value`` (-1): NO_INFORMATION (255) when ``track_unknown_space``,
+      else FREE (0);
+    - ``>= lethal_cost_threshold``: LETHAL (254);
+    - otherwise FREE (0) with ``trinary_costmap``, else ``int(v / threshold * 254)``
+      (truncated, as the C++ double-to-uchar conversion does).
+
+    Args:
+        occupancy: int OccupancyGrid values (any shape), -1..100.
+        lethal_cost_threshold, trinary_costmap, track_unknown_space, unknown_cost_value:
+            the StaticLayer / costmap parameters of the same names.
+
+    Returns:
+        uint8 array of the same shape.
+    """
+    v = np.asarray(occupancy).astype(np.int64) & 0xFF  # int8 -> unsigned char
+    unknown_u8 = int(unknown_cost_value) & 0xFF
+    scaled = np.floor(v.astype(np.float64) / lethal_cost_threshold * NAV2_LETHAL)
+    out = np.where(trinary_costmap, NAV2_FREE, scaled)
+    out = np.where(v >= lethal_cost_threshold, NAV2_LETHAL, out)
+    out = np.where(v == unknown_u8, NAV2_NO_INFORMATION if track_unknown_space else NAV2_FREE, out)
+    return out.astype(np.uint8)
 
 
 def save_map_server(

@@ -218,7 +218,6 @@ class BevProjector:
             counts: (rows, cols) int64 pixels per cell.
         """
         g = grid or self.grid
-        cfg = self.config
         w, h = self.size
         cost = np.asarray(cost)
         depth = np.asarray(depth)
@@ -226,53 +225,32 @@ class BevProjector:
             raise ValueError(f"cost {cost.shape} and depth {depth.shape} must be ({h}, {w})")
         d = depth.reshape(-1).astype(np.float32, copy=False)
         c = cost.reshape(-1).astype(np.float32, copy=False)
-        rx, ry, rz = self._rays
-        tx, ty, tz = (np.float32(v) for v in self._t)
-        rows, cols = g.shape
-        n = rows * cols
-        inv = np.float32(1.0 / g.resolution)
         if self.backend == "numba":
             return self._accumulate_numba(c, d, g, T_grid_vehicle)
+        return self._accumulate_numpy(c, d, g, T_grid_vehicle)
+
+    def _accumulate_numpy(
+        self, c: F32, d: F32, g: GridSpec, T_grid_vehicle: ArrayLike | None
+    ) -> tuple[F32, NDArray[np.int64]]:
+        """:meth:`accumulate` in vectorised numpy: the kept pixels' cells, then binning."""
+        cfg = self.config
+        rows, cols = g.shape
+        n = rows * cols
         # Reused work buffers: fresh 1 MB arrays per frame cost page faults that take
         # as long as the arithmetic (so one projector must not be shared by threads).
-        z, colf, rowf, tmp = self._buf
+        z, colf, rowf, _ = self._buf
         ok, bad = self._mask
         with np.errstate(invalid="ignore", over="ignore"):
-            np.multiply(d, rz, out=z)
-            z += tz
+            np.multiply(d, self._rays[2], out=z)
+            z += np.float32(self._t[2])
             np.greater(d, 0, out=ok)
             ok &= np.greater_equal(z, np.float32(cfg.min_height), out=bad)
             ok &= np.less_equal(z, np.float32(cfg.max_height), out=bad)
             ok &= np.isfinite(c, out=bad)
             if T_grid_vehicle is None:
-                # Fold the metre-to-cell scaling into the cached rays (once per grid), so
-                # the continuous cell coordinates are one multiply-add per axis.
-                if self._scaled is None or self._scaled[0] is not g:
-                    self._scaled = (g, rx * inv, ry * inv)
-                _, rcol, rrow = self._scaled
-                np.multiply(d, rcol, out=colf)
-                colf += (tx - np.float32(g.origin[0])) * inv
-                np.multiply(d, rrow, out=rowf)
-                rowf += (ty - np.float32(g.origin[1])) * inv
-                # Range test in cell units about the vehicle origin's cell coordinates.
-                np.add(colf, np.float32(g.origin[0]) * inv, out=tmp)
-                np.square(tmp, out=tmp)
-                np.add(rowf, np.float32(g.origin[1]) * inv, out=z)  # z no longer needed
-                np.square(z, out=z)
-                tmp += z
-                ok &= np.less_equal(tmp, np.float32((cfg.max_range * inv) ** 2), out=bad)
+                self._vehicle_grid_cells(d, g)
             else:
-                x = d * rx
-                x += tx
-                y = d * ry
-                y += ty
-                ok &= x * x + y * y <= np.float32(cfg.max_range**2)
-                Tg = np.asarray(T_grid_vehicle, dtype=np.float64)
-                R = Tg[:3, :3].astype(np.float32)
-                xg = R[0, 0] * x + R[0, 1] * y + R[0, 2] * z + np.float32(Tg[0, 3])
-                yg = R[1, 0] * x + R[1, 1] * y + R[1, 2] * z + np.float32(Tg[1, 3])
-                np.multiply(xg - np.float32(g.origin[0]), inv, out=colf)
-                np.multiply(yg - np.float32(g.origin[1]), inv, out=rowf)
+                self._posed_grid_cells(d, g, np.asarray(T_grid_vehicle, dtype=np.float64))
             ok &= np.greater_equal(colf, 0, out=bad)
             ok &= np.less(colf, cols, out=bad)
             ok &= np.greater_equal(rowf, 0, out=bad)
@@ -301,6 +279,51 @@ class BevProjector:
             np.maximum.at(values, flat, ck)
         values[counts == 0] = np.nan
         return values.reshape(rows, cols), counts.reshape(rows, cols)
+
+    def _vehicle_grid_cells(self, d: F32, g: GridSpec) -> None:
+        """Continuous cell coordinates (work buffers col, row) of the pixels in a
+        vehicle-frame grid, and the range test folded into ``ok``. Uses the z buffer, which
+        holds the pixels' heights until the height band has been tested."""
+        z, colf, rowf, tmp = self._buf
+        ok, bad = self._mask
+        rx, ry, _ = self._rays
+        tx, ty = (np.float32(v) for v in self._t[:2])
+        inv = np.float32(1.0 / g.resolution)
+        # Fold the metre-to-cell scaling into the cached rays (once per grid), so
+        # the continuous cell coordinates are one multiply-add per axis.
+        if self._scaled is None or self._scaled[0] is not g:
+            self._scaled = (g, rx * inv, ry * inv)
+        _, rcol, rrow = self._scaled
+        np.multiply(d, rcol, out=colf)
+        colf += (tx - np.float32(g.origin[0])) * inv
+        np.multiply(d, rrow, out=rowf)
+        rowf += (ty - np.float32(g.origin[1])) * inv
+        # Range test in cell units about the vehicle origin's cell coordinates.
+        np.add(colf, np.float32(g.origin[0]) * inv, out=tmp)
+        np.square(tmp, out=tmp)
+        np.add(rowf, np.float32(g.origin[1]) * inv, out=z)  # z no longer needed
+        np.square(z, out=z)
+        tmp += z
+        ok &= np.less_equal(tmp, np.float32((self.config.max_range * inv) ** 2), out=bad)
+
+    def _posed_grid_cells(self, d: F32, g: GridSpec, Tg: NDArray[np.float64]) -> None:
+        """As :meth:`_vehicle_grid_cells` for a grid in which the vehicle has pose ``Tg``
+        (4, 4); the range test is made in the vehicle frame."""
+        z, colf, rowf, _ = self._buf
+        ok, _ = self._mask
+        rx, ry, _ = self._rays
+        tx, ty = (np.float32(v) for v in self._t[:2])
+        inv = np.float32(1.0 / g.resolution)
+        x = d * rx
+        x += tx
+        y = d * ry
+        y += ty
+        ok &= x * x + y * y <= np.float32(self.config.max_range**2)
+        R = Tg[:3, :3].astype(np.float32)
+        xg = R[0, 0] * x + R[0, 1] * y + R[0, 2] * z + np.float32(Tg[0, 3])
+        yg = R[1, 0] * x + R[1, 1] * y + R[1, 2] * z + np.float32(Tg[1, 3])
+        np.multiply(xg - np.float32(g.origin[0]), inv, out=colf)
+        np.multiply(yg - np.float32(g.origin[1]), inv, out=rowf)
 
     def _accumulate_numba(
         self, c: F32, d: F32, g: GridSpec, T_grid_vehicle: ArrayLike | None

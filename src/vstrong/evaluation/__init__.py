@@ -1,4 +1,6 @@
-"""Evaluation: pixel metrics (more to come: collision-rate protocol, experiments, reports)."""
+"""Evaluation: streamed pixel metrics (``metrics``), the MPPI collision-rate protocol and
+``vstrong evaluate`` (``evaluate``), the HTML report (``report``, ``pictures``) and the
+main job ``vstrong demo`` (``demo``). The paper's tables are ``vstrong.experiments``."""
 
 from vstrong.evaluation.metrics import (
     PixelMetricAccumulator,

@@ -10,7 +10,10 @@ from pathlib import Path
 from typing import Any
 
 from vstrong.evaluation.evaluate import EvalConfig, evaluate
+from vstrong.evaluation.stages import log_stage, train_stage
 from vstrong.training import TrainConfig, train
+from vstrong.utils.atomic import atomic_write_text
+from vstrong.utils.stages import Stage
 
 
 @dataclass
@@ -44,8 +47,11 @@ def run_demo(
     """Run the whole pipeline into ``out``; returns the evaluation metrics.
 
     Layout: ``out/logs/{train,val}`` (synthetic logs), ``out/run`` (the model),
-    ``out/eval`` (metrics.json, report.html). Each stage reuses what an earlier,
-    interrupted run already finished.
+    ``out/eval`` (metrics.json, report.html). The logs and the model are reused from an
+    earlier run into the same ``out`` only when they were made with the same settings
+    (``<stage>.stage.json`` beside each records its key, see
+    :mod:`vstrong.evaluation.stages`); an interrupted training run resumes. The evaluation
+    always runs.
     """
     from vstrong.sim import SimConfig, synthesize
     from vstrong.sim.randomise import Randomisation
@@ -53,47 +59,49 @@ def run_demo(
     config = config or DemoConfig()
     out = Path(out)
     t0 = time.perf_counter()
-    logs = {}
+    logs: dict[str, Stage] = {}
     for name, frames, seed in (
         ("train", config.train_frames, config.seed),
         ("val", config.val_frames, config.seed + 1),
     ):
-        path = out / "logs" / name
-        if not (path / "log.yaml").is_file():
+        sim = SimConfig(
+            biome=config.biome,
+            frames=frames,
+            seed=seed,
+            width=config.width,
+            height=config.height,
+            ego_hood=config.ego_hood,
+            randomisation=Randomisation(enabled=config.randomise_train and name == "train"),
+        )
+        stage = log_stage(out / "logs" / name, sim)
+        if not stage.done():
             _say(
                 progress,
                 f"[demo] synthesising {name} log: {config.biome}, {frames} frames, seed {seed}",
             )
-            synthesize(
-                SimConfig(
-                    biome=config.biome,
-                    frames=frames,
-                    seed=seed,
-                    width=config.width,
-                    height=config.height,
-                    ego_hood=config.ego_hood,
-                    randomisation=Randomisation(enabled=config.randomise_train and name == "train"),
-                ),
-                path,
-                overwrite=True,
-                progress=progress,
-            )
-        logs[name] = path
-    run = out / "run"
-    if not (run / "train_summary.json").is_file():
+            stage.begin()
+            synthesize(sim, stage.folder, overwrite=True, progress=progress)
+            stage.finish()
+        logs[name] = stage
+    run_stage = train_stage(out / "run", "vstrong", config.train, [logs["train"]])
+    run = run_stage.folder
+    if not run_stage.done():
         _say(progress, "[demo] labelling and training (labels and features are cached in the log)")
-        train(config.train, [logs["train"]], run, progress=progress)
+        run_stage.begin()
+        train(config.train, [logs["train"].folder], run, progress=progress)
+        run_stage.finish()
     _say(progress, "[demo] evaluating on the held-out log")
-    metrics = evaluate(run, logs["val"], out / "eval", config.eval, progress=progress)
+    metrics = evaluate(run, logs["val"].folder, out / "eval", config.eval, progress=progress)
     metrics["demo_seconds"] = round(time.perf_counter() - t0, 1)
-    (out / "eval" / "demo_summary.json").write_text(
+    atomic_write_text(
+        out / "eval" / "demo_summary.json",
         json.dumps(
             {
                 k: metrics[k]
                 for k in ("auroc", "ap", "f1", "collision_rate", "success_rate", "demo_seconds")
             },
             indent=2,
-        )
+        ),
     )
     return metrics
 

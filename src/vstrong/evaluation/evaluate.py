@@ -4,13 +4,13 @@ trained model on a log, written as ``metrics.json`` and a self-contained ``repor
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, field
+import math
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from tqdm import tqdm
 
 from vstrong.costmap import CostmapConfig, fill_nearest, project_to_bev, vehicle_grid
 from vstrong.evaluation.metrics import PixelMetricAccumulator
@@ -18,8 +18,9 @@ from vstrong.geometry import GridSpec, transform_points, yaw_of
 from vstrong.logs import Log
 from vstrong.training.data import evenly_spaced
 from vstrong.utils.atomic import atomic_write_text
+from vstrong.utils.config import to_plain
 from vstrong.utils.errors import UserError
-from vstrong.utils.plain import to_plain
+from vstrong.utils.progress import progress as progress_bar
 
 
 class EvaluationError(UserError, ValueError):
@@ -28,7 +29,9 @@ class EvaluationError(UserError, ValueError):
 
 @dataclass
 class PlanningEvalConfig:
-    """The collision-rate protocol (DESIGN.md step 8)."""
+    """The paper's collision-rate protocol: closed-loop MPPI on the predicted BEV costmap
+    from evenly spaced start frames towards the expert's position ahead, each path judged
+    against the log's ground-truth lethal cells."""
 
     runs: int = 8
     """Start frames, evenly spaced over the frames with enough expert path ahead."""
@@ -140,10 +143,6 @@ def lethal_in_vehicle_grid(
     return np.where(inside, bev.lethal[rc[..., 0], rc[..., 1]], False)
 
 
-def path_length(xy: NDArray[np.float64]) -> float:
-    return float(np.linalg.norm(np.diff(xy[:, :2], axis=0), axis=1).sum()) if len(xy) > 1 else 0.0
-
-
 def plan_frame(
     log: Log, predictor: Any, i: int, config: EvalConfig, seed: int | None = None
 ) -> PlanRun:
@@ -151,7 +150,13 @@ def plan_frame(
     towards the expert's position ``goal_distance`` ahead, judged on the GT BEV map."""
     import torch
 
-    from vstrong.planning import MPPIConfig, MPPIPlanner, footprint_collides, rollout_closed_loop
+    from vstrong.planning import (
+        MPPIConfig,
+        MPPIPlanner,
+        footprint_collides,
+        path_length,
+        rollout_closed_loop,
+    )
 
     pc = config.planning
     meta = log.meta
@@ -237,8 +242,39 @@ def run_planning(
     )
     return [
         plan_frame(log, predictor, i, config)
-        for i in tqdm(starts, desc="planning", unit="run", disable=not progress, leave=False)
+        for i in progress_bar(starts, desc="planning", unit="run", enabled=progress, leave=False)
     ]
+
+
+def planning_metrics(runs: list[PlanRun]) -> dict[str, Any]:
+    """The protocol's numbers over ``runs`` (``vstrong.planning``'s definitions; None where
+    a rate has no runs to count: no successful run for the collision rate, no run at all
+    for the success rate).
+
+    collision_rate is the paper's: collisions among successful runs / successful runs.
+    path_length_ratio is the mean over successful runs of planned / expert path length.
+    """
+    from vstrong.planning import collision_rate, path_length_ratio, success_rate
+
+    reached = [r.reached for r in runs]
+    # A run without ground truth (collided None) is not counted as a collision.
+    collided = [r.collided is True for r in runs]
+    successes = [r for r in runs if r.reached]
+    ratios = [path_length_ratio(r.path_vehicle, r.expert_vehicle) for r in successes]
+    ratios = [x for x in ratios if math.isfinite(x)]  # NaN: an expert path of length 0
+    return {
+        "collision_rate": _none_if_nan(collision_rate(collided, reached)),
+        "success_rate": _none_if_nan(success_rate(reached)),
+        "path_length_ratio": float(np.mean(ratios)) if ratios else None,
+        "planning_runs": len(runs),
+        "planning_successes": len(successes),
+        "planning_collisions": sum(r.collided is True for r in successes),
+        "collisions_any_run": sum(collided),
+    }
+
+
+def _none_if_nan(x: float) -> float | None:
+    return None if math.isnan(x) else x
 
 
 def evaluate(
@@ -271,7 +307,7 @@ def evaluate(
     )
     grid_frames = []
     not_ego = ~log.ego_mask
-    for i in tqdm(positions, desc="predict", unit="frame", disable=not progress, leave=False):
+    for i in progress_bar(positions, desc="predict", unit="frame", enabled=progress, leave=False):
         image = log.load_image(i)
         pred = predictor.predict(image)
         trav = onto.traversability(log.load_label(i))
@@ -280,24 +316,15 @@ def evaluate(
             grid_frames.append((i, image, trav, pred.cost))
     pixel = acc.compute()
     runs = run_planning(log, predictor, config, progress=progress)
-    successes = [r for r in runs if r.reached]
-    collisions = [r for r in successes if r.collided is True]
-    ratios = [r.path_length / r.expert_length for r in successes if r.expert_length > 0]
-    metrics: dict[str, Any] = {
-        **pixel.to_dict(),
-        # The paper's definition: collisions among successful runs / successful runs.
-        "collision_rate": (len(collisions) / len(successes)) if successes else None,
-        "success_rate": (len(successes) / len(runs)) if runs else None,
-        "path_length_ratio": float(np.mean(ratios)) if ratios else None,
-        "planning_runs": len(runs),
-        "planning_successes": len(successes),
-        "planning_collisions": len(collisions),
-        "collisions_any_run": sum(r.collided is True for r in runs),
-        "frames_evaluated": len(positions),
-        "checkpoint": str(checkpoint),
-        "log": str(log.root),
-        "config": to_plain(asdict(config)),
-    }
+    metrics: dict[str, Any] = {**pixel.to_dict(), **planning_metrics(runs)}
+    metrics.update(
+        {
+            "frames_evaluated": len(positions),
+            "checkpoint": str(checkpoint),
+            "log": str(log.root),
+            "config": to_plain(config),
+        }
+    )
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2))
     write_report(

@@ -118,6 +118,32 @@ def _downsample(n: int, max_points: int) -> NDArray[np.intp]:
     return np.unique(np.linspace(0, n - 1, max_points).round().astype(np.intp))
 
 
+def _one_class_metrics(P: int, N: int, mode: str, strict: bool) -> PixelMetrics:
+    """Metrics of pixels that are all positive or all negative: every rate is undefined
+    (NaN, marked degenerate), or an error when ``strict``."""
+    what = "positive (traversable)" if P == 0 else "negative (non-traversable)"
+    if strict:
+        raise ValueError(f"no {what} pixels: AUROC / AP / F1 are undefined")
+    nan = float("nan")
+    return PixelMetrics(
+        nan,
+        nan,
+        nan,
+        nan,
+        nan,
+        nan,
+        nan,
+        nan,
+        P + N,
+        P,
+        N,
+        mode=mode,
+        auroc_error_bound=nan,
+        ap_error_bound=nan,
+        degenerate=True,
+    )
+
+
 def metrics_from_counts(
     thresholds: FloatArray,
     pos: NDArray[np.integer],
@@ -147,27 +173,7 @@ def metrics_from_counts(
     if P + N == 0:
         raise ValueError("no evaluated pixels: every pixel was ignored or invalid")
     if P == 0 or N == 0:
-        what = "positive (traversable)" if P == 0 else "negative (non-traversable)"
-        if strict:
-            raise ValueError(f"no {what} pixels: AUROC / AP / F1 are undefined")
-        nan = float("nan")
-        return PixelMetrics(
-            nan,
-            nan,
-            nan,
-            nan,
-            nan,
-            nan,
-            nan,
-            nan,
-            P + N,
-            P,
-            N,
-            mode=mode,
-            auroc_error_bound=nan,
-            ap_error_bound=nan,
-            degenerate=True,
-        )
+        return _one_class_metrics(P, N, mode, strict)
     tp = np.cumsum(pos).astype(np.float64)
     fp = np.cumsum(neg).astype(np.float64)
     tpr, fpr = tp / P, fp / N

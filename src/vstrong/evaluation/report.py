@@ -43,6 +43,76 @@ def _fmt(v: Any) -> str:
     return html.escape(str(v))
 
 
+#: Headline metrics, in the order of the report's first table.
+METRIC_KEYS = (
+    "auroc",
+    "ap",
+    "f1",
+    "precision",
+    "recall",
+    "fpr",
+    "fnr",
+    "threshold",
+    "collision_rate",
+    "success_rate",
+    "path_length_ratio",
+)
+#: What the metrics were computed over, in the order of the second table.
+COUNT_KEYS = (
+    "n_pixels",
+    "n_positive",
+    "n_negative",
+    "frames_evaluated",
+    "planning_runs",
+    "planning_successes",
+    "planning_collisions",
+)
+
+
+def _table(metrics: dict[str, Any], keys: tuple[str, ...]) -> str:
+    """One header row of ``keys`` over one row of their values."""
+    return (
+        "<table><tr>"
+        + "".join(f"<th>{k}</th>" for k in keys)
+        + "</tr><tr>"
+        + "".join(f"<td>{_fmt(metrics.get(k))}</td>" for k in keys)
+        + "</tr></table>"
+    )
+
+
+def _frame_cells(frames: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]]) -> list[str]:
+    """Per frame: RGB, ground truth, predicted cost and error pictures with captions."""
+    cells = []
+    for i, image, trav, cost in frames:
+        gt_cost = np.where(trav == 1, 0.0, np.where(trav == 0, 1.0, np.nan))
+        err = np.abs(cost - gt_cost)
+        for name, pic in (
+            ("RGB", image),
+            ("ground truth", traversability_rgb(trav)),
+            ("predicted cost", colorize(cost)),
+            ("error", colorize(err, cmap=2)),
+        ):
+            cells.append(
+                f"<div>{_img(png_bytes(pic), f'frame {i} {name}')}"
+                f"<div class='cap'>frame {i}: {name}</div></div>"
+            )
+    return cells
+
+
+def _bev_section(runs: list[Any], grid: GridSpec) -> list[str]:
+    """The BEV costmap and plan picture of every planning run."""
+    parts = [
+        "<h2>BEV costmaps and plans</h2><p>Predicted costmap in the vehicle frame "
+        "(x forward), ground-truth lethal cells outlined white, expert path blue, "
+        "MPPI path red, goal star.</p><div class='bev'>"
+    ]
+    for r in runs:
+        pic = r.picture(grid, title=f"frame {r.frame}: {r.verdict}")
+        parts.append("<div>" + _img(pic, f"BEV frame {r.frame}") + "</div>")
+    parts.append("</div>")
+    return parts
+
+
 def write_report(
     path: Path,
     metrics: dict[str, Any],
@@ -53,28 +123,6 @@ def write_report(
     grid: GridSpec | None = None,
 ) -> None:
     """Write report.html: headline table, ROC / PR curves, a frame grid, BEV plans."""
-    keys = [
-        "auroc",
-        "ap",
-        "f1",
-        "precision",
-        "recall",
-        "fpr",
-        "fnr",
-        "threshold",
-        "collision_rate",
-        "success_rate",
-        "path_length_ratio",
-    ]
-    counts = [
-        "n_pixels",
-        "n_positive",
-        "n_negative",
-        "frames_evaluated",
-        "planning_runs",
-        "planning_successes",
-        "planning_collisions",
-    ]
     parts = [
         f"<!doctype html><html><head><meta charset='utf-8'><title>vstrong report: "
         f"{html.escape(log.root.name)}</title><style>{CSS}</style></head><body>",
@@ -82,16 +130,8 @@ def write_report(
         f"<p>checkpoint <code>{html.escape(str(metrics.get('checkpoint')))}</code>, "
         f"log <code>{html.escape(str(log.root))}</code>. Traversable is the positive class; "
         "scores rank by s = F·z; collision rate = collisions / successful runs.</p>",
-        "<h2>Metrics</h2><table><tr>"
-        + "".join(f"<th>{k}</th>" for k in keys)
-        + "</tr><tr>"
-        + "".join(f"<td>{_fmt(metrics.get(k))}</td>" for k in keys)
-        + "</tr></table>",
-        "<table><tr>"
-        + "".join(f"<th>{k}</th>" for k in counts)
-        + "</tr><tr>"
-        + "".join(f"<td>{_fmt(metrics.get(k))}</td>" for k in counts)
-        + "</tr></table>",
+        "<h2>Metrics</h2>" + _table(metrics, METRIC_KEYS),
+        _table(metrics, COUNT_KEYS),
         "<h2>ROC and precision-recall</h2>",
         _img(
             curves_png(
@@ -107,30 +147,10 @@ def write_report(
         "<h2>Frames</h2><p>RGB · ground-truth traversability (green traversable, red not, "
         "grey ignored) · predicted cost (blue low, red high) · error (|cost − GT cost|, "
         "ignored pixels black)</p><div class='grid'>",
+        *_frame_cells(frames),
+        "</div>",
     ]
-    for i, image, trav, cost in frames:
-        gt_cost = np.where(trav == 1, 0.0, np.where(trav == 0, 1.0, np.nan))
-        err = np.abs(cost - gt_cost)
-        for name, pic in (
-            ("RGB", image),
-            ("ground truth", traversability_rgb(trav)),
-            ("predicted cost", colorize(cost)),
-            ("error", colorize(err, cmap=2)),
-        ):
-            parts.append(
-                f"<div>{_img(png_bytes(pic), f'frame {i} {name}')}"
-                f"<div class='cap'>frame {i}: {name}</div></div>"
-            )
-    parts.append("</div>")
     if runs and grid is not None:
-        parts.append(
-            "<h2>BEV costmaps and plans</h2><p>Predicted costmap in the vehicle frame "
-            "(x forward), ground-truth lethal cells outlined white, expert path blue, "
-            "MPPI path red, goal star.</p><div class='bev'>"
-        )
-        for r in runs:
-            pic = r.picture(grid, title=f"frame {r.frame}: {r.verdict}")
-            parts.append("<div>" + _img(pic, f"BEV frame {r.frame}") + "</div>")
-        parts.append("</div>")
+        parts += _bev_section(runs, grid)
     parts.append("</body></html>")
     atomic_write_text(path, "\n".join(parts))

@@ -8,7 +8,10 @@ Table III in-domain vs zero-shot (train on forest-trail, test on the other biome
 Table IV  the mask ablation: w/o mask (w = 0), with mask (w = 0.05), solely mask (w = 1);
 and the seed spread: V-STRONG's in-domain AUROC for several training seeds.
 
-Every stage is cached in the output folder, so an interrupted run resumes.
+Every stage is cached in the output folder, keyed by everything that changes it
+(``<stage>.stage.json`` beside each output): an interrupted run resumes, an identical
+rerun reuses every stage, and a run with other settings (``--quick`` then a full run)
+recomputes the stages they change.
 """
 
 from __future__ import annotations
@@ -19,11 +22,16 @@ import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from vstrong.evaluation.evaluate import EvalConfig, PlanningEvalConfig, evaluate
+from vstrong.evaluation.stages import adapt_stage, eval_stage, log_stage, train_stage
 from vstrong.training import TrainConfig, adapt
 from vstrong.utils.atomic import atomic_write_text
+from vstrong.utils.stages import Stage
+
+if TYPE_CHECKING:
+    from vstrong.sim import SimConfig
 
 PAPER_RELLIS = {  # Table I of the paper (RELLIS-3D), for comparison
     "schmid": {"auroc": 0.713, "ap": 0.666, "f1": 0.601},
@@ -59,9 +67,20 @@ class PaperConfig:
     train: TrainConfig = field(default_factory=TrainConfig)
 
     @staticmethod
-    def quick() -> PaperConfig:
-        """A few minutes: small logs, few planning runs."""
-        return PaperConfig(train_frames=40, test_frames=20, planning_runs=3, seeds=(0,))
+    def quick(base: PaperConfig | None = None) -> PaperConfig:
+        """A few minutes: ``base`` (default: the defaults) with the sizes of
+        :data:`QUICK_SIZES` (small logs, few planning runs, one training seed); every other
+        field of ``base`` is kept."""
+        return dataclasses.replace(base or PaperConfig(), **QUICK_SIZES)
+
+
+QUICK_SIZES: dict[str, Any] = {
+    "train_frames": 40,
+    "test_frames": 20,
+    "planning_runs": 3,
+    "seeds": (0,),
+}
+"""The fields ``--quick`` sets (overriding ``--config``'s values of the same fields)."""
 
 
 def _eval_config(cfg: PaperConfig, planning: bool = True) -> EvalConfig:
@@ -72,61 +91,88 @@ def _eval_config(cfg: PaperConfig, planning: bool = True) -> EvalConfig:
 class _Runner:
     def __init__(self, out: Path, cfg: PaperConfig, progress: bool) -> None:
         self.out, self.cfg, self.progress = out, cfg, progress
+        # Each stage is reused only when its key (its settings and the keys of the stages
+        # it reads) is unchanged: a --quick run and a full run share no stage.
+        self._logs: dict[tuple[str, str], tuple[Stage, SimConfig]] = {}
+        self._runs: dict[Path, Stage] = {}
+
+    def _log_stage(self, biome: str, split: str) -> tuple[Stage, SimConfig]:
+        from vstrong.sim import SimConfig
+
+        if (biome, split) not in self._logs:
+            cfg = self.cfg
+            seed = cfg.seed + (0 if split == "train" else 100)
+            frames = cfg.train_frames if split == "train" else cfg.test_frames
+            sim = SimConfig(
+                biome=biome, frames=frames, seed=seed, width=cfg.width, height=cfg.height
+            )
+            stage = log_stage(self.out / "logs" / f"{biome}-{split}", sim)
+            self._logs[biome, split] = (stage, sim)
+        return self._logs[biome, split]
+
+    def _train_stage(
+        self, method: str, biome: str, mask_weight: float | None = None, seed: int | None = None
+    ) -> tuple[Stage, TrainConfig, str]:
+        tag = "" if mask_weight is None else f"-w{mask_weight:g}"
+        if seed is not None and seed != self.cfg.train.seed:
+            tag += f"-s{seed}"
+        tc = dataclasses.replace(self.cfg.train)
+        if mask_weight is not None:
+            tc.loss = dataclasses.replace(tc.loss, mask_weight=mask_weight)
+        if seed is not None:
+            tc.seed = seed
+        run = self.out / "runs" / f"{method}-{biome}{tag}"
+        stage = train_stage(run, method, tc, [self._log_stage(biome, "train")[0]])
+        return stage, tc, tag
 
     def say(self, text: str) -> None:
         if self.progress:
             print(f"[paper] {text}", flush=True)
 
     def log(self, biome: str, split: str) -> Path:
-        from vstrong.sim import SimConfig, synthesize
+        from vstrong.sim import synthesize
 
-        cfg = self.cfg
-        seed = cfg.seed + (0 if split == "train" else 100)
-        frames = cfg.train_frames if split == "train" else cfg.test_frames
-        path = self.out / "logs" / f"{biome}-{split}"
-        if not (path / "log.yaml").is_file():
-            self.say(f"synthesising {biome} {split} ({frames} frames, seed {seed})")
-            synthesize(
-                SimConfig(
-                    biome=biome, frames=frames, seed=seed, width=cfg.width, height=cfg.height
-                ),
-                path,
-                overwrite=True,
-                progress=self.progress,
-            )
-        return path
+        stage, sim = self._log_stage(biome, split)
+        if not stage.done():
+            self.say(f"synthesising {biome} {split} ({sim.frames} frames, seed {sim.seed})")
+            stage.begin()
+            synthesize(sim, stage.folder, overwrite=True, progress=self.progress)
+            stage.finish()
+        return stage.folder
 
     def trained(
         self, method: str, biome: str, mask_weight: float | None = None, seed: int | None = None
     ) -> Path:
-        from vstrong.baselines import train_method
+        from vstrong.methods import train_method
 
-        tag = "" if mask_weight is None else f"-w{mask_weight:g}"
-        if seed is not None and seed != self.cfg.train.seed:
-            tag += f"-s{seed}"
-        run = self.out / "runs" / f"{method}-{biome}{tag}"
-        if not (run / "train_summary.json").is_file():
-            tc = dataclasses.replace(self.cfg.train)
-            if mask_weight is not None:
-                tc.loss = dataclasses.replace(tc.loss, mask_weight=mask_weight)
-            if seed is not None:
-                tc.seed = seed
+        stage, tc, tag = self._train_stage(method, biome, mask_weight, seed)
+        run = stage.folder
+        self._runs[run] = stage
+        if not stage.done():
             self.say(f"training {method} on {biome}{tag}")
+            stage.begin()
             train_method(method, tc, [self.log(biome, "train")], run, progress=self.progress)
+            stage.finish()
         return run
 
     def evaluated(self, run: Path, biome: str, name: str, planning: bool = True) -> dict[str, Any]:
-        folder = self.out / "eval" / name
+        config = _eval_config(self.cfg, planning)
+        stage = eval_stage(
+            self.out / "eval" / name, self._runs[run], self._log_stage(biome, "test")[0], config
+        )
+        folder = stage.folder
         path = folder / "metrics.json"
-        if not path.is_file():
+        if not stage.done():
             self.say(f"evaluating {name}")
+            stage.begin()
             evaluate(
                 run,
                 self.log(biome, "test"),
                 folder,
-                _eval_config(self.cfg, planning),
+                config,
                 progress=self.progress,
             )
+            stage.finish()
         m = json.loads(path.read_text())
         m["report"] = str(Path("eval") / name / "report.html")
         return m
@@ -134,8 +180,17 @@ class _Runner:
     def fewshot(self, biome: str) -> Path:
         cfg = self.cfg
         run = self.out / "runs" / f"vstrong-{cfg.source_biome}-fewshot-{biome}"
-        if not (run / "train_summary.json").is_file():
+        stage = adapt_stage(
+            run,
+            self._train_stage("vstrong", cfg.source_biome)[0],
+            self._log_stage(biome, "train")[0],
+            cfg.fewshot_frames,
+            cfg.fewshot_epochs,
+        )
+        self._runs[run] = stage
+        if not stage.done():
             self.say(f"few-shot adapting the {cfg.source_biome} model to {biome}")
+            stage.begin()
             adapt(
                 self.trained("vstrong", cfg.source_biome),
                 self.log(biome, "train"),
@@ -144,6 +199,7 @@ class _Runner:
                 epochs=cfg.fewshot_epochs,
                 progress=self.progress,
             )
+            stage.finish()
         return run
 
 
@@ -188,7 +244,7 @@ def run_paper(
                         r.trained("vstrong", biome, mask_weight=w), biome, f"vstrong-{biome}-w{w:g}"
                     )
     # The spread over training seeds: a single seed hides how much of a difference between
-    # two rows is the seed (issue 5: up to 0.08 AUROC on 120-frame logs).
+    # two rows is the seed (on 120-frame logs AUROC varied by up to 0.08 between seeds).
     spread: dict[str, dict[str, float]] = {}
     if "vstrong" in cfg.methods:
         for biome in cfg.biomes:
@@ -249,90 +305,100 @@ def _f(v: Any) -> str:
     return "n/a" if v is None else f"{v:.3f}"
 
 
-LABELS = {"vstrong": "V-STRONG", "schmid": "Schmid et al.", "seo": "Seo et al."}
+def _label(method: str) -> str:
+    """A method's display name, from the method registry."""
+    from vstrong.methods import UnknownMethodError, get_method
+
+    try:
+        return get_method(method).label
+    except UnknownMethodError:
+        return method
 
 
-def render_markdown(result: dict[str, Any], cfg: PaperConfig) -> str:
-    t1, t3, t4 = result["table1"], result["table3"], result["table4"]
-    lines = [
-        f"# vstrong paper experiments (synthetic biomes, {cfg.train_frames} train / "
-        f"{cfg.test_frames} test frames at {cfg.width}x{cfg.height})",
-        "",
-    ]
-    lines += [
-        "## Table I: pixel metrics (AUROC / AP / F1)",
-        "",
-        "| method | " + " | ".join(cfg.biomes) + " | paper (RELLIS-3D) |",
-        "|---|" + "---|" * (len(cfg.biomes) + 1),
-    ]
+def _metrics3(m: dict[str, Any]) -> str:
+    return f"{_f(m['auroc'])} / {_f(m['ap'])} / {_f(m['f1'])}"
+
+
+def _header(first: str, columns: list[str]) -> list[str]:
+    return [f"| {first} | " + " | ".join(columns) + " |", "|---|" + "---|" * len(columns)]
+
+
+def _table1(t1: dict[str, Any], cfg: PaperConfig) -> list[str]:
+    lines = ["## Table I: pixel metrics (AUROC / AP / F1)", ""]
+    lines += _header("method", [*cfg.biomes, "paper (RELLIS-3D)"])
     for method, per in t1.items():
-        cells = [
-            f"{_f(per[b]['auroc'])} / {_f(per[b]['ap'])} / {_f(per[b]['f1'])}" for b in cfg.biomes
-        ]
+        cells = [_metrics3(per[b]) for b in cfg.biomes]
         p = PAPER_RELLIS.get(method)
         ref = f"{p['auroc']:.3f} / {p['ap']:.3f} / {p['f1']:.3f}" if p else ""
-        lines.append(f"| {LABELS.get(method, method)} | " + " | ".join(cells) + f" | {ref} |")
-    lines += [
-        "",
-        "## Table II: collision rate (success rate), MPPI on predicted costmaps",
-        "",
-        "| method | " + " | ".join(cfg.biomes) + " |",
-        "|---|" + "---|" * len(cfg.biomes),
-    ]
+        lines.append(f"| {_label(method)} | " + " | ".join(cells) + f" | {ref} |")
+    return lines
+
+
+def _table2(t1: dict[str, Any], cfg: PaperConfig) -> list[str]:
+    lines = ["## Table II: collision rate (success rate), MPPI on predicted costmaps", ""]
+    lines += _header("method", list(cfg.biomes))
     for method, per in t1.items():
         cells = [
             f"{_f(per[b]['collision_rate'])} ({_f(per[b]['success_rate'])})" for b in cfg.biomes
         ]
-        lines.append(f"| {LABELS.get(method, method)} | " + " | ".join(cells) + " |")
-    if t3:
-        lines += [
-            "",
-            f"## Table III: generalisation from {cfg.source_biome} (V-STRONG, AUROC / AP / F1)",
-            "",
-            "| test biome | in-domain | zero-shot | few-shot |",
-            "|---|---|---|---|",
-        ]
-        for biome, row in t3.items():
-            cells = [
-                f"{_f(row[k]['auroc'])} / {_f(row[k]['ap'])} / {_f(row[k]['f1'])}"
-                for k in ("in-domain", "zero-shot", "few-shot")
-            ]
-            lines.append(f"| {biome} | " + " | ".join(cells) + " |")
-    if t4:
-        lines += [
-            "",
-            "## Table IV: mask ablation (V-STRONG, AUROC / AP / F1)",
-            "",
-            "| mask weight | " + " | ".join(cfg.biomes) + " |",
-            "|---|" + "---|" * len(cfg.biomes),
-        ]
-        names = {"w=0": "w/o mask (w=0)", "w=1": "solely mask (w=1)"}
-        for key, per in t4.items():
-            cells = [
-                f"{_f(per[b]['auroc'])} / {_f(per[b]['ap'])} / {_f(per[b]['f1'])}"
-                for b in cfg.biomes
-            ]
-            lines.append(
-                f"| {names.get(key, 'with mask (' + key + ')')} | " + " | ".join(cells) + " |"
-            )
+        lines.append(f"| {_label(method)} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def _table3(t3: dict[str, Any], cfg: PaperConfig) -> list[str]:
+    lines = [
+        f"## Table III: generalisation from {cfg.source_biome} (V-STRONG, AUROC / AP / F1)",
+        "",
+    ]
+    lines += _header("test biome", ["in-domain", "zero-shot", "few-shot"])
+    for biome, row in t3.items():
+        cells = [_metrics3(row[k]) for k in ("in-domain", "zero-shot", "few-shot")]
+        lines.append(f"| {biome} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def _table4(t4: dict[str, Any], cfg: PaperConfig) -> list[str]:
+    lines = ["## Table IV: mask ablation (V-STRONG, AUROC / AP / F1)", ""]
+    lines += _header("mask weight", list(cfg.biomes))
+    names = {"w=0": "w/o mask (w=0)", "w=1": "solely mask (w=1)"}
+    for key, per in t4.items():
+        cells = [_metrics3(per[b]) for b in cfg.biomes]
+        lines.append(f"| {names.get(key, 'with mask (' + key + ')')} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def _seed_table(spread: dict[str, Any], cfg: PaperConfig) -> list[str]:
+    lines = ["## Seed spread: V-STRONG in-domain AUROC per training seed", ""]
+    lines += _header("biome", [*(f"seed {s}" for s in cfg.seeds), "mean", "min"])
+    for biome, per in spread.items():
+        vals = [per[str(s)] for s in cfg.seeds]
+        lines.append(
+            f"| {biome} | "
+            + " | ".join(_f(v) for v in vals)
+            + f" | {_f(sum(vals) / len(vals))} | {_f(min(vals))} |"
+        )
+    return lines
+
+
+def render_markdown(result: dict[str, Any], cfg: PaperConfig) -> str:
+    """``tables.md``: Tables I-IV and the seed spread (the tables that have rows)."""
     spread = result.get("seed_spread") or {}
+    sections = [
+        [
+            f"# vstrong paper experiments (synthetic biomes, {cfg.train_frames} train / "
+            f"{cfg.test_frames} test frames at {cfg.width}x{cfg.height})"
+        ],
+        _table1(result["table1"], cfg),
+        _table2(result["table1"], cfg),
+    ]
+    if result["table3"]:
+        sections.append(_table3(result["table3"], cfg))
+    if result["table4"]:
+        sections.append(_table4(result["table4"], cfg))
     if spread and len(cfg.seeds) > 1:
-        lines += [
-            "",
-            "## Seed spread: V-STRONG in-domain AUROC per training seed",
-            "",
-            "| biome | " + " | ".join(f"seed {s}" for s in cfg.seeds) + " | mean | min |",
-            "|---|" + "---|" * (len(cfg.seeds) + 2),
-        ]
-        for biome, per in spread.items():
-            vals = [per[str(s)] for s in cfg.seeds]
-            lines.append(
-                f"| {biome} | "
-                + " | ".join(_f(v) for v in vals)
-                + f" | {_f(sum(vals) / len(vals))} | {_f(min(vals))} |"
-            )
-    lines += ["", f"Total time: {result['seconds']:.0f} s."]
-    return "\n".join(lines) + "\n"
+        sections.append(_seed_table(spread, cfg))
+    sections.append([f"Total time: {result['seconds']:.0f} s."])
+    return "\n\n".join("\n".join(lines) for lines in sections) + "\n"
 
 
 def render_html(md: str, result: dict[str, Any]) -> str:

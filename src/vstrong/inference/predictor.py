@@ -70,7 +70,7 @@ class Predictor:
         cls, folder: Path, encoder_weights: str | Path | None = None, **kwargs: object
     ) -> Predictor:
         """Load a checkpoint folder of any method (V-STRONG or a baseline) and wrap it."""
-        from vstrong.baselines import load_checkpoint
+        from vstrong.methods import load_checkpoint
 
         model = load_checkpoint(Path(folder), encoder_weights=encoder_weights)
         return cls(model, **kwargs)  # type: ignore[arg-type]

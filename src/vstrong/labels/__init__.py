@@ -1,4 +1,4 @@
-"""Self-supervision labels (DESIGN.md steps 1-3): footprint projection with occlusion
+"""Self-supervision labels: footprint projection with occlusion
 handling, promptable mask proposals, point sampling, and their cache.
 
 Typical use::

@@ -220,7 +220,7 @@ def ensure_labels(
         cache_dir: cache root; default ``<log>/cache/labels``. Labels go to
             ``<cache_dir>/<config.cache_key()>-<data_key(log, config)>/`` (see
             :func:`cache_folder`), so a changed log never reuses old labels.
-        progress: show a tqdm progress bar.
+        progress: show a progress bar.
         frames: frame positions to compute (a shard or a few-shot subset).
         proposer: reuse an already-built proposer (default: built from the config, only
             when some frame needs computing).
@@ -237,6 +237,21 @@ def ensure_labels(
         frames = indices
     config = config or LabelConfig()
     folder = cache_folder(log, config, cache_dir)
+    wanted = _wanted_frames(log, frames)
+    _make_dirs(folder)
+    cfg_path = folder / "config.yaml"
+    if not cfg_path.exists():
+        atomic_write_text(cfg_path, yaml.safe_dump(config.to_dict(), sort_keys=False))
+    result = LabelSet(config=config, folder=folder, frames=wanted)
+    todo = _reuse_cached(result, folder, wanted)
+    if todo:
+        _compute(log, result, folder, todo, proposer, progress, strict)
+    atomic_write_text(folder / "summary.json", json.dumps(result.summary(), indent=2))
+    return result
+
+
+def _wanted_frames(log: Log, frames: Iterable[int] | None) -> list[int]:
+    """Sorted distinct frame positions to label (all by default), checked against the log."""
     wanted = sorted(set(range(len(log)) if frames is None else (int(i) for i in frames)))
     bad = [i for i in wanted if not 0 <= i < len(log)]
     if bad:
@@ -244,11 +259,12 @@ def ensure_labels(
             f"frame positions {bad[:5]} out of range for {log.root} with {len(log)} frames "
             f"(positions 0..{len(log) - 1})"
         )
-    _make_dirs(folder)
-    cfg_path = folder / "config.yaml"
-    if not cfg_path.exists():
-        atomic_write_text(cfg_path, yaml.safe_dump(config.to_dict(), sort_keys=False))
-    result = LabelSet(config=config, folder=folder, frames=wanted)
+    return wanted
+
+
+def _reuse_cached(result: LabelSet, folder: Path, wanted: list[int]) -> list[int]:
+    """Record the cached labels and skips of ``wanted`` frames in ``result``; return the
+    frames still to compute (an unreadable skip record is recomputed)."""
     todo: list[int] = []
     for i in wanted:
         skip = _skip_path(folder, i)
@@ -262,31 +278,42 @@ def ensure_labels(
                 todo.append(i)  # unreadable record: recompute
         else:
             todo.append(i)
-    if todo:
-        if proposer is None:
-            proposer = create_proposer(config.proposer)
-        it: Iterable[int] = todo
-        if progress:
-            from tqdm import tqdm
+    return todo
 
-            it = tqdm(todo, desc=f"labels {log.root.name}", unit="frame")
-        for i in it:  # frames in ascending order, so labelled stays sorted
-            try:
-                labels = compute_frame_labels(log, i, config, proposer)
-            except SkipFrame as s:
-                _record_skip(result, folder, i, s.reason, s.detail)
-                continue
-            except HorizonError as e:
-                if strict:
-                    raise
-                _record_skip(result, folder, i, "pose_missing", str(e))
-                continue
-            labels.save(result.path(i))
-            result.labelled.append(i)
-            result.computed += 1
-        result.labelled.sort()
-    atomic_write_text(folder / "summary.json", json.dumps(result.summary(), indent=2))
-    return result
+
+def _compute(
+    log: Log,
+    result: LabelSet,
+    folder: Path,
+    todo: list[int],
+    proposer: Proposer | None,
+    progress: bool,
+    strict: bool,
+) -> None:
+    """Label the ``todo`` frames (ascending) into the cache and ``result``."""
+    config = result.config
+    if proposer is None:
+        proposer = create_proposer(config.proposer)
+    it: Iterable[int] = todo
+    if progress:
+        from vstrong.utils.progress import progress as progress_bar
+
+        it = progress_bar(todo, desc=f"labels {log.root.name}", unit="frame")
+    for i in it:  # frames in ascending order, so labelled stays sorted
+        try:
+            labels = compute_frame_labels(log, i, config, proposer)
+        except SkipFrame as s:
+            _record_skip(result, folder, i, s.reason, s.detail)
+            continue
+        except HorizonError as e:
+            if strict:
+                raise
+            _record_skip(result, folder, i, "pose_missing", str(e))
+            continue
+        labels.save(result.path(i))
+        result.labelled.append(i)
+        result.computed += 1
+    result.labelled.sort()
 
 
 def _record_skip(result: LabelSet, folder: Path, i: int, reason: str, detail: str) -> None:

@@ -1,20 +1,19 @@
 """Configuration of the self-supervision labels, with the paper's defaults.
 
-Every field is a plain Python value so that ``dataclasses.asdict(config)`` is
+Every field is a plain Python value so that :meth:`LabelConfig.to_dict` is
 YAML-serialisable; :meth:`LabelConfig.cache_key` hashes exactly the fields that change
 the labels, so cached labels are reused only when they would come out the same.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 import os
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
-from vstrong.utils.config import from_plain
+from vstrong.utils.config import from_plain, to_plain
 from vstrong.utils.errors import UserError
 
 HorizonUnit = Literal["samples", "metres", "seconds"]
@@ -29,7 +28,8 @@ LABELS_ALGORITHM_VERSION = 4
 
 @dataclass(frozen=True)
 class FootprintConfig:
-    """Footprint projection and occlusion filtering (DESIGN.md step 1)."""
+    """Footprint projection and occlusion filtering: the pixels the vehicle's future wheel
+    contacts cover, keeping only those the camera sees (not hidden behind nearer depth)."""
 
     horizon: float = 300
     """Length of the future trajectory that is projected, in ``horizon_unit``."""
@@ -56,7 +56,8 @@ class FootprintConfig:
 
 @dataclass(frozen=True)
 class ProposerConfig:
-    """Mask proposals (DESIGN.md step 3)."""
+    """Mask proposals: regions grown from the trajectory pixels that look like the driven
+    ground, which extend the positives beyond the footprint itself."""
 
     name: ProposerName = "classical"
     """classical: superpixel region growing, offline, no weights (default); sam: Segment
@@ -110,7 +111,8 @@ class SamplingConfigError(UserError):
 
 @dataclass(frozen=True)
 class SamplingConfig:
-    """Point samples (DESIGN.md steps 2 and 3)."""
+    """Point samples for the contrastive loss: positives and negatives drawn from the
+    trajectory mask and from the selected mask proposal."""
 
     traj_positives: int = 256
     """Positives inside the trajectory mask."""
@@ -158,8 +160,9 @@ class LabelConfig:
     sampling: SamplingConfig = field(default_factory=SamplingConfig)
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain nested dict (lists for tuples), safe for YAML / JSON."""
-        return json.loads(json.dumps(dataclasses.asdict(self)))
+        """Plain nested dict (lists for tuples), safe for YAML / JSON
+        (``vstrong.utils.config.to_plain``)."""
+        return to_plain(self)
 
     @staticmethod
     def from_dict(

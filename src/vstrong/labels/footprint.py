@@ -1,4 +1,4 @@
-"""Footprint labels (DESIGN.md step 1): future wheel traces projected into a frame.
+"""Footprint labels, the first label stage: future wheel traces projected into a frame.
 
 Pipeline for frame t, all vectorised over the horizon:
 

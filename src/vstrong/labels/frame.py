@@ -18,6 +18,7 @@ from vstrong.labels.footprint import (
     OCCLUDED,
     OUTSIDE,
     VISIBLE,
+    Footprint,
     footprint_labels,
     horizon_poses,
 )
@@ -168,6 +169,114 @@ def has_depth(depth: NDArray[np.floating], min_fraction: float = 0.01) -> bool:
         return bool(np.mean(np.isfinite(d) & (d > 0)) >= min_fraction)
 
 
+def _frame_footprint(
+    log: Log, i: int, config: LabelConfig
+) -> tuple[NDArray[np.float64], NDArray[np.floating], Footprint]:
+    """The horizon poses (M, 4, 4), the depth (H, W) and the footprint of frame ``i``."""
+    rec = log.records[i]
+    try:
+        times, T = horizon_poses(log.pose_times, log.poses, rec.timestamp, config.footprint)
+    except HorizonError as e:
+        raise HorizonError(f"frame {i} (t={rec.timestamp:.6f}): {e}") from None
+    if len(times) < 2:
+        raise SkipFrame(
+            "short_horizon",
+            f"frame {i}: no pose sample follows the frame time "
+            "(end of the log), so there is no trajectory to project",
+        )
+    depth = log.load_depth(i)
+    try:
+        fp = footprint_labels(
+            T,
+            log.meta.T_vehicle_camera,
+            log.meta.camera,
+            log.meta.vehicle.track_width,
+            depth,
+            log.ego_mask,
+            config.footprint,
+            horizon_times=times,
+        )
+    except LabelError as e:
+        raise type(e)(f"frame {i}: {e}") from None
+    return T, depth, fp
+
+
+def _check_positives(i: int, fp: Footprint, allowed: BoolArray, min_pixels: int) -> None:
+    """SkipFrame("few_positives") when the trajectory mask has fewer than ``min_pixels``
+    usable pixels, saying where the trace points went."""
+    usable = int((fp.traj_mask & allowed).sum())
+    if usable < min_pixels:
+        st = fp.traces.state
+        raise SkipFrame(
+            "few_positives",
+            f"frame {i}: trajectory mask has {usable} usable pixels (< "
+            f"min_positive_pixels={min_pixels}); of {st.size} trace points "
+            f"{(st == VISIBLE).sum()} visible, {(st == BEHIND).sum()} behind the camera, "
+            f"{(st == OUTSIDE).sum()} outside the image, {(st == OCCLUDED).sum()} occluded",
+        )
+
+
+def _propose(
+    log: Log,
+    i: int,
+    config: LabelConfig,
+    proposer: Proposer,
+    labels: FrameLabels,
+    T: NDArray[np.float64],
+    depth: NDArray[np.floating],
+    image_embeddings: Any,
+) -> tuple[BoolArray, NDArray[np.floating]]:
+    """(K, H, W) mask proposals prompted by the trajectory positives, bounded by the
+    driven ground where the frame has depth, without the ego vehicle; and (K,) scores."""
+    pc = config.proposer
+    image = log.load_image(i)
+    prompt = labels.traj_pos[: pc.num_prompt_points]
+    ground = (
+        ground_context(
+            depth, log.meta.camera, log.meta.T_vehicle_camera, T, footprint=labels.traj_mask
+        )
+        if pc.ground_bounded and has_depth(depth)
+        else None
+    )
+    if image_embeddings is not None:
+        masks, scores = proposer.propose(
+            image,
+            prompt,
+            prior=labels.traj_mask,
+            ground=ground,  # type: ignore[call-arg]
+            image_embeddings=image_embeddings,
+        )
+    else:
+        masks, scores = proposer.propose(image, prompt, prior=labels.traj_mask, ground=ground)
+    if ground is not None:
+        masks, scores = bound_by_ground(masks, scores, ground, pc)
+    return masks & ~log.ego_mask[None], scores
+
+
+def _sample_mask(
+    labels: FrameLabels, allowed: BoolArray, config: LabelConfig, rng: np.random.Generator
+) -> None:
+    """Fill the mask samples of ``labels`` (whose mask is set); with a share of trajectory
+    negatives outside the mask, redraw those too."""
+    sc = config.sampling
+    assert labels.mask is not None
+    labels.mask_pos, labels.mask_neg = sample_inside_outside(
+        labels.mask,
+        allowed,
+        sc.mask_positives,
+        sc.mask_negatives,
+        rng,
+        outside=~(labels.mask | labels.traj_mask),
+    )
+    if sc.traj_negatives_outside_mask > 0:
+        # Redrawn after the mask is known: a share outside the mask, the rest anywhere
+        # outside the footprint as the paper does.
+        n_out = round(sc.traj_negatives_outside_mask * sc.traj_negatives)
+        out = sample_pixels(~(labels.mask | labels.traj_mask) & allowed, n_out, rng)
+        anywhere = sample_pixels(~labels.traj_mask & allowed, sc.traj_negatives - n_out, rng)
+        labels.traj_neg = np.concatenate([out, anywhere])
+
+
 def compute_frame_labels(
     log: Log,
     i: int,
@@ -196,52 +305,17 @@ def compute_frame_labels(
             table).
         DepthShapeError: the depth map does not match the camera.
     """
-    cam = log.meta.camera
-    rec = log.records[i]
-    try:
-        times, T = horizon_poses(log.pose_times, log.poses, rec.timestamp, config.footprint)
-    except HorizonError as e:
-        raise HorizonError(f"frame {i} (t={rec.timestamp:.6f}): {e}") from None
-    if len(times) < 2:
-        raise SkipFrame(
-            "short_horizon",
-            f"frame {i}: no pose sample follows the frame time "
-            "(end of the log), so there is no trajectory to project",
-        )
-    depth = log.load_depth(i)
-    ego = log.ego_mask
-    try:
-        fp = footprint_labels(
-            T,
-            log.meta.T_vehicle_camera,
-            cam,
-            log.meta.vehicle.track_width,
-            depth,
-            ego,
-            config.footprint,
-            horizon_times=times,
-        )
-    except LabelError as e:
-        raise type(e)(f"frame {i}: {e}") from None
+    T, depth, fp = _frame_footprint(log, i, config)
     sc = config.sampling
-    allowed = allowed_pixels(ego, depth, sc.exclude_unknown_depth)
-    usable = int((fp.traj_mask & allowed).sum())
-    if usable < sc.min_positive_pixels:
-        st = fp.traces.state
-        raise SkipFrame(
-            "few_positives",
-            f"frame {i}: trajectory mask has {usable} usable pixels (< "
-            f"min_positive_pixels={sc.min_positive_pixels}); of {st.size} trace points "
-            f"{(st == VISIBLE).sum()} visible, {(st == BEHIND).sum()} behind the camera, "
-            f"{(st == OUTSIDE).sum()} outside the image, {(st == OCCLUDED).sum()} occluded",
-        )
+    allowed = allowed_pixels(log.ego_mask, depth, sc.exclude_unknown_depth)
+    _check_positives(i, fp, allowed, sc.min_positive_pixels)
     rng = frame_rng(sc.seed, i)
     traj_pos, traj_neg = sample_inside_outside(
         fp.traj_mask, allowed, sc.traj_positives, sc.traj_negatives, rng
     )
     labels = FrameLabels(
         frame=i,
-        timestamp=rec.timestamp,
+        timestamp=log.records[i].timestamp,
         traj_mask=fp.traj_mask,
         traj_pos=traj_pos,
         traj_neg=traj_neg,
@@ -251,28 +325,9 @@ def compute_frame_labels(
     )
     if proposer is None or proposer.name == "none":
         return labels
+    masks, scores = _propose(log, i, config, proposer, labels, T, depth, image_embeddings)
     pc = config.proposer
-    image = log.load_image(i)
-    prompt = traj_pos[: pc.num_prompt_points]
-    ground = (
-        ground_context(depth, cam, log.meta.T_vehicle_camera, T, footprint=fp.traj_mask)
-        if pc.ground_bounded and has_depth(depth)
-        else None
-    )
-    if image_embeddings is not None:
-        masks, scores = proposer.propose(
-            image,
-            prompt,
-            prior=fp.traj_mask,
-            ground=ground,  # type: ignore[call-arg]
-            image_embeddings=image_embeddings,
-        )
-    else:
-        masks, scores = proposer.propose(image, prompt, prior=fp.traj_mask, ground=ground)
-    if ground is not None:
-        masks, scores = bound_by_ground(masks, scores, ground, pc)
-    masks = masks & ~ego[None]
-    n_px = cam.width * cam.height
+    n_px = log.meta.camera.width * log.meta.camera.height
     k, reason = select_mask(
         masks, scores, int(pc.min_area_fraction * n_px), int(pc.max_area_fraction * n_px)
     )
@@ -281,19 +336,5 @@ def compute_frame_labels(
         return labels
     labels.mask = masks[k]
     labels.mask_score = float(scores[k])
-    labels.mask_pos, labels.mask_neg = sample_inside_outside(
-        labels.mask,
-        allowed,
-        sc.mask_positives,
-        sc.mask_negatives,
-        rng,
-        outside=~(labels.mask | fp.traj_mask),
-    )
-    if sc.traj_negatives_outside_mask > 0:
-        # Redrawn after the mask is known: a share outside the mask, the rest anywhere
-        # outside the footprint as the paper does.
-        n_out = round(sc.traj_negatives_outside_mask * sc.traj_negatives)
-        out = sample_pixels(~(labels.mask | fp.traj_mask) & allowed, n_out, rng)
-        anywhere = sample_pixels(~fp.traj_mask & allowed, sc.traj_negatives - n_out, rng)
-        labels.traj_neg = np.concatenate([out, anywhere])
+    _sample_mask(labels, allowed, config, rng)
     return labels

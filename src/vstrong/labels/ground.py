@@ -22,6 +22,7 @@ from numpy.typing import ArrayLike, NDArray
 from vstrong.geometry import CameraIntrinsics
 from vstrong.geometry.camera import pixel_grid, pixel_rays
 from vstrong.geometry.se3 import se3_inverse
+from vstrong.logs.ground import fit_height_plane
 
 FloatArray = NDArray[np.float64]
 
@@ -63,26 +64,9 @@ def driven_ground_plane(T_world_vehicle: ArrayLike) -> FloatArray:
     if T.ndim != 3 or T.shape[1:] != (4, 4) or T.shape[0] < 1:
         raise ValueError(f"T_world_vehicle must be (M, 4, 4), got {T.shape}")
     p = (se3_inverse(T[0]) @ T)[:, :3, 3]
-    plane = np.zeros(3)
-    x, y, z = p[:, 0], p[:, 1], p[:, 2]
-    if np.ptp(x) < MIN_PLANE_EXTENT_M or len(p) < 3:
-        return plane
-    if np.ptp(y) >= MIN_PLANE_EXTENT_M:
-        A = np.stack([np.ones_like(x), x, y], axis=1)
-        plane[:] = np.linalg.lstsq(A, z, rcond=None)[0]
-    else:
-        A = np.stack([np.ones_like(x), x], axis=1)
-        plane[:2] = np.linalg.lstsq(A, z, rcond=None)[0]
-    return plane
-
-
-def fit_plane(points: ArrayLike, lateral: bool) -> FloatArray:
-    """Least-squares ``(a, b, c)`` of ``z = a + b x + c y`` through (N, 3) points; ``c`` is
-    fitted only when ``lateral`` (else 0)."""
-    p = np.asarray(points, dtype=np.float64)
-    cols = [np.ones(len(p)), p[:, 0]] + ([p[:, 1]] if lateral else [])
-    coef = np.linalg.lstsq(np.stack(cols, axis=1), p[:, 2], rcond=None)[0]
-    return np.concatenate([coef, np.zeros(3 - len(coef))])
+    if np.ptp(p[:, 0]) < MIN_PLANE_EXTENT_M or len(p) < 3:
+        return np.zeros(3)
+    return fit_height_plane(p, lateral=np.ptp(p[:, 1]) >= MIN_PLANE_EXTENT_M)
 
 
 # Footprint pixels with depth that refine the plane (fewer: the pose plane is kept), and
@@ -118,10 +102,12 @@ def refine_on_footprint(plane: FloatArray, points: ArrayLike) -> FloatArray:
         shifted = plane.copy()
         shifted[0] += float(np.median(res[inliers]))
         return shifted
-    refined = fit_plane(p, lateral=np.ptp(p[:, 1]) >= MIN_PLANE_EXTENT_M)
+    refined = fit_height_plane(p, lateral=np.ptp(p[:, 1]) >= MIN_PLANE_EXTENT_M)
     if np.ptp(p[:, 1]) < MIN_PLANE_EXTENT_M:
         refined[2] = plane[2]
-        refined[:2] = fit_plane(p - np.outer(p[:, 1] * plane[2], [0, 0, 1]), lateral=False)[:2]
+        refined[:2] = fit_height_plane(p - np.outer(p[:, 1] * plane[2], [0, 0, 1]), lateral=False)[
+            :2
+        ]
     return refined
 
 

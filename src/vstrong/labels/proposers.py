@@ -1,4 +1,5 @@
-"""Mask proposers (DESIGN.md step 3): promptable segmenters behind one interface.
+"""Mask proposers: promptable segmenters behind one interface, which grow the footprint's
+thin trajectory mask into the traversable region it lies in.
 
 A proposer turns an image and prompt points into candidate masks with confidence
 scores::

@@ -1,4 +1,5 @@
-"""Point samples inside / outside label masks (DESIGN.md steps 2 and 3)."""
+"""Point samples inside / outside label masks: the positive and negative pixels that the
+contrastive loss compares."""
 
 from __future__ import annotations
 

@@ -61,7 +61,6 @@ import csv
 import io
 import itertools
 import re
-import sys
 import warnings
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
@@ -86,8 +85,15 @@ from vstrong.logs.errors import LogError
 from vstrong.logs.format import DepthSpec, LogMeta, Ontology, VehicleGeometry
 from vstrong.logs.ground import GroundFitConfig, GroundPlane, fit_ground_plane
 from vstrong.logs.imageio import read_image_file
+from vstrong.logs.importing import (
+    DropCounts,
+    ImportWriter,
+    first_frames,
+    nearest_within,
+    spread_indices,
+    time_spans,
+)
 from vstrong.logs.rellis3d import scan_depth
-from vstrong.logs.writer import LogWriter
 from vstrong.utils.atomic import atomic_write_text
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
@@ -862,21 +868,19 @@ def _base_height(
     return np.eye(4), "none (base frame taken to be on the ground)"
 
 
-def import_folder(config: FolderImportConfig, out: Path, progress: bool = True) -> Path:
-    """Import an image folder with poses as a vstrong log at ``out``; returns ``out``.
+@dataclass(frozen=True)
+class _Extrinsics:
+    """The transforms read from the extrinsics file, all ``T_base_<frame>``."""
 
-    ``folder_frames.csv`` in the log maps log frames to the source images (and clouds).
+    camera: NDArray[np.float64]
+    sensor: NDArray[np.float64]
+    """Of the pose sensor (identity when the poses are the base's)."""
+    lidar: NDArray[np.float64] | None
+    vehicle_key: NDArray[np.float64] | None
+    lidar_key: str | None
 
-    Raises:
-        FolderImportError: a missing or malformed input (names the file and line).
-        FileExistsError: ``out`` exists and ``overwrite`` is off.
-    """
-    images_dir = Path(config.images)
-    if not images_dir.is_dir():
-        raise FolderImportError(images_dir, "image folder does not exist")
-    if config.clouds is not None and not Path(config.clouds).is_dir():
-        raise FolderImportError(config.clouds, "cloud folder does not exist")
-    src_cam = read_camera_info_yaml(config.camera_info)
+
+def _read_all_extrinsics(config: FolderImportConfig) -> _Extrinsics:
     T_base_camera = read_extrinsics(config.extrinsics, config.extrinsics_key)
     T_base_sensor = (
         read_extrinsics(config.extrinsics, config.poses_frame) if config.poses_frame else np.eye(4)
@@ -893,7 +897,165 @@ def import_folder(config: FolderImportConfig, out: Path, progress: bool = True) 
     T_base_vehicle_key = (
         read_extrinsics(config.extrinsics, config.vehicle_key) if config.vehicle_key else None
     )
+    return _Extrinsics(T_base_camera, T_base_sensor, T_base_lidar, T_base_vehicle_key, lidar_key)
 
+
+def _synchronise(
+    config: FolderImportConfig,
+    frames: Sequence[tuple[float, Path]],
+    pose_t: NDArray[np.float64],
+    clouds: Sequence[tuple[float, Path]],
+) -> tuple[list[tuple[float, Path, Path | None]], DropCounts]:
+    """The images with a pose (and a cloud) near enough in time; count the rest."""
+    img_t = np.array([t for t, _ in frames])
+    cloud_t = np.array([t for t, _ in clouds])
+    has_pose = keep_mask(img_t, pose_t, config.sync_tolerance, config.max_pose_gap)
+    dropped = DropCounts.of("no pose within tolerance", "no cloud within tolerance")
+    kept: list[tuple[float, Path, Path | None]] = []
+    for (t, img), ok in zip(frames, has_pose, strict=True):
+        cloud = None
+        if clouds:
+            k = nearest_within(cloud_t, t, config.sync_tolerance)
+            cloud = clouds[k][1] if k is not None else None
+        if not ok:
+            dropped.drop("no pose within tolerance")
+        elif clouds and cloud is None:
+            dropped.drop("no cloud within tolerance")
+        else:
+            kept.append((t, img, cloud))
+    return first_frames(kept, config.max_frames), dropped
+
+
+def _ground_fit(
+    config: FolderImportConfig,
+    kept: Sequence[tuple[float, Path, Path | None]],
+    T_base_lidar: NDArray[np.float64] | None,
+) -> tuple[GroundPlane | None, list[GroundPlane]]:
+    """The ground under the base from up to 20 clouds spread over the kept frames: the
+    plane of median height and every plane found (None and [] without clouds or planes)."""
+    if T_base_lidar is None:
+        return None, []
+    lo = 0.5 * config.vehicle.length + 0.3
+    g_lo, g_hi = config.ground_range or (lo, lo + 5.0)
+    gcfg = GroundFitConfig(min_range=g_lo, max_range=g_hi, max_z=float(T_base_lidar[2, 3]))
+    picks = np.unique(spread_indices(len(kept)))
+    found = fit_base_ground(
+        (read_cloud(kept[i][2]) for i in picks),  # type: ignore[arg-type]
+        T_base_lidar,
+        gcfg,
+    )
+    return (None, []) if found is None else found
+
+
+def _ground_report(
+    fit: GroundPlane | None,
+    fits: Sequence[GroundPlane],
+    T_base_vehicle: NDArray[np.float64],
+    T_base_camera: NDArray[np.float64],
+    height_source: str,
+) -> dict[str, Any] | None:
+    """``source.ground_fit`` of log.yaml; warns when the chosen base height is more than
+    10 cm from the fit."""
+    if fit is None:
+        return None
+    base_h = -float(T_base_vehicle[2, 3])
+    if abs(base_h - fit.height) > 0.1:
+        # Level 3: the caller of import_folder.
+        warnings.warn(
+            f"the base frame is {base_h:.3f} m above the ground ({height_source}) "
+            f"but the LiDAR ground fit says {fit.height:.3f} m: check the "
+            "calibration or set --base-height",
+            FolderSyncWarning,
+            stacklevel=3,
+        )
+    return {
+        **fit.summary(),
+        "frames_fitted": len(fits),
+        "camera_height": round(float(fit.height_of(T_base_camera[:3, 3])), 4),
+        "chosen_base_height": round(base_h, 4),
+    }
+
+
+def _ego_mask(
+    config: FolderImportConfig, src_cam: CameraIntrinsics, cam: CameraIntrinsics
+) -> NDArray[np.bool_] | None:
+    """(H, W) own-vehicle pixels at the log's size, or None without ``ego_mask``."""
+    if config.ego_mask is None:
+        return None
+    m = read_image_file(config.ego_mask, cv2.IMREAD_GRAYSCALE, what="ego mask")
+    if (m.shape[1], m.shape[0]) != src_cam.size:
+        raise FolderImportError(
+            config.ego_mask,
+            f"ego mask is {m.shape[1]}x{m.shape[0]}, the camera {src_cam.width}x{src_cam.height}",
+        )
+    return cv2.resize(m, cam.size, interpolation=cv2.INTER_NEAREST) > 0
+
+
+def _source(
+    config: FolderImportConfig,
+    ext: _Extrinsics,
+    pose_format: str,
+    pose_samples: int,
+    height_source: str,
+    T_vehicle_base: NDArray[np.float64],
+    ground_report: dict[str, Any] | None,
+    dropped: DropCounts,
+) -> dict[str, Any]:
+    """``source`` of log.yaml: where every input came from."""
+    return {
+        "importer": "vstrong.logs.folder",
+        "images": str(Path(config.images).resolve()),
+        "camera_info": str(Path(config.camera_info).resolve()),
+        "extrinsics": str(Path(config.extrinsics).resolve()),
+        "extrinsics_key": config.extrinsics_key,
+        "poses": str(Path(config.poses).resolve()),
+        "pose_format": pose_format,
+        "poses_frame": config.poses_frame,
+        "pose_samples": pose_samples,
+        "resample_hz": config.resample_hz,
+        "clouds": str(Path(config.clouds).resolve()) if config.clouds else None,
+        "lidar_key": ext.lidar_key if config.clouds else None,
+        "base_height_source": height_source,
+        "T_vehicle_base": T_vehicle_base,
+        **({"T_vehicle_lidar": T_vehicle_base @ ext.lidar} if ext.lidar is not None else {}),
+        "ground_fit": ground_report,
+        "fill_radius_px": config.fill_radius_px,
+        "dropped": dropped.counts,
+    }
+
+
+def _frame_depth(
+    config: FolderImportConfig,
+    cloud: Path | None,
+    T_camera_lidar: NDArray[np.float64] | None,
+    cam: CameraIntrinsics,
+    fill: float,
+) -> NDArray[np.float32]:
+    """(H, W) occlusion depth from a frame's cloud; unknown (NaN) without one."""
+    if cloud is None or T_camera_lidar is None:
+        return np.full((cam.height, cam.width), np.nan, np.float32)
+    pts = read_cloud(cloud)
+    rng = np.linalg.norm(pts, axis=1)
+    pts = pts[(rng >= config.min_range) & (rng <= config.max_range)]
+    return scan_depth(transform_points(T_camera_lidar, pts), cam, fill)
+
+
+def import_folder(config: FolderImportConfig, out: Path, progress: bool = True) -> Path:
+    """Import an image folder with poses as a vstrong log at ``out``; returns ``out``.
+
+    ``folder_frames.csv`` in the log maps log frames to the source images (and clouds).
+
+    Raises:
+        FolderImportError: a missing or malformed input (names the file and line).
+        FileExistsError: ``out`` exists and ``overwrite`` is off.
+    """
+    images_dir = Path(config.images)
+    if not images_dir.is_dir():
+        raise FolderImportError(images_dir, "image folder does not exist")
+    if config.clouds is not None and not Path(config.clouds).is_dir():
+        raise FolderImportError(config.clouds, "cloud folder does not exist")
+    src_cam = read_camera_info_yaml(config.camera_info)
+    ext = _read_all_extrinsics(config)
     frames = (
         read_frames_csv(config.frames_csv, images_dir)
         if config.frames_csv is not None
@@ -906,66 +1068,17 @@ def import_folder(config: FolderImportConfig, out: Path, progress: bool = True) 
         if config.clouds is not None
         else []
     )
-    cloud_t = np.array([t for t, _ in clouds])
-
-    # Which images have a pose (and a cloud); count the rest.
-    img_t = np.array([t for t, _ in frames])
-    has_pose = keep_mask(img_t, pose_t, config.sync_tolerance, config.max_pose_gap)
-    dropped = {"no pose within tolerance": 0, "no cloud within tolerance": 0}
-    kept: list[tuple[float, Path, Path | None]] = []
-    for (t, img), ok in zip(frames, has_pose, strict=True):
-        cloud = None
-        if clouds:
-            k = int(np.argmin(np.abs(cloud_t - t)))
-            cloud = clouds[k][1] if abs(cloud_t[k] - t) <= config.sync_tolerance else None
-        if not ok:
-            dropped["no pose within tolerance"] += 1
-        elif clouds and cloud is None:
-            dropped["no cloud within tolerance"] += 1
-        else:
-            kept.append((t, img, cloud))
-    if config.max_frames is not None:
-        kept = kept[: config.max_frames]
-    n_dropped = sum(dropped.values())
-    if n_dropped:
-        detail = ", ".join(f"{v} {k}" for k, v in dropped.items() if v)
-        warnings.warn(
-            f"{images_dir.name}: dropped {n_dropped} of {len(frames)} images "
-            f"({detail}); images {img_t.min():.3f}..{img_t.max():.3f} s, poses "
-            f"{pose_t[0]:.3f}..{pose_t[-1]:.3f} s",
-            FolderSyncWarning,
-            stacklevel=2,
-        )
+    kept, dropped = _synchronise(config, frames, pose_t, clouds)
+    spans = time_spans(images=[t for t, _ in frames], poses=pose_t)
+    dropped.warn(images_dir.name, len(frames), FolderSyncWarning, f"; {spans}", stacklevel=2)
     if not kept:
         raise FolderImportError(
-            images_dir,
-            f"no image could be synchronised ({dropped}); "
-            f"images {img_t.min():.3f}..{img_t.max():.3f} s, "
-            f"poses {pose_t[0]:.3f}..{pose_t[-1]:.3f} s",
+            images_dir, f"no image could be synchronised ({dropped.counts}); {spans}"
         )
-
-    # The ground under the base, from up to 20 clouds spread over the kept frames.
-    fit = None
-    fits: list[GroundPlane] = []
-    if T_base_lidar is not None:
-        lo = 0.5 * config.vehicle.length + 0.3
-        g_lo, g_hi = config.ground_range or (lo, lo + 5.0)
-        gcfg = GroundFitConfig(min_range=g_lo, max_range=g_hi, max_z=float(T_base_lidar[2, 3]))
-        picks = np.unique(np.linspace(0, len(kept) - 1, min(len(kept), 20)).astype(int))
-        found = fit_base_ground(
-            (
-                read_cloud(kept[i][2])
-                for i in picks  # type: ignore[arg-type]
-            ),
-            T_base_lidar,
-            gcfg,
-        )
-        if found is not None:
-            fit, fits = found
-    T_base_vehicle, height_source = _base_height(config, T_base_camera, T_base_vehicle_key, fit)
+    fit, fits = _ground_fit(config, kept, ext.lidar)
+    T_base_vehicle, height_source = _base_height(config, ext.camera, ext.vehicle_key, fit)
     T_vehicle_base = se3_inverse(T_base_vehicle)
-    T_vehicle_camera = T_vehicle_base @ T_base_camera
-    T_world_vehicle = T_world_sensor @ se3_inverse(T_base_sensor) @ T_base_vehicle
+    T_world_vehicle = T_world_sensor @ se3_inverse(ext.sensor) @ T_base_vehicle
     if config.resample_hz is not None:
         if not config.resample_hz > 0:
             raise FolderImportError(
@@ -974,104 +1087,75 @@ def import_folder(config: FolderImportConfig, out: Path, progress: bool = True) 
         pose_t, T_world_vehicle = resample_poses(
             pose_t, T_world_vehicle, config.resample_hz, config.max_pose_gap
         )
-    ground_report: dict[str, Any] | None = None
-    if fit is not None:
-        base_h = -float(T_base_vehicle[2, 3])
-        ground_report = {
-            **fit.summary(),
-            "frames_fitted": len(fits),
-            "camera_height": round(float(fit.height_of(T_base_camera[:3, 3])), 4),
-            "chosen_base_height": round(base_h, 4),
-        }
-        if abs(base_h - fit.height) > 0.1:
-            warnings.warn(
-                f"the base frame is {base_h:.3f} m above the ground ({height_source}) "
-                f"but the LiDAR ground fit says {fit.height:.3f} m: check the "
-                "calibration or set --base-height",
-                FolderSyncWarning,
-                stacklevel=2,
-            )
-
+    ground_report = _ground_report(fit, fits, T_base_vehicle, ext.camera, height_source)
     cam = src_cam if config.resize is None else src_cam.scaled(*config.resize)
-    fill = config.fill_radius_px * cam.width / src_cam.width
-    T_camera_lidar = se3_inverse(T_base_camera) @ T_base_lidar if T_base_lidar is not None else None
-    ego = None
-    if config.ego_mask is not None:
-        m = read_image_file(config.ego_mask, cv2.IMREAD_GRAYSCALE, what="ego mask")
-        if (m.shape[1], m.shape[0]) != src_cam.size:
-            raise FolderImportError(
-                config.ego_mask,
-                f"ego mask is {m.shape[1]}x{m.shape[0]}, "
-                f"the camera {src_cam.width}x"
-                f"{src_cam.height}",
-            )
-        ego = cv2.resize(m, cam.size, interpolation=cv2.INTER_NEAREST) > 0
+    ego = _ego_mask(config, src_cam, cam)
     meta = LogMeta(
         camera=cam,
-        T_vehicle_camera=T_vehicle_camera,
+        T_vehicle_camera=T_vehicle_base @ ext.camera,
         ontology=config.ontology,
         vehicle=config.vehicle,
         depth=config.depth,
         name=config.name or images_dir.name,
-        source={
-            "importer": "vstrong.logs.folder",
-            "images": str(images_dir.resolve()),
-            "camera_info": str(Path(config.camera_info).resolve()),
-            "extrinsics": str(Path(config.extrinsics).resolve()),
-            "extrinsics_key": config.extrinsics_key,
-            "poses": str(Path(config.poses).resolve()),
-            "pose_format": pose_format,
-            "poses_frame": config.poses_frame,
-            "pose_samples": src_pose_count,
-            "resample_hz": config.resample_hz,
-            "clouds": str(Path(config.clouds).resolve()) if config.clouds else None,
-            "lidar_key": lidar_key if config.clouds else None,
-            "base_height_source": height_source,
-            "T_vehicle_base": T_vehicle_base,
-            **(
-                {"T_vehicle_lidar": T_vehicle_base @ T_base_lidar}
-                if T_base_lidar is not None
-                else {}
-            ),
-            "ground_fit": ground_report,
-            "fill_radius_px": config.fill_radius_px,
-            "dropped": dropped,
-        },
+        source=_source(
+            config,
+            ext,
+            pose_format,
+            src_pose_count,
+            height_source,
+            T_vehicle_base,
+            ground_report,
+            dropped,
+        ),
     )
+    w = _write(config, out, meta, kept, (pose_t, T_world_vehicle), ext, src_cam, ego, progress)
+    g = (
+        f"; LiDAR ground fit: base {fit.height:.3f} m above the ground, slope "
+        f"{fit.pitch_deg:.1f} deg along x, {fit.roll_deg:.1f} deg along y"
+        if fit is not None
+        else ""
+    )
+    w.report(dropped.total, f"base height {-T_base_vehicle[2, 3]:.3f} m from {height_source}{g}")
+    return Path(out)
+
+
+def _write(
+    config: FolderImportConfig,
+    out: Path,
+    meta: LogMeta,
+    kept: Sequence[tuple[float, Path, Path | None]],
+    poses: tuple[NDArray[np.float64], NDArray[np.float64]],
+    ext: _Extrinsics,
+    src_cam: CameraIntrinsics,
+    ego: NDArray[np.bool_] | None,
+    progress: bool,
+) -> ImportWriter:
+    """Write the kept frames, the pose table ((N,) stamps, (N, 4, 4) ``T_world_vehicle``),
+    the ego mask and ``folder_frames.csv``."""
+    cam = meta.camera
+    fill = config.fill_radius_px * cam.width / src_cam.width
+    T_camera_lidar = se3_inverse(ext.camera) @ ext.lidar if ext.lidar is not None else None
     rows: list[tuple[int, float, str, str]] = []
-    bar = _progress(kept, progress, f"folder {images_dir.name}")
-    with LogWriter(out, meta, overwrite=config.overwrite, image_format=config.image_format) as w:
-        for n, (t, img, cloud) in enumerate(bar):
+    with ImportWriter(
+        out,
+        meta,
+        total=len(kept),
+        desc=f"folder {Path(config.images).name}",
+        overwrite=config.overwrite,
+        image_format=config.image_format,
+        show_progress=progress,
+    ) as w:
+        for n, (t, img, cloud) in enumerate(kept):
             rgb = _read_rgb(img, src_cam.size)
             if config.resize is not None:
                 rgb = cv2.resize(rgb, cam.size, interpolation=cv2.INTER_AREA)
-            if cloud is not None and T_camera_lidar is not None:
-                pts = read_cloud(cloud)
-                rng = np.linalg.norm(pts, axis=1)
-                pts = pts[(rng >= config.min_range) & (rng <= config.max_range)]
-                depth = scan_depth(transform_points(T_camera_lidar, pts), cam, fill)
-            else:
-                depth = np.full((cam.height, cam.width), np.nan, np.float32)
-            w.add_frame(t, rgb, depth)
+            w.add_frame(t, rgb, _frame_depth(config, cloud, T_camera_lidar, cam, fill))
             rows.append((n, t, img.name, cloud.name if cloud is not None else ""))
-        w.set_poses(pose_t, T_world_vehicle)
+        w.set_poses(*poses)
         if ego is not None:
             w.set_ego_mask(ego)
         atomic_write_text(w.folder / "folder_frames.csv", _frames_csv(rows))
-    if progress:
-        g = (
-            f"; LiDAR ground fit: base {fit.height:.3f} m above the ground, slope "
-            f"{fit.pitch_deg:.1f} deg along x, {fit.roll_deg:.1f} deg along y"
-            if fit is not None
-            else ""
-        )
-        print(
-            f"folder {images_dir.name}: wrote {len(kept)} frames, {len(pose_t)} poses to "
-            f"{out} (dropped {n_dropped}; base height {-T_base_vehicle[2, 3]:.3f} m from "
-            f"{height_source}{g})",
-            file=sys.stderr,
-        )
-    return Path(out)
+    return w
 
 
 def _frames_csv(rows: Iterable[tuple[int, float, str, str]]) -> str:
@@ -1081,11 +1165,3 @@ def _frames_csv(rows: Iterable[tuple[int, float, str, str]]) -> str:
     for r in rows:
         wr.writerow([r[0], format(r[1], ".17g"), r[2], r[3]])
     return buf.getvalue()
-
-
-def _progress(items: Sequence[Any], enabled: bool, desc: str) -> Iterable[Any]:
-    if not enabled:
-        return items
-    from tqdm import tqdm
-
-    return tqdm(items, desc=desc, unit="frame")

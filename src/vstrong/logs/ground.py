@@ -10,9 +10,18 @@ under the vehicle is hidden by the vehicle itself, and a ring of returns all aro
 the plane's height at the origin by interpolation, where a region ahead only extrapolates
 backwards (on a trail that rises ahead it reads the slope as height).
 
-Plane convention: ``n . p + d = 0`` with the unit normal ``n`` pointing up (``n_z > 0``), so
-``n . p + d`` is the signed height of a point ``p`` above the ground and ``d`` is the height
-of the frame origin (the sensor) above it.
+Two plane fits live here, one each for the two kinds of data the project fits planes to:
+
+- :func:`fit_ground_plane`: RANSAC then total least squares, for scans, whose ground
+  returns mix with grass, bushes and walls and whose normal may point anywhere near up;
+- :func:`fit_height_plane`: ordinary least squares of the height ``z = a + b x + c y``, for
+  points known to lie on the ground (the label horizon's wheel positions, the footprint
+  pixels' depth), where z is the only noisy coordinate and the lateral slope may be
+  unobservable.
+
+Plane convention of :func:`fit_ground_plane`: ``n . p + d = 0`` with the unit normal ``n``
+pointing up (``n_z > 0``), so ``n . p + d`` is the signed height of a point ``p`` above the
+ground and ``d`` is the height of the frame origin (the sensor) above it.
 """
 
 from __future__ import annotations
@@ -163,6 +172,23 @@ def _least_squares(p: FloatArray) -> tuple[FloatArray, float]:
     _, _, vt = np.linalg.svd(p - c, full_matrices=False)
     n = vt[2] if vt[2, 2] >= 0 else -vt[2]
     return n, float(-n @ c)
+
+
+def fit_height_plane(points: ArrayLike, lateral: bool) -> FloatArray:
+    """Least-squares ``(a, b, c)`` of the height plane ``z = a + b x + c y`` through points.
+
+    Args:
+        points: (N, 3) points.
+        lateral: fit the lateral slope ``c``; when False it is 0 (a straight path or a
+            narrow strip of points does not constrain it).
+
+    Returns:
+        (3,) ``(a, b, c)``.
+    """
+    p = np.asarray(points, dtype=np.float64)
+    cols = [np.ones(len(p)), p[:, 0]] + ([p[:, 1]] if lateral else [])
+    coef = np.linalg.lstsq(np.stack(cols, axis=1), p[:, 2], rcond=None)[0]
+    return np.concatenate([coef, np.zeros(3 - len(coef))])
 
 
 def fit_ground_plane(

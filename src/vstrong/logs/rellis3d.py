@@ -65,7 +65,6 @@ import io
 import os
 import re
 import shutil
-import sys
 import warnings
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
@@ -98,7 +97,13 @@ from vstrong.logs.format import (
 )
 from vstrong.logs.ground import GroundFitConfig, fit_ground_plane
 from vstrong.logs.imageio import read_image_file
-from vstrong.logs.writer import LogWriter
+from vstrong.logs.importing import (
+    DropCounts,
+    ImportWriter,
+    first_frames,
+    nearest_within,
+    spread_indices,
+)
 from vstrong.utils.atomic import atomic_write_text
 
 #: Radial-tangential distortion (k1, k2, p1, p2, k3) of the Basler camera, from the
@@ -556,17 +561,8 @@ def _imread(path: Path, flags: int) -> np.ndarray:
         raise Rellis3DError(e.path, e.detail) from None
 
 
-def import_rellis3d(config: Rellis3DConfig, out: Path, progress: bool = True) -> Path:
-    """Import one RELLIS-3D sequence as a vstrong log at ``out``; returns ``out``.
-
-    The log holds, per kept image: the RGB (see ``image_mode``), the label ids, and the
-    occlusion depth from the associated scan; the pose table holds every scan's
-    ``T_world_vehicle``. ``rellis3d_frames.csv`` in the log maps log frames to source files.
-
-    Raises:
-        Rellis3DError: wrong root, missing / malformed calibration, poses or images.
-        FileExistsError: ``out`` exists and ``overwrite`` is off.
-    """
+def _check_layout(config: Rellis3DConfig) -> tuple[Path, Path]:
+    """The sequence folder and its scan folder, once the layout is known to be there."""
     root = Path(config.root)
     seq_dir = root / config.sequence
     if not root.is_dir():
@@ -581,98 +577,171 @@ def import_rellis3d(config: Rellis3DConfig, out: Path, progress: bool = True) ->
     scan_dir = seq_dir / "os1_cloud_node_kitti_bin"
     if not scan_dir.is_dir():
         raise Rellis3DError(scan_dir, "LiDAR scan folder does not exist")
+    return seq_dir, scan_dir
 
-    # Calibration.
-    fx, fy, cx, cy = read_camera_info(_find(config, "camera_info.txt", config.camera_info))
-    T_lidar_camera = read_extrinsic(_find(config, "transforms.yaml", config.transforms))
-    T_camera_lidar = se3_inverse(T_lidar_camera)
 
-    # Poses (SemanticKITTI Tr convention if calib.txt has one).
+def _lidar_poses(seq_dir: Path) -> NDArray[np.float64]:
+    """(N, 4, 4) ``T_world_lidar`` of every scan (SemanticKITTI Tr convention if calib.txt
+    has one)."""
     T_world_lidar = read_kitti_poses(seq_dir / "poses.txt")
     calib = seq_dir / "calib.txt"
     Tr = read_calib_tr(calib) if calib.is_file() else None
     if Tr is not None:
         T_world_lidar = se3_inverse(Tr) @ T_world_lidar @ Tr
+    return T_world_lidar
 
-    # Ontology.
+
+def _ontology(config: Rellis3DConfig) -> Ontology:
     ontology = config.ontology or default_ontology()
     if config.ontology_yaml is not None:
         ontology = load_ontology_override(config.ontology_yaml, ontology)
+    return ontology
 
-    frames = _frames(config, seq_dir)
-    scan_t, time_source = _scan_times(seq_dir, len(T_world_lidar), frames, config.lidar_rate_hz)
 
-    # Camera from the first image (its size) and the requested resize.
+def _associate(
+    config: Rellis3DConfig, frames: Sequence[_Frame], scan_t: NDArray[np.float64], scan_dir: Path
+) -> tuple[list[tuple[_Frame, int]], DropCounts]:
+    """Each image with the scan nearest in time, or dropped (and why)."""
+    dropped = DropCounts.of(
+        "no scan within tolerance", "scan file missing", "no label", "outside pose times"
+    )
+    kept: list[tuple[_Frame, int]] = []
+    for f in frames:
+        k = nearest_within(scan_t, f.time, config.sync_tolerance)
+        if k is None:
+            dropped.drop("no scan within tolerance")
+        elif not (scan_dir / f"{k:06d}.bin").is_file():
+            dropped.drop("scan file missing")
+        elif f.label is None and config.require_labels:
+            dropped.drop("no label")
+        elif not scan_t[0] <= f.time <= scan_t[-1]:
+            dropped.drop("outside pose times")
+        else:
+            kept.append((f, k))
+    return first_frames(kept, config.max_frames), dropped
+
+
+def _lidar_height(
+    config: Rellis3DConfig, kept: Sequence[tuple[_Frame, int]], scan_dir: Path
+) -> float:
+    """``lidar_height``, or the median ground fit over scans spread across the kept frames."""
+    if config.lidar_height is not None:
+        return config.lidar_height
+    picks = [kept[i][1] for i in spread_indices(len(kept))]
+    est = [estimate_lidar_height(read_scan(scan_dir / f"{k:06d}.bin")[:, :3]) for k in picks]
+    good = [e for e in est if e is not None]
+    if not good:
+        raise Rellis3DError(
+            scan_dir,
+            "cannot estimate the LiDAR height (no ground plane in "
+            "the returns 2-10 m away); set lidar_height",
+        )
+    return float(np.median(good))
+
+
+@dataclass(frozen=True)
+class _Cameras:
+    """The source camera, the log's (resized) camera, and the depth fill radius in the log's
+    pixels."""
+
+    source: CameraIntrinsics
+    log: CameraIntrinsics
+    fill: float
+
+
+def _cameras(
+    config: Rellis3DConfig, frames: Sequence[_Frame], fx: float, fy: float, cx: float, cy: float
+) -> _Cameras:
+    """The camera from the first image (its size) and the requested resize."""
     first = _imread(frames[0].image, cv2.IMREAD_COLOR)
     if first is None:
         raise Rellis3DError(frames[0].image, "not a readable image")
     src_h, src_w = first.shape[:2]
     src_cam = CameraIntrinsics(src_w, src_h, fx, fy, cx, cy, tuple(config.distortion))
     cam = src_cam if config.resize is None else src_cam.scaled(*config.resize)
-    fill = config.fill_radius_px * cam.width / src_w
+    return _Cameras(src_cam, cam, config.fill_radius_px * cam.width / src_w)
 
-    # Associate images with scans; count what is dropped and why.
-    dropped = {
-        "no scan within tolerance": 0,
-        "scan file missing": 0,
-        "no label": 0,
-        "outside pose times": 0,
-    }
-    kept: list[tuple[_Frame, int]] = []
-    for f in frames:
-        k = int(np.argmin(np.abs(scan_t - f.time)))
-        if abs(scan_t[k] - f.time) > config.sync_tolerance:
-            dropped["no scan within tolerance"] += 1
-        elif not (scan_dir / f"{k:06d}.bin").is_file():
-            dropped["scan file missing"] += 1
-        elif f.label is None and config.require_labels:
-            dropped["no label"] += 1
-        elif not scan_t[0] <= f.time <= scan_t[-1]:
-            dropped["outside pose times"] += 1
-        else:
-            kept.append((f, k))
-    if config.max_frames is not None:
-        kept = kept[: config.max_frames]
-    n_dropped = sum(dropped.values())
-    if n_dropped:
-        detail = ", ".join(f"{v} {k}" for k, v in dropped.items() if v)
-        warnings.warn(
-            f"RELLIS-3D {config.sequence}: dropped {n_dropped} of {len(frames)} images ({detail})",
-            Rellis3DSyncWarning,
-            stacklevel=2,
+
+def _frame_pixels(
+    config: Rellis3DConfig, f: _Frame, cams: _Cameras
+) -> tuple[NDArray[np.uint8], NDArray[np.uint8] | None]:
+    """(H, W, 3) RGB and (H, W) label ids (or None) of a frame, at the log's size."""
+    src_w, src_h = cams.source.width, cams.source.height
+    bgr = _imread(f.image, cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise Rellis3DError(f.image, "not a readable image")
+    if bgr.shape[:2] != (src_h, src_w):
+        raise Rellis3DError(
+            f.image, f"is {bgr.shape[1]}x{bgr.shape[0]}, the first image is {src_w}x{src_h}"
         )
-    if not kept:
-        raise Rellis3DError(seq_dir, f"no frame could be imported ({dropped})")
-
-    # Vehicle frame: yawed LiDAR frame on the ground.
-    height = config.lidar_height
-    if height is None:
-        picks = [kept[i][1] for i in np.linspace(0, len(kept) - 1, min(len(kept), 20)).astype(int)]
-        est = [estimate_lidar_height(read_scan(scan_dir / f"{k:06d}.bin")[:, :3]) for k in picks]
-        good = [e for e in est if e is not None]
-        if not good:
+    label = None
+    if f.label is not None:
+        label = _imread(f.label, cv2.IMREAD_UNCHANGED)
+        if label is None or label.ndim != 2 or label.shape != (src_h, src_w):
             raise Rellis3DError(
-                scan_dir,
-                "cannot estimate the LiDAR height (no ground plane in "
-                "the returns 2-10 m away); set lidar_height",
+                f.label,
+                f"not a single-channel label image of the image's size {src_w}x{src_h}",
             )
-        height = float(np.median(good))
+    rgb = np.ascontiguousarray(bgr[..., ::-1])
+    if config.resize is not None:
+        rgb = cv2.resize(rgb, cams.log.size, interpolation=cv2.INTER_AREA)
+        if label is not None:
+            label = cv2.resize(label, cams.log.size, interpolation=cv2.INTER_NEAREST)
+    return rgb, label
+
+
+def _frame_depth(
+    config: Rellis3DConfig,
+    scan: Path,
+    T_camera_lidar: NDArray[np.float64],
+    cams: _Cameras,
+) -> NDArray[np.float32]:
+    """(H, W) occlusion depth of a frame from its scan."""
+    pts = read_scan(scan)[:, :3].astype(np.float64)
+    rng = np.linalg.norm(pts, axis=1)
+    pts = pts[(rng >= config.min_range) & (rng <= config.max_range)]
+    return scan_depth(transform_points(T_camera_lidar, pts), cams.log, cams.fill)
+
+
+def import_rellis3d(config: Rellis3DConfig, out: Path, progress: bool = True) -> Path:
+    """Import one RELLIS-3D sequence as a vstrong log at ``out``; returns ``out``.
+
+    The log holds, per kept image: the RGB (see ``image_mode``), the label ids, and the
+    occlusion depth from the associated scan; the pose table holds every scan's
+    ``T_world_vehicle``. ``rellis3d_frames.csv`` in the log maps log frames to source files.
+
+    Raises:
+        Rellis3DError: wrong root, missing / malformed calibration, poses or images.
+        FileExistsError: ``out`` exists and ``overwrite`` is off.
+    """
+    seq_dir, scan_dir = _check_layout(config)
+    fx, fy, cx, cy = read_camera_info(_find(config, "camera_info.txt", config.camera_info))
+    T_lidar_camera = read_extrinsic(_find(config, "transforms.yaml", config.transforms))
+    T_world_lidar = _lidar_poses(seq_dir)
+    ontology = _ontology(config)
+    frames = _frames(config, seq_dir)
+    scan_t, time_source = _scan_times(seq_dir, len(T_world_lidar), frames, config.lidar_rate_hz)
+    cams = _cameras(config, frames, fx, fy, cx, cy)
+    kept, dropped = _associate(config, frames, scan_t, scan_dir)
+    dropped.warn(f"RELLIS-3D {config.sequence}", len(frames), Rellis3DSyncWarning, stacklevel=2)
+    if not kept:
+        raise Rellis3DError(seq_dir, f"no frame could be imported ({dropped.counts})")
+    # Vehicle frame: yawed LiDAR frame on the ground.
+    height = _lidar_height(config, kept, scan_dir)
     T_lidar_vehicle = vehicle_from_lidar(T_lidar_camera, height)
     T_vehicle_lidar = se3_inverse(T_lidar_vehicle)
-    T_vehicle_camera = T_vehicle_lidar @ T_lidar_camera
     T_world_vehicle = T_world_lidar @ T_lidar_vehicle
     _check_motion(T_world_vehicle)
-
     meta = LogMeta(
-        camera=cam,
-        T_vehicle_camera=T_vehicle_camera,
+        camera=cams.log,
+        T_vehicle_camera=T_vehicle_lidar @ T_lidar_camera,
         ontology=ontology,
         vehicle=config.vehicle,
         depth=config.depth,
         name=f"rellis3d-{config.sequence}",
         source={
             "importer": "vstrong.logs.rellis3d",
-            "root": str(root.resolve()),
+            "root": str(Path(config.root).resolve()),
             "sequence": config.sequence,
             "split": config.split,
             "scan_time_source": time_source,
@@ -680,40 +749,52 @@ def import_rellis3d(config: Rellis3DConfig, out: Path, progress: bool = True) ->
             "T_vehicle_lidar": T_vehicle_lidar,
             "image_mode": config.image_mode if config.resize is None else "png",
             "fill_radius_px": config.fill_radius_px,
-            "dropped": dropped,
+            "dropped": dropped.counts,
         },
     )
+    w = _write(
+        config,
+        out,
+        meta,
+        kept,
+        (scan_t, T_world_vehicle),
+        se3_inverse(T_lidar_camera),
+        cams,
+        progress,
+    )
+    w.report(dropped.total, f"scan times from {time_source}; LiDAR height {height:.3f} m")
+    return Path(out)
+
+
+def _write(
+    config: Rellis3DConfig,
+    out: Path,
+    meta: LogMeta,
+    kept: Sequence[tuple[_Frame, int]],
+    poses: tuple[NDArray[np.float64], NDArray[np.float64]],
+    T_camera_lidar: NDArray[np.float64],
+    cams: _Cameras,
+    progress: bool,
+) -> ImportWriter:
+    """Write the kept frames, the pose table ((N,) scan times, (N, 4, 4) ``T_world_vehicle``)
+    and ``rellis3d_frames.csv``."""
+    root = Path(config.root)
+    scan_dir = root / config.sequence / "os1_cloud_node_kitti_bin"
+    scan_t = poses[0]
     reencode = config.image_mode == "png" or config.resize is not None
     rows: list[tuple[int, int, int, float, str, str]] = []
-    bar = _progress(kept, progress, f"rellis3d {config.sequence}")
-    with LogWriter(
-        out, meta, overwrite=config.overwrite, image_format="png" if reencode else "jpg"
+    with ImportWriter(
+        out,
+        meta,
+        total=len(kept),
+        desc=f"rellis3d {config.sequence}",
+        overwrite=config.overwrite,
+        image_format="png" if reencode else "jpg",
+        show_progress=progress,
     ) as w:
-        for n, (f, k) in enumerate(bar):
-            bgr = _imread(f.image, cv2.IMREAD_COLOR)
-            if bgr is None:
-                raise Rellis3DError(f.image, "not a readable image")
-            if bgr.shape[:2] != (src_h, src_w):
-                raise Rellis3DError(
-                    f.image, f"is {bgr.shape[1]}x{bgr.shape[0]}, the first image is {src_w}x{src_h}"
-                )
-            label = None
-            if f.label is not None:
-                label = _imread(f.label, cv2.IMREAD_UNCHANGED)
-                if label is None or label.ndim != 2 or label.shape != (src_h, src_w):
-                    raise Rellis3DError(
-                        f.label,
-                        f"not a single-channel label image of the image's size {src_w}x{src_h}",
-                    )
-            rgb = np.ascontiguousarray(bgr[..., ::-1])
-            if config.resize is not None:
-                rgb = cv2.resize(rgb, cam.size, interpolation=cv2.INTER_AREA)
-                if label is not None:
-                    label = cv2.resize(label, cam.size, interpolation=cv2.INTER_NEAREST)
-            pts = read_scan(scan_dir / f"{k:06d}.bin")[:, :3].astype(np.float64)
-            rng = np.linalg.norm(pts, axis=1)
-            pts = pts[(rng >= config.min_range) & (rng <= config.max_range)]
-            depth = scan_depth(transform_points(T_camera_lidar, pts), cam, fill)
+        for n, (f, k) in enumerate(kept):
+            rgb, label = _frame_pixels(config, f, cams)
+            depth = _frame_depth(config, scan_dir / f"{k:06d}.bin", T_camera_lidar, cams)
             w.add_frame(f.time, rgb, depth, label)
             if not reencode:
                 _replace_image(w.folder / f"images/{n:06d}.jpg", f.image, config.image_mode)
@@ -727,16 +808,9 @@ def import_rellis3d(config: Rellis3DConfig, out: Path, progress: bool = True) ->
                     _rel(f.label, root) if f.label else "",
                 )
             )
-        w.set_poses(scan_t, T_world_vehicle)
+        w.set_poses(*poses)
         atomic_write_text(w.folder / "rellis3d_frames.csv", _frames_csv(rows))
-    if progress:
-        print(
-            f"rellis3d {config.sequence}: wrote {len(kept)} frames, {len(scan_t)} poses "
-            f"to {out} (dropped {n_dropped}; scan times from {time_source}; "
-            f"LiDAR height {height:.3f} m)",
-            file=sys.stderr,
-        )
-    return Path(out)
+    return w
 
 
 def _replace_image(dst: Path, src: Path, mode: str) -> None:
@@ -784,14 +858,6 @@ def _frames_csv(rows: Iterable[tuple[int, int, int, float, str, str]]) -> str:
     for r in rows:
         wr.writerow([r[0], r[1], r[2], f"{r[3]:.6f}", r[4], r[5]])
     return buf.getvalue()
-
-
-def _progress(items: Sequence[Any], enabled: bool, desc: str) -> Iterable[Any]:
-    if not enabled:
-        return items
-    from tqdm import tqdm
-
-    return tqdm(items, desc=desc, unit="frame")
 
 
 def ontology_table(ontology: Ontology) -> list[Mapping[str, Any]]:

@@ -28,10 +28,9 @@ Without a depth topic the depth is unknown (NaN) everywhere.
 
 from __future__ import annotations
 
-import sys
 import warnings
 from collections import deque
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -44,7 +43,14 @@ from vstrong.geometry import CameraIntrinsics, interpolate_poses, se3_from_quat_
 from vstrong.logs.errors import LogError
 from vstrong.logs.format import DepthSpec, LogMeta, Ontology, VehicleGeometry
 from vstrong.logs.imageio import decode_image_bytes
-from vstrong.logs.writer import LogWriter, check_output
+from vstrong.logs.importing import (
+    DropCounts,
+    ImportWriter,
+    first_frames,
+    nearest_within,
+    time_spans,
+)
+from vstrong.logs.writer import check_output
 from vstrong.utils.atomic import output_lock
 from vstrong.utils.optional import require
 
@@ -470,174 +476,218 @@ def _connections(reader: Any, topic: str, bag: Path, what: str, types: Sequence[
     return conns
 
 
-def _import(
-    reader: Any, config: RosbagImportConfig, src: PoseSource, bag: Path, out: Path, progress: bool
-) -> Path:
-    img_conns = _connections(
-        reader,
-        config.image_topic,
-        bag,
-        "image",
-        ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage"),
+@dataclass
+class _Topics:
+    """The bag's connections of each stream the import reads."""
+
+    images: list[Any]
+    info: list[Any]
+    depth: list[Any]
+    odom: list[Any]
+    tf: list[Any]
+    static: list[Any]
+
+
+def _find_topics(reader: Any, config: RosbagImportConfig, src: PoseSource, bag: Path) -> _Topics:
+    """Every topic the import needs, with the expected types, or an error listing the bag's."""
+    image_types = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
+    topics = _Topics(
+        images=_connections(reader, config.image_topic, bag, "image", image_types),
+        info=_connections(
+            reader, config.camera_info_topic, bag, "camera_info", ("sensor_msgs/msg/CameraInfo",)
+        ),
+        depth=(
+            []
+            if config.depth_topic is None
+            else _connections(reader, config.depth_topic, bag, "depth", image_types)
+        ),
+        odom=(
+            []
+            if src.kind != "odom"
+            else _connections(reader, src.topic, bag, "odometry", ("nav_msgs/msg/Odometry",))
+        ),
+        tf=[c for c in reader.connections if c.topic in ("/tf", "tf")],
+        static=[c for c in reader.connections if c.topic in ("/tf_static", "tf_static")],
     )
-    info_conns = _connections(
-        reader, config.camera_info_topic, bag, "camera_info", ("sensor_msgs/msg/CameraInfo",)
-    )
-    depth_conns = (
-        []
-        if config.depth_topic is None
-        else _connections(
-            reader,
-            config.depth_topic,
-            bag,
-            "depth",
-            ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage"),
-        )
-    )
-    odom_conns = (
-        []
-        if src.kind != "odom"
-        else _connections(reader, src.topic, bag, "odometry", ("nav_msgs/msg/Odometry",))
-    )
-    tf_conns = [c for c in reader.connections if c.topic in ("/tf", "tf")]
-    static_conns = [c for c in reader.connections if c.topic in ("/tf_static", "tf_static")]
-    if src.kind == "tf" and not tf_conns:
+    if src.kind == "tf" and not topics.tf:
         raise RosbagImportError(
             bag,
             f"pose source {config.pose_source!r} needs /tf, which is "
             f"not in the bag; topics: {_topics_summary(reader)}",
         )
+    return topics
 
-    # Pass 1: everything but pixels (camera_info, poses, tf) and the image / depth times.
-    tree = TfTree()
+
+@dataclass
+class _Scan:
+    """Everything but pixels, from the first pass over the bag."""
+
+    tree: TfTree = field(default_factory=TfTree)
     info: Any = None
-    odom: list[tuple[float, NDArray[np.float64]]] = []
+    odom: list[tuple[float, NDArray[np.float64]]] = field(default_factory=list)
     odom_frames: tuple[str, str] | None = None
-    img_times: list[float] = []
-    img_frame = ""
-    depth_times: list[float] = []
-    img_ids = {c.id for c in img_conns}
-    depth_ids = {c.id for c in depth_conns}
-    info_ids = {c.id for c in info_conns}
-    odom_ids = {c.id for c in odom_conns}
-    static_ids = {c.id for c in static_conns}
-    conns = [*info_conns, *odom_conns, *tf_conns, *static_conns, *img_conns, *depth_conns]
+    image_times: list[float] = field(default_factory=list)
+    image_frame: str = ""
+    depth_times: list[float] = field(default_factory=list)
+
+
+def _scan_bag(reader: Any, topics: _Topics, bag: Path) -> _Scan:
+    """Pass 1: camera_info, poses, tf, and the image / depth times (no pixels decoded)."""
+    scan = _Scan()
+    img_ids = {c.id for c in topics.images}
+    depth_ids = {c.id for c in topics.depth}
+    info_ids = {c.id for c in topics.info}
+    odom_ids = {c.id for c in topics.odom}
+    static_ids = {c.id for c in topics.static}
+    conns = [
+        *topics.info,
+        *topics.odom,
+        *topics.tf,
+        *topics.static,
+        *topics.images,
+        *topics.depth,
+    ]
     seen: dict[str, int] = {}  # messages read per topic, to name a bad one
     for conn, t_ns, raw in reader.messages(connections=conns):
         n_msg = seen.get(conn.topic, 0)
         seen[conn.topic] = n_msg + 1
         msg = reader.deserialize(raw, conn.msgtype)
         if conn.id in img_ids:
-            img_times.append(_stamp(msg, t_ns))
-            img_frame = img_frame or _frame(msg.header.frame_id)
+            scan.image_times.append(_stamp(msg, t_ns))
+            scan.image_frame = scan.image_frame or _frame(msg.header.frame_id)
         elif conn.id in depth_ids:
-            depth_times.append(_stamp(msg, t_ns))
+            scan.depth_times.append(_stamp(msg, t_ns))
         elif conn.id in info_ids:
-            info = info or msg
+            scan.info = scan.info or msg
         elif conn.id in odom_ids:
             t = _stamp(msg, t_ns)
             where = f"odometry topic {conn.topic} message {n_msg} (stamp {t:.3f} s)"
-            odom.append((t, _pose(msg.pose.pose, bag, where)))
-            odom_frames = odom_frames or (_frame(msg.header.frame_id), _frame(msg.child_frame_id))
+            scan.odom.append((t, _pose(msg.pose.pose, bag, where)))
+            scan.odom_frames = scan.odom_frames or (
+                _frame(msg.header.frame_id),
+                _frame(msg.child_frame_id),
+            )
         else:
             where = f"{conn.topic} message {n_msg} (received at {t_ns * 1e-9:.3f} s)"
-            tree.add(msg, t_ns, conn.id in static_ids, bag, where)
-    if not img_times:
-        raise RosbagImportError(bag, f"image topic {config.image_topic!r} has no messages")
-    if info is None:
-        raise RosbagImportError(
-            bag, f"camera_info topic {config.camera_info_topic!r} has no messages"
-        )
-    try:
-        camera = camera_from_info(info, config.camera_info_topic)
-    except ValueError as e:
-        raise RosbagImportError(bag, str(e)) from None
+            scan.tree.add(msg, t_ns, conn.id in static_ids, bag, where)
+    return scan
 
-    # Poses in the pose source's child frame, then in the vehicle frame.
+
+@dataclass
+class _Poses:
+    """The pose table in the vehicle frame, and the frames it was made from."""
+
+    t: NDArray[np.float64]
+    T: NDArray[np.float64]
+    world: str
+    vehicle: str
+
+
+def _vehicle_poses(scan: _Scan, src: PoseSource, config: RosbagImportConfig, bag: Path) -> _Poses:
+    """Poses in the pose source's child frame, then moved to the vehicle frame."""
     if src.kind == "odom":
-        if not odom:
+        if not scan.odom:
             raise RosbagImportError(bag, f"odometry topic {src.topic!r} has no messages")
-        odom.sort(key=lambda s: s[0])
+        odom = sorted(scan.odom, key=lambda s: s[0])
         pose_t = np.array([s[0] for s in odom])
         pose_T = np.stack([s[1] for s in odom])
         keep = np.append(np.diff(pose_t) > 0, True)
         pose_t, pose_T = pose_t[keep], pose_T[keep]
-        world, child = odom_frames or ("odom", "base_link")
+        world, child = scan.odom_frames or ("odom", "base_link")
     else:
-        pose_t, pose_T = tree.dynamic_chain(src.parent, src.child, bag)
+        pose_t, pose_T = scan.tree.dynamic_chain(src.parent, src.child, bag)
         world, child = src.parent, src.child
     vehicle = _frame(config.vehicle_frame) if config.vehicle_frame else child
     if vehicle != child:
-        T_child_vehicle, _ = tree.static_chain(child, vehicle, bag)
+        T_child_vehicle, _ = scan.tree.static_chain(child, vehicle, bag)
         pose_T = pose_T @ T_child_vehicle
-    camera_frame = _frame(config.camera_frame or info.header.frame_id or img_frame)
+    return _Poses(pose_t, pose_T, world, vehicle)
+
+
+def _camera_extrinsics(
+    scan: _Scan, vehicle: str, config: RosbagImportConfig, bag: Path
+) -> tuple[NDArray[np.float64], str]:
+    """``T_vehicle_camera`` (the optical frame) and the camera's tf frame."""
+    camera_frame = _frame(config.camera_frame or scan.info.header.frame_id or scan.image_frame)
     if not camera_frame:
         raise RosbagImportError(
             bag,
             "camera frame unknown: camera_info and images have no "
             "header.frame_id; set camera_frame",
         )
-    T_vehicle_camera, dyn = tree.static_chain(vehicle, camera_frame, bag)
+    T_vehicle_camera, dyn = scan.tree.static_chain(vehicle, camera_frame, bag)
     if dyn:
+        # Level 4: the caller of import_rosbag (through _import and import_rosbag).
         warnings.warn(
             f"T_vehicle_camera uses dynamic tf links at their first sample: {', '.join(dyn)}",
             RosbagSyncWarning,
-            stacklevel=3,
+            stacklevel=4,
         )
     if config.camera_frame_convention == "body":
         T_vehicle_camera = T_vehicle_camera @ _T_BODY_OPTICAL
+    return T_vehicle_camera, camera_frame
 
-    # Synchronisation: which images to keep, and their depth.
-    img_t = np.array(img_times)
-    order = np.argsort(img_t, kind="stable")
-    dropped = {
-        "outside the pose times": 0,
-        "pose gap too long": 0,
-        "no depth within tolerance": 0,
-        "duplicate timestamp": 0,
-    }
-    keep_idx: list[int] = []
+
+@dataclass
+class _Sync:
+    """Which images are kept (positions in bag order, in time order) and their depth."""
+
+    img_t: NDArray[np.float64]
+    keep: list[int]
+    depth_for: dict[int, int]
+    dropped: DropCounts
+
+
+def _synchronise(
+    scan: _Scan, pose_t: NDArray[np.float64], config: RosbagImportConfig, with_depth: bool
+) -> _Sync:
+    """Keep each image the pose table brackets with samples at most ``max_pose_gap`` apart
+    and, with a depth topic, that has a depth image within ``sync_tolerance``."""
+    img_t = np.array(scan.image_times)
+    dt = np.array(scan.depth_times)
+    dropped = DropCounts.of(
+        "outside the pose times",
+        "pose gap too long",
+        "no depth within tolerance",
+        "duplicate timestamp",
+    )
+    keep: list[int] = []
     depth_for: dict[int, int] = {}
-    dt = np.array(depth_times)
     last = -np.inf
-    for i in order:
+    for i in np.argsort(img_t, kind="stable"):
         t = img_t[i]
         if not pose_t[0] <= t <= pose_t[-1]:
-            dropped["outside the pose times"] += 1
+            dropped.drop("outside the pose times")
             continue
         j = int(np.searchsorted(pose_t, t))
         gap = 0.0 if pose_t[min(j, len(pose_t) - 1)] == t else pose_t[j] - pose_t[j - 1]
         if gap > config.max_pose_gap:
-            dropped["pose gap too long"] += 1
+            dropped.drop("pose gap too long")
             continue
-        if depth_conns:
-            k = int(np.argmin(np.abs(dt - t))) if dt.size else -1
-            if k < 0 or abs(dt[k] - t) > config.sync_tolerance:
-                dropped["no depth within tolerance"] += 1
+        if with_depth:
+            k = nearest_within(dt, t, config.sync_tolerance)
+            if k is None:
+                dropped.drop("no depth within tolerance")
                 continue
             depth_for[int(i)] = k
         if not t > last:
-            dropped["duplicate timestamp"] += 1
+            dropped.drop("duplicate timestamp")
             continue
         last = t
-        keep_idx.append(int(i))
-    if config.max_frames is not None:
-        keep_idx = keep_idx[: config.max_frames]
-    n_drop = sum(dropped.values())
-    if n_drop:
-        detail = ", ".join(f"{v} {k}" for k, v in dropped.items() if v)
-        warnings.warn(
-            f"{bag.name}: dropped {n_drop} of {len(img_t)} images ({detail}); images "
-            f"{img_t.min():.3f}..{img_t.max():.3f} s, poses {pose_t[0]:.3f}.."
-            f"{pose_t[-1]:.3f} s"
-            + (f", depth {dt.min():.3f}..{dt.max():.3f} s" if dt.size else ""),
-            RosbagSyncWarning,
-            stacklevel=3,
-        )
-    if not keep_idx:
-        raise RosbagImportError(bag, f"no image could be synchronised ({dropped})")
+        keep.append(int(i))
+    return _Sync(img_t, first_frames(keep, config.max_frames), depth_for, dropped)
 
-    meta = LogMeta(
+
+def _meta(
+    config: RosbagImportConfig,
+    bag: Path,
+    camera: CameraIntrinsics,
+    T_vehicle_camera: NDArray[np.float64],
+    poses: _Poses,
+    camera_frame: str,
+    dropped: DropCounts,
+) -> LogMeta:
+    return LogMeta(
         camera=camera,
         T_vehicle_camera=T_vehicle_camera,
         ontology=config.ontology,
@@ -651,104 +701,148 @@ def _import(
             "camera_info_topic": config.camera_info_topic,
             "pose_source": config.pose_source,
             "depth_topic": config.depth_topic,
-            "world_frame": world,
-            "vehicle_frame": vehicle,
+            "world_frame": poses.world,
+            "vehicle_frame": poses.vehicle,
             "camera_frame": camera_frame,
-            "dropped": dropped,
+            "dropped": dropped.counts,
         },
     )
-    # Pass 2: decode pixels of the kept images (and their depth) and write in time order.
-    wanted = {i: n for n, i in enumerate(keep_idx)}
-    wanted_depth = {depth_for[i] for i in keep_idx if i in depth_for}
-    last_use = {depth_for[i]: n for n, i in enumerate(keep_idx) if i in depth_for}
-    images: dict[int, NDArray[np.uint8]] = {}
-    depths: dict[int, NDArray[np.float32]] = {}
-    bar = _progress(len(keep_idx), progress, f"rosbag {bag.name}")
-    n_img = n_depth = 0
-    next_out = 0
-    with LogWriter(out, meta, overwrite=config.overwrite, image_format=config.image_format) as w:
-        for conn, t_ns, raw in reader.messages(connections=[*img_conns, *depth_conns]):
-            where = f"{conn.topic} message at {t_ns * 1e-9:.3f} s"
-            if conn.id in img_ids:
-                i, n_img = n_img, n_img + 1
-                if i not in wanted:
-                    continue
-                msg = reader.deserialize(raw, conn.msgtype)
-                try:
-                    rgb = decode_image(msg, conn.msgtype, where)
-                except ValueError as e:
-                    raise RosbagImportError(bag, str(e)) from None
-                if rgb.shape[:2] != (camera.height, camera.width):
-                    raise RosbagImportError(
-                        bag,
-                        f"{where}: image is {rgb.shape[1]}x{rgb.shape[0]} but camera_info "
-                        f"says {camera.width}x{camera.height}",
-                    )
-                images[wanted[i]] = rgb
-            else:
-                k, n_depth = n_depth, n_depth + 1
-                if k not in wanted_depth:
-                    continue
-                msg = reader.deserialize(raw, conn.msgtype)
-                try:
-                    d = decode_depth(msg, conn.msgtype, config.depth_scale_16u, where)
-                except ValueError as e:
-                    raise RosbagImportError(bag, str(e)) from None
-                if d.shape != (camera.height, camera.width):
-                    raise RosbagImportError(
-                        bag,
-                        f"{where}: depth is {d.shape[1]}x{d.shape[0]}, the camera "
-                        f"{camera.width}x{camera.height}: depth must be registered to the "
-                        "colour image",
-                    )
-                depths[k] = d
-            # Write every frame whose pixels (and depth) have arrived, in time order.
-            while next_out in images:
-                i = keep_idx[next_out]
-                if i in depth_for and depth_for[i] not in depths:
-                    break
-                depth = (
-                    depths[depth_for[i]]
-                    if i in depth_for
-                    else np.full((camera.height, camera.width), np.nan, np.float32)
-                )
-                w.add_frame(float(img_t[i]), images.pop(next_out), depth)
-                # Free the depth image once its last frame is written.
-                if i in depth_for and last_use[depth_for[i]] == next_out:
-                    del depths[depth_for[i]]
-                next_out += 1
-                bar.update(1)
-            if next_out == len(keep_idx):
-                break
-        bar.close()
-        if next_out != len(keep_idx):
-            raise RosbagImportError(
-                bag, f"only {next_out} of {len(keep_idx)} selected images could be read back"
-            )
-        w.set_poses(pose_t, pose_T)
-    if progress:
-        print(
-            f"rosbag {bag.name}: wrote {next_out} frames, {len(pose_t)} poses to {out} "
-            f"(dropped {n_drop}; vehicle frame {vehicle!r}, camera frame {camera_frame!r})",
-            file=sys.stderr,
+
+
+def _import(
+    reader: Any, config: RosbagImportConfig, src: PoseSource, bag: Path, out: Path, progress: bool
+) -> Path:
+    topics = _find_topics(reader, config, src, bag)
+    scan = _scan_bag(reader, topics, bag)
+    if not scan.image_times:
+        raise RosbagImportError(bag, f"image topic {config.image_topic!r} has no messages")
+    if scan.info is None:
+        raise RosbagImportError(
+            bag, f"camera_info topic {config.camera_info_topic!r} has no messages"
         )
+    try:
+        camera = camera_from_info(scan.info, config.camera_info_topic)
+    except ValueError as e:
+        raise RosbagImportError(bag, str(e)) from None
+    poses = _vehicle_poses(scan, src, config, bag)
+    T_vehicle_camera, camera_frame = _camera_extrinsics(scan, poses.vehicle, config, bag)
+    sync = _synchronise(scan, poses.t, config, bool(topics.depth))
+    sync.dropped.warn(
+        bag.name,
+        len(sync.img_t),
+        RosbagSyncWarning,
+        "; "
+        + time_spans(images=sync.img_t, poses=poses.t[[0, -1]], depth=np.array(scan.depth_times)),
+        stacklevel=3,
+    )
+    if not sync.keep:
+        raise RosbagImportError(bag, f"no image could be synchronised ({sync.dropped.counts})")
+    meta = _meta(config, bag, camera, T_vehicle_camera, poses, camera_frame, sync.dropped)
+    with ImportWriter(
+        out,
+        meta,
+        total=len(sync.keep),
+        desc=f"rosbag {bag.name}",
+        overwrite=config.overwrite,
+        image_format=config.image_format,
+        show_progress=progress,
+    ) as w:
+        for t, rgb, depth in _decoded_frames(reader, topics, sync, camera, config, bag):
+            w.add_frame(t, rgb, depth)
+        w.set_poses(poses.t, poses.T)
+    w.report(
+        sync.dropped.total,
+        f"vehicle frame {poses.vehicle!r}, camera frame {camera_frame!r}",
+    )
     return out
 
 
-class _NoBar:
-    def update(self, n: int) -> None:
-        pass
+def _decode(
+    reader: Any,
+    conn: Any,
+    raw: bytes,
+    is_image: bool,
+    where: str,
+    camera: CameraIntrinsics,
+    config: RosbagImportConfig,
+    bag: Path,
+) -> NDArray[Any]:
+    """An image message as (H, W, 3) uint8 RGB or a depth message as (H, W) float32
+    metres, checked against the camera's size."""
+    msg = reader.deserialize(raw, conn.msgtype)
+    size = (camera.height, camera.width)
+    try:
+        if is_image:
+            rgb = decode_image(msg, conn.msgtype, where)
+            if rgb.shape[:2] != size:
+                raise ValueError(
+                    f"{where}: image is {rgb.shape[1]}x{rgb.shape[0]} but camera_info "
+                    f"says {camera.width}x{camera.height}"
+                )
+            return rgb
+        d = decode_depth(msg, conn.msgtype, config.depth_scale_16u, where)
+    except ValueError as e:
+        raise RosbagImportError(bag, str(e)) from None
+    if d.shape != size:
+        raise RosbagImportError(
+            bag,
+            f"{where}: depth is {d.shape[1]}x{d.shape[0]}, the camera "
+            f"{camera.width}x{camera.height}: depth must be registered to the "
+            "colour image",
+        )
+    return d
 
-    def close(self) -> None:
-        pass
 
-
-def _progress(total: int, enabled: bool, desc: str) -> Any:
-    if not enabled:
-        return _NoBar()
-    from tqdm import tqdm
-
-    return tqdm(total=total, desc=desc, unit="frame")
+def _decoded_frames(
+    reader: Any,
+    topics: _Topics,
+    sync: _Sync,
+    camera: CameraIntrinsics,
+    config: RosbagImportConfig,
+    bag: Path,
+) -> Iterator[tuple[float, NDArray[np.uint8], NDArray[np.float32]]]:
+    """Pass 2: (time, RGB, depth) of the kept images in time order, decoding only their
+    pixels (and their depth) and holding each only until its frame is complete."""
+    keep, depth_for = sync.keep, sync.depth_for
+    wanted = {i: n for n, i in enumerate(keep)}
+    wanted_depth = {depth_for[i] for i in keep if i in depth_for}
+    last_use = {depth_for[i]: n for n, i in enumerate(keep) if i in depth_for}
+    img_ids = {c.id for c in topics.images}
+    images: dict[int, NDArray[np.uint8]] = {}
+    depths: dict[int, NDArray[np.float32]] = {}
+    n_img = n_depth = 0
+    next_out = 0
+    for conn, t_ns, raw in reader.messages(connections=[*topics.images, *topics.depth]):
+        where = f"{conn.topic} message at {t_ns * 1e-9:.3f} s"
+        if conn.id in img_ids:
+            i, n_img = n_img, n_img + 1
+            if i in wanted:
+                images[wanted[i]] = _decode(reader, conn, raw, True, where, camera, config, bag)
+        else:
+            k, n_depth = n_depth, n_depth + 1
+            if k in wanted_depth:
+                depths[k] = _decode(reader, conn, raw, False, where, camera, config, bag)
+        # Every frame whose pixels (and depth) have arrived, in time order.
+        while next_out in images:
+            i = keep[next_out]
+            if i in depth_for and depth_for[i] not in depths:
+                break
+            depth = (
+                depths[depth_for[i]]
+                if i in depth_for
+                else np.full((camera.height, camera.width), np.nan, np.float32)
+            )
+            yield float(sync.img_t[i]), images.pop(next_out), depth
+            # Free the depth image once its last frame is written.
+            if i in depth_for and last_use[depth_for[i]] == next_out:
+                del depths[depth_for[i]]
+            next_out += 1
+        if next_out == len(keep):
+            break
+    if next_out != len(keep):
+        raise RosbagImportError(
+            bag, f"only {next_out} of {len(keep)} selected images could be read back"
+        )
 
 
 def topics(bag: Path) -> list[Mapping[str, Any]]:

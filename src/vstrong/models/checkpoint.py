@@ -1,32 +1,39 @@
-"""Model checkpoints: ``model.safetensors`` (decoder + z) and ``model.yaml`` (ModelConfig).
+"""Checkpoints of every method, in one format: ``model.safetensors`` (the trainable
+tensors) and ``model.yaml`` (ModelConfig and the method's settings).
 
 Format (version 1), in one folder:
 
-- ``model.safetensors``: tensors ``decoder.*``, ``z`` (D,) float32 and ``z_initialised``
-  (bool scalar); string metadata ``format``, ``encoder``, ``input_width``,
-  ``input_height``, ``dim``, ``vstrong_version``. The frozen encoder is not stored: it
-  is rebuilt from its own pretrained weights.
-- ``model.yaml``: ``{"model": ModelConfig as a dict, "config": <the caller's config>}``
-  (``config`` only when given, e.g. the whole training config).
+- ``model.yaml``: ``{"method": <name>, "format": "1", "model": ModelConfig as a dict,
+  "baseline": <the method's own model settings, for methods that have them>, "config":
+  <the caller's config>}`` (``config`` only when given, e.g. the whole training config).
+  V-STRONG checkpoints written before the ``method`` key existed have neither ``method``
+  nor ``format`` and read as ``method: vstrong``.
+- ``model.safetensors``: every tensor of the model but the frozen encoder's (which is
+  rebuilt from its own pretrained weights), e.g. V-STRONG's ``decoder.*``, ``z`` (D,)
+  float32 and ``z_initialised`` (bool scalar); string metadata ``format``, ``method``,
+  ``encoder``, ``input_width``, ``input_height``, ``vstrong_version`` and what the method
+  adds (V-STRONG: ``dim``).
 
 Each file is written atomically (temp file + rename); the YAML is written first and the
-safetensors file last, and loading cross-checks them.
+safetensors file last, and loading cross-checks them (method and encoder).
 
-A broken model is never used: :func:`save_model` refuses NaN / infinite tensors, and
-loading refuses them too, as well as a ``z`` that was never initialised or is zero (such
-a model scores every pixel alike: cost 0.5, or NaN, everywhere). See :func:`broken_reason`.
+A broken model is never used: :func:`write_checkpoint` refuses NaN / infinite tensors, and
+:func:`read_checkpoint_files` refuses them too, as well as a ``z`` that was never
+initialised or is zero (such a model scores every pixel alike: cost 0.5, or NaN,
+everywhere). See :func:`broken_reason`. Which model class a method name stands for is the
+method registry's business (:mod:`vstrong.methods`); this module knows only the files.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import torch
 import yaml
-from safetensors import SafetensorError
-from safetensors.torch import load as st_load
+from safetensors import SafetensorError, safe_open
 from safetensors.torch import save as st_save
 
 import vstrong
@@ -85,14 +92,56 @@ def _own_tensors(model: torch.nn.Module) -> dict[str, torch.Tensor]:
     return {k: v for k, v in model.state_dict().items() if not k.startswith("encoder.")}
 
 
-def save_model(model: TraversabilityModel, folder: Path, config: dict | None = None) -> None:
-    """Write ``folder/model.yaml`` and ``folder/model.safetensors`` atomically.
+@dataclass
+class CheckpointFiles:
+    """What :func:`read_checkpoint_files` read and checked of a checkpoint folder."""
+
+    folder: Path
+    method: str
+    """``model.yaml``'s ``method`` (``"vstrong"`` when absent)."""
+    model_config: ModelConfig
+    settings: dict[str, Any]
+    """The method's own model settings as plain data (``{}`` when it has none)."""
+    tensors: dict[str, torch.Tensor]
+    metadata: dict[str, str]
+
+    @property
+    def weights_path(self) -> Path:
+        return self.folder / WEIGHTS_FILE
+
+    @property
+    def config_path(self) -> Path:
+        return self.folder / CONFIG_FILE
+
+
+def checkpoint_folder(folder: str | Path) -> Path:
+    """The folder of a checkpoint given as the folder or one of its two files."""
+    folder = Path(folder)
+    if folder.is_file() and folder.name in (WEIGHTS_FILE, CONFIG_FILE):
+        return folder.parent
+    return folder
+
+
+def write_checkpoint(
+    folder: Path,
+    method: str,
+    model_config: ModelConfig,
+    tensors: Mapping[str, torch.Tensor],
+    settings: Mapping[str, Any] | None = None,
+    config: Mapping[str, Any] | None = None,
+    metadata: Mapping[str, str] | None = None,
+) -> None:
+    """Write ``folder/model.yaml`` and then ``folder/model.safetensors``, atomically.
 
     Args:
-        model: the model to save (any device; tensors are copied to CPU).
         folder: created if missing; other files in it are left alone.
+        method: the method's registry name, recorded in both files.
+        model_config: encoder and input size.
+        tensors: the trainable state (any device; copied to CPU).
+        settings: the method's own model settings (plain data), stored under ``baseline:``.
         config: optional extra plain-data config (e.g. the training config) stored under
-            ``config:`` in ``model.yaml``.
+            ``config:``.
+        metadata: extra string metadata of the weights file.
 
     Raises:
         CheckpointError: a tensor is NaN / infinite (nothing is written). A model whose
@@ -100,94 +149,175 @@ def save_model(model: TraversabilityModel, folder: Path, config: dict | None = N
             data is seen) but will not load.
     """
     folder = Path(folder)
-    tensors = {
-        k: v.detach().to("cpu").contiguous() for k, v in model.trainable_state_dict().items()
-    }
-    reason = non_finite_reason(tensors)
+    cpu = {k: v.detach().to("cpu").contiguous() for k, v in tensors.items()}
+    reason = non_finite_reason(cpu)
     if reason is not None:
         raise CheckpointError(f"{folder / WEIGHTS_FILE}: refusing to save a broken model: {reason}")
-    cfg = model.config
-    doc: dict[str, Any] = {"model": cfg.to_dict()}
+    doc: dict[str, Any] = {
+        "method": method,
+        "format": FORMAT_VERSION,
+        "model": model_config.to_dict(),
+    }
+    if settings is not None:
+        doc["baseline"] = dict(settings)
     if config is not None:
         doc["config"] = config
     atomic_write_text(folder / CONFIG_FILE, yaml.safe_dump(doc, sort_keys=False))
-    metadata = {
+    meta = {
         "format": FORMAT_VERSION,
-        "encoder": cfg.encoder,
-        "input_width": str(cfg.input_width),
-        "input_height": str(cfg.input_height),
-        "dim": str(cfg.decoder.dim),
+        "method": method,
+        "encoder": model_config.encoder,
+        "input_width": str(model_config.input_width),
+        "input_height": str(model_config.input_height),
         "vstrong_version": vstrong.__version__,
+        **(metadata or {}),
     }
-    atomic_write_bytes(folder / WEIGHTS_FILE, st_save(tensors, metadata=metadata))
+    atomic_write_bytes(folder / WEIGHTS_FILE, st_save(cpu, metadata=meta))
 
 
-def read_checkpoint(folder: Path) -> tuple[ModelConfig, dict[str, torch.Tensor], dict[str, str]]:
-    """Read and validate a checkpoint folder without building the model.
-
-    Returns:
-        ``(ModelConfig, tensors, safetensors metadata)``.
+def read_model_yaml(folder: str | Path) -> dict[str, Any]:
+    """``model.yaml`` of a checkpoint folder as a mapping with a ``model:`` mapping.
 
     Raises:
-        CheckpointError: a file is missing, unreadable, or the two disagree; or the weights
-            are a broken model (:func:`broken_reason`: NaN / infinite values, ``z`` zero or
-            never initialised).
+        CheckpointError: missing or corrupt, naming the file.
     """
-    folder = Path(folder)
-    if folder.is_file() and folder.name == WEIGHTS_FILE:
-        folder = folder.parent
-    wpath, cpath = folder / WEIGHTS_FILE, folder / CONFIG_FILE
-    for p in (cpath, wpath):
-        if not p.is_file():
-            raise CheckpointError(
-                f"checkpoint file {p} is missing (is {folder} a vstrong "
-                "model folder written by save_model / vstrong train?)"
-            )
+    folder = checkpoint_folder(folder)
+    cpath = folder / CONFIG_FILE
+    if not cpath.is_file():
+        raise CheckpointError(
+            f"checkpoint file {cpath} is missing (is {folder} a vstrong model folder "
+            "written by vstrong train?)"
+        )
     try:
         doc = yaml.safe_load(cpath.read_text())
-        if not isinstance(doc, dict) or not isinstance(doc.get("model"), dict):
-            raise ValueError("no 'model:' mapping")
-        method = doc.get("method", "vstrong")
-        cfg = ModelConfig.from_dict(doc["model"], source=cpath, key="model")
+    except (OSError, yaml.YAMLError, UnicodeDecodeError) as e:
+        raise CheckpointError(f"checkpoint config {cpath} is corrupt: {e}") from e
+    if not isinstance(doc, dict) or not isinstance(doc.get("model"), dict):
+        raise CheckpointError(f"checkpoint config {cpath} is corrupt: no 'model:' mapping")
+    method = doc.get("method", "vstrong")
+    if not isinstance(method, str):
+        raise CheckpointError(f"{cpath}: 'method' must be a string, got {method!r}")
+    return doc
+
+
+def read_weights(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
+    """The tensors and string metadata of a safetensors file.
+
+    Raises:
+        CheckpointError: missing or not a (whole) safetensors file, naming it.
+    """
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint file {path} is missing")
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            metadata = dict(f.metadata() or {})
+            tensors = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118 - not a dict
+    except (SafetensorError, ValueError, OSError) as e:
+        why = (str(e).splitlines() or [type(e).__name__])[0]
+        raise CheckpointError(f"checkpoint weights {path} are corrupt: {why}") from e
+    return tensors, metadata
+
+
+def read_checkpoint_files(folder: str | Path) -> CheckpointFiles:
+    """Read and check a checkpoint folder of any method, without building the model.
+
+    Raises:
+        CheckpointError: a file is missing or corrupt, the two files belong to different
+            checkpoints (method or encoder differ), or the weights are a broken model
+            (:func:`broken_reason`), each naming the file.
+        ConfigError: ``model.yaml``'s model config is invalid (naming file and key).
+    """
+    folder = checkpoint_folder(folder)
+    cpath, wpath = folder / CONFIG_FILE, folder / WEIGHTS_FILE
+    doc = read_model_yaml(folder)
+    method = doc.get("method", "vstrong")
+    try:
+        mc = ModelConfig.from_dict(doc["model"], source=cpath, key="model")
     except ConfigError:
         raise  # already names the file and the dotted key
-    except (yaml.YAMLError, ValueError, TypeError, UnicodeDecodeError) as e:
+    except (ValueError, TypeError) as e:
         raise CheckpointError(f"checkpoint config {cpath} is corrupt: {e}") from e
-    if method != "vstrong":
+    settings = doc.get("baseline") or {}
+    if not isinstance(settings, dict):
+        raise CheckpointError(f"checkpoint config {cpath} is corrupt: 'baseline' is not a mapping")
+    tensors, metadata = read_weights(wpath)
+    if metadata.get("method", "vstrong") != method or metadata.get("encoder") != mc.encoder:
         raise CheckpointError(
-            f"{folder} holds a {method!r} baseline, not a V-STRONG model; "
-            "load it with vstrong.baselines.load_checkpoint "
-            "(predict / evaluate do)"
+            f"{wpath} holds a {metadata.get('method', 'vstrong')!r} model with encoder "
+            f"{metadata.get('encoder')!r} but {cpath} says {method!r} with {mc.encoder!r}; "
+            "the folder mixes two checkpoints"
         )
-    try:
-        raw = wpath.read_bytes()
-        tensors = st_load(raw)
-        metadata = _metadata(raw)
-    except (SafetensorError, ValueError, OSError) as e:
-        raise CheckpointError(f"checkpoint weights {wpath} are corrupt: {e}") from e
-    if metadata.get("encoder") != cfg.encoder:
-        raise CheckpointError(
-            f"{wpath} was trained with encoder {metadata.get('encoder')!r} but "
-            f"{cpath} says {cfg.encoder!r}; the folder mixes two checkpoints"
-        )
-    for key in ("z", "z_initialised"):
-        if key not in tensors:
-            raise CheckpointError(f"checkpoint weights {wpath} lack the tensor {key!r}")
     reason = broken_reason(tensors)
     if reason is not None:
         raise CheckpointError(
             f"checkpoint {wpath} is not a usable model: {reason}; retrain it (see docs/training.md)"
         )
-    return cfg, tensors, metadata
+    return CheckpointFiles(folder, method, mc, settings, tensors, metadata)
 
 
-def _metadata(raw: bytes) -> dict[str, str]:
-    """The ``__metadata__`` of a safetensors blob (header: u64 length + JSON)."""
-    import json
+def load_tensors(model: torch.nn.Module, files: CheckpointFiles) -> None:
+    """Load a checkpoint's tensors into ``model`` (its encoder excepted), refusing
+    tensors that do not fit it."""
+    try:
+        missing, unexpected = model.load_state_dict(files.tensors, strict=False)
+    except RuntimeError as e:  # shape mismatch
+        raise CheckpointError(f"checkpoint {files.folder} does not fit its own config: {e}") from e
+    missing = [k for k in missing if not k.startswith("encoder.")]
+    if missing or unexpected:
+        raise CheckpointError(
+            f"checkpoint {files.weights_path} does not fit the {files.method} model: "
+            f"missing {missing}, unexpected {list(unexpected)}"
+        )
 
-    n = int.from_bytes(raw[:8], "little")
-    header = json.loads(raw[8 : 8 + n])
-    return dict(header.get("__metadata__") or {})
+
+def save_model(model: TraversabilityModel, folder: Path, config: dict | None = None) -> None:
+    """Write a V-STRONG model's checkpoint (see :func:`write_checkpoint`)."""
+    cfg = model.config
+    write_checkpoint(
+        folder,
+        "vstrong",
+        cfg,
+        model.trainable_state_dict(),
+        config=config,
+        metadata={"dim": str(cfg.decoder.dim)},
+    )
+
+
+def read_checkpoint(folder: Path) -> tuple[ModelConfig, dict[str, torch.Tensor], dict[str, str]]:
+    """Read and validate a V-STRONG checkpoint folder without building the model.
+
+    Returns:
+        ``(ModelConfig, tensors, safetensors metadata)``.
+
+    Raises:
+        CheckpointError: as :func:`read_checkpoint_files`, or the folder holds another
+            method's model, or lacks ``z``.
+    """
+    files = _read_vstrong(folder)
+    return files.model_config, files.tensors, files.metadata
+
+
+def _read_vstrong(folder: str | Path) -> CheckpointFiles:
+    folder = checkpoint_folder(folder)
+    for p in (folder / CONFIG_FILE, folder / WEIGHTS_FILE):
+        if not p.is_file():
+            raise CheckpointError(
+                f"checkpoint file {p} is missing (is {folder} a vstrong "
+                "model folder written by save_model / vstrong train?)"
+            )
+    method = read_model_yaml(folder).get("method", "vstrong")
+    if method != "vstrong":
+        raise CheckpointError(
+            f"{folder} holds a {method!r} model, not a V-STRONG model; "
+            "load it with vstrong.methods.load_checkpoint (predict / evaluate do)"
+        )
+    files = read_checkpoint_files(folder)
+    for key in ("z", "z_initialised"):
+        if key not in files.tensors:
+            raise CheckpointError(
+                f"checkpoint weights {files.weights_path} lack the tensor {key!r}"
+            )
+    return files
 
 
 def load_model(
@@ -204,7 +334,8 @@ def load_model(
         EncoderMismatchError: the checkpoint's encoder is not ``expect_encoder``.
         CheckpointError: missing or corrupt files, or weights that do not fit the config.
     """
-    cfg, tensors, _ = read_checkpoint(folder)
+    files = _read_vstrong(folder)
+    cfg = files.model_config
     if expect_encoder is not None and expect_encoder != cfg.encoder:
         raise EncoderMismatchError(
             f"checkpoint {folder} was trained with encoder {cfg.encoder!r}; it cannot be used "
@@ -214,14 +345,5 @@ def load_model(
     if encoder_weights is not None:
         cfg.encoder_weights = str(encoder_weights)
     model = TraversabilityModel(cfg)
-    try:
-        missing, unexpected = model.load_state_dict(tensors, strict=False)
-    except RuntimeError as e:  # shape mismatch
-        raise CheckpointError(f"checkpoint {folder} does not fit its own config: {e}") from e
-    missing = [k for k in missing if not k.startswith("encoder.")]
-    if missing or unexpected:
-        raise CheckpointError(
-            f"checkpoint {folder / WEIGHTS_FILE} does not fit the model: "
-            f"missing {missing}, unexpected {list(unexpected)}"
-        )
+    load_tensors(model, files)
     return model.eval()

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from typing import Any
 
 import torch
@@ -13,7 +13,7 @@ from torch import Tensor, nn
 
 from vstrong.models.decoder import DecoderConfig, TraversabilityDecoder, sample_points
 from vstrong.models.encoders import Encoder, create_encoder
-from vstrong.utils.config import ConfigFieldError, from_plain
+from vstrong.utils.config import ConfigFieldError, from_plain, to_plain
 
 
 @dataclass
@@ -36,8 +36,8 @@ class ModelConfig:
     """Model input height (see input_width)."""
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain-data form, as written into ``model.yaml``."""
-        return asdict(self)
+        """Plain-data form, as written into ``model.yaml`` (``vstrong.utils.config.to_plain``)."""
+        return to_plain(self)
 
     @classmethod
     def from_dict(

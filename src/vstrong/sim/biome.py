@@ -326,11 +326,8 @@ def _object(r: _Reader) -> ObjectSpec:
     return spec
 
 
-def parse_biome(doc: Any, source: str) -> BiomeSpec:
-    """Build a :class:`BiomeSpec` from a parsed YAML document; ``source`` names it in errors."""
-    r = _Reader(doc, source, "")
-    name = r.string("name")
-    description = r.string("description", default="")
+def _terrain_section(r: _Reader) -> tuple[tuple[Octave, ...], float]:
+    """``terrain``: the relief octaves and the heightfield resolution."""
     t = r.child("terrain")
     relief = []
     for o in t.items("relief"):
@@ -340,10 +337,21 @@ def parse_biome(doc: Any, source: str) -> BiomeSpec:
         o.finish()
     resolution = t.number("resolution", default=0.5, lo=0.1, hi=2.0)
     t.finish()
+    return tuple(relief), resolution
+
+
+def _ground_section(r: _Reader) -> tuple[GroundLayer, ...]:
+    """``ground``: the base layer, then the patch layers."""
     g = r.child("ground")
     layers = [_layer(g.child("base"), base=True)]
     layers += [_layer(lr, base=False) for lr in g.items("layers", default=[])]
     g.finish()
+    return tuple(layers)
+
+
+def _trail_section(r: _Reader) -> TrailSpec:
+    """``trail`` (absent: no trail). Without a trail its other keys are accepted and
+    ignored, so a spec can switch its trail off with ``present: false`` alone."""
     tr = r.child("trail", default={"present": False})
     present = tr.boolean("present", default=True)
     trail = TrailSpec(present=False)
@@ -371,9 +379,11 @@ def parse_biome(doc: Any, source: str) -> BiomeSpec:
         ):
             tr.get(k, None)
     tr.finish()
-    objects = tuple(_object(o) for o in r.items("objects"))
-    if not objects:
-        raise r.err("objects", "needs at least one object kind (frames must show obstacles)")
+    return trail
+
+
+def _driving_section(r: _Reader, trail: TrailSpec, source: str) -> DrivingSpec:
+    """``driving``, checked against the trail it may have to stay on."""
     d = r.child("driving", default={})
     driving = DrivingSpec(
         mode=r_mode(d, trail.present),
@@ -393,6 +403,10 @@ def parse_biome(doc: Any, source: str) -> BiomeSpec:
                 f"driving.wander = {margin:.2f} m, needs >= 1.2 m "
                 "(half the track width plus a margin)",
             )
+    return driving
+
+
+def _lighting_section(r: _Reader) -> LightingSpec:
     li = r.child("lighting", default={})
     defaults = LightingSpec()
     lighting = LightingSpec(
@@ -407,19 +421,43 @@ def parse_biome(doc: Any, source: str) -> BiomeSpec:
         shadow_strength=li.number("shadow_strength", default=0.6, lo=0.0, hi=1.0),
     )
     li.finish()
+    return lighting
+
+
+def _haze_section(r: _Reader) -> HazeSpec:
     h = r.child("haze", default={})
     haze = HazeSpec(
         distance=h.number("distance", default=150.0, lo=1.0),
         color=h.color("color", default=list(HazeSpec().color)),
     )
     h.finish()
+    return haze
+
+
+def parse_biome(doc: Any, source: str) -> BiomeSpec:
+    """Build a :class:`BiomeSpec` from a parsed YAML document; ``source`` names it in errors.
+
+    Sections are read in document order, so the first mistake is the one reported.
+    """
+    r = _Reader(doc, source, "")
+    name = r.string("name")
+    description = r.string("description", default="")
+    relief, resolution = _terrain_section(r)
+    layers = _ground_section(r)
+    trail = _trail_section(r)
+    objects = tuple(_object(o) for o in r.items("objects"))
+    if not objects:
+        raise r.err("objects", "needs at least one object kind (frames must show obstacles)")
+    driving = _driving_section(r, trail, source)
+    lighting = _lighting_section(r)
+    haze = _haze_section(r)
     view = r.number("view_distance", default=70.0, lo=10.0, hi=120.0)
     r.finish()
     return BiomeSpec(
         name=name,
         description=description,
-        relief=tuple(relief),
-        ground=tuple(layers),
+        relief=relief,
+        ground=layers,
         trail=trail,
         objects=objects,
         driving=driving,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -290,18 +291,11 @@ def synthesize(
         return write_log(build_simulation(config), out, overwrite=overwrite, progress=progress)
 
 
-def write_log(
-    sim: Simulation, out: str | os.PathLike[str], overwrite: bool = False, progress: bool = True
-) -> Path:
-    """Render every frame of a built :class:`Simulation` and write the log (see
-    :func:`synthesize`, which is ``write_log(build_simulation(config), out)``)."""
-    from tqdm import tqdm
-
-    out = Path(out)
+def _meta(sim: Simulation) -> LogMeta:
+    """log.yaml of a simulated log."""
     config = sim.config
-    cam = sim.renderer.camera
-    meta = LogMeta(
-        camera=cam,
+    return LogMeta(
+        camera=sim.renderer.camera,
         T_vehicle_camera=sim.renderer.T_vehicle_camera,
         ontology=SIM_ONTOLOGY,
         vehicle=sim.vehicle,
@@ -317,25 +311,26 @@ def write_log(
             "objects": len(sim.world.objects.centre),
         },
     )
-    n_prev = min(config.preview_frames, config.frames)
-    preview_idx = (
-        set(np.linspace(0, config.frames - 1, n_prev).round().astype(int).tolist())
-        if n_prev
-        else set()
-    )
-    shown = []
-    # Frames render on a small thread pool (numpy and the numba kernel release the GIL)
-    # while this thread encodes and writes; results are consumed in frame order and each
-    # frame's randomness comes from its own seed, so the log does not depend on timing.
-    for name in {m.texture for m in sim.renderer.materials} | {"smooth", "dirt"}:
-        textures.texture_pyramid(
-            name
-        )  # sky and ground-edge textures too: build caches before threads
 
+
+_FrameData = tuple[NDArray[np.uint8], NDArray[np.float32], NDArray[np.uint8]]
+
+
+def _frame_renderer(sim: Simulation) -> Callable[[int], _FrameData]:
+    """A function from frame position to its (H, W, 3) RGB, (H, W) depth and (H, W) label.
+
+    Each frame's randomness comes from its own seed, so frames can render in any order
+    and on any thread. The texture caches are built first, before threads share them.
+    """
+    config = sim.config
+    cam = sim.renderer.camera
+    # The sky and ground-edge textures too.
+    for name in {m.texture for m in sim.renderer.materials} | {"smooth", "dirt"}:
+        textures.texture_pyramid(name)
     rand = config.randomisation
     base_spec = load_biome(config.biome) if rand.enabled else sim.spec
 
-    def frame(i: int) -> tuple[NDArray[np.uint8], NDArray[np.float32], NDArray[np.uint8]]:
+    def frame(i: int) -> _FrameData:
         seg = segment_of(i, rand)
         look = (
             sim.renderer.look(randomise_biome(base_spec, config.seed, rand, seg))
@@ -361,13 +356,37 @@ def write_log(
             )
         return rgb, depth, r.label
 
+    return frame
+
+
+def write_log(
+    sim: Simulation, out: str | os.PathLike[str], overwrite: bool = False, progress: bool = True
+) -> Path:
+    """Render every frame of a built :class:`Simulation` and write the log (see
+    :func:`synthesize`, which is ``write_log(build_simulation(config), out)``)."""
+    from vstrong.utils.progress import progress as progress_bar
+
+    out = Path(out)
+    config = sim.config
+    meta = _meta(sim)
+    n_prev = min(config.preview_frames, config.frames)
+    preview_idx = (
+        set(np.linspace(0, config.frames - 1, n_prev).round().astype(int).tolist())
+        if n_prev
+        else set()
+    )
+    shown = []
+    # Frames render on a small thread pool (numpy and the numba kernel release the GIL)
+    # while this thread encodes and writes; results are consumed in frame order, so the
+    # log does not depend on timing.
+    frame = _frame_renderer(sim)
     workers = max(1, min(config.workers, config.frames))
     with (
         LogWriter(out, meta, overwrite=overwrite, image_format=config.image_format) as w,
         ThreadPoolExecutor(max_workers=workers) as pool,
     ):
-        bar = tqdm(
-            total=config.frames, desc=f"synth {sim.spec.name}", unit="frame", disable=not progress
+        bar = progress_bar(
+            total=config.frames, desc=f"synth {sim.spec.name}", unit="frame", enabled=progress
         )
         ahead = 2 * workers
         pending = {i: pool.submit(frame, i) for i in range(min(ahead, config.frames))}

@@ -18,7 +18,7 @@ from vstrong.sim import textures
 from vstrong.sim.biome import BiomeSpec, Material
 from vstrong.sim.classes import EGO, SKY
 from vstrong.sim.raster import Backend, clip_near, rasterise
-from vstrong.sim.world import CHUNK, World
+from vstrong.sim.world import CHUNK, Terrain, World
 
 FloatArray = NDArray[np.float64]
 NEAR = 0.05
@@ -122,6 +122,21 @@ class Look:
     """Rut half-width of a two-track trail, metres (0: none)."""
 
 
+def _frustum_planes(camera: CameraIntrinsics) -> FloatArray:
+    """(4, 3) unit inward normals of the frustum's side planes in the camera frame (through
+    the camera centre), for sphere culling."""
+    W_, H_ = camera.width, camera.height
+    planes = np.array(
+        [
+            [camera.fx, 0, camera.cx + 0.5],
+            [-camera.fx, 0, W_ - 0.5 - camera.cx],
+            [0, camera.fy, camera.cy + 0.5],
+            [0, -camera.fy, H_ - 0.5 - camera.cy],
+        ]
+    )
+    return planes / np.linalg.norm(planes, axis=1, keepdims=True)
+
+
 class Renderer:
     """Renders a :class:`World` through a camera rigidly mounted on the vehicle."""
 
@@ -148,8 +163,33 @@ class Renderer:
             [(u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy, np.ones_like(u)], -1
         )
         self.ray_norm = np.linalg.norm(self.rays, axis=-1)
-        # Terrain chunks: a vertex template and a triangle template shared by all chunks.
-        ter = world.terrain
+        self._chunk_terrain(world.terrain)
+        self.hood_cam = np.zeros((0, 3, 3))
+        if ego_hood:
+            T_cv = se3_inverse(self.T_vehicle_camera)
+            hv_ = hood_triangles(vehicle, self.T_vehicle_camera[0, 3] - 0.1)
+            self.hood_cam = _xform(hv_, T_cv[:3, :3], T_cv[:3, 3])
+        self.planes = _frustum_planes(camera)
+        li_ = spec.lighting
+        el, az = np.radians(li_.sun_elevation), np.radians(li_.sun_azimuth)
+        # The sun's direction is the world's (its shadows are baked into the ground).
+        self.sun = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+        self.materials = (*world.materials, HOOD_MATERIAL)
+        self.hood_material = len(self.materials) - 1
+        self.patch_tint = float(patch_tint)
+        self.rut_offset = 0.5 * vehicle.track_width  # the trail driver keeps near the centre
+        self.trail_layer = len(world.ground_layers) - 1 if spec.trail.present else -1
+        self.default_look = self.look(spec)
+        rng = np.random.default_rng(np.random.SeedSequence([noise_seed, 0x1A6E]))
+        self.noise_field = (
+            np.rint(rng.normal(0, image_noise, (H + 32, W + 32, 3))).astype(np.int16)
+            if image_noise > 0
+            else None
+        )
+
+    def _chunk_terrain(self, ter: Terrain) -> None:
+        """Terrain chunks (the culling unit): a vertex template and a triangle template
+        shared by all chunks, each chunk's first vertex and its bounding sphere."""
         R, C = ter.heights.shape
         self.vertices = ter.vertices
         self.n_cr, self.n_cc = (R - 1) // CHUNK, (C - 1) // CHUNK
@@ -182,38 +222,6 @@ class Renderer:
                 np.sqrt(2 * half**2 + (0.5 * zr) ** 2),
             ],
             1,
-        )
-        self.hood_cam = np.zeros((0, 3, 3))
-        if ego_hood:
-            T_cv = se3_inverse(self.T_vehicle_camera)
-            hv_ = hood_triangles(vehicle, self.T_vehicle_camera[0, 3] - 0.1)
-            self.hood_cam = _xform(hv_, T_cv[:3, :3], T_cv[:3, 3])
-        # Frustum side planes (camera frame, inward normals) for sphere culling.
-        W_, H_ = camera.width, camera.height
-        planes = np.array(
-            [
-                [camera.fx, 0, camera.cx + 0.5],
-                [-camera.fx, 0, W_ - 0.5 - camera.cx],
-                [0, camera.fy, camera.cy + 0.5],
-                [0, -camera.fy, H_ - 0.5 - camera.cy],
-            ]
-        )
-        self.planes = planes / np.linalg.norm(planes, axis=1, keepdims=True)
-        li_ = spec.lighting
-        el, az = np.radians(li_.sun_elevation), np.radians(li_.sun_azimuth)
-        # The sun's direction is the world's (its shadows are baked into the ground).
-        self.sun = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
-        self.materials = (*world.materials, HOOD_MATERIAL)
-        self.hood_material = len(self.materials) - 1
-        self.patch_tint = float(patch_tint)
-        self.rut_offset = 0.5 * vehicle.track_width  # the trail driver keeps near the centre
-        self.trail_layer = len(world.ground_layers) - 1 if spec.trail.present else -1
-        self.default_look = self.look(spec)
-        rng = np.random.default_rng(np.random.SeedSequence([noise_seed, 0x1A6E]))
-        self.noise_field = (
-            np.rint(rng.normal(0, image_noise, (H + 32, W + 32, 3))).astype(np.int16)
-            if image_noise > 0
-            else None
         )
 
     def look(self, spec: BiomeSpec) -> Look:
@@ -426,18 +434,7 @@ class Renderer:
         # Objects: per-triangle attributes.
         op = np.nonzero(kind == 1)[0]
         ot = np.take(oidx, s_idx[op] - n_ter)
-        obj = world.objects
-        cls[op] = np.take(obj.tri_class, ot)
-        mat[op] = np.take(obj.tri_material, ot)
-        no = np.take(obj.tri_normal, ot, axis=0)
-        n_w[op] = no
-        tint[op] = np.take(obj.tint, np.take(obj.tri_object, ot), axis=0)
-        nh = np.maximum(np.hypot(no[:, 0], no[:, 1]), 1e-9)
-        pw_o = p_w[op]
-        side = (-no[:, 1] * pw_o[:, 0] + no[:, 0] * pw_o[:, 1]) / nh
-        top = np.abs(no[:, 2]) > 0.7
-        st[op, 0] = np.where(top, pw_o[:, 0], side)
-        st[op, 1] = np.where(top, pw_o[:, 1], pw_o[:, 2])
+        cls[op], mat[op], n_w[op], tint[op], st[op] = self._object_surface(ot, p_w[op])
         # Hood.
         hp = np.nonzero(kind == 2)[0]
         cls[hp] = EGO
@@ -452,27 +449,10 @@ class Renderer:
         )
         texels = (z_s / cam.fx).astype(np.float32) / np.maximum(cos_view, np.float32(0.2))
         if self.patch_tint > 0 and tp.size:
-            # Low-frequency colour drift over the ground (wetter, drier, greener patches),
-            # so no ground class has one exact colour.
-            one = np.ones(tp.size, np.float32)
-            a = np.float32(2.0 * self.patch_tint)
-            v1 = textures.sample("smooth", xy[:, 0] / PATCH_TILE, xy[:, 1] / PATCH_TILE, one)
-            v2 = textures.sample(
-                "smooth", xy[:, 1] / PATCH_TILE + 0.41, 0.63 - xy[:, 0] / PATCH_TILE, one
-            )
-            bright = a * (v1 - np.float32(0.5))
-            warm = a * (v2 - np.float32(0.5))
-            tint[tp] *= np.exp(
-                np.stack([bright + warm, bright + 0.2 * warm, bright - warm], 1)
-            ).astype(np.float32)
+            tint[tp] *= self._patch_tint(xy)
         albedo = self._albedo(mat, st, texels, kind == 0, look)
         albedo *= tint
-        ndl = n_w @ self.sun.astype(np.float32)
-        soft = (cls == 10) | (cls == 12)  # foliage scatters light: wrap lighting
-        diffuse = np.where(soft, np.clip((ndl + 0.35) / 1.35, 0, 1), np.clip(ndl, 0, 1)) * shadow
-        sky_fac = 0.55 + 0.45 * np.clip(n_w[:, 2], -1, 1)
-        light = diffuse[:, None] * look.sun_lin[None] + sky_fac[:, None] * look.ambient_lin[None]
-        c = albedo * light
+        c = albedo * self._light(n_w, cls, shadow, look)
         if np.isfinite(look.puddle_threshold) and tp.size:
             self._puddles(c, tp, xy, layer, rays_s[tp], Rwc, look)
         if hp.size:  # a faint sky reflection on the paint
@@ -480,6 +460,63 @@ class Renderer:
         fog = (1.0 - np.exp(-(z_s / inv_norm) / spec.haze.distance)).astype(np.float32)[:, None]
         c += (look.haze_lin[None] - c) * fog
         return c, cls.astype(np.uint8)
+
+    def _object_surface(
+        self, ot: NDArray[np.int64], pw_o: FloatArray
+    ) -> tuple[
+        NDArray[np.int64],
+        NDArray[np.int64],
+        NDArray[np.float32],
+        NDArray[np.float32],
+        NDArray[np.float32],
+    ]:
+        """Class, material, world normal, tint and texture coordinates (K, 2) of object
+        pixels, from their triangles ``ot`` (K,) and world points ``pw_o`` (K, 3): tops
+        are textured in x-y, sides along the face and up."""
+        obj = self.world.objects
+        no = np.take(obj.tri_normal, ot, axis=0)
+        nh = np.maximum(np.hypot(no[:, 0], no[:, 1]), 1e-9)
+        side = (-no[:, 1] * pw_o[:, 0] + no[:, 0] * pw_o[:, 1]) / nh
+        top = np.abs(no[:, 2]) > 0.7
+        st = np.stack([np.where(top, pw_o[:, 0], side), np.where(top, pw_o[:, 1], pw_o[:, 2])], 1)
+        return (
+            np.take(obj.tri_class, ot),
+            np.take(obj.tri_material, ot),
+            no,
+            np.take(obj.tint, np.take(obj.tri_object, ot), axis=0),
+            st,
+        )
+
+    def _patch_tint(self, xy: FloatArray) -> NDArray[np.float32]:
+        """(K, 3) colour factors of ground pixels at world points ``xy`` (K, 2): a
+        low-frequency drift (wetter, drier, greener patches), so no ground class has one
+        exact colour."""
+        one = np.ones(len(xy), np.float32)
+        a = np.float32(2.0 * self.patch_tint)
+        v1 = textures.sample("smooth", xy[:, 0] / PATCH_TILE, xy[:, 1] / PATCH_TILE, one)
+        v2 = textures.sample(
+            "smooth", xy[:, 1] / PATCH_TILE + 0.41, 0.63 - xy[:, 0] / PATCH_TILE, one
+        )
+        bright = a * (v1 - np.float32(0.5))
+        warm = a * (v2 - np.float32(0.5))
+        return np.exp(np.stack([bright + warm, bright + 0.2 * warm, bright - warm], 1)).astype(
+            np.float32
+        )
+
+    def _light(
+        self,
+        n_w: NDArray[np.float32],
+        cls: NDArray[np.int64],
+        shadow: NDArray[np.float32],
+        look: Look,
+    ) -> NDArray[np.float32]:
+        """(N, 3) light reaching surfaces of world normals ``n_w`` (N, 3): sun (wrapped on
+        foliage, which scatters light) times the shadow, plus the sky's ambient."""
+        ndl = n_w @ self.sun.astype(np.float32)
+        soft = (cls == 10) | (cls == 12)  # foliage scatters light: wrap lighting
+        diffuse = np.where(soft, np.clip((ndl + 0.35) / 1.35, 0, 1), np.clip(ndl, 0, 1)) * shadow
+        sky_fac = 0.55 + 0.45 * np.clip(n_w[:, 2], -1, 1)
+        return diffuse[:, None] * look.sun_lin[None] + sky_fac[:, None] * look.ambient_lin[None]
 
     def _grassy_trail(
         self,

@@ -8,8 +8,10 @@ Everything random is drawn from one ``numpy.random.Generator`` in a fixed order,
 from __future__ import annotations
 
 import itertools
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -335,141 +337,143 @@ def _frustum(
     return np.concatenate(tris)
 
 
+#: One object part: (T, 3, 3) triangles, class name, and "body" or "trunk" (the part that
+#: takes the object's trunk material).
+Part = tuple[FloatArray, str, str]
+_UP = np.array([0.0, 0.0, 1.0])
+
+
+def _tree_parts(
+    rng: np.random.Generator, base: FloatArray, height: float, radius: float, yaw: float
+) -> list[Part]:
+    up = _UP
+    # Crowns start above the vehicle's height: a car can pass under a tree's branches.
+    crown_h = min(height * rng.uniform(0.45, 0.6), height - VEHICLE_HEIGHT - 0.6)
+    trunk_top = base + up * (height - 0.5 * crown_h)
+    rt = max(0.12, 0.035 * height)
+    parts = [(_frustum(base - 0.3 * up, trunk_top, rt, 0.6 * rt, rot=yaw), "tree_trunk", "trunk")]
+    for _ in range(3):
+        off = rng.normal(0, 0.3 * radius, 3) * np.array([1, 1, 0.5])
+        c = base + up * (height - 0.5 * crown_h) + off
+        rr = radius * rng.uniform(0.65, 0.9) * np.array([1.0, 1.0, crown_h / (2 * radius) * 1.1])
+        parts.append((_blob(rng, c, rr, 0.35), "foliage", "body"))
+    return parts
+
+
+def _conifer_parts(
+    rng: np.random.Generator, base: FloatArray, height: float, radius: float, yaw: float
+) -> list[Part]:
+    up = _UP
+    rt = max(0.1, 0.03 * height)
+    trunk = _frustum(base - 0.3 * up, base + up * height * 0.9, rt, 0.3 * rt, rot=yaw)
+    parts = [(trunk, "tree_trunk", "trunk")]
+    lo = height * rng.uniform(0.08, 0.2)
+    levels = 4
+    for i in range(levels):
+        z0 = lo + (height - lo) * i / levels * 0.85
+        r = radius * (1 - i / (levels + 0.5))
+        tip = base + up * (z0 + (height - lo) * 0.45)
+        cone = _frustum(base + up * z0, tip, r, 0.05, sides=9, cap=True, rot=yaw + i)
+        parts.append((cone, "foliage", "body"))
+    return parts
+
+
+def _bush_parts(
+    rng: np.random.Generator, base: FloatArray, height: float, radius: float, yaw: float
+) -> list[Part]:
+    parts = []
+    for _ in range(int(rng.integers(1, 4))):
+        off = rng.normal(0, 0.35 * radius, 3) * np.array([1, 1, 0])
+        rr = radius * rng.uniform(0.6, 0.95) * np.array([1.0, 1.0, height / radius * 0.55])
+        parts.append((_blob(rng, base + off + _UP * rr[2] * 0.7, rr, 0.45), "bush", "body"))
+    return parts
+
+
+def _rock_parts(
+    rng: np.random.Generator, base: FloatArray, height: float, radius: float, yaw: float
+) -> list[Part]:
+    rr = radius * np.array([1.0, rng.uniform(0.6, 1.0), height / radius])
+    return [(_blob(rng, base + _UP * rr[2] * 0.45, rr, 0.5), "rock", "body")]
+
+
+def _log_parts(
+    rng: np.random.Generator, base: FloatArray, height: float, radius: float, yaw: float
+) -> list[Part]:
+    up = _UP
+    d = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+    L = height
+    r = radius
+    p0, p1 = base - 0.5 * L * d + up * r * 0.8, base + 0.5 * L * d + up * r * 0.8
+    parts = [(_frustum(p0, p1, r, 0.85 * r, sides=9, cap=True), "log", "body")]
+    stub = base + rng.uniform(-0.3, 0.3) * L * d + up * r
+    branch_tip = stub + 0.5 * r * 4 * np.array([-d[1], d[0], 0.6])
+    branch = _frustum(stub, branch_tip, 0.3 * r, 0.2 * r, sides=6, cap=True)
+    parts.append((branch, "log", "body"))
+    return parts
+
+
+def _cactus_parts(
+    rng: np.random.Generator, base: FloatArray, height: float, radius: float, yaw: float
+) -> list[Part]:
+    up = _UP
+    r = radius * 0.35
+    stem = _frustum(base - 0.2 * up, base + up * height, r, 0.8 * r, sides=10, cap=True, rot=yaw)
+    parts = [(stem, "cactus", "body")]
+    for _ in range(int(rng.integers(0, 3))):
+        a = rng.uniform(0, 2 * np.pi)
+        d = np.array([np.cos(a), np.sin(a), 0.0])
+        z = height * rng.uniform(0.35, 0.6)
+        elbow = base + up * z + d * radius * 0.8
+        parts.append((_frustum(base + up * z, elbow, 0.6 * r, 0.6 * r, sides=8), "cactus", "body"))
+        arm_tip = elbow + up * height * rng.uniform(0.2, 0.35)
+        arm = _frustum(elbow, arm_tip, 0.6 * r, 0.5 * r, sides=8, cap=True)
+        parts.append((arm, "cactus", "body"))
+    return parts
+
+
+def _joshua_tree_parts(
+    rng: np.random.Generator, base: FloatArray, height: float, radius: float, yaw: float
+) -> list[Part]:
+    up = _UP
+    rt = max(0.12, 0.05 * height)
+    fork = base + up * height * rng.uniform(0.35, 0.5)
+    parts = [(_frustum(base - 0.2 * up, fork, rt, 0.8 * rt, rot=yaw), "tree_trunk", "trunk")]
+    for _ in range(int(rng.integers(2, 5))):
+        a = rng.uniform(0, 2 * np.pi)
+        tip = base + np.array(
+            [
+                np.cos(a) * radius * rng.uniform(0.5, 0.9),
+                np.sin(a) * radius * rng.uniform(0.5, 0.9),
+                height * rng.uniform(0.75, 0.95),
+            ]
+        )
+        parts.append((_frustum(fork, tip, 0.7 * rt, 0.45 * rt, sides=6), "tree_trunk", "trunk"))
+        crown = _blob(rng, tip, np.full(3, 0.35 * radius + 0.2), 0.2, spikes=0.9)
+        parts.append((crown, "foliage", "body"))
+    return parts
+
+
+#: Object kind -> builder of its parts from (rng, base, height, radius, yaw).
+_OBJECT_BUILDERS: dict[str, Callable[..., list[Part]]] = {
+    "tree": _tree_parts,
+    "conifer": _conifer_parts,
+    "bush": _bush_parts,
+    "rock": _rock_parts,
+    "log": _log_parts,
+    "cactus": _cactus_parts,
+    "joshua_tree": _joshua_tree_parts,
+}
+
+
 def _object_parts(
     rng: np.random.Generator, spec: ObjectSpec, base: FloatArray, height: float, radius: float
-) -> list[tuple[FloatArray, str, str]]:
+) -> list[Part]:
     """Triangles of one object as (tris, class name, part) with part in {"body", "trunk"}."""
     yaw = rng.uniform(0, 2 * np.pi)
-    up = np.array([0.0, 0.0, 1.0])
-    k = spec.kind
-    if k == "tree":
-        # Crowns start above the vehicle's height: a car can pass under a tree's branches.
-        crown_h = min(height * rng.uniform(0.45, 0.6), height - VEHICLE_HEIGHT - 0.6)
-        trunk_top = base + up * (height - 0.5 * crown_h)
-        rt = max(0.12, 0.035 * height)
-        parts = [
-            (_frustum(base - 0.3 * up, trunk_top, rt, 0.6 * rt, rot=yaw), "tree_trunk", "trunk")
-        ]
-        for _ in range(3):
-            off = rng.normal(0, 0.3 * radius, 3) * np.array([1, 1, 0.5])
-            c = base + up * (height - 0.5 * crown_h) + off
-            rr = (
-                radius * rng.uniform(0.65, 0.9) * np.array([1.0, 1.0, crown_h / (2 * radius) * 1.1])
-            )
-            parts.append((_blob(rng, c, rr, 0.35), "foliage", "body"))
-        return parts
-    if k == "conifer":
-        rt = max(0.1, 0.03 * height)
-        parts = [
-            (
-                _frustum(base - 0.3 * up, base + up * height * 0.9, rt, 0.3 * rt, rot=yaw),
-                "tree_trunk",
-                "trunk",
-            )
-        ]
-        lo = height * rng.uniform(0.08, 0.2)
-        levels = 4
-        for i in range(levels):
-            z0 = lo + (height - lo) * i / levels * 0.85
-            r = radius * (1 - i / (levels + 0.5))
-            tip = base + up * (z0 + (height - lo) * 0.45)
-            parts.append(
-                (
-                    _frustum(base + up * z0, tip, r, 0.05, sides=9, cap=True, rot=yaw + i),
-                    "foliage",
-                    "body",
-                )
-            )
-        return parts
-    if k == "bush":
-        parts = []
-        for _ in range(int(rng.integers(1, 4))):
-            off = rng.normal(0, 0.35 * radius, 3) * np.array([1, 1, 0])
-            rr = radius * rng.uniform(0.6, 0.95) * np.array([1.0, 1.0, height / radius * 0.55])
-            parts.append((_blob(rng, base + off + up * rr[2] * 0.7, rr, 0.45), "bush", "body"))
-        return parts
-    if k == "rock":
-        rr = radius * np.array([1.0, rng.uniform(0.6, 1.0), height / radius])
-        return [(_blob(rng, base + up * rr[2] * 0.45, rr, 0.5), "rock", "body")]
-    if k == "log":
-        d = np.array([np.cos(yaw), np.sin(yaw), 0.0])
-        L = height
-        r = radius
-        p0, p1 = base - 0.5 * L * d + up * r * 0.8, base + 0.5 * L * d + up * r * 0.8
-        parts = [(_frustum(p0, p1, r, 0.85 * r, sides=9, cap=True), "log", "body")]
-        stub = base + rng.uniform(-0.3, 0.3) * L * d + up * r
-        parts.append(
-            (
-                _frustum(
-                    stub,
-                    stub + 0.5 * r * 4 * np.array([-d[1], d[0], 0.6]),
-                    0.3 * r,
-                    0.2 * r,
-                    sides=6,
-                    cap=True,
-                ),
-                "log",
-                "body",
-            )
-        )
-        return parts
-    if k == "cactus":
-        r = radius * 0.35
-        parts = [
-            (
-                _frustum(
-                    base - 0.2 * up, base + up * height, r, 0.8 * r, sides=10, cap=True, rot=yaw
-                ),
-                "cactus",
-                "body",
-            )
-        ]
-        for _ in range(int(rng.integers(0, 3))):
-            a = rng.uniform(0, 2 * np.pi)
-            d = np.array([np.cos(a), np.sin(a), 0.0])
-            z = height * rng.uniform(0.35, 0.6)
-            elbow = base + up * z + d * radius * 0.8
-            parts.append(
-                (_frustum(base + up * z, elbow, 0.6 * r, 0.6 * r, sides=8), "cactus", "body")
-            )
-            parts.append(
-                (
-                    _frustum(
-                        elbow,
-                        elbow + up * height * rng.uniform(0.2, 0.35),
-                        0.6 * r,
-                        0.5 * r,
-                        sides=8,
-                        cap=True,
-                    ),
-                    "cactus",
-                    "body",
-                )
-            )
-        return parts
-    if k == "joshua_tree":
-        rt = max(0.12, 0.05 * height)
-        fork = base + up * height * rng.uniform(0.35, 0.5)
-        parts = [(_frustum(base - 0.2 * up, fork, rt, 0.8 * rt, rot=yaw), "tree_trunk", "trunk")]
-        for _ in range(int(rng.integers(2, 5))):
-            a = rng.uniform(0, 2 * np.pi)
-            tip = base + np.array(
-                [
-                    np.cos(a) * radius * rng.uniform(0.5, 0.9),
-                    np.sin(a) * radius * rng.uniform(0.5, 0.9),
-                    height * rng.uniform(0.75, 0.95),
-                ]
-            )
-            parts.append((_frustum(fork, tip, 0.7 * rt, 0.45 * rt, sides=6), "tree_trunk", "trunk"))
-            parts.append(
-                (
-                    _blob(rng, tip, np.full(3, 0.35 * radius + 0.2), 0.2, spikes=0.9),
-                    "foliage",
-                    "body",
-                )
-            )
-        return parts
-    raise ValueError(f"unknown object kind {k!r}")
+    builder = _OBJECT_BUILDERS.get(spec.kind)
+    if builder is None:
+        raise ValueError(f"unknown object kind {spec.kind!r}")
+    return builder(rng, base, height, radius, yaw)
 
 
 # -- generation ------------------------------------------------------------------------
@@ -511,82 +515,116 @@ def _grid_polyline_distance(points: FloatArray, grid: GridSpec, cap: float) -> F
     return out
 
 
-def generate_world(
+class _Built(NamedTuple):
+    """One object built for the world, before the meshes of all are packed together."""
+
+    kind: int
+    """Index of its kind in the spec's objects."""
+    base: FloatArray
+    """(3,) foot point on the terrain."""
+    parts: list[Part]
+    vertices: FloatArray
+    """(V, 3) all its triangle corners."""
+    footprint: float
+    """Horizontal reach of the parts below VEHICLE_HEIGHT (the obstacle radius), metres."""
+
+
+def _build_object(
+    rng: np.random.Generator,
     spec: BiomeSpec,
-    seed: int,
-    path_length: float,
-    vehicle: VehicleGeometry | None = None,
-    bev_resolution: float = 0.25,
-) -> World:
-    """Generate a world with a driven path of at least ``path_length`` metres.
+    terrain: Terrain,
+    kind_i: int,
+    p: FloatArray,
+    hgt: float,
+    rad: float,
+) -> _Built:
+    """An object of ``spec.objects[kind_i]`` standing on the terrain at ``p`` (2,)."""
+    base = np.array([p[0], p[1], float(terrain.height(p[None])[0])])
+    parts = _object_parts(rng, spec.objects[kind_i], base, hgt, rad)
+    allv = np.concatenate([t.reshape(-1, 3) for t, _, _ in parts])
+    low = np.concatenate(
+        [t[(t[:, :, 2] < base[2] + VEHICLE_HEIGHT).any(1)].reshape(-1, 3) for t, _, _ in parts]
+        or [base[None]]
+    )
+    foot = float(np.max(np.linalg.norm(low[:, :2] - base[:2], axis=1), initial=0.1))
+    return _Built(kind_i, base, parts, allv, max(foot, 0.1))
 
-    ``vehicle`` (default: VehicleGeometry()) sets the body width kept clear of obstacles.
 
-    Raises:
-        RuntimeError: when no collision-free path can be found (a spec with obstacles so
-            dense that the driver cannot pass).
-    """
-    vehicle = VehicleGeometry() if vehicle is None else vehicle
-    rng = np.random.default_rng(np.random.SeedSequence([seed, 0x5157]))
+def _clear_of(
+    line: FloatArray, built: list[_Built], margin: Callable[[_Built], float]
+) -> list[_Built]:
+    """The objects whose base is farther than ``margin(object)`` from the polyline (N, 2)."""
+    if not built:
+        return built
+    d = _polyline_distance(line, np.array([b.base[:2] for b in built]).reshape(-1, 2), 1e3)
+    return [b for b, di in zip(built, d, strict=True) if di > margin(b)]
+
+
+@dataclass(frozen=True)
+class _Layout:
+    """Where the world lies: the guide curve the path follows and the world's extent."""
+
+    guide: FloatArray
+    """(N, 2) coarse guide curve."""
+    dense_guide: FloatArray
+    """(M, 2) the guide resampled every 0.1 m."""
+    s_guide: FloatArray
+    """(M,) arc length along the dense guide."""
+    lo: FloatArray
+    """(2,) lower corner of the world, metres."""
+    hi: FloatArray
+    """(2,) upper corner."""
+
+
+def _layout(rng: np.random.Generator, spec: BiomeSpec, path_length: float) -> _Layout:
     view = spec.view_distance
     # Off-trail routes cut the guide's corners, so the guide runs well past the goal.
     total = START_BACK + 1.5 * (path_length + 15.0) + view + 20.0
     guide = guide_curve(rng, total, spec.trail.curviness)
+    dense_guide = resample(guide, 0.1)
     lo = guide.min(0) - view - 10.0
     hi = guide.max(0) + view + 10.0
-    res = spec.terrain_resolution
-    span = CHUNK * res
-    n_chunks = np.ceil((hi - lo) / span).astype(int)
-    cols, rows = int(n_chunks[0]) * CHUNK + 1, int(n_chunks[1]) * CHUNK + 1
-    terrain = _terrain(rng, spec, float(lo[0]), float(lo[1]), rows, cols)
+    return _Layout(guide, dense_guide, arc_length(dense_guide), lo, hi)
 
-    # Ground fields on the BEV grid: nodes at cell centres.
-    g_shape = (
-        int(np.ceil((rows - 1) * res / bev_resolution)),
-        int(np.ceil((cols - 1) * res / bev_resolution)),
-    )
-    grid = GridSpec((float(lo[0]), float(lo[1])), bev_resolution, g_shape)
-    centres = grid.cell_centres().reshape(-1, 2)
+
+def _ground_layers(
+    rng: np.random.Generator, spec: BiomeSpec, grid: GridSpec, dense_guide: FloatArray
+) -> tuple[list[GroundLayer], NDArray[np.float32], FloatArray | None]:
+    """The ground layers, their (L - 1, R, C) fields on the BEV grid (positive inside a
+    layer's patches, roughly metres from the patch edge; the first layer is everywhere
+    else) and the trail's polyline (None without a trail)."""
+    g_shape = grid.shape
     layers: list[GroundLayer] = [spec.ground[0]]
     fields = []
     for layer in spec.ground[1:]:
-        n = smooth_noise(rng, g_shape, bev_resolution, layer.patch_size)
+        n = smooth_noise(rng, g_shape, grid.resolution, layer.patch_size)
         thr = np.quantile(n, 1.0 - layer.coverage) if layer.coverage < 1 else -np.inf
         # Scale so the field is roughly metres from the patch edge (used for soft edges).
         fields.append(((n - thr) * layer.patch_size * 0.25).astype(np.float32))
         layers.append(layer)
     trail_pts = None
-    dense_guide = resample(guide, 0.1)
     if spec.trail.present:
         assert spec.trail.layer is not None
         trail_pts = dense_guide
         d = _grid_polyline_distance(trail_pts, grid, spec.trail.width * 3)
         edge = (
             spec.trail.edge_noise
-            * np.clip(smooth_noise(rng, g_shape, bev_resolution, 2.0), -2, 2)
+            * np.clip(smooth_noise(rng, g_shape, grid.resolution, 2.0), -2, 2)
             / 2
         )
         fields.append((0.5 * spec.trail.width + edge - d).astype(np.float32))
         layers.append(spec.trail.layer)
     ground_fields = np.stack(fields) if fields else np.zeros((0, *g_shape), np.float32)
+    return layers, ground_fields, trail_pts
 
-    materials: list[Material] = [layer.material for layer in layers]
-    layer_material = np.arange(len(layers), dtype=np.int32)
-    layer_class = np.array(
-        [SIM_ONTOLOGY.id_of(layer.class_name) for layer in layers], dtype=np.int32
-    )
 
-    # Obstacles: candidates over the whole world, thinned by a clumping field.
-    s_guide = arc_length(dense_guide)
-    start_xy = np.array(
-        [
-            np.interp(START_BACK, s_guide, dense_guide[:, 0]),
-            np.interp(START_BACK, s_guide, dense_guide[:, 1]),
-        ]
-    )
+def _scatter_objects(
+    rng: np.random.Generator, spec: BiomeSpec, lay: _Layout
+) -> list[tuple[int, FloatArray, float, float]]:
+    """Obstacle candidates over the whole world, thinned by a clumping field: (kind index,
+    (2,) position, height, radius) of each kept one."""
+    lo, hi = lay.lo, lay.hi
     area = (hi[0] - lo[0]) * (hi[1] - lo[1])
-    half_body = 0.5 * vehicle.width
-    clearance = spec.driving.clearance
     placements: list[tuple[int, FloatArray, float, float]] = []
     for kind_i, ospec in enumerate(spec.objects):
         n = int(rng.poisson(ospec.density / 100.0 * area))
@@ -600,37 +638,28 @@ def generate_world(
         heights = rng.uniform(*ospec.height, size=n)
         radii = rng.uniform(*ospec.radius, size=n)
         # Only objects that can ever be seen are built: near the guide curve.
-        near = _polyline_distance(guide, xy, 1e4) < view + 15.0
+        near = _polyline_distance(lay.guide, xy, 1e4) < spec.view_distance + 15.0
         keep &= near
         for p, hgt, rad in zip(xy[keep], heights[keep], radii[keep], strict=True):
             placements.append((kind_i, p, float(hgt), float(rad)))
-    rng_obj = np.random.default_rng(np.random.SeedSequence([seed, 0x0B1E]))
+    return placements
 
-    def build(kind_i: int, p: FloatArray, hgt: float, rad: float) -> tuple:
-        ospec = spec.objects[kind_i]
-        base = np.array([p[0], p[1], float(terrain.height(p[None])[0])])
-        parts = _object_parts(rng_obj, ospec, base, hgt, rad)
-        allv = np.concatenate([t.reshape(-1, 3) for t, _, _ in parts])
-        low = np.concatenate(
-            [t[(t[:, :, 2] < base[2] + VEHICLE_HEIGHT).any(1)].reshape(-1, 3) for t, _, _ in parts]
-            or [base[None]]
-        )
-        foot = float(np.max(np.linalg.norm(low[:, :2] - base[:2], axis=1), initial=0.1))
-        return (kind_i, base, parts, allv, max(foot, 0.1))
 
-    built = [build(*pl) for pl in placements]
-    if trail_pts is not None:
-        keep_out = 0.5 * spec.trail.width + spec.trail.edge_noise + 0.3
-        d = _polyline_distance(trail_pts, np.array([b[1][:2] for b in built]).reshape(-1, 2), 1e3)
-        built = [b for b, di in zip(built, d, strict=True) if di > keep_out + b[4]]
-    d0 = np.array([np.linalg.norm(b[1][:2] - start_xy) for b in built])
-    built = [b for b, di in zip(built, d0, strict=True) if di > b[4] + 6.0]
-
-    # The driver's path.
-    path_total = path_length + 15.0
+def _drive(
+    rng: np.random.Generator,
+    spec: BiomeSpec,
+    lay: _Layout,
+    built: list[_Built],
+    trail_pts: FloatArray | None,
+    half_body: float,
+    path_total: float,
+) -> tuple[FloatArray, list[_Built]]:
+    """The driver's path (P, 2), at least ``path_total`` long, and the objects left once
+    it is clear of them by ``half_body`` plus the spec's clearance."""
+    clearance = spec.driving.clearance
     if spec.driving.mode == "trail":
-        sel = (s_guide >= START_BACK) & (s_guide <= START_BACK + path_total)
-        centre = dense_guide[sel]
+        sel = (lay.s_guide >= START_BACK) & (lay.s_guide <= START_BACK + path_total)
+        centre = lay.dense_guide[sel]
         tangent = np.gradient(centre, axis=0)
         tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
         normal = np.stack([-tangent[:, 1], tangent[:, 0]], 1)
@@ -640,17 +669,13 @@ def generate_world(
         path = smooth_path(centre + off[:, None] * normal, 2.0)
     else:
         inflate = half_body + clearance
+        args = (lay.dense_guide, lay.s_guide, trail_pts, lay.lo, lay.hi, inflate, path_total)
         try:
-            path = _plan_off_trail(
-                spec, built, dense_guide, s_guide, trail_pts, lo, hi, inflate, path_total
-            )
+            path = _plan_off_trail(spec, built, *args)
         except RuntimeError:
             # Blocked: clear a lane along the guide curve (always passable) and replan.
-            d = _polyline_distance(dense_guide, np.array([b[1][:2] for b in built]), 1e3)
-            built = [b for b, di in zip(built, d, strict=True) if di > b[4] + inflate + 1.0]
-            path = _plan_off_trail(
-                spec, built, dense_guide, s_guide, trail_pts, lo, hi, inflate, path_total
-            )
+            built = _clear_of(lay.dense_guide, built, lambda b: b.footprint + inflate + 1.0)
+            path = _plan_off_trail(spec, built, *args)
     s_path = arc_length(path)
     if s_path[-1] < path_total - 1.0:
         raise RuntimeError(
@@ -658,11 +683,20 @@ def generate_world(
         )
     path = path[: int(np.searchsorted(s_path, path_total)) + 1]
     # Guarantee: remove any obstacle the (smoothed) path passes too close to.
-    if built:
-        d = _polyline_distance(path, np.array([b[1][:2] for b in built]), 1e3)
-        built = [b for b, di in zip(built, d, strict=True) if di > b[4] + half_body + clearance]
-    # Obstacles lining the path, so every frame shows some near the vehicle.
-    side: list[tuple] = []
+    return path, _clear_of(path, built, lambda b: b.footprint + half_body + clearance)
+
+
+def _path_side_objects(
+    rng: np.random.Generator,
+    spec: BiomeSpec,
+    path: FloatArray,
+    trail_pts: FloatArray | None,
+    half_body: float,
+    build: Callable[[int, FloatArray, float, float], _Built],
+) -> list[_Built]:
+    """Obstacles lining the path, so every frame shows some near the vehicle."""
+    clearance = spec.driving.clearance
+    side: list[_Built] = []
     s_path = arc_length(path)
     for kind_i, ospec in enumerate(spec.objects):
         if ospec.path_side <= 0:
@@ -684,17 +718,84 @@ def generate_world(
                     lateral, 0.5 * spec.trail.width + spec.trail.edge_noise + 0.3 + rd * 1.3 + ex
                 )
             side.append(build(kind_i, path[i] + sg * lateral * nrm, float(hg), float(rd)))
-    if side:
-        d = _polyline_distance(path, np.array([b[1][:2] for b in side]), 1e3)
-        built += [b for b, di in zip(side, d, strict=True) if di > b[4] + half_body + clearance]
+    return _clear_of(path, side, lambda b: b.footprint + half_body + clearance)
 
-    objects = _pack_objects(rng, spec, built, materials)
-    shadow = _shadow_map(spec, grid, objects)
-    bev = _bev(grid, terrain, ground_fields, layer_class, objects)
+
+def _ground_stack(
+    terrain: Terrain,
+    grid: GridSpec,
+    ground_fields: NDArray[np.float32],
+    shadow: NDArray[np.float32],
+    res: float,
+) -> NDArray[np.float32]:
+    """(R, C, L - 1 + 3) channel-last ground fields, shadow and the terrain normal's x, y
+    at the BEV cell centres (what the renderer samples per ground pixel); ``res``: the
+    terrain's resolution."""
+    centres = grid.cell_centres().reshape(-1, 2)
     n_rows = np.ascontiguousarray(terrain.normals[:2].transpose(1, 2, 0))
     rc = np.stack([(centres[:, 1] - terrain.y0) / res, (centres[:, 0] - terrain.x0) / res], 1)
-    nrm = bilinear_rows(n_rows, rc).T.reshape(2, *g_shape)
+    nrm = bilinear_rows(n_rows, rc).T.reshape(2, *grid.shape)
     stack = np.concatenate([ground_fields, shadow[None], nrm.astype(np.float32)])
+    return np.ascontiguousarray(stack.transpose(1, 2, 0))
+
+
+def generate_world(
+    spec: BiomeSpec,
+    seed: int,
+    path_length: float,
+    vehicle: VehicleGeometry | None = None,
+    bev_resolution: float = 0.25,
+) -> World:
+    """Generate a world with a driven path of at least ``path_length`` metres.
+
+    ``vehicle`` (default: VehicleGeometry()) sets the body width kept clear of obstacles.
+
+    Raises:
+        RuntimeError: when no collision-free path can be found (a spec with obstacles so
+            dense that the driver cannot pass).
+    """
+    vehicle = VehicleGeometry() if vehicle is None else vehicle
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 0x5157]))
+    lay = _layout(rng, spec, path_length)
+    lo, hi = lay.lo, lay.hi
+    res = spec.terrain_resolution
+    n_chunks = np.ceil((hi - lo) / (CHUNK * res)).astype(int)
+    cols, rows = int(n_chunks[0]) * CHUNK + 1, int(n_chunks[1]) * CHUNK + 1
+    terrain = _terrain(rng, spec, float(lo[0]), float(lo[1]), rows, cols)
+    # Ground fields on the BEV grid: nodes at cell centres.
+    g_shape = (
+        int(np.ceil((rows - 1) * res / bev_resolution)),
+        int(np.ceil((cols - 1) * res / bev_resolution)),
+    )
+    grid = GridSpec((float(lo[0]), float(lo[1])), bev_resolution, g_shape)
+    layers, ground_fields, trail_pts = _ground_layers(rng, spec, grid, lay.dense_guide)
+    materials: list[Material] = [layer.material for layer in layers]
+    layer_class = np.array(
+        [SIM_ONTOLOGY.id_of(layer.class_name) for layer in layers], dtype=np.int32
+    )
+    placements = _scatter_objects(rng, spec, lay)
+    rng_obj = np.random.default_rng(np.random.SeedSequence([seed, 0x0B1E]))
+
+    def build(kind_i: int, p: FloatArray, hgt: float, rad: float) -> _Built:
+        return _build_object(rng_obj, spec, terrain, kind_i, p, hgt, rad)
+
+    built = [build(*pl) for pl in placements]
+    if trail_pts is not None:
+        keep_out = 0.5 * spec.trail.width + spec.trail.edge_noise + 0.3
+        built = _clear_of(trail_pts, built, lambda b: keep_out + b.footprint)
+    start_xy = np.array(
+        [
+            np.interp(START_BACK, lay.s_guide, lay.dense_guide[:, 0]),
+            np.interp(START_BACK, lay.s_guide, lay.dense_guide[:, 1]),
+        ]
+    )
+    d0 = np.array([np.linalg.norm(b.base[:2] - start_xy) for b in built])
+    built = [b for b, di in zip(built, d0, strict=True) if di > b.footprint + 6.0]
+    half_body = 0.5 * vehicle.width
+    path, built = _drive(rng, spec, lay, built, trail_pts, half_body, path_length + 15.0)
+    built += _path_side_objects(rng, spec, path, trail_pts, half_body, build)
+    objects = _pack_objects(rng, spec, built, materials)
+    shadow = _shadow_map(spec, grid, objects)
     return World(
         spec=spec,
         terrain=terrain,
@@ -704,18 +805,18 @@ def generate_world(
         shadow=shadow,
         objects=objects,
         materials=tuple(materials),
-        layer_material=layer_material,
+        layer_material=np.arange(len(layers), dtype=np.int32),
         layer_class=layer_class,
         path=path,
         trail=trail_pts,
-        bev=bev,
-        ground_stack=np.ascontiguousarray(stack.transpose(1, 2, 0)),
+        bev=_bev(grid, terrain, ground_fields, layer_class, objects),
+        ground_stack=_ground_stack(terrain, grid, ground_fields, shadow, res),
     )
 
 
 def _plan_off_trail(
     spec: BiomeSpec,
-    built: list,
+    built: list[_Built],
     guide: FloatArray,
     s_guide: FloatArray,
     trail_pts: FloatArray | None,
@@ -731,7 +832,8 @@ def _plan_off_trail(
     cost = 1.0 + 0.03 * np.minimum(d_guide, 30.0) ** 2
     cost[d_guide >= 25.0] = np.inf  # a corridor keeps the route near the guide
     free = np.full(shape, 1e3)
-    for _, base, _, _, foot in built:
+    for b in built:
+        base, foot = b.base, b.footprint
         reach = foot + inflate + 6.0
         r0, c0 = grid.world_to_cell(base[:2] - reach)[0]
         r1, c1 = grid.world_to_cell(base[:2] + reach)[0] + 1
@@ -787,7 +889,7 @@ def _plan_off_trail(
 
 
 def _pack_objects(
-    rng: np.random.Generator, spec: BiomeSpec, built: list, materials: list[Material]
+    rng: np.random.Generator, spec: BiomeSpec, built: list[_Built], materials: list[Material]
 ) -> ObjectMeshes:
     body_mat, trunk_mat = [], []
     for ospec in spec.objects:

@@ -226,10 +226,4 @@ def config_from_dict(
     """Rebuild a TrainConfig from :meth:`TrainConfig.to_dict` output, strictly: unknown keys
     at any depth and wrongly typed values raise ``ConfigError`` naming ``source`` (e.g. the
     run's ``config.yaml``) and the dotted key."""
-    return build_dataclass(TrainConfig, data, source=source)
-
-
-def build_dataclass(cls: type[T], data: Any, source: str | os.PathLike[str] | None = None) -> T:
-    """Rebuild dataclass ``cls`` from nested plain data with the project's one strict
-    builder (:func:`vstrong.utils.config.from_plain`)."""
-    return from_plain(cls, data, source=source)
+    return from_plain(TrainConfig, data, source=source)

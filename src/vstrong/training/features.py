@@ -23,7 +23,6 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
-from tqdm import tqdm
 
 from vstrong.labels import check_cache_root
 from vstrong.logs import Log, log_fingerprint
@@ -35,6 +34,7 @@ from vstrong.training.distributed import DistContext
 from vstrong.utils.atomic import atomic_write_bytes
 from vstrong.utils.hashing import tree_digest
 from vstrong.utils.paths import weights_dir
+from vstrong.utils.progress import progress as progress_bar
 
 # Bump when the way features are computed or stored changes (preprocessing, dtype), so
 # old caches are not reused.
@@ -131,11 +131,11 @@ class FeatureCache:
         """Compute the missing features of ``positions`` (this rank's shard of them)."""
         ctx = ctx or DistContext()
         todo = [p for p in ctx.shard(list(positions)) if not self.has(p)]
-        bar = tqdm(
+        bar = progress_bar(
             total=len(todo),
             desc=f"features {self.log.root.name}",
             unit="frame",
-            disable=not progress or not todo,
+            enabled=progress and bool(todo),
             leave=False,
         )
         encoder = encoder.to(device)

@@ -363,8 +363,7 @@ def write_manifest(folder: Path, run_id: str, step: int, data: list[dict[str, An
 def stamp_safetensors(path: Path, run_id: str, step: int) -> None:
     """Add the run id and step to a safetensors file's metadata (rewriting it)."""
     raw = path.read_bytes()
-    n = int.from_bytes(raw[:8], "little")
-    meta = dict(json.loads(raw[8 : 8 + n]).get("__metadata__") or {})
+    meta = safetensors_metadata(path)
     meta.update(run_id=run_id, step=str(step))
     atomic_write_bytes(path, st_save(st_load(raw), metadata=meta))
 

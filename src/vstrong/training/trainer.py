@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -21,11 +21,16 @@ from safetensors import SafetensorError
 from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 from torch.nn.parallel import DistributedDataParallel
-from tqdm import tqdm
 
 from vstrong.logs import Log
-from vstrong.losses import pixel_contrastive_loss
-from vstrong.models.checkpoint import check_model, load_model, save_model
+from vstrong.losses import combined_loss, pixel_contrastive_loss
+from vstrong.models.checkpoint import (
+    check_model,
+    load_model,
+    load_tensors,
+    read_checkpoint_files,
+    save_model,
+)
 from vstrong.models.decoder import sample_points
 from vstrong.models.errors import CheckpointError
 from vstrong.models.model import TraversabilityModel
@@ -52,6 +57,7 @@ from vstrong.training.runfolder import (
 )
 from vstrong.utils.atomic import atomic_write_bytes, atomic_write_text
 from vstrong.utils.errors import ConfigError
+from vstrong.utils.progress import progress as progress_bar
 
 STATE_DIR = "state"
 
@@ -68,7 +74,7 @@ class TrainResult:
 
 
 class StopTraining(Exception):  # noqa: N818 - control flow for tests of interruption
-    """Raised by ``stop_after`` to simulate an interruption after a checkpoint."""
+    """Raised by the :func:`stop_after` hook to simulate an interruption after a checkpoint."""
 
 
 def epoch_order(n: int, seed: int, epoch: int) -> list[int]:
@@ -106,9 +112,10 @@ def frame_loss(
     feats = sample_points(dense, uv[None], (width, height))[0]
     f_tp, f_tn, f_mp, f_mn = torch.split(feats, [p.shape[0] for p in parts])
     l_traj = pixel_contrastive_loss(f_tp, f_tn, tau)
+    # A frame without an accepted mask proposal has no mask term; combined_loss keeps the
+    # (1 - w) weight of the trajectory term, so w means the same on every frame.
     l_mask = pixel_contrastive_loss(f_mp, f_mn, tau) if s.has_mask else None
-    # A frame without an accepted mask contributes no mask term (DESIGN.md step 3).
-    total = (1 - mask_weight) * l_traj + (mask_weight * l_mask if l_mask is not None else 0.0)
+    total = combined_loss(l_traj, l_mask, mask_weight)
     return FrameLoss(total, l_traj, l_mask, f_tp.detach())
 
 
@@ -143,11 +150,23 @@ def decoder_step(
     return loss.detach(), losses
 
 
-def _state_bytes(optimizer: torch.optim.Optimizer, step: int, run_id: str = "") -> bytes:
-    """The optimiser state as safetensors; the step and run id go in the metadata so a
-    resume can check this file belongs with ``state/model.safetensors``."""
+_RNG_PREFIX = "rng."
+"""Trainer-state tensors holding a random generator's state (not optimiser state)."""
+
+
+def _state_bytes(
+    optimizer: torch.optim.Optimizer,
+    step: int,
+    run_id: str = "",
+    generators: dict[str, torch.Generator] | None = None,
+) -> bytes:
+    """The optimiser state (and the states of the step's random generators) as
+    safetensors; the step and run id go in the metadata so a resume can check this file
+    belongs with ``state/model.safetensors``."""
     sd = optimizer.state_dict()
-    tensors: dict[str, torch.Tensor] = {}
+    tensors: dict[str, torch.Tensor] = {
+        _RNG_PREFIX + name: g.get_state() for name, g in (generators or {}).items()
+    }
     scalars: dict[str, dict[str, float]] = {}
     for pid, st in sd["state"].items():
         for k, v in st.items():
@@ -164,8 +183,13 @@ def _state_bytes(optimizer: torch.optim.Optimizer, step: int, run_id: str = "") 
     return st_save(tensors, metadata=meta)
 
 
-def _load_state(path: Path, optimizer: torch.optim.Optimizer) -> int:
-    """Load the optimiser state written by :func:`_state_bytes`; returns its step.
+def _load_state(
+    path: Path,
+    optimizer: torch.optim.Optimizer,
+    generators: dict[str, torch.Generator] | None = None,
+) -> int:
+    """Load the optimiser (and generator) state written by :func:`_state_bytes`; returns
+    its step.
 
     Raises:
         TrainingStateError: naming the file, for anything that is not such a file.
@@ -184,6 +208,8 @@ def _load_state(path: Path, optimizer: torch.optim.Optimizer) -> int:
     meta = safetensors_metadata(path)
     try:
         scalars = json.loads(meta["scalars"])
+        for name, g in (generators or {}).items():
+            g.set_state(data.pop(_RNG_PREFIX + name))
         state: dict[int, dict[str, torch.Tensor]] = {}
         for key, v in data.items():
             pid, name = key.split(".", 1)
@@ -200,22 +226,64 @@ def _load_state(path: Path, optimizer: torch.optim.Optimizer) -> int:
         raise unreadable((str(e).splitlines() or [type(e).__name__])[0]) from None
 
 
-def _non_finite(stats: torch.Tensor, model: TraversabilityModel) -> str | None:
+@dataclass
+class StepStats:
+    """What one V-STRONG step sums over all ranks (one all-reduce for all of it)."""
+
+    positive_sum: torch.Tensor
+    """(D,) sum of the trajectory-positive unit features of the batch."""
+    positive_count: torch.Tensor
+    """() how many features that sum holds."""
+    loss: torch.Tensor
+    """() the (rank-local) mean loss."""
+    loss_traj: torch.Tensor
+    """() the (rank-local) mean trajectory term."""
+
+    @classmethod
+    def of(cls, loss: torch.Tensor, losses: Sequence[FrameLoss], dim: int) -> StepStats:
+        pos_sum = torch.zeros(dim, device=loss.device)
+        count = torch.zeros((), device=loss.device)
+        for fl in losses:
+            pos_sum += fl.traj_features.sum(0)
+            count += fl.traj_features.shape[0]
+        traj = torch.stack([fl.traj for fl in losses]).mean().detach()
+        return cls(pos_sum, count, loss, traj)
+
+    def all_reduced(self, ctx: DistContext) -> StepStats:
+        """The sums over all ranks, in one collective (every field packed in one tensor)."""
+        flat = torch.cat(
+            [self.positive_sum, self.positive_count[None], torch.stack([self.loss, self.loss_traj])]
+        )
+        ctx.all_reduce_sum(flat)
+        d = self.positive_sum.shape[0]
+        return StepStats(flat[:d], flat[d], flat[d + 1], flat[d + 2])
+
+    def positive_mean(self) -> torch.Tensor:
+        """(D,) the EMA input: the mean trajectory-positive feature of the global batch."""
+        return self.positive_sum / self.positive_count.clamp_min(1)
+
+    def losses_finite(self) -> torch.Tensor:
+        return torch.isfinite(torch.stack([self.loss, self.loss_traj])).all()
+
+    def finite(self) -> torch.Tensor:
+        return self.losses_finite() & torch.isfinite(self.positive_sum).all()
+
+
+def _non_finite(stats: StepStats, model: TraversabilityModel) -> str | None:
     """What of a training step is NaN / infinite (the loss, a weight, z), or None.
 
-    ``stats`` holds the step's reduced positive-feature sum, count, loss and trajectory
-    loss. One device sync when everything is finite, which is every step of a sane run.
+    One device sync when everything is finite, which is every step of a sane run.
     """
     weights = list(model.decoder.parameters())
     finite = torch.stack(
-        [torch.isfinite(stats).all(), torch.isfinite(model.z).all()]
+        [stats.finite(), torch.isfinite(stats.positive_count), torch.isfinite(model.z).all()]
         + [torch.isfinite(p).all() for p in weights]
     )
     if bool(finite.all()):
         return None
-    if not bool(torch.isfinite(stats[-2:]).all()):
-        return f"the loss is {float(stats[-2]):g}"
-    if not bool(finite[0]):
+    if not bool(stats.losses_finite()):
+        return f"the loss is {float(stats.loss):g}"
+    if not bool(finite[0] & finite[1]):
         return "the decoder's features are NaN / infinite"
     for name, p in model.decoder.named_parameters():
         if not bool(torch.isfinite(p).all()):
@@ -251,6 +319,383 @@ def _read_metrics(path: Path, upto: int) -> list[str]:
     return lines
 
 
+def plan_steps(n: int, seed: int, epochs: int, batch_size: int, world_size: int) -> list[Step]:
+    """Every step of a run, in order: ``(epoch, global batch of sample indices)``."""
+    return [
+        (epoch, b)
+        for epoch in range(epochs)
+        for b in batches(epoch_order(n, seed, epoch), batch_size, world_size)
+    ]
+
+
+Step = tuple[int, list[int]]
+StepHook = Callable[["Trainer", int], None]
+
+
+def stop_after(steps: int) -> StepHook:
+    """A :attr:`Trainer.after_step` hook that interrupts a run after ``steps`` steps, right
+    after a checkpoint (raising :class:`StopTraining`), as a kill there would; for tests
+    of resuming."""
+
+    def hook(trainer: Trainer, done: int) -> None:
+        if done >= steps and done < trainer.total_steps:
+            if done % trainer.checkpoint_every:
+                trainer.checkpoint(done)
+            raise StopTraining(f"stopped after step {done}")
+
+    return hook
+
+
+class Trainer:
+    """One training run in its run folder, in phases: :meth:`check` (before any work),
+    then with the run folder locked :meth:`setup` (model, data, optimiser, step plan),
+    :meth:`resume` (from ``out/state``), the step loop (:meth:`step`, and
+    :meth:`checkpoint` every ``checkpoint_every`` steps and at the end) and
+    :meth:`summary` (model file, ``train_summary.json``).
+
+    This class trains V-STRONG; a method with another model overrides :meth:`check`,
+    :meth:`setup`, :meth:`step`, :meth:`save_model` and :meth:`finish` and reuses the rest
+    (run folder, resume, checkpoints, metrics, summary), as the baselines do.
+
+    Attributes:
+        after_step: called as ``after_step(trainer, steps_done)`` after every step (and
+            its checkpoint, if one was due); tests set it to :func:`stop_after`.
+    """
+
+    desc = "train"
+
+    def __init__(
+        self,
+        config: TrainConfig,
+        logs: Sequence[str | Path | Log],
+        out: str | Path,
+        model: TraversabilityModel | None = None,
+        frames: dict[int, list[int]] | None = None,
+        resume: bool = True,
+        progress: bool = True,
+        ctx: DistContext | None = None,
+    ) -> None:
+        self.config = config
+        self.logs = list(logs)
+        self.out = Path(out)
+        self.model: torch.nn.Module | None = model
+        self.frames = frames
+        self.resume_wanted = resume
+        self.progress = progress
+        self.ctx = ctx
+        self.after_step: StepHook | None = None
+        self.optimizer: torch.optim.Optimizer | None = None
+        self.generators: dict[str, torch.Generator] = {}
+        """Random generators the steps draw from; saved with the optimiser state."""
+        self.plan: list[Step] = []
+        self.prepared: list[PreparedLog] = []
+        self.samples: list[Sample] = []
+        self.data: list[dict[str, object]] = []
+        """What the run trains on, as recorded in its state (``runfolder.training_data``)."""
+        self._ctx = DistContext()
+        self.skipped: dict[str, int] = {}
+        self.frame_count = 0
+        self.start_step = 0
+        self.run_id = new_run_id()
+        self.metric_lines: list[str] = []
+        self.last_loss = float("nan")
+        self._t0 = time.perf_counter()
+
+    # --- the method's parts (V-STRONG here) ------------------------------------------
+
+    @property
+    def checkpoint_every(self) -> int:
+        return self.config.checkpoint_every
+
+    @property
+    def total_steps(self) -> int:
+        return len(self.plan)
+
+    def config_text(self) -> str:
+        """The run's config as written to ``config.yaml`` (and compared on resume)."""
+        return self.config.to_yaml()
+
+    def check(self) -> DistContext:
+        """Refuse bad settings before any work and before the run folder is claimed: a bad
+        flag must cost neither a label / feature pass nor leave a run folder behind."""
+        config = self.config
+        check_can_train(config)
+        if not self.logs:
+            raise NoTrainingDataError("train needs at least one log (--log LOG [LOG ...])")
+        ctx = self.ctx or init_distributed(config.device)
+        if config.optim.batch_size % ctx.world_size:
+            raise ConfigError(
+                f"--batch-size {config.optim.batch_size} cannot be split evenly over "
+                f"{ctx.world_size} processes; use a multiple of {ctx.world_size}"
+            )
+        return ctx
+
+    def setup(self) -> None:
+        """Model, labelled samples (labels and features cached), optimiser, step plan."""
+        config, ctx, mc = self.config, self._ctx, self.config.model
+        opened = [lg if isinstance(lg, Log) else Log.open(lg) for lg in self.logs]
+        torch.manual_seed(config.seed)
+        model = self.model if self.model is not None else TraversabilityModel(mc)
+        self.model = model = model.to(config.device)
+        key = feature_key(mc.encoder, mc.encoder_weights, mc.input_width, mc.input_height)
+        self.prepared = [
+            prepare_log(
+                log,
+                config.labels,
+                key,
+                mc.input_width,
+                mc.input_height,
+                model.encoder,
+                config.device,
+                config.cache_dir,
+                ctx,
+                max_frames=config.max_frames,
+                frames=None if self.frames is None else self.frames.get(li),
+                progress=self.progress,
+            )
+            for li, log in enumerate(opened)
+        ]
+        self.samples = self._samples()
+        params = [p for p in model.decoder.parameters() if p.requires_grad]
+        self.optimizer = torch.optim.Adam(
+            params, lr=config.optim.lr, weight_decay=config.optim.weight_decay
+        )
+        self.decoder: torch.nn.Module = model.decoder
+        if ctx.enabled:
+            self.decoder = DistributedDataParallel(model.decoder)
+        o = config.optim
+        self.plan = plan_steps(
+            len(self.samples), config.seed, o.epochs, o.batch_size, ctx.world_size
+        )
+
+    def _samples(self) -> list[Sample]:
+        """All prepared samples in one list (skipped frames counted); refuses none."""
+        samples = [s for p in self.prepared for s in p.samples]
+        for p in self.prepared:
+            for k, v in p.skipped.items():
+                self.skipped[k] = self.skipped.get(k, 0) + v
+        if not samples:
+            raise NoTrainingDataError(
+                f"no labelled frames to train on (skipped: {self.skipped or 'none'}); check "
+                "the logs' poses and depth with `vstrong labels`"
+            )
+        self.frame_count = len(samples)
+        return samples
+
+    def step(self, step: int) -> dict[str, object]:
+        """One optimiser step and EMA update of z; returns its ``metrics.jsonl`` record.
+
+        Raises:
+            TrainingDivergedError: the loss, a decoder weight or z is NaN / infinite.
+        """
+        config, ctx, model = self.config, self._ctx, self.model
+        assert isinstance(model, TraversabilityModel) and self.optimizer is not None
+        mc = config.model
+        epoch, batch = self.plan[step]
+        local = [self.samples[i] for i in batch[ctx.rank :: ctx.world_size]]
+        feats = [
+            torch.stack(level).to(config.device)
+            for level in zip(*(s.cache.load(s.position) for s in local), strict=True)
+        ]
+        loss, losses = decoder_step(
+            self.decoder,
+            self.optimizer,
+            feats,
+            local,
+            mc.input_width,
+            mc.input_height,
+            config.loss.tau,
+            config.loss.mask_weight,
+        )
+        with torch.no_grad():
+            # EMA input: the trajectory positives of the whole global batch, from the
+            # decoder as it was for this step's loss.
+            stats = StepStats.of(loss, losses, model.z.shape[0]).all_reduced(ctx)
+            z_before = model.z.clone()
+            alpha = mc.ema_alpha
+            if config.ema_warmup_steps > 0:
+                alpha = min(alpha, (1 + step) / (config.ema_warmup_steps + step))
+            model.update_z(stats.positive_mean()[None], alpha=alpha)
+            self.last_loss = float(stats.loss / ctx.world_size)
+            # Checked on the all-reduced stats and the (replicated) weights, so every rank
+            # stops at the same step instead of one waiting for the others in a barrier.
+            problem = _non_finite(stats, model)
+        if problem is not None:
+            raise _diverged(problem, step + 1, self.total_steps, config)
+        masks = [fl.mask for fl in losses if fl.mask is not None]
+        return {
+            "step": step + 1,
+            "epoch": epoch,
+            "loss": round(self.last_loss, 6),
+            "loss_traj": round(float(stats.loss_traj / ctx.world_size), 6),
+            "loss_mask": round(float(torch.stack(masks).detach().mean()), 6) if masks else None,
+            "frames": len(batch),
+            "z_change": round(float((model.z - z_before).norm()), 8),
+        }
+
+    def train_mode(self, on: bool) -> None:
+        """Put the trained parts in train (or eval) mode."""
+        assert isinstance(self.model, TraversabilityModel)
+        self.model.decoder.train(on)
+
+    def save_model(self, folder: Path) -> None:
+        """Write the model's checkpoint files into ``folder``."""
+        assert isinstance(self.model, TraversabilityModel)
+        save_model(self.model, folder, self.config.to_dict())
+
+    def finish(self) -> dict[str, object]:
+        """Check the trained model before it is saved; returns extra summary entries.
+
+        A broken model never reaches ``model.safetensors``: the step loop stops on the
+        first non-finite value, and this guards the resumed and adapted paths too.
+        """
+        model = self.model
+        assert isinstance(model, TraversabilityModel)
+        if not bool(model.z_initialised):
+            raise NoTrainingDataError(
+                "no batch had a trajectory-positive pixel, so the traversability vector z was "
+                f"never set and nothing was saved to {self.out}; check the logs with "
+                "`vstrong labels`"
+            )
+        check_model(model, str(self.out))
+        return {}
+
+    def summary_head(self) -> dict[str, object]:
+        """Entries that open ``train_summary.json`` (a baseline names its method)."""
+        return {}
+
+    # --- the shared phases -------------------------------------------------------------
+
+    def run(self) -> TrainResult:
+        """Check, claim the run folder, set up, resume, train, save; see the class."""
+        self._ctx = ctx = self.check()
+        self._t0 = time.perf_counter()
+        with claim_run_folder(self.out, main=ctx.is_main):
+            # What can be checked of state/ without the data, before the label / feature
+            # pass.
+            precheck_state(self.out / STATE_DIR, self.resume_wanted, self._config_plain())
+            self.setup()
+            self.resume()
+            self.loop()
+            return self.summary()
+
+    def _config_plain(self) -> dict[str, object]:
+        return yaml.safe_load(self.config_text())
+
+    def resume(self) -> None:
+        """Tidy ``out/state`` and continue from it when asked to and when it is there
+        (refused unless made with the same config and data: ``check_resumable``)."""
+        ctx, state_dir = self._ctx, self.out / STATE_DIR
+        # What this run trains on, recorded in the state: resuming on other data would give
+        # a model of two data sets that its summary calls one.
+        self.data = training_data(self.prepared)
+        if ctx.is_main:
+            prepare_state(self.out, self.resume_wanted)
+        ctx.barrier()
+        if self.resume_wanted and (state_dir.exists() or state_dir.is_symlink()):
+            manifest = check_resumable(state_dir, self._config_plain(), self.data)
+            try:
+                files = read_checkpoint_files(state_dir)
+                assert self.model is not None
+                load_tensors(self.model, files)
+            except CheckpointError as e:
+                raise TrainingStateError(
+                    f"{e}; rerun with --no-resume to start over, or use another --out"
+                ) from None
+            assert self.optimizer is not None
+            self.start_step = _load_state(
+                state_dir / "trainer.safetensors", self.optimizer, self.generators
+            )
+            self.run_id = str(manifest["run_id"])
+        if self.start_step:
+            self.metric_lines = _read_metrics(self.out / "metrics.jsonl", self.start_step)
+
+    def _fill_state(self, folder: Path, step: int) -> None:
+        assert self.optimizer is not None
+        self.save_model(folder)
+        stamp_safetensors(folder / "model.safetensors", self.run_id, step)
+        state = _state_bytes(self.optimizer, step, self.run_id, self.generators)
+        atomic_write_bytes(folder / "trainer.safetensors", state)
+        atomic_write_text(folder / "config.yaml", self.config_text())
+        write_manifest(folder, self.run_id, step, self.data)  # last: it marks the folder complete
+
+    def _write_metrics(self) -> None:
+        text = "".join(line + "\n" for line in self.metric_lines)
+        atomic_write_text(self.out / "metrics.jsonl", text)
+
+    def checkpoint(self, step: int) -> None:
+        """Write ``metrics.jsonl`` and ``state/`` for ``step`` (rank 0; all ranks wait)."""
+        if self._ctx.is_main:
+            # Metrics first: lines past the state's step are dropped on resume, while lines
+            # missing up to it would be lost.
+            self._write_metrics()
+            # The whole state as one unit, so its files always belong to one step.
+            write_state(self.out, lambda folder: self._fill_state(folder, step))
+        self._ctx.barrier()
+
+    def loop(self) -> None:
+        """Every step from ``start_step`` on, with its checkpoints and the hook."""
+        ctx = self._ctx
+        if ctx.is_main:
+            self.out.mkdir(parents=True, exist_ok=True)
+            atomic_write_text(self.out / "config.yaml", self.config_text())
+        total = self.total_steps
+        bar = progress_bar(
+            total=total,
+            initial=self.start_step,
+            desc=self.desc,
+            unit="step",
+            enabled=self.progress and ctx.is_main,
+        )
+        self.train_mode(True)
+        try:
+            for step in range(self.start_step, total):
+                self.metric_lines.append(json.dumps(self.step(step)))
+                bar.update(1)
+                bar.set_postfix(loss=f"{self.last_loss:.4f}")
+                done = step + 1
+                if done % self.checkpoint_every == 0 or done == total:
+                    self.checkpoint(done)
+                if self.after_step is not None:
+                    self.after_step(self, done)
+        finally:
+            bar.close()
+        if self.start_step >= total and ctx.is_main:
+            self._write_metrics()
+
+    def summary(self) -> TrainResult:
+        """Check and save the model, write ``train_summary.json``."""
+        ctx = self._ctx
+        self.train_mode(False)
+        extra = self.finish()
+        result = TrainResult(
+            self.out,
+            self.total_steps,
+            self.frame_count,
+            self.skipped,
+            self.last_loss,
+            self.start_step,
+            time.perf_counter() - self._t0,
+        )
+        if ctx.is_main:
+            self.save_model(self.out)
+            summary = {
+                **self.summary_head(),
+                "steps": result.steps,
+                "frames": result.frames,
+                "skipped": result.skipped,
+                "final_loss": result.final_loss,
+                "resumed_from": result.resumed_from,
+                "seconds": round(result.seconds, 2),
+                "logs": [str(p.log.root) for p in self.prepared],
+                "world_size": ctx.world_size,
+                **extra,
+            }
+            atomic_write_text(self.out / "train_summary.json", json.dumps(summary, indent=2))
+        ctx.barrier()
+        return result
+
+
 def train(
     config: TrainConfig,
     logs: Sequence[str | Path | Log],
@@ -259,7 +704,6 @@ def train(
     frames: dict[int, list[int]] | None = None,
     resume: bool = True,
     progress: bool = True,
-    stop_after: int | None = None,
     ctx: DistContext | None = None,
 ) -> TrainResult:
     """Train (or continue training) a traversability model and write the run folder.
@@ -279,8 +723,6 @@ def train(
             with the same config and data, see :func:`runfolder.check_resumable`);
             False starts over, deleting ``out/state`` only if vstrong wrote it.
         progress: show progress bars.
-        stop_after: stop (raising StopTraining) after this many steps, right after a
-            checkpoint; used to test interruption.
         ctx: distributed context (default: from the environment, torchrun style).
 
     Returns:
@@ -292,244 +734,7 @@ def train(
         TrainingDivergedError: the loss, a decoder weight or z became NaN / infinite; the
             run stops at that step and saves nothing of it (no model, no checkpoint).
     """
-    # Before any work and before the run folder is claimed: a bad flag must cost neither
-    # a label / feature pass nor leave a run folder behind.
-    check_can_train(config)
-    if not logs:
-        raise NoTrainingDataError("train needs at least one log (--log LOG [LOG ...])")
-    ctx = ctx or init_distributed(config.device)
-    if config.optim.batch_size % ctx.world_size:
-        raise ConfigError(
-            f"--batch-size {config.optim.batch_size} cannot be split evenly over "
-            f"{ctx.world_size} processes; use a multiple of {ctx.world_size}"
-        )
-    with claim_run_folder(Path(out), main=ctx.is_main):
-        # What can be checked of state/ without the data, before the label / feature pass.
-        precheck_state(Path(out) / STATE_DIR, resume, yaml.safe_load(config.to_yaml()))
-        return _train(config, logs, out, model, frames, resume, progress, stop_after, ctx)
-
-
-def _train(
-    config: TrainConfig,
-    logs: Sequence[str | Path | Log],
-    out: str | Path,
-    model: TraversabilityModel | None = None,
-    frames: dict[int, list[int]] | None = None,
-    resume: bool = True,
-    progress: bool = True,
-    stop_after: int | None = None,
-    ctx: DistContext | None = None,
-) -> TrainResult:
-    """:func:`train` itself, run while the run folder is locked."""
-    t_start = time.perf_counter()
-    out = Path(out)
-    ctx = ctx or init_distributed(config.device)
-    opened = [lg if isinstance(lg, Log) else Log.open(lg) for lg in logs]
-    torch.manual_seed(config.seed)
-    if model is None:
-        model = TraversabilityModel(config.model)
-    model = model.to(config.device)
-    mc = config.model
-    width, height = mc.input_width, mc.input_height
-    key = feature_key(mc.encoder, mc.encoder_weights, width, height)
-
-    prepared: list[PreparedLog] = []
-    for li, log in enumerate(opened):
-        prepared.append(
-            prepare_log(
-                log,
-                config.labels,
-                key,
-                width,
-                height,
-                model.encoder,
-                config.device,
-                config.cache_dir,
-                ctx,
-                max_frames=config.max_frames,
-                frames=None if frames is None else frames.get(li),
-                progress=progress,
-            )
-        )
-    samples = [s for p in prepared for s in p.samples]
-    skipped: dict[str, int] = {}
-    for p in prepared:
-        for k, v in p.skipped.items():
-            skipped[k] = skipped.get(k, 0) + v
-    if not samples:
-        raise NoTrainingDataError(
-            f"no labelled frames to train on (skipped: {skipped or 'none'}); check the logs' "
-            "poses and depth with `vstrong labels`"
-        )
-
-    params = [p for p in model.decoder.parameters() if p.requires_grad]
-    optimizer = torch.optim.Adam(params, lr=config.optim.lr, weight_decay=config.optim.weight_decay)
-    decoder: torch.nn.Module = model.decoder
-    if ctx.enabled:
-        decoder = DistributedDataParallel(model.decoder)
-
-    state_dir = out / STATE_DIR
-    metrics_path = out / "metrics.jsonl"
-    config_text = config.to_yaml()
-    start_step = 0
-    # What this run trains on, recorded in the state: resuming on other data would give a
-    # model of two data sets that its summary calls one.
-    data = training_data(prepared)
-    run_id = new_run_id()
-    if ctx.is_main:
-        prepare_state(out, resume)
-    ctx.barrier()
-    if resume and (state_dir.exists() or state_dir.is_symlink()):
-        manifest = check_resumable(state_dir, yaml.safe_load(config_text), data)
-        try:
-            restored = load_model(
-                state_dir, encoder_weights=mc.encoder_weights, expect_encoder=mc.encoder
-            )
-        except CheckpointError as e:
-            raise TrainingStateError(
-                f"{e}; rerun with --no-resume to start over, or use another --out"
-            ) from None
-        model.decoder.load_state_dict(restored.decoder.state_dict())
-        model.z.copy_(restored.z)
-        model.z_initialised.copy_(restored.z_initialised)
-        start_step = _load_state(state_dir / "trainer.safetensors", optimizer)
-        run_id = str(manifest["run_id"])
-    metric_lines = _read_metrics(metrics_path, start_step) if start_step else []
-
-    plan: list[tuple[int, list[int]]] = []
-    for epoch in range(config.optim.epochs):
-        for b in batches(
-            epoch_order(len(samples), config.seed, epoch), config.optim.batch_size, ctx.world_size
-        ):
-            plan.append((epoch, b))
-    total_steps = len(plan)
-
-    def fill_state(folder: Path, step: int) -> None:
-        save_model(model, folder, config.to_dict())
-        stamp_safetensors(folder / "model.safetensors", run_id, step)
-        atomic_write_bytes(folder / "trainer.safetensors", _state_bytes(optimizer, step, run_id))
-        atomic_write_text(folder / "config.yaml", config_text)
-        write_manifest(folder, run_id, step, data)  # last: it marks the folder complete
-
-    def checkpoint(step: int) -> None:
-        if ctx.is_main:
-            # Metrics first: lines past the state's step are dropped on resume, while lines
-            # missing up to it would be lost.
-            atomic_write_text(metrics_path, "".join(line + "\n" for line in metric_lines))
-            # The whole state as one unit, so its files always belong to one step.
-            write_state(out, lambda folder: fill_state(folder, step))
-        ctx.barrier()
-
-    if ctx.is_main:
-        out.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(out / "config.yaml", config_text)
-    bar = tqdm(
-        total=total_steps,
-        initial=start_step,
-        desc="train",
-        unit="step",
-        disable=not progress or not ctx.is_main,
-    )
-    last_loss = float("nan")
-    model.decoder.train()
-    for step in range(start_step, total_steps):
-        epoch, batch = plan[step]
-        local = [samples[i] for i in batch[ctx.rank :: ctx.world_size]]
-        feats = [
-            torch.stack(level).to(config.device)
-            for level in zip(*(s.cache.load(s.position) for s in local), strict=True)
-        ]
-        loss, losses = decoder_step(
-            decoder,
-            optimizer,
-            feats,
-            local,
-            width,
-            height,
-            config.loss.tau,
-            config.loss.mask_weight,
-        )
-
-        with torch.no_grad():
-            # EMA input: the mean of the (normalised) trajectory-positive features of the
-            # whole global batch, from the decoder as it was for this step's loss.
-            pos_sum = torch.zeros(model.z.shape[0], device=loss.device)
-            count = torch.zeros((), device=loss.device)
-            for fl in losses:
-                pos_sum += fl.traj_features.sum(0)
-                count += fl.traj_features.shape[0]
-            stats = torch.cat(
-                [
-                    pos_sum,
-                    count[None],
-                    torch.stack([loss, torch.stack([fl.traj for fl in losses]).mean().detach()]),
-                ]
-            )
-            ctx.all_reduce_sum(stats)
-            z_before = model.z.clone()
-            alpha = mc.ema_alpha
-            if config.ema_warmup_steps > 0:
-                alpha = min(alpha, (1 + step) / (config.ema_warmup_steps + step))
-            model.update_z((stats[:-3] / stats[-3].clamp_min(1))[None], alpha=alpha)
-            last_loss = float(stats[-2] / ctx.world_size)
-            # Checked on the all-reduced stats and the (replicated) weights, so every rank
-            # stops at the same step instead of one waiting for the others in a barrier.
-            problem = _non_finite(stats, model)
-        if problem is not None:
-            bar.close()
-            raise _diverged(problem, step + 1, total_steps, config)
-        masks = [fl.mask for fl in losses if fl.mask is not None]
-        record = {
-            "step": step + 1,
-            "epoch": epoch,
-            "loss": round(last_loss, 6),
-            "loss_traj": round(float(stats[-1] / ctx.world_size), 6),
-            "loss_mask": round(float(torch.stack(masks).detach().mean()), 6) if masks else None,
-            "frames": len(batch),
-            "z_change": round(float((model.z - z_before).norm()), 8),
-        }
-        metric_lines.append(json.dumps(record))
-        bar.update(1)
-        bar.set_postfix(loss=f"{last_loss:.4f}")
-        done = step + 1
-        if done % config.checkpoint_every == 0 or done == total_steps:
-            checkpoint(done)
-        if stop_after is not None and done >= stop_after and done < total_steps:
-            if done % config.checkpoint_every:
-                checkpoint(done)
-            bar.close()
-            raise StopTraining(f"stopped after step {done}")
-    bar.close()
-    if start_step >= total_steps and ctx.is_main:
-        atomic_write_text(metrics_path, "".join(line + "\n" for line in metric_lines))
-    if not bool(model.z_initialised):
-        raise NoTrainingDataError(
-            f"no batch had a trajectory-positive pixel, so the traversability vector z was "
-            f"never set and nothing was saved to {out}; check the logs with `vstrong labels`"
-        )
-    # The step loop stops on the first non-finite value; this guards the resumed and
-    # adapted paths too, so a broken model never reaches model.safetensors.
-    check_model(model, str(out))
-    model.decoder.eval()
-    n_frames = len(samples)
-    result = TrainResult(
-        out, total_steps, n_frames, skipped, last_loss, start_step, time.perf_counter() - t_start
-    )
-    if ctx.is_main:
-        save_model(model, out, config.to_dict())
-        summary = {
-            "steps": total_steps,
-            "frames": n_frames,
-            "skipped": skipped,
-            "final_loss": last_loss,
-            "resumed_from": start_step,
-            "seconds": round(result.seconds, 2),
-            "logs": [str(lg.root) for lg in opened],
-            "world_size": ctx.world_size,
-        }
-        atomic_write_text(out / "train_summary.json", json.dumps(summary, indent=2))
-    ctx.barrier()
-    return result
+    return Trainer(config, logs, out, model, frames, resume, progress, ctx).run()
 
 
 def load_run_config(run: str | Path) -> TrainConfig:
@@ -557,7 +762,7 @@ def adapt(
     log's first batch: with alpha 0.999, the handful of adaptation steps cannot move the
     old environment's z, while the decoder does move, and the scores drift (measured on
     forest-trail -> desert / grass-hills: AUROC 0.788 / 0.405 keeping z, see the closing
-    note of issue 5). ``reset_z=False`` continues the checkpoint's EMA.
+    note in ``docs/training.md``). ``reset_z=False`` continues the checkpoint's EMA.
     """
     if isinstance(frames, bool) or not isinstance(frames, int) or frames <= 0:
         raise ConfigError(f"--frames must be a positive integer, got {frames!r}")

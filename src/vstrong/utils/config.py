@@ -1,8 +1,10 @@
-"""One strict way to turn plain data (parsed YAML / JSON) into a config dataclass.
+"""The one strict way to turn plain data (parsed YAML / JSON) into a config dataclass
+(:func:`from_plain`), and the one way back (:func:`to_plain`).
 
 Every place that reads a configuration from a file (``log.yaml``, ``model.yaml``, a run's
 ``config.yaml``, a label cache's ``config.yaml``, baseline configs) goes through
-:func:`from_plain`, so all of them accept and reject the same things:
+:func:`from_plain` (the configs' ``from_dict`` methods are thin calls of it), so all of
+them accept and reject the same things:
 
 - the dataclass's type hints decide what a value may be: ``bool`` only a YAML boolean
   (``true`` / ``false``, never the string ``'false'``, which Python's ``bool()`` would
@@ -19,6 +21,10 @@ Every place that reads a configuration from a file (``log.yaml``, ``model.yaml``
 Errors are :class:`ConfigFieldError` (a ``ConfigError``, hence a ``UserError`` and a
 ``ValueError``) whose message is one line: ``SOURCE: dotted.key: problem``, e.g.
 ``log.yaml: vehicle.track_widht: unknown key (known: track_width, wheelbase, ...)``.
+
+Every config written to a file (``model.yaml``, a run's ``config.yaml``, a label cache's
+``config.yaml``, ``metrics.json``) is first made plain data by :func:`to_plain`, whose
+output :func:`from_plain` reads back to an equal dataclass.
 """
 
 from __future__ import annotations
@@ -34,11 +40,13 @@ from collections.abc import Mapping, Sequence
 from pathlib import PurePath
 from typing import Any, Literal, TypeVar, Union, get_args, get_origin
 
+import numpy as np
+
 from vstrong.utils.errors import ConfigError
 
 T = TypeVar("T")
 
-__all__ = ["ConfigFieldError", "describe_type", "from_plain", "join_key"]
+__all__ = ["ConfigFieldError", "describe_type", "from_plain", "join_key", "to_plain"]
 
 
 class ConfigFieldError(ConfigError):
@@ -110,6 +118,27 @@ def from_plain(
         return typing.cast(T, _convert(cls, data, key))
     except ConfigFieldError as e:
         raise e.with_source(source) from e.__cause__
+
+
+def to_plain(value: Any) -> Any:
+    """Plain data for YAML / JSON: dataclass instances and mappings become dicts (field
+    order kept), lists and tuples lists, numpy arrays and scalars Python lists and numbers,
+    paths strings; non-finite floats become None (JSON has no NaN)."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: to_plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, Mapping):
+        return {str(k): to_plain(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [to_plain(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return to_plain(value.tolist())
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, PurePath):
+        return str(value)
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
 
 
 def convert_value(

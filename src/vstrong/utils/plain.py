@@ -1,29 +1,6 @@
-"""Plain data for YAML / JSON from configs, numpy values and paths."""
+"""Plain data for YAML / JSON: :func:`vstrong.utils.config.to_plain`, the one writer of
+configs, kept importable from here."""
 
-from __future__ import annotations
+from vstrong.utils.config import to_plain
 
-import math
-from collections.abc import Mapping
-from pathlib import Path
-from typing import Any
-
-import numpy as np
-
-
-def to_plain(value: Any) -> Any:
-    """Mappings, lists / tuples, numpy arrays and scalars, and Paths turned into plain
-    dicts, lists, Python numbers and strings; non-finite floats become None (JSON has no
-    NaN)."""
-    if isinstance(value, Mapping):
-        return {str(k): to_plain(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [to_plain(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return to_plain(value.tolist())
-    if isinstance(value, np.generic):
-        value = value.item()
-    if isinstance(value, Path):
-        return str(value)
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
+__all__ = ["to_plain"]

@@ -1,0 +1,244 @@
+"""Image-in to costmap-out latency of the live runtime at 640x480, default model.
+
+    .venv/bin/python benchmarks/runtime_latency.py [--threads 2] [--frames 40]
+
+Rows (one process, same model, same frames):
+
+- ``Predictor (bare)``: ``vstrong.inference.Predictor`` alone (resize, model, cost).
+- ``Runtime``: ``Runtime.add_pose`` / ``add_frame`` / ``step``: prediction, flat-ground
+  depth, projection into the 40 m x 40 m rolling map (0.2 m cells), fusion and the
+  OccupancyGrid data.
+- ``replay loop``: ``vstrong replay``'s loop (``run_loop``) over the same frames, writing
+  every output (OccupancyGrid, 32FC1 cost image, input image, camera_info, tf) into a
+  ROS 2 MCAP bag in a temporary folder.
+
+Latency is the median (and p90) of image-in to costmap-out per frame; frames/s is the
+sustained rate, processed frames over the summed time of that row's calls (everything it
+does per frame, the bag writes included). Rows run round-robin, one frame each per
+round, so load from other processes hits them alike. The model is random-initialised:
+its speed does not depend on the weights. Another transport (a ROS master) adds its row
+as one more entry of the ``rows`` mapping given to :func:`measure`: a ``Process``
+callable that publishes the image and returns once its costmap arrived; see :func:`main`.
+
+Target on 2 cores: median <= 120 ms and >= 8 processed frames/s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import tempfile
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F  # noqa: N812
+from skimage import data
+
+from vstrong.geometry import make_se3, rotation_about_z
+from vstrong.inference import Predictor
+from vstrong.models import ModelConfig, TraversabilityModel
+from vstrong.models.encoders import create_encoder
+from vstrong.runtime import CameraInfo, ImageFrame, PoseSample, Runtime, RuntimeConfig
+from vstrong.runtime.replay import BagSink, run_loop
+
+W, H = 640, 480
+RATE_HZ = 10.0
+"""Stamp spacing of the synthetic frames (a 10 Hz camera); poses come at 4x that."""
+
+
+@dataclass
+class Context:
+    """What every row shares: the predictor, camera, extrinsics and the drive."""
+
+    predictor: Predictor
+    camera: CameraInfo
+    T_base_camera: np.ndarray
+    frames: list[ImageFrame]
+    poses: list[PoseSample]
+    config: RuntimeConfig
+
+
+@dataclass
+class Row:
+    label: str
+    median_ms: float
+    p90_ms: float
+    fps: float
+    processed: int
+
+
+def make_context(frames: int, seed: int = 0) -> Context:
+    """The default model (random weights) and a 640x480 forward camera 1.4 m up, pitched
+    down 15 degrees, driving at 2 m/s while turning (flat-ground depth)."""
+    torch.manual_seed(seed)
+    model = TraversabilityModel(ModelConfig(), encoder=create_encoder("efficientnet-lite0"))
+    model.update_z(F.normalize(torch.randn(8, model.dim), dim=1))
+    predictor = Predictor(model)
+    K = np.array([[500.0, 0.0, 319.5], [0.0, 500.0, 239.5], [0.0, 0.0, 1.0]])
+    camera = CameraInfo(W, H, K, frame_id="camera_optical")
+    c, s = np.cos(np.radians(15)), np.sin(np.radians(15))
+    R_fwd = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+    R_pitch = np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+    T_base_camera = make_se3(R_pitch @ R_fwd, [0.5, 0.0, 1.4])
+    base = cv2.resize(data.astronaut(), (W, H), interpolation=cv2.INTER_AREA)
+    rng = np.random.default_rng(seed)
+    imgs = [
+        np.clip(base.astype(np.int16) + rng.integers(-8, 9, base.shape), 0, 255).astype(np.uint8)
+        for _ in range(4)
+    ]
+    fr = [ImageFrame(i / RATE_HZ, imgs[i % len(imgs)], camera) for i in range(frames)]
+    pt = np.arange(-1, 4 * frames + 4) / (4 * RATE_HZ)
+    poses = [
+        PoseSample(float(t), make_se3(rotation_about_z(0.2 * t), [2.0 * t, 0.1 * t, 0.0]))
+        for t in pt
+    ]
+    return Context(predictor, camera, T_base_camera, fr, poses, RuntimeConfig())
+
+
+def events(ctx: Context) -> Iterator[PoseSample | ImageFrame]:
+    """Poses and frames in stamp order, each pose one frame period early (odometry
+    arriving promptly, as ``vstrong replay`` feeds it)."""
+    lead = 1.0 / RATE_HZ
+    items = [(p.stamp - lead, 0, p) for p in ctx.poses] + [(f.stamp, 1, f) for f in ctx.frames]
+    for _, _, ev in sorted(items, key=lambda e: (e[0], e[1])):
+        yield ev
+
+
+Process = Callable[[ImageFrame], bool]
+"""Everything from image-in to costmap-out for one frame; True when a costmap came out."""
+
+
+def measure(rows: dict[str, Process], ctx: Context, warmup: int = 3) -> list[Row]:
+    """Time each row's ``process(frame)`` over the context's frames, round-robin (one frame
+    of every row per round, so load from other processes on a shared machine hits every
+    row alike).
+
+    A transport row (e.g. through a ROS master) passes a callable that publishes the image
+    and waits for its costmap; poses are its own business (:func:`events` gives them in
+    order). The first ``warmup`` frames are run but not timed. Frames/s is the processed
+    frames over the summed time of the row's calls.
+    """
+    for f in ctx.frames[:warmup]:
+        for process in rows.values():
+            process(f)
+    lat: dict[str, list[float]] = {k: [] for k in rows}
+    busy = dict.fromkeys(rows, 0.0)
+    for f in ctx.frames[warmup:]:
+        for label, process in rows.items():
+            t0 = time.perf_counter()
+            ok = process(f)
+            dt = time.perf_counter() - t0
+            busy[label] += dt
+            if ok:
+                lat[label].append(dt)
+    return [_row(k, lat[k], busy[k]) for k in rows]
+
+
+def _row(label: str, lat: list[float], wall: float) -> Row:
+    if not lat:
+        return Row(label, float("nan"), float("nan"), 0.0, 0)
+    return Row(
+        label,
+        1e3 * statistics.median(lat),
+        1e3 * float(np.percentile(lat, 90)),
+        len(lat) / wall if wall > 0 else float("nan"),
+        len(lat),
+    )
+
+
+def bare_predictor(ctx: Context) -> Process:
+    """``Predictor`` alone."""
+
+    def process(f: ImageFrame) -> bool:
+        ctx.predictor(f.image)
+        return True
+
+    return process
+
+
+def runtime_direct(ctx: Context) -> Process:
+    """The Runtime with its odometry already buffered (as on a robot, odometry is ahead)."""
+    rt = Runtime(ctx.predictor, ctx.T_base_camera, ctx.config)
+    for p in ctx.poses:
+        rt.add_pose(p)
+
+    def process(f: ImageFrame) -> bool:
+        rt.add_frame(f)
+        return rt.step() is not None
+
+    return process
+
+
+def replay_loop(ctx: Context, folder: Path) -> Process:
+    """``run_loop`` (replay's loop) fed each frame's share of the event stream, writing
+    every message into an MCAP bag under ``folder``."""
+    rt = Runtime(ctx.predictor, ctx.T_base_camera, ctx.config)
+    sink = BagSink(folder / "bag", "/camera/image_raw", ctx.config)
+    stream = events(ctx)
+    pending: list[PoseSample | ImageFrame] = []
+
+    def process(f: ImageFrame) -> bool:
+        chunk = pending[:]
+        pending.clear()
+        for ev in stream:  # the poses up to (and including) this frame
+            chunk.append(ev)
+            if ev is f:
+                break
+        before = rt.stats.processed
+        run_loop(
+            rt,
+            iter(chunk),
+            on_frame=lambda fr: sink.frame(fr, ctx.T_base_camera),
+            on_output=sink.output,
+        )
+        return rt.stats.processed > before
+
+    process.close = sink.close  # type: ignore[attr-defined]
+    return process
+
+
+def print_table(rows: list[Row]) -> None:
+    print(f"{'path':<34} {'median ms':>10} {'p90 ms':>8} {'frames/s':>9} {'frames':>7}")
+    for r in rows:
+        print(f"{r.label:<34} {r.median_ms:10.1f} {r.p90_ms:8.1f} {r.fps:9.1f} {r.processed:7d}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--frames", type=int, default=40)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    ctx = make_context(args.frames)
+    print(
+        f"image {W}x{H} uint8 -> {ctx.config.costmap.extent_x:.0f} m rolling costmap at "
+        f"{ctx.config.costmap.resolution} m, model input {ctx.predictor.input_size[0]}x"
+        f"{ctx.predictor.input_size[1]} efficientnet-lite0, flat-ground depth, "
+        f"torch {torch.__version__}, threads={torch.get_num_threads()}"
+    )
+    from ros1_latency import ros1_session  # the ROS 1 node's row where ROS 1 is installed
+
+    with tempfile.TemporaryDirectory() as tmp, ros1_session(ctx) as ros1:
+        loop = replay_loop(ctx, Path(tmp))
+        rows = measure(
+            {
+                "Predictor (bare)": bare_predictor(ctx),
+                "Runtime (predict+project+fuse)": runtime_direct(ctx),
+                "replay loop (+ MCAP bag)": loop,
+                **({"ROS 1 node (publish->costmap)": ros1.lockstep} if ros1 else {}),
+            },
+            ctx,
+        )
+        loop.close()  # type: ignore[attr-defined]
+    print_table(rows)
+    ok = rows[1].median_ms <= 120 and rows[1].fps >= 8
+    print(f"target (Runtime median <= 120 ms, >= 8 frames/s): {'met' if ok else 'NOT met'}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,258 @@
+"""``vstrong replay``: run the live runtime over a recorded drive into a ROS 2 MCAP bag."""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated, Any, Literal
+
+import tyro
+
+if TYPE_CHECKING:
+    from vstrong.runtime.online import OnlineLearner
+
+
+@dataclass(frozen=True)
+class BagFlags:
+    """What to read from a ROS bag source (a vstrong log needs none of these)."""
+
+    image_topic: str | None = None
+    """sensor_msgs Image / CompressedImage topic."""
+    camera_info_topic: str | None = None
+    """sensor_msgs/CameraInfo topic."""
+    pose_source: str | None = None
+    """odom:TOPIC (nav_msgs/Odometry) or tf:PARENT:CHILD."""
+    depth_topic: str | None = None
+    """Registered depth (16UC1 mm / 32FC1 m); default: none, i.e. flat-ground depth from
+    the extrinsics."""
+    base_frame: str | None = None
+    """Robot frame of the poses (default: the pose's child frame)."""
+    camera_frame: str | None = None
+    """tf frame of the camera (default: camera_info's frame)."""
+    camera_frame_convention: Literal["optical", "body"] = "optical"
+    """optical (z forward) or body (x forward) camera frame."""
+
+
+@dataclass(frozen=True)
+class MapFlags:
+    """The rolling costmap and when a frame is projected."""
+
+    odom_frame: str = "odom"
+    """Frame id of the costmap (REP 105)."""
+    extent: float = 40.0
+    """Side of the square rolling costmap, metres."""
+    resolution: float = 0.2
+    """Cell side, metres."""
+    decay: float = 1.0
+    """Recency weighting of the fusion in (0, 1]; 1 = running mean."""
+    max_pose_gap: float = 0.25
+    """Largest gap (s) between the pose samples around a frame."""
+    max_rate: float | None = None
+    """Process at most this many frames per second of stamp time (default: every frame)."""
+
+
+@dataclass(frozen=True)
+class LearnFlags:
+    """Online learning from the drive (docs/online.md)."""
+
+    learn: bool = False
+    """Learn online: self-supervised labels once the footprint horizon has been driven,
+    decoder steps in a background thread, the served model swapped atomically."""
+    learn_out: Path | None = None
+    """Folder of the adapted model's checkpoints (normal checkpoint format, loadable by
+    predict / evaluate / replay); default: OUT-model beside the bag."""
+    learn_from_nothing: bool = False
+    """Start from a fresh decoder (RUN gives only the model settings), not RUN's weights."""
+    learn_sync: bool = False
+    """Learn in the loop instead of a background thread: every ready frame is labelled and
+    every step taken before the next frame (results independent of the machine)."""
+    checkpoint_every: float = 30.0
+    """Seconds of stream time between two checkpoints while learning."""
+    lr: float = 1e-3
+    """Online learning rate (Adam)."""
+    steps_per_frame: int = 2
+    """Decoder steps each labelled frame buys."""
+
+
+def replay(
+    source: Path,
+    run: Path,
+    out: Path,
+    bag: Annotated[BagFlags, tyro.conf.arg(name="")] = BagFlags(),
+    extrinsics: Path | None = None,
+    flat_ground: bool = False,
+    costmap: Annotated[MapFlags, tyro.conf.arg(name="")] = MapFlags(),
+    autocast: bool = False,
+    realtime: bool = False,
+    learning: Annotated[LearnFlags, tyro.conf.arg(name="")] = LearnFlags(),
+    overwrite: bool = False,
+    quiet: bool = False,
+) -> int:
+    """Replay a recorded drive through the runtime and write a ROS 2 bag (MCAP storage).
+
+    The output bag holds /vstrong/costmap (nav_msgs/msg/OccupancyGrid in the odom frame:
+    0..100, -1 unknown, origin = bottom-left corner of cell (0, 0), the robot at the
+    centre), /vstrong/cost_image (sensor_msgs/msg/Image 32FC1, NaN unknown), the input
+    camera topic (rgb8) with its camera_info, and /tf + /tf_static; `ros2 bag play` it
+    into Nav2 or open it in Foxglove (docs/deploy.md). Every frame is processed with the
+    source's own stamps (frames without a pose within --max-pose-gap are skipped and
+    counted). The bag is written into a temporary folder and renamed into place. With
+    --learn the model learns from the drive and its checkpoints go to --learn-out.
+
+    Args:
+        source: a vstrong log folder, a ROS 1 .bag, or a ROS 2 bag folder (sqlite3 / MCAP).
+        run: run folder (checkpoint) of the trained model, as `vstrong predict` takes it.
+        out: output ROS 2 bag folder (replaced only with --overwrite, and only a bag).
+        bag: ROS bag sources: topics and frames.
+        extrinsics: YAML with a 4x4 T_base_camera (overrides the source's tf / log.yaml).
+        flat_ground: ignore the source's depth and intersect camera rays with the ground
+            plane of the base frame (the assumption used whenever there is no depth).
+        costmap: the rolling costmap.
+        autocast: bf16 autocast for the model.
+        realtime: feed the drive at its own stamps (wall clock), so inference and learning
+            get the compute budget a robot would; frames that arrive while the runtime is
+            busy replace the pending one. Without it every frame is processed.
+        learning: online learning.
+        overwrite: replace an existing output bag.
+        quiet: no progress bar.
+    """
+    from vstrong.runtime.replay import RealTimePacer, load_extrinsics, open_source
+    from vstrong.runtime.replay import replay as run_replay
+
+    T_bc = load_extrinsics(extrinsics) if extrinsics is not None else None
+    topics = _topics(source, bag)
+    config = _runtime_config(costmap, learning)
+    src = open_source(source, topics, need_extrinsics=T_bc is None, use_depth=not flat_ground)
+    learner, predictor = _predictor(run, src, T_bc, learning, autocast)
+    learn_out = learning.learn_out or out.with_name(out.name + "-model")
+    summary = run_replay(
+        src,
+        predictor,
+        out,
+        config=config,
+        T_base_camera=T_bc,
+        overwrite=overwrite,
+        show_progress=not quiet,
+        pace=RealTimePacer() if realtime else None,
+        learner=learner,
+        learn_out=learn_out if learner is not None else None,
+        checkpoint_every_s=learning.checkpoint_every,
+    )
+    for line in summary.lines():
+        print(line)
+    if learner is not None:
+        for line in learner.stats.lines():
+            print(line)
+        print(f"adapted model: {learn_out}")
+    counts = ", ".join(f"{n} {k}" for k, n in summary.counts.items())
+    print(f"wrote {out} ({counts})")
+    if summary.stats.processed == 0:
+        print("warning: no frame was processed (see the skip counts above)", file=sys.stderr)
+    return 0
+
+
+def _topics(source: Path, bag: BagFlags) -> Any:
+    """The bag topics of a ROS bag source (None for a vstrong log)."""
+    from vstrong.runtime.replay import BagTopics, ReplayError
+
+    if source.is_dir() and (source / "log.yaml").is_file():
+        return None
+    missing = [
+        flag
+        for flag, v in (
+            ("--image-topic", bag.image_topic),
+            ("--camera-info-topic", bag.camera_info_topic),
+            ("--pose-source", bag.pose_source),
+        )
+        if not v
+    ]
+    if missing and source.exists():
+        raise ReplayError(source, f"a ROS bag source needs {', '.join(missing)}")
+    if missing:
+        return None  # open_source says the source does not exist
+    return BagTopics(
+        image_topic=str(bag.image_topic),
+        camera_info_topic=str(bag.camera_info_topic),
+        pose_source=str(bag.pose_source),
+        depth_topic=bag.depth_topic,
+        base_frame=bag.base_frame,
+        camera_frame=bag.camera_frame,
+        camera_frame_convention=bag.camera_frame_convention,
+    )
+
+
+def _runtime_config(m: MapFlags, learning: LearnFlags) -> Any:
+    """The runtime settings of the flags (a bad value names its flag)."""
+    import math
+
+    from vstrong.costmap import CostmapConfig
+    from vstrong.runtime import RuntimeConfig
+    from vstrong.runtime.replay import ReplayError
+    from vstrong.utils.config import ConfigFieldError
+
+    if not learning.checkpoint_every > 0:
+        raise ReplayError(
+            "--checkpoint-every", f"must be positive, got {learning.checkpoint_every}"
+        )
+    if not (math.isfinite(learning.lr) and learning.lr > 0):
+        raise ReplayError("--lr", f"must be a positive finite number, got {learning.lr}")
+    if learning.steps_per_frame < 1:
+        raise ReplayError("--steps-per-frame", f"must be >= 1, got {learning.steps_per_frame}")
+    try:
+        return RuntimeConfig(
+            odom_frame=m.odom_frame,
+            costmap=CostmapConfig(extent_x=m.extent, extent_y=m.extent, resolution=m.resolution),
+            decay=m.decay,
+            max_pose_gap_s=m.max_pose_gap,
+            max_rate_hz=m.max_rate,
+        )
+    except ConfigFieldError as e:
+        flag = {
+            "extent_x": "--extent",
+            "max_pose_gap_s": "--max-pose-gap",
+            "max_rate_hz": "--max-rate",
+        }.get(e.key, f"--{e.key.replace('_', '-')}")
+        raise ReplayError(flag, e.problem) from None
+
+
+def _predictor(
+    run: Path, src: Any, T_bc: Any, learning: LearnFlags, autocast: bool
+) -> tuple[OnlineLearner | None, Any]:
+    """The predictor of the replay: RUN's model, or the online learner's served model."""
+    from vstrong.inference import Predictor
+
+    if not learning.learn:
+        return None, Predictor.from_checkpoint(run, autocast=autocast)
+    learner = _learner(run, src, T_bc, learning, autocast)
+    return learner, learner.predictor
+
+
+def _learner(run: Path, src: Any, T_bc: Any, learning: LearnFlags, autocast: bool) -> OnlineLearner:
+    """The online learner of ``vstrong replay --learn``."""
+    from vstrong.logs import Log
+    from vstrong.runtime.online import OnlineConfig, build_learner
+    from vstrong.runtime.replay import ReplayError
+
+    cfg = OnlineConfig(
+        lr=learning.lr,
+        steps_per_frame=learning.steps_per_frame,
+        mode="sync" if learning.learn_sync else "thread",
+    )
+    vehicle, ego = None, None
+    root = Path(src.name)
+    if (root / "log.yaml").is_file():
+        log = Log.open(root, check_files=False)
+        vehicle, ego = log.meta.vehicle, log.ego_mask
+    T = src.T_base_camera if T_bc is None else T_bc
+    if T is None:
+        raise ReplayError(src.name, "no camera extrinsics in the source; pass --extrinsics")
+    return build_learner(
+        run,
+        T,
+        cfg,
+        from_nothing=learning.learn_from_nothing,
+        autocast=autocast,
+        vehicle=vehicle,
+        ego_mask=ego,
+    )

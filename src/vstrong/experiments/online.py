@@ -1,0 +1,510 @@
+"""``vstrong experiment online``: held-out AUROC against seconds of driving while learning.
+
+Three drives on the synthetic biomes, each a long log replayed through the live runtime
+with the online learner (:mod:`vstrong.runtime.online`):
+
+(a) the forest-trail model driving desert, (b) the forest-trail model driving grass-hills,
+(c) a model from nothing driving forest-trail.
+
+Every ``score_every_s`` seconds of driving the model being served is kept (a reference:
+served models are immutable, so keeping one costs nothing); **after** the drive each kept
+model is scored on a separate held-out world of the same biome (pixel AUROC, as
+``vstrong evaluate``). Scoring therefore never competes with the drive for the cores, and
+the curve is what the robot had at that second. Beside the curves: the offline zero-shot,
+few-shot (10 frames, 2 epochs) and in-domain numbers on the same held-out worlds.
+
+With ``realtime`` (the default) the drive is fed at its own stamps, so inference and
+learning share a robot's compute budget and the curve depends on the machine; without it
+(``--quick``) every frame is processed and the learner works synchronously (the result
+does not depend on the machine's speed). Which one was used is in the tables.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import html
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vstrong.labels import FootprintConfig, LabelConfig
+from vstrong.models.model import ModelConfig, TraversabilityModel
+from vstrong.runtime.online import OnlineConfig, OnlineLearner
+from vstrong.training import TrainConfig
+from vstrong.utils.atomic import atomic_write_text
+
+REPORT_AT_S = (15, 30, 60, 120, 180)
+"""Seconds of driving the note's table reports (the nearest scored snapshot at or before)."""
+
+
+@dataclass
+class OnlineExperimentConfig:
+    """Sizes of the experiment (defaults: the full real-time run, about 14 minutes on a
+    quiet 2-core machine; see docs/online.md)."""
+
+    source_biome: str = "forest-trail"
+    """The trained model's biome, and the biome of the from-nothing drive."""
+    targets: tuple[str, ...] = ("desert", "grass-hills")
+    """Biomes the trained model drives into."""
+    width: int = 320
+    height: int = 240
+    train_frames: int = 400
+    """Offline training logs (source model, in-domain references), as the paper experiment."""
+    test_frames: int = 40
+    """Frames of each held-out world."""
+    drive_s: float = 121.0
+    """Seconds of driving from the trained model (curves a, b)."""
+    scratch_drive_s: float = 181.0
+    """Seconds of driving from nothing (curve c)."""
+    frame_rate: float = 10.0
+    """Camera rate of the drives."""
+    score_every_s: float = 15.0
+    seed: int = 0
+    """Train worlds use seed, held-out worlds seed + 100, drives seed + 200."""
+    fewshot_frames: int = 10
+    fewshot_epochs: int = 2
+    in_domain: bool = False
+    """Train in-domain reference models on the target biomes here (two more offline
+    trainings, about 4 minutes; off by default to keep the run near 15 minutes). With
+    ``paper_out`` the paper run's in-domain models are scored either way."""
+    realtime: bool = True
+    """Drive at the log's own rate with a background learner (else every frame, in sync)."""
+    max_rate_hz: float | None = None
+    """Cap on the processed frame rate during the drives (None: every frame it can)."""
+    train: TrainConfig = field(default_factory=TrainConfig)
+    online: OnlineConfig = field(default_factory=OnlineConfig)
+    paper_out: Path | None = None
+    """Output folder of a finished ``vstrong experiment paper`` run: its trained models
+    (runs/vstrong-<biome>, runs/vstrong-<source>-fewshot-<biome>) are reused as the source
+    model and the offline references instead of training them again here (saves about
+    5 minutes); they are scored on this experiment's held-out worlds all the same."""
+
+    @staticmethod
+    def quick(base: OnlineExperimentConfig | None = None) -> OnlineExperimentConfig:
+        """Well under a minute: tiny images and logs, short drives, processed in sync."""
+        b = base or OnlineExperimentConfig()
+        labels = LabelConfig(footprint=FootprintConfig(horizon=100))
+        train = dataclasses.replace(
+            b.train,
+            model=dataclasses.replace(b.train.model, input_width=128, input_height=96),
+            labels=labels,
+            ema_warmup_steps=5,
+        )
+        online = dataclasses.replace(
+            b.online, labels=labels, mode="sync", ema_warmup_steps=5, holdout_every=4
+        )
+        return dataclasses.replace(
+            b,
+            width=128,
+            height=96,
+            train_frames=16,
+            test_frames=4,
+            drive_s=5.0,
+            scratch_drive_s=5.0,
+            frame_rate=5.0,
+            score_every_s=2.0,
+            fewshot_frames=4,
+            fewshot_epochs=1,
+            realtime=False,
+            train=train,
+            online=online,
+        )
+
+
+class _Experiment:
+    def __init__(self, out: Path, cfg: OnlineExperimentConfig, progress: bool) -> None:
+        self.out, self.cfg, self.progress = out, cfg, progress
+
+    def say(self, text: str) -> None:
+        if self.progress:
+            print(f"[online] {text}", flush=True)
+
+    def log(self, biome: str, kind: str) -> Path:
+        """A synthetic log (kept in OUT/logs, named by everything that makes it)."""
+        from vstrong.sim import SimConfig, synthesize
+
+        cfg = self.cfg
+        if kind == "train":
+            seed, frames, rate = cfg.seed, cfg.train_frames, 10.0
+        elif kind == "test":
+            seed, frames, rate = cfg.seed + 100, cfg.test_frames, 10.0
+        else:
+            dur = cfg.scratch_drive_s if biome == cfg.source_biome else cfg.drive_s
+            seed, frames, rate = (
+                cfg.seed + 200,
+                round(dur * cfg.frame_rate) + 1,
+                cfg.frame_rate,
+            )
+        name = f"{biome}-{kind}-s{seed}-{frames}f-{rate:g}hz-{cfg.width}x{cfg.height}"
+        folder = self.out / "logs" / name
+        if not (folder / "log.yaml").is_file():
+            self.say(f"synthesising {name}")
+            sim = SimConfig(
+                biome=biome,
+                frames=frames,
+                seed=seed,
+                width=cfg.width,
+                height=cfg.height,
+                frame_rate=rate,
+            )
+            synthesize(sim, folder, overwrite=True, progress=self.progress)
+        return folder
+
+    def trained(self, biome: str) -> Path:
+        from vstrong.methods import train_method
+
+        reused = self.paper_run(f"vstrong-{biome}")
+        if reused is not None:
+            return reused
+        run = self.out / "runs" / f"vstrong-{biome}"
+        if not (run / "model.safetensors").is_file():
+            self.say(f"training vstrong on {biome}")
+            train_method("vstrong", self.cfg.train, [self.log(biome, "train")], run, progress=False)
+        return run
+
+    def paper_run(self, name: str) -> Path | None:
+        """``<paper_out>/runs/<name>`` when a paper run holds that model."""
+        if self.cfg.paper_out is None:
+            return None
+        run = Path(self.cfg.paper_out) / "runs" / name
+        return run if (run / "model.safetensors").is_file() else None
+
+    def fewshot(self, biome: str) -> Path:
+        from vstrong.training import adapt
+
+        cfg = self.cfg
+        reused = self.paper_run(f"vstrong-{cfg.source_biome}-fewshot-{biome}")
+        if reused is not None:
+            return reused
+        run = self.out / "runs" / f"vstrong-{cfg.source_biome}-fewshot-{biome}"
+        if not (run / "model.safetensors").is_file():
+            self.say(f"few-shot adapting to {biome}")
+            adapt(
+                self.trained(cfg.source_biome),
+                self.log(biome, "train"),
+                run,
+                frames=cfg.fewshot_frames,
+                epochs=cfg.fewshot_epochs,
+                progress=False,
+            )
+        return run
+
+    def drive(self, biome: str, start: TraversabilityModel) -> dict[str, Any]:
+        """Replay the drive log with the learner; the served model at every score time."""
+        from vstrong.logs import Log
+        from vstrong.runtime import Runtime, RuntimeConfig
+        from vstrong.runtime.replay import RealTimePacer, log_source, merged_events, run_loop
+
+        cfg = self.cfg
+        path = self.log(biome, "drive")
+        log = Log.open(path)
+        online = dataclasses.replace(cfg.online, mode="thread" if cfg.realtime else "sync")
+        learner = OnlineLearner(
+            start, log.meta.T_vehicle_camera, online, log.meta.vehicle, log.ego_mask
+        )
+        src = log_source(path)
+        runtime = Runtime(
+            learner.predictor, src.T_base_camera, RuntimeConfig(max_rate_hz=cfg.max_rate_hz)
+        )
+        t0 = float(log.records[0].timestamp)
+        kept: dict[float, TraversabilityModel] = {0.0: learner.snapshot()}
+        marks = {0.0: dataclasses.replace(learner.stats)}
+        nxt = [cfg.score_every_s]
+
+        def after(frame: Any) -> None:
+            if online.mode == "sync":
+                learner.work()
+            t = frame.stamp - t0
+            while t >= nxt[0] - 1e-9:
+                kept[round(nxt[0], 3)] = learner.snapshot()
+                marks[round(nxt[0], 3)] = dataclasses.replace(learner.stats)
+                nxt[0] += cfg.score_every_s
+
+        drive_s = float(log.records[-1].timestamp - t0)
+        last = float(log.records[-1].timestamp)
+        # The log's poses run on past the last frame (its label horizon); the drive ends at
+        # the last frame, so those seconds are not paced through.
+        events = (ev for ev in merged_events(src, 0.25) if ev.stamp <= last + 1e-9)
+        self.say(f"driving {biome} ({'real time' if cfg.realtime else 'every frame'})")
+        learner.start()
+        try:
+            summary = run_loop(
+                runtime,
+                events,
+                on_frame=learner.add_frame,
+                on_pose=learner.add_pose,
+                pace=RealTimePacer() if cfg.realtime else None,
+                after_frame=after,
+            )
+        finally:
+            learner.close()
+        return {
+            "models": kept,
+            "marks": {t: m.as_dict() for t, m in marks.items()},
+            "stats": learner.stats.as_dict(),
+            "stats_lines": learner.stats.lines(),
+            # Per second of driving (first to last frame): the robot's processed rate in
+            # real time; in sync mode the drive is not paced and this is not a rate.
+            "processed_fps": summary.stats.processed / max(drive_s, 1e-9),
+            "processed": summary.stats.processed,
+            "frames": summary.stats.frames_in,
+            "wall_s": summary.wall_s,
+            "drive_s": drive_s,
+            "predict_ms": 1000 * summary.percentile("predict", 50),
+            "learner": learner,
+        }
+
+    def score(self, model: Any, biome: str) -> float:
+        """Pixel AUROC of ``model`` on the held-out world of ``biome`` (as ``evaluate``)."""
+        from vstrong.evaluation.metrics import PixelMetricAccumulator
+        from vstrong.inference import Predictor
+        from vstrong.logs import Log
+
+        log = Log.open(self.log(biome, "test"))
+        predictor = Predictor(model)
+        acc = PixelMetricAccumulator()
+        not_ego = ~log.ego_mask
+        for i in range(len(log)):
+            pred = predictor.predict(log.load_image(i))
+            acc.update(pred.score, log.meta.ontology.traversability(log.load_label(i)), not_ego)
+        return float(acc.compute().auroc)
+
+    def score_run(self, run: Path, biome: str) -> float:
+        from vstrong.methods import load_checkpoint
+
+        return self.score(load_checkpoint(run), biome)
+
+
+def _curve(ex: _Experiment, name: str, biome: str, start: TraversabilityModel) -> dict[str, Any]:
+    d = ex.drive(biome, start)
+    ex.say(f"scoring {len(d['models'])} snapshots of {name} on the held-out {biome} world")
+    points = []
+    for t, model in sorted(d["models"].items()):
+        started = not bool(model.z_initialised)
+        auroc = float("nan") if started else ex.score(model, biome)
+        m = d["marks"][t]
+        points.append(
+            {
+                "t": t,
+                "auroc": None if np.isnan(auroc) else round(auroc, 4),
+                "labelled": m["labelled"],
+                "steps": m["steps"],
+                "publishes": m["publishes"],
+            }
+        )
+    d["learner"].save(ex.out / "models" / name)
+    return {
+        "biome": biome,
+        "points": points,
+        "stats": d["stats"],
+        "stats_lines": d["stats_lines"],
+        "processed_fps": round(d["processed_fps"], 2),
+        "processed": d["processed"],
+        "frames": d["frames"],
+        "wall_s": round(d["wall_s"], 1),
+        "drive_s": round(d["drive_s"], 1),
+        "predict_ms": round(d["predict_ms"], 1),
+    }
+
+
+def run_online(
+    out: str | Path, config: OnlineExperimentConfig | None = None, progress: bool = True
+) -> dict[str, Any]:
+    """Run the three drives and the offline references into ``out`` (tables.md,
+    tables.json, index.html, models/<curve>/ checkpoints of the adapted models)."""
+    from vstrong.models.checkpoint import load_model
+
+    cfg = config or OnlineExperimentConfig()
+    out = Path(out)
+    ex = _Experiment(out, cfg, progress)
+    t_start = time.perf_counter()
+    source_run = ex.trained(cfg.source_biome)
+    offline: dict[str, dict[str, float | None]] = {}
+    for b in cfg.targets:
+        offline[b] = {
+            "zero-shot": round(ex.score_run(source_run, b), 4),
+            "few-shot": round(ex.score_run(ex.fewshot(b), b), 4),
+            "in-domain": round(ex.score_run(ex.trained(b), b), 4)
+            if cfg.in_domain or ex.paper_run(f"vstrong-{b}") is not None
+            else None,
+        }
+    offline[cfg.source_biome] = {
+        "zero-shot": None,
+        "few-shot": None,
+        "in-domain": round(ex.score_run(source_run, cfg.source_biome), 4),
+    }
+    curves: dict[str, dict[str, Any]] = {}
+    for b in cfg.targets:
+        curves[f"{cfg.source_biome}-model-on-{b}"] = _curve(
+            ex, f"{cfg.source_biome}-model-on-{b}", b, load_model(source_run)
+        )
+    import torch
+
+    torch.manual_seed(cfg.train.seed)
+    fresh = TraversabilityModel(_model_config(source_run))
+    curves[f"from-nothing-on-{cfg.source_biome}"] = _curve(
+        ex, f"from-nothing-on-{cfg.source_biome}", cfg.source_biome, fresh
+    )
+    result = {
+        "curves": curves,
+        "offline": offline,
+        "realtime": cfg.realtime,
+        "config": json.loads(json.dumps(dataclasses.asdict(cfg), default=str)),
+        "seconds": round(time.perf_counter() - t_start, 1),
+    }
+    md = render_markdown(result, cfg)
+    atomic_write_text(out / "tables.json", json.dumps(result, indent=2) + "\n")
+    atomic_write_text(out / "tables.md", md)
+    atomic_write_text(out / "index.html", render_html(md, result))
+    return result
+
+
+def _model_config(run: Path) -> ModelConfig:
+    from vstrong.models.checkpoint import read_checkpoint
+
+    return read_checkpoint(run)[0]
+
+
+def at_or_before(points: list[dict[str, Any]], t: float) -> dict[str, Any] | None:
+    """The last scored point at or before ``t`` seconds (None: none yet, or past the drive)."""
+    if not points or t > points[-1]["t"] + 1e-9:
+        return None
+    best = None
+    for p in points:
+        if p["t"] <= t + 1e-9:
+            best = p
+    return best
+
+
+def first_reaching(points: list[dict[str, Any]], floor: float) -> float | None:
+    """Seconds of driving of the first point whose AUROC is at least ``floor``."""
+    for p in points:
+        if p["auroc"] is not None and p["auroc"] >= floor:
+            return float(p["t"])
+    return None
+
+
+def _f(v: Any) -> str:
+    return "n/a" if v is None else f"{v:.3f}"
+
+
+def render_markdown(result: dict[str, Any], cfg: OnlineExperimentConfig) -> str:
+    """``tables.md``: AUROC at the report times, the offline references, cost."""
+    times = [t for t in REPORT_AT_S] + [t for t in _all_times(result) if t not in REPORT_AT_S]
+    times = sorted(
+        {t for t in times if any(at_or_before(c["points"], t) for c in result["curves"].values())}
+    )
+    mode = (
+        "real time (drive fed at its own stamps, background learner)"
+        if result["realtime"]
+        else "every frame processed, learner in sync (machine-independent)"
+    )
+    lines = [
+        f"# Online learning: held-out AUROC against seconds of driving ({cfg.width}x{cfg.height}, "
+        f"{cfg.frame_rate:g} Hz camera)",
+        "",
+        f"Mode: {mode}. Each snapshot is the model being served at that second, scored after the "
+        "drive on a separate held-out world of the same biome.",
+        "",
+        "| drive | start | "
+        + " | ".join(f"{t:g} s" for t in times)
+        + " | zero-shot | few-shot | in-domain |",
+        "|---|---|" + "---|" * (len(times) + 3),
+    ]
+    for name, c in result["curves"].items():
+        off = result["offline"].get(c["biome"], {})
+        start = c["points"][0]["auroc"]
+        cells = []
+        for t in times:
+            p = at_or_before(c["points"], t)
+            cells.append(_f(p["auroc"]) if p else "")
+        lines.append(
+            f"| {name} | {_f(start)} | "
+            + " | ".join(cells)
+            + "".join(f" | {_f(off.get(k))}" for k in ("zero-shot", "few-shot", "in-domain"))
+            + " |"
+        )
+    lines += [
+        "",
+        "| drive | driven s | wall s | frames | processed | processed frames/s | predict median ms "
+        "| labelled | steps | swaps | refused | dropped while behind | s to 0.95 | s to 0.93 |",
+        "|---|" + "---|" * 14,
+    ]
+    for name, c in result["curves"].items():
+        s = c["stats"]
+        lines.append(
+            f"| {name} | {c['drive_s']:.0f} | {c['wall_s']:.0f} | {c['frames']} | {c['processed']} "
+            f"| {c['processed_fps']:.1f} | {c['predict_ms']:.0f} | {s['labelled']} | {s['steps']} "
+            f"| {s['publishes']} | {s['refused']} | {s['label_dropped']} "
+            + "".join(f"| {first_reaching(c['points'], a) or 'n/a'} " for a in (0.95, 0.93))
+            + "|"
+        )
+    stops = [
+        f"- {n}: {c['stats']['stop_reason'] or c['stats']['paused_reason']}"
+        for n, c in result["curves"].items()
+        if c["stats"]["stop_reason"] or c["stats"]["paused_reason"]
+    ]
+    if stops:
+        lines += ["", "Learning stopped / paused:", *stops]
+    lines += ["", f"Total time: {result['seconds']:.0f} s."]
+    return "\n".join(lines) + "\n"
+
+
+def _all_times(result: dict[str, Any]) -> list[float]:
+    return sorted({p["t"] for c in result["curves"].values() for p in c["points"] if p["t"] > 0})
+
+
+_COLOURS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e")
+
+
+def render_svg(result: dict[str, Any], width: int = 720, height: int = 360) -> str:
+    """The curves as an inline SVG (AUROC 0.5..1 against seconds of driving)."""
+    pad_l, pad_r, pad_t, pad_b = 50, 180, 15, 35
+    t_max = max([p["t"] for c in result["curves"].values() for p in c["points"]] + [1.0])
+    lo, hi = 0.5, 1.0
+    x = lambda t: pad_l + (width - pad_l - pad_r) * t / t_max  # noqa: E731
+    y = lambda a: pad_t + (height - pad_t - pad_b) * (hi - min(max(a, lo), hi)) / (hi - lo)  # noqa: E731
+    parts = [
+        f'<svg xmlns="http://www.w3.org/2000/svg" width="{width}" height="{height}" font-size="11">'
+    ]
+    for a in (0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 1.0):
+        parts.append(
+            f'<line x1="{pad_l}" x2="{width - pad_r}" y1="{y(a):.1f}" y2="{y(a):.1f}" '
+            'stroke="#ddd"/>'
+        )
+        parts.append(f'<text x="{pad_l - 6}" y="{y(a) + 4:.1f}" text-anchor="end">{a:.2f}</text>')
+    for k in range(0, 7):
+        t = t_max * k / 6
+        parts.append(f'<text x="{x(t):.1f}" y="{height - 15}" text-anchor="middle">{t:.0f}</text>')
+    parts.append(
+        f'<text x="{(pad_l + width - pad_r) / 2:.0f}" y="{height - 2}" '
+        'text-anchor="middle">seconds of driving</text>'
+    )
+    for i, (name, c) in enumerate(result["curves"].items()):
+        col = _COLOURS[i % len(_COLOURS)]
+        pts = [(x(p["t"]), y(p["auroc"])) for p in c["points"] if p["auroc"] is not None]
+        if pts:
+            d = " ".join(f"{px:.1f},{py:.1f}" for px, py in pts)
+            parts.append(f'<polyline fill="none" stroke="{col}" stroke-width="2" points="{d}"/>')
+        ly = pad_t + 16 * i + 10
+        parts.append(
+            f'<line x1="{width - pad_r + 10}" x2="{width - pad_r + 30}" y1="{ly}" y2="{ly}" '
+            f'stroke="{col}" stroke-width="2"/>'
+        )
+        parts.append(f'<text x="{width - pad_r + 34}" y="{ly + 4}">{html.escape(name)}</text>')
+    parts.append("</svg>")
+    return "".join(parts)
+
+
+def render_html(md: str, result: dict[str, Any]) -> str:
+    return (
+        "<!doctype html><html><head><meta charset='utf-8'><title>vstrong online learning</title>"
+        "<style>body{font-family:system-ui,sans-serif;margin:24px;max-width:1100px}"
+        "pre{background:#f6f6f6;padding:12px;overflow-x:auto}</style></head><body>"
+        "<h1>Online learning: held-out AUROC against seconds of driving</h1>"
+        f"{render_svg(result)}<pre>{html.escape(md)}</pre></body></html>"
+    )

@@ -1,0 +1,145 @@
+"""The node's command-line flags (``vstrong ros1`` and ``python -m vstrong.ros1``)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import tyro
+
+# A switch that only turns learning on: "not given" must leave the params YAML's value.
+OnFlag = Annotated[bool, tyro.conf.FlagCreatePairsOff]
+
+
+def flag_layer(
+    model: Path | None = None,
+    image_topic: str | None = None,
+    camera_info_topic: str | None = None,
+    pose_source: Literal["odom", "tf"] | None = None,
+    odom_topic: str | None = None,
+    odom_frame: str | None = None,
+    base_frame: str | None = None,
+    extent: float | None = None,
+    resolution: float | None = None,
+    max_rate_hz: float | None = None,
+    device: str | None = None,
+    learn: bool = False,
+    learn_from_nothing: bool = False,
+    learn_out: Path | None = None,
+    checkpoint_every_s: float | None = None,
+    lr: float | None = None,
+    steps_per_frame: int | None = None,
+    learn_sync: bool = False,
+) -> dict[str, Any]:
+    """The explicitly given flags as a plain configuration layer (None / False = not
+    given)."""
+    layer: dict[str, Any] = {}
+    runtime: dict[str, Any] = {}
+    costmap: dict[str, Any] = {}
+    for key, value in (
+        ("model", None if model is None else str(model)),
+        ("image_topic", image_topic),
+        ("camera_info_topic", camera_info_topic),
+        ("pose_source", pose_source),
+        ("odom_topic", odom_topic),
+        ("device", device),
+        ("learn", True if learn else None),
+        ("learn_from_nothing", True if learn_from_nothing else None),
+        ("learn_out", None if learn_out is None else str(learn_out)),
+        ("checkpoint_every_s", checkpoint_every_s),
+    ):
+        if value is not None:
+            layer[key] = value
+    online: dict[str, Any] = {}
+    for key, value in (
+        ("lr", lr),
+        ("steps_per_frame", steps_per_frame),
+        ("mode", "sync" if learn_sync else None),
+    ):
+        if value is not None:
+            online[key] = value
+    if online:
+        layer["online"] = online
+    for key, value in (
+        ("odom_frame", odom_frame),
+        ("base_frame", base_frame),
+        ("max_rate_hz", max_rate_hz),
+    ):
+        if value is not None:
+            runtime[key] = value
+    if extent is not None:
+        costmap["extent_x"] = costmap["extent_y"] = extent
+    if resolution is not None:
+        costmap["resolution"] = resolution
+    if costmap:
+        runtime["costmap"] = costmap
+    if runtime:
+        layer["runtime"] = runtime
+    return layer
+
+
+def ros1(
+    params: Path | None = None,
+    model: Path | None = None,
+    image_topic: str | None = None,
+    camera_info_topic: str | None = None,
+    pose_source: Literal["odom", "tf"] | None = None,
+    odom_topic: str | None = None,
+    odom_frame: str | None = None,
+    base_frame: str | None = None,
+    extent: float | None = None,
+    resolution: float | None = None,
+    max_rate_hz: float | None = None,
+    device: str | None = None,
+    learn: OnFlag = False,
+    learn_from_nothing: OnFlag = False,
+    learn_out: Path | None = None,
+    checkpoint_every_s: float | None = None,
+    lr: float | None = None,
+    steps_per_frame: int | None = None,
+    learn_sync: OnFlag = False,
+    name: str = "vstrong",
+) -> int:
+    """Run the live ROS 1 node: camera + odometry in, nav_msgs/OccupancyGrid out.
+
+    Subscribes to a sensor_msgs/Image (or .../compressed CompressedImage) topic, its
+    camera_info and nav_msgs/Odometry (or the odom -> base_link chain of /tf); publishes
+    /vstrong/costmap (OccupancyGrid in the odom frame) and /vstrong/cost_image (32FC1).
+    Settings come from --params (YAML, see docs/ros1/vstrong_params.yaml), then the
+    node's private ROS parameters, then these flags. ROS remappings (name:=value) are
+    accepted by `python -m vstrong.ros1`. Needs ROS 1 (`make ros1`) and a running master.
+    With --learn the model learns online from the drive (docs/online.md) and its
+    checkpoints go to --learn-out, the last one at shutdown.
+
+    Args:
+        params: parameters YAML (keys of the node configuration, see docs/deploy.md).
+        model: checkpoint (run) folder of the trained model.
+        image_topic: image topic; a name ending in /compressed is a CompressedImage.
+        camera_info_topic: camera_info topic (default: beside the image topic).
+        pose_source: odom (nav_msgs/Odometry on --odom-topic) or tf (/tf odom -> base).
+        odom_topic: nav_msgs/Odometry topic.
+        odom_frame: frame of the costmap (REP 105 odom).
+        base_frame: the robot body frame.
+        extent: costmap side, metres (square, robot at the centre).
+        resolution: cell side, metres.
+        max_rate_hz: process at most this many frames per second.
+        device: torch device of the model (cpu, cuda).
+        learn: learn online from the drive (the params key `learn`).
+        learn_from_nothing: start from a fresh decoder (the model gives only its settings).
+        learn_out: folder of the adapted model's checkpoints (empty: MODEL-online).
+        checkpoint_every_s: seconds of image stamps between two checkpoints (30).
+        lr: online learning rate (Adam; the params key `online.lr`).
+        steps_per_frame: decoder steps each labelled frame buys (`online.steps_per_frame`).
+        learn_sync: learn in the node's worker, not a thread (`online.mode: sync`).
+        name: ROS node name.
+    """
+    # Every parameter but --params and --name is a flag of the configuration layer.
+    flags = flag_layer(**{k: v for k, v in locals().items() if k not in ("params", "name")})
+    from vstrong.ros1.config import read_params_file
+    from vstrong.ros1.node import run_node
+
+    layers: list[tuple[str, dict[str, Any]]] = []
+    if params is not None:
+        layers.append((str(params), read_params_file(params)))
+    layers.append(("command-line flags", flags))
+    return run_node(layers, node_name=name)

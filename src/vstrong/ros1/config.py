@@ -1,0 +1,204 @@
+"""Configuration of the ROS 1 node: topics, frames, model, extrinsics and the runtime.
+
+Values come, lowest precedence first, from the defaults, a parameters YAML (``--params``),
+the node's private ROS parameters (``~``, e.g. loaded by ``<rosparam>`` in a launch file)
+and explicit command-line flags. All of them go through the one strict reader
+(:func:`vstrong.utils.config.from_plain`), so an unknown key or a wrongly typed value is an
+error naming the key and where it came from.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import yaml
+from numpy.typing import NDArray
+
+from vstrong.runtime import RuntimeConfig
+from vstrong.utils.config import ConfigFieldError, from_plain
+from vstrong.utils.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class Ros1Config:
+    """Everything the live node needs besides the ROS master."""
+
+    model: str = ""
+    """Checkpoint (run) folder of the trained model (V-STRONG or a baseline)."""
+    image_topic: str = "/camera/image_raw"
+    """sensor_msgs/Image (rgb8, bgr8, ...) topic; a name ending in ``/compressed`` is
+    subscribed as sensor_msgs/CompressedImage (JPEG / PNG)."""
+    camera_info_topic: str = ""
+    """sensor_msgs/CameraInfo topic; empty: ``camera_info`` beside the image topic
+    (``/camera/image_raw[/compressed]`` -> ``/camera/camera_info``)."""
+    pose_source: Literal["odom", "tf"] = "odom"
+    """Where the robot pose comes from: nav_msgs/Odometry on ``odom_topic``, or the
+    ``odom_frame`` -> ``base_frame`` chain of ``/tf``."""
+    odom_topic: str = "/odom"
+    """nav_msgs/Odometry topic (``pose_source: odom``); its pose is T_odom_base."""
+    costmap_topic: str = "/vstrong/costmap"
+    """nav_msgs/OccupancyGrid output (0..100, -1 unknown) in ``runtime.odom_frame``."""
+    cost_image_topic: str = "/vstrong/cost_image"
+    """sensor_msgs/Image 32FC1 output: per-pixel cost in [0, 1], NaN unknown."""
+    T_base_camera: list[list[float]] | None = None
+    """4x4 camera optical frame -> base frame (REP 103 optical: z forward, x right); None:
+    looked up once from tf (``/tf_static`` and ``/tf``) between ``runtime.base_frame`` and
+    camera_info's ``header.frame_id``."""
+    tf_wait_s: float = 30.0
+    """How long to wait for that tf lookup before giving up (error, node exits)."""
+    device: str = "cpu"
+    """torch device of the model."""
+    autocast: bool = False
+    """bf16 autocast (faster on GPUs and CPUs with AVX-512 / AMX)."""
+    log_every_s: float = 5.0
+    """Latency and skip counters are logged at most this often."""
+    frame_queue: int = 4
+    """Decoded frames waiting for the worker (oldest dropped first, counted); the runtime
+    keeps only the newest of them anyway."""
+    runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
+    """Frames, grid size / resolution, decay, pose gap, rate limit (see RuntimeConfig)."""
+    learn: bool = False
+    """Learn online from the drive (docs/online.md): the received frames and poses label
+    the model's own training data once the footprint horizon has been driven, and the
+    served model is swapped atomically."""
+    learn_from_nothing: bool = False
+    """Start learning from a fresh decoder (``model`` gives only the model settings)."""
+    learn_out: str = ""
+    """Folder of the adapted model's checkpoints (normal checkpoint format); empty:
+    ``MODEL-online`` beside the model folder."""
+    checkpoint_every_s: float = 30.0
+    """Seconds of image stamps between two checkpoints while learning (and one at
+    shutdown)."""
+    online: dict[str, Any] = field(default_factory=dict)
+    """The learner's knobs, keys of OnlineConfig (``lr``, ``steps_per_frame``, ``mode``:
+    thread or sync, ``labels``, ...); its ``device`` is the node's ``device``."""
+
+    def __post_init__(self) -> None:
+        for name in ("image_topic", "costmap_topic", "cost_image_topic"):
+            if not getattr(self, name):
+                raise ConfigFieldError(name, "must be a topic name, got an empty string")
+        if self.pose_source == "odom" and not self.odom_topic:
+            raise ConfigFieldError("odom_topic", "must be a topic name with pose_source odom")
+        for name in ("tf_wait_s", "log_every_s", "checkpoint_every_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ConfigFieldError(name, f"must be a positive number, got {value}")
+        if self.frame_queue < 1:
+            raise ConfigFieldError("frame_queue", f"must be at least 1, got {self.frame_queue}")
+        if self.T_base_camera is not None:
+            T = np.asarray(self.T_base_camera, dtype=np.float64)
+            if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+                raise ConfigFieldError("T_base_camera", "must be a finite 4x4 matrix (4 rows of 4)")
+            if not np.allclose(T[3], [0, 0, 0, 1]) or not np.allclose(
+                T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-5
+            ):
+                raise ConfigFieldError(
+                    "T_base_camera",
+                    "must be a rigid transform (orthonormal rotation, last row 0 0 0 1)",
+                )
+        if self.learn or self.online:
+            self.online_config()  # a bad learner key fails with the rest of the config
+
+    def online_config(self) -> Any:
+        """The learner's :class:`vstrong.runtime.online.OnlineConfig` (on ``device``).
+
+        Raises:
+            ConfigFieldError: a bad ``online`` key, named ``online.KEY``.
+        """
+        import dataclasses
+
+        from vstrong.runtime.online import OnlineConfig  # torch: only when learning
+
+        try:
+            cfg = from_plain(OnlineConfig, self.online)
+        except ConfigFieldError as e:
+            raise e.with_prefix("online") from None
+        return dataclasses.replace(cfg, device=self.device)
+
+    def resolved_learn_out(self) -> Path:
+        """``learn_out``, or ``MODEL-online`` beside the model folder."""
+        if self.learn_out:
+            return Path(self.learn_out)
+        model = Path(self.model)
+        if model.suffix == ".safetensors":
+            model = model.parent
+        return model.with_name(model.name + "-online")
+
+    @property
+    def compressed(self) -> bool:
+        """Whether the image topic carries sensor_msgs/CompressedImage."""
+        return self.image_topic.rstrip("/").endswith("/compressed")
+
+    @property
+    def resolved_camera_info_topic(self) -> str:
+        """``camera_info_topic``, or the ``camera_info`` beside the image topic."""
+        if self.camera_info_topic:
+            return self.camera_info_topic
+        topic = self.image_topic.rstrip("/")
+        if self.compressed:
+            topic = topic[: -len("/compressed")]
+        parent = topic.rsplit("/", 1)[0] if "/" in topic else ""
+        return f"{parent}/camera_info" if parent or topic.startswith("/") else "camera_info"
+
+    def extrinsics(self) -> NDArray[np.float64] | None:
+        """``T_base_camera`` as a (4, 4) float64 array, or None (look it up from tf)."""
+        if self.T_base_camera is None:
+            return None
+        return np.asarray(self.T_base_camera, dtype=np.float64)
+
+
+def _merge(base: dict[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
+    """Deep merge of plain mappings: ``over`` wins; nested mappings merge key by key."""
+    out = dict(base)
+    for k, v in over.items():
+        if isinstance(v, Mapping) and isinstance(out.get(k), Mapping):
+            out[k] = _merge(dict(out[k]), v)
+        else:
+            out[k] = v
+    return out
+
+
+def read_params_file(path: Path) -> dict[str, Any]:
+    """The mapping of a parameters YAML; a missing or malformed file is a ConfigError."""
+    try:
+        doc = yaml.safe_load(Path(path).read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: parameters file not found") from None
+    except (OSError, yaml.YAMLError) as e:
+        raise ConfigError(f"{path}: cannot read parameters YAML: {e}") from None
+    if doc is None:
+        return {}
+    if not isinstance(doc, Mapping):
+        raise ConfigError(f"{path}: parameters YAML must be a mapping, got {type(doc).__name__}")
+    return dict(doc)
+
+
+def build_config(
+    layers: list[tuple[str, Mapping[str, Any]]],
+) -> Ros1Config:
+    """Merge plain layers (lowest precedence first) and read them as a :class:`Ros1Config`.
+
+    Args:
+        layers: ``(source name, mapping)`` pairs, e.g. the params YAML, the private ROS
+            parameters, the explicit flags. A bad value is reported with the source of the
+            layer that last set the top-level key.
+
+    Raises:
+        ConfigFieldError: an unknown key, a wrong type or an impossible value.
+    """
+    merged: dict[str, Any] = {}
+    origin: dict[str, str] = {}
+    for source, layer in layers:
+        merged = _merge(merged, layer)
+        origin.update({k: source for k in layer})
+    try:
+        return from_plain(Ros1Config, merged)
+    except ConfigFieldError as e:
+        top = e.key.split(".")[0].split("[")[0]
+        source = origin.get(top) or (layers[-1][0] if layers else "defaults")
+        raise e.with_source(source) from e.__cause__

@@ -1,0 +1,438 @@
+"""The transport-free runtime: frames and poses in (any order), fused costmaps out.
+
+No ROS import here: a ROS 1 node, ``vstrong replay`` and the benchmark feed the same
+:class:`Runtime` with plain dataclasses (:mod:`vstrong.runtime.types`).
+
+**Newest wins.** At most one frame is pending. A frame that arrives before the pending
+one was processed replaces it (``replaced``), so when inference is slower than the
+camera the runtime processes the newest image and never builds a queue.
+
+**Poses.** Samples are kept in a bounded buffer sorted by stamp (they may arrive in any
+order). A frame is projected only with a pose *interpolated* between the two samples
+around its stamp (linear translation, slerp rotation) that are at most
+``max_pose_gap_s`` apart; it is never extrapolated. A frame newer than the newest pose
+waits (``step`` returns None) until odometry catches up; a frame older than the oldest
+buffered pose, or inside a gap, is skipped and counted. Nothing here raises on bad
+input at run time: every refusal is a counter in :class:`RuntimeStats` and, when a
+:class:`RateLimitedLog` is given, a rate-limited message.
+
+**Depth.** A frame's own depth is used when it has one; otherwise each pixel's ray is
+intersected with the ground plane ``z = ground_z`` of the base frame (**flat-ground
+assumption**: the terrain is a plane through the wheels, level with base_link; slopes,
+bumps and obstacles are placed where their ray meets that plane, i.e. an upright
+obstacle is smeared along the ground behind its foot, and pixels above the horizon get
+no depth).
+
+**Unknown.** A non-finite predicted cost is counted and becomes NaN in the cost image;
+the projector skips NaN pixels, a cell no pixel reached stays NaN, and NaN is -1
+(unknown) in the OccupancyGrid data, never 0 (free).
+"""
+
+from __future__ import annotations
+
+import bisect
+import logging
+import math
+import time
+from collections.abc import Callable
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from vstrong.costmap.config import vehicle_grid
+from vstrong.costmap.export import to_occupancy_grid
+from vstrong.costmap.fusion import RollingCostmap
+from vstrong.costmap.projection import BevProjector
+from vstrong.geometry import pixel_grid, pixel_rays
+from vstrong.geometry.se3 import interpolate_poses
+from vstrong.runtime.types import (
+    CameraInfo,
+    ImageFrame,
+    PoseSample,
+    RuntimeConfig,
+    RuntimeOutput,
+    RuntimeStats,
+)
+
+
+class CostPredictor(Protocol):
+    """What the runtime needs of :class:`vstrong.inference.Predictor`: one (H, W, 3)
+    uint8 RGB image in, an object with an (H, W) float ``cost`` attribute out."""
+
+    def __call__(self, images: NDArray[np.uint8]) -> Any: ...
+
+
+def occupancy_from_cost(cost: ArrayLike) -> NDArray[np.int8]:
+    """nav_msgs/OccupancyGrid ``data`` of a (rows, cols) grid-order costmap.
+
+    Args:
+        cost: (rows, cols) cost in [0, 1], NaN (or any non-finite value) unknown; row 0 is
+            the row at the grid origin (lowest y), as :class:`vstrong.geometry.GridSpec`.
+
+    Returns:
+        (rows * cols,) int8: round(100 * cost) in 0..100, -1 unknown, row-major starting
+        at the origin cell (the message's layout: index = row * width + col).
+    """
+    c = np.asarray(cost, dtype=np.float64)
+    if c.ndim != 2:
+        raise ValueError(f"cost must be (rows, cols), got shape {c.shape}")
+    c = np.where(np.isfinite(c), c, np.nan)
+    return np.ascontiguousarray(to_occupancy_grid(c)).reshape(-1)
+
+
+def flat_ground_depth(
+    camera: CameraInfo, T_base_camera: ArrayLike, ground_z: float = 0.0, max_depth: float = 60.0
+) -> NDArray[np.float32]:
+    """z-depth of every pixel's ray where it meets the plane ``z = ground_z`` of the base
+    frame (the flat-ground assumption of the module doc).
+
+    Args:
+        camera: intrinsics (size, K, distortion).
+        T_base_camera: (4, 4) camera (OpenCV optical frame) pose in the base frame.
+        ground_z: plane height in the base frame, metres.
+        max_depth: depths beyond this are unknown.
+
+    Returns:
+        (H, W) float32 z-depth in metres; NaN where the ray does not go down to the plane
+        (at or above the horizon, or the camera below the plane) or beyond ``max_depth``.
+    """
+    T = np.asarray(T_base_camera, dtype=np.float64)
+    rays = pixel_rays(pixel_grid(camera.width, camera.height), camera.K, camera.distortion)
+    dz = rays @ T[2, :3]  # base-frame z component of each (x, y, 1) camera ray
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = (ground_z - T[2, 3]) / dz  # rays have camera z = 1, so s is the z-depth
+    ok = np.isfinite(s) & (s > 0) & (s <= max_depth)
+    return np.where(ok, s, np.nan).astype(np.float32)
+
+
+class RateLimitedLog:
+    """At most one message per reason per ``period_s`` seconds (others are counted).
+
+    The runtime, the ROS node and ``vstrong replay`` report refusals through one of
+    these so a stream of bad frames does not flood the console.
+
+    Args:
+        period_s: minimum seconds between two messages of the same reason.
+        sink: called with each message that passes; default: ``logging`` at WARNING on
+            the ``vstrong.runtime`` logger.
+        clock: seconds (monotonic); injectable for tests.
+    """
+
+    def __init__(
+        self,
+        period_s: float = 5.0,
+        sink: Callable[[str], None] | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.period_s = float(period_s)
+        self._sink = sink or logging.getLogger("vstrong.runtime").warning
+        self._clock = clock
+        self._last: dict[str, float] = {}
+        self.suppressed: dict[str, int] = {}
+
+    def __call__(self, reason: str, message: str) -> bool:
+        """Emit ``message`` unless ``reason`` was emitted less than ``period_s`` ago;
+        returns whether it was emitted. The number suppressed since the last emitted one
+        is appended."""
+        now = self._clock()
+        last = self._last.get(reason)
+        if last is not None and now - last < self.period_s:
+            self.suppressed[reason] = self.suppressed.get(reason, 0) + 1
+            return False
+        n = self.suppressed.pop(reason, 0)
+        self._last[reason] = now
+        self._sink(f"{message} ({n} more suppressed)" if n else message)
+        return True
+
+
+class PoseBuffer:
+    """Bounded, stamp-sorted pose samples with interpolation (see the module doc).
+
+    Args:
+        capacity: most samples kept; the oldest is dropped first.
+    """
+
+    def __init__(self, capacity: int) -> None:
+        self.capacity = int(capacity)
+        self._stamps: list[float] = []
+        self._poses: list[NDArray[np.float64]] = []
+
+    def __len__(self) -> int:
+        return len(self._stamps)
+
+    @property
+    def oldest(self) -> float | None:
+        return self._stamps[0] if self._stamps else None
+
+    @property
+    def newest(self) -> float | None:
+        return self._stamps[-1] if self._stamps else None
+
+    def add(self, stamp: float, T: NDArray[np.float64]) -> bool:
+        """Insert a sample; False (not kept) for a duplicate stamp or one older than a
+        full buffer's oldest."""
+        i = bisect.bisect_left(self._stamps, stamp)
+        if i < len(self._stamps) and self._stamps[i] == stamp:
+            return False
+        if len(self._stamps) >= self.capacity:
+            if i == 0:
+                return False
+            del self._stamps[0], self._poses[0]
+            i -= 1
+        self._stamps.insert(i, stamp)
+        self._poses.insert(i, T)
+        return True
+
+    def lookup(self, stamp: float, max_gap: float) -> tuple[str, NDArray[np.float64] | None]:
+        """The pose at ``stamp``.
+
+        Returns:
+            ("ok", (4, 4) pose) or (reason, None) with reason ``"future"`` (newer than
+            the newest sample: wait), ``"no_pose"`` (older than the oldest) or ``"gap"``
+            (the bracketing samples are more than ``max_gap`` apart).
+        """
+        if not self._stamps or stamp > self._stamps[-1]:
+            return "future", None
+        if stamp < self._stamps[0]:
+            return "no_pose", None
+        i = bisect.bisect_left(self._stamps, stamp)
+        if self._stamps[i] == stamp:
+            return "ok", self._poses[i].copy()
+        t0, t1 = self._stamps[i - 1], self._stamps[i]
+        if t1 - t0 > max_gap:
+            return "gap", None
+        T = interpolate_poses(
+            np.array([t0, t1]), np.stack([self._poses[i - 1], self._poses[i]]), stamp
+        )
+        return "ok", T
+
+
+_REASON_TEXT = {
+    "no_pose": "older than every buffered pose",
+    "gap": "the poses around it are more than max_pose_gap_s apart",
+    "future": "newer than the newest pose, replaced before odometry caught up",
+    "out_of_order": "not newer than the last processed frame",
+    "rate": "within 1 / max_rate_hz of the last processed frame",
+    "bad_frame": "image / depth shape or dtype does not match its camera info",
+}
+
+
+class Runtime:
+    """Camera frames + odometry in, fused rolling costmaps out (see the module doc).
+
+    Args:
+        predictor: a :class:`vstrong.inference.Predictor` (or anything with its call
+            signature for one image).
+        T_base_camera: (4, 4) camera (OpenCV optical frame) pose in the base frame.
+        config: frames, fusion and refusal settings.
+        log: optional rate-limited log for refusals (skips, camera changes).
+        backend: projector backend (``"auto"``, ``"numba"``, ``"numpy"``).
+    """
+
+    def __init__(
+        self,
+        predictor: CostPredictor,
+        T_base_camera: ArrayLike,
+        config: RuntimeConfig | None = None,
+        log: RateLimitedLog | None = None,
+        backend: str = "auto",
+    ) -> None:
+        T = np.array(T_base_camera, dtype=np.float64)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            raise ValueError(f"T_base_camera must be a finite (4, 4) matrix, got {T.shape}")
+        self.predictor = predictor
+        self.T_base_camera = T
+        self.config = config or RuntimeConfig()
+        self.log = log
+        self.backend = backend
+        self.stats = RuntimeStats()
+        self.poses = PoseBuffer(self.config.pose_buffer)
+        self._pending: ImageFrame | None = None
+        self._last_stamp: float | None = None
+        self._camera: CameraInfo | None = None
+        self._projector: BevProjector | None = None
+        self._flat_depth: NDArray[np.float32] | None = None
+        self._rolling: RollingCostmap | None = None
+        self.last_skip: str | None = None
+        """Reason of the most recent skipped frame (a key of ``SKIP_REASONS``)."""
+
+    # ---- input ---------------------------------------------------------------------------
+
+    def add_pose(self, pose: PoseSample) -> None:
+        """Buffer one odometry sample (any order; non-finite or duplicate stamps dropped)."""
+        self.stats.poses_in += 1
+        T = np.asarray(pose.T_odom_base, dtype=np.float64)
+        stamp = float(pose.stamp)
+        if T.shape != (4, 4) or not (math.isfinite(stamp) and np.all(np.isfinite(T))):
+            self.stats.poses_dropped += 1
+            return
+        if not self.poses.add(stamp, T.copy()):
+            self.stats.poses_dropped += 1
+
+    def add_frame(self, frame: ImageFrame) -> None:
+        """Make ``frame`` the pending frame (newest wins).
+
+        A pending frame it replaces is counted as ``replaced`` (or ``skipped_future`` when
+        it was waiting for a pose); a frame whose stamp is not newer than the pending one
+        (or the last processed one) is dropped as ``skipped_out_of_order``.
+        """
+        self.stats.frames_in += 1
+        stamp = float(frame.stamp)
+        if not math.isfinite(stamp) or (self._last_stamp is not None and stamp <= self._last_stamp):
+            self._skip("out_of_order", stamp)
+            return
+        if self._pending is not None:
+            if stamp <= self._pending.stamp:
+                self._skip("out_of_order", stamp)
+                return
+            newest = self.poses.newest
+            if newest is None or self._pending.stamp > newest:
+                self._skip("future", self._pending.stamp)
+            else:
+                self.stats.replaced += 1
+        self._pending = frame
+
+    @property
+    def pending(self) -> ImageFrame | None:
+        """The frame :meth:`step` would process next, if any."""
+        return self._pending
+
+    def flush(self) -> None:
+        """Drop a pending frame that is still waiting for a pose (end of a recording),
+        counting it as ``skipped_future``."""
+        if self._pending is not None:
+            self._skip("future", self._pending.stamp)
+            self._pending = None
+
+    # ---- processing ------------------------------------------------------------------------
+
+    def step(self) -> RuntimeOutput | None:
+        """Process the pending frame if its pose can be interpolated.
+
+        Returns:
+            the frame's :class:`RuntimeOutput`; None when nothing is pending, the frame
+            waits for a newer pose, or it was skipped (see :attr:`stats`,
+            :attr:`last_skip`).
+        """
+        t_start = time.perf_counter()
+        frame = self._pending
+        if frame is None:
+            return None
+        cfg = self.config
+        stamp = float(frame.stamp)
+        if (
+            cfg.max_rate_hz is not None
+            and self._last_stamp is not None
+            # A nanosecond of slack: 0.3 - 0.1 is 0.19999999999999998 in floats.
+            and stamp - self._last_stamp < 1.0 / cfg.max_rate_hz - 1e-9
+        ):
+            self._pending = None
+            self._skip("rate", stamp)
+            return None
+        if not self._frame_ok(frame):
+            self._pending = None
+            self._skip("bad_frame", stamp)
+            return None
+        reason, T_odom_base = self.poses.lookup(stamp, cfg.max_pose_gap_s)
+        if reason == "future":
+            return None  # keep it: odometry usually lags the camera a little
+        self._pending = None
+        if T_odom_base is None:
+            self._skip(reason, stamp)
+            return None
+        self._use_camera(frame.camera)
+        assert self._projector is not None and self._rolling is not None
+
+        t0 = time.perf_counter()
+        pred = self.predictor(frame.image)
+        cost = np.array(pred.cost, dtype=np.float32)
+        bad = ~np.isfinite(cost)
+        n_bad = int(bad.sum())
+        if n_bad:
+            self.stats.nonfinite_pixels += n_bad
+            cost[bad] = np.nan
+            if self.log is not None:
+                self.log("nonfinite", f"{n_bad} non-finite cost pixels at {stamp:.3f} -> unknown")
+        t1 = time.perf_counter()
+        depth = frame.depth if frame.depth is not None else self._flat_depth
+        T_odom_vehicle = T_odom_base
+        self._rolling.update(cost, depth, T_odom_vehicle)
+        t2 = time.perf_counter()
+        fused, grid = self._rolling.costmap()
+        occupancy = occupancy_from_cost(fused)
+        t3 = time.perf_counter()
+        self._last_stamp = stamp
+        self.stats.processed += 1
+        rows, cols = grid.shape
+        return RuntimeOutput(
+            stamp=stamp,
+            frame_id=cfg.odom_frame,
+            resolution=float(grid.resolution),
+            width=int(cols),
+            height=int(rows),
+            origin_xy=(float(grid.origin[0]), float(grid.origin[1])),
+            cost=fused,
+            occupancy=occupancy,
+            cost_image=cost,
+            camera_frame_id=frame.camera.frame_id,
+            T_odom_base=T_odom_base,
+            latency_s={
+                "predict": t1 - t0,
+                "project": t2 - t1,
+                "fuse": t3 - t2,
+                "total": time.perf_counter() - t_start,
+            },
+        )
+
+    def process(self, frame: ImageFrame) -> RuntimeOutput | None:
+        """``add_frame(frame)`` then :meth:`step` (offline loops with poses first)."""
+        self.add_frame(frame)
+        return self.step()
+
+    # ---- internals -------------------------------------------------------------------------
+
+    def _skip(self, reason: str, stamp: float) -> None:
+        setattr(self.stats, f"skipped_{reason}", getattr(self.stats, f"skipped_{reason}") + 1)
+        self.last_skip = reason
+        if self.log is not None:
+            self.log(reason, f"frame at {stamp:.3f} skipped: {_REASON_TEXT[reason]}")
+
+    def _frame_ok(self, frame: ImageFrame) -> bool:
+        cam = frame.camera
+        img = np.asarray(frame.image)
+        if img.dtype != np.uint8 or img.shape != (cam.height, cam.width, 3):
+            return False
+        return frame.depth is None or np.shape(frame.depth) == (cam.height, cam.width)
+
+    def _use_camera(self, camera: CameraInfo) -> None:
+        """Build (or rebuild, when size / K / distortion changed) the projector; the fused
+        map itself lives in the odom frame and survives a camera change."""
+        if self._camera is not None and self._camera.key() == camera.key():
+            return
+        cfg = self.config
+        if self._camera is not None:
+            self.stats.camera_changes += 1
+            if self.log is not None:
+                self.log(
+                    "camera_change",
+                    f"camera info changed to {camera.width}x{camera.height}, "
+                    "rebuilding the projector",
+                )
+        self._projector = BevProjector(
+            camera.K,
+            self.T_base_camera,
+            vehicle_grid(cfg.costmap),
+            (camera.width, camera.height),
+            camera.distortion,
+            cfg.costmap,
+            backend=self.backend,  # type: ignore[arg-type]
+        )
+        self._flat_depth = flat_ground_depth(
+            camera, self.T_base_camera, cfg.ground_z, cfg.flat_ground_max_depth
+        )
+        if self._rolling is None:
+            self._rolling = RollingCostmap(self._projector, decay=cfg.decay)
+        else:
+            self._rolling.projector = self._projector
+        self._camera = camera

@@ -1,0 +1,58 @@
+"""``vstrong experiment online --quick``: curves, offline references, page and models."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import pytest
+
+from vstrong.experiments.online import (
+    OnlineExperimentConfig,
+    at_or_before,
+    first_reaching,
+    run_online,
+)
+
+
+def test_points_at_or_before_and_first_reaching() -> None:
+    pts = [{"t": 0.0, "auroc": None}, {"t": 15.0, "auroc": 0.9}, {"t": 30.0, "auroc": 0.96}]
+    assert at_or_before(pts, 20)["t"] == 15.0  # type: ignore[index]
+    assert at_or_before(pts, 31) is None  # past the drive
+    assert first_reaching(pts, 0.95) == 30.0 and first_reaching(pts, 0.99) is None
+
+
+@pytest.mark.slow
+def test_quick_online_experiment(tmp_path) -> None:
+    cfg = dataclasses.replace(OnlineExperimentConfig.quick(), targets=("desert",))
+    result = run_online(tmp_path, cfg, progress=False)
+    assert set(result["curves"]) == {"forest-trail-model-on-desert", "from-nothing-on-forest-trail"}
+    adapt = result["curves"]["forest-trail-model-on-desert"]
+    scratch = result["curves"]["from-nothing-on-forest-trail"]
+    # The adapting curve starts at the trained model: its first point is the zero-shot number.
+    assert adapt["points"][0]["auroc"] == pytest.approx(
+        result["offline"]["desert"]["zero-shot"], abs=1e-4
+    )
+    assert scratch["points"][0]["auroc"] is None  # nothing to score before z exists
+    for c in (adapt, scratch):
+        ts = [p["t"] for p in c["points"]]
+        assert ts == sorted(ts) and ts[-1] >= cfg.drive_s - cfg.score_every_s
+        assert all(p["auroc"] is None or 0.0 <= p["auroc"] <= 1.0 for p in c["points"])
+        assert c["stats"]["labelled"] > 0 and c["stats"]["steps"] > 0
+        assert c["processed"] == c["frames"]  # not real time: every frame processed
+    assert scratch["points"][-1]["auroc"] is not None
+    assert not result["realtime"]
+    assert json.loads((tmp_path / "tables.json").read_text())["offline"] == result["offline"]
+    md = (tmp_path / "tables.md").read_text()
+    assert "from-nothing-on-forest-trail" in md and "zero-shot" in md
+    assert "<svg" in (tmp_path / "index.html").read_text()
+    from vstrong.methods import load_checkpoint
+
+    load_checkpoint(tmp_path / "models" / "forest-trail-model-on-desert")
+
+
+def test_the_command_is_registered() -> None:
+    from vstrong.cli.main import COMMANDS, _resolve
+
+    func = _resolve(COMMANDS["experiment online"][0])
+    assert func.__name__ == "online"

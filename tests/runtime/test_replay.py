@@ -1,0 +1,223 @@
+"""``vstrong replay`` over a synthetic log, a ROS 1 bag and ROS 2 bags (sqlite3, MCAP),
+read back with an independent MCAP reader (``mcap`` + ``mcap-ros2-support``)."""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("rosbags", reason="rosbags (the 'ros' extra) is not installed")
+pytest.importorskip("mcap.reader", reason="mcap is not installed")
+pytest.importorskip("mcap_ros2.decoder", reason="mcap-ros2-support is not installed")
+
+import mcap.reader as mcap_reader
+import mcap_ros2.decoder as mcap_ros2
+import torch
+import torch.nn.functional as F  # noqa: N812
+
+from tests.cli.bad_input import assert_one_line_error, run_vstrong
+from tests.runtime import _bags
+from tests.support.sim import make_sim_log
+from vstrong.cli.main import main
+from vstrong.inference import Predictor
+from vstrong.logs import Log
+from vstrong.models import ModelConfig, TraversabilityModel, save_model
+from vstrong.models.encoders import create_encoder
+from vstrong.runtime import Runtime, RuntimeConfig
+from vstrong.runtime.replay import (
+    BagTopics,
+    check_bag_output,
+    merged_events,
+    open_source,
+    run_loop,
+)
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory) -> Path:
+    torch.manual_seed(0)
+    m = TraversabilityModel(
+        ModelConfig(input_width=64, input_height=48), encoder=create_encoder("efficientnet-lite0")
+    )
+    m.update_z(F.normalize(torch.randn(4, 64), dim=1))
+    out = tmp_path_factory.mktemp("model") / "run"
+    save_model(m.eval(), out)
+    return out
+
+
+def read_bag(folder: Path) -> dict[str, list[tuple[int, object]]]:
+    """topic -> [(log_time ns, decoded message)] through the mcap package alone."""
+    files = list(folder.glob("*.mcap"))
+    assert len(files) == 1, files
+    got: dict[str, list[tuple[int, object]]] = defaultdict(list)
+    with files[0].open("rb") as fh:
+        reader = mcap_reader.make_reader(fh, decoder_factories=[mcap_ros2.DecoderFactory()])
+        for schema, channel, message, ros in reader.iter_decoded_messages():
+            assert schema.encoding == "ros2msg"
+            got[channel.topic].append((message.log_time, ros))
+    return got
+
+
+def library_outputs(source: Path, run_dir: Path, topics: BagTopics | None = None) -> list:
+    """What the library computes for the same drive (runtime + loop, no bag)."""
+    src = open_source(source, topics, need_extrinsics=True)
+    outs: list = []
+    rt = Runtime(Predictor.from_checkpoint(run_dir), src.T_base_camera, RuntimeConfig())
+    run_loop(rt, merged_events(src, 0.25), on_output=outs.append)
+    src.close()
+    return outs
+
+
+def check_bag(bag: dict, outs: list, stamps: np.ndarray, image_topic: str, cam_frame: str) -> None:
+    ns = [round(t * 1e9) for t in stamps]
+    grids = bag["/vstrong/costmap"]
+    images = bag["/vstrong/cost_image"]
+    assert len(grids) == len(images) == len(outs) == len(stamps)
+    assert [t for t, _ in grids] == ns and [t for t, _ in images] == ns
+    assert len(bag[image_topic]) == len(stamps)
+    assert len(bag["/tf"]) == len(stamps) and len(bag["/tf_static"]) == 1
+    for (_, g), (_, im), out, t in zip(grids, images, outs, ns, strict=True):
+        assert g.header.frame_id == "odom"
+        assert g.header.stamp.sec * 10**9 + g.header.stamp.nanosec == t
+        data = np.asarray(g.data, dtype=np.int8)
+        assert data.size == g.info.width * g.info.height
+        assert data.min() >= -1 and data.max() <= 100 and (data >= 0).any()
+        # The very grid the library computed, in the message's own layout.
+        np.testing.assert_array_equal(data, out.occupancy)
+        assert (g.info.width, g.info.height) == (out.width, out.height)
+        assert g.info.resolution == pytest.approx(out.resolution)
+        assert (g.info.origin.position.x, g.info.origin.position.y) == pytest.approx(out.origin_xy)
+        assert g.info.origin.orientation.w == 1.0
+        # The robot sits at the centre of the rolling window (REP 105 local costmap).
+        robot = out.T_odom_base[:2, 3]
+        centre = np.array(out.origin_xy) + 0.5 * out.resolution * np.array([out.width, out.height])
+        assert np.abs(robot - centre).max() <= out.resolution
+        assert im.header.frame_id == cam_frame and im.encoding == "32FC1"
+        c = np.frombuffer(bytes(im.data), "<f4").reshape(im.height, im.width)
+        np.testing.assert_array_equal(c, out.cost_image)
+        finite = c[np.isfinite(c)]
+        assert finite.size and finite.min() >= 0 and finite.max() <= 1
+
+
+@pytest.mark.slow
+def test_replay_of_a_vstrong_log(tmp_path, sim_root, run_dir) -> None:
+    log = make_sim_log(sim_root, "forest-trail", frames=5, seed=3, width=64, height=48)
+    out = tmp_path / "out"
+    rc = main(["replay", "--source", str(log), "--run", str(run_dir), "--out", str(out), "--quiet"])
+    assert rc == 0
+    bag = read_bag(out)
+    stamps = Log.open(log).timestamps
+    check_bag(bag, library_outputs(log, run_dir), stamps, "/camera/image_raw", "camera")
+    assert not list(tmp_path.glob(".out.*"))  # no temporary folder or lock left behind
+    # An existing bag is replaced only with --overwrite.
+    args = ["replay", "--source", str(log), "--run", str(run_dir), "--out", str(out), "--quiet"]
+    before = sorted(p.name for p in out.iterdir())
+    assert main(args) == 1
+    assert sorted(p.name for p in out.iterdir()) == before
+    assert main([*args, "--overwrite", "--flat-ground"]) == 0
+    assert len(read_bag(out)["/vstrong/costmap"]) == len(stamps)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", ["ros1", "ros2-sqlite3", "ros2-mcap"])
+def test_replay_of_ros_bags(tmp_path, run_dir, kind) -> None:
+    # The MCAP input also changes its camera size mid-stream.
+    change = 3 if kind == "ros2-mcap" else None
+    src = _bags.write_bag(tmp_path / ("in.bag" if kind == "ros1" else "in"), kind, change)
+    out = tmp_path / "out"
+    topics = ["--image-topic", _bags.IMAGE, "--camera-info-topic", _bags.INFO]
+    rc = main(
+        ["replay", "--source", str(src), "--run", str(run_dir), "--out", str(out), "--quiet",
+         *topics, "--pose-source", f"odom:{_bags.ODOM}"]
+    )  # fmt: skip
+    assert rc == 0
+    bag = read_bag(out)
+    bt = BagTopics(_bags.IMAGE, _bags.INFO, f"odom:{_bags.ODOM}")
+    outs = library_outputs(src, run_dir, bt)
+    check_bag(bag, outs, _bags.IMAGE_T, _bags.IMAGE, _bags.CAMERA_FRAME)
+    sizes = [(m.width, m.height) for _, m in bag["/vstrong/cost_image"]]
+    expect = [_bags.image_size(i, change) for i in range(len(_bags.IMAGE_T))]
+    assert sizes == expect
+    # The extrinsics came from /tf_static and the pose from the odometry, interpolated.
+    _, tf = bag["/tf_static"][0]
+    t = tf.transforms[0].transform.translation
+    assert (t.x, t.y, t.z) == pytest.approx(tuple(_bags.T_BASE_CAMERA[:3, 3]))
+    np.testing.assert_allclose(
+        outs[2].T_odom_base, _bags.odom_pose(float(_bags.IMAGE_T[2])), atol=1e-9
+    )
+
+
+@pytest.mark.slow
+def test_replay_with_a_depth_topic_uses_it_and_drops_frames_without(tmp_path, run_dir) -> None:
+    src = _bags.write_bag(tmp_path / "in", "ros2-mcap", depth_skip=2)
+    out = tmp_path / "out"
+    flags = ["--image-topic", _bags.IMAGE, "--camera-info-topic", _bags.INFO]
+    flags += ["--pose-source", f"odom:{_bags.ODOM}", "--depth-topic", _bags.DEPTH]
+    rc = main(["replay", "--source", str(src), "--run", str(run_dir), "--out", str(out), *flags])
+    assert rc == 0
+    bt = BagTopics(_bags.IMAGE, _bags.INFO, f"odom:{_bags.ODOM}", depth_topic=_bags.DEPTH)
+    outs = library_outputs(src, run_dir, bt)
+    stamps = np.delete(_bags.IMAGE_T, 2)  # image 2 has no depth: dropped, not flat ground
+    check_bag(read_bag(out), outs, stamps, _bags.IMAGE, _bags.CAMERA_FRAME)
+    # 4 m of depth along a camera pitched 30 degrees down from 1.4 m: the points are
+    # 1.4 - 4 sin(30) = -0.6 m, inside the height band, so the map is not the flat one.
+    flat = library_outputs(src, run_dir, BagTopics(_bags.IMAGE, _bags.INFO, f"odom:{_bags.ODOM}"))
+    assert not np.array_equal(outs[-1].occupancy, flat[-1].occupancy)
+
+
+def test_replay_extrinsics_yaml_overrides_the_source(tmp_path, run_dir) -> None:
+    src = _bags.write_bag(tmp_path / "in", "ros2-sqlite3")
+    T = _bags.T_BASE_CAMERA.copy()
+    T[2, 3] = 2.0  # a higher camera sees the ground farther away
+    (tmp_path / "ext.yaml").write_text(f"T_base_camera: {T.tolist()}\n")
+    out = tmp_path / "out"
+    rc = main(
+        ["replay", "--source", str(src), "--run", str(run_dir), "--out", str(out), "--quiet",
+         "--image-topic", _bags.IMAGE, "--camera-info-topic", _bags.INFO,
+         "--pose-source", f"odom:{_bags.ODOM}", "--extrinsics", str(tmp_path / "ext.yaml")]
+    )  # fmt: skip
+    assert rc == 0
+    _, tf = read_bag(out)["/tf_static"][0]
+    assert tf.transforms[0].transform.translation.z == pytest.approx(2.0)
+
+
+def test_check_bag_output_refuses_other_folders(tmp_path) -> None:
+    other = tmp_path / "notes"
+    other.mkdir()
+    (other / "keep.txt").write_text("mine")
+    with pytest.raises(FileExistsError, match="not a ROS 2 bag"):
+        check_bag_output(other, overwrite=True)
+    (tmp_path / "empty").mkdir()
+    check_bag_output(tmp_path / "empty", overwrite=True)
+    with pytest.raises(FileExistsError):
+        check_bag_output(tmp_path / "empty", overwrite=False)
+
+
+@pytest.mark.slow
+def test_replay_bad_input_is_one_line(tmp_path, sim_root, run_dir) -> None:
+    log = make_sim_log(sim_root, "forest-trail", frames=5, seed=3, width=64, height=48)
+    other = tmp_path / "notes"
+    other.mkdir()
+    (other / "keep.txt").write_text("mine")
+    r = run_vstrong(
+        ["replay", "--source", log, "--run", run_dir, "--out", other, "--overwrite", "--quiet"]
+    )
+    assert_one_line_error(r, "notes", "not a ROS 2 bag")
+    assert (other / "keep.txt").read_text() == "mine"
+    bag = _bags.write_bag(tmp_path / "in", "ros2-sqlite3")
+    r = run_vstrong(["replay", "--source", bag, "--run", run_dir, "--out", tmp_path / "o"])
+    assert_one_line_error(r, "--image-topic", "--pose-source")
+    r = run_vstrong(
+        ["replay", "--source", bag, "--run", run_dir, "--out", tmp_path / "o",
+         "--image-topic", "/nope", "--camera-info-topic", _bags.INFO, "--pose-source", "odom:/odom"]
+    )  # fmt: skip
+    assert_one_line_error(r, "/nope", _bags.IMAGE)
+    (tmp_path / "bad.yaml").write_text("T_base_camera: [[1, 0], [0, 1]]\n")
+    r = run_vstrong(
+        ["replay", "--source", log, "--run", run_dir, "--out", tmp_path / "o",
+         "--extrinsics", tmp_path / "bad.yaml"]
+    )  # fmt: skip
+    assert_one_line_error(r, "bad.yaml", "4x4")

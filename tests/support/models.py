@@ -1,0 +1,45 @@
+"""Model test helpers: the small model input size and tiny random SAM / DINOv2 folders
+written with ``save_pretrained``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+
+def save_tiny_sam(folder: Path) -> Path:
+    transformers = pytest.importorskip("transformers")
+    vision = {
+        "hidden_size": 32,
+        "output_channels": 16,
+        "num_hidden_layers": 2,
+        "num_attention_heads": 2,
+        "image_size": 64,
+        "patch_size": 16,
+        "mlp_dim": 64,
+        "window_size": 2,
+        "global_attn_indexes": [1],
+    }
+    torch.manual_seed(0)
+    transformers.SamModel(transformers.SamConfig(vision_config=vision)).save_pretrained(folder)
+    return folder
+
+
+def save_tiny_dinov2(folder: Path) -> Path:
+    transformers = pytest.importorskip("transformers")
+    cfg = transformers.Dinov2Config(
+        hidden_size=32,
+        num_hidden_layers=2,
+        num_attention_heads=2,
+        intermediate_size=64,
+        image_size=28,
+        patch_size=14,
+    )
+    torch.manual_seed(0)
+    transformers.Dinov2Model(cfg).save_pretrained(folder)
+    return folder
+
+
+SMALL = {"input_width": 96, "input_height": 64}

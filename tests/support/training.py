@@ -1,0 +1,28 @@
+"""Small training configs for tests: a 128x96 model input, a 16-d decoder and few point
+samples per frame, so a run on a tiny log takes seconds."""
+
+from __future__ import annotations
+
+from vstrong.labels import LabelConfig, SamplingConfig
+from vstrong.models.decoder import DecoderConfig
+from vstrong.models.model import ModelConfig
+from vstrong.training import (
+    TrainConfig,
+)
+
+
+def small_config(**kw) -> TrainConfig:
+    labels = LabelConfig(
+        sampling=SamplingConfig(
+            traj_positives=32, traj_negatives=64, mask_positives=32, mask_negatives=64
+        )
+    )
+    cfg = TrainConfig(
+        model=ModelConfig(
+            input_width=128, input_height=96, decoder=DecoderConfig(dim=16, hidden=32)
+        ),
+        labels=labels,
+        checkpoint_every=3,
+        **kw,
+    )
+    return cfg
