@@ -1,4 +1,4 @@
-"""Speed of the label stage at 640x480 (issue 4 targets on 2 cores).
+"""Speed of the label stage at 640x480 (targets on 2 cores: labels must keep up with a camera).
 
 - footprint projection + occlusion + fill + sampling: < 5 ms per frame
 - classical mask proposer: < 150 ms per frame

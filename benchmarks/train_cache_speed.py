@@ -1,5 +1,6 @@
 """A training epoch from the feature cache against one that recomputes the frozen encoder
-(issue 5 target: the cached epoch >= 5x faster), measured side by side in one run.
+(target: the cached epoch >= 5x faster, so that ablations and seeds are cheap),
+measured side by side in one run.
 
 Both loops run the trainer's own decoder step (forward, loss on the label samples, backward,
 Adam step); they differ only in where the encoder features come from: the cache files, or

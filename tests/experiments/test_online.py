@@ -11,6 +11,7 @@ from vstrong.experiments.online import (
     OnlineExperimentConfig,
     at_or_before,
     first_reaching,
+    render_markdown,
     run_online,
 )
 
@@ -20,6 +21,42 @@ def test_points_at_or_before_and_first_reaching() -> None:
     assert at_or_before(pts, 20)["t"] == 15.0  # type: ignore[index]
     assert at_or_before(pts, 31) is None  # past the drive
     assert first_reaching(pts, 0.95) == 30.0 and first_reaching(pts, 0.99) is None
+
+
+def test_tables_give_times_to_the_floors_with_0_s_for_a_start_already_there() -> None:
+    stats = dict.fromkeys(("labelled", "steps", "publishes", "refused", "label_dropped"), 1)
+    stats |= {"stop_reason": None, "paused_reason": None}
+
+    def curve(points: list[tuple[float, float | None]]) -> dict:
+        return {
+            "biome": "desert",
+            "points": [{"t": t, "auroc": a} for t, a in points],
+            "stats": stats,
+            "drive_s": 30.0,
+            "wall_s": 30.0,
+            "frames": 301,
+            "processed": 290,
+            "processed_fps": 9.7,
+            "predict_ms": 90.0,
+        }
+
+    result = {
+        "curves": {
+            "already": curve([(0.0, 0.97), (15.0, 0.96), (30.0, 0.98)]),
+            "late": curve([(0.0, None), (15.0, 0.94), (30.0, 0.951)]),
+            "never": curve([(0.0, 0.5), (15.0, 0.6), (30.0, 0.7)]),
+        },
+        "offline": {"desert": {"zero-shot": 0.97}},
+        "realtime": True,
+        "seconds": 1.0,
+    }
+    md = render_markdown(result, OnlineExperimentConfig())
+    cost_rows = [line for line in md.splitlines() if line.count("|") == 15]
+    assert len(cost_rows) == 5  # header, separator, three drives: 14 columns each
+    assert cost_rows[2].endswith("| 0 | 0 |")  # "already": at the start
+    assert cost_rows[3].endswith("| 30 | 15 |")
+    assert cost_rows[4].endswith("| never | never |")
+    assert "| already | 0.970 | 0.960 | 0.980 | 0.970 |" in md  # start, 15 s, 30 s, zero-shot
 
 
 @pytest.mark.slow

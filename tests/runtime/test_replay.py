@@ -6,6 +6,7 @@ from __future__ import annotations
 from collections import defaultdict
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -112,6 +113,9 @@ def test_replay_of_a_vstrong_log(tmp_path, sim_root, run_dir) -> None:
     stamps = Log.open(log).timestamps
     check_bag(bag, library_outputs(log, run_dir), stamps, "/camera/image_raw", "camera")
     assert not list(tmp_path.glob(".out.*"))  # no temporary folder or lock left behind
+    # The picture of the drive: 4 evenly spaced rows of camera | cost | costmap.
+    sheet = cv2.imread(str(out / "preview.png"))
+    assert sheet is not None and sheet.shape[0] == 4 * 240
     # An existing bag is replaced only with --overwrite.
     args = ["replay", "--source", str(log), "--run", str(run_dir), "--out", str(out), "--quiet"]
     before = sorted(p.name for p in out.iterdir())

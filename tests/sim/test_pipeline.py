@@ -193,3 +193,15 @@ def test_640x480_works(tmp_path):
     )
     assert log.meta.camera.size == (640, 480)
     assert log.load_image(0).shape == (480, 640, 3)
+
+
+@pytest.mark.slow
+def test_a_long_trail_drive_whose_smoothed_path_falls_short_takes_a_longer_stretch() -> None:
+    # forest-trail seed 200 at 3 m/s for 181 s: smoothing the first 580 m of its winding
+    # guide gave a 579 m path, which used to fail the world; a longer stretch of the
+    # guide is taken only in such a case.
+    from vstrong.sim.drive import arc_length
+    from vstrong.sim.pipeline import build_simulation
+
+    sim = build_simulation(SimConfig(biome="forest-trail", frames=1811, seed=200, frame_rate=10.0))
+    assert arc_length(sim.world.path)[-1] >= 3.0 * 181

@@ -392,6 +392,11 @@ def _f(v: Any) -> str:
     return "n/a" if v is None else f"{v:.3f}"
 
 
+def _seconds(t: float | None) -> str:
+    """A time in the table; 0 s (the start already there) is a time, not a missing one."""
+    return "never" if t is None else f"{t:g}"
+
+
 def render_markdown(result: dict[str, Any], cfg: OnlineExperimentConfig) -> str:
     """``tables.md``: AUROC at the report times, the offline references, cost."""
     times = [t for t in REPORT_AT_S] + [t for t in _all_times(result) if t not in REPORT_AT_S]
@@ -432,7 +437,7 @@ def render_markdown(result: dict[str, Any], cfg: OnlineExperimentConfig) -> str:
         "",
         "| drive | driven s | wall s | frames | processed | processed frames/s | predict median ms "
         "| labelled | steps | swaps | refused | dropped while behind | s to 0.95 | s to 0.93 |",
-        "|---|" + "---|" * 14,
+        "|---|" + "---|" * 13,
     ]
     for name, c in result["curves"].items():
         s = c["stats"]
@@ -440,7 +445,7 @@ def render_markdown(result: dict[str, Any], cfg: OnlineExperimentConfig) -> str:
             f"| {name} | {c['drive_s']:.0f} | {c['wall_s']:.0f} | {c['frames']} | {c['processed']} "
             f"| {c['processed_fps']:.1f} | {c['predict_ms']:.0f} | {s['labelled']} | {s['steps']} "
             f"| {s['publishes']} | {s['refused']} | {s['label_dropped']} "
-            + "".join(f"| {first_reaching(c['points'], a) or 'n/a'} " for a in (0.95, 0.93))
+            + "".join(f"| {_seconds(first_reaching(c['points'], a))} " for a in (0.95, 0.93))
             + "|"
         )
     stops = [

@@ -38,11 +38,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
 from vstrong.geometry import rotation_to_quat
 from vstrong.runtime.core import RateLimitedLog, Runtime
+from vstrong.runtime.preview import PreviewSheet
 from vstrong.runtime.types import (
     SKIP_REASONS,
     CameraInfo,
@@ -501,6 +503,11 @@ class BagSink:
         }
         self.counts = dict.fromkeys(self.conn, 0)
         self._static_done = False
+        self.path = Path(path)
+        # A picture of the drive (preview.png in the bag folder): the input images of the
+        # last few frames are kept so the output of the processed one can be drawn over it.
+        self.preview = PreviewSheet()
+        self._recent: dict[float, NDArray[np.uint8]] = {}
 
     def _write(self, key: str, t: float, msg: Any, msgtype: str) -> None:
         self.writer.write(self.conn[key], round(t * 1e9), self.ts.serialize_cdr(msg, msgtype))
@@ -535,6 +542,9 @@ class BagSink:
             )
             self._static_done = True
         img = np.ascontiguousarray(frame.image, dtype=np.uint8)
+        self._recent[frame.stamp] = img
+        while len(self._recent) > 4:
+            self._recent.pop(next(iter(self._recent)))
         h, w = img.shape[:2]
         self._write(
             "image",
@@ -612,9 +622,16 @@ class BagSink:
         )
         tf = self._tf(t, self.config.odom_frame, self.config.base_frame, out.T_odom_base)
         self._write("tf", t, T["tf2_msgs/msg/TFMessage"](transforms=[tf]), "tf2_msgs/msg/TFMessage")
+        image = self._recent.get(out.stamp)
+        if image is not None:
+            self.preview.add(image, out)
 
     def close(self) -> None:
+        """Finish the bag and draw ``preview.png`` beside its storage file."""
         self.writer.close()
+        sheet = self.preview.render()
+        if sheet is not None:
+            cv2.imwrite(str(self.path / "preview.png"), np.ascontiguousarray(sheet[..., ::-1]))
 
 
 # ---- the loop ------------------------------------------------------------------------------

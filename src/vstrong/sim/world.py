@@ -645,6 +645,22 @@ def _scatter_objects(
     return placements
 
 
+def _trail_path(
+    rng: np.random.Generator, spec: BiomeSpec, lay: _Layout, length: float
+) -> FloatArray:
+    """(P, 2) a smoothed path wandering about the guide curve's first ``length`` metres
+    (after ``START_BACK``)."""
+    sel = (lay.s_guide >= START_BACK) & (lay.s_guide <= START_BACK + length)
+    centre = lay.dense_guide[sel]
+    tangent = np.gradient(centre, axis=0)
+    tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
+    normal = np.stack([-tangent[:, 1], tangent[:, 0]], 1)
+    off = wander_offsets(rng, len(centre), 0.1, spec.driving.wander)
+    off -= off[0]  # start on the centre line
+    off = np.clip(off, -spec.driving.wander, spec.driving.wander)
+    return smooth_path(centre + off[:, None] * normal, 2.0)
+
+
 def _drive(
     rng: np.random.Generator,
     spec: BiomeSpec,
@@ -658,15 +674,13 @@ def _drive(
     it is clear of them by ``half_body`` plus the spec's clearance."""
     clearance = spec.driving.clearance
     if spec.driving.mode == "trail":
-        sel = (lay.s_guide >= START_BACK) & (lay.s_guide <= START_BACK + path_total)
-        centre = lay.dense_guide[sel]
-        tangent = np.gradient(centre, axis=0)
-        tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
-        normal = np.stack([-tangent[:, 1], tangent[:, 0]], 1)
-        off = wander_offsets(rng, len(centre), 0.1, spec.driving.wander)
-        off -= off[0]  # start on the centre line
-        off = np.clip(off, -spec.driving.wander, spec.driving.wander)
-        path = smooth_path(centre + off[:, None] * normal, 2.0)
+        # Smoothing cuts corners, so on a winding guide the smoothed path can come out a
+        # little shorter than the guide stretch it follows; only then is a longer stretch
+        # taken (worlds that were long enough at first are unchanged).
+        for extra in (0.0, 10.0, 30.0):
+            path = _trail_path(rng, spec, lay, path_total + extra)
+            if arc_length(path)[-1] >= path_total - 1.0:
+                break
     else:
         inflate = half_body + clearance
         args = (lay.dense_guide, lay.s_guide, trail_pts, lay.lo, lay.hi, inflate, path_total)
