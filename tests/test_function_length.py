@@ -4,6 +4,7 @@ real phases, each with a name that says what it does."""
 from __future__ import annotations
 
 import ast
+import functools
 from pathlib import Path
 
 import pytest
@@ -22,8 +23,7 @@ def long_functions(root: Path, max_lines: int) -> list[tuple[str, int]]:
     last line (docstring included: help text is part of what a reader has to take in)."""
     found = []
     for path in sorted(root.rglob("*.py")):
-        tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
-        for node in ast.walk(tree):
+        for node in _nodes(path, path.stat().st_mtime_ns):
             if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
                 assert node.end_lineno is not None
                 lines = node.end_lineno - node.lineno + 1
@@ -31,6 +31,12 @@ def long_functions(root: Path, max_lines: int) -> list[tuple[str, int]]:
                     rel = path.relative_to(root).as_posix()
                     found.append((f"{rel}:{node.lineno}:{node.name}", lines))
     return found
+
+
+@functools.cache
+def _nodes(path: Path, mtime_ns: int) -> list[ast.AST]:
+    # Parsed once per file version: several tests walk the whole package.
+    return list(ast.walk(ast.parse(path.read_text(encoding="utf-8"), filename=str(path))))
 
 
 def _key(where: str) -> str:

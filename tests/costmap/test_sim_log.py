@@ -2,11 +2,13 @@
 with the log's depth, intrinsics, extrinsics and poses land on the log's BEV map."""
 
 import numpy as np
+import pytest
 
 from vstrong.costmap import BevProjector, CostmapConfig
 from vstrong.logs import Log
 
 
+@pytest.mark.slow  # synthesises a log (about 3 s)
 def test_projected_lethal_labels_match_bev_map(tiny_forest_log):
     log = Log.open(tiny_forest_log)
     meta, bev = log.meta, log.bev_map

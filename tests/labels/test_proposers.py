@@ -160,6 +160,7 @@ def test_sam_proposer_from_a_local_folder(tiny_sam, flat_log):
     assert a.mask_pos.shape == (512, 2) and a.mask_reason == ""
 
 
+@pytest.mark.slow  # builds a tiny SAM (about 3 s)
 def test_sam_default_folder_follows_the_weights_dir(tiny_sam, monkeypatch):
     from vstrong.labels import available_proposers
 
