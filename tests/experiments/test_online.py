@@ -93,3 +93,25 @@ def test_the_command_is_registered() -> None:
 
     func = _resolve(COMMANDS["experiment online"][0])
     assert func.__name__ == "online"
+
+
+@pytest.mark.slow
+def test_logs_and_models_are_reused_only_for_the_same_content(tmp_path) -> None:
+    # The folder names carry sizes and seeds but not the training settings: a changed
+    # setting must retrain instead of silently reusing the model of the earlier run.
+    from vstrong.experiments.online import _Experiment
+
+    cfg = dataclasses.replace(OnlineExperimentConfig.quick(), train_frames=8)
+    ex = _Experiment(tmp_path, cfg, progress=False)
+    run = ex.trained("forest-trail")
+    log = tmp_path / "logs" / "forest-trail-train-s0-8f-10hz-128x96"
+    log_mtime = (log / "log.yaml").stat().st_mtime_ns
+    summary = (run / "train_summary.json").stat().st_mtime_ns
+    assert ex.trained("forest-trail") == run  # same content: reused
+    assert (run / "train_summary.json").stat().st_mtime_ns == summary
+    other = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, seed=cfg.train.seed + 1))
+    assert _Experiment(tmp_path, other, progress=False).trained("forest-trail") == run
+    assert (run / "train_summary.json").stat().st_mtime_ns != summary  # retrained
+    assert (log / "log.yaml").stat().st_mtime_ns == log_mtime  # its log was kept
+    record = json.loads((run.parent / f"{run.name}.stage.json").read_text())
+    assert record["complete"] is True and record["inputs"]["train"]["seed"] == cfg.train.seed + 1

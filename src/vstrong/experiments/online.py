@@ -31,11 +31,14 @@ from typing import Any
 
 import numpy as np
 
+from vstrong.evaluation.stages import adapt_stage, log_stage, train_stage
 from vstrong.labels import FootprintConfig, LabelConfig
 from vstrong.models.model import ModelConfig, TraversabilityModel
 from vstrong.runtime.online import OnlineConfig, OnlineLearner
+from vstrong.sim import SimConfig
 from vstrong.training import TrainConfig
 from vstrong.utils.atomic import atomic_write_text
+from vstrong.utils.stages import Stage
 
 REPORT_AT_S = (15, 30, 60, 120, 180)
 """Seconds of driving the note's table reports (the nearest scored snapshot at or before)."""
@@ -123,10 +126,8 @@ class _Experiment:
         if self.progress:
             print(f"[online] {text}", flush=True)
 
-    def log(self, biome: str, kind: str) -> Path:
-        """A synthetic log (kept in OUT/logs, named by everything that makes it)."""
-        from vstrong.sim import SimConfig, synthesize
-
+    def _log_stage(self, biome: str, kind: str) -> tuple[Stage, SimConfig]:
+        """The stage of a synthetic log (OUT/logs, named by what makes it) and its config."""
         cfg = self.cfg
         if kind == "train":
             seed, frames, rate = cfg.seed, cfg.train_frames, 10.0
@@ -140,19 +141,32 @@ class _Experiment:
                 cfg.frame_rate,
             )
         name = f"{biome}-{kind}-s{seed}-{frames}f-{rate:g}hz-{cfg.width}x{cfg.height}"
-        folder = self.out / "logs" / name
-        if not (folder / "log.yaml").is_file():
-            self.say(f"synthesising {name}")
-            sim = SimConfig(
-                biome=biome,
-                frames=frames,
-                seed=seed,
-                width=cfg.width,
-                height=cfg.height,
-                frame_rate=rate,
-            )
-            synthesize(sim, folder, overwrite=True, progress=self.progress)
-        return folder
+        sim = SimConfig(
+            biome=biome,
+            frames=frames,
+            seed=seed,
+            width=cfg.width,
+            height=cfg.height,
+            frame_rate=rate,
+        )
+        return log_stage(self.out / "logs" / name, sim), sim
+
+    def log(self, biome: str, kind: str) -> Path:
+        """A synthetic log, made unless one with the same content key is there."""
+        from vstrong.sim import synthesize
+
+        stage, sim = self._log_stage(biome, kind)
+
+        def build() -> None:
+            self.say(f"synthesising {stage.folder.name}")
+            synthesize(sim, stage.folder, overwrite=True, progress=self.progress)
+
+        stage.ensure(build)
+        return stage.folder
+
+    def _train_stage(self, biome: str) -> Stage:
+        log = self._log_stage(biome, "train")[0]
+        return train_stage(self.out / "runs" / f"vstrong-{biome}", "vstrong", self.cfg.train, [log])
 
     def trained(self, biome: str) -> Path:
         from vstrong.methods import train_method
@@ -160,11 +174,15 @@ class _Experiment:
         reused = self.paper_run(f"vstrong-{biome}")
         if reused is not None:
             return reused
-        run = self.out / "runs" / f"vstrong-{biome}"
-        if not (run / "model.safetensors").is_file():
+        stage = self._train_stage(biome)
+
+        def build() -> None:
+            logs = [self.log(biome, "train")]
             self.say(f"training vstrong on {biome}")
-            train_method("vstrong", self.cfg.train, [self.log(biome, "train")], run, progress=False)
-        return run
+            train_method("vstrong", self.cfg.train, logs, stage.folder, progress=False)
+
+        stage.ensure(build)
+        return stage.folder
 
     def paper_run(self, name: str) -> Path | None:
         """``<paper_out>/runs/<name>`` when a paper run holds that model."""
@@ -180,18 +198,28 @@ class _Experiment:
         reused = self.paper_run(f"vstrong-{cfg.source_biome}-fewshot-{biome}")
         if reused is not None:
             return reused
-        run = self.out / "runs" / f"vstrong-{cfg.source_biome}-fewshot-{biome}"
-        if not (run / "model.safetensors").is_file():
+        stage = adapt_stage(
+            self.out / "runs" / f"vstrong-{cfg.source_biome}-fewshot-{biome}",
+            self._train_stage(cfg.source_biome),
+            self._log_stage(biome, "train")[0],
+            cfg.fewshot_frames,
+            cfg.fewshot_epochs,
+        )
+
+        def build() -> None:
+            source, log = self.trained(cfg.source_biome), self.log(biome, "train")
             self.say(f"few-shot adapting to {biome}")
             adapt(
-                self.trained(cfg.source_biome),
-                self.log(biome, "train"),
-                run,
+                source,
+                log,
+                stage.folder,
                 frames=cfg.fewshot_frames,
                 epochs=cfg.fewshot_epochs,
                 progress=False,
             )
-        return run
+
+        stage.ensure(build)
+        return stage.folder
 
     def drive(self, biome: str, start: TraversabilityModel) -> dict[str, Any]:
         """Replay the drive log with the learner; the served model at every score time."""
