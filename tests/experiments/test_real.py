@@ -70,3 +70,20 @@ def test_incomplete_frame_folder_is_one_clear_error(tmp_path):
     (tmp_path / "frame000007-1581624663_149.jpg").write_bytes(b"")
     with pytest.raises(RealDataError, match="label-id image is missing"):
         find_frame_files(tmp_path)
+
+
+def test_the_frame_log_is_keyed_by_the_bytes_of_its_inputs(tmp_path):
+    # A rerun after editing a pose file (or any input) must rebuild the one-frame log
+    # and retrain, not reuse what an earlier run left in --out.
+    from vstrong.experiments.real import FrameFiles, frame_log_stage
+
+    names = ("image", "label", "scan", "poses", "camera_info", "transforms")
+    paths = {n: tmp_path / f"{n}.bin" for n in names}
+    for n, p in paths.items():
+        p.write_bytes(n.encode())
+    files = FrameFiles(name="f", index=0, **paths)
+    key = frame_log_stage(files, tmp_path / "out", (640, 400)).key
+    assert frame_log_stage(files, tmp_path / "out", (640, 400)).key == key
+    assert frame_log_stage(files, tmp_path / "out", (320, 200)).key != key
+    paths["poses"].write_bytes(b"other poses")
+    assert frame_log_stage(files, tmp_path / "out", (640, 400)).key != key

@@ -84,7 +84,9 @@ def real(
     that frame for each mask weight, of any --config.checkpoints (models trained
     elsewhere, e.g. demo-out/run) and of the row-index reference. Writes tables.md,
     results.json and per frame scores.png (image, ground truth, each model's score) to
-    OUT. About 4 minutes per frame on 2 cores; reruns reuse the trained models.
+    OUT. About 4 minutes per frame on 2 cores; reruns reuse a frame's log and trained
+    models while what makes them (the frame's files, the import size, the training
+    settings) is the same.
 
     Args:
         data: folder holding the frame folders.

@@ -36,6 +36,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from vstrong.evaluation.stages import train_stage
 from vstrong.labels import ensure_labels, label_quality
 from vstrong.logs import Log
 from vstrong.logs.errors import LogError
@@ -43,7 +44,9 @@ from vstrong.logs.imageio import read_label, read_rgb
 from vstrong.training import TrainConfig
 from vstrong.utils.atomic import atomic_write_bytes, atomic_write_text
 from vstrong.utils.errors import UserError
+from vstrong.utils.hashing import file_digest
 from vstrong.utils.plain import to_plain
+from vstrong.utils.stages import Stage
 
 POSE_FILES = ("poses_future_path.txt", "poses.txt")
 
@@ -126,13 +129,31 @@ def find_frame_files(folder: Path) -> FrameFiles:
     )
 
 
+def frame_log_stage(files: FrameFiles, work: Path, resize: tuple[int, int]) -> Stage:
+    """The one-frame log of ``files`` as a stage keyed by the bytes of every input file
+    and the import size (an edited pose file or label is a different log)."""
+    inputs = {
+        "stage": "real-frame-log",
+        "files": {
+            k: file_digest(getattr(files, k))
+            for k in ("image", "label", "scan", "poses", "camera_info", "transforms")
+        },
+        "index": files.index,
+        "resize": list(resize),
+    }
+    return Stage(work / "log", inputs, outputs=("log.yaml",))
+
+
 def import_frame(files: FrameFiles, work: Path, resize: tuple[int, int]) -> Log:
-    """A one-frame vstrong log of ``files`` (built once, reused when present)."""
+    """A one-frame vstrong log of ``files`` (built once, reused while its inputs match)."""
+    stage = frame_log_stage(files, work, resize)
+    stage.ensure(lambda: _import_frame(files, work, stage.folder, resize))
+    return Log.open(stage.folder)
+
+
+def _import_frame(files: FrameFiles, work: Path, log_dir: Path, resize: tuple[int, int]) -> None:
     from vstrong.logs.rellis3d import Rellis3DConfig, import_rellis3d
 
-    log_dir = work / "log"
-    if (log_dir / "log.yaml").is_file():
-        return Log.open(log_dir)
     root = work / "rellis"
     seq = root / "00000"
     if root.exists():
@@ -151,7 +172,6 @@ def import_frame(files: FrameFiles, work: Path, resize: tuple[int, int]) -> Log:
         warnings.simplefilter("ignore")  # scans without an image are expected here
         import_rellis3d(Rellis3DConfig(root=root, resize=resize), log_dir, progress=False)
     shutil.rmtree(root)
-    return Log.open(log_dir)
 
 
 def row_reference(shape: tuple[int, int]) -> NDArray[np.float64]:
@@ -199,6 +219,7 @@ def evaluate_frame(
     from vstrong.training import train
 
     log = import_frame(files, out, cfg.resize)
+    log_key = frame_log_stage(files, out, cfg.resize)
     image = read_rgb(files.image)
     label_ids = read_label(files.label)
     trav = log.meta.ontology.traversability(label_ids)
@@ -216,10 +237,10 @@ def evaluate_frame(
     scores: dict[str, NDArray[np.float32]] = {}
     models: dict[str, dict[str, float]] = {}
     for w in cfg.mask_weights:
-        run = out / f"run-w{w:g}"
         tc = _train_config(cfg, w)
-        if not (run / "model.safetensors").is_file():
-            train(tc, [log], run, progress=progress)
+        stage = train_stage(out / f"run-w{w:g}", "vstrong", tc, [log_key])
+        stage.ensure(lambda tc=tc, run=stage.folder: train(tc, [log], run, progress=progress))
+        run = stage.folder
         key = f"self-supervised w={w:g}"
         scores[key] = _model_scores(run, image)
         models[key] = score_metrics(scores[key], trav)
