@@ -115,3 +115,16 @@ def test_logs_and_models_are_reused_only_for_the_same_content(tmp_path) -> None:
     assert (log / "log.yaml").stat().st_mtime_ns == log_mtime  # its log was kept
     record = json.loads((run.parent / f"{run.name}.stage.json").read_text())
     assert record["complete"] is True and record["inputs"]["train"]["seed"] == cfg.train.seed + 1
+
+
+@pytest.mark.parametrize(
+    ("flag", "value"),
+    [("--config.drive-s", "-1"), ("--config.score-every-s", "0"), ("--config.train-frames", "0")],
+)
+def test_impossible_sizes_are_one_line_before_any_work(tmp_path, flag, value) -> None:
+    from tests.cli.bad_input import assert_one_line_error, run_vstrong
+
+    out = tmp_path / "out"
+    r = run_vstrong(["experiment", "online", "--out", out, flag, value])
+    assert_one_line_error(r, flag)
+    assert not out.exists()  # refused before anything was made

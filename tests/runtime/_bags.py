@@ -5,8 +5,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
+from tests.support.rosbag import typestore
 from vstrong.geometry import make_se3, rotation_about_z, rotation_to_quat
 
 IMAGE = "/cam/image_raw"
@@ -46,13 +46,7 @@ def write_bag(
     cam_optical. With ``depth_skip``: 32FC1 depth (DEPTH_M metres, 10 ms after each image)
     on DEPTH for every image but that one."""
     ros1 = kind == "ros1"
-    ts = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
-    if "tf2_msgs/msg/TFMessage" not in ts.types:
-        ts.register(
-            get_types_from_msg(
-                "geometry_msgs/TransformStamped[] transforms", "tf2_msgs/msg/TFMessage"
-            )
-        )
+    ts = typestore(ros1)
     T = ts.types
     ser = ts.serialize_ros1 if ros1 else ts.serialize_cdr
 

@@ -225,3 +225,10 @@ def test_replay_bad_input_is_one_line(tmp_path, sim_root, run_dir) -> None:
          "--extrinsics", tmp_path / "bad.yaml"]
     )  # fmt: skip
     assert_one_line_error(r, "bad.yaml", "4x4")
+    # A YAML syntax error (the parser's message spans several lines) is still one line.
+    (tmp_path / "broken.yaml").write_text("T_base_camera: [\n")
+    r = run_vstrong(
+        ["replay", "--source", log, "--run", run_dir, "--out", tmp_path / "o",
+         "--extrinsics", tmp_path / "broken.yaml"]
+    )  # fmt: skip
+    assert_one_line_error(r, "broken.yaml", "cannot read extrinsics YAML")

@@ -128,7 +128,9 @@ def run(name: str, args: Sequence[str]) -> int:
             func, args = select(list(args))
         result = tyro.cli(func, args=list(args), prog=f"vstrong {name}")
     except (UserError, FileExistsError, FileNotFoundError) as e:
-        print(f"vstrong {name}: error: {e}", file=sys.stderr)
+        # One line whatever the message holds (a YAML parser's error spans several, with
+        # a caret picture), so a log keeps one line per mistake.
+        print(f"vstrong {name}: error: {' '.join(str(e).split())}", file=sys.stderr)
         return 1
     except BrokenPipeError:
         # Output piped into `head` and the like: stop quietly, as Unix tools do.

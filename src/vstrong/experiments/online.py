@@ -86,6 +86,25 @@ class OnlineExperimentConfig:
     model and the offline references instead of training them again here (saves about
     5 minutes); they are scored on this experiment's held-out worlds all the same."""
 
+    def check(self) -> None:
+        """Refuse impossible sizes before any work, naming the flag (a negative drive
+        would otherwise fail minutes in, as a simulator frame count)."""
+        from vstrong.utils.errors import ConfigError
+
+        for name in ("train_frames", "test_frames", "fewshot_frames", "fewshot_epochs"):
+            if getattr(self, name) < 1:
+                flag = "--config." + name.replace("_", "-")
+                raise ConfigError(f"{flag} must be at least 1, got {getattr(self, name)}")
+        for name in ("width", "height"):
+            if getattr(self, name) < 16:
+                flag = "--config." + name
+                raise ConfigError(f"{flag} must be at least 16 pixels, got {getattr(self, name)}")
+        for name in ("drive_s", "scratch_drive_s", "frame_rate", "score_every_s"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                flag = "--config." + name.replace("_", "-")
+                raise ConfigError(f"{flag} must be a positive number, got {v}")
+
     @staticmethod
     def quick(base: OnlineExperimentConfig | None = None) -> OnlineExperimentConfig:
         """Well under a minute: tiny images and logs, short drives, processed in sync."""
@@ -347,6 +366,7 @@ def run_online(
     from vstrong.models.checkpoint import load_model
 
     cfg = config or OnlineExperimentConfig()
+    cfg.check()
     out = Path(out)
     ex = _Experiment(out, cfg, progress)
     t_start = time.perf_counter()

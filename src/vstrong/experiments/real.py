@@ -144,11 +144,12 @@ def frame_log_stage(files: FrameFiles, work: Path, resize: tuple[int, int]) -> S
     return Stage(work / "log", inputs, outputs=("log.yaml",))
 
 
-def import_frame(files: FrameFiles, work: Path, resize: tuple[int, int]) -> Log:
-    """A one-frame vstrong log of ``files`` (built once, reused while its inputs match)."""
+def import_frame(files: FrameFiles, work: Path, resize: tuple[int, int]) -> tuple[Log, Stage]:
+    """A one-frame vstrong log of ``files`` (built once, reused while its inputs match)
+    and its stage (whose key the runs trained on it are keyed by)."""
     stage = frame_log_stage(files, work, resize)
     stage.ensure(lambda: _import_frame(files, work, stage.folder, resize))
-    return Log.open(stage.folder)
+    return Log.open(stage.folder), stage
 
 
 def _import_frame(files: FrameFiles, work: Path, log_dir: Path, resize: tuple[int, int]) -> None:
@@ -218,8 +219,7 @@ def evaluate_frame(
     """Every measurement of one real frame; models and the log are cached under ``out``."""
     from vstrong.training import train
 
-    log = import_frame(files, out, cfg.resize)
-    log_key = frame_log_stage(files, out, cfg.resize)
+    log, log_stage = import_frame(files, out, cfg.resize)
     image = read_rgb(files.image)
     label_ids = read_label(files.label)
     trav = log.meta.ontology.traversability(label_ids)
@@ -238,7 +238,7 @@ def evaluate_frame(
     models: dict[str, dict[str, float]] = {}
     for w in cfg.mask_weights:
         tc = _train_config(cfg, w)
-        stage = train_stage(out / f"run-w{w:g}", "vstrong", tc, [log_key])
+        stage = train_stage(out / f"run-w{w:g}", "vstrong", tc, [log_stage])
         stage.ensure(lambda tc=tc, run=stage.folder: train(tc, [log], run, progress=progress))
         run = stage.folder
         key = f"self-supervised w={w:g}"

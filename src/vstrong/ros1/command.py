@@ -11,70 +11,42 @@ import tyro
 OnFlag = Annotated[bool, tyro.conf.FlagCreatePairsOff]
 
 
-def flag_layer(
-    model: Path | None = None,
-    image_topic: str | None = None,
-    camera_info_topic: str | None = None,
-    pose_source: Literal["odom", "tf"] | None = None,
-    odom_topic: str | None = None,
-    odom_frame: str | None = None,
-    base_frame: str | None = None,
-    extent: float | None = None,
-    resolution: float | None = None,
-    max_rate_hz: float | None = None,
-    device: str | None = None,
-    learn: bool = False,
-    learn_from_nothing: bool = False,
-    learn_out: Path | None = None,
-    checkpoint_every_s: float | None = None,
-    lr: float | None = None,
-    steps_per_frame: int | None = None,
-    learn_sync: bool = False,
-) -> dict[str, Any]:
-    """The explicitly given flags as a plain configuration layer (None / False = not
-    given)."""
+# Where each flag lands in the node's configuration: (section path, key). Flags not
+# listed here are top-level keys of the same name.
+_FLAG_PLACES: dict[str, tuple[tuple[str, ...], str]] = {
+    "lr": (("online",), "lr"),
+    "steps_per_frame": (("online",), "steps_per_frame"),
+    "learn_sync": (("online",), "mode"),
+    "odom_frame": (("runtime",), "odom_frame"),
+    "base_frame": (("runtime",), "base_frame"),
+    "max_rate_hz": (("runtime",), "max_rate_hz"),
+    "resolution": (("runtime", "costmap"), "resolution"),
+}
+
+
+def flag_layer(**flags: Any) -> dict[str, Any]:
+    """The explicitly given flags (the keyword arguments of :func:`ros1` but ``params``
+    and ``name``) as a plain configuration layer; None and False mean "not given"."""
     layer: dict[str, Any] = {}
-    runtime: dict[str, Any] = {}
-    costmap: dict[str, Any] = {}
-    for key, value in (
-        ("model", None if model is None else str(model)),
-        ("image_topic", image_topic),
-        ("camera_info_topic", camera_info_topic),
-        ("pose_source", pose_source),
-        ("odom_topic", odom_topic),
-        ("device", device),
-        ("learn", True if learn else None),
-        ("learn_from_nothing", True if learn_from_nothing else None),
-        ("learn_out", None if learn_out is None else str(learn_out)),
-        ("checkpoint_every_s", checkpoint_every_s),
-    ):
-        if value is not None:
-            layer[key] = value
-    online: dict[str, Any] = {}
-    for key, value in (
-        ("lr", lr),
-        ("steps_per_frame", steps_per_frame),
-        ("mode", "sync" if learn_sync else None),
-    ):
-        if value is not None:
-            online[key] = value
-    if online:
-        layer["online"] = online
-    for key, value in (
-        ("odom_frame", odom_frame),
-        ("base_frame", base_frame),
-        ("max_rate_hz", max_rate_hz),
-    ):
-        if value is not None:
-            runtime[key] = value
-    if extent is not None:
-        costmap["extent_x"] = costmap["extent_y"] = extent
-    if resolution is not None:
-        costmap["resolution"] = resolution
-    if costmap:
-        runtime["costmap"] = costmap
-    if runtime:
-        layer["runtime"] = runtime
+
+    def put(path: tuple[str, ...], key: str, value: Any) -> None:
+        section = layer
+        for name in path:
+            section = section.setdefault(name, {})
+        section[key] = value
+
+    for flag, value in flags.items():
+        if value is None or value is False:
+            continue
+        if isinstance(value, Path):
+            value = str(value)
+        if flag == "learn_sync":
+            value = "sync"
+        if flag == "extent":  # the costmap is square
+            put(("runtime", "costmap"), "extent_x", value)
+            put(("runtime", "costmap"), "extent_y", value)
+        else:
+            put(*_FLAG_PLACES.get(flag, ((), flag)), value)
     return layer
 
 
