@@ -1,7 +1,7 @@
-"""Image-to-cost speed: 640x480 uint8 RGB in, 640x480 float32 cost out, default encoder.
+"""Image-to-cost speed: 640x480 uint8 RGB in, 640x480 float32 cost out.
 
     .venv/bin/python benchmarks/inference_speed.py [--threads 2] [--frames 20] [--compile]
-        [--extra-threads 1]
+        [--extra-threads 1] [--encoders efficientnet-lite1,efficientnet-lite0]
         [--sizes 320x240,256x192,640x480] [--scales 0,2]
 
 Every variant runs through ``vstrong.inference.Predictor`` (resize, normalise, encoder,
@@ -10,7 +10,8 @@ the figures are comparable; frames/s is 1 / median frame time. ``--scales`` comp
 decoders over every encoder scale (0, the default: strides 8, 16, 32) and over the two
 finest (2: the encoder then skips its stride-32 stage). A stage breakdown of the
 default configuration follows. The decoder is random-initialised: its speed does not
-depend on the weights.
+depend on the weights. ``--encoders`` compares encoders (the first is the one the other
+variants use; the others run at the first size and scale, default layout only).
 
 On a shared machine where other processes compete for the 2 cores, OpenMP threads that
 spin-wait slow each other down badly: compare ``--extra-threads 1`` and run with
@@ -33,7 +34,7 @@ from skimage import data
 
 from vstrong.inference import Predictor
 from vstrong.models import ModelConfig, TraversabilityModel
-from vstrong.models.encoders import create_encoder
+from vstrong.models.encoders import DEFAULT_ENCODER, create_encoder
 
 
 def camera_image(width: int = 640, height: int = 480) -> np.ndarray:
@@ -66,6 +67,11 @@ def main() -> None:
         default="0,2",
         help="decoder scales to compare (0: every encoder scale, the default)",
     )
+    ap.add_argument(
+        "--encoders",
+        default=f"{DEFAULT_ENCODER},efficientnet-lite0",
+        help="encoders to compare (the first is used for every other variant)",
+    )
     ap.add_argument("--compile", action="store_true", help="also measure torch.compile")
     ap.add_argument(
         "--extra-threads",
@@ -77,31 +83,39 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     img = camera_image()
-    encoder = create_encoder("efficientnet-lite0")
+    names = [n for n in args.encoders.split(",") if n]
+    encoders = {n: create_encoder(n) for n in dict.fromkeys(names)}
+    encoder = encoders[names[0]]
     sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes.split(",")]
     print(
-        f"image 640x480 uint8 -> cost 640x480 float32, efficientnet-lite0, "
+        f"image 640x480 uint8 -> cost 640x480 float32, {names[0]}, "
         f"torch {torch.__version__}, threads={torch.get_num_threads()}"
     )
     scales = [int(v) for v in args.scales.split(",")]
     print(
-        f"{'model input':>12} {'scales':>6} {'layout':>14} {'dtype':>6} {'compile':>8} "
-        f"{'threads':>7} {'ms/frame':>9} {'fps':>6}"
+        f"{'encoder':>18} {'model input':>12} {'scales':>6} {'layout':>14} {'dtype':>6} "
+        f"{'compile':>8} {'threads':>7} {'ms/frame':>9} {'fps':>6}"
     )
     variants = []  # (label, predictor)
     default = None
-    for (W, H), sc in [(size, sc) for size in sizes for sc in scales]:
-        cfg = ModelConfig(input_width=W, input_height=H)
+    # The first encoder at every size / scale / layout; the others at the first size and
+    # scale in the default layout (fp32 and bf16).
+    grid = [(names[0], size, sc) for size in sizes for sc in scales]
+    grid += [(n, sizes[0], scales[0]) for n in list(encoders)[1:]]
+    for name, (W, H), sc in grid:
+        encoder = encoders[name]
+        cfg = ModelConfig(encoder=name, input_width=W, input_height=H)
         cfg = dataclasses.replace(cfg, decoder=dataclasses.replace(cfg.decoder, scales=sc))
         model = TraversabilityModel(cfg, encoder=encoder)
         model.update_z(F.normalize(torch.randn(8, model.dim), dim=1))
         nt = args.threads
         combos = [(cl, ac, False, nt) for cl in (False, True) for ac in (False, True)]
-        if sc != scales[0]:  # the other decoders: the default layout only
+        if sc != scales[0] or name != names[0]:  # the default layout only
             combos = [(True, False, False, nt), (True, True, False, nt)]
-        if args.compile and sizes[0] == (W, H) and sc == scales[0]:
+        first = sizes[0] == (W, H) and sc == scales[0] and name == names[0]
+        if args.compile and first:
             combos += [(True, False, True, nt), (True, True, True, nt)]
-        if args.extra_threads and sizes[0] == (W, H) and sc == scales[0]:
+        if args.extra_threads and first:
             combos += [
                 (True, False, False, args.extra_threads),
                 (True, True, False, args.extra_threads),
@@ -111,7 +125,8 @@ def main() -> None:
             m = copy.deepcopy(model)
             pred = Predictor(m, channels_last=cl, autocast=ac, compile=comp)
             label = (
-                f"{f'{W}x{H}':>12} {sc:>6} {'channels_last' if cl else 'contiguous':>14} "
+                f"{name:>18} {f'{W}x{H}':>12} {sc:>6} "
+                f"{'channels_last' if cl else 'contiguous':>14} "
                 f"{'bf16' if ac else 'fp32':>6} {comp!s:>8} {threads:>7}"
             )
             torch.set_num_threads(threads)
@@ -120,6 +135,7 @@ def main() -> None:
             variants.append((label, pred, threads))
             if (
                 (W, H) == (320, 240)
+                and name == names[0]
                 and sc == scales[0]
                 and cl
                 and not ac
@@ -144,7 +160,7 @@ def main() -> None:
     if default is None:
         return
     model, pred = default
-    print("\nstage breakdown, 320x240 channels_last fp32 (median ms):")
+    print(f"\nstage breakdown, {names[0]}, 320x240 channels_last fp32 (median ms):")
     with torch.no_grad():
         x = pred.preprocess([img])
         feats = model.encode(x, levels=model.decoder.used)

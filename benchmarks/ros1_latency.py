@@ -251,7 +251,7 @@ def main() -> None:
     print(
         f"image {rl.W}x{rl.H} rgb8 through roscore -> {ctx.config.costmap.extent_x:.0f} m "
         f"costmap at {ctx.config.costmap.resolution} m, model input "
-        f"{ctx.predictor.input_size[0]}x{ctx.predictor.input_size[1]} efficientnet-lite0, "
+        f"{ctx.predictor.input_size[0]}x{ctx.predictor.input_size[1]} {rl.DEFAULT_ENCODER}, "
         f"node threads={torch.get_num_threads()}"
     )
     with ros1_session(ctx) as session:

@@ -42,7 +42,7 @@ from skimage import data
 from vstrong.geometry import make_se3, rotation_about_z
 from vstrong.inference import Predictor
 from vstrong.models import ModelConfig, TraversabilityModel
-from vstrong.models.encoders import create_encoder
+from vstrong.models.encoders import DEFAULT_ENCODER, create_encoder
 from vstrong.runtime import CameraInfo, ImageFrame, PoseSample, Runtime, RuntimeConfig
 from vstrong.runtime.replay import BagSink, run_loop
 
@@ -76,7 +76,7 @@ def make_context(frames: int, seed: int = 0) -> Context:
     """The default model (random weights) and a 640x480 forward camera 1.4 m up, pitched
     down 15 degrees, driving at 2 m/s while turning (flat-ground depth)."""
     torch.manual_seed(seed)
-    model = TraversabilityModel(ModelConfig(), encoder=create_encoder("efficientnet-lite0"))
+    model = TraversabilityModel(ModelConfig(), encoder=create_encoder(DEFAULT_ENCODER))
     model.update_z(F.normalize(torch.randn(8, model.dim), dim=1))
     predictor = Predictor(model)
     K = np.array([[500.0, 0.0, 319.5], [0.0, 500.0, 239.5], [0.0, 0.0, 1.0]])
@@ -218,7 +218,7 @@ def main() -> None:
     print(
         f"image {W}x{H} uint8 -> {ctx.config.costmap.extent_x:.0f} m rolling costmap at "
         f"{ctx.config.costmap.resolution} m, model input {ctx.predictor.input_size[0]}x"
-        f"{ctx.predictor.input_size[1]} efficientnet-lite0, flat-ground depth, "
+        f"{ctx.predictor.input_size[1]} {DEFAULT_ENCODER}, flat-ground depth, "
         f"torch {torch.__version__}, threads={torch.get_num_threads()}"
     )
     from ros1_latency import ros1_session  # the ROS 1 node's row where ROS 1 is installed

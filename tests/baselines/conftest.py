@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import pytest
 
-from vstrong.models.encoders import Encoder, create_encoder
+from vstrong.models.encoders import DEFAULT_ENCODER, Encoder, create_encoder
 
 
 @pytest.fixture(scope="session")
 def effnet() -> Encoder:
-    return create_encoder("efficientnet-lite0")
+    return create_encoder(DEFAULT_ENCODER)

@@ -26,7 +26,7 @@ needs_rellis = pytest.mark.skipif(
 @needs_rellis
 @pytest.mark.slow
 def test_real_frame_label_floors_with_the_defaults(tmp_path):
-    result = run_real(DATA, tmp_path, RealConfig(mask_weights=(0.05,)), progress=False)
+    result = run_real(DATA, tmp_path, RealConfig(mask_weights=(0.0, 0.05)), progress=False)
     (frame,) = result["results"]
     q = frame["label_quality"]
     assert q["trajectory_mask"]["precision"] >= 0.95
@@ -34,11 +34,18 @@ def test_real_frame_label_floors_with_the_defaults(tmp_path):
     # bushes and the person (colour alone: precision 0.38).
     assert q["proposer_mask"]["precision"] >= 0.9
     assert q["mask_over_traj_area"] >= 2.0
-    # Well above the paper's negatives (0.659) with the default share; the 0.93 target
-    # is open (docs/real-images.md).
-    assert frame["models"]["self-supervised w=0.05"]["auroc"] >= 0.85
+    models = frame["models"]
+    with_mask, without = models["self-supervised w=0.05"], models["self-supervised w=0"]
+    assert sorted(with_mask["seeds"]) == ["0", "1", "2"]
+    assert with_mask["auroc_min"] <= with_mask["auroc"] <= with_mask["auroc_max"]
+    # Mean over three seeds. Well above the paper's negatives (0.66) and "w/o mask"
+    # (about 0.68: the trajectory alone says the grass beside the muddy ruts is not the
+    # ground driven on); the 0.93 target is open (docs/real-images.md).
+    assert with_mask["auroc"] >= 0.85
+    assert with_mask["auroc"] > without["auroc"] + 0.1
     assert frame["reference_rows"]["auroc"] == pytest.approx(0.9326, abs=1e-3)
-    assert (tmp_path / "tables.md").is_file()
+    tables = (tmp_path / "tables.md").read_text()
+    assert "self-supervised w=0.05 | " + str(with_mask["auroc"]) + " (" in tables
     assert (tmp_path / "rellis3d-example" / "scores.png").is_file()
     assert json.loads((tmp_path / "results.json").read_text())["results"][0]["frame"]
 
@@ -47,19 +54,58 @@ def test_real_frame_label_floors_with_the_defaults(tmp_path):
 @pytest.mark.slow
 def test_real_frame_auroc_with_all_negatives_outside_the_mask(tmp_path):
     # Every trajectory negative kept off the accepted mask: on the real frame the model then
-    # learns "ground like the footprint", passes the row-index reference and "with mask"
-    # beats "w/o mask" (not the default share: all of them cost the synthetic desert and
-    # the planner, docs/real-images.md).
-    cfg = RealConfig(mask_weights=(0.0, 0.05))
+    # learns "ground like the footprint" and passes the row-index reference (not the
+    # default share: all of them cost the synthetic desert and the planner,
+    # docs/real-images.md).
+    cfg = RealConfig(mask_weights=(0.05,))
     labels = cfg.train.labels
     cfg.train.labels = dataclasses.replace(
         labels, sampling=dataclasses.replace(labels.sampling, traj_negatives_outside_mask=1.0)
     )
     result = run_real(DATA, tmp_path, cfg, progress=False)
-    models = result["results"][0]["models"]
-    with_mask = models["self-supervised w=0.05"]["auroc"]
-    assert with_mask >= 0.93
-    assert with_mask > models["self-supervised w=0"]["auroc"]
+    assert result["results"][0]["models"]["self-supervised w=0.05"]["auroc"] >= 0.93
+
+
+def test_seed_summary_and_checkpoint_labels():
+    from vstrong.experiments.real import checkpoint_label, seed_summary, tables_markdown
+
+    s = seed_summary({"0": {"auroc": 0.8, "ap": 0.7}, "1": {"auroc": 0.9, "ap": 0.9}})
+    assert s["auroc"] == pytest.approx(0.85) and (s["auroc_min"], s["auroc_max"]) == (0.8, 0.9)
+    assert s["ap"] == pytest.approx(0.8) and s["seeds"]["1"]["auroc"] == 0.9
+    runs = (Path("a/demo-out/run"), Path("b/other/run"), Path("c/solo"))
+    assert [checkpoint_label(r, runs) for r in runs] == [
+        "checkpoint demo-out/run",
+        "checkpoint other/run",
+        "checkpoint solo",
+    ]
+    q = {
+        "trajectory_mask": {"precision": 1.0, "coverage": 0.2},
+        "proposer_mask": None,
+        "mask_over_traj_area": 0.0,
+    }
+    md = tables_markdown(
+        [
+            {
+                "frame": "f",
+                "label_quality": q,
+                "reference_rows": {"auroc": 0.9, "ap": 0.8},
+                "models": {
+                    "self-supervised w=0.05": s,
+                    "checkpoint run": {"auroc": 0.7, "ap": 0.6},
+                },
+            }
+        ]
+    )
+    assert "| f | self-supervised w=0.05 | 0.85 (0.8 / 0.9) | 0.8 |" in md
+    assert "| f | checkpoint run | 0.7 | 0.6 |" in md
+    assert "| f | 1.0 / 0.2 | no mask |" in md
+
+
+def test_no_seeds_is_a_user_error(tmp_path):
+    from vstrong.utils.errors import UserError
+
+    with pytest.raises(UserError, match="seeds"):
+        run_real(tmp_path, tmp_path / "out", RealConfig(seeds=()), progress=False)
 
 
 def test_incomplete_frame_folder_is_one_clear_error(tmp_path):

@@ -8,12 +8,12 @@ import torch
 import torch.nn.functional as F  # noqa: N812
 
 from vstrong.models import ModelConfig, TraversabilityModel, save_model
-from vstrong.models.encoders import Encoder, create_encoder
+from vstrong.models.encoders import DEFAULT_ENCODER, Encoder, create_encoder
 
 
 @pytest.fixture(scope="session")
 def effnet_inf() -> Encoder:
-    return create_encoder("efficientnet-lite0")
+    return create_encoder(DEFAULT_ENCODER)
 
 
 @pytest.fixture

@@ -10,12 +10,12 @@ import torch
 
 from tests.support.models import SMALL, save_tiny_dinov2, save_tiny_sam
 from vstrong.models import ModelConfig, TraversabilityModel
-from vstrong.models.encoders import Encoder, create_encoder
+from vstrong.models.encoders import DEFAULT_ENCODER, Encoder, create_encoder
 
 
 @pytest.fixture(scope="session")
 def effnet() -> Encoder:
-    return create_encoder("efficientnet-lite0")
+    return create_encoder(DEFAULT_ENCODER)
 
 
 @pytest.fixture

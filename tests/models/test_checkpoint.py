@@ -40,7 +40,7 @@ def test_round_trip(saved):
     model.eval()
     torch.testing.assert_close(loaded(x), model(x))
     _, tensors, meta = read_checkpoint(folder / "model.safetensors")
-    assert meta["encoder"] == "efficientnet-lite0" and meta["dim"] == "64"
+    assert meta["encoder"] == "efficientnet-lite1" and meta["dim"] == "64"
     assert (meta["input_width"], meta["input_height"]) == ("96", "64")
     assert meta["vstrong_version"] == vstrong.__version__
     assert not any(k.startswith("encoder.") for k in tensors)
@@ -51,9 +51,9 @@ def test_round_trip(saved):
 
 def test_refuses_another_encoder(saved):
     _, folder = saved
-    with pytest.raises(EncoderMismatchError, match=r"'efficientnet-lite0'.*'sam-vit-h'"):
+    with pytest.raises(EncoderMismatchError, match=r"'efficientnet-lite1'.*'sam-vit-h'"):
         load_model(folder, expect_encoder="sam-vit-h")
-    load_model(folder, expect_encoder="efficientnet-lite0")
+    load_model(folder, expect_encoder="efficientnet-lite1")
 
 
 def test_mixed_folder_is_detected(saved):

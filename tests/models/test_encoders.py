@@ -22,6 +22,8 @@ def test_registry_lists_all_encoders():
     names = list_encoders()
     for n in (
         "efficientnet-lite0",
+        "efficientnet-lite1",
+        "efficientnet-lite2",
         "sam-vit-b",
         "sam-vit-l",
         "sam-vit-h",
@@ -50,12 +52,37 @@ def test_efficientnet_meta_and_shapes(effnet):
 
 
 def test_efficientnet_loads_the_shipped_imagenet_weights(effnet):
-    state = torch.load(default_weights_file("efficientnet-lite0"), weights_only=True)
+    state = torch.load(default_weights_file(effnet.meta.name), weights_only=True)
     torch.testing.assert_close(effnet.stem[0].weight, state["_conv_stem.weight"])
+    last = len(effnet.blocks) - 1
     torch.testing.assert_close(
-        effnet.blocks[15]._project_conv.weight, state["_blocks.15._project_conv.weight"]
+        effnet.blocks[last]._project_conv.weight,
+        state[f"_blocks.{last}._project_conv.weight"],
     )
     torch.testing.assert_close(effnet.stem[1].running_var, state["_bn0.running_var"])
+
+
+@pytest.mark.parametrize("name", ["efficientnet-lite0", "efficientnet-lite1", "efficientnet-lite2"])
+def test_each_variant_taps_the_last_block_of_each_stride(name):
+    # Reference: run every block of the full trunk and note, per output stride, the last
+    # block that still has it; the encoder's three maps must be those blocks' outputs.
+    from efficientnet_lite_pytorch import EfficientNet
+
+    enc = create_encoder(name)
+    net = EfficientNet.from_name(name, image_size=None)
+    net.load_state_dict(torch.load(default_weights_file(name), weights_only=True))
+    net.eval()
+    x = torch.rand(1, 3, 64, 96)
+    with torch.no_grad():
+        h = net._swish(net._bn0(net._conv_stem(x)))
+        last: dict[int, torch.Tensor] = {}
+        for block in net._blocks:
+            h = block(h)
+            last[96 // h.shape[-1]] = h
+        got = enc(x)
+    assert [tuple(f.shape[1:2]) for f in got] == [(c,) for c in enc.meta.channels]
+    for f, stride in zip(got, (8, 16, 32), strict=True):
+        torch.testing.assert_close(f, last[stride])
 
 
 def test_efficientnet_bad_weights_file(tmp_path):
@@ -108,6 +135,7 @@ def test_available_encoders(tmp_path, monkeypatch, tiny_sam_dir):
     monkeypatch.setenv("VSTRONG_WEIGHTS", str(tiny_sam_dir.parent))
     rows = {name: (ok, why) for name, ok, why in available_encoders()}
     assert rows["efficientnet-lite0"] == (True, "")
+    assert rows["efficientnet-lite1"] == (True, "")
     assert rows["sam-vit-b"][0] is True  # the tiny folder is named sam-vit-b
     assert rows["sam-vit-h"][0] is False and "sam-vit-h" in rows["sam-vit-h"][1]
 

@@ -11,7 +11,7 @@ from vstrong.models import ModelConfig, TraversabilityModel
 
 def test_config_defaults_are_the_papers():
     cfg = ModelConfig()
-    assert cfg.encoder == "efficientnet-lite0"
+    assert cfg.encoder == "efficientnet-lite1"
     assert cfg.ema_alpha == 0.999 and cfg.decoder.dim == 64
     assert (cfg.input_width, cfg.input_height) == (320, 240)
     assert ModelConfig.from_dict(cfg.to_dict()) == cfg

@@ -20,12 +20,12 @@ def save_tiny_checkpoint(folder: Path, width: int = 96, height: int = 64) -> Pat
     import torch.nn.functional as F  # noqa: N812
 
     from vstrong.models import ModelConfig, TraversabilityModel, save_model
-    from vstrong.models.encoders import create_encoder
+    from vstrong.models.encoders import DEFAULT_ENCODER, create_encoder
 
     torch.manual_seed(0)
     model = TraversabilityModel(
         ModelConfig(input_width=width, input_height=height),
-        encoder=create_encoder("efficientnet-lite0"),
+        encoder=create_encoder(DEFAULT_ENCODER),
     )
     model.update_z(F.normalize(torch.randn(4, 64), dim=1))
     save_model(model.eval(), folder)

@@ -18,7 +18,7 @@ from vstrong.geometry import make_se3
 from vstrong.labels import FootprintConfig, LabelConfig, compute_frame_labels, create_proposer
 from vstrong.logs import Log
 from vstrong.models.checkpoint import save_model
-from vstrong.models.encoders import create_encoder
+from vstrong.models.encoders import DEFAULT_ENCODER, create_encoder
 from vstrong.models.model import ModelConfig, TraversabilityModel
 from vstrong.runtime import ImageFrame, PoseSample, Runtime
 from vstrong.runtime.online import (
@@ -36,7 +36,7 @@ SIZE = ModelConfig(input_width=64, input_height=48)
 
 @pytest.fixture(scope="module")
 def encoder():
-    return create_encoder("efficientnet-lite0")
+    return create_encoder(DEFAULT_ENCODER)
 
 
 def fresh_model(encoder, seed: int = 0, z: bool = False) -> TraversabilityModel:

@@ -26,7 +26,7 @@ from vstrong.cli.main import main
 from vstrong.inference import Predictor
 from vstrong.logs import Log
 from vstrong.models import ModelConfig, TraversabilityModel, save_model
-from vstrong.models.encoders import create_encoder
+from vstrong.models.encoders import DEFAULT_ENCODER, create_encoder
 from vstrong.runtime import Runtime, RuntimeConfig
 from vstrong.runtime.replay import (
     BagTopics,
@@ -41,7 +41,7 @@ from vstrong.runtime.replay import (
 def run_dir(tmp_path_factory) -> Path:
     torch.manual_seed(0)
     m = TraversabilityModel(
-        ModelConfig(input_width=64, input_height=48), encoder=create_encoder("efficientnet-lite0")
+        ModelConfig(input_width=64, input_height=48), encoder=create_encoder(DEFAULT_ENCODER)
     )
     m.update_z(F.normalize(torch.randn(4, 64), dim=1))
     out = tmp_path_factory.mktemp("model") / "run"

@@ -225,13 +225,13 @@ def test_adapt_reinitialises_z_unless_kept(cached_log, tmp_path):
 
 def test_encode_images_is_the_encoder_on_prepared_images(cached_log):
     from vstrong.logs import Log
-    from vstrong.models.encoders import create_encoder
+    from vstrong.models.encoders import DEFAULT_ENCODER, create_encoder
     from vstrong.models.preprocess import prepare_images
     from vstrong.training.features import encode_images
 
     log = Log.open(cached_log)
     images = [log.load_image(0), log.load_image(1)]
-    encoder = create_encoder("efficientnet-lite0")
+    encoder = create_encoder(DEFAULT_ENCODER)
     with torch.no_grad():
         reference = encoder(prepare_images(images, (128, 96), encoder.meta.mean, encoder.meta.std))
     out = encode_images(encoder, images, (128, 96))
@@ -494,3 +494,26 @@ def test_frame_loss_weighs_its_terms_as_the_paper():
     fl = frame_loss(dense, no_mask, 128, 96, 0.05, 0.3)
     assert fl.mask is None
     torch.testing.assert_close(fl.total, 0.7 * fl.traj)
+
+
+def test_without_mask_means_no_mask_anywhere(cached_log, tmp_path):
+    """w = 0 trains with the proposer off: with masks computed, the trajectory term would
+    still draw its negatives outside them, and "w/o mask" would use the mask."""
+    from vstrong.training.config import without_unused_masks
+
+    cfg = small_config()
+    assert cfg.labels.proposer.name != "none"
+    assert without_unused_masks(cfg) is cfg
+    cfg.loss.mask_weight = 0.0
+    off = without_unused_masks(cfg)
+    assert off.labels.proposer.name == "none" and cfg.labels.proposer.name != "none"
+    assert off.labels.sampling == cfg.labels.sampling and off.model == cfg.model
+    run = tmp_path / "run"
+    train(cfg, [cached_log], run, progress=False)
+    assert load_run_config(run).labels.proposer.name == "none"
+    summary = json.loads((run / "train_summary.json").read_text())
+    assert summary["frames"] >= 8
+    # Every frame trained without a mask term: the loss is (1 - 0) * L_traj.
+    lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert all(x["loss_mask"] is None for x in lines)
+    assert all(abs(x["loss"] - x["loss_traj"]) < 1e-5 for x in lines)

@@ -71,6 +71,10 @@ class RealConfig:
     """Training epochs over the one-frame log (one step per epoch)."""
     mask_weights: tuple[float, ...] = (0.0, 0.05, 1.0)
     """The mask ablation: w/o mask, with mask (paper default), solely mask."""
+    seeds: tuple[int, ...] = (0, 1, 2)
+    """Training seeds per mask weight; a model's AUROC / AP are the mean over them. On a
+    one-frame log the seed moves AUROC by more than most settings do (0.86-0.91 for the
+    same labels), so one seed ranks nothing."""
     checkpoints: tuple[Path, ...] = ()
     """Run folders of models trained elsewhere (e.g. ``demo-out/run``) to score as well."""
     train: TrainConfig = field(default_factory=TrainConfig)
@@ -235,22 +239,48 @@ def evaluate_frame(
     result["reference_rows"] = score_metrics(row_reference(trav.shape), trav)
 
     scores: dict[str, NDArray[np.float32]] = {}
-    models: dict[str, dict[str, float]] = {}
+    models: dict[str, dict[str, Any]] = {}
     for w in cfg.mask_weights:
-        tc = _train_config(cfg, w)
-        stage = train_stage(out / f"run-w{w:g}", "vstrong", tc, [log_stage])
-        stage.ensure(lambda tc=tc, run=stage.folder: train(tc, [log], run, progress=progress))
-        run = stage.folder
         key = f"self-supervised w={w:g}"
-        scores[key] = _model_scores(run, image)
-        models[key] = score_metrics(scores[key], trav)
+        per_seed: dict[str, dict[str, float]] = {}
+        for seed in cfg.seeds:
+            tc = dataclasses.replace(_train_config(cfg, w), seed=seed)
+            stage = train_stage(out / f"run-w{w:g}-s{seed}", "vstrong", tc, [log_stage])
+            stage.ensure(lambda tc=tc, run=stage.folder: train(tc, [log], run, progress=progress))
+            score = _model_scores(stage.folder, image)
+            per_seed[str(seed)] = score_metrics(score, trav)
+            scores.setdefault(key, score)  # the picture shows the first seed's model
+        models[key] = seed_summary(per_seed)
     for ck in cfg.checkpoints:
-        key = f"checkpoint {Path(ck).name}"
+        key = checkpoint_label(Path(ck), cfg.checkpoints)
         scores[key] = _model_scores(Path(ck), image)
         models[key] = score_metrics(scores[key], trav)
     result["models"] = models
     atomic_write_bytes(out / "scores.png", _picture(image, trav, scores))
     return result
+
+
+def checkpoint_label(run: Path, runs: tuple[Path, ...]) -> str:
+    """How a scored checkpoint is named in the tables: its folder name, with as many
+    parent folders as it takes to tell it from the others (``demo-out/run``)."""
+    parts = Path(run).parts
+    for n in range(1, len(parts) + 1):
+        name = "/".join(parts[-n:])
+        others = ["/".join(Path(r).parts[-n:]) for r in runs if Path(r) != Path(run)]
+        if name not in others:
+            return f"checkpoint {name}"
+    return f"checkpoint {run}"
+
+
+def seed_summary(per_seed: dict[str, dict[str, float]]) -> dict[str, Any]:
+    """Mean AUROC / AP over seeds, their range, and each seed's figures."""
+    out: dict[str, Any] = {}
+    for k in ("auroc", "ap"):
+        v = [m[k] for m in per_seed.values()]
+        out[k] = round(float(np.mean(v)), 4)
+        out[f"{k}_min"], out[f"{k}_max"] = round(min(v), 4), round(max(v), 4)
+    out["seeds"] = per_seed
+    return out
 
 
 def _picture(
@@ -305,6 +335,8 @@ def tables_markdown(results: list[dict[str, Any]]) -> str:
         "",
         "## Pixel AUROC / AP (sky and void ignored)",
         "",
+        "Self-supervised models: the mean over the training seeds, each seed's AUROC in brackets.",
+        "",
         "| frame | what | AUROC | AP |",
         "|---|---|---|---|",
     ]
@@ -312,7 +344,13 @@ def tables_markdown(results: list[dict[str, Any]]) -> str:
         ref = r["reference_rows"]
         lines.append(f"| {r['frame']} | reference: row index | {ref['auroc']} | {ref['ap']} |")
         for name, m in r["models"].items():
-            lines.append(f"| {r['frame']} | {name} | {m['auroc']} | {m['ap']} |")
+            seeds = m.get("seeds")
+            each = (
+                ""
+                if not seeds
+                else " (" + " / ".join(str(v["auroc"]) for v in seeds.values()) + ")"
+            )
+            lines.append(f"| {r['frame']} | {name} | {m['auroc']}{each} | {m['ap']} |")
     return "\n".join(lines) + "\n"
 
 
@@ -328,6 +366,8 @@ def run_real(
     cfg = cfg or RealConfig()
     if not cfg.mask_weights and not cfg.checkpoints:
         raise UserError("nothing to score: give mask weights or checkpoints")
+    if cfg.mask_weights and not cfg.seeds:
+        raise UserError("--config.seeds is empty: give at least one training seed")
     t0 = time.perf_counter()
     results = []
     for name in cfg.frames:
@@ -335,7 +375,8 @@ def run_real(
         files = find_frame_files(folder)
         if progress:
             print(
-                f"[real] {files.name}: import, labels, {len(cfg.mask_weights)} trainings",
+                f"[real] {files.name}: import, labels, "
+                f"{len(cfg.mask_weights) * len(cfg.seeds)} trainings",
                 flush=True,
             )
         results.append(evaluate_frame(files, Path(out) / files.name, cfg, progress))

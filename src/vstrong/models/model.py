@@ -20,8 +20,12 @@ from vstrong.utils.config import ConfigFieldError, from_plain, to_plain
 class ModelConfig:
     """The V-STRONG model: encoder, decoder, traversability vector and input size."""
 
-    encoder: str = "efficientnet-lite0"
-    """Encoder registry name (see ``vstrong info``)."""
+    encoder: str = "efficientnet-lite1"
+    """Encoder registry name (see ``vstrong info``). EfficientNet-Lite1 (ImageNet weights in
+    a pip wheel, like Lite0): a model trained on the synthetic forest-trail world ranked a
+    real RELLIS-3D frame at AUROC 0.86 / 0.91 / 0.87 over three training worlds, against
+    0.75 / 0.69 / 0.73 with Lite0, at about 10 % more inference time
+    (docs/real-images.md)."""
     encoder_weights: str | None = None
     """Encoder weights file/folder; None for the default location."""
     decoder: DecoderConfig = field(default_factory=DecoderConfig)
@@ -30,7 +34,7 @@ class ModelConfig:
     """EMA factor of the traversability vector z (paper: 0.999)."""
     input_width: int = 320
     """Model input width. 320x240 (half of a 640x480 camera) keeps image-to-cost above
-    10 frames/s on 2 CPU cores with EfficientNet-Lite0 while the stride-8 decoder still
+    10 frames/s on 2 CPU cores with EfficientNet-Lite1 while the stride-8 decoder still
     gives a 40x30 feature grid; SAM encoders resize internally to 1024 anyway."""
     input_height: int = 240
     """Model input height (see input_width)."""

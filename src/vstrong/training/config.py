@@ -220,6 +220,22 @@ def check_can_train(config: TrainConfig) -> None:
         raise _bad("--proposer", "labels.proposer.name", f"one of {', '.join(known)}", name)
 
 
+def without_unused_masks(config: TrainConfig) -> TrainConfig:
+    """The config a run trains with: ``mask_weight = 0`` ("w/o mask") also turns the mask
+    proposer off.
+
+    The mask reaches training through more than its loss term: the trajectory term draws
+    most of its negatives outside the accepted mask (``traj_negatives_outside_mask``). A
+    "without mask" run that still computed masks would use them there, so the ablation
+    would not be one, and the proposals would cost time for nothing. Other configs are
+    returned unchanged.
+    """
+    if config.loss.mask_weight != 0 or config.labels.proposer.name == "none":
+        return config
+    proposer = dataclasses.replace(config.labels.proposer, name="none")
+    return dataclasses.replace(config, labels=dataclasses.replace(config.labels, proposer=proposer))
+
+
 def config_from_dict(
     data: dict[str, Any], source: str | os.PathLike[str] | None = None
 ) -> TrainConfig:

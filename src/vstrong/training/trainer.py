@@ -34,7 +34,12 @@ from vstrong.models.checkpoint import (
 from vstrong.models.decoder import sample_points
 from vstrong.models.errors import CheckpointError
 from vstrong.models.model import TraversabilityModel
-from vstrong.training.config import TrainConfig, check_can_train, config_from_dict
+from vstrong.training.config import (
+    TrainConfig,
+    check_can_train,
+    config_from_dict,
+    without_unused_masks,
+)
 from vstrong.training.data import PreparedLog, Sample, prepare_log
 from vstrong.training.distributed import DistContext, init_distributed
 from vstrong.training.errors import (
@@ -420,6 +425,7 @@ class Trainer:
         flag must cost neither a label / feature pass nor leave a run folder behind."""
         config = self.config
         check_can_train(config)
+        self.config = config = without_unused_masks(config)
         if not self.logs:
             raise NoTrainingDataError("train needs at least one log (--log LOG [LOG ...])")
         ctx = self.ctx or init_distributed(config.device)

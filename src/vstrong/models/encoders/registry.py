@@ -12,12 +12,14 @@ from vstrong.models.encoders.hf import Dinov2Encoder, SamEncoder
 from vstrong.models.errors import UnknownEncoderError
 from vstrong.utils.paths import weights_dir
 
-DEFAULT_ENCODER = "efficientnet-lite0"
+DEFAULT_ENCODER = "efficientnet-lite1"
 
 Factory = Callable[[str, "str | Path | None"], Encoder]
 
 _REGISTRY: dict[str, Factory] = {
     "efficientnet-lite0": EfficientNetLiteEncoder,
+    "efficientnet-lite1": EfficientNetLiteEncoder,
+    "efficientnet-lite2": EfficientNetLiteEncoder,
     "sam-vit-b": SamEncoder,
     "sam-vit-l": SamEncoder,
     "sam-vit-h": SamEncoder,
