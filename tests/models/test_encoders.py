@@ -51,15 +51,18 @@ def test_efficientnet_meta_and_shapes(effnet):
         effnet(torch.zeros(1, 3, 60, 96))
 
 
-def test_efficientnet_loads_the_shipped_imagenet_weights(effnet):
+def test_efficientnet_loads_the_shipped_imagenet_weights_with_batch_norms_folded(effnet):
+    # The stem convolution is the file's weight scaled per output channel by its batch
+    # norm (gamma / sqrt(var + eps)), with the norm's shift as the bias.
     state = torch.load(default_weights_file(effnet.meta.name), weights_only=True)
-    torch.testing.assert_close(effnet.stem[0].weight, state["_conv_stem.weight"])
-    last = len(effnet.blocks) - 1
+    scale = state["_bn0.weight"] / torch.sqrt(state["_bn0.running_var"] + 1e-3)
     torch.testing.assert_close(
-        effnet.blocks[last]._project_conv.weight,
-        state[f"_blocks.{last}._project_conv.weight"],
+        effnet.stem[0].weight, state["_conv_stem.weight"] * scale[:, None, None, None]
     )
-    torch.testing.assert_close(effnet.stem[1].running_var, state["_bn0.running_var"])
+    shift = state["_bn0.bias"] - state["_bn0.running_mean"] * scale
+    torch.testing.assert_close(effnet.stem[0].bias, shift)
+    assert not any(isinstance(m, nn.BatchNorm2d) for m in effnet.modules())
+    assert all(not p.requires_grad for p in effnet.parameters())
 
 
 @pytest.mark.parametrize("name", ["efficientnet-lite0", "efficientnet-lite1", "efficientnet-lite2"])
@@ -81,8 +84,10 @@ def test_each_variant_taps_the_last_block_of_each_stride(name):
             last[96 // h.shape[-1]] = h
         got = enc(x)
     assert [tuple(f.shape[1:2]) for f in got] == [(c,) for c in enc.meta.channels]
+    # The reference keeps its batch norms; the encoder folds them into the convolutions,
+    # which changes only the rounding.
     for f, stride in zip(got, (8, 16, 32), strict=True):
-        torch.testing.assert_close(f, last[stride])
+        torch.testing.assert_close(f, last[stride], rtol=1e-4, atol=1e-4)
 
 
 def test_efficientnet_bad_weights_file(tmp_path):
