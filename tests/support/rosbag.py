@@ -65,6 +65,126 @@ def typestore(ros1: bool):
     return ts
 
 
+Message = tuple[float, str, str, object]
+"""(bag time in seconds, topic, message type, message)."""
+
+
+class Messages:
+    """Builds the ROS messages the test bags hold, for ROS 1 or ROS 2 type names and
+    fields (``D``/``K`` vs ``d``/``k``, ``seq`` in ROS 1 headers)."""
+
+    def __init__(self, ros1: bool) -> None:
+        self.ros1 = ros1
+        self.ts = typestore(ros1)
+        self.T = self.ts.types
+
+    def header(self, t: float, frame: str):
+        sec = int(np.floor(t))
+        stamp = self.T["builtin_interfaces/msg/Time"](sec=sec, nanosec=round((t - sec) * 1e9))
+        kw = {"seq": 0} if self.ros1 else {}
+        return self.T["std_msgs/msg/Header"](**kw, stamp=stamp, frame_id=frame)
+
+    def quaternion(self, M: np.ndarray, q: np.ndarray | None = None):
+        """The rotation of ``M`` (or the (w, x, y, z) quaternion ``q`` as given)."""
+        q = rotation_to_quat(M[:3, :3]) if q is None else q
+        return self.T["geometry_msgs/msg/Quaternion"](x=q[1], y=q[2], z=q[3], w=q[0])
+
+    def point(self, M: np.ndarray, kind: str = "Point"):
+        return self.T[f"geometry_msgs/msg/{kind}"](x=M[0, 3], y=M[1, 3], z=M[2, 3])
+
+    def transform(self, t: float, parent: str, child: str, M: np.ndarray):
+        return self.T["geometry_msgs/msg/TransformStamped"](
+            header=self.header(t, parent),
+            child_frame_id=child,
+            transform=self.T["geometry_msgs/msg/Transform"](
+                translation=self.point(M, "Vector3"), rotation=self.quaternion(M)
+            ),
+        )
+
+    def tf(self, t: float, topic: str, transforms: list) -> Message:
+        mt = "tf2_msgs/msg/TFMessage"
+        return (t, topic, mt, self.T[mt](transforms=transforms))
+
+    def image(self, t: float, topic: str, frame: str, data: np.ndarray, encoding: str) -> Message:
+        """A raw image message of ``data`` ((H, W, 3) uint8 or (H, W) of any dtype)."""
+        h, w = data.shape[:2]
+        mt = "sensor_msgs/msg/Image"
+        m = self.T[mt](
+            header=self.header(t, frame),
+            height=h,
+            width=w,
+            encoding=encoding,
+            is_bigendian=0,
+            step=data.nbytes // h,
+            data=np.ascontiguousarray(data).view(np.uint8).ravel(),
+        )
+        return (t, topic, mt, m)
+
+    def camera_info(
+        self, t: float, topic: str, frame: str, size: tuple[int, int], fx_fy_cx_cy, dist
+    ) -> Message:
+        w, h = size
+        fx, fy, cx, cy = fx_fy_cx_cy
+        K = np.array([fx, 0, cx, 0, fy, cy, 0, 0, 1], dtype=np.float64)
+        P = np.array([fx, 0, cx, 0, 0, fy, cy, 0, 0, 0, 1, 0], dtype=np.float64)
+        D, R = np.asarray(dist, dtype=np.float64), np.eye(3).ravel()
+        kw = {"D": D, "K": K, "R": R, "P": P} if self.ros1 else {"d": D, "k": K, "r": R, "p": P}
+        mt = "sensor_msgs/msg/CameraInfo"
+        m = self.T[mt](
+            header=self.header(t, frame),
+            height=h,
+            width=w,
+            distortion_model="plumb_bob",
+            **kw,
+            binning_x=0,
+            binning_y=0,
+            roi=self.T["sensor_msgs/msg/RegionOfInterest"](
+                x_offset=0, y_offset=0, height=0, width=0, do_rectify=False
+            ),
+        )
+        return (t, topic, mt, m)
+
+    def odometry(self, t: float, topic: str, M: np.ndarray, q: np.ndarray | None = None) -> Message:
+        """odom -> base_link at pose ``M`` (``q`` overrides its quaternion), zero twist."""
+        T, cov = self.T, np.zeros(36)
+        zero = T["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.0)
+        pose = T["geometry_msgs/msg/Pose"](
+            position=self.point(M), orientation=self.quaternion(M, q)
+        )
+        mt = "nav_msgs/msg/Odometry"
+        m = T[mt](
+            header=self.header(t, "odom"),
+            child_frame_id="base_link",
+            pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=cov),
+            twist=T["geometry_msgs/msg/TwistWithCovariance"](
+                twist=T["geometry_msgs/msg/Twist"](linear=zero, angular=zero), covariance=cov
+            ),
+        )
+        return (t, topic, mt, m)
+
+    def write(self, path: Path, kind: str, msgs: list[Message]) -> Path:
+        """Write ``msgs`` in time order into a bag of ``kind`` (ros1, ros2-sqlite3,
+        ros2-mcap)."""
+        if self.ros1:
+            from rosbags.rosbag1 import Writer
+
+            writer = Writer(path)
+        else:
+            from rosbags.rosbag2 import StoragePlugin, Writer
+
+            plugin = StoragePlugin.MCAP if kind == "ros2-mcap" else StoragePlugin.SQLITE3
+            writer = Writer(path, version=9, storage_plugin=plugin)
+        ser = self.ts.serialize_ros1 if self.ros1 else self.ts.serialize_cdr
+        with writer:
+            conns = {}
+            for _, topic, mt, _ in msgs:
+                if topic not in conns:
+                    conns[topic] = writer.add_connection(topic, mt, typestore=self.ts)
+            for t, topic, mt, m in sorted(msgs, key=lambda x: x[0]):
+                writer.write(conns[topic], round(t * 1e9), ser(m, mt))
+        return path
+
+
 def write_bag(
     path: Path,
     kind: str,
@@ -80,158 +200,33 @@ def write_bag(
     """A bag with images, camera_info, odometry, /tf (odom -> base_link) and /tf_static
     (base_link -> camera_link -> camera_optical, base_link -> base_footprint).
     ``zero_quat_at``: that odometry message gets the invalid quaternion (0, 0, 0, 0)."""
-    ros1 = kind == "ros1"
-    ts = typestore(ros1)
-    T = ts.types
-    ser = ts.serialize_ros1 if ros1 else ts.serialize_cdr
-
-    def stamp(t: float):
-        sec = int(np.floor(t))
-        return T["builtin_interfaces/msg/Time"](sec=sec, nanosec=round((t - sec) * 1e9))
-
-    def header(t: float, frame: str):
-        kw = {"seq": 0} if ros1 else {}
-        return T["std_msgs/msg/Header"](**kw, stamp=stamp(t), frame_id=frame)
-
-    def tfs(t: float, parent: str, child: str, M: np.ndarray):
-        q = rotation_to_quat(M[:3, :3])
-        return T["geometry_msgs/msg/TransformStamped"](
-            header=header(t, parent),
-            child_frame_id=child,
-            transform=T["geometry_msgs/msg/Transform"](
-                translation=T["geometry_msgs/msg/Vector3"](x=M[0, 3], y=M[1, 3], z=M[2, 3]),
-                rotation=T["geometry_msgs/msg/Quaternion"](x=q[1], y=q[2], z=q[3], w=q[0]),
-            ),
-        )
-
-    if ros1:
-        from rosbags.rosbag1 import Writer
-
-        writer = Writer(path)
-    else:
-        from rosbags.rosbag2 import StoragePlugin, Writer
-
-        plugin = StoragePlugin.MCAP if kind == "ros2-mcap" else StoragePlugin.SQLITE3
-        writer = Writer(path, version=9, storage_plugin=plugin)
-    msgs: list[tuple[float, str, str, object]] = []
-    img_type = "sensor_msgs/msg/CompressedImage" if compressed else "sensor_msgs/msg/Image"
+    b = Messages(kind == "ros1")
+    msgs: list[Message] = []
     for i, t in enumerate(image_times):
         rgb = image_at(i)
         if compressed:
             _, buf = cv2.imencode(".png", rgb[..., ::-1])
-            m = T[img_type](
-                header=header(t, "camera_optical"),
+            mt = "sensor_msgs/msg/CompressedImage"
+            m = b.T[mt](
+                header=b.header(t, "camera_optical"),
                 format="png",
                 data=np.frombuffer(buf.tobytes(), np.uint8),
             )
+            msgs.append((t, IMAGE, mt, m))
         else:
-            m = T[img_type](
-                header=header(t, "camera_optical"),
-                height=H,
-                width=W,
-                encoding="rgb8",
-                is_bigendian=0,
-                step=W * 3,
-                data=rgb.ravel(),
-            )
-        msgs.append((t, IMAGE, img_type, m))
+            msgs.append(b.image(t, IMAGE, "camera_optical", rgb, "rgb8"))
         if depth:
             mm = np.nan_to_num(depth_at(i) * 1000.0, nan=0.0).astype("<u2")
-            msgs.append(
-                (
-                    t + depth_dt,
-                    DEPTH,
-                    "sensor_msgs/msg/Image",
-                    T["sensor_msgs/msg/Image"](
-                        header=header(t + depth_dt, "camera_optical"),
-                        height=H,
-                        width=W,
-                        encoding="16UC1",
-                        is_bigendian=0,
-                        step=W * 2,
-                        data=mm.view(np.uint8).ravel(),
-                    ),
-                )
-            )
-        K = np.array([FX, 0, CX, 0, FY, CY, 0, 0, 1], dtype=np.float64)
-        P = np.array([FX, 0, CX, 0, 0, FY, CY, 0, 0, 0, 1, 0], dtype=np.float64)
-        kw = (
-            {"D": np.array(DIST), "K": K, "R": np.eye(3).ravel(), "P": P}
-            if ros1
-            else {"d": np.array(DIST), "k": K, "r": np.eye(3).ravel(), "p": P}
-        )
-        msgs.append(
-            (
-                t,
-                INFO,
-                "sensor_msgs/msg/CameraInfo",
-                T["sensor_msgs/msg/CameraInfo"](
-                    header=header(t, "camera_optical"),
-                    height=H,
-                    width=W,
-                    distortion_model="plumb_bob",
-                    **kw,
-                    binning_x=0,
-                    binning_y=0,
-                    roi=T["sensor_msgs/msg/RegionOfInterest"](
-                        x_offset=0, y_offset=0, height=0, width=0, do_rectify=False
-                    ),
-                ),
-            )
-        )
-    cov = np.zeros(36)
+            msgs.append(b.image(t + depth_dt, DEPTH, "camera_optical", mm, "16UC1"))
+        msgs.append(b.camera_info(t, INFO, "camera_optical", (W, H), (FX, FY, CX, CY), DIST))
     for k, (t, M) in enumerate(zip(pose_times, world_vehicle(pose_times), strict=True)):
-        q = np.zeros(4) if k == zero_quat_at else rotation_to_quat(M[:3, :3])
-        pose = T["geometry_msgs/msg/Pose"](
-            position=T["geometry_msgs/msg/Point"](x=M[0, 3], y=M[1, 3], z=M[2, 3]),
-            orientation=T["geometry_msgs/msg/Quaternion"](x=q[1], y=q[2], z=q[3], w=q[0]),
-        )
-        zero = T["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.0)
-        msgs.append(
-            (
-                t,
-                ODOM,
-                "nav_msgs/msg/Odometry",
-                T["nav_msgs/msg/Odometry"](
-                    header=header(t, "odom"),
-                    child_frame_id="base_link",
-                    pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=cov),
-                    twist=T["geometry_msgs/msg/TwistWithCovariance"](
-                        twist=T["geometry_msgs/msg/Twist"](linear=zero, angular=zero),
-                        covariance=cov,
-                    ),
-                ),
-            )
-        )
+        msgs.append(b.odometry(t, ODOM, M, np.zeros(4) if k == zero_quat_at else None))
         if tf_dynamic:
-            msgs.append(
-                (
-                    t,
-                    "/tf",
-                    "tf2_msgs/msg/TFMessage",
-                    T["tf2_msgs/msg/TFMessage"](transforms=[tfs(t, "odom", "base_link", M)]),
-                )
-            )
-    msgs.append(
-        (
-            pose_times[0] - 0.01,
-            "/tf_static",
-            "tf2_msgs/msg/TFMessage",
-            T["tf2_msgs/msg/TFMessage"](
-                transforms=[
-                    tfs(0.0, "/base_link", "camera_link", T_BASE_CAMLINK),
-                    tfs(0.0, "camera_link", "camera_optical", T_BODY_OPTICAL),
-                    tfs(0.0, "base_link", "base_footprint", T_BASE_FOOTPRINT),
-                ]
-            ),
-        )
-    )
-    msgs.sort(key=lambda m: m[0])
-    with writer:
-        conns = {}
-        for _, topic, msgtype, _ in msgs:
-            if topic not in conns:
-                conns[topic] = writer.add_connection(topic, msgtype, typestore=ts)
-        for t, topic, msgtype, m in msgs:
-            writer.write(conns[topic], round(t * 1e9), ser(m, msgtype))
-    return path
+            msgs.append(b.tf(t, "/tf", [b.transform(t, "odom", "base_link", M)]))
+    static = [
+        b.transform(0.0, "/base_link", "camera_link", T_BASE_CAMLINK),
+        b.transform(0.0, "camera_link", "camera_optical", T_BODY_OPTICAL),
+        b.transform(0.0, "base_link", "base_footprint", T_BASE_FOOTPRINT),
+    ]
+    msgs.append(b.tf(pose_times[0] - 0.01, "/tf_static", static))
+    return b.write(path, kind, msgs)
