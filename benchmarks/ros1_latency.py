@@ -41,7 +41,6 @@ import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
-import numpy as np
 import torch
 import yaml
 
@@ -86,28 +85,6 @@ class _Received:
 
 
 @dataclasses.dataclass
-class Row:
-    label: str
-    median_ms: float
-    p90_ms: float
-    fps: float
-    processed: int
-
-
-def _row(label: str, lat: list[float], wall: float) -> Row:
-    if not lat:
-        return Row(label, float("nan"), float("nan"), 0.0, 0)
-    ms = 1e3 * np.asarray(lat)
-    return Row(label, float(np.median(ms)), float(np.percentile(ms, 90)), len(lat) / wall, len(lat))
-
-
-def print_table(rows: list[Row]) -> None:
-    print(f"{'path':<34} {'median ms':>10} {'p90 ms':>8} {'frames/s':>9} {'frames':>7}")
-    for r in rows:
-        print(f"{r.label:<34} {r.median_ms:10.1f} {r.p90_ms:8.1f} {r.fps:9.1f} {r.processed:7d}")
-
-
-@dataclasses.dataclass
 class Session:
     """A running roscore + node with this process's publishers, camera_info and the
     drive's odometry already sent."""
@@ -120,7 +97,7 @@ class Session:
         """Publish one image and wait for its costmap (a ``runtime_latency`` Process)."""
         return self.received.wait(self.publish(frame), 30.0) is not None
 
-    def streamed(self, frames: list[rl.ImageFrame], rate_hz: float) -> Row:
+    def streamed(self, frames: list[rl.ImageFrame], rate_hz: float) -> rl.Row:
         """Publish at ``rate_hz`` without waiting; rate = costmaps received / wall time."""
         sent: dict[int, float] = {}
         t_start = time.perf_counter()
@@ -132,7 +109,7 @@ class Session:
         got = {k: self.received.at[k] for k in sent if k in self.received.at}
         lat = [got[k] - sent[k] for k in got]
         wall = (max(got.values()) - t_start) if got else float("nan")
-        return _row(f"ROS 1 streamed at {rate_hz:g} Hz", lat, wall)
+        return rl.latency_row(f"ROS 1 streamed at {rate_hz:g} Hz", lat, wall)
 
 
 @contextlib.contextmanager
@@ -265,9 +242,11 @@ def main() -> None:
             t0 = time.perf_counter()
             if session.lockstep(f):
                 lat.append(time.perf_counter() - t0)
-        rows = [_row("ROS 1 lockstep (publish->costmap)", lat, time.perf_counter() - t_lock)]
+        rows = [
+            rl.latency_row("ROS 1 lockstep (publish->costmap)", lat, time.perf_counter() - t_lock)
+        ]
         rows.append(session.streamed(ctx.frames[args.frames :], rl.RATE_HZ))
-    print_table(rows)
+    rl.print_table(rows)
     ok = rows[0].median_ms <= 120 and rows[1].fps >= 8
     print(
         f"target (lockstep median <= 120 ms, streamed >= 8 frames/s): {'met' if ok else 'NOT met'}"

@@ -136,10 +136,10 @@ def measure(rows: dict[str, Process], ctx: Context, warmup: int = 3) -> list[Row
             busy[label] += dt
             if ok:
                 lat[label].append(dt)
-    return [_row(k, lat[k], busy[k]) for k in rows]
+    return [latency_row(k, lat[k], busy[k]) for k in rows]
 
 
-def _row(label: str, lat: list[float], wall: float) -> Row:
+def latency_row(label: str, lat: list[float], wall: float) -> Row:
     if not lat:
         return Row(label, float("nan"), float("nan"), 0.0, 0)
     return Row(

@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from vstrong.evaluation.evaluate import EvalConfig, PlanningEvalConfig, evaluate
+from vstrong.evaluation.report import METRIC_KEYS
 from vstrong.evaluation.stages import adapt_stage, eval_stage, log_stage, train_stage
 from vstrong.training import TrainConfig, adapt
 from vstrong.utils.atomic import atomic_write_text
@@ -276,20 +277,8 @@ def run_paper(
 
 
 def _slim(result: dict[str, Any]) -> dict[str, Any]:
-    keep = (
-        "auroc",
-        "ap",
-        "f1",
-        "precision",
-        "recall",
-        "fpr",
-        "fnr",
-        "collision_rate",
-        "success_rate",
-        "path_length_ratio",
-        "planning_runs",
-        "report",
-    )
+    # The report's headline metrics, how many planning runs they rest on, and the link.
+    keep = (*METRIC_KEYS, "planning_runs", "report")
 
     def walk(v: Any) -> Any:
         if isinstance(v, dict) and "auroc" in v:
