@@ -30,10 +30,27 @@ def test_equals_the_naive_loop(n, m, tau):
 
 
 def test_known_answer_two_positives_one_negative():
-    # P1 = P2 = e1, Q = e2: each pair gives -log(exp(1/tau) / exp(0)) = -1/tau
+    # P1 = P2 = e1, Q = e2, tau = 1: each pair gives -log(e / (e + 1)) = log(1 + 1/e)
     P = torch.tensor([[1.0, 0.0], [1.0, 0.0]])
     Q = torch.tensor([[0.0, 1.0]])
-    torch.testing.assert_close(pixel_contrastive_loss(P, Q, 0.05), torch.tensor(-20.0))
+    expected = torch.log1p(torch.exp(torch.tensor(-1.0)))
+    torch.testing.assert_close(pixel_contrastive_loss(P, Q, 1.0), expected)
+    torch.testing.assert_close(naive_pixel_contrastive_loss(P, Q, 1.0), expected)
+
+
+def test_bounded_below_and_separated_negatives_stop_pulling():
+    # The pair's own term in the denominator makes the loss >= 0; a negative that is
+    # already far from the positives gets (almost) no gradient, so training does not push
+    # everything that is not a positive to the antipode.
+    P = F.normalize(torch.tensor([[1.0, 0.05], [1.0, -0.05], [1.0, 0.0]]), dim=1)
+    for tau in (0.05, 0.1, 1.0):
+        for seed in range(3):
+            assert pixel_contrastive_loss(unit(6, 4, seed), unit(9, 4, seed + 5), tau) >= 0
+    far = torch.tensor([[0.0, 1.0]], requires_grad=True)  # orthogonal: already separated
+    pixel_contrastive_loss(P, far, 0.05).backward()
+    near = torch.tensor([[1.0, 0.3]], requires_grad=True)  # close to the positives
+    pixel_contrastive_loss(P, near, 0.05).backward()
+    assert far.grad.norm() < 1e-6 < near.grad.norm()
 
 
 def test_gradient_matches_naive():

@@ -1,16 +1,25 @@
 """The V-STRONG pixel contrastive loss and the trajectory/mask combination (pure).
 
-For unit features, positives ``P`` (N, D) and negatives ``Q`` (M, D), the paper's loss
-is, over the N(N-1) ordered pairs of distinct positives (i, j)::
+For unit features, positives ``P`` (N, D) and negatives ``Q`` (M, D), the loss is the
+InfoNCE form over the N(N-1) ordered pairs of distinct positives (i, j): the pair's own
+term stands in its denominator beside the anchor's negatives::
 
-    L = mean_{i != j} -log( exp(P_i.P_j / tau) / sum_k exp(P_i.Q_k / tau) )
-      = mean_{i != j} [ lse_k(P_i.Q_k / tau) - P_i.P_j / tau ]
+    L = mean_{i != j} -log( exp(P_i.P_j / tau)
+                            / (exp(P_i.P_j / tau) + sum_k exp(P_i.Q_k / tau)) )
+      = mean_{i != j} softplus( lse_k(P_i.Q_k / tau) - P_i.P_j / tau )
 
-Vectorised: one log-sum-exp over negatives per anchor (an N x M matrix); the positive
-term needs only the sum over ordered pairs, ``|sum_i P_i|^2 - sum_i |P_i|^2``, so the
-N x N similarity matrix (diagonal removed) is never built. Features are expected to be
-L2-normalised already (``TraversabilityModel.point_features`` returns them so); the loss
-does not normalise them.
+Why the pair's term is in the denominator: without it (negatives alone below the
+fraction) the loss is unbounded below and keeps pushing every negative towards the
+antipode of the positives, however far apart they already are. On one real RELLIS-3D
+frame that drove every score to +1 or -1 and the grass beside the trail to the trees'
+score; with it, a negative that is already well separated stops contributing, the
+scores stay graded, and AUROC went 0.893 -> 0.961 (docs/real-images.md). The loss is
+>= 0 and 0 only in the limit of perfect separation.
+
+Vectorised: one log-sum-exp over negatives per anchor (an N x M matrix) and the N x N
+matrix of positive pairs (a few hundred positives per frame). Features are expected to
+be L2-normalised already (``TraversabilityModel.point_features`` returns them so); the
+loss does not normalise them.
 """
 
 from __future__ import annotations
@@ -18,6 +27,7 @@ from __future__ import annotations
 import math
 
 import torch
+import torch.nn.functional as F  # noqa: N812
 from torch import Tensor
 
 
@@ -31,7 +41,7 @@ def _zero_like_graph(*tensors: Tensor) -> Tensor:
 
 
 def pixel_contrastive_loss(positives: Tensor, negatives: Tensor, tau: float = 0.05) -> Tensor:
-    """The paper's pixel contrastive loss for one frame.
+    """The pixel contrastive loss for one frame (module docstring).
 
     Args:
         positives: ``(N, D)`` unit features of positive samples.
@@ -39,9 +49,10 @@ def pixel_contrastive_loss(positives: Tensor, negatives: Tensor, tau: float = 0.
         tau: temperature (paper: 0.05).
 
     Returns:
-        Scalar loss. With ``N < 2`` (no pair of distinct positives) or ``M = 0`` (empty
-        denominator) the loss is undefined; a zero that still carries the inputs' graph is
-        returned, so callers need no special case and such frames teach nothing.
+        Scalar loss (>= 0). With ``N < 2`` (no pair of distinct positives) or ``M = 0``
+        (nothing to contrast with) the loss is undefined; a zero that still carries the
+        inputs' graph is returned, so callers need no special case and such frames teach
+        nothing.
     """
     if positives.ndim != 2 or negatives.ndim != 2 or positives.shape[1] != negatives.shape[1]:
         raise ValueError(
@@ -52,11 +63,10 @@ def pixel_contrastive_loss(positives: Tensor, negatives: Tensor, tau: float = 0.
         return _zero_like_graph(positives, negatives)
     scaled = positives / tau  # (N, D): dividing here is N*D work, not N*M
     lse = torch.logsumexp(scaled @ negatives.T, dim=1)  # (N,) one per anchor
-    # sum over ordered pairs i != j of P_i.P_j = |sum_i P_i|^2 - sum_i |P_i|^2: O(N D), no
-    # N x N matrix
-    off_diag = scaled.sum(0) @ positives.sum(0) - (scaled * positives).sum()
-    # each anchor i is in N-1 pairs, so mean over pairs of lse_i is mean_i lse_i
-    return lse.mean() - off_diag / (N * (N - 1))
+    # log(exp(a) + exp(l)) - a = softplus(l - a): stable for any tau
+    per_pair = F.softplus(lse[:, None] - scaled @ positives.T)  # (N, N)
+    off_diag = per_pair.sum() - per_pair.diagonal().sum()
+    return off_diag / (N * (N - 1))
 
 
 def batched_pixel_contrastive_loss(
@@ -98,19 +108,18 @@ def batched_pixel_contrastive_loss(
     valid = (n_pos >= 2) & (n_neg >= 1)
     if not bool(valid.any()):
         return _zero_like_graph(positives, negatives)
-    pmf = pm.to(positives.dtype)
-    neg_logits = torch.einsum("bnd,bmd->bnm", positives, negatives) / tau
+    scaled = positives / tau
+    neg_logits = torch.einsum("bnd,bmd->bnm", scaled, negatives)
     neg_logits = neg_logits.masked_fill(~nm[:, None, :], -math.inf)
     lse = torch.logsumexp(neg_logits, dim=2)  # (B, N); -inf rows only in invalid frames
     lse = torch.where(pm & valid[:, None], lse, torch.zeros_like(lse))
-    # sum over ordered pairs of distinct real positives: |sum P|^2 - sum |P|^2 (masked)
-    p = positives * pmf[..., None]
-    s = p.sum(1)  # (B, D)
-    off_diag = ((s * s).sum(1) - (p * p).sum((1, 2))) / tau  # (B,)
+    per_pair = F.softplus(lse[:, :, None] - torch.einsum("bnd,bkd->bnk", scaled, positives))
+    eye = torch.eye(N, dtype=torch.bool, device=positives.device)
+    pairs_mask = pm[:, :, None] & pm[:, None, :] & ~eye & valid[:, None, None]
+    per_pair = torch.where(pairs_mask, per_pair, torch.zeros_like(per_pair))
     n = n_pos.to(positives.dtype)
     pairs = torch.where(valid, n * (n - 1), torch.ones_like(n))
-    counts = torch.where(valid, n, torch.ones_like(n))
-    per_frame = lse.sum(1) / counts - off_diag / pairs
+    per_frame = per_pair.sum((1, 2)) / pairs
     return per_frame[valid].mean()
 
 
@@ -142,10 +151,10 @@ def naive_pixel_contrastive_loss(positives: Tensor, negatives: Tensor, tau: floa
         for j in range(N):
             if i == j:
                 continue
-            denom = positives.new_zeros(())
+            num = torch.exp(torch.dot(positives[i], positives[j]) / tau)
+            denom = num
             for k in range(M):
                 denom = denom + torch.exp(torch.dot(positives[i], negatives[k]) / tau)
-            num = torch.exp(torch.dot(positives[i], positives[j]) / tau)
             total = total - torch.log(num / denom)
     return total / (N * (N - 1))
 

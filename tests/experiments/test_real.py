@@ -6,7 +6,6 @@ data folder beside the checkout and skips (with the reason) when that is absent.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from pathlib import Path
 
@@ -25,8 +24,8 @@ needs_rellis = pytest.mark.skipif(
 
 @needs_rellis
 @pytest.mark.slow
-def test_real_frame_label_floors_with_the_defaults(tmp_path):
-    result = run_real(DATA, tmp_path, RealConfig(mask_weights=(0.0, 0.05)), progress=False)
+def test_real_frame_label_and_auroc_floors_with_the_defaults(tmp_path):
+    result = run_real(DATA, tmp_path, RealConfig(mask_weights=(0.0, 0.05, 1.0)), progress=False)
     (frame,) = result["results"]
     q = frame["label_quality"]
     assert q["trajectory_mask"]["precision"] >= 0.95
@@ -35,35 +34,23 @@ def test_real_frame_label_floors_with_the_defaults(tmp_path):
     assert q["proposer_mask"]["precision"] >= 0.9
     assert q["mask_over_traj_area"] >= 2.0
     models = frame["models"]
-    with_mask, without = models["self-supervised w=0.05"], models["self-supervised w=0"]
+    with_mask = models["self-supervised w=0.05"]
+    without, solely = models["self-supervised w=0"], models["self-supervised w=1"]
     assert sorted(with_mask["seeds"]) == ["0", "1", "2"]
     assert with_mask["auroc_min"] <= with_mask["auroc"] <= with_mask["auroc_max"]
-    # Mean over three seeds. Well above the paper's negatives (0.66) and "w/o mask"
-    # (about 0.68: the trajectory alone says the grass beside the muddy ruts is not the
-    # ground driven on); the 0.93 target is open (docs/real-images.md).
-    assert with_mask["auroc"] >= 0.85
+    reference = frame["reference_rows"]["auroc"]
+    assert reference == pytest.approx(0.9326, abs=1e-3)
+    # Means over three seeds (measured 0.962 / 0.428 / 0.961). At least the row-index
+    # reference; far above "w/o mask" (the trajectory alone says the grass beside the muddy
+    # ruts is not the ground driven on); level with "solely mask", whose ground-bounded
+    # mask is nearly the human label on this frame (the margin is within the seed spread).
+    assert with_mask["auroc"] >= max(0.93, reference)
     assert with_mask["auroc"] > without["auroc"] + 0.1
-    assert frame["reference_rows"]["auroc"] == pytest.approx(0.9326, abs=1e-3)
+    assert with_mask["auroc"] >= solely["auroc"] - 0.01
     tables = (tmp_path / "tables.md").read_text()
     assert "self-supervised w=0.05 | " + str(with_mask["auroc"]) + " (" in tables
     assert (tmp_path / "rellis3d-example" / "scores.png").is_file()
     assert json.loads((tmp_path / "results.json").read_text())["results"][0]["frame"]
-
-
-@needs_rellis
-@pytest.mark.slow
-def test_real_frame_auroc_with_all_negatives_outside_the_mask(tmp_path):
-    # Every trajectory negative kept off the accepted mask: on the real frame the model then
-    # learns "ground like the footprint" and passes the row-index reference (not the
-    # default share: all of them cost the synthetic desert and the planner,
-    # docs/real-images.md).
-    cfg = RealConfig(mask_weights=(0.05,))
-    labels = cfg.train.labels
-    cfg.train.labels = dataclasses.replace(
-        labels, sampling=dataclasses.replace(labels.sampling, traj_negatives_outside_mask=1.0)
-    )
-    result = run_real(DATA, tmp_path, cfg, progress=False)
-    assert result["results"][0]["models"]["self-supervised w=0.05"]["auroc"] >= 0.93
 
 
 def test_seed_summary_and_checkpoint_labels():

@@ -126,13 +126,11 @@ class SamplingConfig:
     """On frames with an accepted mask, the share of the trajectory negatives drawn outside
     the mask too (the rest anywhere outside the footprint, as in the paper; 0 = the paper).
     The mask says its region looks like the driven ground, and with w = 0.05 the trajectory
-    term pushes whatever negatives fall in it away from the trajectory: the model learns
-    "the footprint" instead of "ground like the footprint". Measured (docs/real-images.md),
-    real RELLIS-3D frame, seeds 0 / 1 / 2: 0 -> 0.659 / 0.788 / 0.639, 0.5 -> 0.844 / 0.823 /
-    0.784, 0.8 -> 0.911 / 0.863 / 0.858, 1 -> 0.959 / 0.942 / 0.931; synthetic desert
-    in-domain 0.968 / 0.971 / 0.958 / 0.916 for 0 / 0.5 / 0.8 / 1. All of them outside (1)
-    also drives the cost of off-trail ground to the planner's lethal threshold (the demo's
-    MPPI runs stop short of their goals); 0.8 keeps it calibrated."""
+    term pushes whatever negatives fall in it away from the trajectory. Measured
+    (docs/real-images.md), three training seeds: the demo recipe's synthetic model scored
+    on a real RELLIS-3D frame 0.785 at 0 and 0.829 at 0.8; V-STRONG trained on that frame
+    (5 seeds) 0.960 at 0 and 0.961 at 0.8. All of them outside (1) drives the cost of
+    off-trail ground to the planner's lethal threshold on the synthetic worlds."""
 
     def __post_init__(self) -> None:
         share = self.traj_negatives_outside_mask

@@ -225,10 +225,10 @@ def without_unused_masks(config: TrainConfig) -> TrainConfig:
     proposer off.
 
     The mask reaches training through more than its loss term: the trajectory term draws
-    most of its negatives outside the accepted mask (``traj_negatives_outside_mask``). A
-    "without mask" run that still computed masks would use them there, so the ablation
-    would not be one, and the proposals would cost time for nothing. Other configs are
-    returned unchanged.
+    a share of its negatives (``traj_negatives_outside_mask``, 0.8) outside the accepted
+    mask. A "without mask" run that still computed masks would use
+    them there, so the ablation would not be one, and the proposals would cost time for
+    nothing. Other configs are returned unchanged.
     """
     if config.loss.mask_weight != 0 or config.labels.proposer.name == "none":
         return config
