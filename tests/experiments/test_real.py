@@ -40,7 +40,7 @@ def test_real_frame_label_and_auroc_floors_with_the_defaults(tmp_path):
     assert with_mask["auroc_min"] <= with_mask["auroc"] <= with_mask["auroc_max"]
     reference = frame["reference_rows"]["auroc"]
     assert reference == pytest.approx(0.9326, abs=1e-3)
-    # Means over three seeds (measured 0.962 / 0.428 / 0.961). At least the row-index
+    # Means over three seeds (measured 0.958 / 0.428 / 0.961). At least the row-index
     # reference; far above "w/o mask" (the trajectory alone says the grass beside the muddy
     # ruts is not the ground driven on); level with "solely mask", whose ground-bounded
     # mask is nearly the human label on this frame (the margin is within the seed spread).
