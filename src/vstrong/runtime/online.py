@@ -16,7 +16,7 @@ The pieces, in the order a frame meets them (see ``docs/online.md``):
    feature cache stores them, in a second :class:`RingReservoir` of training samples.
    Every ``holdout_every``-th labelled frame is held back instead (never trained on).
 4. **Steps.** The decoder is trained with the offline step
-   (:func:`vstrong.training.trainer.decoder_step`, Adam, the paper's loss) and z is
+   (:func:`vstrong.training.trainer.decoder_step`, Adam, the offline contrastive loss) and z is
    updated by the same EMA with warm-up as offline training; from nothing, z is set from
    the first labelled batch.
 5. **Swaps.** Every ``publish_every`` steps the trained decoder and z are copied into a
