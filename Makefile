@@ -9,7 +9,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 DEMO_OUT ?= demo-out
 
-.PHONY: test test-fast demo lint bench clean-venv ros1
+.PHONY: test test-fast test-bare demo lint bench clean-venv ros1
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -27,10 +27,22 @@ test: $(STAMP)
 	$(BIN)/ruff format --check .
 	$(BIN)/python -m pytest -q
 
-# The suite without the tests marked slow (end-to-end training, CLI subprocess runs):
-# well under a minute, for the edit-test loop. `make test` still runs everything.
+# The suite without the tests marked slow (end-to-end training and the longer CLI runs):
+# under a minute, for the edit-test loop. `make test` still runs everything.
 test-fast: $(STAMP)
 	$(BIN)/python -m pytest -q -m "not slow"
+
+# The suite in a second venv holding the package without any extra (no transformers,
+# rosbags, onnx, mcap): what needs an extra must skip with the reason, never fail.
+BARE := .venv-bare
+$(BARE)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(BARE)
+	$(BARE)/bin/python -m pip install --quiet --upgrade pip
+	$(BARE)/bin/python -m pip install --quiet torch==2.13.0
+	$(BARE)/bin/python -m pip install --quiet -e . pytest
+	touch $@
+test-bare: $(BARE)/.installed
+	$(BARE)/bin/python -m pytest -q
 
 demo: $(STAMP)
 	$(BIN)/vstrong demo --out $(DEMO_OUT)
@@ -58,4 +70,4 @@ ros1: $(STAMP)
 	$(BIN)/python -c 'import sys, numpy, torch, cv2, yaml, rospy; bad = [m.__name__ for m in (numpy, torch, cv2, yaml) if not m.__file__.startswith(sys.prefix)]; assert not bad, f"Debian copies shadow the venv: {bad}"; print("make ros1: rospy", rospy.__file__)'
 
 clean-venv:
-	rm -rf $(VENV)
+	rm -rf $(VENV) $(BARE)

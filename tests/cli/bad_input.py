@@ -15,6 +15,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from tests.support.zygote import fork_server
+
 
 @dataclass
 class CliResult:
@@ -24,17 +26,25 @@ class CliResult:
 
 
 def run_vstrong(args: Sequence[str], cwd: Path | None = None, timeout: float = 300) -> CliResult:
-    """Run ``vstrong ARGS`` in a fresh interpreter, progress bars off."""
+    """Run ``vstrong ARGS`` in a process of its own, progress bars off.
+
+    The process is forked from a server that has the CLI imported already
+    (:mod:`tests.support.zygote`), which saves about 2 s per command; with
+    ``VSTRONG_TEST_FRESH_PROCESS=1`` every command starts a fresh interpreter instead."""
     env = dict(os.environ, OMP_WAIT_POLICY="PASSIVE", OMP_NUM_THREADS="1")
-    proc = subprocess.run(
-        [sys.executable, "-m", "vstrong.cli.main", *map(str, args)],
-        capture_output=True,
-        text=True,
-        cwd=cwd,
-        env=env,
-        timeout=timeout,
-    )
-    return CliResult(proc.returncode, proc.stdout, proc.stderr)
+    argv = [str(a) for a in args]
+    if os.environ.get("VSTRONG_TEST_FRESH_PROCESS") == "1":
+        proc = subprocess.run(
+            [sys.executable, "-m", "vstrong.cli.main", *argv],
+            capture_output=True,
+            text=True,
+            cwd=cwd,
+            env=env,
+            timeout=timeout,
+        )
+        return CliResult(proc.returncode, proc.stdout, proc.stderr)
+    rc, out, err = fork_server().run(argv, cwd=cwd, env=env, timeout=timeout)
+    return CliResult(rc, out, err)
 
 
 def assert_one_line_error(result: CliResult, *names: str) -> str:
