@@ -48,6 +48,9 @@ def test_extent_flag_sets_a_square_grid():
         ({"pose_source": "gps"}, "pose_source"),
         ({"T_base_camera": [[1, 0, 0], [0, 1, 0], [0, 0, 1]]}, "T_base_camera.*4x4"),
         ({"T_base_camera": (2 * np.eye(4)).tolist()}, "T_base_camera.*rigid"),
+        # A reflection: orthonormal rows, but it would project the costmap mirrored.
+        ({"T_base_camera": np.diag([-1.0, 1, 1, 1]).tolist()}, "T_base_camera.*determinant -1"),
+        ({"runtime": {"odom_frame": ""}}, r"runtime\.odom_frame.*frame id"),
         ({"runtime": {"decay": 0.0}}, r"runtime\.decay"),
         ({"checkpoint_every_s": 0.0}, "checkpoint_every_s.*positive"),
         ({"learn": True, "online": {"lr": 0.0}}, r"online\.lr.*positive"),
@@ -104,6 +107,37 @@ def test_params_file_errors(tmp_path):
     bad.write_text("- 1\n- 2\n")
     with pytest.raises(ValueError, match="must be a mapping"):
         read_params_file(bad)
+
+
+def test_params_file_that_is_not_utf8_is_a_config_error(tmp_path):
+    bad = tmp_path / "latin1.yaml"
+    bad.write_bytes(b"image_topic: /kam\xe9ra/image_raw\n")
+    with pytest.raises(ConfigError, match=r"latin1\.yaml.*not UTF-8"):
+        read_params_file(bad)
+
+
+def test_params_and_flags_are_checked_before_ros_is_imported(tmp_path, monkeypatch):
+    """A bad parameters file is the same error with or without ROS installed: the node's
+    command reads and checks it before it imports rospy."""
+    from vstrong.ros1.command import ros1
+
+    real_import = builtins.__import__
+    imported: list[str] = []
+
+    def no_ros(name, *args, **kwargs):
+        if name.split(".")[0] in ("rospy", "rosgraph", "nav_msgs"):
+            imported.append(name)
+            raise ImportError(f"No module named {name!r}")
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", no_ros)
+    p = tmp_path / "p.yaml"
+    p.write_text("runtime: {costmap: {resolution: zero}}\n")
+    with pytest.raises(ConfigFieldError, match=r"runtime\.costmap\.resolution"):
+        ros1(params=p)
+    with pytest.raises(ConfigFieldError, match=r"runtime\.odom_frame"):
+        ros1(model=Path("/m"), odom_frame="")
+    assert imported == []
 
 
 @pytest.mark.slow

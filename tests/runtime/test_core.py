@@ -4,6 +4,7 @@ unknown cost, the fused grid against a hand-computed footprint."""
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 import pytest
@@ -16,6 +17,8 @@ from tests.runtime._helpers import (
     frame,
     small_config,
 )
+from vstrong.costmap import CostmapConfig, vehicle_grid
+from vstrong.costmap.config import MAX_GRID_CELLS
 from vstrong.geometry import make_se3, rotation_about_z
 from vstrong.runtime import (
     CameraInfo,
@@ -27,6 +30,9 @@ from vstrong.runtime import (
     RuntimeConfig,
     flat_ground_depth,
 )
+from vstrong.runtime.core import extrinsics_problem
+from vstrong.runtime.types import frame_matches_camera
+from vstrong.utils.config import ConfigFieldError
 
 
 def pose(t: float, x: float = 0.0, y: float = 0.0, yaw: float = 0.0) -> PoseSample:
@@ -324,3 +330,66 @@ def test_config_and_camera_validation() -> None:
         CameraInfo(4, 4, np.eye(2))
     with pytest.raises(ValueError, match="T_base_camera"):
         Runtime(ScriptedPredictor(), np.eye(3))
+
+
+# ---- hostile input -----------------------------------------------------------------------
+
+
+def test_a_mirrored_or_scaled_camera_pose_is_refused_by_the_runtime() -> None:
+    mirror = down_camera() @ np.diag([-1.0, 1.0, 1.0, 1.0])  # orthonormal, determinant -1
+    assert abs(np.linalg.det(mirror[:3, :3]) + 1) < 1e-12
+    with pytest.raises(ValueError, match=r"T_base_camera.*determinant -1"):
+        Runtime(ScriptedPredictor(), mirror, small_config())
+    assert extrinsics_problem(mirror) is not None
+    assert extrinsics_problem(2 * down_camera()) is not None
+    assert extrinsics_problem(np.eye(3)) is not None
+    assert extrinsics_problem([[1, 2], [3]]) is not None  # ragged: not a matrix at all
+    assert extrinsics_problem(down_camera()) is None
+
+
+@pytest.mark.parametrize("key", ["odom_frame", "base_frame"])
+@pytest.mark.parametrize("value", ["", "/", "  "])
+def test_an_empty_frame_id_is_refused(key: str, value: str) -> None:
+    with pytest.raises(ConfigFieldError, match=key):
+        RuntimeConfig(**{key: value})  # type: ignore[arg-type]
+
+
+def test_a_grid_of_too_many_cells_is_refused_before_any_allocation() -> None:
+    # 1e7 m at 0.2 m would be 5e7 x 5e7 cells (17.8 PiB of float64).
+    with pytest.raises(ConfigFieldError, match=r"extent_x.*cells"):
+        CostmapConfig(extent_x=1e7, extent_y=1e7)
+    with pytest.raises(ConfigFieldError, match="cells"):
+        CostmapConfig(resolution=1e-6)
+    side = int(np.sqrt(MAX_GRID_CELLS)) * 0.2
+    assert vehicle_grid(CostmapConfig(extent_x=side, extent_y=side)).shape == (4096, 4096)
+
+
+def test_a_prediction_without_a_model_is_unknown_not_medium_cost() -> None:
+    # What OnlinePredictor returns while learning from nothing has no z yet: cost NaN,
+    # marked no_model. A plain cost of 0.5 would be published as 50 (known, medium).
+    @dataclass
+    class NoModel:
+        cost: np.ndarray
+        no_model: bool = True
+
+    rt = Runtime(
+        lambda img: NoModel(np.full(img.shape[:2], 0.5, np.float32)),
+        down_camera(),
+        small_config(),
+        backend="numpy",
+    )
+    rt.add_pose(pose(0.0))
+    out = rt.process(frame(0.0))
+    assert out is not None
+    assert (out.occupancy == -1).all() and np.isnan(out.cost).all()
+    assert np.isnan(out.cost_image).all()
+    assert rt.stats.unknown_frames == 1 and rt.stats.nonfinite_pixels == 0
+
+
+def test_frame_matches_camera() -> None:
+    cam = camera()
+    assert frame_matches_camera(frame(0.0, cam))
+    assert not frame_matches_camera(ImageFrame(0.0, np.zeros((0, 0, 3), np.uint8), cam))
+    assert not frame_matches_camera(ImageFrame(0.0, np.zeros((48, 64, 3), np.float32), cam))
+    depth = np.zeros((10, 10), np.float32)
+    assert not frame_matches_camera(ImageFrame(0.0, np.zeros((48, 64, 3), np.uint8), cam, depth))

@@ -14,6 +14,7 @@ import torch
 import torch.nn.functional as F  # noqa: N812 - the usual torch idiom
 
 from tests.cli.bad_input import assert_one_line_error, run_vstrong
+from tests.runtime._helpers import camera, down_camera, small_config
 from vstrong.geometry import make_se3
 from vstrong.labels import FootprintConfig, LabelConfig, compute_frame_labels, create_proposer
 from vstrong.logs import Log
@@ -26,6 +27,7 @@ from vstrong.runtime.online import (
     OnlineLearner,
     OnlinePredictor,
     RingReservoir,
+    StoredFrame,
     frozen_copy,
     horizon_complete,
 )
@@ -343,3 +345,114 @@ def test_replay_learn_bad_flags_are_one_line(tmp_path, tiny_forest_log, flags, n
     r = run_vstrong([*args, "--out", out, "--learn", *flags])
     assert_one_line_error(r, *names)
     assert not out.exists()
+
+
+# ---- hostile input and failures --------------------------------------------------------------
+
+
+def test_a_model_without_z_serves_unknown_not_cost_half(encoder) -> None:
+    # Learning from nothing: until the first learned model is swapped in, z was never
+    # set and every pixel would score alike (cost 0.5, published as a known 50).
+    model = fresh_model(encoder, z=False)
+    pred = OnlinePredictor(model)
+    img = np.random.default_rng(0).integers(0, 255, (48, 64, 3), dtype=np.uint8)
+    p = pred(img)
+    assert p.cost.shape == (48, 64) and np.isnan(p.cost).all() and p.no_model
+    assert [q.cost.shape for q in pred([img, img[:24]])] == [(48, 64), (24, 64)]
+    rt = Runtime(pred, down_camera(), small_config(), backend="numpy")
+    rt.add_pose(PoseSample(0.0, np.eye(4)))
+    out = rt.process(ImageFrame(0.0, img, camera()))
+    assert out is not None and (out.occupancy == -1).all()
+    assert rt.stats.unknown_frames == 1 and rt.stats.nonfinite_pixels == 0
+    # Once a model with z is swapped in, it predicts.
+    pred.swap(fresh_model(encoder, z=True))
+    assert np.isfinite(pred(img).cost).all()
+
+
+def test_frames_not_matching_their_camera_are_not_stored(encoder) -> None:
+    learner = OnlineLearner(fresh_model(encoder), down_camera(), OnlineConfig(mode="sync"))
+    cam = camera()  # 64 x 48
+    learner.add_frame(ImageFrame(0.0, np.zeros((24, 32, 3), np.uint8), cam))  # other size
+    learner.add_frame(ImageFrame(0.1, np.zeros((0, 0, 3), np.uint8), cam))  # empty
+    learner.add_frame(ImageFrame(0.2, np.zeros((48, 64, 3), np.uint8), cam))
+    s = learner.stats
+    assert (s.frames_in, s.bad_frames, s.kept, len(learner.frames)) == (3, 2, 1, 1)
+    assert "2 not matching their camera info" in s.lines()[0]
+
+
+def stored_frame(t: float) -> StoredFrame:
+    cam = camera()
+    return StoredFrame(0, t, np.zeros((48, 64, 3), np.uint8), np.ones((48, 64), np.float32), cam)
+
+
+def _failing_learner(encoder, mode: str, log: list[str]) -> OnlineLearner:
+    """A learner with one ready frame whose labelling raises."""
+    learner = OnlineLearner(
+        fresh_model(encoder),
+        down_camera(),
+        OnlineConfig(mode=mode),
+        log=lambda reason, message: log.append(message),
+    )
+
+    def boom(frame: object) -> None:
+        raise RuntimeError("shapes (24, 32) and\n(36, 48) differ")
+
+    learner._label = boom  # type: ignore[method-assign]
+    learner._ready.append(stored_frame(0.0))
+    return learner
+
+
+def test_a_failing_learner_thread_stops_learning_and_says_why(encoder, monkeypatch) -> None:
+    hooked: list[object] = []
+    monkeypatch.setattr(threading, "excepthook", hooked.append)
+    log: list[str] = []
+    learner = _failing_learner(encoder, "thread", log)
+    learner.start()
+    try:
+        for _ in range(400):
+            if learner.stats.stopped:
+                break
+            threading.Event().wait(0.025)
+    finally:
+        learner.close()
+    s = learner.stats
+    assert not hooked  # the thread did not die with a traceback
+    assert s.stopped and "RuntimeError" in s.stop_reason and "(36, 48) differ" in s.stop_reason
+    assert len(log) == 1 and log[0].startswith("learning stopped: the learner failed")
+    assert "\n" not in log[0]
+    assert any(line.startswith("learning stopped: the learner failed") for line in s.lines())
+    assert learner.stats.as_dict()["stopped"] is True
+    learner.add_frame(ImageFrame(1.0, np.zeros((48, 64, 3), np.uint8), camera()))
+    assert learner.stats.kept == 0  # stopped for good
+
+
+def test_a_failing_sync_learner_stops_learning_instead_of_raising(encoder, caplog) -> None:
+    log: list[str] = []
+    learner = _failing_learner(encoder, "sync", log)
+    assert learner.work() == 0
+    assert learner.stats.stopped and len(log) == 1
+    # Without a log, the stop still reaches the runtime's logger (one line on stderr).
+    learner = _failing_learner(encoder, "sync", log)
+    learner.log = None
+    with caplog.at_level("WARNING", logger="vstrong.runtime"):
+        learner.work()
+    assert [r.getMessage()[:36] for r in caplog.records] == ["learning stopped: the learner failed"]
+
+
+def test_realtime_pacer_does_not_sleep_through_a_jump_of_the_stamps() -> None:
+    now = [0.0]
+    slept: list[float] = []
+    warned: list[str] = []
+
+    def sleep(s: float) -> None:
+        slept.append(s)
+        now[0] += s
+
+    pacer = RealTimePacer(clock=lambda: now[0], sleep=sleep, max_gap_s=5.0, warn=warned.append)
+    for t in (50.0, 50.5, 51.0):  # odometry
+        pacer(t)
+    for t in (2.1e9 + 50.0, 2.1e9 + 50.1):  # the camera, by another clock
+        pacer(t)
+    assert max(slept) <= 5.0 and sum(slept) == pytest.approx(1.1)
+    assert len(warned) == 1 and "jump" in warned[0] and pacer.jumps == 1
+    assert pacer.skipped_s == pytest.approx(2.1e9 - 1.0)

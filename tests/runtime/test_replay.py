@@ -3,6 +3,7 @@ read back with an independent MCAP reader (``mcap`` + ``mcap-ros2-support``)."""
 
 from __future__ import annotations
 
+import re
 from collections import defaultdict
 from pathlib import Path
 
@@ -31,10 +32,12 @@ from vstrong.runtime import Runtime, RuntimeConfig
 from vstrong.runtime.replay import (
     BagTopics,
     check_bag_output,
+    check_replay_outputs,
     merged_events,
     open_source,
     run_loop,
 )
+from vstrong.utils.errors import UserError
 
 
 @pytest.fixture(scope="module")
@@ -232,3 +235,153 @@ def test_replay_bad_input_is_one_line(tmp_path, sim_root, run_dir) -> None:
          "--extrinsics", tmp_path / "broken.yaml"]
     )  # fmt: skip
     assert_one_line_error(r, "broken.yaml", "cannot read extrinsics YAML")
+
+
+# ---- what replay may write over (its own outputs only) -----------------------------------
+
+REPLAY_MARK = '{"format": "vstrong-replay-bag", "version": 1}\n'
+ADAPTED_MARK = '{"format": "vstrong-adapted-model", "version": 1}\n'
+LEGACY = {
+    "model.yaml": "config:\n  online: {lr: 0.001}\n",
+    "model.safetensors": "w",
+    "online_stats.json": "{}\n",
+}
+
+
+def _recorded(tmp: Path) -> Path:
+    return _bags.write_bag(tmp / "bag", "ros2-mcap")
+
+
+def _replay_written(tmp: Path) -> Path:
+    bag = _recorded(tmp)
+    (bag / "vstrong_replay.json").write_text(REPLAY_MARK)
+    return bag
+
+
+def _replay_written_with_notes(tmp: Path) -> Path:
+    bag = _replay_written(tmp)
+    (bag / "notes.txt").write_text("mine")
+    return bag
+
+
+def _foreign_marker(tmp: Path) -> Path:
+    bag = _recorded(tmp)
+    (bag / "vstrong_replay.json").write_text('{"format": "someone-else"}\n')
+    return bag
+
+
+@pytest.mark.parametrize(
+    ("make", "allowed"),
+    [
+        (_recorded, False),  # a recording: a ROS 2 bag, but not one replay wrote
+        (_foreign_marker, False),
+        (_replay_written_with_notes, False),  # the user added a file to replay's bag
+        (_replay_written, True),
+    ],
+)
+def test_overwrite_replaces_only_a_bag_replay_wrote(tmp_path, make, allowed) -> None:
+    bag = make(tmp_path)
+    before = {p.name: p.read_bytes() for p in bag.iterdir()}
+    if allowed:
+        check_bag_output(bag, overwrite=True)
+        return
+    with pytest.raises(FileExistsError, match="not a ROS 2 bag written by vstrong replay"):
+        check_bag_output(bag, overwrite=True)
+    assert {p.name: p.read_bytes() for p in bag.iterdir()} == before
+
+
+def _adapted(folder: Path, extra: dict[str, str] | None = None) -> Path:
+    folder.mkdir()
+    files = {"adapted_model.json": ADAPTED_MARK, "model.yaml": "x: 1\n", **(extra or {})}
+    for name, text in files.items():
+        (folder / name).write_text(text)
+    return folder
+
+
+@pytest.mark.parametrize(
+    ("layout", "kwargs", "match"),
+    [
+        # (out, learn_out, inputs) relative to tmp_path; match None: allowed.
+        (("src", None, [("--source", "src")]), {}, "--out is the --source"),
+        (("src/o", None, [("--source", "src")]), {}, "--out is inside the --source"),
+        (("o", None, [("--source", "o/x/src")]), {}, "--out contains the --source"),
+        (("run/o", None, [("--run", "run")]), {}, "--out is inside the --run"),
+        (("o", None, [("--run", "run/model.safetensors")]), {}, None),
+        (("o", "run", [("--run", "run/model.yaml")]), {}, "--learn-out is the --run"),
+        (("o", "run/adapted", [("--run", "run")]), {}, "--learn-out is inside the --run"),
+        (("o", "o", []), {}, "--learn-out is the --out"),
+        (("o", "o/m", []), {}, "--learn-out is inside the --out"),
+        (("o/b", "o", []), {}, "--learn-out contains the --out"),
+        (("o", "src", [("--source", "src")]), {}, "--learn-out is the --source"),
+        (("/", None, []), {}, "--out is the file-system root"),
+        (("o", "/", []), {}, "--learn-out is the file-system root"),
+        (("o", "mine", []), {"mine": {"model.yaml": "x: 1\n"}}, "not an adapted model"),
+        (("o", "ad", []), {"ad": "adapted"}, "--overwrite replaces it"),
+        (("o", "ad", []), {"ad": "adapted+notes"}, "not an adapted model"),
+        (("o", "m", []), {"m": {}}, None),  # an empty folder
+        # Saved before the marker: the learner's settings in model.yaml, its three files.
+        (("o", "old", []), {"old": LEGACY}, "--overwrite replaces it"),
+        (("o", "old", []), {"old": {**LEGACY, "model.yaml": "x: 1\n"}}, "not an adapted model"),
+        (("o", "m-new", []), {}, None),
+    ],
+)
+def test_check_replay_outputs(tmp_path, layout, kwargs, match) -> None:
+    out, learn_out, inputs = layout
+    for name, content in kwargs.items():
+        if content == "adapted":
+            _adapted(tmp_path / name)
+        elif content == "adapted+notes":
+            _adapted(tmp_path / name, {"notes.txt": "mine"})
+        else:
+            (tmp_path / name).mkdir()
+            for n, text in content.items():
+                (tmp_path / name / n).write_text(text)
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "model.yaml").write_text("x: 1\n")
+    (tmp_path / "run" / "model.safetensors").write_bytes(b"w")
+    (tmp_path / "src").mkdir()
+    before = sorted(str(p) for p in tmp_path.rglob("*"))
+
+    def at(p: str) -> Path:
+        return tmp_path / p
+
+    ins = [(flag, at(p)) for flag, p in inputs]
+    lo = None if learn_out is None else at(learn_out)
+    if match is None:
+        check_replay_outputs(at(out), False, lo, ins)
+    else:
+        with pytest.raises(UserError, match=re.escape(match)):
+            check_replay_outputs(at(out), False, lo, ins)
+    assert sorted(str(p) for p in tmp_path.rglob("*")) == before  # a check writes nothing
+
+
+def test_check_replay_outputs_lets_overwrite_replace_an_adapted_model(tmp_path) -> None:
+    ad = _adapted(tmp_path / "ad")
+    check_replay_outputs(tmp_path / "o", True, ad)
+
+
+@pytest.mark.slow
+def test_learner_saves_only_into_its_own_folder(tmp_path, run_dir) -> None:
+    from vstrong.runtime.online import OnlineConfig, build_learner
+
+    learner = build_learner(run_dir, _bags.T_BASE_CAMERA, OnlineConfig(mode="sync"))
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "model.yaml").write_text("mine: 1\n")
+    with pytest.raises(UserError, match="not an adapted model"):
+        learner.save(mine)
+    assert [p.name for p in mine.iterdir()] == ["model.yaml"]
+    assert (mine / "model.yaml").read_text() == "mine: 1\n"
+    weights = (run_dir / "model.safetensors").read_bytes()
+    with pytest.raises(UserError, match="not an adapted model"):
+        learner.save(run_dir)  # a trained run folder
+    assert (run_dir / "model.safetensors").read_bytes() == weights
+    # Into a new folder, and again into it (its own): one unit, loadable.
+    out = tmp_path / "adapted"
+    assert learner.save(out) == out
+    learner.save(out)
+    names = sorted(p.name for p in out.iterdir())
+    assert names == ["adapted_model.json", "model.safetensors", "model.yaml", "online_stats.json"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["adapted", "mine"]  # no temp left
+    cost = Predictor.from_checkpoint(out)(np.zeros((48, 64, 3), np.uint8)).cost
+    assert np.isfinite(cost).all()

@@ -2,9 +2,15 @@
 
 from __future__ import annotations
 
+import os
+import signal
 import sys
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from types import FrameType
 from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 import tyro
@@ -32,6 +38,8 @@ class BagFlags:
     """tf frame of the camera (default: camera_info's frame)."""
     camera_frame_convention: Literal["optical", "body"] = "optical"
     """optical (z forward) or body (x forward) camera frame."""
+    sync_tolerance: float = 0.05
+    """Largest image-to-depth stamp difference (s) with --depth-topic."""
 
 
 @dataclass(frozen=True)
@@ -61,7 +69,9 @@ class LearnFlags:
     decoder steps in a background thread, the served model swapped atomically."""
     learn_out: Path | None = None
     """Folder of the adapted model's checkpoints (normal checkpoint format, loadable by
-    predict / evaluate / replay); default: OUT-model beside the bag."""
+    predict / evaluate / replay); default: OUT-model beside the bag. Only a new or empty
+    folder or an adapted model replay wrote (that one with --overwrite); never the source,
+    the run or the bag, nor inside or around them."""
     learn_from_nothing: bool = False
     """Start from a fresh decoder (RUN gives only the model settings), not RUN's weights."""
     learn_sync: bool = False
@@ -98,12 +108,15 @@ def replay(
     into Nav2 or open it in Foxglove (docs/deploy.md). Every frame is processed with the
     source's own stamps (frames without a pose within --max-pose-gap are skipped and
     counted). The bag is written into a temporary folder and renamed into place. With
-    --learn the model learns from the drive and its checkpoints go to --learn-out.
+    --learn the model learns from the drive and its checkpoints go to --learn-out. OUT
+    and --learn-out are locked while replay runs; neither may be, lie inside or contain
+    the source, the run or each other.
 
     Args:
         source: a vstrong log folder, a ROS 1 .bag, or a ROS 2 bag folder (sqlite3 / MCAP).
         run: run folder (checkpoint) of the trained model, as `vstrong predict` takes it.
-        out: output ROS 2 bag folder (replaced only with --overwrite, and only a bag).
+        out: output ROS 2 bag folder (replaced only with --overwrite, and only a bag
+            vstrong replay wrote, or an empty folder; never a recording).
         bag: ROS bag sources: topics and frames.
         extrinsics: YAML with a 4x4 T_base_camera (overrides the source's tf / log.yaml).
         flat_ground: ignore the source's depth and intersect camera rays with the ground
@@ -114,18 +127,71 @@ def replay(
             get the compute budget a robot would; frames that arrive while the runtime is
             busy replace the pending one. Without it every frame is processed.
         learning: online learning.
-        overwrite: replace an existing output bag.
+        overwrite: replace an existing output bag (and adapted model) replay wrote.
         quiet: no progress bar.
     """
-    from vstrong.runtime.replay import RealTimePacer, load_extrinsics, open_source
+    with _sigterm_as_interrupt():
+        return _replay(
+            source, run, out, bag, extrinsics, flat_ground, costmap, autocast, realtime,
+            learning, overwrite, quiet,
+        )  # fmt: skip
+
+
+@contextmanager
+def _sigterm_as_interrupt() -> Iterator[None]:
+    """SIGTERM (``kill``, a supervisor stopping the job) raises KeyboardInterrupt, as
+    Ctrl-C does, so the temporary bag folder is removed and the locks released on the way
+    out. Only in the main thread, where Python runs signal handlers."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def interrupt(signum: int, frame: FrameType | None) -> None:
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _replay(
+    source: Path,
+    run: Path,
+    out: Path,
+    bag: BagFlags,
+    extrinsics: Path | None,
+    flat_ground: bool,
+    costmap: MapFlags,
+    autocast: bool,
+    realtime: bool,
+    learning: LearnFlags,
+    overwrite: bool,
+    quiet: bool,
+) -> int:
+    """The body of :func:`replay` (same arguments)."""
+    from vstrong.runtime.replay import (
+        RealTimePacer,
+        check_replay_outputs,
+        load_extrinsics,
+        open_source,
+    )
     from vstrong.runtime.replay import replay as run_replay
 
     T_bc = load_extrinsics(extrinsics) if extrinsics is not None else None
     topics = _topics(source, bag)
     config = _runtime_config(costmap, learning)
+    # Absolute, so that OUT-model of "--out ." is the folder's sibling ("/" has no name:
+    # check_replay_outputs refuses it).
+    out_abs = Path(os.path.abspath(out))
+    default = out_abs.with_name(out_abs.name + "-model") if out_abs.name else out_abs
+    learn_out = learning.learn_out or default
+    inputs = [("--source", source), ("--run", run)]
+    # Refused before the source is read or the model loaded.
+    check_replay_outputs(out, overwrite, learn_out if learning.learn else None, inputs)
     src = open_source(source, topics, need_extrinsics=T_bc is None, use_depth=not flat_ground)
     learner, predictor = _predictor(run, src, T_bc, learning, autocast)
-    learn_out = learning.learn_out or out.with_name(out.name + "-model")
     summary = run_replay(
         src,
         predictor,
@@ -138,6 +204,7 @@ def replay(
         learner=learner,
         learn_out=learn_out if learner is not None else None,
         checkpoint_every_s=learning.checkpoint_every,
+        inputs=inputs,
     )
     for line in summary.lines():
         print(line)
@@ -179,6 +246,7 @@ def _topics(source: Path, bag: BagFlags) -> Any:
         base_frame=bag.base_frame,
         camera_frame=bag.camera_frame,
         camera_frame_convention=bag.camera_frame_convention,
+        sync_tolerance=bag.sync_tolerance,
     )
 
 

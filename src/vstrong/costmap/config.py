@@ -9,6 +9,12 @@ from typing import Literal
 from vstrong.geometry import GridSpec
 from vstrong.utils.config import ConfigFieldError
 
+MAX_GRID_CELLS = 4096 * 4096
+"""Most cells a costmap grid may have (16.8 M: e.g. 800 m x 800 m at 0.2 m, or 200 m x
+200 m at 5 cm). Every frame fuses into float64 arrays of this size and a ROS
+OccupancyGrid carries one byte per cell, so a larger grid is a mistake in the extent or
+the resolution, refused here before anything is allocated."""
+
 
 @dataclass(frozen=True)
 class CostmapConfig:
@@ -43,6 +49,19 @@ class CostmapConfig:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ConfigFieldError(name, f"must be a positive number, got {value}")
+        cols = max(1, round(self.extent_x / self.resolution))
+        rows = max(1, round(self.extent_y / self.resolution))
+        if rows * cols > MAX_GRID_CELLS:
+            # Named by the extent, the usual culprit (a resolution below a millimetre is
+            # as rare as an extent of a thousand kilometres is common as a typo).
+            key = "extent_x" if cols >= rows else "extent_y"
+            raise ConfigFieldError(
+                key,
+                f"{self.extent_x:g} m x {self.extent_y:g} m at resolution "
+                f"{self.resolution:g} m is {cols} x {rows} = {rows * cols:.3g} cells, more than "
+                f"the {MAX_GRID_CELLS} a costmap may have: a smaller extent or a coarser "
+                "resolution",
+            )
         if self.aggregation not in ("mean", "max"):
             raise ConfigFieldError(
                 "aggregation", f"must be 'mean' or 'max', got {self.aggregation!r}"

@@ -107,11 +107,15 @@ def ros1(
     """
     # Every parameter but --params and --name is a flag of the configuration layer.
     flags = flag_layer(**{k: v for k, v in locals().items() if k not in ("params", "name")})
-    from vstrong.ros1.config import read_params_file
-    from vstrong.ros1.node import run_node
+    from vstrong.ros1.config import build_config, read_params_file
 
     layers: list[tuple[str, dict[str, Any]]] = []
     if params is not None:
         layers.append((str(params), read_params_file(params)))
     layers.append(("command-line flags", flags))
+    # The file and the flags are checked before ROS is imported: a bad file is the same
+    # one-line error on a machine without ROS (where the node cannot run anyway).
+    build_config(layers)
+    from vstrong.ros1.node import run_node
+
     return run_node(layers, node_name=name)

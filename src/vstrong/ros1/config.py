@@ -20,6 +20,7 @@ import yaml
 from numpy.typing import NDArray
 
 from vstrong.runtime import RuntimeConfig
+from vstrong.runtime.core import extrinsics_problem
 from vstrong.utils.config import ConfigFieldError, from_plain
 from vstrong.utils.errors import ConfigError
 
@@ -91,16 +92,10 @@ class Ros1Config:
         if self.frame_queue < 1:
             raise ConfigFieldError("frame_queue", f"must be at least 1, got {self.frame_queue}")
         if self.T_base_camera is not None:
-            T = np.asarray(self.T_base_camera, dtype=np.float64)
-            if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-                raise ConfigFieldError("T_base_camera", "must be a finite 4x4 matrix (4 rows of 4)")
-            if not np.allclose(T[3], [0, 0, 0, 1]) or not np.allclose(
-                T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-5
-            ):
-                raise ConfigFieldError(
-                    "T_base_camera",
-                    "must be a rigid transform (orthonormal rotation, last row 0 0 0 1)",
-                )
+            # The runtime's one check (a mirror, det -1, would project the map mirrored).
+            problem = extrinsics_problem(self.T_base_camera)
+            if problem is not None:
+                raise ConfigFieldError("T_base_camera", problem)
         if self.learn or self.online:
             self.online_config()  # a bad learner key fails with the rest of the config
 
@@ -166,9 +161,14 @@ def _merge(base: dict[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
 def read_params_file(path: Path) -> dict[str, Any]:
     """The mapping of a parameters YAML; a missing or malformed file is a ConfigError."""
     try:
-        doc = yaml.safe_load(Path(path).read_text())
+        doc = yaml.safe_load(Path(path).read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise ConfigError(f"{path}: parameters file not found") from None
+    except UnicodeDecodeError as e:
+        raise ConfigError(
+            f"{path}: cannot read parameters YAML: not UTF-8 text "
+            f"(byte 0x{e.object[e.start]:02x} at offset {e.start})"
+        ) from None
     except (OSError, yaml.YAMLError) as e:
         raise ConfigError(f"{path}: cannot read parameters YAML: {e}") from None
     if doc is None:

@@ -25,7 +25,9 @@ no depth).
 
 **Unknown.** A non-finite predicted cost is counted and becomes NaN in the cost image;
 the projector skips NaN pixels, a cell no pixel reached stays NaN, and NaN is -1
-(unknown) in the OccupancyGrid data, never 0 (free).
+(unknown) in the OccupancyGrid data, never 0 (free). A predictor that has no model yet
+(online learning from nothing, before its first learned model) marks its prediction
+``no_model``: the whole frame is unknown and counted in ``unknown_frames``.
 """
 
 from __future__ import annotations
@@ -44,7 +46,7 @@ from vstrong.costmap.config import vehicle_grid
 from vstrong.costmap.export import to_occupancy_grid
 from vstrong.costmap.fusion import RollingCostmap
 from vstrong.costmap.projection import BevProjector
-from vstrong.geometry import pixel_grid, pixel_rays
+from vstrong.geometry import pixel_grid, pixel_rays, rigidity_error
 from vstrong.geometry.se3 import interpolate_poses
 from vstrong.runtime.types import (
     CameraInfo,
@@ -53,12 +55,51 @@ from vstrong.runtime.types import (
     RuntimeConfig,
     RuntimeOutput,
     RuntimeStats,
+    frame_matches_camera,
 )
+
+RIGID_TOLERANCE = 1e-5
+"""Largest :func:`vstrong.geometry.rigidity_error` of an accepted ``T_base_camera`` (the
+tolerance of a log's ``T_vehicle_camera``); a mirror (determinant -1) is far beyond it."""
+
+
+def extrinsics_problem(T: ArrayLike) -> str | None:
+    """Why ``T`` is not a usable camera pose, or None.
+
+    The one check of a ``T_base_camera`` given by hand (``vstrong replay --extrinsics``,
+    the ROS 1 node's ``T_base_camera``) and of the runtime's own. It measures with
+    :func:`vstrong.geometry.rigidity_error`, as a log's and an imported folder's
+    extrinsics are measured, so a mirrored (determinant -1), scaled or sheared matrix is
+    refused everywhere instead of projecting the costmap mirrored.
+
+    Args:
+        T: the matrix ((4, 4) expected).
+
+    Returns:
+        A short reason to follow the matrix's name, or None for a rigid (4, 4) transform.
+    """
+    try:
+        M = np.asarray(T, dtype=np.float64)
+    except (TypeError, ValueError):
+        return "must be a 4x4 matrix of numbers"
+    if M.shape != (4, 4) or not np.isfinite(M).all():
+        return f"must be a finite 4x4 matrix, got shape {M.shape}"
+    err = float(rigidity_error(M))
+    if err > RIGID_TOLERANCE:
+        det = float(np.linalg.det(M[:3, :3]))
+        what = "a mirror: rotation determinant -1" if det < 0 else f"error {err:.2g}"
+        return (
+            f"is not a rigid transform ({what}; it needs an orthonormal rotation with "
+            "determinant +1 and the last row 0 0 0 1)"
+        )
+    return None
 
 
 class CostPredictor(Protocol):
     """What the runtime needs of :class:`vstrong.inference.Predictor`: one (H, W, 3)
-    uint8 RGB image in, an object with an (H, W) float ``cost`` attribute out."""
+    uint8 RGB image in, an object with an (H, W) float ``cost`` attribute out (and
+    optionally a true ``no_model`` attribute when the predictor has no model yet, so
+    nothing is known)."""
 
     def __call__(self, images: NDArray[np.uint8]) -> Any: ...
 
@@ -238,9 +279,10 @@ class Runtime:
         log: RateLimitedLog | None = None,
         backend: str = "auto",
     ) -> None:
+        problem = extrinsics_problem(T_base_camera)
+        if problem is not None:
+            raise ValueError(f"T_base_camera {problem}")
         T = np.array(T_base_camera, dtype=np.float64)
-        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-            raise ValueError(f"T_base_camera must be a finite (4, 4) matrix, got {T.shape}")
         self.predictor = predictor
         self.T_base_camera = T
         self.config = config or RuntimeConfig()
@@ -345,15 +387,7 @@ class Runtime:
         assert self._projector is not None and self._rolling is not None
 
         t0 = time.perf_counter()
-        pred = self.predictor(frame.image)
-        cost = np.array(pred.cost, dtype=np.float32)
-        bad = ~np.isfinite(cost)
-        n_bad = int(bad.sum())
-        if n_bad:
-            self.stats.nonfinite_pixels += n_bad
-            cost[bad] = np.nan
-            if self.log is not None:
-                self.log("nonfinite", f"{n_bad} non-finite cost pixels at {stamp:.3f} -> unknown")
+        cost = self._predict(frame.image, stamp)
         t1 = time.perf_counter()
         depth = frame.depth if frame.depth is not None else self._flat_depth
         T_odom_vehicle = T_odom_base
@@ -392,6 +426,27 @@ class Runtime:
 
     # ---- internals -------------------------------------------------------------------------
 
+    def _predict(self, image: NDArray[np.uint8], stamp: float) -> NDArray[np.float32]:
+        """(H, W) float32 cost of ``image``, NaN (counted) where it is not finite, and
+        NaN everywhere when the predictor has no model yet."""
+        pred = self.predictor(image)
+        cost = np.array(pred.cost, dtype=np.float32)
+        if getattr(pred, "no_model", False):
+            # Not a model failure: there is no model yet, so nothing is known.
+            cost[:] = np.nan
+            self.stats.unknown_frames += 1
+            if self.log is not None:
+                self.log("no_model", f"no model yet at {stamp:.3f}: its costmap is unknown")
+            return cost
+        bad = ~np.isfinite(cost)
+        n_bad = int(bad.sum())
+        if n_bad:
+            self.stats.nonfinite_pixels += n_bad
+            cost[bad] = np.nan
+            if self.log is not None:
+                self.log("nonfinite", f"{n_bad} non-finite cost pixels at {stamp:.3f} -> unknown")
+        return cost
+
     def _skip(self, reason: str, stamp: float) -> None:
         setattr(self.stats, f"skipped_{reason}", getattr(self.stats, f"skipped_{reason}") + 1)
         self.last_skip = reason
@@ -399,11 +454,7 @@ class Runtime:
             self.log(reason, f"frame at {stamp:.3f} skipped: {_REASON_TEXT[reason]}")
 
     def _frame_ok(self, frame: ImageFrame) -> bool:
-        cam = frame.camera
-        img = np.asarray(frame.image)
-        if img.dtype != np.uint8 or img.shape != (cam.height, cam.width, 3):
-            return False
-        return frame.depth is None or np.shape(frame.depth) == (cam.height, cam.width)
+        return frame_matches_camera(frame)
 
     def _use_camera(self, camera: CameraInfo) -> None:
         """Build (or rebuild, when size / K / distortion changed) the projector; the fused

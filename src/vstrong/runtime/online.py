@@ -35,7 +35,11 @@ taken per second (``steps``, ``steps_per_s``); both are in :class:`OnlineStats`.
 ready frame and takes every step it buys, so results do not depend on the machine's speed.
 
 **Guards.** Learning stops for good (``stopped``, ``stop_reason``) at the first
-non-finite loss, decoder weight or z; the model being served stays the last finite one.
+non-finite loss, decoder weight or z, or the first error of a unit of work (the worker
+thread never dies with a traceback); the model being served stays the last finite one,
+and the stop is logged as one line. Frames whose image does not match their camera info
+are not stored (``bad_frames``), as the runtime skips them. Before the first learned
+model, a model without z is served as unknown (NaN cost), never as cost 0.5.
 It pauses (``paused_reason``) while the last ``vanish_frames`` ready frames all failed to
 give trajectory positives (the robot is stopped or reversing, so the footprint is behind
 the camera) and resumes at the next labelled frame.
@@ -45,6 +49,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import logging
 import math
 import os
 import threading
@@ -72,7 +77,7 @@ from vstrong.logs import LogMeta, VehicleGeometry
 from vstrong.models.model import TraversabilityModel
 from vstrong.models.preprocess import scale_uv
 from vstrong.runtime.core import flat_ground_depth
-from vstrong.runtime.types import CameraInfo, ImageFrame, PoseSample
+from vstrong.runtime.types import CameraInfo, ImageFrame, PoseSample, frame_matches_camera
 from vstrong.training.config import LossConfig, OptimConfig
 from vstrong.training.data import Sample
 from vstrong.training.features import encode_images
@@ -354,6 +359,11 @@ class OnlinePredictor:
     A published model is never modified afterwards (the learner trains its own copy), so
     the predictor a call picks up predicts the whole frame with one decoder and one z.
 
+    A model whose z was never set (learning from nothing, before the first learned model
+    is swapped in) knows nothing: every pixel would score alike (cost 0.5, a made-up
+    "medium" cell). Its predictions are :class:`UnknownPrediction` instead, NaN
+    everywhere and marked ``no_model``, so the runtime publishes unknown (-1) cells.
+
     Args:
         model: the model served until the first swap.
         device: torch device.
@@ -392,7 +402,29 @@ class OnlinePredictor:
 
     def __call__(self, images: Any) -> Any:
         predictor, _ = self.current()
+        if not bool(getattr(predictor.model, "z_initialised", True)):
+            single = isinstance(images, np.ndarray) and images.ndim == 3
+            batch = [images] if single else list(images)
+            out = [UnknownPrediction.of(np.shape(img)[:2]) for img in batch]
+            return out[0] if single else out
         return predictor(images)
+
+
+@dataclass
+class UnknownPrediction:
+    """The prediction of a model that has no traversability vector z yet: score and cost
+    (H, W) float32 NaN (unknown), ``no_model`` True (the runtime counts such frames in
+    ``unknown_frames``, not as non-finite pixels)."""
+
+    score: NDArray[np.float32]
+    cost: NDArray[np.float32]
+    no_model: bool = True
+
+    @classmethod
+    def of(cls, size: tuple[int, ...]) -> UnknownPrediction:
+        """All-unknown outputs of an image of ``size`` (H, W)."""
+        nan = np.full(tuple(int(v) for v in size), np.nan, np.float32)
+        return cls(score=nan, cost=nan.copy())
 
 
 def frozen_copy(
@@ -424,6 +456,8 @@ class OnlineStats:
 
     Attributes:
         frames_in: frames offered; kept: frames stored to wait for their horizon.
+        bad_frames: frames not stored because their image (or depth) does not match their
+            camera info, or is empty (the runtime skips them too, as ``bad_frame``).
         frames_evicted: stored frames dropped before their horizon (ring / reservoir / cap).
         label_dropped: ready frames dropped unlabelled because the learner was behind.
         labelled: frames labelled with positives; training / holdout: where they went.
@@ -432,7 +466,8 @@ class OnlineStats:
         publishes: swaps of the served model; refused: candidates not published because
             their held-back loss was worse than the starting model's.
         holdout_loss_start / holdout_loss_current: the last check's losses (NaN: none).
-        stopped / stop_reason: learning stopped for good (non-finite values).
+        stopped / stop_reason: learning stopped for good (non-finite values, or the
+            learner failed); the model served then is the last one it published.
         paused_reason: why learning is paused now ("" when it is not).
         pauses: times learning paused.
         label_s / encode_s / step_s: seconds spent in each, summed.
@@ -441,6 +476,7 @@ class OnlineStats:
 
     frames_in: int = 0
     kept: int = 0
+    bad_frames: int = 0
     frames_evicted: int = 0
     label_dropped: int = 0
     labelled: int = 0
@@ -480,6 +516,7 @@ class OnlineStats:
             f"learning: {self.frames_in} frames in, {self.labelled} labelled "
             f"({self.training} training, {self.holdout} held back), "
             f"{self.label_dropped} dropped while behind, {self.frames_evicted} evicted"
+            + (f", {self.bad_frames} not matching their camera info" if self.bad_frames else "")
             + (f"; no labels: {skipped}" if skipped else ""),
             f"learning: {self.steps} steps ({self.steps_owed} owed), {self.publishes} swaps, "
             f"{self.refused} refused; per frame label {per(self.label_s, self.labelled)}, "
@@ -660,6 +697,10 @@ class OnlineLearner:
             seq = self._seq
             self._seq += 1
             self.stats.frames_in += 1
+            if not frame_matches_camera(frame):
+                # The runtime skips it too; labelling it would fail on the shapes.
+                self.stats.bad_frames += 1
+                return
             if seq % self.config.label_stride or self.stats.stopped:
                 return
             depth = frame.depth
@@ -715,9 +756,32 @@ class OnlineLearner:
     def work(self) -> int:
         """Sync mode: label every ready frame and take every step owed; returns the steps."""
         done = 0
-        while self._work_once():
+        while self._guarded_work_once():
             done += 1
         return done
+
+    def _guarded_work_once(self) -> bool:
+        """:meth:`_work_once`; an unexpected error stops learning for good (``stopped``,
+        ``stop_reason`` naming it, one logged line) instead of killing the worker thread
+        with a traceback while the runtime goes on serving the last published model."""
+        try:
+            return self._work_once()
+        except Exception as e:  # any failure of the learner ends learning, never the run
+            detail = " ".join(str(e).split()) or "no message"
+            self._stop(
+                f"the learner failed ({type(e).__name__}: {detail}); the served model is "
+                "the last one it published"
+            )
+            return False
+
+    def _stop(self, reason: str) -> None:
+        """Stop learning for good with ``reason`` and say so once."""
+        with self._lock:
+            if self.stats.stopped:
+                return
+            self.stats.stopped = True
+            self.stats.stop_reason = reason
+        self._say("stopped", f"learning stopped: {reason}")
 
     def _work_once(self) -> bool:
         """One unit of work (label one frame, or take one step); False when there is none."""
@@ -866,14 +930,12 @@ class OnlineLearner:
             self.stats.steps += 1
             self.stats.steps_owed = max(self.stats.steps_owed - 1, 0)
             self.stats.last_loss = float(loss)
-            if problem is not None:
-                self.stats.stopped = True
-                self.stats.stop_reason = (
-                    f"{problem} at online step {step + 1}; the served model is the last "
-                    "finite one (lower the learning rate)"
-                )
-                self._say("stopped", f"learning stopped: {self.stats.stop_reason}")
-                return
+        if problem is not None:
+            self._stop(
+                f"{problem} at online step {step + 1}; the served model is the last "
+                "finite one (lower the learning rate)"
+            )
+            return
         if self.stats.steps % cfg.publish_every == 0:
             self.publish()
 
@@ -922,19 +984,34 @@ class OnlineLearner:
 
     def save(self, folder: str | os.PathLike[str]) -> Path:
         """Write the served model as a normal checkpoint (``predict`` / ``evaluate`` /
-        ``replay`` load it) and ``online_stats.json`` beside it."""
+        ``replay`` load it) with ``online_stats.json`` and the :data:`ADAPTED_MARKER`
+        beside it, as one unit: the files go into a temporary folder beside ``folder``
+        which then replaces it (``utils.atomic.replace_dir``).
+
+        Raises:
+            OutputExistsError: ``folder`` is neither missing, empty, nor an adapted-model
+                folder vstrong wrote (:func:`check_adapted_output`); nothing is written.
+        """
         import json
+        import shutil
 
         from vstrong.methods import save_checkpoint
-        from vstrong.utils.atomic import atomic_write_text
+        from vstrong.utils.atomic import atomic_write_text, make_temp_dir, replace_dir
 
         folder = Path(folder)
-        folder.mkdir(parents=True, exist_ok=True)
-        model = self.served
-        save_checkpoint(model, folder, {"online": _plain_config(self.config)})
-        atomic_write_text(
-            folder / "online_stats.json", json.dumps(self.stats.as_dict(), indent=2) + "\n"
-        )
+        check_adapted_output(folder)
+        folder.parent.mkdir(parents=True, exist_ok=True)
+        tmp = make_temp_dir(folder.parent, f".{folder.name}{ADAPTED_TMP_INFIX}")
+        try:
+            atomic_write_text(tmp / ADAPTED_MARKER, json.dumps(_adapted_marker(), indent=1) + "\n")
+            save_checkpoint(self.served, tmp, {"online": _plain_config(self.config)})
+            atomic_write_text(
+                tmp / "online_stats.json", json.dumps(self.stats.as_dict(), indent=2) + "\n"
+            )
+            replace_dir(tmp, folder)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
         return folder
 
     # ---- the background worker ------------------------------------------------------------
@@ -971,7 +1048,7 @@ class OnlineLearner:
             with self._lock:
                 if self._quit:
                     return
-            if not self._work_once():
+            if not self._guarded_work_once():
                 with self._lock:
                     if self._quit:
                         return
@@ -980,6 +1057,10 @@ class OnlineLearner:
     def _say(self, reason: str, message: str) -> None:
         if self.log is not None:
             self.log(f"online_{reason}", message)
+        elif reason == "stopped":
+            # Learning ending for good must never pass unseen (the runtime's logger, as
+            # RateLimitedLog's default, prints one line on stderr).
+            logging.getLogger("vstrong.runtime").warning(message)
 
 
 def build_learner(
@@ -1035,3 +1116,87 @@ def _plain_config(cfg: OnlineConfig) -> dict[str, Any]:
     from vstrong.utils.config import to_plain
 
     return cast(dict[str, Any], to_plain(cfg))
+
+
+# ---- the adapted-model folder (``--learn-out``) ------------------------------------------
+
+ADAPTED_MARKER = "adapted_model.json"
+"""The file that marks a folder as an adapted model :meth:`OnlineLearner.save` wrote."""
+ADAPTED_FORMAT = "vstrong-adapted-model"
+ADAPTED_FILES = frozenset({"model.yaml", "model.safetensors", "online_stats.json", ADAPTED_MARKER})
+"""Exactly the names :meth:`OnlineLearner.save` writes in its folder."""
+ADAPTED_TMP_INFIX = ".save-"
+"""``.<name>.save-<hex>``: the temporary folder a save is written into, beside its folder."""
+
+
+def _adapted_marker() -> dict[str, Any]:
+    import vstrong
+
+    return {"format": ADAPTED_FORMAT, "version": 1, "vstrong_version": vstrong.__version__}
+
+
+def is_adapted_model(folder: Path) -> bool:
+    """Whether ``folder`` is an adapted model vstrong wrote: a real folder holding nothing
+    but :data:`ADAPTED_FILES`, among them the :data:`ADAPTED_MARKER` with
+    ``format: vstrong-adapted-model``; or one saved before the marker existed (exactly
+    the other three files, the learner's settings under ``config.online`` in
+    ``model.yaml``)."""
+    import json
+
+    import yaml
+
+    folder = Path(folder)
+    if folder.is_symlink() or not folder.is_dir():
+        return False
+    names = {p.name for p in folder.iterdir()}
+    if not names <= ADAPTED_FILES:
+        return False
+    if ADAPTED_MARKER not in names:
+        if names != ADAPTED_FILES - {ADAPTED_MARKER}:
+            return False
+        try:
+            doc = yaml.safe_load((folder / "model.yaml").read_text(encoding="utf-8"))
+        except (OSError, ValueError, yaml.YAMLError):
+            return False
+        config = doc.get("config") if isinstance(doc, dict) else None
+        return isinstance(config, dict) and isinstance(config.get("online"), dict)
+    try:
+        doc = json.loads((folder / ADAPTED_MARKER).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return False
+    return isinstance(doc, dict) and doc.get("format") == ADAPTED_FORMAT
+
+
+def check_adapted_output(
+    folder: Path, overwrite: bool | None = None, flag: str = "--learn-out"
+) -> None:
+    """Raise unless an adapted model may be written at ``folder``: nothing there, an empty
+    folder, or an adapted model vstrong wrote (:func:`is_adapted_model`; with
+    ``overwrite=False`` an existing one is refused too, as ``replay --out`` refuses an
+    existing bag; ``None``: the check of every save, ownership only).
+
+    Raises:
+        OutputExistsError: naming ``flag`` and the folder.
+    """
+    from vstrong.logs.errors import OutputExistsError
+
+    folder = Path(folder)
+    if not os.path.lexists(folder):
+        return
+    if folder.is_symlink() or not folder.is_dir():
+        raise OutputExistsError(
+            folder, f"{flag} exists and is not a folder; an adapted model is never written over it"
+        )
+    if not any(folder.iterdir()):
+        return
+    if not is_adapted_model(folder):
+        raise OutputExistsError(
+            folder,
+            f"{flag} is not an adapted model vstrong wrote (no {ADAPTED_MARKER}, or other "
+            "files) and not empty; vstrong writes the adapted model only into a new or empty "
+            "folder or its own earlier one: choose another " + flag,
+        )
+    if overwrite is False:
+        raise OutputExistsError(
+            folder, f"{flag} already holds an adapted model (--overwrite replaces it)"
+        )

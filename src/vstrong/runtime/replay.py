@@ -27,13 +27,17 @@ also fed to it; the runtime predicts with the learner's :class:`OnlinePredictor`
 
 from __future__ import annotations
 
+import contextlib
 import heapq
+import json
+import logging
 import os
+import re
 import shutil
 import statistics
 import time
 from collections import deque
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -43,7 +47,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from vstrong.geometry import rotation_to_quat
-from vstrong.runtime.core import RateLimitedLog, Runtime
+from vstrong.runtime.core import RateLimitedLog, Runtime, extrinsics_problem
 from vstrong.runtime.preview import PreviewSheet
 from vstrong.runtime.types import (
     SKIP_REASONS,
@@ -91,6 +95,8 @@ class ReplaySource:
         n_frames: frames the stream will yield (for progress), if known.
         poses: (N,) stamps and (N, 4, 4) T_odom_base.
         frames: a callable returning a fresh iterator of frames in recorded order.
+        broken: the bag messages that could not be decoded and were skipped (filled as
+            the frames are read).
     """
 
     name: str
@@ -101,6 +107,46 @@ class ReplaySource:
     poses: NDArray[np.float64]
     frames: Callable[[], Iterator[ImageFrame]]
     close: Callable[[], None] = lambda: None
+    broken: BrokenMessages = field(default_factory=lambda: BrokenMessages())
+
+
+@dataclass
+class BrokenMessages:
+    """Bag messages skipped because they could not be decoded, by topic.
+
+    One corrupt message (a truncated write, a length field pointing past the message)
+    loses that message, not the drive: it is skipped, counted here and reported in the
+    summary. A topic none of whose messages decodes is refused instead (see
+    :func:`bag_source`).
+
+    Attributes:
+        counts: skipped messages per topic.
+        first: the first one's reason per topic (names the message's time).
+    """
+
+    counts: dict[str, int] = field(default_factory=dict)
+    first: dict[str, str] = field(default_factory=dict)
+
+    def add(self, topic: str, reason: str) -> None:
+        self.counts[topic] = self.counts.get(topic, 0) + 1
+        self.first.setdefault(topic, " ".join(reason.split()))
+
+    def reset(self, topics: set[str]) -> None:
+        """Forget ``topics`` (a fresh pass over them counts them again)."""
+        for t in topics:
+            self.counts.pop(t, None)
+            self.first.pop(t, None)
+
+    @property
+    def total(self) -> int:
+        return sum(self.counts.values())
+
+    def lines(self) -> list[str]:
+        """One summary line per topic with skipped messages."""
+        return [
+            f"broken messages skipped: {n} on {t} (first: {self.first[t]})"
+            for t, n in sorted(self.counts.items())
+        ]
 
 
 def merged_events(source: ReplaySource, pose_lookahead_s: float) -> Iterator[Event]:
@@ -168,6 +214,21 @@ class BagTopics:
     camera_frame_convention: Literal["optical", "body"] = "optical"
     depth_scale_16u: float = 0.001
     sync_tolerance: float = 0.05
+    """Largest image-to-depth stamp difference (s) with a depth topic."""
+
+    def __post_init__(self) -> None:
+        import math
+
+        # Negative or NaN would silently pair no depth image with any frame (0 pairs equal
+        # stamps only, as a driver publishing registered depth stamps them).
+        tol = self.sync_tolerance
+        if isinstance(tol, bool) or not (isinstance(tol, int | float) and math.isfinite(tol)):
+            raise ReplayError("--sync-tolerance", f"must be a number of seconds, got {tol!r}")
+        if tol < 0:
+            raise ReplayError("--sync-tolerance", f"must be >= 0 seconds, got {tol}")
+        scale = self.depth_scale_16u
+        if not (isinstance(scale, int | float) and math.isfinite(scale) and scale > 0):
+            raise ReplayError("depth_scale_16u", f"must be a positive number, got {scale!r}")
 
 
 def _bag_stamp(msg: Any, fallback_ns: int) -> float:
@@ -210,6 +271,11 @@ def bag_source(bag: Path, topics: BagTopics, need_extrinsics: bool = True) -> Re
     camera change mid-stream reaches the runtime) and, with a depth topic, the depth image
     within ``sync_tolerance`` (frames without one are dropped: replay never silently
     swaps a sensor's depth for flat ground).
+
+    A named topic of the wrong message type is refused (naming its flag and its type). A
+    message that cannot be decoded is skipped and counted in the source's ``broken``
+    (one corrupt message loses that message, not the drive); a camera, camera_info or
+    odometry topic none of whose messages decodes is refused.
     """
     from vstrong.utils.optional import require
 
@@ -233,9 +299,10 @@ def bag_source(bag: Path, topics: BagTopics, need_extrinsics: bool = True) -> Re
     except Exception as e:  # rosbags raises several unrelated types for unreadable bags
         raise ReplayError(bag, f"cannot open bag: {e}") from e
     conns = _bag_connections(reader, bag, topics, src)
+    broken = BrokenMessages()
     try:
         pose_t, pose_T, T_base_camera, first_info = _bag_poses(
-            reader, conns, bag, topics, src, need_extrinsics
+            reader, conns, bag, topics, src, need_extrinsics, broken
         )
     except UserError:
         reader.close()
@@ -250,14 +317,26 @@ def bag_source(bag: Path, topics: BagTopics, need_extrinsics: bool = True) -> Re
         n_frames=sum(c.msgcount for c in conns.images),
         pose_times=pose_t,
         poses=pose_T,
-        frames=_bag_frames(reader, conns, bag, topics, first_info),
+        frames=_bag_frames(reader, conns, bag, topics, first_info, broken),
         close=reader.close,
+        broken=broken,
     )
+
+
+_IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
+_TOPIC_TYPES: dict[str, tuple[str, tuple[str, ...]]] = {
+    "image": ("--image-topic", _IMAGE_TYPES),
+    "camera_info": ("--camera-info-topic", ("sensor_msgs/msg/CameraInfo",)),
+    "depth": ("--depth-topic", _IMAGE_TYPES),
+    "odometry": ("--pose-source", ("nav_msgs/msg/Odometry",)),
+}
+"""Per topic role: its flag and the message types it may carry."""
 
 
 def _bag_connections(reader: Any, bag: Path, topics: BagTopics, src: Any) -> _BagConnections:
     """The connections of each topic; a named topic that is not in the bag is an error
-    naming the topics it has (the reader is closed then)."""
+    naming the topics it has, one of another message type an error naming its flag and
+    its type (the reader is closed then)."""
 
     def conns_of(topic: str | None, what: str) -> list[Any]:
         if topic is None:
@@ -267,6 +346,14 @@ def _bag_connections(reader: Any, bag: Path, topics: BagTopics, src: Any) -> _Ba
             have = ", ".join(sorted({c.topic for c in reader.connections})) or "none"
             reader.close()
             raise ReplayError(bag, f"{what} topic {topic!r} is not in the bag; topics: {have}")
+        flag, allowed = _TOPIC_TYPES[what]
+        wrong = sorted({c.msgtype for c in found if c.msgtype not in allowed})
+        if wrong:
+            reader.close()
+            raise ReplayError(
+                bag,
+                f"{flag} {topic!r} carries {', '.join(wrong)}, not {' or '.join(allowed)}",
+            )
         return found
 
     return _BagConnections(
@@ -286,9 +373,12 @@ def _bag_poses(
     topics: BagTopics,
     src: Any,
     need_extrinsics: bool,
+    broken: BrokenMessages,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64] | None, Any]:
     """Pass 1: (N,) pose stamps, (N, 4, 4) T_odom_base, the (4, 4) T_base_camera (None
-    when the tf tree lacks it and it is not needed) and the first camera_info message."""
+    when the tf tree lacks it and it is not needed) and the first camera_info message.
+    Undecodable odometry and tf messages are skipped into ``broken`` (camera_info ones
+    are counted by pass 2, which reads them again)."""
     from vstrong.geometry import se3_from_quat_trans
     from vstrong.logs.rosbag import TfTree
 
@@ -299,10 +389,17 @@ def _bag_poses(
     odom: list[tuple[float, NDArray[np.float64]]] = []
     odom_child = ""
     first_info: Any = None
+    info_broken = ""
     for conn, t_ns, raw in reader.messages(
         connections=[*conns.infos, *conns.odom, *conns.tf, *conns.static]
     ):
-        msg = reader.deserialize(raw, conn.msgtype)
+        msg, problem = _deserialize(reader, conn, t_ns, raw)
+        if msg is None:
+            if conn.id in info_ids:
+                info_broken = info_broken or problem
+            else:
+                broken.add(conn.topic, problem)
+            continue
         if conn.id in odom_ids:
             p, q = msg.pose.pose.position, msg.pose.pose.orientation
             quat = np.array([q.w, q.x, q.y, q.z], dtype=np.float64)
@@ -311,14 +408,25 @@ def _bag_poses(
             odom.append((_bag_stamp(msg, t_ns), se3_from_quat_trans(quat, [p.x, p.y, p.z])))
             odom_child = odom_child or str(msg.child_frame_id).lstrip("/")
         elif conn.id in info_ids:
-            first_info = first_info or msg
+            if first_info is None:
+                try:
+                    _camera_info(msg, f"{conn.topic} message at {t_ns * 1e-9:.3f} s")
+                    first_info = msg
+                except ValueError as e:
+                    info_broken = info_broken or str(e)
         else:
             tree.add(msg, t_ns, conn.id in static_ids, bag, f"{conn.topic} at {t_ns}")
     if first_info is None:
-        raise ReplayError(bag, f"camera_info topic {topics.camera_info_topic!r} is empty")
+        what = f"has no usable message ({info_broken})" if info_broken else "is empty"
+        raise ReplayError(bag, f"camera_info topic {topics.camera_info_topic!r} {what}")
     if src.kind == "odom":
         if not odom:
-            raise ReplayError(bag, f"odometry topic {src.topic!r} has no usable messages")
+            first = broken.first.get(str(src.topic))
+            raise ReplayError(
+                bag,
+                f"odometry topic {src.topic!r} has no usable messages"
+                + (f" (first: {first})" if first else ""),
+            )
         odom.sort(key=lambda s: s[0])
         pose_t = np.array([s[0] for s in odom])
         pose_T = np.stack([s[1] for s in odom])
@@ -330,36 +438,72 @@ def _bag_poses(
     if base != child:
         T_child_base, _ = tree.static_chain(child, base, bag)
         pose_T = pose_T @ T_child_base
-    T_base_camera: NDArray[np.float64] | None = None
     camera_frame = (topics.camera_frame or str(first_info.header.frame_id)).lstrip("/")
-    try:
-        T_base_camera, _ = tree.static_chain(base, camera_frame, bag)
-    except UserError:
-        if need_extrinsics:
-            raise
-    if T_base_camera is not None and topics.camera_frame_convention == "body":
-        T_base_camera = T_base_camera @ T_BODY_OPTICAL
+    T_base_camera = _tf_extrinsics(tree, base, camera_frame, topics, bag, need_extrinsics)
     return pose_t, pose_T, T_base_camera, first_info
 
 
+def _tf_extrinsics(
+    tree: Any, base: str, camera_frame: str, topics: BagTopics, bag: Path, needed: bool
+) -> NDArray[np.float64] | None:
+    """The (4, 4) optical T_base_camera of the bag's static tf (None when it lacks the
+    chain and it is not ``needed``)."""
+    try:
+        T_base_camera, _ = tree.static_chain(base, camera_frame, bag)
+    except UserError:
+        if needed:
+            raise
+        return None
+    if topics.camera_frame_convention == "body":
+        T_base_camera = T_base_camera @ T_BODY_OPTICAL
+    return np.asarray(T_base_camera, dtype=np.float64)
+
+
+def _deserialize(reader: Any, conn: Any, t_ns: int, raw: bytes) -> tuple[Any, str]:
+    """The message of ``raw``, or (None, why) when its bytes do not decode as its type."""
+    try:
+        return reader.deserialize(raw, conn.msgtype), ""
+    # rosbags raises its own errors, struct / index / unicode errors and more for corrupt
+    # bytes; any of them means this one message is unreadable.
+    except Exception as e:
+        detail = " ".join(str(e).split()) or type(e).__name__
+        return None, (
+            f"{conn.topic} message at {t_ns * 1e-9:.3f} s does not decode as "
+            f"{conn.msgtype}: {detail}"
+        )
+
+
 def _bag_frames(
-    reader: Any, conns: _BagConnections, bag: Path, topics: BagTopics, first_info: Any
+    reader: Any,
+    conns: _BagConnections,
+    bag: Path,
+    topics: BagTopics,
+    first_info: Any,
+    broken: BrokenMessages,
 ) -> Callable[[], Iterator[ImageFrame]]:
-    """Pass 2: a fresh iterator of decoded frames (see :func:`bag_source`)."""
+    """Pass 2: a fresh iterator of decoded frames (see :func:`bag_source`); messages that
+    do not decode (or whose image / camera_info / depth is unusable) are skipped into
+    ``broken``, and a camera topic none of whose messages decodes is a ReplayError."""
     from vstrong.logs.rosbag import decode_depth, decode_image
 
     img_ids = {c.id for c in conns.images}
     info_ids = {c.id for c in conns.infos}
+    read = {c.topic for c in (*conns.images, *conns.infos, *conns.depths)}
 
     def frames() -> Iterator[ImageFrame]:
+        broken.reset(read)
         info: CameraInfo | None = None
         waiting: deque[tuple[float, NDArray[np.uint8], CameraInfo]] = deque()
         depths: deque[tuple[float, NDArray[np.float32]]] = deque(maxlen=16)
         tol = topics.sync_tolerance
+        n_images = 0
         for conn, t_ns, raw in reader.messages(
             connections=[*conns.images, *conns.infos, *conns.depths]
         ):
-            msg = reader.deserialize(raw, conn.msgtype)
+            msg, problem = _deserialize(reader, conn, t_ns, raw)
+            if msg is None:
+                broken.add(conn.topic, problem)
+                continue
             where = f"{conn.topic} message at {t_ns * 1e-9:.3f} s"
             try:
                 if conn.id in info_ids:
@@ -370,16 +514,19 @@ def _bag_frames(
                     if info is None:
                         info = _camera_info(first_info, topics.camera_info_topic)
                     rgb = decode_image(msg, conn.msgtype, where)
-                    if not conns.depths:
-                        yield ImageFrame(stamp, rgb, info)
-                        continue
-                    waiting.append((stamp, rgb, info))
                 else:
-                    depths.append(
-                        (stamp, decode_depth(msg, conn.msgtype, topics.depth_scale_16u, where))
-                    )
+                    depth = decode_depth(msg, conn.msgtype, topics.depth_scale_16u, where)
             except ValueError as e:
-                raise ReplayError(bag, str(e)) from None
+                broken.add(conn.topic, str(e))
+                continue
+            if conn.id in img_ids:
+                n_images += 1
+                if not conns.depths:
+                    yield ImageFrame(stamp, rgb, info)
+                    continue
+                waiting.append((stamp, rgb, info))
+            else:
+                depths.append((stamp, depth))
             # Pair waiting images with a depth within tolerance; give up on an image once
             # the bag has moved past its stamp + tolerance.
             now = t_ns * 1e-9
@@ -393,6 +540,13 @@ def _bag_frames(
                     waiting.popleft()
                 else:
                     break
+        n_broken = broken.counts.get(topics.image_topic, 0)
+        if n_images == 0 and n_broken:
+            raise ReplayError(
+                bag,
+                f"none of the {n_broken} messages on image topic {topics.image_topic!r} "
+                f"could be decoded (first: {broken.first[topics.image_topic]})",
+            )
 
     return frames
 
@@ -405,6 +559,12 @@ def load_extrinsics(path: Path) -> NDArray[np.float64]:
     path = Path(path)
     try:
         doc = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError as e:
+        raise ReplayError(
+            path,
+            f"cannot read extrinsics YAML: not UTF-8 text (byte 0x{e.object[e.start]:02x} "
+            f"at offset {e.start})",
+        ) from None
     except (OSError, yaml.YAMLError) as e:
         raise ReplayError(path, f"cannot read extrinsics YAML: {e}") from None
     if isinstance(doc, dict):
@@ -416,11 +576,9 @@ def load_extrinsics(path: Path) -> NDArray[np.float64]:
         T = np.array(doc, dtype=np.float64)
     except (TypeError, ValueError):
         raise ReplayError(path, "T_base_camera is not a 4x4 matrix of numbers") from None
-    if T.shape != (4, 4) or not np.isfinite(T).all():
-        raise ReplayError(path, f"T_base_camera must be a finite 4x4 matrix, got {T.shape}")
-    R = T[:3, :3]
-    if not (np.allclose(R @ R.T, np.eye(3), atol=1e-6) and np.allclose(T[3], [0, 0, 0, 1])):
-        raise ReplayError(path, "T_base_camera is not a rigid transform (rotation + translation)")
+    problem = extrinsics_problem(T)
+    if problem is not None:
+        raise ReplayError(path, f"T_base_camera {problem}")
     return T
 
 
@@ -443,29 +601,134 @@ def open_source(
 # ---- output bag ----------------------------------------------------------------------------
 
 
-def _is_ros2_bag(path: Path) -> bool:
-    has_storage = any(path.glob("*.mcap")) or any(path.glob("*.db3"))
-    return (path / "metadata.yaml").is_file() and has_storage
+REPLAY_MARKER = "vstrong_replay.json"
+"""The file that marks a bag folder as one ``vstrong replay`` wrote (ROS tools ignore it)."""
+REPLAY_FORMAT = "vstrong-replay-bag"
+_REPLAY_TMP_INFIX = ".replay-"
+"""``.<name>.replay-<hex>``: the temporary folder a bag is written into, beside it."""
 
 
-def check_bag_output(path: Path, overwrite: bool) -> None:
+def is_replay_bag(path: Path) -> bool:
+    """Whether ``path`` is a ROS 2 bag ``vstrong replay`` wrote: a real folder holding only
+    ``metadata.yaml``, ``.mcap`` storage, ``preview.png`` and the :data:`REPLAY_MARKER`
+    with ``format: vstrong-replay-bag`` (a recording, or a bag someone added files to, is
+    not)."""
+    path = Path(path)
+    if path.is_symlink() or not path.is_dir():
+        return False
+    names = [p.name for p in path.iterdir()]
+    ours = {"metadata.yaml", "preview.png", REPLAY_MARKER}
+    if "metadata.yaml" not in names or not any(n.endswith(".mcap") for n in names):
+        return False
+    if any(n not in ours and not n.endswith(".mcap") for n in names):
+        return False
+    try:
+        doc = json.loads((path / REPLAY_MARKER).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return False
+    return isinstance(doc, dict) and doc.get("format") == REPLAY_FORMAT
+
+
+def check_bag_output(path: Path, overwrite: bool, flag: str = "--out") -> None:
     """Raise unless a bag may be written at ``path``: nothing there, or ``overwrite`` and
-    an empty folder or a ROS 2 bag (never any other folder or file)."""
+    an empty folder or a bag replay wrote (:func:`is_replay_bag`; never a recorded bag,
+    any other folder or a file). The message names ``flag``."""
     from vstrong.logs.errors import OutputExistsError
 
     path = Path(path)
     if not os.path.lexists(path):
         return
     if path.is_symlink() or not path.is_dir():
-        raise OutputExistsError(path, "exists and is not a folder; a bag is never written over it")
+        raise OutputExistsError(
+            path, f"{flag} exists and is not a folder; a bag is never written over it"
+        )
     if not overwrite:
-        raise OutputExistsError(path, "already exists (--overwrite replaces a ROS 2 bag)")
-    if any(path.iterdir()) and not _is_ros2_bag(path):
+        raise OutputExistsError(
+            path, f"{flag} already exists (--overwrite replaces a bag vstrong replay wrote)"
+        )
+    if any(path.iterdir()) and not is_replay_bag(path):
         raise OutputExistsError(
             path,
-            "is not a ROS 2 bag (no metadata.yaml with .mcap / .db3) and not empty; "
-            "--overwrite replaces only a bag or an empty folder",
+            f"{flag} is not a ROS 2 bag written by vstrong replay (no {REPLAY_MARKER}, or "
+            "other files) and not empty; --overwrite replaces only such a bag or an empty "
+            "folder, never a recording or another folder",
         )
+
+
+def _input_root(path: Path) -> Path:
+    """What an input occupies: a ROS 2 bag or checkpoint named by one of its files is its
+    folder."""
+    path = Path(path)
+    if path.is_file() and (
+        path.name in ("model.yaml", "model.safetensors")
+        or (path.parent / "metadata.yaml").is_file()
+    ):
+        return path.parent
+    return path
+
+
+def _relation(a: Path, b: Path) -> str | None:
+    """How real path ``a`` lies to real path ``b``: is, is inside, contains, or None."""
+    if a == b:
+        return "is"
+    if b in a.parents:
+        return "is inside"
+    if a in b.parents:
+        return "contains"
+    return None
+
+
+def check_replay_outputs(
+    out: Path,
+    overwrite: bool,
+    learn_out: Path | None = None,
+    inputs: Sequence[tuple[str, Path]] = (),
+) -> None:
+    """Raise unless replay may write its bag ``out`` and (learning) its adapted model
+    ``learn_out``: neither is the file-system root, or is, lies inside or contains an
+    input (``inputs``: (flag, path) pairs such as ``--source`` and ``--run``, compared by
+    real path) or the other output; ``out`` passes :func:`check_bag_output` and
+    ``learn_out`` :func:`~vstrong.runtime.online.check_adapted_output`.
+
+    Raises:
+        ReplayError: an output overlaps an input or the other output (names both flags).
+        OutputExistsError: an output exists and may not be replaced.
+    """
+    from vstrong.runtime.online import check_adapted_output
+
+    seen = [(flag, Path(p), Path(os.path.realpath(_input_root(p)))) for flag, p in inputs]
+    outputs = [("--out", Path(out))]
+    if learn_out is not None:
+        outputs.append(("--learn-out", Path(learn_out)))
+    for flag, path in outputs:
+        real = Path(os.path.realpath(path))
+        if real.parent == real:
+            raise ReplayError(path, f"{flag} is the file-system root; name a new folder")
+        for other_flag, other, other_real in seen:
+            rel = _relation(real, other_real)
+            if rel is not None:
+                raise ReplayError(
+                    path,
+                    f"{flag} {rel} the {other_flag} {other}; replay never writes into, over or "
+                    f"around its inputs or its other output: choose another {flag}",
+                )
+        seen.append((flag, path, real))
+    check_bag_output(Path(out), overwrite)
+    if learn_out is not None:
+        check_adapted_output(Path(learn_out), overwrite)
+
+
+def _remove_stale_temps(target: Path, infix: str) -> None:
+    """Remove the temporary folders ``.<name><infix><12 hex>`` beside ``target`` that a
+    killed writer left. Only with ``target``'s lock held: then no live writer owns one."""
+    pattern = re.compile(re.escape(f".{target.name}{infix}") + "[0-9a-f]{12}")
+    try:
+        entries = list(target.parent.iterdir())
+    except OSError:
+        return
+    for p in entries:
+        if pattern.fullmatch(p.name) and p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p, ignore_errors=True)
 
 
 def _stamp_msg(types: Any, t: float) -> Any:
@@ -648,6 +911,7 @@ class ReplaySummary:
         wall_s: seconds the whole loop took.
         counts: messages written per output key (empty without an output bag).
         out: the output bag folder, if any.
+        broken: the source's bag messages that could not be decoded (skipped).
     """
 
     stats: RuntimeStats
@@ -655,6 +919,7 @@ class ReplaySummary:
     wall_s: float = 0.0
     counts: dict[str, int] = field(default_factory=dict)
     out: Path | None = None
+    broken: BrokenMessages = field(default_factory=lambda: BrokenMessages())
 
     def percentile(self, stage: str, q: float) -> float:
         """The q-th percentile (0..100) of a stage's latency, NaN without samples."""
@@ -675,6 +940,13 @@ class ReplaySummary:
             f"{s.camera_changes}; non-finite cost pixels: {s.nonfinite_pixels}",
             f"throughput: {fps:.1f} processed frames/s over {self.wall_s:.1f} s",
         ]
+        if s.unknown_frames:
+            out.insert(
+                1,
+                f"frames before the first learned model: {s.unknown_frames} (published as "
+                "unknown: no model to predict with yet)",
+            )
+        out += self.broken.lines()
         for stage in ("predict", "project", "fuse", "total", "write"):
             if self.latency_s.get(stage):
                 med = 1000 * statistics.median(self.latency_s[stage])
@@ -690,6 +962,12 @@ class RealTimePacer:
     Returns True while the loop is more than ``late_s`` behind the clock, so the caller
     can skip work (the runtime is then not stepped and newer frames replace the pending
     one, as on a robot).
+
+    A jump of more than ``max_gap_s`` between two consecutive stamps (a paused
+    recording, or a camera stamped by another clock than the odometry: 2e9 s apart) is
+    not slept through: the clock is re-anchored at the new stamp, ``warn`` is told once
+    per jump, and the jump is counted in ``jumps`` / ``skipped_s``. So no single sleep
+    is longer than ``max_gap_s``.
     """
 
     def __init__(
@@ -697,18 +975,40 @@ class RealTimePacer:
         late_s: float = 0.05,
         clock: Callable[[], float] = time.perf_counter,
         sleep: Callable[[float], None] = time.sleep,
+        max_gap_s: float = 5.0,
+        warn: Callable[[str], None] | None = None,
     ) -> None:
         self.late_s, self._clock, self._sleep = float(late_s), clock, sleep
+        self.max_gap_s = float(max_gap_s)
+        self._warn = warn or logging.getLogger("vstrong.runtime").warning
         self._t0: tuple[float, float] | None = None
+        self._first: float | None = None
+        self._last: float | None = None
+        self.jumps = 0
+        """Stamp jumps over ``max_gap_s`` that were not waited for."""
+        self.skipped_s = 0.0
+        """Stream seconds of those jumps."""
 
     def elapsed(self, stamp: float) -> float:
         """Stream seconds from the first event to ``stamp``."""
-        return 0.0 if self._t0 is None else stamp - self._t0[1]
+        return 0.0 if self._first is None else stamp - self._first
 
     def __call__(self, stamp: float) -> bool:
         now = self._clock()
         if self._t0 is None:
             self._t0 = (now, stamp)
+            self._first = stamp
+        elif self._last is not None and stamp - self._last > self.max_gap_s:
+            gap = stamp - self._last
+            self.jumps += 1
+            self.skipped_s += gap
+            self._warn(
+                f"--realtime: the stamps jump {gap:.6g} s (from {self._last:.3f} to "
+                f"{stamp:.3f} s); not waiting for it (jumps over {self.max_gap_s:g} s are "
+                "skipped)"
+            )
+            self._t0 = (now, stamp)
+        self._last = stamp if self._last is None else max(self._last, stamp)
         due = self._t0[0] + (stamp - self._t0[1])
         if due > now:
             self._sleep(due - now)
@@ -786,11 +1086,11 @@ def replay(
     learner: Any = None,
     learn_out: Path | None = None,
     checkpoint_every_s: float | None = None,
+    inputs: Sequence[tuple[str, Path]] | None = None,
 ) -> ReplaySummary:
-    """Run the runtime over ``source`` and write the output bag ``out`` atomically.
-
-    The bag is written into a hidden temporary folder beside ``out`` and renamed into place
-    only when complete (an existing bag is replaced only with ``overwrite``).
+    """Run the runtime over ``source`` and write the output bag ``out`` atomically
+    (:func:`_write_bag`), ``out`` and ``learn_out`` locked and checked
+    (:func:`_claimed_outputs`, :func:`check_replay_outputs`).
 
     Args:
         source: the recorded drive (:func:`open_source`).
@@ -798,7 +1098,8 @@ def replay(
         out: the output bag folder.
         config: runtime settings.
         T_base_camera: (4, 4) overrides the source's extrinsics.
-        overwrite: replace an existing bag (never another kind of folder).
+        overwrite: replace an existing bag replay wrote (never a recording or another
+            folder), or adapted model.
         show_progress: a progress bar on stderr.
         log: rate-limited log of refusals; default one at 5 s per reason.
         pose_lookahead_s: how early each pose is fed; default ``config.max_pose_gap_s``.
@@ -806,8 +1107,8 @@ def replay(
         learner: an :class:`~vstrong.runtime.online.OnlineLearner` fed every event (then
             ``predictor`` is its own); checkpoints to ``learn_out`` every
             ``checkpoint_every_s`` s of stream time and at the end.
+        inputs: (flag, path) pairs no output may overlap; default the source's path.
     """
-    from vstrong.utils.atomic import make_temp_dir, output_lock, replace_dir
     from vstrong.utils.optional import require
     from vstrong.utils.progress import progress
 
@@ -816,42 +1117,92 @@ def replay(
     T_bc = T_base_camera if T_base_camera is not None else source.T_base_camera
     if T_bc is None:
         raise ReplayError(source.name, "no camera extrinsics in the source; pass --extrinsics")
-    out = Path(out)
-    check_bag_output(out, overwrite)
-    out.parent.mkdir(parents=True, exist_ok=True)
+    # Absolute, so that "." names a folder (and its temporary sibling is beside it).
+    out = Path(os.path.abspath(out))
+    learn_out = None if learner is None or learn_out is None else Path(os.path.abspath(learn_out))
+    inputs = [("--source", Path(source.name))] if inputs is None else list(inputs)
+    check_replay_outputs(out, overwrite, learn_out, inputs)
     runtime = Runtime(predictor, T_bc, cfg, log=log or RateLimitedLog())
     lookahead = cfg.max_pose_gap_s if pose_lookahead_s is None else pose_lookahead_s
-    with output_lock(out):
-        tmp = make_temp_dir(out.parent, f".{out.name}.replay-")
+
+    def drive(sink: BagSink) -> ReplaySummary:
+        name = Path(source.name).name
+        bar = progress(
+            desc=f"replay {name}", unit="frame", total=source.n_frames, enabled=show_progress
+        )
         try:
-            bag_dir = tmp / out.name
-            sink = BagSink(bag_dir, source.image_topic, cfg)
-            name = Path(source.name).name
-            bar = progress(
-                desc=f"replay {name}", unit="frame", total=source.n_frames, enabled=show_progress
+            return _drive(
+                runtime,
+                merged_events(source, lookahead),
+                sink,
+                T_bc,
+                pace,
+                lambda: bar.update(1),
+                learner,
+                learn_out,
+                checkpoint_every_s,
             )
-            try:
-                summary = _drive(
-                    runtime,
-                    merged_events(source, lookahead),
-                    sink,
-                    T_bc,
-                    pace,
-                    lambda: bar.update(1),
-                    learner,
-                    learn_out,
-                    checkpoint_every_s,
-                )
-            finally:
-                bar.close()
-                source.close()
-            sink.close()
-            replace_dir(bag_dir, out)
         finally:
-            shutil.rmtree(tmp, ignore_errors=True)
+            bar.close()
+            source.close()
+
+    with _claimed_outputs(out, overwrite, learn_out, inputs):
+        summary, sink = _write_bag(out, source, cfg, drive)
     summary.counts = dict(sink.counts)
     summary.out = out
+    summary.broken = source.broken
     return summary
+
+
+@contextlib.contextmanager
+def _claimed_outputs(
+    out: Path, overwrite: bool, learn_out: Path | None, inputs: Sequence[tuple[str, Path]]
+) -> Iterator[None]:
+    """Hold the output locks of ``out`` (and ``learn_out``) while the block runs, after
+    checking them again under the locks and removing what killed writers of them left."""
+    from vstrong.runtime.online import ADAPTED_TMP_INFIX
+    from vstrong.utils.atomic import output_lock
+
+    with contextlib.ExitStack() as locks:
+        locks.enter_context(output_lock(out))
+        if learn_out is not None:
+            locks.enter_context(output_lock(learn_out))
+        # Another run may have finished writing them between the first check and the lock.
+        check_replay_outputs(out, overwrite, learn_out, inputs)
+        _remove_stale_temps(out, _REPLAY_TMP_INFIX)
+        if learn_out is not None:
+            _remove_stale_temps(learn_out, ADAPTED_TMP_INFIX)
+        yield
+
+
+def _write_bag(
+    out: Path,
+    source: ReplaySource,
+    cfg: RuntimeConfig,
+    drive: Callable[[BagSink], ReplaySummary],
+) -> tuple[ReplaySummary, BagSink]:
+    """``drive`` into a bag in a temporary folder beside ``out``, marked as replay's own
+    and renamed into place when complete (nothing of it is left when ``drive`` fails)."""
+    import vstrong
+    from vstrong.utils.atomic import atomic_write_text, make_temp_dir, replace_dir
+
+    tmp = make_temp_dir(out.parent, f".{out.name}{_REPLAY_TMP_INFIX}")
+    try:
+        bag_dir = tmp / out.name
+        sink = BagSink(bag_dir, source.image_topic, cfg)
+        summary = drive(sink)
+        sink.close()
+        marker = {
+            "format": REPLAY_FORMAT,
+            "version": 1,
+            "vstrong_version": vstrong.__version__,
+            "source": source.name,
+        }
+        atomic_write_text(bag_dir / REPLAY_MARKER, json.dumps(marker, indent=1) + "\n")
+        replace_dir(bag_dir, out)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return summary, sink
 
 
 def _drive(

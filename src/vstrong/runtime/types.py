@@ -88,6 +88,21 @@ class ImageFrame:
     depth: NDArray[np.float32] | None = None
 
 
+def frame_matches_camera(frame: ImageFrame) -> bool:
+    """Whether ``frame`` can be used with its own camera info: an (H, W, 3) uint8 image
+    and, if any, an (H, W) depth, with (H, W) = (camera.height, camera.width).
+
+    The runtime skips other frames (``skipped_bad_frame``) and the online learner does
+    not store them, so a camera_info that disagrees with its images (or an empty image)
+    is a counted refusal in both, never a crash.
+    """
+    cam = frame.camera
+    img = np.asarray(frame.image)
+    if img.dtype != np.uint8 or img.shape != (cam.height, cam.width, 3):
+        return False
+    return frame.depth is None or np.shape(frame.depth) == (cam.height, cam.width)
+
+
 @dataclass(frozen=True)
 class PoseSample:
     """One odometry / tf sample: ``T_odom_base`` (4, 4) float64 at ``stamp`` seconds."""
@@ -130,6 +145,11 @@ class RuntimeConfig:
     flat_ground_max_depth: float = 60.0
 
     def __post_init__(self) -> None:
+        for name in ("odom_frame", "base_frame"):
+            value = getattr(self, name)
+            # An empty frame id gives messages no tf consumer (RViz, Nav2) can place.
+            if not isinstance(value, str) or not value.strip("/ "):
+                raise ConfigFieldError(name, f"must be a frame id, got {value!r}")
         if not 0 < self.decay <= 1:
             raise ConfigFieldError("decay", f"must be in (0, 1], got {self.decay}")
         if not (math.isfinite(self.max_pose_gap_s) and self.max_pose_gap_s > 0):
@@ -210,6 +230,9 @@ class RuntimeStats:
         skipped_rate: dropped by ``max_rate_hz``.
         skipped_bad_frame: image / depth shape or dtype does not match its CameraInfo.
         nonfinite_pixels: predicted pixels whose cost was not finite (sent as unknown).
+        unknown_frames: frames predicted while the predictor had no model yet (online
+            learning from nothing, before its first learned model): their whole cost is
+            unknown (NaN, OccupancyGrid -1), never a made-up value.
         poses_dropped: pose samples dropped (buffer full, non-finite, duplicate stamp).
         camera_changes: times the camera (size, K, distortion) changed and the projector
             was rebuilt (the first camera counts as 0).
@@ -226,6 +249,7 @@ class RuntimeStats:
     skipped_rate: int = 0
     skipped_bad_frame: int = 0
     nonfinite_pixels: int = 0
+    unknown_frames: int = 0
     poses_dropped: int = 0
     camera_changes: int = 0
 
