@@ -23,7 +23,9 @@ def test_a_baseline_refuses_vstrong_only_settings(tmp_path: Path) -> None:
         run_vstrong(["train", "--method", "seo", *args, "--config.model.ema-alpha", "0.5"]),
         "--config.model.ema-alpha",
     )
-    # V-STRONG's own flag does not exist for a baseline (tyro's usage error, exit 2)
-    assert run_vstrong(["train", "seo", *args, "--mask-weight", "0.5"]).returncode == 2
+    # V-STRONG's own flag does not exist for a baseline (tyro's usage error, as one line)
+    assert_one_line_error(
+        run_vstrong(["train", "seo", *args, "--mask-weight", "0.5"]), "--mask-weight"
+    )
     assert_one_line_error(run_vstrong(["train", "magic", *args]), "unknown method 'magic'")
     assert not out.exists()

@@ -157,3 +157,87 @@ def test_bad_config_is_one_line(case: Case, files: Files, tmp_path: Path) -> Non
     result = run_vstrong(case.args(files, tmp_path))
     names = [str(files.afile) if n == "AFILE" else n for n in case.names]
     assert_one_line_error(result, *names)
+
+
+# --- flags tyro cannot parse, and experiment configs ----------------------------------
+#
+# tyro reports a flag it cannot parse with a multi-line box and exit 2; the CLI turns it
+# into one line naming the flag, exit 1. The experiments check their whole config before
+# any work (a zero horizon or a negative rate used to fail minutes into the run, and
+# --quick silently replaced the user's --config values).
+
+DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
+
+
+@dataclass
+class FlagCase:
+    id: str
+    args: Callable[[Files, Path], list[str | Path]]
+    names: tuple[str, ...]
+    timeout: float = 300
+
+
+FLAG_CASES = [
+    FlagCase("replay --steps-per-frame abc",
+             lambda f, tmp: ["replay", "--source", f.log, "--run", f.checkpoint, "--out",
+                             tmp / "bag", "--steps-per-frame", "abc"],
+             ("--steps-per-frame", "'abc'")),
+    FlagCase("train --vehicle.track-width -1 (no such flag)",
+             lambda f, tmp: ["train", "--log", f.log, "--out", tmp / "run",
+                             "--vehicle.track-width", "-1"],
+             ("Unrecognized options", "--vehicle.track-width")),
+    FlagCase("train --epochs abc",
+             lambda f, tmp: ["train", "--log", f.log, "--out", tmp / "run", "--epochs", "abc"],
+             ("--config.optim.epochs", "'abc'")),
+    FlagCase("train --lr without a value",
+             lambda f, tmp: ["train", "--log", f.log, "--out", tmp / "run", "--lr"],
+             ("--config.optim.lr",)),
+    FlagCase("labels --frames x",
+             lambda f, tmp: ["labels", "--log", f.log, "--out", tmp / "out", "--frames", "x"],
+             ("--frames", "'x'")),
+    FlagCase("logs check without the log", lambda f, tmp: ["logs", "check"],
+             ("missing required", "PATH")),
+    FlagCase("import folder --image-format gif",
+             lambda f, tmp: ["import", "folder", "--images", tmp, "--camera-info", f.afile,
+                             "--extrinsics", f.afile, "--poses", f.afile, "--out", tmp / "o",
+                             "--image-format", "gif"],
+             ("--image-format", "'gif'")),
+    FlagCase("experiment online --config.max-rate-hz -3",
+             lambda f, tmp: ["experiment", "online", "--out", tmp / "x", "--quiet",
+                             "--config.max-rate-hz", "-3"],
+             ("--config.max-rate-hz", "-3"), timeout=60),
+    FlagCase("experiment online --config.train.labels.footprint.horizon 0",
+             lambda f, tmp: ["experiment", "online", "--out", tmp / "x", "--quiet",
+                             "--config.train.labels.footprint.horizon", "0"],
+             ("--config.train.labels.footprint.horizon", "positive"), timeout=60),
+    FlagCase("experiment online --quick keeps --config (horizon 0 refused, not replaced)",
+             lambda f, tmp: ["experiment", "online", "--out", tmp / "x", "--quiet", "--quick",
+                             "--config.train.labels.footprint.horizon", "0"],
+             ("--config.train.labels.footprint.horizon", "positive"), timeout=60),
+    FlagCase("experiment online --config.train.optim.lr -1",
+             lambda f, tmp: ["experiment", "online", "--out", tmp / "x", "--quiet",
+                             "--config.train.optim.lr", "-1"],
+             ("--config.train.optim.lr", "-1"), timeout=60),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize("case", FLAG_CASES, ids=[c.id for c in FLAG_CASES])
+@pytest.mark.slow
+def test_bad_flag_is_one_line(case: FlagCase, files: Files, tmp_path: Path) -> None:
+    result = run_vstrong(case.args(files, tmp_path), timeout=case.timeout)
+    line = assert_one_line_error(result, *case.names)
+    assert "╭" not in result.stderr and "│" not in line
+    assert not (tmp_path / "x").exists()  # the experiments wrote nothing
+
+
+@pytest.mark.slow
+def test_experiment_real_refuses_a_zero_import_size(tmp_path: Path) -> None:
+    if not (DATA / "rellis3d-example").is_dir():
+        pytest.skip(f"the RELLIS-3D example frame is not available at {DATA}")
+    result = run_vstrong(
+        ["experiment", "real", "--data", DATA, "--out", tmp_path / "x", "--quiet",
+         "--config.resize", "0", "0"],
+        timeout=120,
+    )  # fmt: skip
+    assert_one_line_error(result, "--config.resize 0 0", "16 pixels")
+    assert not (tmp_path / "x").exists()

@@ -4,11 +4,13 @@ the file (exit 1, no traceback, no log written); the real TRADR sample imports (
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
 
-from tests.support.folder import TRADR, make_folder
+from tests.support.folder import IMAGE_TIMES, TRADR, make_folder
 
 from .bad_input import assert_one_line_error, run_vstrong
 
@@ -79,6 +81,81 @@ def test_camera_info_without_k_and_unstamped_image(tmp_path) -> None:
     (paths["images"] / "left.png").write_bytes(b"")
     res = run_vstrong(folder_args(paths, tmp_path / "log"))
     assert_one_line_error(res, "images", "carry no timestamp", "left.png")
+
+
+def torn_cloud(paths: dict[str, Path]) -> str:
+    """The .bin cloud cut 14 bytes short: 16 k + 2 bytes, which np.fromfile reads as whole
+    points (the torn float dropped silently) and the old float-count check let through."""
+    path = paths["clouds"] / "1000_000000000.bin"
+    data = path.read_bytes()
+    path.write_bytes(data[:-14])
+    return path.name
+
+
+def empty_image(paths: dict[str, Path]) -> str:
+    path = sorted(paths["images"].iterdir())[1]
+    path.write_bytes(b"")
+    return path.name
+
+
+@dataclass
+class Case:
+    id: str
+    flags: dict[str, str]
+    names: tuple[str, ...]
+    """Strings the one stderr line must contain; "FILE" is what ``edit`` returns."""
+    edit: Callable[[dict[str, Path]], str] | None = None
+
+
+CASES = [
+    # Impossible numbers: refused before any input is read (a traceback from the camera
+    # model or the log writer before).
+    Case("resize 0 0", {"resize": "0 0"}, ("--resize 0 0", "positive integers")),
+    Case("resize -5 10", {"resize": "-5 10"}, ("--resize -5 10", "positive integers")),
+    Case("base-height nan", {"base_height": "nan"}, ("--base-height", "finite", "nan")),
+    # A nested config's own check, through tyro: one line naming the flag, not a box.
+    Case("vehicle.track-width -1", {"vehicle.track_width": "-1"},
+         ("--vehicle.track-width", "must be positive")),
+    # Broken inputs.
+    Case("torn .bin cloud", {}, ("FILE", "not a multiple of 16", "torn"), torn_cloud),
+    Case("zero-byte image", {}, ("FILE", "empty file (0 bytes)"), empty_image),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])
+@pytest.mark.slow
+def test_bad_folder_input_is_one_line(case: Case, tmp_path: Path) -> None:
+    paths = make_folder(tmp_path / "src")
+    file = case.edit(paths) if case.edit is not None else ""
+    args = folder_args(paths, tmp_path / "log")
+    for key, value in case.flags.items():
+        args += [f"--{key.replace('_', '-')}", *value.split()]
+    names = [file if n == "FILE" else n for n in case.names]
+    assert_one_line_error(run_vstrong(args), "import folder", *names)
+    assert not (tmp_path / "log").exists()
+
+
+@pytest.mark.slow
+def test_poses_ending_before_the_images_drop_the_uncovered_images(tmp_path: Path) -> None:
+    """Poses that stop 20 ms before the last image (within --sync-tolerance of it): that
+    image is dropped and counted, as documented, not kept into a log the writer refuses
+    (the import used to abort naming the writer's temporary folder)."""
+    paths = make_folder(tmp_path / "src")
+    lines = paths["poses"].read_text().splitlines()
+    keep = [lines[0]] + [x for x in lines[1:] if float(x.split()[0]) <= IMAGE_TIMES[1]]
+    last = lines[len(keep)].split()
+    last[0] = f"{IMAGE_TIMES[2] - 0.02:.3f}"
+    paths["poses"].write_text("\n".join([*keep, " ".join(last)]) + "\n")
+    out = tmp_path / "log"
+    res = run_vstrong(folder_args(paths, out))
+    assert res.returncode == 0, res.stderr
+    assert "Traceback" not in res.stderr and ".tmp" not in res.stderr
+    assert "dropped 1 of 3 images (1 outside the pose times)" in res.stderr, res.stderr
+    from vstrong.logs import Log
+
+    log = Log.open(out)
+    assert len(log) == 2
+    assert log.meta.source["dropped"]["outside the pose times"] == 1
 
 
 @pytest.mark.slow

@@ -59,6 +59,21 @@ def corrupted(path: Path) -> Path:
     return path
 
 
+def emptied(path: Path) -> Path:
+    """Make the file zero bytes long (a copy that never got its data)."""
+    path.write_bytes(b"")
+    return path
+
+
+def latin1(path: Path, after: bytes) -> Path:
+    """Replace the first ``after`` of the file with ``after`` plus a Latin-1 byte (0xE9, an
+    e acute), which is no UTF-8."""
+    data = path.read_bytes()
+    assert after in data, (after, data[:200])
+    path.write_bytes(data.replace(after, after + b"\xe9", 1))
+    return path
+
+
 def jpeg_log(tmp: Path) -> Path:
     return write_small_log(tmp / "log", image_format="jpg")
 
@@ -102,6 +117,77 @@ def make_bag(tmp: Path, **kw: object) -> Path:
     from tests.support.rosbag import write_bag
 
     return write_bag(tmp / "drive.bag", "ros1", **kw)
+
+
+def rewritten_bag(tmp: Path, kind: str, topic: str, index: int, edit: Callable) -> Path:
+    """A test bag of ``kind`` (ros1, ros2-sqlite3, ros2-mcap) whose message ``index`` of
+    ``topic`` has its serialised bytes replaced by ``edit(bytes)``: the bag's container is
+    sound, that one message is not."""
+    pytest.importorskip("rosbags")
+    from rosbags.highlevel import AnyReader
+
+    from tests.support.rosbag import typestore, write_bag
+
+    good = write_bag(tmp / f"good-{kind}" if kind != "ros1" else tmp / "good.bag", kind)
+    ros1 = kind == "ros1"
+    ts = typestore(ros1)
+    with AnyReader([good], default_typestore=ts) as reader:
+        msgs = [(c.topic, c.msgtype, t, bytes(raw)) for c, t, raw in reader.messages()]
+    out = tmp / ("drive.bag" if ros1 else f"drive-{kind}")
+    if ros1:
+        from rosbags.rosbag1 import Writer
+
+        writer = Writer(out)
+    else:
+        from rosbags.rosbag2 import StoragePlugin, Writer
+
+        plugin = StoragePlugin.MCAP if kind == "ros2-mcap" else StoragePlugin.SQLITE3
+        writer = Writer(out, version=9, storage_plugin=plugin)
+    seen: dict[str, int] = {}
+    with writer:
+        conns = {}
+        for name, msgtype, t, raw in msgs:
+            if name not in conns:
+                conns[name] = writer.add_connection(name, msgtype, typestore=ts)
+            n = seen.get(name, 0)
+            seen[name] = n + 1
+            writer.write(conns[name], t, edit(raw) if (name, n) == (topic, index) else raw)
+    return out
+
+
+def cut_short(raw: bytes) -> bytes:
+    """A message cut off a third of the way in (its data array runs past the end)."""
+    return raw[: len(raw) // 3]
+
+
+def huge_length(raw: bytes) -> bytes:
+    """The image data array's length field set to 0x7FFFFFF0 (2 GiB), the bytes unchanged."""
+    import struct
+
+    from tests.support.rosbag import H, W
+
+    at = raw.find(struct.pack("<I", W * H * 3))
+    assert at > 0
+    return raw[:at] + struct.pack("<I", 0x7FFFFFF0) + raw[at + 4 :]
+
+
+def huge_record_length(tmp: Path) -> Path:
+    """A ROS 1 bag whose fifth image record's data length field is 0x7FFFFFF0: the bag's
+    own framing is broken there, not just one message."""
+    import struct
+
+    bag = make_bag(tmp)
+    from tests.support.rosbag import Messages, image_at
+
+    m = Messages(True)
+    _, _, mt, msg = m.image(100.0, "x", "camera_optical", image_at(0), "rgb8")
+    size = len(m.ts.serialize_ros1(msg, mt))
+    data = bytearray(bag.read_bytes())
+    hits = [k for k in range(len(data) - 4) if data[k : k + 4] == struct.pack("<I", size)]
+    assert len(hits) == 9, hits  # one data-length field per image record
+    data[hits[4] : hits[4] + 4] = struct.pack("<I", 0x7FFFFFF0)
+    bag.write_bytes(bytes(data))
+    return bag
 
 
 def rellis_root(tmp: Path) -> Path:
@@ -249,6 +335,76 @@ CASES: dict[str, Case] = {
         ),
         fixtures=("checkpoint",),
     ),
+    # Zero-byte files (OpenCV asserts on an empty buffer: a cv2.error traceback).
+    "check-deep-empty-png": Case(
+        lambda tmp, fx: (
+            ["logs", "check", "--deep", str(fx["empty"](png_log(tmp), "images/000001.png"))],
+            ("frames.csv", "line 3", "000001.png", "empty file (0 bytes)"),
+        ),
+        fixtures=("empty",),
+    ),
+    "check-deep-empty-depth-png": Case(
+        lambda tmp, fx: (
+            ["logs", "check", "--deep", str(fx["empty"](png_log(tmp), "depth/000002.png"))],
+            ("frames.csv", "line 4", "000002.png", "empty file (0 bytes)"),
+        ),
+        fixtures=("empty",),
+    ),
+    "check-empty-bev-map": Case(
+        lambda tmp, fx: (
+            ["logs", "check", "--deep", str(fx["empty"](png_log(tmp), "bev_map.npz"))],
+            ("bev_map.npz", "empty or truncated"),
+        ),
+        fixtures=("empty",),
+    ),
+    "train-empty-jpeg": Case(
+        lambda tmp, fx: (
+            [
+                "train",
+                "--log",
+                str(fx["empty"](fx["sim_jpeg_log"](tmp), "images/000001.jpg")),
+                "--out",
+                str(tmp / "run"),
+                "--quiet",
+            ],
+            ("000001.jpg", "empty file (0 bytes)"),
+        ),
+        fixtures=("empty", "sim_jpeg_log"),
+    ),
+    "predict-empty-image": Case(
+        lambda tmp, fx: (
+            [
+                "predict",
+                "--checkpoint",
+                str(fx["checkpoint"]),
+                "--images",
+                str(emptied(jpeg_log(tmp) / "images" / "000001.jpg")),
+                "--out",
+                str(tmp / "p"),
+            ],
+            ("000001.jpg", "empty file (0 bytes)"),
+        ),
+        fixtures=("checkpoint",),
+    ),
+    # Text files that are not UTF-8 (a UnicodeDecodeError traceback before).
+    "check-log-yaml-not-utf8": Case(
+        lambda tmp, fx: (
+            ["logs", "check", str(latin1(png_log(tmp) / "log.yaml", b"name: tiny").parent)],
+            ("log.yaml", "line", "not UTF-8", "0xe9"),
+        ),
+    ),
+    "check-frames-csv-not-utf8": Case(
+        lambda tmp, fx: (
+            ["logs", "check", str(latin1(png_log(tmp) / "frames.csv", b"images/000001").parent)],
+            ("frames.csv", "line 3", "not UTF-8", "0xe9"),
+        ),
+    ),
+    "check-poses-csv-not-utf8": Case(
+        lambda tmp, fx: (
+            ["logs", "check", str(latin1(png_log(tmp) / "poses.csv", b"timestamp").parent)],
+            ("poses.csv", "line 1", "not UTF-8"),
+        ),
+    ),
     # Already one line before: they must stay so.
     "predict-missing-image": Case(
         lambda tmp, fx: (
@@ -313,6 +469,47 @@ CASES: dict[str, Case] = {
         lambda tmp, fx: (
             rosbag_args(make_bag(tmp, zero_quat_at=3), tmp / "out"),
             ("drive.bag", "/odometry/filtered", "message 3", "quaternion"),
+        ),
+    ),
+    # A message that does not deserialise on a topic that is not per frame: refused, naming
+    # the bag, the topic, the message and its time (an AnyReaderError traceback before).
+    **{
+        f"rosbag-{kind}-undecodable-odometry": Case(
+            lambda tmp, fx, kind=kind: (
+                rosbag_args(
+                    rewritten_bag(tmp, kind, "/odometry/filtered", 4, cut_short), tmp / "out"
+                ),
+                ("drive", "/odometry/filtered message 4", "received at 100.200 s", "Odometry"),
+            ),
+        )
+        for kind in ("ros1", "ros2-sqlite3", "ros2-mcap")
+    },
+    # The bag's own framing broken (a record length past the end of the file).
+    "rosbag-ros1-record-length-0x7ffffff0": Case(
+        lambda tmp, fx: (
+            rosbag_args(huge_record_length(tmp), tmp / "out"),
+            ("drive.bag", "cannot read the bag", "2147483632"),
+        ),
+    ),
+    # Topics of the wrong type name the flag, the topic and its type.
+    "rosbag-image-topic-is-odometry": Case(
+        lambda tmp, fx: (
+            [
+                *rosbag_args(make_bag(tmp), tmp / "out"),
+                "--image-topic",
+                "/odometry/filtered",
+            ],
+            ("--image-topic", "'/odometry/filtered'", "nav_msgs/msg/Odometry"),
+        ),
+    ),
+    "rosbag-camera-info-topic-is-image": Case(
+        lambda tmp, fx: (
+            [
+                *rosbag_args(make_bag(tmp), tmp / "out"),
+                "--camera-info-topic",
+                "/pylon_camera_node/image_raw",
+            ],
+            ("--camera-info-topic", "'/pylon_camera_node/image_raw'", "sensor_msgs/msg/Image"),
         ),
     ),
     # plan.
@@ -386,6 +583,7 @@ FILE_EDITS: dict[str, Callable[..., Path]] = {
     "truncate": _edit(truncated),
     "corrupt": _edit(corrupted),
     "delete": _edit(lambda p: p.unlink()),
+    "empty": _edit(emptied),
     "header_only": _edit(lambda p: p.write_text(p.read_text().splitlines()[0] + "\n")),
     "ns": lambda log, rel, column: (ns_table(log / rel, column), log)[1],
 }
@@ -438,3 +636,33 @@ def test_bom_in_frame_table_is_accepted(tmp_path: Path) -> None:
     result = run_vstrong(["logs", "check", "--deep", str(log)])
     assert result.returncode == 0, result.stdout + result.stderr
     assert result.stderr == ""
+
+
+@pytest.mark.parametrize("kind", ["ros1", "ros2-sqlite3", "ros2-mcap"])
+@pytest.mark.parametrize("edit", [cut_short, huge_length], ids=["cut-short", "length-0x7ffffff0"])
+@pytest.mark.slow
+def test_undecodable_image_message_is_skipped_and_counted(
+    kind: str, edit: Callable[[bytes], bytes], tmp_path: Path
+) -> None:
+    """One image message whose bytes do not deserialise loses that frame only: the import
+    goes on, says which message it skipped (bag, topic, index, time) and counts it in the
+    summary and in log.yaml's source.dropped."""
+    from tests.support.rosbag import IMAGE, IMAGE_T
+    from vstrong.logs import Log
+
+    bag = rewritten_bag(tmp_path, kind, IMAGE, 4, edit)
+    out = tmp_path / "out"
+    args = [a for a in rosbag_args(bag, out) if a != "--quiet"]
+    result = run_vstrong(args)
+    assert result.returncode == 0, result.stderr
+    assert "Traceback" not in result.stderr
+    warned = [line for line in result.stderr.splitlines() if line.startswith("warning:")]
+    skipped = [line for line in warned if "undecodable" in line and "skipped" in line]
+    assert len(skipped) == 1, result.stderr
+    assert bag.name in skipped[0] and f"{IMAGE} message 4" in skipped[0], skipped
+    assert "received at 101.000 s" in skipped[0], skipped
+    summary = [line for line in result.stderr.splitlines() if "wrote" in line]
+    assert summary and "dropped 1; 1 undecodable message" in summary[0], result.stderr
+    log = Log.open(out)
+    assert len(log) == len(IMAGE_T) - 1
+    assert log.meta.source["dropped"]["undecodable message"] == 1

@@ -183,3 +183,27 @@ def test_no_resume_starts_over_from_a_vstrong_state(base: Base, tmp_path: Path) 
     )
     assert result.returncode == 0, result.stderr
     assert "lr: 0.01" in (out / "state" / "config.yaml").read_text()
+
+
+@pytest.mark.slow
+def test_rerun_of_a_finished_run_says_so_and_keeps_its_summary(base: Base, tmp_path: Path) -> None:
+    """Rerunning the command of a finished run trains nothing: it used to print "final loss
+    nan" and write NaN into train_summary.json over the real final loss."""
+    import json
+    import math
+
+    out = run_copy(tmp_path, base)
+    before = (out / "train_summary.json").read_text()
+    loss = json.loads(before)["final_loss"]
+    assert math.isfinite(loss)
+    result = run_vstrong(["train", "--log", base.log, "--out", out, *TINY])
+    assert result.returncode == 0, result.stderr
+    assert "already complete" in result.stdout and f"final loss {loss:.4f}" in result.stdout
+    assert "nan" not in result.stdout.lower() + result.stderr.lower()
+    assert (out / "train_summary.json").read_text() == before
+    # Without its summary (deleted), the rerun writes one with the last logged loss.
+    (out / "train_summary.json").unlink()
+    result = run_vstrong(["train", "--log", base.log, "--out", out, *TINY])
+    assert result.returncode == 0, result.stderr
+    summary = json.loads((out / "train_summary.json").read_text())
+    assert summary["final_loss"] == pytest.approx(loss, abs=1e-5)

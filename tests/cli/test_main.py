@@ -29,6 +29,45 @@ def test_unknown_command(capsys):
     assert "check" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("group", ["import", "experiment", "logs"])
+def test_command_group_help_lists_its_commands_and_exits_0(group, capsys):
+    assert main([group, "--help"]) == 0
+    out = capsys.readouterr().out
+    for name in COMMANDS:
+        if name.split()[0] == group:
+            assert f"  {name.split()[1]} " in out, out
+    assert main([group, "-h"]) == 0
+
+
+def test_tyro_usage_box_is_condensed_to_one_line():
+    from vstrong.cli.main import condense_usage
+
+    box = (
+        "╭─ Value error ──────────────────────────────────────────────────╮\n"
+        "│ Error parsing vehicle: track_width: must be positive, got -1.0 │\n"
+        "│ ────────────────────────────────────────────────────────────── │\n"
+        "│ For full helptext, see vstrong import folder --help            │\n"
+        "╰────────────────────────────────────────────────────────────────╯\n"
+    )
+    assert condense_usage(box) == "--vehicle.track-width: must be positive, got -1.0"
+    box = (
+        "╭─ Required options ─────────────────────────────╮\n"
+        "│ Missing from vstrong train:                    │\n"
+        "│     --log [PATH [PATH ...]]                    │\n"
+        "│         log folder(s) to train on (required)   │\n"
+        "│     --out PATH                                 │\n"
+        "│         run folder to write. (required)        │\n"
+        "│ ────────────────────────────────────────────── │\n"
+        "│ For full helptext, run:                        │\n"
+        "│     vstrong train --help                       │\n"
+        "╰────────────────────────────────────────────────╯\n"
+    )
+    assert condense_usage(box, "vstrong train") == (
+        "missing required --log [PATH [PATH ...]], --out PATH"
+    )
+    assert condense_usage("plain text\n  on two lines\n") == "plain text on two lines"
+
+
 def test_logs_check_ok_and_bad(tmp_path, capsys):
     log = write_small_log(tmp_path / "log")
     assert main(["logs", "check", str(log)]) == 0

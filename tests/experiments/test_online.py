@@ -128,3 +128,54 @@ def test_impossible_sizes_are_one_line_before_any_work(tmp_path, flag, value) ->
     r = run_vstrong(["experiment", "online", "--out", out, flag, value])
     assert_one_line_error(r, flag)
     assert not out.exists()  # refused before anything was made
+
+
+def _with_horizon(cfg: OnlineExperimentConfig, horizon: float) -> OnlineExperimentConfig:
+    labels = dataclasses.replace(
+        cfg.train.labels,
+        footprint=dataclasses.replace(cfg.train.labels.footprint, horizon=horizon),
+    )
+    return dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, labels=labels))
+
+
+def test_quick_sets_only_the_fields_left_at_their_defaults() -> None:
+    base = _with_horizon(dataclasses.replace(OnlineExperimentConfig(), width=64), 50)
+    quick = OnlineExperimentConfig.quick(base)
+    # What the user set is kept, at any depth ...
+    assert quick.width == 64 and quick.train.labels.footprint.horizon == 50
+    # ... and everything else is quick, nested fields next to a kept one included.
+    assert (quick.height, quick.drive_s, quick.realtime) == (96, 5.0, False)
+    assert quick.train.model.input_width == 128 and quick.train.ema_warmup_steps == 5
+    assert quick.online.labels.footprint.horizon == 100 and quick.online.mode == "sync"
+    assert OnlineExperimentConfig.quick(OnlineExperimentConfig()) == OnlineExperimentConfig.quick()
+
+
+@pytest.mark.parametrize(
+    ("edit", "flag"),
+    [
+        (lambda c: dataclasses.replace(c, max_rate_hz=-3.0), "--config.max-rate-hz"),
+        (lambda c: dataclasses.replace(c, max_rate_hz=float("nan")), "--config.max-rate-hz"),
+        (lambda c: _with_horizon(c, 0), "--config.train.labels.footprint.horizon"),
+        (
+            lambda c: dataclasses.replace(
+                c, train=dataclasses.replace(c.train, loss=dataclasses.replace(c.train.loss, tau=0))
+            ),
+            "--config.train.loss.tau",
+        ),
+        (
+            lambda c: dataclasses.replace(
+                c,
+                train=dataclasses.replace(c.train, optim=dataclasses.replace(c.train.optim, lr=-1)),
+            ),
+            "--config.train.optim.lr",
+        ),
+    ],
+    ids=["max-rate-hz -3", "max-rate-hz nan", "horizon 0", "tau 0", "lr -1"],
+)
+def test_check_refuses_what_would_fail_minutes_in(edit, flag) -> None:
+    from vstrong.utils.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=flag.replace(".", r"\.")):
+        edit(OnlineExperimentConfig()).check()
+    with pytest.raises(ConfigError, match=flag.replace(".", r"\.")):
+        OnlineExperimentConfig.quick(edit(OnlineExperimentConfig())).check()

@@ -308,12 +308,12 @@ def test_synthetic_height_sources_and_dropped_images(tmp_path) -> None:
     paths = make_folder(tmp_path / "src", extra_image_at=1002.0)
     # No calibration of the ground: the ground fit sets it (exactly 0.2 m here).
     with pytest.warns(
-        FolderSyncWarning, match=r"dropped 1 of 4 images \(1 no pose within tolerance\)"
+        FolderSyncWarning, match=r"dropped 1 of 4 images \(1 outside the pose times\)"
     ):
         log = Log.open(import_folder(folder_config(paths), tmp_path / "a", progress=False))
     assert log.meta.source["base_height_source"] == "ground fit"
     assert log.meta.T_vehicle_camera[2, 3] == pytest.approx(1.2, abs=1e-4)
-    assert log.meta.source["dropped"]["no pose within tolerance"] == 1
+    assert log.meta.source["dropped"]["outside the pose times"] == 1
     # An explicit base height wins, and a far-off one is warned about.
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -336,8 +336,8 @@ def test_synthetic_height_sources_and_dropped_images(tmp_path) -> None:
     # Only images without a cloud in time: dropped and counted.
     with pytest.warns(
         FolderSyncWarning,
-        match=r"dropped 2 of 4 images \(1 no pose within "
-        r"tolerance, 1 no cloud within tolerance\)",
+        match=r"dropped 2 of 4 images \(1 outside the pose "
+        r"times, 1 no cloud within tolerance\)",
     ):
         (paths["clouds"] / "1000_100000000.pcd").unlink()
         import_folder(folder_config(paths), tmp_path / "d", progress=False)
@@ -417,9 +417,11 @@ def test_readers_and_helpers(tmp_path) -> None:
     rt, rT = resample_poses(t, T, 2.0, max_gap=1.5)
     np.testing.assert_allclose(rt, [0.0, 0.5, 1.0, 4.0])
     np.testing.assert_allclose(rT[1, :3, 3], [0.5, 0, 0])
+    # Within the tolerance of a sample across a long gap: kept; past the last sample,
+    # however near: dropped (a log's frames lie inside its pose table).
     np.testing.assert_array_equal(
-        keep_mask(np.array([-0.1, 0.5, 2.0, 4.01, 5.0]), t, 0.02, 1.5),
-        [False, True, False, True, False],
+        keep_mask(np.array([-0.1, 0.5, 1.01, 2.0, 3.99, 4.0, 4.01, 5.0]), t, 0.02, 1.5),
+        [False, True, True, False, True, True, False, False],
     )
     # A 4-coefficient plumb_bob is padded; a rational_polynomial with zero k4..k6 is fine.
     cam = tmp_path / "cam.yaml"

@@ -131,14 +131,16 @@ def test_unknown_topic_lists_existing_topics(tmp_path) -> None:
             progress=False,
         )
     msg = str(e.value)
-    assert "'/camera/image' is not in the bag" in msg and str(bag) in msg
+    assert "'/camera/image' (--image-topic) is not in the bag" in msg and str(bag) in msg
     for topic, msgtype in (
         (IMAGE, "sensor_msgs/msg/Image"),
         (ODOM, "nav_msgs/msg/Odometry"),
         ("/tf_static", "tf2_msgs/msg/TFMessage"),
     ):
         assert f"{topic} ({msgtype}" in msg
-    with pytest.raises(RosbagImportError, match="odometry topic '/odom' is not in the bag"):
+    with pytest.raises(
+        RosbagImportError, match=r"odometry topic '/odom' \(--pose-source\) is not in the bag"
+    ):
         import_rosbag(config(bag, pose_source="odom:/odom"), tmp_path / "log", progress=False)
     with pytest.raises(
         RosbagImportError, match=r"no tf chain from 'base_link' to 'cam'.*camera_link"
@@ -227,7 +229,11 @@ def test_cli_import_rosbag(tmp_path, capsys) -> None:
     bad[bad.index(str(out))] = str(tmp_path / "log2")
     assert main(bad) == 1
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "'/camera/image' is not in the bag" in err[0] and IMAGE in err[0]
+    assert (
+        len(err) == 1
+        and "'/camera/image' (--image-topic) is not in the bag" in err[0]
+        and IMAGE in err[0]
+    )
 
 
 def test_zero_quaternion_names_bag_topic_and_message(tmp_path) -> None:

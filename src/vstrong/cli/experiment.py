@@ -56,7 +56,8 @@ def online(
 
     Args:
         out: output folder.
-        quick: tiny images and drives, every frame processed (for tests).
+        quick: tiny images and drives, every frame processed (for tests); sets only the
+            --config fields left at their defaults (any --config value given is kept).
         config: sizes of the experiment.
         quiet: no progress output.
     """

@@ -13,6 +13,7 @@ from typing import Annotated, Any, Literal
 import tyro
 
 from vstrong.logs import VehicleGeometry, validate
+from vstrong.logs.importing import check_import_config
 
 
 def _run(importer: Callable[[], Path]) -> int:
@@ -60,6 +61,8 @@ def _import(command: str, flags: dict[str, Any]) -> int:
     out, quiet = fields.pop("out"), fields.pop("quiet")
     renamed = _RENAMED.get(command, {})
     config = getattr(module, config_name)(**{renamed.get(k, k): v for k, v in fields.items()})
+    # Every importer's numbers (rellis3d's too) are checked before its input is read.
+    check_import_config(config)
     importer = getattr(module, function_name)
     return _run(lambda: importer(config, out, progress=not quiet))
 

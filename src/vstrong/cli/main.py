@@ -7,8 +7,11 @@ their command runs, so ``vstrong --help`` stays fast.
 
 from __future__ import annotations
 
+import functools
 import importlib
+import io
 import os
+import re
 import sys
 
 # Idle OpenMP threads spin by default and steal the other core on a shared 2-core machine:
@@ -16,6 +19,7 @@ import sys
 # set before torch initialises OpenMP, i.e. before any command module is imported.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 from collections.abc import Callable, Sequence
+from typing import Any
 
 import vstrong
 
@@ -83,6 +87,20 @@ def _usage() -> str:
     return "\n".join(lines)
 
 
+def _group_usage(group: str) -> str:
+    """``vstrong GROUP --help``: the group's sub-commands."""
+    subs = {n.split()[1]: help_ for n, (_, help_) in COMMANDS.items() if n.split()[0] == group}
+    width = max(len(n) for n in subs) + 2
+    lines = [
+        f"usage: vstrong {group} COMMAND [options]     "
+        f"(vstrong {group} COMMAND --help for its options)",
+        "",
+        "commands:",
+    ]
+    lines += [f"  {name:<{width}}{help_}" for name, help_ in subs.items()]
+    return "\n".join(lines)
+
+
 def _resolve(target: str) -> Callable[..., object]:
     module, func = target.split(":")
     return getattr(importlib.import_module(module), func)
@@ -103,6 +121,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         if len(args) >= n_words and name in COMMANDS:
             return run(name, args[n_words:])
     group = [n for n in COMMANDS if n.split()[0] == args[0]]
+    if group and len(args) > 1 and args[1] in ("-h", "--help"):
+        print(_group_usage(args[0]))
+        return 0
     if group:
         print(
             f"vstrong {args[0]}: choose one of: {', '.join(n.split()[1] for n in group)}",
@@ -115,8 +136,6 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def run(name: str, args: Sequence[str]) -> int:
     """Parse ``args`` for command ``name`` and run it; library errors become one line."""
-    import tyro
-
     from vstrong.utils.errors import UserError
 
     func = _resolve(COMMANDS[name][0])
@@ -126,7 +145,10 @@ def run(name: str, args: Sequence[str]) -> int:
         select = getattr(func, "select", None)
         if select is not None:
             func, args = select(list(args))
-        result = tyro.cli(func, args=list(args), prog=f"vstrong {name}")
+        result = _parse_and_call(func, list(args), f"vstrong {name}")
+    except UsageError as e:
+        print(f"vstrong {name}: error: {e} (vstrong {name} --help)", file=sys.stderr)
+        return 1
     except (UserError, FileExistsError, FileNotFoundError) as e:
         # One line whatever the message holds (a YAML parser's error spans several, with
         # a caret picture), so a log keeps one line per mistake.
@@ -143,6 +165,123 @@ def run(name: str, args: Sequence[str]) -> int:
         )
         return 130
     return int(result) if isinstance(result, int) else 0
+
+
+class UsageError(Exception):
+    """tyro refused the command line (a missing, unknown or mistyped flag); the message is
+    its error box condensed to one line."""
+
+
+def _parse_and_call(func: Callable[..., Any], args: list[str], prog: str) -> Any:
+    """``tyro.cli(func, args)``, with tyro's multi-line error box (and exit 2) turned into
+    a :class:`UsageError` of one line.
+
+    tyro prints the box on ``sys.stderr`` and raises ``SystemExit(2)``; it has no stable
+    hook for the message, so ``sys.stderr`` is captured until ``func`` starts (the
+    command's own output is never captured) and the box is condensed. ``--help`` still
+    prints and exits 0.
+    """
+    import tyro
+
+    real = sys.stderr
+    captured = io.StringIO()
+    started = False
+
+    @functools.wraps(func)
+    def call(*a: Any, **kw: Any) -> Any:
+        nonlocal started
+        started = True
+        sys.stderr = real
+        real.write(captured.getvalue())  # anything tyro printed that was no error
+        return func(*a, **kw)
+
+    sys.stderr = captured
+    try:
+        return tyro.cli(call, args=args, prog=prog)
+    except SystemExit as e:
+        if started or e.code in (0, None):
+            if not started:
+                real.write(captured.getvalue())
+            raise
+        raise UsageError(condense_usage(captured.getvalue(), prog)) from None
+    finally:
+        sys.stderr = real
+
+
+_CORNERS_TOP = "╭┏┌"
+_CORNERS_BOTTOM = "╰┗└"
+_SIDES = "│┃"
+_RULES = set("─━ ")
+_MARKUP = re.compile(r"\[/?[a-z_ ]+\]")
+
+
+def _box_sections(text: str) -> tuple[str, list[list[str]]]:
+    """(title, sections) of a rich box: the title of its top border, and the lines between
+    its horizontal rules (inner indentation kept). Text outside a box is one section."""
+    title = ""
+    sections: list[list[str]] = [[]]
+    for raw in text.splitlines():
+        line = raw.rstrip()
+        head = line.lstrip()[:1]
+        if not head:
+            continue
+        if head in _CORNERS_TOP:
+            title = line.strip().strip(_CORNERS_TOP + "╮┓┐─━ ")
+            continue
+        if head in _CORNERS_BOTTOM:
+            continue
+        if head in _SIDES:
+            inner = line.lstrip()[1:]
+            if inner and inner[-1] in _SIDES:
+                inner = inner[:-1]
+            inner = inner.rstrip()
+            if inner and set(inner) <= _RULES:
+                sections.append([])
+                continue
+            line = inner[1:] if inner.startswith(" ") else inner
+        if line.strip():
+            sections[-1].append(_MARKUP.sub("", line))
+    return title, [s for s in sections if s]
+
+
+def _flag(path: str) -> str:
+    """``vehicle.track_width`` -> ``--vehicle.track-width`` (tyro's spelling of a field)."""
+    return "--" + path.replace("_", "-")
+
+
+def condense_usage(text: str, prog: str = "") -> str:
+    """One line from tyro's error box ``text``: what is wrong, naming the flag (a value
+    error of a nested config's field names that field's flag)."""
+    title, sections = _box_sections(text)
+    kept = [
+        s
+        for s in sections
+        if not s[0].lstrip().startswith(("For full helptext", "Argument helptext"))
+        and not (len(s) == 1 and prog and s[0].strip() == f"{prog} --help")
+    ]
+    parts: list[str] = []
+    for section in kept:
+        first = section[0].strip()
+        if first.startswith("Missing from"):
+            # Argument lines are indented once, their help twice.
+            indent = min(len(x) - len(x.lstrip()) for x in section[1:]) if section[1:] else 0
+            names = [x.strip() for x in section[1:] if len(x) - len(x.lstrip()) == indent]
+            parts.append("missing required " + ", ".join(names))
+            continue
+        joined = " ".join(x.strip() for x in section)
+        m = re.match(r"Error parsing (\S+?): (\w+): (.*)$", joined)
+        if m and not m.group(1).startswith("-"):
+            # A nested config's own check (its __post_init__) names the field, not the flag.
+            parts.append(f"{_flag(m.group(1) + '.' + m.group(2))}: {m.group(3)}")
+            continue
+        m = re.match(r"Error parsing (\S+?): (.*)$", joined)
+        if m:
+            name = m.group(1)
+            parts.append(f"{name if name.startswith('-') else _flag(name)}: {m.group(2)}")
+            continue
+        parts.append(joined)
+    message = "; ".join(parts) or title or "the command line could not be parsed"
+    return " ".join(message.split())
 
 
 if __name__ == "__main__":

@@ -76,6 +76,15 @@ def _refuse_ignored(method: Method, config: Any) -> None:
 
 
 def _report(result: Any, out: Path) -> None:
+    if getattr(result, "already_complete", False):
+        # Nothing was trained: say so, with the finished run's loss (a rerun has none).
+        print(
+            f"{out}: the run is already complete ({result.steps} steps on {result.frames} "
+            f"frames; final loss {result.final_loss:.4f}); nothing to train (--no-resume "
+            "starts over)"
+        )
+        print(f"model: {out / 'model.safetensors'}")
+        return
     print(
         f"trained {result.steps} steps on {result.frames} frames "
         f"(skipped {sum(result.skipped.values())}: {result.skipped or 'none'}) "

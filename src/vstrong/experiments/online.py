@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from vstrong.evaluation.stages import adapt_stage, log_stage, train_stage
+from vstrong.experiments.checks import check_labels, check_positive, check_train
 from vstrong.labels import FootprintConfig, LabelConfig
 from vstrong.models.model import ModelConfig, TraversabilityModel
 from vstrong.runtime.online import OnlineConfig, OnlineLearner
@@ -104,11 +105,29 @@ class OnlineExperimentConfig:
             if not (np.isfinite(v) and v > 0):
                 flag = "--config." + name.replace("_", "-")
                 raise ConfigError(f"{flag} must be a positive number, got {v}")
+        if self.max_rate_hz is not None:
+            check_positive(self.max_rate_hz, "--config.max-rate-hz", "a positive number (Hz)")
+        # Training and the online learner's labels: refused here, not minutes in (a zero
+        # horizon labels nothing; the trainings start after the simulated logs).
+        check_train(self.train, "--config.train")
+        check_labels(self.online.labels, "--config.online.labels")
 
     @staticmethod
     def quick(base: OnlineExperimentConfig | None = None) -> OnlineExperimentConfig:
-        """Well under a minute: tiny images and logs, short drives, processed in sync."""
-        b = base or OnlineExperimentConfig()
+        """Well under a minute: tiny images and logs, short drives, processed in sync.
+
+        Only the fields ``base`` leaves at their defaults take the quick sizes: a field
+        ``base`` sets (``--config.train.labels.footprint.horizon 50`` with ``--quick``) is
+        kept, at any depth. A field set to its default value is taken to be unset."""
+        quick = OnlineExperimentConfig._quick_sizes()
+        if base is None:
+            return quick
+        return _keep_changed(OnlineExperimentConfig(), base, quick)
+
+    @staticmethod
+    def _quick_sizes() -> OnlineExperimentConfig:
+        """The defaults with the quick sizes."""
+        b = OnlineExperimentConfig()
         labels = LabelConfig(footprint=FootprintConfig(horizon=100))
         train = dataclasses.replace(
             b.train,
@@ -135,6 +154,21 @@ class OnlineExperimentConfig:
             train=train,
             online=online,
         )
+
+
+def _keep_changed(default: Any, base: Any, quick: Any) -> Any:
+    """``quick`` with every leaf field where ``base`` differs from ``default`` taken from
+    ``base`` (nested dataclasses field by field)."""
+    changes = {}
+    for f in dataclasses.fields(default):
+        d, b, q = getattr(default, f.name), getattr(base, f.name), getattr(quick, f.name)
+        if dataclasses.is_dataclass(d) and not isinstance(d, type):
+            merged = _keep_changed(d, b, q)
+            if merged != q:
+                changes[f.name] = merged
+        elif b != d:
+            changes[f.name] = b
+    return dataclasses.replace(quick, **changes) if changes else quick
 
 
 class _Experiment:

@@ -37,13 +37,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 from vstrong.evaluation.stages import train_stage
+from vstrong.experiments.checks import check_positive, check_train
 from vstrong.labels import ensure_labels, label_quality
 from vstrong.logs import Log
 from vstrong.logs.errors import LogError
 from vstrong.logs.imageio import read_label, read_rgb
 from vstrong.training import TrainConfig
 from vstrong.utils.atomic import atomic_write_bytes, atomic_write_text
-from vstrong.utils.errors import UserError
+from vstrong.utils.errors import ConfigError, UserError
 from vstrong.utils.hashing import file_digest
 from vstrong.utils.plain import to_plain
 from vstrong.utils.stages import Stage
@@ -80,6 +81,27 @@ class RealConfig:
     train: TrainConfig = field(default_factory=TrainConfig)
     """Everything else of training (model, labels, optimiser); epochs, mask weight and the
     footprint horizon are set from the fields above."""
+
+    def check(self) -> None:
+        """Refuse values that cannot work before any frame is imported, naming the
+        ``--config.*`` flag (a 0x0 import size used to fail inside the camera model)."""
+        w_h = self.resize
+        if (
+            not (len(w_h) == 2 and all(isinstance(v, int) and not isinstance(v, bool) for v in w_h))
+            or min(w_h) < 16
+        ):
+            raise ConfigError(
+                f"--config.resize {' '.join(map(str, w_h))}: WIDTH HEIGHT must be two "
+                "integers of at least 16 pixels"
+            )
+        check_positive(self.horizon_m, "--config.horizon-m", "a positive number of metres")
+        if isinstance(self.epochs, bool) or not isinstance(self.epochs, int) or self.epochs < 1:
+            raise ConfigError(f"--config.epochs must be a positive integer, got {self.epochs!r}")
+        for w in self.mask_weights:
+            if not (isinstance(w, int | float) and 0.0 <= w <= 1.0):
+                raise ConfigError(f"--config.mask-weights must each be in [0, 1], got {w!r}")
+        # The training every mask weight runs, with the fields above set in it.
+        check_train(_train_config(self, (*self.mask_weights, 0.05)[0]), "--config.train")
 
 
 @dataclass
@@ -364,6 +386,7 @@ def run_real(
         RealDataError: a frame folder is missing or incomplete.
     """
     cfg = cfg or RealConfig()
+    cfg.check()
     if not cfg.mask_weights and not cfg.checkpoints:
         raise UserError("nothing to score: give mask weights or checkpoints")
     if cfg.mask_weights and not cfg.seeds:

@@ -46,10 +46,12 @@ a warning says when the chosen height is more than 10 cm from it. The ground's s
 reported, not applied: a robot stands on the ground it drives on, so its base is parallel
 to the ground under it, and the fitted slope is mostly the terrain around it.
 
-Synchronisation. An image is kept when a pose sample lies within ``sync_tolerance`` of
-it, or when it lies between two samples at most ``max_pose_gap`` apart (poses are
-interpolated), and, with clouds, a cloud lies within ``sync_tolerance``; the rest are
-dropped and counted in a :class:`FolderSyncWarning` ("dropped N of M images (...)").
+Synchronisation. An image is kept when it lies inside the pose table's time span and a
+pose sample lies within ``sync_tolerance`` of it, or it lies between two samples at most
+``max_pose_gap`` apart (poses are interpolated, never extrapolated: an image past either
+end is dropped however near), and, with clouds, a cloud lies within ``sync_tolerance``;
+the rest are dropped and counted in a :class:`FolderSyncWarning` ("dropped N of M images
+(...)").
 Sparse key-frame poses can be resampled (``resample_hz``) between samples at most
 ``max_pose_gap`` apart, since the footprint labels stop their horizon at pose gaps over a
 second.
@@ -88,6 +90,7 @@ from vstrong.logs.imageio import read_image_file
 from vstrong.logs.importing import (
     DropCounts,
     ImportWriter,
+    check_import_config,
     first_frames,
     nearest_within,
     spread_indices,
@@ -714,12 +717,15 @@ def read_cloud(path: Path) -> NDArray[np.float64]:
     suffix = path.suffix.lower()
     try:
         if suffix == ".bin":
-            raw = np.fromfile(path, dtype=np.float32)
-            if raw.size % 4:
+            # The byte size, not the float count: fromfile drops a torn last float silently.
+            size = path.stat().st_size
+            if size % 16:
                 raise FolderImportError(
                     path,
-                    f"size {raw.size * 4} bytes is not a multiple of 16 (float32 x y z intensity)",
+                    f"size {size} bytes is not a multiple of 16 (float32 x y z intensity "
+                    "per point): the file is torn or not a KITTI cloud",
                 )
+            raw = np.fromfile(path, dtype=np.float32)
             return _xyz_from_array(raw.reshape(-1, 4), path)
         if suffix == ".pcd":
             return _read_pcd(path)
@@ -779,14 +785,18 @@ def resample_poses(
 def keep_mask(
     image_t: NDArray[np.float64], pose_t: NDArray[np.float64], tolerance: float, max_gap: float
 ) -> NDArray[np.bool_]:
-    """(M,) images with a pose sample within ``tolerance`` or between two samples at most
-    ``max_gap`` apart."""
-    j = np.clip(np.searchsorted(pose_t, image_t), 1, max(len(pose_t) - 1, 1))
-    if len(pose_t) == 1:
-        return np.abs(image_t - pose_t[0]) <= tolerance
-    near = np.minimum(np.abs(image_t - pose_t[j - 1]), np.abs(image_t - pose_t[j]))
+    """(M,) images inside the pose table's time span with a pose sample within
+    ``tolerance`` or between two samples at most ``max_gap`` apart.
+
+    An image past either end is never kept, however near the end sample: a log's frames
+    must lie inside its pose table (poses are interpolated, never extrapolated).
+    """
     inside = (image_t >= pose_t[0]) & (image_t <= pose_t[-1])
-    return (near <= tolerance) | (inside & (pose_t[j] - pose_t[j - 1] <= max_gap))
+    if len(pose_t) == 1:
+        return inside
+    j = np.clip(np.searchsorted(pose_t, image_t), 1, len(pose_t) - 1)
+    near = np.minimum(np.abs(image_t - pose_t[j - 1]), np.abs(image_t - pose_t[j]))
+    return inside & ((near <= tolerance) | (pose_t[j] - pose_t[j - 1] <= max_gap))
 
 
 def fit_base_ground(
@@ -910,14 +920,19 @@ def _synchronise(
     img_t = np.array([t for t, _ in frames])
     cloud_t = np.array([t for t, _ in clouds])
     has_pose = keep_mask(img_t, pose_t, config.sync_tolerance, config.max_pose_gap)
-    dropped = DropCounts.of("no pose within tolerance", "no cloud within tolerance")
+    inside = (img_t >= pose_t[0]) & (img_t <= pose_t[-1])
+    dropped = DropCounts.of(
+        "outside the pose times", "no pose within tolerance", "no cloud within tolerance"
+    )
     kept: list[tuple[float, Path, Path | None]] = []
-    for (t, img), ok in zip(frames, has_pose, strict=True):
+    for (t, img), ok, within in zip(frames, has_pose, inside, strict=True):
         cloud = None
         if clouds:
             k = nearest_within(cloud_t, t, config.sync_tolerance)
             cloud = clouds[k][1] if k is not None else None
-        if not ok:
+        if not within:
+            dropped.drop("outside the pose times")
+        elif not ok:
             dropped.drop("no pose within tolerance")
         elif clouds and cloud is None:
             dropped.drop("no cloud within tolerance")
@@ -1049,6 +1064,7 @@ def import_folder(config: FolderImportConfig, out: Path, progress: bool = True) 
         FolderImportError: a missing or malformed input (names the file and line).
         FileExistsError: ``out`` exists and ``overwrite`` is off.
     """
+    check_import_config(config)
     images_dir = Path(config.images)
     if not images_dir.is_dir():
         raise FolderImportError(images_dir, "image folder does not exist")

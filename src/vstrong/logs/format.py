@@ -394,6 +394,9 @@ class BevMap:
                 elevation = z.get("elevation")
         except FileNotFoundError as e:
             raise BevMapError(path, "file is missing") from e
+        except EOFError:
+            # np.load of an empty (or cut-off) file: "No data left in file".
+            raise BevMapError(path, "not a valid .npz file: it is empty or truncated") from None
         except (ValueError, OSError, zipfile.BadZipFile) as e:
             raise BevMapError(path, f"not a valid .npz file: {e}") from e
         if classes.ndim != 2 or origin.shape != (2,):

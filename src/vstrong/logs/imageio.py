@@ -11,6 +11,7 @@ libjpeg makes of it, and nothing the C decoders print reaches the terminal.
 
 from __future__ import annotations
 
+import atexit
 import os
 import re
 import struct
@@ -55,6 +56,8 @@ def image_size(path: Path) -> tuple[int, int]:
                     return size
     except OSError as e:
         raise LogError(path, f"cannot read: {e.strerror or e}") from e
+    except EOFError:
+        raise LogError(path, "not a valid array file: it is empty or truncated") from None
     except ValueError as e:
         raise LogError(path, f"not a valid array file: {e}") from e
     img = read_image_file(path, cv2.IMREAD_UNCHANGED)
@@ -197,6 +200,15 @@ _stderr_guard = threading.Lock()
 _capture: tuple[int, IO[bytes]] | None = None  # (pid, file) so a forked child makes its own
 
 
+def _imdecode(buf: NDArray[np.uint8], flags: int) -> np.ndarray | None:
+    """cv2.imdecode, None where OpenCV raises instead of returning None (its asserts on
+    odd buffers): the caller turns None into an error naming the file."""
+    try:
+        return cv2.imdecode(buf, flags)
+    except cv2.error:
+        return None
+
+
 def _decode_watching_stderr(buf: NDArray[np.uint8], flags: int) -> tuple[np.ndarray | None, str]:
     """cv2.imdecode with file descriptor 2 sent to a temp file; returns the image and what
     the decoders printed. libjpeg and libpng print with fprintf(stderr), which neither
@@ -205,8 +217,10 @@ def _decode_watching_stderr(buf: NDArray[np.uint8], flags: int) -> tuple[np.ndar
     with _stderr_guard:
         try:
             if _capture is None or _capture[0] != os.getpid():
-                # Kept open for the life of the process, reused by every decode.
+                # Kept open for the life of the process, reused by every decode; closed
+                # at exit so that no "unclosed file" ResourceWarning reaches stderr.
                 _capture = (os.getpid(), tempfile.TemporaryFile())  # noqa: SIM115
+                atexit.register(_capture[1].close)
             f = _capture[1]
             f.seek(0)
             f.truncate()
@@ -214,11 +228,11 @@ def _decode_watching_stderr(buf: NDArray[np.uint8], flags: int) -> tuple[np.ndar
                 sys.stderr.flush()
             saved = os.dup(2)
         except (OSError, ValueError):  # no usable fd 2 (a daemon): decode as is
-            return cv2.imdecode(buf, flags), ""
+            return _imdecode(buf, flags), ""
         try:
             os.dup2(f.fileno(), 2)
             try:
-                img = cv2.imdecode(buf, flags)
+                img = _imdecode(buf, flags)
             finally:
                 os.dup2(saved, 2)
         finally:
@@ -236,6 +250,9 @@ def decode_image_bytes(
     Raises :class:`CorruptImageError` (naming ``name``) for a truncated or corrupt PNG or
     JPEG and :class:`LogError` for data that is no image; prints nothing.
     """
+    if len(data) == 0:
+        # cv2.imdecode asserts on an empty buffer (a cv2.error traceback, not a None).
+        raise CorruptImageError(name, f"empty file (0 bytes), no {what} in it")
     head = data[:8]
     if head == PNG_MAGIC:
         check_png_complete(data, name)
@@ -325,6 +342,8 @@ def _load_npy(path: Path) -> np.ndarray:
         return np.load(path, allow_pickle=False)
     except FileNotFoundError as e:
         raise LogError(path, "file is missing") from e
+    except EOFError:
+        raise LogError(path, "not a valid .npy file: it is empty or truncated") from None
     except (ValueError, OSError) as e:
         raise LogError(path, f"not a valid .npy file: {e}") from e
 

@@ -7,6 +7,8 @@ prints a one-line summary.
 
 from __future__ import annotations
 
+import dataclasses
+import math
 import sys
 import warnings
 from collections.abc import Sequence
@@ -20,6 +22,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from vstrong.logs.format import LogMeta
 from vstrong.logs.writer import LogWriter
+from vstrong.utils.errors import ConfigError
 from vstrong.utils.progress import ProgressBar, progress
 
 T = TypeVar("T")
@@ -102,6 +105,91 @@ def spread_indices(n: int, count: int = GROUND_FIT_FRAMES) -> NDArray[np.int64]:
     """(min(n, count),) positions spread evenly over ``0..n-1`` (first and last included;
     may repeat a position when n is small)."""
     return np.linspace(0, n - 1, min(n, count)).astype(int)
+
+
+# What each numeric field an importer config may have must be (a field an importer lacks
+# is not checked): "positive" > 0, "non-negative" >= 0, "finite" any finite number.
+_NUMBER_RULES = {
+    "sync_tolerance": "non-negative",
+    "max_pose_gap": "positive",
+    "fill_radius_px": "non-negative",
+    "min_range": "non-negative",
+    "max_range": "positive",
+    "resample_hz": "positive",
+    "pose_rate_hz": "positive",
+    "depth_scale_16u": "positive",
+    "lidar_height": "positive",
+    "base_height": "finite",
+    "camera_height": "finite",
+    "pose_start": "finite",
+}
+
+
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def _is_number(v: object) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool)
+
+
+def check_import_config(config: object) -> None:
+    """Refuse an importer config's impossible numbers before any input is read: a ``resize``
+    that is not two positive integers, a NaN or negative tolerance, rate or height, a
+    ``max_frames`` below 1, an empty ``ground_range``. Raises :class:`ConfigError` naming
+    the flag (``--resize``, ``--base-height``).
+
+    Checked up front because the importers would otherwise fail late, with a traceback
+    from the camera model or the log writer (a 0x0 camera, a NaN pose), or not at all.
+    """
+    values = {f.name: getattr(config, f.name) for f in dataclasses.fields(config)}  # type: ignore[arg-type]
+    resize = values.get("resize")
+    if resize is not None:
+        ok = (
+            isinstance(resize, tuple | list)
+            and len(resize) == 2
+            and all(isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in resize)
+        )
+        if not ok:
+            shown = " ".join(map(str, resize)) if isinstance(resize, tuple | list) else resize
+            raise ConfigError(
+                f"--resize {shown}: WIDTH HEIGHT must be two positive integers (pixels)"
+            )
+    max_frames = values.get("max_frames")
+    if max_frames is not None and not (
+        isinstance(max_frames, int) and not isinstance(max_frames, bool) and max_frames >= 1
+    ):
+        raise ConfigError(f"--max-frames must be a positive integer, got {max_frames!r}")
+    for name, rule in _NUMBER_RULES.items():
+        v = values.get(name)
+        if v is None:
+            continue
+        ok = _is_number(v) and math.isfinite(v)
+        if ok and rule == "positive":
+            ok = v > 0
+        elif ok and rule == "non-negative":
+            ok = v >= 0
+        if not ok:
+            what = {"finite": "a finite number"}.get(rule, f"a {rule} finite number")
+            raise ConfigError(f"{_flag(name)} must be {what}, got {v!r}")
+    lo_hi = [("min_range", "max_range")] if "min_range" in values else []
+    for lo, hi in lo_hi:
+        if not values[lo] < values[hi]:
+            raise ConfigError(
+                f"{_flag(lo)} ({values[lo]!r}) must be below {_flag(hi)} ({values[hi]!r})"
+            )
+    band = values.get("ground_range")
+    if band is not None:
+        ok = (
+            len(band) == 2
+            and all(_is_number(v) and math.isfinite(v) for v in band)
+            and 0 <= band[0] < band[1]
+        )
+        if not ok:
+            raise ConfigError(
+                f"--ground-range {' '.join(map(str, band))}: MIN MAX must be finite "
+                "distances with 0 <= MIN < MAX (metres)"
+            )
 
 
 class ImportWriter:

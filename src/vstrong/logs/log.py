@@ -22,7 +22,7 @@ from vstrong.logs.errors import (
 )
 from vstrong.logs.format import BevMap, LogMeta
 from vstrong.logs.imageio import image_size, read_depth, read_label, read_mask, read_rgb
-from vstrong.logs.tables import FrameRecord, read_frames_csv, read_poses_csv
+from vstrong.logs.tables import FrameRecord, read_frames_csv, read_poses_csv, read_text_file
 
 META_FILE = "log.yaml"
 
@@ -104,7 +104,7 @@ class Log:
             raise MissingFileError(root, "log folder does not exist")
         if not meta_path.is_file():
             raise MissingFileError(meta_path, "not a vstrong log: log.yaml is missing")
-        meta = LogMeta.from_yaml(meta_path.read_text(encoding="utf-8"), meta_path)
+        meta = LogMeta.from_yaml(read_text_file(meta_path, what="log.yaml"), meta_path)
         frames_path = _resolve_inside(root, meta.frames, meta_path, None, "frames")
         poses_path = _resolve_inside(root, meta.poses, meta_path, None, "poses")
         records = read_frames_csv(frames_path)

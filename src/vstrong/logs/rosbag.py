@@ -24,6 +24,16 @@ is kept when the pose table brackets it with samples at most ``max_pose_gap`` ap
 (poses are interpolated), and, with a depth topic, a depth image lies within
 ``sync_tolerance``; the rest are dropped and counted in a :class:`RosbagSyncWarning`.
 Without a depth topic the depth is unknown (NaN) everywhere.
+
+Damaged bags. An image (or depth) message whose bytes do not deserialise (a write cut
+short, a length field past the end) loses its frame only: it is skipped, named in a
+:class:`RosbagSyncWarning` (topic, message index, receive time) and counted as an
+``undecodable message`` in the summary and ``source.dropped``, as an image without a pose
+is. Such a message on the camera_info, odometry or tf topics is refused (a
+:class:`RosbagImportError` naming the bag, topic, message index and time): those are not
+per frame, and a log without them would be wrong rather than one frame shorter. Damage to
+the bag's own framing (a record length past the end of the file) is refused too, naming
+the last message read before it.
 """
 
 from __future__ import annotations
@@ -46,6 +56,7 @@ from vstrong.logs.imageio import decode_image_bytes
 from vstrong.logs.importing import (
     DropCounts,
     ImportWriter,
+    check_import_config,
     first_frames,
     nearest_within,
     time_spans,
@@ -440,6 +451,7 @@ def import_rosbag(config: RosbagImportConfig, out: Path, progress: bool = True) 
     from rosbags.highlevel import AnyReader
     from rosbags.typesys import Stores, get_typestore
 
+    check_import_config(config)
     bag = Path(config.bag)
     try:
         src = PoseSource.parse(config.pose_source)
@@ -462,16 +474,28 @@ def import_rosbag(config: RosbagImportConfig, out: Path, progress: bool = True) 
         reader.close()
 
 
+# What each stream is called in messages, and the ``vstrong import rosbag`` flag naming it.
+_FLAGS = {
+    "image": "--image-topic",
+    "camera_info": "--camera-info-topic",
+    "depth": "--depth-topic",
+    "odometry": "--pose-source",
+}
+
+
 def _connections(reader: Any, topic: str, bag: Path, what: str, types: Sequence[str]) -> list[Any]:
     conns = [c for c in reader.connections if c.topic == topic]
+    flag = _FLAGS[what]
     if not conns:
         raise RosbagImportError(
-            bag, f"{what} topic {topic!r} is not in the bag; topics: {_topics_summary(reader)}"
+            bag,
+            f"{what} topic {topic!r} ({flag}) is not in the bag; topics: {_topics_summary(reader)}",
         )
     bad = [c.msgtype for c in conns if not any(c.msgtype.endswith(t) for t in types)]
     if bad:
         raise RosbagImportError(
-            bag, f"{what} topic {topic!r} has type {bad[0]}, expected {' or '.join(types)}"
+            bag,
+            f"{what} topic {topic!r} ({flag}) has type {bad[0]}, expected {' or '.join(types)}",
         )
     return conns
 
@@ -529,6 +553,55 @@ class _Scan:
     image_times: list[float] = field(default_factory=list)
     image_frame: str = ""
     depth_times: list[float] = field(default_factory=list)
+    broken_images: set[int] = field(default_factory=set)
+    """Positions (in bag order) of image messages that do not deserialise."""
+    broken: list[str] = field(default_factory=list)
+    """``"TOPIC message N (received at T s): WHY"`` of each skipped image / depth message."""
+
+
+# What a deserialiser raises for bytes that are not a message of the connection's type (a
+# write cut short, a length field past the end): rosbags' own error, and the Python errors
+# its generated code can let through.
+_SERDE_ERRORS: tuple[type[BaseException], ...] = (
+    ValueError,
+    IndexError,
+    KeyError,
+    OverflowError,
+    MemoryError,
+    UnicodeDecodeError,
+)
+
+
+def _serde_errors() -> tuple[type[BaseException], ...]:
+    from rosbags.highlevel import AnyReaderError
+    from rosbags.serde import SerdeError
+
+    return (AnyReaderError, SerdeError, *_SERDE_ERRORS)
+
+
+def _messages(reader: Any, conns: list[Any], bag: Path) -> Iterator[tuple[Any, int, bytes]]:
+    """``reader.messages`` of ``conns``; damage to the bag's container (a chunk or record
+    that does not parse) is a :class:`RosbagImportError` naming the bag."""
+    from rosbags.highlevel import AnyReaderError
+    from rosbags.rosbag1 import ReaderError as Ros1ReaderError
+    from rosbags.rosbag2 import ReaderError as Ros2ReaderError
+
+    damaged = (AnyReaderError, Ros1ReaderError, Ros2ReaderError, *_SERDE_ERRORS, OSError)
+    it = reader.messages(connections=conns)
+    after = "at its first message"
+    while True:
+        try:
+            item = next(it)
+        except StopIteration:
+            return
+        except damaged as e:
+            # The broken record's topic is unknown (its header is what broke): name the last
+            # message read, so the damage can be found.
+            raise RosbagImportError(
+                bag, f"cannot read the bag {after}: {' '.join(str(e).split())}"
+            ) from None
+        after = f"after {item[0].topic} message received at {item[1] * 1e-9:.3f} s"
+        yield item
 
 
 def _scan_bag(reader: Any, topics: _Topics, bag: Path) -> _Scan:
@@ -548,10 +621,31 @@ def _scan_bag(reader: Any, topics: _Topics, bag: Path) -> _Scan:
         *topics.depth,
     ]
     seen: dict[str, int] = {}  # messages read per topic, to name a bad one
-    for conn, t_ns, raw in reader.messages(connections=conns):
+    errors = _serde_errors()
+    for conn, t_ns, raw in _messages(reader, conns, bag):
         n_msg = seen.get(conn.topic, 0)
         seen[conn.topic] = n_msg + 1
-        msg = reader.deserialize(raw, conn.msgtype)
+        try:
+            msg = reader.deserialize(raw, conn.msgtype)
+        except errors as e:
+            where = f"{conn.topic} message {n_msg} (received at {t_ns * 1e-9:.3f} s)"
+            why = " ".join(str(e).split()) or type(e).__name__
+            if conn.id not in img_ids and conn.id not in depth_ids:
+                # Calibration, poses and tf are not per frame: without them the log would
+                # be wrong, not one frame shorter.
+                raise RosbagImportError(
+                    bag, f"{where}: not a valid {conn.msgtype} message ({why})"
+                ) from None
+            # A damaged image (or depth) message loses that frame only: skipped and
+            # counted, as an image without a pose is, rather than the whole bag refused.
+            scan.broken.append(f"{where}: {why}")
+            if conn.id in img_ids:
+                scan.broken_images.add(len(scan.image_times))
+                scan.image_times.append(t_ns * 1e-9)
+            else:
+                # Never the nearest depth of any image.
+                scan.depth_times.append(np.inf)
+            continue
         if conn.id in img_ids:
             scan.image_times.append(_stamp(msg, t_ns))
             scan.image_frame = scan.image_frame or _frame(msg.header.frame_id)
@@ -646,6 +740,7 @@ def _synchronise(
     img_t = np.array(scan.image_times)
     dt = np.array(scan.depth_times)
     dropped = DropCounts.of(
+        "undecodable message",
         "outside the pose times",
         "pose gap too long",
         "no depth within tolerance",
@@ -656,6 +751,9 @@ def _synchronise(
     last = -np.inf
     for i in np.argsort(img_t, kind="stable"):
         t = img_t[i]
+        if int(i) in scan.broken_images:
+            dropped.drop("undecodable message")
+            continue
         if not pose_t[0] <= t <= pose_t[-1]:
             dropped.drop("outside the pose times")
             continue
@@ -727,12 +825,23 @@ def _import(
     poses = _vehicle_poses(scan, src, config, bag)
     T_vehicle_camera, camera_frame = _camera_extrinsics(scan, poses.vehicle, config, bag)
     sync = _synchronise(scan, poses.t, config, bool(topics.depth))
+    if scan.broken:
+        more = f" (and {len(scan.broken) - 1} more)" if len(scan.broken) > 1 else ""
+        warnings.warn(
+            f"{bag.name}: skipped {len(scan.broken)} undecodable message"
+            f"{'s' if len(scan.broken) > 1 else ''}: {scan.broken[0]}{more}",
+            RosbagSyncWarning,
+            stacklevel=3,
+        )
+    depth_t = np.array(scan.depth_times)
     sync.dropped.warn(
         bag.name,
         len(sync.img_t),
         RosbagSyncWarning,
         "; "
-        + time_spans(images=sync.img_t, poses=poses.t[[0, -1]], depth=np.array(scan.depth_times)),
+        + time_spans(
+            images=sync.img_t, poses=poses.t[[0, -1]], depth=depth_t[np.isfinite(depth_t)]
+        ),
         stacklevel=3,
     )
     if not sync.keep:
@@ -750,9 +859,10 @@ def _import(
         for t, rgb, depth in _decoded_frames(reader, topics, sync, camera, config, bag):
             w.add_frame(t, rgb, depth)
         w.set_poses(poses.t, poses.T)
+    why = f"{sync.dropped.detail()}; " if sync.dropped.total else ""
     w.report(
         sync.dropped.total,
-        f"vehicle frame {poses.vehicle!r}, camera frame {camera_frame!r}",
+        f"{why}vehicle frame {poses.vehicle!r}, camera frame {camera_frame!r}",
     )
     return out
 
@@ -812,7 +922,7 @@ def _decoded_frames(
     depths: dict[int, NDArray[np.float32]] = {}
     n_img = n_depth = 0
     next_out = 0
-    for conn, t_ns, raw in reader.messages(connections=[*topics.images, *topics.depth]):
+    for conn, t_ns, raw in _messages(reader, [*topics.images, *topics.depth], bag):
         where = f"{conn.topic} message at {t_ns * 1e-9:.3f} s"
         if conn.id in img_ids:
             i, n_img = n_img, n_img + 1

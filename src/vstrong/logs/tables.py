@@ -15,7 +15,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from vstrong.geometry import make_se3, rigidity_error
-from vstrong.logs.errors import MissingFileError, PoseError, TableError, TimestampError
+from vstrong.logs.errors import (
+    LogError,
+    MissingFileError,
+    PoseError,
+    TableError,
+    TimestampError,
+)
 
 FRAME_COLUMNS = ("index", "timestamp", "image", "depth", "label")
 POSE_COLUMNS = (
@@ -42,6 +48,30 @@ MAX_SECONDS = 1e11
 # utf-8-sig also reads files without a byte-order mark; spreadsheets (Excel's "CSV UTF-8")
 # write one, and it would otherwise hide inside the first header cell.
 TABLE_ENCODING = "utf-8-sig"
+
+
+def read_text_file(path: Path, encoding: str = "utf-8", what: str = "file") -> str:
+    """The text of ``path``; a :class:`LogError` naming the file, line and byte where it is
+    not UTF-8 (a Latin-1 export, a binary file under a text name) or it cannot be read."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise MissingFileError(path, f"{what} is missing") from None
+    except IsADirectoryError:
+        raise LogError(path, f"{what} is a folder, expected a text file") from None
+    except OSError as e:
+        raise LogError(path, f"cannot read: {e.strerror or e}") from None
+    try:
+        return data.decode(encoding)
+    except UnicodeDecodeError as e:
+        line = data.count(b"\n", 0, e.start) + 1
+        raise LogError(
+            path,
+            f"not UTF-8 text: byte 0x{data[e.start]:02x} at byte offset {e.start} cannot be "
+            f"decoded (save the {what} as UTF-8)",
+            line,
+        ) from None
 
 
 @dataclass(frozen=True)
@@ -90,8 +120,7 @@ def read_frames_csv(path: Path) -> list[FrameRecord]:
     """Parse frames.csv; checks the header, numbers, units and timestamp order."""
     if not path.is_file():
         raise MissingFileError(path, "frame table is missing")
-    with open(path, newline="", encoding=TABLE_ENCODING) as f:
-        rows = list(csv.reader(f))
+    rows = list(csv.reader(io.StringIO(read_text_file(path, TABLE_ENCODING, "frame table"))))
     if not rows or tuple(c.strip() for c in rows[0]) != FRAME_COLUMNS:
         raise TableError(path, f"header must be {','.join(FRAME_COLUMNS)}", line=1)
     records: list[FrameRecord] = []
@@ -148,9 +177,10 @@ def read_poses_csv(path: Path) -> tuple[NDArray[np.float64], NDArray[np.float64]
     """Parse poses.csv into timestamps (N,) and T_world_vehicle (N, 4, 4), checked."""
     if not path.is_file():
         raise MissingFileError(path, "pose table is missing")
-    with open(path, encoding=TABLE_ENCODING) as f:
-        header = f.readline()
-        body = f.read()
+    text = read_text_file(path, TABLE_ENCODING, "pose table")
+    # Universal newlines, as text-mode open() gave: a table saved on Windows parses too.
+    text = text.replace("\r\n", "\n").replace("\r", "\n")
+    header, _, body = text.partition("\n")
     if tuple(c.strip() for c in header.strip().split(",")) != POSE_COLUMNS:
         raise TableError(path, f"header must be {','.join(POSE_COLUMNS)}", line=1)
     lines = body.splitlines()

@@ -110,6 +110,9 @@ class OptimConfig:
     """Frames per optimiser step, over all processes (paper: 2)."""
     epochs: int = 1
     """Passes over the labelled frames (paper: 1)."""
+    min_steps: int = 0
+    """Train at least this many optimiser steps: when ``epochs`` passes give fewer, the
+    run takes as many whole passes as reach it (0 = ``epochs`` only, the paper)."""
 
     def validate(self) -> None:
         """Raise :class:`ConfigError` (naming the flag) for a value training cannot use."""
@@ -123,6 +126,17 @@ class OptimConfig:
         )
         _check_positive_int(self.batch_size, "--batch-size", "optim.batch_size")
         _check_positive_int(self.epochs, "--epochs", "optim.epochs")
+        if not _is_int(self.min_steps) or self.min_steps < 0:
+            raise _bad(
+                "--config.optim.min-steps", "optim.min_steps", "an integer >= 0", self.min_steps
+            )
+
+    def epochs_for(self, steps_per_epoch: int) -> int:
+        """The passes a run takes when one pass is ``steps_per_epoch`` steps: ``epochs``,
+        raised to reach ``min_steps``."""
+        if steps_per_epoch < 1 or self.min_steps <= steps_per_epoch * self.epochs:
+            return self.epochs
+        return -(-self.min_steps // steps_per_epoch)
 
 
 @dataclass

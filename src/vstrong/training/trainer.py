@@ -9,7 +9,9 @@ N processes give the same weights as one process with the same global batch.
 
 from __future__ import annotations
 
+import contextlib
 import json
+import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -76,6 +78,9 @@ class TrainResult:
     final_loss: float = float("nan")
     resumed_from: int = 0
     seconds: float = 0.0
+    already_complete: bool = False
+    """The run folder held a finished run: nothing was trained, ``final_loss`` is the
+    finished run's."""
 
 
 class StopTraining(Exception):  # noqa: N818 - control flow for tests of interruption
@@ -324,6 +329,23 @@ def _read_metrics(path: Path, upto: int) -> list[str]:
     return lines
 
 
+def _finished_loss(out: Path, metric_lines: Sequence[str], steps: int) -> tuple[float, bool]:
+    """The final loss of a run already finished in ``out`` (a rerun trains no step, so
+    it has no loss of its own) and whether its ``train_summary.json`` says so: that file's
+    full-precision loss when it is of these ``steps``, else the last metrics line's."""
+    try:
+        doc = json.loads((out / "train_summary.json").read_text(encoding="utf-8"))
+        loss = float(doc["final_loss"])
+        if doc.get("steps") == steps and math.isfinite(loss):
+            return loss, True
+    except (OSError, ValueError, KeyError, TypeError):
+        pass
+    for text in reversed(metric_lines):
+        with contextlib.suppress(ValueError, KeyError, TypeError):
+            return float(json.loads(text)["loss"]), False
+    return float("nan"), False
+
+
 def plan_steps(n: int, seed: int, epochs: int, batch_size: int, world_size: int) -> list[Step]:
     """Every step of a run, in order: ``(epoch, global batch of sample indices)``."""
     return [
@@ -385,6 +407,8 @@ class Trainer:
         self.out = Path(out)
         self.model: torch.nn.Module | None = model
         self.frames = frames
+        self.epochs = config.optim.epochs
+        """Passes over the frames: ``optim.epochs``, raised to reach ``optim.min_steps``."""
         self.resume_wanted = resume
         self.progress = progress
         self.ctx = ctx
@@ -404,6 +428,8 @@ class Trainer:
         self.run_id = new_run_id()
         self.metric_lines: list[str] = []
         self.last_loss = float("nan")
+        self._summary_kept = False
+        """A rerun found the run finished and its train_summary.json sound (kept as is)."""
         self._t0 = time.perf_counter()
 
     # --- the method's parts (V-STRONG here) ------------------------------------------
@@ -470,9 +496,10 @@ class Trainer:
         if ctx.enabled:
             self.decoder = DistributedDataParallel(model.decoder)
         o = config.optim
-        self.plan = plan_steps(
-            len(self.samples), config.seed, o.epochs, o.batch_size, ctx.world_size
-        )
+        n = len(self.samples)
+        per_epoch = len(batches(list(range(n)), o.batch_size, ctx.world_size))
+        self.epochs = o.epochs_for(per_epoch)
+        self.plan = plan_steps(n, config.seed, self.epochs, o.batch_size, ctx.world_size)
 
     def _samples(self) -> list[Sample]:
         """All prepared samples in one list (skipped frames counted); refuses none."""
@@ -615,6 +642,10 @@ class Trainer:
             self.run_id = str(manifest["run_id"])
         if self.start_step:
             self.metric_lines = _read_metrics(self.out / "metrics.jsonl", self.start_step)
+        if self.start_step and self.start_step >= self.total_steps:
+            self.last_loss, self._summary_kept = _finished_loss(
+                self.out, self.metric_lines, self.total_steps
+            )
 
     def _fill_state(self, folder: Path, step: int) -> None:
         assert self.optimizer is not None
@@ -682,12 +713,17 @@ class Trainer:
             self.last_loss,
             self.start_step,
             time.perf_counter() - self._t0,
+            already_complete=bool(self.start_step) and self.start_step >= self.total_steps,
         )
+        # A rerun of a finished run keeps the summary of the run that trained.
+        keep_summary = result.already_complete and self._summary_kept
         if ctx.is_main:
             self.save_model(self.out)
+        if ctx.is_main and not keep_summary:
             summary = {
                 **self.summary_head(),
                 "steps": result.steps,
+                "epochs": self.epochs,
                 "frames": result.frames,
                 "skipped": result.skipped,
                 "final_loss": result.final_loss,
@@ -774,6 +810,8 @@ def adapt(
         raise ConfigError(f"--frames must be a positive integer, got {frames!r}")
     config = load_run_config(checkpoint)
     config.optim.epochs = epochs
+    # The few-shot protocol is a number of passes over a few frames, not a step budget.
+    config.optim.min_steps = 0
     if lr is not None:
         config.optim.lr = lr
     config.max_frames = frames
