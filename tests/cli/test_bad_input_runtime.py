@@ -11,6 +11,7 @@ sleep through a jump of the stamps.
 
 from __future__ import annotations
 
+import shutil
 import struct
 import time
 from collections.abc import Callable
@@ -271,6 +272,20 @@ def test_bad_runtime_input_is_one_line(tmp_path: Path, bag: Path, run_dir: Path,
     args = case.make(tmp_path, bag, run_dir)
     assert_one_line_error(run_vstrong(args), *case.names)
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["images/000002.png", "depth/000002.png"])
+def test_replay_of_a_log_with_a_zero_byte_file_is_one_line(
+    tmp_path: Path, tiny_forest_log: Path, run_dir: Path, name: str
+) -> None:
+    log = tmp_path / "log"
+    shutil.copytree(tiny_forest_log, log)
+    (log / name).write_bytes(b"")
+    out = tmp_path / "out"
+    r = run_vstrong(["replay", "--source", log, "--run", run_dir, "--out", out, "--quiet"])
+    assert_one_line_error(r, name, "empty file (0 bytes)")
+    assert not out.exists()
 
 
 # ---- broken messages: skipped and counted --------------------------------------------------
