@@ -89,6 +89,7 @@ TRAIN_FLAGS = [
     (["--mask-weight", "nan"], "--mask-weight"),
     (["--config.loss.tau", "0"], "--config.loss.tau"),
     (["--config.loss.tau", "-0.05"], "--config.loss.tau"),
+    (["--config.loss.form", "nope"], "--config.loss.form"),
     (["--device", "banana"], "--device"),
     (["--proposer", "nope"], "--proposer"),
 ]
@@ -100,7 +101,8 @@ def test_train_refuses_nonsense_flags(args: list[str], flag: str, log: Path, tmp
     out = tmp_path / "run"
     result = run_vstrong(["train", "--log", log, "--out", out, "--quiet", *args])
     line = assert_one_line_error(result, flag)
-    assert "must be" in line
+    # ours say "must be ..."; tyro's, for a word that is none of a Literal's, "Expected one of"
+    assert "must be" in line or "Expected one of" in line
     assert not out.exists()
 
 

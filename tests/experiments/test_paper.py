@@ -53,3 +53,22 @@ def test_tiny_paper_run(tmp_path):
     run_paper(tmp_path, cfg, progress=False)
     after = sorted(p.stat().st_mtime for p in (tmp_path / "runs").rglob("model.safetensors"))
     assert before == after
+
+
+def test_tables_say_which_loss_form_made_them():
+    import dataclasses
+
+    from vstrong.training import LossConfig
+
+    empty = {"table1": {}, "table3": {}, "table4": {}, "seed_spread": {}, "seconds": 1.0}
+    titles = {}
+    for form in ("infonce", "paper"):
+        cfg = PaperConfig()
+        cfg = dataclasses.replace(
+            cfg, train=dataclasses.replace(cfg.train, loss=LossConfig(form=form))
+        )
+        md = render_markdown(empty, cfg)
+        titles[form] = md.splitlines()[0]
+        assert titles[form].startswith("# vstrong paper experiments") and f"{form} loss" in md
+        assert f"`--config.train.loss.form {form}`" in md
+    assert "negatives alone" in render_markdown(empty, cfg) and titles["infonce"] != titles["paper"]

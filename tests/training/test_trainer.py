@@ -49,6 +49,31 @@ def test_config_round_trip():
         config_from_dict({"optim": {"nope": 1}})
 
 
+def test_loss_form_config_validates_round_trips_and_defaults_for_old_files():
+    import yaml
+
+    from vstrong.utils.errors import ConfigError
+
+    cfg = small_config()
+    assert cfg.loss.form == "infonce"
+    cfg.loss.form = "paper"
+    cfg.validate()
+    assert "form: paper" in cfg.to_yaml()
+    again = config_from_dict(yaml.safe_load(cfg.to_yaml()))
+    assert again == cfg and again.loss.form == "paper"
+    # a config.yaml written before the setting existed has no key: the default applies
+    old = small_config().to_dict()
+    del old["loss"]["form"]
+    assert config_from_dict(old).loss.form == "infonce"
+    bad = small_config().to_dict()
+    bad["loss"]["form"] = "nope"
+    with pytest.raises(ConfigError, match=r"config\.yaml: loss\.form: expected one of"):
+        config_from_dict(bad, source="config.yaml")
+    cfg.loss.form = "nope"  # type: ignore[assignment]
+    with pytest.raises(ConfigError, match=r"^--config\.loss\.form must be one of infonce, paper"):
+        cfg.validate()
+
+
 def test_epoch_order_and_batches():
     assert sorted(epoch_order(10, 0, 0)) == list(range(10))
     assert epoch_order(10, 0, 0) == epoch_order(10, 0, 0)
@@ -307,6 +332,7 @@ def test_decoder_step_is_the_mean_frame_loss_and_moves_only_the_decoder(cached_l
         (lambda c: setattr(c.loss, "mask_weight", float("nan")), "--mask-weight"),
         (lambda c: setattr(c.loss, "mask_weight", 1.5), "--mask-weight"),
         (lambda c: setattr(c.loss, "mask_weight", -0.1), "--mask-weight"),
+        (lambda c: setattr(c.loss, "form", "nope"), "--config.loss.form"),
         (lambda c: setattr(c, "checkpoint_every", 0), "--config.checkpoint-every"),
         (lambda c: setattr(c, "max_frames", 0), "--max-frames"),
         (lambda c: setattr(c, "ema_warmup_steps", -1), "--config.ema-warmup-steps"),
@@ -494,6 +520,33 @@ def test_frame_loss_weighs_its_terms_as_the_paper():
     fl = frame_loss(dense, no_mask, 128, 96, 0.05, 0.3)
     assert fl.mask is None
     torch.testing.assert_close(fl.total, 0.7 * fl.traj)
+
+
+def test_train_with_the_paper_loss_form(cached_log, tmp_path):
+    """``loss.form: paper`` trains, stays finite, and is the loss the steps used: its per-pair
+    term ``d`` is below InfoNCE's ``softplus(d)``, so from the same start (seed, data,
+    initial decoder) its first loss is lower."""
+    from vstrong.evaluation.stages import train_stage
+
+    first = {}
+    for form in ("infonce", "paper"):
+        cfg = small_config()
+        cfg.loss.form = form
+        run = tmp_path / form
+        result = train(cfg, [cached_log], run, progress=False)
+        assert load_run_config(run).loss.form == form
+        lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+        assert len(lines) == result.steps >= 4
+        for x in lines:
+            assert all(torch.isfinite(torch.tensor(x[k])) for k in ("loss", "loss_traj"))
+        assert all(torch.isfinite(v).all() for v in weights(run).values())
+        first[form] = lines[0]["loss_traj"]
+    assert first["paper"] < first["infonce"]
+    # every cached stage that trains is keyed by the whole TrainConfig, so by the form too
+    paper = small_config()
+    paper.loss.form = "paper"
+    keys = {train_stage(tmp_path / "s", "vstrong", c, []).key for c in (small_config(), paper)}
+    assert len(keys) == 2
 
 
 def test_without_mask_means_no_mask_anywhere(cached_log, tmp_path):

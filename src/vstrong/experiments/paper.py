@@ -369,13 +369,24 @@ def _seed_table(spread: dict[str, Any], cfg: PaperConfig) -> list[str]:
     return lines
 
 
+_LOSS_FORMS_SAID = {
+    "infonce": "the InfoNCE form, each positive pair's own term in its denominator (the default)",
+    "paper": "the paper's form as written, the negatives alone in the denominator",
+}
+
+
 def render_markdown(result: dict[str, Any], cfg: PaperConfig) -> str:
     """``tables.md``: Tables I-IV and the seed spread (the tables that have rows)."""
     spread = result.get("seed_spread") or {}
+    form = cfg.train.loss.form
     sections = [
         [
             f"# vstrong paper experiments (synthetic biomes, {cfg.train_frames} train / "
-            f"{cfg.test_frames} test frames at {cfg.width}x{cfg.height})"
+            f"{cfg.test_frames} test frames at {cfg.width}x{cfg.height}, {form} loss)",
+            "",
+            # Said in the title and here, so tables of the two forms cannot be confused.
+            f"V-STRONG's contrastive loss: {_LOSS_FORMS_SAID[form]} "
+            f"(`--config.train.loss.form {form}`).",
         ],
         _table1(result["table1"], cfg),
         _table2(result["table1"], cfg),

@@ -74,6 +74,7 @@ from vstrong.labels import (
     create_proposer,
 )
 from vstrong.logs import LogMeta, VehicleGeometry
+from vstrong.losses import LossForm
 from vstrong.models.model import TraversabilityModel
 from vstrong.models.preprocess import scale_uv
 from vstrong.runtime.core import flat_ground_depth
@@ -85,6 +86,10 @@ from vstrong.training.trainer import decoder_step
 from vstrong.utils.config import ConfigFieldError
 
 T = TypeVar("T")
+
+ONLINE_LOSS_FORM: LossForm = "infonce"
+"""The online learner's contrastive loss form, never ``"paper"`` (``LossConfig.form``): the
+held-back guard compares losses by a relative tolerance, which needs a loss >= 0."""
 
 
 # ---- configuration ---------------------------------------------------------------------------
@@ -917,6 +922,7 @@ class OnlineLearner:
             h,
             cfg.tau,
             cfg.mask_weight,
+            ONLINE_LOSS_FORM,
         )
         step = self.stats.steps
         with torch.no_grad():
@@ -949,7 +955,8 @@ class OnlineLearner:
         out = []
         for it in items:
             dense = decoder([f[None].float().to(cfg.device) for f in it.features])
-            out.append(float(frame_loss(dense, it.sample, w, h, cfg.tau, cfg.mask_weight).total))
+            fl = frame_loss(dense, it.sample, w, h, cfg.tau, cfg.mask_weight, ONLINE_LOSS_FORM)
+            out.append(float(fl.total))
         return float(np.mean(out)) if out else float("nan")
 
     def publish(self) -> bool:

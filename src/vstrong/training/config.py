@@ -14,6 +14,7 @@ import torch
 import yaml
 
 from vstrong.labels import LabelConfig
+from vstrong.losses import LOSS_FORMS, LossForm
 from vstrong.models.model import ModelConfig
 from vstrong.utils.config import from_plain
 from vstrong.utils.errors import ConfigError
@@ -147,6 +148,13 @@ class LossConfig:
     """Temperature (paper: 0.05)."""
     mask_weight: float = 0.05
     """w in (1 - w) L(traj) + w L(mask); 0 = "w/o mask", 1 = "solely mask" (paper: 0.05)."""
+    form: LossForm = "infonce"
+    """The contrastive loss's form (``vstrong.losses``). infonce: each positive pair's own
+    term is in its denominator beside the negatives (the loss is >= 0). paper: the negatives
+    alone in the denominator, as the paper writes it. InfoNCE is the default because the
+    paper form is unbounded below and keeps pushing already separated negatives to the
+    antipode: on a real RELLIS-3D frame it saturated the scores to +1 / -1, and AUROC went
+    0.893 (paper) -> 0.961 (InfoNCE) over 5 seeds (docs/real-images.md)."""
 
     def validate(self) -> None:
         """Raise :class:`ConfigError` (naming the flag) for a value training cannot use."""
@@ -158,6 +166,10 @@ class LossConfig:
         _check_finite(
             self.mask_weight, "--mask-weight", "loss.mask_weight", "a number in [0, 1]", 0.0, 1.0
         )
+        if not isinstance(self.form, str) or self.form not in LOSS_FORMS:
+            raise _bad(
+                "--config.loss.form", "loss.form", f"one of {', '.join(LOSS_FORMS)}", self.form
+            )
 
 
 @dataclass

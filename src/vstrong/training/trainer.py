@@ -25,7 +25,7 @@ from safetensors.torch import save as st_save
 from torch.nn.parallel import DistributedDataParallel
 
 from vstrong.logs import Log
-from vstrong.losses import combined_loss, pixel_contrastive_loss
+from vstrong.losses import LossForm, combined_loss, pixel_contrastive_loss
 from vstrong.models.checkpoint import (
     check_model,
     load_model,
@@ -114,17 +114,23 @@ class FrameLoss:
 
 
 def frame_loss(
-    dense: torch.Tensor, s: Sample, width: int, height: int, tau: float, mask_weight: float
+    dense: torch.Tensor,
+    s: Sample,
+    width: int,
+    height: int,
+    tau: float,
+    mask_weight: float,
+    form: LossForm = "infonce",
 ) -> FrameLoss:
-    """Loss of one frame from its decoded (1, D, h, w) map."""
+    """Loss of one frame from its decoded (1, D, h, w) map (``form``: ``LossConfig.form``)."""
     parts = [s.traj_pos, s.traj_neg, s.mask_pos, s.mask_neg]
     uv = torch.cat(parts).to(dense.device)
     feats = sample_points(dense, uv[None], (width, height))[0]
     f_tp, f_tn, f_mp, f_mn = torch.split(feats, [p.shape[0] for p in parts])
-    l_traj = pixel_contrastive_loss(f_tp, f_tn, tau)
+    l_traj = pixel_contrastive_loss(f_tp, f_tn, tau, form)
     # A frame without an accepted mask proposal has no mask term; combined_loss keeps the
     # (1 - w) weight of the trajectory term, so w means the same on every frame.
-    l_mask = pixel_contrastive_loss(f_mp, f_mn, tau) if s.has_mask else None
+    l_mask = pixel_contrastive_loss(f_mp, f_mn, tau, form) if s.has_mask else None
     total = combined_loss(l_traj, l_mask, mask_weight)
     return FrameLoss(total, l_traj, l_mask, f_tp.detach())
 
@@ -138,19 +144,21 @@ def decoder_step(
     height: int,
     tau: float,
     mask_weight: float,
+    form: LossForm = "infonce",
 ) -> tuple[torch.Tensor, list[FrameLoss]]:
     """One optimiser step of the decoder on a batch of encoder features.
 
     Args:
         features: one ``(B, C_i, h_i, w_i)`` tensor per encoder scale, B = ``len(batch)``.
         batch: the frames' label samples, in the order of the feature batch.
+        form: the contrastive loss's form (``LossConfig.form``).
 
     Returns:
         The (detached) mean loss over the frames and each frame's :class:`FrameLoss`.
     """
     dense = decoder(features)
     losses = [
-        frame_loss(dense[j : j + 1], s, width, height, tau, mask_weight)
+        frame_loss(dense[j : j + 1], s, width, height, tau, mask_weight, form)
         for j, s in enumerate(batch)
     ]
     loss = torch.stack([fl.total for fl in losses]).mean()
@@ -539,6 +547,7 @@ class Trainer:
             mc.input_height,
             config.loss.tau,
             config.loss.mask_weight,
+            config.loss.form,
         )
         with torch.no_grad():
             # EMA input: the trajectory positives of the whole global batch, from the
