@@ -61,6 +61,9 @@ def test_metrics_json(evaluated):
     assert on_disk["planning_runs"] == 2
     assert on_disk["frames_evaluated"] == 10
     assert metrics["auroc"] == on_disk["auroc"]
+    assert 0 <= on_disk["ece"] <= 1 and 0 <= on_disk["lethal_recall"] <= 1
+    assert sum(b["count"] for b in on_disk["reliability"]) == on_disk["n_pixels"]
+    assert {"trail", "tree_trunk"} <= set(on_disk["class_mean_cost"])
 
 
 @pytest.mark.slow
@@ -68,11 +71,11 @@ def test_report_embeds_pngs(evaluated):
     _, out, _, _ = evaluated
     page = (out / "report.html").read_text()
     images = re.findall(r'src="data:image/png;base64,([^"]+)"', page)
-    # curves + 2 frames x 4 panels + 2 BEV plans
-    assert len(images) == 1 + 2 * 4 + 2
+    # curves + reliability diagram + 2 frames x 4 panels + 2 BEV plans
+    assert len(images) == 2 + 2 * 4 + 2
     for b64 in images:
         assert base64.b64decode(b64)[:8] == b"\x89PNG\r\n\x1a\n"
-    assert "MPPI" in page and "ROC" in page
+    assert "MPPI" in page and "ROC" in page and "reliability diagram" in page
 
 
 @pytest.mark.skipif(shutil.which("chromium") is None, reason="Debian's chromium is not installed")
@@ -82,7 +85,7 @@ def test_report_renders_in_chromium(evaluated):
     from check_report import check
 
     total, ok = check(evaluated[1] / "report.html")
-    assert total == ok == 11
+    assert total == ok == 12
 
 
 @pytest.mark.slow
@@ -229,3 +232,168 @@ def test_plan_command_says_there_is_no_ground_truth(
     assert rc == 0
     out = capsys.readouterr().out
     assert "no ground truth" in out and "no collision" not in out
+
+
+# --- Calibration ----------------------------------------------------------------------
+
+
+class _ConstCostPredictor:
+    """Cost 0.3 everywhere (score 1 - 2 cost, as the model defines it)."""
+
+    cost = 0.3
+
+    def predict(self, image):
+        from types import SimpleNamespace
+
+        cost = np.full(image.shape[:2], self.cost, np.float32)
+        return SimpleNamespace(score=1.0 - 2.0 * cost, cost=cost)
+
+
+CALIBRATION_KEYS = (
+    "ece",
+    "ece_bins",
+    "lethal_probability",
+    "lethal_recall",
+    "false_lethal_rate",
+    "traversable_cost_le_0p2",
+    "traversable_cost_ge_0p5",
+    "nontraversable_cost_ge_0p5",
+    "calibration_n_pixels",
+    "reliability",
+    "class_mean_cost",
+    "class_costs",
+)
+
+
+def test_metrics_json_and_report_have_the_calibration(tiny_forest_log, tmp_path, monkeypatch):
+    from vstrong.inference import Predictor
+
+    monkeypatch.setattr(
+        Predictor, "from_checkpoint", staticmethod(lambda *a, **k: _ConstCostPredictor())
+    )
+    cfg = EvalConfig(
+        report_frames=1,
+        lethal_probability=0.25,
+        ece_bins=5,
+        planning=PlanningEvalConfig(runs=0),
+    )
+    evaluate(tmp_path / "run", tiny_forest_log, tmp_path / "out", cfg, progress=False)
+    m = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    for key in CALIBRATION_KEYS:
+        assert key in m, key
+    # What the log's labels say, counted here pixel by pixel.
+    log = Log.open(tiny_forest_log)
+    onto, not_ego = log.meta.ontology, ~log.ego_mask
+    n = n_non = 0
+    names = set()
+    for i in range(len(log)):
+        label = log.load_label(i)
+        trav = onto.traversability(label)
+        kept = (trav >= 0) & not_ego
+        n += int(kept.sum())
+        n_non += int((kept & (trav == 0)).sum())
+        names |= {onto.by_id(int(c)).name for c in np.unique(label[kept])}
+    assert 0 < n_non < n and m["calibration_n_pixels"] == m["n_pixels"] == n
+    assert m["ece"] == pytest.approx(abs(0.3 - n_non / n), abs=1e-6)
+    # cost 0.3 >= lethal probability 0.25: every pixel is called lethal.
+    assert m["lethal_probability"] == 0.25 and m["lethal_recall"] == 1.0
+    assert m["false_lethal_rate"] == 1.0
+    assert m["traversable_cost_le_0p2"] == 0.0 and m["nontraversable_cost_ge_0p5"] == 0.0
+    assert m["ece_bins"] == 5 and [b["count"] for b in m["reliability"]] == [0, n, 0, 0, 0]
+    assert m["reliability"][1]["nontraversable_fraction"] == pytest.approx(n_non / n)
+    assert set(m["class_mean_cost"]) == names and "trail" in names
+    assert all(v == pytest.approx(0.3) for v in m["class_mean_cost"].values())
+    assert sum(c["pixels"] for c in m["class_costs"]) == n
+    assert m["config"]["lethal_probability"] == 0.25 and m["config"]["ece_bins"] == 5
+    page = (tmp_path / "out" / "report.html").read_text()
+    assert 'alt="reliability diagram"' in page and "<h2>Calibration</h2>" in page
+    assert "Mean cost per class" in page and "<td style='text-align:left'>trail</td>" in page
+    images = re.findall(r'alt="([^"]+)" src="data:image/png;base64,([^"]+)"', page)
+    assert [alt for alt, _ in images][:2] == ["ROC and PR curves", "reliability diagram"]
+    assert base64.b64decode(images[1][1])[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "<th>ece</th>" in page and "<th>lethal_recall</th>" in page
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "flag"),
+    [
+        ("lethal_probability", 0.0, "--config.lethal-probability"),
+        ("lethal_probability", 1.5, "--config.lethal-probability"),
+        ("lethal_probability", float("nan"), "--config.lethal-probability"),
+        ("lethal_probability", -0.1, "--config.lethal-probability"),
+        ("ece_bins", 0, "--config.ece-bins"),
+        ("ece_bins", 1001, "--config.ece-bins"),
+        ("ece_bins", 2.5, "--config.ece-bins"),
+        ("ece_bins", True, "--config.ece-bins"),
+    ],
+)
+def test_eval_config_validation_names_the_flag(field, value, flag):
+    from vstrong.utils.errors import ConfigError
+
+    cfg = dataclasses.replace(EvalConfig(), **{field: value})
+    with pytest.raises(ConfigError) as e:
+        cfg.validate()
+    msg = str(e.value)
+    assert "\n" not in msg and msg.startswith(flag) and f"config key {field}" in msg
+    with pytest.raises(ConfigError, match=r"^--config\.eval\." + flag[len("--config.") :]):
+        cfg.validate("--config.eval")
+    # evaluate() refuses it before it opens the log or loads a model.
+    with pytest.raises(ConfigError, match=flag):
+        evaluate("no-such-run", "no-such-log", "no-such-out", cfg, progress=False)
+
+
+def test_eval_config_defaults_and_edges_are_valid():
+    EvalConfig().validate()
+    EvalConfig(lethal_probability=1.0, ece_bins=1).validate()
+    EvalConfig(lethal_probability=1, ece_bins=1000).validate()
+    assert (EvalConfig().lethal_probability, EvalConfig().ece_bins) == (0.5, 10)
+
+
+def test_printed_line_has_ece_and_lethal_recall(tmp_path, capsys, monkeypatch):
+    import vstrong.cli.evaluate as cli
+    from vstrong.cli.main import main
+
+    m = {
+        "auroc": 0.91,
+        "ap": 0.8,
+        "f1": 0.7,
+        "ece": 0.123,
+        "lethal_recall": 0.876,
+        "lethal_probability": 0.5,
+        "collision_rate": None,
+        "success_rate": 1.0,
+        "demo_seconds": 3.0,
+    }
+    monkeypatch.setattr(cli, "run_demo", lambda *a, **k: m)
+    assert main(["demo", "--out", str(tmp_path / "d"), "--quiet"]) == 0
+    line = capsys.readouterr().out.splitlines()[0]
+    assert "AUROC 0.910" in line and "ECE 0.123" in line
+    assert "lethal recall 0.876 (cost >= 0.5)" in line
+    monkeypatch.setattr(cli, "evaluate_run", lambda *a, **k: {**m, "ece": None})
+    args = ["evaluate", "--checkpoint", str(tmp_path), "--log", str(tmp_path)]
+    assert main([*args, "--out", str(tmp_path / "e"), "--quiet"]) == 0
+    assert "ECE n/a" in capsys.readouterr().out
+
+
+_EVAL = ["evaluate", "--checkpoint", "R", "--log", "L", "--out", "O"]
+_DEMO = ["demo", "--out", "O", "--quiet"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    ("args", "flag", "value"),
+    [
+        (_EVAL, "lethal-probability", "1.5"),
+        (_EVAL, "ece-bins", "0"),
+        (_DEMO, "eval.lethal-probability", "0"),
+        (_DEMO, "eval.ece-bins", "5000"),
+    ],
+)
+def test_cli_refuses_bad_calibration_flags_in_one_line(args, flag, value, tmp_path):
+    from tests.cli.bad_input import assert_one_line_error, run_vstrong
+
+    argv = [str(tmp_path / a) if a in ("R", "L", "O") else a for a in args]
+    result = run_vstrong([*argv, f"--config.{flag}", value], timeout=120)
+    # "must be": the value is refused, not the flag unknown.
+    assert_one_line_error(result, f"--config.{flag}", value, "must be")
+    assert not (tmp_path / "O").exists()  # refused before any work

@@ -15,7 +15,8 @@ def _headline(m: dict) -> str:
         return "n/a" if v is None else f"{v:.3f}"
 
     return (
-        f"AUROC {f('auroc')}  AP {f('ap')}  F1 {f('f1')}  "
+        f"AUROC {f('auroc')}  AP {f('ap')}  F1 {f('f1')}  ECE {f('ece')}  "
+        f"lethal recall {f('lethal_recall')} (cost >= {m.get('lethal_probability', 0.5):g})  "
         f"collision rate {f('collision_rate')}  success rate {f('success_rate')}"
     )
 
@@ -29,9 +30,12 @@ def evaluate(
 ) -> int:
     """Evaluate a trained model on a log with ground-truth labels.
 
-    Writes metrics.json (auroc, ap, f1, fpr, fnr, precision, recall, threshold,
-    collision_rate, success_rate and counts) and report.html (ROC / PR curves, a frame grid,
-    BEV costmaps with the expert path in blue and the MPPI path in red) into --out.
+    Writes metrics.json (auroc, ap, f1, fpr, fnr, precision, recall, threshold; the
+    calibration of the cost read as P(not traversable): ece, lethal_recall,
+    false_lethal_rate at --config.lethal-probability, reliability bins, mean cost per class;
+    collision_rate, success_rate and counts) and report.html (ROC / PR curves, reliability
+    diagram, a frame grid, BEV costmaps with the expert path in blue and the MPPI path in
+    red) into --out.
 
     Args:
         checkpoint: run folder of the trained model.
@@ -60,6 +64,7 @@ def demo(
         config: sizes of the demo.
         quiet: no progress output.
     """
+    config.eval.validate("--config.eval")  # before minutes of synthesis and training
     m = run_demo(out, config, progress=not quiet)
     print(_headline(m))
     print(f"report: {out / 'eval' / 'report.html'}   ({m['demo_seconds']:.0f} s)")

@@ -13,13 +13,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from vstrong.costmap import CostmapConfig, fill_nearest, project_to_bev, vehicle_grid
-from vstrong.evaluation.metrics import PixelMetricAccumulator
+from vstrong.evaluation.metrics import CalibrationAccumulator, PixelMetricAccumulator
 from vstrong.geometry import GridSpec, transform_points, yaw_of
 from vstrong.logs import Log
 from vstrong.training.data import evenly_spaced
 from vstrong.utils.atomic import atomic_write_text
 from vstrong.utils.config import to_plain
-from vstrong.utils.errors import UserError
+from vstrong.utils.errors import ConfigError, UserError
 from vstrong.utils.progress import progress as progress_bar
 
 
@@ -57,8 +57,43 @@ class EvalConfig:
     """Frames shown in the report grid."""
     autocast: bool = False
     """bf16 autocast for inference."""
+    lethal_probability: float = 0.5
+    """Cost (read as P(not traversable)) at or above which a pixel counts as lethal, for
+    lethal_recall and false_lethal_rate; in (0, 1]."""
+    ece_bins: int = 10
+    """Equal-width cost bins of the expected calibration error and the reliability
+    diagram; 1 .. 1000."""
     costmap: CostmapConfig = field(default_factory=CostmapConfig)
     planning: PlanningEvalConfig = field(default_factory=PlanningEvalConfig)
+
+    def validate(self, flag_prefix: str = "--config") -> None:
+        """Raise :class:`ConfigError` naming the flag (``{flag_prefix}.lethal-probability``)
+        for a value the evaluation cannot use.
+
+        Called by :func:`evaluate` (and by the CLI before any work) rather than from
+        ``__post_init__``: tyro turns a ValueError raised while it builds the config into
+        a multi-line usage box."""
+        lp = self.lethal_probability
+        if not (_is_number(lp) and math.isfinite(lp) and 0 < lp <= 1):
+            raise _bad(
+                f"{flag_prefix}.lethal-probability", "lethal_probability", "a number in (0, 1]", lp
+            )
+        b = self.ece_bins
+        if isinstance(b, bool) or not isinstance(b, int) or not 1 <= b <= MAX_ECE_BINS:
+            raise _bad(f"{flag_prefix}.ece-bins", "ece_bins", f"an integer in 1..{MAX_ECE_BINS}", b)
+
+
+MAX_ECE_BINS = 1000
+"""More reliability bins than the fine cost histogram has (1e-3 wide) resolve nothing."""
+
+
+def _is_number(value: object) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)
+
+
+def _bad(flag: str, key: str, what: str, value: object) -> ConfigError:
+    # The flag as typed first, then the key as written in metrics.json's config.
+    return ConfigError(f"{flag} must be {what}, got {value!r} (config key {key})")
 
 
 @dataclass
@@ -292,6 +327,7 @@ def evaluate(
     from vstrong.inference import Predictor
 
     config = config or EvalConfig()
+    config.validate()
     out = Path(out)
     log = Log.open(log_dir)
     if not log.has_labels:
@@ -301,6 +337,9 @@ def evaluate(
     predictor = Predictor.from_checkpoint(Path(checkpoint), autocast=config.autocast)
     onto = log.meta.ontology
     acc = PixelMetricAccumulator()
+    calibration = CalibrationAccumulator(
+        config.lethal_probability, config.ece_bins, {c.id: c.name for c in onto.classes}
+    )
     positions = evenly_spaced(list(range(len(log))), config.max_frames)
     shown = set(
         positions[j] for j in evenly_spaced(list(range(len(positions))), config.report_frames)
@@ -310,13 +349,16 @@ def evaluate(
     for i in progress_bar(positions, desc="predict", unit="frame", enabled=progress, leave=False):
         image = log.load_image(i)
         pred = predictor.predict(image)
-        trav = onto.traversability(log.load_label(i))
+        label = log.load_label(i)
+        trav = onto.traversability(label)
         acc.update(pred.score, trav, valid=not_ego)
+        calibration.update(pred.cost, trav, valid=not_ego, class_ids=label)
         if i in shown:
             grid_frames.append((i, image, trav, pred.cost))
     pixel = acc.compute()
+    cal = calibration.compute()
     runs = run_planning(log, predictor, config, progress=progress)
-    metrics: dict[str, Any] = {**pixel.to_dict(), **planning_metrics(runs)}
+    metrics: dict[str, Any] = {**pixel.to_dict(), **cal.to_dict(), **planning_metrics(runs)}
     metrics.update(
         {
             "frames_evaluated": len(positions),
@@ -335,6 +377,7 @@ def evaluate(
         runs,
         log,
         grid=vehicle_grid(config.costmap),
+        calibration=cal,
     )
     return metrics
 

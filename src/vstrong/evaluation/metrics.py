@@ -25,13 +25,22 @@ precision, recall, fpr, fnr and threshold (counts stay exact) and ``PixelMetrics
 degenerate`` is True; ``compute(strict=True)`` raises ``ValueError`` instead. With no
 pixels at all ``compute()`` always raises. ``to_dict()`` writes NaN as ``None`` so the
 result is valid JSON.
+
+Calibration (:class:`CalibrationAccumulator`, :class:`CalibrationMetrics`) reads the
+*cost* c in [0, 1] as the probability that a pixel is **not** traversable and measures
+how well that absolute value holds (ECE, reliability bins, lethal recall at a
+probability, shares of each class above / below fixed costs, mean cost per class id). It
+streams too: per ground-truth class (traversable, non-traversable) a fixed-width
+histogram of the cost over [0, 1] (pixel counts and the sum of the costs in each bin),
+exact counters at the fixed thresholds, and per class id a pixel count and cost sum.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -376,5 +385,403 @@ def pixel_metrics(
         np.asarray(score).reshape(1, -1),
         np.asarray(traversability).reshape(1, -1),
         None if valid is None else np.asarray(valid).reshape(1, -1),
+    )
+    return acc.compute()
+
+
+# --- Calibration of the cost read as P(not traversable) --------------------------------
+
+COST_BINS = 1000
+"""Fine bins of the per-class cost histograms over [0, 1] (width 1e-3); raised to the
+next multiple of ``ece_bins`` so every reliability bin is a whole number of fine bins."""
+DRIVABLE_COST = 0.2
+"""Traversable ground at or below this cost counts as clearly drivable."""
+HIGH_COST = 0.5
+"""A cost at or above this says "more likely not traversable than traversable"."""
+
+
+def fine_bins_for(ece_bins: int, at_least: int = COST_BINS) -> int:
+    """The smallest multiple of ``ece_bins`` that is >= ``at_least``."""
+    return ece_bins * max(1, -(-at_least // ece_bins))
+
+
+def cost_bin_index(cost: NDArray[np.float64], bins: int) -> NDArray[np.intp]:
+    """(N,) costs -> (N,) bin of ``bins`` equal-width bins over [0, 1]: floor(c * bins),
+    cost 1 (and anything outside [0, 1]) in the end bins."""
+    return np.clip(np.floor(cost * bins), 0, bins - 1).astype(np.intp)
+
+
+def reliability_bins(
+    count_trav: NDArray[np.integer],
+    sum_trav: NDArray[np.floating],
+    count_non: NDArray[np.integer],
+    sum_non: NDArray[np.floating],
+    bins: int,
+) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]]:
+    """Reliability-diagram data from fine per-class cost histograms.
+
+    Args:
+        count_trav: (F,) traversable pixels per fine bin (F a multiple of ``bins``).
+        sum_trav: (F,) sum of their costs per fine bin.
+        count_non: (F,) non-traversable pixels per fine bin.
+        sum_non: (F,) sum of their costs per fine bin.
+        bins: reliability bins (equal width over [0, 1]).
+
+    Returns:
+        count (B,) pixels per bin, mean_cost (B,) their mean cost and nontraversable (B,)
+        the fraction of them that is non-traversable; NaN for an empty bin.
+    """
+    F = len(count_trav)
+    if bins < 1 or F % bins:
+        raise ValueError(f"{F} fine bins cannot be grouped into {bins} reliability bins")
+    k = F // bins
+    n_t = np.asarray(count_trav, np.int64).reshape(bins, k).sum(axis=1)
+    n_n = np.asarray(count_non, np.int64).reshape(bins, k).sum(axis=1)
+    s = (np.asarray(sum_trav, np.float64) + np.asarray(sum_non, np.float64)).reshape(bins, k)
+    count = n_t + n_n
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean_cost = np.where(count > 0, s.sum(axis=1) / count, np.nan)
+        nontraversable = np.where(count > 0, n_n / count, np.nan)
+    return count, mean_cost, nontraversable
+
+
+def expected_calibration_error(
+    count: NDArray[np.integer],
+    mean_cost: NDArray[np.floating],
+    nontraversable: NDArray[np.floating],
+) -> float:
+    """ECE = sum_b (n_b / N) |mean cost in b - fraction non-traversable in b|.
+
+    Args:
+        count: (B,) pixels per bin; empty bins contribute nothing.
+        mean_cost: (B,) mean cost of each bin's pixels.
+        nontraversable: (B,) fraction of each bin's pixels that is non-traversable.
+
+    Returns:
+        The ECE in [0, 1]; NaN when every bin is empty.
+    """
+    n = np.asarray(count, np.float64)
+    total = n.sum()
+    if total == 0:
+        return float("nan")
+    used = n > 0
+    gap = np.abs(np.asarray(mean_cost)[used] - np.asarray(nontraversable)[used])
+    return float(np.sum(n[used] / total * gap))
+
+
+def _ratio(num: int, den: int) -> float:
+    return num / den if den else float("nan")
+
+
+@dataclass(frozen=True)
+class ClassCost:
+    """The cost the model gives one ground-truth class id."""
+
+    id: int
+    name: str
+    pixels: int
+    """Evaluated pixels of the class (ignored, masked and NaN-cost pixels excluded)."""
+    traversable_pixels: int
+    """Of those, how many the ground truth calls traversable (all or none for a class of
+    an ontology)."""
+    mean_cost: float
+    lethal_share: float
+    """Share of the class's pixels with cost >= ``lethal_probability``."""
+
+    @property
+    def ground_truth(self) -> str:
+        """``traversable``, ``non_traversable`` or ``mixed``."""
+        if self.traversable_pixels == self.pixels:
+            return "traversable"
+        return "non_traversable" if self.traversable_pixels == 0 else "mixed"
+
+
+@dataclass(frozen=True, eq=False)  # eq=False: array fields make == ambiguous
+class CalibrationMetrics:
+    """How well the cost reads as P(not traversable); see the module doc. Rates over no
+    pixels (no traversable, no non-traversable pixel) are NaN."""
+
+    ece: float
+    """Expected calibration error over ``len(bin_count)`` equal-width bins."""
+    lethal_probability: float
+    lethal_recall: float
+    """Share of non-traversable pixels with cost >= ``lethal_probability``."""
+    false_lethal_rate: float
+    """Share of traversable pixels with cost >= ``lethal_probability``."""
+    traversable_cost_le_0p2: float
+    """Share of traversable pixels with cost <= 0.2 (:data:`DRIVABLE_COST`)."""
+    traversable_cost_ge_0p5: float
+    """Share of traversable pixels with cost >= 0.5 (:data:`HIGH_COST`)."""
+    nontraversable_cost_ge_0p5: float
+    """Share of non-traversable pixels with cost >= 0.5."""
+    n_pixels: int
+    n_traversable: int
+    n_nontraversable: int
+    bin_edges: FloatArray = field(repr=False)
+    """(B + 1,) reliability bin edges, 0 to 1."""
+    bin_count: NDArray[np.int64] = field(repr=False)
+    """(B,) pixels per reliability bin."""
+    bin_mean_cost: FloatArray = field(repr=False)
+    """(B,) mean cost per bin (NaN when empty)."""
+    bin_nontraversable: FloatArray = field(repr=False)
+    """(B,) observed non-traversable fraction per bin (NaN when empty)."""
+    hist_traversable: NDArray[np.int64] = field(repr=False)
+    """(F,) fine cost histogram of the traversable pixels over [0, 1]."""
+    hist_nontraversable: NDArray[np.int64] = field(repr=False)
+    """(F,) the same for the non-traversable pixels."""
+    classes: tuple[ClassCost, ...] = ()
+    """Per class id present, in id order."""
+
+    def class_key(self, c: ClassCost) -> str:
+        """The class's name, or ``name#id`` when two present ids share a name."""
+        if sum(o.name == c.name for o in self.classes) > 1:
+            return f"{c.name}#{c.id}"
+        return c.name
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-friendly values (fine histograms left out); NaN becomes ``None``."""
+
+        def num(v: float) -> float | None:
+            return None if math.isnan(v) else float(v)
+
+        out: dict[str, Any] = {
+            name: num(getattr(self, name))
+            for name in (
+                "ece",
+                "lethal_probability",
+                "lethal_recall",
+                "false_lethal_rate",
+                "traversable_cost_le_0p2",
+                "traversable_cost_ge_0p5",
+                "nontraversable_cost_ge_0p5",
+            )
+        }
+        out["ece_bins"] = len(self.bin_count)
+        out["calibration_n_pixels"] = int(self.n_pixels)
+        out["reliability"] = [
+            {
+                "lo": float(self.bin_edges[b]),
+                "hi": float(self.bin_edges[b + 1]),
+                "count": int(self.bin_count[b]),
+                "mean_cost": num(self.bin_mean_cost[b]),
+                "nontraversable_fraction": num(self.bin_nontraversable[b]),
+            }
+            for b in range(len(self.bin_count))
+        ]
+        out["class_mean_cost"] = {self.class_key(c): num(c.mean_cost) for c in self.classes}
+        out["class_costs"] = [
+            {
+                "id": c.id,
+                "name": c.name,
+                "ground_truth": c.ground_truth,
+                "pixels": c.pixels,
+                "mean_cost": num(c.mean_cost),
+                "lethal_share": num(c.lethal_share),
+            }
+            for c in self.classes
+        ]
+        return out
+
+
+MAX_CLASS_ID = 65535
+"""Label images are 16-bit: class ids 0..65535 (also what an ontology allows)."""
+
+
+class CalibrationAccumulator:
+    """Accumulates (cost, traversability[, class id]) pixels frame by frame; memory is
+    O(fine bins + largest class id) whatever the number of pixels.
+
+    Costs are clipped into [0, 1]; NaN / inf costs, ignored pixels (traversability -1)
+    and pixels outside ``valid`` are excluded (the non-finite ones counted in
+    ``n_skipped_nonfinite``).
+
+    Args:
+        lethal_probability: cost at or above which a pixel is called lethal, in (0, 1].
+        ece_bins: equal-width reliability bins over [0, 1], >= 1.
+        class_names: class id -> name for the per-class table (default: the id).
+        fine_bins: at least this many fine histogram bins (see :func:`fine_bins_for`).
+    """
+
+    def __init__(
+        self,
+        lethal_probability: float = 0.5,
+        ece_bins: int = 10,
+        class_names: Mapping[int, str] | None = None,
+        fine_bins: int = COST_BINS,
+    ) -> None:
+        if not (math.isfinite(lethal_probability) and 0 < lethal_probability <= 1):
+            raise ValueError(f"lethal_probability must be in (0, 1], got {lethal_probability}")
+        if isinstance(ece_bins, bool) or not isinstance(ece_bins, int) or ece_bins < 1:
+            raise ValueError(f"ece_bins must be a positive integer, got {ece_bins!r}")
+        self.lethal_probability = float(lethal_probability)
+        self.ece_bins = ece_bins
+        self.fine_bins = fine_bins_for(ece_bins, fine_bins)
+        self.class_names = dict(class_names or {})
+        # Row 0 traversable, row 1 non-traversable.
+        self._count = np.zeros((2, self.fine_bins), dtype=np.int64)
+        self._sum = np.zeros((2, self.fine_bins), dtype=np.float64)
+        # Exact counts at the fixed thresholds (a fine bin edge need not fall on them):
+        # rows as above, columns cost >= lethal_probability, cost >= 0.5, cost <= 0.2.
+        self._at = np.zeros((2, 3), dtype=np.int64)
+        self._cls_n = np.zeros(0, dtype=np.int64)
+        self._cls_trav = np.zeros(0, dtype=np.int64)
+        self._cls_sum = np.zeros(0, dtype=np.float64)
+        self._cls_lethal = np.zeros(0, dtype=np.int64)
+        self.n_skipped_nonfinite = 0
+        """Pixels with a usable label but a NaN / inf cost (excluded, counted here)."""
+
+    @property
+    def n_pixels(self) -> int:
+        return int(self._count.sum())
+
+    def update(
+        self,
+        cost: np.ndarray,
+        traversability: np.ndarray,
+        valid: np.ndarray | None = None,
+        class_ids: np.ndarray | None = None,
+    ) -> None:
+        """Add one frame.
+
+        Args:
+            cost: (H, W) float cost in [0, 1], read as P(not traversable); NaN unknown.
+            traversability: (H, W) int labels: 1 traversable, 0 non-traversable,
+                -1 ignored (excluded). Other values are an error.
+            valid: optional (H, W) bool; False pixels are excluded (e.g. the ego mask).
+            class_ids: optional (H, W) int class-id label image for the per-class costs.
+        """
+        cost = np.asarray(cost)
+        trav = np.asarray(traversability)
+        if cost.shape != trav.shape:
+            raise ValueError(f"cost {cost.shape} and traversability {trav.shape} differ")
+        if np.any(trav > 1) or np.any(trav < -1):
+            raise ValueError("traversability must be 1, 0 or -1")
+        keep = trav >= 0
+        if valid is not None:
+            valid = np.asarray(valid, dtype=bool)
+            if valid.shape != cost.shape:
+                raise ValueError(f"valid {valid.shape} and cost {cost.shape} differ")
+            keep &= valid
+        finite = np.isfinite(cost)
+        self.n_skipped_nonfinite += int(np.count_nonzero(keep & ~finite))
+        keep &= finite
+        c = np.clip(cost[keep].astype(np.float64, copy=False), 0.0, 1.0)
+        non = trav[keep] == 0
+        idx = cost_bin_index(c, self.fine_bins)
+        for row, sel in ((0, ~non), (1, non)):
+            self._count[row] += np.bincount(idx[sel], minlength=self.fine_bins)
+            self._sum[row] += np.bincount(idx[sel], weights=c[sel], minlength=self.fine_bins)
+            cs = c[sel]
+            self._at[row] += (
+                np.count_nonzero(cs >= self.lethal_probability),
+                np.count_nonzero(cs >= HIGH_COST),
+                np.count_nonzero(cs <= DRIVABLE_COST),
+            )
+        if class_ids is not None:
+            self._add_classes(np.asarray(class_ids), keep, c, non)
+
+    def _add_classes(
+        self, class_ids: np.ndarray, keep: NDArray[np.bool_], c: FloatArray, non: NDArray
+    ) -> None:
+        if class_ids.shape != keep.shape:
+            raise ValueError(f"class_ids {class_ids.shape} and cost {keep.shape} differ")
+        ids = class_ids[keep]
+        if ids.size == 0:
+            return
+        if not np.issubdtype(ids.dtype, np.integer) or ids.min() < 0 or ids.max() > MAX_CLASS_ID:
+            raise ValueError(f"class ids must be integers in 0..{MAX_CLASS_ID}")
+        ids = ids.astype(np.intp, copy=False)
+        size = max(len(self._cls_n), int(ids.max()) + 1)
+        for name in ("_cls_n", "_cls_trav", "_cls_sum", "_cls_lethal"):
+            a = getattr(self, name)
+            if len(a) < size:
+                setattr(self, name, np.concatenate([a, np.zeros(size - len(a), a.dtype)]))
+        self._cls_n += np.bincount(ids, minlength=size)
+        self._cls_trav += np.bincount(ids[~non], minlength=size)
+        self._cls_sum += np.bincount(ids, weights=c, minlength=size)
+        self._cls_lethal += np.bincount(ids[c >= self.lethal_probability], minlength=size)
+
+    def merge(self, other: CalibrationAccumulator) -> None:
+        """Add another accumulator's pixels (same settings), e.g. from a worker."""
+        if (other.lethal_probability, other.ece_bins, other.fine_bins) != (
+            self.lethal_probability,
+            self.ece_bins,
+            self.fine_bins,
+        ):
+            raise ValueError("can only merge calibration accumulators with the same settings")
+        self._count += other._count
+        self._sum += other._sum
+        self._at += other._at
+        size = max(len(self._cls_n), len(other._cls_n))
+        for name in ("_cls_n", "_cls_trav", "_cls_sum", "_cls_lethal"):
+            a, b = getattr(self, name), getattr(other, name)
+            merged = np.zeros(size, a.dtype)
+            merged[: len(a)] += a
+            merged[: len(b)] += b
+            setattr(self, name, merged)
+        self.n_skipped_nonfinite += other.n_skipped_nonfinite
+
+    def compute(self) -> CalibrationMetrics:
+        """The calibration metrics of everything added so far.
+
+        Raises:
+            ValueError: when no pixel was evaluated.
+        """
+        n_t, n_n = int(self._count[0].sum()), int(self._count[1].sum())
+        if n_t + n_n == 0:
+            raise ValueError("no evaluated pixels: every pixel was ignored or invalid")
+        count, mean_cost, frac = reliability_bins(
+            self._count[0], self._sum[0], self._count[1], self._sum[1], self.ece_bins
+        )
+        (t_lethal, t_high, t_low), (n_lethal, n_high, _) = self._at.tolist()
+        classes = tuple(
+            ClassCost(
+                id=i,
+                name=self.class_names.get(i, str(i)),
+                pixels=int(self._cls_n[i]),
+                traversable_pixels=int(self._cls_trav[i]),
+                mean_cost=float(self._cls_sum[i] / self._cls_n[i]),
+                lethal_share=float(self._cls_lethal[i] / self._cls_n[i]),
+            )
+            for i in np.flatnonzero(self._cls_n).tolist()
+        )
+        return CalibrationMetrics(
+            ece=expected_calibration_error(count, mean_cost, frac),
+            lethal_probability=self.lethal_probability,
+            lethal_recall=_ratio(n_lethal, n_n),
+            false_lethal_rate=_ratio(t_lethal, n_t),
+            traversable_cost_le_0p2=_ratio(t_low, n_t),
+            traversable_cost_ge_0p5=_ratio(t_high, n_t),
+            nontraversable_cost_ge_0p5=_ratio(n_high, n_n),
+            n_pixels=n_t + n_n,
+            n_traversable=n_t,
+            n_nontraversable=n_n,
+            bin_edges=np.linspace(0.0, 1.0, self.ece_bins + 1),
+            bin_count=count,
+            bin_mean_cost=mean_cost,
+            bin_nontraversable=frac,
+            hist_traversable=self._count[0].copy(),
+            hist_nontraversable=self._count[1].copy(),
+            classes=classes,
+        )
+
+
+def calibration_metrics(
+    cost: np.ndarray,
+    traversability: np.ndarray,
+    valid: np.ndarray | None = None,
+    class_ids: np.ndarray | None = None,
+    lethal_probability: float = 0.5,
+    ece_bins: int = 10,
+    class_names: Mapping[int, str] | None = None,
+) -> CalibrationMetrics:
+    """One-shot calibration metrics of a single array (any shape); see
+    :class:`CalibrationAccumulator`."""
+    acc = CalibrationAccumulator(lethal_probability, ece_bins, class_names)
+    acc.update(
+        np.asarray(cost).reshape(1, -1),
+        np.asarray(traversability).reshape(1, -1),
+        None if valid is None else np.asarray(valid).reshape(1, -1),
+        None if class_ids is None else np.asarray(class_ids).reshape(1, -1),
     )
     return acc.compute()

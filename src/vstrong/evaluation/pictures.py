@@ -86,6 +86,99 @@ def curves_png(
     return _figure_png(fig)
 
 
+def reliability_png(
+    bin_edges: np.ndarray,
+    bin_mean_cost: np.ndarray,
+    bin_nontraversable: np.ndarray,
+    bin_count: np.ndarray,
+    hist_traversable: np.ndarray,
+    hist_nontraversable: np.ndarray,
+    ece: float,
+    lethal_probability: float,
+    title: str = "",
+) -> bytes:
+    """Reliability diagram of the cost read as P(not traversable), beside the cost
+    distribution of each ground-truth class.
+
+    Args:
+        bin_edges: (B + 1,) reliability bin edges over [0, 1].
+        bin_mean_cost: (B,) mean cost per bin (NaN: empty bin, not drawn).
+        bin_nontraversable: (B,) observed non-traversable fraction per bin.
+        bin_count: (B,) pixels per bin (bar shading).
+        hist_traversable: (F,) fine cost histogram of traversable pixels over [0, 1].
+        hist_nontraversable: (F,) the same for non-traversable pixels.
+        ece: shown in the title.
+        lethal_probability: drawn as a vertical line on the distribution.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    edges = np.asarray(bin_edges, dtype=np.float64)
+    count = np.asarray(bin_count, dtype=np.float64)
+    observed = np.asarray(bin_nontraversable, dtype=np.float64)
+    used = count > 0
+    fig, (a, b) = plt.subplots(1, 2, figsize=(9, 4))
+    # Bars: the observed fraction per bin, darker where more pixels fall; the line: the
+    # observed fraction against the bin's mean cost (on the diagonal = calibrated).
+    shade = 0.2 + 0.6 * np.sqrt(count / max(count.max(), 1.0))
+    a.bar(
+        edges[:-1][used],
+        observed[used],
+        width=np.diff(edges)[used],
+        align="edge",
+        color=[(0.84, 0.15, 0.16, float(x)) for x in shade[used]],
+        edgecolor="white",
+    )
+    a.plot(
+        np.asarray(bin_mean_cost)[used],
+        observed[used],
+        "o-",
+        color="black",
+        lw=1.5,
+        ms=4,
+        label="observed",
+    )
+    a.plot([0, 1], [0, 1], color="grey", lw=1, ls="--", label="calibrated")
+    a.set(
+        xlabel="predicted cost (P not traversable)",
+        ylabel="observed non-traversable fraction",
+        title=f"Reliability (ECE {ece:.3f})",
+        xlim=(0, 1),
+        ylim=(0, 1.01),
+    )
+    a.legend(loc="upper left", fontsize=8)
+    # The fine histograms regrouped into 50 bars (each fine bin by its centre), as shares
+    # of the class.
+    F = len(hist_traversable)
+    fine_centres = (np.arange(F) + 0.5) / F
+    for hist, colour, name in (
+        (hist_traversable, "tab:green", "traversable"),
+        (hist_nontraversable, "tab:red", "non-traversable"),
+    ):
+        h, coarse = np.histogram(
+            fine_centres, bins=50, range=(0.0, 1.0), weights=np.asarray(hist, np.float64)
+        )
+        if h.sum() > 0:
+            b.stairs(h / h.sum(), coarse, color=colour, lw=1.6, label=name)
+    b.axvline(
+        lethal_probability,
+        color="black",
+        lw=1,
+        ls=":",
+        label=f"lethal probability {lethal_probability:g}",
+    )
+    b.set(xlabel="predicted cost", ylabel="share of the class", title="Cost by ground truth")
+    b.set_xlim(0, 1)
+    b.legend(loc="best", fontsize=8)
+    for ax in (a, b):
+        ax.grid(alpha=0.3)
+    if title:
+        fig.suptitle(title)
+    return _figure_png(fig)
+
+
 def bev_png(
     costmap: np.ndarray,
     grid: GridSpec,

@@ -9,10 +9,12 @@ from typing import Any
 
 import numpy as np
 
+from vstrong.evaluation.metrics import CalibrationMetrics
 from vstrong.evaluation.pictures import (
     colorize,
     curves_png,
     png_bytes,
+    reliability_png,
     traversability_rgb,
 )
 from vstrong.geometry import GridSpec
@@ -53,6 +55,8 @@ METRIC_KEYS = (
     "fpr",
     "fnr",
     "threshold",
+    "ece",
+    "lethal_recall",
     "collision_rate",
     "success_rate",
     "path_length_ratio",
@@ -67,6 +71,19 @@ COUNT_KEYS = (
     "planning_successes",
     "planning_collisions",
 )
+
+
+#: The calibration figures of the report's calibration table: key -> what it means.
+CALIBRATION_KEYS = {
+    "lethal_probability": "cost at or above which a pixel counts as lethal",
+    "ece": "expected calibration error: sum over the bins of (share of the pixels in the bin) × "
+    "|mean cost − non-traversable fraction|",
+    "lethal_recall": "share of non-traversable pixels with cost ≥ lethal probability",
+    "false_lethal_rate": "share of traversable pixels with cost ≥ lethal probability",
+    "traversable_cost_le_0p2": "share of traversable pixels with cost ≤ 0.2",
+    "traversable_cost_ge_0p5": "share of traversable pixels with cost ≥ 0.5",
+    "nontraversable_cost_ge_0p5": "share of non-traversable pixels with cost ≥ 0.5",
+}
 
 
 def _table(metrics: dict[str, Any], keys: tuple[str, ...]) -> str:
@@ -113,6 +130,47 @@ def _bev_section(runs: list[Any], grid: GridSpec) -> list[str]:
     return parts
 
 
+def _calibration_section(metrics: dict[str, Any], cal: CalibrationMetrics) -> list[str]:
+    """Reliability diagram, the calibration figures and the mean cost per class."""
+    rows = "".join(
+        f"<tr><th>{k}</th><td>{_fmt(metrics.get(k))}</td>"
+        f"<td style='text-align:left'>{html.escape(meaning)}</td></tr>"
+        for k, meaning in CALIBRATION_KEYS.items()
+    )
+    classes = "".join(
+        f"<tr><td style='text-align:left'>{html.escape(cal.class_key(c))}</td><td>{c.id}</td>"
+        f"<td style='text-align:left'>{c.ground_truth.replace('_', '-')}</td>"
+        f"<td>{c.pixels}</td><td>{_fmt(c.mean_cost)}</td><td>{_fmt(c.lethal_share)}</td></tr>"
+        for c in cal.classes
+    )
+    parts = [
+        "<h2>Calibration</h2><p>The cost read as the probability that a pixel is not "
+        f"traversable, over {len(cal.bin_count)} equal-width cost bins: a calibrated cost "
+        "lies on the diagonal (of the pixels given cost 0.3, 30 % are non-traversable).</p>",
+        _img(
+            reliability_png(
+                cal.bin_edges,
+                cal.bin_mean_cost,
+                cal.bin_nontraversable,
+                cal.bin_count,
+                cal.hist_traversable,
+                cal.hist_nontraversable,
+                cal.ece,
+                cal.lethal_probability,
+            ),
+            "reliability diagram",
+        ),
+        f"<table><tr><th>figure</th><th>value</th><th>meaning</th></tr>{rows}</table>",
+    ]
+    if classes:
+        parts.append(
+            "<h2>Mean cost per class</h2><table><tr><th>class</th><th>id</th>"
+            "<th>ground truth</th><th>pixels</th><th>mean cost</th>"
+            f"<th>cost ≥ {cal.lethal_probability:g}</th></tr>{classes}</table>"
+        )
+    return parts
+
+
 def write_report(
     path: Path,
     metrics: dict[str, Any],
@@ -121,8 +179,10 @@ def write_report(
     runs: list[Any],
     log: Any,
     grid: GridSpec | None = None,
+    calibration: CalibrationMetrics | None = None,
 ) -> None:
-    """Write report.html: headline table, ROC / PR curves, a frame grid, BEV plans."""
+    """Write report.html: headline table, ROC / PR curves, the calibration section (when
+    ``calibration`` is given), a frame grid, BEV plans."""
     parts = [
         f"<!doctype html><html><head><meta charset='utf-8'><title>vstrong report: "
         f"{html.escape(log.root.name)}</title><style>{CSS}</style></head><body>",
@@ -144,6 +204,7 @@ def write_report(
             ),
             "ROC and PR curves",
         ),
+        *(_calibration_section(metrics, calibration) if calibration is not None else []),
         "<h2>Frames</h2><p>RGB · ground-truth traversability (green traversable, red not, "
         "grey ignored) · predicted cost (blue low, red high) · error (|cost − GT cost|, "
         "ignored pixels black)</p><div class='grid'>",
