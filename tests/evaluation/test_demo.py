@@ -29,6 +29,7 @@ def test_demo_stages_are_keyed_by_their_settings(tmp_path):
     assert 0 <= metrics["auroc"] <= 1
     summary = json.loads((tmp_path / "eval" / "demo_summary.json").read_text())
     assert summary["auroc"] == metrics["auroc"]
+    assert summary["ece"] == metrics["ece"] and summary["lethal_recall"] == metrics["lethal_recall"]
     train_log = tmp_path / "logs" / "train" / "log.yaml"
     val_log = tmp_path / "logs" / "val" / "log.yaml"
     model = tmp_path / "run" / "model.safetensors"

@@ -98,7 +98,16 @@ def run_demo(
         json.dumps(
             {
                 k: metrics[k]
-                for k in ("auroc", "ap", "f1", "collision_rate", "success_rate", "demo_seconds")
+                for k in (
+                    "auroc",
+                    "ap",
+                    "f1",
+                    "ece",
+                    "lethal_recall",
+                    "collision_rate",
+                    "success_rate",
+                    "demo_seconds",
+                )
             },
             indent=2,
         ),
