@@ -26,6 +26,7 @@ TINY = [
     "--config.model.decoder.dim", "16",
     "--config.model.decoder.hidden", "32",
     "--config.checkpoint-every", "1",
+    "--config.optim.min-steps", "0",
 ]  # fmt: skip
 
 

@@ -9,6 +9,7 @@ from vstrong.models.model import ModelConfig
 from vstrong.training import (
     TrainConfig,
 )
+from vstrong.training.config import OptimConfig
 
 
 def small_config(**kw) -> TrainConfig:
@@ -22,6 +23,9 @@ def small_config(**kw) -> TrainConfig:
             input_width=128, input_height=96, decoder=DecoderConfig(dim=16, hidden=32)
         ),
         labels=labels,
+        # One pass over the tiny logs, as the tests' step counts assume (the default
+        # min_steps would repeat a 6-step pass 17 times); min_steps has its own tests.
+        optim=OptimConfig(min_steps=0),
         checkpoint_every=3,
         **kw,
     )

@@ -82,6 +82,56 @@ def test_epoch_order_and_batches():
     assert batches(list(range(5)), 2, 2) == [[0, 1], [2, 3]]
 
 
+@pytest.mark.parametrize(
+    ("epochs", "min_steps", "per_epoch", "expected"),
+    [
+        (1, 0, 30, 1),  # the paper: one pass, however short
+        (1, 100, 30, 4),  # 3 passes give 90 < 100 steps: a fourth
+        (1, 100, 50, 2),  # exactly reached
+        (1, 100, 200, 1),  # a long log is one pass, as before
+        (3, 100, 30, 4),  # epochs is a floor too
+        (3, 100, 40, 3),  # 120 >= 100: the epochs asked for
+        (2, 100, 0, 2),  # no step at all: nothing to repeat
+    ],
+)
+def test_epochs_for_reaches_min_steps_in_whole_passes(epochs, min_steps, per_epoch, expected):
+    from vstrong.training.config import OptimConfig
+
+    o = OptimConfig(epochs=epochs, min_steps=min_steps)
+    assert o.epochs_for(per_epoch) == expected
+    if per_epoch:
+        # a naive reference: the fewest whole passes, at least epochs, reaching min_steps
+        n = epochs
+        while n * per_epoch < min_steps:
+            n += 1
+        assert o.epochs_for(per_epoch) == n
+
+
+def test_min_steps_repeats_passes_over_a_short_log_and_adapt_ignores_it(cached_log, tmp_path):
+    run = tmp_path / "run"
+    cfg = small_config()
+    cfg.optim.min_steps = 11
+    result = train(cfg, [cached_log], run, progress=False)
+    per_epoch = len(batches(list(range(result.frames)), cfg.optim.batch_size, 1))
+    passes = -(-11 // per_epoch)
+    assert per_epoch < 11 and result.steps == passes * per_epoch
+    summary = json.loads((run / "train_summary.json").read_text())
+    assert summary["epochs"] == passes and summary["steps"] == result.steps
+    lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert sorted({x["epoch"] for x in lines}) == list(range(passes))
+    # few-shot adaptation is the paper's protocol (frames x epochs), not a step budget
+    res = adapt(run, cached_log, tmp_path / "fs", frames=4, epochs=2, progress=False)
+    assert res.steps == 4
+
+
+def test_a_config_written_before_min_steps_keeps_its_one_pass_schedule():
+    data = TrainConfig().to_dict()
+    assert data["optim"]["min_steps"] == 100
+    del data["optim"]["min_steps"]
+    assert config_from_dict(data).optim.min_steps == 0
+    assert config_from_dict(TrainConfig().to_dict()).optim.min_steps == 100
+
+
 def test_train_writes_run_and_learns(cached_log, tmp_path):
     run = tmp_path / "run"
     result = train(small_config(), [cached_log], run, progress=False)
@@ -325,6 +375,8 @@ def test_decoder_step_is_the_mean_frame_loss_and_moves_only_the_decoder(cached_l
         (lambda c: setattr(c.optim, "weight_decay", -1.0), "--config.optim.weight-decay"),
         (lambda c: setattr(c.optim, "epochs", 0), "--epochs"),
         (lambda c: setattr(c.optim, "epochs", -1), "--epochs"),
+        (lambda c: setattr(c.optim, "min_steps", -1), "--config.optim.min-steps"),
+        (lambda c: setattr(c.optim, "min_steps", 2.5), "--config.optim.min-steps"),
         (lambda c: setattr(c.optim, "batch_size", 0), "--batch-size"),
         (lambda c: setattr(c.optim, "batch_size", -2), "--batch-size"),
         (lambda c: setattr(c.loss, "tau", 0.0), "--config.loss.tau"),

@@ -111,9 +111,13 @@ class OptimConfig:
     """Frames per optimiser step, over all processes (paper: 2)."""
     epochs: int = 1
     """Passes over the labelled frames (paper: 1)."""
-    min_steps: int = 0
+    min_steps: int = 100
     """Train at least this many optimiser steps: when ``epochs`` passes give fewer, the
-    run takes as many whole passes as reach it (0 = ``epochs`` only, the paper)."""
+    run takes as many whole passes as reach it (0 = ``epochs`` only, the paper). One pass
+    over a short drive is too few steps to train the decoder: on 60-frame synthetic logs
+    (30 steps) held-out AUROC fell to 0.55 (grass-hills) and 0.86 (desert) on some seeds;
+    with 100 it was 0.94 and 0.99, logs of 200 frames or more are unchanged, and 200 was
+    no better than 100 (``docs/training.md``, "How much data")."""
 
     def validate(self) -> None:
         """Raise :class:`ConfigError` (naming the flag) for a value training cannot use."""
@@ -268,4 +272,9 @@ def config_from_dict(
     """Rebuild a TrainConfig from :meth:`TrainConfig.to_dict` output, strictly: unknown keys
     at any depth and wrongly typed values raise ``ConfigError`` naming ``source`` (e.g. the
     run's ``config.yaml``) and the dotted key."""
+    optim = data.get("optim") if isinstance(data, dict) else None
+    if isinstance(optim, dict) and "min_steps" not in optim:
+        # Written before min_steps existed: that run trained its epochs only, and resuming
+        # or comparing it must see the schedule it had, not today's default.
+        data = {**data, "optim": {**optim, "min_steps": 0}}
     return from_plain(TrainConfig, data, source=source)
