@@ -42,6 +42,7 @@ runtime:
     extent_y: 40.0
     resolution: 0.2                       # metres per cell
     max_range: 30.0                       # pixels further than this are dropped
+    lethal_probability: 0.5               # cost >= this is 100 (lethal) in the grid, in (0, 1]
 
 # Online learning from the drive (docs/online.md): off unless `learn: true` / --learn.
 learn: false

@@ -235,6 +235,22 @@ REPLAY_CASES = {
     "extent of 10000 km": Case(
         lambda t, b, r: _replay(t, b, r, "--extent", "1e7"), ("--extent", "cells")
     ),
+    "lethal probability 0": Case(
+        lambda t, b, r: _replay(t, b, r, "--lethal-probability", "0"),
+        ("--lethal-probability", "(0, 1]"),
+    ),
+    "lethal probability above 1": Case(
+        lambda t, b, r: _replay(t, b, r, "--lethal-probability", "1.5"),
+        ("--lethal-probability", "(0, 1]"),
+    ),
+    "ros1 params lethal probability 0": Case(
+        lambda t, b, r: [
+            "ros1",
+            "--params",
+            _file(t, "lp.yaml", "model: /m\nruntime:\n  costmap:\n    lethal_probability: 0\n"),
+        ],
+        ("lp.yaml", "runtime.costmap.lethal_probability", "(0, 1]"),
+    ),
     "negative sync tolerance": Case(
         lambda t, b, r: _replay(t, b, r, "--sync-tolerance", "-1"), ("--sync-tolerance",)
     ),

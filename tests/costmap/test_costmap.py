@@ -279,9 +279,13 @@ def test_map_server_round_trip(tmp_path):
     back, g2 = load_map_server(yml)
     assert g2 == grid
     assert np.isnan(back[2, 3]) and np.isnan(back).sum() == 1
-    known = ~np.isnan(c)
-    assert np.abs(back[known] - c[known]).max() <= 1.5 / 255 + 1e-7
+    # Graded costs (below the default lethal probability 0.5) come back within 1.5
+    # levels; lethal ones are written black and read back as 1.
+    graded = ~np.isnan(c) & (c < 0.5)
+    assert np.abs(back[graded] - c[graded]).max() <= 1.5 / 255 + 1e-7
+    assert (back[graded] < 0.5).all() and (back[c >= 0.5] == 1.0).all()
     assert back[0, 0] == 0.0 and back[5, 8] == 1.0
+    assert "occupied_thresh: 0.5\n" in text and "free_thresh: 0.196\n" in text
     assert not list(tmp_path.glob("maps/.*tmp"))  # atomic writes leave no temp files
     occ = to_occupancy_grid(c)
     assert occ[2, 3] == -1 and occ[5, 8] == 100 and occ[0, 0] == 0

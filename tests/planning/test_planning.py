@@ -4,12 +4,14 @@ import numpy as np
 import pytest
 import torch
 
+from vstrong.costmap import CostmapConfig
 from vstrong.geometry import GridSpec
 from vstrong.planning import (
     BicycleModel,
     CostmapCost,
     MPPIConfig,
     MPPIPlanner,
+    NoPathError,
     bilinear_lookup,
     collision_rate,
     densify_path,
@@ -22,6 +24,7 @@ from vstrong.planning import (
     rollout_closed_loop,
     success_rate,
 )
+from vstrong.utils.config import ConfigFieldError
 
 from ._reference import rect_hits_cell
 
@@ -64,7 +67,8 @@ def test_vectorised_rollout_equals_stepping():
         ref.append(s)
     torch.testing.assert_close(fast, torch.stack(ref, dim=1), atol=1e-5, rtol=0)
     grid = GridSpec(origin=(-20.0, -20.0), resolution=0.2, shape=(200, 200))
-    c = np.random.default_rng(0).random(grid.shape).astype(np.float32)
+    # Below the lethal probability: the totals stay finite, so they are compared.
+    c = 0.49 * np.random.default_rng(0).random(grid.shape).astype(np.float32)
     cost = CostmapCost(c, grid, (5.0, 1.0), MPPIConfig(horizon=30))
     per_step = sum(cost(fast[:, t], None, t) for t in range(30))
     torch.testing.assert_close(cost.total(fast), per_step, rtol=1e-5, atol=1e-3)
@@ -115,30 +119,123 @@ def test_bilinear_matches_naive_interpolation():
 def test_running_cost_terms():
     grid = GridSpec(origin=(-10.0, -10.0), resolution=0.5, shape=(40, 40))
     c = np.zeros(grid.shape, np.float32)
-    c[:, 30:] = 0.5  # x >= 5 costs 0.5
+    c[:, 30:] = 0.4  # x >= 5 costs 0.4 (below the lethal probability 0.5: graded)
     cfg = MPPIConfig(cost_weight=2.0, goal_weight=1.0, lethal_penalty=1000.0, terminal_weight=0)
     cost = make_running_cost(c, grid, (3.0, 4.0), cfg)
     assert isinstance(cost, CostmapCost)
     s = torch.tensor([[0.0, 0.0, 0.0], [0.0, 4.0, 0.0], [7.0, 0.0, 0.0]])
     out = cost(s, torch.zeros(3, 2))
     torch.testing.assert_close(
-        out, torch.tensor([5.0, 3.0, 2 * 0.5 + math.hypot(4, 4)]), atol=1e-4, rtol=0
+        out, torch.tensor([5.0, 3.0, 2 * 0.4 + math.hypot(4, 4)]), atol=1e-4, rtol=0
     )
     # Terminal term at the last step.
     cfg2 = MPPIConfig(terminal_weight=5.0, goal_weight=1.0, horizon=10)
     cost2 = CostmapCost(c, grid, (3.0, 4.0), cfg2)
     assert cost2(s[:1], None, 9).item() == pytest.approx(cost2(s[:1], None, 0).item() + 25.0)
-    # A lethal cell under the front circle triggers the penalty.
+    # A lethal cell under the front circle: a collision, +inf.
     c3 = c.copy()
     c3[20, 24] = 1.0  # cell centre (2.25, 0.25)
     cost3 = CostmapCost(c3, grid, (3.0, 4.0), cfg)
-    assert cost3(s[:1]).item() > 900
+    assert math.isinf(cost3(s[:1]).item())
+    # Heading away from the cell with the rear circle on a cell centre 2.5 m from it:
+    # beyond the blocked radius (2.05 m at 0.5 m cells), within safety_margin (0.6 here)
+    # of it, so penalised but finite; one cell (0.5 m) closer it is blocked.
+    cfg_soft = MPPIConfig(
+        cost_weight=2.0, goal_weight=1.0, lethal_penalty=1000.0, terminal_weight=0,
+        safety_margin=0.6,
+    )  # fmt: skip
+    cost_soft = CostmapCost(c3, grid, (3.0, 4.0), cfg_soft)
+    assert 2.0 < cost_soft.blocked_radius < 2.5 < cost_soft.blocked_radius + 0.6
+    rear = cfg_soft.circle_offsets[0]
+    assert 900 < cost_soft(torch.tensor([[4.75 - rear, 0.25, 0.0]])).item() < math.inf
+    assert math.isinf(cost_soft(torch.tensor([[4.25 - rear, 0.25, 0.0]])).item())
     assert cost3(torch.tensor([[-8.0, -8.0, 0.0]])).item() < 50
-    # Off the map: outside_cost (0.7 by default, not lethal) for every circle.
+    # Off the map: outside_cost (0.7 by default; unknown is costly, not lethal).
     far = torch.tensor([[100.0, 4.0, 0.0]])
     assert cost3(far).item() == pytest.approx(2.0 * 0.7 + 97.0, abs=1e-3)
-    lethal_out = CostmapCost(c3, grid, (3.0, 4.0), MPPIConfig(outside_cost=0.9, terminal_weight=0))
-    assert lethal_out(far).item() > 3000
+    nan_map = c.copy()
+    nan_map[:, :] = np.nan
+    assert CostmapCost(nan_map, grid, (3.0, 4.0), cfg)(s[:1]).item() == pytest.approx(
+        2.0 * 0.7 + 5.0, abs=1e-3
+    )
+    # unknown_lethal: off the map and unknown cells are lethal too.
+    lethal_out = CostmapCost(c3, grid, (3.0, 4.0), MPPIConfig(unknown_lethal=True))
+    assert math.isinf(lethal_out(far).item())
+    assert math.isinf(CostmapCost(nan_map, grid, (3.0, 4.0), lethal_out.config)(s[:1]).item())
+
+
+def test_lethal_level_is_the_costmaps_one_number():
+    assert MPPIConfig().lethal_probability == CostmapConfig().lethal_probability == 0.5
+    # The old planner-only threshold is refused in one line naming its replacement.
+    with pytest.raises(ConfigFieldError) as e:
+        MPPIConfig(lethal_threshold=0.8)
+    assert e.value.key == "lethal_threshold" and "lethal_probability" in str(e.value)
+    assert "\n" not in str(e.value)
+    for bad in (0.0, 1.5, math.nan, True):
+        with pytest.raises(ConfigFieldError) as e:
+            MPPIConfig(lethal_probability=bad)
+        assert e.value.key == "lethal_probability"
+    # The planner's lethal cells are exactly the cells the costmap publishes as 100.
+    grid = GridSpec(origin=(0.0, 0.0), resolution=0.5, shape=(2, 3))
+    c = np.array([[0.0, 0.29, 0.3], [np.nan, 0.99, 1.0]], np.float32)
+    cost = CostmapCost(c, grid, (0.0, 0.0), MPPIConfig(lethal_probability=0.3))
+    from vstrong.costmap import to_occupancy_grid
+
+    np.testing.assert_array_equal(cost.lethal.numpy(), to_occupancy_grid(c, 0.3) == 100)
+
+
+def _single_states(x, y, yaw):
+    return (torch.tensor(x, dtype=torch.float32).reshape(-1, 1),
+            torch.tensor(y, dtype=torch.float32).reshape(-1, 1),
+            torch.tensor(yaw, dtype=torch.float32).reshape(-1, 1))  # fmt: skip
+
+
+def test_blocked_zone_keeps_the_footprint_off_lethal_cells():
+    """Whatever the planner does not block, the exact footprint check (the collision
+    protocol's) finds collision-free: random poses, and random one-step motions
+    (densified as the protocol does), around scattered lethal cells."""
+    rng = np.random.default_rng(7)
+    grid = GridSpec(origin=(0.0, 0.0), resolution=0.2, shape=(60, 60))
+    c = np.where(rng.random(grid.shape) < 0.004, 0.7, 0.1).astype(np.float32)
+    cfg = MPPIConfig()
+    cost = CostmapCost(c, grid, (0.0, 0.0), cfg)
+    lethal = c >= cfg.lethal_probability
+    model = BicycleModel(cfg.wheelbase, cfg.dt, cfg.min_speed, cfg.max_speed, cfg.max_steering)
+    n = 400
+    s0 = np.stack([rng.uniform(-2, 14, n), rng.uniform(-2, 14, n), rng.uniform(-4, 4, n)], 1)
+    u = np.stack([rng.uniform(0, 3, n), rng.uniform(-0.5, 0.5, n)], 1)
+    s1 = model(torch.tensor(s0), torch.tensor(u)).numpy()
+    blocked0 = cost.blocked_components(*_single_states(s0[:, 0], s0[:, 1], s0[:, 2])).numpy()
+    blocked1 = cost.blocked_components(*_single_states(s1[:, 0], s1[:, 1], s1[:, 2])).numpy()
+    free = ~blocked0 & ~blocked1
+    assert 50 < free.sum() < n - 50  # both outcomes occur
+    for i in np.flatnonzero(free):
+        path = np.stack([s0[i], s1[i]])
+        assert not footprint_collides(path, lethal, grid, L, WID, REAR), i
+    # Every pose whose footprint does touch a lethal cell is blocked.
+    for i in range(n):
+        if footprint_collides(s0[i : i + 1], lethal, grid, L, WID, REAR):
+            assert blocked0[i], i
+
+
+def test_blocked_radius_known_answers_and_map_edge():
+    grid = GridSpec(origin=(0.0, 0.0), resolution=0.2, shape=(50, 50))
+    c = np.zeros(grid.shape, np.float32)
+    c[25, 49] = 0.6  # at the +x edge, centre (9.9, 5.1)
+    cfg = MPPIConfig()
+    cost = CostmapCost(c, grid, (0.0, 0.0), cfg)
+    r = cfg.circle_radius + math.sqrt(2) * 0.2 + cfg.step_sweep
+    assert cost.blocked_radius == pytest.approx(r)
+    assert 1.5 < r < 1.7  # circle 1.11 + 0.28 (two half cell diagonals) + 0.23 (half a step)
+    # Heading +y, so only the circle centres' y matter: the rear one at y0 + 0.083.
+    rear = cfg.circle_offsets[0]
+    for dy, blocked in ((r + 0.15, False), (r - 0.15, True)):
+        got = cost.blocked_components(*_single_states(9.9, 5.1 + dy - rear, math.pi / 2))
+        assert bool(got) == blocked, dy
+    # A circle centre off the map, 1 m beyond that edge cell, is still blocked.
+    beyond = cost.blocked_components(*_single_states(10.9 - rear, 5.1, 0.0))
+    assert bool(beyond)
+    assert not bool(cost.blocked_components(*_single_states(13.0, 5.1, 0.0)))
 
 
 def test_inflate_lethal():
@@ -291,6 +388,81 @@ def test_planner_is_reproducible_and_keeps_global_rng():
     assert a.nominal_rollout(np.zeros(3)).shape == (10, 3)
 
 
+def _corridor(gap: bool):
+    """A 10 m wide corridor along +x (walls: cost 0.9 at |y| >= 5) crossed at x = 10 by a
+    1 m thick wall of cost 0.6 (lethal at the default 0.5, not at the old planner's 0.8),
+    with a 5 m gap at -1 < y < 4 when ``gap``."""
+    grid = GridSpec(origin=(-5.0, -8.0), resolution=0.2, shape=(80, 150))
+    centres = grid.cell_centres()
+    x, y = centres[..., 0], centres[..., 1]
+    costmap = np.full(grid.shape, 0.05, np.float32)
+    costmap[np.abs(y) >= 5] = 0.9
+    wall = np.abs(x - 10) < 0.5
+    if gap:
+        wall &= ~((y > -1.0) & (y < 4.0))
+    costmap[wall] = 0.6
+    return grid, costmap, costmap >= 0.5
+
+
+CORRIDOR = MPPIConfig(num_samples=256, horizon=30)
+START, GOAL = np.array([0.0, -1.5, 0.0]), np.array([20.0, 0.0])
+
+
+def _drive_checking_every_plan(planner, lethal, grid, max_steps):
+    """The closed loop by hand, asserting after every command that the whole planned
+    sequence (not only the executed step) keeps the footprint off the lethal cells."""
+    state, path = START.copy(), [START.copy()]
+    for _ in range(max_steps):
+        planner.command(state)
+        plan = np.vstack([state, planner.nominal_rollout(state)])
+        assert not footprint_collides(plan, lethal, grid, L, WID, REAR)
+        state = planner.step(state, planner.mppi.U[0].numpy())
+        path.append(state)
+        if np.hypot(*(state[:2] - GOAL)) <= 1.5:
+            break
+    return np.asarray(path)
+
+
+def test_mppi_goes_through_the_gap_and_never_touches_a_lethal_cell():
+    grid, costmap, lethal = _corridor(gap=True)
+    planner = MPPIPlanner(costmap, grid, GOAL, CORRIDOR)
+    roll = rollout_closed_loop(planner, START, GOAL, max_steps=150, goal_tolerance=1.5)
+    assert roll.reached and not roll.blocked
+    assert not footprint_collides(roll.path, lethal, grid, L, WID, REAR)
+    at_wall = roll.path[np.argmin(np.abs(roll.path[:, 0] - 10.0))]
+    assert -1.0 < at_wall[1] < 4.0  # through the gap
+    # Every intermediate plan was collision-free too.
+    path = _drive_checking_every_plan(MPPIPlanner(costmap, grid, GOAL, CORRIDOR), lethal, grid, 150)
+    assert np.hypot(*(path[-1, :2] - GOAL)) <= 1.5
+
+
+@pytest.mark.slow
+def test_mppi_goes_through_the_gap_with_the_per_step_loop():
+    grid, costmap, lethal = _corridor(gap=True)
+    cfg = MPPIConfig(num_samples=256, horizon=30, vectorised_rollout=False)
+    planner = MPPIPlanner(costmap, grid, GOAL, cfg)
+    roll = rollout_closed_loop(planner, START, GOAL, max_steps=150, goal_tolerance=1.5)
+    assert roll.reached and not roll.blocked
+    assert not footprint_collides(roll.path, lethal, grid, L, WID, REAR)
+
+
+@pytest.mark.parametrize("vectorised", [True, pytest.param(False, marks=pytest.mark.slow)])
+def test_fully_blocked_corridor_reports_no_path_and_stops_short(vectorised):
+    grid, costmap, lethal = _corridor(gap=False)
+    cfg = MPPIConfig(num_samples=256, horizon=30, vectorised_rollout=vectorised)
+    planner = MPPIPlanner(costmap, grid, GOAL, cfg)
+    roll = rollout_closed_loop(planner, START, GOAL, max_steps=150, goal_tolerance=1.5)
+    assert roll.blocked and not roll.reached and roll.steps < 150
+    assert not footprint_collides(roll.path, lethal, grid, L, WID, REAR)
+    assert roll.path[:, 0].max() + (L - REAR) < 9.5  # the body's front never reached the wall
+    # 3.5 m before the wall, every sequence (even standing still: the front circle is
+    # within the blocked radius) is blocked though the body touches nothing yet.
+    close = np.array([6.0, 0.0, 0.0])
+    assert not footprint_collides(close[None], lethal, grid, L, WID, REAR)
+    with pytest.raises(NoPathError, match="no path"):
+        MPPIPlanner(costmap, grid, GOAL, cfg).command(close)
+
+
 def test_cost_update_callable_is_used():
     grid, costmap, _ = _block_world(False)
     planner = MPPIPlanner(costmap, grid, (20.0, 0.0), MPPIConfig(num_samples=64, horizon=15))
@@ -303,7 +475,7 @@ def test_cost_update_callable_is_used():
     roll = rollout_closed_loop(
         planner, np.zeros(3), (20.0, 0.0), cost_update=update, max_steps=12, goal_tolerance=0.5
     )
-    assert not roll.reached and roll.steps == 12 and len(seen) == 12
+    assert not roll.reached and not roll.blocked and roll.steps == 12 and len(seen) == 12
     np.testing.assert_array_equal(seen[3][1], roll.path[3])
 
 

@@ -211,7 +211,7 @@ def test_outputs_to_messages_and_back_through_serialisation():
         assert back.header.stamp == rospy.Time(12, 500_000_000)
         if msg_cls is nav_msgs.msg.OccupancyGrid:
             data, origin, res = grid_from_msg(back)
-            assert data.tolist() == [0, 50, -1, 100, 25, 75]
+            assert data.tolist() == [0, 100, -1, 100, 25, 100]  # >= 0.5 is lethal
             assert origin == pytest.approx((-0.3, -0.2)) and res == pytest.approx(0.2)
             assert back.info.origin.orientation.w == 1.0 and back.header.frame_id == "odom"
         else:

@@ -58,6 +58,10 @@ class MapFlags:
     """Largest gap (s) between the pose samples around a frame."""
     max_rate: float | None = None
     """Process at most this many frames per second of stamp time (default: every frame)."""
+    lethal_probability: float | None = None
+    """Cost at or above which a cell is lethal, in (0, 1]: 100 in the OccupancyGrid (below
+    it the cost stays graded, 0..99). Default: CostmapConfig's (0.5 for now, to be
+    re-chosen by measurement once costs are calibrated probabilities)."""
 
 
 @dataclass(frozen=True)
@@ -102,9 +106,10 @@ def replay(
     """Replay a recorded drive through the runtime and write a ROS 2 bag (MCAP storage).
 
     The output bag holds /vstrong/costmap (nav_msgs/msg/OccupancyGrid in the odom frame:
-    0..100, -1 unknown, origin = bottom-left corner of cell (0, 0), the robot at the
-    centre), /vstrong/cost_image (sensor_msgs/msg/Image 32FC1, NaN unknown), the input
-    camera topic (rgb8) with its camera_info, and /tf + /tf_static; `ros2 bag play` it
+    100 lethal (cost >= --lethal-probability), 0..99 graded below, -1 unknown, origin =
+    bottom-left corner of cell (0, 0), the robot at the centre), /vstrong/cost_image
+    (sensor_msgs/msg/Image 32FC1, NaN unknown), the input camera topic (rgb8) with its
+    camera_info, and /tf + /tf_static; `ros2 bag play` it
     into Nav2 or open it in Foxglove (docs/deploy.md). Every frame is processed with the
     source's own stamps (frames without a pose within --max-pose-gap are skipped and
     counted). The bag is written into a temporary folder and renamed into place. With
@@ -267,10 +272,17 @@ def _runtime_config(m: MapFlags, learning: LearnFlags) -> Any:
         raise ReplayError("--lr", f"must be a positive finite number, got {learning.lr}")
     if learning.steps_per_frame < 1:
         raise ReplayError("--steps-per-frame", f"must be >= 1, got {learning.steps_per_frame}")
+    # Not given: CostmapConfig's own default (the one number, not a copy of it here).
+    lethal = {} if m.lethal_probability is None else {"lethal_probability": m.lethal_probability}
     try:
         return RuntimeConfig(
             odom_frame=m.odom_frame,
-            costmap=CostmapConfig(extent_x=m.extent, extent_y=m.extent, resolution=m.resolution),
+            costmap=CostmapConfig(
+                extent_x=m.extent,
+                extent_y=m.extent,
+                resolution=m.resolution,
+                **lethal,
+            ),
             decay=m.decay,
             max_pose_gap_s=m.max_pose_gap,
             max_rate_hz=m.max_rate,

@@ -6,6 +6,7 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
+from vstrong.costmap.levels import DEFAULT_LETHAL_PROBABILITY, lethal_probability_problem
 from vstrong.geometry import GridSpec
 from vstrong.utils.config import ConfigFieldError
 
@@ -42,6 +43,12 @@ class CostmapConfig:
     max_height: float = 2.0
     """Upper edge of the height band: points above it (canopy, overhangs the vehicle
     passes under) say nothing about the ground cell."""
+    lethal_probability: float = DEFAULT_LETHAL_PROBABILITY
+    """Cost at or above which a cell is lethal, in (0, 1]: published as 100 in the
+    OccupancyGrid (below it the cost stays graded, at most 99), black in the map_server
+    PGM, and a collision for the planner (:mod:`vstrong.costmap.levels`). The cost is to
+    become a calibrated probability that the terrain is not traversable; the default 0.5
+    is provisional and will be re-chosen by measurement once it is."""
 
     def __post_init__(self) -> None:
         # ConfigFieldError (a UserError and a ValueError) names the key of the bad value.
@@ -70,6 +77,9 @@ class CostmapConfig:
             raise ConfigFieldError(
                 "forward_offset", f"must be a finite number, got {self.forward_offset}"
             )
+        problem = lethal_probability_problem(self.lethal_probability)
+        if problem is not None:
+            raise ConfigFieldError("lethal_probability", problem)
         if not self.min_height < self.max_height:
             raise ConfigFieldError(
                 "min_height",

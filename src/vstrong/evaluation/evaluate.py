@@ -221,11 +221,12 @@ def plan_frame(
         config=config.costmap,
     )
     filled = fill_nearest(cost_bev)
+    wb, lp = meta.vehicle.wheelbase, config.costmap.lethal_probability  # the map's lethal level
     planner = MPPIPlanner(
         torch.from_numpy(filled.astype(np.float32)),
         grid,
         goal,
-        MPPIConfig(num_samples=pc.samples, horizon=pc.horizon, wheelbase=meta.vehicle.wheelbase),
+        MPPIConfig(num_samples=pc.samples, horizon=pc.horizon, wheelbase=wb, lethal_probability=lp),
         seed=i if seed is None else seed,
     )
     roll = rollout_closed_loop(

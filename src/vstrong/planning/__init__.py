@@ -13,7 +13,13 @@ from vstrong.planning.collision import (
 from vstrong.planning.config import MPPIConfig
 from vstrong.planning.cost import CostmapCost, bilinear_lookup, inflate_lethal, make_running_cost
 from vstrong.planning.dynamics import BicycleModel
-from vstrong.planning.planner import ArcSampler, MPPIPlanner, Rollout, rollout_closed_loop
+from vstrong.planning.planner import (
+    ArcSampler,
+    MPPIPlanner,
+    NoPathError,
+    Rollout,
+    rollout_closed_loop,
+)
 
 __all__ = [
     "ArcSampler",
@@ -21,6 +27,7 @@ __all__ = [
     "CostmapCost",
     "MPPIConfig",
     "MPPIPlanner",
+    "NoPathError",
     "Rollout",
     "bilinear_lookup",
     "collision_rate",

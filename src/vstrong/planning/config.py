@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from vstrong.costmap.levels import DEFAULT_LETHAL_PROBABILITY, lethal_probability_problem
 from vstrong.utils.config import ConfigFieldError
 
 
@@ -40,15 +41,25 @@ class MPPIConfig:
     terminal_weight: float = 5.0
     """Extra weight on the distance to the goal at the last state of a sample (makes
     progress beyond the horizon count); 0 disables it."""
-    lethal_threshold: float = 0.8
-    """Cells with cost >= this are lethal for the planner."""
+    lethal_probability: float = DEFAULT_LETHAL_PROBABILITY
+    """Cells with cost >= this are lethal, in (0, 1]: collisions, never driven into (a
+    sampled sequence whose footprint may reach one costs +inf). The same number as the
+    costmap's ``CostmapConfig.lethal_probability`` (the cells published as 100) and its
+    default; set it from there (``evaluate`` does)."""
+    lethal_threshold: float | None = None
+    """Removed: the planner's lethal level is ``lethal_probability``, the costmap's one
+    number, so a config that still sets this is refused (one line naming the
+    replacement) rather than silently planning at another level than the map's."""
     lethal_penalty: float = 1000.0
-    """Per-step penalty when the body's circles overlap a (inflated) lethal cell."""
+    """Per-step penalty when a body circle comes within ``safety_margin`` of where it
+    would be blocked by a lethal cell (soft: keeps the plan off the hard boundary)."""
     outside_cost: float = 0.7
-    """Cost of any point outside the costmap (bilinear lookups blend towards it at the
-    border). The default treats the unknown as costly but, being below
-    ``lethal_threshold``, not lethal; a value >= the threshold makes leaving the map
-    lethal too."""
+    """Cost of any point outside the costmap and of unknown (NaN) cells in the running
+    cost (bilinear lookups blend towards it at the border): costly, but not lethal
+    unless ``unknown_lethal``."""
+    unknown_lethal: bool = False
+    """Treat unknown cells and points off the map as lethal (blocked) too. Off by
+    default: unknown is -1 in the published grid, not the lethal 100."""
     vehicle_length: float = 3.5
     """Body length, metres (``VehicleGeometry.length``)."""
     vehicle_width: float = 1.9
@@ -59,7 +70,8 @@ class MPPIConfig:
     """The body is covered by this many equal circles along its length; the costmap is
     read at their centres and lethal cells are inflated by their radius."""
     safety_margin: float = 0.2
-    """Added to the circle radius when inflating lethal cells, metres."""
+    """Soft clearance beyond the blocked zone (``lethal_penalty`` applies inside it),
+    metres."""
     arc_steps: int = 4
     """Structured extra samples (see ``ArcSampler``): 2 * arc_steps + 1 steering angles
     from -max to +max, as arcs and swerves at two speeds (4 gives 34 of the K samples);
@@ -77,6 +89,16 @@ class MPPIConfig:
     def __post_init__(self) -> None:
         # ConfigFieldError is a UserError: the vehicle values come from log.yaml, and a bad
         # one must be reported as one line naming the key, not crash inside the rollout.
+        if self.lethal_threshold is not None:
+            raise ConfigFieldError(
+                "lethal_threshold",
+                "was replaced by lethal_probability (the costmap's "
+                "CostmapConfig.lethal_probability, one lethal level for map and planner); "
+                f"set that instead of lethal_threshold={self.lethal_threshold}",
+            )
+        problem = lethal_probability_problem(self.lethal_probability)
+        if problem is not None:
+            raise ConfigFieldError("lethal_probability", problem)
         for name in ("num_samples", "horizon", "footprint_circles"):
             if getattr(self, name) < 1:
                 raise ConfigFieldError(name, f"must be >= 1, got {getattr(self, name)}")
@@ -125,3 +147,20 @@ class MPPIConfig:
         """Radius of the circles covering the body rectangle."""
         half_seg = self.vehicle_length / (2 * self.footprint_circles)
         return float((half_seg**2 + (self.vehicle_width / 2) ** 2) ** 0.5)
+
+    @property
+    def step_sweep(self) -> float:
+        """Farthest a point between two consecutive states' circle centres can be from
+        the nearer of them, metres: half the most a centre moves in one step (speed times
+        ``dt``, plus its offset times the largest yaw change) plus the arc's bulge. Added
+        to the blocked radius so that the motion between checked states cannot reach a
+        lethal cell either."""
+        speed = max(abs(self.min_speed), abs(self.max_speed))
+        if self.max_steering < 0.5 * math.pi:
+            dyaw = min(math.pi, speed * math.tan(self.max_steering) / self.wheelbase * self.dt)
+        else:
+            dyaw = math.pi  # the steering bound does not bound the turn rate
+        offset = max(abs(o) for o in self.circle_offsets)
+        # A rotation by dyaw moves a centre at most offset * dyaw (the chord is shorter).
+        travel = speed * self.dt + offset * dyaw
+        return 0.5 * travel + offset * (1.0 - math.cos(0.5 * dyaw))

@@ -50,7 +50,24 @@ class ArcSampler(SpecificActionSampler):
         return self.actions
 
 
-class _VectorisedMPPI(MPPI):
+class NoPathError(RuntimeError):
+    """Every sampled control sequence would take the vehicle's footprint into a lethal
+    cell: the planner has no path and does not drive in."""
+
+
+class _BlockAwareMPPI(MPPI):
+    """pytorch-mppi's MPPI with blocked (+inf cost) sequences weighted 0, and no update
+    at all when every sequence is blocked (pytorch-mppi would compute inf - inf = NaN)."""
+
+    def _compute_weighting(self, cost_total: torch.Tensor) -> torch.Tensor:
+        if not bool(torch.isfinite(cost_total).any()):
+            self.omega = torch.zeros_like(cost_total)
+            return self.omega
+        # exp(-(inf - finite min) / lambda) = 0: a blocked sequence gets no weight.
+        return super()._compute_weighting(cost_total)
+
+
+class _VectorisedMPPI(_BlockAwareMPPI):
     """pytorch-mppi's MPPI (sampling, bounding, control cost, weighting, update, shift)
     with the rollout replaced by the bicycle's closed-form sequence rollout and one
     batched cost over all K x T states: a handful of tensor ops per command instead of
@@ -81,7 +98,12 @@ class MPPIPlanner:
     """Model-predictive path integral control of a bicycle over a costmap.
 
     A thin owner of a ``pytorch_mppi.MPPI``: the dynamics is :class:`BicycleModel`, the
-    running cost :class:`CostmapCost`, float32 on the CPU. With
+    running cost :class:`CostmapCost`, float32 on the CPU. **Lethal cells are
+    collisions**: a sampled sequence whose footprint may reach a cell with cost >=
+    ``config.lethal_probability`` costs +inf and gets no weight; when the weighted
+    nominal sequence itself would reach one, the best unblocked sample replaces it; when
+    every sample is blocked, :meth:`command` raises :class:`NoPathError` instead of
+    driving in. With
     ``config.vectorised_rollout`` (default) the per-step rollout loop is replaced by the
     model's closed-form :meth:`BicycleModel.rollout` and one batched cost; False keeps
     pytorch-mppi's own loop (same result up to float rounding). Its random stream is private
@@ -120,7 +142,7 @@ class MPPIPlanner:
             torch.set_rng_state(gen.get_state())
             std = torch.tensor(cfg.noise_std, dtype=torch.float32)
             u_init = torch.tensor([cfg.cruise_speed, 0.0], dtype=torch.float32)
-            cls = MPPI
+            cls: type[MPPI] = _BlockAwareMPPI
             extra: dict[str, object] = {}
             if cfg.vectorised_rollout:
                 cls, extra = _VectorisedMPPI, {"model": self.model, "cost": self.cost}
@@ -164,7 +186,12 @@ class MPPIPlanner:
         self.mppi.U = u_init.repeat(self.config.horizon, 1)
 
     def command(self, state: ArrayLike) -> NDArray[np.float32]:
-        """The control (speed, steering) (2,) to apply now, from state (3,) x, y, yaw."""
+        """The control (speed, steering) (2,) to apply now, from state (3,) x, y, yaw:
+        the first of a sequence whose footprint reaches no lethal cell.
+
+        Raises:
+            NoPathError: every sampled sequence is blocked.
+        """
         s = torch.as_tensor(np.asarray(state, dtype=np.float32))
         threads = torch.get_num_threads()
         n = self.config.num_threads
@@ -173,13 +200,35 @@ class MPPIPlanner:
         try:
             with torch.random.fork_rng(devices=[]), torch.no_grad():
                 torch.set_rng_state(self._rng_state)
-                u = self.mppi.command(s)
+                self.mppi.command(s)
                 self._rng_state = torch.get_rng_state()
+                u = self._unblocked_first_action(s)
         finally:
             if n is not None and n != threads:
                 torch.set_num_threads(threads)
         lo, hi = self.model.u_min, self.model.u_max
         return torch.clamp(u, lo, hi).numpy().astype(np.float32)
+
+    def _unblocked_first_action(self, state: torch.Tensor) -> torch.Tensor:
+        """The nominal sequence's first control, after making the nominal sequence one
+        that is not blocked: MPPI's weighted mean of unblocked samples can still pass
+        through a lethal cell (the mean of going left and right round it is straight
+        into it), and then the lowest-cost unblocked sample is used instead.
+
+        Every sample blocked is "no path" even if the nominal sequence is not: the
+        vehicle can always stand still (speed is commanded directly), so a sequence
+        that is safe only by barely moving is no way to the goal."""
+        m = self.mppi
+        costs = m.cost_total
+        if costs is None or not bool(torch.isfinite(costs).any()):
+            raise NoPathError(
+                "no path: every sampled control sequence would take the footprint into a "
+                f"lethal cell (cost >= {self.config.lethal_probability:g})"
+            )
+        x, y, yaw = self.model.rollout_components(state, m.U[None])
+        if bool(self.cost.blocked_components(x, y, yaw)[0]):
+            m.U = m.perturbed_action[int(torch.argmin(costs))].clone()
+        return m.U[0]
 
     def nominal_rollout(self, state: ArrayLike) -> NDArray[np.float32]:
         """(T, 3) states of the current nominal control sequence from ``state``."""
@@ -210,6 +259,9 @@ class Rollout:
     """The goal was within ``goal_tolerance`` before ``max_steps``."""
     steps: int
     """Controls applied."""
+    blocked: bool = False
+    """The run stopped because the planner found no path (:class:`NoPathError`: every
+    sequence would reach a lethal cell); ``reached`` is then False."""
 
 
 CostUpdate = Callable[
@@ -230,9 +282,10 @@ def rollout_closed_loop(
     """Drive: command, apply the first control through the planner's model, replan.
 
     Stops when the (x, y) of the state is within ``goal_tolerance`` of the goal
-    (``reached``) or after ``max_steps`` controls. The world is the planner's own model
-    (a perfect-model simulation); pass ``cost_update`` to feed new costmaps as the
-    vehicle moves (e.g. a :class:`~vstrong.costmap.RollingCostmap`).
+    (``reached``), after ``max_steps`` controls, or where the planner finds no path
+    (``blocked``: it stops rather than drive into a lethal cell). The world is the
+    planner's own model (a perfect-model simulation); pass ``cost_update`` to feed new
+    costmaps as the vehicle moves (e.g. a :class:`~vstrong.costmap.RollingCostmap`).
 
     Args:
         planner: a configured planner (its goal is set to ``goal_xy``).
@@ -251,12 +304,17 @@ def rollout_closed_loop(
     path = [state.copy()]
     controls: list[NDArray[np.float32]] = []
     reached = bool(np.hypot(*(state[:2] - goal)) <= goal_tolerance)
+    blocked = False
     while not reached and len(controls) < max_steps:
         if cost_update is not None:
             update = cost_update(len(controls), state)
             if update is not None:
                 planner.set_costmap(*update)
-        u = planner.command(state)
+        try:
+            u = planner.command(state)
+        except NoPathError:
+            blocked = True
+            break
         state = planner.step(state, u)
         path.append(state.copy())
         controls.append(u)
@@ -266,4 +324,5 @@ def rollout_closed_loop(
         controls=np.asarray(controls, dtype=np.float32).reshape(-1, 2),
         reached=reached,
         steps=len(controls),
+        blocked=blocked,
     )

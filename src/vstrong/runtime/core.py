@@ -28,6 +28,10 @@ the projector skips NaN pixels, a cell no pixel reached stays NaN, and NaN is -1
 (unknown) in the OccupancyGrid data, never 0 (free). A predictor that has no model yet
 (online learning from nothing, before its first learned model) marks its prediction
 ``no_model``: the whole frame is unknown and counted in ``unknown_frames``.
+
+**Lethal.** A fused cell whose cost is at or above ``costmap.lethal_probability`` is 100
+in the OccupancyGrid data and only such a cell is; below it the cost stays graded, at most
+99 (:mod:`vstrong.costmap.levels`).
 """
 
 from __future__ import annotations
@@ -45,6 +49,7 @@ from numpy.typing import ArrayLike, NDArray
 from vstrong.costmap.config import vehicle_grid
 from vstrong.costmap.export import to_occupancy_grid
 from vstrong.costmap.fusion import RollingCostmap
+from vstrong.costmap.levels import DEFAULT_LETHAL_PROBABILITY
 from vstrong.costmap.projection import BevProjector
 from vstrong.geometry import pixel_grid, pixel_rays, rigidity_error
 from vstrong.geometry.se3 import interpolate_poses
@@ -104,22 +109,26 @@ class CostPredictor(Protocol):
     def __call__(self, images: NDArray[np.uint8]) -> Any: ...
 
 
-def occupancy_from_cost(cost: ArrayLike) -> NDArray[np.int8]:
+def occupancy_from_cost(
+    cost: ArrayLike, lethal_probability: float = DEFAULT_LETHAL_PROBABILITY
+) -> NDArray[np.int8]:
     """nav_msgs/OccupancyGrid ``data`` of a (rows, cols) grid-order costmap.
 
     Args:
         cost: (rows, cols) cost in [0, 1], NaN (or any non-finite value) unknown; row 0 is
             the row at the grid origin (lowest y), as :class:`vstrong.geometry.GridSpec`.
+        lethal_probability: cost at or above which a cell is lethal (the runtime passes
+            ``RuntimeConfig.costmap.lethal_probability``).
 
     Returns:
-        (rows * cols,) int8: round(100 * cost) in 0..100, -1 unknown, row-major starting
-        at the origin cell (the message's layout: index = row * width + col).
+        (rows * cols,) int8 (:func:`vstrong.costmap.export.to_occupancy_grid`): 100
+        lethal, min(round(100 * cost), 99) below, -1 unknown, row-major starting at the
+        origin cell (the message's layout: index = row * width + col).
     """
     c = np.asarray(cost, dtype=np.float64)
     if c.ndim != 2:
         raise ValueError(f"cost must be (rows, cols), got shape {c.shape}")
-    c = np.where(np.isfinite(c), c, np.nan)
-    return np.ascontiguousarray(to_occupancy_grid(c)).reshape(-1)
+    return np.ascontiguousarray(to_occupancy_grid(c, lethal_probability)).reshape(-1)
 
 
 def flat_ground_depth(
@@ -394,7 +403,7 @@ class Runtime:
         self._rolling.update(cost, depth, T_odom_vehicle)
         t2 = time.perf_counter()
         fused, grid = self._rolling.costmap()
-        occupancy = occupancy_from_cost(fused)
+        occupancy = occupancy_from_cost(fused, cfg.costmap.lethal_probability)
         t3 = time.perf_counter()
         self._last_stamp = stamp
         self.stats.processed += 1

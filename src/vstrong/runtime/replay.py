@@ -5,7 +5,8 @@ with their own timestamps. Output: a ROS 2 bag in **MCAP** storage (``rosbags``,
 install) with
 
 - ``/vstrong/costmap``: ``nav_msgs/msg/OccupancyGrid`` in the odom frame, one per
-  processed frame, stamped with the image stamp (data 0..100, -1 unknown, row-major from
+  processed frame, stamped with the image stamp (data 100 where the cost is at or above
+  the costmap's ``lethal_probability``, 0..99 graded below it, -1 unknown, row-major from
   the origin = bottom-left corner of cell (0, 0));
 - ``/vstrong/cost_image``: ``sensor_msgs/msg/Image`` 32FC1 per-pixel cost (NaN unknown) in
   the camera frame;
@@ -1197,6 +1198,8 @@ def _write_bag(
             "version": 1,
             "vstrong_version": vstrong.__version__,
             "source": source.name,
+            # What the costmap's 100 means: cost at or above this.
+            "lethal_probability": cfg.costmap.lethal_probability,
         }
         atomic_write_text(bag_dir / REPLAY_MARKER, json.dumps(marker, indent=1) + "\n")
         replace_dir(bag_dir, out)
