@@ -30,3 +30,12 @@ def sim_root(tmp_path_factory) -> Path:
 def tiny_forest_log(sim_root) -> Path:
     """A 12-frame forest-trail log at 96x72 with labels, depth, poses and a BEV map."""
     return make_sim_log(sim_root, "forest-trail", frames=12, seed=0)
+
+
+def pytest_collection_finish(session: pytest.Session) -> None:
+    # The CLI tests' fork server imports torch and the CLI (about 2 s): start it while the
+    # first tests run rather than when the first CLI test asks for it.
+    if any(getattr(getattr(i, "module", None), "run_vstrong", None) for i in session.items):
+        from tests.support.zygote import fork_server
+
+        fork_server().start()

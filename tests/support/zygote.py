@@ -114,6 +114,10 @@ class ForkServer:
             atexit.register(self.close)
         return self._proc
 
+    def start(self) -> None:
+        """Start the server now (it imports in the background while other tests run)."""
+        self._server()
+
     def run(
         self,
         args: Sequence[str],
