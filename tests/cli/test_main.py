@@ -1,9 +1,8 @@
 import json
-import subprocess
-import sys
 
 import pytest
 
+from tests.cli.bad_input import run_vstrong
 from tests.support.logs import write_small_log
 from vstrong.cli.main import COMMANDS, main
 
@@ -89,10 +88,6 @@ def test_info_json(capsys):
 @pytest.mark.slow
 def test_every_command_has_help(name):
     # Commands whose module is not built yet are reported by the import, not hidden.
-    proc = subprocess.run(
-        [sys.executable, "-m", "vstrong.cli.main", *name.split(), "--help"],
-        capture_output=True,
-        text=True,
-    )
+    proc = run_vstrong([*name.split(), "--help"])
     assert proc.returncode == 0, proc.stderr
     assert "usage" in proc.stdout.lower() and len(proc.stdout) > 200
