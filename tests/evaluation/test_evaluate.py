@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from tests.support.training import small_config
+from vstrong.costmap import CostmapConfig
 from vstrong.evaluation.evaluate import EvalConfig, PlanningEvalConfig, evaluate, expert_ahead
 from vstrong.logs import Log
 from vstrong.training import train
@@ -273,8 +274,8 @@ def test_metrics_json_and_report_have_the_calibration(tiny_forest_log, tmp_path,
     )
     cfg = EvalConfig(
         report_frames=1,
-        lethal_probability=0.25,
         ece_bins=5,
+        costmap=CostmapConfig(lethal_probability=0.25),
         planning=PlanningEvalConfig(runs=0),
     )
     evaluate(tmp_path / "run", tiny_forest_log, tmp_path / "out", cfg, progress=False)
@@ -295,7 +296,8 @@ def test_metrics_json_and_report_have_the_calibration(tiny_forest_log, tmp_path,
         names |= {onto.by_id(int(c)).name for c in np.unique(label[kept])}
     assert 0 < n_non < n and m["calibration_n_pixels"] == m["n_pixels"] == n
     assert m["ece"] == pytest.approx(abs(0.3 - n_non / n), abs=1e-6)
-    # cost 0.3 >= lethal probability 0.25: every pixel is called lethal.
+    # cost 0.3 >= the costmap's lethal probability 0.25 (the level the map makes lethal
+    # and the planner avoids): every pixel is called lethal.
     assert m["lethal_probability"] == 0.25 and m["lethal_recall"] == 1.0
     assert m["false_lethal_rate"] == 1.0
     assert m["traversable_cost_le_0p2"] == 0.0 and m["nontraversable_cost_ge_0p5"] == 0.0
@@ -304,7 +306,8 @@ def test_metrics_json_and_report_have_the_calibration(tiny_forest_log, tmp_path,
     assert set(m["class_mean_cost"]) == names and "trail" in names
     assert all(v == pytest.approx(0.3) for v in m["class_mean_cost"].values())
     assert sum(c["pixels"] for c in m["class_costs"]) == n
-    assert m["config"]["lethal_probability"] == 0.25 and m["config"]["ece_bins"] == 5
+    assert m["config"]["costmap"]["lethal_probability"] == 0.25 and m["config"]["ece_bins"] == 5
+    assert "lethal_probability" not in m["config"]  # one number, the costmap's
     page = (tmp_path / "out" / "report.html").read_text()
     assert 'alt="reliability diagram"' in page and "<h2>Calibration</h2>" in page
     assert "Mean cost per class" in page and "<td style='text-align:left'>trail</td>" in page
@@ -314,13 +317,17 @@ def test_metrics_json_and_report_have_the_calibration(tiny_forest_log, tmp_path,
     assert "<th>ece</th>" in page and "<th>lethal_recall</th>" in page
 
 
+_LP_FLAG = "--config.costmap.lethal-probability"
+
+
 @pytest.mark.parametrize(
     ("field", "value", "flag"),
     [
-        ("lethal_probability", 0.0, "--config.lethal-probability"),
-        ("lethal_probability", 1.5, "--config.lethal-probability"),
-        ("lethal_probability", float("nan"), "--config.lethal-probability"),
-        ("lethal_probability", -0.1, "--config.lethal-probability"),
+        ("costmap.lethal_probability", 0.0, _LP_FLAG),
+        ("costmap.lethal_probability", 1.5, _LP_FLAG),
+        ("costmap.lethal_probability", float("nan"), _LP_FLAG),
+        ("costmap.lethal_probability", -0.1, _LP_FLAG),
+        ("costmap.lethal_probability", True, _LP_FLAG),
         ("ece_bins", 0, "--config.ece-bins"),
         ("ece_bins", 1001, "--config.ece-bins"),
         ("ece_bins", 2.5, "--config.ece-bins"),
@@ -330,7 +337,13 @@ def test_metrics_json_and_report_have_the_calibration(tiny_forest_log, tmp_path,
 def test_eval_config_validation_names_the_flag(field, value, flag):
     from vstrong.utils.errors import ConfigError
 
-    cfg = dataclasses.replace(EvalConfig(), **{field: value})
+    if field.startswith("costmap."):
+        # CostmapConfig refuses the value when it is built; a config altered in code
+        # afterwards (the dataclass is frozen, so only by force) is still caught.
+        cfg = EvalConfig()
+        object.__setattr__(cfg.costmap, field.split(".")[1], value)
+    else:
+        cfg = dataclasses.replace(EvalConfig(), **{field: value})
     with pytest.raises(ConfigError) as e:
         cfg.validate()
     msg = str(e.value)
@@ -344,9 +357,17 @@ def test_eval_config_validation_names_the_flag(field, value, flag):
 
 def test_eval_config_defaults_and_edges_are_valid():
     EvalConfig().validate()
-    EvalConfig(lethal_probability=1.0, ece_bins=1).validate()
-    EvalConfig(lethal_probability=1, ece_bins=1000).validate()
-    assert (EvalConfig().lethal_probability, EvalConfig().ece_bins) == (0.5, 10)
+    EvalConfig(costmap=CostmapConfig(lethal_probability=1.0), ece_bins=1).validate()
+    EvalConfig(costmap=CostmapConfig(lethal_probability=1), ece_bins=1000).validate()
+    assert (EvalConfig().costmap.lethal_probability, EvalConfig().ece_bins) == (0.5, 10)
+
+
+def test_eval_config_has_one_lethal_probability_the_costmaps():
+    # The calibration metrics, the published map and the planner share one lethal level.
+    names = {f.name for f in dataclasses.fields(EvalConfig)}
+    assert "lethal_probability" not in names and "costmap" in names
+    with pytest.raises(TypeError, match="lethal_probability"):
+        EvalConfig(lethal_probability=0.3)  # type: ignore[call-arg]
 
 
 def test_printed_line_has_ece_and_lethal_recall(tmp_path, capsys, monkeypatch):
@@ -383,9 +404,9 @@ _DEMO = ["demo", "--out", "O", "--quiet"]
 @pytest.mark.parametrize(
     ("args", "flag", "value"),
     [
-        (_EVAL, "lethal-probability", "1.5"),
+        (_EVAL, "costmap.lethal-probability", "1.5"),
         (_EVAL, "ece-bins", "0"),
-        (_DEMO, "eval.lethal-probability", "0"),
+        (_DEMO, "eval.costmap.lethal-probability", "0"),
         (_DEMO, "eval.ece-bins", "5000"),
     ],
 )
@@ -397,3 +418,21 @@ def test_cli_refuses_bad_calibration_flags_in_one_line(args, flag, value, tmp_pa
     # "must be": the value is refused, not the flag unknown.
     assert_one_line_error(result, f"--config.{flag}", value, "must be")
     assert not (tmp_path / "O").exists()  # refused before any work
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    ("args", "old", "new"),
+    [
+        (_EVAL, "--config.lethal-probability", "--config.costmap.lethal-probability"),
+        (_DEMO, "--config.eval.lethal-probability", "--config.eval.costmap.lethal-probability"),
+    ],
+)
+def test_cli_refuses_the_removed_lethal_probability_flag(args, old, new, tmp_path):
+    from tests.cli.bad_input import assert_one_line_error, run_vstrong
+
+    argv = [str(tmp_path / a) if a in ("R", "L", "O") else a for a in args]
+    result = run_vstrong([*argv, old, "0.3"], timeout=120)
+    # Refused as unknown, pointing at the one lethal probability, before any work.
+    assert_one_line_error(result, old, "Unrecognized", new)
+    assert not (tmp_path / "O").exists()

@@ -406,8 +406,9 @@ def test_calibration_degenerate_and_bad_input():
     json.dumps(only_trav, allow_nan=False)
     with pytest.raises(ValueError, match="no evaluated pixels"):
         calibration_metrics(np.array([0.1]), np.array([-1]))
-    for bad in (0.0, 1.5, float("nan"), -0.2):
-        with pytest.raises(ValueError, match="lethal_probability"):
+    # The costmap's own check (vstrong.costmap.levels): a bool or a string is no number.
+    for bad in (0.0, 1.5, float("nan"), -0.2, True, "0.5"):
+        with pytest.raises(ValueError, match=r"lethal_probability must be a number in \(0, 1\]"):
             CalibrationAccumulator(lethal_probability=bad)
     for bad in (0, -3, 2.5, True):
         with pytest.raises(ValueError, match="ece_bins"):

@@ -32,8 +32,9 @@ def evaluate(
 
     Writes metrics.json (auroc, ap, f1, fpr, fnr, precision, recall, threshold; the
     calibration of the cost read as P(not traversable): ece, lethal_recall,
-    false_lethal_rate at --config.lethal-probability, reliability bins, mean cost per class;
-    collision_rate, success_rate and counts) and report.html (ROC / PR curves, reliability
+    false_lethal_rate at --config.costmap.lethal-probability, the level the costmap makes
+    lethal and MPPI avoids, reliability bins, mean cost per class; collision_rate,
+    success_rate and counts) and report.html (ROC / PR curves, reliability
     diagram, a frame grid, BEV costmaps with the expert path in blue and the MPPI path in
     red) into --out.
 

@@ -13,6 +13,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from vstrong.costmap import CostmapConfig, fill_nearest, project_to_bev, vehicle_grid
+from vstrong.costmap.levels import lethal_probability_problem
 from vstrong.evaluation.metrics import CalibrationAccumulator, PixelMetricAccumulator
 from vstrong.geometry import GridSpec, transform_points, yaw_of
 from vstrong.logs import Log
@@ -57,26 +58,30 @@ class EvalConfig:
     """Frames shown in the report grid."""
     autocast: bool = False
     """bf16 autocast for inference."""
-    lethal_probability: float = 0.5
-    """Cost (read as P(not traversable)) at or above which a pixel counts as lethal, for
-    lethal_recall and false_lethal_rate; in (0, 1]."""
     ece_bins: int = 10
     """Equal-width cost bins of the expected calibration error and the reliability
     diagram; 1 .. 1000."""
     costmap: CostmapConfig = field(default_factory=CostmapConfig)
+    """The BEV costmaps of the planning protocol. Its ``lethal_probability`` is the one
+    lethal level: the cells the map makes lethal (100) and the planner treats as
+    collisions, and the cost at or above which lethal_recall and false_lethal_rate call a
+    pixel lethal, so the calibration measures the threshold the robot plans with."""
     planning: PlanningEvalConfig = field(default_factory=PlanningEvalConfig)
 
     def validate(self, flag_prefix: str = "--config") -> None:
-        """Raise :class:`ConfigError` naming the flag (``{flag_prefix}.lethal-probability``)
-        for a value the evaluation cannot use.
+        """Raise :class:`ConfigError` naming the flag (``{flag_prefix}.ece-bins``,
+        ``{flag_prefix}.costmap.lethal-probability``) for a value the evaluation cannot use.
 
         Called by :func:`evaluate` (and by the CLI before any work) rather than from
         ``__post_init__``: tyro turns a ValueError raised while it builds the config into
-        a multi-line usage box."""
-        lp = self.lethal_probability
-        if not (_is_number(lp) and math.isfinite(lp) and 0 < lp <= 1):
-            raise _bad(
-                f"{flag_prefix}.lethal-probability", "lethal_probability", "a number in (0, 1]", lp
+        a multi-line usage box. ``CostmapConfig`` checks its lethal probability when it is
+        built; it is checked again here (the same check) so that the one-line error names
+        the flag even for a config assembled or altered in code."""
+        problem = lethal_probability_problem(self.costmap.lethal_probability)
+        if problem is not None:
+            raise ConfigError(
+                f"{flag_prefix}.costmap.lethal-probability {problem} "
+                "(config key costmap.lethal_probability)"
             )
         b = self.ece_bins
         if isinstance(b, bool) or not isinstance(b, int) or not 1 <= b <= MAX_ECE_BINS:
@@ -85,10 +90,6 @@ class EvalConfig:
 
 MAX_ECE_BINS = 1000
 """More reliability bins than the fine cost histogram has (1e-3 wide) resolve nothing."""
-
-
-def _is_number(value: object) -> bool:
-    return isinstance(value, int | float) and not isinstance(value, bool)
 
 
 def _bad(flag: str, key: str, what: str, value: object) -> ConfigError:
@@ -339,7 +340,7 @@ def evaluate(
     onto = log.meta.ontology
     acc = PixelMetricAccumulator()
     calibration = CalibrationAccumulator(
-        config.lethal_probability, config.ece_bins, {c.id: c.name for c in onto.classes}
+        config.costmap.lethal_probability, config.ece_bins, {c.id: c.name for c in onto.classes}
     )
     positions = evenly_spaced(list(range(len(log))), config.max_frames)
     shown = set(

@@ -45,6 +45,8 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from vstrong.costmap.levels import DEFAULT_LETHAL_PROBABILITY, lethal_probability_problem
+
 FloatArray = NDArray[np.floating]
 
 SCORE_MIN = -1.0
@@ -596,7 +598,8 @@ class CalibrationAccumulator:
     ``n_skipped_nonfinite``).
 
     Args:
-        lethal_probability: cost at or above which a pixel is called lethal, in (0, 1].
+        lethal_probability: cost at or above which a pixel is called lethal, in (0, 1]
+            (``vstrong evaluate`` passes the costmap's, the level the planner avoids).
         ece_bins: equal-width reliability bins over [0, 1], >= 1.
         class_names: class id -> name for the per-class table (default: the id).
         fine_bins: at least this many fine histogram bins (see :func:`fine_bins_for`).
@@ -604,13 +607,14 @@ class CalibrationAccumulator:
 
     def __init__(
         self,
-        lethal_probability: float = 0.5,
+        lethal_probability: float = DEFAULT_LETHAL_PROBABILITY,
         ece_bins: int = 10,
         class_names: Mapping[int, str] | None = None,
         fine_bins: int = COST_BINS,
     ) -> None:
-        if not (math.isfinite(lethal_probability) and 0 < lethal_probability <= 1):
-            raise ValueError(f"lethal_probability must be in (0, 1], got {lethal_probability}")
+        problem = lethal_probability_problem(lethal_probability)
+        if problem is not None:
+            raise ValueError(f"lethal_probability {problem}")
         if isinstance(ece_bins, bool) or not isinstance(ece_bins, int) or ece_bins < 1:
             raise ValueError(f"ece_bins must be a positive integer, got {ece_bins!r}")
         self.lethal_probability = float(lethal_probability)
@@ -771,7 +775,7 @@ def calibration_metrics(
     traversability: np.ndarray,
     valid: np.ndarray | None = None,
     class_ids: np.ndarray | None = None,
-    lethal_probability: float = 0.5,
+    lethal_probability: float = DEFAULT_LETHAL_PROBABILITY,
     ece_bins: int = 10,
     class_names: Mapping[int, str] | None = None,
 ) -> CalibrationMetrics:

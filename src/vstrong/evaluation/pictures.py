@@ -115,15 +115,34 @@ def reliability_png(
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    fig, (a, b) = plt.subplots(1, 2, figsize=(9, 4))
+    _draw_reliability(a, bin_edges, bin_mean_cost, bin_nontraversable, bin_count, ece)
+    _draw_cost_by_class(b, hist_traversable, hist_nontraversable, lethal_probability)
+    for ax in (a, b):
+        ax.grid(alpha=0.3)
+    if title:
+        fig.suptitle(title)
+    return _figure_png(fig)
+
+
+def _draw_reliability(
+    ax,  # noqa: ANN001 - a matplotlib Axes
+    bin_edges: np.ndarray,
+    bin_mean_cost: np.ndarray,
+    bin_nontraversable: np.ndarray,
+    bin_count: np.ndarray,
+    ece: float,
+) -> None:
+    """The reliability panel of :func:`reliability_png` (arrays (B + 1,) edges, (B,) the
+    rest): bars of the observed non-traversable fraction per bin, darker where more
+    pixels fall, and the line of that fraction against the bin's mean cost (on the
+    diagonal = calibrated). Empty bins are not drawn."""
     edges = np.asarray(bin_edges, dtype=np.float64)
     count = np.asarray(bin_count, dtype=np.float64)
     observed = np.asarray(bin_nontraversable, dtype=np.float64)
     used = count > 0
-    fig, (a, b) = plt.subplots(1, 2, figsize=(9, 4))
-    # Bars: the observed fraction per bin, darker where more pixels fall; the line: the
-    # observed fraction against the bin's mean cost (on the diagonal = calibrated).
     shade = 0.2 + 0.6 * np.sqrt(count / max(count.max(), 1.0))
-    a.bar(
+    ax.bar(
         edges[:-1][used],
         observed[used],
         width=np.diff(edges)[used],
@@ -131,7 +150,7 @@ def reliability_png(
         color=[(0.84, 0.15, 0.16, float(x)) for x in shade[used]],
         edgecolor="white",
     )
-    a.plot(
+    ax.plot(
         np.asarray(bin_mean_cost)[used],
         observed[used],
         "o-",
@@ -140,17 +159,26 @@ def reliability_png(
         ms=4,
         label="observed",
     )
-    a.plot([0, 1], [0, 1], color="grey", lw=1, ls="--", label="calibrated")
-    a.set(
+    ax.plot([0, 1], [0, 1], color="grey", lw=1, ls="--", label="calibrated")
+    ax.set(
         xlabel="predicted cost (P not traversable)",
         ylabel="observed non-traversable fraction",
         title=f"Reliability (ECE {ece:.3f})",
         xlim=(0, 1),
         ylim=(0, 1.01),
     )
-    a.legend(loc="upper left", fontsize=8)
-    # The fine histograms regrouped into 50 bars (each fine bin by its centre), as shares
-    # of the class.
+    ax.legend(loc="upper left", fontsize=8)
+
+
+def _draw_cost_by_class(
+    ax,  # noqa: ANN001 - a matplotlib Axes
+    hist_traversable: np.ndarray,
+    hist_nontraversable: np.ndarray,
+    lethal_probability: float,
+) -> None:
+    """The distribution panel of :func:`reliability_png`: the (F,) fine cost histograms
+    of each ground-truth class regrouped into 50 bars (each fine bin by its centre), as
+    shares of the class, with the lethal probability as a dotted line."""
     F = len(hist_traversable)
     fine_centres = (np.arange(F) + 0.5) / F
     for hist, colour, name in (
@@ -161,22 +189,17 @@ def reliability_png(
             fine_centres, bins=50, range=(0.0, 1.0), weights=np.asarray(hist, np.float64)
         )
         if h.sum() > 0:
-            b.stairs(h / h.sum(), coarse, color=colour, lw=1.6, label=name)
-    b.axvline(
+            ax.stairs(h / h.sum(), coarse, color=colour, lw=1.6, label=name)
+    ax.axvline(
         lethal_probability,
         color="black",
         lw=1,
         ls=":",
         label=f"lethal probability {lethal_probability:g}",
     )
-    b.set(xlabel="predicted cost", ylabel="share of the class", title="Cost by ground truth")
-    b.set_xlim(0, 1)
-    b.legend(loc="best", fontsize=8)
-    for ax in (a, b):
-        ax.grid(alpha=0.3)
-    if title:
-        fig.suptitle(title)
-    return _figure_png(fig)
+    ax.set(xlabel="predicted cost", ylabel="share of the class", title="Cost by ground truth")
+    ax.set_xlim(0, 1)
+    ax.legend(loc="best", fontsize=8)
 
 
 def bev_png(
