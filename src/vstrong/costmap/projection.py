@@ -13,6 +13,7 @@ few multiply-adds per pixel and a binning pass: one fused numba loop, or numpy w
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Literal
 
 import numpy as np
@@ -138,8 +139,17 @@ def _bev_loop_posed(
             acc[k] += ci
 
 
-_bev_numba = numba.njit(cache=True, nogil=True)(_bev_loop) if _HAVE_NUMBA else None
-_bev_posed_numba = numba.njit(cache=True, nogil=True)(_bev_loop_posed) if _HAVE_NUMBA else None
+def _compiled(fn: Callable[..., None]) -> Callable[..., None]:
+    # Cached on disk where numba finds a writable place; where it finds none (a read-only
+    # install without a writable user cache) it refuses at decoration, so compile in memory.
+    try:
+        return numba.njit(cache=True, nogil=True)(fn)  # type: ignore[no-any-return]
+    except RuntimeError:
+        return numba.njit(nogil=True)(fn)  # type: ignore[no-any-return]
+
+
+_bev_numba = _compiled(_bev_loop) if _HAVE_NUMBA else None
+_bev_posed_numba = _compiled(_bev_loop_posed) if _HAVE_NUMBA else None
 
 
 class BevProjector:

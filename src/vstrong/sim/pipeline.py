@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import threading
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
@@ -17,7 +18,7 @@ from vstrong.geometry import interpolate_poses
 from vstrong.logs import DepthSpec, LogMeta, LogWriter, VehicleGeometry
 from vstrong.logs.imageio import encode_png
 from vstrong.logs.writer import check_output
-from vstrong.sim import textures
+from vstrong.sim import kernels, textures
 from vstrong.sim.biome import BiomeError, BiomeSpec, load_biome
 from vstrong.sim.classes import SIM_ONTOLOGY
 from vstrong.sim.drive import vehicle_poses
@@ -83,7 +84,8 @@ class SimConfig:
     bev_resolution: float = 0.25
     """Cell size of the ground-truth BEV map, metres."""
     backend: Backend = "auto"
-    """Rasteriser: auto, numba or numpy (identical results)."""
+    """Renderer: numba kernels or numpy (identical results); auto: numba, shading with
+    numpy until the kernels have loaded."""
     preview_frames: int = 4
     """Frames shown in the preview contact sheet (preview.png)."""
     image_format: Literal["png", "jpg"] = "png"
@@ -173,10 +175,36 @@ class Simulation:
         return interpolate_poses(self.pose_times, self.poses, self.frame_times[i])
 
 
+def _prepare_in_background(spec: BiomeSpec, backend: Backend) -> None:
+    """Make the textures of ``spec`` and load the numba kernels on background threads.
+
+    Both are needed before the first frame and neither depends on the world, so they run
+    while the world is generated: texture making (FFTs, image decoding, array arithmetic)
+    mostly without the GIL, on the second core. Whatever is not ready when the renderer
+    needs it is waited for (or made) there; nothing here changes any output."""
+    mats = [g.material for g in spec.ground] + [o.material for o in spec.objects]
+    mats += [o.trunk for o in spec.objects if o.trunk is not None]
+    if spec.trail.present and spec.trail.layer is not None:
+        mats.append(spec.trail.layer.material)
+    names = list(dict.fromkeys([m.texture for m in mats] + ["smooth", "dirt"]))
+
+    def run() -> None:
+        try:
+            for name in names:
+                textures.texture_pyramid(name)
+        except Exception:  # the renderer's own call raises it
+            pass
+
+    if backend != "numpy":
+        kernels.ready(start=True)  # their own thread: the first frame waits for them
+    threading.Thread(target=run, name="vstrong-textures", daemon=True).start()
+
+
 def build_simulation(config: SimConfig) -> Simulation:
     """Load the biome, generate the world and the drive (no rendering yet)."""
     config.check()
     spec = randomise_biome(load_biome(config.biome), config.seed, config.randomisation)
+    _prepare_in_background(spec, config.backend)
     vehicle = VehicleGeometry()
     frame_times = np.arange(config.frames) / config.frame_rate
     t_end = config.duration + config.future_s

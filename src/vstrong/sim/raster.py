@@ -19,12 +19,8 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
-try:  # numba is a dependency, but the numpy path keeps the simulator usable without it
-    import numba
-
-    _HAVE_NUMBA = True
-except ImportError:  # pragma: no cover - exercised only where numba is missing
-    _HAVE_NUMBA = False
+from vstrong.sim.kernels import HAVE_NUMBA as _HAVE_NUMBA
+from vstrong.sim.kernels import inline, jit
 
 Backend = Literal["auto", "numba", "numpy"]
 FloatArray = NDArray[np.float64]
@@ -81,42 +77,106 @@ def clip_near(tri_camera: FloatArray, near: float) -> tuple[FloatArray, NDArray[
     return np.concatenate(out, axis=0), np.concatenate(src).astype(np.int64)
 
 
+def _fill_triangle(
+    u0: float,
+    v0: float,
+    u1: float,
+    v1: float,
+    u2: float,
+    v2: float,
+    w0: float,
+    w1: float,
+    w2: float,
+    width: int,
+    height: int,
+    wbuf: FloatArray,
+    ids: NDArray[np.integer],
+    value: int,
+) -> None:
+    """Rasterise one screen triangle into wbuf, writing ``value`` into ``ids`` where it is
+    nearest (the loop shared by both numba kernels)."""
+    area = (u1 - u0) * (v2 - v0) - (v1 - v0) * (u2 - u0)
+    if area == 0.0:
+        return
+    xmin = max(math.ceil(min(u0, u1, u2)), 0)
+    xmax = min(math.floor(max(u0, u1, u2)), width - 1)
+    ymin = max(math.ceil(min(v0, v1, v2)), 0)
+    ymax = min(math.floor(max(v0, v1, v2)), height - 1)
+    for r in range(ymin, ymax + 1):
+        py = float(r)
+        for c in range(xmin, xmax + 1):
+            px = float(c)
+            e0 = (u2 - u1) * (py - v1) - (v2 - v1) * (px - u1)
+            e1 = (u0 - u2) * (py - v2) - (v0 - v2) * (px - u2)
+            e2 = (u1 - u0) * (py - v0) - (v1 - v0) * (px - u0)
+            if area > 0.0:
+                if e0 < 0.0 or e1 < 0.0 or e2 < 0.0:
+                    continue
+            elif e0 > 0.0 or e1 > 0.0 or e2 > 0.0:
+                continue
+            ww = (e0 / area) * w0 + (e1 / area) * w1 + (e2 / area) * w2
+            if ww > wbuf[r, c]:
+                wbuf[r, c] = ww
+                ids[r, c] = value
+
+
 def _raster_loop(
     uv: FloatArray, w: FloatArray, width: int, height: int, wbuf: FloatArray, tri: NDArray[np.int32]
 ) -> None:
+    """The numba backend of :func:`rasterise`: screen triangles uv (T, 3, 2) with inverse
+    depths w (T, 3) into wbuf and tri (H, W)."""
     for t in range(uv.shape[0]):
-        u0, v0 = uv[t, 0, 0], uv[t, 0, 1]
-        u1, v1 = uv[t, 1, 0], uv[t, 1, 1]
-        u2, v2 = uv[t, 2, 0], uv[t, 2, 1]
-        area = (u1 - u0) * (v2 - v0) - (v1 - v0) * (u2 - u0)
-        if area == 0.0:
+        _fill_triangle(
+            uv[t, 0, 0], uv[t, 0, 1], uv[t, 1, 0], uv[t, 1, 1], uv[t, 2, 0], uv[t, 2, 1],
+            w[t, 0], w[t, 1], w[t, 2], width, height, wbuf, tri, t,
+        )  # fmt: skip
+
+
+def _raster_camera_loop(
+    tris: FloatArray,
+    src: NDArray[np.int64],
+    fx: float,
+    fy: float,
+    cx: float,
+    cy: float,
+    width: int,
+    height: int,
+    wbuf: FloatArray,
+    pix_src: NDArray[np.int64],
+) -> None:
+    """Project camera-frame triangles (T, 3, 3) (z >= near) with a pinhole and rasterise
+    them, writing each pixel's ``src`` entry; the same projection, on-screen test and
+    per-triangle loop, in the same order, as ``Renderer.rasterise`` does with numpy and
+    :func:`rasterise`, so the buffers are the same bits."""
+    for t in range(tris.shape[0]):
+        z0, z1, z2 = tris[t, 0, 2], tris[t, 1, 2], tris[t, 2, 2]
+        u0 = fx * tris[t, 0, 0] / z0 + cx
+        u1 = fx * tris[t, 1, 0] / z1 + cx
+        u2 = fx * tris[t, 2, 0] / z2 + cx
+        v0 = fy * tris[t, 0, 1] / z0 + cy
+        v1 = fy * tris[t, 1, 1] / z1 + cy
+        v2 = fy * tris[t, 2, 1] / z2 + cy
+        if not (
+            max(max(u0, u1), u2) >= -0.5
+            and min(min(u0, u1), u2) <= width - 0.5
+            and max(max(v0, v1), v2) >= -0.5
+            and min(min(v0, v1), v2) <= height - 0.5
+        ):
             continue
-        xmin = max(math.ceil(min(u0, u1, u2)), 0)
-        xmax = min(math.floor(max(u0, u1, u2)), width - 1)
-        ymin = max(math.ceil(min(v0, v1, v2)), 0)
-        ymax = min(math.floor(max(v0, v1, v2)), height - 1)
-        w0, w1, w2 = w[t, 0], w[t, 1], w[t, 2]
-        for r in range(ymin, ymax + 1):
-            py = float(r)
-            for c in range(xmin, xmax + 1):
-                px = float(c)
-                e0 = (u2 - u1) * (py - v1) - (v2 - v1) * (px - u1)
-                e1 = (u0 - u2) * (py - v2) - (v0 - v2) * (px - u2)
-                e2 = (u1 - u0) * (py - v0) - (v1 - v0) * (px - u0)
-                if area > 0.0:
-                    if e0 < 0.0 or e1 < 0.0 or e2 < 0.0:
-                        continue
-                elif e0 > 0.0 or e1 > 0.0 or e2 > 0.0:
-                    continue
-                ww = (e0 / area) * w0 + (e1 / area) * w1 + (e2 / area) * w2
-                if ww > wbuf[r, c]:
-                    wbuf[r, c] = ww
-                    tri[r, c] = t
+        _fill_triangle(
+            u0, v0, u1, v1, u2, v2, 1.0 / z0, 1.0 / z1, 1.0 / z2, width, height, wbuf, pix_src,
+            src[t],
+        )  # fmt: skip
 
 
-# One jitted function (compile time counts in every fresh process); cache=True keeps the
-# compiled code on disk between runs.
-_raster_numba = numba.njit(cache=True, nogil=True)(_raster_loop) if _HAVE_NUMBA else None
+# Jitted (compile time counts in every fresh process), the compiled code kept on disk
+# between runs (kernels.jit).
+if _HAVE_NUMBA:
+    _fill_triangle = inline(_fill_triangle)
+    raster_numba = jit(_raster_loop)
+    raster_camera_numba = jit(_raster_camera_loop)
+else:  # pragma: no cover - exercised only where numba is missing
+    raster_numba = raster_camera_numba = None
 
 
 def _raster_numpy(
@@ -218,6 +278,6 @@ def rasterise(
     if backend == "numpy" or not _HAVE_NUMBA:
         _raster_numpy(uv, w, width, height, wbuf, tri)
     else:
-        assert _raster_numba is not None
-        _raster_numba(uv, w, width, height, wbuf, tri)
+        assert raster_numba is not None
+        raster_numba(uv, w, width, height, wbuf, tri)
     return wbuf, tri

@@ -1,12 +1,15 @@
 """Rendering a world from a camera pose: RGB (textured, lit, hazed), depth and labels.
 
-The rasteriser (raster.py) decides which triangle each pixel sees; everything after that
-(depth, world position, class, shading) is shared numpy code, so the numba and numpy
-backends give identical images.
+The rasteriser (raster.py) decides which triangle each pixel sees; shading then works out
+each pixel's surface (ground layer or object part), texture, light and haze. Both steps
+have a numpy path (the reference, and the fallback without numba) and numba kernels
+(raster.py, kernels.py) that repeat its arithmetic exactly, so the backends give
+identical images; the matrix products and exp stay numpy in both.
 """
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -14,17 +17,18 @@ from numpy.typing import NDArray
 
 from vstrong.geometry import CameraIntrinsics, make_se3, se3_inverse
 from vstrong.logs import VehicleGeometry
-from vstrong.sim import textures
+from vstrong.sim import kernels, textures
 from vstrong.sim.biome import BiomeSpec, Material
 from vstrong.sim.classes import EGO, SKY
-from vstrong.sim.raster import Backend, clip_near, rasterise
-from vstrong.sim.world import CHUNK, Terrain, World
+from vstrong.sim.raster import Backend, clip_near, numba_available, raster_camera_numba, rasterise
+from vstrong.sim.world import CHUNK, EDGE_JITTER, Terrain, World
 
 FloatArray = NDArray[np.float64]
 NEAR = 0.05
 SHADE_BLOCK = 16384  # pixels shaded at once
 PUDDLE_TILE = 14.0  # metres per tile of the puddle field: puddles of a few metres
 PATCH_TILE = 23.0  # metres per tile of the ground's colour variation
+SOFT_CLASSES = (10, 12)  # bush and foliage: they scatter light (wrapped lighting)
 HOOD_MATERIAL = Material(
     color=(38, 44, 40), color2=(58, 64, 60), texture="smooth", texture_scale=3.0, contrast=0.3
 )
@@ -122,6 +126,58 @@ class Look:
     """Rut half-width of a two-track trail, metres (0: none)."""
 
 
+@dataclass(frozen=True)
+class _KernelTables:
+    """The materials and their textures packed for the numba kernels (kernels.py)."""
+
+    flat: NDArray[np.float32]
+    """All needed textures' mip pyramids, one after the other."""
+    offsets: NDArray[np.int64]
+    """(T, LEVELS) start of each texture's level in ``flat``."""
+    sizes: NDArray[np.int64]
+    """(T, LEVELS) side of each level."""
+    mat_tex: NDArray[np.int64]
+    """(M,) row of each material's texture in offsets / sizes."""
+    mat_inv: NDArray[np.float32]
+    """(M,) 1 / texture_scale."""
+    mat_tpp: NDArray[np.float32]
+    """(M,) texels of level 0 per metre: SIZE / texture_scale."""
+    mat_contrast: NDArray[np.float32]
+    """(M,) contrast."""
+    dirt: int
+    """Row of the dirt texture (the ground layers' edge jitter)."""
+
+
+def _kernel_tables(materials: tuple[Material, ...]) -> _KernelTables | None:
+    """Tables for the kernels, or None where they would not match the numpy path bit for
+    bit: a contrast that is not a plain Python number (numpy would compute its albedo in
+    float64) or a texture side that is not a power of two."""
+    if not all(type(m.contrast) in (int, float) for m in materials):
+        return None
+    names = list(dict.fromkeys([m.texture for m in materials] + ["dirt"]))
+    flats, offsets, sizes, base = [], [], [], 0
+    for name in names:
+        flat, off, size = textures.texture_pyramid(name)
+        if np.any(size & (size - 1)):
+            return None
+        flats.append(flat)
+        offsets.append(off + base)
+        sizes.append(size)
+        base += len(flat)
+    return _KernelTables(
+        flat=np.concatenate(flats),
+        offsets=np.stack(offsets),
+        sizes=np.stack(sizes),
+        mat_tex=np.array([names.index(m.texture) for m in materials], np.int64),
+        mat_inv=np.array([np.float32(1.0 / m.texture_scale) for m in materials], np.float32),
+        mat_tpp=np.array(
+            [np.float32(textures.SIZE / m.texture_scale) for m in materials], np.float32
+        ),
+        mat_contrast=np.array([np.float32(m.contrast) for m in materials], np.float32),
+        dirt=names.index("dirt"),
+    )
+
+
 def _frustum_planes(camera: CameraIntrinsics) -> FloatArray:
     """(4, 3) unit inward normals of the frustum's side planes in the camera frame (through
     the camera centre), for sphere culling."""
@@ -180,6 +236,9 @@ class Renderer:
         self.rut_offset = 0.5 * vehicle.track_width  # the trail driver keeps near the centre
         self.trail_layer = len(world.ground_layers) - 1 if spec.trail.present else -1
         self.default_look = self.look(spec)
+        self._tables: _KernelTables | None = None
+        self._tables_built = False
+        self._tables_lock = threading.Lock()
         rng = np.random.default_rng(np.random.SeedSequence([noise_seed, 0x1A6E]))
         self.noise_field = (
             np.rint(rng.normal(0, image_noise, (H + 32, W + 32, 3))).astype(np.int16)
@@ -257,6 +316,37 @@ class Renderer:
             two_track=spec.trail.two_track if spec.trail.present else 0.0,
         )
 
+    def use_kernels(self) -> bool:
+        """Whether to shade with the numba kernels: backend numba (waits for them to load),
+        or auto once they have loaded (until then numpy shades the same bits); never with
+        backend numpy or without numba."""
+        if self.backend == "numpy" or not numba_available():
+            return False
+        if self.backend == "numba":
+            kernels.warm_up()
+            return True
+        return kernels.ready(start=True)
+
+    def _use_raster_kernel(self) -> bool:
+        """Whether to rasterise with the numba kernel (waiting for it to load): backend
+        numba or auto, with numba."""
+        if self.backend == "numpy" or not numba_available():
+            return False
+        kernels.wait_for_rasteriser()
+        return True
+
+    def kernel_tables(self) -> _KernelTables | None:
+        """The numba kernels' tables (built once, thread-safe), or None where the numpy
+        path shades (see :meth:`use_kernels`, and materials the kernels cannot match)."""
+        if not self.use_kernels():
+            return None
+        if not self._tables_built:
+            with self._tables_lock:
+                if not self._tables_built:
+                    self._tables = _kernel_tables(self.materials)
+                    self._tables_built = True
+        return self._tables
+
     # -- geometry ----------------------------------------------------------------------
     def _visible_spheres(self, spheres: FloatArray, T_cw: FloatArray) -> NDArray[np.bool_]:
         c = _xform(spheres[:, :3], T_cw[:3, :3], T_cw[:3, 3])
@@ -290,6 +380,17 @@ class Renderer:
         cam = self.camera
         tris, oidx, n_ter, n_obj = self.triangles(T_world_camera)
         tris, src = clip_near(tris, NEAR)
+        if self._use_raster_kernel():
+            # Projection, on-screen test and rasterisation in one pass (the same bits as
+            # the numpy steps below).
+            assert raster_camera_numba is not None
+            wbuf = np.zeros((cam.height, cam.width))
+            pix_src = np.full((cam.height, cam.width), -1, np.int64)
+            raster_camera_numba(
+                np.ascontiguousarray(tris), src, cam.fx, cam.fy, cam.cx, cam.cy,
+                cam.width, cam.height, wbuf, pix_src,
+            )  # fmt: skip
+            return wbuf, pix_src, oidx, n_ter, n_obj
         z = tris[..., 2]
         u = cam.fx * tris[..., 0] / z + cam.cx
         v = cam.fy * tris[..., 1] / z + cam.cy
@@ -344,6 +445,107 @@ class Renderer:
             out[sel] = (c1[None] + (c2 - c1)[None] * k[:, None]) * (0.75 + 0.5 * k)[:, None]
         return out
 
+    def _albedo_numba(
+        self,
+        mat: NDArray[np.int64],
+        st: NDArray[np.float32],
+        texels: FloatArray,
+        macro_too: NDArray[np.bool_],
+        look: Look,
+        tables: _KernelTables,
+    ) -> NDArray[np.float32]:
+        """:meth:`_albedo` in one numba pass (the same bits)."""
+        assert kernels.albedo_numba is not None
+        out = np.empty((len(mat), 3), np.float32)
+        kernels.albedo_numba(
+            mat, st, texels, macro_too, tables.mat_tex, tables.mat_inv, tables.mat_tpp,
+            tables.mat_contrast, np.stack([c1 for c1, _ in look.mat_lin]),
+            np.stack([c2 for _, c2 in look.mat_lin]), tables.flat, tables.offsets,
+            tables.sizes, out,
+        )  # fmt: skip
+        return out
+
+    def _shade_numba(
+        self,
+        surf: NDArray[np.int64],
+        flat_src: NDArray[np.int64],
+        zf: FloatArray,
+        T_wc: FloatArray,
+        oidx: NDArray[np.int64],
+        n_ter: int,
+        n_obj: int,
+        look: Look,
+    ) -> tuple[NDArray[np.float32], NDArray[np.uint8]]:
+        """:meth:`_shade` with its per-pixel passes fused into numba kernels (the same bits;
+        the matrix products, exp and the randomisation's extras stay numpy)."""
+        tables = self.kernel_tables()
+        assert tables is not None and kernels.surface_numba is not None
+        assert kernels.light_numba is not None
+        world, cam, spec = self.world, self.camera, look.spec
+        rays = self.rays.reshape(-1, 3)
+        Rwc, twc = T_wc[:3, :3], T_wc[:3, 3]
+        rays_s = np.take(rays, surf, axis=0)
+        z_s = np.take(zf, surf)
+        p_cam = rays_s * z_s[:, None]
+        p_w = _xform(p_cam, Rwc, twc)
+        n = len(surf)
+        kind, layer = np.empty(n, np.int64), np.empty(n, np.int64)
+        cls, mat = np.empty(n, np.int64), np.empty(n, np.int64)
+        n_w, tint = np.empty((n, 3), np.float32), np.empty((n, 3), np.float32)
+        st, shadow = np.empty((n, 2), np.float32), np.empty(n, np.float32)
+        obj, grid = world.objects, world.ground_grid
+        kernels.surface_numba(
+            p_w, p_cam, np.take(flat_src, surf), n_ter, n_obj,
+            (oidx, obj.tri_normal, obj.tri_class, obj.tri_material, obj.tri_object, obj.tint),
+            (world.ground_stack, world.ground_fields.shape[0], world.layer_class,
+             world.layer_material, float(grid.origin[0]), float(grid.origin[1]),
+             float(grid.resolution), np.float32(EDGE_JITTER * 2.0)),
+            (tables.flat, tables.offsets, tables.sizes, tables.dirt),
+            (Rwc @ np.array([0.0, -0.97, -0.25]), self.hood_material, EGO),
+            (kind, layer, cls, mat, n_w, tint, st, shadow),
+        )  # fmt: skip
+        extras = (
+            look.shadow_scale != 1.0
+            or self.patch_tint > 0
+            or np.isfinite(look.puddle_threshold)
+            or (
+                self.trail_layer >= 0
+                and (look.two_track > 0 or np.isfinite(look.overgrown_threshold))
+            )
+        )
+        tp, xy = np.zeros(0, np.int64), p_w[:0, :2]
+        if extras:  # the randomisation's extras, on the terrain pixels (as in _shade)
+            tp = np.nonzero(kind == 0)[0]
+            xy, layer = p_w[tp, :2], layer[tp]
+            if look.shadow_scale != 1.0:
+                shadow[tp] = 1.0 - np.minimum(look.shadow_scale * (1.0 - shadow[tp]), 1.0)
+            if self.trail_layer >= 0 and (
+                look.two_track > 0 or np.isfinite(look.overgrown_threshold)
+            ):
+                self._grassy_trail(mat, tp, xy, layer, look)
+        n_cam = _xform(n_w, Rwc.T.astype(np.float32))
+        inv_norm = (1.0 / np.take(self.ray_norm.reshape(-1), surf)).astype(np.float32)
+        cos_view = (
+            np.abs(n_cam[:, 0] * rays_s[:, 0] + n_cam[:, 1] * rays_s[:, 1] + n_cam[:, 2]) * inv_norm
+        )
+        texels = (z_s / cam.fx).astype(np.float32) / np.maximum(cos_view, np.float32(0.2))
+        if self.patch_tint > 0 and tp.size:
+            tint[tp] *= self._patch_tint(xy)
+        albedo = self._albedo_numba(mat, st, texels, kind == 0, look, tables)
+        c = np.empty((n, 3), np.float32)
+        kernels.light_numba(
+            albedo, tint, n_w @ self.sun.astype(np.float32), cls, shadow, n_w, look.sun_lin,
+            look.ambient_lin, SOFT_CLASSES[0], SOFT_CLASSES[1], c,
+        )  # fmt: skip
+        if np.isfinite(look.puddle_threshold) and tp.size:
+            self._puddles(c, tp, xy, layer, rays_s[tp], Rwc, look)
+        hp = np.nonzero(kind == 2)[0]
+        if hp.size:  # a faint sky reflection on the paint
+            c[hp] += 0.08 * look.haze_lin[None]
+        fog = (1.0 - np.exp(-(z_s / inv_norm) / spec.haze.distance)).astype(np.float32)[:, None]
+        c += (look.haze_lin[None] - c) * fog
+        return c, cls.astype(np.uint8)
+
     def render(
         self, T_world_vehicle: FloatArray, frame_seed: int = 0, look: Look | None = None
     ) -> RenderOutput:
@@ -372,11 +574,10 @@ class Renderer:
         surf_all = np.nonzero(flat_src >= 0)[0]
         # Shade in blocks of pixels: the temporaries then stay in cache, which matters
         # more than anything else at 640x480 (elementwise, so the result is the same).
+        shade = self._shade if self.kernel_tables() is None else self._shade_numba
         for b0 in range(0, len(surf_all), SHADE_BLOCK):
             surf = surf_all[b0 : b0 + SHADE_BLOCK]
-            colour[surf], label[surf] = self._shade(
-                surf, flat_src, zf, T_wc, oidx, n_ter, n_obj, look
-            )
+            colour[surf], label[surf] = shade(surf, flat_src, zf, T_wc, oidx, n_ter, n_obj, look)
         # Sky.
         sky = np.nonzero(flat_src < 0)[0]
         d = _xform(np.take(rays, sky, axis=0), Rwc)
@@ -513,7 +714,7 @@ class Renderer:
         """(N, 3) light reaching surfaces of world normals ``n_w`` (N, 3): sun (wrapped on
         foliage, which scatters light) times the shadow, plus the sky's ambient."""
         ndl = n_w @ self.sun.astype(np.float32)
-        soft = (cls == 10) | (cls == 12)  # foliage scatters light: wrap lighting
+        soft = (cls == SOFT_CLASSES[0]) | (cls == SOFT_CLASSES[1])  # wrap lighting
         diffuse = np.where(soft, np.clip((ndl + 0.35) / 1.35, 0, 1), np.clip(ndl, 0, 1)) * shadow
         sky_fac = 0.55 + 0.45 * np.clip(n_w[:, 2], -1, 1)
         return diffuse[:, None] * look.sun_lin[None] + sky_fac[:, None] * look.ambient_lin[None]
@@ -598,7 +799,17 @@ class Renderer:
         cam = self.camera
         if len(self.hood_cam) == 0:
             return np.zeros((cam.height, cam.width), bool)
-        tris, _ = clip_near(self.hood_cam, NEAR)
+        tris, src = clip_near(self.hood_cam, NEAR)
+        if self._use_raster_kernel():
+            # The frames' kernel (the same coverage as below; one kernel less to load).
+            assert raster_camera_numba is not None
+            wbuf = np.zeros((cam.height, cam.width))
+            pix = np.full((cam.height, cam.width), -1, np.int64)
+            raster_camera_numba(
+                np.ascontiguousarray(tris), src, cam.fx, cam.fy, cam.cx, cam.cy,
+                cam.width, cam.height, wbuf, pix,
+            )  # fmt: skip
+            return pix >= 0
         z = tris[..., 2]
         uv = np.stack([cam.fx * tris[..., 0] / z + cam.cx, cam.fy * tris[..., 1] / z + cam.cy], -1)
         _, tri = rasterise(uv, 1.0 / z, cam.width, cam.height, self.backend)

@@ -8,7 +8,7 @@ without seams.
 
 from __future__ import annotations
 
-from functools import cache
+import threading
 
 import numpy as np
 from numpy.typing import NDArray
@@ -87,9 +87,30 @@ def _make(name: str) -> FloatArray:
     raise ValueError(f"unknown texture {name!r}; known: {', '.join(TEXTURES)}")
 
 
-@cache
-def texture_pyramid(name: str) -> tuple[FloatArray, NDArray[np.int64], NDArray[np.int64]]:
-    """A texture's mip pyramid, packed: (flat texels, level offsets (LEVELS,), sizes (LEVELS,))."""
+Pyramid = tuple[FloatArray, NDArray[np.int64], NDArray[np.int64]]
+_pyramids: dict[str, Pyramid] = {}
+_pyramid_locks: dict[str, threading.Lock] = {}
+_locks_guard = threading.Lock()
+
+
+def texture_pyramid(name: str) -> Pyramid:
+    """A texture's mip pyramid, packed: (flat texels, level offsets (LEVELS,), sizes (LEVELS,)).
+
+    Made once per process; thread-safe (a second caller waits for the first instead of
+    making it again), so a background thread can make them while the world is built."""
+    hit = _pyramids.get(name)
+    if hit is not None:
+        return hit
+    with _locks_guard:
+        lock = _pyramid_locks.setdefault(name, threading.Lock())
+    with lock:
+        hit = _pyramids.get(name)
+        if hit is None:
+            hit = _pyramids[name] = _pyramid(name)
+    return hit
+
+
+def _pyramid(name: str) -> Pyramid:
     level = _make(name)
     flats, offsets, sizes, off = [], [], [], 0
     for _ in range(LEVELS):

@@ -8,7 +8,9 @@ Everything random is drawn from one ``numpy.random.Generator`` in a fixed order,
 from __future__ import annotations
 
 import itertools
+import math
 from collections.abc import Callable
+from concurrent.futures import Executor, ThreadPoolExecutor
 from dataclasses import dataclass
 from functools import lru_cache
 from typing import NamedTuple
@@ -117,8 +119,9 @@ class Terrain:
         fy = np.clip((xy[:, 1] - self.y0) / self.res, 0, R - 1.000001)
         j, i = fx.astype(np.int64), fy.astype(np.int64)
         u, v = fx - j, fy - i
-        h = self.heights
-        ha, hb, hc, hd = h[i, j], h[i, j + 1], h[i + 1, j + 1], h[i + 1, j]
+        h = self.heights.reshape(-1)
+        k = i * C + j  # np.take on the flat grid: several times faster than h[i, j]
+        ha, hb, hc, hd = np.take(h, k), np.take(h, k + 1), np.take(h, k + C + 1), np.take(h, k + C)
         upper = u >= v  # triangle (a, b, c)
         out = np.where(
             upper, ha + u * (hb - ha) + v * (hc - hb), ha + v * (hd - ha) + u * (hc - hd)
@@ -302,12 +305,25 @@ def _blob(
     r = np.ones(len(v))
     for _ in range(4):
         d = rng.standard_normal(3)
-        d /= np.linalg.norm(d)
+        d /= _norm(d)
         r += bumpiness * 0.5 * np.sin(rng.uniform(1.5, 4.0) * (v @ d) + rng.uniform(0, 6.3))
     if spikes:
         r[12::2] *= 1 + spikes  # every other subdivision vertex pushed out: spiky crowns
     p = centre + v * r[:, None] * radii
-    return p[f]
+    return np.take(p, f, axis=0)
+
+
+def _norm(v: FloatArray) -> float:
+    """``np.linalg.norm`` of a 1-D float64 vector, the same bits (it is ``sqrt(v.dot(v))``)
+    without its argument handling, which costs more than the norm of three numbers."""
+    return math.sqrt(v.dot(v))
+
+
+def _cross(a: FloatArray, b: FloatArray) -> FloatArray:
+    """``np.cross`` of two 3-vectors, the same bits (the same products and differences)."""
+    a0, a1, a2 = float(a[0]), float(a[1]), float(a[2])
+    b0, b1, b2 = float(b[0]), float(b[1]), float(b[2])
+    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
 
 
 def _frustum(
@@ -321,20 +337,27 @@ def _frustum(
 ) -> FloatArray:
     """A truncated cone from p0 (radius r0) to p1 (radius r1): (T, 3, 3) triangles."""
     axis = p1 - p0
-    axis = axis / np.linalg.norm(axis)
+    axis = axis / _norm(axis)
     ref = np.array([0.0, 0.0, 1.0]) if abs(axis[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
-    e1 = np.cross(axis, ref)
-    e1 /= np.linalg.norm(e1)
-    e2 = np.cross(axis, e1)
+    e1 = _cross(axis, ref)
+    e1 /= _norm(e1)
+    e2 = _cross(axis, e1)
     ang = rot + np.arange(sides) * 2 * np.pi / sides
     ring = np.cos(ang)[:, None] * e1 + np.sin(ang)[:, None] * e2
     a, b = p0 + r0 * ring, p1 + r1 * ring
-    a2, b2 = np.roll(a, -1, 0), np.roll(b, -1, 0)
-    tris = [np.stack([a, a2, b2], 1), np.stack([a, b2, b], 1)]
+    # Side quads (a, a2, b2) and (a, b2, b), a2 / b2 the next ring vertex; then the caps
+    # (p1, b, b2) and (p0, a2, a). Filled in place: np.stack / np.roll cost more here.
+    n = sides
+    tris = np.empty((4 * n if cap else 2 * n, 3, 3))
+    a2, b2 = tris[:n, 1], tris[:n, 2]  # views: the next ring vertex of a and b
+    tris[:n, 0] = a
+    a2[:-1], a2[-1] = a[1:], a[0]
+    b2[:-1], b2[-1] = b[1:], b[0]
+    tris[n : 2 * n, 0], tris[n : 2 * n, 1], tris[n : 2 * n, 2] = a, b2, b
     if cap:
-        tris.append(np.stack([np.repeat(p1[None], sides, 0), b, b2], 1))
-        tris.append(np.stack([np.repeat(p0[None], sides, 0), a2, a], 1))
-    return np.concatenate(tris)
+        tris[2 * n : 3 * n, 0], tris[2 * n : 3 * n, 1], tris[2 * n : 3 * n, 2] = p1, b, b2
+        tris[3 * n :, 0], tris[3 * n :, 1], tris[3 * n :, 2] = p0, a2, a
+    return tris
 
 
 #: One object part: (T, 3, 3) triangles, class name, and "body" or "trunk" (the part that
@@ -492,7 +515,8 @@ def _terrain(
 
 def _polyline_distance(points: FloatArray, query: FloatArray, cap: float) -> FloatArray:
     """Distance (N,) from query points (N, 2) to a densely sampled polyline, capped."""
-    d, _ = cKDTree(points).query(query, distance_upper_bound=cap)
+    # workers=-1: the queries split over all cores (each point's answer is the same).
+    d, _ = cKDTree(points).query(query, distance_upper_bound=cap, workers=-1)
     return np.minimum(d, cap)
 
 
@@ -537,15 +561,18 @@ def _build_object(
     p: FloatArray,
     hgt: float,
     rad: float,
+    ground: float | None = None,
 ) -> _Built:
-    """An object of ``spec.objects[kind_i]`` standing on the terrain at ``p`` (2,)."""
-    base = np.array([p[0], p[1], float(terrain.height(p[None])[0])])
+    """An object of ``spec.objects[kind_i]`` standing on the terrain at ``p`` (2,);
+    ``ground``: the terrain height there, if already known."""
+    z = float(terrain.height(p[None])[0]) if ground is None else ground
+    base = np.array([p[0], p[1], z])
     parts = _object_parts(rng, spec.objects[kind_i], base, hgt, rad)
-    allv = np.concatenate([t.reshape(-1, 3) for t, _, _ in parts])
-    low = np.concatenate(
-        [t[(t[:, :, 2] < base[2] + VEHICLE_HEIGHT).any(1)].reshape(-1, 3) for t, _, _ in parts]
-        or [base[None]]
-    )
+    tris = np.concatenate([t for t, _, _ in parts])
+    allv = tris.reshape(-1, 3)
+    # Corners of the triangles reaching below the vehicle's height (their order does not
+    # matter: only the largest distance is kept).
+    low = tris[(tris[:, :, 2] < base[2] + VEHICLE_HEIGHT).any(1)].reshape(-1, 3)
     foot = float(np.max(np.linalg.norm(low[:, :2] - base[:2], axis=1), initial=0.1))
     return _Built(kind_i, base, parts, allv, max(foot, 0.1))
 
@@ -588,11 +615,16 @@ def _layout(rng: np.random.Generator, spec: BiomeSpec, path_length: float) -> _L
 
 
 def _ground_layers(
-    rng: np.random.Generator, spec: BiomeSpec, grid: GridSpec, dense_guide: FloatArray
+    rng: np.random.Generator,
+    spec: BiomeSpec,
+    grid: GridSpec,
+    dense_guide: FloatArray,
+    trail_distance: Callable[[], FloatArray] | None = None,
 ) -> tuple[list[GroundLayer], NDArray[np.float32], FloatArray | None]:
     """The ground layers, their (L - 1, R, C) fields on the BEV grid (positive inside a
     layer's patches, roughly metres from the patch edge; the first layer is everywhere
-    else) and the trail's polyline (None without a trail)."""
+    else) and the trail's polyline (None without a trail). ``trail_distance`` gives
+    :func:`_trail_distance` if it is being computed elsewhere already."""
     g_shape = grid.shape
     layers: list[GroundLayer] = [spec.ground[0]]
     fields = []
@@ -606,7 +638,7 @@ def _ground_layers(
     if spec.trail.present:
         assert spec.trail.layer is not None
         trail_pts = dense_guide
-        d = _grid_polyline_distance(trail_pts, grid, spec.trail.width * 3)
+        d = _trail_distance(spec, grid, dense_guide) if trail_distance is None else trail_distance()
         edge = (
             spec.trail.edge_noise
             * np.clip(smooth_noise(rng, g_shape, grid.resolution, 2.0), -2, 2)
@@ -616,6 +648,12 @@ def _ground_layers(
         layers.append(spec.trail.layer)
     ground_fields = np.stack(fields) if fields else np.zeros((0, *g_shape), np.float32)
     return layers, ground_fields, trail_pts
+
+
+def _trail_distance(spec: BiomeSpec, grid: GridSpec, dense_guide: FloatArray) -> FloatArray:
+    """(R, C) distance of the ground grid's cells from the trail's centre line, capped at
+    three trail widths."""
+    return _grid_polyline_distance(dense_guide, grid, spec.trail.width * 3)
 
 
 def _scatter_objects(
@@ -735,21 +773,22 @@ def _path_side_objects(
     return _clear_of(path, side, lambda b: b.footprint + half_body + clearance)
 
 
-def _ground_stack(
-    terrain: Terrain,
-    grid: GridSpec,
-    ground_fields: NDArray[np.float32],
-    shadow: NDArray[np.float32],
-    res: float,
-) -> NDArray[np.float32]:
-    """(R, C, L - 1 + 3) channel-last ground fields, shadow and the terrain normal's x, y
-    at the BEV cell centres (what the renderer samples per ground pixel); ``res``: the
-    terrain's resolution."""
+def _ground_normals(terrain: Terrain, grid: GridSpec) -> NDArray[np.float32]:
+    """(2, R, C) the terrain normal's x, y at the ground grid's cell centres."""
+    res = terrain.res
     centres = grid.cell_centres().reshape(-1, 2)
     n_rows = np.ascontiguousarray(terrain.normals[:2].transpose(1, 2, 0))
     rc = np.stack([(centres[:, 1] - terrain.y0) / res, (centres[:, 0] - terrain.x0) / res], 1)
-    nrm = bilinear_rows(n_rows, rc).T.reshape(2, *grid.shape)
-    stack = np.concatenate([ground_fields, shadow[None], nrm.astype(np.float32)])
+    return bilinear_rows(n_rows, rc).T.reshape(2, *grid.shape).astype(np.float32)
+
+
+def _ground_stack(
+    ground_fields: NDArray[np.float32], shadow: NDArray[np.float32], normals: NDArray[np.float32]
+) -> NDArray[np.float32]:
+    """(R, C, L - 1 + 3) channel-last ground fields, shadow and the terrain normal's x, y
+    (:func:`_ground_normals`) at the BEV cell centres: what the renderer samples per
+    ground pixel."""
+    stack = np.concatenate([ground_fields, shadow[None], normals])
     return np.ascontiguousarray(stack.transpose(1, 2, 0))
 
 
@@ -771,29 +810,85 @@ def generate_world(
     vehicle = VehicleGeometry() if vehicle is None else vehicle
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0x5157]))
     lay = _layout(rng, spec, path_length)
+    terrain, grid = _terrain_and_grid(rng, spec, lay, bev_resolution)
+    # What depends only on the terrain, the grid and the guide curve (nothing random) runs
+    # on a second core while this thread draws the random parts (the same results).
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="vstrong-world") as pool:
+        trail_d = (
+            pool.submit(_trail_distance, spec, grid, lay.dense_guide).result
+            if spec.trail.present
+            else None
+        )
+        normals = pool.submit(_ground_normals, terrain, grid)
+        elevation = pool.submit(_elevation, terrain, grid)
+        layers, ground_fields, trail_pts = _ground_layers(rng, spec, grid, lay.dense_guide, trail_d)
+        materials: list[Material] = [layer.material for layer in layers]
+        layer_class = np.array(
+            [SIM_ONTOLOGY.id_of(layer.class_name) for layer in layers], dtype=np.int32
+        )
+        path, built = _objects_and_drive(
+            rng, spec, seed, lay, terrain, trail_pts, vehicle, path_length
+        )
+        objects = _pack_objects(rng, spec, built, materials)
+        shadow = _shadow_map(spec, grid, objects, pool)
+        return World(
+            spec=spec,
+            terrain=terrain,
+            ground_grid=grid,
+            ground_fields=ground_fields,
+            ground_layers=tuple(layers),
+            shadow=shadow,
+            objects=objects,
+            materials=tuple(materials),
+            layer_material=np.arange(len(layers), dtype=np.int32),
+            layer_class=layer_class,
+            path=path,
+            trail=trail_pts,
+            bev=_bev(grid, terrain, ground_fields, layer_class, objects, elevation.result()),
+            ground_stack=_ground_stack(ground_fields, shadow, normals.result()),
+        )
+
+
+def _terrain_and_grid(
+    rng: np.random.Generator, spec: BiomeSpec, lay: _Layout, bev_resolution: float
+) -> tuple[Terrain, GridSpec]:
+    """The terrain mesh over the layout's extent (whole chunks) and the ground grid (the
+    BEV map's, nodes at cell centres) over the same area."""
     lo, hi = lay.lo, lay.hi
     res = spec.terrain_resolution
     n_chunks = np.ceil((hi - lo) / (CHUNK * res)).astype(int)
     cols, rows = int(n_chunks[0]) * CHUNK + 1, int(n_chunks[1]) * CHUNK + 1
     terrain = _terrain(rng, spec, float(lo[0]), float(lo[1]), rows, cols)
-    # Ground fields on the BEV grid: nodes at cell centres.
     g_shape = (
         int(np.ceil((rows - 1) * res / bev_resolution)),
         int(np.ceil((cols - 1) * res / bev_resolution)),
     )
-    grid = GridSpec((float(lo[0]), float(lo[1])), bev_resolution, g_shape)
-    layers, ground_fields, trail_pts = _ground_layers(rng, spec, grid, lay.dense_guide)
-    materials: list[Material] = [layer.material for layer in layers]
-    layer_class = np.array(
-        [SIM_ONTOLOGY.id_of(layer.class_name) for layer in layers], dtype=np.int32
-    )
+    return terrain, GridSpec((float(lo[0]), float(lo[1])), bev_resolution, g_shape)
+
+
+def _objects_and_drive(
+    rng: np.random.Generator,
+    spec: BiomeSpec,
+    seed: int,
+    lay: _Layout,
+    terrain: Terrain,
+    trail_pts: FloatArray | None,
+    vehicle: VehicleGeometry,
+    path_length: float,
+) -> tuple[FloatArray, list[_Built]]:
+    """Scatter and build the obstacles, drive the path (P, 2) through them, and add the
+    ones lining it: the path and the objects that stay."""
     placements = _scatter_objects(rng, spec, lay)
     rng_obj = np.random.default_rng(np.random.SeedSequence([seed, 0x0B1E]))
 
-    def build(kind_i: int, p: FloatArray, hgt: float, rad: float) -> _Built:
-        return _build_object(rng_obj, spec, terrain, kind_i, p, hgt, rad)
+    def build(
+        kind_i: int, p: FloatArray, hgt: float, rad: float, ground: float | None = None
+    ) -> _Built:
+        return _build_object(rng_obj, spec, terrain, kind_i, p, hgt, rad, ground)
 
-    built = [build(*pl) for pl in placements]
+    # The terrain heights of all placements in one call (elementwise: the same values).
+    grounds = terrain.height(np.array([p for _, p, _, _ in placements]).reshape(-1, 2))
+    built = [build(*pl, float(z)) for pl, z in zip(placements, grounds, strict=True)]
     if trail_pts is not None:
         keep_out = 0.5 * spec.trail.width + spec.trail.edge_noise + 0.3
         built = _clear_of(trail_pts, built, lambda b: keep_out + b.footprint)
@@ -803,29 +898,12 @@ def generate_world(
             np.interp(START_BACK, lay.s_guide, lay.dense_guide[:, 1]),
         ]
     )
-    d0 = np.array([np.linalg.norm(b.base[:2] - start_xy) for b in built])
+    d0 = np.array([_norm(b.base[:2] - start_xy) for b in built])
     built = [b for b, di in zip(built, d0, strict=True) if di > b.footprint + 6.0]
     half_body = 0.5 * vehicle.width
     path, built = _drive(rng, spec, lay, built, trail_pts, half_body, path_length + 15.0)
     built += _path_side_objects(rng, spec, path, trail_pts, half_body, build)
-    objects = _pack_objects(rng, spec, built, materials)
-    shadow = _shadow_map(spec, grid, objects)
-    return World(
-        spec=spec,
-        terrain=terrain,
-        ground_grid=grid,
-        ground_fields=ground_fields,
-        ground_layers=tuple(layers),
-        shadow=shadow,
-        objects=objects,
-        materials=tuple(materials),
-        layer_material=np.arange(len(layers), dtype=np.int32),
-        layer_class=layer_class,
-        path=path,
-        trail=trail_pts,
-        bev=_bev(grid, terrain, ground_fields, layer_class, objects),
-        ground_stack=_ground_stack(terrain, grid, ground_fields, shadow, res),
-    )
+    return path, built
 
 
 def _plan_off_trail(
@@ -914,39 +992,34 @@ def _pack_objects(
             trunk_mat.append(len(materials) - 1)
         else:
             trunk_mat.append(body_mat[-1])
-    tris, cls, mat, obj = [], [], [], []
-    centre, sphere, foot, fclass = [], [], [], []
-    for i, (kind_i, base, parts, allv, fp) in enumerate(built):
+    tris, part_len, part_cls, part_mat, part_obj = [], [], [], [], []
+    for i, (kind_i, _, parts, _, _) in enumerate(built):
         for t, cname, part in parts:
             tris.append(t)
-            cls.append(np.full(len(t), SIM_ONTOLOGY.id_of(cname), np.int32))
-            mat.append(
-                np.full(
-                    len(t), trunk_mat[kind_i] if part == "trunk" else body_mat[kind_i], np.int32
-                )
-            )
-            obj.append(np.full(len(t), i, np.int32))
-        c = 0.5 * (allv.min(0) + allv.max(0))
-        centre.append(base)
-        sphere.append([*c, float(np.max(np.linalg.norm(allv - c, axis=1)))])
-        foot.append(fp)
-        fclass.append(SIM_ONTOLOGY.id_of(parts[0][1]))
+            part_len.append(len(t))
+            part_cls.append(SIM_ONTOLOGY.id_of(cname))
+            part_mat.append(trunk_mat[kind_i] if part == "trunk" else body_mat[kind_i])
+            part_obj.append(i)
     n = len(built)
     tint = (1.0 + rng.normal(0, 0.08, (n, 3)) + rng.normal(0, 0.12, (n, 1))).astype(np.float32)
     if tris:
         T = np.concatenate(tris)
         nrm = np.cross(T[:, 1] - T[:, 0], T[:, 2] - T[:, 0])
         nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
+
+        def per_triangle(values: list[int]) -> NDArray[np.int32]:
+            return np.repeat(np.array(values, np.int32), part_len)
+
         return ObjectMeshes(
             T,
-            np.concatenate(cls),
-            np.concatenate(mat),
-            np.concatenate(obj),
+            per_triangle(part_cls),
+            per_triangle(part_mat),
+            per_triangle(part_obj),
             nrm,
-            np.array(centre),
-            np.array(sphere),
-            np.array(foot),
-            np.array(fclass, np.int32),
+            np.array([b.base for b in built]),
+            _bounding_spheres(T, [len(b.vertices) for b in built]),
+            np.array([b.footprint for b in built]),
+            np.array([SIM_ONTOLOGY.id_of(b.parts[0][1]) for b in built], np.int32),
             tint,
         )
     z = np.zeros
@@ -964,37 +1037,82 @@ def _pack_objects(
     )
 
 
-def _disc_cells(grid: GridSpec, xy: FloatArray, radius: float) -> tuple[slice, slice, FloatArray]:
-    """Window of grid cells around a disc and the distance of their centres to its centre."""
+def _bounding_spheres(tris: FloatArray, n_vertices: list[int]) -> FloatArray:
+    """(N, 4) sphere (x, y, z, r) around each object's vertices: centred on its bounding
+    box, radius to the farthest vertex; the objects' vertices are ``tris`` (T, 3, 3) in
+    runs of ``n_vertices``."""
+    v = tris.reshape(-1, 3)
+    start = np.cumsum(n_vertices) - n_vertices
+    c = 0.5 * (np.minimum.reduceat(v, start, axis=0) + np.maximum.reduceat(v, start, axis=0))
+    dist = np.linalg.norm(v - np.repeat(c, n_vertices, axis=0), axis=1)
+    return np.concatenate([c, np.maximum.reduceat(dist, start)[:, None]], axis=1)
+
+
+def _disc_cells(
+    grid: GridSpec, xy: FloatArray, radius: FloatArray
+) -> tuple[NDArray[np.int64], NDArray[np.int64], FloatArray]:
+    """The grid cells in the square window around each of K discs (centres (K, 2), radii
+    (K,)), all discs at once: (N,) flat cell index, (N,) disc index and (N,) distance of
+    the cell centre to its disc's centre. Discs come in order, each window row by row."""
     res = grid.resolution
-    c0 = max(int(np.floor((xy[0] - radius - grid.origin[0]) / res)), 0)
-    c1 = min(int(np.ceil((xy[0] + radius - grid.origin[0]) / res)) + 1, grid.shape[1])
-    r0 = max(int(np.floor((xy[1] - radius - grid.origin[1]) / res)), 0)
-    r1 = min(int(np.ceil((xy[1] + radius - grid.origin[1]) / res)) + 1, grid.shape[0])
-    xs = grid.origin[0] + (np.arange(c0, max(c1, c0)) + 0.5) * res
-    ys = grid.origin[1] + (np.arange(r0, max(r1, r0)) + 0.5) * res
-    d = np.hypot(xs[None, :] - xy[0], ys[:, None] - xy[1])
-    return slice(r0, max(r1, r0)), slice(c0, max(c1, c0)), d
+    ox, oy = grid.origin
+    R, C = grid.shape
+    x, y = xy[:, 0], xy[:, 1]
+    c0 = np.maximum(np.floor((x - radius - ox) / res), 0).astype(np.int64)
+    c1 = np.minimum(np.ceil((x + radius - ox) / res) + 1, C).astype(np.int64)
+    r0 = np.maximum(np.floor((y - radius - oy) / res), 0).astype(np.int64)
+    r1 = np.minimum(np.ceil((y + radius - oy) / res) + 1, R).astype(np.int64)
+    w, h = np.maximum(c1 - c0, 0), np.maximum(r1 - r0, 0)
+    # One run of w cells per window row: the run's disc and row, then its cells.
+    run_disc = np.repeat(np.arange(len(xy)), h)
+    run_row = r0[run_disc] + (np.arange(len(run_disc)) - np.repeat(np.cumsum(h) - h, h))
+    run_w = w[run_disc]
+    run_start = np.cumsum(run_w) - run_w
+    disc = np.repeat(run_disc, run_w)
+    col = np.arange(len(disc)) - np.repeat(run_start - c0[run_disc], run_w)
+    dy = np.repeat((oy + (run_row + 0.5) * res) - y[run_disc], run_w)
+    d = np.hypot((ox + (col + 0.5) * res) - x[disc], dy)
+    return np.repeat(run_row * C, run_w) + col, disc, d
 
 
-def _shadow_map(spec: BiomeSpec, grid: GridSpec, objects: ObjectMeshes) -> NDArray[np.float32]:
-    """Soft object shadows and contact darkening on the ground (1 = fully lit)."""
+def _shadow_map(
+    spec: BiomeSpec, grid: GridSpec, objects: ObjectMeshes, pool: Executor | None = None
+) -> NDArray[np.float32]:
+    """Soft object shadows and contact darkening on the ground (1 = fully lit); with a
+    ``pool``, half of the objects are drawn on its thread."""
     li = spec.lighting
     elev, azim = np.radians(li.sun_elevation), np.radians(li.sun_azimuth)
     away = -np.array([np.cos(azim), np.sin(azim)]) / np.tan(elev)
-    occ = np.zeros(grid.shape, np.float32)
-    for (cx, cy, cz, r), base, foot in zip(
-        objects.sphere, objects.centre, objects.footprint, strict=True
-    ):
-        h = cz - base[2]
-        sc = np.array([cx, cy]) + away * h
-        rr = 0.8 * r
-        rs, cs, d = _disc_cells(grid, sc, rr * 1.5)
-        occ[rs, cs] = np.maximum(occ[rs, cs], np.clip(1.2 - d / rr, 0, 1))
-        rs, cs, d = _disc_cells(grid, base[:2], foot * 2 + 0.5)
-        occ[rs, cs] = np.maximum(occ[rs, cs], 0.5 * np.clip(1 - (d - foot) / (foot + 0.5), 0, 1))
+
+    def occlusion(sel: slice) -> NDArray[np.float32]:
+        # Each object darkens a disc where its bulk shades the ground and a smaller one at
+        # its foot; overlaps keep the darkest (a maximum: neither the order nor the split
+        # matters, and rounding to float32 first gives the same maximum).
+        occ = np.zeros(grid.shape, np.float32)
+        occ_flat = occ.reshape(-1)
+        sphere, centre, foot = objects.sphere[sel], objects.centre[sel], objects.footprint[sel]
+        h = sphere[:, 2] - centre[:, 2]
+        rr = 0.8 * sphere[:, 3]
+        cell, k, d = _disc_cells(grid, sphere[:, :2] + away * h[:, None], rr * 1.5)
+        np.maximum.at(occ_flat, cell, np.clip(1.2 - d / rr[k], 0, 1).astype(np.float32))
+        cell, k, d = _disc_cells(grid, centre[:, :2], foot * 2 + 0.5)
+        contact = 0.5 * np.clip(1 - (d - foot[k]) / (foot[k] + 0.5), 0, 1)
+        np.maximum.at(occ_flat, cell, contact.astype(np.float32))
+        return occ
+
+    half = len(objects.centre) // 2
+    if pool is None:
+        occ = occlusion(slice(None))
+    else:
+        first = pool.submit(occlusion, slice(0, half))
+        occ = np.maximum(occlusion(slice(half, None)), first.result())
     occ = cv2.GaussianBlur(occ, (0, 0), 1.5)
     return (1.0 - li.shadow_strength * np.clip(occ, 0, 1)).astype(np.float32)
+
+
+def _elevation(terrain: Terrain, grid: GridSpec) -> NDArray[np.float32]:
+    """(R, C) terrain height at the ground grid's cell centres (the BEV map's elevation)."""
+    return terrain.height(grid.cell_centres()).astype(np.float32)
 
 
 def _bev(
@@ -1003,21 +1121,23 @@ def _bev(
     fields: NDArray[np.float32],
     layer_class: NDArray[np.int32],
     objects: ObjectMeshes,
+    elevation: NDArray[np.float32] | None = None,
 ) -> BevMap:
     top = np.zeros(grid.shape, np.int64)
     for k in range(fields.shape[0]):
         top[fields[k] > 0] = k + 1
     classes = layer_class[top].astype(np.uint8)
-    lethal = np.zeros(grid.shape, bool)
     # A cell is lethal when any part of an object's footprint disc overlaps it: cell
-    # centres within radius + half a cell diagonal.
+    # centres within radius + half a cell diagonal. It gets the class of the last such
+    # object (the objects' order decides overlaps).
     pad = grid.resolution * 0.7072
-    for base, foot, fc in zip(
-        objects.centre, objects.footprint, objects.footprint_class, strict=True
-    ):
-        rs, cs, d = _disc_cells(grid, base[:2], foot + pad)
-        hit = d <= foot + pad
-        classes[rs, cs][hit] = fc
-        lethal[rs, cs] |= hit
-    elevation = terrain.height(grid.cell_centres()).astype(np.float32)
+    reach = objects.footprint + pad
+    cell, k, d = _disc_cells(grid, objects.centre[:, :2], reach)
+    hit = d <= reach[k]
+    last = np.full(classes.size, -1, np.int64)
+    np.maximum.at(last, cell[hit], k[hit])
+    lethal = (last >= 0).reshape(grid.shape)
+    classes.reshape(-1)[lethal.reshape(-1)] = objects.footprint_class[last[last >= 0]]
+    if elevation is None:
+        elevation = _elevation(terrain, grid)
     return BevMap(grid=grid, classes=classes, lethal=lethal, elevation=elevation)
