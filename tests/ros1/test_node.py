@@ -303,3 +303,56 @@ def test_node_learns_online_and_saves_an_adapted_checkpoint(
     cost = Predictor.from_checkpoint(adapted)(image).cost
     assert cost.shape == image.shape[:2] and np.isfinite(cost).all()
     assert not np.allclose(cost, Predictor.from_checkpoint(checkpoint)(image).cost)
+
+
+@pytest.mark.slow
+def test_learning_node_refuses_a_learn_out_another_writer_holds(
+    ros_master, rospy_here, tiny_forest_log, checkpoint, tmp_path
+):
+    """Two writers of one adapted model would silently overwrite each other: while another
+    process holds ``learn_out``'s lock, the node stops with the holder's PID and writes
+    nothing there."""
+    import os
+
+    import sensor_msgs.msg
+
+    from vstrong.logs import Log
+    from vstrong.ros1.convert import camera_info_message, image_message
+    from vstrong.runtime import CameraInfo
+    from vstrong.utils.atomic import output_lock
+
+    log = Log.open(tiny_forest_log)
+    cam = log.meta.camera
+    adapted = tmp_path / "adapted"
+    params = {
+        "model": str(checkpoint),
+        "image_topic": "/busy_cam/image_raw",
+        "odom_topic": "/busy_odom",
+        "T_base_camera": np.asarray(log.meta.T_vehicle_camera).tolist(),
+        "runtime": {"costmap": GRID},
+        "learn": True,
+        "learn_out": str(adapted),
+        "online": {"mode": "sync"},
+    }
+    node_log = tmp_path / "node.out"
+    with output_lock(adapted):  # another writer: this test's process
+        node = start_node(
+            write_params(tmp_path / "params.yaml", params), ros_master.env, node_log, "busy"
+        )
+        try:
+            wired = _wire(rospy_here, node, node_log, "/busy_cam", "/busy_odom")
+            camera = CameraInfo(cam.width, cam.height, cam.K, D=tuple(cam.distortion))
+            info = camera_info_message(camera, 0.0, sensor_msgs.msg.CameraInfo, rospy_here.Time)
+            wired.pub_info.publish(info)
+            t = float(log.timestamps[0])
+            img = image_message(log.load_image(0), "cam", t, sensor_msgs.msg.Image, rospy_here.Time)
+            deadline = time.monotonic() + 60
+            while node.poll() is None and time.monotonic() < deadline:
+                wired.pub_img.publish(img)  # the first frame makes the runtime (and learner)
+                time.sleep(0.2)
+        finally:
+            stop_group(node)
+    text = node_log.read_text()
+    assert node.returncode != 0, text
+    assert "cannot start learning" in text and f"PID {os.getpid()}" in text, text
+    assert not adapted.exists()

@@ -15,6 +15,7 @@ shutdown.
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 from collections import deque
@@ -113,6 +114,9 @@ class Ros1Node:
         }
         self._last_checkpoint: float | None = None
         self._lock = threading.Lock()
+        self._learn_out_lock = contextlib.ExitStack()
+        """Holds ``learn_out``'s output lock from the learner's start until its last save,
+        so a second node or a replay cannot write the same adapted model meanwhile."""
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._frames: deque[ImageFrame] = deque()
@@ -300,9 +304,13 @@ class Ros1Node:
                 )
             return False
         if self.config.learn:
+            from vstrong.utils.atomic import output_lock
+
             try:
+                self._learn_out_lock.enter_context(output_lock(self.config.resolved_learn_out()))
                 self.learner = self._make_learner(T)
             except Exception as e:  # e.g. an unreadable model: the node cannot go on
+                self._learn_out_lock.close()
                 self.fail(f"cannot start learning: {e}")
                 return False
             self.predictor = self.learner.predictor
@@ -415,7 +423,10 @@ class Ros1Node:
         if learner.config.mode == "sync" and not (self._worker and self._worker.is_alive()):
             learner.work()  # the frames whose horizon the last poses completed
         learner.close()
-        out = learner.save(self.config.resolved_learn_out())
+        try:
+            out = learner.save(self.config.resolved_learn_out())
+        finally:
+            self._learn_out_lock.close()
         for line in learner.stats.lines():
             self.rospy.loginfo(f"vstrong: {line}")
         self.rospy.loginfo(f"vstrong: adapted model saved to {out}")
