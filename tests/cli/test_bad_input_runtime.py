@@ -23,15 +23,12 @@ import pytest
 
 pytest.importorskip("rosbags", reason="rosbags (the 'ros' extra) is not installed")
 
-import torch
-import torch.nn.functional as F  # noqa: N812
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
 from tests.runtime import _bags
+from tests.support.models import save_tiny_checkpoint
 from tests.support.rosbag import Messages
-from vstrong.models import ModelConfig, TraversabilityModel, save_model
-from vstrong.models.encoders import DEFAULT_ENCODER, create_encoder
 
 from .bad_input import assert_one_line_error, run_vstrong
 
@@ -47,14 +44,7 @@ NOT_UTF8 = b"T_base_camera: \xff\xfe [1, 0]\n"
 
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    torch.manual_seed(0)
-    m = TraversabilityModel(
-        ModelConfig(input_width=64, input_height=48), encoder=create_encoder(DEFAULT_ENCODER)
-    )
-    m.update_z(F.normalize(torch.randn(4, 64), dim=1))
-    out = tmp_path_factory.mktemp("model") / "run"
-    save_model(m.eval(), out)
-    return out
+    return save_tiny_checkpoint(tmp_path_factory.mktemp("model") / "run", 64, 48)
 
 
 @pytest.fixture(scope="module")

@@ -14,24 +14,6 @@ from typing import Any
 import yaml
 
 
-def save_tiny_checkpoint(folder: Path, width: int = 96, height: int = 64) -> Path:
-    """A small real model (EfficientNet-Lite0, random decoder and z) as a run folder."""
-    import torch
-    import torch.nn.functional as F  # noqa: N812
-
-    from vstrong.models import ModelConfig, TraversabilityModel, save_model
-    from vstrong.models.encoders import DEFAULT_ENCODER, create_encoder
-
-    torch.manual_seed(0)
-    model = TraversabilityModel(
-        ModelConfig(input_width=width, input_height=height),
-        encoder=create_encoder(DEFAULT_ENCODER),
-    )
-    model.update_z(F.normalize(torch.randn(4, 64), dim=1))
-    save_model(model.eval(), folder)
-    return folder
-
-
 def write_params(path: Path, params: dict[str, Any]) -> Path:
     path.write_text(yaml.safe_dump(params, sort_keys=False))
     return path

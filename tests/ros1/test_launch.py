@@ -15,11 +15,11 @@ import pytest
 from tests.ros1.conftest import processes_with_env, ros1_missing, stop_group
 from tests.ros1.helpers import (
     Inbox,
-    save_tiny_checkpoint,
     tf_message,
     wait_until,
     write_params,
 )
+from tests.support.models import save_tiny_checkpoint
 
 pytestmark = pytest.mark.skipif(ros1_missing() is not None, reason=str(ros1_missing()))
 

@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 
 from tests.ros1.conftest import processes_with_env, ros1_missing, stop_group
-from tests.ros1.helpers import Inbox, save_tiny_checkpoint, start_node, wait_until, write_params
+from tests.ros1.helpers import Inbox, start_node, wait_until, write_params
+from tests.support.models import save_tiny_checkpoint
 
 pytestmark = pytest.mark.skipif(ros1_missing() is not None, reason=str(ros1_missing()))
 

@@ -17,17 +17,14 @@ pytest.importorskip("mcap_ros2.decoder", reason="mcap-ros2-support is not instal
 
 import mcap.reader as mcap_reader
 import mcap_ros2.decoder as mcap_ros2
-import torch
-import torch.nn.functional as F  # noqa: N812
 
 from tests.cli.bad_input import assert_one_line_error, run_vstrong
 from tests.runtime import _bags
+from tests.support.models import save_tiny_checkpoint
 from tests.support.sim import make_sim_log
 from vstrong.cli.main import main
 from vstrong.inference import Predictor
 from vstrong.logs import Log
-from vstrong.models import ModelConfig, TraversabilityModel, save_model
-from vstrong.models.encoders import DEFAULT_ENCODER, create_encoder
 from vstrong.runtime import Runtime, RuntimeConfig
 from vstrong.runtime.replay import (
     BagTopics,
@@ -42,14 +39,7 @@ from vstrong.utils.errors import UserError
 
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory) -> Path:
-    torch.manual_seed(0)
-    m = TraversabilityModel(
-        ModelConfig(input_width=64, input_height=48), encoder=create_encoder(DEFAULT_ENCODER)
-    )
-    m.update_z(F.normalize(torch.randn(4, 64), dim=1))
-    out = tmp_path_factory.mktemp("model") / "run"
-    save_model(m.eval(), out)
-    return out
+    return save_tiny_checkpoint(tmp_path_factory.mktemp("model") / "run", 64, 48)
 
 
 def read_bag(folder: Path) -> dict[str, list[tuple[int, object]]]:

@@ -43,3 +43,21 @@ def save_tiny_dinov2(folder: Path) -> Path:
 
 
 SMALL = {"input_width": 96, "input_height": 64}
+
+
+def save_tiny_checkpoint(folder: Path, width: int = 96, height: int = 64) -> Path:
+    """A small real model (the default encoder, random decoder and z) as a run folder."""
+    import torch
+    import torch.nn.functional as F  # noqa: N812
+
+    from vstrong.models import ModelConfig, TraversabilityModel, save_model
+    from vstrong.models.encoders import DEFAULT_ENCODER, create_encoder
+
+    torch.manual_seed(0)
+    model = TraversabilityModel(
+        ModelConfig(input_width=width, input_height=height),
+        encoder=create_encoder(DEFAULT_ENCODER),
+    )
+    model.update_z(F.normalize(torch.randn(4, 64), dim=1))
+    save_model(model.eval(), folder)
+    return folder
