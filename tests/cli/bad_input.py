@@ -2,9 +2,9 @@
 
 Every case runs the real ``vstrong`` command in a process of its own, forked from a
 server that has the CLI imported (so stray C-library lines on stderr and tracebacks are
-seen exactly as a user sees them, without an interpreter start per case) and asserts the CLI's promise
-for an input mistake: exit code 1, exactly one line on stderr that names the file or flag,
-no traceback.
+seen exactly as a user sees them, without an interpreter start per case), and asserts the
+CLI's promise for an input mistake: exit code 1, exactly one line on stderr that names the
+file or flag, no traceback.
 """
 
 from __future__ import annotations
