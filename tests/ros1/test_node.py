@@ -125,7 +125,10 @@ def test_node_costmaps_equal_runtime_and_replay(
         "odom_topic": "/test_odom",
         "T_base_camera": T_base_camera.tolist(),
         "log_every_s": 1.0,
-        "runtime": {"costmap": GRID},
+        # The tiny random model's costs sit around 0.5, where the default lethal level
+        # would turn half the cells into 100: a lethal level of 1 keeps the grid graded, so
+        # that equal grids below are a comparison of many values, not of two.
+        "runtime": {"costmap": {**GRID, "lethal_probability": 1.0}},
     }
     runtime_config = from_plain(RuntimeConfig, params["runtime"])
     node_log = tmp_path / "node.out"
