@@ -140,6 +140,28 @@ def test_params_and_flags_are_checked_before_ros_is_imported(tmp_path, monkeypat
     assert imported == []
 
 
+def test_a_learn_out_vstrong_did_not_write_is_refused_before_ros(tmp_path, monkeypatch):
+    """A user's folder as ``learn_out`` would only be refused at the first save, after the
+    drive's learning is lost: the command refuses it before ROS is imported."""
+    from vstrong.logs.errors import OutputExistsError
+    from vstrong.ros1.command import ros1
+
+    real_import = builtins.__import__
+
+    def no_ros(name, *args, **kwargs):
+        if name.split(".")[0] in ("rospy", "rosgraph", "nav_msgs"):
+            raise AssertionError(f"{name} imported before learn_out was checked")
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", no_ros)
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("mine\n")
+    with pytest.raises(OutputExistsError, match="learn_out"):
+        ros1(model=Path("/m"), learn=True, learn_out=mine)
+    assert (mine / "notes.txt").read_text() == "mine\n"
+
+
 @pytest.mark.slow
 def test_cli_bad_params_is_one_line(tmp_path):
     p = tmp_path / "p.yaml"

@@ -3,6 +3,7 @@ import os
 import re
 import shutil
 import socket
+from dataclasses import replace
 
 import pytest
 import torch
@@ -10,6 +11,7 @@ import torch.multiprocessing as mp
 from safetensors.torch import load_file
 
 from tests.support.training import small_config
+from vstrong.labels import FootprintConfig
 from vstrong.training import (
     StopTraining,
     TrainConfig,
@@ -386,6 +388,16 @@ def test_decoder_step_is_the_mean_frame_loss_and_moves_only_the_decoder(cached_l
         (lambda c: setattr(c.loss, "mask_weight", -0.1), "--mask-weight"),
         (lambda c: setattr(c.loss, "form", "nope"), "--config.loss.form"),
         (lambda c: setattr(c, "checkpoint_every", 0), "--config.checkpoint-every"),
+        (
+            lambda c: setattr(c, "labels", replace(c.labels, footprint=FootprintConfig(horizon=0))),
+            "--config.labels.footprint.horizon",
+        ),
+        (
+            lambda c: setattr(
+                c, "labels", replace(c.labels, footprint=FootprintConfig(min_depth_m=-1.0))
+            ),
+            "--config.labels.footprint.min-depth-m",
+        ),
         (lambda c: setattr(c, "max_frames", 0), "--max-frames"),
         (lambda c: setattr(c, "ema_warmup_steps", -1), "--config.ema-warmup-steps"),
         (lambda c: setattr(c, "device", "banana"), "--device"),

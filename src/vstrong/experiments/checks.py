@@ -7,7 +7,6 @@ from __future__ import annotations
 import math
 import re
 
-from vstrong.labels import LabelConfig
 from vstrong.training import TrainConfig
 from vstrong.utils.errors import ConfigError
 
@@ -27,23 +26,8 @@ def check_positive(value: object, flag: str, what: str = "a positive finite numb
         raise ConfigError(f"{flag} must be {what}, got {value!r}")
 
 
-def check_labels(labels: LabelConfig, prefix: str) -> None:
-    """The footprint settings that make labels at all: a positive horizon and pose gap,
-    non-negative depth limits and tolerances. ``prefix`` is the flag of ``labels``
-    (``--config.train.labels``)."""
-    fp = labels.footprint
-    check_positive(fp.horizon, config_flag(prefix, "footprint.horizon"))
-    check_positive(fp.max_pose_gap_s, config_flag(prefix, "footprint.max_pose_gap_s"))
-    for key in ("min_depth_m", "occlusion_abs_tol_m", "occlusion_rel_tol"):
-        v = getattr(fp, key)
-        if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
-            raise ConfigError(
-                f"{config_flag(prefix, 'footprint.' + key)} must be a finite number >= 0, got {v!r}"
-            )
-
-
 def check_train(train: TrainConfig, prefix: str) -> None:
-    """``train.validate()`` and its labels, with the flags its messages name (``--lr``,
+    """``train.validate()`` (its footprint labels too), with the flags its messages name (``--lr``,
     ``--config.loss.tau``: the ``vstrong train`` spellings) rewritten to the experiment's
     (``--config.train.optim.lr``, ``--config.train.loss.tau``)."""
     from vstrong.methods import get_method
@@ -68,4 +52,3 @@ def check_train(train: TrainConfig, prefix: str) -> None:
         key = prefix.removeprefix("--config.")
         text = re.sub(r"config key (?=\w)", f"config key {key}.", str(e))
         raise ConfigError(_FLAG.sub(spelled, text)) from None
-    check_labels(train.labels, prefix + ".labels")

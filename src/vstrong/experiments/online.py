@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from vstrong.evaluation.stages import adapt_stage, log_stage, train_stage
-from vstrong.experiments.checks import check_labels, check_positive, check_train
+from vstrong.experiments.checks import check_positive, check_train
 from vstrong.labels import FootprintConfig, LabelConfig
 from vstrong.models.model import ModelConfig, TraversabilityModel
 from vstrong.runtime.online import OnlineConfig, OnlineLearner
@@ -110,7 +110,7 @@ class OnlineExperimentConfig:
         # Training and the online learner's labels: refused here, not minutes in (a zero
         # horizon labels nothing; the trainings start after the simulated logs).
         check_train(self.train, "--config.train")
-        check_labels(self.online.labels, "--config.online.labels")
+        self.online.labels.footprint.validate("--config.online.labels")
 
     @staticmethod
     def quick(base: OnlineExperimentConfig | None = None) -> OnlineExperimentConfig:

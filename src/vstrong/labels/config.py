@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -52,6 +53,28 @@ class FootprintConfig:
     drops them."""
     longitudinal_offset_m: float = 0.0
     """x offset (vehicle frame) of the wheel contact points from the vehicle origin."""
+
+    def validate(self, prefix: str = "--config.labels") -> None:
+        """Refuse what labels nothing or nonsense (a horizon or pose gap <= 0, a negative
+        depth limit or tolerance) before any work, naming the flag: ``prefix`` is the flag
+        of the :class:`LabelConfig` holding this (``--config.labels`` in ``vstrong
+        train``).
+
+        Raises:
+            ConfigError: one line, the flag, the value and the config key.
+        """
+        from vstrong.utils.errors import ConfigError
+
+        rules = [("horizon", True), ("max_pose_gap_s", True)]
+        rules += [(k, False) for k in ("min_depth_m", "occlusion_abs_tol_m", "occlusion_rel_tol")]
+        for key, positive in rules:
+            v = getattr(self, key)
+            ok = isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+            if not (ok and (v > 0 if positive else v >= 0)):
+                flag = f"{prefix}.footprint.{key.replace('_', '-')}"
+                what = "a positive finite number" if positive else "a finite number >= 0"
+                config_key = f"{prefix.removeprefix('--config.')}.footprint.{key}"
+                raise ConfigError(f"{flag} must be {what}, got {v!r} (config key {config_key})")
 
 
 @dataclass(frozen=True)

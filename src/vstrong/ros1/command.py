@@ -115,7 +115,13 @@ def ros1(
     layers.append(("command-line flags", flags))
     # The file and the flags are checked before ROS is imported: a bad file is the same
     # one-line error on a machine without ROS (where the node cannot run anyway).
-    build_config(layers)
+    config = build_config(layers)
+    if config.learn:
+        from vstrong.runtime.online import check_adapted_output
+
+        # A folder that is not an adapted model would only be refused at the first save,
+        # after the drive's learning is lost.
+        check_adapted_output(config.resolved_learn_out(), flag="learn_out")
     from vstrong.ros1.node import run_node
 
     return run_node(layers, node_name=name)

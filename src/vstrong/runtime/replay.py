@@ -1122,7 +1122,6 @@ def replay(
     out = Path(os.path.abspath(out))
     learn_out = None if learner is None or learn_out is None else Path(os.path.abspath(learn_out))
     inputs = [("--source", Path(source.name))] if inputs is None else list(inputs)
-    check_replay_outputs(out, overwrite, learn_out, inputs)
     runtime = Runtime(predictor, T_bc, cfg, log=log or RateLimitedLog())
     lookahead = cfg.max_pose_gap_s if pose_lookahead_s is None else pose_lookahead_s
 

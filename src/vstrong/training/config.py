@@ -212,6 +212,7 @@ class TrainConfig:
         (exit 2), and callers may assign fields after construction anyway."""
         self.optim.validate()
         self.loss.validate()
+        self.labels.footprint.validate()
         if not _is_int(self.seed):
             raise _bad("--seed", "seed", "an integer", self.seed)
         check_device(self.device)
