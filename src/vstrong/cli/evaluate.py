@@ -16,7 +16,7 @@ def _headline(m: dict) -> str:
 
     return (
         f"AUROC {f('auroc')}  AP {f('ap')}  F1 {f('f1')}  ECE {f('ece')}  "
-        f"lethal recall {f('lethal_recall')} (cost >= {m.get('lethal_probability', 0.5):g})  "
+        f"lethal recall {f('lethal_recall')} (cost >= {m['lethal_probability']:g})  "
         f"collision rate {f('collision_rate')}  success rate {f('success_rate')}"
     )
 

@@ -146,12 +146,9 @@ class CostmapCost:
         # reach a lethal cell at its edge.
         pad = math.ceil(self.blocked_radius / grid.resolution)
         padded = np.pad(lethal, pad, constant_values=cfg.unknown_lethal)
+        # 1 where a circle centre is blocked (+inf cost), else 0, on the padded grid.
         blocked = inflate_lethal(padded, grid, self.blocked_radius)
         rows, cols = grid.shape
-        self.blocked = torch.from_numpy(
-            np.ascontiguousarray(blocked[pad : pad + rows, pad : pad + cols])
-        )
-        """(rows, cols) 1 where a circle centre is blocked (+inf cost), else 0."""
         self.inflated_lethal = torch.from_numpy(
             inflate_lethal(lethal, grid, self.blocked_radius + cfg.safety_margin)
         )
