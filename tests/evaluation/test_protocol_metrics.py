@@ -8,7 +8,9 @@ import numpy as np
 from vstrong.evaluation.evaluate import PlanRun, planning_metrics
 
 
-def _run(reached: bool, collided: bool | None, length: float, expert: float) -> PlanRun:
+def _run(
+    reached: bool, collided: bool | None, length: float, expert: float, blocked: bool = False
+) -> PlanRun:
     path = np.array([[0.0, 0.0, 0.0], [length, 0.0, 0.0]])
     expert_path = np.array([[0.0, 0.0, 0.0], [0.0, expert, 0.0]])
     return PlanRun(
@@ -22,6 +24,7 @@ def _run(reached: bool, collided: bool | None, length: float, expert: float) -> 
         expert_length=expert,
         costmap=np.zeros((2, 2), np.float32),
         lethal_vehicle=None,
+        blocked=blocked,
     )
 
 
@@ -49,6 +52,7 @@ def test_rates_without_runs_are_none():
         "planning_successes": 0,
         "planning_collisions": 0,
         "collisions_any_run": 0,
+        "planning_blocked": 0,
     }
     m = planning_metrics([_run(False, False, 1.0, 5.0)])
     assert m["collision_rate"] is None and m["success_rate"] == 0.0
@@ -77,3 +81,12 @@ def test_same_numbers_as_the_former_inline_definitions():
             assert math.isclose(m["path_length_ratio"], float(np.mean(ratios)), rel_tol=1e-15)
         else:
             assert m["path_length_ratio"] is None
+
+
+def test_a_run_stopped_for_want_of_a_path_says_so_and_is_counted():
+    blocked = _run(False, False, 2.0, 10.0, blocked=True)
+    timed_out = _run(False, False, 2.0, 10.0)
+    assert "no path" in blocked.verdict and "no path" not in timed_out.verdict
+    assert timed_out.verdict.endswith("goal not reached")
+    m = planning_metrics([blocked, timed_out, _run(True, False, 10.0, 10.0)])
+    assert m["planning_blocked"] == 1 and m["success_rate"] == 1 / 3

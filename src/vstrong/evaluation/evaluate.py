@@ -110,6 +110,8 @@ class PlanRun:
     expert_length: float
     costmap: NDArray[np.float32]
     lethal_vehicle: NDArray[np.bool_] | None
+    blocked: bool = False
+    """The planner stopped because every sampled path entered a predicted lethal cell."""
 
     @property
     def verdict(self) -> str:
@@ -117,7 +119,11 @@ class PlanRun:
             collision = "collision unknown (no ground truth to check against: no bev_map)"
         else:
             collision = "collision" if self.collided else "no collision"
-        return collision + (", reached goal" if self.reached else ", goal not reached")
+        if self.reached:
+            return collision + ", reached goal"
+        if self.blocked:
+            return collision + ", stopped: no path (every sampled path entered a lethal cell)"
+        return collision + ", goal not reached"
 
     def picture(self, grid: GridSpec, title: str = "") -> bytes:
         """PNG of the predicted costmap with GT lethal cells, expert (blue) and MPPI (red)."""
@@ -257,6 +263,7 @@ def plan_frame(
         path_length(expert),
         filled.astype(np.float32),
         lethal_in_vehicle_grid(log, T_wv, grid),
+        blocked=bool(roll.blocked),
     )
 
 
@@ -307,6 +314,9 @@ def planning_metrics(runs: list[PlanRun]) -> dict[str, Any]:
         "planning_successes": len(successes),
         "planning_collisions": sum(r.collided is True for r in successes),
         "collisions_any_run": sum(collided),
+        # Failed runs that stopped because every sampled path was predicted lethal (the
+        # others ran out of steps): a map that blocks the way, not a slow planner.
+        "planning_blocked": sum(r.blocked and not r.reached for r in runs),
     }
 
 
