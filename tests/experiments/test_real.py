@@ -25,7 +25,12 @@ needs_rellis = pytest.mark.skipif(
 @needs_rellis
 @pytest.mark.slow
 def test_real_frame_label_and_auroc_floors_with_the_defaults(tmp_path):
-    result = run_real(DATA, tmp_path, RealConfig(mask_weights=(0.0, 0.05, 1.0)), progress=False)
+    result = run_real(
+        DATA,
+        tmp_path,
+        RealConfig(frames=("rellis3d-example",), mask_weights=(0.0, 0.05, 1.0)),
+        progress=False,
+    )
     (frame,) = result["results"]
     q = frame["label_quality"]
     assert q["trajectory_mask"]["precision"] >= 0.95

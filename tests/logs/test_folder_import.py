@@ -15,16 +15,20 @@ import yaml
 from tests.support.folder import (
     BASE_HEIGHT,
     IMAGE_TIMES,
+    OBJECT_CAM,
     OBJECT_PIXEL,
     R_BASE_OPTICAL,
     T_BASE_CAMERA,
+    T_BASE_LIDAR,
     TRADR,
+    F,
     _matrix_yaml,
     make_folder,
 )
 from vstrong.geometry import (
     make_se3,
     pixel_rays,
+    rotation_to_quat,
     se3_inverse,
     transform_points,
 )
@@ -547,3 +551,289 @@ def test_bad_folder_inputs_through_the_importer(tmp_path) -> None:
     msg = _error(import_folder, folder_config(paths), tmp_path / "log")
     assert "1000_000000000_camera.png" in msg and "camera_info says 64x48" in msg
     assert not (tmp_path / "log").exists()
+
+
+# -- several cameras, poses that start late or miss the images, undistortion -------------------
+
+
+def _lidar_tum(path: Path, times, xs) -> Path:
+    """TUM poses of the LiDAR for a base at (x, 0, BASE_HEIGHT), level, at each time."""
+    lines = []
+    for t, x in zip(times, xs, strict=True):
+        T = make_se3(np.eye(3), [x, 0.0, BASE_HEIGHT]) @ T_BASE_LIDAR
+        w, qx, qy, qz = rotation_to_quat(T[:3, :3])
+        lines.append(
+            f"{t:.3f} {T[0, 3]:.9f} {T[1, 3]:.9f} {T[2, 3]:.9f} {qx:.12f} {qy:.12f} {qz:.12f} "
+            f"{w:.12f}"
+        )
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def test_one_camera_of_a_folder_with_several(tmp_path) -> None:
+    paths = make_folder(tmp_path / "src")
+    # A second camera with the same stamps, as monoforce folders hold them.
+    for p in sorted(paths["images"].iterdir()):
+        (paths["images"] / p.name.replace("_camera.png", "_camera_rear.png")).write_bytes(
+            p.read_bytes()
+        )
+    msg = _error(import_folder, folder_config(paths), tmp_path / "log")
+    assert "have the same stamp" in msg and "--image-glob '*_camera.png'" in msg
+    log = Log.open(
+        import_folder(folder_config(paths, image_glob="*_camera.png"), tmp_path / "a", False)
+    )
+    assert len(log) == 3 and log.meta.source["image_glob"] == "*_camera.png"
+    names = [r.split(",")[2] for r in (log.root / "folder_frames.csv").read_text().split()[1:]]
+    assert names == [f"1000_{n:09d}_camera.png" for n in (0, 100000000, 200000000)]
+    msg = _error(import_folder, folder_config(paths, image_glob="*_up.png"), tmp_path / "b")
+    assert "no image name matches --image-glob '*_up.png' (of 6:" in msg
+    assert not (tmp_path / "b").exists()
+
+
+def test_hold_first_pose_gives_the_earlier_images_the_first_pose(tmp_path) -> None:
+    paths = make_folder(tmp_path / "src", extra_image_at=999.5)
+    # The robot stands at x = 0 until 1000.3 s, then drives 1 m/s; the poses start at
+    # 1000.0, half a second after the first image.
+    times = np.round(np.arange(1000.0, 1000.65, 0.1), 3)
+    poses = _lidar_tum(tmp_path / "late.tum", times, np.maximum(times - 1000.3, 0.0))
+    ground = "T_base_link__base_footprint"
+    cfg = folder_config(paths, poses=poses, clouds=None, vehicle_key=ground)
+    with pytest.warns(FolderSyncWarning, match=r"dropped 1 of 4 images \(1 outside the pose"):
+        assert len(Log.open(import_folder(cfg, tmp_path / "plain", progress=False))) == 3
+    with pytest.warns(FolderSyncWarning) as caught:
+        log = Log.open(
+            import_folder(
+                folder_config(
+                    paths, poses=poses, clouds=None, vehicle_key=ground, hold_first_pose=0.6
+                ),
+                tmp_path / "held",
+                progress=False,
+            )
+        )
+    said = " ".join(str(w.message) for w in caught)
+    assert "the first pose comes 0.500 s after the first image; 1 image(s) before it" in said
+    assert "--hold-first-pose 0.6" in said and "within 2 cm of that pose for 0.3 s" in said
+    assert len(log) == 4 and log.timestamps[0] == pytest.approx(999.5)
+    held = log.meta.source["held_first_pose"]
+    assert held["seconds"] == pytest.approx(0.5) and held["images"] == 1
+    assert held["still_after_s"] == pytest.approx(0.3)
+    # Copies of the first pose every 0.1 s (the table's interval) from the image on, so the
+    # footprint horizon runs from the held frame into the drive without a gap.
+    np.testing.assert_allclose(log.pose_times[:6], [999.5, 999.6, 999.7, 999.8, 999.9, 1000.0])
+    np.testing.assert_allclose(log.poses[:6], np.broadcast_to(np.eye(4), (6, 4, 4)), atol=1e-9)
+    t, T = horizon_poses(log.pose_times, log.poses, 999.5, FootprintConfig())
+    assert t[-1] == pytest.approx(1000.6) and T[-1, 0, 3] == pytest.approx(0.3)
+    # A hold shorter than the gap keeps nothing more.
+    with pytest.warns(FolderSyncWarning, match="dropped 1 of 4"):
+        cfg = folder_config(paths, poses=poses, clouds=None, hold_first_pose=0.4)
+        log = Log.open(import_folder(cfg, tmp_path / "short", progress=False))
+    assert len(log) == 3 and "held_first_pose" not in log.meta.source
+
+
+def test_images_before_the_first_pose_name_the_flag(tmp_path, capsys) -> None:
+    from vstrong.cli.importers import folder
+
+    paths = make_folder(tmp_path / "src")
+    times = np.round(np.arange(1007.2, 1008.0, 0.1), 3)
+    poses = _lidar_tum(tmp_path / "late.tum", times, 0.0 * times)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FolderSyncWarning)
+        msg = _error(import_folder, folder_config(paths, poses=poses), tmp_path / "log")
+    assert "the first pose comes 7.000 s after the last image" in msg
+    assert "--hold-first-pose 7.2 gives them that pose" in msg and "--no-trajectory" in msg
+    # Through the command line: the assumption is a warning line of its own.
+    rc = folder(
+        images=paths["images"],
+        camera_info=paths["camera_info"],
+        extrinsics=paths["extrinsics"],
+        out=tmp_path / "cli",
+        poses=poses,
+        extrinsics_key="T_base_link__camera",
+        poses_frame="T_base_link__lidar",
+        clouds=None,
+        hold_first_pose=7.5,
+        quiet=True,
+    )
+    err = capsys.readouterr().err
+    assert rc == 0, err
+    line = next(x for x in err.splitlines() if "first pose" in x)
+    assert line.startswith("warning: poses: the first pose comes 7.200 s after the first image")
+    assert "assuming the robot stood there" in line
+    assert Log.open(tmp_path / "cli").meta.source["held_first_pose"]["images"] == 3
+
+
+def test_no_trajectory_log_has_real_depth_and_no_future_path(tmp_path) -> None:
+    from vstrong.utils.errors import ConfigError
+
+    paths = make_folder(tmp_path / "src")
+    times = np.round(np.arange(900.0, 901.0, 0.1), 3)
+    old = _lidar_tum(tmp_path / "old.tum", times, times - 900.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FolderSyncWarning)
+        msg = _error(import_folder, folder_config(paths, poses=old), tmp_path / "log")
+    assert "the poses end 99.100 s before the first image" in msg
+    assert "no future path can be projected" in msg and "--no-trajectory" in msg
+    with pytest.warns(FolderSyncWarning, match="no trajectory: imported with --no-trajectory"):
+        log = Log.open(
+            import_folder(
+                folder_config(paths, poses=old, no_trajectory=True), tmp_path / "a", False
+            )
+        )
+    src = log.meta.source
+    assert src["trajectory"] == "none" and "poses end 99.100 s" in src["trajectory_note"]
+    assert src["pose_samples"] == 10
+    # Stand-ins: one pose per frame, the identity; the calibration and the depth are real.
+    np.testing.assert_allclose(log.pose_times, IMAGE_TIMES)
+    np.testing.assert_allclose(log.poses, np.broadcast_to(np.eye(4), (3, 4, 4)))
+    np.testing.assert_allclose(log.meta.T_vehicle_camera[2, 3], 1.2, atol=1e-4)
+    assert log.load_depth(1)[OBJECT_PIXEL] == pytest.approx(5.0, abs=0.002)
+    # No future path: the footprint of a standing robot is under it, out of view.
+    cfg = FootprintConfig()
+    _, T = horizon_poses(log.pose_times, log.poses, log.timestamps[0], cfg)
+    fp = footprint_labels(
+        T, log.meta.T_vehicle_camera, log.meta.camera, 0.5, log.load_depth(0), None, cfg
+    )
+    assert not fp.traj_mask.any() and not (fp.traces.state == VISIBLE).any()
+    # Without a pose file at all; and a missing pose file without the flag is refused.
+    with pytest.warns(FolderSyncWarning, match="no pose file was given"):
+        log = Log.open(
+            import_folder(folder_config(paths, poses=None, no_trajectory=True), tmp_path / "b")
+        )
+    assert log.meta.source["poses"] is None and len(log) == 3
+    with pytest.raises(ConfigError, match="--poses is missing"):
+        import_folder(folder_config(paths, poses=None), tmp_path / "c")
+
+
+def test_folder_flags_are_checked_first(tmp_path) -> None:
+    from vstrong.utils.errors import ConfigError
+
+    paths = {"images": tmp_path / "none", "camera_info": tmp_path / "c.yaml"}
+    paths |= {"extrinsics": tmp_path / "e.yaml", "poses": tmp_path / "p.txt"}
+    for kw, flag in (
+        ({"hold_first_pose": -1.0}, "--hold-first-pose"),
+        ({"hold_first_pose": float("nan")}, "--hold-first-pose"),
+        ({"image_glob": " "}, "--image-glob"),
+    ):
+        with pytest.raises(ConfigError, match=flag):
+            import_folder(folder_config(paths, **kw), tmp_path / "log")
+
+
+# OpenCV's 8-coefficient rational model, labelled plumb_bob (as the TRADR 2022 cameras are):
+# k1 k2 p1 p2 k3 k4 k5 k6.
+RATIONAL = (0.2, -0.02, 0.001, -0.002, 0.001, 0.4, -0.02, 0.002)
+
+
+def _rational_pixel(xy: np.ndarray, D=RATIONAL, f=F, c=(32.0, 24.0)) -> np.ndarray:
+    """Naive reference: source pixels (N, 2) of normalised rays (N, 2) under the rational
+    model, written out term by term."""
+    k1, k2, p1, p2, k3, k4, k5, k6 = D
+    x, y = xy[:, 0], xy[:, 1]
+    r2 = x * x + y * y
+    radial = (1 + k1 * r2 + k2 * r2**2 + k3 * r2**3) / (1 + k4 * r2 + k5 * r2**2 + k6 * r2**3)
+    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+    return np.stack([f * xd + c[0], f * yd + c[1]], axis=1)
+
+
+def _fisheye_pixel(xy: np.ndarray, D, f=F, c=(32.0, 24.0)) -> np.ndarray:
+    """Naive reference of the equidistant (Kannala-Brandt) model."""
+    r = np.linalg.norm(xy, axis=1)
+    th = np.arctan(r)
+    thd = th * (1 + D[0] * th**2 + D[1] * th**4 + D[2] * th**6 + D[3] * th**8)
+    scale = np.where(r > 0, thd / np.maximum(r, 1e-12), 1.0)
+    return np.stack([f * xy[:, 0] * scale + c[0], f * xy[:, 1] * scale + c[1]], axis=1)
+
+
+def _camera_yaml(path: Path, model: str, D) -> Path:
+    path.write_text(
+        yaml.safe_dump(
+            {
+                "image_width": 64,
+                "image_height": 48,
+                "camera_matrix": {"rows": 3, "cols": 3, "data": [F, 0, 32.0, 0, F, 24.0, 0, 0, 1]},
+                "distortion_model": model,
+                "distortion_coefficients": {"rows": 1, "cols": len(D), "data": list(D)},
+            }
+        )
+    )
+    return path
+
+
+def test_undistortion_maps_follow_the_model_and_keep_the_widest_full_view(tmp_path) -> None:
+    from vstrong.logs.folder import read_source_camera, undistortion
+
+    # No distortion: the calibrated camera itself, identity maps.
+    plain = read_source_camera(_camera_yaml(tmp_path / "plain.yaml", "plumb_bob", [0.0] * 5))
+    cam, mx, my = undistortion(plain)
+    assert (cam.fx, cam.fy, cam.cx, cam.cy) == pytest.approx((F, F, 32.0, 24.0), abs=1e-4)
+    u, v = np.meshgrid(np.arange(64.0), np.arange(48.0))
+    np.testing.assert_allclose(mx, u, atol=1e-3)
+    np.testing.assert_allclose(my, v, atol=1e-3)
+    for name, D, ref in (
+        ("rational", RATIONAL, _rational_pixel),
+        ("fisheye", (0.05, 0.01, 0.0, 0.0), lambda xy: _fisheye_pixel(xy, (0.05, 0.01, 0, 0))),
+    ):
+        model = "plumb_bob" if name == "rational" else "equidistant"
+        src = read_source_camera(_camera_yaml(tmp_path / f"{name}.yaml", model, D))
+        cam, mx, my = undistortion(src)
+        assert cam.distortion == () and cam.fx == cam.fy and (cam.cx, cam.cy) == (32.0, 24.0)
+        # Every undistorted pixel's ray lands where the model puts it (every 5th pixel).
+        uu, vv = u[::5, ::5].ravel(), v[::5, ::5].ravel()
+        xy = np.stack([(uu - cam.cx) / cam.fx, (vv - cam.cy) / cam.fy], axis=1)
+        want = ref(xy)
+        np.testing.assert_allclose(mx[::5, ::5].ravel(), want[:, 0], atol=2e-3, err_msg=name)
+        np.testing.assert_allclose(my[::5, ::5].ravel(), want[:, 1], atol=2e-3, err_msg=name)
+        # The widest view with no empty margin: the border sees the source image, and at a
+        # focal length 1 % shorter some border pixel would not.
+        border = np.concatenate([mx[[0, -1]].ravel(), mx[:, [0, -1]].ravel()])
+        assert border.min() >= -1e-3 and border.max() <= 63 + 1e-3, name
+        bu = np.concatenate([u[[0, -1]].ravel(), u[:, [0, -1]].ravel()])
+        bv = np.concatenate([v[[0, -1]].ravel(), v[:, [0, -1]].ravel()])
+        wider = ref(np.stack([(bu - 32.0) / (0.99 * cam.fx), (bv - 24.0) / (0.99 * cam.fx)], 1))
+        assert (wider[:, 0].min() < 0 or wider[:, 0].max() > 63 or wider[:, 1].min() < 0) or wider[
+            :, 1
+        ].max() > 47, name
+
+
+def test_undistort_import_puts_the_object_on_its_pinhole_pixel(tmp_path) -> None:
+    paths = make_folder(tmp_path / "src")
+    paths["camera_info"] = _camera_yaml(tmp_path / "src" / "rational.yaml", "plumb_bob", RATIONAL)
+    msg = _error(import_folder, folder_config(paths), tmp_path / "log")
+    assert "plumb_bob with 8 coefficients (OpenCV's rational model)" in msg
+    assert "--undistort" in msg
+    # Black images with the object drawn where the distorted camera sees it.
+    (ud, vd) = _rational_pixel(OBJECT_CAM[None, :2] / OBJECT_CAM[2])[0]
+    for p in paths["images"].iterdir():
+        img = np.zeros((48, 64, 3), np.uint8)
+        img[round(vd) - 1 : round(vd) + 2, round(ud) - 1 : round(ud) + 2] = 255
+        cv2.imwrite(str(p), img)
+    log = Log.open(
+        import_folder(folder_config(paths, undistort=True), tmp_path / "log", progress=False)
+    )
+    cam = log.meta.camera
+    assert cam.distortion == () and log.meta.source["undistorted"]["model"] == "plumb_bob"
+    u = cam.cx + cam.fx * OBJECT_CAM[0] / OBJECT_CAM[2]
+    v = cam.cy + cam.fy * OBJECT_CAM[1] / OBJECT_CAM[2]
+    img = log.load_image(0).sum(axis=2).astype(float)
+    rows, cols = np.nonzero(img > 0.5 * img.max())
+    assert abs(rows.mean() - v) < 0.7 and abs(cols.mean() - u) < 0.7
+    # The depth is projected with the undistorted camera: the object's pixel has 5 m.
+    assert log.load_depth(0)[round(v), round(u)] == pytest.approx(5.0, abs=0.002)
+
+
+def test_camera_info_coefficient_counts(tmp_path) -> None:
+    from vstrong.logs.folder import read_source_camera
+
+    # Zero padding changes nothing and is accepted; a 6-coefficient radial-tangential list
+    # is padded to OpenCV's 8 for undistortion.
+    six = _camera_yaml(tmp_path / "six.yaml", "plumb_bob", [0.1, 0.01, 0, 0, 0, 0])
+    assert read_camera_info_yaml(six).distortion == (0.1, 0.01, 0.0, 0.0, 0.0)
+    assert len(read_source_camera(six).D) == 8
+    zero_fisheye = _camera_yaml(tmp_path / "fe.yaml", "equidistant", [0.0] * 5)
+    assert read_camera_info_yaml(zero_fisheye).distortion == ()
+    assert "needs 4 coefficients" in _error(
+        read_source_camera, _camera_yaml(tmp_path / "fe5.yaml", "equidistant", [0.1] * 5)
+    )
+    assert "has 3 coefficients" in _error(
+        read_source_camera, _camera_yaml(tmp_path / "three.yaml", "plumb_bob", [0.1] * 3)
+    )

@@ -9,6 +9,7 @@ from vstrong.models.model import ModelConfig
 from vstrong.training import (
     TrainConfig,
 )
+from vstrong.training.calibrate import CalibrationConfig
 from vstrong.training.config import OptimConfig
 
 
@@ -26,6 +27,9 @@ def small_config(**kw) -> TrainConfig:
         # One pass over the tiny logs, as the tests' step counts assume (the default
         # min_steps would repeat a 6-step pass 17 times); min_steps has its own tests.
         optim=OptimConfig(min_steps=0),
+        # Every frame trained on, as the tests' frame and step counts assume; the frames
+        # held back for the calibration fit have their own tests.
+        calibration=CalibrationConfig(holdout_every=0),
         checkpoint_every=3,
         **kw,
     )

@@ -154,8 +154,8 @@ def folder(
     images: Path,
     camera_info: Path,
     extrinsics: Path,
-    poses: Path,
     out: Path,
+    poses: Path | None = None,
     extrinsics_key: str | None = None,
     poses_frame: str | None = None,
     pose_format: Literal["auto", "csv", "tum", "kitti"] = "auto",
@@ -163,6 +163,10 @@ def folder(
     pose_rate_hz: float | None = None,
     pose_start: float | None = None,
     frames_csv: Path | None = None,
+    image_glob: str | None = None,
+    undistort: bool = False,
+    hold_first_pose: float | None = None,
+    no_trajectory: tyro.conf.FlagCreatePairsOff[bool] = False,
     clouds: Path | None = None,
     lidar_key: str | None = None,
     vehicle_key: str | None = None,
@@ -182,21 +186,19 @@ def folder(
     overwrite: bool = False,
     quiet: bool = False,
 ) -> int:
-    """Import an image folder with a camera_info YAML, extrinsics and a pose file (and
-    optionally one LiDAR cloud per image, for occlusion depth) as a vstrong driving log.
+    """Import images with camera_info, extrinsics, poses and optional clouds as a vstrong log.
 
-    Image stamps come from --frames-csv or from the file names (<sec>_<nsec>_*.png or
-    <sec>.<frac>.jpg). Poses are T_world_<frame> of --poses-frame (an extrinsics key; the
-    base frame when not given), as CSV (stamp, T00..T23), TUM or KITTI. The vehicle frame
-    is the base frame moved down to the ground: by --base-height, --camera-height,
-    --vehicle-key, or else a RANSAC ground fit of the clouds. See docs/import-folder.md.
+    Stamps come from --frames-csv or the names (<sec>_<nsec>_*.png, <sec>.<frac>.jpg).
+    Poses: T_world_<frame> of --poses-frame (default: the base), CSV, TUM or KITTI. The
+    vehicle frame is the base moved down to the ground by --base-height, --camera-height,
+    --vehicle-key or a RANSAC ground fit of the clouds. See docs/import-folder.md.
 
     Args:
         images: folder of the camera images (.png, .jpg).
         camera_info: ROS camera_info YAML of the camera.
         extrinsics: YAML with T_base_camera (a plain 4x4, or under --extrinsics-key).
-        poses: pose file (csv, tum or kitti).
         out: output log folder.
+        poses: pose file (csv, tum or kitti); optional only with --no-trajectory.
         extrinsics_key: key of T_base_camera in the extrinsics YAML.
         poses_frame: extrinsics key of the frame the poses are of (T_base_sensor).
         pose_format: auto (by extension / column count), csv, tum or kitti.
@@ -204,6 +206,10 @@ def folder(
         pose_rate_hz: KITTI without stamps: the pose rate.
         pose_start: KITTI with a rate: time of the first pose (default: first image).
         frames_csv: stamp,filename table of the images (default: stamps from the names).
+        image_glob: only images whose file name matches this glob (one camera of several).
+        undistort: remap the images to a pinhole camera (for distortions the log cannot hold).
+        hold_first_pose: images up to this many s before the first pose get it (warned).
+        no_trajectory: stand-in poses, no future path (evaluation against geometry only).
         clouds: folder of LiDAR clouds (.npz .npy .bin .pcd) named by their stamps.
         lidar_key: extrinsics key of the LiDAR (T_base_lidar; default --poses-frame).
         vehicle_key: extrinsics key of a frame on the ground (e.g. base_footprint).

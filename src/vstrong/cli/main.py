@@ -13,6 +13,7 @@ import io
 import os
 import re
 import sys
+import warnings
 
 # Idle OpenMP threads spin by default and steal the other core on a shared 2-core machine:
 # a decoder training step measured 1.75 s spinning vs 0.12 s passive under load. Must be
@@ -145,7 +146,11 @@ def run(name: str, args: Sequence[str]) -> int:
         select = getattr(func, "select", None)
         if select is not None:
             func, args = select(list(args))
-        result = _parse_and_call(func, list(args), f"vstrong {name}")
+        with warnings.catch_warnings():
+            # A library warning is one line naming the command, like its errors, not
+            # Python's "file:line: Category" with the source line under it.
+            warnings.showwarning = _one_line_warning(name)
+            result = _parse_and_call(func, list(args), f"vstrong {name}")
     except UsageError as e:
         print(f"vstrong {name}: error: {e} (vstrong {name} --help)", file=sys.stderr)
         return 1
@@ -165,6 +170,13 @@ def run(name: str, args: Sequence[str]) -> int:
         )
         return 130
     return int(result) if isinstance(result, int) else 0
+
+
+def _one_line_warning(name: str) -> Callable[..., None]:
+    def show(message: Warning | str, *args: object, **kwargs: object) -> None:
+        print(f"vstrong {name}: warning: {' '.join(str(message).split())}", file=sys.stderr)
+
+    return show
 
 
 class UsageError(Exception):

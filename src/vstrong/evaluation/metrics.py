@@ -489,6 +489,9 @@ class ClassCost:
     mean_cost: float
     lethal_share: float
     """Share of the class's pixels with cost >= ``lethal_probability``."""
+    low_share: float = float("nan")
+    """Share of the class's pixels with cost <= 0.2 (:data:`DRIVABLE_COST`): how much of
+    a trail reads as plainly drivable."""
 
     @property
     def ground_truth(self) -> str:
@@ -579,6 +582,7 @@ class CalibrationMetrics:
                 "pixels": c.pixels,
                 "mean_cost": num(c.mean_cost),
                 "lethal_share": num(c.lethal_share),
+                "low_share": num(c.low_share),
             }
             for c in self.classes
         ]
@@ -631,6 +635,7 @@ class CalibrationAccumulator:
         self._cls_trav = np.zeros(0, dtype=np.int64)
         self._cls_sum = np.zeros(0, dtype=np.float64)
         self._cls_lethal = np.zeros(0, dtype=np.int64)
+        self._cls_low = np.zeros(0, dtype=np.int64)
         self.n_skipped_nonfinite = 0
         """Pixels with a usable label but a NaN / inf cost (excluded, counted here)."""
 
@@ -696,7 +701,7 @@ class CalibrationAccumulator:
             raise ValueError(f"class ids must be integers in 0..{MAX_CLASS_ID}")
         ids = ids.astype(np.intp, copy=False)
         size = max(len(self._cls_n), int(ids.max()) + 1)
-        for name in ("_cls_n", "_cls_trav", "_cls_sum", "_cls_lethal"):
+        for name in ("_cls_n", "_cls_trav", "_cls_sum", "_cls_lethal", "_cls_low"):
             a = getattr(self, name)
             if len(a) < size:
                 setattr(self, name, np.concatenate([a, np.zeros(size - len(a), a.dtype)]))
@@ -704,6 +709,7 @@ class CalibrationAccumulator:
         self._cls_trav += np.bincount(ids[~non], minlength=size)
         self._cls_sum += np.bincount(ids, weights=c, minlength=size)
         self._cls_lethal += np.bincount(ids[c >= self.lethal_probability], minlength=size)
+        self._cls_low += np.bincount(ids[c <= DRIVABLE_COST], minlength=size)
 
     def merge(self, other: CalibrationAccumulator) -> None:
         """Add another accumulator's pixels (same settings), e.g. from a worker."""
@@ -717,7 +723,7 @@ class CalibrationAccumulator:
         self._sum += other._sum
         self._at += other._at
         size = max(len(self._cls_n), len(other._cls_n))
-        for name in ("_cls_n", "_cls_trav", "_cls_sum", "_cls_lethal"):
+        for name in ("_cls_n", "_cls_trav", "_cls_sum", "_cls_lethal", "_cls_low"):
             a, b = getattr(self, name), getattr(other, name)
             merged = np.zeros(size, a.dtype)
             merged[: len(a)] += a
@@ -746,6 +752,7 @@ class CalibrationAccumulator:
                 traversable_pixels=int(self._cls_trav[i]),
                 mean_cost=float(self._cls_sum[i] / self._cls_n[i]),
                 lethal_share=float(self._cls_lethal[i] / self._cls_n[i]),
+                low_share=float(self._cls_low[i] / self._cls_n[i]),
             )
             for i in np.flatnonzero(self._cls_n).tolist()
         )

@@ -140,7 +140,8 @@ def _calibration_section(metrics: dict[str, Any], cal: CalibrationMetrics) -> li
     classes = "".join(
         f"<tr><td style='text-align:left'>{html.escape(cal.class_key(c))}</td><td>{c.id}</td>"
         f"<td style='text-align:left'>{c.ground_truth.replace('_', '-')}</td>"
-        f"<td>{c.pixels}</td><td>{_fmt(c.mean_cost)}</td><td>{_fmt(c.lethal_share)}</td></tr>"
+        f"<td>{c.pixels}</td><td>{_fmt(c.mean_cost)}</td><td>{_fmt(c.lethal_share)}</td>"
+        f"<td>{_fmt(c.low_share)}</td></tr>"
         for c in cal.classes
     )
     parts = [
@@ -166,7 +167,8 @@ def _calibration_section(metrics: dict[str, Any], cal: CalibrationMetrics) -> li
         parts.append(
             "<h2>Mean cost per class</h2><table><tr><th>class</th><th>id</th>"
             "<th>ground truth</th><th>pixels</th><th>mean cost</th>"
-            f"<th>cost ≥ {cal.lethal_probability:g}</th></tr>{classes}</table>"
+            f"<th>cost ≥ {cal.lethal_probability:g}</th><th>cost ≤ 0.2</th></tr>"
+            f"{classes}</table>"
         )
     return parts
 

@@ -1,10 +1,18 @@
 """``vstrong experiment real``: every stage measured on real labelled frames.
 
 The synthetic worlds are a test harness; users train on real drives. This experiment
-reads real frames from a folder (their licences keep them out of the repository) and,
-for each frame in the RELLIS-3D example layout (one camera image, its label-id image, the
-LiDAR scan of the same index, ``camera_info.txt``, ``transforms.yaml`` and a KITTI pose
-file with a future path through the frame), reports:
+reads real frames from a folder (their licences keep them out of the repository). Two
+layouts are read (:func:`frame_layout`):
+
+- the RELLIS-3D example layout: one camera image, its label-id image, the LiDAR scan of
+  the same index, ``camera_info.txt``, ``transforms.yaml`` and a KITTI pose file with a
+  future path through the frame (human labels);
+- the monoforce layout: ``images/<sec>_<nsec>_<camera>.png`` of one or more cameras,
+  ``calibration/cameras/<camera>.yaml``, ``calibration/transformations.yaml``,
+  ``clouds/<sec>_<nsec>.npz`` and ``poses/*.csv``; each camera becomes its own one-frame
+  log (frame ``<folder>/<camera>``), imported by the folder importer. No human labels.
+
+For each frame with human labels it reports:
 
 - label quality against the human labels: trajectory-mask and proposer-mask precision /
   coverage, and the proposer's traversable area over the trajectory's;
@@ -16,8 +24,9 @@ file with a future path through the frame), reports:
 
 Metrics are computed at the label image's full resolution, sky and void ignored, as the
 RELLIS-3D ontology's default split says (traversable = dirt, grass, asphalt, concrete,
-puddle, mud). Every stage is cached in the output folder, so a rerun only redoes what
-changed.
+puddle, mud). Frames without human labels are imported and their footprint labels
+computed; what needs human labels is skipped for them, with a note in the results. Every
+stage is cached in the output folder, so a rerun only redoes what changed.
 """
 
 from __future__ import annotations
@@ -39,8 +48,9 @@ from numpy.typing import NDArray
 from vstrong.evaluation.stages import train_stage
 from vstrong.experiments.checks import check_positive, check_train
 from vstrong.labels import ensure_labels, label_quality
-from vstrong.logs import Log
+from vstrong.logs import Log, VehicleGeometry
 from vstrong.logs.errors import LogError
+from vstrong.logs.folder import CLOUD_SUFFIXES
 from vstrong.logs.imageio import read_label, read_rgb
 from vstrong.training import TrainConfig
 from vstrong.utils.atomic import atomic_write_bytes, atomic_write_text
@@ -61,9 +71,10 @@ class RealConfig:
     """What the real-frame experiment measures (defaults: the paper's training settings,
     with many epochs because the log has one frame)."""
 
-    frames: tuple[str, ...] = ("rellis3d-example",)
-    """Frame folders in the RELLIS-3D example layout, relative to the data folder (or
-    absolute)."""
+    frames: tuple[str, ...] = ()
+    """Frame folders relative to the data folder (or absolute), in the RELLIS-3D example
+    or the monoforce layout; ``<folder>/<camera>`` picks one camera of a monoforce folder.
+    Empty: every folder of the data folder in either layout that has LiDAR."""
     resize: tuple[int, int] = (640, 400)
     """Log resolution (width, height) the frames are imported at."""
     horizon_m: float = 20.0
@@ -155,9 +166,257 @@ def find_frame_files(folder: Path) -> FrameFiles:
     )
 
 
-def frame_log_stage(files: FrameFiles, work: Path, resize: tuple[int, int]) -> Stage:
+@dataclass
+class MonoforceFrameFiles:
+    """The files of one camera of a folder in the monoforce layout (no human labels)."""
+
+    name: str
+    """``<folder>/<camera>``."""
+    folder: Path
+    camera: str
+    """The camera's name in the file names and the calibration (``camera_front``)."""
+    image: Path
+    camera_info: Path
+    transforms: Path
+    cloud: Path
+    """The LiDAR cloud of the image's stamp."""
+    poses: Path | None
+    """The pose CSV (None: the folder has none)."""
+    label: None = None
+    """This layout has no human labels."""
+
+
+RealFrame = FrameFiles | MonoforceFrameFiles
+
+_MONOFORCE_IMAGE = re.compile(r"^(\d+_\d{9})_(.+)\.(png|jpg|jpeg)$")
+
+
+def frame_layout(folder: Path) -> str | None:
+    """``"rellis3d-example"``, ``"monoforce"`` or None: the layout of a real-frame folder."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return None
+    if any(re.match(r"frame\d+-\d+_\d+\.jpg$", p.name) for p in folder.glob("frame*.jpg")):
+        return "rellis3d-example"
+    if (folder / "images").is_dir() and (folder / "calibration" / "transformations.yaml").is_file():
+        return "monoforce"
+    return None
+
+
+def has_lidar(folder: Path) -> bool:
+    """Whether a real-frame folder holds LiDAR: a ``NNNNNN.bin`` scan (RELLIS-3D example)
+    or a cloud in ``clouds/`` (monoforce)."""
+    layout = frame_layout(folder)
+    if layout == "rellis3d-example":
+        return any(re.match(r"\d{6}\.bin$", p.name) for p in Path(folder).glob("*.bin"))
+    if layout == "monoforce":
+        clouds = Path(folder) / "clouds"
+        return clouds.is_dir() and any(p.suffix in CLOUD_SUFFIXES for p in clouds.iterdir())
+    return False
+
+
+def discover_frame_folders(data: Path) -> tuple[str, ...]:
+    """Names of the folders of ``data`` in a known layout that have LiDAR, sorted."""
+    data = Path(data)
+    if not data.is_dir():
+        raise RealDataError(data, "data folder does not exist")
+    return tuple(sorted(p.name for p in data.iterdir() if p.is_dir() and has_lidar(p)))
+
+
+def find_frames(data: Path, name: str) -> list[RealFrame]:
+    """The frames of ``name`` under ``data``: a folder in either layout (every camera of
+    a monoforce folder) or ``<monoforce folder>/<camera>``.
+
+    Raises:
+        RealDataError: the folder is in neither layout, or incomplete (one line naming it).
+    """
+    folder = Path(name) if Path(name).is_absolute() else Path(data) / name
+    camera = None
+    if not folder.is_dir() and frame_layout(folder.parent) == "monoforce":
+        folder, camera = folder.parent, folder.name
+    layout = frame_layout(folder)
+    if layout == "rellis3d-example":
+        return [find_frame_files(folder)]
+    if layout == "monoforce":
+        return list(find_monoforce_frames(folder, camera))
+    if not folder.is_dir():
+        raise RealDataError(folder, "real-frame folder does not exist")
+    raise RealDataError(
+        folder,
+        "not a real-frame folder: neither the RELLIS-3D example layout (frameNNNNNN-S_MS.jpg "
+        "with its label png, NNNNNN.bin, camera_info.txt, transforms.yaml) nor the monoforce "
+        "layout (images/, calibration/cameras/, calibration/transformations.yaml, clouds/)",
+    )
+
+
+def find_monoforce_frames(folder: Path, camera: str | None = None) -> list[MonoforceFrameFiles]:
+    """One frame per camera of a monoforce-layout folder (only ``camera`` when given): the
+    camera's first image, its camera_info, and the cloud of the image's stamp."""
+    from vstrong.logs.folder import parse_stamp
+
+    folder = Path(folder)
+    images: dict[str, Path] = {}
+    for p in sorted((folder / "images").iterdir()):
+        m = _MONOFORCE_IMAGE.match(p.name)
+        if m and p.is_file():
+            images.setdefault(m.group(2), p)
+    if camera is not None:
+        if camera not in images:
+            raise RealDataError(
+                folder / "images",
+                f"no image of camera {camera!r} (cameras: {', '.join(images) or 'none'})",
+            )
+        images = {camera: images[camera]}
+    if not images:
+        raise RealDataError(folder / "images", "no image <sec>_<nsec>_<camera>.png")
+    clouds = [
+        (parse_stamp(p.name), p)
+        for p in sorted((folder / "clouds").glob("*"))
+        if p.suffix in CLOUD_SUFFIXES and parse_stamp(p.name) is not None
+    ]
+    poses = sorted((folder / "poses").glob("*.csv")) if (folder / "poses").is_dir() else []
+    frames = []
+    for cam, image in images.items():
+        info = folder / "calibration" / "cameras" / f"{cam}.yaml"
+        if not info.is_file():
+            raise RealDataError(info, f"camera_info of {cam} is missing")
+        t = parse_stamp(image.name)
+        cloud = next((c for tc, c in clouds if abs(tc - t) <= 0.05), None)  # type: ignore[operator]
+        if cloud is None:
+            raise RealDataError(folder / "clouds", f"no LiDAR cloud within 50 ms of {image.name}")
+        frames.append(
+            MonoforceFrameFiles(
+                f"{folder.name}/{cam}",
+                folder,
+                cam,
+                image,
+                info,
+                folder / "calibration" / "transformations.yaml",
+                cloud,
+                poses[0] if poses else None,
+            )
+        )
+    return frames
+
+
+# The robots of the monoforce recordings, by a word of the folder name (their logs do not
+# carry the vehicle): TRADR and MARV as monoforce's robot models (tracks 0.5 m apart;
+# MARV's flippers make it 1.33 m long), the Husky as Clearpath's A200 description
+# (wheelbase 0.512 m, track 0.571 m, 0.99 x 0.67 m).
+MONOFORCE_ROBOTS = {
+    "tradr": VehicleGeometry(
+        track_width=0.5, wheelbase=0.6, length=1.0, width=0.6, rear_overhang=0.5
+    ),
+    "husky": VehicleGeometry(
+        track_width=0.571, wheelbase=0.512, length=0.99, width=0.67, rear_overhang=0.495
+    ),
+    "marv": VehicleGeometry(
+        track_width=0.5, wheelbase=0.51, length=1.33, width=0.6, rear_overhang=0.665
+    ),
+}
+# Key-frame SLAM poses are about a metre apart (gaps up to 11 s on the TRADR 2022 drive,
+# 2.7 m straight): resampled at 2 Hz across gaps up to 12 s, as docs/real-images.md says.
+MONOFORCE_MAX_POSE_GAP_S = 12.0
+MONOFORCE_RESAMPLE_HZ = 2.0
+# The Husky recording's first pose comes 7 s after its image, and the robot stands within
+# 2 cm of it for 7 s after: images up to this long before the first pose get it (the log
+# and the results say so).
+MONOFORCE_HOLD_FIRST_POSE_S = 10.0
+
+
+def robot_geometry(folder: Path) -> VehicleGeometry:
+    """The vehicle of a monoforce folder (by a robot name in the folder's name), else the
+    log format's default."""
+    words = re.split(r"[^a-z0-9]+", Path(folder).name.lower())
+    return next((g for k, g in MONOFORCE_ROBOTS.items() if k in words), VehicleGeometry())
+
+
+def fit_size(size: tuple[int, int], box: tuple[int, int]) -> tuple[int, int]:
+    """The largest (width, height) with the aspect ratio of ``size`` that fits ``box``
+    turned to the image's orientation (a portrait 1232x1616 image in a 640x400 box:
+    400x525)."""
+    w, h = size
+    bw, bh = (max(box), min(box)) if w >= h else (min(box), max(box))
+    scale = min(bw / w, bh / h)
+    return max(1, round(w * scale)), max(1, round(h * scale))
+
+
+def monoforce_import_config(files: MonoforceFrameFiles, resize: tuple[int, int]) -> Any:
+    """The folder importer's settings for one monoforce frame: the camera's image alone,
+    undistorted when its model does not fit the log format, the first pose held back when
+    the poses start a little after the image, and no trajectory when they miss it."""
+    from vstrong.logs.folder import (
+        FolderImportConfig,
+        FolderImportError,
+        parse_stamp,
+        read_camera_info_yaml,
+        read_extrinsics,
+        read_pose_csv,
+        read_source_camera,
+    )
+
+    try:
+        read_camera_info_yaml(files.camera_info)
+        undistort = False
+    except FolderImportError:
+        undistort = True  # the model the log cannot hold (read_source_camera says if not)
+    src = read_source_camera(files.camera_info)
+    t = float(parse_stamp(files.image.name))  # type: ignore[arg-type]
+    hold, no_trajectory = None, files.poses is None
+    if files.poses is not None:
+        pose_t, _ = read_pose_csv(files.poses)
+        no_trajectory = not (pose_t[0] - MONOFORCE_HOLD_FIRST_POSE_S <= t <= pose_t[-1])
+        hold = MONOFORCE_HOLD_FIRST_POSE_S if t < pose_t[0] and not no_trajectory else None
+    try:
+        read_extrinsics(files.transforms, "T_base_link__base_footprint")
+        vehicle_key: str | None = "T_base_link__base_footprint"
+    except FolderImportError:
+        vehicle_key = None  # the ground fit of the cloud sets the height
+    return FolderImportConfig(
+        images=files.folder / "images",
+        image_glob=files.image.name,
+        camera_info=files.camera_info,
+        extrinsics=files.transforms,
+        extrinsics_key=f"T_base_link__{files.camera}",
+        poses=files.poses,
+        poses_frame="T_base_link__os_sensor",
+        clouds=files.cloud.parent,
+        lidar_key="T_base_link__os_sensor",
+        vehicle_key=vehicle_key,
+        vehicle=robot_geometry(files.folder),
+        resize=fit_size(src.size, resize),
+        max_pose_gap=MONOFORCE_MAX_POSE_GAP_S,
+        resample_hz=MONOFORCE_RESAMPLE_HZ,
+        max_frames=1,
+        hold_first_pose=hold,
+        no_trajectory=no_trajectory,
+        undistort=undistort,
+        name=files.name,
+    )
+
+
+def frame_log_stage(files: RealFrame, work: Path, resize: tuple[int, int]) -> Stage:
     """The one-frame log of ``files`` as a stage keyed by the bytes of every input file
-    and the import size (an edited pose file or label is a different log)."""
+    and the import settings (an edited pose file or label is a different log)."""
+    if isinstance(files, MonoforceFrameFiles):
+        cfg = monoforce_import_config(files, resize)
+        digests = {
+            k: file_digest(getattr(files, k))
+            for k in ("image", "camera_info", "transforms", "cloud", "poses")
+            if getattr(files, k) is not None
+        }
+        settings = {
+            f.name: getattr(cfg, f.name)
+            for f in dataclasses.fields(cfg)
+            if f.name not in ("images", "camera_info", "extrinsics", "poses", "clouds")
+        }
+        inputs = {
+            "stage": "real-frame-log",
+            "layout": "monoforce",
+            "files": digests,
+            "import": to_plain(settings),
+        }
+        return Stage(work / "log", inputs, outputs=("log.yaml",))
     inputs = {
         "stage": "real-frame-log",
         "files": {
@@ -170,7 +429,7 @@ def frame_log_stage(files: FrameFiles, work: Path, resize: tuple[int, int]) -> S
     return Stage(work / "log", inputs, outputs=("log.yaml",))
 
 
-def import_frame(files: FrameFiles, work: Path, resize: tuple[int, int]) -> tuple[Log, Stage]:
+def import_frame(files: RealFrame, work: Path, resize: tuple[int, int]) -> tuple[Log, Stage]:
     """A one-frame vstrong log of ``files`` (built once, reused while its inputs match)
     and its stage (whose key the runs trained on it are keyed by)."""
     stage = frame_log_stage(files, work, resize)
@@ -178,7 +437,16 @@ def import_frame(files: FrameFiles, work: Path, resize: tuple[int, int]) -> tupl
     return Log.open(stage.folder), stage
 
 
-def _import_frame(files: FrameFiles, work: Path, log_dir: Path, resize: tuple[int, int]) -> None:
+def _import_frame(files: RealFrame, work: Path, log_dir: Path, resize: tuple[int, int]) -> None:
+    if isinstance(files, MonoforceFrameFiles):
+        from vstrong.logs.folder import import_folder
+
+        with warnings.catch_warnings():
+            # What they say (a held first pose, no trajectory) is in log.yaml's source,
+            # which frame_notes reads on every run, cached or not.
+            warnings.simplefilter("ignore")
+            import_folder(monoforce_import_config(files, resize), log_dir, progress=False)
+        return
     from vstrong.logs.rellis3d import Rellis3DConfig, import_rellis3d
 
     root = work / "rellis"
@@ -199,6 +467,70 @@ def _import_frame(files: FrameFiles, work: Path, log_dir: Path, resize: tuple[in
         warnings.simplefilter("ignore")  # scans without an image are expected here
         import_rellis3d(Rellis3DConfig(root=root, resize=resize), log_dir, progress=False)
     shutil.rmtree(root)
+
+
+def frame_notes(log: Log) -> list[str]:
+    """What a frame's footprint rests on or lacks, from its log's ``source``: a first pose
+    held back in time (an assumption), no trajectory."""
+    src = log.meta.source or {}
+    notes = []
+    held = src.get("held_first_pose")
+    if held:
+        notes.append(
+            f"the first pose comes {held['seconds']:g} s after the image; the robot is assumed "
+            f"to have stood there (it stays within {held['still_radius_m'] * 100:g} cm of it "
+            f"for {held['still_after_s']:g} s after): the footprint rests on that assumption"
+        )
+    if src.get("trajectory") == "none":
+        notes.append(src.get("trajectory_note") or "no trajectory: no future path")
+    return notes
+
+
+def _frame_without_labels(
+    files: RealFrame, out: Path, cfg: RealConfig, progress: bool
+) -> dict[str, Any]:
+    """What can be measured on a frame without human labels: the import, its depth
+    coverage and the footprint labels (none without a trajectory). Label quality, AUROC
+    and the trainings that are only scored against human labels are skipped, with a note
+    (a geometric-truth scoring plugs in here)."""
+    log, _ = import_frame(files, out, cfg.resize)
+    notes = frame_notes(log)
+    depth = log.load_depth(0)
+    result: dict[str, Any] = {
+        "frame": files.name,
+        "image": files.image.name,
+        "size": list(log.meta.camera.size),
+        "labels": None,
+        "trajectory": (log.meta.source or {}).get("trajectory", "poses"),
+        "depth_coverage": round(float(np.isfinite(depth).mean()), 4),
+        "label_quality": None,
+        "reference_rows": None,
+        "models": {},
+        "notes": [
+            *notes,
+            "no human labels: label quality, AUROC / AP and the trainings scored by them skipped",
+        ],
+    }
+    if result["trajectory"] == "none":
+        result["footprint"] = None
+        return result
+    labels = ensure_labels(
+        log, _train_config(cfg, cfg.train.loss.mask_weight).labels, progress=False
+    )
+    fl = labels.get(0) if labels.has(0) else None
+    if fl is None:
+        # The future path does not project into this camera (a side or rear camera).
+        skip = labels.skipped.get(0)
+        why = f"{skip.reason}: {skip.detail}" if skip is not None else "no labels"
+        result["footprint"] = {"skipped": why}
+        return result
+    result["footprint"] = {
+        "traj_mask_share": round(float(fl.traj_mask.mean()), 4),
+        "trace_points_visible": int((fl.trace_state == 0).sum()),
+        "trace_points_occluded": int((fl.trace_state == 3).sum()),
+        "proposer_mask_share": None if fl.mask is None else round(float(fl.mask.mean()), 4),
+    }
+    return result
 
 
 def row_reference(shape: tuple[int, int]) -> NDArray[np.float64]:
@@ -240,11 +572,14 @@ def _model_scores(run: Path, image: NDArray[np.uint8]) -> NDArray[np.float32]:
 
 
 def evaluate_frame(
-    files: FrameFiles, out: Path, cfg: RealConfig, progress: bool = False
+    files: RealFrame, out: Path, cfg: RealConfig, progress: bool = False
 ) -> dict[str, Any]:
-    """Every measurement of one real frame; models and the log are cached under ``out``."""
+    """Every measurement of one real frame; models and the log are cached under ``out``.
+    A frame without human labels gets what needs none (:func:`_frame_without_labels`)."""
     from vstrong.training import train
 
+    if files.label is None:
+        return _frame_without_labels(files, out, cfg, progress)
     log, log_stage = import_frame(files, out, cfg.resize)
     image = read_rgb(files.image)
     label_ids = read_label(files.label)
@@ -364,6 +699,8 @@ def tables_markdown(results: list[dict[str, Any]]) -> str:
     ]
     for r in results:
         ref = r["reference_rows"]
+        if ref is None:
+            continue  # no human labels: listed in the table below
         lines.append(f"| {r['frame']} | reference: row index | {ref['auroc']} | {ref['ap']} |")
         for name, m in r["models"].items():
             seeds = m.get("seeds")
@@ -373,7 +710,36 @@ def tables_markdown(results: list[dict[str, Any]]) -> str:
                 else " (" + " / ".join(str(v["auroc"]) for v in seeds.values()) + ")"
             )
             lines.append(f"| {r['frame']} | {name} | {m['auroc']}{each} | {m['ap']} |")
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines + _unlabelled_table(results)) + "\n"
+
+
+def _unlabelled_table(results: list[dict[str, Any]]) -> list[str]:
+    """Lines of the table of frames without human labels (none when every frame has
+    them): trajectory, depth coverage, footprint, and the notes."""
+    rows = [r for r in results if r.get("labels", True) is None]
+    if not rows:
+        return []
+    lines = [
+        "",
+        "## Frames without human labels (not scored)",
+        "",
+        "| frame | trajectory | depth coverage | trajectory mask share | trace points "
+        "visible / occluded | notes |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        fp = r.get("footprint")
+        if fp is None or "skipped" in fp:
+            mask, pts = ("none", "") if fp is None else (fp["skipped"].split(":")[0], "")
+        else:
+            mask = fp["traj_mask_share"]
+            pts = f"{fp['trace_points_visible']} / {fp['trace_points_occluded']}"
+        notes = "; ".join(n.split(". ")[0] for n in r.get("notes", [])[:-1])
+        lines.append(
+            f"| {r['frame']} | {r['trajectory']} | {r['depth_coverage']} | {mask} | {pts} "
+            f"| {notes} |"
+        )
+    return lines
 
 
 def run_real(
@@ -393,15 +759,19 @@ def run_real(
         raise UserError("--config.seeds is empty: give at least one training seed")
     t0 = time.perf_counter()
     results = []
-    for name in cfg.frames:
-        folder = Path(name) if Path(name).is_absolute() else Path(data) / name
-        files = find_frame_files(folder)
+    frames = [
+        f for name in cfg.frames or discover_frame_folders(data) for f in find_frames(data, name)
+    ]
+    if not frames:
+        raise RealDataError(Path(data), "no real-frame folder with LiDAR in the data folder")
+    for files in frames:
         if progress:
-            print(
-                f"[real] {files.name}: import, labels, "
-                f"{len(cfg.mask_weights) * len(cfg.seeds)} trainings",
-                flush=True,
+            what = (
+                f"{len(cfg.mask_weights) * len(cfg.seeds)} trainings"
+                if files.label is not None
+                else "no human labels: nothing scored"
             )
+            print(f"[real] {files.name}: import, labels, {what}", flush=True)
         results.append(evaluate_frame(files, Path(out) / files.name, cfg, progress))
     doc = {
         "results": results,

@@ -8,20 +8,23 @@ from pathlib import Path
 import torch
 from torch import Tensor, nn
 
+from vstrong.models.calibration import model_calibration
 from vstrong.models.checkpoint import check_model
 from vstrong.utils.atomic import atomic_write_bytes
 
 
 class CostModule(nn.Module):
-    """``(B, 3, H, W)`` normalised image → ``(B, H, W)`` cost in [0, 1] (the exported graph)."""
+    """``(B, 3, H, W)`` normalised image → ``(B, H, W)`` calibrated cost in [0, 1] (the
+    exported graph; the model's calibration is baked in as constants)."""
 
     def __init__(self, model: nn.Module) -> None:
         super().__init__()
         self.model = model
+        self.calibration = model_calibration(model)
 
     def forward(self, x: Tensor) -> Tensor:
         """Cost at the input resolution: every method's forward gives the score in [-1, 1]."""
-        return (1.0 - self.model(x)) * 0.5
+        return self.calibration.cost_torch(self.model(x))
 
 
 def export_onnx(

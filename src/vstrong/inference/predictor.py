@@ -13,6 +13,7 @@ import torch.nn.functional as F  # noqa: N812 - the usual torch idiom
 from numpy.typing import NDArray
 from torch import Tensor, nn
 
+from vstrong.models.calibration import Calibration, model_calibration
 from vstrong.models.preprocess import prepare_images
 
 
@@ -23,7 +24,9 @@ class Prediction:
     Attributes:
         score: ``(H, W)`` float32 traversability score ``F . z`` in [-1, 1] (high =
             traversable).
-        cost: ``(H, W)`` float32 cost ``(1 - score) / 2`` in [0, 1].
+        cost: ``(H, W)`` float32 calibrated cost in [0, 1]: the probability that the
+            pixel is not traversable (the model's calibration of ``score``; the old
+            ``(1 - score) / 2`` for a model without one).
     """
 
     score: NDArray[np.float32]
@@ -35,7 +38,8 @@ class Predictor:
 
     Each image is resized to the model input size (area interpolation when shrinking),
     normalised with the encoder's mean/std, batched; the score is computed at the model
-    input size and bilinearly upsampled to the image size (cost follows from it).
+    input size and bilinearly upsampled to the image size; the cost is the model's
+    calibration of it (``model.calibration``, see :mod:`vstrong.models.calibration`).
 
     Args:
         model: the model (moved to ``device``, put in eval mode).
@@ -64,6 +68,12 @@ class Predictor:
         self.autocast = autocast
         self.batch_size = max(1, int(batch_size))
         self._forward = torch.compile(self.model) if compile else self.model
+
+    @property
+    def calibration(self) -> Calibration:
+        """The score -> cost map of the wrapped model (read at every call, so a model
+        whose calibration is replaced is followed at once)."""
+        return model_calibration(self.model)
 
     @classmethod
     def from_checkpoint(
@@ -133,8 +143,8 @@ class Predictor:
 
     predict = __call__
 
-    @staticmethod
-    def _to_image_size(score: Tensor, sizes: list[tuple[int, ...]]) -> list[Prediction]:
+    def _to_image_size(self, score: Tensor, sizes: list[tuple[int, ...]]) -> list[Prediction]:
+        calibration = self.calibration
         preds = []
         same = all(sz == sizes[0] for sz in sizes)
         if same and tuple(score.shape[-2:]) != sizes[0]:
@@ -148,5 +158,5 @@ class Predictor:
                     s[None, None], size=tuple(sz), mode="bilinear", align_corners=False
                 )[0, 0]
             s_np = s.clamp(-1.0, 1.0).cpu().numpy().astype(np.float32, copy=False)
-            preds.append(Prediction(score=s_np, cost=((1.0 - s_np) * 0.5).astype(np.float32)))
+            preds.append(Prediction(score=s_np, cost=calibration.cost(s_np)))
         return preds

@@ -48,6 +48,20 @@ from vstrong.labels.footprint import (
     segment_validity,
 )
 from vstrong.labels.frame import FrameLabels, allowed_pixels, compute_frame_labels
+from vstrong.labels.geometric import (
+    GROUND,
+    IGNORED,
+    OBSTACLE,
+    GeometricTruth,
+    GeometricTruthConfig,
+    GroundSurface,
+    TruthAgreement,
+    frame_geometric_truth,
+    geometric_truth,
+    local_ground_surface,
+    slope_envelope,
+    truth_agreement,
+)
 from vstrong.labels.overlay import overlay_panels, write_overlays
 from vstrong.labels.proposers import (
     ClassicalProposer,
@@ -64,6 +78,9 @@ from vstrong.labels.sampling import frame_rng, sample_inside_outside, sample_pix
 
 __all__ = [
     "BEHIND",
+    "GROUND",
+    "IGNORED",
+    "OBSTACLE",
     "OCCLUDED",
     "OUTSIDE",
     "VISIBLE",
@@ -74,6 +91,9 @@ __all__ = [
     "FootprintConfig",
     "FrameIndexError",
     "FrameLabels",
+    "GeometricTruth",
+    "GeometricTruthConfig",
+    "GroundSurface",
     "HorizonError",
     "LabelConfig",
     "LabelError",
@@ -88,6 +108,7 @@ __all__ = [
     "SkipFrame",
     "SkipInfo",
     "Traces",
+    "TruthAgreement",
     "allowed_pixels",
     "available_proposers",
     "cache_folder",
@@ -99,10 +120,13 @@ __all__ = [
     "ensure_labels",
     "fill_trace_segments",
     "footprint_labels",
+    "frame_geometric_truth",
     "frame_rng",
+    "geometric_truth",
     "horizon_poses",
     "label_quality",
     "load_config",
+    "local_ground_surface",
     "occlusion_test",
     "overlay_panels",
     "project_traces",
@@ -111,5 +135,7 @@ __all__ = [
     "sample_pixels",
     "segment_validity",
     "select_mask",
+    "slope_envelope",
+    "truth_agreement",
     "write_overlays",
 ]

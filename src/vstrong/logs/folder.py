@@ -7,13 +7,15 @@ file, and perhaps one LiDAR cloud per image. Inputs:
 - **Images** (``.png``, ``.jpg``, ``.jpeg``): timestamps from a frame CSV (``stamp,filename``,
   header optional, file names relative to the image folder) or parsed from the file names,
   ``<sec>_<nsec>[_anything].png`` (nanoseconds: 9 digits) or ``<sec>.<frac>[_anything].jpg``.
+  ``image_glob`` picks one camera of a folder that holds several (their stamps coincide).
 - **Intrinsics**: a ROS ``camera_info`` YAML, either the camera_calibration form
   (``image_width``, ``image_height``, ``camera_matrix: {data}``, ``distortion_model``,
   ``distortion_coefficients: {data}``) or a CameraInfo message dump (``width``, ``height``,
   ``K`` / ``k``, ``D`` / ``d``). The log format holds radial-tangential distortion only
   (OpenCV / ROS ``plumb_bob``, k1 k2 p1 p2 [k3]): ``rational_polynomial`` is accepted when
   its k4..k6 are zero, ``equidistant`` (fisheye) only with zero coefficients; otherwise it is
-  an error that says so (undistort the images first).
+  an error that says so, unless ``undistort`` remaps the images to a pinhole camera
+  (:func:`undistortion`).
 - **Extrinsics**: a YAML holding 4x4 transforms ``T_base_<frame>`` that map points of
   ``<frame>`` into the vehicle's base frame: the whole file a plain 4x4 (nested rows or 16
   numbers), or a mapping from keys to matrices, each a 4x4 / 16 numbers, a
@@ -54,12 +56,16 @@ the rest are dropped and counted in a :class:`FolderSyncWarning` ("dropped N of 
 (...)").
 Sparse key-frame poses can be resampled (``resample_hz``) between samples at most
 ``max_pose_gap`` apart, since the footprint labels stop their horizon at pose gaps over a
-second.
+second. Images a little before the first pose can be given it (``hold_first_pose``: the
+robot is assumed to have stood there, and the warning and ``source.held_first_pose`` say
+so); images no pose reaches can be imported without a trajectory (``no_trajectory``:
+stand-in poses, ``source.trajectory: none``, no future path).
 """
 
 from __future__ import annotations
 
 import csv
+import fnmatch
 import io
 import itertools
 import re
@@ -98,6 +104,7 @@ from vstrong.logs.importing import (
 )
 from vstrong.logs.rellis3d import scan_depth
 from vstrong.utils.atomic import atomic_write_text
+from vstrong.utils.errors import ConfigError
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 CLOUD_SUFFIXES = (".npz", ".npy", ".bin", ".pcd")
@@ -132,8 +139,9 @@ class FolderImportConfig:
     """ROS camera_info YAML of that camera."""
     extrinsics: Path
     """YAML with the camera's 4x4 ``T_base_camera`` (the whole file or under a key)."""
-    poses: Path
-    """Pose file (csv / tum / kitti, see ``pose_format``)."""
+    poses: Path | None = None
+    """Pose file (csv / tum / kitti, see ``pose_format``); may be left out only with
+    ``no_trajectory``."""
     extrinsics_key: str | None = None
     """Key of ``T_base_camera`` in the extrinsics YAML (None: the file is a plain 4x4)."""
     poses_frame: str | None = None
@@ -150,6 +158,23 @@ class FolderImportConfig:
     """KITTI with a rate: time of the first pose (default: the first image's time)."""
     frames_csv: Path | None = None
     """``stamp,filename`` table of the images (default: stamps parsed from the names)."""
+    image_glob: str | None = None
+    """Only the images whose file name matches this glob (``*_camera_front.png``): one
+    camera of a folder that holds several, whose images share their stamps."""
+    undistort: bool = False
+    """Remap the images to a pinhole camera without distortion (any OpenCV model:
+    plumb_bob, rational_polynomial with k4..k6, equidistant), for distortions the log
+    format cannot hold; see :func:`undistortion`."""
+    hold_first_pose: float | None = None
+    """Images up to this many seconds before the first pose get the first pose: the robot
+    is assumed to have stood there (a recording whose pose table starts late). A warning and
+    ``source.held_first_pose`` say so, with how long the poses show it standing after."""
+    no_trajectory: bool = False
+    """Import without a trajectory: the frames get stand-in poses (each image's vehicle
+    frame is the world frame, the robot standing still), so the log has images, depth and
+    calibration but no future path (``source.trajectory: none``): no footprint labels, no
+    training; evaluation against geometry still works. The poses, when given, are read
+    only to say how they relate to the images."""
     clouds: Path | None = None
     """Folder of LiDAR clouds, one per image, stamps in the names (.npz .npy .bin .pcd)."""
     lidar_key: str | None = None
@@ -238,12 +263,37 @@ def _numbers(value: Any) -> list[float] | None:
     return out
 
 
-def read_camera_info_yaml(path: Path) -> CameraIntrinsics:
-    """Intrinsics from a ROS camera_info YAML (camera_calibration or message form).
+@dataclass(frozen=True)
+class SourceCamera:
+    """A camera as its camera_info YAML describes it, distortion model included (what
+    :func:`undistortion` needs; the log itself holds :class:`CameraIntrinsics`)."""
+
+    size: tuple[int, int]
+    """(width, height) of the source images."""
+    K: NDArray[np.float64]
+    """(3, 3) pinhole matrix."""
+    D: tuple[float, ...]
+    """Distortion coefficients in OpenCV's order: radial-tangential k1 k2 p1 p2 [k3 [k4 k5
+    k6]] (plumb_bob, rational_polynomial), or fisheye k1 k2 k3 k4 (equidistant)."""
+    model: Literal["radtan", "fisheye"]
+    """Which OpenCV model ``D`` belongs to."""
+    name: str
+    """The distortion model as the YAML names it (lower case)."""
+    path: Path
+    """The camera_info YAML it was read from."""
+
+
+_FISHEYE_MODELS = ("equidistant", "fisheye", "kannala_brandt")
+_RADTAN_MODELS = ("plumb_bob", "rational_polynomial", "radtan")
+
+
+def read_source_camera(path: Path) -> SourceCamera:
+    """The camera of a ROS camera_info YAML (camera_calibration or message form) with its
+    full distortion model, whether or not the log format can hold it.
 
     Raises:
-        FolderImportError: missing file, not a camera_info, or a distortion the log format
-            cannot hold (names the file).
+        FolderImportError: missing file, not a camera_info, not a pinhole matrix, or an
+            unknown distortion model (names the file).
     """
     path = Path(path)
     doc = _load_yaml(path, "camera_info YAML")
@@ -272,7 +322,7 @@ def read_camera_info_yaml(path: Path) -> CameraIntrinsics:
             "camera_info needs a positive integer image_width and "
             f"image_height (or width / height), got {size}",
         )
-    fx, fy, cx, cy = K[0], K[4], K[2], K[5]
+    fx, fy = K[0], K[4]
     if not (fx > 0 and fy > 0) or abs(K[1]) > 1e-9 * fx or K[8] != 1.0:
         raise FolderImportError(
             path, f"{k_key} is not a pinhole matrix [fx 0 cx; 0 fy cy; 0 0 1]: {K}"
@@ -281,34 +331,173 @@ def read_camera_info_yaml(path: Path) -> CameraIntrinsics:
     D = _numbers(doc[d_key]) if d_key is not None else []
     if D is None or not all(np.isfinite(D)):
         raise FolderImportError(path, f"{d_key} must be a list of numbers")
-    model = str(doc.get("distortion_model") or "plumb_bob").lower()
-    if model in ("equidistant", "fisheye", "kannala_brandt"):
-        if any(D):
+    name = str(doc.get("distortion_model") or "plumb_bob").lower()
+    if name in _FISHEYE_MODELS:
+        if any(D) and len(D) != 4:
+            raise FolderImportError(
+                path, f"{name} (fisheye) needs 4 coefficients k1 k2 k3 k4, got {len(D)}"
+            )
+        D = D if any(D) else []
+        model: Literal["radtan", "fisheye"] = "fisheye"
+    elif name in _RADTAN_MODELS:
+        if 0 < len(D) < 4 or len(D) > 14:
             raise FolderImportError(
                 path,
-                f"distortion_model {model} (fisheye) is not supported "
-                "by the log format (radial-tangential k1 k2 p1 p2 "
-                "k3 only): undistort the images first",
+                f"{d_key} has {len(D)} coefficients; {name} needs k1 k2 p1 p2 [k3 [k4 k5 k6]]",
             )
-        D = []
-    elif model in ("plumb_bob", "rational_polynomial", "radtan"):
-        if any(D[5:]):
-            raise FolderImportError(
-                path,
-                f"{model} coefficients k4..k6 {D[5:8]} are not "
-                "supported by the log format (only k1 k2 p1 p2 k3)",
-            )
-        if 0 < len(D) < 4:
-            raise FolderImportError(
-                path, f"{d_key} has {len(D)} coefficients; plumb_bob needs k1 k2 p1 p2 [k3]"
-            )
-        D = [*D, 0.0] if len(D) == 4 else D[:5]
+        # OpenCV takes 4, 5, 8, 12 or 14 coefficients: pad with zeros (which change nothing).
+        D = [*D, *[0.0] * (next(n for n in (0, 4, 5, 8, 12, 14) if n >= len(D)) - len(D))]
+        model = "radtan"
     else:
         raise FolderImportError(
             path,
-            f"unknown distortion_model {model!r} (plumb_bob, rational_polynomial, equidistant)",
+            f"unknown distortion_model {name!r} (plumb_bob, rational_polynomial, equidistant)",
         )
-    return CameraIntrinsics(int(size[0]), int(size[1]), fx, fy, cx, cy, tuple(D) if any(D) else ())
+    return SourceCamera(
+        (int(size[0]), int(size[1])),
+        np.array(K, dtype=np.float64).reshape(3, 3),
+        tuple(float(v) for v in D),
+        model,
+        name,
+        path,
+    )
+
+
+def read_camera_info_yaml(path: Path) -> CameraIntrinsics:
+    """Intrinsics from a ROS camera_info YAML (camera_calibration or message form).
+
+    Raises:
+        FolderImportError: missing file, not a camera_info, or a distortion the log format
+            cannot hold (names the file; :func:`undistortion` can remove it).
+    """
+    src = read_source_camera(path)
+    D = list(src.D)
+    if src.model == "fisheye":
+        if any(D):
+            raise FolderImportError(
+                path,
+                f"distortion_model {src.name} (fisheye) is not supported "
+                "by the log format (radial-tangential k1 k2 p1 p2 "
+                "k3 only): undistort the images first (--undistort)",
+            )
+        D = []
+    else:
+        if any(D[5:]):
+            # ROS calls any radial-tangential model plumb_bob; OpenCV reads 8 coefficients
+            # as its rational model, whose k4..k6 (the denominator) the log cannot hold.
+            what = (
+                f"{src.name} with {len(D)} coefficients (OpenCV's rational model)"
+                if src.name != "rational_polynomial"
+                else src.name
+            )
+            raise FolderImportError(
+                path,
+                f"{what}: coefficients k4..k6 {D[5:8]}"
+                + (f" (and thin-prism / tilt {D[8:]})" if any(D[8:]) else "")
+                + " are not supported by the log format (only k1 k2 p1 p2 k3): "
+                "import with --undistort",
+            )
+        D = [*D, 0.0] if len(D) == 4 else D[:5]
+    K = src.K
+    return CameraIntrinsics(
+        src.size[0],
+        src.size[1],
+        float(K[0, 0]),
+        float(K[1, 1]),
+        float(K[0, 2]),
+        float(K[1, 2]),
+        tuple(D) if any(D) else (),
+    )
+
+
+def _distort(src: SourceCamera, rays: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(N, 2) source pixels of (N, 3) camera-frame rays (z > 0) under ``src``'s model."""
+    pts = np.ascontiguousarray(rays, dtype=np.float64).reshape(-1, 1, 3)
+    zero = np.zeros(3)
+    if src.model == "fisheye":
+        D = np.array(src.D or (0.0,) * 4, dtype=np.float64)
+        uv, _ = cv2.fisheye.projectPoints(pts, zero, zero, src.K, D)
+    else:
+        uv, _ = cv2.projectPoints(pts, zero, zero, src.K, np.array(src.D, dtype=np.float64))
+    return uv.reshape(-1, 2)
+
+
+def _border_inside(src: SourceCamera, f: float) -> bool:
+    """Whether every border pixel of a pinhole camera with focal ``f`` (and the source's
+    size and principal point) sees a ray that lands inside the source image."""
+    W, H = src.size
+    cx, cy = src.K[0, 2], src.K[1, 2]
+    u = np.linspace(0.0, W - 1.0, max(2, W // 8))
+    v = np.linspace(0.0, H - 1.0, max(2, H // 8))
+    border = np.concatenate(
+        [
+            np.stack([u, np.zeros_like(u)], 1),
+            np.stack([u, np.full_like(u, H - 1.0)], 1),
+            np.stack([np.zeros_like(v), v], 1),
+            np.stack([np.full_like(v, W - 1.0), v], 1),
+        ]
+    )
+    rays = np.concatenate([(border - [cx, cy]) / f, np.ones((len(border), 1))], axis=1)
+    uv = _distort(src, rays)
+    # Pixel centres, not edges: a border pixel sampled past the last centre would be
+    # half the border value (the no-distortion camera must come out as it went in).
+    tol = 1e-6
+    inside = bool(
+        np.all(np.isfinite(uv))
+        and np.all((uv >= -tol) & (uv <= np.array([W - 1.0, H - 1.0]) + tol))
+    )
+    # A polynomial model folds back beyond some radius (r - 0.2 r^3 peaks at r = 1.3):
+    # rays past the fold land inside the image again, so the distorted radius must grow
+    # all the way from the centre to each corner.
+    s = np.linspace(0.0, 1.0, 65)[1:, None]
+    corners = np.array([[0.0, 0.0], [W - 1.0, 0.0], [0.0, H - 1.0], [W - 1.0, H - 1.0]])
+    for c in corners:
+        xy = s * (c - [cx, cy]) / f
+        r = np.linalg.norm(
+            _distort(src, np.concatenate([xy, np.ones((len(xy), 1))], 1)) - [cx, cy], axis=1
+        )
+        if not np.all(np.diff(r) > 0):
+            return False
+    return inside
+
+
+def undistortion(
+    src: SourceCamera,
+) -> tuple[CameraIntrinsics, NDArray[np.float32], NDArray[np.float32]]:
+    """The pinhole camera the images are undistorted to, and the remap tables.
+
+    The undistorted camera keeps the source's size and principal point and gets one focal
+    length for both axes: the smallest (the widest view) for which every border pixel still
+    sees the source image, so the result has no empty (black) margin and square pixels.
+    (The calibrated focal length itself would cut a barrel-distorted image's periphery: on
+    a 1232x1616 TRADR camera with OpenCV's 8-coefficient model, 10 % of its rows at the
+    top and at the bottom, where the ground next to the robot is.)
+
+    Returns:
+        (the log's camera, no distortion), map_x and map_y: (H, W) float32 source pixel
+        coordinates of each undistorted pixel (for ``cv2.remap``).
+    """
+    f_cal = float(max(src.K[0, 0], src.K[1, 1]))
+    lo, hi = 0.05 * f_cal, 20.0 * f_cal
+    if not _border_inside(src, hi):
+        raise FolderImportError(
+            src.path, "cannot undistort: even a narrow view leaves the source image"
+        )
+    for _ in range(40):  # bisection to ~1e-12 of the range: far below a pixel
+        mid = 0.5 * (lo + hi)
+        lo, hi = (lo, mid) if _border_inside(src, mid) else (mid, hi)
+    W, H = src.size
+    cam = CameraIntrinsics(W, H, hi, hi, float(src.K[0, 2]), float(src.K[1, 2]))
+    if src.model == "fisheye":
+        D = np.array(src.D or (0.0,) * 4, dtype=np.float64)
+        mx, my = cv2.fisheye.initUndistortRectifyMap(
+            src.K, D, np.eye(3), cam.K, (W, H), cv2.CV_32FC1
+        )
+    else:
+        mx, my = cv2.initUndistortRectifyMap(
+            src.K, np.array(src.D, dtype=np.float64), None, cam.K, (W, H), cv2.CV_32FC1
+        )
+    return cam, mx, my
 
 
 def _rigid(
@@ -580,28 +769,61 @@ def parse_stamp(name: str) -> float | None:
     return None
 
 
-def _stamped_files(folder: Path, suffixes: tuple[str, ...], what: str) -> list[tuple[float, Path]]:
+def _stamped_files(
+    folder: Path, suffixes: tuple[str, ...], what: str, pattern: str | None = None
+) -> list[tuple[float, Path]]:
+    """(stamp, path) of the files of ``folder`` with one of ``suffixes`` (and a name that
+    matches the glob ``pattern``), sorted by the stamp in their names."""
     files = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in suffixes)
     if not files:
         raise FolderImportError(folder, f"no {what} ({', '.join(suffixes)}) in the folder")
+    if pattern is not None:
+        matching = [p for p in files if fnmatch.fnmatchcase(p.name, pattern)]
+        if not matching:
+            raise FolderImportError(
+                folder,
+                f"no {what} name matches --image-glob {pattern!r} (of {len(files)}: "
+                f"{_first_names([p.name for p in files])})",
+            )
+        files = matching
     bad = [p.name for p in files if parse_stamp(p.name) is None]
     if bad:
-        shown = ", ".join(bad[:5]) + (f" and {len(bad) - 5} more" if len(bad) > 5 else "")
         raise FolderImportError(
             folder,
             f"{len(bad)} of {len(files)} {what} names carry no "
             f"timestamp (<sec>_<nsec>_*.ext or <sec>.<frac>.ext): "
-            f"{shown}",
+            f"{_first_names(bad)}",
         )
     out = sorted((parse_stamp(p.name), p) for p in files)  # type: ignore[misc]
-    _no_duplicates(out, folder)
+    _no_duplicates(out, folder, several_cameras=what == "image" and pattern is None)
     return out  # type: ignore[return-value]
 
 
-def _no_duplicates(items: Sequence[tuple[float, Path]], where: Path) -> None:
+def _first_names(names: Sequence[str]) -> str:
+    return ", ".join(names[:5]) + (f" and {len(names) - 5} more" if len(names) > 5 else "")
+
+
+_STAMP_PREFIX = re.compile(r"^\d+[_.]\d+")
+
+
+def _no_duplicates(
+    items: Sequence[tuple[float, Path]], where: Path, several_cameras: bool = False
+) -> None:
     for (t0, a), (t1, b) in itertools.pairwise(items):
         if t1 == t0:
-            raise FolderImportError(where, f"{a.name} and {b.name} have the same stamp {t0:.9f}")
+            hint = ""
+            if several_cameras:
+                # Cameras of one robot share a stamp and differ in what follows it:
+                # 1666877643_267394304_camera_front.png -> *_camera_front.png.
+                tail = _STAMP_PREFIX.sub("", a.name)
+                example = f"*{tail}" if tail and tail != a.name else "*_front.png"
+                hint = (
+                    f" (several cameras in one folder? import each on its own with "
+                    f"--image-glob '{example}')"
+                )
+            raise FolderImportError(
+                where, f"{a.name} and {b.name} have the same stamp {t0:.9f}{hint}"
+            )
 
 
 def read_frames_csv(path: Path, images: Path) -> list[tuple[float, Path]]:
@@ -831,6 +1053,7 @@ def fit_base_ground(
 def _read_poses(
     config: FolderImportConfig, first_image_t: float
 ) -> tuple[NDArray[np.float64], NDArray[np.float64], str]:
+    assert config.poses is not None  # checked up front (_check_folder_config)
     path = Path(config.poses)
     if not path.is_file():
         raise FolderImportError(path, "pose file does not exist")
@@ -847,6 +1070,215 @@ def _read_poses(
             path, f"pose format must be auto, csv, tum or kitti, got {config.pose_format!r}"
         )
     return t, T, fmt
+
+
+def _check_folder_config(config: FolderImportConfig) -> None:
+    """Refuse the folder importer's own impossible settings before any input is read,
+    naming the flag."""
+    h = config.hold_first_pose
+    if h is not None and not (
+        isinstance(h, int | float) and not isinstance(h, bool) and np.isfinite(h) and h > 0
+    ):
+        raise ConfigError(f"--hold-first-pose must be a positive number of seconds, got {h!r}")
+    if config.image_glob is not None and not config.image_glob.strip():
+        raise ConfigError("--image-glob is empty: give a pattern such as '*_camera_front.png'")
+    if config.poses is None and not config.no_trajectory:
+        raise ConfigError(
+            "--poses is missing: give the pose file, or --no-trajectory to import the images "
+            "without a trajectory (stand-in poses, no future path)"
+        )
+
+
+@dataclass(frozen=True)
+class _Camera:
+    """The camera of the images as the log stores them (before any resize)."""
+
+    cam: CameraIntrinsics
+    """Intrinsics at the source size: the camera_info's, or the undistorted pinhole's."""
+    source: SourceCamera | None = None
+    """With ``undistort``: the camera_info's model the images are remapped from."""
+    maps: tuple[NDArray[np.float32], NDArray[np.float32]] | None = None
+    """With ``undistort``: (H, W) source x and y of each undistorted pixel."""
+
+    def undistort(self, image: NDArray[Any], interpolation: int) -> NDArray[Any]:
+        """``image`` (H, W[, C]) at the source size, remapped to ``cam`` (unchanged
+        without undistortion)."""
+        if self.maps is None:
+            return image
+        # Replicate, not black: a border pixel may sample a hair past the last pixel centre.
+        return cv2.remap(image, *self.maps, interpolation, borderMode=cv2.BORDER_REPLICATE)
+
+
+def _source_camera(config: FolderImportConfig) -> _Camera:
+    if not config.undistort:
+        return _Camera(read_camera_info_yaml(config.camera_info))
+    src = read_source_camera(config.camera_info)
+    cam, mx, my = undistortion(src)
+    return _Camera(cam, src, (mx, my))
+
+
+def _image_files(config: FolderImportConfig) -> list[tuple[float, Path]]:
+    """(stamp, path) of the images to import, sorted by stamp."""
+    images_dir = Path(config.images)
+    if config.frames_csv is None:
+        return _stamped_files(images_dir, IMAGE_SUFFIXES, "image", config.image_glob)
+    frames = read_frames_csv(config.frames_csv, images_dir)
+    if config.image_glob is None:
+        return frames
+    picked = [(t, p) for t, p in frames if fnmatch.fnmatchcase(p.name, config.image_glob)]
+    if not picked:
+        raise FolderImportError(
+            config.frames_csv, f"no image of the table matches --image-glob {config.image_glob!r}"
+        )
+    return picked
+
+
+@dataclass(frozen=True)
+class _Trajectory:
+    """The pose table the frames are synchronised against, before the vehicle frame."""
+
+    times: NDArray[np.float64]
+    """(N,) stamps."""
+    T_world_sensor: NDArray[np.float64] | None
+    """(N, 4, 4) poses of the pose sensor; None: stand-ins (no trajectory)."""
+    pose_format: str | None
+    """Format of the pose file read (None: none read)."""
+    samples: int
+    """Pose rows in the file (before any held first pose or resampling)."""
+    held: dict[str, Any] | None = None
+    """``source.held_first_pose``: what ``hold_first_pose`` assumed, or None."""
+    note: str | None = None
+    """Why there is no trajectory (``no_trajectory``), for the log and the warning."""
+
+
+def pose_coverage(image_t: NDArray[np.float64], pose_t: NDArray[np.float64]) -> str:
+    """How a pose table's span relates to image stamps (M,), in words:
+    ``"the poses end 1815.883 s before the first image"``, ``"the first pose comes 7.001 s
+    after the last image"`` or ``"the poses span 3 of the 4 images"``."""
+    if image_t.min() > pose_t[-1]:
+        return f"the poses end {image_t.min() - pose_t[-1]:.3f} s before the first image"
+    if image_t.max() < pose_t[0]:
+        return f"the first pose comes {pose_t[0] - image_t.max():.3f} s after the last image"
+    inside = int(np.count_nonzero((image_t >= pose_t[0]) & (image_t <= pose_t[-1])))
+    return f"the poses span {inside} of the {len(image_t)} images"
+
+
+def _no_pose_hint(
+    config: FolderImportConfig, image_t: NDArray[np.float64], pose_t: NDArray[np.float64]
+) -> str:
+    """What to do when no image has a pose: the flag that imports them anyway."""
+    if config.no_trajectory:
+        return ""
+    if image_t.max() < pose_t[0]:
+        # The gap rounded up to a tenth of a second (less a float's noise: 7.2000000001).
+        hold = np.ceil((pose_t[0] - image_t.min()) * 10 - 1e-6) / 10
+        return (
+            f": {pose_coverage(image_t, pose_t)}; if the robot stood still at the first pose "
+            f"until it, --hold-first-pose {hold:g} gives them that pose (an assumption the "
+            "log records), else --no-trajectory imports them without one"
+        )
+    if image_t.min() > pose_t[-1]:
+        return (
+            f": {pose_coverage(image_t, pose_t)}, so no future path can be projected into "
+            "them; --no-trajectory imports them without one (stand-in poses: images, depth "
+            "and calibration for evaluation against geometry; no footprint labels, no training)"
+        )
+    return ""
+
+
+def _trajectory(config: FolderImportConfig, image_t: NDArray[np.float64]) -> _Trajectory:
+    """The pose table: the file's (with the first pose held back in time when asked), or
+    stand-ins at the image stamps without a trajectory."""
+    given = _read_poses(config, float(image_t[0])) if config.poses is not None else None
+    if config.no_trajectory:
+        why = (
+            "no pose file was given"
+            if given is None
+            else f"imported with --no-trajectory ({pose_coverage(image_t, given[0])})"
+        )
+        note = (
+            f"no trajectory: {why}. The poses are stand-ins (each frame's vehicle frame is "
+            "the world frame, the robot standing still), so the log has no future path: "
+            "footprint labels find nothing to label and training needs another log; the "
+            "images, depth and calibration are real (evaluation against geometry works)"
+        )
+        # Level 3: the caller of import_folder.
+        warnings.warn(note, FolderSyncWarning, stacklevel=3)
+        return _Trajectory(
+            image_t.copy(),
+            None,
+            given[2] if given else None,
+            len(given[0]) if given else 0,
+            note=note,
+        )
+    assert given is not None  # _check_folder_config
+    pose_t, T, fmt = given
+    held_t, held_T, held = _hold_first_pose(config, image_t, pose_t, T)
+    return _Trajectory(held_t, held_T, fmt, len(pose_t), held)
+
+
+def _still_for(pose_t: NDArray[np.float64], T: NDArray[np.float64], radius: float) -> float:
+    """Seconds after the first pose that every pose stays within ``radius`` metres of it
+    (up to the last such sample; the whole span when it never leaves)."""
+    moved = np.linalg.norm(T[:, :3, 3] - T[0, :3, 3], axis=1) > radius
+    k = int(np.argmax(moved)) if moved.any() else len(pose_t)
+    return float(pose_t[k - 1] - pose_t[0])
+
+
+# How far the sensor may move and still count as standing at the first pose (SLAM jitter
+# is millimetres; a robot that starts driving leaves this within a second).
+STILL_RADIUS_M = 0.02
+
+
+def _hold_first_pose(
+    config: FolderImportConfig,
+    image_t: NDArray[np.float64],
+    pose_t: NDArray[np.float64],
+    T: NDArray[np.float64],
+) -> tuple[NDArray[np.float64], NDArray[np.float64], dict[str, Any] | None]:
+    """With ``hold_first_pose``: copies of the first pose from the earliest image up to
+    ``hold_first_pose`` seconds before it, spaced at most the table's median interval (so
+    the held stretch has no gap the footprint horizon would stop at), and what that
+    assumed. Unchanged (and None) when no image lies in that stretch.
+
+    Args:
+        image_t: (M,) image stamps.
+        pose_t: (N,) pose stamps.
+        T: (N, 4, 4) poses.
+    """
+    hold = config.hold_first_pose
+    if hold is None:
+        return pose_t, T, None
+    early = image_t[(image_t < pose_t[0]) & (image_t >= pose_t[0] - hold)]
+    if not early.size:
+        return pose_t, T, None
+    t0 = float(early.min())
+    gap = float(pose_t[0] - t0)
+    step = float(np.median(np.diff(pose_t))) if len(pose_t) > 1 else gap
+    n = max(1, int(np.ceil(gap / step - 1e-9)))
+    new_t = t0 + gap * np.arange(n) / n
+    still = _still_for(pose_t, T, STILL_RADIUS_M)
+    held = {
+        "seconds": round(gap, 4),
+        "images": int(early.size),
+        "still_after_s": round(still, 2),
+        "still_radius_m": STILL_RADIUS_M,
+        "assumption": "the robot stood at the first pose from the image until that pose",
+    }
+    warnings.warn(
+        f"poses: the first pose comes {gap:.3f} s after the first image; "
+        f"{early.size} image(s) before it get that pose (--hold-first-pose {hold:g}), "
+        f"assuming the robot stood there. The poses show it within {STILL_RADIUS_M * 100:g} "
+        f"cm of that pose for {still:.1f} s after it; every footprint projected into these "
+        "frames rests on that assumption",
+        FolderSyncWarning,
+        stacklevel=4,
+    )
+    return (
+        np.concatenate([new_t, pose_t]),
+        np.concatenate([np.broadcast_to(T[0], (n, 4, 4)), T]),
+        held,
+    )
 
 
 def _read_rgb(path: Path, size: tuple[int, int]) -> NDArray[np.uint8]:
@@ -992,50 +1424,77 @@ def _ground_report(
 
 
 def _ego_mask(
-    config: FolderImportConfig, src_cam: CameraIntrinsics, cam: CameraIntrinsics
+    config: FolderImportConfig, camera: _Camera, cam: CameraIntrinsics
 ) -> NDArray[np.bool_] | None:
-    """(H, W) own-vehicle pixels at the log's size, or None without ``ego_mask``."""
+    """(H, W) own-vehicle pixels at the log's size, or None without ``ego_mask`` (drawn on
+    the source images: undistorted with them)."""
     if config.ego_mask is None:
         return None
     m = read_image_file(config.ego_mask, cv2.IMREAD_GRAYSCALE, what="ego mask")
-    if (m.shape[1], m.shape[0]) != src_cam.size:
+    src = camera.cam
+    if (m.shape[1], m.shape[0]) != src.size:
         raise FolderImportError(
             config.ego_mask,
-            f"ego mask is {m.shape[1]}x{m.shape[0]}, the camera {src_cam.width}x{src_cam.height}",
+            f"ego mask is {m.shape[1]}x{m.shape[0]}, the camera {src.width}x{src.height}",
         )
+    m = camera.undistort(m, cv2.INTER_NEAREST)
     return cv2.resize(m, cam.size, interpolation=cv2.INTER_NEAREST) > 0
+
+
+@dataclass(frozen=True)
+class _SourceFacts:
+    """What the import found out, for ``source`` in log.yaml."""
+
+    height_source: str
+    ground_report: dict[str, Any] | None
+    dropped: DropCounts
+    traj: _Trajectory
+    camera: _Camera
 
 
 def _source(
     config: FolderImportConfig,
     ext: _Extrinsics,
-    pose_format: str,
-    pose_samples: int,
-    height_source: str,
     T_vehicle_base: NDArray[np.float64],
-    ground_report: dict[str, Any] | None,
-    dropped: DropCounts,
+    facts: _SourceFacts,
 ) -> dict[str, Any]:
-    """``source`` of log.yaml: where every input came from."""
+    """``source`` of log.yaml: where every input came from, and what was assumed."""
+    traj, src = facts.traj, facts.camera.source
     return {
         "importer": "vstrong.logs.folder",
         "images": str(Path(config.images).resolve()),
+        "image_glob": config.image_glob,
         "camera_info": str(Path(config.camera_info).resolve()),
+        **(
+            {
+                "undistorted": {
+                    "model": src.name,
+                    "coefficients": list(src.D),
+                    "K": src.K,
+                    "focal_px": round(facts.camera.cam.fx, 4),
+                }
+            }
+            if src is not None
+            else {}
+        ),
         "extrinsics": str(Path(config.extrinsics).resolve()),
         "extrinsics_key": config.extrinsics_key,
-        "poses": str(Path(config.poses).resolve()),
-        "pose_format": pose_format,
+        "poses": str(Path(config.poses).resolve()) if config.poses is not None else None,
+        "pose_format": traj.pose_format,
         "poses_frame": config.poses_frame,
-        "pose_samples": pose_samples,
+        "pose_samples": traj.samples,
         "resample_hz": config.resample_hz,
+        "trajectory": "none" if traj.T_world_sensor is None else "poses",
+        **({"trajectory_note": traj.note} if traj.note else {}),
+        **({"held_first_pose": traj.held} if traj.held else {}),
         "clouds": str(Path(config.clouds).resolve()) if config.clouds else None,
         "lidar_key": ext.lidar_key if config.clouds else None,
-        "base_height_source": height_source,
+        "base_height_source": facts.height_source,
         "T_vehicle_base": T_vehicle_base,
         **({"T_vehicle_lidar": T_vehicle_base @ ext.lidar} if ext.lidar is not None else {}),
-        "ground_fit": ground_report,
+        "ground_fit": facts.ground_report,
         "fill_radius_px": config.fill_radius_px,
-        "dropped": dropped.counts,
+        "dropped": facts.dropped.counts,
     }
 
 
@@ -1061,78 +1520,82 @@ def import_folder(config: FolderImportConfig, out: Path, progress: bool = True) 
     ``folder_frames.csv`` in the log maps log frames to the source images (and clouds).
 
     Raises:
-        FolderImportError: a missing or malformed input (names the file and line).
+        FolderImportError: a missing or malformed input (names the file and line), or no
+            image with a pose (the message says how the poses and the images relate and
+            which flag imports them anyway).
         FileExistsError: ``out`` exists and ``overwrite`` is off.
     """
     check_import_config(config)
+    _check_folder_config(config)
     images_dir = Path(config.images)
     if not images_dir.is_dir():
         raise FolderImportError(images_dir, "image folder does not exist")
     if config.clouds is not None and not Path(config.clouds).is_dir():
         raise FolderImportError(config.clouds, "cloud folder does not exist")
-    src_cam = read_camera_info_yaml(config.camera_info)
+    camera = _source_camera(config)
     ext = _read_all_extrinsics(config)
-    frames = (
-        read_frames_csv(config.frames_csv, images_dir)
-        if config.frames_csv is not None
-        else _stamped_files(images_dir, IMAGE_SUFFIXES, "image")
-    )
-    pose_t, T_world_sensor, pose_format = _read_poses(config, frames[0][0])
-    src_pose_count = len(pose_t)
+    frames = _image_files(config)
+    traj = _trajectory(config, np.array([t for t, _ in frames]))
     clouds = (
         _stamped_files(Path(config.clouds), CLOUD_SUFFIXES, "cloud")
         if config.clouds is not None
         else []
     )
-    kept, dropped = _synchronise(config, frames, pose_t, clouds)
-    spans = time_spans(images=[t for t, _ in frames], poses=pose_t)
+    kept, dropped = _synchronise(config, frames, traj.times, clouds)
+    spans = time_spans(images=[t for t, _ in frames], poses=traj.times)
     dropped.warn(images_dir.name, len(frames), FolderSyncWarning, f"; {spans}", stacklevel=2)
     if not kept:
         raise FolderImportError(
-            images_dir, f"no image could be synchronised ({dropped.counts}); {spans}"
+            images_dir,
+            f"no image could be synchronised ({dropped.counts}); {spans}"
+            + _no_pose_hint(config, np.array([t for t, _ in frames]), traj.times),
         )
     fit, fits = _ground_fit(config, kept, ext.lidar)
     T_base_vehicle, height_source = _base_height(config, ext.camera, ext.vehicle_key, fit)
-    T_vehicle_base = se3_inverse(T_base_vehicle)
-    T_world_vehicle = T_world_sensor @ se3_inverse(ext.sensor) @ T_base_vehicle
-    if config.resample_hz is not None:
-        if not config.resample_hz > 0:
-            raise FolderImportError(
-                config.poses, f"resample rate must be positive, got {config.resample_hz}"
-            )
-        pose_t, T_world_vehicle = resample_poses(
-            pose_t, T_world_vehicle, config.resample_hz, config.max_pose_gap
-        )
     ground_report = _ground_report(fit, fits, T_base_vehicle, ext.camera, height_source)
-    cam = src_cam if config.resize is None else src_cam.scaled(*config.resize)
-    ego = _ego_mask(config, src_cam, cam)
+    poses = _vehicle_poses(config, traj, ext, T_base_vehicle)
+    cam = camera.cam if config.resize is None else camera.cam.scaled(*config.resize)
+    facts = _SourceFacts(height_source, ground_report, dropped, traj, camera)
     meta = LogMeta(
         camera=cam,
-        T_vehicle_camera=T_vehicle_base @ ext.camera,
+        T_vehicle_camera=se3_inverse(T_base_vehicle) @ ext.camera,
         ontology=config.ontology,
         vehicle=config.vehicle,
         depth=config.depth,
         name=config.name or images_dir.name,
-        source=_source(
-            config,
-            ext,
-            pose_format,
-            src_pose_count,
-            height_source,
-            T_vehicle_base,
-            ground_report,
-            dropped,
-        ),
+        source=_source(config, ext, se3_inverse(T_base_vehicle), facts),
     )
-    w = _write(config, out, meta, kept, (pose_t, T_world_vehicle), ext, src_cam, ego, progress)
+    ego = _ego_mask(config, camera, cam)
+    w = _write(config, out, meta, kept, poses, ext, camera, ego, progress)
     g = (
         f"; LiDAR ground fit: base {fit.height:.3f} m above the ground, slope "
         f"{fit.pitch_deg:.1f} deg along x, {fit.roll_deg:.1f} deg along y"
         if fit is not None
         else ""
     )
-    w.report(dropped.total, f"base height {-T_base_vehicle[2, 3]:.3f} m from {height_source}{g}")
+    extra = "; no trajectory (stand-in poses)" if config.no_trajectory else ""
+    w.report(
+        dropped.total, f"base height {-T_base_vehicle[2, 3]:.3f} m from {height_source}{g}{extra}"
+    )
     return Path(out)
+
+
+def _vehicle_poses(
+    config: FolderImportConfig,
+    traj: _Trajectory,
+    ext: _Extrinsics,
+    T_base_vehicle: NDArray[np.float64],
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The log's pose table: (N,) stamps and (N, 4, 4) ``T_world_vehicle`` =
+    ``T_world_sensor @ inv(T_base_sensor) @ T_base_vehicle``, resampled when asked; the
+    stand-ins of a log without a trajectory are the identity (the vehicle frame of each
+    frame is the world frame)."""
+    if traj.T_world_sensor is None:
+        return traj.times, np.broadcast_to(np.eye(4), (len(traj.times), 4, 4)).copy()
+    T_world_vehicle = traj.T_world_sensor @ se3_inverse(ext.sensor) @ T_base_vehicle
+    if config.resample_hz is None:
+        return traj.times, T_world_vehicle
+    return resample_poses(traj.times, T_world_vehicle, config.resample_hz, config.max_pose_gap)
 
 
 def _write(
@@ -1142,13 +1605,13 @@ def _write(
     kept: Sequence[tuple[float, Path, Path | None]],
     poses: tuple[NDArray[np.float64], NDArray[np.float64]],
     ext: _Extrinsics,
-    src_cam: CameraIntrinsics,
+    camera: _Camera,
     ego: NDArray[np.bool_] | None,
     progress: bool,
 ) -> ImportWriter:
     """Write the kept frames, the pose table ((N,) stamps, (N, 4, 4) ``T_world_vehicle``),
     the ego mask and ``folder_frames.csv``."""
-    cam = meta.camera
+    cam, src_cam = meta.camera, camera.cam
     fill = config.fill_radius_px * cam.width / src_cam.width
     T_camera_lidar = se3_inverse(ext.camera) @ ext.lidar if ext.lidar is not None else None
     rows: list[tuple[int, float, str, str]] = []
@@ -1162,7 +1625,7 @@ def _write(
         show_progress=progress,
     ) as w:
         for n, (t, img, cloud) in enumerate(kept):
-            rgb = _read_rgb(img, src_cam.size)
+            rgb = camera.undistort(_read_rgb(img, src_cam.size), cv2.INTER_LINEAR)
             if config.resize is not None:
                 rgb = cv2.resize(rgb, cam.size, interpolation=cv2.INTER_AREA)
             w.add_frame(t, rgb, _frame_depth(config, cloud, T_camera_lidar, cam, fill))

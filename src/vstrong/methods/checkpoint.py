@@ -11,6 +11,7 @@ from torch import nn
 from vstrong.methods.registry import UnknownMethodError, get_method, method_of_model
 from vstrong.models.checkpoint import (
     CONFIG_FILE,
+    attach_calibration,
     checkpoint_folder,
     load_tensors,
     read_checkpoint_files,
@@ -47,6 +48,7 @@ def save_checkpoint(model: nn.Module, folder: Path, config: dict[str, Any] | Non
         settings=plain,
         config=config,
         metadata=method.metadata(model),
+        calibration=getattr(model, "calibration", None),
     )
 
 
@@ -98,4 +100,5 @@ def load_checkpoint(folder: str | Path, encoder_weights: str | Path | None = Non
         files.model_config.encoder_weights = str(encoder_weights)
     model = method.build(files.model_config, settings)
     load_tensors(model, files)
+    attach_calibration(model, files)
     return model.eval()

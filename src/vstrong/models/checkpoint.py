@@ -5,7 +5,10 @@ Format (version 1), in one folder:
 
 - ``model.yaml``: ``{"method": <name>, "format": "1", "model": ModelConfig as a dict,
   "baseline": <the method's own model settings, for methods that have them>, "config":
-  <the caller's config>}`` (``config`` only when given, e.g. the whole training config).
+  <the caller's config>, "calibration": <the score -> cost calibration>}`` (``config``
+  only when given, e.g. the whole training config; ``calibration`` see
+  :mod:`vstrong.models.calibration`: checkpoints written before it existed load with one
+  warning and the old mapping ``(1 - score) / 2``).
   V-STRONG checkpoints written before the ``method`` key existed have neither ``method``
   nor ``format`` and read as ``method: vstrong``.
 - ``model.safetensors``: every tensor of the model but the frozen encoder's (which is
@@ -26,6 +29,7 @@ method registry's business (:mod:`vstrong.methods`); this module knows only the 
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,6 +41,7 @@ from safetensors import SafetensorError, safe_open
 from safetensors.torch import save as st_save
 
 import vstrong
+from vstrong.models.calibration import LEGACY, Calibration, CalibrationError
 from vstrong.models.errors import CheckpointError, EncoderMismatchError
 from vstrong.models.model import ModelConfig, TraversabilityModel
 from vstrong.utils.atomic import atomic_write_bytes, atomic_write_text
@@ -104,6 +109,9 @@ class CheckpointFiles:
     """The method's own model settings as plain data (``{}`` when it has none)."""
     tensors: dict[str, torch.Tensor]
     metadata: dict[str, str]
+    calibration: Calibration | None = None
+    """``model.yaml``'s score -> cost calibration; None for a checkpoint written before
+    calibration existed."""
 
     @property
     def weights_path(self) -> Path:
@@ -130,6 +138,7 @@ def write_checkpoint(
     settings: Mapping[str, Any] | None = None,
     config: Mapping[str, Any] | None = None,
     metadata: Mapping[str, str] | None = None,
+    calibration: Calibration | None = None,
 ) -> None:
     """Write ``folder/model.yaml`` and then ``folder/model.safetensors``, atomically.
 
@@ -142,6 +151,8 @@ def write_checkpoint(
         config: optional extra plain-data config (e.g. the training config) stored under
             ``config:``.
         metadata: extra string metadata of the weights file.
+        calibration: the model's score -> cost calibration (stored under
+            ``calibration:``; None stores none, which loads as the old mapping).
 
     Raises:
         CheckpointError: a tensor is NaN / infinite (nothing is written). A model whose
@@ -162,6 +173,8 @@ def write_checkpoint(
         doc["baseline"] = dict(settings)
     if config is not None:
         doc["config"] = config
+    if calibration is not None:
+        doc["calibration"] = calibration.to_dict()
     atomic_write_text(folder / CONFIG_FILE, yaml.safe_dump(doc, sort_keys=False))
     meta = {
         "format": FORMAT_VERSION,
@@ -252,7 +265,47 @@ def read_checkpoint_files(folder: str | Path) -> CheckpointFiles:
         raise CheckpointError(
             f"checkpoint {wpath} is not a usable model: {reason}; retrain it (see docs/training.md)"
         )
-    return CheckpointFiles(folder, method, mc, settings, tensors, metadata)
+    calibration = None
+    if doc.get("calibration") is not None:
+        try:
+            calibration = Calibration.from_dict(doc["calibration"], where="calibration")
+        except CalibrationError as e:
+            raise CheckpointError(
+                f"checkpoint {cpath} is not a usable model: refusing a broken {e}; "
+                "retrain it (see docs/training.md)"
+            ) from None
+    return CheckpointFiles(folder, method, mc, settings, tensors, metadata, calibration)
+
+
+class UncalibratedModelWarning(UserWarning):
+    """A model whose costs are the old uncalibrated ``(1 - score) / 2``."""
+
+
+def attach_calibration(model: torch.nn.Module, files: CheckpointFiles) -> None:
+    """Give a loaded model its checkpoint's calibration (``model.calibration``).
+
+    A checkpoint written before calibration existed gets :data:`LEGACY` and one warning
+    line saying its costs have no absolute meaning; a calibration stored as ``legacy``
+    (a training run that found no negatives to fit on) warns as well, with its reason.
+    """
+    cal = files.calibration
+    if cal is None:
+        warnings.warn(
+            f"{files.config_path} has no cost calibration (written before vstrong calibrated "
+            "costs): its costs are the old (1 - score) / 2, not probabilities; retrain or "
+            "`vstrong adapt` it to calibrate",
+            UncalibratedModelWarning,
+            stacklevel=3,
+        )
+        cal = LEGACY
+    elif cal.is_legacy:
+        why = cal.info.get("reason", "no calibration was fitted")
+        warnings.warn(
+            f"{files.config_path}: costs are uncalibrated (1 - score) / 2 ({why})",
+            UncalibratedModelWarning,
+            stacklevel=3,
+        )
+    model.calibration = cal  # type: ignore[assignment]
 
 
 def load_tensors(model: torch.nn.Module, files: CheckpointFiles) -> None:
@@ -271,7 +324,8 @@ def load_tensors(model: torch.nn.Module, files: CheckpointFiles) -> None:
 
 
 def save_model(model: TraversabilityModel, folder: Path, config: dict | None = None) -> None:
-    """Write a V-STRONG model's checkpoint (see :func:`write_checkpoint`)."""
+    """Write a V-STRONG model's checkpoint (see :func:`write_checkpoint`), with its
+    calibration when it has one."""
     cfg = model.config
     write_checkpoint(
         folder,
@@ -280,6 +334,7 @@ def save_model(model: TraversabilityModel, folder: Path, config: dict | None = N
         model.trainable_state_dict(),
         config=config,
         metadata={"dim": str(cfg.decoder.dim)},
+        calibration=getattr(model, "calibration", None),
     )
 
 
@@ -346,4 +401,5 @@ def load_model(
         cfg.encoder_weights = str(encoder_weights)
     model = TraversabilityModel(cfg)
     load_tensors(model, files)
+    attach_calibration(model, files)
     return model.eval()

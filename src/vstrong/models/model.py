@@ -11,6 +11,7 @@ import torch
 import torch.nn.functional as F  # noqa: N812 - the usual torch idiom
 from torch import Tensor, nn
 
+from vstrong.models.calibration import LEGACY, Calibration
 from vstrong.models.decoder import DecoderConfig, TraversabilityDecoder, sample_points
 from vstrong.models.encoders import Encoder, create_encoder
 from vstrong.utils.config import ConfigFieldError, from_plain, to_plain
@@ -134,6 +135,9 @@ class TraversabilityModel(nn.Module):
         )
         self.register_buffer("z", torch.zeros(config.decoder.dim))
         self.register_buffer("z_initialised", torch.tensor(False))
+        self.calibration: Calibration = LEGACY
+        """Score -> calibrated cost (``vstrong.models.calibration``): fitted after
+        training and stored in the checkpoint; the old ``(1 - s) / 2`` until then."""
 
     @property
     def dim(self) -> int:
@@ -218,8 +222,9 @@ class TraversabilityModel(nn.Module):
         return s.clamp(-1.0, 1.0)
 
     def cost(self, dense: Tensor) -> Tensor:
-        """``(B, D, H, W)`` unit features → ``(B, H, W)`` cost ``(1 - s) / 2`` in [0, 1]."""
-        return (1.0 - self.score(dense)) * 0.5
+        """``(B, D, H, W)`` unit features → ``(B, H, W)`` calibrated cost in [0, 1],
+        P(not traversable) (``self.calibration`` of the score)."""
+        return self.calibration.cost_torch(self.score(dense))
 
     def forward(self, x: Tensor) -> Tensor:
         """``(B, 3, H, W)`` normalised image → ``(B, H, W)`` score. No side effects."""

@@ -73,12 +73,23 @@ from vstrong.labels import (
     compute_frame_labels,
     create_proposer,
 )
+from vstrong.labels.config import FootprintConfig
+from vstrong.labels.errors import HorizonError
+from vstrong.labels.footprint import horizon_poses
+from vstrong.labels.geometric import geometric_truth
 from vstrong.logs import LogMeta, VehicleGeometry
 from vstrong.losses import LossForm
+from vstrong.models.calibration import Calibration
 from vstrong.models.model import TraversabilityModel
 from vstrong.models.preprocess import scale_uv
 from vstrong.runtime.core import flat_ground_depth
 from vstrong.runtime.types import CameraInfo, ImageFrame, PoseSample, frame_matches_camera
+from vstrong.training.calibrate import (
+    CalibrationConfig,
+    calibration_targets,
+    fit_pixels,
+    frame_pixels,
+)
 from vstrong.training.config import LossConfig, OptimConfig
 from vstrong.training.data import Sample
 from vstrong.training.features import encode_images
@@ -120,6 +131,10 @@ class OnlineConfig:
         holdout_every: every n-th labelled frame is held back for the degradation check
             (0: none; then candidates are always published).
         holdout_frames: held-back frames kept (newest).
+        calibrate: refit the score -> cost calibration on the held-back frames at every
+            publish (their footprints, masks and the ground / obstacles their depth shows,
+            as offline training does); frames without measured depth give no negatives,
+            and with too few of either kind the served model keeps its calibration.
         publish_every: steps between two swaps of the served model.
         degrade_tolerance: a candidate whose held-back loss exceeds the starting model's
             by more than this fraction is not published.
@@ -151,6 +166,7 @@ class OnlineConfig:
     sample_memory_mb: float = 256.0
     holdout_every: int = 5
     holdout_frames: int = 8
+    calibrate: bool = True
     publish_every: int = 5
     degrade_tolerance: float = 0.02
     vanish_frames: int = 5
@@ -295,6 +311,8 @@ class StoredFrame:
     depth: NDArray[np.float32]
     """(H, W) float32 metres, NaN unknown (flat-ground depth when the frame had none)."""
     camera: CameraInfo
+    measured_depth: bool = True
+    """False when ``depth`` is the made-up flat ground (it cannot show an obstacle)."""
 
     @property
     def nbytes(self) -> int:
@@ -470,6 +488,8 @@ class OnlineStats:
         steps: decoder steps; steps_owed: steps bought but not yet taken.
         publishes: swaps of the served model; refused: candidates not published because
             their held-back loss was worse than the starting model's.
+        calibrations: publishes whose calibration was refitted on the held-back frames;
+            calibration: the served model's calibration (``source`` and fit facts).
         holdout_loss_start / holdout_loss_current: the last check's losses (NaN: none).
         stopped / stop_reason: learning stopped for good (non-finite values, or the
             learner failed); the model served then is the last one it published.
@@ -492,6 +512,8 @@ class OnlineStats:
     steps_owed: int = 0
     publishes: int = 0
     refused: int = 0
+    calibrations: int = 0
+    calibration: dict[str, Any] = field(default_factory=dict)
     holdout_loss_start: float = float("nan")
     holdout_loss_current: float = float("nan")
     last_loss: float = float("nan")
@@ -507,6 +529,7 @@ class OnlineStats:
     def as_dict(self) -> dict[str, Any]:
         d = dict(self.__dict__)
         d["label_skipped"] = dict(self.label_skipped)
+        d["calibration"] = dict(self.calibration)
         for k in ("holdout_loss_start", "holdout_loss_current", "last_loss"):
             d[k] = None if not math.isfinite(d[k]) else round(d[k], 6)
         for k in ("label_s", "encode_s", "step_s"):
@@ -527,7 +550,8 @@ class OnlineStats:
             f"{self.refused} refused; per frame label {per(self.label_s, self.labelled)}, "
             f"encode {per(self.encode_s, self.labelled)}, per step {per(self.step_s, self.steps)}",
             f"learning: held-back loss start {self.holdout_loss_start:.4f}, "
-            f"served {self.holdout_loss_current:.4f}",
+            f"served {self.holdout_loss_current:.4f}; {self.calibrations} calibration fits "
+            f"(served: {self.calibration.get('source', 'as loaded')})",
         ]
         if self.stopped:
             out.append(f"learning stopped: {self.stop_reason}")
@@ -548,12 +572,16 @@ class _Labelled:
     sample: Sample
     start_loss: float = float("nan")
     """The starting model's loss on it (held-back frames only)."""
+    targets: NDArray[np.uint8] | None = None
+    """(h, w) calibration targets at the model input size (held-back frames with measured
+    depth only; ``vstrong.training.calibrate.calibration_targets``)."""
 
     @property
     def nbytes(self) -> int:
         s = self.sample
         pts = sum(t.numel() * 4 for t in (s.traj_pos, s.traj_neg, s.mask_pos, s.mask_neg))
-        return int(sum(f.numel() * f.element_size() for f in self.features) + pts)
+        targets = 0 if self.targets is None else self.targets.nbytes
+        return int(sum(f.numel() * f.element_size() for f in self.features) + pts + targets)
 
 
 def horizon_complete(
@@ -709,10 +737,13 @@ class OnlineLearner:
             if seq % self.config.label_stride or self.stats.stopped:
                 return
             depth = frame.depth
+            measured = depth is not None
             if depth is None:
                 depth = self._flat_depth(frame.camera)
             self.frames.push(
-                StoredFrame(seq, float(frame.stamp), np.asarray(frame.image), depth, frame.camera)
+                StoredFrame(
+                    seq, float(frame.stamp), np.asarray(frame.image), depth, frame.camera, measured
+                )
             )
             self.stats.kept += 1
             self.stats.frames_evicted = self.frames.dropped
@@ -853,10 +884,69 @@ class OnlineLearner:
         if held:
             if self.has_start:
                 item.start_loss = self._loss(self.start_model.decoder, [item])
+            if cfg.calibrate and frame.measured_depth:
+                item.targets = self._calibration_targets(frame, fl, times, poses)
             self.holdout.append(item)
         else:
             self.samples.push(item)
             self._fresh.append(item)
+
+    def _calibration_targets(
+        self,
+        frame: StoredFrame,
+        fl: FrameLabels,
+        times: NDArray[np.float64],
+        poses: NDArray[np.float64],
+    ) -> NDArray[np.uint8] | None:
+        """What a held-back frame says of its pixels (traversable, not, unknown), at the
+        model input size; None when its pose is not in the stream's table."""
+        import cv2
+
+        geometry = CalibrationConfig().geometry
+        horizon = FootprintConfig(horizon=geometry.horizon_m, horizon_unit="metres")
+        try:
+            _, T = horizon_poses(times, poses, frame.stamp, horizon)
+        except HorizonError:
+            return None
+        truth = geometric_truth(
+            frame.depth,
+            camera_intrinsics(frame.camera),
+            self.T_base_camera,
+            T,
+            geometry,
+            track_width=self.vehicle.track_width,
+            ignore=self.ego_mask,
+        )
+        vouched = np.asarray(fl.traj_mask, dtype=bool)
+        if fl.mask is not None:
+            vouched = vouched | np.asarray(fl.mask, dtype=bool)
+        allowed = None if self.ego_mask is None else ~np.asarray(self.ego_mask, dtype=bool)
+        targets = calibration_targets(truth.label, vouched, allowed)
+        w, h = self.model.input_size
+        return cv2.resize(targets, (w, h), interpolation=cv2.INTER_NEAREST)
+
+    @torch.no_grad()
+    def _fit_calibration(self, held: list[_Labelled]) -> Calibration | None:
+        """The calibration of the model being trained, fitted on the held-back frames'
+        targets; None when they hold too few pixels of either kind."""
+        model, cfg = self.model, CalibrationConfig()
+        w, h = model.input_size
+        scores, labels = [], []
+        # Its own generator: the shared one also drives the reservoirs (the input thread).
+        rng = np.random.default_rng(self.stats.publishes)
+        for it in held:
+            if it.targets is None:
+                continue
+            feats = [f[None].float().to(self.config.device) for f in it.features]
+            raw = torch.nn.functional.interpolate(
+                model.decoder(feats), size=(h, w), mode="bilinear", align_corners=False
+            )
+            s = model.score(torch.nn.functional.normalize(raw, dim=1, eps=1e-6))[0]
+            s_np, y = frame_pixels(s.cpu().numpy(), it.targets, cfg.pixels_per_frame, rng)
+            scores.append(s_np)
+            labels.append(y)
+        cal = fit_pixels(scores, labels, cfg, {"frames": len(scores), "held_out": True})
+        return None if cal.is_legacy else cal
 
     def labels_for(self, frame: StoredFrame) -> FrameLabels:
         """The labels the learner makes for ``frame`` with the poses delivered so far."""
@@ -979,6 +1069,12 @@ class OnlineLearner:
                     self.predictor.swap(self.start_model)
                 self._say("refused", f"held-back loss {cand:.4f} > start {start:.4f}: not swapped")
                 return False
+        if self.config.calibrate:
+            cal = self._fit_calibration(held)
+            if cal is not None:
+                self.model.calibration = cal
+                self.stats.calibrations += 1
+                self.stats.calibration = {"source": cal.source, **dict(cal.info)}
         snap = frozen_copy(self.model)
         self.served = snap
         self.predictor.swap(snap)

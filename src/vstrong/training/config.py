@@ -16,6 +16,7 @@ import yaml
 from vstrong.labels import LabelConfig
 from vstrong.losses import LOSS_FORMS, LossForm
 from vstrong.models.model import ModelConfig
+from vstrong.training.calibrate import CalibrationConfig
 from vstrong.utils.config import from_plain
 from vstrong.utils.errors import ConfigError
 from vstrong.utils.plain import to_plain
@@ -184,6 +185,8 @@ class TrainConfig:
     labels: LabelConfig = field(default_factory=LabelConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
     loss: LossConfig = field(default_factory=LossConfig)
+    calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
+    """The score -> cost calibration fitted after training (held-back frames)."""
     seed: int = 0
     """Seeds decoder initialisation and the frame order of every epoch."""
     device: str = "cpu"
@@ -213,6 +216,7 @@ class TrainConfig:
         self.optim.validate()
         self.loss.validate()
         self.labels.footprint.validate()
+        self.calibration.validate()
         if not _is_int(self.seed):
             raise _bad("--seed", "seed", "an integer", self.seed)
         check_device(self.device)
@@ -278,4 +282,9 @@ def config_from_dict(
         # Written before min_steps existed: that run trained its epochs only, and resuming
         # or comparing it must see the schedule it had, not today's default.
         data = {**data, "optim": {**optim, "min_steps": 0}}
+    if isinstance(data, dict) and "calibration" not in data:
+        # Written before calibration existed: that run trained on every frame, so holding
+        # frames back now would make it another run (resume refused, adapt's frame pick
+        # moved); the fit then uses the frames it did not train on, or its own.
+        data = {**data, "calibration": {"holdout_every": 0}}
     return from_plain(TrainConfig, data, source=source)

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from vstrong.labels import LabelConfig, ensure_labels
+from vstrong.labels import LabelConfig, LabelSet, ensure_labels
 from vstrong.logs import Log
 from vstrong.models.preprocess import scale_uv
 from vstrong.training.distributed import DistContext
@@ -55,6 +55,11 @@ class PreparedLog:
     samples: list[Sample]
     skipped: dict[str, int]
     """Skipped frames by reason."""
+    held_out: list[int] = field(default_factory=list)
+    """Labelled frame positions not trained on: held back for the calibration fit (and,
+    under ``max_frames``, the labelled frames it left out)."""
+    labelset: LabelSet | None = None
+    """The log's labels (cached), for the held-out frames' footprints and masks."""
 
 
 def prepare_log(
@@ -70,13 +75,19 @@ def prepare_log(
     max_frames: int | None = None,
     frames: list[int] | None = None,
     progress: bool = True,
+    holdout_every: int = 0,
 ) -> PreparedLog:
     """Labels and features for one log, computed on demand (sharded over ranks) and cached.
 
     Args:
         frames: frame positions to consider (default: all); ``max_frames`` then picks
             evenly spaced ones among those that have labels.
+        holdout_every: hold every this-many-th labelled frame back from training (before
+            ``max_frames`` picks), for the calibration fit
+            (:func:`vstrong.training.calibrate.split_holdout`); 0 holds none back.
     """
+    from vstrong.training.calibrate import split_holdout
+
     positions = list(range(len(log))) if frames is None else list(frames)
 
     # Each rank labels its shard; then every rank reads the full, now cached, set.
@@ -89,8 +100,11 @@ def prepare_log(
     )
     ctx.barrier()
     labelset = ensure_labels(log, labels, cache_dir=cache_dir, progress=False, indices=positions)
-    usable = [p for p in positions if labelset.labels.get(p) is not None]
-    usable = evenly_spaced(usable, max_frames)
+    labelled = [p for p in positions if labelset.labels.get(p) is not None]
+    trainable, held = split_holdout(labelled, holdout_every)
+    usable = evenly_spaced(trainable, max_frames)
+    picked = set(usable)
+    held_out = sorted([*held, *(p for p in trainable if p not in picked)])
     cache = FeatureCache(log, feature_key, cache_dir)
     cache.ensure(
         encoder, usable, width, height, device=device, ctx=ctx, progress=progress and ctx.is_main
@@ -115,4 +129,4 @@ def prepare_log(
         if reason is not None:
             key = getattr(reason, "reason", str(reason))
             skipped[key] = skipped.get(key, 0) + 1
-    return PreparedLog(log, samples, skipped)
+    return PreparedLog(log, samples, skipped, held_out, labelset)

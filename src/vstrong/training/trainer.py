@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import json
 import math
+import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -26,6 +27,7 @@ from torch.nn.parallel import DistributedDataParallel
 
 from vstrong.logs import Log
 from vstrong.losses import LossForm, combined_loss, pixel_contrastive_loss
+from vstrong.models.calibration import LEGACY, Calibration, model_calibration
 from vstrong.models.checkpoint import (
     check_model,
     load_model,
@@ -36,6 +38,7 @@ from vstrong.models.checkpoint import (
 from vstrong.models.decoder import sample_points
 from vstrong.models.errors import CheckpointError
 from vstrong.models.model import TraversabilityModel
+from vstrong.training.calibrate import CalibrationConfig, calibration_frames, fit_model_calibration
 from vstrong.training.config import (
     TrainConfig,
     check_can_train,
@@ -447,6 +450,17 @@ class Trainer:
         return self.config.checkpoint_every
 
     @property
+    def calibration_config(self) -> CalibrationConfig:
+        """How this run fits its score -> cost calibration."""
+        return self.config.calibration
+
+    @property
+    def holdout_every(self) -> int:
+        """Labelled frames held back from training for the calibration fit."""
+        cal = self.calibration_config
+        return cal.holdout_every if cal.enabled else 0
+
+    @property
     def total_steps(self) -> int:
         return len(self.plan)
 
@@ -492,6 +506,7 @@ class Trainer:
                 max_frames=config.max_frames,
                 frames=None if self.frames is None else self.frames.get(li),
                 progress=self.progress,
+                holdout_every=self.holdout_every,
             )
             for li, log in enumerate(opened)
         ]
@@ -584,6 +599,32 @@ class Trainer:
         """Write the model's checkpoint files into ``folder``."""
         assert isinstance(self.model, TraversabilityModel)
         save_model(self.model, folder, self.config.to_dict())
+
+    def calibrate(self) -> dict[str, object]:
+        """Fit the trained model's score -> cost calibration on the held-back frames
+        (:mod:`vstrong.training.calibrate`), store it on the model (the checkpoint writes
+        it) and return the ``calibration`` summary entry."""
+        cfg, model = self.calibration_config, self.model
+        assert model is not None
+        if not cfg.enabled:
+            model.calibration = Calibration(  # type: ignore[assignment]
+                LEGACY.scores, LEGACY.costs, 0.0, "legacy", {"reason": "calibration disabled"}
+            )
+        else:
+            sources = [calibration_frames(p, cfg.max_frames) for p in self.prepared]
+            cal = fit_model_calibration(
+                model,
+                sources,
+                cfg,
+                progress=self.progress and self._ctx.is_main,
+                seed=0,
+                ctx=self._ctx,
+            )
+            model.calibration = cal  # type: ignore[assignment]
+            if cal.is_legacy and self._ctx.is_main:
+                print(f"warning: costs left uncalibrated: {cal.info['reason']}", file=sys.stderr)
+        cal = model_calibration(model)
+        return {"calibration": {"source": cal.source, **dict(cal.info)}}
 
     def finish(self) -> dict[str, object]:
         """Check the trained model before it is saved; returns extra summary entries.
@@ -714,6 +755,7 @@ class Trainer:
         ctx = self._ctx
         self.train_mode(False)
         extra = self.finish()
+        extra.update(self.calibrate())
         result = TrainResult(
             self.out,
             self.total_steps,
