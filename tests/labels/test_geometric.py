@@ -28,12 +28,14 @@ from vstrong.labels.geometric import (
     local_plane_fill,
     pose_anchors,
     step_components,
+    vehicle_body,
 )
-from vstrong.logs import Log
+from vstrong.logs import Log, VehicleGeometry
 from vstrong.logs.rellis3d import scan_depth
 from vstrong.utils.errors import ConfigError
 
 CFG = GeometricTruthConfig()
+VEHICLE = VehicleGeometry(track_width=1.2, wheelbase=1.0, length=1.4, width=1.0, rear_overhang=0.4)
 SLOPE_15 = math.tan(math.radians(15.0))
 WALL_30 = math.tan(math.radians(30.0))
 
@@ -59,7 +61,7 @@ def box_hits(o: np.ndarray, d: np.ndarray, box: tuple[float, ...]) -> np.ndarray
 
 def cast(scene: Scene, f, boxes=(), far: float = 45.0) -> tuple[np.ndarray, np.ndarray]:
     """Depth (H, W) of the height field z = f(x, y) and the boxes seen from the vehicle
-    origin, and (H, W) class: 0 ground, 1 box, -1 nothing within ``far``."""
+    origin, and (H, W) class: 0 ground, k the k-th box, -1 nothing within ``far``."""
     cam = scene.camera
     from vstrong.geometry import pixel_grid, pixel_rays
 
@@ -86,10 +88,10 @@ def cast(scene: Scene, f, boxes=(), far: float = 45.0) -> tuple[np.ndarray, np.n
     s_ground = hi
     cls = np.where(np.isfinite(s_ground), 0, -1)
     depth = s_ground.copy()
-    for box in boxes:
+    for k, box in enumerate(boxes, start=1):
         sb = box_hits(o, d, box)
         hit = sb < depth
-        depth[hit], cls[hit] = sb[hit], 1
+        depth[hit], cls[hit] = sb[hit], k
     return np.where(np.isfinite(depth), depth, np.nan), cls
 
 
@@ -106,14 +108,15 @@ SCENE = Scene(width=160, height=120, fx=100.0, fy=100.0, cam_height=1.3, pitch=0
 def _check_ground_and_box(f, box: tuple[float, ...], tol: float) -> None:
     depth, cls = cast(SCENE, f, [box])
     truth = geometric_truth(
-        depth, SCENE.camera, SCENE.T_vehicle_camera, straight_path(f), CFG, track_width=1.2
+        depth, SCENE.camera, SCENE.T_vehicle_camera, straight_path(f), CFG, vehicle=VEHICLE
     )
     h_true = true_heights(SCENE, depth, f)
     from vstrong.labels.geometric import vehicle_points
 
     _, p = vehicle_points(depth, SCENE.camera, SCENE.T_vehicle_camera)
     in_range = np.hypot(p[..., 0], p[..., 1]) <= CFG.max_range_m
-    ground = (cls == 0) & in_range
+    body = vehicle_body(p, VEHICLE)  # on the slope the camera sees ground by the bonnet
+    ground = (cls == 0) & in_range & ~body
     assert ground.sum() > 5000
     # Known heights: every ground pixel within tol of the true ground, all labelled ground.
     err = np.abs(truth.height[ground] - h_true[ground])
@@ -125,8 +128,8 @@ def _check_ground_and_box(f, box: tuple[float, ...], tol: float) -> None:
     assert tall.sum() > 50
     assert (truth.label[tall] == OBSTACLE).all()
     assert np.nanmax(np.abs(truth.height[cls == 1] - h_true[cls == 1])) < 0.1
-    # Nothing past the range or without depth is judged.
-    assert (truth.label[~in_range | np.isnan(depth)] == IGNORED).all()
+    # Nothing past the range, without depth or on the vehicle itself is judged.
+    assert (truth.label[~in_range | np.isnan(depth) | body] == IGNORED).all()
 
 
 def test_slope_of_15_degrees_is_ground_and_a_box_on_it_an_obstacle():
@@ -181,8 +184,12 @@ def test_flat_top_reached_only_over_a_face_is_not_ground():
 # -- occlusion with a LiDAR projected into the camera ----------------------------------
 
 
+POST = (5.85, 6.15, 0.85, 1.15, -1.0, 1.6)
+WALL = (12.0, 12.5, -20.0, 20.0, -1.0, 3.0)
+
+
 def lidar_scene(origin: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Returns (N, 3) and the hit object (0 ground, 1 post, 2 wall) of a 64-ring LiDAR
+    """Returns (N, 3) and the object hit (0 ground, 1 post, 2 wall) of a 90-ring LiDAR
     at ``origin`` over flat ground with a post (a 0.3 m square, 1.6 m high, at x = 6)
     in front of a wall at x = 12."""
     el = np.radians(np.linspace(-20.0, 10.0, 90))
@@ -192,8 +199,8 @@ def lidar_scene(origin: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     with np.errstate(divide="ignore", invalid="ignore"):
         t = [
             np.where(d[:, 2] < 0, -origin[2] / d[:, 2], np.inf),
-            box_hits(origin, d, (5.85, 6.15, 0.85, 1.15, 0.0, 1.6)),
-            box_hits(origin, d, (12.0, 12.5, -20.0, 20.0, 0.0, 3.0)),
+            box_hits(origin, d, POST),
+            box_hits(origin, d, WALL),
         ]
     t = np.stack(t)
     which = np.argmin(t, axis=0)
@@ -203,35 +210,36 @@ def lidar_scene(origin: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def test_post_in_front_of_a_wall_nearest_return_wins():
+    from vstrong.geometry.camera import project
+    from vstrong.labels.geometric import vehicle_points
+
     scene = Scene(width=160, height=120, fx=100.0, fy=100.0, cam_height=1.2, pitch=0.1)
-    # The LiDAR sits 0.4 m above and 0.3 m beside the camera: it sees wall where the
-    # camera sees the post, and those returns land on the post's pixels too.
-    pts, _ = lidar_scene(np.array([0.0, -0.3, 1.6]))
-    T_cv = se3_inverse(scene.T_vehicle_camera)
-    depth = scan_depth(transform_points(T_cv, pts), scene.camera, fill_radius_px=1.5)
+    # The LiDAR sits 0.4 m above and 0.3 m beside the camera: it sees the wall where the
+    # camera sees the post, and those returns project onto the post's pixels too.
+    pts, which = lidar_scene(np.array([0.0, -0.3, 1.6]))
+    pc = transform_points(se3_inverse(scene.T_vehicle_camera), pts)
+    depth = scan_depth(pc, scene.camera, fill_radius_px=1.5)
 
     def flat(x, y):
         return np.zeros_like(x)
 
-    exact, cls = cast(scene, flat, [(5.85, 6.15, 0.85, 1.15, -1.0, 1.6)])
+    exact, cls = cast(scene, flat, [POST, WALL])  # cls 1: post, 2: wall
+    uv, ok = project(pc[which == 2], scene.camera.K, scene.camera.size)
+    rc = np.floor(uv[ok] + 0.5).astype(int)
+    assert (cls[rc[:, 1], rc[:, 0]] == 1).sum() > 10  # wall returns behind the post
     post = (cls == 1) & np.isfinite(depth)
     assert post.sum() > 30
-    # Every post pixel with a depth has the post's depth, not the wall's 12 m behind it.
-    assert np.nanmax(depth[post]) < 6.6
+    # Every post pixel with a depth has the post's depth, not the wall's 6 m behind it.
+    assert np.abs(depth[post] - exact[post]).max() < 0.1
     truth = geometric_truth(
-        depth, scene.camera, scene.T_vehicle_camera, straight_path(flat), CFG, track_width=1.2
+        depth, scene.camera, scene.T_vehicle_camera, straight_path(flat), CFG, vehicle=VEHICLE
     )
-    from vstrong.labels.geometric import vehicle_points
-
     _, p = vehicle_points(exact, scene.camera, scene.T_vehicle_camera)
-    tall_post = post & (p[..., 2] >= 0.45)
-    assert (truth.label[tall_post] == OBSTACLE).all()
-    ahead = (cls == 0) & np.isfinite(depth) & (p[..., 0] < 11.5)
-    assert (truth.label[ahead] == GROUND).mean() > 0.99
-    wall = (cls == 0) & (exact > 12.5) & np.isfinite(depth)
-    wall_px = np.isfinite(depth) & (depth >= 11.9) & (depth <= 12.6)
-    assert (truth.label[wall_px & (np.arange(120)[:, None] < 50)] == OBSTACLE).mean() > 0.95
-    del wall
+    assert (truth.label[post & (p[..., 2] >= 0.45)] == OBSTACLE).all()
+    ground = (cls == 0) & np.isfinite(depth)
+    assert (truth.label[ground] == GROUND).mean() > 0.99
+    wall = (cls == 2) & np.isfinite(depth) & (p[..., 2] >= 0.45)
+    assert (truth.label[wall] == OBSTACLE).all()
 
 
 # -- the simulator ----------------------------------------------------------------------

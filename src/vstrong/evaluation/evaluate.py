@@ -7,7 +7,7 @@ import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -16,6 +16,9 @@ from vstrong.costmap import CostmapConfig, fill_nearest, project_to_bev, vehicle
 from vstrong.costmap.levels import lethal_probability_problem
 from vstrong.evaluation.metrics import CalibrationAccumulator, PixelMetricAccumulator
 from vstrong.geometry import GridSpec, transform_points, yaw_of
+from vstrong.labels.errors import HorizonError
+from vstrong.labels.frame import has_depth
+from vstrong.labels.geometric import GROUND, OBSTACLE, GeometricTruthConfig, frame_geometric_truth
 from vstrong.logs import Log
 from vstrong.training.data import evenly_spaced
 from vstrong.utils.atomic import atomic_write_text
@@ -48,10 +51,22 @@ class PlanningEvalConfig:
     """MPPI horizon steps."""
 
 
+TRUTHS = ("labels", "geometric")
+"""What an evaluation can measure against (:attr:`EvalConfig.truth`)."""
+
+
 @dataclass
 class EvalConfig:
     """What ``vstrong evaluate`` measures and draws."""
 
+    truth: Literal["labels", "geometric"] = "labels"
+    """What the pixel metrics and the calibration are measured against. ``labels``: the
+    log's ground-truth label images, through its ontology. ``geometric``: the geometric
+    truth of each frame's depth (``vstrong.labels.geometric``): ground is traversable,
+    obstacles are not, the band between them, pixels without depth and the ego mask are
+    left out; for drives without human labels (the log needs depth or LiDAR)."""
+    geometry: GeometricTruthConfig = field(default_factory=GeometricTruthConfig)
+    """Thresholds of the geometric truth (read with ``truth = "geometric"``)."""
     max_frames: int | None = None
     """Evaluate at most this many frames, evenly spaced (None: every frame)."""
     report_frames: int = 6
@@ -86,6 +101,15 @@ class EvalConfig:
         b = self.ece_bins
         if isinstance(b, bool) or not isinstance(b, int) or not 1 <= b <= MAX_ECE_BINS:
             raise _bad(f"{flag_prefix}.ece-bins", "ece_bins", f"an integer in 1..{MAX_ECE_BINS}", b)
+        if self.truth not in TRUTHS:
+            raise _bad(f"{flag_prefix}.truth", "truth", "'labels' or 'geometric'", self.truth)
+        try:
+            self.geometry.validate(f"{flag_prefix}.geometry")
+        except ConfigError as e:
+            # The geometry names its field as written in Python; the flag is hyphenated.
+            flag, _, rest = str(e).partition(" ")
+            key = flag[len(flag_prefix) + 1 :]
+            raise ConfigError(f"{flag.replace('_', '-')} {rest} (config key {key})") from None
 
 
 MAX_ECE_BINS = 1000

@@ -55,7 +55,7 @@ from vstrong.geometry.se3 import se3_inverse
 from vstrong.labels.config import FootprintConfig
 from vstrong.labels.errors import DepthShapeError, FrameIndexError, HorizonError
 from vstrong.labels.footprint import horizon_poses
-from vstrong.logs import Log
+from vstrong.logs import Log, VehicleGeometry
 from vstrong.utils.errors import ConfigError
 
 FloatArray = NDArray[np.float64]
@@ -81,6 +81,9 @@ FILL_PLANE_RIDGE = 1.0
 #: ground within about a metre around it (a plane over several metres would lift the
 #: bottom of a ditch towards its banks).
 FILL_SIGMA_M = 1.0
+#: Margin around the vehicle's footprint inside which points are its own body: a LiDAR
+#: return or a depth-fill smear within a hand's width of the tracks is the robot.
+BODY_MARGIN_M = 0.1
 #: Rounds of accepting components that are not joined to the driven path.
 ACCEPT_ROUNDS = 4
 
@@ -640,13 +643,27 @@ def pose_anchors(T_world_vehicle: ArrayLike, track_width: float | None = None) -
     return np.concatenate([origin, origin + half * left, origin - half * left])
 
 
+def vehicle_body(points: FloatArray, vehicle: VehicleGeometry) -> BoolArray:
+    """(...,) points (..., 3) inside the vehicle's own footprint box (grown by
+    :data:`BODY_MARGIN_M`), at any height: the vehicle's body, wheels or tracks, which a
+    LiDAR close to them returns and whose low parts would otherwise pass for ground."""
+    m = BODY_MARGIN_M
+    x, y = points[..., 0], points[..., 1]
+    with np.errstate(invalid="ignore"):
+        return (
+            (x >= -vehicle.rear_overhang - m)
+            & (x <= vehicle.length - vehicle.rear_overhang + m)
+            & (np.abs(y) <= 0.5 * vehicle.width + m)
+        )
+
+
 def geometric_truth(
     depth: ArrayLike,
     camera: CameraIntrinsics,
     T_vehicle_camera: ArrayLike,
     T_world_vehicle: ArrayLike | None,
     config: GeometricTruthConfig | None = None,
-    track_width: float | None = None,
+    vehicle: VehicleGeometry | None = None,
     ignore: ArrayLike | None = None,
 ) -> GeometricTruth:
     """Ground / obstacle / ignored for every pixel of one frame's depth.
@@ -659,8 +676,10 @@ def geometric_truth(
         T_world_vehicle: (M, 4, 4) the frame's pose followed by its future poses, whose
             wheel positions anchor the ground; None: the vehicle origin alone.
         config: thresholds (defaults: :class:`GeometricTruthConfig`).
-        track_width: wheel track for the anchors (:func:`pose_anchors`).
-        ignore: optional (H, W) bool pixels to leave out (the ego vehicle).
+        vehicle: the vehicle: its track places the wheel anchors (:func:`pose_anchors`)
+            and points inside its footprint are its own body (:func:`vehicle_body`),
+            ignored. None: pose origins as anchors, no body.
+        ignore: optional (H, W) bool pixels to leave out (the ego vehicle's mask).
 
     Returns:
         :class:`GeometricTruth`.
@@ -674,7 +693,12 @@ def geometric_truth(
         use &= np.hypot(points[..., 0], points[..., 1]) <= cfg.max_range_m
     if ignore is not None:
         use &= ~np.asarray(ignore, dtype=bool)
-    anchors = None if T_world_vehicle is None else pose_anchors(T_world_vehicle, track_width)
+    if vehicle is not None:
+        use &= ~vehicle_body(points, vehicle)
+    anchors = None
+    if T_world_vehicle is not None:
+        track = None if vehicle is None else vehicle.track_width
+        anchors = pose_anchors(T_world_vehicle, track)
     surface = local_ground_surface(points[use], anchors, cfg)
     height = np.full((h, w), np.nan)
     height[use] = points[use][:, 2] - surface.height_at(points[use][:, :2])
@@ -691,8 +715,8 @@ def frame_geometric_truth(
     log: Log, index: int, config: GeometricTruthConfig | None = None
 ) -> GeometricTruth:
     """:func:`geometric_truth` of frame position ``index`` of a log: its depth, camera,
-    extrinsics and ego mask, anchored by the wheel positions of the poses from the frame
-    time over ``config.horizon_m`` metres of path.
+    extrinsics, ego mask and vehicle, anchored by the wheel positions of the poses from
+    the frame time over ``config.horizon_m`` metres of path.
 
     Raises:
         FrameIndexError: ``index`` is outside the log.
@@ -723,7 +747,7 @@ def frame_geometric_truth(
         log.meta.T_vehicle_camera,
         T,
         cfg,
-        track_width=log.meta.vehicle.track_width,
+        vehicle=log.meta.vehicle,
         ignore=log.ego_mask,
     )
 
