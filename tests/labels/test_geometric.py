@@ -114,9 +114,10 @@ def _check_ground_and_box(f, box: tuple[float, ...], tol: float) -> None:
     from vstrong.labels.geometric import vehicle_points
 
     _, p = vehicle_points(depth, SCENE.camera, SCENE.T_vehicle_camera)
-    in_range = np.hypot(p[..., 0], p[..., 1]) <= CFG.max_range_m
+    r = np.hypot(p[..., 0], p[..., 1])
+    in_range = r <= CFG.max_range_m
     body = vehicle_body(p, VEHICLE)  # on the slope the camera sees ground by the bonnet
-    ground = (cls == 0) & in_range & ~body
+    ground = (cls == 0) & (r <= CFG.max_ground_range_m) & ~body
     assert ground.sum() > 5000
     # Known heights: every ground pixel within tol of the true ground, all labelled ground.
     err = np.abs(truth.height[ground] - h_true[ground])
@@ -128,8 +129,11 @@ def _check_ground_and_box(f, box: tuple[float, ...], tol: float) -> None:
     assert tall.sum() > 50
     assert (truth.label[tall] == OBSTACLE).all()
     assert np.nanmax(np.abs(truth.height[cls == 1] - h_true[cls == 1])) < 0.1
-    # Nothing past the range, without depth or on the vehicle itself is judged.
+    # Nothing past the range, without depth or on the vehicle itself is judged, and no
+    # ground past the ground range.
     assert (truth.label[~in_range | np.isnan(depth) | body] == IGNORED).all()
+    far_ground = (cls == 0) & in_range & ~body & (r > CFG.max_ground_range_m)
+    assert far_ground.any() and (truth.label[far_ground] != GROUND).all()
 
 
 def test_slope_of_15_degrees_is_ground_and_a_box_on_it_an_obstacle():
@@ -272,9 +276,9 @@ def test_truth_without_poses_or_depth():
     from vstrong.labels.geometric import vehicle_points
 
     _, p = vehicle_points(depth, SCENE.camera, SCENE.T_vehicle_camera)
-    in_range = np.hypot(p[..., 0], p[..., 1]) <= CFG.max_range_m
-    assert (truth.label[(cls == 0) & in_range] == GROUND).all()
-    assert (truth.label[~in_range] == IGNORED).all()
+    r = np.hypot(p[..., 0], p[..., 1])
+    assert (truth.label[(cls == 0) & (r <= CFG.max_ground_range_m)] == GROUND).all()
+    assert (truth.label[(r > CFG.max_ground_range_m) | np.isnan(r)] == IGNORED).all()
     empty = geometric_truth(np.full((120, 160), np.nan), SCENE.camera, SCENE.T_vehicle_camera, None)
     assert (empty.label == IGNORED).all() and np.isnan(empty.height).all()
 

@@ -16,6 +16,7 @@ import yaml
 
 from vstrong.labels import LabelConfig
 from vstrong.models.model import ModelConfig
+from vstrong.training.calibrate import CalibrationConfig
 from vstrong.training.config import OptimConfig, TrainConfig
 from vstrong.utils.config import ConfigFieldError, from_plain
 from vstrong.utils.plain import to_plain
@@ -151,6 +152,8 @@ class BaselineConfig:
     """At most this many labelled frames per log, evenly spaced (None: all)."""
     checkpoint_every: int = 200
     """Steps between resumable checkpoints (the final one is always written)."""
+    calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
+    """The score -> cost calibration fitted after training, as V-STRONG's."""
     schmid: SchmidConfig = field(default_factory=SchmidConfig)
     seo: SeoConfig = field(default_factory=SeoConfig)
 
@@ -168,6 +171,7 @@ class BaselineConfig:
             cache_dir=config.cache_dir,
             max_frames=config.max_frames,
             checkpoint_every=config.checkpoint_every,
+            calibration=copy.deepcopy(config.calibration),
             schmid=schmid if schmid is not None else SchmidConfig(),
             seo=seo if seo is not None else SeoConfig(),
         )
@@ -184,6 +188,7 @@ class BaselineConfig:
             cache_dir=self.cache_dir,
             max_frames=self.max_frames,
             checkpoint_every=self.checkpoint_every,
+            calibration=copy.deepcopy(self.calibration),
         )
 
     def to_dict(self) -> dict[str, Any]:
@@ -199,6 +204,10 @@ class BaselineConfig:
     ) -> BaselineConfig:
         """Inverse of :meth:`to_dict`, strict: unknown keys and wrongly typed or impossible
         values raise ``ConfigError`` naming ``source`` and the dotted key."""
+        if isinstance(data, dict) and "calibration" not in data:
+            # Written before calibration existed: that run trained on every frame (see
+            # vstrong.training.config.config_from_dict).
+            data = {**data, "calibration": {"holdout_every": 0}}
         return from_plain(cls, data, source=source)
 
 

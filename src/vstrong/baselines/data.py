@@ -79,6 +79,7 @@ def load_baseline_data(
             ctx,
             max_frames=config.max_frames,
             progress=progress,
+            holdout_every=config.calibration.holdout_every if config.calibration.enabled else 0,
         )
         for log in opened
     ]

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
+from typing import Literal
 
 from vstrong.evaluation.demo import DemoConfig, run_demo
 from vstrong.evaluation.evaluate import EvalConfig
@@ -21,14 +23,41 @@ def _headline(m: dict) -> str:
     )
 
 
+def _truth_lines(m: dict) -> list[str]:
+    """What the headline leaves out: the row reference, the geometric truth's frames and
+    ignored share, and why the collision protocol did not run."""
+
+    def f(key: str) -> str:
+        v = m.get(key)
+        return "n/a" if v is None else f"{v:.3f}"
+
+    lines = [
+        "row reference (lower in the image = more drivable): "
+        f"AUROC {f('row_reference_auroc')}  AP {f('row_reference_ap')}"
+    ]
+    if m.get("truth") == "geometric":
+        skipped = m.get("frames_skipped") or {}
+        why = ", ".join(f"{n} {k.replace('_', ' ')}" for k, n in skipped.items() if n)
+        lines.append(
+            f"truth geometric: {m.get('frames_with_truth')} of {m.get('frames_evaluated')} "
+            f"frames with truth{f' (skipped: {why})' if why else ''}, "
+            f"ignored share {f('truth_ignored_share')}"
+        )
+    if m.get("planning_skipped"):
+        lines.append(f"collision protocol skipped: {m['planning_skipped']}")
+    return lines
+
+
 def evaluate(
     checkpoint: Path,
     log: Path,
     out: Path,
     config: EvalConfig = EvalConfig(),  # noqa: B008 - tyro reads the default as flags
+    truth: Literal["labels", "geometric"] | None = None,
     quiet: bool = False,
 ) -> int:
-    """Evaluate a trained model on a log with ground-truth labels.
+    """Evaluate a trained model on a log, against its ground-truth labels or (--truth
+    geometric) against the geometric truth of its depth, for a drive without labels.
 
     Writes metrics.json (auroc, ap, f1, fpr, fnr, precision, recall, threshold; the
     calibration of the cost read as P(not traversable): ece, lethal_recall,
@@ -36,17 +65,31 @@ def evaluate(
     lethal and MPPI avoids, reliability bins, mean cost per class; collision_rate,
     success_rate and counts) and report.html (ROC / PR curves, reliability
     diagram, a frame grid, BEV costmaps with the expert path in blue and the MPPI path in
-    red) into --out.
+    red) into --out. Beside the model, the row reference (lower in the image = more
+    drivable) is scored on the same pixels.
+
+    With --truth geometric each frame's depth (or projected LiDAR) gives the truth: ground
+    is traversable, obstacles are not, the band between them (--config.geometry.*
+    thresholds), pixels without depth and the ego mask are left out; frames without a
+    pose or depth are skipped and counted. Without a BEV map in the log the collision
+    protocol is skipped (metrics.json says why).
 
     Args:
         checkpoint: run folder of the trained model.
-        log: log folder with ground-truth labels (and a BEV map for the planning protocol).
+        log: log folder with ground-truth labels, or with depth for --truth geometric
+            (and a BEV map for the planning protocol).
         out: folder for metrics.json and report.html.
         config: evaluation settings.
+        truth: labels (the log's label images) or geometric (each frame's depth);
+            overrides --config.truth (default labels).
         quiet: no progress bars.
     """
+    if truth is not None:
+        config = dataclasses.replace(config, truth=truth)
     m = evaluate_run(checkpoint, log, out, config, progress=not quiet)
     print(_headline(m))
+    for line in _truth_lines(m):
+        print(line)
     print(f"report: {out / 'report.html'}")
     return 0
 

@@ -348,6 +348,176 @@ def _none_if_nan(x: float) -> float | None:
     return None if math.isnan(x) else x
 
 
+def planning_skip_reason(log: Log, config: EvalConfig, runs: list[PlanRun]) -> str | None:
+    """Why the collision protocol has no run (None when it ran): no runs asked for, no
+    ground-truth BEV map to judge a path against, or no frame with enough path ahead."""
+    if runs:
+        return None
+    if config.planning.runs <= 0:
+        return "planning.runs is 0"
+    if log.bev_map is None:
+        return (
+            "the log has no ground-truth BEV map (bev_map in log.yaml) to judge collisions against"
+        )
+    return f"no frame has {config.planning.goal_distance:g} m of expert path ahead"
+
+
+def row_reference_score(shape: tuple[int, int]) -> NDArray[np.float64]:
+    """The "lower in the image = more drivable" score of an (H, W) image: the row index
+    scaled onto the score range [-1, 1] (top row -1, bottom row 1), (H, W).
+
+    It ranks pixels as ``vstrong.experiments.real.row_reference`` does (same AUROC / AP);
+    the scaling only puts every row into its own bin of the streaming metrics."""
+    h, w = shape
+    rows = np.linspace(-1.0, 1.0, h) if h > 1 else np.zeros(1)
+    return np.broadcast_to(rows[:, None], (h, w))
+
+
+@dataclass
+class _Scores:
+    """What one pass over the frames accumulates: the model's score and the row
+    reference against the truth, the calibration of the cost, the report frames
+    ``(position, (H, W, 3) image, (H, W) truth 1 / 0 / -1, (H, W) cost)`` and the
+    truth's own figures for metrics.json."""
+
+    pixel: PixelMetricAccumulator
+    reference: PixelMetricAccumulator
+    calibration: CalibrationAccumulator
+    frames: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]] = field(default_factory=list)
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def new(cls, config: EvalConfig, class_names: dict[int, str]) -> _Scores:
+        lp, bins = config.costmap.lethal_probability, config.ece_bins
+        return cls(
+            PixelMetricAccumulator(),
+            PixelMetricAccumulator(),
+            CalibrationAccumulator(lp, bins, class_names),
+        )
+
+    def add(
+        self,
+        frame: tuple[int, np.ndarray],
+        pred: Any,
+        trav: np.ndarray,
+        valid: np.ndarray,
+        class_ids: np.ndarray,
+        shown: bool,
+    ) -> None:
+        """One frame ``(position, image)``: its prediction against ``trav`` (H, W) 1 / 0 /
+        -1 on the ``valid`` (H, W) pixels, ``class_ids`` (H, W) for the per-class costs."""
+        self.pixel.update(pred.score, trav, valid=valid)
+        self.reference.update(row_reference_score(trav.shape), trav, valid=valid)
+        self.calibration.update(pred.cost, trav, valid=valid, class_ids=class_ids)
+        if shown:
+            self.frames.append((frame[0], frame[1], trav, pred.cost))
+
+
+def _report_positions(positions: list[int], config: EvalConfig) -> set[int]:
+    return {positions[j] for j in evenly_spaced(list(range(len(positions))), config.report_frames)}
+
+
+def _score_labels(
+    log: Log, predictor: Any, positions: list[int], config: EvalConfig, progress: bool
+) -> _Scores:
+    """Score every frame position against the log's label images (through its ontology)."""
+    onto = log.meta.ontology
+    scores = _Scores.new(config, {c.id: c.name for c in onto.classes})
+    shown = _report_positions(positions, config)
+    not_ego = ~log.ego_mask
+    for i in progress_bar(positions, desc="predict", unit="frame", enabled=progress, leave=False):
+        image = log.load_image(i)
+        label = log.load_label(i)
+        trav = onto.traversability(label)
+        scores.add((i, image), predictor.predict(image), trav, not_ego, label, i in shown)
+    scores.extra = {"truth": "labels"}
+    return scores
+
+
+#: Class ids of the per-class table with geometric truth.
+GEOMETRIC_CLASSES = {0: "ground", 1: "obstacle"}
+#: Why a frame gives no geometric truth, as counted in metrics.json's ``frames_skipped``.
+SKIP_REASONS = ("no_pose", "no_depth", "no_truth_pixels")
+
+
+def geometric_traversability(
+    log: Log, i: int, config: GeometricTruthConfig
+) -> NDArray[np.int8] | str:
+    """Frame position ``i``'s geometric truth as traversability, (H, W) int8: 1 ground,
+    0 obstacle, -1 ignored (the band between, unknown depth or ground, the ego mask).
+
+    Returns the reason instead (``no_depth``: the depth map knows under 1 % of the
+    pixels; ``no_pose``: the frame's pose is missing, a gap of the pose table)."""
+    if not has_depth(log.load_depth(i)):
+        return "no_depth"
+    try:
+        label = frame_geometric_truth(log, i, config).label
+    except HorizonError:
+        return "no_pose"
+    trav = np.full(label.shape, -1, np.int8)
+    trav[label == GROUND] = 1
+    trav[label == OBSTACLE] = 0
+    trav[log.ego_mask] = -1
+    return trav
+
+
+def _score_geometric(
+    log: Log, predictor: Any, positions: list[int], config: EvalConfig, progress: bool
+) -> _Scores:
+    """Score every frame position against its geometric truth; frames without one (no
+    pose, no depth, nothing judged) are skipped and counted, never fatal, unless no
+    frame is left."""
+    scores = _Scores.new(config, GEOMETRIC_CLASSES)
+    shown = _report_positions(positions, config)
+    not_ego = ~log.ego_mask
+    skipped = dict.fromkeys(SKIP_REASONS, 0)
+    used = considered = ignored = 0
+    for i in progress_bar(positions, desc="predict", unit="frame", enabled=progress, leave=False):
+        trav = geometric_traversability(log, i, config.geometry)
+        if isinstance(trav, str):
+            skipped[trav] += 1
+            continue
+        kept = int(np.count_nonzero(trav >= 0))
+        considered += int(np.count_nonzero(not_ego))
+        ignored += int(np.count_nonzero(not_ego)) - kept
+        if kept == 0:
+            skipped["no_truth_pixels"] += 1
+            continue
+        used += 1
+        image = log.load_image(i)
+        class_ids = (trav == 0).astype(np.uint8)  # GEOMETRIC_CLASSES: 0 ground, 1 obstacle
+        scores.add((i, image), predictor.predict(image), trav, not_ego, class_ids, i in shown)
+    if used == 0:
+        why = ", ".join(f"{n} {k.replace('_', ' ')}" for k, n in skipped.items() if n)
+        raise EvaluationError(
+            f"{log.root}: none of the {len(positions)} evaluated frames has geometric truth ({why})"
+        )
+    scores.extra = {
+        "truth": "geometric",
+        "geometric_truth": to_plain(config.geometry),
+        "frames_with_truth": used,
+        "frames_skipped": skipped,
+        "truth_ignored_share": ignored / considered if considered else None,
+    }
+    return scores
+
+
+def _check_truth(log: Log, positions: list[int], config: EvalConfig) -> None:
+    """Refuse a log that cannot give the asked truth, before the model is loaded."""
+    if config.truth == "labels":
+        if not log.has_labels:
+            raise EvaluationError(
+                f"{log.root}: the log has no ground-truth label images; pixel metrics need "
+                "them (--truth geometric measures against the geometry of its depth instead)"
+            )
+        return
+    if not any(has_depth(log.load_depth(i)) for i in positions):
+        raise EvaluationError(
+            f"{log.root}: no frame has depth (every depth map is unknown); geometric truth "
+            "needs depth or LiDAR (import the log with its depth images or LiDAR clouds)"
+        )
+
+
 def evaluate(
     checkpoint: str | Path,
     log_dir: str | Path,
@@ -355,9 +525,15 @@ def evaluate(
     config: EvalConfig | None = None,
     progress: bool = True,
 ) -> dict[str, Any]:
-    """Evaluate a trained model on a log with ground-truth labels.
+    """Evaluate a trained model on a log: against its ground-truth labels
+    (``config.truth = "labels"``, the default) or against the geometric truth of its
+    depth (``"geometric"``, for a log without labels).
 
     Writes ``metrics.json`` and ``report.html`` into ``out`` and returns the metrics.
+
+    Raises:
+        EvaluationError: no labels (labels), no depth in any frame or no frame with
+            geometric truth (geometric).
     """
     from vstrong.evaluation.report import write_report
     from vstrong.inference import Predictor
@@ -366,37 +542,22 @@ def evaluate(
     config.validate()
     out = Path(out)
     log = Log.open(log_dir)
-    if not log.has_labels:
-        raise EvaluationError(
-            f"{log.root}: the log has no ground-truth label images; pixel metrics need them"
-        )
-    predictor = Predictor.from_checkpoint(Path(checkpoint), autocast=config.autocast)
-    onto = log.meta.ontology
-    acc = PixelMetricAccumulator()
-    calibration = CalibrationAccumulator(
-        config.costmap.lethal_probability, config.ece_bins, {c.id: c.name for c in onto.classes}
-    )
     positions = evenly_spaced(list(range(len(log))), config.max_frames)
-    shown = set(
-        positions[j] for j in evenly_spaced(list(range(len(positions))), config.report_frames)
-    )
-    grid_frames = []
-    not_ego = ~log.ego_mask
-    for i in progress_bar(positions, desc="predict", unit="frame", enabled=progress, leave=False):
-        image = log.load_image(i)
-        pred = predictor.predict(image)
-        label = log.load_label(i)
-        trav = onto.traversability(label)
-        acc.update(pred.score, trav, valid=not_ego)
-        calibration.update(pred.cost, trav, valid=not_ego, class_ids=label)
-        if i in shown:
-            grid_frames.append((i, image, trav, pred.cost))
-    pixel = acc.compute()
-    cal = calibration.compute()
+    _check_truth(log, positions, config)
+    predictor = Predictor.from_checkpoint(Path(checkpoint), autocast=config.autocast)
+    score = _score_geometric if config.truth == "geometric" else _score_labels
+    scores = score(log, predictor, positions, config, progress)
+    pixel = scores.pixel.compute()
+    cal = scores.calibration.compute()
+    reference = scores.reference.compute().to_dict()
     runs = run_planning(log, predictor, config, progress=progress)
     metrics: dict[str, Any] = {**pixel.to_dict(), **cal.to_dict(), **planning_metrics(runs)}
     metrics.update(
         {
+            "row_reference_auroc": reference["auroc"],
+            "row_reference_ap": reference["ap"],
+            **scores.extra,
+            "planning_skipped": planning_skip_reason(log, config, runs),
             "frames_evaluated": len(positions),
             "checkpoint": str(checkpoint),
             "log": str(log.root),
@@ -409,7 +570,7 @@ def evaluate(
         out / "report.html",
         metrics,
         pixel,
-        grid_frames,
+        scores.frames,
         runs,
         log,
         grid=vehicle_grid(config.costmap),
@@ -418,4 +579,4 @@ def evaluate(
     return metrics
 
 
-__all__ = ["EvalConfig", "PlanningEvalConfig", "evaluate"]
+__all__ = ["EvalConfig", "EvaluationError", "PlanningEvalConfig", "evaluate"]

@@ -34,6 +34,39 @@ def traversability_rgb(trav: NDArray[np.integer]) -> NDArray[np.uint8]:
     return out
 
 
+def panels_rgb(
+    panels: list[NDArray[np.uint8]],
+    max_width: int | None = 480,
+    gap: int = 4,
+    nearest: tuple[bool, ...] = (),
+) -> NDArray[np.uint8]:
+    """Pictures of one frame side by side: (H, W, 3) panels of one size -> one
+    (h, n w + (n - 1) gap, 3) RGB with white gaps.
+
+    Args:
+        panels: (H, W, 3) uint8 each, all the same size.
+        max_width: each panel is shrunk (area averaging) to at most this width, keeping
+            its aspect; None keeps the size. A full-HD camera frame makes megabyte PNGs.
+        gap: white columns between panels.
+        nearest: per panel, True to shrink it by nearest neighbour instead (label
+            pictures: no blended colours that mean no class).
+    """
+    h, w = panels[0].shape[:2]
+    if any(p.shape[:2] != (h, w) for p in panels):
+        raise ValueError(f"panels differ in size: {[p.shape[:2] for p in panels]}")
+    scale = 1.0 if max_width is None or w <= max_width else max_width / w
+    size = (max(1, round(w * scale)), max(1, round(h * scale)))
+    out = []
+    for k, p in enumerate(panels):
+        flat = k < len(nearest) and nearest[k]
+        if scale < 1.0:
+            p = cv2.resize(p, size, interpolation=cv2.INTER_NEAREST if flat else cv2.INTER_AREA)
+        out.append(p)
+        if k < len(panels) - 1:
+            out.append(np.full((size[1], gap, 3), 255, np.uint8))
+    return np.concatenate(out, axis=1)
+
+
 def png_bytes(rgb: NDArray[np.uint8]) -> bytes:
     ok, buf = cv2.imencode(".png", np.ascontiguousarray(rgb[..., ::-1]))
     if not ok:

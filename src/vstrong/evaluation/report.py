@@ -13,6 +13,7 @@ from vstrong.evaluation.metrics import CalibrationMetrics
 from vstrong.evaluation.pictures import (
     colorize,
     curves_png,
+    panels_rgb,
     png_bytes,
     reliability_png,
     traversability_rgb,
@@ -29,6 +30,7 @@ th{background:#f4f4f4} .grid{display:grid;grid-template-columns:repeat(4,1fr);ga
 .grid img,.bev img{width:100%;image-rendering:pixelated}
 .cap{font-size:12px;color:#555;text-align:center}
 .bev{display:grid;grid-template-columns:repeat(4,1fr);gap:8px}
+.wide{display:grid;grid-template-columns:repeat(2,1fr);gap:6px} .wide img{width:100%}
 """
 
 
@@ -73,6 +75,10 @@ COUNT_KEYS = (
 )
 
 
+#: What the geometric truth judged, after COUNT_KEYS (truth = "geometric").
+GEOMETRIC_COUNT_KEYS = ("frames_with_truth", "truth_ignored_share")
+
+
 #: The calibration figures of the report's calibration table: key -> what it means.
 CALIBRATION_KEYS = {
     "lethal_probability": "cost at or above which a pixel counts as lethal",
@@ -114,6 +120,84 @@ def _frame_cells(frames: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]]) -
                 f"<div class='cap'>frame {i}: {name}</div></div>"
             )
     return cells
+
+
+def _geometric_frame_cells(
+    frames: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]],
+) -> list[str]:
+    """Per frame one picture: image | geometric truth | predicted cost, with a caption."""
+    cells = []
+    for i, image, trav, cost in frames:
+        pic = panels_rgb(
+            [image, traversability_rgb(trav), colorize(cost)], nearest=(False, True, False)
+        )
+        cells.append(
+            f"<div>{_img(png_bytes(pic), f'frame {i} image, geometric truth, cost')}"
+            f"<div class='cap'>frame {i}: image · geometric truth · predicted cost</div></div>"
+        )
+    return cells
+
+
+def _frames_section(
+    metrics: dict[str, Any], frames: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]]
+) -> list[str]:
+    """The frame grid: four pictures per frame against labels, one wide picture per
+    frame against the geometric truth."""
+    if metrics.get("truth") == "geometric":
+        return [
+            "<h2>Frames</h2><p>Image · geometric truth of the depth (green ground, red "
+            "obstacle, grey ignored: the band between the thresholds, no depth, unknown "
+            "ground) · predicted cost (blue low, red high)</p><div class='wide'>",
+            *_geometric_frame_cells(frames),
+            "</div>",
+        ]
+    return [
+        "<h2>Frames</h2><p>RGB · ground-truth traversability (green traversable, red not, "
+        "grey ignored) · predicted cost (blue low, red high) · error (|cost − GT cost|, "
+        "ignored pixels black)</p><div class='grid'>",
+        *_frame_cells(frames),
+        "</div>",
+    ]
+
+
+def _reference_table(metrics: dict[str, Any]) -> str:
+    """The model's AUROC / AP beside the row reference's on the same pixels."""
+    rows = (
+        ("model", metrics.get("auroc"), metrics.get("ap")),
+        (
+            "row reference (lower in the image = more drivable)",
+            metrics.get("row_reference_auroc"),
+            metrics.get("row_reference_ap"),
+        ),
+    )
+    body = "".join(
+        f"<tr><td style='text-align:left'>{html.escape(name)}</td><td>{_fmt(a)}</td>"
+        f"<td>{_fmt(b)}</td></tr>"
+        for name, a, b in rows
+    )
+    return (
+        "<h2>Against the row reference</h2><p>The trivial prior of a forward camera, "
+        "scored on the same pixels: a model that does not beat it has learnt little "
+        "more than where the ground usually is in the image.</p>"
+        f"<table><tr><th>score</th><th>auroc</th><th>ap</th></tr>{body}</table>"
+    )
+
+
+def _truth_note(metrics: dict[str, Any]) -> str:
+    """What the metrics are measured against, for the report's first paragraph."""
+    if metrics.get("truth") != "geometric":
+        return "Truth: the log's ground-truth labels. "
+    g = metrics.get("geometric_truth") or {}
+    skipped = metrics.get("frames_skipped") or {}
+    why = ", ".join(f"{n} {k.replace('_', ' ')}" for k, n in skipped.items() if n)
+    return (
+        "Truth: the geometric truth of each frame's depth (no human labels): ground (at "
+        f"most {_fmt(g.get('ground_tol'))} m above the local ground) is traversable, "
+        f"obstacles ({_fmt(g.get('obstacle_height'))} m or more above it) are not; the "
+        "band between, pixels without depth or ground and the ego mask are left out. "
+        f"{metrics.get('frames_with_truth')} of {metrics.get('frames_evaluated')} frames "
+        f"had truth{f' (skipped: {html.escape(why)})' if why else ''}. "
+    )
 
 
 def _bev_section(runs: list[Any], grid: GridSpec) -> list[str]:
@@ -183,17 +267,22 @@ def write_report(
     grid: GridSpec | None = None,
     calibration: CalibrationMetrics | None = None,
 ) -> None:
-    """Write report.html: headline table, ROC / PR curves, the calibration section (when
-    ``calibration`` is given), a frame grid, BEV plans."""
+    """Write report.html: headline table, the row reference beside the model (when
+    metrics has it), ROC / PR curves, the calibration section (when ``calibration`` is
+    given), a frame grid (``metrics["truth"]`` picks its layout), BEV plans or why the
+    collision protocol was skipped."""
+    counts = COUNT_KEYS + (GEOMETRIC_COUNT_KEYS if metrics.get("truth") == "geometric" else ())
     parts = [
         f"<!doctype html><html><head><meta charset='utf-8'><title>vstrong report: "
         f"{html.escape(log.root.name)}</title><style>{CSS}</style></head><body>",
         f"<h1>vstrong evaluation — {html.escape(log.root.name)}</h1>",
         f"<p>checkpoint <code>{html.escape(str(metrics.get('checkpoint')))}</code>, "
-        f"log <code>{html.escape(str(log.root))}</code>. Traversable is the positive class; "
+        f"log <code>{html.escape(str(log.root))}</code>. {_truth_note(metrics)}"
+        "Traversable is the positive class; "
         "scores rank by s = F·z; collision rate = collisions / successful runs.</p>",
         "<h2>Metrics</h2>" + _table(metrics, METRIC_KEYS),
-        _table(metrics, COUNT_KEYS),
+        _table(metrics, counts),
+        *([_reference_table(metrics)] if "row_reference_auroc" in metrics else []),
         "<h2>ROC and precision-recall</h2>",
         _img(
             curves_png(
@@ -207,13 +296,14 @@ def write_report(
             "ROC and PR curves",
         ),
         *(_calibration_section(metrics, calibration) if calibration is not None else []),
-        "<h2>Frames</h2><p>RGB · ground-truth traversability (green traversable, red not, "
-        "grey ignored) · predicted cost (blue low, red high) · error (|cost − GT cost|, "
-        "ignored pixels black)</p><div class='grid'>",
-        *_frame_cells(frames),
-        "</div>",
+        *_frames_section(metrics, frames),
     ]
     if runs and grid is not None:
         parts += _bev_section(runs, grid)
+    elif metrics.get("planning_skipped"):
+        parts.append(
+            "<h2>Collision protocol</h2><p>skipped: "
+            f"{html.escape(str(metrics['planning_skipped']))}.</p>"
+        )
     parts.append("</body></html>")
     atomic_write_text(path, "\n".join(parts))

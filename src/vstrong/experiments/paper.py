@@ -278,7 +278,7 @@ def run_paper(
 
 def _slim(result: dict[str, Any]) -> dict[str, Any]:
     # The report's headline metrics, how many planning runs they rest on, and the link.
-    keep = (*METRIC_KEYS, "planning_runs", "report")
+    keep = (*METRIC_KEYS, *CALIBRATION_COLUMNS, "planning_runs", "report")
 
     def walk(v: Any) -> Any:
         if isinstance(v, dict) and "auroc" in v:
@@ -329,6 +329,39 @@ def _table2(t1: dict[str, Any], cfg: PaperConfig) -> list[str]:
     for method, per in t1.items():
         cells = [
             f"{_f(per[b]['collision_rate'])} ({_f(per[b]['success_rate'])})" for b in cfg.biomes
+        ]
+        lines.append(f"| {_label(method)} | " + " | ".join(cells) + " |")
+    return lines
+
+
+CALIBRATION_COLUMNS = (
+    "ece",
+    "lethal_recall",
+    "false_lethal_rate",
+    "nontraversable_cost_ge_0p5",
+    "traversable_cost_ge_0p5",
+    "traversable_cost_le_0p2",
+)
+"""The calibrated-cost table's figures, in ``metrics.json``'s names."""
+
+
+def _calibration_table(t1: dict[str, Any], cfg: PaperConfig) -> list[str]:
+    """Per method and biome: how the calibrated cost reads as P(not traversable)."""
+    lines = [
+        "## Calibrated costs: ECE / lethal recall / false-lethal rate "
+        "(share of drivable ground at cost <= 0.2)",
+        "",
+        "Costs are each model's calibrated probability of not traversable (fitted on frames "
+        "held back from its training log); lethal at the costmap's lethal_probability. "
+        "AUROC is unchanged by the calibration (a strictly monotone map of the score).",
+        "",
+    ]
+    lines += _header("method", list(cfg.biomes))
+    for method, per in t1.items():
+        cells = [
+            f"{_f(per[b].get('ece'))} / {_f(per[b].get('lethal_recall'))} / "
+            f"{_f(per[b].get('false_lethal_rate'))} ({_f(per[b].get('traversable_cost_le_0p2'))})"
+            for b in cfg.biomes
         ]
         lines.append(f"| {_label(method)} | " + " | ".join(cells) + " |")
     return lines
@@ -390,6 +423,7 @@ def render_markdown(result: dict[str, Any], cfg: PaperConfig) -> str:
         ],
         _table1(result["table1"], cfg),
         _table2(result["table1"], cfg),
+        _calibration_table(result["table1"], cfg),
     ]
     if result["table3"]:
         sections.append(_table3(result["table3"], cfg))

@@ -565,10 +565,51 @@ def _train_config(cfg: RealConfig, mask_weight: float) -> TrainConfig:
     )
 
 
-def _model_scores(run: Path, image: NDArray[np.uint8]) -> NDArray[np.float32]:
+def _model_prediction(run: Path, image: NDArray[np.uint8]) -> Any:
     from vstrong.inference.predictor import Predictor
 
-    return Predictor.from_checkpoint(run)(image).score
+    return Predictor.from_checkpoint(run)(image)
+
+
+HIGH_COST = 0.5
+"""The per-class share reported: pixels with calibrated cost at least this (more likely
+not traversable than traversable)."""
+
+
+def cost_metrics(
+    cost: NDArray[np.floating],
+    traversability: NDArray[np.integer],
+    label_ids: NDArray[np.integer],
+    names: dict[int, str],
+) -> dict[str, Any]:
+    """How the calibrated cost reads against the human labels: ECE (10 bins), lethal
+    recall / false-lethal rate at the costmap's ``lethal_probability``, and per class
+    the share of its pixels with cost >= 0.5 and its mean cost."""
+    from vstrong.costmap import CostmapConfig
+    from vstrong.evaluation.metrics import calibration_metrics
+
+    lethal = CostmapConfig().lethal_probability
+    m = calibration_metrics(cost, traversability, class_ids=label_ids, lethal_probability=lethal)
+    keep = (np.asarray(traversability) >= 0) & np.isfinite(cost)
+    high, mean = {}, {}
+    for c in m.classes:
+        sel = keep & (label_ids == c.id)
+        name = names.get(c.id, str(c.id))
+        high[name] = round(float(np.mean(cost[sel] >= HIGH_COST)), 4)
+        mean[name] = round(float(c.mean_cost), 4)
+    return {
+        "ece": round(float(m.ece), 4),
+        "lethal_recall": round(float(m.lethal_recall), 4),
+        "false_lethal_rate": round(float(m.false_lethal_rate), 4),
+        "class_cost_ge_0p5": high,
+        "class_mean_cost": mean,
+    }
+
+
+def _prediction_metrics(
+    pred: Any, trav: NDArray[np.integer], label_ids: NDArray[np.integer], names: dict[int, str]
+) -> dict[str, Any]:
+    return {**score_metrics(pred.score, trav), **cost_metrics(pred.cost, trav, label_ids, names)}
 
 
 def evaluate_frame(
@@ -597,6 +638,7 @@ def evaluate_frame(
 
     scores: dict[str, NDArray[np.float32]] = {}
     models: dict[str, dict[str, Any]] = {}
+    names = {c.id: c.name for c in log.meta.ontology.classes}
     for w in cfg.mask_weights:
         key = f"self-supervised w={w:g}"
         per_seed: dict[str, dict[str, float]] = {}
@@ -604,14 +646,15 @@ def evaluate_frame(
             tc = dataclasses.replace(_train_config(cfg, w), seed=seed)
             stage = train_stage(out / f"run-w{w:g}-s{seed}", "vstrong", tc, [log_stage])
             stage.ensure(lambda tc=tc, run=stage.folder: train(tc, [log], run, progress=progress))
-            score = _model_scores(stage.folder, image)
-            per_seed[str(seed)] = score_metrics(score, trav)
-            scores.setdefault(key, score)  # the picture shows the first seed's model
+            pred = _model_prediction(stage.folder, image)
+            per_seed[str(seed)] = _prediction_metrics(pred, trav, label_ids, names)
+            scores.setdefault(key, pred.score)  # the picture shows the first seed's model
         models[key] = seed_summary(per_seed)
     for ck in cfg.checkpoints:
         key = checkpoint_label(Path(ck), cfg.checkpoints)
-        scores[key] = _model_scores(Path(ck), image)
-        models[key] = score_metrics(scores[key], trav)
+        pred = _model_prediction(Path(ck), image)
+        scores[key] = pred.score
+        models[key] = _prediction_metrics(pred, trav, label_ids, names)
     result["models"] = models
     atomic_write_bytes(out / "scores.png", _picture(image, trav, scores))
     return result
@@ -629,13 +672,25 @@ def checkpoint_label(run: Path, runs: tuple[Path, ...]) -> str:
     return f"checkpoint {run}"
 
 
-def seed_summary(per_seed: dict[str, dict[str, float]]) -> dict[str, Any]:
-    """Mean AUROC / AP over seeds, their range, and each seed's figures."""
+def seed_summary(per_seed: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """Mean AUROC / AP over seeds, their range, and each seed's figures; the mean ECE,
+    lethal rates and per-class shares too when the seeds report them."""
     out: dict[str, Any] = {}
     for k in ("auroc", "ap"):
         v = [m[k] for m in per_seed.values()]
         out[k] = round(float(np.mean(v)), 4)
         out[f"{k}_min"], out[f"{k}_max"] = round(min(v), 4), round(max(v), 4)
+    first = next(iter(per_seed.values()), {})
+    for k in ("ece", "lethal_recall", "false_lethal_rate"):
+        if k in first:
+            out[k] = round(float(np.mean([m[k] for m in per_seed.values()])), 4)
+    for k in ("class_cost_ge_0p5", "class_mean_cost"):
+        if k in first:
+            classes = first[k]
+            out[k] = {
+                c: round(float(np.mean([m[k].get(c, np.nan) for m in per_seed.values()])), 4)
+                for c in classes
+            }
     out["seeds"] = per_seed
     return out
 
@@ -710,7 +765,33 @@ def tables_markdown(results: list[dict[str, Any]]) -> str:
                 else " (" + " / ".join(str(v["auroc"]) for v in seeds.values()) + ")"
             )
             lines.append(f"| {r['frame']} | {name} | {m['auroc']}{each} | {m['ap']} |")
-    return "\n".join(lines + _unlabelled_table(results)) + "\n"
+    return "\n".join(lines + _cost_table(results) + _unlabelled_table(results)) + "\n"
+
+
+def _cost_table(results: list[dict[str, Any]]) -> list[str]:
+    """The calibrated costs against the human labels: ECE, lethal rates, and per class
+    the share of pixels at cost >= 0.5."""
+    lines = [
+        "",
+        "## Calibrated cost against the human labels",
+        "",
+        "ECE over 10 bins (cost read as P(not traversable)); lethal recall / false-lethal "
+        "rate at the costmap's lethal_probability; per class the share of its pixels with "
+        "cost >= 0.5 (self-supervised models: mean over seeds).",
+        "",
+        "| frame | what | ECE | lethal recall | false lethal | class: share cost >= 0.5 |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in results:
+        for name, m in (r.get("models") or {}).items():
+            if "ece" not in m:
+                continue
+            shares = ", ".join(f"{c} {v:.2f}" for c, v in m["class_cost_ge_0p5"].items())
+            lines.append(
+                f"| {r['frame']} | {name} | {m['ece']} | {m['lethal_recall']} | "
+                f"{m['false_lethal_rate']} | {shares} |"
+            )
+    return lines
 
 
 def _unlabelled_table(results: list[dict[str, Any]]) -> list[str]:

@@ -105,14 +105,21 @@ class GeometricTruthConfig:
     cell_m: float = 0.5
     """Side of a ground-grid cell: the ground is resolved at this scale; smaller cells
     have too few far LiDAR returns, larger ones blur banks and ditch walls."""
-    max_slope: float = 0.7
-    """Steepest ground (rise over run, 0.7 = 35 deg) followed from cell to cell: slopes
-    a rover can climb and ditch walls of 30 deg stay ground; a step steeper than this
-    over one cell (an obstacle's face) separates an obstacle's top from the ground."""
+    max_slope: float = 0.6
+    """Steepest ground (rise over run, 0.6 = 31 deg) followed from cell to cell: about
+    what a wheeled rover climbs, so ditch walls and banks of 30 deg stay ground, while a
+    steeper rise over one cell (an obstacle's face) separates an obstacle's top from the
+    ground."""
     max_range_m: float = 30.0
     """Points farther than this horizontally from the vehicle are ignored: past about
     30 m a 64-beam LiDAR's ground rings are 5 m or more apart and the ground is guessed,
     not seen."""
+    max_ground_range_m: float = 20.0
+    """Ground is labelled only this near (horizontally); obstacles up to ``max_range_m``.
+    Past about 20 m a 64-beam LiDAR's ground rings are 2 m and more apart and the tops of
+    low vegetation pass for ground (on the RELLIS-3D frame only 36 % of the ground labels
+    at 20-30 m lay on traversable classes, 92 % within 10 m), while what stands a metre
+    or more above the ground is still told apart as well as near by (99.7 %)."""
     min_points: int = 1
     """Cells with fewer points are not trusted as a ground surface (raise it for noisy
     depth; at 1, one return is one sample of the surface)."""
@@ -143,7 +150,7 @@ class GeometricTruthConfig:
         Raises:
             ConfigError: one line naming ``prefix.field``, the rule and the value.
         """
-        positive = ("cell_m", "max_slope", "max_range_m")
+        positive = ("cell_m", "max_slope", "max_range_m", "max_ground_range_m")
         at_least_zero = ("ground_tol", "max_spread_m", "max_gap_m", "max_fill_m", "horizon_m")
         for f in fields(self):
             v = getattr(self, f.name)
@@ -704,7 +711,8 @@ def geometric_truth(
     height[use] = points[use][:, 2] - surface.height_at(points[use][:, :2])
     label = np.full((h, w), IGNORED, dtype=np.uint8)
     with np.errstate(invalid="ignore"):
-        label[height <= cfg.ground_tol] = GROUND
+        near = np.hypot(points[..., 0], points[..., 1]) <= cfg.max_ground_range_m
+        label[(height <= cfg.ground_tol) & near] = GROUND
         label[height >= cfg.obstacle_height] = OBSTACLE
     if cfg.ignore_above_horizon:
         label[directions[..., 2] >= 0.0] = IGNORED
