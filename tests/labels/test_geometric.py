@@ -279,6 +279,11 @@ def test_truth_without_poses_or_depth():
     r = np.hypot(p[..., 0], p[..., 1])
     assert (truth.label[(cls == 0) & (r <= CFG.max_ground_range_m)] == GROUND).all()
     assert (truth.label[(r > CFG.max_ground_range_m) | np.isnan(r)] == IGNORED).all()
+    # A track width alone places the wheel anchors (no vehicle body to leave out).
+    with_path = geometric_truth(
+        depth, SCENE.camera, SCENE.T_vehicle_camera, straight_path(flat), track_width=1.2
+    )
+    assert (with_path.label[(cls == 0) & (r <= CFG.max_ground_range_m)] == GROUND).all()
     empty = geometric_truth(np.full((120, 160), np.nan), SCENE.camera, SCENE.T_vehicle_camera, None)
     assert (empty.label == IGNORED).all() and np.isnan(empty.height).all()
 

@@ -1,13 +1,13 @@
 """Geometric truth: ground / obstacle / ignored per pixel from a frame's depth alone.
 
 No human labels: every pixel with a known depth becomes a point in the frame's vehicle
-frame, the points give a **local** ground surface (a grid of heights, not one plane, so
-slopes, banks and ditches are followed), and a pixel is *ground* when its point lies at
-most ``ground_tol`` above that surface, an *obstacle* when it stands ``obstacle_height``
-or more above it, and *ignored* in between, without depth, beyond ``max_range_m`` or
-where the surface is unknown. It serves as the self-supervised negatives for cost
-calibration and as evaluation truth on drives without labels (docs/labels.md,
-"Geometric truth").
+frame, the points give a **local** ground surface (a plane per bird's-eye cell, not one
+plane, so slopes, banks and ditches are followed), and a pixel is *ground* when its point
+lies at most ``ground_tol`` above that surface (and within ``max_ground_range_m``), an
+*obstacle* when it stands ``obstacle_height`` or more above it, and *ignored* in between,
+without depth, beyond ``max_range_m``, on the vehicle itself or where the surface is
+unknown. It serves as the self-supervised negatives for cost calibration and as
+evaluation truth on drives without labels (docs/labels.md, "Geometric truth").
 
 The surface, cell by cell of a bird's-eye grid (``cell_m``):
 
@@ -28,9 +28,10 @@ The surface, cell by cell of a bird's-eye grid (``cell_m``):
    between bushes), but the flat top of a box or a wall is reached only over its face
    and stays out.
 4. **Fill.** Every other observed cell (under a bush, at an obstacle's foot) gets the
-   lower of its own low percentile and a plane fitted to the supported cells within
-   ``max_fill_m`` (:func:`local_plane_fill`), so the ground under an obstacle continues
-   the slope around it; farther from support the surface is unknown.
+   lower of its own low percentile and a plane fitted to the supported cells around it
+   (:func:`local_plane_fill`, weights of about a metre, :data:`FILL_SIGMA_M`), so the
+   ground under an obstacle continues the slope around it; farther than ``max_fill_m``
+   from support the surface is unknown.
 
 Each cell's ground is a plane (its own for supported cells, the fill plane's slope
 otherwise); a pixel's height is its point's z minus the plane of the cell it lies in
@@ -672,6 +673,7 @@ def geometric_truth(
     config: GeometricTruthConfig | None = None,
     vehicle: VehicleGeometry | None = None,
     ignore: ArrayLike | None = None,
+    track_width: float | None = None,
 ) -> GeometricTruth:
     """Ground / obstacle / ignored for every pixel of one frame's depth.
 
@@ -687,6 +689,7 @@ def geometric_truth(
             and points inside its footprint are its own body (:func:`vehicle_body`),
             ignored. None: pose origins as anchors, no body.
         ignore: optional (H, W) bool pixels to leave out (the ego vehicle's mask).
+        track_width: the wheel track of the anchors when no ``vehicle`` is given.
 
     Returns:
         :class:`GeometricTruth`.
@@ -704,7 +707,7 @@ def geometric_truth(
         use &= ~vehicle_body(points, vehicle)
     anchors = None
     if T_world_vehicle is not None:
-        track = None if vehicle is None else vehicle.track_width
+        track = track_width if vehicle is None else vehicle.track_width
         anchors = pose_anchors(T_world_vehicle, track)
     surface = local_ground_surface(points[use], anchors, cfg)
     height = np.full((h, w), np.nan)
