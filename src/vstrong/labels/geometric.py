@@ -142,7 +142,7 @@ class GeometricTruthConfig:
     ignore_above_horizon: bool = False
     """Also ignore every pixel whose ray points above the horizontal (tree crowns, the
     upper part of anything taller than the camera). Off by default: those points are
-    obstacles by their height, and on the RELLIS-3D frame ignoring them leaves 46 % of
+    obstacles by their height, and on the RELLIS-3D frame ignoring them leaves 47 % of
     the labelled pixels unjudged."""
 
     def validate(self, prefix: str = "geometric") -> None:
@@ -205,9 +205,9 @@ class GroundSurface:
 
     def height_at(self, xy: ArrayLike) -> FloatArray:
         """Ground z under points (..., 2) -> (...,): the plane of the cell each point
-        lies in (exact on any plane; at a kink within a cell, off by about an eighth of
-        cell_m times the change of slope, 4 cm at a 30 deg ditch edge). NaN outside the
-        grid and in unknown cells.
+        lies in. Exact on any plane; a cell across a kink is off by about an eighth of
+        cell_m times the change of slope plus its low percentile's offset (up to 8 cm at
+        the edges of the tests' 30 deg ditch). NaN outside the grid and in unknown cells.
         """
         xy = np.asarray(xy, dtype=np.float64)
         R, C = self.heights.shape

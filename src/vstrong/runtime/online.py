@@ -914,7 +914,7 @@ class OnlineLearner:
             self.T_base_camera,
             T,
             geometry,
-            track_width=self.vehicle.track_width,
+            vehicle=self.vehicle,
             ignore=self.ego_mask,
         )
         vouched = np.asarray(fl.traj_mask, dtype=bool)
