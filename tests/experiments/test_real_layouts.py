@@ -223,16 +223,21 @@ def test_poses_that_start_late_or_miss_the_image(tmp_path) -> None:
 def test_frames_without_human_labels_flow_through_with_notes(tmp_path) -> None:
     make_monoforce(tmp_path / "gone", ("camera_front",), np.arange(900.0, 990.0, 0.5))
     (front,) = find_frames(tmp_path, "gone")
-    cfg = RealConfig(resize=(64, 48))
+    # No training seeds: the frame's own-drive run has its own test below.
+    cfg = RealConfig(resize=(64, 48), seeds=())
     r = evaluate_frame(front, tmp_path / "out" / front.name, cfg)
     assert r["frame"] == "gone/camera_front" and r["labels"] is None
     assert r["trajectory"] == "none" and r["footprint"] is None and r["models"] == {}
     assert r["label_quality"] is None and r["reference_rows"] is None
     assert 0.0 < r["depth_coverage"] < 1.0
     assert r["notes"][0].startswith("no trajectory:")
-    assert r["notes"][-1].startswith("no human labels: label quality, AUROC / AP")
+    assert r["notes"][-1] == "no human labels: scored against geometric truth only"
+    g = r["geometric"]
+    assert g["models"] == {} and g["ground_pixels"] > 0 and 0.0 <= g["ignored_share"] < 1.0
+    assert set(g["reference_rows"]) == {"auroc", "ap"}
     md = tables_markdown([r])
-    assert "## Frames without human labels (not scored)" in md
+    assert "## Frames without human labels (scored against geometric truth only)" in md
+    assert "## Scored against geometric truth" in md
     assert f"| gone/camera_front | none | {r['depth_coverage']} | none |" in md
     # With a trajectory: the footprint labels are computed; the path ahead is in the front
     # camera's view and behind the rear camera.
@@ -255,3 +260,23 @@ def test_import_size_and_robot(tmp_path) -> None:
     assert robot_geometry(Path("monoforce-husky-2022")).track_width == pytest.approx(0.571)
     assert robot_geometry(Path("data/monoforce-marv-2024")).length == pytest.approx(1.33)
     assert robot_geometry(Path("my-car")) == VehicleGeometry()
+
+
+@pytest.mark.slow
+def test_a_frame_without_labels_trains_on_its_own_drive_and_is_scored_geometrically(
+    tmp_path,
+) -> None:
+    make_monoforce(tmp_path / "monoforce-tradr-x")
+    front, _ = find_frames(tmp_path, "monoforce-tradr-x")
+    cfg = RealConfig(resize=(64, 48), seeds=(0,), epochs=3)
+    r = evaluate_frame(front, tmp_path / "out" / front.name, cfg)
+    g = r["geometric"]
+    assert "skipped" not in g, g
+    if "note" in g:  # a made-up scene whose truth holds one class: nothing to rank
+        pytest.skip(g["note"])
+    (name,) = g["models"]
+    assert name == "self-supervised w=0.05 (this drive)"
+    m = g["models"][name]
+    assert 0.0 <= m["auroc"] <= 1.0 and 0.0 <= m["ece"] <= 1.0
+    assert set(m["class_cost_ge_0p5"]) <= {"ground", "obstacle"}
+    assert f"| {r['frame']} | {name} | {m['auroc']} |" in tables_markdown([r])

@@ -48,6 +48,8 @@ from numpy.typing import NDArray
 from vstrong.evaluation.stages import train_stage
 from vstrong.experiments.checks import check_positive, check_train
 from vstrong.labels import ensure_labels, label_quality
+from vstrong.labels.errors import LabelError
+from vstrong.labels.geometric import GeometricTruthConfig
 from vstrong.logs import Log, VehicleGeometry
 from vstrong.logs.errors import LogError
 from vstrong.logs.folder import CLOUD_SUFFIXES
@@ -89,6 +91,9 @@ class RealConfig:
     same labels), so one seed ranks nothing."""
     checkpoints: tuple[Path, ...] = ()
     """Run folders of models trained elsewhere (e.g. ``demo-out/run``) to score as well."""
+    geometry: GeometricTruthConfig = field(default_factory=GeometricTruthConfig)
+    """The geometric truth every frame is also scored against (``vstrong.labels.geometric``;
+    the only truth of a frame without human labels)."""
     train: TrainConfig = field(default_factory=TrainConfig)
     """Everything else of training (model, labels, optimiser); epochs, mask weight and the
     footprint horizon are set from the fields above."""
@@ -111,6 +116,7 @@ class RealConfig:
         for w in self.mask_weights:
             if not (isinstance(w, int | float) and 0.0 <= w <= 1.0):
                 raise ConfigError(f"--config.mask-weights must each be in [0, 1], got {w!r}")
+        self.geometry.validate("--config.geometry")
         # The training every mask weight runs, with the fields above set in it.
         check_train(_train_config(self, (*self.mask_weights, 0.05)[0]), "--config.train")
 
@@ -493,9 +499,15 @@ def _frame_without_labels(
     coverage and the footprint labels (none without a trajectory). Label quality, AUROC
     and the trainings that are only scored against human labels are skipped, with a note
     (a geometric-truth scoring plugs in here)."""
-    log, _ = import_frame(files, out, cfg.resize)
+    log, log_stage = import_frame(files, out, cfg.resize)
     notes = frame_notes(log)
     depth = log.load_depth(0)
+    image = log.load_image(0)
+    # Models trained elsewhere are scored on every frame; this frame's own drive adds a
+    # V-STRONG run when its future path projects into the image.
+    models: dict[str, list[Path]] = {
+        checkpoint_label(Path(ck), cfg.checkpoints): [Path(ck)] for ck in cfg.checkpoints
+    }
     result: dict[str, Any] = {
         "frame": files.name,
         "image": files.image.name,
@@ -508,11 +520,12 @@ def _frame_without_labels(
         "models": {},
         "notes": [
             *notes,
-            "no human labels: label quality, AUROC / AP and the trainings scored by them skipped",
+            "no human labels: scored against geometric truth only",
         ],
     }
     if result["trajectory"] == "none":
         result["footprint"] = None
+        result["geometric"] = geometric_scores(log, image, models, cfg)
         return result
     labels = ensure_labels(
         log, _train_config(cfg, cfg.train.loss.mask_weight).labels, progress=False
@@ -523,6 +536,7 @@ def _frame_without_labels(
         skip = labels.skipped.get(0)
         why = f"{skip.reason}: {skip.detail}" if skip is not None else "no labels"
         result["footprint"] = {"skipped": why}
+        result["geometric"] = geometric_scores(log, image, models, cfg)
         return result
     result["footprint"] = {
         "traj_mask_share": round(float(fl.traj_mask.mean()), 4),
@@ -530,6 +544,12 @@ def _frame_without_labels(
         "trace_points_occluded": int((fl.trace_state == 3).sum()),
         "proposer_mask_share": None if fl.mask is None else round(float(fl.mask.mean()), 4),
     }
+    if cfg.seeds:
+        w = cfg.train.loss.mask_weight
+        models[f"self-supervised w={w:g} (this drive)"] = _frame_runs(
+            log, log_stage, out, cfg, w, progress
+        )
+    result["geometric"] = geometric_scores(log, image, models, cfg)
     return result
 
 
@@ -612,12 +632,64 @@ def _prediction_metrics(
     return {**score_metrics(pred.score, trav), **cost_metrics(pred.cost, trav, label_ids, names)}
 
 
+def _frame_runs(
+    log: Log, log_stage: Stage, out: Path, cfg: RealConfig, w: float, progress: bool
+) -> list[Path]:
+    """V-STRONG trained on the frame's own drive with mask weight ``w``, one run per seed
+    (cached stages)."""
+    from vstrong.training import train
+
+    runs = []
+    for seed in cfg.seeds:
+        tc = dataclasses.replace(_train_config(cfg, w), seed=seed)
+        stage = train_stage(out / f"run-w{w:g}-s{seed}", "vstrong", tc, [log_stage])
+        stage.ensure(lambda tc=tc, run=stage.folder: train(tc, [log], run, progress=progress))
+        runs.append(stage.folder)
+    return runs
+
+
+GEOMETRIC_NAMES = {0: "obstacle", 1: "ground"}
+"""Class names of the geometric truth in the cost tables (traversability 0 / 1)."""
+
+
+def geometric_scores(
+    log: Log, image: NDArray[np.uint8], models: dict[str, list[Path]], cfg: RealConfig
+) -> dict[str, Any]:
+    """Every model (and the row reference) scored against frame 0's geometric truth:
+    AUROC / AP of the score, ECE and lethal rates of the calibrated cost (self-supervised
+    runs: the mean over their seeds). A frame whose truth cannot be made says why."""
+    from vstrong.evaluation.evaluate import geometric_traversability
+
+    truth = geometric_traversability(log, 0, cfg.geometry)
+    if isinstance(truth, str):
+        return {"skipped": truth}
+    judged = truth >= 0
+    out: dict[str, Any] = {
+        "ground_pixels": int((truth == 1).sum()),
+        "obstacle_pixels": int((truth == 0).sum()),
+        "ignored_share": round(float(1.0 - judged.mean()), 4),
+        "reference_rows": score_metrics(row_reference(truth.shape), truth),
+        "models": {},
+    }
+    if (truth == 1).sum() == 0 or (truth == 0).sum() == 0:
+        out["models"] = {}
+        out["note"] = "the truth holds only one class here: AUROC is undefined"
+        return out
+    ids = np.where(judged, truth, 0).astype(np.int64)
+    for name, runs in models.items():
+        per = {
+            str(i): _prediction_metrics(_model_prediction(r, image), truth, ids, GEOMETRIC_NAMES)
+            for i, r in enumerate(runs)
+        }
+        out["models"][name] = seed_summary(per) if len(runs) > 1 else per["0"]
+    return out
+
+
 def evaluate_frame(
     files: RealFrame, out: Path, cfg: RealConfig, progress: bool = False
 ) -> dict[str, Any]:
     """Every measurement of one real frame; models and the log are cached under ``out``.
     A frame without human labels gets what needs none (:func:`_frame_without_labels`)."""
-    from vstrong.training import train
 
     if files.label is None:
         return _frame_without_labels(files, out, cfg, progress)
@@ -639,25 +711,62 @@ def evaluate_frame(
     scores: dict[str, NDArray[np.float32]] = {}
     models: dict[str, dict[str, Any]] = {}
     names = {c.id: c.name for c in log.meta.ontology.classes}
+    scored: dict[str, list[Path]] = {}
     for w in cfg.mask_weights:
         key = f"self-supervised w={w:g}"
+        runs = _frame_runs(log, log_stage, out, cfg, w, progress)
         per_seed: dict[str, dict[str, float]] = {}
-        for seed in cfg.seeds:
-            tc = dataclasses.replace(_train_config(cfg, w), seed=seed)
-            stage = train_stage(out / f"run-w{w:g}-s{seed}", "vstrong", tc, [log_stage])
-            stage.ensure(lambda tc=tc, run=stage.folder: train(tc, [log], run, progress=progress))
-            pred = _model_prediction(stage.folder, image)
+        for seed, run in zip(cfg.seeds, runs, strict=True):
+            pred = _model_prediction(run, image)
             per_seed[str(seed)] = _prediction_metrics(pred, trav, label_ids, names)
             scores.setdefault(key, pred.score)  # the picture shows the first seed's model
         models[key] = seed_summary(per_seed)
+        scored[key] = runs
     for ck in cfg.checkpoints:
         key = checkpoint_label(Path(ck), cfg.checkpoints)
         pred = _model_prediction(Path(ck), image)
         scores[key] = pred.score
         models[key] = _prediction_metrics(pred, trav, label_ids, names)
+        scored[key] = [Path(ck)]
     result["models"] = models
+    result["geometric"] = geometric_scores(log, image, scored, cfg)
+    result["geometric_vs_labels"] = geometric_agreement(log, label_ids, trav, names, cfg)
     atomic_write_bytes(out / "scores.png", _picture(image, trav, scores))
     return result
+
+
+def geometric_agreement(
+    log: Log,
+    label_ids: NDArray[np.integer],
+    trav: NDArray[np.integer],
+    names: dict[int, str],
+    cfg: RealConfig,
+) -> dict[str, Any] | None:
+    """How far frame 0's geometric truth agrees with its human labels: overall, and per
+    human class the share of its pixels the truth calls ground, obstacle or ignores."""
+    from vstrong.labels.geometric import GROUND, OBSTACLE, frame_geometric_truth, truth_agreement
+
+    try:
+        label = frame_geometric_truth(log, 0, cfg.geometry).label
+    except LabelError:
+        return None
+    a = truth_agreement(label, trav)
+    per: dict[str, dict[str, float]] = {}
+    judged = trav >= 0
+    for cid in np.unique(label_ids[judged]).tolist():
+        sel = judged & (label_ids == cid)
+        per[names.get(cid, str(cid))] = {
+            "pixels": int(sel.sum()),
+            "ground": round(float((label[sel] == GROUND).mean()), 4),
+            "obstacle": round(float((label[sel] == OBSTACLE).mean()), 4),
+        }
+    return {
+        "agreement": round(a.agreement, 4),
+        "ground_precision": round(a.ground_precision, 4),
+        "obstacle_precision": round(a.obstacle_precision, 4),
+        "ignored_share": round(a.ignored_share, 4),
+        "classes": per,
+    }
 
 
 def checkpoint_label(run: Path, runs: tuple[Path, ...]) -> str:
@@ -765,7 +874,60 @@ def tables_markdown(results: list[dict[str, Any]]) -> str:
                 else " (" + " / ".join(str(v["auroc"]) for v in seeds.values()) + ")"
             )
             lines.append(f"| {r['frame']} | {name} | {m['auroc']}{each} | {m['ap']} |")
-    return "\n".join(lines + _cost_table(results) + _unlabelled_table(results)) + "\n"
+    tables = _cost_table(results) + _geometric_tables(results) + _unlabelled_table(results)
+    return "\n".join(lines + tables) + "\n"
+
+
+def _geometric_tables(results: list[dict[str, Any]]) -> list[str]:
+    """Every frame scored against its geometric truth, and on labelled frames how far
+    that truth agrees with the human labels."""
+    lines = [
+        "",
+        "## Scored against geometric truth (every frame with LiDAR)",
+        "",
+        "Ground within ground_tol of the local ground surface = traversable, obstacles "
+        "standing obstacle_height above it = not; the rest ignored. AUROC / AP of the score, "
+        "ECE and lethal recall / false-lethal rate of the calibrated cost (self-supervised "
+        "runs: mean over seeds).",
+        "",
+        "| frame | what | AUROC | AP | ECE | lethal recall | false lethal |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in results:
+        g = r.get("geometric")
+        if not g or "skipped" in g:
+            why = "no geometric truth" if not g else f"skipped: {g['skipped']}"
+            lines.append(f"| {r['frame']} | {why} | | | | | |")
+            continue
+        ref = g["reference_rows"]
+        lines.append(
+            f"| {r['frame']} | reference: row index (ignored {g['ignored_share']}) | "
+            f"{ref['auroc']} | {ref['ap']} | | | |"
+        )
+        for name, m in g["models"].items():
+            lines.append(
+                f"| {r['frame']} | {name} | {m['auroc']} | {m['ap']} | {m['ece']} | "
+                f"{m['lethal_recall']} | {m['false_lethal_rate']} |"
+            )
+    for r in results:
+        a = r.get("geometric_vs_labels")
+        if not a:
+            continue
+        lines += [
+            "",
+            f"### Geometric truth against the human labels: {r['frame']}",
+            "",
+            f"Agreement {a['agreement']} of the pixels it judges (ground -> traversable "
+            f"{a['ground_precision']}, obstacle -> not traversable {a['obstacle_precision']}); "
+            f"it ignores {a['ignored_share']} of the labelled pixels.",
+            "",
+            "| human class | pixels | ground | obstacle | ignored |",
+            "|---|---|---|---|---|",
+        ]
+        for name, c in a["classes"].items():
+            ign = round(1.0 - c["ground"] - c["obstacle"], 4)
+            lines.append(f"| {name} | {c['pixels']} | {c['ground']} | {c['obstacle']} | {ign} |")
+    return lines
 
 
 def _cost_table(results: list[dict[str, Any]]) -> list[str]:
@@ -802,7 +964,7 @@ def _unlabelled_table(results: list[dict[str, Any]]) -> list[str]:
         return []
     lines = [
         "",
-        "## Frames without human labels (not scored)",
+        "## Frames without human labels (scored against geometric truth only)",
         "",
         "| frame | trajectory | depth coverage | trajectory mask share | trace points "
         "visible / occluded | notes |",

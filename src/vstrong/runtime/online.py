@@ -80,15 +80,17 @@ from vstrong.labels.geometric import geometric_truth
 from vstrong.logs import LogMeta, VehicleGeometry
 from vstrong.losses import LossForm
 from vstrong.models.calibration import Calibration
+from vstrong.models.decoder import sample_points
 from vstrong.models.model import TraversabilityModel
 from vstrong.models.preprocess import scale_uv
 from vstrong.runtime.core import flat_ground_depth
 from vstrong.runtime.types import CameraInfo, ImageFrame, PoseSample, frame_matches_camera
 from vstrong.training.calibrate import (
+    NOT_TRAVERSABLE_PIXEL,
+    UNLABELLED_PIXEL,
     CalibrationConfig,
     calibration_targets,
     fit_pixels,
-    frame_pixels,
 )
 from vstrong.training.config import LossConfig, OptimConfig
 from vstrong.training.data import Sample
@@ -929,24 +931,51 @@ class OnlineLearner:
     def _fit_calibration(self, held: list[_Labelled]) -> Calibration | None:
         """The calibration of the model being trained, fitted on the held-back frames'
         targets; None when they hold too few pixels of either kind."""
-        model, cfg = self.model, CalibrationConfig()
-        w, h = model.input_size
+        cfg = CalibrationConfig()
         scores, labels = [], []
-        # Its own generator: the shared one also drives the reservoirs (the input thread).
-        rng = np.random.default_rng(self.stats.publishes)
+        # Its own generator (the shared one also drives the reservoirs, on the input
+        # thread), seeded by the learner's seed and the publish count: a sync replay refits
+        # the same calibrations.
+        rng = np.random.default_rng((self.config.seed, self.stats.publishes))
         for it in held:
             if it.targets is None:
                 continue
-            feats = [f[None].float().to(self.config.device) for f in it.features]
-            raw = torch.nn.functional.interpolate(
-                model.decoder(feats), size=(h, w), mode="bilinear", align_corners=False
-            )
-            s = model.score(torch.nn.functional.normalize(raw, dim=1, eps=1e-6))[0]
-            s_np, y = frame_pixels(s.cpu().numpy(), it.targets, cfg.pixels_per_frame, rng)
-            scores.append(s_np)
+            s, y = self._held_pixels(it, cfg.pixels_per_frame, rng)
+            scores.append(s)
             labels.append(y)
-        cal = fit_pixels(scores, labels, cfg, {"frames": len(scores), "held_out": True})
+        info = {"frames": len(scores), "held_out": True, "online_step": self.stats.steps}
+        cal = fit_pixels(scores, labels, cfg, info)
         return None if cal.is_legacy else cal
+
+    def _held_pixels(
+        self, item: _Labelled, n: int, rng: np.random.Generator
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """A uniform sample of at most ``n`` of a held-back frame's labelled pixels:
+        ``(score, not_traversable)``, each (M,), M <= n.
+
+        The pixels ``vstrong.training.calibrate.frame_pixels`` draws with ``rng``, scored
+        as the Predictor scores them (bilinear upsampling of the decoder output to the
+        model input, normalised, dot z), but read at the sampled pixels only
+        (``sample_points``, the training path): upsampling all D channels to every input
+        pixel cost about 4x the held-back loss at every publish.
+        """
+        targets = cast(NDArray[np.uint8], item.targets)  # (h, w) at the model input size
+        h, w = targets.shape
+        idx = np.flatnonzero(targets != UNLABELLED_PIXEL)
+        if len(idx) > n:
+            idx = np.sort(rng.choice(idx, size=n, replace=False))
+        if not len(idx):
+            return np.zeros(0), np.zeros(0)
+        model, device = self.model, self.config.device
+        uv = torch.from_numpy(np.stack([idx % w, idx // w], axis=1).astype(np.float32))
+        feats = [f[None].float().to(device) for f in item.features]
+        unit = sample_points(model.decoder(feats), uv[None].to(device), (w, h))[0]  # (M, D)
+        s = (unit @ model.z.to(unit.dtype)).clamp(-1.0, 1.0).cpu().numpy().astype(np.float64)
+        y = (targets.ravel()[idx] == NOT_TRAVERSABLE_PIXEL).astype(np.float64)
+        # A non-finite score means non-finite weights, which stop learning before any
+        # publish; dropped all the same rather than fitted on.
+        finite = np.isfinite(s)
+        return s[finite], y[finite]
 
     def labels_for(self, frame: StoredFrame) -> FrameLabels:
         """The labels the learner makes for ``frame`` with the poses delivered so far."""
@@ -1067,18 +1096,24 @@ class OnlineLearner:
                 if self.served is not self.start_model:
                     self.served = self.start_model
                     self.predictor.swap(self.start_model)
+                    # The stats describe the served model: the start's own calibration.
+                    self.stats.calibration = {}
                 self._say("refused", f"held-back loss {cand:.4f} > start {start:.4f}: not swapped")
                 return False
-        if self.config.calibrate:
-            cal = self._fit_calibration(held)
-            if cal is not None:
-                self.model.calibration = cal
-                self.stats.calibrations += 1
-                self.stats.calibration = {"source": cal.source, **dict(cal.info)}
+        # Set on the trained copy before the copy below, never on a served model: each
+        # snapshot deep-copies its calibration and nothing ever rebinds a snapshot's, so a
+        # later refit leaves every model already served as it was.
+        cal = self._fit_calibration(held) if self.config.calibrate else None
+        if cal is not None:
+            self.model.calibration = cal
         snap = frozen_copy(self.model)
         self.served = snap
         self.predictor.swap(snap)
         self.stats.publishes += 1
+        if cal is not None:
+            # Counted once served, so a save() between never reports a fit not yet served.
+            self.stats.calibrations += 1
+            self.stats.calibration = {"source": cal.source, **dict(cal.info)}
         return True
 
     def snapshot(self) -> TraversabilityModel:
