@@ -57,6 +57,62 @@ def test_tables_give_times_to_the_floors_with_0_s_for_a_start_already_there() ->
     assert cost_rows[3].endswith("| 30 | 15 |")
     assert cost_rows[4].endswith("| never | never |")
     assert "| already | 0.970 | 0.960 | 0.980 | 0.970 |" in md  # start, 15 s, 30 s, zero-shot
+    assert "Calibrated cost" not in md  # a result without the cost figures: no such table
+
+
+def test_tables_give_ece_and_lethal_rates_beside_the_auroc() -> None:
+    stats = dict.fromkeys(("labelled", "steps", "publishes", "refused", "label_dropped"), 1)
+    stats |= {"stop_reason": None, "paused_reason": None, "calibrations": 4}
+    stats["calibration"] = {"source": "isotonic", "frames": 3}
+    cost = ("ece", "lethal_recall", "false_lethal_rate")
+    points = [
+        {"t": 0.0, "auroc": 0.9, **dict(zip(cost, (0.2, 0.1, 0.0), strict=True))},
+        {"t": 15.0, "auroc": 0.95, **dict(zip(cost, (0.05, 0.8, 0.01), strict=True))},
+    ]
+    scratch = [{"t": 0.0, **dict.fromkeys(("auroc", *cost))}, {**points[1], "auroc": 0.97}]
+
+    def curve(biome: str, pts: list[dict], s: dict) -> dict:
+        return {
+            "biome": biome,
+            "points": pts,
+            "stats": s,
+            "drive_s": 15.0,
+            "wall_s": 15.0,
+            "frames": 151,
+            "processed": 151,
+            "processed_fps": 10.0,
+            "predict_ms": 80.0,
+        }
+
+    result = {
+        "curves": {
+            "adapt": curve("desert", points, stats),
+            "scratch": curve(
+                "forest-trail", scratch, stats | {"calibrations": 0, "calibration": {}}
+            ),
+        },
+        "offline": {"desert": {"zero-shot": 0.9, "few-shot": 0.92, "in-domain": None}},
+        "offline_calibration": {
+            "desert": {
+                "zero-shot": dict(zip(cost, (0.2, 0.1, 0.0), strict=True)),
+                "few-shot": dict(zip(cost, (0.1, 0.5, 0.02), strict=True)),
+                "in-domain": None,
+            }
+        },
+        "lethal_probability": 0.7,
+        "realtime": True,
+        "seconds": 1.0,
+    }
+    md = render_markdown(result, OnlineExperimentConfig())
+    # The AUROC table is as before ...
+    assert "| adapt | 0.900 | 0.950 | 0.900 | 0.920 | n/a |" in md
+    # ... and the same models by their calibrated cost, ECE / lethal recall / false lethal.
+    assert "lethal at the costmap's lethal_probability (0.7)" in md
+    assert (
+        "| adapt | 0.200 / 0.100 / 0.000 | 0.050 / 0.800 / 0.010 | 0.200 / 0.100 / 0.000 "
+        "| 0.100 / 0.500 / 0.020 | n/a | 4 (isotonic) |"
+    ) in md
+    assert "| scratch | n/a | 0.050 / 0.800 / 0.010 | n/a | n/a | n/a | 0 (as loaded) |" in md
 
 
 @pytest.mark.slow
@@ -82,6 +138,23 @@ def test_quick_online_experiment(tmp_path) -> None:
     assert json.loads((tmp_path / "tables.json").read_text())["offline"] == result["offline"]
     md = (tmp_path / "tables.md").read_text()
     assert "from-nothing-on-forest-trail" in md and "zero-shot" in md
+    # Beside every AUROC: the calibrated cost's ECE, lethal recall and false-lethal rate,
+    # the start of the adapting curve again equal to the zero-shot model's.
+    zero = result["offline_calibration"]["desert"]["zero-shot"]
+    for k in ("ece", "lethal_recall", "false_lethal_rate"):
+        assert adapt["points"][0][k] == pytest.approx(zero[k], abs=1e-4)
+        assert scratch["points"][0][k] is None  # nothing to score before z exists
+        for c in (adapt, scratch):
+            for p in c["points"][1:]:
+                assert p[k] is None or 0.0 <= p[k] <= 1.0
+    assert scratch["points"][-1]["ece"] is not None
+    assert all(p["calibrations"] >= 0 and p["calibration"] for p in adapt["points"])
+    from vstrong.costmap import CostmapConfig
+
+    assert result["lethal_probability"] == CostmapConfig().lethal_probability
+    saved = json.loads((tmp_path / "tables.json").read_text())
+    assert saved["offline_calibration"] == result["offline_calibration"]
+    assert "Calibrated cost of the same models" in md
     assert "<svg" in (tmp_path / "index.html").read_text()
     from vstrong.methods import load_checkpoint
 

@@ -34,11 +34,19 @@ def test_predict_images_writes_png16_npy_and_overlays(checkpoint, rgb, tmp_path)
 
 
 @pytest.mark.slow
-def test_onnx_export_matches_torch(model, tmp_path):
+@pytest.mark.parametrize("calibrated", [False, True])
+def test_onnx_export_matches_torch(model, tmp_path, calibrated, monkeypatch):
     pytest.importorskip("onnx", reason="ONNX export needs `pip install 'vstrong[onnx]'`")
     ort = pytest.importorskip(
         "onnxruntime", reason="parity check needs `pip install 'vstrong[onnx]'`"
     )
+    if calibrated:
+        from vstrong.models.calibration import fit_calibration
+
+        # A fitted map of many knots: the graph must carry it, not (1 - s) / 2.
+        s = np.linspace(-1, 1, 5000)
+        y = (np.random.default_rng(0).random(5000) < 1 / (1 + np.exp(10 * s))).astype(float)
+        monkeypatch.setattr(model, "calibration", fit_calibration(s, y))
     path = export_onnx(model, tmp_path / "model.onnx")
     x = torch.randn(2, 3, 64, 96)
     with torch.no_grad():

@@ -8,10 +8,11 @@ with the online learner (:mod:`vstrong.runtime.online`):
 
 Every ``score_every_s`` seconds of driving the model being served is kept (a reference:
 served models are immutable, so keeping one costs nothing); **after** the drive each kept
-model is scored on a separate held-out world of the same biome (pixel AUROC, as
-``vstrong evaluate``). Scoring therefore never competes with the drive for the cores, and
-the curve is what the robot had at that second. Beside the curves: the offline zero-shot,
-few-shot (10 frames, 2 epochs) and in-domain numbers on the same held-out worlds.
+model is scored on a separate held-out world of the same biome (pixel AUROC, and the
+calibrated cost's ECE, lethal recall and false-lethal rate, as ``vstrong evaluate``).
+Scoring therefore never competes with the drive for the cores, and the curve is what the
+robot had at that second. Beside the curves: the offline zero-shot, few-shot (10 frames,
+2 epochs) and in-domain numbers on the same held-out worlds.
 
 With ``realtime`` (the default) the drive is fed at its own stamps, so inference and
 learning share a robot's compute budget and the curve depends on the machine; without it
@@ -43,6 +44,10 @@ from vstrong.utils.stages import Stage
 
 REPORT_AT_S = (15, 30, 60, 120, 180)
 """Seconds of driving the note's table reports (the nearest scored snapshot at or before)."""
+
+COST_METRICS = ("ece", "lethal_recall", "false_lethal_rate")
+"""The calibrated-cost figures reported beside each AUROC, in ``vstrong evaluate``'s
+``metrics.json`` names (ECE over 10 bins; lethal at the costmap's ``lethal_probability``)."""
 
 
 @dataclass
@@ -339,22 +344,32 @@ class _Experiment:
             "learner": learner,
         }
 
-    def score(self, model: Any, biome: str) -> float:
-        """Pixel AUROC of ``model`` on the held-out world of ``biome`` (as ``evaluate``)."""
-        from vstrong.evaluation.metrics import PixelMetricAccumulator
+    def score(self, model: Any, biome: str) -> dict[str, float | None]:
+        """``model`` on the held-out world of ``biome``, as ``vstrong evaluate`` scores it:
+        pixel AUROC of the score and the calibrated cost's :data:`COST_METRICS` (rounded
+        to 4 places; None where undefined)."""
+        from vstrong.costmap import CostmapConfig
+        from vstrong.evaluation.evaluate import EvalConfig
+        from vstrong.evaluation.metrics import CalibrationAccumulator, PixelMetricAccumulator
         from vstrong.inference import Predictor
         from vstrong.logs import Log
 
         log = Log.open(self.log(biome, "test"))
         predictor = Predictor(model)
         acc = PixelMetricAccumulator()
+        cal = CalibrationAccumulator(CostmapConfig().lethal_probability, EvalConfig().ece_bins)
         not_ego = ~log.ego_mask
         for i in range(len(log)):
             pred = predictor.predict(log.load_image(i))
-            acc.update(pred.score, log.meta.ontology.traversability(log.load_label(i)), not_ego)
-        return float(acc.compute().auroc)
+            trav = log.meta.ontology.traversability(log.load_label(i))
+            acc.update(pred.score, trav, not_ego)
+            cal.update(pred.cost, trav, valid=not_ego)
+        figures = {"auroc": float(acc.compute().auroc)}
+        calibration = cal.compute()
+        figures |= {k: float(getattr(calibration, k)) for k in COST_METRICS}
+        return {k: None if np.isnan(v) else round(v, 4) for k, v in figures.items()}
 
-    def score_run(self, run: Path, biome: str) -> float:
+    def score_run(self, run: Path, biome: str) -> dict[str, float | None]:
         from vstrong.methods import load_checkpoint
 
         return self.score(load_checkpoint(run), biome)
@@ -366,15 +381,19 @@ def _curve(ex: _Experiment, name: str, biome: str, start: TraversabilityModel) -
     points = []
     for t, model in sorted(d["models"].items()):
         started = not bool(model.z_initialised)
-        auroc = float("nan") if started else ex.score(model, biome)
+        figures = dict.fromkeys(("auroc", *COST_METRICS)) if started else ex.score(model, biome)
         m = d["marks"][t]
         points.append(
             {
                 "t": t,
-                "auroc": None if np.isnan(auroc) else round(auroc, 4),
+                **figures,
                 "labelled": m["labelled"],
                 "steps": m["steps"],
                 "publishes": m["publishes"],
+                # Which cost map the snapshot had: refitted online ("isotonic" with
+                # calibrations > 0) or the one it started with.
+                "calibration": model.calibration.source,
+                "calibrations": m["calibrations"],
             }
         )
     d["learner"].save(ex.out / "models" / name)
@@ -405,19 +424,29 @@ def run_online(
     ex = _Experiment(out, cfg, progress)
     t_start = time.perf_counter()
     source_run = ex.trained(cfg.source_biome)
-    offline: dict[str, dict[str, float | None]] = {}
+    # Per biome and reference: the AUROC (``offline``) and the calibrated cost's figures
+    # (``offline_calibration``, COST_METRICS; None: no such model).
+    figures: dict[str, dict[str, dict[str, float | None] | None]] = {}
     for b in cfg.targets:
-        offline[b] = {
-            "zero-shot": round(ex.score_run(source_run, b), 4),
-            "few-shot": round(ex.score_run(ex.fewshot(b), b), 4),
-            "in-domain": round(ex.score_run(ex.trained(b), b), 4)
+        figures[b] = {
+            "zero-shot": ex.score_run(source_run, b),
+            "few-shot": ex.score_run(ex.fewshot(b), b),
+            "in-domain": ex.score_run(ex.trained(b), b)
             if cfg.in_domain or ex.paper_run(f"vstrong-{b}") is not None
             else None,
         }
-    offline[cfg.source_biome] = {
+    figures[cfg.source_biome] = {
         "zero-shot": None,
         "few-shot": None,
-        "in-domain": round(ex.score_run(source_run, cfg.source_biome), 4),
+        "in-domain": ex.score_run(source_run, cfg.source_biome),
+    }
+    offline = {
+        b: {k: None if f is None else f["auroc"] for k, f in per.items()}
+        for b, per in figures.items()
+    }
+    offline_calibration = {
+        b: {k: None if f is None else {m: f[m] for m in COST_METRICS} for k, f in per.items()}
+        for b, per in figures.items()
     }
     curves: dict[str, dict[str, Any]] = {}
     for b in cfg.targets:
@@ -434,6 +463,8 @@ def run_online(
     result = {
         "curves": curves,
         "offline": offline,
+        "offline_calibration": offline_calibration,
+        "lethal_probability": _lethal_probability(),
         "realtime": cfg.realtime,
         "config": json.loads(json.dumps(dataclasses.asdict(cfg), default=str)),
         "seconds": round(time.perf_counter() - t_start, 1),
@@ -443,6 +474,12 @@ def run_online(
     atomic_write_text(out / "tables.md", md)
     atomic_write_text(out / "index.html", render_html(md, result))
     return result
+
+
+def _lethal_probability() -> float:
+    from vstrong.costmap import CostmapConfig
+
+    return float(CostmapConfig().lethal_probability)
 
 
 def _model_config(run: Path) -> ModelConfig:
@@ -479,8 +516,16 @@ def _seconds(t: float | None) -> str:
     return "never" if t is None else f"{t:g}"
 
 
+def _cost_cell(figures: dict[str, Any] | None) -> str:
+    """ECE / lethal recall / false-lethal rate of a point or reference ("n/a": none)."""
+    if not figures or all(figures.get(k) is None for k in COST_METRICS):
+        return "n/a"
+    return " / ".join(_f(figures.get(k)) for k in COST_METRICS)
+
+
 def render_markdown(result: dict[str, Any], cfg: OnlineExperimentConfig) -> str:
-    """``tables.md``: AUROC at the report times, the offline references, cost."""
+    """``tables.md``: AUROC at the report times, the offline references, the calibrated
+    cost's ECE / lethal recall / false-lethal rate of the same models, cost."""
     times = [t for t in REPORT_AT_S] + [t for t in _all_times(result) if t not in REPORT_AT_S]
     times = sorted(
         {t for t in times if any(at_or_before(c["points"], t) for c in result["curves"].values())}
@@ -515,6 +560,7 @@ def render_markdown(result: dict[str, Any], cfg: OnlineExperimentConfig) -> str:
             + "".join(f" | {_f(off.get(k))}" for k in ("zero-shot", "few-shot", "in-domain"))
             + " |"
         )
+    lines += _cost_table(result, times)
     lines += [
         "",
         "| drive | driven s | wall s | frames | processed | processed frames/s | predict median ms "
@@ -539,6 +585,42 @@ def render_markdown(result: dict[str, Any], cfg: OnlineExperimentConfig) -> str:
         lines += ["", "Learning stopped / paused:", *stops]
     lines += ["", f"Total time: {result['seconds']:.0f} s."]
     return "\n".join(lines) + "\n"
+
+
+def _cost_table(result: dict[str, Any], times: list[float]) -> list[str]:
+    """The AUROC table's models again, by their calibrated cost: ECE / lethal recall /
+    false-lethal rate on the same held-out worlds, and how often the learner refitted the
+    calibration (the served model's at the end of the drive). Empty for a result written
+    before these figures were kept."""
+    curves = result["curves"]
+    if not any(k in p for c in curves.values() for p in c["points"] for k in COST_METRICS):
+        return []
+    lethal = result.get("lethal_probability")
+    at = "the costmap's lethal_probability" + ("" if lethal is None else f" ({lethal:g})")
+    lines = [
+        "",
+        "Calibrated cost of the same models (cost read as P(not traversable)): ECE (10 bins) "
+        f"/ lethal recall / false-lethal rate, lethal at {at}; calibration fits are the "
+        "learner's refits on its held-back frames (served: the calibration at the end).",
+        "",
+        "| drive | start | "
+        + " | ".join(f"{t:g} s" for t in times)
+        + " | zero-shot | few-shot | in-domain | calibration fits (served) |",
+        "|---|---|" + "---|" * (len(times) + 4),
+    ]
+    offline = result.get("offline_calibration", {})
+    for name, c in curves.items():
+        off = offline.get(c["biome"], {})
+        cells = [_cost_cell(c["points"][0])]
+        for t in times:
+            p = at_or_before(c["points"], t)
+            cells.append(_cost_cell(p) if p else "")
+        cells += [_cost_cell(off.get(k)) for k in ("zero-shot", "few-shot", "in-domain")]
+        s = c["stats"]
+        served = (s.get("calibration") or {}).get("source", "as loaded")
+        cells.append(f"{s.get('calibrations', 0)} ({served})")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return lines
 
 
 def _all_times(result: dict[str, Any]) -> list[float]:

@@ -947,6 +947,7 @@ class OnlineLearner:
         cal = fit_pixels(scores, labels, cfg, info)
         return None if cal.is_legacy else cal
 
+    @torch.no_grad()
     def _held_pixels(
         self, item: _Labelled, n: int, rng: np.random.Generator
     ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
