@@ -90,7 +90,26 @@ def _report(result: Any, out: Path) -> None:
         f"(skipped {sum(result.skipped.values())}: {result.skipped or 'none'}) "
         f"in {result.seconds:.1f} s; final loss {result.final_loss:.4f}"
     )
+    print(_calibration_line(out))
     print(f"model: {out / 'model.safetensors'}")
+
+
+def _calibration_line(out: Path) -> str:
+    """What the run's cost calibration rests on, from its ``train_summary.json``."""
+    import json
+
+    try:
+        cal = json.loads((out / "train_summary.json").read_text())["calibration"]
+    except (OSError, ValueError, KeyError):
+        return "costs: no calibration recorded"
+    if cal.get("source") != "isotonic":
+        return f"costs: uncalibrated (1 - score) / 2 ({cal.get('reason', 'not fitted')})"
+    where = "held-back frames" if cal.get("held_out") else "the training frames"
+    return (
+        f"costs: calibrated on {cal['frames']} {where} ({cal['traversable_pixels']} "
+        f"traversable / {cal['not_traversable_pixels']} not-traversable pixels; ECE there "
+        f"{cal['legacy_ece']:.3f} -> {cal['fit_ece']:.3f})"
+    )
 
 
 def _help(method: Method) -> str:

@@ -1112,7 +1112,7 @@ class OnlineLearner:
         self.predictor.swap(snap)
         self.stats.publishes += 1
         if cal is not None:
-            # Counted once served, so a save() between never reports a fit not yet served.
+            # Recorded once served: the stats never name a fit no model has served yet.
             self.stats.calibrations += 1
             self.stats.calibration = {"source": cal.source, **dict(cal.info)}
         return True

@@ -82,7 +82,7 @@ class CalibrationConfig:
             if isinstance(v, bool) or not isinstance(v, int) or v < low:
                 flag = "--config.calibration." + name.replace("_", "-")
                 raise ConfigError(f"{flag}: must be an integer >= {low}, got {v!r}")
-        self.geometry.validate()
+        self.geometry.validate("--config.calibration.geometry")
 
 
 def split_holdout(positions: Sequence[int], every: int) -> tuple[list[int], list[int]]:
