@@ -40,7 +40,7 @@ def main() -> None:
     print("|---|---|---|" + "---|" * len(CANDIDATES))
     for folder in a.folders:
         m = json.loads((folder / "metrics.json").read_text())
-        cells = " | ".join("%.3f / %.3f" % rates(m, t) for t in CANDIDATES)
+        cells = " | ".join("{:.3f} / {:.3f}".format(*rates(m, t)) for t in CANDIDATES)
         print(f"| {folder.name} | {m.get('truth', 'labels')} | {m['ece']:.3f} | {cells} |")
 
 
