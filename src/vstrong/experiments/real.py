@@ -729,8 +729,12 @@ def evaluate_frame(
         models[key] = _prediction_metrics(pred, trav, label_ids, names)
         scored[key] = [Path(ck)]
     result["models"] = models
-    result["geometric"] = geometric_scores(log, image, scored, cfg)
-    result["geometric_vs_labels"] = geometric_agreement(log, label_ids, trav, names, cfg)
+    # The geometric truth is made at the log's resolution: score the log's image.
+    result["geometric"] = geometric_scores(log, log.load_image(0), scored, cfg)
+    log_ids = log.load_label(0)  # the human labels at the log's (the truth's) resolution
+    assert log_ids is not None  # imported with the frame's label image
+    log_trav = log.meta.ontology.traversability(log_ids)
+    result["geometric_vs_labels"] = geometric_agreement(log, log_ids, log_trav, names, cfg)
     atomic_write_bytes(out / "scores.png", _picture(image, trav, scores))
     return result
 
