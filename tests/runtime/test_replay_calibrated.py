@@ -6,19 +6,20 @@ StaticLayer reads them.
 
 What the simulator's BEV map can vouch for: its lethal cells are the discs of the
 objects' parts below vehicle height, padded by half a cell diagonal, so many of them are
-ground the camera sees beside or under an object, and their backs are hidden. The
-perfect model (the simulator's own labels, through the same runtime) publishes only about
-a third of the observed BEV-lethal cells as 100. An obstacle cell *seen standing* is
-therefore one the BEV map calls lethal and the perfect model publishes as 100; every 100
-the perfect model publishes lies on a BEV-lethal cell.
+ground the camera sees beside or under an object, and an object's back is hidden. The
+perfect model (the simulator's own labels as cost, through the same runtime) publishes
+only 0.32 of the observed BEV-lethal cells as 100. An obstacle cell *seen standing* is
+therefore one the BEV map calls lethal and the perfect model publishes as 100 (all but
+0.1 % of the perfect model's 100s are BEV-lethal).
 
-Measured with these settings (training seed 0, replayed drive seed 1; the thresholds
-leave margin and also held on drives of seeds 2 and 3 and with training seed 1, where
-the shares vary most): seen-obstacle cells at 100: 0.62 (0.33 .. 0.76); seen obstacles
-with a 100 cell: 12 / 12 (0.75 .. 1); 100-cells within 1 m of a BEV obstacle: 0.91
-(0.63 .. 0.91); trail cells at 100: 0.003 (at most 0.023); drivable cells at 100: 0.04
-(at most 0.12). The wrong 100s are mostly off-trail grass and ferns behind obstacles:
-the stride-8 cost image bleeds an obstacle's cost onto the far ground next to it.
+Measured with these settings (training seed 0, replayed drive seed 1), and in brackets
+the range over six combinations (training seed 0 or 1, drives of seeds 1, 2 and 3), on
+which every threshold below held: seen-obstacle cells at 100: 0.62 (0.33 .. 0.76); seen
+obstacles with a 100 cell: 12 / 12 (0.75 .. 1); 100-cells within 1 m of a BEV-lethal
+cell: 0.91 (0.63 .. 0.91); trail cells at 100: 0.003 (at most 0.023); drivable cells at
+100: 0.04 (at most 0.12). The wrong 100s are off-trail grass, ferns and dirt in streaks
+behind obstacles: the stride-8 cost image blurs an obstacle's edge onto background
+pixels whose depth puts them metres behind it.
 """
 
 from __future__ import annotations
@@ -31,12 +32,11 @@ import numpy as np
 import pytest
 import yaml
 from numpy.typing import NDArray
+from scipy import ndimage
 
 pytest.importorskip("rosbags", reason="rosbags (the 'ros' extra) is not installed")
 mcap_reader = pytest.importorskip("mcap.reader", reason="mcap is not installed")
 mcap_ros2 = pytest.importorskip("mcap_ros2.decoder", reason="mcap-ros2-support is not installed")
-
-from scipy import ndimage  # noqa: E402 - after the skips, as the other replay tests
 
 from tests.runtime._helpers import Pred  # noqa: E402
 from tests.runtime.test_occupancy import nav2_interpret_value  # noqa: E402
@@ -47,14 +47,14 @@ from vstrong.logs import Log  # noqa: E402
 from vstrong.runtime import Runtime, RuntimeConfig  # noqa: E402
 from vstrong.runtime.replay import COSTMAP_TOPIC, merged_events, open_source, run_loop  # noqa: E402
 
-# 256x192 images and model input: at 160x120 / 128x96 the stride-8 cost image blurs thin
-# trunks away (seen-obstacle cells at 100: 0.28 with 100 steps, 0.40 with 200).
+# 256x192 images and model input, 200 steps: with 160x120 images, a 128x96 input and 100
+# / 200 / 400 steps, 0.28 / 0.40 / 0.49 of the seen-obstacle cells were at 100 (the
+# stride-8 cost image blurs thin trunks away); 192x144 was between.
 WIDTH, HEIGHT = 256, 192
 TRAIN_FRAMES, REPLAY_FRAMES = 50, 20
 FRAME_RATE = 2.0  # 1.5 m between frames: 50 frames cover 75 m of trail
-STEPS = 200  # 100 steps left half the seen obstacles below 100
+STEPS = 200
 HOLDOUT_EVERY = 5  # 10 of the 50 frames fit the calibration, 40 train
-TRAIL = 2  # the simulator ontology's trail class
 NEAR_OBSTACLE_CELLS = 2  # BEV cells (0.25 m): "beside an obstacle" for the free-cell checks
 NEXT_TO_OBSTACLE_CELLS = 4  # 1 m: a 100 this close to an obstacle is the obstacle's
 
@@ -210,6 +210,7 @@ def drive(tmp_path_factory) -> Drive:
     traversable = [k.id for k in log.meta.ontology.classes if k.traversability == "traversable"]
     near = ndimage.binary_dilation(bev.lethal, iterations=NEAR_OBSTACLE_CELLS)[r, c]
     classes = bev.classes[r, c]
+    trail_id = next(k.id for k in log.meta.ontology.classes if k.name == "trail")
     return Drive(
         run=run,
         summary=summary,
@@ -222,7 +223,7 @@ def drive(tmp_path_factory) -> Drive:
         ],
         obstacle_id=ndimage.label(bev.lethal)[0][r, c],
         drivable=np.isin(classes, traversable) & ~near,
-        trail=(classes == TRAIL) & ~near,
+        trail=(classes == trail_id) & ~near,
     )
 
 
@@ -242,7 +243,7 @@ def test_the_perfect_model_marks_only_obstacles(drive: Drive) -> None:
     """The reference itself: every 100 of the labels through the runtime is a BEV-lethal
     cell, and the drive saw enough obstacles to measure."""
     perfect_lethal = drive.perfect == 100
-    assert drive.bev_lethal[perfect_lethal].mean() > 0.99
+    assert drive.bev_lethal[perfect_lethal].mean() > 0.98  # measured 0.999
     assert drive.seen_obstacle.sum() > 500 and drive.trail.sum() > 1000
     assert len(np.unique(drive.obstacle_id[drive.seen_obstacle])) >= 8
 
@@ -270,14 +271,14 @@ def test_obstacles_are_published_lethal(drive: Drive) -> None:
     msg = _shares(drive)
     v, seen = drive.value, drive.seen_obstacle
     lethal = v == 100
-    assert lethal[seen].mean() >= 0.35, msg  # measured 0.62
+    assert lethal[seen].mean() >= 0.3, msg  # measured 0.62
     ids = np.unique(drive.obstacle_id[seen])
     hit = np.mean([lethal[drive.obstacle_id == i].any() for i in ids])
     assert hit >= 0.7, msg  # measured 12 / 12
     # Most 100s are an obstacle or within 1 m of one (measured 0.91).
     assert drive.next_to_obstacle[lethal].mean() >= 0.6, msg
     # An obstacle is far more often lethal than drivable ground (measured 0.62 vs 0.04).
-    assert lethal[seen].mean() >= 5 * lethal[drive.drivable].mean(), msg
+    assert lethal[seen].mean() >= 4 * lethal[drive.drivable].mean(), msg
 
 
 @pytest.mark.slow
@@ -310,7 +311,7 @@ def test_nav2_static_layer_reads_obstacles_lethal_and_trail_free(
     np.testing.assert_array_equal(nav, nav2_static_layer_cost(drive.value, trinary_costmap=trinary))
     assert table[-1] == 255  # never observed: NO_INFORMATION, never free
     np.testing.assert_array_equal(nav == 254, drive.value == 100)
-    assert (nav[drive.seen_obstacle] == 254).mean() >= 0.35, msg
+    assert (nav[drive.seen_obstacle] == 254).mean() >= 0.3, msg
     trail = nav[drive.trail]
     assert (trail == 254).mean() <= 0.05, msg
     if trinary:

@@ -76,18 +76,24 @@ def real(
     config: RealConfig = RealConfig(),  # noqa: B008 - tyro reads the default as flags
     quiet: bool = False,
 ) -> int:
-    """Measure labels and models on real labelled frames.
+    """Measure labels and models on real frames, with human labels or with LiDAR only.
 
-    For each frame folder (RELLIS-3D example layout: frameNNNNNN-S_MS.jpg, its label-id
-    .png, the scan NNNNNN.bin, camera_info.txt, transforms.yaml and a KITTI pose file with a
-    future path, poses_future_path.txt or poses.txt) under DATA: the trajectory and
-    proposer mask quality against the human labels, the AUROC / AP of V-STRONG trained on
-    that frame for each mask weight, of any --config.checkpoints (models trained
-    elsewhere, e.g. demo-out/run) and of the row-index reference. Writes tables.md,
-    results.json and per frame scores.png (image, ground truth, each model's score) to
-    OUT. About 4 minutes per frame on 2 cores; reruns reuse a frame's log and trained
-    models while what makes them (the frame's files, the import size, the training
-    settings) is the same.
+    Every frame folder under DATA (default: every one that has LiDAR) in the RELLIS-3D
+    example layout (frameNNNNNN-S_MS.jpg, its label-id .png, the scan NNNNNN.bin,
+    camera_info.txt, transforms.yaml, a KITTI pose file with a future path) or the
+    monoforce layout (images/<sec>_<nsec>_<camera>.png, calibration/, clouds/, poses/;
+    each camera one frame; FOLDER/CAMERA picks one) is imported as a one-frame log. On
+    labelled frames: trajectory and proposer mask quality against the human labels, the
+    AUROC / AP and calibrated-cost figures (ECE, lethal rates, per-class shares at cost >=
+    0.5) of V-STRONG trained on that frame for each mask weight, of any
+    --config.checkpoints (models trained elsewhere, e.g. demo-out/run) and of the
+    row-index reference. On every frame: the same models scored against the geometric
+    truth of its LiDAR (frames without labels train V-STRONG on their own drive where the
+    future path is in view), and on labelled frames how far that truth agrees with the
+    human labels. Writes tables.md, results.json and per labelled frame scores.png to
+    OUT. About 4 minutes per trained frame on 2 cores; reruns reuse a frame's log and
+    trained models while what makes them (the frame's files, the import size, the
+    training settings) is the same.
 
     Args:
         data: folder holding the frame folders.
