@@ -155,14 +155,12 @@ class Drive:
     perfect: NDArray[np.int64]
     """(N,) what the perfect model published there (-1: it never observed the cell)."""
     bev_lethal: NDArray[np.bool_]
-    near_obstacle: NDArray[np.bool_]
-    """Within NEAR_OBSTACLE_CELLS of a BEV-lethal cell."""
     next_to_obstacle: NDArray[np.bool_]
     """Within NEXT_TO_OBSTACLE_CELLS of a BEV-lethal cell."""
     obstacle_id: NDArray[np.int64]
     """Connected BEV-lethal region of the cell (0: none)."""
     drivable: NDArray[np.bool_]
-    """A traversable class, not near an obstacle."""
+    """A traversable class, not within NEAR_OBSTACLE_CELLS of a BEV-lethal cell."""
     trail: NDArray[np.bool_]
     """The trail class, not near an obstacle."""
 
@@ -217,7 +215,6 @@ def drive(tmp_path_factory) -> Drive:
         value=obs.value,
         perfect=perfect_value,
         bev_lethal=bev.lethal[r, c],
-        near_obstacle=near,
         next_to_obstacle=ndimage.binary_dilation(bev.lethal, iterations=NEXT_TO_OBSTACLE_CELLS)[
             r, c
         ],

@@ -11,6 +11,7 @@ from numpy.typing import NDArray
 from vstrong.labels.cache import LabelSet
 from vstrong.labels.footprint import OCCLUDED, VISIBLE
 from vstrong.labels.frame import FrameLabels
+from vstrong.labels.geometric import GROUND, IGNORED, OBSTACLE
 from vstrong.logs import Log
 from vstrong.logs.imageio import encode_png
 from vstrong.utils.atomic import atomic_write_bytes
@@ -111,3 +112,69 @@ def write_overlays(log: Log, result: LabelSet, folder: Path, count: int) -> list
         atomic_write_bytes(path, encode_png(overlay_panels(log.load_image(i), fl)))
         written.append(path)
     return written
+
+
+#: Colours of the geometric truth overlay: ground, obstacle, ignored.
+TRUTH_COLOURS = {GROUND: GREEN, OBSTACLE: RED, IGNORED: (128, 128, 128)}
+#: Tint strength per class: ignored is greyed more, so what the truth judges stands out.
+TRUTH_ALPHA = {GROUND: 0.45, OBSTACLE: 0.45, IGNORED: 0.6}
+TRUTH_NAMES = {GROUND: "ground", OBSTACLE: "obstacle", IGNORED: "ignored"}
+
+
+def geometric_truth_panels(
+    image: RGB, label: NDArray[np.uint8], shares: tuple[float, float, float] | None = None
+) -> RGB:
+    """The image beside its geometric truth (ground green, obstacle red, ignored grey,
+    tinted over the image), with a legend strip below both.
+
+    Args:
+        image: (H, W, 3) uint8 RGB.
+        label: (H, W) :data:`GROUND` / :data:`OBSTACLE` / :data:`IGNORED`.
+        shares: ground, obstacle and ignored shares written into the legend (None: names
+            only).
+
+    Returns:
+        (H + L, 2W, 3) uint8 RGB; L, the legend strip's height, grows with the text
+        size (15 px up to 200 px wide, 24 px from 480 px).
+    """
+    if label.shape != image.shape[:2]:
+        raise ValueError(f"label {label.shape} does not match the image {image.shape[:2]}")
+    truth = image.copy()
+    for value, colour in TRUTH_COLOURS.items():
+        truth = _tint(truth, label == value, colour, TRUTH_ALPHA[value])
+    scale = max(0.25, min(0.6, image.shape[1] / 800))  # as overlay_panels
+    y = int(10 + 25 * scale)
+    a = image.copy()
+    for panel, text in ((a, "image"), (truth, "geometric truth")):
+        cv2.putText(panel, text, (4, y), cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 2)
+        cv2.putText(panel, text, (4, y), cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 1)
+    names = [TRUTH_NAMES[v] for v in TRUTH_COLOURS]
+    if shares is not None:
+        names = [f"{n} {s:.0%}" for n, s in zip(names, shares, strict=True)]
+    legend = _legend(
+        2 * image.shape[1], scale, list(zip(TRUTH_COLOURS.values(), names, strict=True))
+    )
+    return np.concatenate([np.concatenate([a, truth], axis=1), legend], axis=0)
+
+
+def _legend(width: int, scale: float, items: list[tuple[tuple[int, int, int], str]]) -> RGB:
+    """A white (L, width, 3) strip with a colour swatch and a name per item, in one row;
+    the text is shrunk (to no less than 0.2) when the row would not fit."""
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    height = int(8 + 28 * scale)
+    pad = 4
+
+    def row_width(s: float) -> int:
+        th = cv2.getTextSize("Hg", font, s, 1)[0][1]
+        return sum(th + 3 + cv2.getTextSize(t, font, s, 1)[0][0] + 2 * pad for _, t in items)
+
+    s = max(0.2, min(scale, scale * (width - pad) / max(row_width(scale), 1)))
+    strip = np.full((height, width, 3), 255, np.uint8)
+    side = cv2.getTextSize("Hg", font, s, 1)[0][1]
+    x, top = pad, (height - side) // 2
+    for colour, text in items:
+        strip[top : top + side, x : x + side] = colour
+        x += side + 3
+        cv2.putText(strip, text, (x, top + side), font, s, (0, 0, 0), 1, cv2.LINE_AA)
+        x += cv2.getTextSize(text, font, s, 1)[0][0] + 2 * pad
+    return strip
