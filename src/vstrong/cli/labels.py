@@ -5,19 +5,46 @@ from __future__ import annotations
 import json
 import os
 import shutil
-from dataclasses import replace
+from dataclasses import fields, replace
 from pathlib import Path
 from typing import Literal
 
+import numpy as np
 import yaml
+from numpy.typing import NDArray
 
 from vstrong.labels import LabelConfig, LabelSet, ensure_labels, label_quality, write_overlays
 from vstrong.labels.config import FootprintConfig, ProposerConfig, SamplingConfig
+from vstrong.labels.errors import DepthShapeError, HorizonError
+from vstrong.labels.frame import has_depth
+from vstrong.labels.geometric import (
+    GROUND,
+    IGNORED,
+    OBSTACLE,
+    GeometricTruth,
+    GeometricTruthConfig,
+    TruthAgreement,
+    frame_geometric_truth,
+    truth_agreement,
+)
+from vstrong.labels.overlay import geometric_truth_panels
 from vstrong.logs import Log
-from vstrong.utils.atomic import atomic_write_text, make_temp_dir, replace_dir
+from vstrong.logs.imageio import encode_png
+from vstrong.utils.atomic import atomic_write_bytes, atomic_write_text, make_temp_dir, replace_dir
+from vstrong.utils.config import to_plain
 from vstrong.utils.errors import ConfigError
+from vstrong.utils.progress import progress as progress_bar
 
-OUTPUT_NAMES = frozenset({"config.yaml", "summary.json", "overlays", "label_quality.json"})
+OUTPUT_NAMES = frozenset(
+    {
+        "config.yaml",
+        "summary.json",
+        "overlays",
+        "label_quality.json",
+        "geometric",
+        "geometric.json",
+    }
+)
 """Everything ``vstrong labels`` writes into --out; a folder holding anything else is not
 replaced."""
 
@@ -33,6 +60,9 @@ def labels(
     seed: int = SamplingConfig.seed,
     overlays: int = 20,
     frames: tuple[int, ...] = (),
+    geometric: bool = False,
+    ground_tol: float = GeometricTruthConfig.ground_tol,
+    obstacle_height: float = GeometricTruthConfig.obstacle_height,
     quiet: bool = False,
 ) -> int:
     """Compute footprint labels, mask proposals and point samples of a driving log.
@@ -42,8 +72,12 @@ def labels(
     next run; an interrupted run resumes. OUT receives config.yaml, summary.json (counts
     and skip reasons), overlays/NNNNNN.png (traces before / after occlusion filtering,
     samples, selected mask) and, when the log has ground-truth labels,
-    label_quality.json. OUT is written as a whole (into a hidden folder beside it, then
-    renamed): an interrupted run leaves the previous OUT, never half of a new one.
+    label_quality.json. With --geometric also the geometric truth (ground / obstacle /
+    ignored per pixel from the depth or LiDAR, docs/labels.md "Geometric truth") of the
+    frames: geometric/NNNNNN.png for the overlays' frames and geometric.json (thresholds,
+    shares per frame, agreement with the log's ground-truth labels when it has them).
+    OUT is written as a whole (into a hidden folder beside it, then renamed): an
+    interrupted run leaves the previous OUT, never half of a new one.
 
     Args:
         log: the log folder.
@@ -56,8 +90,12 @@ def labels(
         seed: sampling seed.
         overlays: number of overlay pictures (evenly spread over the labelled frames).
         frames: compute only these frame positions (default: all).
+        geometric: also derive the geometric truth of the frames (needs depth or LiDAR).
+        ground_tol: geometric truth: ground is at most this high above the local ground (m).
+        obstacle_height: geometric truth: obstacles stand at least this high above it (m).
         quiet: no progress bar.
     """
+    truth_config = _truth_config(geometric, ground_tol, obstacle_height)
     config = LabelConfig(
         footprint=replace(FootprintConfig(), horizon=horizon, horizon_unit=horizon_unit),
         proposer=replace(
@@ -72,14 +110,24 @@ def labels(
     result = ensure_labels(
         lg, config, cache_dir=cache_dir, progress=not quiet, frames=list(frames) or None
     )
-    q = _write_out(out, lg, result, overlays)
+    q, g = _write_out(out, lg, result, overlays, truth_config, not quiet)
     _print_summary(result, q)
+    if g is not None:
+        print(_geometric_line(g))
     return 0
 
 
-def _write_out(out: Path, lg: Log, result: LabelSet, overlays: int) -> dict[str, object] | None:
+def _write_out(
+    out: Path,
+    lg: Log,
+    result: LabelSet,
+    overlays: int,
+    truth_config: GeometricTruthConfig | None = None,
+    progress: bool = False,
+) -> tuple[dict[str, object] | None, dict[str, object] | None]:
     """Write --out as one unit (a hidden folder beside it, then renamed); returns the
-    label quality when the log has ground-truth labels."""
+    label quality when the log has ground-truth labels, and geometric.json's content
+    when ``truth_config`` is given."""
     tmp = _temp_out(out)
     try:
         config = result.config
@@ -90,16 +138,23 @@ def _write_out(out: Path, lg: Log, result: LabelSet, overlays: int) -> dict[str,
             for i, s in sorted(result.skipped.items())
         }
         atomic_write_text(tmp / "summary.json", json.dumps(summary, indent=2))
-        write_overlays(lg, result, tmp / "overlays", overlays)
+        shown = write_overlays(lg, result, tmp / "overlays", overlays)
         q = label_quality(lg, result) if lg.has_labels and len(result) else None
         if q is not None:
             atomic_write_text(tmp / "label_quality.json", json.dumps(q, indent=2))
+        g = None
+        if truth_config is not None:
+            pictures = {int(p.stem) for p in shown}  # the overlays' frames
+            g = geometric_report(
+                lg, result.frames, truth_config, tmp / "geometric", pictures, progress
+            )
+            atomic_write_text(tmp / "geometric.json", json.dumps(g, indent=2))
         _check_out(out)  # still ours to replace (nothing was put there meanwhile)
         replace_dir(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    return q
+    return q, g
 
 
 def _print_summary(result: LabelSet, q: dict[str, object] | None) -> None:
@@ -118,6 +173,178 @@ def _print_summary(result: LabelSet, q: dict[str, object] | None) -> None:
                 f"{m['coverage']} ({q['frames_with_mask']} frames, "  # type: ignore[index]
                 f"{q['mask_over_traj_area']}x the trajectory's traversable area)"
             )
+
+
+# -- geometric truth ---------------------------------------------------------------
+
+#: Why a frame has no geometric truth, as geometric.json counts them.
+TRUTH_MISSING = ("no_pose", "no_depth", "depth_shape")
+#: geometric.json's names of the truth's classes, in the order of its counts.
+TRUTH_CLASSES = (("ground", GROUND), ("obstacle", OBSTACLE), ("ignored", IGNORED))
+NO_DEPTH = (
+    "geometric truth needs depth or LiDAR (import the log with its depth images or LiDAR clouds)"
+)
+# GeometricTruthConfig.validate names its fields; the user typed flags.
+_FLAG_NAMES = {
+    "geometric.ground_tol": "--ground-tol",
+    "geometric.obstacle_height": "--obstacle-height",
+    "than ground_tol": "than --ground-tol",
+}
+
+
+def _truth_config(
+    geometric: bool, ground_tol: float, obstacle_height: float
+) -> GeometricTruthConfig | None:
+    """The geometric truth's thresholds from the flags, checked before any work; None
+    without --geometric.
+
+    Raises:
+        ConfigError: a threshold is invalid (one line naming its flag), or one is set
+            without --geometric (it would be silently unused).
+    """
+    config = replace(GeometricTruthConfig(), ground_tol=ground_tol, obstacle_height=obstacle_height)
+    try:
+        config.validate()
+    except ConfigError as e:
+        message = str(e)
+        for key, flag in _FLAG_NAMES.items():
+            message = message.replace(key, flag)
+        raise ConfigError(message) from None
+    if geometric:
+        return config
+    if config != GeometricTruthConfig():
+        raise ConfigError(
+            "--ground-tol and --obstacle-height are thresholds of the geometric truth; "
+            "add --geometric to derive it"
+        )
+    return None
+
+
+def geometric_report(
+    lg: Log,
+    frames: list[int],
+    config: GeometricTruthConfig,
+    folder: Path,
+    pictures: set[int],
+    progress: bool = False,
+) -> dict[str, object]:
+    """geometric.json: the geometric truth of frame positions ``frames``, its shares of
+    each frame's pixels off the ego mask, the totals and, when the log has ground-truth
+    labels, the agreement with them (pixel counts summed over frames); writes
+    ``folder/NNNNNN.png`` (image | truth) for the frames of ``pictures`` that have one.
+    A frame without truth (no pose, no depth) is counted and described, never fatal."""
+    keep = ~lg.ego_mask
+    total = np.zeros(len(TRUTH_CLASSES), np.int64)
+    agreement = TruthAgreement(0, 0, 0, 0, 0, 0) if lg.has_labels else None
+    per_frame: dict[str, object] = {}
+    missing = dict.fromkeys(TRUTH_MISSING, 0)
+    drawn = []
+    bar = progress_bar(frames, desc=f"geometric {lg.root.name}", unit="frame", enabled=progress)
+    for i in bar:
+        truth = _frame_truth(lg, i, config)
+        if isinstance(truth, dict):
+            missing[truth["reason"]] += 1
+            per_frame[str(i)] = truth
+            continue
+        counts = _class_counts(truth.label, keep)
+        total += counts
+        entry: dict[str, object] = {"pixels": int(counts.sum()), **_shares(counts)}
+        if agreement is not None:
+            a = _frame_agreement(lg, i, truth.label)
+            agreement += a
+            entry["agreement"] = _ratio(a.agreement)
+        if i in pictures:
+            g, o, x = (counts / max(int(counts.sum()), 1)).tolist()
+            panels = geometric_truth_panels(lg.load_image(i), truth.label, (g, o, x))
+            atomic_write_bytes(folder / f"{i:06d}.png", encode_png(panels))
+            drawn.append(i)
+        per_frame[str(i)] = entry
+    with_truth = len(frames) - sum(missing.values())
+    return {
+        "config": to_plain(config),
+        "frames": len(frames),
+        "frames_with_truth": with_truth,
+        "frames_without_truth": missing,
+        "note": NO_DEPTH if frames and missing["no_depth"] == len(frames) else None,
+        "pixels": {name: int(c) for (name, _), c in zip(TRUTH_CLASSES, total, strict=True)},
+        "shares": _shares(total),
+        "agreement": None if agreement is None else _agreement_plain(agreement),
+        "pictures": drawn,
+        "per_frame": per_frame,
+    }
+
+
+def _frame_truth(lg: Log, i: int, config: GeometricTruthConfig) -> GeometricTruth | dict[str, str]:
+    """Frame position ``i``'s geometric truth, or why it has none (reason, detail)."""
+    if not has_depth(lg.load_depth(i)):
+        return {"reason": "no_depth", "detail": "the depth map knows under 1 % of the pixels"}
+    try:
+        return frame_geometric_truth(lg, i, config)
+    except HorizonError as e:
+        return {"reason": "no_pose", "detail": str(e)}
+    except DepthShapeError as e:
+        return {"reason": "depth_shape", "detail": str(e)}
+
+
+def _class_counts(label: NDArray[np.uint8], keep: NDArray[np.bool_]) -> NDArray[np.int64]:
+    """(3,) ground, obstacle and ignored pixels of the (H, W) truth among (H, W) ``keep``."""
+    kept = label[keep]
+    return np.array([np.count_nonzero(kept == v) for _, v in TRUTH_CLASSES], np.int64)
+
+
+def _frame_agreement(lg: Log, i: int, label: NDArray[np.uint8]) -> TruthAgreement:
+    """The truth against frame ``i``'s label image; the vehicle's own pixels (ego mask)
+    are judged by neither, as in label_quality.json."""
+    trav = np.array(lg.meta.ontology.traversability(lg.load_label(i)), copy=True)
+    trav[lg.ego_mask] = -1
+    return truth_agreement(label, trav)
+
+
+def _ratio(x: float) -> float | None:
+    return round(x, 4) if np.isfinite(x) else None
+
+
+def _shares(counts: NDArray[np.int64]) -> dict[str, float | None]:
+    n = int(counts.sum())
+    return {
+        name: round(int(c) / n, 4) if n else None
+        for (name, _), c in zip(TRUTH_CLASSES, counts, strict=True)
+    }
+
+
+def _agreement_plain(a: TruthAgreement) -> dict[str, object]:
+    return {
+        "agreement": _ratio(a.agreement),
+        "ground_precision": _ratio(a.ground_precision),
+        "obstacle_precision": _ratio(a.obstacle_precision),
+        "ignored_share": _ratio(a.ignored_share),
+        "pixels": {f.name: getattr(a, f.name) for f in fields(a)},
+    }
+
+
+def _geometric_line(g: dict[str, object]) -> str:
+    """The summary's line about geometric.json ``g``."""
+    n, used = g["frames"], g["frames_with_truth"]
+    missing = {k: v for k, v in g["frames_without_truth"].items() if v}  # type: ignore[attr-defined]
+    why = ", ".join(f"{v} {k.replace('_', ' ')}" for k, v in missing.items())
+    if not used:
+        if g["note"]:
+            return f"  geometric truth: none, no frame has depth; {g['note']}"
+        return f"  geometric truth: none of the {n} frames has one ({why})"
+    sh = g["shares"]
+    line = (
+        f"  geometric truth: {used} of {n} frames{f' ({why})' if why else ''}: "
+        f"ground {sh['ground']} obstacle {sh['obstacle']} ignored {sh['ignored']}"  # type: ignore[index]
+    )
+    a = g["agreement"]
+    if a is not None:
+        line += (
+            f"; against the labels: agreement {a['agreement']}, "  # type: ignore[index]
+            f"ground precision {a['ground_precision']}, "  # type: ignore[index]
+            f"obstacle precision {a['obstacle_precision']}, "  # type: ignore[index]
+            f"ignored {a['ignored_share']} of the labelled pixels"  # type: ignore[index]
+        )
+    return line
 
 
 def _check_out(out: Path) -> None:
