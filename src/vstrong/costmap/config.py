@@ -46,9 +46,10 @@ class CostmapConfig:
     lethal_probability: float = DEFAULT_LETHAL_PROBABILITY
     """Cost at or above which a cell is lethal, in (0, 1]: published as 100 in the
     OccupancyGrid (below it the cost stays graded, at most 99), black in the map_server
-    PGM, and a collision for the planner (:mod:`vstrong.costmap.levels`). The cost is to
-    become a calibrated probability that the terrain is not traversable; the default 0.5
-    is provisional and will be re-chosen by measurement once it is."""
+    PGM, and a collision for the planner (:mod:`vstrong.costmap.levels`). The cost is the
+    model's calibrated probability that the terrain is not traversable; 0.5 was measured
+    as the knee on the synthetic worlds and the real frames (0.4 gains little recall, 0.6
+    loses much; docs/deploy.md)."""
 
     def __post_init__(self) -> None:
         # ConfigFieldError (a UserError and a ValueError) names the key of the bad value.

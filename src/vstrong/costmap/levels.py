@@ -42,10 +42,11 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 DEFAULT_LETHAL_PROBABILITY = 0.5
-"""Default cost at or above which a cell is lethal. For now a round number: the cost is
-to become a calibrated probability that the terrain is not traversable, and this default
-will then be re-chosen by measurement (lethal recall against false-lethal rate on
-held-out drives), not by taste. ``CostmapConfig.lethal_probability`` and
+"""Default cost at or above which a cell is lethal. The cost is a calibrated probability
+that the terrain is not traversable, and 0.5 was chosen by measurement (lethal recall
+against false-lethal rate on unseen synthetic worlds and on every real frame, seeds 0-2):
+it is the knee, where 0.4 gains at most 0.10 recall and 0.6 loses up to 0.33
+(docs/real-images.md). ``CostmapConfig.lethal_probability`` and
 ``MPPIConfig.lethal_probability`` both default to it."""
 
 OCC_UNKNOWN = -1
