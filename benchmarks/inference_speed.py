@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/inference_speed.py [--threads 2] [--frames 20] [--compile]
         [--extra-threads 1] [--encoders efficientnet-lite1,efficientnet-lite0]
-        [--sizes 320x240,256x192,640x480] [--scales 0,2]
+        [--sizes 320x240,256x192,640x480] [--scales 0,2] [--backends torch,openvino]
 
 Every variant runs through ``vstrong.inference.Predictor`` (resize, normalise, encoder,
 decoder, upsampling, score, cost, back to numpy) in one process, one after another, so
@@ -12,6 +12,12 @@ finest (2: the encoder then skips its stride-32 stage). A stage breakdown of the
 default configuration follows. The decoder is random-initialised: its speed does not
 depend on the weights. ``--encoders`` compares encoders (the first is the one the other
 variants use; the others run at the first size and scale, default layout only).
+``--backends`` adds the default configuration with its encoder compiled by each other
+backend (``Predictor(backend=...)``; the decoder stays torch) to the same round-robin, then
+prints torch against each of them side by side: frames/s, the ratio, the compile time of
+the first use (or the cache read) and the parity (largest per-pixel cost and score
+difference, and the AUROC difference on labels made from the torch cost) on the
+astronaut image and synthetic 640x480 images.
 
 On a shared machine where other processes compete for the 2 cores, OpenMP threads that
 spin-wait slow each other down badly: compare ``--extra-threads 1`` and run with
@@ -33,6 +39,7 @@ import torch.nn.functional as F  # noqa: N812
 from skimage import data
 
 from vstrong.inference import Predictor
+from vstrong.inference.backends import available_backends
 from vstrong.models import ModelConfig, TraversabilityModel
 from vstrong.models.encoders import DEFAULT_ENCODER, create_encoder
 
@@ -51,6 +58,74 @@ def median_time(fn, frames: int, warmup: int = 3) -> float:
         fn()
         times.append(time.perf_counter() - t)
     return statistics.median(times)
+
+
+def auroc(cost: np.ndarray, positive: np.ndarray) -> float:
+    """Rank-based AUROC of ``cost`` ranking ``positive`` pixels above the others (ties
+    count half)."""
+    from scipy.stats import rankdata
+
+    r = rankdata(cost.ravel())
+    pos = positive.ravel()
+    n_p, n_n = int(pos.sum()), int((~pos).sum())
+    return float((r[pos].sum() - n_p * (n_p + 1) / 2) / (n_p * n_n))
+
+
+def side_by_side(
+    torch_pred: Predictor, others: list, times: dict[str, list[float]], frames: int
+) -> None:
+    """torch against each other backend: speed from the round-robin ``times``; parity on
+    the astronaut image and three synthetic images (random colour blocks + noise)."""
+    rng = np.random.default_rng(0)
+    imgs = [camera_image()]
+    for _ in range(3):
+        blocks = rng.integers(0, 256, (12, 16, 3)).astype(np.uint8)
+        big = cv2.resize(blocks, (640, 480), interpolation=cv2.INTER_CUBIC)
+        imgs.append(np.clip(big + rng.normal(0, 12, big.shape), 0, 255).astype(np.uint8))
+    ref = torch_pred(imgs)
+    c_t = np.stack([p.cost for p in ref])
+    s_t = np.stack([p.score for p in ref])
+    # synthetic labels: the torch cost above its median, 15 % flipped
+    labels = (c_t > np.median(c_t)) ^ (rng.random(c_t.shape) < 0.15)
+    a_t = auroc(c_t, labels)
+    print(
+        f"\nbackends side by side, default configuration ({len(imgs)} parity images 640x480, "
+        f"torch AUROC on synthetic labels {a_t:.4f}):"
+    )
+    print(
+        f"{'backend':>9} {'torch fps':>9} {'fps':>6} {'ratio':>6} "
+        f"{'max |dcost|':>11} {'max |dscore|':>12} {'|dAUROC|':>9}"
+    )
+    t_fps = 1 / statistics.median(times[others[0][1]])
+    x = torch_pred.preprocess([imgs[0]])
+    model = torch_pred.model
+    encoders = {"torch": lambda: model.encode(x, levels=model.decoder.used)}
+    for backend, _, blabel, bpred in others:
+        fps = 1 / statistics.median(times[blabel])
+        out = bpred(imgs)
+        c_o = np.stack([p.cost for p in out])
+        s_o = np.stack([p.score for p in out])
+        print(
+            f"{backend:>9} {t_fps:9.1f} {fps:6.1f} {fps / t_fps:6.2f} "
+            f"{np.abs(c_o - c_t).max():11.2e} {np.abs(s_o - s_t).max():12.2e} "
+            f"{abs(auroc(c_o, labels) - a_t):9.1e}"
+        )
+        xb = bpred.preprocess([imgs[0]])
+        encoders[backend] = lambda bpred=bpred, xb=xb: bpred.encoder_backend(xb)
+    # the encoder alone, round-robin too: the part the backend replaces
+    enc_times: dict[str, list[float]] = {k: [] for k in encoders}
+    for fn in encoders.values():
+        fn()
+    for _ in range(frames):
+        for k, fn in encoders.items():
+            t = time.perf_counter()
+            fn()
+            enc_times[k].append(time.perf_counter() - t)
+    med = {k: statistics.median(v) * 1e3 for k, v in enc_times.items()}
+    print(
+        "encoder alone (median ms): "
+        + ", ".join(f"{k} {v:.1f} (x{med['torch'] / v:.2f})" for k, v in med.items())
+    )
 
 
 def main() -> None:
@@ -79,6 +154,11 @@ def main() -> None:
         default=0,
         help="also measure the default configuration with this many threads",
     )
+    ap.add_argument(
+        "--backends",
+        default=",".join(n for n, ok, _ in available_backends() if ok),
+        help="encoder backends for the default configuration (default: those installed)",
+    )
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -94,9 +174,10 @@ def main() -> None:
     scales = [int(v) for v in args.scales.split(",")]
     print(
         f"{'encoder':>18} {'model input':>12} {'scales':>6} {'layout':>14} {'dtype':>6} "
-        f"{'compile':>8} {'threads':>7} {'ms/frame':>9} {'fps':>6}"
+        f"{'compile':>8} {'threads':>7} {'backend':>8} {'ms/frame':>9} {'fps':>6}"
     )
     variants = []  # (label, predictor)
+    others = []  # (backend, torch label, its label, predictor) of the default configuration
     default = None
     # The first encoder at every size / scale / layout; the others at the first size and
     # scale in the default layout (fp32 and bf16).
@@ -127,7 +208,7 @@ def main() -> None:
             label = (
                 f"{name:>18} {f'{W}x{H}':>12} {sc:>6} "
                 f"{'channels_last' if cl else 'contiguous':>14} "
-                f"{'bf16' if ac else 'fp32':>6} {comp!s:>8} {threads:>7}"
+                f"{'bf16' if ac else 'fp32':>6} {comp!s:>8} {threads:>7} {'torch':>8}"
             )
             torch.set_num_threads(threads)
             for _ in range(5 if comp else 3):  # warm-up (compile happens here)
@@ -143,6 +224,21 @@ def main() -> None:
                 and threads == nt
             ):
                 default = (m, pred)
+                for backend in [b for b in args.backends.split(",") if b and b != "torch"]:
+                    t0 = time.perf_counter()
+                    bpred = Predictor(m, backend=backend)
+                    enc = bpred.encoder_backend
+                    assert enc is not None
+                    what = "cache read" if enc.from_cache else "first use: convert"
+                    print(
+                        f"  {backend}: {what} + compile {enc.compile_seconds:.1f} s "
+                        f"(Predictor built in {time.perf_counter() - t0:.1f} s)"
+                    )
+                    for _ in range(3):
+                        bpred(img)
+                    blabel = label[:-9] + f" {backend:>8}"
+                    variants.append((blabel, bpred, threads))
+                    others.append((backend, label, blabel, bpred))
     # round-robin: one frame of each variant per round, so load from other processes on a
     # shared machine hits all variants alike; the median over rounds is reported
     times: dict[str, list[float]] = {label: [] for label, _, _ in variants}
@@ -157,6 +253,8 @@ def main() -> None:
         print(f"{label} {t * 1e3:9.1f} {1 / t:6.1f}")
     torch.set_num_threads(args.threads)
 
+    if default is not None and others:
+        side_by_side(default[1], others, times, args.frames)
     if default is None:
         return
     model, pred = default

@@ -54,6 +54,7 @@ def evaluate(
     out: Path,
     config: EvalConfig = EvalConfig(),  # noqa: B008 - tyro reads the default as flags
     truth: Literal["labels", "geometric"] | None = None,
+    backend: Literal["torch", "openvino"] | None = None,
     quiet: bool = False,
 ) -> int:
     """Evaluate a trained model on a log, against its ground-truth labels or (--truth
@@ -82,10 +83,14 @@ def evaluate(
         config: evaluation settings.
         truth: labels (the log's label images) or geometric (each frame's depth);
             overrides --config.truth (default labels).
+        backend: who runs the frozen encoder: torch, or openvino (compiled once for this
+            CPU and cached; pip install 'vstrong[openvino]'); overrides --config.backend.
         quiet: no progress bars.
     """
     if truth is not None:
         config = dataclasses.replace(config, truth=truth)
+    if backend is not None:
+        config = dataclasses.replace(config, backend=backend)
     m = evaluate_run(checkpoint, log, out, config, progress=not quiet)
     print(_headline(m))
     for line in _truth_lines(m):

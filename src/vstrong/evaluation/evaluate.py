@@ -73,6 +73,10 @@ class EvalConfig:
     """Frames shown in the report grid."""
     autocast: bool = False
     """bf16 autocast for inference."""
+    backend: Literal["torch", "openvino"] = "torch"
+    """Who runs the frozen encoder (``vstrong.inference.backends``): ``openvino`` compiles
+    it once for this CPU and caches it (``pip install 'vstrong[openvino]'``); the decoder,
+    score and calibration stay in torch."""
     ece_bins: int = 10
     """Equal-width cost bins of the expected calibration error and the reliability
     diagram; 1 .. 1000."""
@@ -101,6 +105,8 @@ class EvalConfig:
         b = self.ece_bins
         if isinstance(b, bool) or not isinstance(b, int) or not 1 <= b <= MAX_ECE_BINS:
             raise _bad(f"{flag_prefix}.ece-bins", "ece_bins", f"an integer in 1..{MAX_ECE_BINS}", b)
+        if self.backend not in ("torch", "openvino"):
+            raise _bad(f"{flag_prefix}.backend", "backend", "'torch' or 'openvino'", self.backend)
         if self.truth not in TRUTHS:
             raise _bad(f"{flag_prefix}.truth", "truth", "'labels' or 'geometric'", self.truth)
         try:
@@ -544,7 +550,9 @@ def evaluate(
     log = Log.open(log_dir)
     positions = evenly_spaced(list(range(len(log))), config.max_frames)
     _check_truth(log, positions, config)
-    predictor = Predictor.from_checkpoint(Path(checkpoint), autocast=config.autocast)
+    predictor = Predictor.from_checkpoint(
+        Path(checkpoint), autocast=config.autocast, backend=config.backend
+    )
     score = _score_geometric if config.truth == "geometric" else _score_labels
     scores = score(log, predictor, positions, config, progress)
     pixel = scores.pixel.compute()

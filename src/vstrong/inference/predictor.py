@@ -13,6 +13,7 @@ import torch.nn.functional as F  # noqa: N812 - the usual torch idiom
 from numpy.typing import NDArray
 from torch import Tensor, nn
 
+from vstrong.inference.backends import BackendError, CompiledEncoder, check_backend, compile_encoder
 from vstrong.models.calibration import Calibration, model_calibration
 from vstrong.models.preprocess import prepare_images
 
@@ -49,6 +50,13 @@ class Predictor:
         compile: wrap the model in ``torch.compile`` (first call is slow).
         channels_last: use the channels-last memory format (faster convolutions on CPU).
         batch_size: images per forward pass.
+        backend: who runs the frozen encoder: ``"torch"`` (the model as a module) or
+            ``"openvino"`` (compiled once for this CPU and cached,
+            :func:`vstrong.inference.backends.compile_encoder`; V-STRONG models on the CPU
+            only). The decoder, ``z``, score and calibration always run in torch, read
+            from the model at every call, so a swapped decoder or ``z`` is followed.
+        cache_dir: compiled-encoder cache root for ``"openvino"`` (default
+            ``$XDG_CACHE_HOME/vstrong/compiled``).
     """
 
     def __init__(
@@ -59,7 +67,10 @@ class Predictor:
         compile: bool = False,
         channels_last: bool = True,
         batch_size: int = 8,
+        backend: str = "torch",
+        cache_dir: str | Path | None = None,
     ) -> None:
+        self.backend = check_backend(backend)
         self.device = torch.device(device)
         self.model = model.to(self.device).eval()
         self.channels_last = channels_last
@@ -68,6 +79,36 @@ class Predictor:
         self.autocast = autocast
         self.batch_size = max(1, int(batch_size))
         self._forward = torch.compile(self.model) if compile else self.model
+        self.encoder_backend: CompiledEncoder | None = None
+        """The compiled encoder (``backend="openvino"``; its ``compile_seconds`` and
+        ``from_cache`` say what the first use cost); None for torch."""
+        if backend != "torch":
+            self.encoder_backend = self._compile_encoder(backend, compile, cache_dir)
+
+    def _compile_encoder(
+        self, backend: str, compile: bool, cache_dir: str | Path | None
+    ) -> CompiledEncoder:
+        model = self.model
+        # The split forward below is TraversabilityModel's (encode, decode, score); the
+        # baselines use their encoder features in their own ways.
+        if not all(hasattr(model, a) for a in ("decode", "score", "decoder")):
+            raise BackendError(
+                f"backend {backend!r} runs V-STRONG models only; a "
+                f"{type(model).__name__} runs with backend 'torch'"
+            )
+        if self.device.type != "cpu":
+            raise BackendError(f"backend {backend!r} runs on the CPU, not {self.device}")
+        if compile:
+            raise BackendError(
+                f"compile=True (torch.compile) needs backend 'torch', not {backend!r}"
+            )
+        return compile_encoder(
+            model.encoder,
+            self.input_size,
+            backend,
+            levels=model.decoder.used,
+            cache_dir=cache_dir,
+        )
 
     @property
     def calibration(self) -> Calibration:
@@ -105,7 +146,8 @@ class Predictor:
             meta.mean,
             meta.std,
             device=self.device,
-            channels_last=self.channels_last,
+            # the compiled encoder takes a plain (contiguous) array
+            channels_last=self.channels_last and self.encoder_backend is None,
         )
 
     @torch.no_grad()
@@ -117,8 +159,21 @@ class Predictor:
             else contextlib.nullcontext()
         )
         with ctx:
-            s = self._forward(x)
+            s = self._forward(x) if self.encoder_backend is None else self._split_forward(x)
         return s.float()
+
+    def _split_forward(self, x: Tensor) -> Tensor:
+        """``TraversabilityModel.forward`` with the encoder replaced by the compiled one:
+        decode, bilinear upsampling to the input size, L2 normalisation, score (the same
+        steps as ``dense_features`` and ``score``)."""
+        assert self.encoder_backend is not None
+        feats = self.encoder_backend(x)
+        if self.channels_last:
+            feats = [f.contiguous(memory_format=torch.channels_last) for f in feats]
+        model = self.model
+        raw = model.decode(feats)
+        raw = F.interpolate(raw, size=x.shape[-2:], mode="bilinear", align_corners=False)
+        return model.score(F.normalize(raw, dim=1, eps=1e-6))
 
     def __call__(
         self, images: NDArray[np.uint8] | Sequence[NDArray[np.uint8]]
