@@ -89,17 +89,29 @@ def main() -> None:
     ap.add_argument("--test-frames", type=int, default=60)
     ap.add_argument("--form", choices=["infonce", "paper"], default=None, help="loss.form")
     ap.add_argument("--holdout-every", type=int, default=None, help="calibration.holdout_every")
+    ap.add_argument("--holdout-block", type=int, default=None, help="calibration.holdout_block")
+    ap.add_argument(
+        "--test-offsets",
+        type=int,
+        nargs="+",
+        default=[1],
+        help="test worlds: world seed --seed + each (1: the demo's validation world, 100: "
+        "the paper experiment's)",
+    )
     a = ap.parse_args()
     tc = TrainConfig()
     if a.form is not None:
         tc.loss = dataclasses.replace(tc.loss, form=a.form)
     if a.holdout_every is not None:
         tc.calibration.holdout_every = a.holdout_every
-    tag = f"{tc.loss.form}-h{tc.calibration.holdout_every}-s{a.seed}"
+    if a.holdout_block is not None:
+        tc.calibration.holdout_block = a.holdout_block
+    cal = tc.calibration
+    block = f"b{cal.holdout_block}" if cal.holdout_block != 1 else ""
+    tag = f"{tc.loss.form}-h{cal.holdout_every}{block}-s{a.seed}"
     results: dict[str, Any] = {}
     for biome in a.biomes:
         train = _log(a.out, biome, a.train_frames, a.seed)
-        test = _log(a.out, biome, a.test_frames, a.seed + 1)
         name = f"{train.folder.name}-{tag}"
         run = train_stage(a.out / "runs" / name, "vstrong", tc, [train])
         if not run.done():
@@ -107,17 +119,22 @@ def main() -> None:
             run.begin()
             train_method("vstrong", tc, [train.folder], run.folder, progress=False)
             run.finish()
-        ev = eval_stage(a.out / "eval" / name, run, test, EVAL)
-        if not ev.done():
-            ev.begin()
-            evaluate(run.folder, test.folder, ev.folder, EVAL, progress=False)
-            ev.finish()
-        cal = _row(json.loads((ev.folder / "metrics.json").read_text()))
-        raw_model = _uncalibrated(run.folder, a.out / "uncalibrated" / name)
-        # Not reused: the copy follows the run, which a changed setting retrains.
-        raw = _row(_evaluate(raw_model, test, a.out / "eval-uncalibrated" / name, reuse=False))
         fit = json.loads((run.folder / "train_summary.json").read_text()).get("calibration")
-        results[biome] = {"calibrated": cal, "uncalibrated": raw, "fit": fit}
+        for off in a.test_offsets:
+            test = _log(a.out, biome, a.test_frames, a.seed + off)
+            where = name if off == 1 else f"{name}-t{off}"
+            ev = eval_stage(a.out / "eval" / where, run, test, EVAL)
+            if not ev.done():
+                ev.begin()
+                evaluate(run.folder, test.folder, ev.folder, EVAL, progress=False)
+                ev.finish()
+            cal = _row(json.loads((ev.folder / "metrics.json").read_text()))
+            raw_model = _uncalibrated(run.folder, a.out / "uncalibrated" / name)
+            # Not reused: the copy follows the run, which a changed setting retrains.
+            out = a.out / "eval-uncalibrated" / where
+            raw = _row(_evaluate(raw_model, test, out, reuse=False))
+            key = biome if off == 1 else f"{biome} (test world +{off})"
+            results[key] = {"calibrated": cal, "uncalibrated": raw, "fit": fit}
     keys = list(next(iter(results.values()))["calibrated"])
     print(f"\n{tag}\n| biome | costs | " + " | ".join(keys) + " |")
     print("|---|---|" + "---|" * len(keys))

@@ -45,6 +45,13 @@ def test_split_holdout_known_answers(n, every, held):
     assert sorted(train_ + out) == list(range(n)) and not set(train_) & set(out)
 
 
+def test_split_holdout_in_blocks():
+    # Groups of every * block = 20 positions; the 5 in the middle of each are held out.
+    train_, out = split_holdout(list(range(100, 140)), 4, block=5)
+    assert out == [*range(110, 115), *range(130, 135)]
+    assert sorted(train_ + out) == list(range(100, 140))
+
+
 def test_targets_geometry_wins_over_a_mask_that_climbed_an_obstacle():
     truth = np.array([[GROUND, OBSTACLE, IGNORED, IGNORED]], np.uint8)
     vouched = np.array([[False, True, True, False]])

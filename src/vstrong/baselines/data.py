@@ -80,6 +80,7 @@ def load_baseline_data(
             max_frames=config.max_frames,
             progress=progress,
             holdout_every=config.calibration.holdout_every if config.calibration.enabled else 0,
+            holdout_block=config.calibration.holdout_block,
         )
         for log in opened
     ]

@@ -57,6 +57,9 @@ class CalibrationConfig:
     """Every this-many-th labelled frame of a log is held back from training and used for
     the fit (10: a tenth of the drive); 0 fits on the training frames. A log with one
     labelled frame is always fitted on it (``held_out: false`` in the summary)."""
+    holdout_block: int = 1
+    """Consecutive frames per held-back block (1: single frames). Longer blocks hold back
+    stretches of the drive whose neighbours were not trained on either."""
     max_frames: int = 40
     """At most this many held-back frames per log, evenly spaced."""
     pixels_per_frame: int = 4000
@@ -73,6 +76,7 @@ class CalibrationConfig:
         """Raise :class:`ConfigError` naming the flag of a bad value."""
         for name, low in (
             ("holdout_every", 0),
+            ("holdout_block", 1),
             ("max_frames", 1),
             ("pixels_per_frame", 1),
             ("min_pixels", 1),
@@ -85,14 +89,19 @@ class CalibrationConfig:
         self.geometry.validate("--config.calibration.geometry")
 
 
-def split_holdout(positions: Sequence[int], every: int) -> tuple[list[int], list[int]]:
-    """``(train, held_out)``: every ``every``-th position (from the middle of the first
-    block, so a short log does not hold back its first frame) is held out; nothing when
-    ``every`` is 0 or fewer than two positions."""
+def split_holdout(
+    positions: Sequence[int], every: int, block: int = 1
+) -> tuple[list[int], list[int]]:
+    """``(train, held_out)``: of every ``every * block`` consecutive positions, the
+    ``block`` in the middle are held out (``block`` 1: every ``every``-th position, from
+    the middle of the first group, so a short log does not hold back its first frame);
+    nothing when ``every`` is 0 or fewer than two positions."""
     items = list(positions)
     if every <= 0 or len(items) < 2:
         return items, []
-    held = set(items[min(every // 2, len(items) - 1) :: every])
+    block = max(int(block), 1)
+    start = min((every // 2) * block, len(items) - 1)
+    held = {p for i, p in enumerate(items) if i >= start and (i - start) % (every * block) < block}
     if len(held) == len(items):
         held = {items[-1]}
     return [p for p in items if p not in held], [p for p in items if p in held]

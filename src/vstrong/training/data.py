@@ -76,6 +76,7 @@ def prepare_log(
     frames: list[int] | None = None,
     progress: bool = True,
     holdout_every: int = 0,
+    holdout_block: int = 1,
 ) -> PreparedLog:
     """Labels and features for one log, computed on demand (sharded over ranks) and cached.
 
@@ -101,7 +102,7 @@ def prepare_log(
     ctx.barrier()
     labelset = ensure_labels(log, labels, cache_dir=cache_dir, progress=False, indices=positions)
     labelled = [p for p in positions if labelset.labels.get(p) is not None]
-    trainable, held = split_holdout(labelled, holdout_every)
+    trainable, held = split_holdout(labelled, holdout_every, holdout_block)
     usable = evenly_spaced(trainable, max_frames)
     picked = set(usable)
     held_out = sorted([*held, *(p for p in trainable if p not in picked)])

@@ -507,6 +507,7 @@ class Trainer:
                 frames=None if self.frames is None else self.frames.get(li),
                 progress=self.progress,
                 holdout_every=self.holdout_every,
+                holdout_block=self.calibration_config.holdout_block,
             )
             for li, log in enumerate(opened)
         ]
