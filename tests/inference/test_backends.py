@@ -204,7 +204,7 @@ def test_cli_predict_with_openvino_writes_the_torch_costs(
     path = tmp_path / "frame.png"
     cv2 = pytest.importorskip("cv2")
     cv2.imwrite(str(path), img[:, :, ::-1])
-    base = ["predict", str(checkpoint), "--images", str(path)]
+    base = ["predict", "--checkpoint", str(checkpoint), "--images", str(path)]
     assert main([*base, "--out", str(tmp_path / "t")]) == 0
     assert main([*base, "--out", str(tmp_path / "o"), "--backend", "openvino"]) == 0
     assert "openvino encoder converted (first use)" in capsys.readouterr().out
@@ -234,3 +234,20 @@ def test_eval_config_refuses_an_unknown_backend():
     EvalConfig(backend="openvino").validate()
     with pytest.raises(ConfigError, match=r"--config\.backend"):
         EvalConfig(backend="tensorrt").validate()  # type: ignore[arg-type]
+
+
+@needs_openvino
+@pytest.mark.filterwarnings("ignore:.*costs are uncalibrated")
+def test_evaluate_with_openvino_gives_the_torch_metrics(tiny_forest_log, tmp_path):
+    from tests.support.models import save_tiny_checkpoint
+    from vstrong.evaluation.evaluate import EvalConfig, PlanningEvalConfig, evaluate
+
+    run = save_tiny_checkpoint(tmp_path / "run", width=96, height=64)
+    metrics = {}
+    for backend in ("torch", "openvino"):
+        cfg = EvalConfig(report_frames=1, planning=PlanningEvalConfig(runs=0), backend=backend)
+        metrics[backend] = evaluate(run, tiny_forest_log, tmp_path / backend, cfg, progress=False)
+    a_t, a_o = metrics["torch"]["auroc"], metrics["openvino"]["auroc"]
+    assert a_t is not None and 0.0 < a_t < 1.0
+    assert abs(a_o - a_t) <= 0.002
+    assert abs(metrics["openvino"]["ece"] - metrics["torch"]["ece"]) <= 0.002

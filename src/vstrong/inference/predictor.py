@@ -71,6 +71,10 @@ class Predictor:
         cache_dir: str | Path | None = None,
     ) -> None:
         self.backend = check_backend(backend)
+        if compile and backend != "torch":
+            raise BackendError(
+                f"compile=True (torch.compile) needs backend 'torch', not {backend!r}"
+            )
         self.device = torch.device(device)
         self.model = model.to(self.device).eval()
         self.channels_last = channels_last
@@ -83,11 +87,9 @@ class Predictor:
         """The compiled encoder (``backend="openvino"``; its ``compile_seconds`` and
         ``from_cache`` say what the first use cost); None for torch."""
         if backend != "torch":
-            self.encoder_backend = self._compile_encoder(backend, compile, cache_dir)
+            self.encoder_backend = self._compile_encoder(backend, cache_dir)
 
-    def _compile_encoder(
-        self, backend: str, compile: bool, cache_dir: str | Path | None
-    ) -> CompiledEncoder:
+    def _compile_encoder(self, backend: str, cache_dir: str | Path | None) -> CompiledEncoder:
         model = self.model
         # The split forward below is TraversabilityModel's (encode, decode, score); the
         # baselines use their encoder features in their own ways.
@@ -98,10 +100,6 @@ class Predictor:
             )
         if self.device.type != "cpu":
             raise BackendError(f"backend {backend!r} runs on the CPU, not {self.device}")
-        if compile:
-            raise BackendError(
-                f"compile=True (torch.compile) needs backend 'torch', not {backend!r}"
-            )
         return compile_encoder(
             model.encoder,
             self.input_size,
