@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 
 from tests.support.logs import write_small_log
+from tests.support.models import with_calibration
 
 from .bad_input import assert_one_line_error, run_vstrong
 
@@ -543,7 +544,7 @@ def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
     model = TraversabilityModel(ModelConfig(input_width=96, input_height=64))
     model.update_z(F.normalize(torch.randn(4, 64), dim=1))
     run = tmp_path_factory.mktemp("ckpt") / "run"
-    save_model(model, run)
+    save_model(with_calibration(model), run)
     return run
 
 

@@ -28,6 +28,7 @@ import torch
 import torch.nn.functional as F  # noqa: N812
 
 from tests.runtime import _bags
+from tests.support.models import with_calibration
 from vstrong.models import ModelConfig, TraversabilityModel, save_model
 from vstrong.models.encoders import DEFAULT_ENCODER, create_encoder
 
@@ -57,7 +58,7 @@ def base(tmp_path_factory: pytest.TempPathFactory) -> Base:
         ModelConfig(input_width=64, input_height=48), encoder=create_encoder(DEFAULT_ENCODER)
     )
     m.update_z(F.normalize(torch.randn(4, 64), dim=1))
-    save_model(m.eval(), root / "run")
+    save_model(with_calibration(m).eval(), root / "run")
     rec = _bags.write_bag(root / "rec", "ros2-mcap")
     (rec / "notes.txt").write_text(NOTES)
     return Base(root / "run", rec)

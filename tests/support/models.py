@@ -4,6 +4,7 @@ written with ``save_pretrained``."""
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import pytest
 import torch
@@ -59,5 +60,14 @@ def save_tiny_checkpoint(folder: Path, width: int = 96, height: int = 64) -> Pat
         encoder=create_encoder(DEFAULT_ENCODER),
     )
     model.update_z(F.normalize(torch.randn(4, 64), dim=1))
-    save_model(model.eval(), folder)
+    save_model(with_calibration(model).eval(), folder)
     return folder
+
+
+def with_calibration(model: Any) -> Any:
+    """``model`` with a fitted-looking calibration (as every trained checkpoint has), so a
+    test's hand-made checkpoint loads without the uncalibrated-model warning line."""
+    from vstrong.models.calibration import Calibration
+
+    model.calibration = Calibration((-0.5, 0.0, 0.5), (0.9, 0.5, 0.1), 1e-3, "isotonic", {})
+    return model
