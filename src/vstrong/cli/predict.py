@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 import tyro
 
@@ -38,38 +38,15 @@ def predict(
         raise ConfigError("--images needs at least one image file (PNG / JPEG)")
     from vstrong.inference import predict_images
 
-    if backend == "torch":
-        written = predict_images(checkpoint, images, out, autocast=autocast)
-    else:
-        written = _predict_with_backend(checkpoint, images, out, autocast, backend)
-    print(f"wrote {len(written)} files for {len(images)} images into {out}")
-    return 0
-
-
-def _predict_with_backend(
-    checkpoint: Path, images: list[Path], out: Path, autocast: bool, backend: str
-) -> list[Path]:
-    """``predict_images`` with the encoder behind ``backend`` (the same outputs and
-    names: repeated stems get ``-1``, ``-2``... suffixes)."""
-    from vstrong.inference import Prediction, Predictor, write_prediction
-    from vstrong.logs.imageio import read_rgb
-
-    predictor = Predictor.from_checkpoint(checkpoint, autocast=autocast, backend=backend)
-    enc = predictor.encoder_backend
-    if enc is not None:
+    def compiled(enc: Any) -> None:
         what = "read from the cache" if enc.from_cache else "converted (first use)"
         print(f"{backend} encoder {what} and compiled in {enc.compile_seconds:.1f} s")
-    written: list[Path] = []
-    seen: dict[str, int] = {}
-    for path in images:
-        rgb = read_rgb(Path(path))
-        stem = Path(path).stem
-        n = seen.get(stem, 0)
-        seen[stem] = n + 1
-        pred = predictor(rgb)
-        assert isinstance(pred, Prediction)
-        written += write_prediction(pred, rgb, out, stem if n == 0 else f"{stem}-{n}")
-    return written
+
+    written = predict_images(
+        checkpoint, images, out, autocast=autocast, backend=backend, on_compiled=compiled
+    )
+    print(f"wrote {len(written)} files for {len(images)} images into {out}")
+    return 0
 
 
 def export(checkpoint: Path, onnx: Path, opset: int = 17) -> int:

@@ -14,7 +14,9 @@ never as 0, the cheapest one:
 from __future__ import annotations
 
 import io
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -89,14 +91,24 @@ def write_prediction(pred: Prediction, rgb: NDArray[np.uint8], out: Path, stem: 
 
 
 def predict_images(
-    checkpoint: Path, images: list[Path], out: Path, autocast: bool = False
+    checkpoint: Path,
+    images: list[Path],
+    out: Path,
+    autocast: bool = False,
+    backend: str = "torch",
+    on_compiled: Callable[[Any], object] | None = None,
 ) -> list[Path]:
     """Predict cost for image files and write them (see :func:`write_prediction`).
 
     Output names come from the image file stems; repeated stems get ``-1``, ``-2``...
     suffixes so nothing is overwritten. Returns every written path, in image order.
+    ``backend`` runs the frozen encoder (``vstrong.inference.backends``); with a compiled
+    one, ``on_compiled`` is called once with ``Predictor.encoder_backend`` (what its first
+    use cost).
     """
-    predictor = Predictor.from_checkpoint(Path(checkpoint), autocast=autocast)
+    predictor = Predictor.from_checkpoint(Path(checkpoint), autocast=autocast, backend=backend)
+    if on_compiled is not None and predictor.encoder_backend is not None:
+        on_compiled(predictor.encoder_backend)
     written: list[Path] = []
     seen: dict[str, int] = {}
     for path in images:
