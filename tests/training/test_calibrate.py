@@ -135,3 +135,14 @@ def test_no_negatives_leaves_the_costs_uncalibrated_with_the_reason(log_copy, tm
     assert "costs left uncalibrated" in capsys.readouterr().err
     with pytest.warns(UserWarning, match="uncalibrated"):
         load_model(tmp_path / "run")
+
+
+def test_a_bad_geometry_threshold_names_its_train_flag():
+    cfg = small_config()
+    cfg.calibration = replace(cfg.calibration, geometry=GeometricTruthConfig(ground_tol=-1.0))
+    with pytest.raises(ConfigError) as e:
+        cfg.validate()
+    assert str(e.value) == (
+        "--config.calibration.geometry.ground-tol must be >= 0, got -1.0 "
+        "(config key calibration.geometry.ground_tol)"
+    )

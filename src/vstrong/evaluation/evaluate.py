@@ -109,13 +109,7 @@ class EvalConfig:
             raise _bad(f"{flag_prefix}.backend", "backend", "'torch' or 'openvino'", self.backend)
         if self.truth not in TRUTHS:
             raise _bad(f"{flag_prefix}.truth", "truth", "'labels' or 'geometric'", self.truth)
-        try:
-            self.geometry.validate(f"{flag_prefix}.geometry")
-        except ConfigError as e:
-            # The geometry names its field as written in Python; the flag is hyphenated.
-            flag, _, rest = str(e).partition(" ")
-            key = flag[len(flag_prefix) + 1 :]
-            raise ConfigError(f"{flag.replace('_', '-')} {rest} (config key {key})") from None
+        self.geometry.validate(f"{flag_prefix}.geometry")
 
 
 MAX_ECE_BINS = 1000

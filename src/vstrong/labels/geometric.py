@@ -149,36 +149,46 @@ class GeometricTruthConfig:
         """Refuse impossible values before any work.
 
         Raises:
-            ConfigError: one line naming ``prefix.field``, the rule and the value.
+            ConfigError: one line naming ``prefix.field``, the rule and the value. A
+                ``prefix`` that is a flag (``--config.geometry``) names the hyphenated
+                flag and the config key, as every other ``--config.*`` check does.
         """
+
+        def fail(field: str, what: str) -> ConfigError:
+            if not prefix.startswith("--"):
+                return ConfigError(f"{prefix}.{field} {what}")
+            key = prefix.removeprefix("--").removeprefix("config.")
+            flag = f"{prefix}.{field.replace('_', '-')}"
+            return ConfigError(f"{flag} {what} (config key {key}.{field})")
+
         positive = ("cell_m", "max_slope", "max_range_m", "max_ground_range_m")
         at_least_zero = ("ground_tol", "max_spread_m", "max_gap_m", "max_fill_m", "horizon_m")
         for f in fields(self):
             v = getattr(self, f.name)
-            key = f"{prefix}.{f.name}"
             if f.name == "ignore_above_horizon":
                 if not isinstance(v, bool):
-                    raise ConfigError(f"{key} must be true or false, got {v!r}")
+                    raise fail(f.name, f"must be true or false, got {v!r}")
                 continue
             if f.name == "min_points":
                 if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                    raise ConfigError(f"{key} must be an integer >= 1, got {v!r}")
+                    raise fail(f.name, f"must be an integer >= 1, got {v!r}")
                 continue
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-                raise ConfigError(f"{key} must be a finite number, got {v!r}")
+                raise fail(f.name, f"must be a finite number, got {v!r}")
             if f.name in positive and v <= 0:
-                raise ConfigError(f"{key} must be > 0, got {v!r}")
+                raise fail(f.name, f"must be > 0, got {v!r}")
             if f.name in at_least_zero and v < 0:
-                raise ConfigError(f"{key} must be >= 0, got {v!r}")
+                raise fail(f.name, f"must be >= 0, got {v!r}")
         if not 0 <= self.percentile < SPREAD_PERCENTILE:
-            raise ConfigError(
-                f"{prefix}.percentile must be in [0, {SPREAD_PERCENTILE:g}), "
-                f"got {self.percentile!r}"
+            raise fail(
+                "percentile",
+                f"must be in [0, {SPREAD_PERCENTILE:g}), got {self.percentile!r}",
             )
         if self.obstacle_height <= self.ground_tol:
-            raise ConfigError(
-                f"{prefix}.obstacle_height must be greater than ground_tol "
-                f"({self.ground_tol!r}), got {self.obstacle_height!r}"
+            raise fail(
+                "obstacle_height",
+                f"must be greater than ground_tol ({self.ground_tol!r}), "
+                f"got {self.obstacle_height!r}",
             )
 
 
