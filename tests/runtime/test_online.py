@@ -57,8 +57,10 @@ def learner_for(log: Log, model: TraversabilityModel, **kw: object) -> OnlineLea
     )
 
 
-def replay_into(learner: OnlineLearner, path: Path) -> None:
-    src = log_source(path)
+def replay_into(learner: OnlineLearner, path: Path, use_depth: bool = True) -> None:
+    """Stream a log through a runtime into the learner (sync); without ``use_depth`` every
+    frame arrives with depth None (the learner labels it on made-up flat ground)."""
+    src = log_source(path, use_depth=use_depth)
     rt = Runtime(learner.predictor, src.T_base_camera)
     run_loop(
         rt,

@@ -18,9 +18,7 @@ from vstrong.logs import Log
 from vstrong.models.calibration import Calibration
 from vstrong.models.checkpoint import UncalibratedModelWarning, load_model
 from vstrong.models.encoders import DEFAULT_ENCODER, create_encoder
-from vstrong.runtime import Runtime
 from vstrong.runtime.online import OnlineLearner
-from vstrong.runtime.replay import log_source, merged_events, run_loop
 from vstrong.training.calibrate import (
     NOT_TRAVERSABLE_PIXEL,
     TRAVERSABLE_PIXEL,
@@ -34,21 +32,6 @@ START = Calibration((-1.0, 0.0, 1.0), (0.9, 0.4, 0.05), 0.0, "isotonic", {"frame
 @pytest.fixture(scope="module")
 def encoder():
     return create_encoder(DEFAULT_ENCODER)
-
-
-def replay_without_depth(learner: OnlineLearner, path: Path) -> None:
-    """As ``replay_into``, but every frame reaches the learner with ``depth`` None (the
-    learner labels it on made-up flat-ground depth)."""
-    src = log_source(path, use_depth=False)
-    rt = Runtime(learner.predictor, src.T_base_camera)
-    run_loop(
-        rt,
-        merged_events(src, 0.25),
-        on_frame=learner.add_frame,
-        on_pose=learner.add_pose,
-        after_frame=lambda f: learner.work(),
-    )
-    learner.work()
 
 
 def calibrated_learner(path: Path, encoder, **kw: object) -> OnlineLearner:
@@ -107,7 +90,7 @@ def test_a_stream_without_depth_never_fits_a_calibration(tiny_forest_log, encode
     start = fresh_model(encoder)
     start.calibration = START
     learner = learner_for(log, start, holdout_every=2, publish_every=1)
-    replay_without_depth(learner, tiny_forest_log)
+    replay_into(learner, tiny_forest_log, use_depth=False)
     s = learner.stats
     # It learned and served models, with held-back frames, but flat made-up depth
     # vouches for no pixel: no targets, no fit, the starting calibration kept.
