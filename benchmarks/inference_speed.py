@@ -156,7 +156,7 @@ def main() -> None:
     )
     ap.add_argument(
         "--backends",
-        default=",".join(n for n, ok, _ in available_backends() if ok),
+        default=",".join(n for n, ok, _ in available_backends() if ok and n != "auto"),
         help="encoder backends for the default configuration (default: those installed)",
     )
     args = ap.parse_args()

@@ -20,6 +20,11 @@ from tests.support.sim import make_sim_log
 # home cache.
 os.environ["XDG_CACHE_HOME"] = tempfile.mkdtemp(prefix="vstrong-tests-xdg-")
 
+# The default encoder backend ("auto") compiles each new encoder with OpenVINO when it is
+# installed: a few seconds for every random test model. The suite pins torch; the tests of
+# "auto" and "openvino" (tests/inference/test_backends.py, the CLI's) unset or override it.
+os.environ["VSTRONG_ENCODER_BACKEND"] = "torch"
+
 
 @pytest.fixture(scope="session")
 def sim_root(tmp_path_factory) -> Path:

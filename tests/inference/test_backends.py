@@ -169,8 +169,49 @@ def test_predictor_refusals(ov_cache, vmodel):
 
 
 def test_unknown_backend(vmodel):
-    with pytest.raises(UnknownBackendError, match="known backends: torch, openvino"):
+    with pytest.raises(UnknownBackendError, match="known backends: auto, torch, openvino"):
         Predictor(vmodel, backend="tensorrt")
+
+
+def test_auto_resolves_by_what_can_run(vmodel, monkeypatch):
+    monkeypatch.delenv(backends.ENV_BACKEND, raising=False)
+    fast = "openvino" if HAS_OPENVINO else "torch"
+    assert backends.resolve_backend("auto", vmodel) == fast
+    assert backends.resolve_backend("auto") == fast
+    # only the CPU, only a model whose forward splits at the encoder
+    assert backends.resolve_backend("auto", vmodel, device="cuda:0") == "torch"
+    assert backends.resolve_backend("auto", torch.nn.Conv2d(3, 1, 1)) == "torch"
+    # an explicit name is kept as it is
+    assert backends.resolve_backend("torch", vmodel) == "torch"
+    # torch.compile wraps the whole module: auto then keeps the encoder in torch
+    assert Predictor(vmodel, compile=True).backend == "torch"
+    monkeypatch.setitem(sys.modules, "openvino", None)
+    monkeypatch.setattr(backends, "package_version", lambda name: None)
+    assert backends.resolve_backend("auto", vmodel) == "torch"
+    assert Predictor(vmodel).backend == "torch"
+
+
+def test_the_environment_pins_what_auto_means(vmodel, monkeypatch):
+    monkeypatch.setenv(backends.ENV_BACKEND, "torch")
+    assert backends.resolve_backend("auto", vmodel) == "torch"
+    assert Predictor(vmodel).encoder_backend is None
+    rows = {name: why for name, _, why in available_backends()}
+    assert rows["auto"] == f"-> torch (pinned by {backends.ENV_BACKEND})"
+    monkeypatch.setenv(backends.ENV_BACKEND, "tensorrt")
+    with pytest.raises(UnknownBackendError, match=f"{backends.ENV_BACKEND}='tensorrt'"):
+        Predictor(vmodel)
+    monkeypatch.setenv(backends.ENV_BACKEND, "auto")
+    with pytest.raises(UnknownBackendError, match="use 'torch' or 'openvino'"):
+        backends.resolve_backend("auto")
+
+
+@needs_openvino
+def test_auto_runs_openvino_when_installed(ov_cache, vmodel, monkeypatch):
+    folder, _ = ov_cache
+    monkeypatch.delenv(backends.ENV_BACKEND, raising=False)
+    pred = Predictor(vmodel, cache_dir=folder)
+    assert pred.backend == "openvino" and pred.encoder_backend is not None
+    assert pred.encoder_backend.from_cache
 
 
 def test_missing_openvino_names_the_extra(effnet_inf, monkeypatch, tmp_path):
@@ -225,6 +266,8 @@ def test_cli_info_lists_the_backends():
     assert rows["torch"] == "available"
     want = "available" if HAS_OPENVINO else "unavailable: pip install 'vstrong[openvino]'"
     assert rows["openvino"] == want
+    # the suite pins torch (tests/conftest.py), which info says
+    assert rows["auto"] == f"available -> torch (pinned by {backends.ENV_BACKEND})"
 
 
 def test_eval_config_refuses_an_unknown_backend():

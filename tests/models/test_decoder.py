@@ -2,11 +2,13 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F  # noqa: N812
 
 from vstrong.models import DecoderConfig, TraversabilityDecoder, sample_points
+from vstrong.models.decoder import upsampled_score
 
 
 def naive_bilinear(fmap: torch.Tensor, u: float, v: float, W: int, H: int) -> torch.Tensor:
@@ -118,3 +120,70 @@ def test_separable_head_is_depthwise_and_matches_output_shape():
     assert n_sep * 6 < n_full
     out = dec([torch.randn(2, 40, 30, 40), torch.randn(2, 112, 15, 20)])
     assert out.shape == (2, 16, 30, 40)
+
+
+def naive_upsampled_score(raw: np.ndarray, z: np.ndarray, H: int, W: int) -> np.ndarray:
+    """Per output pixel, in float64: PyTorch's bilinear taps (align_corners=False, clamped
+    at the borders), the mixed feature vector, its normalisation, the dot with z."""
+    B, _, h, w = raw.shape
+    out = np.zeros((B, H, W))
+
+    def taps(i: int, n_in: int, n_out: int) -> tuple[int, int, float]:
+        src = max((i + 0.5) * n_in / n_out - 0.5, 0.0)
+        i0 = min(int(np.floor(src)), n_in - 1)
+        return i0, min(i0 + 1, n_in - 1), src - i0
+
+    for b in range(B):
+        for Y in range(H):
+            y0, y1, ly = taps(Y, h, H)
+            for X in range(W):
+                x0, x1, lx = taps(X, w, W)
+                f = (
+                    (1 - ly) * (1 - lx) * raw[b, :, y0, x0]
+                    + (1 - ly) * lx * raw[b, :, y0, x1]
+                    + ly * (1 - lx) * raw[b, :, y1, x0]
+                    + ly * lx * raw[b, :, y1, x1]
+                )
+                out[b, Y, X] = f @ z / max(np.linalg.norm(f), 1e-6)
+    return out
+
+
+@pytest.mark.parametrize("h,w,H,W", [(3, 4, 17, 23), (5, 2, 9, 9), (4, 6, 4, 6), (6, 8, 3, 5)])
+def test_upsampled_score_matches_the_naive_per_pixel_definition(h, w, H, W):
+    torch.manual_seed(h * 10 + w)
+    raw = torch.randn(2, 8, h, w)
+    z = F.normalize(torch.randn(8), dim=0)
+    got = upsampled_score(raw, z, (H, W))
+    assert got.shape == (2, H, W) and got.dtype == torch.float32
+    want = naive_upsampled_score(raw.double().numpy(), z.double().numpy(), H, W)
+    np.testing.assert_allclose(got.numpy(), want, atol=1e-6)
+
+
+def test_upsampled_score_equals_the_dense_definition_at_the_model_size():
+    torch.manual_seed(1)
+    raw = torch.randn(1, 64, 30, 40).contiguous(memory_format=torch.channels_last)
+    z = F.normalize(torch.randn(64), dim=0)
+    up = F.interpolate(raw, size=(240, 320), mode="bilinear", align_corners=False)
+    dense = torch.einsum("bdhw,d->bhw", F.normalize(up, dim=1, eps=1e-6), z)
+    np.testing.assert_allclose(upsampled_score(raw, z, (240, 320)), dense, atol=1e-6)
+
+
+def test_upsampled_score_keeps_precision_where_corners_cancel():
+    # Opposite features in neighbouring cells: halfway between them the mixed vector is
+    # short (here 1e-3 of the corners), the expansion of its norm subtracts large terms.
+    z = F.normalize(torch.tensor([1.0, 2.0, 0.5]), dim=0)
+    a = torch.tensor([100.0, -40.0, 7.0])
+    b = -a + torch.tensor([0.0, 0.0, 0.2])
+    raw = torch.stack([a, b], dim=-1)[None, :, None, :]  # (1, 3, 1, 2)
+    got = upsampled_score(raw, z, (1, 8))
+    want = naive_upsampled_score(raw.double().numpy(), z.double().numpy(), 1, 8)
+    np.testing.assert_allclose(got.numpy(), want, atol=1e-5)
+
+
+def test_model_forward_is_the_score_of_its_dense_features(small_model):
+    model = small_model.eval()
+    model.update_z(F.normalize(torch.randn(3, model.dim), dim=1))
+    x = torch.randn(2, 3, *reversed(model.input_size))
+    with torch.no_grad():
+        want = model.score(model.dense_features(x))
+        np.testing.assert_allclose(model(x), want, atol=1e-5)

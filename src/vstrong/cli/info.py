@@ -69,8 +69,15 @@ def gather() -> dict[str, object]:
         except (ImportError, AttributeError) as e:
             info[title] = f"unavailable: {e}"
             continue
+        # an available entry is just "available", except a default that resolves to
+        # another entry ("-> name"), which says what it resolves to
         info[title] = {
-            name: ("available" if ok else f"unavailable: {why}") for name, ok, why in entries
+            name: (
+                (f"available {why}" if why.startswith("->") else "available")
+                if ok
+                else f"unavailable: {why}"
+            )
+            for name, ok, why in entries
         }
     return info
 

@@ -39,8 +39,15 @@ from vstrong.utils.atomic import atomic_write_text, make_temp_dir, replace_dir
 from vstrong.utils.errors import UserError
 from vstrong.utils.optional import MissingDependencyError, package_version
 
-BACKENDS: tuple[str, ...] = ("torch", "openvino")
-"""Encoder backends, the default first."""
+BACKENDS: tuple[str, ...] = ("auto", "torch", "openvino")
+"""Encoder backend names. ``auto`` (the default everywhere) resolves per model and device
+(:func:`resolve_backend`): ``openvino`` for a V-STRONG model on the CPU when the package is
+installed (2x faster encoder on this project's 2-core CPU, the same costs within 1e-5),
+else ``torch``."""
+
+ENV_BACKEND = "VSTRONG_ENCODER_BACKEND"
+"""Environment variable that replaces what ``auto`` resolves to (``torch`` or
+``openvino``): a deployment pins one backend without editing every command line."""
 
 # Bump when the way the graph is converted or stored changes, so old folders are not read.
 COMPILED_VERSION = 1
@@ -66,6 +73,32 @@ def check_backend(name: str) -> str:
     return name
 
 
+def resolve_backend(name: str, model: nn.Module | None = None, device: str = "cpu") -> str:
+    """The backend that runs: ``name`` itself unless it is ``auto``.
+
+    ``auto`` → the value of :data:`ENV_BACKEND` when set; else ``openvino`` when it is
+    installed, the device is the CPU and the model is a V-STRONG model (the baselines use
+    their encoder features in their own ways); else ``torch``.
+
+    Raises:
+        UnknownBackendError: an unknown ``name`` or :data:`ENV_BACKEND` value.
+    """
+    check_backend(name)
+    if name != "auto":
+        return name
+    pinned = os.environ.get(ENV_BACKEND, "").strip()
+    if pinned:
+        if pinned not in BACKENDS or pinned == "auto":
+            raise UnknownBackendError(
+                f"{ENV_BACKEND}={pinned!r} is not a backend; use 'torch' or 'openvino'"
+            )
+        return pinned
+    splittable = model is None or all(hasattr(model, a) for a in ("decode", "score", "decoder"))
+    if torch.device(device).type == "cpu" and splittable and package_version("openvino"):
+        return "openvino"
+    return "torch"
+
+
 def _import_openvino() -> ModuleType:
     try:
         import openvino
@@ -78,12 +111,20 @@ def _import_openvino() -> ModuleType:
 
 
 def available_backends() -> list[tuple[str, bool, str]]:
-    """``(name, available, version or why not)`` for each backend, without importing it."""
+    """``(name, available, version or why not)`` for each backend, without importing it;
+    the last row says what ``auto`` resolves to for a V-STRONG model on the CPU."""
     rows = [("torch", True, f"torch {torch.__version__}")]
     ov = package_version("openvino")
     rows.append(
         ("openvino", ov is not None, f"openvino {ov}" if ov else "pip install 'vstrong[openvino]'")
     )
+    try:
+        auto = f"-> {resolve_backend('auto')}"
+        if os.environ.get(ENV_BACKEND, "").strip():
+            auto += f" (pinned by {ENV_BACKEND})"
+        rows.append(("auto", True, auto))
+    except UnknownBackendError as e:
+        rows.append(("auto", False, str(e)))
     return rows
 
 
@@ -191,7 +232,7 @@ def compile_encoder(
     Args:
         encoder: the frozen encoder (not modified: OpenVINO converts a copy).
         input_size: model input ``(W, H)``; the OpenVINO graph is fixed to it (any batch).
-        backend: ``"torch"`` or ``"openvino"``.
+        backend: ``"torch"``, ``"openvino"`` or ``"auto"`` (:func:`resolve_backend`).
         levels: number of feature maps (finest first; None: all of ``encoder.meta``).
         cache_dir: compiled cache root (default :func:`compiled_cache_dir`).
         threads: OpenVINO inference threads (default ``torch.get_num_threads()``, so both
@@ -201,7 +242,7 @@ def compile_encoder(
         UnknownBackendError: ``backend`` is not known.
         MissingDependencyError: ``openvino`` is not installed (names the extra).
     """
-    check_backend(backend)
+    backend = resolve_backend(backend)
     n_levels = (
         len(encoder.meta.strides)
         if levels is None

@@ -13,7 +13,12 @@ import torch.nn.functional as F  # noqa: N812 - the usual torch idiom
 from numpy.typing import NDArray
 from torch import Tensor, nn
 
-from vstrong.inference.backends import BackendError, CompiledEncoder, check_backend, compile_encoder
+from vstrong.inference.backends import (
+    BackendError,
+    CompiledEncoder,
+    compile_encoder,
+    resolve_backend,
+)
 from vstrong.models.calibration import Calibration, model_calibration
 from vstrong.models.preprocess import prepare_images
 
@@ -50,10 +55,12 @@ class Predictor:
         compile: wrap the model in ``torch.compile`` (first call is slow).
         channels_last: use the channels-last memory format (faster convolutions on CPU).
         batch_size: images per forward pass.
-        backend: who runs the frozen encoder: ``"torch"`` (the model as a module) or
+        backend: who runs the frozen encoder: ``"torch"`` (the model as a module),
             ``"openvino"`` (compiled once for this CPU and cached,
             :func:`vstrong.inference.backends.compile_encoder`; V-STRONG models on the CPU
-            only). The decoder, ``z``, score and calibration always run in torch, read
+            only) or ``"auto"`` (openvino where it can run and is installed, else torch:
+            :func:`vstrong.inference.backends.resolve_backend`; ``self.backend`` says
+            which). The decoder, ``z``, score and calibration always run in torch, read
             from the model at every call, so a swapped decoder or ``z`` is followed.
         cache_dir: compiled-encoder cache root for ``"openvino"`` (default
             ``$XDG_CACHE_HOME/vstrong/compiled``).
@@ -67,10 +74,13 @@ class Predictor:
         compile: bool = False,
         channels_last: bool = True,
         batch_size: int = 8,
-        backend: str = "torch",
+        backend: str = "auto",
         cache_dir: str | Path | None = None,
     ) -> None:
-        self.backend = check_backend(backend)
+        # torch.compile wraps the whole module, so it keeps the encoder in torch
+        backend = "torch" if compile and backend == "auto" else backend
+        backend = resolve_backend(backend, model, device)
+        self.backend = backend
         if compile and backend != "torch":
             raise BackendError(
                 f"compile=True (torch.compile) needs backend 'torch', not {backend!r}"
@@ -162,16 +172,13 @@ class Predictor:
 
     def _split_forward(self, x: Tensor) -> Tensor:
         """``TraversabilityModel.forward`` with the encoder replaced by the compiled one:
-        decode, bilinear upsampling to the input size, L2 normalisation, score (the same
-        steps as ``dense_features`` and ``score``)."""
+        decode, then the score of the upsampled unit features (``score_raw``)."""
         assert self.encoder_backend is not None
         feats = self.encoder_backend(x)
         if self.channels_last:
             feats = [f.contiguous(memory_format=torch.channels_last) for f in feats]
         model = self.model
-        raw = model.decode(feats)
-        raw = F.interpolate(raw, size=x.shape[-2:], mode="bilinear", align_corners=False)
-        return model.score(F.normalize(raw, dim=1, eps=1e-6))
+        return model.score_raw(model.decode(feats), tuple(x.shape[-2:]))
 
     def __call__(
         self, images: NDArray[np.uint8] | Sequence[NDArray[np.uint8]]

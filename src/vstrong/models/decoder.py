@@ -157,3 +157,77 @@ def sample_points(
         feature_map, grid, mode="bilinear", padding_mode="border", align_corners=False
     )  # (B, D, N, 1)
     return F.normalize(out.squeeze(-1).transpose(1, 2), dim=-1, eps=eps)
+
+
+def _bilinear_taps(n_in: int, n_out: int, device: torch.device) -> tuple[Tensor, Tensor]:
+    """First source index ``(n_out,)`` long and the second tap's weight ``(n_out,)``
+    float64 of ``F.interpolate(mode="bilinear", align_corners=False)`` along one axis.
+
+    As PyTorch computes them: source ``(i + 0.5) * n_in / n_out - 0.5`` clamped at 0, taps
+    ``floor`` and ``floor + 1`` (the last row or column stands in for the one past it).
+    """
+    src = (torch.arange(n_out, dtype=torch.float64, device=device) + 0.5) * (n_in / n_out) - 0.5
+    src = src.clamp(min=0.0)
+    i0 = src.floor().clamp(max=n_in - 1)
+    return i0.long(), src - i0
+
+
+def upsampled_score(raw: Tensor, z: Tensor, size: tuple[int, int], eps: float = 1e-6) -> Tensor:
+    """The score of unit features at ``size`` without building them.
+
+    Equal (to float rounding) to ``einsum(F.normalize(F.interpolate(raw, size,
+    mode="bilinear", align_corners=False), dim=1, eps=eps), z)``, the definition of the
+    dense score, but the ``(B, D, H, W)`` upsampled and normalised maps are never formed:
+    bilinear upsampling is linear, so the numerator ``up . z`` is the upsampled ``raw . z``,
+    and the squared norm of a bilinear mix of four corner features is the same mix of
+    their pairwise dot products. Those Gram terms (self, right, down and the two
+    diagonals) are computed once per low-resolution cell and mixed separably, columns
+    then rows, in float64 so the expansion of a short vector (corners that cancel) keeps
+    its precision. At the default size that replaces two 64-channel full-resolution
+    tensors (20 MB each, allocated per frame) by a handful of one-channel maps.
+
+    Args:
+        raw: ``(B, D, h, w)`` raw decoder features.
+        z: ``(D,)`` traversability vector.
+        size: ``(H, W)`` output size.
+        eps: the normalisation's lower bound on the norm.
+
+    Returns:
+        ``(B, H, W)`` score in ``raw``'s dtype (not clamped).
+    """
+    H, W = size
+    h, w = raw.shape[-2:]
+    r = F.pad(raw.double(), (0, 1, 0, 1), mode="replicate")  # (B, D, h+1, w+1)
+    zz = z.to(device=raw.device, dtype=torch.float64)
+    proj = torch.einsum("bdhw,d->bhw", r, zz)  # (B, h+1, w+1)
+    self_dot = (r * r).sum(1)  # (B, h+1, w+1)
+    right = (r[..., :, :-1] * r[..., :, 1:]).sum(1)  # (B, h+1, w): <r(a,b), r(a,b+1)>
+    down = (r[..., :-1, :] * r[..., 1:, :]).sum(1)  # (B, h, w+1): <r(a,b), r(a+1,b)>
+    diag = (r[..., :-1, :-1] * r[..., 1:, 1:]).sum(1)  # (B, h, w): <r(a,b), r(a+1,b+1)>
+    anti = (r[..., :-1, 1:] * r[..., 1:, :-1]).sum(1)  # (B, h, w): <r(a,b+1), r(a+1,b)>
+
+    x0, lx = _bilinear_taps(w, W, raw.device)
+    y0, ly = _bilinear_taps(h, H, raw.device)
+    a0, a1 = 1.0 - lx, lx  # column weights of taps x0 and x0 + 1
+
+    def cols(m: Tensor, i: Tensor) -> Tensor:
+        return m.index_select(-1, i)
+
+    # along the columns: every low-resolution row (and row pair) at the W output columns
+    p_x = a0 * cols(proj, x0) + a1 * cols(proj, x0 + 1)  # (B, h+1, W)
+    q_self = a0 * a0 * cols(self_dot, x0) + a1 * a1 * cols(self_dot, x0 + 1)
+    q_self = q_self + 2.0 * a0 * a1 * cols(right, x0)  # (B, h+1, W)
+    q_pair = a0 * a0 * cols(down, x0) + a1 * a1 * cols(down, x0 + 1)
+    q_pair = q_pair + a0 * a1 * (cols(diag, x0) + cols(anti, x0))  # (B, h, W)
+
+    # along the rows
+    b0, b1 = (1.0 - ly)[:, None], ly[:, None]  # (H, 1)
+
+    def rows(m: Tensor, i: Tensor) -> Tensor:
+        return m.index_select(-2, i)
+
+    num = b0 * rows(p_x, y0) + b1 * rows(p_x, y0 + 1)  # (B, H, W)
+    sq = b0 * b0 * rows(q_self, y0) + b1 * b1 * rows(q_self, y0 + 1)
+    sq = sq + 2.0 * b0 * b1 * rows(q_pair, y0)
+    norm = sq.clamp(min=0.0).sqrt().clamp(min=eps)
+    return (num / norm).to(raw.dtype)

@@ -12,7 +12,12 @@ import torch.nn.functional as F  # noqa: N812 - the usual torch idiom
 from torch import Tensor, nn
 
 from vstrong.models.calibration import LEGACY, Calibration
-from vstrong.models.decoder import DecoderConfig, TraversabilityDecoder, sample_points
+from vstrong.models.decoder import (
+    DecoderConfig,
+    TraversabilityDecoder,
+    sample_points,
+    upsampled_score,
+)
 from vstrong.models.encoders import Encoder, create_encoder
 from vstrong.utils.config import ConfigFieldError, from_plain, to_plain
 
@@ -226,9 +231,19 @@ class TraversabilityModel(nn.Module):
         P(not traversable) (``self.calibration`` of the score)."""
         return self.calibration.cost_torch(self.score(dense))
 
+    def score_raw(self, raw: Tensor, size: tuple[int, int]) -> Tensor:
+        """``(B, D, h, w)`` raw decoder features → ``(B, H, W)`` score at ``size`` in
+        [-1, 1]: ``score(dense features)`` without forming the ``(B, D, H, W)`` maps
+        (:func:`vstrong.models.decoder.upsampled_score`, equal to float rounding)."""
+        return upsampled_score(raw, self.z, size).clamp(-1.0, 1.0)
+
     def forward(self, x: Tensor) -> Tensor:
-        """``(B, 3, H, W)`` normalised image → ``(B, H, W)`` score. No side effects."""
-        return self.score(self.dense_features(x))
+        """``(B, 3, H, W)`` normalised image → ``(B, H, W)`` score. No side effects.
+
+        ``score(dense_features(x))``, computed by :meth:`score_raw`.
+        """
+        raw = self.decode(self.encode(x, levels=self.decoder.used))
+        return self.score_raw(raw, tuple(x.shape[-2:]))
 
     def trainable_state_dict(self) -> dict[str, Tensor]:
         """What a checkpoint stores: ``decoder.*`` weights, ``z`` and ``z_initialised``

@@ -231,8 +231,7 @@ def _scores(
             device = model.z.device
             feats = [f[None].to(device) for f in cache.load(position)]
             w, h = model.input_size
-            raw = F.interpolate(model.decode(feats), size=(h, w), mode="bilinear")
-            s = model.score(F.normalize(raw, dim=1, eps=1e-6)).float()
+            s = model.score_raw(model.decode(feats), (h, w)).float()
         else:
             meta = model.encoder.meta  # type: ignore[union-attr]
             image = log.load_image(position)
