@@ -294,3 +294,21 @@ def test_evaluate_with_openvino_gives_the_torch_metrics(tiny_forest_log, tmp_pat
     assert a_t is not None and 0.0 < a_t < 1.0
     assert abs(a_o - a_t) <= 0.002
     assert abs(metrics["openvino"]["ece"] - metrics["torch"]["ece"]) <= 0.002
+
+
+@needs_openvino
+def test_predictors_share_one_compiled_encoder(ov_cache, vmodel, effnet_inf):
+    folder, _ = ov_cache
+    first = Predictor(vmodel, backend="openvino", cache_dir=folder)
+    enc = first.encoder_backend
+    assert enc is not None
+    other = TraversabilityModel(ModelConfig(**SMALL), encoder=effnet_inf).eval()
+    other.update_z(F.normalize(torch.randn(2, 64), dim=1))
+    second = Predictor(other, compiled=enc)
+    assert second.encoder_backend is enc and second.backend == "openvino"
+    img = np.random.default_rng(0).integers(0, 256, (64, 96, 3), dtype=np.uint8)
+    ref = Predictor(other, backend="torch")(img)
+    np.testing.assert_allclose(second(img).cost, ref.cost, atol=1e-4)
+    wrong = TraversabilityModel(ModelConfig(**{**SMALL, "input_width": 128}), encoder=effnet_inf)
+    with pytest.raises(BackendError, match="compiled encoder is for input"):
+        Predictor(wrong, compiled=enc)

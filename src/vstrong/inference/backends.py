@@ -93,7 +93,7 @@ def resolve_backend(name: str, model: nn.Module | None = None, device: str = "cp
                 f"{ENV_BACKEND}={pinned!r} is not a backend; use 'torch' or 'openvino'"
             )
         return pinned
-    splittable = model is None or all(hasattr(model, a) for a in ("decode", "score", "decoder"))
+    splittable = model is None or all(hasattr(model, a) for a in ("decode", "score_raw", "decoder"))
     if torch.device(device).type == "cpu" and splittable and package_version("openvino"):
         return "openvino"
     return "torch"

@@ -64,6 +64,10 @@ class Predictor:
             from the model at every call, so a swapped decoder or ``z`` is followed.
         cache_dir: compiled-encoder cache root for ``"openvino"`` (default
             ``$XDG_CACHE_HOME/vstrong/compiled``).
+        compiled: an encoder already compiled for this model's encoder, input size and
+            decoder levels (another predictor's ``encoder_backend``): reused instead of
+            compiling again, so predictors of successive models on one frozen encoder
+            (online learning swaps them) share one compiled graph; its backend is used.
     """
 
     def __init__(
@@ -76,9 +80,11 @@ class Predictor:
         batch_size: int = 8,
         backend: str = "auto",
         cache_dir: str | Path | None = None,
+        compiled: CompiledEncoder | None = None,
     ) -> None:
         # torch.compile wraps the whole module, so it keeps the encoder in torch
         backend = "torch" if compile and backend == "auto" else backend
+        backend = compiled.backend if compiled is not None else backend
         backend = resolve_backend(backend, model, device)
         self.backend = backend
         if compile and backend != "torch":
@@ -97,19 +103,35 @@ class Predictor:
         """The compiled encoder (``backend="openvino"``; its ``compile_seconds`` and
         ``from_cache`` say what the first use cost); None for torch."""
         if backend != "torch":
-            self.encoder_backend = self._compile_encoder(backend, cache_dir)
+            self._check_splittable(backend)
+            if compiled is not None:
+                self._check_compiled(compiled)
+                self.encoder_backend = compiled
+            else:
+                self.encoder_backend = self._compile_encoder(backend, cache_dir)
 
-    def _compile_encoder(self, backend: str, cache_dir: str | Path | None) -> CompiledEncoder:
+    def _check_compiled(self, compiled: CompiledEncoder) -> None:
+        used = getattr(getattr(self.model, "decoder", None), "used", None)
+        if tuple(compiled.input_size) != tuple(self.input_size) or compiled.levels != used:
+            raise BackendError(
+                f"the compiled encoder is for input {compiled.input_size} with "
+                f"{compiled.levels} levels; this model needs {self.input_size} with {used}"
+            )
+
+    def _check_splittable(self, backend: str) -> None:
         model = self.model
         # The split forward below is TraversabilityModel's (encode, decode, score); the
         # baselines use their encoder features in their own ways.
-        if not all(hasattr(model, a) for a in ("decode", "score", "decoder")):
+        if not all(hasattr(model, a) for a in ("decode", "score_raw", "decoder")):
             raise BackendError(
                 f"backend {backend!r} runs V-STRONG models only; a "
                 f"{type(model).__name__} runs with backend 'torch'"
             )
         if self.device.type != "cpu":
             raise BackendError(f"backend {backend!r} runs on the CPU, not {self.device}")
+
+    def _compile_encoder(self, backend: str, cache_dir: str | Path | None) -> CompiledEncoder:
+        model = self.model
         return compile_encoder(
             model.encoder,
             self.input_size,
