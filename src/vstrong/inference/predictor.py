@@ -21,6 +21,7 @@ from vstrong.inference.backends import (
 )
 from vstrong.models.calibration import Calibration, model_calibration
 from vstrong.models.preprocess import prepare_images
+from vstrong.utils.allocator import tune_allocator
 
 
 @dataclass
@@ -45,7 +46,9 @@ class Predictor:
     Each image is resized to the model input size (area interpolation when shrinking),
     normalised with the encoder's mean/std, batched; the score is computed at the model
     input size and bilinearly upsampled to the image size; the cost is the model's
-    calibration of it (``model.calibration``, see :mod:`vstrong.models.calibration`).
+    calibration of it (``model.calibration``, see :mod:`vstrong.models.calibration`). On
+    the CPU, building one raises glibc's allocator thresholds for the process
+    (:func:`vstrong.utils.allocator.tune_allocator`; ``VSTRONG_MALLOC_TUNING=0`` opts out).
 
     Args:
         model: the model (moved to ``device``, put in eval mode).
@@ -92,6 +95,10 @@ class Predictor:
                 f"compile=True (torch.compile) needs backend 'torch', not {backend!r}"
             )
         self.device = torch.device(device)
+        if self.device.type == "cpu":
+            # the per-frame activations would otherwise be page-faulted in anew every
+            # frame (about a third of the torch path's time; vstrong.utils.allocator)
+            tune_allocator()
         self.model = model.to(self.device).eval()
         self.channels_last = channels_last
         if channels_last:
