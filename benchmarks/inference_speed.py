@@ -31,6 +31,7 @@ import copy
 import dataclasses
 import statistics
 import time
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -128,6 +129,38 @@ def side_by_side(
     )
 
 
+def checkpoint_parity(run: str, log_path: str, backends: list[str], frames: int) -> None:
+    """Every other backend against torch on a trained checkpoint and the labelled frames
+    of a log (the demo's held-out drive): the largest per-pixel cost difference and the
+    AUROC of each backend's cost for non-traversable pixels, over up to ``frames`` frames
+    spread over the log."""
+    from vstrong.evaluation.metrics import PixelMetricAccumulator
+    from vstrong.logs import open_log
+
+    log = open_log(log_path)
+    ontology = log.meta.ontology
+    labelled = [i for i in range(len(log)) if log.load_label(i) is not None]
+    picked = [
+        labelled[int(k)] for k in np.linspace(0, len(labelled) - 1, min(frames, len(labelled)))
+    ]
+    preds = {b: Predictor.from_checkpoint(Path(run), backend=b) for b in ["torch", *backends]}
+    acc = {b: PixelMetricAccumulator(mode="exact") for b in preds}
+    worst = {b: 0.0 for b in preds}
+    for i in picked:
+        img = log.load_image(i)
+        trav = ontology.traversability(log.load_label(i))
+        out = {b: p(img) for b, p in preds.items()}
+        for b, o in out.items():
+            # the accumulator scores "traversable" by a high score: 1 - cost
+            acc[b].update((1.0 - o.cost)[None].reshape(1, -1), trav.reshape(1, -1))
+            worst[b] = max(worst[b], float(np.nanmax(np.abs(o.cost - out["torch"].cost))))
+    aurocs = {b: a.compute().auroc for b, a in acc.items()}
+    print(f"\nparity on a trained model: {run} on {len(picked)} labelled frames of {log_path}")
+    print(f"{'backend':>9} {'AUROC':>7} {'|dAUROC|':>9} {'max |dcost|':>11}")
+    for b in preds:
+        print(f"{b:>9} {aurocs[b]:7.4f} {abs(aurocs[b] - aurocs['torch']):9.1e} {worst[b]:11.2e}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--threads", type=int, default=2)
@@ -159,8 +192,23 @@ def main() -> None:
         default=",".join(n for n, ok, _ in available_backends() if ok and n != "auto"),
         help="encoder backends for the default configuration (default: those installed)",
     )
+    ap.add_argument(
+        "--run",
+        default=None,
+        help="also check the parity on this trained checkpoint (e.g. demo-out/run) ...",
+    )
+    ap.add_argument(
+        "--log",
+        default=None,
+        help="... and the labelled frames of this log (e.g. demo-out/logs/val)",
+    )
+    ap.add_argument(
+        "--parity-frames", type=int, default=20, help="frames of --log to check (spread)"
+    )
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    if (args.run is None) != (args.log is None):
+        ap.error("--run and --log go together")
     torch.manual_seed(0)
     img = camera_image()
     names = [n for n in args.encoders.split(",") if n]
@@ -255,6 +303,8 @@ def main() -> None:
 
     if default is not None and others:
         side_by_side(default[1], others, times, args.frames)
+    if args.run is not None:
+        checkpoint_parity(args.run, args.log, [b for b, *_ in others], args.parity_frames)
     if default is None:
         return
     model, pred = default
@@ -263,22 +313,26 @@ def main() -> None:
         x = pred.preprocess([img])
         feats = model.encode(x, levels=model.decoder.used)
         raw = model.decode(feats)
-        dense = model.dense_features(x)
-        score = model.score(dense)
+        score = model.score_raw(raw, (240, 320))
         stages = {
             "resize + normalise": lambda: pred.preprocess([img]),
             "encoder (the scales the decoder reads)": lambda: model.encode(
                 x, levels=model.decoder.used
             ),
             "decoder": lambda: model.decode(feats),
-            "upsample to input + L2-normalise": lambda: F.normalize(
-                F.interpolate(raw, size=(240, 320), mode="bilinear", align_corners=False), dim=1
+            "score of the unit features at input": lambda: model.score_raw(raw, (240, 320)),
+            "  (as 64-channel upsample, normalise, dot)": lambda: model.score(
+                F.normalize(
+                    F.interpolate(raw, size=(240, 320), mode="bilinear", align_corners=False),
+                    dim=1,
+                )
             ),
-            "score": lambda: model.score(dense),
-            "upsample score to image + numpy": lambda: pred._to_image_size(score, [(480, 640)]),
+            "upsample score to image + cost + numpy": lambda: pred._to_image_size(
+                score, [(480, 640)]
+            ),
         }
         for name, fn in stages.items():
-            print(f"  {name:<36}{median_time(fn, args.frames) * 1e3:8.1f}")
+            print(f"  {name:<44}{median_time(fn, args.frames) * 1e3:8.1f}")
 
 
 if __name__ == "__main__":

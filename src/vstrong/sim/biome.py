@@ -19,7 +19,7 @@ import yaml
 from vstrong.sim.classes import CLASS_NAMES, GROUND_CLASSES
 from vstrong.utils.errors import UserError
 
-BUILTIN_BIOMES: tuple[str, ...] = ("forest-trail", "desert", "grass-hills")
+BUILTIN_BIOMES: tuple[str, ...] = ("forest-trail", "desert", "grass-hills", "forest-novel")
 TEXTURES: tuple[str, ...] = ("grass", "gravel", "sand", "dirt", "bark", "leaves", "rock", "smooth")
 OBJECT_KINDS: tuple[str, ...] = ("tree", "conifer", "bush", "rock", "log", "cactus", "joshua_tree")
 DRIVING_MODES: tuple[str, ...] = ("trail", "off_trail")
