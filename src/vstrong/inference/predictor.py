@@ -21,6 +21,7 @@ from vstrong.inference.backends import (
 )
 from vstrong.models.calibration import Calibration, model_calibration
 from vstrong.models.preprocess import prepare_images
+from vstrong.models.uncertainty import FeatureMemory, combine
 from vstrong.utils.allocator import tune_allocator
 
 
@@ -34,10 +35,16 @@ class Prediction:
         cost: ``(H, W)`` float32 calibrated cost in [0, 1]: the probability that the
             pixel is not traversable (the model's calibration of ``score``; the old
             ``(1 - score) / 2`` for a model without one).
+        uncertainty: see the attribute.
     """
 
     score: NDArray[np.float32]
     cost: NDArray[np.float32]
+    uncertainty: NDArray[np.float32] | None = None
+    """``(H, W)`` float32 in [0, 1], 1 = unfamiliar or doubtful
+    (:mod:`vstrong.models.uncertainty`); None for a model without a feature memory (the
+    baselines, checkpoints written before it) or a predictor built with
+    ``uncertainty=False``."""
 
 
 class Predictor:
@@ -71,6 +78,9 @@ class Predictor:
             decoder levels (another predictor's ``encoder_backend``): reused instead of
             compiling again, so predictors of successive models on one frozen encoder
             (online learning swaps them) share one compiled graph; its backend is used.
+        uncertainty: compute ``Prediction.uncertainty`` when the model has a feature
+            memory (``model.memory``); False skips it. With ``compile=True`` the encoder
+            then runs eagerly (the compiled module returns the score only).
     """
 
     def __init__(
@@ -84,6 +94,7 @@ class Predictor:
         backend: str = "auto",
         cache_dir: str | Path | None = None,
         compiled: CompiledEncoder | None = None,
+        uncertainty: bool = True,
     ) -> None:
         # torch.compile wraps the whole module, so it keeps the encoder in torch
         backend = "torch" if compile and backend == "auto" else backend
@@ -106,6 +117,7 @@ class Predictor:
         self.autocast = autocast
         self.batch_size = max(1, int(batch_size))
         self._forward = torch.compile(self.model) if compile else self.model
+        self.uncertainty = bool(uncertainty)
         self.encoder_backend: CompiledEncoder | None = None
         """The compiled encoder (``backend="openvino"``; its ``compile_seconds`` and
         ``from_cache`` say what the first use cost); None for torch."""
@@ -187,27 +199,46 @@ class Predictor:
             channels_last=self.channels_last and self.encoder_backend is None,
         )
 
+    @property
+    def memory(self) -> FeatureMemory | None:
+        """The model's feature memory when uncertainty is on (read at every call, so a
+        swapped model or memory is followed)."""
+        return getattr(self.model, "memory", None) if self.uncertainty else None
+
     @torch.no_grad()
     def scores(self, x: Tensor) -> Tensor:
         """``(B, 3, h, w)`` normalised input → ``(B, h, w)`` float32 score."""
+        return self.maps(x, novelty=False)[0]
+
+    @torch.no_grad()
+    def maps(self, x: Tensor, novelty: bool = True) -> tuple[Tensor, Tensor | None]:
+        """``(B, 3, h, w)`` normalised input → ``(B, h, w)`` float32 score and the
+        ``(B, h_0, w_0)`` novelty at the finest encoder stride (None without a memory, or
+        when ``novelty`` is False)."""
         ctx = (
             torch.autocast(self.device.type, dtype=torch.bfloat16)
             if self.autocast
             else contextlib.nullcontext()
         )
+        memory = self.memory if novelty else None
         with ctx:
-            s = self._forward(x) if self.encoder_backend is None else self._split_forward(x)
-        return s.float()
+            if self.encoder_backend is None and memory is None:
+                return self._forward(x).float(), None
+            model = self.model
+            feats = self._encode(x)
+            s = model.score_raw(model.decode(feats), tuple(x.shape[-2:]))
+            n = memory.novelty(feats) if memory is not None else None
+        return s.float(), n
 
-    def _split_forward(self, x: Tensor) -> Tensor:
-        """``TraversabilityModel.forward`` with the encoder replaced by the compiled one:
-        decode, then the score of the upsampled unit features (``score_raw``)."""
-        assert self.encoder_backend is not None
+    def _encode(self, x: Tensor) -> list[Tensor]:
+        """The encoder levels the decoder reads, from the compiled encoder or torch."""
+        model = self.model
+        if self.encoder_backend is None:
+            return model.encode(x, levels=model.decoder.used)
         feats = self.encoder_backend(x)
         if self.channels_last:
             feats = [f.contiguous(memory_format=torch.channels_last) for f in feats]
-        model = self.model
-        return model.score_raw(model.decode(feats), tuple(x.shape[-2:]))
+        return feats
 
     def __call__(
         self, images: NDArray[np.uint8] | Sequence[NDArray[np.uint8]]
@@ -226,26 +257,46 @@ class Predictor:
         out: list[Prediction] = []
         for start in range(0, len(batch), self.batch_size):
             chunk = batch[start : start + self.batch_size]
-            s = self.scores(self.preprocess(chunk))
-            out.extend(self._to_image_size(s, [img.shape[:2] for img in chunk]))
+            s, n = self.maps(self.preprocess(chunk))
+            out.extend(self._to_image_size(s, [img.shape[:2] for img in chunk], n))
         return out[0] if single else out
 
     predict = __call__
 
-    def _to_image_size(self, score: Tensor, sizes: list[tuple[int, ...]]) -> list[Prediction]:
+    def _to_image_size(
+        self, score: Tensor, sizes: list[tuple[int, ...]], novelty: Tensor | None = None
+    ) -> list[Prediction]:
         calibration = self.calibration
+        memory = self.memory
+        score = _resize_all(score, sizes)
+        nov = _resize_all(novelty, sizes) if novelty is not None else None
         preds = []
-        same = all(sz == sizes[0] for sz in sizes)
-        if same and tuple(score.shape[-2:]) != sizes[0]:
-            score = F.interpolate(
-                score[:, None], size=sizes[0], mode="bilinear", align_corners=False
-            )[:, 0]
         for b, sz in enumerate(sizes):
-            s = score[b]
-            if tuple(s.shape) != tuple(sz):
-                s = F.interpolate(
-                    s[None, None], size=tuple(sz), mode="bilinear", align_corners=False
-                )[0, 0]
-            s_np = s.clamp(-1.0, 1.0).cpu().numpy().astype(np.float32, copy=False)
-            preds.append(Prediction(score=s_np, cost=calibration.cost(s_np)))
+            s_np = _image_map(score[b], sz).clamp(-1.0, 1.0).cpu().numpy()
+            s_np = s_np.astype(np.float32, copy=False)
+            cost = calibration.cost(s_np)
+            u = None
+            if nov is not None and memory is not None:
+                n_np = _image_map(nov[b], sz).cpu().numpy().astype(np.float32, copy=False)
+                u = combine(n_np, cost, memory.ambiguity_weight)
+            preds.append(Prediction(score=s_np, cost=cost, uncertainty=u))
         return preds
+
+
+def _resize_all(maps: Tensor, sizes: list[tuple[int, ...]]) -> Tensor:
+    """``(B, h, w)`` → ``(B, H, W)`` in one call when every image has the same size."""
+    same = all(sz == sizes[0] for sz in sizes)
+    if same and tuple(maps.shape[-2:]) != tuple(sizes[0]):
+        return F.interpolate(
+            maps[:, None].float(), size=tuple(sizes[0]), mode="bilinear", align_corners=False
+        )[:, 0]
+    return maps
+
+
+def _image_map(m: Tensor, size: tuple[int, ...]) -> Tensor:
+    """One ``(h, w)`` map bilinearly resized to ``size`` (unchanged when it fits)."""
+    if tuple(m.shape) == tuple(size):
+        return m
+    return F.interpolate(
+        m[None, None].float(), size=tuple(size), mode="bilinear", align_corners=False
+    )[0, 0]

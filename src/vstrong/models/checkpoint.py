@@ -44,6 +44,7 @@ import vstrong
 from vstrong.models.calibration import LEGACY, Calibration, CalibrationError
 from vstrong.models.errors import CheckpointError, EncoderMismatchError
 from vstrong.models.model import ModelConfig, TraversabilityModel
+from vstrong.models.uncertainty import FeatureMemory, UncertaintyError, memory_from_tensors
 from vstrong.utils.atomic import atomic_write_bytes, atomic_write_text
 from vstrong.utils.errors import ConfigError
 
@@ -112,6 +113,8 @@ class CheckpointFiles:
     calibration: Calibration | None = None
     """``model.yaml``'s score -> cost calibration; None for a checkpoint written before
     calibration existed."""
+    uncertainty: dict[str, Any] | None = None
+    """``model.yaml``'s feature-memory record (``uncertainty:``); None when it has none."""
 
     @property
     def weights_path(self) -> Path:
@@ -139,6 +142,7 @@ def write_checkpoint(
     config: Mapping[str, Any] | None = None,
     metadata: Mapping[str, str] | None = None,
     calibration: Calibration | None = None,
+    uncertainty: Mapping[str, Any] | None = None,
 ) -> None:
     """Write ``folder/model.yaml`` and then ``folder/model.safetensors``, atomically.
 
@@ -153,6 +157,8 @@ def write_checkpoint(
         metadata: extra string metadata of the weights file.
         calibration: the model's score -> cost calibration (stored under
             ``calibration:``; None stores none, which loads as the old mapping).
+        uncertainty: the feature memory's record (``FeatureMemory.to_dict``), stored under
+            ``uncertainty:``; its tensors are the ``memory.*`` entries of ``tensors``.
 
     Raises:
         CheckpointError: a tensor is NaN / infinite (nothing is written). A model whose
@@ -175,6 +181,8 @@ def write_checkpoint(
         doc["config"] = config
     if calibration is not None:
         doc["calibration"] = calibration.to_dict()
+    if uncertainty is not None:
+        doc["uncertainty"] = dict(uncertainty)
     atomic_write_text(folder / CONFIG_FILE, yaml.safe_dump(doc, sort_keys=False))
     meta = {
         "format": FORMAT_VERSION,
@@ -274,7 +282,12 @@ def read_checkpoint_files(folder: str | Path) -> CheckpointFiles:
                 f"checkpoint {cpath} is not a usable model: refusing a broken {e}; "
                 "retrain it (see docs/training.md)"
             ) from None
-    return CheckpointFiles(folder, method, mc, settings, tensors, metadata, calibration)
+    unc = doc.get("uncertainty")
+    if unc is not None and not isinstance(unc, dict):
+        raise CheckpointError(
+            f"checkpoint config {cpath} is corrupt: 'uncertainty' is not a mapping"
+        )
+    return CheckpointFiles(folder, method, mc, settings, tensors, metadata, calibration, unc)
 
 
 class UncalibratedModelWarning(UserWarning):
@@ -335,6 +348,7 @@ def save_model(model: TraversabilityModel, folder: Path, config: dict | None = N
         config=config,
         metadata={"dim": str(cfg.decoder.dim)},
         calibration=getattr(model, "calibration", None),
+        uncertainty=model.memory.to_dict() if model.memory is not None else None,
     )
 
 
@@ -400,6 +414,25 @@ def load_model(
     if encoder_weights is not None:
         cfg.encoder_weights = str(encoder_weights)
     model = TraversabilityModel(cfg)
+    memory = pop_memory(files)
     load_tensors(model, files)
     attach_calibration(model, files)
+    model.memory = memory
     return model.eval()
+
+
+def pop_memory(files: CheckpointFiles) -> FeatureMemory | None:
+    """Take the feature memory's ``memory.*`` tensors out of ``files.tensors`` and build
+    it with ``model.yaml``'s record; None for a checkpoint without one.
+
+    Raises:
+        CheckpointError: a memory that is half there, broken or over the size cap, in
+            one line naming ``model.yaml``.
+    """
+    try:
+        return memory_from_tensors(files.tensors, files.uncertainty, "uncertainty memory")
+    except UncertaintyError as e:
+        raise CheckpointError(
+            f"checkpoint {files.config_path} is not a usable model: refusing a broken {e}; "
+            "retrain it (see docs/training.md)"
+        ) from None

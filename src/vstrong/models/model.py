@@ -19,6 +19,7 @@ from vstrong.models.decoder import (
     upsampled_score,
 )
 from vstrong.models.encoders import Encoder, create_encoder
+from vstrong.models.uncertainty import FeatureMemory
 from vstrong.utils.config import ConfigFieldError, from_plain, to_plain
 
 
@@ -143,6 +144,10 @@ class TraversabilityModel(nn.Module):
         self.calibration: Calibration = LEGACY
         """Score -> calibrated cost (``vstrong.models.calibration``): fitted after
         training and stored in the checkpoint; the old ``(1 - s) / 2`` until then."""
+        self.memory: FeatureMemory | None = None
+        """Familiar encoder features and their distance scale
+        (``vstrong.models.uncertainty``): fitted after training and stored in the
+        checkpoint; None (no uncertainty) until then."""
 
     @property
     def dim(self) -> int:

@@ -1,0 +1,376 @@
+"""Per-pixel uncertainty: how unfamiliar a pixel's frozen-encoder features are.
+
+A self-supervised model only knows the terrain its drives showed it; the cost it gives a
+kind of thing it never saw is arbitrary. The uncertainty says so. It is built from the
+frozen encoder's features, not the decoder's: the decoder is trained to pull everything
+toward "like the trajectory" or "unlike it", so an orange boulder in a green forest lands
+near the known obstacles in decoder space (novel-object AUROC 0.57 there against 0.88 in
+encoder space, docs/model.md), while the ImageNet-trained encoder still describes it as
+something it has not met on this drive.
+
+**Novelty.** Each pixel's encoder feature (every level the decoder reads, upsampled to the
+finest stride, each channel standardised and each level weighted by ``1/sqrt(channels)``
+so the 320 coarse channels do not drown the 40 fine ones) is projected by PCA to ``dim``
+dimensions. The memory holds ``size`` of the training drive's projected features, chosen
+by greedy k-center so rare terrain is kept as well as common. A pixel's novelty distance
+``d`` is the Euclidean distance to its nearest memory entry. The standardisation and the
+PCA fold into one linear map per level (``weights[l]``, applied at the level's own
+resolution before upsampling, which commutes with it), so inference never forms the
+472-channel map.
+
+**Scale.** ``d50`` and ``d99``, the median and the 99th percentile of ``d`` over frames the
+memory was not built from, turn ``d`` into ``novelty = 1 - 2^(-max(d - d50, 0) / (d99 -
+d50))``: 0 up to the typical distance of the training terrain, 0.5 at its 99th percentile
+(so by construction about 1 % of familiar pixels reach 0.5), toward 1 far beyond.
+
+**Uncertainty.** ``1 - (1 - novelty) (1 - ambiguity_weight * (1 - |2 cost - 1|))``: a
+pixel is uncertain when it is unfamiliar or when its calibrated cost sits near 0.5 (the
+model's own doubt, which is where its errors are). See :func:`combine`.
+
+Shapes: feature levels are ``(B, C_l, h_l, w_l)``, finest first; the novelty map is
+``(B, h_0, w_0)`` at the finest stride.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F  # noqa: N812 - the usual torch idiom
+from numpy.typing import NDArray
+from torch import Tensor, nn
+
+MAX_MEMORY = 16384
+"""The largest memory a checkpoint may hold (entries): the nearest-neighbour search is
+``size x dim`` multiply-adds per feature cell, inside the per-frame time budget."""
+
+
+class UncertaintyError(ValueError):
+    """A memory that cannot be used (NaN, wrong shapes, over the size cap)."""
+
+
+@dataclass
+class UncertaintyConfig:
+    """How the memory of familiar features is built (at training time)."""
+
+    enabled: bool = True
+    """Fit a memory when training (a model without one reports no uncertainty)."""
+    size: int = 1024
+    """Memory entries (k-center picks from ``candidates``); at most :data:`MAX_MEMORY`."""
+    dim: int = 64
+    """PCA dimensions of the projected features."""
+    frames: int = 60
+    """Training frames the memory is built from (spread over the drive)."""
+    candidates: int = 20000
+    """Projected features the k-center search picks from (drawn uniformly)."""
+    ambiguity_weight: float = 1.0
+    """How much the cost's own doubt ``1 - |2 cost - 1|`` adds to the uncertainty (0:
+    novelty alone)."""
+
+    def validate(self, prefix: str = "uncertainty") -> None:
+        """Raise ``ValueError`` naming the field for a value out of range."""
+        checks = {
+            "size": 1 <= self.size <= MAX_MEMORY,
+            "dim": self.dim >= 1,
+            "frames": self.frames >= 1,
+            "candidates": self.candidates >= self.size,
+            "ambiguity_weight": 0.0 <= self.ambiguity_weight <= 1.0,
+        }
+        limits = {
+            "size": f"in [1, {MAX_MEMORY}]",
+            "dim": ">= 1",
+            "frames": ">= 1",
+            "candidates": f">= size ({self.size})",
+            "ambiguity_weight": "in [0, 1]",
+        }
+        for k, ok in checks.items():
+            if not ok:
+                raise ValueError(f"{prefix}.{k} must be {limits[k]}, got {getattr(self, k)!r}")
+
+
+class FeatureMemory(nn.Module):
+    """The familiar features of a training drive and the scale of their distances.
+
+    Buffers (moved, saved and copied with the model): ``weights_<l>`` ``(dim, C_l)`` and
+    ``bias`` ``(dim,)``, the projection; ``bank`` ``(size, dim)``, the memory; ``scale``
+    ``(2,)``, ``(d50, d99)``.
+    """
+
+    def __init__(
+        self,
+        weights: Sequence[Tensor],
+        bias: Tensor,
+        bank: Tensor,
+        d50: float,
+        d99: float,
+        info: dict[str, Any] | None = None,
+        ambiguity_weight: float = 1.0,
+    ) -> None:
+        super().__init__()
+        self.levels = len(weights)
+        self.ambiguity_weight = float(ambiguity_weight)
+        """Weight of the cost's own doubt in the uncertainty (:func:`combine`)."""
+        for i, w in enumerate(weights):
+            self.register_buffer(f"weights_{i}", w.detach().float().clone())
+        self.register_buffer("bias", bias.detach().float().clone())
+        self.register_buffer("bank", bank.detach().float().clone())
+        self.register_buffer("scale", torch.tensor([float(d50), float(d99)]))
+        self.register_buffer("bank_sq", (self.bank * self.bank).sum(1))
+        self.info: dict[str, Any] = dict(info or {})
+        check_memory(self)
+
+    @property
+    def size(self) -> int:
+        return int(self.bank.shape[0])
+
+    @property
+    def dim(self) -> int:
+        return int(self.bank.shape[1])
+
+    def level_weights(self) -> list[Tensor]:
+        return [getattr(self, f"weights_{i}") for i in range(self.levels)]
+
+    def project(self, features: Sequence[Tensor]) -> Tensor:
+        """Encoder feature levels (finest first; extra levels ignored) → ``(B, dim, h_0,
+        w_0)`` projected features at the finest stride."""
+        if len(features) < self.levels:
+            raise UncertaintyError(
+                f"the memory reads {self.levels} encoder levels, got {len(features)}"
+            )
+        size = features[0].shape[-2:]
+        out = None
+        for w, f in zip(self.level_weights(), features, strict=False):
+            y = F.conv2d(f.float(), w[:, :, None, None].to(f.device))
+            if y.shape[-2:] != size:
+                y = F.interpolate(y, size=size, mode="bilinear", align_corners=False)
+            out = y if out is None else out + y
+        assert out is not None
+        return out + self.bias.to(out.device)[None, :, None, None]
+
+    def distance(self, features: Sequence[Tensor]) -> Tensor:
+        """``(B, h_0, w_0)`` Euclidean distance of each cell's projected feature to its
+        nearest memory entry."""
+        y = self.project(features)
+        B, D, h, w = y.shape
+        q = y.permute(0, 2, 3, 1).reshape(-1, D)
+        # |q - m|^2 = |q|^2 + |m|^2 - 2 q.m, one matrix product for every pair
+        d2 = (q * q).sum(1, keepdim=True) + self.bank_sq[None, :] - 2.0 * (q @ self.bank.T)
+        return d2.min(dim=1).values.clamp(min=0.0).sqrt().reshape(B, h, w)
+
+    def novelty(self, features: Sequence[Tensor]) -> Tensor:
+        """``(B, h_0, w_0)`` novelty in [0, 1] (see the module docstring)."""
+        return novelty_of(self.distance(features), float(self.scale[0]), float(self.scale[1]))
+
+    def to_dict(self) -> dict[str, Any]:
+        """What ``model.yaml`` records under ``uncertainty:`` (the tensors go in the
+        weights file)."""
+        return {
+            "levels": self.levels,
+            "size": self.size,
+            "dim": self.dim,
+            "d50": float(self.scale[0]),
+            "d99": float(self.scale[1]),
+            "ambiguity_weight": self.ambiguity_weight,
+            "info": self.info,
+        }
+
+
+def novelty_of(d: Tensor, d50: float, d99: float) -> Tensor:
+    """Distances → novelty ``1 - 2^(-max(d - d50, 0) / (d99 - d50))`` in [0, 1)."""
+    span = max(d99 - d50, 1e-12)
+    return 1.0 - torch.exp2(-(d - d50).clamp(min=0.0) / span)
+
+
+def combine(
+    novelty: NDArray[np.float32], cost: NDArray[np.float32], ambiguity_weight: float
+) -> NDArray[np.float32]:
+    """Uncertainty ``1 - (1 - novelty) (1 - w (1 - |2 cost - 1|))``, float32, same shape;
+    NaN where the cost is NaN (unknown stays unknown)."""
+    ambiguity = 1.0 - np.abs(2.0 * cost - 1.0)
+    u = 1.0 - (1.0 - novelty) * (1.0 - ambiguity_weight * ambiguity)
+    return np.clip(u, 0.0, 1.0).astype(np.float32, copy=False)
+
+
+def check_memory(memory: FeatureMemory, where: str = "memory") -> None:
+    """Raise :class:`UncertaintyError` for a memory that cannot be used."""
+    ws = memory.level_weights()
+    if memory.levels < 1:
+        raise UncertaintyError(f"{where}: no encoder levels")
+    dim = int(memory.bias.shape[0]) if memory.bias.ndim == 1 else -1
+    if (
+        memory.bank.ndim != 2
+        or memory.bank.shape[1] != dim
+        or any(w.ndim != 2 or w.shape[0] != dim for w in ws)
+    ):
+        raise UncertaintyError(
+            f"{where}: inconsistent shapes: bias {tuple(memory.bias.shape)}, bank "
+            f"{tuple(memory.bank.shape)}, weights {[tuple(w.shape) for w in ws]}"
+        )
+    if not 1 <= memory.bank.shape[0] <= MAX_MEMORY:
+        raise UncertaintyError(
+            f"{where}: {memory.bank.shape[0]} memory entries; at most {MAX_MEMORY} are allowed"
+        )
+    for name, t in [
+        ("bias", memory.bias),
+        ("bank", memory.bank),
+        ("scale", memory.scale),
+        *((f"weights_{i}", w) for i, w in enumerate(ws)),
+    ]:
+        if not bool(torch.isfinite(t).all()):
+            raise UncertaintyError(f"{where}: non-finite values in {name}")
+    if not 0.0 <= memory.ambiguity_weight <= 1.0:
+        raise UncertaintyError(
+            f"{where}: ambiguity_weight must be in [0, 1], got {memory.ambiguity_weight}"
+        )
+    d50, d99 = float(memory.scale[0]), float(memory.scale[1])
+    if not 0.0 <= d50 < d99:
+        raise UncertaintyError(f"{where}: needs 0 <= d50 < d99, got d50={d50}, d99={d99}")
+
+
+# ---- fitting ----------------------------------------------------------------------------
+
+
+def stacked_cells(features: Sequence[Tensor]) -> Tensor:
+    """One frame's levels ``(C_l, h_l, w_l)`` → ``(h_0 * w_0, sum C_l)``: every level
+    bilinearly upsampled to the finest grid and concatenated (the space the memory
+    describes, before projection)."""
+    size = features[0].shape[-2:]
+    maps = [
+        f[None].float()
+        if f.shape[-2:] == size
+        else F.interpolate(f[None].float(), size=size, mode="bilinear", align_corners=False)
+        for f in features
+    ]
+    cat = torch.cat(maps, dim=1)[0]
+    return cat.reshape(cat.shape[0], -1).T
+
+
+def _k_center(x: Tensor, k: int) -> Tensor:
+    """Greedy k-center: ``k`` rows of ``x`` ``(N, D)``, each the farthest from those picked
+    before (the first is row 0). Returns ``(k,)`` row indices."""
+    k = min(k, x.shape[0])
+    picked = torch.zeros(k, dtype=torch.long)
+    d = ((x - x[0]) ** 2).sum(1)
+    for i in range(1, k):
+        j = int(torch.argmax(d))
+        picked[i] = j
+        d = torch.minimum(d, ((x - x[j]) ** 2).sum(1))
+    return picked
+
+
+def fit_memory(
+    train: Sequence[Sequence[Tensor]],
+    reference: Sequence[Sequence[Tensor]],
+    config: UncertaintyConfig,
+    levels: int,
+    seed: int = 0,
+    info: dict[str, Any] | None = None,
+) -> FeatureMemory:
+    """Build the memory from the training frames and its scale from other frames.
+
+    Args:
+        train: per frame, its encoder levels ``(C_l, h_l, w_l)`` (finest first).
+        reference: frames of the same drive left out of ``train`` (held-out frames), whose
+            distances set ``d50`` / ``d99``; empty: the training frames' cells left out of
+            the k-center candidates stand in.
+        config: sizes.
+        levels: how many encoder levels the memory reads (the decoder's).
+        seed: the draw of candidates.
+        info: recorded in ``model.yaml`` (frames used, sources).
+
+    Raises:
+        UncertaintyError: no training frames.
+    """
+    if not train:
+        raise UncertaintyError("no training frames to build the uncertainty memory from")
+    gen = torch.Generator().manual_seed(seed)
+    channels = [int(f.shape[0]) for f in train[0][:levels]]
+    per_frame = max(1, math.ceil(2 * config.candidates / len(train)))
+    rows = []
+    for frame in train:
+        cells = stacked_cells(list(frame)[:levels])
+        take = torch.randperm(cells.shape[0], generator=gen)[:per_frame]
+        rows.append(cells[take])
+    x = torch.cat(rows).double()  # (N, C)
+    mu = x.mean(0)
+    sd = x.std(0).clamp(min=1e-6)
+    weight = torch.cat(
+        [torch.full((c,), 1.0 / math.sqrt(c), dtype=torch.float64) for c in channels]
+    )
+    s = (x - mu) / sd * weight  # standardised, levels balanced
+    center = s.mean(0)
+    dim = min(config.dim, s.shape[1], s.shape[0])
+    _, _, vt = torch.linalg.svd(s - center, full_matrices=False)
+    basis = vt[:dim].T  # (C, dim)
+    # y = ((x - mu) / sd * weight - center) @ basis = x @ A + b
+    a = (weight / sd)[:, None] * basis
+    b = -((mu / sd * weight + center) @ basis)
+    y = (x @ a + b).float()
+    order = torch.randperm(y.shape[0], generator=gen)
+    cand, rest = order[: config.candidates], order[config.candidates :]
+    bank = y[cand][_k_center(y[cand], config.size)]
+    splits = torch.split(a.T.float(), channels, dim=1)  # per level (dim, C_l)
+    memory = FeatureMemory(list(splits), b.float(), bank, 0.0, 1.0, info, config.ambiguity_weight)
+    if reference:
+        d = torch.cat(
+            [memory.distance([f[None] for f in list(fr)[:levels]]).flatten() for fr in reference]
+        )
+    else:
+        left = y[rest] if len(rest) else y
+        d = torch.cdist(left, bank).min(1).values
+    d50, d99 = (
+        float(v)
+        for v in torch.quantile(
+            d[: 1 << 24].double(), torch.tensor([0.5, 0.99], dtype=torch.float64)
+        )
+    )
+    if not d99 > d50:
+        d99 = d50 + 1e-6
+    memory.scale.copy_(torch.tensor([d50, d99]))
+    memory.info.update(
+        {"train_frames": len(train), "reference_frames": len(reference), "candidates": len(cand)}
+    )
+    return memory
+
+
+def memory_from_tensors(
+    tensors: dict[str, Tensor], doc: dict[str, Any] | None, where: str
+) -> FeatureMemory | None:
+    """Pop ``memory.*`` tensors out of a checkpoint's tensors and rebuild the memory with
+    ``model.yaml``'s ``uncertainty:`` record; None when the checkpoint has none.
+
+    Raises:
+        UncertaintyError: the record and the tensors disagree, or the memory is unusable.
+    """
+    keys = [k for k in tensors if k.startswith("memory.")]
+    if not keys and doc is None:
+        return None
+    if doc is None or not keys:
+        raise UncertaintyError(
+            f"{where}: the uncertainty memory is half there ("
+            + ("no uncertainty: record in model.yaml" if doc is None else "no memory.* tensors")
+            + ")"
+        )
+    t = {k[len("memory.") :]: tensors.pop(k) for k in keys}
+    try:
+        levels = int(doc["levels"])
+        weights = [t[f"weights_{i}"] for i in range(levels)]
+        scale = t["scale"]
+        memory = FeatureMemory(
+            weights,
+            t["bias"],
+            t["bank"],
+            float(scale[0]),
+            float(scale[1]),
+            doc.get("info"),
+            float(doc.get("ambiguity_weight", 1.0)),
+        )
+    except (KeyError, TypeError, ValueError, IndexError) as e:
+        if isinstance(e, UncertaintyError):
+            raise UncertaintyError(f"{where}: {e}") from e
+        raise UncertaintyError(f"{where}: unreadable uncertainty memory ({e!r})") from e
+    return memory
