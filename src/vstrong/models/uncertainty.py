@@ -19,9 +19,10 @@ resolution before upsampling, which commutes with it), so inference never forms 
 472-channel map.
 
 **Scale.** ``d50`` and ``d99``, the median and the 99th percentile of ``d`` over frames the
-memory was not built from, turn ``d`` into ``novelty = 1 - 2^(-max(d - d50, 0) / (d99 -
-d50))``: 0 up to the typical distance of the training terrain, 0.5 at its 99th percentile
-(so by construction about 1 % of familiar pixels reach 0.5), toward 1 far beyond.
+memory was not built from, turn ``d`` into ``novelty = 1 - 2^(-(d / d99)^k)``: 0.05 at the
+typical distance of the training terrain (``k`` is set by that), 0.5 at its 99th
+percentile (so by construction about 1 % of familiar pixels reach 0.5), toward 1 far
+beyond (:func:`novelty_of`).
 
 **Uncertainty.** ``1 - (1 - novelty) (1 - ambiguity_weight * (1 - |2 cost - 1|))``: a
 pixel is uncertain when it is unfamiliar or when its calibrated cost sits near 0.5 (the
@@ -59,17 +60,23 @@ class UncertaintyConfig:
 
     enabled: bool = True
     """Fit a memory when training (a model without one reports no uncertainty)."""
-    size: int = 1024
-    """Memory entries (k-center picks from ``candidates``); at most :data:`MAX_MEMORY`."""
-    dim: int = 64
-    """PCA dimensions of the projected features."""
+    size: int = 2048
+    """Memory entries (k-center picks from ``candidates``); at most :data:`MAX_MEMORY`.
+    The search costs ``size x dim`` multiply-adds per cell: 2048 x 32 keeps it inside
+    15 % of a frame; 4096 x 32 found novel objects a little better (AUROC 0.915 against
+    0.906 within 20 m) at twice the time (docs/model.md)."""
+    dim: int = 32
+    """PCA dimensions of the projected features (16 lost 0.05 AUROC, 64 gained 0.01 at
+    twice the time)."""
     frames: int = 60
     """Training frames the memory is built from (spread over the drive)."""
     candidates: int = 20000
     """Projected features the k-center search picks from (drawn uniformly)."""
-    ambiguity_weight: float = 1.0
+    ambiguity_weight: float = 0.25
     """How much the cost's own doubt ``1 - |2 cost - 1|`` adds to the uncertainty (0:
-    novelty alone)."""
+    novelty alone). Novelty alone ranks the cost's errors at AUROC 0.73-0.77; a quarter
+    of the doubt lifts that to 0.87 while novel objects stay at 0.91 (a full weight: 0.88
+    and 0.88)."""
 
     def validate(self, prefix: str = "uncertainty") -> None:
         """Raise ``ValueError`` naming the field for a value out of range."""
@@ -157,9 +164,11 @@ class FeatureMemory(nn.Module):
         y = self.project(features)
         B, D, h, w = y.shape
         q = y.permute(0, 2, 3, 1).reshape(-1, D)
-        # |q - m|^2 = |q|^2 + |m|^2 - 2 q.m, one matrix product for every pair
-        d2 = (q * q).sum(1, keepdim=True) + self.bank_sq[None, :] - 2.0 * (q @ self.bank.T)
-        return d2.min(dim=1).values.clamp(min=0.0).sqrt().reshape(B, h, w)
+        # |q - m|^2 = |q|^2 + (|m|^2 - 2 q.m): the bracket for every pair in one fused
+        # matrix product, its minimum over m, then |q|^2
+        part = torch.addmm(self.bank_sq[None, :], q, self.bank.T, beta=1.0, alpha=-2.0)
+        d2 = part.amin(dim=1) + (q * q).sum(1)
+        return d2.clamp(min=0.0).sqrt().reshape(B, h, w)
 
     def novelty(self, features: Sequence[Tensor]) -> Tensor:
         """``(B, h_0, w_0)`` novelty in [0, 1] (see the module docstring)."""
@@ -179,10 +188,19 @@ class FeatureMemory(nn.Module):
         }
 
 
+NOVELTY_AT_D50 = 0.05
+"""The novelty of a cell at the median distance of familiar cells."""
+
+
 def novelty_of(d: Tensor, d50: float, d99: float) -> Tensor:
-    """Distances → novelty ``1 - 2^(-max(d - d50, 0) / (d99 - d50))`` in [0, 1)."""
-    span = max(d99 - d50, 1e-12)
-    return 1.0 - torch.exp2(-(d - d50).clamp(min=0.0) / span)
+    """Distances → novelty ``1 - 2^(-(d / d99)^k)`` in [0, 1): 0.5 at ``d99``,
+    :data:`NOVELTY_AT_D50` at ``d50`` (which sets ``k``), strictly increasing in ``d`` so
+    no two distances share a novelty (a floor at 0 would tie half the familiar cells and
+    cost ranking quality)."""
+    d99 = max(d99, 1e-12)
+    ratio = min(max(d50, 1e-12) / d99, 1.0 - 1e-6)
+    k = math.log(-math.log2(1.0 - NOVELTY_AT_D50)) / math.log(ratio)
+    return 1.0 - torch.exp2(-((d.clamp(min=0.0) / d99) ** k))
 
 
 def combine(
