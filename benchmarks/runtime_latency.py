@@ -1,6 +1,7 @@
 """Image-in to costmap-out latency of the live runtime at 640x480, default model.
 
     .venv/bin/python benchmarks/runtime_latency.py [--threads 2] [--frames 40]
+        [--backends torch,openvino]
 
 Rows (one process, same model, same frames):
 
@@ -12,13 +13,19 @@ Rows (one process, same model, same frames):
   every output (OccupancyGrid, 32FC1 cost image, input image, camera_info, tf) into a
   ROS 2 MCAP bag in a temporary folder.
 
+Each row runs once per encoder backend of ``--backends`` (default: torch, plus openvino
+when it is installed; ``Predictor(backend=...)``, the same model: only who runs the frozen
+encoder differs), with the backend as a column and ``ratio`` = its frames/s over torch's
+on the same path.
+
 Latency is the median (and p90) of image-in to costmap-out per frame; frames/s is the
 sustained rate, processed frames over the summed time of that row's calls (everything it
-does per frame, the bag writes included). Rows run round-robin, one frame each per
-round, so load from other processes hits them alike. The model is random-initialised:
-its speed does not depend on the weights. Another transport (a ROS master) adds its row
-as one more entry of the ``rows`` mapping given to :func:`measure`: a ``Process``
-callable that publishes the image and returns once its costmap arrived; see :func:`main`.
+does per frame, the bag writes included). Rows (every path of every backend) run
+round-robin, one frame each per round, so load from other processes hits them alike. The
+model is random-initialised: its speed does not depend on the weights. Another transport
+(a ROS master) adds its row as one more entry of the ``rows`` mapping given to
+:func:`measure`: a ``Process`` callable that publishes the image and returns once its
+costmap arrived; see :func:`main`.
 
 Target on 2 cores: median <= 120 ms and >= 8 processed frames/s.
 """
@@ -26,6 +33,7 @@ Target on 2 cores: median <= 120 ms and >= 8 processed frames/s.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import statistics
 import tempfile
 import time
@@ -41,6 +49,8 @@ from skimage import data
 
 from vstrong.geometry import make_se3, rotation_about_z
 from vstrong.inference import Predictor
+from vstrong.inference.backends import available_backends
+from vstrong.inference.files import compiled_line
 from vstrong.models import ModelConfig, TraversabilityModel
 from vstrong.models.encoders import DEFAULT_ENCODER, create_encoder
 from vstrong.runtime import CameraInfo, ImageFrame, PoseSample, Runtime, RuntimeConfig
@@ -70,15 +80,18 @@ class Row:
     p90_ms: float
     fps: float
     processed: int
+    backend: str = ""
+    """Encoder backend of the row's predictor ("": not this process's, e.g. a ROS node)."""
 
 
 def make_context(frames: int, seed: int = 0) -> Context:
-    """The default model (random weights) and a 640x480 forward camera 1.4 m up, pitched
-    down 15 degrees, driving at 2 m/s while turning (flat-ground depth)."""
+    """The default model (random weights, its encoder run by torch) and a 640x480 forward
+    camera 1.4 m up, pitched down 15 degrees, driving at 2 m/s while turning (flat-ground
+    depth)."""
     torch.manual_seed(seed)
     model = TraversabilityModel(ModelConfig(), encoder=create_encoder(DEFAULT_ENCODER))
     model.update_z(F.normalize(torch.randn(8, model.dim), dim=1))
-    predictor = Predictor(model)
+    predictor = Predictor(model, backend="torch")
     K = np.array([[500.0, 0.0, 319.5], [0.0, 500.0, 239.5], [0.0, 0.0, 1.0]])
     camera = CameraInfo(W, H, K, frame_id="camera_optical")
     c, s = np.cos(np.radians(15)), np.sin(np.radians(15))
@@ -109,11 +122,22 @@ def events(ctx: Context) -> Iterator[PoseSample | ImageFrame]:
         yield ev
 
 
+RUNTIME_ROW = "Runtime (predict+project+fuse)"
+
 Process = Callable[[ImageFrame], bool]
 """Everything from image-in to costmap-out for one frame; True when a costmap came out."""
 
 
-def measure(rows: dict[str, Process], ctx: Context, warmup: int = 3) -> list[Row]:
+def with_backend(ctx: Context, backend: str) -> Context:
+    """``ctx`` with its model's encoder run by ``backend`` (the same model, frames, poses)."""
+    if backend == "torch":
+        return ctx
+    return dataclasses.replace(ctx, predictor=Predictor(ctx.predictor.model, backend=backend))
+
+
+def measure(
+    rows: dict[str, Process] | dict[tuple[str, str], Process], ctx: Context, warmup: int = 3
+) -> list[Row]:
     """Time each row's ``process(frame)`` over the context's frames, round-robin (one frame
     of every row per round, so load from other processes on a shared machine hits every
     row alike).
@@ -121,7 +145,8 @@ def measure(rows: dict[str, Process], ctx: Context, warmup: int = 3) -> list[Row
     A transport row (e.g. through a ROS master) passes a callable that publishes the image
     and waits for its costmap; poses are its own business (:func:`events` gives them in
     order). The first ``warmup`` frames are run but not timed. Frames/s is the processed
-    frames over the summed time of the row's calls.
+    frames over the summed time of the row's calls. A key is a label, or ``(label,
+    backend)``.
     """
     for f in ctx.frames[:warmup]:
         for process in rows.values():
@@ -136,18 +161,23 @@ def measure(rows: dict[str, Process], ctx: Context, warmup: int = 3) -> list[Row
             busy[label] += dt
             if ok:
                 lat[label].append(dt)
-    return [latency_row(k, lat[k], busy[k]) for k in rows]
+    out = []
+    for k in rows:
+        label, backend = k if isinstance(k, tuple) else (k, "")
+        out.append(latency_row(label, lat[k], busy[k], backend))
+    return out
 
 
-def latency_row(label: str, lat: list[float], wall: float) -> Row:
+def latency_row(label: str, lat: list[float], wall: float, backend: str = "") -> Row:
     if not lat:
-        return Row(label, float("nan"), float("nan"), 0.0, 0)
+        return Row(label, float("nan"), float("nan"), 0.0, 0, backend)
     return Row(
         label,
         1e3 * statistics.median(lat),
         1e3 * float(np.percentile(lat, 90)),
         len(lat) / wall if wall > 0 else float("nan"),
         len(lat),
+        backend,
     )
 
 
@@ -203,41 +233,70 @@ def replay_loop(ctx: Context, folder: Path) -> Process:
 
 
 def print_table(rows: list[Row]) -> None:
-    print(f"{'path':<34} {'median ms':>10} {'p90 ms':>8} {'frames/s':>9} {'frames':>7}")
+    """One line per row; ``ratio``: frames/s over the torch row of the same path."""
+    torch_fps = {r.label: r.fps for r in rows if r.backend == "torch"}
+    print(
+        f"{'path':<34} {'backend':>8} {'median ms':>10} {'p90 ms':>8} {'frames/s':>9} "
+        f"{'ratio':>6} {'frames':>7}"
+    )
     for r in rows:
-        print(f"{r.label:<34} {r.median_ms:10.1f} {r.p90_ms:8.1f} {r.fps:9.1f} {r.processed:7d}")
+        base = torch_fps.get(r.label, 0.0)
+        ratio = f"{r.fps / base:6.2f}" if r.backend and base > 0 else f"{'':>6}"
+        print(
+            f"{r.label:<34} {r.backend:>8} {r.median_ms:10.1f} {r.p90_ms:8.1f} {r.fps:9.1f} "
+            f"{ratio} {r.processed:7d}"
+        )
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--frames", type=int, default=40)
+    ap.add_argument(
+        "--backends",
+        default=",".join(n for n, ok, _ in available_backends() if ok and n != "auto"),
+        help="encoder backends, side by side (default: torch and those installed)",
+    )
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     ctx = make_context(args.frames)
+    backends = list(dict.fromkeys(b for b in args.backends.split(",") if b))
     print(
         f"image {W}x{H} uint8 -> {ctx.config.costmap.extent_x:.0f} m rolling costmap at "
         f"{ctx.config.costmap.resolution} m, model input {ctx.predictor.input_size[0]}x"
         f"{ctx.predictor.input_size[1]} {DEFAULT_ENCODER}, flat-ground depth, "
-        f"torch {torch.__version__}, threads={torch.get_num_threads()}"
+        f"torch {torch.__version__}, threads={torch.get_num_threads()}, "
+        f"backends {', '.join(backends)}"
     )
+    ctxs = {b: with_backend(ctx, b) for b in backends}
+    for c in ctxs.values():
+        if c.predictor.encoder_backend is not None:
+            print(f"  {compiled_line(c.predictor.encoder_backend)}")
     from ros1_latency import ros1_session  # the ROS 1 node's row where ROS 1 is installed
 
     with tempfile.TemporaryDirectory() as tmp, ros1_session(ctx) as ros1:
-        loop = replay_loop(ctx, Path(tmp))
-        rows = measure(
-            {
-                "Predictor (bare)": bare_predictor(ctx),
-                "Runtime (predict+project+fuse)": runtime_direct(ctx),
-                "replay loop (+ MCAP bag)": loop,
-                **({"ROS 1 node (publish->costmap)": ros1.lockstep} if ros1 else {}),
-            },
-            ctx,
-        )
-        loop.close()  # type: ignore[attr-defined]
+        loops = {b: replay_loop(c, Path(tmp) / b) for b, c in ctxs.items()}
+        procs: dict[tuple[str, str], Process] = {}
+        # Path by path, each backend beside the other (the table's order too).
+        for b, c in ctxs.items():
+            procs[("Predictor (bare)", b)] = bare_predictor(c)
+        for b, c in ctxs.items():
+            procs[(RUNTIME_ROW, b)] = runtime_direct(c)
+        for b in ctxs:
+            procs[("replay loop (+ MCAP bag)", b)] = loops[b]
+        if ros1:
+            procs[("ROS 1 node (publish->costmap)", "")] = ros1.lockstep
+        rows = measure(procs, ctx)
+        for loop in loops.values():
+            loop.close()  # type: ignore[attr-defined]
     print_table(rows)
-    ok = rows[1].median_ms <= 120 and rows[1].fps >= 8
-    print(f"target (Runtime median <= 120 ms, >= 8 frames/s): {'met' if ok else 'NOT met'}")
+    for r in rows:
+        if r.label == RUNTIME_ROW:
+            ok = r.median_ms <= 120 and r.fps >= 8
+            print(
+                f"target (Runtime median <= 120 ms, >= 8 frames/s), {r.backend}: "
+                f"{'met' if ok else 'NOT met'}"
+            )
 
 
 if __name__ == "__main__":

@@ -28,6 +28,7 @@ tf_wait_s: 30.0                           # how long to wait for that tf lookup
 
 device: cpu                               # or cuda
 autocast: false                           # bf16 (GPUs, CPUs with AVX-512 / AMX)
+backend: auto                             # encoder: auto (openvino if installed), torch, openvino
 log_every_s: 5.0                          # latency and skip counters, at most this often
 
 runtime:

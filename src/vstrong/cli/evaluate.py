@@ -54,7 +54,7 @@ def evaluate(
     out: Path,
     config: EvalConfig = EvalConfig(),  # noqa: B008 - tyro reads the default as flags
     truth: Literal["labels", "geometric"] | None = None,
-    backend: Literal["torch", "openvino"] | None = None,
+    backend: Literal["auto", "torch", "openvino"] | None = None,
     quiet: bool = False,
 ) -> int:
     """Evaluate a trained model on a log, against its ground-truth labels or (--truth
@@ -83,8 +83,10 @@ def evaluate(
         config: evaluation settings.
         truth: labels (the log's label images) or geometric (each frame's depth);
             overrides --config.truth (default labels).
-        backend: who runs the frozen encoder: torch, or openvino (compiled once for this
-            CPU and cached; pip install 'vstrong[openvino]'); overrides --config.backend.
+        backend: who runs the frozen encoder: auto (openvino for a V-STRONG model on the
+            CPU when it is installed, else torch; VSTRONG_ENCODER_BACKEND pins it), torch,
+            or openvino (compiled once for this CPU and cached; pip install
+            'vstrong[openvino]'); overrides --config.backend (default auto).
         quiet: no progress bars.
     """
     if truth is not None:
@@ -153,7 +155,9 @@ def plan(
             f"--frame {frame} is out of range: {lg.root} has {len(lg)} frames, "
             f"valid --frame values are 0..{len(lg) - 1}"
         )
-    predictor = Predictor.from_checkpoint(checkpoint, autocast=config.autocast)
+    predictor = Predictor.from_checkpoint(
+        checkpoint, autocast=config.autocast, backend=config.backend
+    )
     r = plan_frame(lg, predictor, frame, config)
     png = r.picture(
         vehicle_grid(config.costmap), title=f"{lg.root.name} frame {frame}: {r.verdict}"

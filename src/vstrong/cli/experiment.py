@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
+from typing import Literal
 
 from vstrong.experiments import PaperConfig, run_paper
 from vstrong.experiments.online import OnlineExperimentConfig
@@ -43,6 +45,7 @@ def online(
     out: Path,
     quick: bool = False,
     config: OnlineExperimentConfig = OnlineExperimentConfig(),  # noqa: B008 - tyro flags
+    backend: Literal["auto", "torch", "openvino"] | None = None,
     quiet: bool = False,
 ) -> int:
     """Learn online on synthetic drives: held-out AUROC against seconds of driving.
@@ -59,11 +62,18 @@ def online(
         quick: tiny images and drives, every frame processed (for tests); sets only the
             --config fields left at their defaults (any --config value given is kept).
         config: sizes of the experiment.
+        backend: who runs the frozen encoder of the drives and of the scoring: auto
+            (openvino for a V-STRONG model on the CPU when it is installed, else torch;
+            VSTRONG_ENCODER_BACKEND pins it), torch, or openvino (compiled once for this
+            CPU and cached; pip install 'vstrong[openvino]'); overrides
+            --config.online.backend (default auto).
         quiet: no progress output.
     """
     from vstrong.experiments.online import run_online
 
     cfg = OnlineExperimentConfig.quick(config) if quick else config
+    if backend is not None:
+        cfg = dataclasses.replace(cfg, online=dataclasses.replace(cfg.online, backend=backend))
     result = run_online(out, cfg, progress=not quiet)
     print((out / "tables.md").read_text())
     print(f"tables: {out / 'tables.md'}  page: {out / 'index.html'}  ({result['seconds']:.0f} s)")

@@ -13,7 +13,7 @@ def predict(
     images: Annotated[list[Path], tyro.conf.arg(help="image files (PNG / JPEG)")],
     out: Path,
     autocast: bool = False,
-    backend: Literal["torch", "openvino"] = "torch",
+    backend: Literal["auto", "torch", "openvino"] = "auto",
 ) -> int:
     """Predict traversability cost for image files.
 
@@ -27,9 +27,11 @@ def predict(
         images: image files (PNG / JPEG).
         out: output folder.
         autocast: bf16 autocast (faster on CPUs with AVX-512 / AMX and on GPUs).
-        backend: who runs the frozen encoder: torch, or openvino (compiled once for this
-            CPU and cached; pip install 'vstrong[openvino]'). The first openvino run
-            converts the encoder and says how long it took.
+        backend: who runs the frozen encoder: auto (openvino for a V-STRONG model on the
+            CPU when it is installed, else torch; VSTRONG_ENCODER_BACKEND pins it), torch,
+            or openvino (compiled once for this CPU and cached; pip install
+            'vstrong[openvino]'). The first openvino run converts the encoder and says how
+            long it took.
     """
     from vstrong.utils.errors import ConfigError
 
@@ -37,10 +39,10 @@ def predict(
         # tyro accepts a bare --images; writing nothing and exiting 0 would look like success
         raise ConfigError("--images needs at least one image file (PNG / JPEG)")
     from vstrong.inference import predict_images
+    from vstrong.inference.files import compiled_line
 
     def compiled(enc: Any) -> None:
-        what = "read from the cache" if enc.from_cache else "converted (first use)"
-        print(f"{backend} encoder {what} and compiled in {enc.compile_seconds:.1f} s")
+        print(compiled_line(enc))
 
     written = predict_images(
         checkpoint, images, out, autocast=autocast, backend=backend, on_compiled=compiled

@@ -11,7 +11,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from types import FrameType
-from typing import TYPE_CHECKING, Annotated, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal, cast
 
 import tyro
 
@@ -98,6 +98,7 @@ def replay(
     flat_ground: bool = False,
     costmap: Annotated[MapFlags, tyro.conf.arg(name="")] = MapFlags(),
     autocast: bool = False,
+    backend: Literal["auto", "torch", "openvino"] = "auto",
     realtime: bool = False,
     learning: Annotated[LearnFlags, tyro.conf.arg(name="")] = LearnFlags(),
     overwrite: bool = False,
@@ -128,6 +129,11 @@ def replay(
             plane of the base frame (the assumption used whenever there is no depth).
         costmap: the rolling costmap.
         autocast: bf16 autocast for the model.
+        backend: who runs the frozen encoder: auto (openvino for a V-STRONG model on the
+            CPU when it is installed, else torch; VSTRONG_ENCODER_BACKEND pins it), torch,
+            or openvino (compiled once for this CPU and cached; pip install
+            'vstrong[openvino]'). With --learn every published model and the learner's
+            features reuse the one compiled encoder.
         realtime: feed the drive at its own stamps (wall clock), so inference and learning
             get the compute budget a robot would; frames that arrive while the runtime is
             busy replace the pending one. Without it every frame is processed.
@@ -137,8 +143,8 @@ def replay(
     """
     with _sigterm_as_interrupt():
         return _replay(
-            source, run, out, bag, extrinsics, flat_ground, costmap, autocast, realtime,
-            learning, overwrite, quiet,
+            source, run, out, bag, extrinsics, flat_ground, costmap, autocast, backend,
+            realtime, learning, overwrite, quiet,
         )  # fmt: skip
 
 
@@ -170,6 +176,7 @@ def _replay(
     flat_ground: bool,
     costmap: MapFlags,
     autocast: bool,
+    backend: str,
     realtime: bool,
     learning: LearnFlags,
     overwrite: bool,
@@ -196,7 +203,12 @@ def _replay(
     # Refused before the source is read or the model loaded.
     check_replay_outputs(out, overwrite, learn_out if learning.learn else None, inputs)
     src = open_source(source, topics, need_extrinsics=T_bc is None, use_depth=not flat_ground)
-    learner, predictor = _predictor(run, src, T_bc, learning, autocast)
+    learner, predictor = _predictor(run, src, T_bc, learning, autocast, backend)
+    compiled = getattr(predictor, "encoder_backend", None)
+    if compiled is not None:
+        from vstrong.inference.files import compiled_line
+
+        print(compiled_line(compiled))
     summary = run_replay(
         src,
         predictor,
@@ -297,18 +309,20 @@ def _runtime_config(m: MapFlags, learning: LearnFlags) -> Any:
 
 
 def _predictor(
-    run: Path, src: Any, T_bc: Any, learning: LearnFlags, autocast: bool
+    run: Path, src: Any, T_bc: Any, learning: LearnFlags, autocast: bool, backend: str
 ) -> tuple[OnlineLearner | None, Any]:
     """The predictor of the replay: RUN's model, or the online learner's served model."""
     from vstrong.inference import Predictor
 
     if not learning.learn:
-        return None, Predictor.from_checkpoint(run, autocast=autocast)
-    learner = _learner(run, src, T_bc, learning, autocast)
+        return None, Predictor.from_checkpoint(run, autocast=autocast, backend=backend)
+    learner = _learner(run, src, T_bc, learning, autocast, backend)
     return learner, learner.predictor
 
 
-def _learner(run: Path, src: Any, T_bc: Any, learning: LearnFlags, autocast: bool) -> OnlineLearner:
+def _learner(
+    run: Path, src: Any, T_bc: Any, learning: LearnFlags, autocast: bool, backend: str
+) -> OnlineLearner:
     """The online learner of ``vstrong replay --learn``."""
     from vstrong.logs import Log
     from vstrong.runtime.online import OnlineConfig, build_learner
@@ -318,6 +332,7 @@ def _learner(run: Path, src: Any, T_bc: Any, learning: LearnFlags, autocast: boo
         lr=learning.lr,
         steps_per_frame=learning.steps_per_frame,
         mode="sync" if learning.learn_sync else "thread",
+        backend=cast(Any, backend),
     )
     vehicle, ego = None, None
     root = Path(src.name)

@@ -73,10 +73,12 @@ class EvalConfig:
     """Frames shown in the report grid."""
     autocast: bool = False
     """bf16 autocast for inference."""
-    backend: Literal["torch", "openvino"] = "torch"
+    backend: Literal["auto", "torch", "openvino"] = "auto"
     """Who runs the frozen encoder (``vstrong.inference.backends``): ``openvino`` compiles
-    it once for this CPU and caches it (``pip install 'vstrong[openvino]'``); the decoder,
-    score and calibration stay in torch."""
+    it once for this CPU and caches it (``pip install 'vstrong[openvino]'``); ``auto`` is
+    openvino for a V-STRONG model on the CPU when it is installed, else torch
+    (``VSTRONG_ENCODER_BACKEND`` pins it); the decoder, score and calibration stay in
+    torch."""
     ece_bins: int = 10
     """Equal-width cost bins of the expected calibration error and the reliability
     diagram; 1 .. 1000."""
@@ -105,8 +107,9 @@ class EvalConfig:
         b = self.ece_bins
         if isinstance(b, bool) or not isinstance(b, int) or not 1 <= b <= MAX_ECE_BINS:
             raise _bad(f"{flag_prefix}.ece-bins", "ece_bins", f"an integer in 1..{MAX_ECE_BINS}", b)
-        if self.backend not in ("torch", "openvino"):
-            raise _bad(f"{flag_prefix}.backend", "backend", "'torch' or 'openvino'", self.backend)
+        if self.backend not in ("auto", "torch", "openvino"):
+            what = "'auto', 'torch' or 'openvino'"
+            raise _bad(f"{flag_prefix}.backend", "backend", what, self.backend)
         if self.truth not in TRUTHS:
             raise _bad(f"{flag_prefix}.truth", "truth", "'labels' or 'geometric'", self.truth)
         self.geometry.validate(f"{flag_prefix}.geometry")

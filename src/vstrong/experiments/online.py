@@ -179,6 +179,9 @@ def _keep_changed(default: Any, base: Any, quick: Any) -> Any:
 class _Experiment:
     def __init__(self, out: Path, cfg: OnlineExperimentConfig, progress: bool) -> None:
         self.out, self.cfg, self.progress = out, cfg, progress
+        self._compiled: dict[tuple[object, ...], Any] = {}
+        """Compiled encoders of the scoring predictors, by encoder weights, input size and
+        levels: every model here runs the same frozen encoder, compiled once."""
 
     def say(self, text: str) -> None:
         if self.progress:
@@ -292,6 +295,10 @@ class _Experiment:
         learner = OnlineLearner(
             start, log.meta.T_vehicle_camera, online, log.meta.vehicle, log.ego_mask
         )
+        if learner.predictor.encoder_backend is not None:
+            from vstrong.inference.files import compiled_line
+
+            self.say(compiled_line(learner.predictor.encoder_backend))
         src = log_source(path)
         runtime = Runtime(
             learner.predictor, src.T_base_camera, RuntimeConfig(max_rate_hz=cfg.max_rate_hz)
@@ -341,6 +348,7 @@ class _Experiment:
             "wall_s": summary.wall_s,
             "drive_s": drive_s,
             "predict_ms": 1000 * summary.percentile("predict", 50),
+            "backend": learner.predictor.backend,
             "learner": learner,
         }
 
@@ -351,11 +359,10 @@ class _Experiment:
         from vstrong.costmap import CostmapConfig
         from vstrong.evaluation.evaluate import EvalConfig
         from vstrong.evaluation.metrics import CalibrationAccumulator, PixelMetricAccumulator
-        from vstrong.inference import Predictor
         from vstrong.logs import Log
 
         log = Log.open(self.log(biome, "test"))
-        predictor = Predictor(model)
+        predictor = self.predictor(model)
         acc = PixelMetricAccumulator()
         cal = CalibrationAccumulator(CostmapConfig().lethal_probability, EvalConfig().ece_bins)
         not_ego = ~log.ego_mask
@@ -368,6 +375,25 @@ class _Experiment:
         calibration = cal.compute()
         figures |= {k: float(getattr(calibration, k)) for k in COST_METRICS}
         return {k: None if np.isnan(v) else round(v, 4) for k, v in figures.items()}
+
+    def predictor(self, model: Any) -> Any:
+        """A ``Predictor`` of ``model`` on the learner's encoder backend
+        (``online.backend``), its encoder compiled once per encoder weights, input size and
+        levels and reused for every later model of the experiment."""
+        from vstrong.inference import Predictor
+        from vstrong.inference.backends import encoder_digest, resolve_backend
+        from vstrong.inference.files import compiled_line
+
+        backend = resolve_backend(self.cfg.online.backend, model)
+        if backend == "torch":
+            return Predictor(model, backend="torch")
+        key = (encoder_digest(model.encoder), tuple(model.input_size), model.decoder.used)
+        if key in self._compiled:
+            return Predictor(model, compiled=self._compiled[key])
+        predictor = Predictor(model, backend=backend)
+        self._compiled[key] = predictor.encoder_backend
+        self.say(f"scoring: {compiled_line(predictor.encoder_backend)}")
+        return predictor
 
     def score_run(self, run: Path, biome: str) -> dict[str, float | None]:
         from vstrong.methods import load_checkpoint
@@ -408,6 +434,7 @@ def _curve(ex: _Experiment, name: str, biome: str, start: TraversabilityModel) -
         "wall_s": round(d["wall_s"], 1),
         "drive_s": round(d["drive_s"], 1),
         "predict_ms": round(d["predict_ms"], 1),
+        "backend": d["backend"],
     }
 
 
@@ -461,6 +488,7 @@ def run_online(
         ex, f"from-nothing-on-{cfg.source_biome}", cfg.source_biome, fresh
     )
     result = {
+        "backend": next(iter(curves.values()))["backend"] if curves else None,
         "curves": curves,
         "offline": offline,
         "offline_calibration": offline_calibration,
@@ -540,7 +568,8 @@ def render_markdown(result: dict[str, Any], cfg: OnlineExperimentConfig) -> str:
         f"{cfg.frame_rate:g} Hz camera)",
         "",
         f"Mode: {mode}. Each snapshot is the model being served at that second, scored after the "
-        "drive on a separate held-out world of the same biome.",
+        "drive on a separate held-out world of the same biome."
+        + (f" Encoder backend: {result['backend']}." if result.get("backend") else ""),
         "",
         "| drive | start | "
         + " | ".join(f"{t:g} s" for t in times)

@@ -90,12 +90,20 @@ def write_prediction(pred: Prediction, rgb: NDArray[np.uint8], out: Path, stem: 
     return paths
 
 
+def compiled_line(encoder: Any) -> str:
+    """One line saying what a compiled encoder's first use cost (``Predictor.encoder_backend``,
+    a :class:`vstrong.inference.backends.CompiledEncoder`): converted, or read from the
+    cache, and compiled in how many seconds. Every command that compiles one prints it."""
+    what = "read from the cache" if encoder.from_cache else "converted (first use)"
+    return f"{encoder.backend} encoder {what} and compiled in {encoder.compile_seconds:.1f} s"
+
+
 def predict_images(
     checkpoint: Path,
     images: list[Path],
     out: Path,
     autocast: bool = False,
-    backend: str = "torch",
+    backend: str = "auto",
     on_compiled: Callable[[Any], object] | None = None,
 ) -> list[Path]:
     """Predict cost for image files and write them (see :func:`write_prediction`).

@@ -63,6 +63,7 @@ def ros1(
     resolution: float | None = None,
     max_rate_hz: float | None = None,
     device: str | None = None,
+    backend: Literal["auto", "torch", "openvino"] | None = None,
     learn: OnFlag = False,
     learn_from_nothing: OnFlag = False,
     learn_out: Path | None = None,
@@ -96,6 +97,10 @@ def ros1(
         resolution: cell side, metres.
         max_rate_hz: process at most this many frames per second.
         device: torch device of the model (cpu, cuda).
+        backend: who runs the frozen encoder (the params key `backend`, default auto:
+            openvino for a V-STRONG model on the CPU when it is installed, else torch;
+            VSTRONG_ENCODER_BACKEND pins it), torch, or openvino (compiled once for this
+            CPU and cached; pip install 'vstrong[openvino]').
         learn: learn online from the drive (the params key `learn`).
         learn_from_nothing: start from a fresh decoder (the model gives only its settings).
         learn_out: folder of the adapted model's checkpoints (empty: MODEL-online).

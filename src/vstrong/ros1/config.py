@@ -56,6 +56,11 @@ class Ros1Config:
     """torch device of the model."""
     autocast: bool = False
     """bf16 autocast (faster on GPUs and CPUs with AVX-512 / AMX)."""
+    backend: Literal["auto", "torch", "openvino"] = "auto"
+    """Who runs the frozen encoder: ``auto`` (openvino for a V-STRONG model on the CPU when
+    it is installed, else torch; ``VSTRONG_ENCODER_BACKEND`` pins it), ``torch``, or
+    ``openvino`` (compiled once for this CPU and cached). Learning reuses the one compiled
+    encoder for every published model and for its own features."""
     log_every_s: float = 5.0
     """Latency and skip counters are logged at most this often."""
     frame_queue: int = 4
@@ -77,7 +82,7 @@ class Ros1Config:
     shutdown)."""
     online: dict[str, Any] = field(default_factory=dict)
     """The learner's knobs, keys of OnlineConfig (``lr``, ``steps_per_frame``, ``mode``:
-    thread or sync, ``labels``, ...); its ``device`` is the node's ``device``."""
+    thread or sync, ``labels``, ...); its ``device`` and ``backend`` are the node's."""
 
     def __post_init__(self) -> None:
         for name in ("image_topic", "costmap_topic", "cost_image_topic"):
@@ -100,7 +105,8 @@ class Ros1Config:
             self.online_config()  # a bad learner key fails with the rest of the config
 
     def online_config(self) -> Any:
-        """The learner's :class:`vstrong.runtime.online.OnlineConfig` (on ``device``).
+        """The learner's :class:`vstrong.runtime.online.OnlineConfig` (on ``device``, with
+        the node's ``backend``).
 
         Raises:
             ConfigFieldError: a bad ``online`` key, named ``online.KEY``.
@@ -113,7 +119,7 @@ class Ros1Config:
             cfg = from_plain(OnlineConfig, self.online)
         except ConfigFieldError as e:
             raise e.with_prefix("online") from None
-        return dataclasses.replace(cfg, device=self.device)
+        return dataclasses.replace(cfg, device=self.device, backend=self.backend)
 
     def resolved_learn_out(self) -> Path:
         """``learn_out``, or ``MODEL-online`` beside the model folder."""

@@ -314,6 +314,7 @@ class Ros1Node:
                 self.fail(f"cannot start learning: {e}")
                 return False
             self.predictor = self.learner.predictor
+            _log_compiled(self.rospy, self.predictor)
         assert self.predictor is not None
         self.runtime = Runtime(self.predictor, T, self.config.runtime, log=self._log)
         self.rospy.loginfo(f"vstrong: T_base_camera =\n{np.array2string(T, precision=4)}")
@@ -479,6 +480,15 @@ def _private_params(rospy: ModuleType) -> Mapping[str, Any]:
     return params if isinstance(params, Mapping) else {}
 
 
+def _log_compiled(rospy: ModuleType, predictor: Any) -> None:
+    """Log what the compiled encoder's first use cost, when one runs (``backend``)."""
+    compiled = getattr(predictor, "encoder_backend", None)
+    if compiled is not None:
+        from vstrong.inference.files import compiled_line
+
+        rospy.loginfo(f"vstrong: {compiled_line(compiled)}")
+
+
 def run_node(
     layers: list[tuple[str, Mapping[str, Any]]],
     node_name: str = "vstrong",
@@ -521,8 +531,9 @@ def run_node(
         from vstrong.inference import Predictor
 
         predictor = Predictor.from_checkpoint(
-            config.model, device=config.device, autocast=config.autocast
+            config.model, device=config.device, autocast=config.autocast, backend=config.backend
         )
+        _log_compiled(rospy, predictor)
     node = Ros1Node(config, predictor, rospy)
     node.start()
     try:

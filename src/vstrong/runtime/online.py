@@ -12,8 +12,9 @@ The pieces, in the order a frame meets them (see ``docs/online.md``):
    position in the stream is its label seed, so replaying a log gives the offline labels
    of every frame exactly.
 3. **Features.** The frozen encoder runs once per labelled frame
-   (:func:`vstrong.training.features.encode_images`), stored as float16 as the offline
-   feature cache stores them, in a second :class:`RingReservoir` of training samples.
+   (:func:`vstrong.training.features.encode_images`, or the served predictor's compiled
+   encoder when ``backend`` compiled one), stored as float16 as the offline feature cache
+   stores them, in a second :class:`RingReservoir` of training samples.
    Every ``holdout_every``-th labelled frame is held back instead (never trained on).
 4. **Steps.** The decoder is trained with the offline step
    (:func:`vstrong.training.trainer.decoder_step`, Adam, the offline contrastive loss) and z is
@@ -58,13 +59,14 @@ from collections import deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Generic, TypeVar, cast
+from typing import Any, Generic, Literal, TypeVar, cast
 
 import numpy as np
 import torch
 from numpy.typing import NDArray
 
 from vstrong.geometry.camera import CameraIntrinsics
+from vstrong.inference.backends import BACKENDS, CompiledEncoder
 from vstrong.labels import (
     FrameLabels,
     LabelConfig,
@@ -82,7 +84,7 @@ from vstrong.losses import LossForm
 from vstrong.models.calibration import Calibration
 from vstrong.models.decoder import sample_points
 from vstrong.models.model import TraversabilityModel
-from vstrong.models.preprocess import scale_uv
+from vstrong.models.preprocess import prepare_images, scale_uv
 from vstrong.runtime.core import flat_ground_depth
 from vstrong.runtime.types import CameraInfo, ImageFrame, PoseSample, frame_matches_camera
 from vstrong.training.calibrate import (
@@ -147,6 +149,11 @@ class OnlineConfig:
         worker_nice: added OS niceness of the worker thread (Linux; 0 = none).
         seed: batch sampling and reservoir seed.
         device: torch device of the learner.
+        backend: who runs the frozen encoder of the served predictor
+            (``vstrong.inference.backends``): ``auto`` (openvino for a V-STRONG model on
+            the CPU when it is installed, else torch), ``torch`` or ``openvino``. Compiled
+            once for the starting model and reused by every published one; the learner's
+            own encoder pass (the features of each labelled frame) runs on it too.
     """
 
     labels: LabelConfig = field(default_factory=LabelConfig)
@@ -177,6 +184,7 @@ class OnlineConfig:
     worker_nice: int = 10
     seed: int = 0
     device: str = "cpu"
+    backend: Literal["auto", "torch", "openvino"] = "auto"
 
     def __post_init__(self) -> None:
         positive_ints = (
@@ -210,6 +218,9 @@ class OnlineConfig:
                 raise ConfigFieldError(name, f"must be positive, got {getattr(self, name)}")
         if self.mode not in ("thread", "sync"):
             raise ConfigFieldError("mode", f"must be 'thread' or 'sync', got {self.mode!r}")
+        if self.backend not in BACKENDS:
+            known = ", ".join(repr(b) for b in BACKENDS)
+            raise ConfigFieldError("backend", f"must be one of {known}, got {self.backend!r}")
 
 
 # ---- bounded storage -------------------------------------------------------------------------
@@ -389,18 +400,47 @@ class OnlinePredictor:
     "medium" cell). Its predictions are :class:`UnknownPrediction` instead, NaN
     everywhere and marked ``no_model``, so the runtime publishes unknown (-1) cells.
 
+    The frozen encoder is compiled once, for the starting model (``backend``), and every
+    swapped-in model reuses that compiled encoder (``Predictor(compiled=...)``): the
+    published models share the starting model's encoder, so a publish never converts or
+    compiles again.
+
     Args:
         model: the model served until the first swap.
         device: torch device.
         autocast: bf16 autocast (as ``Predictor``).
+        backend: who runs the frozen encoder: ``auto``, ``torch`` or ``openvino`` (as
+            ``Predictor``; ``self.backend`` says which one runs).
+        cache_dir: compiled-encoder cache root (default ``$XDG_CACHE_HOME/vstrong/compiled``).
     """
 
-    def __init__(self, model: TraversabilityModel, device: str = "cpu", autocast: bool = False):
+    def __init__(
+        self,
+        model: TraversabilityModel,
+        device: str = "cpu",
+        autocast: bool = False,
+        backend: str = "auto",
+        cache_dir: str | os.PathLike[str] | None = None,
+    ) -> None:
         from vstrong.inference import Predictor
 
-        self._make = lambda m: Predictor(m, device=device, autocast=autocast)
+        first = Predictor(
+            model, device=device, autocast=autocast, backend=backend, cache_dir=cache_dir
+        )
+        self.backend: str = first.backend
+        """The backend that runs the encoder (``auto`` resolved)."""
+        compiled = first.encoder_backend
+        self.encoder_backend: CompiledEncoder | None = (
+            None if compiled is None else _serialised(compiled)
+        )
+        """The compiled encoder every served model runs (its ``compile_seconds`` and
+        ``from_cache`` say what the first use cost), safe to call from the learner's
+        thread; None for torch."""
+        self._make = lambda m: Predictor(
+            m, device=device, autocast=autocast, backend=self.backend, compiled=self.encoder_backend
+        )
         self._lock = threading.Lock()
-        self._current = self._make(model)
+        self._current = first if compiled is None else self._make(model)
         self.version = 0
         """How many swaps so far (0: the starting model)."""
 
@@ -433,6 +473,28 @@ class OnlinePredictor:
             out = [UnknownPrediction.of(np.shape(img)[:2]) for img in batch]
             return out[0] if single else out
         return predictor(images)
+
+
+def _serialised(encoder: CompiledEncoder) -> CompiledEncoder:
+    """``encoder`` behind a lock. An OpenVINO encoder runs one infer request whose input
+    and output buffers every call reuses, and the runtime's thread (inference) and the
+    learner's worker (the features of a labelled frame) both call it: two calls at once
+    would read each other's outputs."""
+    lock = threading.Lock()
+
+    def run(x: torch.Tensor) -> list[torch.Tensor]:
+        with lock:
+            return encoder(x)
+
+    return CompiledEncoder(
+        encoder.backend,
+        run,
+        encoder.levels,
+        encoder.input_size,
+        encoder.compile_seconds,
+        encoder.from_cache,
+        encoder.path,
+    )
 
 
 @dataclass
@@ -632,7 +694,9 @@ class OnlineLearner:
         config: the learner's knobs.
         vehicle: vehicle geometry (the footprint's track width).
         ego_mask: (H, W) own-vehicle pixels (excluded from labels), or None.
-        predictor: the served predictor to swap into (default: a new one around ``model``).
+        predictor: the served predictor to swap into (default: a new one around ``model``
+            on ``config.backend``); its compiled encoder, if any, also gives the features
+            of the labelled frames.
         log: optional ``log(reason, message)`` (a :class:`RateLimitedLog`).
     """
 
@@ -654,7 +718,9 @@ class OnlineLearner:
         self.stats = OnlineStats()
         self.start_model = frozen_copy(model)
         self.has_start = bool(model.z_initialised)
-        self.predictor = predictor or OnlinePredictor(self.start_model, device=cfg.device)
+        self.predictor = predictor or OnlinePredictor(
+            self.start_model, device=cfg.device, backend=cfg.backend
+        )
         # The trained copy: only the worker touches it (and :meth:`snapshot` under the lock).
         # The encoder is shared by every copy and must never leave eval mode: the worker
         # and inference run it concurrently, and BatchNorm in train mode would update it.
@@ -986,12 +1052,42 @@ class OnlineLearner:
         view = StreamLog(frame, times, poses, self.T_base_camera, self.vehicle, self.ego_mask)
         return compute_frame_labels(cast(Any, view), frame.seq, self.config.labels, self._proposer)
 
+    def encoder_features(self, image: NDArray[np.uint8]) -> list[torch.Tensor]:
+        """uint8 ``(H, W, 3)`` RGB image → the frozen encoder's features at the model input
+        size: one ``(1, C_i, h_i, w_i)`` float32 tensor per scale the decoder reads.
+
+        Run by the served predictor's compiled encoder when it has one for this encoder
+        (the same resize and normalisation as ``encode_images``; OpenVINO's CPU plugin
+        agrees with torch within about 1e-5, below the float16 the features are stored
+        in), else by ``training.features.encode_images``, the offline cache's encoder pass.
+        """
+        model = self.model
+        compiled = self._compiled_encoder()
+        if compiled is None:
+            size, device = model.input_size, self.config.device
+            return encode_images(model.encoder, [image], size, device, levels=model.decoder.used)
+        meta = model.encoder.meta
+        return compiled(prepare_images([image], model.input_size, meta.mean, meta.std))
+
+    def _compiled_encoder(self) -> CompiledEncoder | None:
+        """The served predictor's compiled encoder, when it was compiled from this model's
+        encoder for its input size and decoder levels (else None: torch runs it)."""
+        compiled = getattr(self.predictor, "encoder_backend", None)
+        served = getattr(self.predictor, "model", None)
+        model = self.model
+        if (
+            isinstance(compiled, CompiledEncoder)
+            and getattr(served, "encoder", None) is model.encoder
+            and compiled.levels == model.decoder.used
+            and tuple(compiled.input_size) == tuple(model.input_size)
+        ):
+            return compiled
+        return None
+
     def _encode(self, frame: StoredFrame, fl: FrameLabels) -> _Labelled:
         model = self.model
         size = model.input_size
-        feats = encode_images(
-            model.encoder, [frame.image], size, self.config.device, levels=model.decoder.used
-        )
+        feats = self.encoder_features(frame.image)
         # Stored as the offline feature cache stores them (float16), and half the memory.
         stored = [f[0].to("cpu", torch.float16) for f in feats]
         src = (frame.camera.width, frame.camera.height)
@@ -1211,16 +1307,20 @@ def build_learner(
     vehicle: VehicleGeometry | None = None,
     ego_mask: NDArray[np.bool_] | None = None,
     log: Callable[[str, str], object] | None = None,
+    cache_dir: str | os.PathLike[str] | None = None,
 ) -> OnlineLearner:
     """The learner of ``vstrong replay --learn`` and of the ROS 1 node's ``learn``.
 
     Args:
         run: checkpoint (run) folder of the starting model.
         T_base_camera: (4, 4) camera pose in the base frame.
-        config: the learner's knobs (its ``device`` is the served predictor's too).
+        config: the learner's knobs (its ``device`` and ``backend`` are the served
+            predictor's too).
         from_nothing: start from a fresh decoder with RUN's model settings, not its weights.
         autocast: bf16 autocast of the served predictor.
         vehicle, ego_mask, log: as :class:`OnlineLearner`.
+        cache_dir: compiled-encoder cache root of ``config.backend`` (default
+            ``$XDG_CACHE_HOME/vstrong/compiled``).
 
     Returns:
         The learner; the runtime predicts with its ``predictor`` (an
@@ -1234,7 +1334,9 @@ def build_learner(
     cfg = config or OnlineConfig()
     folder = Path(run)
     model = TraversabilityModel(read_checkpoint(folder)[0]) if from_nothing else load_model(folder)
-    predictor = OnlinePredictor(model, device=cfg.device, autocast=autocast)
+    predictor = OnlinePredictor(
+        model, device=cfg.device, autocast=autocast, backend=cfg.backend, cache_dir=cache_dir
+    )
     return OnlineLearner(
         model, T_base_camera, cfg, vehicle=vehicle, ego_mask=ego_mask, predictor=predictor, log=log
     )
