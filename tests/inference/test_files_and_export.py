@@ -99,3 +99,30 @@ def test_export_refuses_a_broken_model_and_writes_nothing(model, tmp_path):
     with pytest.raises(CheckpointError, match="never initialised"):
         export_onnx(model, path)
     assert not list(tmp_path.iterdir())
+
+
+def test_uncertainty_files_are_written_beside_the_cost(rgb, tmp_path):
+    from vstrong.inference import Prediction, write_prediction
+    from vstrong.inference.files import UNKNOWN_RGB
+
+    h, w = rgb.shape[:2]
+    cost = np.full((h, w), 0.2, np.float32)
+    unc = np.linspace(0, 1, h * w, dtype=np.float32).reshape(h, w)
+    unc[3:6, 4:9] = np.nan
+    written = write_prediction(Prediction(1 - 2 * cost, cost, unc), rgb, tmp_path, "f")
+    assert [p.name for p in written][-2:] == ["f_uncertainty.npy", "f_uncertainty.png"]
+    back = np.load(tmp_path / "f_uncertainty.npy")
+    assert back.dtype == np.float32 and back.shape == (h, w)
+    np.testing.assert_array_equal(np.isnan(back), np.isnan(unc))
+    np.testing.assert_array_equal(back[~np.isnan(unc)], unc[~np.isnan(unc)])
+    pic = cv2.imread(str(tmp_path / "f_uncertainty.png"))[..., ::-1].astype(int)
+    assert pic.shape == (h, w, 3)
+    grey = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(float)[3:6, 4:9, None]
+    expected = (0.4 * grey + 0.6 * np.array(UNKNOWN_RGB)).round()
+    assert np.abs(pic[3:6, 4:9] - expected).max() <= 1
+    # familiar pixels dark, unfamiliar bright: the map's luminance follows the uncertainty
+    lum = pic.sum(-1)
+    assert lum[-1, -1] > lum[0, 0] + 200
+    # a prediction without uncertainty writes the three cost files only
+    names = [p.name for p in write_prediction(Prediction(1 - 2 * cost, cost), rgb, tmp_path, "g")]
+    assert names == ["g_cost.png", "g_cost.npy", "g_overlay.png"]

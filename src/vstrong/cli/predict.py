@@ -19,8 +19,11 @@ def predict(
 
     For each image writes <stem>_cost.png (16-bit, cost x 65534; 65535 = unknown),
     <stem>_cost.npy (float32 cost in [0, 1], NaN = unknown) and <stem>_overlay.png (cost in
-    colour over the image, unknown in grey) into --out. A checkpoint with NaN weights or
-    an untrained z is refused.
+    colour over the image, unknown in grey) into --out. A model trained with its feature
+    memory (the default) also writes <stem>_uncertainty.npy (float32 in [0, 1], 1 =
+    unfamiliar or doubtful) and <stem>_uncertainty.png (dark = familiar, bright =
+    unfamiliar); the baselines and older checkpoints have none. A checkpoint with NaN
+    weights or an untrained z is refused.
 
     Args:
         checkpoint: run folder of the trained model.

@@ -9,6 +9,12 @@ never as 0, the cheapest one:
 - ``<stem>_cost.npy`` (float32): the cost as computed, NaN stays NaN.
 - ``<stem>_overlay.png``: unknown pixels are drawn in neutral grey (a colour the TURBO
   map never produces), not in a cost colour.
+
+A model with a feature memory also gets its uncertainty (``Prediction.uncertainty``):
+
+- ``<stem>_uncertainty.npy`` (float32, H x W, in [0, 1], 1 = unfamiliar; NaN unknown);
+- ``<stem>_uncertainty.png``: the uncertainty in the MAGMA colour map (black = familiar,
+  light yellow = unfamiliar) over the image in grey, unknown pixels grey.
 """
 
 from __future__ import annotations
@@ -75,19 +81,45 @@ def cost_overlay(
     return cv2.addWeighted(rgb, 1.0 - alpha, cmap, alpha, 0.0)
 
 
+def uncertainty_overlay(
+    rgb: NDArray[np.uint8], uncertainty: NDArray[np.float32], alpha: float = 0.6
+) -> NDArray[np.uint8]:
+    """``(H, W, 3)`` RGB: the image in grey blended with the uncertainty in the MAGMA map
+    (black = familiar, light yellow = unfamiliar), unknown (NaN) in grey; RGB uint8."""
+    u = np.asarray(uncertainty, dtype=np.float32)
+    unknown = np.isnan(u)
+    u8 = np.round(np.clip(np.nan_to_num(u, nan=0.0), 0, 1) * 255).astype(np.uint8)
+    cmap = cv2.applyColorMap(u8, cv2.COLORMAP_MAGMA)[..., ::-1].copy()  # BGR → RGB
+    cmap[unknown] = UNKNOWN_RGB
+    grey = cv2.cvtColor(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), cv2.COLOR_GRAY2RGB)
+    return cv2.addWeighted(grey, 1.0 - alpha, cmap, alpha, 0.0)
+
+
+def _npy(array: NDArray[np.float32]) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, np.asarray(array, dtype=np.float32))
+    return buf.getvalue()
+
+
 def write_prediction(pred: Prediction, rgb: NDArray[np.uint8], out: Path, stem: str) -> list[Path]:
     """Write ``{stem}_cost.png`` (uint16, 65535 unknown), ``{stem}_cost.npy`` (float32,
-    NaN unknown) and ``{stem}_overlay.png`` under ``out``, each atomically; returns the
-    paths (see the module doc for the encoding)."""
+    NaN unknown) and ``{stem}_overlay.png`` under ``out``, and with an uncertainty
+    ``{stem}_uncertainty.npy`` and ``{stem}_uncertainty.png``, each atomically; returns
+    the paths (see the module doc for the encoding)."""
     out = Path(out)
-    png16 = cost_to_png16(pred.cost)
-    buf = io.BytesIO()
-    np.save(buf, pred.cost.astype(np.float32))
-    paths = [out / f"{stem}_cost.png", out / f"{stem}_cost.npy", out / f"{stem}_overlay.png"]
-    atomic_write_bytes(paths[0], _png(png16))
-    atomic_write_bytes(paths[1], buf.getvalue())
-    atomic_write_bytes(paths[2], _png(cost_overlay(rgb, pred.cost)[..., ::-1]))
-    return paths
+    files = {
+        f"{stem}_cost.png": _png(cost_to_png16(pred.cost)),
+        f"{stem}_cost.npy": _npy(pred.cost),
+        f"{stem}_overlay.png": _png(cost_overlay(rgb, pred.cost)[..., ::-1]),
+    }
+    if pred.uncertainty is not None:
+        files[f"{stem}_uncertainty.npy"] = _npy(pred.uncertainty)
+        files[f"{stem}_uncertainty.png"] = _png(
+            uncertainty_overlay(rgb, pred.uncertainty)[..., ::-1]
+        )
+    for name, data in files.items():
+        atomic_write_bytes(out / name, data)
+    return [out / name for name in files]
 
 
 def compiled_line(encoder: Any) -> str:
