@@ -436,3 +436,73 @@ def test_cli_refuses_the_removed_lethal_probability_flag(args, old, new, tmp_pat
     # Refused as unknown, pointing at the one lethal probability, before any work.
     assert_one_line_error(result, old, "Unrecognized", new)
     assert not (tmp_path / "O").exists()
+
+
+# --- Uncertainty ----------------------------------------------------------------------
+
+
+class _UncertainPredictor:
+    """A cost that is right on the left half of the image and wrong on the right half
+    and on every bush pixel (the "novel" class of the test), with an uncertainty that
+    says so: 0.1 where the cost is right, 0.9 on the wrong half, 0.95 on bushes."""
+
+    model = None
+
+    def __init__(self, log: Log) -> None:
+        self.log = log
+        self.calls = 0
+
+    def predict(self, image):
+        from types import SimpleNamespace
+
+        i = self.calls
+        self.calls += 1
+        label = self.log.load_label(i)
+        trav = self.log.meta.ontology.traversability(label)
+        right = np.where(trav == 1, 0.1, 0.9).astype(np.float32)
+        cost = right.copy()
+        w = image.shape[1]
+        cost[:, w // 2 :] = 1.0 - right[:, w // 2 :]  # the wrong side of 0.5
+        bush = label == self.log.meta.ontology.id_of("bush")
+        cost[bush] = 1.0 - right[bush]
+        unc = np.full(image.shape[:2], 0.1, np.float32)
+        unc[:, w // 2 :] = 0.9
+        unc[bush] = 0.95
+        return SimpleNamespace(score=1.0 - 2.0 * cost, cost=cost, uncertainty=unc)
+
+
+def test_evaluate_reports_the_uncertainty(tiny_forest_log, tmp_path, monkeypatch):
+    from vstrong.inference import Predictor
+
+    log = Log.open(tiny_forest_log)
+    fake = _UncertainPredictor(log)
+    monkeypatch.setattr(Predictor, "from_checkpoint", staticmethod(lambda *a, **k: fake))
+    cfg = EvalConfig(report_frames=1, novel_classes=("bush",), planning=PlanningEvalConfig(runs=0))
+    m = evaluate(tmp_path / "run", tiny_forest_log, tmp_path / "out", cfg, progress=False)
+    # errors are exactly the right half; the uncertainty ranks every one of them first
+    assert m["uncertainty_error_auroc"] == pytest.approx(1.0)
+    assert m["novel_classes"] == ["bush"] and m["novel_pixels"] > 0
+    # bush pixels (0.95) above everything else, which is at most 0.9
+    assert m["uncertainty_novel_auroc"] == pytest.approx(1.0)
+    onto, not_ego = log.meta.ontology, ~log.ego_mask
+    trav = [onto.traversability(log.load_label(i)) for i in range(len(log))]
+    t = np.stack([(x == 1) & not_ego for x in trav])
+    half = np.zeros_like(t)
+    half[..., t.shape[-1] // 2 :] = True
+    assert m["uncertainty_high_traversable_share"] == pytest.approx((t & half).sum() / t.sum())
+    html = (tmp_path / "out" / "report.html").read_text()
+    assert "<h2>Uncertainty</h2>" in html and "novel classes: bush" in html
+    assert "frame 0: uncertainty" in html
+
+
+def test_evaluate_refuses_an_unknown_novel_class(tiny_forest_log, tmp_path, monkeypatch):
+    from vstrong.evaluation.evaluate import EvaluationError
+    from vstrong.inference import Predictor
+
+    log = Log.open(tiny_forest_log)
+    monkeypatch.setattr(
+        Predictor, "from_checkpoint", staticmethod(lambda *a, **k: _UncertainPredictor(log))
+    )
+    cfg = EvalConfig(novel_classes=("unicorn",), planning=PlanningEvalConfig(runs=0))
+    with pytest.raises(EvaluationError, match=r"novel-classes names \['unicorn'\]"):
+        evaluate(tmp_path / "run", tiny_forest_log, tmp_path / "out", cfg, progress=False)

@@ -43,6 +43,13 @@ def _truth_lines(m: dict) -> list[str]:
             f"frames with truth{f' (skipped: {why})' if why else ''}, "
             f"ignored share {f('truth_ignored_share')}"
         )
+    if "uncertainty_error_auroc" in m:
+        novel = m.get("novel_classes")
+        line = f"uncertainty: errors AUROC {f('uncertainty_error_auroc')}"
+        if novel:
+            line += f"  novel objects ({', '.join(novel)}) AUROC {f('uncertainty_novel_auroc')}"
+        share = f("uncertainty_high_traversable_share")
+        lines.append(f"{line}  traversable with uncertainty >= 0.5: {share}")
     if m.get("planning_skipped"):
         lines.append(f"collision protocol skipped: {m['planning_skipped']}")
     return lines
@@ -93,7 +100,16 @@ def evaluate(
         config = dataclasses.replace(config, truth=truth)
     if backend is not None:
         config = dataclasses.replace(config, backend=backend)
-    m = evaluate_run(checkpoint, log, out, config, progress=not quiet)
+    from vstrong.inference.files import compiled_line
+
+    m = evaluate_run(
+        checkpoint,
+        log,
+        out,
+        config,
+        progress=not quiet,
+        on_compiled=lambda enc: print(compiled_line(enc)),
+    )
     print(_headline(m))
     for line in _truth_lines(m):
         print(line)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -82,6 +83,10 @@ class EvalConfig:
     ece_bins: int = 10
     """Equal-width cost bins of the expected calibration error and the reliability
     diagram; 1 .. 1000."""
+    novel_classes: tuple[str, ...] | None = None
+    """Class names of the log's novel objects, for the uncertainty's novel-object AUROC
+    (with ``truth = "labels"``). None: the classes of the log absent from the model's
+    training frames, as its feature memory recorded them; ``()``: none."""
     costmap: CostmapConfig = field(default_factory=CostmapConfig)
     """The BEV costmaps of the planning protocol. Its ``lethal_probability`` is the one
     lethal level: the cells the map makes lethal (100) and the planner treats as
@@ -386,8 +391,10 @@ class _Scores:
     pixel: PixelMetricAccumulator
     reference: PixelMetricAccumulator
     calibration: CalibrationAccumulator
-    frames: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]] = field(default_factory=list)
+    frames: list[ReportFrame] = field(default_factory=list)
     extra: dict[str, Any] = field(default_factory=dict)
+    uncertainty: UncertaintyScores | None = None
+    """The uncertainty's figures, for a model that predicts one."""
 
     @classmethod
     def new(cls, config: EvalConfig, class_names: dict[int, str]) -> _Scores:
@@ -406,14 +413,105 @@ class _Scores:
         valid: np.ndarray,
         class_ids: np.ndarray,
         shown: bool,
+        novel: np.ndarray | None = None,
     ) -> None:
         """One frame ``(position, image)``: its prediction against ``trav`` (H, W) 1 / 0 /
-        -1 on the ``valid`` (H, W) pixels, ``class_ids`` (H, W) for the per-class costs."""
+        -1 on the ``valid`` (H, W) pixels, ``class_ids`` (H, W) for the per-class costs,
+        ``novel`` (H, W) bool the novel-object pixels (None: no novel classes known)."""
         self.pixel.update(pred.score, trav, valid=valid)
         self.reference.update(row_reference_score(trav.shape), trav, valid=valid)
         self.calibration.update(pred.cost, trav, valid=valid, class_ids=class_ids)
+        u = getattr(pred, "uncertainty", None)
+        if u is not None:
+            if self.uncertainty is None:
+                self.uncertainty = UncertaintyScores()
+            self.uncertainty.update(u, pred.cost, trav, valid, novel)
         if shown:
-            self.frames.append((frame[0], frame[1], trav, pred.cost))
+            self.frames.append((frame[0], frame[1], trav, pred.cost, u))
+
+
+ReportFrame = tuple[int, np.ndarray, np.ndarray, np.ndarray, "np.ndarray | None"]
+"""A report frame: position, (H, W, 3) image, (H, W) truth 1 / 0 / -1, (H, W) cost and
+(H, W) uncertainty (None without one)."""
+
+
+@dataclass
+class UncertaintyScores:
+    """What the uncertainty is measured by: the AUROC with which it finds the calibrated
+    cost's errors (a cost on the wrong side of 0.5 for the truth), the AUROC with which
+    it finds novel-object pixels among every other judged pixel (when novel classes are
+    known), and how much of the traversable truth it calls uncertain (>= 0.5)."""
+
+    errors: PixelMetricAccumulator = field(default_factory=PixelMetricAccumulator)
+    novel: PixelMetricAccumulator = field(default_factory=PixelMetricAccumulator)
+    novel_pixels: int = 0
+    traversable: int = 0
+    traversable_uncertain: int = 0
+    total: float = 0.0
+    count: int = 0
+
+    def update(
+        self,
+        u: np.ndarray,
+        cost: np.ndarray,
+        trav: np.ndarray,
+        valid: np.ndarray,
+        novel: np.ndarray | None,
+    ) -> None:
+        """One frame's (H, W) uncertainty, cost, truth 1 / 0 / -1, valid and novel mask."""
+        judged = valid & (trav >= 0) & np.isfinite(u) & np.isfinite(cost)
+        wrong = ((cost >= 0.5) & (trav == 1)) | ((cost < 0.5) & (trav == 0))
+        # The accumulators rank their positive class (1) by a high score: "right" pixels
+        # by a low uncertainty is the same ranking as errors by a high one.
+        right = np.where(judged, (~wrong).astype(np.int8), -1).astype(np.int8)
+        self.errors.update(1.0 - u, right, valid=judged)
+        if novel is not None and novel[judged].any():
+            familiar = np.where(judged, (~novel).astype(np.int8), -1).astype(np.int8)
+            self.novel.update(1.0 - u, familiar, valid=judged)
+            self.novel_pixels += int(np.count_nonzero(novel & judged))
+        t = judged & (trav == 1)
+        self.traversable += int(np.count_nonzero(t))
+        self.traversable_uncertain += int(np.count_nonzero(t & (u >= 0.5)))
+        self.total += float(u[judged].sum())
+        self.count += int(np.count_nonzero(judged))
+
+    def to_dict(self, novel_classes: list[str] | None) -> dict[str, Any]:
+        """metrics.json's ``uncertainty_*`` entries."""
+        err = self.errors.compute() if self.count else None
+        nov = self.novel.compute() if self.novel_pixels else None
+        return {
+            "uncertainty_error_auroc": err.auroc if err is not None else None,
+            "uncertainty_novel_auroc": nov.auroc if nov is not None else None,
+            "uncertainty_mean": self.total / self.count if self.count else None,
+            "uncertainty_high_traversable_share": (
+                self.traversable_uncertain / self.traversable if self.traversable else None
+            ),
+            "novel_classes": novel_classes,
+            "novel_pixels": self.novel_pixels,
+        }
+
+
+def novel_class_ids(log: Log, predictor: Any, config: EvalConfig) -> list[int] | None:
+    """Ids of the log's novel classes (``config.novel_classes``, or those the model's
+    feature memory never saw in training); None when unknown (no memory record)."""
+    onto = log.meta.ontology
+    names = config.novel_classes
+    if names is None:
+        memory = getattr(getattr(predictor, "model", None), "memory", None)
+        seen = None if memory is None else memory.info.get("classes_seen")
+        if seen is None:
+            return None
+        names = tuple(
+            c.name for c in onto.classes if c.name not in seen and c.traversability != "ignored"
+        )
+    known = {c.name: c.id for c in onto.classes}
+    missing = [n for n in names if n not in known]
+    if missing:
+        raise EvaluationError(
+            f"{log.root}: --config.novel-classes names {missing}, which the log's ontology "
+            f"does not have (it has {', '.join(known)})"
+        )
+    return [known[n] for n in names]
 
 
 def _report_positions(positions: list[int], config: EvalConfig) -> set[int]:
@@ -428,12 +526,19 @@ def _score_labels(
     scores = _Scores.new(config, {c.id: c.name for c in onto.classes})
     shown = _report_positions(positions, config)
     not_ego = ~log.ego_mask
+    novel_ids = novel_class_ids(log, predictor, config)
     for i in progress_bar(positions, desc="predict", unit="frame", enabled=progress, leave=False):
         image = log.load_image(i)
         label = log.load_label(i)
         trav = onto.traversability(label)
-        scores.add((i, image), predictor.predict(image), trav, not_ego, label, i in shown)
-    scores.extra = {"truth": "labels"}
+        novel = np.isin(label, novel_ids) if novel_ids else None
+        pred = predictor.predict(image)
+        scores.add((i, image), pred, trav, not_ego, label, i in shown, novel)
+    names = {c.id: c.name for c in onto.classes}
+    scores.extra = {
+        "truth": "labels",
+        "novel_classes": None if novel_ids is None else [names[k] for k in novel_ids],
+    }
     return scores
 
 
@@ -527,12 +632,16 @@ def evaluate(
     out: str | Path,
     config: EvalConfig | None = None,
     progress: bool = True,
+    on_compiled: Callable[[Any], object] | None = None,
 ) -> dict[str, Any]:
     """Evaluate a trained model on a log: against its ground-truth labels
     (``config.truth = "labels"``, the default) or against the geometric truth of its
     depth (``"geometric"``, for a log without labels).
 
     Writes ``metrics.json`` and ``report.html`` into ``out`` and returns the metrics.
+    With a compiled encoder, ``on_compiled`` is called once with it (what its first use
+    cost). A model with a feature memory also gets the uncertainty's figures
+    (:class:`UncertaintyScores`).
 
     Raises:
         EvaluationError: no labels (labels), no depth in any frame or no frame with
@@ -550,6 +659,8 @@ def evaluate(
     predictor = Predictor.from_checkpoint(
         Path(checkpoint), autocast=config.autocast, backend=config.backend
     )
+    if on_compiled is not None and predictor.encoder_backend is not None:
+        on_compiled(predictor.encoder_backend)
     score = _score_geometric if config.truth == "geometric" else _score_labels
     scores = score(log, predictor, positions, config, progress)
     pixel = scores.pixel.compute()
@@ -557,6 +668,8 @@ def evaluate(
     reference = scores.reference.compute().to_dict()
     runs = run_planning(log, predictor, config, progress=progress)
     metrics: dict[str, Any] = {**pixel.to_dict(), **cal.to_dict(), **planning_metrics(runs)}
+    if scores.uncertainty is not None:
+        metrics.update(scores.uncertainty.to_dict(scores.extra.get("novel_classes")))
     metrics.update(
         {
             "row_reference_auroc": reference["auroc"],

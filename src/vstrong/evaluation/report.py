@@ -19,6 +19,7 @@ from vstrong.evaluation.pictures import (
     traversability_rgb,
 )
 from vstrong.geometry import GridSpec
+from vstrong.inference.files import uncertainty_overlay
 from vstrong.utils.atomic import atomic_write_text
 
 CSS = """
@@ -103,18 +104,22 @@ def _table(metrics: dict[str, Any], keys: tuple[str, ...]) -> str:
     )
 
 
-def _frame_cells(frames: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]]) -> list[str]:
-    """Per frame: RGB, ground truth, predicted cost and error pictures with captions."""
+def _frame_cells(frames: list[Any]) -> list[str]:
+    """Per frame: RGB, ground truth, predicted cost, error and (for a model with one)
+    uncertainty pictures with captions."""
     cells = []
-    for i, image, trav, cost in frames:
+    for i, image, trav, cost, unc in frames:
         gt_cost = np.where(trav == 1, 0.0, np.where(trav == 0, 1.0, np.nan))
         err = np.abs(cost - gt_cost)
-        for name, pic in (
+        pics = [
             ("RGB", image),
             ("ground truth", traversability_rgb(trav)),
             ("predicted cost", colorize(cost)),
             ("error", colorize(err, cmap=2)),
-        ):
+        ]
+        if unc is not None:
+            pics.append(("uncertainty", uncertainty_overlay(image, unc)))
+        for name, pic in pics:
             cells.append(
                 f"<div>{_img(png_bytes(pic), f'frame {i} {name}')}"
                 f"<div class='cap'>frame {i}: {name}</div></div>"
@@ -122,25 +127,25 @@ def _frame_cells(frames: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]]) -
     return cells
 
 
-def _geometric_frame_cells(
-    frames: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]],
-) -> list[str]:
-    """Per frame one picture: image | geometric truth | predicted cost, with a caption."""
+def _geometric_frame_cells(frames: list[Any]) -> list[str]:
+    """Per frame one picture: image | geometric truth | predicted cost (| uncertainty),
+    with a caption."""
     cells = []
-    for i, image, trav, cost in frames:
-        pic = panels_rgb(
-            [image, traversability_rgb(trav), colorize(cost)], nearest=(False, True, False)
-        )
+    for i, image, trav, cost, unc in frames:
+        panels = [image, traversability_rgb(trav), colorize(cost)]
+        alt, what = "image, geometric truth, cost", "image · geometric truth · predicted cost"
+        if unc is not None:
+            panels.append(uncertainty_overlay(image, unc))
+            alt, what = alt + ", uncertainty", what + " · uncertainty"
+        pic = panels_rgb(panels, nearest=(False, True, False, False)[: len(panels)])
         cells.append(
-            f"<div>{_img(png_bytes(pic), f'frame {i} image, geometric truth, cost')}"
-            f"<div class='cap'>frame {i}: image · geometric truth · predicted cost</div></div>"
+            f"<div>{_img(png_bytes(pic), f'frame {i} {alt}')}"
+            f"<div class='cap'>frame {i}: {what}</div></div>"
         )
     return cells
 
 
-def _frames_section(
-    metrics: dict[str, Any], frames: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]]
-) -> list[str]:
+def _frames_section(metrics: dict[str, Any], frames: list[Any]) -> list[str]:
     """The frame grid: four pictures per frame against labels, one wide picture per
     frame against the geometric truth."""
     if metrics.get("truth") == "geometric":
@@ -154,7 +159,8 @@ def _frames_section(
     return [
         "<h2>Frames</h2><p>RGB · ground-truth traversability (green traversable, red not, "
         "grey ignored) · predicted cost (blue low, red high) · error (|cost − GT cost|, "
-        "ignored pixels black)</p><div class='grid'>",
+        "ignored pixels black) · uncertainty, for a model with a feature memory (dark "
+        "familiar, bright unfamiliar or doubtful)</p><div class='grid'>",
         *_frame_cells(frames),
         "</div>",
     ]
@@ -257,11 +263,33 @@ def _calibration_section(metrics: dict[str, Any], cal: CalibrationMetrics) -> li
     return parts
 
 
+UNCERTAINTY_KEYS = (
+    "uncertainty_error_auroc",
+    "uncertainty_novel_auroc",
+    "uncertainty_mean",
+    "uncertainty_high_traversable_share",
+    "novel_pixels",
+)
+
+
+def _uncertainty_section(metrics: dict[str, Any]) -> list[str]:
+    """The uncertainty's table: how well it finds the cost's errors and novel objects."""
+    novel = metrics.get("novel_classes")
+    which = f"novel classes: {html.escape(', '.join(novel))}" if novel else "no novel classes known"
+    return [
+        "<h2>Uncertainty</h2><p>AUROC of the uncertainty for the pixels whose calibrated "
+        "cost is on the wrong side of 0.5, and for novel-object pixels against every other "
+        f"judged pixel ({which}); the share of traversable truth with uncertainty &ge; "
+        "0.5.</p>",
+        _table(metrics, UNCERTAINTY_KEYS),
+    ]
+
+
 def write_report(
     path: Path,
     metrics: dict[str, Any],
     pixel: Any,
-    frames: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]],
+    frames: list[Any],
     runs: list[Any],
     log: Any,
     grid: GridSpec | None = None,
@@ -283,6 +311,7 @@ def write_report(
         "<h2>Metrics</h2>" + _table(metrics, METRIC_KEYS),
         _table(metrics, counts),
         *([_reference_table(metrics)] if "row_reference_auroc" in metrics else []),
+        *(_uncertainty_section(metrics) if "uncertainty_error_auroc" in metrics else []),
         "<h2>ROC and precision-recall</h2>",
         _img(
             curves_png(
