@@ -40,8 +40,8 @@ import torch.nn.functional as F  # noqa: N812
 from skimage import data
 
 from vstrong.inference import Predictor
-from vstrong.inference.backends import available_backends
 from vstrong.models import ModelConfig, TraversabilityModel
+from vstrong.models.backends import available_backends
 from vstrong.models.encoders import DEFAULT_ENCODER, create_encoder
 
 

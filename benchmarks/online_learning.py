@@ -99,7 +99,7 @@ def _while_learning(src, log, labels, backend: str) -> str:
 
 
 def main() -> None:
-    from vstrong.inference.backends import available_backends
+    from vstrong.models.backends import available_backends
 
     installed = [n for n, ok, _ in available_backends() if ok and n != "auto"]
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])

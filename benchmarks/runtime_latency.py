@@ -49,9 +49,9 @@ from skimage import data
 
 from vstrong.geometry import make_se3, rotation_about_z
 from vstrong.inference import Predictor
-from vstrong.inference.backends import available_backends
 from vstrong.inference.files import compiled_line
 from vstrong.models import ModelConfig, TraversabilityModel
+from vstrong.models.backends import available_backends
 from vstrong.models.encoders import DEFAULT_ENCODER, create_encoder
 from vstrong.runtime import CameraInfo, ImageFrame, PoseSample, Runtime, RuntimeConfig
 from vstrong.runtime.replay import BagSink, run_loop

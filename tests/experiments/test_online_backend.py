@@ -10,7 +10,7 @@ import torch.nn.functional as F  # noqa: N812 - the usual torch idiom
 
 from vstrong.experiments.online import OnlineExperimentConfig, _Experiment
 from vstrong.inference import predictor as predictor_module
-from vstrong.inference.backends import CompiledEncoder
+from vstrong.models.backends import CompiledEncoder
 from vstrong.models.encoders import DEFAULT_ENCODER, create_encoder
 from vstrong.models.model import ModelConfig, TraversabilityModel
 from vstrong.runtime.online import OnlineConfig

@@ -12,15 +12,15 @@ import torch
 import torch.nn.functional as F  # noqa: N812
 
 from tests.support.models import SMALL
-from vstrong.inference import Predictor, backends
-from vstrong.inference.backends import (
+from vstrong.inference import Predictor
+from vstrong.models import ModelConfig, TraversabilityModel, backends
+from vstrong.models.backends import (
     BackendError,
     UnknownBackendError,
     available_backends,
     compile_encoder,
     encoder_digest,
 )
-from vstrong.models import ModelConfig, TraversabilityModel
 from vstrong.models.calibration import fit_calibration
 from vstrong.utils.optional import MissingDependencyError
 

@@ -21,6 +21,7 @@ from vstrong.models.uncertainty import (
     fit_memory,
     stacked_cells,
 )
+from vstrong.utils.errors import ConfigError
 
 C0, C1 = 6, 4  # channels of a fine (6x8) and a coarse (3x4) level
 
@@ -118,10 +119,12 @@ def test_refusals(memory):
         FeatureMemory(w, memory.bias[:-1], memory.bank, 0.1, 1.0)
     with pytest.raises(UncertaintyError, match="reads 2 encoder levels"):
         memory.distance([torch.zeros(1, C0, 6, 8)])
-    with pytest.raises(ValueError, match=r"uncertainty\.size"):
+    with pytest.raises(ConfigError, match=r"--config\.uncertainty\.size .*key uncertainty\.size"):
         UncertaintyConfig(size=0).validate()
-    with pytest.raises(ValueError, match=r"uncertainty\.candidates"):
+    with pytest.raises(ConfigError, match=r"uncertainty\.candidates must be an integer >= size"):
         UncertaintyConfig(size=100, candidates=10).validate()
+    with pytest.raises(ConfigError, match=r"--config\.uncertainty\.ambiguity-weight"):
+        UncertaintyConfig(ambiguity_weight=True).validate()
 
 
 @pytest.fixture

@@ -15,7 +15,7 @@ import torch.nn.functional as F  # noqa: N812 - the usual torch idiom
 from tests.runtime._helpers import down_camera
 from vstrong.inference import Predictor
 from vstrong.inference import predictor as predictor_module
-from vstrong.inference.backends import available_backends, compile_encoder
+from vstrong.models.backends import available_backends, compile_encoder
 from vstrong.models.encoders import DEFAULT_ENCODER, create_encoder
 from vstrong.models.model import ModelConfig, TraversabilityModel
 from vstrong.runtime.online import OnlineConfig, OnlineLearner, OnlinePredictor, frozen_copy

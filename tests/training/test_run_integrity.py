@@ -307,3 +307,13 @@ def test_unreadable_trainer_state_is_one_user_error(
         train(small_config(), [log], run, progress=False)
     line = one_line(e)
     assert str(run / "state" / "trainer.safetensors") in line and "--no-resume" in line
+
+
+def test_resume_accepts_another_encoder_backend_and_uncertainty(log: Path, tmp_path: Path) -> None:
+    # Neither changes a training step: the backend computes the same features and the
+    # memory is fitted after the last step.
+    run = interrupted(log, tmp_path / "run")
+    other = small_config()
+    other.backend = "torch"
+    other.uncertainty.size = 64
+    assert train(other, [log], run, progress=False).resumed_from == 3

@@ -39,7 +39,7 @@ OPTIONAL = {
 REGISTRIES = {
     "encoders": ("vstrong.models.encoders", "available_encoders"),
     "mask proposers": ("vstrong.labels", "available_proposers"),
-    "encoder backends": ("vstrong.inference.backends", "available_backends"),
+    "encoder backends": ("vstrong.models.backends", "available_backends"),
 }
 
 

@@ -75,7 +75,7 @@ class EvalConfig:
     autocast: bool = False
     """bf16 autocast for inference."""
     backend: Literal["auto", "torch", "openvino"] = "auto"
-    """Who runs the frozen encoder (``vstrong.inference.backends``): ``openvino`` compiles
+    """Who runs the frozen encoder (``vstrong.models.backends``): ``openvino`` compiles
     it once for this CPU and caches it (``pip install 'vstrong[openvino]'``); ``auto`` is
     openvino for a V-STRONG model on the CPU when it is installed, else torch
     (``VSTRONG_ENCODER_BACKEND`` pins it); the decoder, score and calibration stay in

@@ -63,10 +63,12 @@ def train_stage(
 ) -> Stage:
     """A training run of ``method`` with ``config`` on ``logs`` (their stages), plus any
     ``extra`` settings the method reads besides ``config``."""
+    # the encoder backend computes the same features: a run is the same whichever ran it
+    train = {k: v for k, v in to_plain(config).items() if k != "backend"}
     inputs = {
         "stage": "train",
         "method": method,
-        "train": to_plain(config),
+        "train": train,
         "logs": [s.key for s in logs],
         "versions": _versions(),
         "extra": to_plain(dict(extra or {})),

@@ -381,8 +381,8 @@ class _Experiment:
         (``online.backend``), its encoder compiled once per encoder weights, input size and
         levels and reused for every later model of the experiment."""
         from vstrong.inference import Predictor
-        from vstrong.inference.backends import encoder_digest, resolve_backend
         from vstrong.inference.files import compiled_line
+        from vstrong.models.backends import encoder_digest, resolve_backend
 
         backend = resolve_backend(self.cfg.online.backend, model)
         if backend == "torch":

@@ -124,7 +124,7 @@ def write_prediction(pred: Prediction, rgb: NDArray[np.uint8], out: Path, stem: 
 
 def compiled_line(encoder: Any) -> str:
     """One line saying what a compiled encoder's first use cost (``Predictor.encoder_backend``,
-    a :class:`vstrong.inference.backends.CompiledEncoder`): converted, or read from the
+    a :class:`vstrong.models.backends.CompiledEncoder`): converted, or read from the
     cache, and compiled in how many seconds. Every command that compiles one prints it."""
     what = "read from the cache" if encoder.from_cache else "converted (first use)"
     return f"{encoder.backend} encoder {what} and compiled in {encoder.compile_seconds:.1f} s"
@@ -142,7 +142,7 @@ def predict_images(
 
     Output names come from the image file stems; repeated stems get ``-1``, ``-2``...
     suffixes so nothing is overwritten. Returns every written path, in image order.
-    ``backend`` runs the frozen encoder (``vstrong.inference.backends``); with a compiled
+    ``backend`` runs the frozen encoder (``vstrong.models.backends``); with a compiled
     one, ``on_compiled`` is called once with ``Predictor.encoder_backend`` (what its first
     use cost).
     """

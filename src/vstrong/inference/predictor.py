@@ -13,7 +13,7 @@ import torch.nn.functional as F  # noqa: N812 - the usual torch idiom
 from numpy.typing import NDArray
 from torch import Tensor, nn
 
-from vstrong.inference.backends import (
+from vstrong.models.backends import (
     BackendError,
     CompiledEncoder,
     compile_encoder,
@@ -67,9 +67,9 @@ class Predictor:
         batch_size: images per forward pass.
         backend: who runs the frozen encoder: ``"torch"`` (the model as a module),
             ``"openvino"`` (compiled once for this CPU and cached,
-            :func:`vstrong.inference.backends.compile_encoder`; V-STRONG models on the CPU
+            :func:`vstrong.models.backends.compile_encoder`; V-STRONG models on the CPU
             only) or ``"auto"`` (openvino where it can run and is installed, else torch:
-            :func:`vstrong.inference.backends.resolve_backend`; ``self.backend`` says
+            :func:`vstrong.models.backends.resolve_backend`; ``self.backend`` says
             which). The decoder, ``z``, score and calibration always run in torch, read
             from the model at every call, so a swapped decoder or ``z`` is followed.
         cache_dir: compiled-encoder cache root for ``"openvino"`` (default

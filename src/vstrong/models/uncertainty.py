@@ -45,6 +45,8 @@ import torch.nn.functional as F  # noqa: N812 - the usual torch idiom
 from numpy.typing import NDArray
 from torch import Tensor, nn
 
+from vstrong.utils.errors import ConfigError
+
 MAX_MEMORY = 16384
 """The largest memory a checkpoint may hold (entries): the nearest-neighbour search is
 ``size x dim`` multiply-adds per feature cell, inside the per-frame time budget."""
@@ -78,25 +80,39 @@ class UncertaintyConfig:
     of the doubt lifts that to 0.87 while novel objects stay at 0.91 (a full weight: 0.88
     and 0.88)."""
 
-    def validate(self, prefix: str = "uncertainty") -> None:
-        """Raise ``ValueError`` naming the field for a value out of range."""
+    def validate(self, flag: str = "--config.uncertainty", key: str = "uncertainty") -> None:
+        """Raise :class:`ConfigError` naming the flag (``{flag}.size``) and the config key
+        (``{key}.size``) for a value out of range."""
+
+        def is_int(v: object) -> bool:
+            return isinstance(v, int) and not isinstance(v, bool)
+
+        def is_num(v: object) -> bool:
+            return isinstance(v, (int, float)) and not isinstance(v, bool)
+
         checks = {
-            "size": 1 <= self.size <= MAX_MEMORY,
-            "dim": self.dim >= 1,
-            "frames": self.frames >= 1,
-            "candidates": self.candidates >= self.size,
-            "ambiguity_weight": 0.0 <= self.ambiguity_weight <= 1.0,
+            "size": is_int(self.size) and 1 <= self.size <= MAX_MEMORY,
+            "dim": is_int(self.dim) and self.dim >= 1,
+            "frames": is_int(self.frames) and self.frames >= 1,
+            "candidates": is_int(self.candidates)
+            and is_int(self.size)
+            and self.candidates >= self.size,
+            "ambiguity_weight": is_num(self.ambiguity_weight)
+            and 0.0 <= self.ambiguity_weight <= 1.0,
         }
         limits = {
-            "size": f"in [1, {MAX_MEMORY}]",
-            "dim": ">= 1",
-            "frames": ">= 1",
-            "candidates": f">= size ({self.size})",
-            "ambiguity_weight": "in [0, 1]",
+            "size": f"an integer in [1, {MAX_MEMORY}]",
+            "dim": "an integer >= 1",
+            "frames": "an integer >= 1",
+            "candidates": f"an integer >= size ({self.size})",
+            "ambiguity_weight": "a number in [0, 1]",
         }
         for k, ok in checks.items():
             if not ok:
-                raise ValueError(f"{prefix}.{k} must be {limits[k]}, got {getattr(self, k)!r}")
+                raise ConfigError(
+                    f"{flag}.{k.replace('_', '-')} must be {limits[k]}, got "
+                    f"{getattr(self, k)!r} (config key {key}.{k})"
+                )
 
 
 class FeatureMemory(nn.Module):

@@ -66,7 +66,6 @@ import torch
 from numpy.typing import NDArray
 
 from vstrong.geometry.camera import CameraIntrinsics
-from vstrong.inference.backends import BACKENDS, CompiledEncoder
 from vstrong.labels import (
     FrameLabels,
     LabelConfig,
@@ -81,6 +80,7 @@ from vstrong.labels.footprint import horizon_poses
 from vstrong.labels.geometric import geometric_truth
 from vstrong.logs import LogMeta, VehicleGeometry
 from vstrong.losses import LossForm
+from vstrong.models.backends import BACKENDS, CompiledEncoder
 from vstrong.models.calibration import Calibration
 from vstrong.models.decoder import sample_points
 from vstrong.models.model import TraversabilityModel
@@ -150,7 +150,7 @@ class OnlineConfig:
         seed: batch sampling and reservoir seed.
         device: torch device of the learner.
         backend: who runs the frozen encoder of the served predictor
-            (``vstrong.inference.backends``): ``auto`` (openvino for a V-STRONG model on
+            (``vstrong.models.backends``): ``auto`` (openvino for a V-STRONG model on
             the CPU when it is installed, else torch), ``torch`` or ``openvino``. Compiled
             once for the starting model and reused by every published one; the learner's
             own encoder pass (the features of each labelled frame) runs on it too.

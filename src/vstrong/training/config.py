@@ -16,6 +16,7 @@ import yaml
 from vstrong.labels import LabelConfig
 from vstrong.losses import LOSS_FORMS, LossForm
 from vstrong.models.model import ModelConfig
+from vstrong.models.uncertainty import UncertaintyConfig
 from vstrong.training.calibrate import CalibrationConfig
 from vstrong.utils.config import from_plain
 from vstrong.utils.errors import ConfigError
@@ -187,6 +188,9 @@ class TrainConfig:
     loss: LossConfig = field(default_factory=LossConfig)
     calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
     """The score -> cost calibration fitted after training (held-back frames)."""
+    uncertainty: UncertaintyConfig = field(default_factory=UncertaintyConfig)
+    """The feature memory fitted after training (``vstrong.models.uncertainty``): what
+    makes the model's per-pixel uncertainty; V-STRONG models only."""
     seed: int = 0
     """Seeds decoder initialisation and the frame order of every epoch."""
     device: str = "cpu"
@@ -205,6 +209,12 @@ class TrainConfig:
     reaches the paper's 1 / (1 - alpha) = 1000 steps after about 50 000 steps."""
     max_frames: int | None = None
     """Use at most this many labelled frames per log, evenly spaced (None: all)."""
+    backend: str = "auto"
+    """Who runs the frozen encoder that fills the feature cache: ``auto`` (OpenVINO when
+    installed and the device is the CPU, else torch; ``VSTRONG_ENCODER_BACKEND`` pins
+    it), ``torch`` or ``openvino`` (CPU only). Speed only: both give the same features
+    (bitwise on EfficientNet-Lite1 at 320x240), so they share one cache, and a config
+    without this key reads as ``auto`` (docs/training.md)."""
 
     def validate(self) -> None:
         """Check every value (nested configs too) without touching the machine; raises
@@ -217,6 +227,7 @@ class TrainConfig:
         self.loss.validate()
         self.labels.footprint.validate()
         self.calibration.validate()
+        self.uncertainty.validate()
         if not _is_int(self.seed):
             raise _bad("--seed", "seed", "an integer", self.seed)
         check_device(self.device)
@@ -230,12 +241,30 @@ class TrainConfig:
             )
         if self.max_frames is not None:
             _check_positive_int(self.max_frames, "--max-frames", "max_frames")
+        check_train_backend(self.backend, self.device)
 
     def to_dict(self) -> dict[str, Any]:
         return to_plain(dataclasses.asdict(self))
 
     def to_yaml(self) -> str:
         return yaml.safe_dump(self.to_dict(), sort_keys=False)
+
+
+def check_train_backend(
+    backend: object, device: str, flag: str = "--config.backend", key: str = "backend"
+) -> str:
+    """Refuse an unknown encoder backend, and ``openvino`` off the CPU (its graph runs on
+    the CPU only); syntax only, :func:`check_can_train` asks whether it is installed."""
+    from vstrong.training.features import BACKENDS
+
+    if not isinstance(backend, str) or backend not in BACKENDS:
+        raise _bad(flag, key, f"one of {', '.join(BACKENDS)}", backend)
+    if backend == "openvino" and torch.device(device).type != "cpu":
+        raise ConfigError(
+            f"{flag} openvino runs the encoder on the CPU, not --device {device}; use "
+            f"{flag} torch or auto (config key {key})"
+        )
+    return backend
 
 
 def check_can_train(config: TrainConfig) -> None:
@@ -249,10 +278,30 @@ def check_can_train(config: TrainConfig) -> None:
 
     config.validate()
     check_device_available(config.device)
+    _check_backend_installed(config.backend, config.device)
     name = config.labels.proposer.name
     known = sorted(row[0] for row in available_proposers())
     if name not in known:
         raise _bad("--proposer", "labels.proposer.name", f"one of {', '.join(known)}", name)
+
+
+def _check_backend_installed(backend: str, device: str) -> None:
+    """The backend that would fill the feature cache (``auto`` resolved as
+    :class:`vstrong.training.features.FeatureEncoder` resolves it) is installed, and a
+    pinned ``auto`` names a backend: refused before the label pass rather than when the
+    first frame is encoded."""
+    from vstrong.training.features import ENV_BACKEND, resolve_backend
+    from vstrong.utils.optional import package_version
+
+    if backend == "auto" and torch.device(device).type != "cpu":
+        return  # torch off the CPU
+    resolved = resolve_backend(backend)  # an UnknownBackendError (one line) for a bad pin
+    if resolved == "openvino" and package_version("openvino") is None:
+        named = "--config.backend openvino" if backend == "openvino" else f"{ENV_BACKEND}=openvino"
+        raise ConfigError(
+            f"{named} needs the optional package openvino, which is not installed; "
+            "pip install 'vstrong[openvino]' or use --config.backend torch"
+        )
 
 
 def without_unused_masks(config: TrainConfig) -> TrainConfig:
@@ -287,4 +336,6 @@ def config_from_dict(
         # frames back now would make it another run (resume refused, adapt's frame pick
         # moved); the fit then uses the frames it did not train on, or its own.
         data = {**data, "calibration": {"holdout_every": 0}}
+    # Written before backend existed: it reads as today's default (auto) unchanged, since
+    # the backend changes no feature the run was trained on, only how fast they are made.
     return from_plain(TrainConfig, data, source=source)

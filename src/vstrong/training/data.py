@@ -10,9 +10,10 @@ import torch
 
 from vstrong.labels import LabelConfig, LabelSet, ensure_labels
 from vstrong.logs import Log
+from vstrong.models.encoders import Encoder
 from vstrong.models.preprocess import scale_uv
 from vstrong.training.distributed import DistContext
-from vstrong.training.features import FeatureCache
+from vstrong.training.features import FeatureCache, FeatureEncoder
 
 
 @dataclass
@@ -68,7 +69,7 @@ def prepare_log(
     feature_key: str,
     width: int,
     height: int,
-    encoder: torch.nn.Module,
+    encoder: Encoder | FeatureEncoder,
     device: str,
     cache_dir: Path | None,
     ctx: DistContext,
@@ -81,6 +82,9 @@ def prepare_log(
     """Labels and features for one log, computed on demand (sharded over ranks) and cached.
 
     Args:
+        encoder: fills the missing features: a :class:`FeatureEncoder` (its backend; one
+            shared by several logs compiles once), or the torch encoder (backend
+            ``auto``).
         frames: frame positions to consider (default: all); ``max_frames`` then picks
             evenly spaced ones among those that have labels.
         holdout_every: hold every this-many-th labelled frame back from training (before
@@ -106,7 +110,8 @@ def prepare_log(
     usable = evenly_spaced(trainable, max_frames)
     picked = set(usable)
     held_out = sorted([*held, *(p for p in trainable if p not in picked)])
-    cache = FeatureCache(log, feature_key, cache_dir)
+    backend = encoder.backend if isinstance(encoder, FeatureEncoder) else "auto"
+    cache = FeatureCache(log, feature_key, cache_dir, backend=backend)
     cache.ensure(
         encoder, usable, width, height, device=device, ctx=ctx, progress=progress and ctx.is_main
     )

@@ -10,6 +10,17 @@ computed once per file and remembered: ``vstrong.utils.hashing``) and the model 
 features are never reused: not for other weights saved under the same name, nor for an
 edited image. Old folders are left alone and can be deleted. Each file is written
 atomically; an interrupted run resumes where it stopped.
+
+The features are computed by the encoder behind a backend (:class:`FeatureEncoder`:
+``torch``, or ``openvino``, which compiles the encoder once per cache build, at the model
+input size with every level, the first time a frame is missing). The backend is *not* part
+of the key: OpenVINO's CPU plugin runs the same oneDNN kernels as torch's channels-last
+convolutions, and on EfficientNet-Lite1 at 320x240 (60 synthetic forest-trail frames) the
+largest difference of any feature at any level was 0 (bitwise equal; against torch's
+contiguous layout 1.8e-4 on features up to 59, 3e-6 of their size). Another CPU may pick
+other kernels for either, which moves features by such a rounding-level amount, far below
+the float16 they are stored in (4.9e-4 relative), so a cache filled by one backend is the
+cache the other would fill; keying on it would only recompute equal files.
 """
 
 from __future__ import annotations
@@ -26,6 +37,18 @@ from safetensors.torch import save as st_save
 
 from vstrong.labels import check_cache_root
 from vstrong.logs import Log, log_fingerprint
+
+# The one import of the encoder backends in training/ (its config checks read BACKENDS and
+# ENV_BACKEND from here too).
+from vstrong.models.backends import BACKENDS as BACKENDS
+from vstrong.models.backends import ENV_BACKEND as ENV_BACKEND
+from vstrong.models.backends import (
+    BackendError,
+    CompiledEncoder,
+    check_backend,
+    compile_encoder,
+    resolve_backend,
+)
 from vstrong.models.encoders import Encoder
 from vstrong.models.encoders.efficientnet import VARIANTS, default_weights_file
 from vstrong.models.encoders.hf import HUB_IDS
@@ -80,11 +103,87 @@ def weights_digest(encoder_name: str, encoder_weights: str | Path | None) -> str
     return h.hexdigest()
 
 
+class FeatureEncoder:
+    """The frozen encoder as the feature cache runs it: uint8 images → every level of its
+    features at the model input size, by torch or by an OpenVINO graph compiled on first
+    use (a build whose frames are all cached compiles nothing); one instance serves every
+    cache it fills, so a run over several logs compiles once.
+
+    Attributes:
+        encoder: the torch encoder (the features' definition).
+        size: model input ``(W, H)``.
+        backend: the resolved backend, ``"torch"`` or ``"openvino"``.
+        compiled: the compiled encoder once one was made (None before and for torch).
+    """
+
+    def __init__(
+        self,
+        encoder: Encoder,
+        size: tuple[int, int],
+        backend: str = "auto",
+        device: str = "cpu",
+        cache_dir: str | Path | None = None,
+    ) -> None:
+        """
+        Args:
+            backend: ``"auto"``, ``"torch"`` or ``"openvino"``
+                (:func:`vstrong.models.backends.resolve_backend`); ``auto`` is torch
+                off the CPU, where the OpenVINO graph cannot run.
+            device: where torch runs the encoder.
+            cache_dir: compiled-encoder cache root (default
+                :func:`vstrong.models.backends.compiled_cache_dir`).
+
+        Raises:
+            UnknownBackendError: an unknown ``backend`` (or pinned value).
+            BackendError: ``openvino`` asked for with a non-CPU ``device``.
+        """
+        check_backend(backend)
+        on_cpu = torch.device(device).type == "cpu"
+        resolved = "torch" if backend == "auto" and not on_cpu else resolve_backend(backend)
+        if resolved != "torch" and not on_cpu:
+            raise BackendError(f"backend {resolved!r} runs the encoder on the CPU, not {device}")
+        self.encoder = encoder
+        self.size = (int(size[0]), int(size[1]))
+        self.backend = resolved
+        self.device = device
+        self.cache_dir = cache_dir
+        self.compiled: CompiledEncoder | None = None
+
+    def _compiled(self) -> CompiledEncoder | None:
+        if self.backend == "torch":
+            return None
+        if self.compiled is None:
+            # every level: the cache stores all of them, whatever the decoder reads
+            self.compiled = compile_encoder(
+                self.encoder, self.size, self.backend, levels=None, cache_dir=self.cache_dir
+            )
+        return self.compiled
+
+    def __call__(self, images: Sequence[np.ndarray]) -> list[torch.Tensor]:
+        """uint8 ``(H, W, 3)`` RGB images → one ``(B, C_i, h_i, w_i)`` float32 tensor per
+        level (as :func:`encode_images`)."""
+        return encode_images(
+            self.encoder, images, self.size, self.device, compiled=self._compiled()
+        )
+
+
 class FeatureCache:
     """Per-frame cached encoder features of one log."""
 
-    def __init__(self, log: Log, key: str, cache_root: Path | None = None) -> None:
+    def __init__(
+        self, log: Log, key: str, cache_root: Path | None = None, backend: str = "auto"
+    ) -> None:
+        """
+        Args:
+            key: :func:`feature_key` of the encoder and input size.
+            cache_root: cache root (default ``<log>/cache``).
+            backend: who fills missing features when :meth:`ensure` is given a torch
+                encoder (:class:`FeatureEncoder`); not part of the folder name (the
+                module docstring says why).
+        """
         self.log = log
+        self.backend = check_backend(backend)
+        self._runner: FeatureEncoder | None = None
         if cache_root is not None:
             check_cache_root(cache_root)
         root = (cache_root / _log_id(log)) if cache_root is not None else log.root / "cache"
@@ -119,7 +218,7 @@ class FeatureCache:
 
     def ensure(
         self,
-        encoder: Encoder,
+        encoder: Encoder | FeatureEncoder,
         positions: Sequence[int],
         width: int,
         height: int,
@@ -128,9 +227,16 @@ class FeatureCache:
         ctx: DistContext | None = None,
         progress: bool = True,
     ) -> None:
-        """Compute the missing features of ``positions`` (this rank's shard of them)."""
+        """Compute the missing features of ``positions`` (this rank's shard of them).
+
+        ``encoder`` is a :class:`FeatureEncoder` (used as it is, compiled or not), or the
+        torch encoder, run by this cache's ``backend``: the :class:`FeatureEncoder` of an
+        earlier call on the same encoder, size and device is reused, so a later call (the
+        calibration's held-out frames) does not compile the encoder again.
+        """
         ctx = ctx or DistContext()
         todo = [p for p in ctx.shard(list(positions)) if not self.has(p)]
+        runner = self._feature_encoder(encoder, (width, height), device)
         bar = progress_bar(
             total=len(todo),
             desc=f"features {self.log.root.name}",
@@ -138,17 +244,32 @@ class FeatureCache:
             enabled=progress and bool(todo),
             leave=False,
         )
-        encoder = encoder.to(device)
+        if todo:
+            runner.encoder.to(runner.device)
         for start in range(0, len(todo), batch_size):
             chunk = todo[start : start + batch_size]
-            feats = encode_images(
-                encoder, [self.log.load_image(p) for p in chunk], (width, height), device
-            )
+            feats = runner([self.log.load_image(p) for p in chunk])
             for j, p in enumerate(chunk):
                 self.store(p, [f[j] for f in feats])
             bar.update(len(chunk))
         bar.close()
         ctx.barrier()
+
+    def _feature_encoder(
+        self, encoder: Encoder | FeatureEncoder, size: tuple[int, int], device: str
+    ) -> FeatureEncoder:
+        if isinstance(encoder, FeatureEncoder):
+            if encoder.size != size:
+                raise ValueError(
+                    f"feature encoder made for input {encoder.size}, the cache is {size}"
+                )
+            self._runner = encoder
+            return encoder
+        r = self._runner
+        if r is None or r.encoder is not encoder or r.size != size or r.device != device:
+            # made lazily: nothing is compiled unless a frame is missing
+            r = self._runner = FeatureEncoder(encoder, size, self.backend, device)
+        return r
 
 
 def encode_images(
@@ -157,6 +278,7 @@ def encode_images(
     size: tuple[int, int],
     device: str = "cpu",
     levels: int | None = None,
+    compiled: CompiledEncoder | None = None,
 ) -> list[torch.Tensor]:
     """uint8 ``(H, W, 3)`` RGB images → the frozen encoder's features at model input
     ``size`` = ``(W, H)``: one ``(B, C_i, h_i, w_i)`` float32 tensor per scale (the finest
@@ -164,9 +286,18 @@ def encode_images(
 
     The cache's (and the cache benchmark's) one way of running the encoder. Inputs go in
     channels-last, which oneDNN convolutions run about 20% faster on CPU; the encoder's
-    weights are converted in place the first time (a no-op afterwards).
+    weights are converted in place the first time (a no-op afterwards). With ``compiled``
+    (:func:`vstrong.models.backends.compile_encoder` of ``encoder`` at ``size``, with
+    at least ``levels`` levels) the compiled graph runs instead; the images are prepared
+    the same way.
     """
     x = prepare_images(list(images), size, encoder.meta.mean, encoder.meta.std).to(device)
+    if compiled is not None and compiled.backend != "torch":
+        every = len(encoder.meta.strides)
+        n = every if levels is None else max(1, min(int(levels), every))
+        if n > compiled.levels:
+            raise ValueError(f"compiled encoder has {compiled.levels} levels, {n} asked for")
+        return [f.contiguous() for f in compiled(x)[:n]]
     if x.device.type == "cpu":
         encoder.to(memory_format=torch.channels_last)
         x = x.contiguous(memory_format=torch.channels_last)

@@ -406,6 +406,12 @@ def _data_difference(saved: list[dict[str, Any]], now: list[dict[str, Any]]) -> 
     return None
 
 
+RESUME_IGNORED = ("backend", "uncertainty")
+"""Training-config keys a resumed run may change: they alter no training step. The encoder
+backend computes the same features (OpenVINO's CPU plugin runs torch's oneDNN kernels;
+bitwise equal on Lite1), and the uncertainty memory is fitted after the last step."""
+
+
 def config_difference(saved: Any, now: Any, prefix: str = "") -> list[str]:
     """``key: old -> new`` for every dotted key whose value differs."""
     if isinstance(saved, Mapping) and isinstance(now, Mapping):
@@ -466,7 +472,11 @@ def check_resumable(
         raise TrainingStateError(
             f"{state / 'config.yaml'}: unreadable training state ({e}); {_RETRY_HINT}"
         ) from None
-    diff = config_difference(saved_config, config)
+    diff = [
+        d
+        for d in config_difference(saved_config, config)
+        if d.split(":", 1)[0].split(".", 1)[0] not in RESUME_IGNORED
+    ]
     if diff:
         shown = "; ".join(diff[:4]) + (f"; and {len(diff) - 4} more" if len(diff) > 4 else "")
         raise ResumeMismatchError(

@@ -52,7 +52,7 @@ from vstrong.training.errors import (
     TrainingDivergedError,
     TrainingStateError,
 )
-from vstrong.training.features import feature_key
+from vstrong.training.features import FeatureEncoder, feature_key
 from vstrong.training.runfolder import (
     check_resumable,
     claim_run_folder,
@@ -65,6 +65,7 @@ from vstrong.training.runfolder import (
     write_manifest,
     write_state,
 )
+from vstrong.training.uncertainty import fit_model_memory
 from vstrong.utils.atomic import atomic_write_bytes, atomic_write_text
 from vstrong.utils.errors import ConfigError
 from vstrong.utils.progress import progress as progress_bar
@@ -492,6 +493,11 @@ class Trainer:
         model = self.model if self.model is not None else TraversabilityModel(mc)
         self.model = model = model.to(config.device)
         key = feature_key(mc.encoder, mc.encoder_weights, mc.input_width, mc.input_height)
+        # One for every log (and the calibration's held-out frames): an OpenVINO graph is
+        # compiled once, on the first missing frame, with every level the cache stores.
+        encoder = FeatureEncoder(
+            model.encoder, (mc.input_width, mc.input_height), config.backend, config.device
+        )
         self.prepared = [
             prepare_log(
                 log,
@@ -499,7 +505,7 @@ class Trainer:
                 key,
                 mc.input_width,
                 mc.input_height,
-                model.encoder,
+                encoder,
                 config.device,
                 config.cache_dir,
                 ctx,
@@ -626,6 +632,24 @@ class Trainer:
                 print(f"warning: costs left uncalibrated: {cal.info['reason']}", file=sys.stderr)
         cal = model_calibration(model)
         return {"calibration": {"source": cal.source, **dict(cal.info)}}
+
+    def fit_uncertainty(self) -> dict[str, object]:
+        """Fit the trained model's feature memory (:mod:`vstrong.training.uncertainty`),
+        store it on the model (the checkpoint writes it) and return the ``uncertainty``
+        summary entry; a model that is not V-STRONG's, or ``uncertainty.enabled`` off,
+        gets none."""
+        model = self.model
+        cfg = getattr(self.config, "uncertainty", None)
+        if not isinstance(model, TraversabilityModel) or cfg is None:
+            return {}
+        if not cfg.enabled:
+            model.memory = None
+            return {"uncertainty": {"enabled": False}}
+        memory = fit_model_memory(
+            model, self.prepared, cfg, progress=self.progress and self._ctx.is_main
+        )
+        model.memory = memory
+        return {"uncertainty": memory.to_dict() | {"info": dict(memory.info)}}
 
     def finish(self) -> dict[str, object]:
         """Check the trained model before it is saved; returns extra summary entries.
@@ -757,6 +781,7 @@ class Trainer:
         self.train_mode(False)
         extra = self.finish()
         extra.update(self.calibrate())
+        extra.update(self.fit_uncertainty())
         result = TrainResult(
             self.out,
             self.total_steps,

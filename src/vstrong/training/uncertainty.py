@@ -11,12 +11,13 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+import numpy as np
 import torch
 
 from vstrong.models import TraversabilityModel
 from vstrong.models.uncertainty import FeatureMemory, UncertaintyConfig, fit_memory
 from vstrong.training.data import PreparedLog, evenly_spaced
-from vstrong.utils.progress import progress_bar
+from vstrong.utils.progress import progress as progress_bar
 
 
 def memory_frames(
@@ -34,6 +35,20 @@ def memory_frames(
         ref += [(p, i) for i in p.held_out]
     ref = [ref[i] for i in evenly_spaced(list(range(len(ref))), frames)]
     return train, ref
+
+
+def classes_seen(frames: Sequence[tuple[PreparedLog, int]]) -> list[str] | None:
+    """Names of the ontology classes in the label images of ``frames`` (what the memory
+    has seen; evaluation calls the others novel); None when a log has no labels."""
+    names: set[str] = set()
+    for p, i in frames:
+        label = p.log.load_label(i) if p.log.has_labels else None
+        if label is None:
+            return None
+        onto = p.log.meta.ontology
+        known = {c.id: c.name for c in onto.classes}
+        names |= {known[int(k)] for k in np.unique(label) if int(k) in known}
+    return sorted(names)
 
 
 def fit_model_memory(
@@ -74,9 +89,12 @@ def fit_model_memory(
         train_feats, ref_feats = load(train), load(ref)
     finally:
         bar.close()
-    info = {
+    info: dict[str, object] = {
         "train_frames": len(train_feats),
         "reference": "held-out frames" if ref_feats else "training cells not in the memory",
     }
+    seen = classes_seen(train)
+    if seen is not None:
+        info["classes_seen"] = seen
     memory = fit_memory(train_feats, ref_feats, config, levels, seed=seed, info=info)
     return memory.to(model.z.device)
