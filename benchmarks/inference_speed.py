@@ -43,6 +43,7 @@ from vstrong.inference import Predictor
 from vstrong.models import ModelConfig, TraversabilityModel
 from vstrong.models.backends import available_backends
 from vstrong.models.encoders import DEFAULT_ENCODER, create_encoder
+from vstrong.models.uncertainty import FeatureMemory, UncertaintyConfig
 
 
 def camera_image(width: int = 640, height: int = 480) -> np.ndarray:
@@ -127,6 +128,23 @@ def side_by_side(
         "encoder alone (median ms): "
         + ", ".join(f"{k} {v:.1f} (x{med['torch'] / v:.2f})" for k, v in med.items())
     )
+
+
+def _with_memory(
+    model: TraversabilityModel, backend: str, img: np.ndarray, label: str
+) -> tuple[str, Predictor]:
+    """A copy of ``model`` with a random feature memory of the default size (its speed
+    does not depend on the values) behind ``backend``, warmed up, and its row label."""
+    cfg = UncertaintyConfig()
+    m = copy.deepcopy(model)
+    g = torch.Generator().manual_seed(0)
+    weights = [torch.randn(cfg.dim, c, generator=g) * 0.05 for c in m.encoder.meta.channels]
+    bank = torch.randn(cfg.size, cfg.dim, generator=g)
+    m.memory = FeatureMemory(weights, torch.zeros(cfg.dim), bank, 1.0, 2.0)
+    pred = Predictor(m, backend=backend)
+    for _ in range(3):
+        pred(img)
+    return label + "  +uncertainty", pred
 
 
 def checkpoint_parity(run: str, log_path: str, backends: list[str], frames: int) -> None:
@@ -225,6 +243,7 @@ def main() -> None:
         f"{'compile':>8} {'threads':>7} {'backend':>8} {'ms/frame':>9} {'fps':>6}"
     )
     variants = []  # (label, predictor)
+    unc_pairs = []  # (backend, label without uncertainty, (label with, predictor with))
     others = []  # (backend, torch label, its label, predictor) of the default configuration
     default = None
     # The first encoder at every size / scale / layout; the others at the first size and
@@ -252,7 +271,8 @@ def main() -> None:
         for cl, ac, comp, threads in combos:
             # each predictor gets its own copy: the memory format is set on the module
             m = copy.deepcopy(model)
-            pred = Predictor(m, channels_last=cl, autocast=ac, compile=comp)
+            # backend torch pinned: "auto" would compile these with OpenVINO too
+            pred = Predictor(m, channels_last=cl, autocast=ac, compile=comp, backend="torch")
             label = (
                 f"{name:>18} {f'{W}x{H}':>12} {sc:>6} "
                 f"{'channels_last' if cl else 'contiguous':>14} "
@@ -272,6 +292,8 @@ def main() -> None:
                 and threads == nt
             ):
                 default = (m, pred)
+                unc_pairs.append(("torch", label, _with_memory(m, "torch", img, label)))
+                variants.append((unc_pairs[-1][2][0], unc_pairs[-1][2][1], threads))
                 for backend in [b for b in args.backends.split(",") if b and b != "torch"]:
                     t0 = time.perf_counter()
                     bpred = Predictor(m, backend=backend)
@@ -287,6 +309,8 @@ def main() -> None:
                     blabel = label[:-9] + f" {backend:>8}"
                     variants.append((blabel, bpred, threads))
                     others.append((backend, label, blabel, bpred))
+                    unc_pairs.append((backend, blabel, _with_memory(m, backend, img, blabel)))
+                    variants.append((unc_pairs[-1][2][0], unc_pairs[-1][2][1], threads))
     # round-robin: one frame of each variant per round, so load from other processes on a
     # shared machine hits all variants alike; the median over rounds is reported
     times: dict[str, list[float]] = {label: [] for label, _, _ in variants}
@@ -301,6 +325,14 @@ def main() -> None:
         print(f"{label} {t * 1e3:9.1f} {1 / t:6.1f}")
     torch.set_num_threads(args.threads)
 
+    if unc_pairs:
+        size, dim = UncertaintyConfig().size, UncertaintyConfig().dim
+        print(f"\nuncertainty on (a {size} x {dim} feature memory) against off, same run:")
+        for backend, off, (on, _) in unc_pairs:
+            t_off, t_on = statistics.median(times[off]), statistics.median(times[on])
+            print(
+                f"  {backend:>8}: {t_off * 1e3:6.1f} -> {t_on * 1e3:6.1f} ms (x{t_on / t_off:.3f})"
+            )
     if default is not None and others:
         side_by_side(default[1], others, times, args.frames)
     if args.run is not None:
