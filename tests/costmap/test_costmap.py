@@ -306,3 +306,30 @@ def test_npz_round_trip(tmp_path):
         save_npz(c, grid, tmp_path / "b.npz").read_bytes()
         == save_npz(c, grid, tmp_path / "c.npz").read_bytes()
     )
+
+
+def test_rolling_costmap_fuses_the_uncertainty_like_the_cost():
+    K, T_vc = camera_K(W, H), T_vehicle_camera()
+    cfg = CostmapConfig(extent_x=20, extent_y=20, resolution=1.0)
+    proj = BevProjector(K, T_vc, vehicle_grid(cfg), (W, H), config=cfg)
+    depth = flat_ground_depth(K, T_vc, W, H)
+    rng = np.random.default_rng(0)
+    roll = RollingCostmap(proj, decay=0.5)
+    u1, u2 = rng.random((H, W)), rng.random((H, W))
+    roll.update(np.full((H, W), 0.2), depth, np.eye(4), uncertainty=u1)
+    roll.update(np.full((H, W), 0.4), depth, np.eye(4))  # a frame without uncertainty
+    roll.update(np.full((H, W), 0.6), depth, np.eye(4), uncertainty=u2)
+    # Per cell: the decayed pixel-weighted mean of the frames that had an uncertainty,
+    # which is what projecting the cost arrays u1, u2 gives on their own.
+    ref = RollingCostmap(proj, decay=0.5)
+    ref.update(u1, depth, np.eye(4))
+    ref.update(np.full((H, W), np.nan), depth, np.eye(4))
+    ref.update(u2, depth, np.eye(4))
+    want, _ = ref.costmap()
+    got = roll.uncertainty()
+    assert np.isfinite(got).sum() > 20
+    np.testing.assert_allclose(got, want, rtol=1e-5, equal_nan=True)
+    # never observed with an uncertainty: NaN, even where the cost is known
+    plain = RollingCostmap(proj)
+    plain.update(np.full((H, W), 0.3), depth, np.eye(4))
+    assert np.isnan(plain.uncertainty()).all() and np.isfinite(plain.costmap()[0]).any()

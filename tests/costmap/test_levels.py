@@ -144,3 +144,42 @@ def test_good_lethal_probabilities_are_accepted() -> None:
         assert lethal_probability_problem(ok) is None
         assert CostmapConfig(lethal_probability=ok).lethal_probability == ok
     assert CostmapConfig().lethal_probability == DEFAULT_LETHAL_PROBABILITY
+
+
+def test_apply_uncertainty_for_each_policy():
+    from vstrong.costmap.levels import apply_uncertainty
+
+    cost = np.array([0.1, 0.1, 0.3, 0.8, np.nan, 0.2], np.float32)
+    unc = np.array([0.0, 1.0, 0.5, 0.9, 0.9, np.nan], np.float32)
+    np.testing.assert_array_equal(apply_uncertainty(cost, unc, "ignore"), cost.astype(np.float32))
+    # raised toward lethal (0.5) by the uncertainty; at or above lethal it stays
+    np.testing.assert_allclose(
+        apply_uncertainty(cost, unc, "cost", 0.5),
+        [0.1, 0.5, 0.4, 0.8, np.nan, 0.2],
+        atol=1e-7,
+    )
+    np.testing.assert_allclose(
+        apply_uncertainty(cost, unc, "lethal", 0.5, threshold=0.5),
+        [0.1, 0.5, 0.5, 0.8, np.nan, 0.2],
+    )
+    np.testing.assert_allclose(
+        apply_uncertainty(cost, unc, "unknown", 0.5, threshold=0.6),
+        [0.1, np.nan, 0.3, np.nan, np.nan, 0.2],
+    )
+    # the published grid: lethal cells are 100, unknown -1
+    occ = occupancy_values(apply_uncertainty(cost, unc, "lethal", 0.5), 0.5)
+    assert occ.tolist() == [10, 100, 100, 100, -1, 20]
+    with pytest.raises(ValueError, match="uncertainty policy"):
+        apply_uncertainty(cost, unc, "panic")
+    with pytest.raises(ValueError, match="differ in shape"):
+        apply_uncertainty(cost, unc[:2], "cost")
+
+
+def test_costmap_config_refuses_a_bad_uncertainty_policy():
+    from vstrong.costmap import CostmapConfig
+    from vstrong.utils.config import ConfigFieldError
+
+    with pytest.raises(ConfigFieldError, match="uncertainty_policy"):
+        CostmapConfig(uncertainty_policy="panic")  # type: ignore[arg-type]
+    with pytest.raises(ConfigFieldError, match="uncertainty_threshold"):
+        CostmapConfig(uncertainty_threshold=0.0)

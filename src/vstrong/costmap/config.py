@@ -6,7 +6,11 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
-from vstrong.costmap.levels import DEFAULT_LETHAL_PROBABILITY, lethal_probability_problem
+from vstrong.costmap.levels import (
+    DEFAULT_LETHAL_PROBABILITY,
+    UNCERTAINTY_POLICIES,
+    lethal_probability_problem,
+)
 from vstrong.geometry import GridSpec
 from vstrong.utils.config import ConfigFieldError
 
@@ -51,6 +55,17 @@ class CostmapConfig:
     as the knee on the synthetic worlds and the real frames (0.4 gains little recall, 0.6
     loses much; docs/deploy.md)."""
 
+    uncertainty_policy: Literal["ignore", "cost", "lethal", "unknown"] = "ignore"
+    """What a cell the model is uncertain about becomes in the published costmap (for a
+    model with a feature memory; :func:`vstrong.costmap.levels.apply_uncertainty`):
+    ``ignore`` (its cost as it is; the uncertainty is published on its own grid),
+    ``cost`` (raised toward lethal by the uncertainty), ``lethal`` or ``unknown`` (-1)
+    when the uncertainty reaches ``uncertainty_threshold``. ``ignore`` keeps the costmap
+    what it was before the uncertainty existed until a policy is measured to plan better
+    on unfamiliar ground."""
+    uncertainty_threshold: float = 0.5
+    """Uncertainty at or above which ``lethal`` and ``unknown`` act, in (0, 1]."""
+
     def __post_init__(self) -> None:
         # ConfigFieldError (a UserError and a ValueError) names the key of the bad value.
         for name in ("extent_x", "extent_y", "resolution", "max_range"):
@@ -81,6 +96,15 @@ class CostmapConfig:
         problem = lethal_probability_problem(self.lethal_probability)
         if problem is not None:
             raise ConfigFieldError("lethal_probability", problem)
+        if self.uncertainty_policy not in UNCERTAINTY_POLICIES:
+            raise ConfigFieldError(
+                "uncertainty_policy",
+                f"must be one of {', '.join(UNCERTAINTY_POLICIES)}, got "
+                f"{self.uncertainty_policy!r}",
+            )
+        t = self.uncertainty_threshold
+        if isinstance(t, bool) or not isinstance(t, int | float) or not 0 < t <= 1:
+            raise ConfigFieldError("uncertainty_threshold", f"must be in (0, 1], got {t!r}")
         if not self.min_height < self.max_height:
             raise ConfigFieldError(
                 "min_height",

@@ -63,6 +63,10 @@ class RollingCostmap:
         )
         self._sum = np.zeros(self.shape)
         self._weight = np.zeros(self.shape)
+        # the uncertainty, fused with the same weights (its own weight counts only the
+        # frames that had one)
+        self._usum = np.zeros(self.shape)
+        self._uweight = np.zeros(self.shape)
         self._offset: tuple[int, int] | None = None  # (row, col) of cell (0, 0) in the lattice
         self.frames = 0
 
@@ -86,29 +90,44 @@ class RollingCostmap:
             di, dj = i0 - self._offset[0], j0 - self._offset[1]
             self._sum = _shift(self._sum, di, dj)
             self._weight = _shift(self._weight, di, dj)
+            self._usum = _shift(self._usum, di, dj)
+            self._uweight = _shift(self._uweight, di, dj)
         self._offset = (i0, j0)
 
-    def update(self, cost: ArrayLike, depth: ArrayLike, T_world_vehicle: ArrayLike) -> None:
+    def update(
+        self,
+        cost: ArrayLike,
+        depth: ArrayLike,
+        T_world_vehicle: ArrayLike,
+        uncertainty: ArrayLike | None = None,
+    ) -> None:
         """Fuse one frame.
 
         Args:
             cost: (H, W) cost in [0, 1].
             depth: (H, W) z-depth, NaN unknown.
             T_world_vehicle: (4, 4) vehicle pose of the frame.
+            uncertainty: (H, W) uncertainty in [0, 1] (NaN unknown), fused per cell like
+                the cost (the mean, or with ``aggregation="max"`` the maximum); None: the
+                frame has none.
         """
         T = np.asarray(T_world_vehicle, dtype=np.float64)
         self._recentre((float(T[0, 3]), float(T[1, 3])))
         values, counts = self.projector.accumulate(cost, depth, T_grid_vehicle=T, grid=self.grid)
-        w = (
-            counts.astype(np.float64)
-            if self.projector.config.aggregation == "mean"
-            else (counts > 0).astype(np.float64)
-        )
+        mean = self.projector.config.aggregation == "mean"
+        w = counts.astype(np.float64) if mean else (counts > 0).astype(np.float64)
         if self.decay != 1.0:
-            self._sum *= self.decay
-            self._weight *= self.decay
+            for a in (self._sum, self._weight, self._usum, self._uweight):
+                a *= self.decay
         self._sum += np.where(counts > 0, values, 0.0) * w
         self._weight += w
+        if uncertainty is not None:
+            u_values, u_counts = self.projector.accumulate(
+                uncertainty, depth, T_grid_vehicle=T, grid=self.grid
+            )
+            uw = u_counts.astype(np.float64) if mean else (u_counts > 0).astype(np.float64)
+            self._usum += np.where(u_counts > 0, u_values, 0.0) * uw
+            self._uweight += uw
         self.frames += 1
 
     def costmap(self) -> tuple[NDArray[np.float32], GridSpec]:
@@ -118,6 +137,15 @@ class RollingCostmap:
         with np.errstate(invalid="ignore", divide="ignore"):
             out = np.where(self._weight > 0, self._sum / self._weight, np.nan)
         return out.astype(np.float32), self.grid
+
+    def uncertainty(self) -> NDArray[np.float32]:
+        """(rows, cols) float32 fused uncertainty (NaN where no frame with one saw the
+        cell), on the grid of :meth:`costmap`."""
+        if self.grid is None:
+            raise RuntimeError("RollingCostmap.uncertainty() before any update()")
+        with np.errstate(invalid="ignore", divide="ignore"):
+            out = np.where(self._uweight > 0, self._usum / self._uweight, np.nan)
+        return out.astype(np.float32)
 
     @property
     def weights(self) -> NDArray[np.float64]:

@@ -195,3 +195,47 @@ def map_server_thresholds(
         )
     occupied = (255 - darkest_graded_pgm(lethal_probability) + 0.5) / 255.0
     return occupied, min(float(free_thresh), occupied)
+
+
+UNCERTAINTY_POLICIES = ("ignore", "cost", "lethal", "unknown")
+"""What an uncertain cell of the costmap becomes (:func:`apply_uncertainty`)."""
+
+
+def apply_uncertainty(
+    cost: ArrayLike,
+    uncertainty: ArrayLike,
+    policy: str,
+    lethal_probability: float = DEFAULT_LETHAL_PROBABILITY,
+    threshold: float = 0.5,
+) -> NDArray[np.float32]:
+    """The cost a cell publishes given its uncertainty (both ``(...)`` in [0, 1], NaN
+    unknown; a NaN uncertainty leaves the cost as it is).
+
+    - ``ignore``: the cost unchanged.
+    - ``cost``: raised toward the lethal level by the uncertainty,
+      ``c + u * max(lethal_probability - c, 0)``: an unfamiliar cell (u = 1) is lethal,
+      a familiar one (u = 0) keeps its cost, and a cost already at or above lethal stays.
+    - ``lethal``: lethal (``max(c, lethal_probability)``) where ``u >= threshold``.
+    - ``unknown``: unknown (NaN, published as -1) where ``u >= threshold``.
+
+    Returns float32 costs, NaN unknown, for :func:`occupancy_values` and the planner.
+    """
+    if policy not in UNCERTAINTY_POLICIES:
+        raise ValueError(
+            f"uncertainty policy must be one of {', '.join(UNCERTAINTY_POLICIES)}, got {policy!r}"
+        )
+    lp = _checked(lethal_probability)
+    c = np.asarray(cost, dtype=np.float64)
+    u = np.asarray(uncertainty, dtype=np.float64)
+    if c.shape != u.shape:
+        raise ValueError(f"cost {c.shape} and uncertainty {u.shape} differ in shape")
+    known = np.isfinite(u)
+    uu = np.where(known, np.clip(u, 0.0, 1.0), 0.0)
+    if policy == "ignore":
+        out = c
+    elif policy == "cost":
+        out = c + uu * np.maximum(lp - c, 0.0)
+    else:
+        high = known & (uu >= threshold)
+        out = np.where(high, np.maximum(c, lp) if policy == "lethal" else np.nan, c)
+    return out.astype(np.float32)
