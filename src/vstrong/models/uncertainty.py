@@ -76,9 +76,9 @@ class UncertaintyConfig:
     """Projected features the k-center search picks from (drawn uniformly)."""
     ambiguity_weight: float = 0.25
     """How much the cost's own doubt ``1 - |2 cost - 1|`` adds to the uncertainty (0:
-    novelty alone). Novelty alone ranks the cost's errors at AUROC 0.73-0.77; a quarter
-    of the doubt lifts that to 0.87 while novel objects stay at 0.91 (a full weight: 0.88
-    and 0.88)."""
+    novelty alone). Novelty alone ranks the cost's errors at AUROC 0.73-0.78; a quarter
+    of the doubt lifts that to 0.87 while novel objects stay at 0.91 within 20 m (half:
+    0.87-0.89 and 0.90, docs/model.md)."""
 
     def validate(self, flag: str = "--config.uncertainty", key: str = "uncertainty") -> None:
         """Raise :class:`ConfigError` naming the flag (``{flag}.size``) and the config key
