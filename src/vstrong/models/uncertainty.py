@@ -4,7 +4,7 @@ A self-supervised model only knows the terrain its drives showed it; the cost it
 kind of thing it never saw is arbitrary. The uncertainty says so. It is built from the
 frozen encoder's features, not the decoder's: the decoder is trained to pull everything
 toward "like the trajectory" or "unlike it", so an orange boulder in a green forest lands
-near the known obstacles in decoder space (novel-object AUROC 0.57 there against 0.88 in
+near the known obstacles in decoder space (novel-object AUROC 0.57 there against 0.87 in
 encoder space, docs/model.md), while the ImageNet-trained encoder still describes it as
 something it has not met on this drive.
 
