@@ -506,3 +506,40 @@ def test_evaluate_refuses_an_unknown_novel_class(tiny_forest_log, tmp_path, monk
     cfg = EvalConfig(novel_classes=("unicorn",), planning=PlanningEvalConfig(runs=0))
     with pytest.raises(EvaluationError, match=r"novel-classes names \['unicorn'\]"):
         evaluate(tmp_path / "run", tiny_forest_log, tmp_path / "out", cfg, progress=False)
+
+
+class _UnsurePredictor:
+    """Cost 0.1 everywhere, uncertainty 1 on the left half of the image, 0 elsewhere."""
+
+    def predict(self, image):
+        from types import SimpleNamespace
+
+        unc = np.zeros(image.shape[:2], np.float32)
+        unc[:, : image.shape[1] // 2] = 1.0
+        return SimpleNamespace(cost=np.full(image.shape[:2], 0.1, np.float32), uncertainty=unc)
+
+
+@pytest.mark.parametrize("policy", ["ignore", "cost", "lethal", "unknown"])
+def test_the_planner_plans_on_the_costmap_the_policy_makes(tiny_forest_log, policy) -> None:
+    from vstrong.costmap import CostmapConfig
+    from vstrong.evaluation.evaluate import plan_frame
+
+    log = Log.open(tiny_forest_log)
+    cfg = EvalConfig(
+        costmap=CostmapConfig(uncertainty_policy=policy),
+        planning=PlanningEvalConfig(samples=64, horizon=10, max_steps=3),
+    )
+    costmap = plan_frame(log, _UnsurePredictor(), 0, cfg).costmap
+    seen = np.isfinite(costmap)
+    high = seen & (costmap >= 0.5)
+    if policy in ("ignore", "unknown"):
+        # unknown cells are filled from their neighbours like any hole of the projection
+        assert np.nanmax(costmap) == pytest.approx(0.1) and not high.any()
+    else:
+        # the camera's left half lands left of the vehicle (+y, the upper rows of the
+        # grid): lethal there (0.1 + 1 * (0.5 - 0.1) for "cost"), 0.1 on the right
+        # (the nearest filling spreads it a few cells into holes on the other side)
+        rows = np.nonzero(high)[0]
+        assert high.sum() > 20
+        assert np.mean(rows >= costmap.shape[0] // 2) > 0.9
+        assert np.nanmin(costmap) == pytest.approx(0.1)

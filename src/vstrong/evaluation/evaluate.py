@@ -14,7 +14,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from vstrong.costmap import CostmapConfig, fill_nearest, project_to_bev, vehicle_grid
-from vstrong.costmap.levels import lethal_probability_problem
+from vstrong.costmap.levels import apply_uncertainty, lethal_probability_problem
 from vstrong.evaluation.metrics import CalibrationAccumulator, PixelMetricAccumulator
 from vstrong.geometry import GridSpec, transform_points, yaw_of
 from vstrong.labels.errors import HorizonError
@@ -259,6 +259,27 @@ def plan_frame(
         distortion=meta.camera.distortion or None,
         config=config.costmap,
     )
+    unc = getattr(pred, "uncertainty", None)
+    if unc is not None and config.costmap.uncertainty_policy != "ignore":
+        # the uncertain cells as the published costmap has them (the policy of
+        # vstrong.costmap.levels.apply_uncertainty); unknown cells are then filled from
+        # their neighbours like every cell the projection left empty
+        unc_bev, _ = project_to_bev(
+            unc,
+            log.load_depth(i),
+            meta.camera.K,
+            meta.T_vehicle_camera,
+            grid,
+            distortion=meta.camera.distortion or None,
+            config=config.costmap,
+        )
+        cost_bev = apply_uncertainty(
+            cost_bev,
+            unc_bev,
+            config.costmap.uncertainty_policy,
+            config.costmap.lethal_probability,
+            config.costmap.uncertainty_threshold,
+        )
     filled = fill_nearest(cost_bev)
     wb, lp = meta.vehicle.wheelbase, config.costmap.lethal_probability  # the map's lethal level
     planner = MPPIPlanner(
