@@ -15,6 +15,9 @@ odom_topic: /odometry/filtered
 # Outputs
 costmap_topic: /vstrong/costmap           # nav_msgs/OccupancyGrid in runtime.odom_frame
 cost_image_topic: /vstrong/cost_image     # sensor_msgs/Image 32FC1, camera frame, NaN unknown
+uncertainty_topic: /vstrong/uncertainty   # nav_msgs/OccupancyGrid on the costmap's grid:
+                                          # round(100 u), 1 = unfamiliar, -1 unknown; only
+                                          # for a model with a feature memory
 
 # Extrinsics: the camera optical frame (z forward, x right, y down) in base_link, 4x4.
 # Leave it out to look it up once from /tf_static (+ /tf) between runtime.base_frame
@@ -44,6 +47,9 @@ runtime:
     resolution: 0.2                       # metres per cell
     max_range: 30.0                       # pixels further than this are dropped
     lethal_probability: 0.5               # cost >= this is 100 (lethal) in the grid, in (0, 1]
+    uncertainty_policy: ignore            # uncertain cells in the costmap: ignore, cost
+                                          # (raised toward lethal), lethal, unknown (-1)
+    uncertainty_threshold: 0.5            # uncertainty at which lethal / unknown act, (0, 1]
 
 # Online learning from the drive (docs/online.md): off unless `learn: true` / --learn.
 learn: false

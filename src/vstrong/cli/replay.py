@@ -62,6 +62,14 @@ class MapFlags:
     """Cost at or above which a cell is lethal, in (0, 1]: 100 in the OccupancyGrid (below
     it the cost stays graded, 0..99). Default: CostmapConfig's (0.5 for now, to be
     re-chosen by measurement once costs are calibrated probabilities)."""
+    uncertainty_policy: Literal["ignore", "cost", "lethal", "unknown"] | None = None
+    """What a cell the model is uncertain about becomes in /vstrong/costmap (a model with
+    a feature memory): ignore (its cost as it is), cost (raised toward lethal by the
+    uncertainty), lethal or unknown (-1) once the uncertainty reaches
+    --uncertainty-threshold. Default: CostmapConfig's (ignore)."""
+    uncertainty_threshold: float | None = None
+    """Uncertainty at or above which the lethal and unknown policies act, in (0, 1].
+    Default: CostmapConfig's (0.5)."""
 
 
 @dataclass(frozen=True)
@@ -109,8 +117,10 @@ def replay(
     The output bag holds /vstrong/costmap (nav_msgs/msg/OccupancyGrid in the odom frame:
     100 lethal (cost >= --lethal-probability), 0..99 graded below, -1 unknown, origin =
     bottom-left corner of cell (0, 0), the robot at the centre), /vstrong/cost_image
-    (sensor_msgs/msg/Image 32FC1, NaN unknown), the input camera topic (rgb8) with its
-    camera_info, and /tf + /tf_static; `ros2 bag play` it
+    (sensor_msgs/msg/Image 32FC1, NaN unknown), for a model with a feature memory
+    /vstrong/uncertainty (OccupancyGrid on the costmap's grid: round(100 u), 1 =
+    unfamiliar, -1 unknown), the input camera topic (rgb8) with its camera_info, and /tf
+    + /tf_static; `ros2 bag play` it
     into Nav2 or open it in Foxglove (docs/deploy.md). Every frame is processed with the
     source's own stamps (frames without a pose within --max-pose-gap are skipped and
     counted). The bag is written into a temporary folder and renamed into place. With
@@ -284,8 +294,16 @@ def _runtime_config(m: MapFlags, learning: LearnFlags) -> Any:
         raise ReplayError("--lr", f"must be a positive finite number, got {learning.lr}")
     if learning.steps_per_frame < 1:
         raise ReplayError("--steps-per-frame", f"must be >= 1, got {learning.steps_per_frame}")
-    # Not given: CostmapConfig's own default (the one number, not a copy of it here).
-    lethal = {} if m.lethal_probability is None else {"lethal_probability": m.lethal_probability}
+    # Not given: CostmapConfig's own defaults (the one number, not a copy of it here).
+    given = {
+        k: v
+        for k, v in (
+            ("lethal_probability", m.lethal_probability),
+            ("uncertainty_policy", m.uncertainty_policy),
+            ("uncertainty_threshold", m.uncertainty_threshold),
+        )
+        if v is not None
+    }
     try:
         return RuntimeConfig(
             odom_frame=m.odom_frame,
@@ -293,7 +311,7 @@ def _runtime_config(m: MapFlags, learning: LearnFlags) -> Any:
                 extent_x=m.extent,
                 extent_y=m.extent,
                 resolution=m.resolution,
-                **lethal,
+                **given,
             ),
             decay=m.decay,
             max_pose_gap_s=m.max_pose_gap,

@@ -77,7 +77,8 @@ def ros1(
 
     Subscribes to a sensor_msgs/Image (or .../compressed CompressedImage) topic, its
     camera_info and nav_msgs/Odometry (or the odom -> base_link chain of /tf); publishes
-    /vstrong/costmap (OccupancyGrid in the odom frame) and /vstrong/cost_image (32FC1).
+    /vstrong/costmap (OccupancyGrid in the odom frame), /vstrong/cost_image (32FC1) and,
+    for a model with a feature memory, /vstrong/uncertainty (OccupancyGrid, 0..100).
     Settings come from --params (YAML, see docs/ros1/vstrong_params.yaml), then the
     node's private ROS parameters, then these flags. ROS remappings (name:=value) are
     accepted by `python -m vstrong.ros1`. Needs ROS 1 (`make ros1`) and a running master.

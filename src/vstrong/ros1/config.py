@@ -46,6 +46,11 @@ class Ros1Config:
     """nav_msgs/OccupancyGrid output (0..100, -1 unknown) in ``runtime.odom_frame``."""
     cost_image_topic: str = "/vstrong/cost_image"
     """sensor_msgs/Image 32FC1 output: per-pixel cost in [0, 1], NaN unknown."""
+    uncertainty_topic: str = "/vstrong/uncertainty"
+    """nav_msgs/OccupancyGrid output of the fused uncertainty on the costmap's grid
+    (``round(100 u)``, 1 = unfamiliar, -1 unknown), same frame and stamp; published only
+    for a model with a feature memory (what an uncertain cell becomes in the costmap:
+    ``runtime.costmap.uncertainty_policy``)."""
     T_base_camera: list[list[float]] | None = None
     """4x4 camera optical frame -> base frame (REP 103 optical: z forward, x right); None:
     looked up once from tf (``/tf_static`` and ``/tf``) between ``runtime.base_frame`` and
@@ -85,7 +90,7 @@ class Ros1Config:
     thread or sync, ``labels``, ...); its ``device`` and ``backend`` are the node's."""
 
     def __post_init__(self) -> None:
-        for name in ("image_topic", "costmap_topic", "cost_image_topic"):
+        for name in ("image_topic", "costmap_topic", "cost_image_topic", "uncertainty_topic"):
             if not getattr(self, name):
                 raise ConfigFieldError(name, "must be a topic name, got an empty string")
         if self.pose_source == "odom" and not self.odom_topic:

@@ -91,9 +91,18 @@ def frame_from_image(msg: Any, compressed: bool, camera: CameraInfo) -> ImageFra
     )
 
 
-def occupancy_grid(out: RuntimeOutput, grid_cls: Any, time_cls: Any) -> Any:
+def occupancy_grid(
+    out: RuntimeOutput, grid_cls: Any, time_cls: Any, data: NDArray[np.int8] | None = None
+) -> Any:
     """RuntimeOutput -> nav_msgs/OccupancyGrid (origin at cell (0, 0)'s outer corner, yaw 0,
-    data row-major from that cell, 0..100 and -1 unknown)."""
+    data row-major from that cell, 0..100 and -1 unknown).
+
+    Args:
+        out: the runtime's output (grid, frame, stamp).
+        grid_cls, time_cls: ``nav_msgs.msg.OccupancyGrid``, ``rospy.Time``.
+        data: (height * width,) int8 values on ``out``'s grid; default ``out.occupancy``
+            (``out.uncertainty_occupancy`` gives the uncertainty's grid).
+    """
     msg = grid_cls()
     msg.header.stamp = sec_to_stamp(out.stamp, time_cls)
     msg.header.frame_id = out.frame_id
@@ -106,7 +115,8 @@ def occupancy_grid(out: RuntimeOutput, grid_cls: Any, time_cls: Any) -> Any:
     msg.info.origin.position.z = 0.0
     msg.info.origin.orientation.w = 1.0
     # genpy packs int8[] from a sequence of ints; bytes would be taken as uint8.
-    msg.data = np.asarray(out.occupancy, dtype=np.int8).tolist()
+    values = out.occupancy if data is None else data
+    msg.data = np.asarray(values, dtype=np.int8).tolist()
     return msg
 
 

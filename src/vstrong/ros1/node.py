@@ -1,4 +1,5 @@
-"""The live ROS 1 node: camera + odometry (or tf) in, OccupancyGrid + cost image out.
+"""The live ROS 1 node: camera + odometry (or tf) in, OccupancyGrid + cost image out (and
+the uncertainty's OccupancyGrid for a model with a feature memory).
 
 Subscriber callbacks only convert messages and hand them to an inbox; one worker thread
 moves the inbox into the :class:`vstrong.runtime.Runtime` (so the runtime is only ever
@@ -127,6 +128,8 @@ class Ros1Node:
         self._worker: threading.Thread | None = None
         self._subs: list[Any] = []
         self._log = RateLimitedLog(config.log_every_s, sink=rospy.logwarn)
+        self.pub_uncertainty: Any = None
+        """The uncertainty grid's publisher (made by :meth:`start`)."""
         self._window: list[RuntimeOutput] = []
         self._window_start = time.monotonic()
 
@@ -144,6 +147,12 @@ class Ros1Node:
         )
         self.pub_image = rospy.Publisher(
             cfg.cost_image_topic, sensor_msgs.msg.Image, queue_size=2, tcp_nodelay=True
+        )
+        # Advertised up front, whatever the model: whether it predicts an uncertainty is
+        # known only at its first frame, and a subscriber that connects then would miss
+        # the first grids. A model without one publishes nothing on it.
+        self.pub_uncertainty = rospy.Publisher(
+            cfg.uncertainty_topic, nav_msgs.msg.OccupancyGrid, queue_size=2, tcp_nodelay=True
         )
         image_type = sensor_msgs.msg.CompressedImage if cfg.compressed else sensor_msgs.msg.Image
         sub = rospy.Subscriber
@@ -182,7 +191,8 @@ class Ros1Node:
         rospy.loginfo(
             f"vstrong: {cfg.image_topic} ({image_type._type}) + "
             f"{cfg.odom_topic if cfg.pose_source == 'odom' else '/tf'} -> "
-            f"{cfg.costmap_topic}, {cfg.cost_image_topic} in {cfg.runtime.odom_frame}"
+            f"{cfg.costmap_topic}, {cfg.cost_image_topic}, {cfg.uncertainty_topic} in "
+            f"{cfg.runtime.odom_frame}"
         )
 
     def stop(self) -> None:
@@ -439,6 +449,11 @@ class Ros1Node:
         rospy = self.rospy
         self.pub_grid.publish(occupancy_grid(out, nav_msgs.msg.OccupancyGrid, rospy.Time))
         self.pub_image.publish(cost_image(out, sensor_msgs.msg.Image, rospy.Time))
+        if out.uncertainty_occupancy is not None and self.pub_uncertainty is not None:
+            grid = occupancy_grid(
+                out, nav_msgs.msg.OccupancyGrid, rospy.Time, out.uncertainty_occupancy
+            )
+            self.pub_uncertainty.publish(grid)
         with self._lock:
             self.counters["published"] += 1
         self._window.append(out)

@@ -32,6 +32,17 @@ the projector skips NaN pixels, a cell no pixel reached stays NaN, and NaN is -1
 **Lethal.** A fused cell whose cost is at or above ``costmap.lethal_probability`` is 100
 in the OccupancyGrid data and only such a cell is; below it the cost stays graded, at most
 99 (:mod:`vstrong.costmap.levels`).
+
+**Uncertainty.** A prediction with an ``uncertainty`` ((H, W) in [0, 1], 1 = unfamiliar;
+a model with a feature memory) has it fused per cell beside the cost
+(:meth:`RollingCostmap.update`, same weights). The published cost is the fused cost after
+``costmap.uncertainty_policy`` (:func:`vstrong.costmap.levels.apply_uncertainty`: with
+the default ``"ignore"`` the fused cost itself, so the costmap is what it was before
+there was an uncertainty), and the fused uncertainty is published on its own grid
+(``RuntimeOutput.uncertainty_occupancy``: ``round(100 u)``, -1 unknown). A prediction
+without one (``None``: the baselines, older checkpoints) leaves the costmap unchanged
+and has no uncertainty grid. A non-finite uncertainty is unknown (NaN); a frame without
+a model (``no_model``) has an all-unknown uncertainty like its cost.
 """
 
 from __future__ import annotations
@@ -49,7 +60,7 @@ from numpy.typing import ArrayLike, NDArray
 from vstrong.costmap.config import vehicle_grid
 from vstrong.costmap.export import to_occupancy_grid
 from vstrong.costmap.fusion import RollingCostmap
-from vstrong.costmap.levels import DEFAULT_LETHAL_PROBABILITY
+from vstrong.costmap.levels import DEFAULT_LETHAL_PROBABILITY, apply_uncertainty
 from vstrong.costmap.projection import BevProjector
 from vstrong.geometry import pixel_grid, pixel_rays, rigidity_error
 from vstrong.geometry.se3 import interpolate_poses
@@ -103,8 +114,8 @@ def extrinsics_problem(T: ArrayLike) -> str | None:
 class CostPredictor(Protocol):
     """What the runtime needs of :class:`vstrong.inference.Predictor`: one (H, W, 3)
     uint8 RGB image in, an object with an (H, W) float ``cost`` attribute out (and
-    optionally a true ``no_model`` attribute when the predictor has no model yet, so
-    nothing is known)."""
+    optionally an (H, W) float ``uncertainty`` in [0, 1] or None, and a true
+    ``no_model`` attribute when the predictor has no model yet, so nothing is known)."""
 
     def __call__(self, images: NDArray[np.uint8]) -> Any: ...
 
@@ -129,6 +140,26 @@ def occupancy_from_cost(
     if c.ndim != 2:
         raise ValueError(f"cost must be (rows, cols), got shape {c.shape}")
     return np.ascontiguousarray(to_occupancy_grid(c, lethal_probability)).reshape(-1)
+
+
+def occupancy_from_uncertainty(uncertainty: ArrayLike) -> NDArray[np.int8]:
+    """nav_msgs/OccupancyGrid ``data`` of a (rows, cols) grid-order uncertainty map.
+
+    Args:
+        uncertainty: (rows, cols) in [0, 1] (clipped), NaN (or any non-finite value)
+            unknown; row 0 at the grid origin, as :func:`occupancy_from_cost`.
+
+    Returns:
+        (rows * cols,) int8: ``round(100 u)`` in 0..100 (no lethal level: 100 is simply
+        the most unfamiliar), -1 unknown, row-major from the origin cell.
+    """
+    u = np.asarray(uncertainty, dtype=np.float64)
+    if u.ndim != 2:
+        raise ValueError(f"uncertainty must be (rows, cols), got shape {u.shape}")
+    known = np.isfinite(u)
+    out = np.rint(100.0 * np.clip(np.where(known, u, 0.0), 0.0, 1.0)).astype(np.int8)
+    out[~known] = -1
+    return np.ascontiguousarray(out).reshape(-1)
 
 
 def flat_ground_depth(
@@ -396,13 +427,16 @@ class Runtime:
         assert self._projector is not None and self._rolling is not None
 
         t0 = time.perf_counter()
-        cost = self._predict(frame.image, stamp)
+        cost, unc = self._predict(frame.image, stamp)
         t1 = time.perf_counter()
         depth = frame.depth if frame.depth is not None else self._flat_depth
         T_odom_vehicle = T_odom_base
-        self._rolling.update(cost, depth, T_odom_vehicle)
+        self._rolling.update(cost, depth, T_odom_vehicle, uncertainty=unc)
         t2 = time.perf_counter()
         fused, grid = self._rolling.costmap()
+        fused_u = u_occupancy = None
+        if unc is not None:
+            fused, fused_u, u_occupancy = self._with_uncertainty(fused)
         occupancy = occupancy_from_cost(fused, cfg.costmap.lethal_probability)
         t3 = time.perf_counter()
         self._last_stamp = stamp
@@ -426,6 +460,9 @@ class Runtime:
                 "fuse": t3 - t2,
                 "total": time.perf_counter() - t_start,
             },
+            uncertainty=fused_u,
+            uncertainty_occupancy=u_occupancy,
+            uncertainty_image=unc,
         )
 
     def process(self, frame: ImageFrame) -> RuntimeOutput | None:
@@ -435,18 +472,34 @@ class Runtime:
 
     # ---- internals -------------------------------------------------------------------------
 
-    def _predict(self, image: NDArray[np.uint8], stamp: float) -> NDArray[np.float32]:
+    def _predict(
+        self, image: NDArray[np.uint8], stamp: float
+    ) -> tuple[NDArray[np.float32], NDArray[np.float32] | None]:
         """(H, W) float32 cost of ``image``, NaN (counted) where it is not finite, and
-        NaN everywhere when the predictor has no model yet."""
+        NaN everywhere when the predictor has no model yet; and its (H, W) float32
+        uncertainty (NaN where not finite, everywhere without a model), or None when the
+        prediction has none."""
         pred = self.predictor(image)
         cost = np.array(pred.cost, dtype=np.float32)
+        raw_u = getattr(pred, "uncertainty", None)
+        unc = None
+        if raw_u is not None:
+            unc = np.array(raw_u, dtype=np.float32)
+            if unc.shape != cost.shape:
+                # A predictor bug, not bad input: it would project onto the wrong pixels.
+                raise ValueError(
+                    f"prediction uncertainty {unc.shape} and cost {cost.shape} differ in shape"
+                )
+            unc[~np.isfinite(unc)] = np.nan
         if getattr(pred, "no_model", False):
             # Not a model failure: there is no model yet, so nothing is known.
             cost[:] = np.nan
+            if unc is not None:
+                unc[:] = np.nan
             self.stats.unknown_frames += 1
             if self.log is not None:
                 self.log("no_model", f"no model yet at {stamp:.3f}: its costmap is unknown")
-            return cost
+            return cost, unc
         bad = ~np.isfinite(cost)
         n_bad = int(bad.sum())
         if n_bad:
@@ -454,7 +507,26 @@ class Runtime:
             cost[bad] = np.nan
             if self.log is not None:
                 self.log("nonfinite", f"{n_bad} non-finite cost pixels at {stamp:.3f} -> unknown")
-        return cost
+        return cost, unc
+
+    def _with_uncertainty(
+        self, fused: NDArray[np.float32]
+    ) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.int8]]:
+        """The published cost of the (rows, cols) fused cost ``fused`` under the costmap's
+        uncertainty policy, the (rows, cols) fused uncertainty and its (rows * cols,)
+        OccupancyGrid data."""
+        assert self._rolling is not None
+        fused_u = self._rolling.uncertainty()
+        cm = self.config.costmap
+        if cm.uncertainty_policy != "ignore":  # "ignore" leaves the cost exactly as it was
+            fused = apply_uncertainty(
+                fused,
+                fused_u,
+                cm.uncertainty_policy,
+                cm.lethal_probability,
+                cm.uncertainty_threshold,
+            )
+        return fused, fused_u, occupancy_from_uncertainty(fused_u)
 
     def _skip(self, reason: str, stamp: float) -> None:
         setattr(self.stats, f"skipped_{reason}", getattr(self.stats, f"skipped_{reason}") + 1)

@@ -398,7 +398,10 @@ class OnlinePredictor:
     A model whose z was never set (learning from nothing, before the first learned model
     is swapped in) knows nothing: every pixel would score alike (cost 0.5, a made-up
     "medium" cell). Its predictions are :class:`UnknownPrediction` instead, NaN
-    everywhere and marked ``no_model``, so the runtime publishes unknown (-1) cells.
+    everywhere and marked ``no_model``, so the runtime publishes unknown (-1) cells; their
+    uncertainty is all NaN too when the served model has a feature memory (so the
+    uncertainty grid is there, unknown, from the first frame on, as it will be once a
+    model predicts), None when it has none (as that model's own predictions).
 
     The frozen encoder is compiled once, for the starting model (``backend``), and every
     swapped-in model reuses that compiled encoder (``Predictor(compiled=...)``): the
@@ -470,7 +473,8 @@ class OnlinePredictor:
         if not bool(getattr(predictor.model, "z_initialised", True)):
             single = isinstance(images, np.ndarray) and images.ndim == 3
             batch = [images] if single else list(images)
-            out = [UnknownPrediction.of(np.shape(img)[:2]) for img in batch]
+            has_u = getattr(predictor, "memory", None) is not None
+            out = [UnknownPrediction.of(np.shape(img)[:2], has_u) for img in batch]
             return out[0] if single else out
         return predictor(images)
 
@@ -501,17 +505,21 @@ def _serialised(encoder: CompiledEncoder) -> CompiledEncoder:
 class UnknownPrediction:
     """The prediction of a model that has no traversability vector z yet: score and cost
     (H, W) float32 NaN (unknown), ``no_model`` True (the runtime counts such frames in
-    ``unknown_frames``, not as non-finite pixels)."""
+    ``unknown_frames``, not as non-finite pixels); ``uncertainty`` (H, W) float32 NaN for
+    a model with a feature memory, None for one without (as
+    :class:`vstrong.inference.Prediction`)."""
 
     score: NDArray[np.float32]
     cost: NDArray[np.float32]
     no_model: bool = True
+    uncertainty: NDArray[np.float32] | None = None
 
     @classmethod
-    def of(cls, size: tuple[int, ...]) -> UnknownPrediction:
-        """All-unknown outputs of an image of ``size`` (H, W)."""
+    def of(cls, size: tuple[int, ...], uncertainty: bool = False) -> UnknownPrediction:
+        """All-unknown outputs of an image of ``size`` (H, W), with an all-unknown
+        uncertainty when ``uncertainty``."""
         nan = np.full(tuple(int(v) for v in size), np.nan, np.float32)
-        return cls(score=nan, cost=nan.copy())
+        return cls(score=nan, cost=nan.copy(), uncertainty=nan.copy() if uncertainty else None)
 
 
 def frozen_copy(

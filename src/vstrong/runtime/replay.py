@@ -8,6 +8,10 @@ install) with
   processed frame, stamped with the image stamp (data 100 where the cost is at or above
   the costmap's ``lethal_probability``, 0..99 graded below it, -1 unknown, row-major from
   the origin = bottom-left corner of cell (0, 0));
+- ``/vstrong/uncertainty``: ``nav_msgs/msg/OccupancyGrid`` of the fused uncertainty, same
+  grid, frame and stamp as the costmap (``round(100 u)`` in 0..100, 1 = unfamiliar, -1
+  unknown), one per processed frame whose model predicts an uncertainty (a model with a
+  feature memory; the topic is absent for the others);
 - ``/vstrong/cost_image``: ``sensor_msgs/msg/Image`` 32FC1 per-pixel cost (NaN unknown) in
   the camera frame;
 - the input camera topic as ``sensor_msgs/msg/Image`` rgb8 (every input frame, processed or
@@ -62,6 +66,7 @@ from vstrong.runtime.types import (
 from vstrong.utils.errors import UserError
 
 COSTMAP_TOPIC = "/vstrong/costmap"
+UNCERTAINTY_TOPIC = "/vstrong/uncertainty"
 COST_IMAGE_TOPIC = "/vstrong/cost_image"
 LOG_IMAGE_TOPIC = "/camera/image_raw"
 """Camera topic written for a vstrong log source (a bag source keeps its own name)."""
@@ -847,11 +852,12 @@ class BagSink:
             "sensor_msgs/msg/CameraInfo",
         )
 
-    def output(self, out: RuntimeOutput) -> None:
-        """One processed frame: OccupancyGrid, 32FC1 cost image, odom -> base_link tf."""
+    def _grid(self, out: RuntimeOutput, data: NDArray[np.int8]) -> Any:
+        """An OccupancyGrid of ``out``'s grid (frame, stamp, size, origin) holding
+        ``data`` ((height * width,) int8)."""
         T = self.T
         t = out.stamp
-        grid = T["nav_msgs/msg/OccupancyGrid"](
+        return T["nav_msgs/msg/OccupancyGrid"](
             header=self._header(t, out.frame_id),
             info=T["nav_msgs/msg/MapMetaData"](
                 map_load_time=_stamp_msg(T, t),
@@ -865,9 +871,25 @@ class BagSink:
                     orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0),
                 ),
             ),
-            data=np.ascontiguousarray(out.occupancy, dtype=np.int8),
+            data=np.ascontiguousarray(data, dtype=np.int8),
         )
-        self._write("costmap", t, grid, "nav_msgs/msg/OccupancyGrid")
+
+    def output(self, out: RuntimeOutput) -> None:
+        """One processed frame: OccupancyGrid, the uncertainty's OccupancyGrid (a model
+        with one), 32FC1 cost image, odom -> base_link tf."""
+        T = self.T
+        t = out.stamp
+        self._write("costmap", t, self._grid(out, out.occupancy), "nav_msgs/msg/OccupancyGrid")
+        if out.uncertainty_occupancy is not None:
+            if "uncertainty" not in self.conn:
+                # Added at the first frame that has one: a model without an uncertainty
+                # writes no empty topic (MCAP takes a channel before its first message).
+                self.conn["uncertainty"] = self.writer.add_connection(
+                    UNCERTAINTY_TOPIC, "nav_msgs/msg/OccupancyGrid", typestore=self.ts
+                )
+                self.counts["uncertainty"] = 0
+            grid = self._grid(out, out.uncertainty_occupancy)
+            self._write("uncertainty", t, grid, "nav_msgs/msg/OccupancyGrid")
         c = np.ascontiguousarray(out.cost_image, dtype="<f4")
         h, w = c.shape
         self._write(
@@ -1199,6 +1221,9 @@ def _write_bag(
             "source": source.name,
             # What the costmap's 100 means: cost at or above this.
             "lethal_probability": cfg.costmap.lethal_probability,
+            # What an uncertain cell became in it (a model with an uncertainty).
+            "uncertainty_policy": cfg.costmap.uncertainty_policy,
+            "uncertainty_threshold": cfg.costmap.uncertainty_threshold,
         }
         atomic_write_text(bag_dir / REPLAY_MARKER, json.dumps(marker, indent=1) + "\n")
         replace_dir(bag_dir, out)

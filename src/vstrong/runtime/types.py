@@ -119,7 +119,9 @@ class RuntimeConfig:
         odom_frame: frame id of the rolling costmap (REP 105 ``odom``).
         base_frame: the robot's body frame (``base_link``).
         costmap: extent, resolution, height band, range, aggregation of the fused map
-            (the robot sits at its centre; ``forward_offset`` is ignored by fusion).
+            (the robot sits at its centre; ``forward_offset`` is ignored by fusion), the
+            lethal level and what an uncertain cell becomes (``uncertainty_policy``,
+            ``uncertainty_threshold``).
         decay: recency weighting of the rolling fusion, in (0, 1]; 1 = running mean.
         max_pose_gap_s: a frame is projected only when the two pose samples around its
             stamp are at most this far apart (and an exact-stamp sample always counts).
@@ -184,14 +186,27 @@ class RuntimeOutput:
         origin_xy: (x, y) of the bottom-left (outer) corner of cell (0, 0) in
             ``frame_id`` (nav_msgs/OccupancyGrid ``info.origin.position``, yaw 0).
         cost: (height, width) float32 in [0, 1], NaN unknown; row 0 is the row at the
-            origin (lowest y), rows grow with +y, columns with +x.
-        occupancy: (height * width,) int8 OccupancyGrid data, 0..100, -1 unknown,
-            row-major from the origin cell.
-        cost_image: (H, W) float32 per-pixel cost in [0, 1], NaN unknown.
+            origin (lowest y), rows grow with +y, columns with +x. The published cost:
+            the fused cost after ``costmap.uncertainty_policy``
+            (:func:`vstrong.costmap.levels.apply_uncertainty`; with ``"ignore"``, the
+            default, or a model without uncertainty, the fused cost itself).
+        occupancy: (height * width,) int8 OccupancyGrid data of ``cost``, 0..100, -1
+            unknown, row-major from the origin cell.
+        cost_image: (H, W) float32 per-pixel cost in [0, 1], NaN unknown (the model's,
+            before any uncertainty policy).
         camera_frame_id: the image's frame id.
         T_odom_base: (4, 4) the interpolated robot pose at ``stamp``.
         latency_s: seconds per stage: ``"predict"``, ``"project"``, ``"fuse"``,
             ``"total"`` (``"total"`` is from :meth:`Runtime.step` entry to return).
+        uncertainty: (height, width) float32 fused uncertainty in [0, 1] (1 =
+            unfamiliar), NaN where no frame with an uncertainty saw the cell, on the grid
+            of ``cost``; None when the frame's prediction has no uncertainty (a model
+            without a feature memory: the baselines, older checkpoints).
+        uncertainty_occupancy: (height * width,) int8 OccupancyGrid data of
+            ``uncertainty``: ``round(100 u)`` in 0..100, -1 unknown, row-major from the
+            origin cell as ``occupancy``; None with ``uncertainty``.
+        uncertainty_image: (H, W) float32 per-pixel uncertainty in [0, 1], NaN unknown;
+            None with ``uncertainty``.
     """
 
     stamp: float
@@ -206,6 +221,9 @@ class RuntimeOutput:
     camera_frame_id: str
     T_odom_base: NDArray[np.float64]
     latency_s: dict[str, float]
+    uncertainty: NDArray[np.float32] | None = None
+    uncertainty_occupancy: NDArray[np.int8] | None = None
+    uncertainty_image: NDArray[np.float32] | None = None
 
 
 SKIP_REASONS = ("no_pose", "gap", "future", "out_of_order", "rate", "bad_frame")
