@@ -72,8 +72,10 @@ def test_report_embeds_pngs(evaluated):
     _, out, _, _ = evaluated
     page = (out / "report.html").read_text()
     images = re.findall(r'src="data:image/png;base64,([^"]+)"', page)
-    # curves + reliability diagram + 2 frames x 4 panels + 2 BEV plans
-    assert len(images) == 2 + 2 * 4 + 2
+    # curves + reliability diagram + 2 frames x 5 panels (RGB, truth, cost, error and the
+    # uncertainty of the trained model's feature memory) + 2 BEV plans
+    assert len(images) == 2 + 2 * 5 + 2
+    assert "frame 0: uncertainty" in page or "uncertainty</div>" in page
     for b64 in images:
         assert base64.b64decode(b64)[:8] == b"\x89PNG\r\n\x1a\n"
     assert "MPPI" in page and "ROC" in page and "reliability diagram" in page
@@ -86,7 +88,7 @@ def test_report_renders_in_chromium(evaluated):
     from check_report import check
 
     total, ok = check(evaluated[1] / "report.html")
-    assert total == ok == 12
+    assert total == ok == 14
 
 
 @pytest.mark.slow

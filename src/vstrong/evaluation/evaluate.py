@@ -217,6 +217,42 @@ def lethal_in_vehicle_grid(
     return np.where(inside, bev.lethal[rc[..., 0], rc[..., 1]], False)
 
 
+def _planning_costmap(
+    log: Log, pred: Any, i: int, grid: GridSpec, config: EvalConfig
+) -> NDArray[np.float32]:
+    """Frame ``i``'s prediction as the vehicle-frame BEV costmap the planner plans on
+    (NaN where the projection left a cell empty): the cost, and for a model with an
+    uncertainty the costmap's uncertainty policy applied to it, as the published
+    costmap has it; unknown cells are then filled from their neighbours like every cell
+    the projection left empty."""
+    meta = log.meta
+    depth = log.load_depth(i)
+
+    def bev(values: np.ndarray) -> NDArray[np.float32]:
+        out, _ = project_to_bev(
+            values,
+            depth,
+            meta.camera.K,
+            meta.T_vehicle_camera,
+            grid,
+            distortion=meta.camera.distortion or None,
+            config=config.costmap,
+        )
+        return out
+
+    cost_bev = bev(pred.cost)
+    unc = getattr(pred, "uncertainty", None)
+    if unc is None or config.costmap.uncertainty_policy == "ignore":
+        return cost_bev
+    return apply_uncertainty(
+        cost_bev,
+        bev(unc),
+        config.costmap.uncertainty_policy,
+        config.costmap.lethal_probability,
+        config.costmap.uncertainty_threshold,
+    )
+
+
 def plan_frame(
     log: Log, predictor: Any, i: int, config: EvalConfig, seed: int | None = None
 ) -> PlanRun:
@@ -249,37 +285,7 @@ def plan_frame(
     expert, goal = ahead
     T_wv = log.pose_at(t)
     grid = vehicle_grid(config.costmap)
-    pred = predictor.predict(log.load_image(i))
-    cost_bev, _ = project_to_bev(
-        pred.cost,
-        log.load_depth(i),
-        meta.camera.K,
-        meta.T_vehicle_camera,
-        grid,
-        distortion=meta.camera.distortion or None,
-        config=config.costmap,
-    )
-    unc = getattr(pred, "uncertainty", None)
-    if unc is not None and config.costmap.uncertainty_policy != "ignore":
-        # the uncertain cells as the published costmap has them (the policy of
-        # vstrong.costmap.levels.apply_uncertainty); unknown cells are then filled from
-        # their neighbours like every cell the projection left empty
-        unc_bev, _ = project_to_bev(
-            unc,
-            log.load_depth(i),
-            meta.camera.K,
-            meta.T_vehicle_camera,
-            grid,
-            distortion=meta.camera.distortion or None,
-            config=config.costmap,
-        )
-        cost_bev = apply_uncertainty(
-            cost_bev,
-            unc_bev,
-            config.costmap.uncertainty_policy,
-            config.costmap.lethal_probability,
-            config.costmap.uncertainty_threshold,
-        )
+    cost_bev = _planning_costmap(log, predictor.predict(log.load_image(i)), i, grid, config)
     filled = fill_nearest(cost_bev)
     wb, lp = meta.vehicle.wheelbase, config.costmap.lethal_probability  # the map's lethal level
     planner = MPPIPlanner(

@@ -79,11 +79,10 @@ def ros1(
     camera_info and nav_msgs/Odometry (or the odom -> base_link chain of /tf); publishes
     /vstrong/costmap (OccupancyGrid in the odom frame), /vstrong/cost_image (32FC1) and,
     for a model with a feature memory, /vstrong/uncertainty (OccupancyGrid, 0..100).
-    Settings come from --params (YAML, see docs/ros1/vstrong_params.yaml), then the
-    node's private ROS parameters, then these flags. ROS remappings (name:=value) are
-    accepted by `python -m vstrong.ros1`. Needs ROS 1 (`make ros1`) and a running master.
-    With --learn the model learns online from the drive (docs/online.md) and its
-    checkpoints go to --learn-out, the last one at shutdown.
+    Settings come from --params (YAML, docs/ros1/vstrong_params.yaml), the node's private
+    ROS parameters, then these flags. ROS remappings (name:=value) are accepted by
+    `python -m vstrong.ros1`. Needs ROS 1 (`make ros1`) and a running master. With
+    --learn the model learns online (docs/online.md), checkpoints to --learn-out.
 
     Args:
         params: parameters YAML (keys of the node configuration, see docs/deploy.md).

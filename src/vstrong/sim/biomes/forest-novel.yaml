@@ -53,14 +53,14 @@ objects:
     height: [0.5, 1.4]
     radius: [0.5, 1.2]
     clumping: 0.3
-    path_side: 1.2
+    path_side: 3.0
     material: {color: [196, 104, 40], color2: [236, 156, 82], texture: rock, texture_scale: 1.5, contrast: 1.3}
   - kind: cactus
     density: 0.4
     height: [1.5, 3.0]
     radius: [0.4, 0.9]
     clumping: 0.3
-    path_side: 1.2
+    path_side: 3.0
     material: {color: [92, 108, 128], color2: [150, 166, 186], texture: bark, texture_scale: 0.5, contrast: 0.9}
 driving:
   mode: trail
