@@ -60,9 +60,9 @@ class CostmapConfig:
     model with a feature memory; :func:`vstrong.costmap.levels.apply_uncertainty`):
     ``ignore`` (its cost as it is; the uncertainty is published on its own grid),
     ``cost`` (raised toward lethal by the uncertainty), ``lethal`` or ``unknown`` (-1)
-    when the uncertainty reaches ``uncertainty_threshold``. ``ignore`` keeps the costmap
-    what it was before the uncertainty existed until a policy is measured to plan better
-    on unfamiliar ground."""
+    when the uncertainty reaches ``uncertainty_threshold``. ``ignore``: on the novel-object
+    world no policy lowered the collision rate (0 with each; the model already costs those
+    objects high) and ``lethal`` cut the success rate from 1.0 to 0.25 (docs/model.md)."""
     uncertainty_threshold: float = 0.5
     """Uncertainty at or above which ``lethal`` and ``unknown`` act, in (0, 1]."""
 

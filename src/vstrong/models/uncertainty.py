@@ -65,10 +65,10 @@ class UncertaintyConfig:
     size: int = 2048
     """Memory entries (k-center picks from ``candidates``); at most :data:`MAX_MEMORY`.
     The search costs ``size x dim`` multiply-adds per cell: 2048 x 32 keeps it inside
-    15 % of a frame; 4096 x 32 found novel objects a little better (AUROC 0.915 against
-    0.906 within 20 m) at twice the time (docs/model.md)."""
+    15 % of a frame; 4096 x 32 found novel objects a little better (AUROC 0.919 against
+    0.915 within 20 m) at twice the time (docs/model.md)."""
     dim: int = 32
-    """PCA dimensions of the projected features (16 lost 0.05 AUROC, 64 gained 0.01 at
+    """PCA dimensions of the projected features (16 lost 0.05 AUROC, 64 gained 0.004 at
     twice the time)."""
     frames: int = 60
     """Training frames the memory is built from (spread over the drive)."""
@@ -76,9 +76,9 @@ class UncertaintyConfig:
     """Projected features the k-center search picks from (drawn uniformly)."""
     ambiguity_weight: float = 0.25
     """How much the cost's own doubt ``1 - |2 cost - 1|`` adds to the uncertainty (0:
-    novelty alone). Novelty alone ranks the cost's errors at AUROC 0.73-0.78; a quarter
-    of the doubt lifts that to 0.87 while novel objects stay at 0.91 within 20 m (half:
-    0.87-0.89 and 0.90, docs/model.md)."""
+    novelty alone). Novelty alone ranks the cost's errors at AUROC 0.74-0.77; a quarter
+    of the doubt lifts that to 0.87 while novel objects stay at 0.915 within 20 m (half:
+    0.88-0.89 and 0.904, docs/model.md)."""
 
     def validate(self, flag: str = "--config.uncertainty", key: str = "uncertainty") -> None:
         """Raise :class:`ConfigError` naming the flag (``{flag}.size``) and the config key
