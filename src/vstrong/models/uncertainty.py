@@ -68,7 +68,8 @@ class UncertaintyConfig:
     15 % of a frame; 4096 x 32 found novel objects a little better (AUROC 0.919 against
     0.915 within 20 m) at twice the time (docs/model.md)."""
     dim: int = 32
-    """PCA dimensions of the projected features (16 lost 0.05 AUROC, 64 gained 0.004 at
+    """PCA dimensions of the projected features (16 lost 0.05 AUROC in a first study, 64
+    gained 0.004 at
     twice the time)."""
     frames: int = 60
     """Training frames the memory is built from (spread over the drive)."""
