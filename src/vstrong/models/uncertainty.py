@@ -69,8 +69,7 @@ class UncertaintyConfig:
     0.915 within 20 m) at twice the time (docs/model.md)."""
     dim: int = 32
     """PCA dimensions of the projected features (16 lost 0.05 AUROC in a first study, 64
-    gained 0.004 at
-    twice the time)."""
+    gained 0.004 at twice the time)."""
     frames: int = 60
     """Training frames the memory is built from (spread over the drive)."""
     candidates: int = 20000
