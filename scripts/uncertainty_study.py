@@ -4,9 +4,9 @@
         --train demo-out/logs/train --familiar demo-out/logs/val --novel /tmp/novel \
         [--sizes 1024,4096] [--dims 32,64] [--weights 0,0.5,1]
 
-``--novel`` is a log of a world with object kinds the training log never shows (e.g.
-``vstrong synth --biome forest-novel``); its novel pixels are those of classes absent from
-the training log's labels. For every memory variant (size x dim, fitted on the training
+``--novel`` (optional) is a log of a world with object kinds the training log never shows
+(e.g. ``vstrong synth --biome forest-novel``); its novel pixels are those of classes
+absent from the training log's labels. For every memory variant (size x dim, fitted on the training
 log's frames, scaled on every 10th frame left out of it) and ambiguity weight it prints:
 the AUROC of the uncertainty for novel-object pixels against every other labelled pixel
 (all ranges, and within ``--range`` metres, the costmap's reach), the AUROC for the
@@ -41,7 +41,7 @@ def main() -> None:
     ap.add_argument("--run", required=True)
     ap.add_argument("--train", required=True)
     ap.add_argument("--familiar", required=True)
-    ap.add_argument("--novel", required=True)
+    ap.add_argument("--novel", default=None, help="a world with unseen object kinds (optional)")
     ap.add_argument("--sizes", default="1024")
     ap.add_argument("--dims", default="64")
     ap.add_argument("--weights", default="0,0.5,1")
@@ -74,7 +74,9 @@ def main() -> None:
         idx = np.linspace(0, len(log) - 1, min(args.eval_frames, len(log))).astype(int)
         return log, list(idx)
 
-    worlds = {"familiar": frames(args.familiar), "novel": frames(args.novel)}
+    worlds = {"familiar": frames(args.familiar)}
+    if args.novel is not None:
+        worlds["novel"] = frames(args.novel)
     print(
         f"training classes seen: {sorted(seen)}; memory from {len(pick)} frames, "
         f"scale from {len(held)}"

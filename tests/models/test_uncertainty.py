@@ -140,9 +140,14 @@ def vmodel_with_memory(effnet) -> TraversabilityModel:
     return model
 
 
-def test_checkpoint_round_trip(vmodel_with_memory, tmp_path):
+@pytest.mark.parametrize("writer", ["save_model", "save_checkpoint"])
+def test_checkpoint_round_trip(vmodel_with_memory, tmp_path, writer):
+    # both writers (the trainer's and the method registry's, which the online learner uses)
+    # must keep the memory's record with its tensors
+    from vstrong.methods import save_checkpoint
+
     model = vmodel_with_memory
-    save_model(model, tmp_path / "run")
+    {"save_model": save_model, "save_checkpoint": save_checkpoint}[writer](model, tmp_path / "run")
     back = load_model(tmp_path / "run")
     assert back.memory is not None
     for a, b in zip(

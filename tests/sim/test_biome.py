@@ -10,7 +10,7 @@ DOCS = Path(__file__).resolve().parents[2] / "docs" / "biomes.md"
 
 
 def test_builtins_load_with_expected_content():
-    assert BUILTIN_BIOMES == ("forest-trail", "desert", "grass-hills")
+    assert BUILTIN_BIOMES == ("forest-trail", "desert", "grass-hills", "forest-novel")
     forest = load_biome("forest-trail")
     assert forest.trail.present and forest.driving.mode == "trail"
     assert {o.kind for o in forest.objects} >= {"tree", "bush"}
@@ -21,6 +21,9 @@ def test_builtins_load_with_expected_content():
     assert not hills.trail.present and hills.driving.mode == "off_trail"
     assert {o.kind for o in hills.objects} >= {"tree", "log"}
     assert hills.ground[0].class_name == "grass"
+    novel = load_biome("forest-novel")
+    # the forest-trail world plus object kinds the forest-trail biome never holds
+    assert {o.kind for o in novel.objects} > {o.kind for o in forest.objects}
 
 
 def test_load_by_path(tmp_path):

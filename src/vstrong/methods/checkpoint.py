@@ -40,6 +40,8 @@ def save_checkpoint(model: nn.Module, folder: Path, config: dict[str, Any] | Non
     method = method_of_model(model)
     model_config, settings = method.describe(model)
     plain = None if settings is None else to_plain(dataclasses.asdict(settings))
+    # the feature memory's tensors travel in the state dict; its record must go with them
+    memory = getattr(model, "memory", None)
     write_checkpoint(
         Path(folder),
         method.name,
@@ -49,6 +51,7 @@ def save_checkpoint(model: nn.Module, folder: Path, config: dict[str, Any] | Non
         config=config,
         metadata=method.metadata(model),
         calibration=getattr(model, "calibration", None),
+        uncertainty=None if memory is None else memory.to_dict(),
     )
 
 
