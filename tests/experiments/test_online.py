@@ -156,9 +156,26 @@ def test_quick_online_experiment(tmp_path) -> None:
     assert saved["offline_calibration"] == result["offline_calibration"]
     assert "Calibrated cost of the same models" in md
     assert "<svg" in (tmp_path / "index.html").read_text()
+    # The uncertainty on the held-out ground: a figure for the trained model's curve (it
+    # has a feature memory), none for the fresh model's (no memory to measure against).
+    for p in adapt["points"]:
+        for k in ("uncertainty_ground", "uncertainty_ground_high"):
+            assert 0.0 <= p[k] <= 1.0
+    assert all(p["uncertainty_ground"] is None for p in scratch["points"])
+    assert adapt["points"][0]["uncertainty_ground"] == pytest.approx(
+        result["offline_uncertainty"]["desert"]["zero-shot"]["uncertainty_ground"], abs=1e-4
+    )
+    assert "Uncertainty of the same models" in md
     from vstrong.methods import load_checkpoint
 
-    load_checkpoint(tmp_path / "models" / "forest-trail-model-on-desert")
+    saved_model = load_checkpoint(tmp_path / "models" / "forest-trail-model-on-desert")
+    # driven-over desert cells joined the memory, and the saved checkpoint keeps them
+    added = adapt["stats"]["memory_added"]
+    assert added > 0
+    info = saved_model.memory.info
+    if adapt["stats"]["publishes"] > 0:
+        assert saved_model.memory.size == info["trained_entries"] + info["online_entries"]
+        assert info["online_entries"] > 0
 
 
 def test_the_command_is_registered() -> None:

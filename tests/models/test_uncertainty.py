@@ -184,3 +184,46 @@ def test_a_half_written_or_broken_memory_is_refused(vmodel_with_memory, tmp_path
     (tmp_path / "run2" / "model.yaml").write_text(yaml.safe_dump(doc))
     with pytest.raises(CheckpointError, match="ambiguity_weight"):
         load_model(tmp_path / "run2")
+
+
+def _bank_memory(bank: list[list[float]], d50: float = 0.5, d99: float = 2.0) -> FeatureMemory:
+    """A 2-d memory with an identity projection of one 2-channel level."""
+    return FeatureMemory([torch.eye(2)], torch.zeros(2), torch.tensor(bank), d50, d99)
+
+
+def test_new_entries_continue_k_center_from_the_bank() -> None:
+    mem = _bank_memory([[0.0, 0.0], [10.0, 0.0]])
+    cells = torch.tensor(
+        [
+            [0.1, 0.0],  # familiar: within d50 of an entry
+            [5.0, 5.0],  # far from both entries
+            [5.2, 5.0],  # next to the cell above: one pick describes both
+            [0.0, -8.0],  # far, and the farthest of all
+        ]
+    )
+    picked = mem.new_entries(cells, limit=10)
+    # farthest first ([0, -8] is 8 from the bank, [5, 5] 7.07, [5.2, 5] 6.93 from [10, 0]),
+    # then [5.2, 5] is 0.2 from the pick [5, 5], within d50: stop
+    torch.testing.assert_close(picked, torch.tensor([[0.0, -8.0], [5.0, 5.0]]))
+    torch.testing.assert_close(mem.new_entries(cells, limit=1), torch.tensor([[0.0, -8.0]]))
+    assert mem.new_entries(cells[:1], limit=10).shape == (0, 2)
+
+
+def test_appended_entries_make_cells_familiar_and_the_oldest_go_first() -> None:
+    mem = _bank_memory([[0.0, 0.0], [10.0, 0.0]])
+    far = torch.tensor([[3.0, 3.0]])
+
+    def novelty_at(p: torch.Tensor) -> float:
+        return float(mem.novelty([p.reshape(1, 2, 1, 1)]))
+
+    before = novelty_at(far)
+    assert mem.append(torch.tensor([[3.0, 3.0], [6.0, 6.0]]), online_cap=3) == 2
+    assert novelty_at(far) < 1e-6 < before  # the driven-over cell is now familiar
+    assert mem.size == 4 and mem.info["online_entries"] == 2
+    # past the cap the oldest added entry goes; the trained ones stay
+    mem.append(torch.tensor([[7.0, 7.0], [8.0, 8.0]]), online_cap=3)
+    expect = [[0.0, 0.0], [10.0, 0.0], [8.0, 8.0], [6.0, 6.0], [7.0, 7.0]]
+    torch.testing.assert_close(mem.bank, torch.tensor(expect))
+    torch.testing.assert_close(mem.bank_sq, (mem.bank**2).sum(1))
+    assert mem.info == {"trained_entries": 2, "online_entries": 3, "online_added": 4}
+    assert mem.append(torch.zeros(0, 2), online_cap=3) == 0

@@ -49,3 +49,70 @@ def test_served_predictions_carry_the_uncertainty_of_the_served_model(encoder) -
     assert pred(img).uncertainty is None
     _, out = _process(pred, img, 0.0)
     assert out.uncertainty_occupancy is None and (out.occupancy == -1).all()
+
+
+def _learner(log, model, **kw):
+    from vstrong.runtime.online import OnlineConfig, OnlineLearner
+
+    cfg = OnlineConfig(mode="sync", label_stride=1, holdout_every=0, publish_every=1, **kw)
+    return OnlineLearner(
+        model, log.meta.T_vehicle_camera, cfg, vehicle=log.meta.vehicle, ego_mask=log.ego_mask
+    )
+
+
+def _replay(learner, path) -> None:
+    from vstrong.runtime.replay import log_source, merged_events, run_loop
+
+    src = log_source(path)
+    rt = Runtime(learner.predictor, src.T_base_camera)
+    run_loop(
+        rt,
+        merged_events(src, 0.25),
+        on_frame=learner.add_frame,
+        on_pose=learner.add_pose,
+        after_frame=lambda f: learner.work(),
+    )
+    learner.work()
+
+
+def test_driving_over_terrain_makes_it_familiar(tiny_forest_log, encoder) -> None:
+    import torch
+
+    from vstrong.labels import compute_frame_labels, create_proposer
+    from vstrong.logs import Log
+
+    log = Log.open(tiny_forest_log)
+    start = model_with_memory(z=True, encoder=encoder)
+    trained = start.memory.size
+    learner = _learner(log, start, memory_per_frame=8, memory_entries=40)
+    _replay(learner, tiny_forest_log)
+    served = learner.snapshot()
+    s = learner.stats
+    assert s.memory_added > 0 and served.memory.size == trained + min(s.memory_added, 40)
+    assert learner.start_model.memory.size == trained  # the reference model is untouched
+    assert start.memory.size == trained  # and so is the caller's
+    # On the ground the robot drove over (a frame's trajectory positives) the served
+    # model's feature distance is lower than the starting model's.
+    labels = learner.config.labels
+    fl = compute_frame_labels(log, 2, labels, create_proposer(labels.proposer))
+    with torch.no_grad():
+        feats = learner.encoder_features(log.load_image(2))
+    d_start = learner.start_model.memory.distance(feats)[0]
+    d_served = served.memory.distance(feats)[0]
+    h0, w0 = d_start.shape
+    uv = torch.as_tensor(np.asarray(fl.traj_pos, dtype=np.float32).reshape(-1, 2))
+    src_w, src_h = log.meta.camera.width, log.meta.camera.height
+    col = (uv[:, 0] * w0 / src_w).long().clamp(0, w0 - 1)
+    row = (uv[:, 1] * h0 / src_h).long().clamp(0, h0 - 1)
+    assert float(d_served[row, col].mean()) < 0.9 * float(d_start[row, col].mean())
+    assert bool((d_served <= d_start + 1e-5).all())  # entries are only ever added here
+
+
+def test_no_memory_growth_when_turned_off(tiny_forest_log, encoder) -> None:
+    from vstrong.logs import Log
+
+    log = Log.open(tiny_forest_log)
+    learner = _learner(log, model_with_memory(z=True, encoder=encoder), memory_per_frame=0)
+    _replay(learner, tiny_forest_log)
+    assert learner.stats.memory_added == 0
+    assert learner.snapshot().memory.size == learner.start_model.memory.size

@@ -49,6 +49,10 @@ COST_METRICS = ("ece", "lethal_recall", "false_lethal_rate")
 """The calibrated-cost figures reported beside each AUROC, in ``vstrong evaluate``'s
 ``metrics.json`` names (ECE over 10 bins; lethal at the costmap's ``lethal_probability``)."""
 
+UNCERTAINTY_METRICS = ("uncertainty_ground", "uncertainty_ground_high")
+"""The uncertainty on the held-out world's traversable ground: its mean, and the share of
+those pixels at uncertainty >= 0.5 (None for a model without a feature memory)."""
+
 
 @dataclass
 class OnlineExperimentConfig:
@@ -366,14 +370,25 @@ class _Experiment:
         acc = PixelMetricAccumulator()
         cal = CalibrationAccumulator(CostmapConfig().lethal_probability, EvalConfig().ece_bins)
         not_ego = ~log.ego_mask
+        u_sum, u_high, u_n = 0.0, 0, 0
         for i in range(len(log)):
             pred = predictor.predict(log.load_image(i))
             trav = log.meta.ontology.traversability(log.load_label(i))
             acc.update(pred.score, trav, not_ego)
             cal.update(pred.cost, trav, valid=not_ego)
+            if pred.uncertainty is not None:
+                u = pred.uncertainty[(trav == 1) & not_ego]
+                u_sum, u_high, u_n = (
+                    u_sum + float(u.sum()),
+                    u_high + int((u >= 0.5).sum()),
+                    u_n + u.size,
+                )
         figures = {"auroc": float(acc.compute().auroc)}
         calibration = cal.compute()
         figures |= {k: float(getattr(calibration, k)) for k in COST_METRICS}
+        nan = float("nan")
+        figures["uncertainty_ground"] = u_sum / u_n if u_n else nan
+        figures["uncertainty_ground_high"] = u_high / u_n if u_n else nan
         return {k: None if np.isnan(v) else round(v, 4) for k, v in figures.items()}
 
     def predictor(self, model: Any) -> Any:
@@ -407,7 +422,11 @@ def _curve(ex: _Experiment, name: str, biome: str, start: TraversabilityModel) -
     points = []
     for t, model in sorted(d["models"].items()):
         started = not bool(model.z_initialised)
-        figures = dict.fromkeys(("auroc", *COST_METRICS)) if started else ex.score(model, biome)
+        figures = (
+            dict.fromkeys(("auroc", *COST_METRICS, *UNCERTAINTY_METRICS))
+            if started
+            else ex.score(model, biome)
+        )
         m = d["marks"][t]
         points.append(
             {
@@ -475,6 +494,13 @@ def run_online(
         b: {k: None if f is None else {m: f[m] for m in COST_METRICS} for k, f in per.items()}
         for b, per in figures.items()
     }
+    offline_uncertainty = {
+        b: {
+            k: None if f is None else {m: f.get(m) for m in UNCERTAINTY_METRICS}
+            for k, f in per.items()
+        }
+        for b, per in figures.items()
+    }
     curves: dict[str, dict[str, Any]] = {}
     for b in cfg.targets:
         curves[f"{cfg.source_biome}-model-on-{b}"] = _curve(
@@ -492,6 +518,7 @@ def run_online(
         "curves": curves,
         "offline": offline,
         "offline_calibration": offline_calibration,
+        "offline_uncertainty": offline_uncertainty,
         "lethal_probability": _lethal_probability(),
         "realtime": cfg.realtime,
         "config": json.loads(json.dumps(dataclasses.asdict(cfg), default=str)),
@@ -590,6 +617,7 @@ def render_markdown(result: dict[str, Any], cfg: OnlineExperimentConfig) -> str:
             + " |"
         )
     lines += _cost_table(result, times)
+    lines += _uncertainty_table(result, times)
     lines += [
         "",
         "| drive | driven s | wall s | frames | processed | processed frames/s | predict median ms "
@@ -648,6 +676,46 @@ def _cost_table(result: dict[str, Any], times: list[float]) -> list[str]:
         s = c["stats"]
         served = (s.get("calibration") or {}).get("source", "as loaded")
         cells.append(f"{s.get('calibrations', 0)} ({served})")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def _uncertainty_cell(figures: dict[str, Any] | None) -> str:
+    """Mean uncertainty on the ground (share >= 0.5); "n/a" without a feature memory."""
+    if not figures or figures.get("uncertainty_ground") is None:
+        return "n/a"
+    return f"{_f(figures['uncertainty_ground'])} ({_f(figures.get('uncertainty_ground_high'))})"
+
+
+def _uncertainty_table(result: dict[str, Any], times: list[float]) -> list[str]:
+    """The uncertainty on each held-out world's traversable ground for the same models,
+    and how many driven-over feature cells the learner added to the memory. Empty when no
+    model of the run has a memory."""
+    curves = result["curves"]
+    offline = result.get("offline_uncertainty", {})
+    if not any(
+        p.get("uncertainty_ground") is not None for c in curves.values() for p in c["points"]
+    ):
+        return []
+    lines = [
+        "",
+        "Uncertainty of the same models on the held-out world's traversable ground: mean "
+        "(share of those pixels at >= 0.5); memory cells: driven-over feature cells the "
+        "learner added to the feature memory (n/a: a model without one, e.g. from nothing).",
+        "",
+        "| drive | start | "
+        + " | ".join(f"{t:g} s" for t in times)
+        + " | zero-shot | few-shot | in-domain | memory cells |",
+        "|---|---|" + "---|" * (len(times) + 4),
+    ]
+    for name, c in curves.items():
+        off = offline.get(c["biome"], {})
+        cells = [_uncertainty_cell(c["points"][0])]
+        for t in times:
+            p = at_or_before(c["points"], t)
+            cells.append(_uncertainty_cell(p) if p else "")
+        cells += [_uncertainty_cell(off.get(k)) for k in ("zero-shot", "few-shot", "in-domain")]
+        cells.append(str(c["stats"].get("memory_added", 0)))
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return lines
 

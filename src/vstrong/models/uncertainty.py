@@ -190,6 +190,65 @@ class FeatureMemory(nn.Module):
         """``(B, h_0, w_0)`` novelty in [0, 1] (see the module docstring)."""
         return novelty_of(self.distance(features), float(self.scale[0]), float(self.scale[1]))
 
+    def new_entries(self, cells: Tensor, limit: int) -> Tensor:
+        """``(k, dim)`` rows of ``cells`` ``(N, dim)`` (projected features) worth adding:
+        greedy k-center continued from the current bank, each pick the cell farthest from
+        the bank and the picks before it, stopping at ``limit`` picks or once no cell is
+        farther than ``d50`` (the typical distance of familiar cells: nearer ones are
+        already described)."""
+        if limit < 1 or cells.shape[0] == 0:
+            return cells.new_zeros((0, self.dim))
+        x = cells.float()
+        part = torch.addmm(self.bank_sq[None, :], x, self.bank.T, beta=1.0, alpha=-2.0)
+        d = (part.amin(dim=1) + (x * x).sum(1)).clamp(min=0.0)
+        floor = float(self.scale[0]) ** 2
+        picked: list[int] = []
+        while len(picked) < limit:
+            j = int(torch.argmax(d))
+            if not float(d[j]) > floor:
+                break
+            picked.append(j)
+            d = torch.minimum(d, ((x - x[j]) ** 2).sum(1))
+        return x[picked]
+
+    def append(self, entries: Tensor, online_cap: int) -> int:
+        """Add ``entries`` ``(k, dim)`` to the bank, in place; returns how many were added.
+
+        The entries the memory was trained with stay; added ones fill up to
+        ``online_cap`` more, then replace the oldest added ones (first in, first out), so
+        the search time stays bounded on a long drive and the terrain of the last
+        stretch is what the memory holds. ``info`` counts them (``trained_entries``,
+        ``online_entries``, ``online_added``), so a saved checkpoint says how much of its
+        memory came from driving."""
+        k = int(entries.shape[0])
+        if k == 0 or online_cap < 1:
+            return 0
+        entries = entries.detach().float().to(self.bank.device)[-online_cap:]
+        k = int(entries.shape[0])
+        base = int(self.info.setdefault("trained_entries", self.size))
+        online = self.bank[base:]
+        total = int(self.info.get("online_added", 0))
+        if online.shape[0] + k <= online_cap:
+            online = torch.cat([online, entries])
+        else:
+            # a ring over the added rows: the next slots after the newest written one
+            slots = (total + torch.arange(k)) % online_cap
+            if online.shape[0] < online_cap:
+                pad = online_cap - online.shape[0]
+                online = torch.cat([online, online.new_zeros((pad, self.dim))])
+            online = online.clone()
+            online[slots] = entries
+        bank = torch.cat([self.bank[:base], online])
+        if bank.shape[0] > MAX_MEMORY:
+            raise UncertaintyError(
+                f"memory would hold {bank.shape[0]} entries; at most {MAX_MEMORY} are allowed"
+            )
+        self.bank = bank
+        self.bank_sq = (bank * bank).sum(1)
+        self.info["online_entries"] = int(online.shape[0])
+        self.info["online_added"] = total + k
+        return k
+
     def to_dict(self) -> dict[str, Any]:
         """What ``model.yaml`` records under ``uncertainty:`` (the tensors go in the
         weights file)."""

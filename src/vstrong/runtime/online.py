@@ -140,6 +140,15 @@ class OnlineConfig:
             as offline training does); frames without measured depth give no negatives,
             and with too few of either kind the served model keeps its calibration.
         publish_every: steps between two swaps of the served model.
+        memory_per_frame: for a model with a feature memory (its uncertainty), at most
+            this many feature cells of each labelled training frame's positives (the
+            ground the robot drove over, and the mask grown around it) join the memory,
+            those farther than its familiar distance from every entry (0: the memory
+            stays as trained). The published models' uncertainty then falls on terrain the
+            robot has driven; obstacles it only saw stay unfamiliar.
+        memory_entries: most entries added to the trained memory; beyond it the oldest
+            added ones are replaced. The nearest-entry search grows with the memory: 512
+            on the default 2048 is 25 % more search time (docs/online.md).
         degrade_tolerance: a candidate whose held-back loss exceeds the starting model's
             by more than this fraction is not published.
         vanish_frames: pause learning when this many ready frames in a row had no
@@ -177,6 +186,8 @@ class OnlineConfig:
     holdout_frames: int = 8
     calibrate: bool = True
     publish_every: int = 5
+    memory_per_frame: int = 16
+    memory_entries: int = 512
     degrade_tolerance: float = 0.02
     vanish_frames: int = 5
     mode: str = "thread"
@@ -203,7 +214,14 @@ class OnlineConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ConfigFieldError(name, f"must be a positive integer, got {v!r}")
-        for name in ("frame_reservoir", "sample_reservoir", "holdout_every", "ema_warmup_steps"):
+        for name in (
+            "frame_reservoir",
+            "sample_reservoir",
+            "holdout_every",
+            "ema_warmup_steps",
+            "memory_per_frame",
+            "memory_entries",
+        ):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ConfigFieldError(name, f"must be an integer >= 0, got {v!r}")
@@ -567,7 +585,9 @@ class OnlineStats:
             learner failed); the model served then is the last one it published.
         paused_reason: why learning is paused now ("" when it is not).
         pauses: times learning paused.
-        label_s / encode_s / step_s: seconds spent in each, summed.
+        label_s / encode_s / step_s / memory_s: seconds spent in each, summed.
+        memory_added: feature cells added to the uncertainty's memory
+            (``OnlineConfig.memory_per_frame``).
         poses_dropped: poses not appended (not newer than the last one, or non-finite).
     """
 
@@ -597,6 +617,8 @@ class OnlineStats:
     encode_s: float = 0.0
     step_s: float = 0.0
     poses_dropped: int = 0
+    memory_added: int = 0
+    memory_s: float = 0.0
 
     def as_dict(self) -> dict[str, Any]:
         d = dict(self.__dict__)
@@ -604,7 +626,7 @@ class OnlineStats:
         d["calibration"] = dict(self.calibration)
         for k in ("holdout_loss_start", "holdout_loss_current", "last_loss"):
             d[k] = None if not math.isfinite(d[k]) else round(d[k], 6)
-        for k in ("label_s", "encode_s", "step_s"):
+        for k in ("label_s", "encode_s", "step_s", "memory_s"):
             d[k] = round(d[k], 3)
         return d
 
@@ -625,6 +647,11 @@ class OnlineStats:
             f"served {self.holdout_loss_current:.4f}; {self.calibrations} calibration fits "
             f"(served: {self.calibration.get('source', 'as loaded')})",
         ]
+        if self.memory_added:
+            out.append(
+                f"learning: {self.memory_added} driven-over feature cells added to the "
+                f"uncertainty memory ({per(self.memory_s, self.training)} per frame)"
+            )
         if self.stopped:
             out.append(f"learning stopped: {self.stop_reason}")
         elif self.paused_reason:
@@ -966,6 +993,29 @@ class OnlineLearner:
         else:
             self.samples.push(item)
             self._fresh.append(item)
+            self._remember(item)
+
+    def _remember(self, item: _Labelled) -> None:
+        """Add the unfamiliar cells under the frame's positives to the trained copy's
+        feature memory (published with the next swap)."""
+        cfg, memory = self.config, self.model.memory
+        if memory is None or cfg.memory_per_frame < 1 or cfg.memory_entries < 1:
+            return
+        t0 = time.perf_counter()
+        levels = [f[None].float() for f in item.features[: memory.levels]]
+        with torch.no_grad():
+            y = memory.project(levels)[0]  # (dim, h0, w0)
+            dim, h0, w0 = y.shape
+            w, h = self.model.input_size
+            uv = torch.cat([item.sample.traj_pos, item.sample.mask_pos]).reshape(-1, 2)
+            col = (uv[:, 0] * (w0 / w)).long().clamp(0, w0 - 1)
+            row = (uv[:, 1] * (h0 / h)).long().clamp(0, h0 - 1)
+            cells = torch.unique(row * w0 + col)
+            picks = memory.new_entries(y.reshape(dim, -1).T[cells], cfg.memory_per_frame)
+            added = memory.append(picks, cfg.memory_entries)
+        with self._lock:
+            self.stats.memory_added += added
+            self.stats.memory_s += time.perf_counter() - t0
 
     def _calibration_targets(
         self,
