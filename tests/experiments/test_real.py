@@ -52,8 +52,13 @@ def test_real_frame_label_and_auroc_floors_with_the_defaults(tmp_path):
     assert with_mask["auroc"] >= max(0.93, reference)
     assert with_mask["auroc"] > without["auroc"] + 0.1
     assert with_mask["auroc"] >= solely["auroc"] - 0.01
+    # Every one-frame model has a feature memory: the frame's person and bushes are groups.
+    u = frame["uncertainty"]["self-supervised w=0.05"]
+    assert 0.0 <= u["mean"] <= 1.0 and sorted(u["seeds"]) == ["0", "1", "2"]
+    assert {"ground", "person", "bush", "other obstacle"} == set(with_mask["uncertainty_groups"])
     tables = (tmp_path / "tables.md").read_text()
     assert "self-supervised w=0.05 | " + str(with_mask["auroc"]) + " (" in tables
+    assert "### Uncertainty against the human labels" in tables
     assert (tmp_path / "rellis3d-example" / "scores.png").is_file()
     assert json.loads((tmp_path / "results.json").read_text())["results"][0]["frame"]
 

@@ -100,8 +100,11 @@ def real(
     row-index reference. On every frame: the same models scored against the geometric
     truth of its LiDAR (frames without labels train V-STRONG on their own drive where the
     future path is in view), and on labelled frames how far that truth agrees with the
-    human labels. Writes tables.md, results.json and per labelled frame scores.png to
-    OUT. About 4 minutes per trained frame on 2 cores; reruns reuse a frame's log and
+    human labels. For models with an uncertainty (a feature memory): its mean and share
+    >= 0.5, its AUROC for the cost's errors, and its mean per class and per group (ground,
+    person, bush, other obstacles; geometric ground and obstacles). Writes tables.md,
+    results.json and per labelled frame scores.png (each model's score and uncertainty)
+    to OUT. About 4 minutes per trained frame on 2 cores; reruns reuse a frame's log and
     trained models while what makes them (the frame's files, the import size, the
     training settings) is the same.
 

@@ -20,7 +20,14 @@ For each frame with human labels it reports:
   for each mask weight (the paper's mask ablation: w = 0, 0.05, 1);
 - AUROC / AP of models trained elsewhere (``--checkpoints``, e.g. the demo's synthetic
   model) on the same frame;
-- the trivial reference "lower in the image = more drivable" (row index as the score).
+- the trivial reference "lower in the image = more drivable" (row index as the score);
+- for every model with an uncertainty (``docs/model.md``, "Uncertainty"): its AUROC for
+  the calibrated cost's errors and its mean per class and per group (traversable ground,
+  person, bush, other obstacles), and an uncertainty column in ``scores.png``.
+
+Every frame, labelled or not, also gets each model's whole-image mean uncertainty and
+its share >= 0.5, and against the frame's geometric truth its mean on ground and on
+obstacles and its error AUROC.
 
 Metrics are computed at the label image's full resolution, sky and void ignored, as the
 RELLIS-3D ontology's default split says (traversable = dirt, grass, asphalt, concrete,
@@ -523,10 +530,21 @@ def _frame_without_labels(
             "no human labels: scored against geometric truth only",
         ],
     }
+    predict = Predictions()
+
+    def finish() -> dict[str, Any]:
+        # Every model's uncertainty on the whole image, whether or not the frame has a
+        # geometric truth (a camera without depth has none).
+        result["uncertainty"] = {
+            name: uncertainty_of({str(i): predict(r, image) for i, r in enumerate(runs)})
+            for name, runs in models.items()
+        }
+        result["geometric"] = geometric_scores(log, image, models, cfg, predict)
+        return result
+
     if result["trajectory"] == "none":
         result["footprint"] = None
-        result["geometric"] = geometric_scores(log, image, models, cfg)
-        return result
+        return finish()
     labels = ensure_labels(
         log, _train_config(cfg, cfg.train.loss.mask_weight).labels, progress=False
     )
@@ -536,8 +554,7 @@ def _frame_without_labels(
         skip = labels.skipped.get(0)
         why = f"{skip.reason}: {skip.detail}" if skip is not None else "no labels"
         result["footprint"] = {"skipped": why}
-        result["geometric"] = geometric_scores(log, image, models, cfg)
-        return result
+        return finish()
     result["footprint"] = {
         "traj_mask_share": round(float(fl.traj_mask.mean()), 4),
         "trace_points_visible": int((fl.trace_state == 0).sum()),
@@ -549,8 +566,7 @@ def _frame_without_labels(
         models[f"self-supervised w={w:g} (this drive)"] = _frame_runs(
             log, log_stage, out, cfg, w, progress
         )
-    result["geometric"] = geometric_scores(log, image, models, cfg)
-    return result
+    return finish()
 
 
 def row_reference(shape: tuple[int, int]) -> NDArray[np.float64]:
@@ -591,6 +607,23 @@ def _model_prediction(run: Path, image: NDArray[np.uint8]) -> Any:
     return Predictor.from_checkpoint(run)(image)
 
 
+class Predictions:
+    """Each model's prediction on an image, made once per frame: the human-label scores,
+    the geometric scores and the uncertainty summary read the same one (loading a
+    checkpoint and predicting take seconds on a CPU)."""
+
+    def __init__(self) -> None:
+        # Keyed by the image's id, with the image kept so that the id is not reused.
+        self._cache: dict[tuple[str, int], tuple[NDArray[np.uint8], Any]] = {}
+
+    def __call__(self, run: Path, image: NDArray[np.uint8]) -> Any:
+        """The prediction of the run folder ``run`` on the (H, W, 3) ``image``."""
+        key = (str(run), id(image))
+        if key not in self._cache:
+            self._cache[key] = (image, _model_prediction(Path(run), image))
+        return self._cache[key][1]
+
+
 HIGH_COST = 0.5
 """The per-class share reported: pixels with calibrated cost at least this (more likely
 not traversable than traversable)."""
@@ -626,10 +659,128 @@ def cost_metrics(
     }
 
 
-def _prediction_metrics(
-    pred: Any, trav: NDArray[np.integer], label_ids: NDArray[np.integer], names: dict[int, str]
+HIGH_UNCERTAINTY = 0.5
+"""The share reported: pixels with uncertainty at least this (``vstrong evaluate``'s and
+the costmap policies' threshold)."""
+
+UNCERTAINTY_GROUPS = ("ground", "person", "bush", "other obstacle")
+"""The human-label groups the uncertainty is averaged over: the traversable classes, the
+classes named ``person`` and ``bush``, and every other non-traversable class (trees,
+fences, objects, ...)."""
+
+
+def label_groups(
+    trav: NDArray[np.integer], label_ids: NDArray[np.integer], names: dict[int, str]
+) -> dict[str, NDArray[np.bool_]]:
+    """(H, W) masks of the :data:`UNCERTAINTY_GROUPS` the frame has (judged pixels only;
+    a group without a pixel is left out), from the traversability ``trav`` 1 / 0 / -1,
+    the class ids and their names."""
+    ids = np.asarray(label_ids)
+
+    def named(name: str) -> NDArray[np.bool_]:
+        return np.isin(ids, [i for i, n in names.items() if n == name]) & (trav == 0)
+
+    person, bush = named("person"), named("bush")
+    masks = {
+        "ground": trav == 1,
+        "person": person,
+        "bush": bush,
+        "other obstacle": (trav == 0) & ~person & ~bush,
+    }
+    return {k: m for k, m in masks.items() if m.any()}
+
+
+def uncertainty_summary(uncertainty: NDArray[np.floating]) -> dict[str, float]:
+    """The whole image's mean (H, W) uncertainty and its share at >= 0.5 (finite pixels;
+    no truth needed)."""
+    u = np.asarray(uncertainty, dtype=np.float64)
+    u = u[np.isfinite(u)]
+    if not u.size:
+        return {"mean": float("nan"), "ge_0p5": float("nan")}
+    return {
+        "mean": round(float(u.mean()), 4),
+        "ge_0p5": round(float(np.mean(u >= HIGH_UNCERTAINTY)), 4),
+    }
+
+
+def uncertainty_metrics(
+    uncertainty: NDArray[np.floating],
+    cost: NDArray[np.floating],
+    trav: NDArray[np.integer],
+    label_ids: NDArray[np.integer],
+    names: dict[int, str],
+    groups: bool = True,
 ) -> dict[str, Any]:
-    return {**score_metrics(pred.score, trav), **cost_metrics(pred.cost, trav, label_ids, names)}
+    """How the (H, W) uncertainty reads against a truth ``trav`` 1 / 0 / -1: the AUROC
+    with which it finds the calibrated cost's errors (a cost on the wrong side of 0.5, as
+    ``vstrong evaluate`` reports it; None without an error or without a right pixel), the
+    share of judged pixels that are errors, the mean uncertainty per class and, with
+    ``groups``, the mean and the share >= 0.5 per :func:`label_groups` group."""
+    from vstrong.evaluation.evaluate import UncertaintyScores
+
+    u = np.asarray(uncertainty, dtype=np.float64)
+    judged = (trav >= 0) & np.isfinite(u) & np.isfinite(cost)
+    scores = UncertaintyScores()
+    scores.update(u, cost, trav, judged, None)
+    auroc = scores.to_dict(None)["uncertainty_error_auroc"] if judged.any() else None
+    wrong = ((cost >= 0.5) & (trav == 1)) | ((cost < 0.5) & (trav == 0))
+    out: dict[str, Any] = {
+        "uncertainty_error_auroc": (
+            None if auroc is None or not np.isfinite(auroc) else round(float(auroc), 4)
+        ),
+        "uncertainty_error_share": (
+            round(float(wrong[judged].mean()), 4) if judged.any() else None
+        ),
+        "class_mean_uncertainty": {
+            names.get(c, str(c)): round(float(u[judged & (label_ids == c)].mean()), 4)
+            for c in np.unique(np.asarray(label_ids)[judged]).tolist()
+        },
+    }
+    if groups:
+        masks = {k: m & judged for k, m in label_groups(trav, label_ids, names).items()}
+        masks = {k: m for k, m in masks.items() if m.any()}
+        out["uncertainty_groups"] = {k: round(float(u[m].mean()), 4) for k, m in masks.items()}
+        out["uncertainty_group_ge_0p5"] = {
+            k: round(float(np.mean(u[m] >= HIGH_UNCERTAINTY)), 4) for k, m in masks.items()
+        }
+    return out
+
+
+def _prediction_metrics(
+    pred: Any,
+    trav: NDArray[np.integer],
+    label_ids: NDArray[np.integer],
+    names: dict[int, str],
+    groups: bool = True,
+) -> dict[str, Any]:
+    """Score, cost and (for a model with one) uncertainty figures of one prediction."""
+    out = {**score_metrics(pred.score, trav), **cost_metrics(pred.cost, trav, label_ids, names)}
+    u = getattr(pred, "uncertainty", None)
+    if u is not None:
+        out.update(uncertainty_metrics(u, pred.cost, trav, label_ids, names, groups))
+    return out
+
+
+def uncertainty_of(preds: dict[str, Any]) -> dict[str, Any] | None:
+    """:func:`uncertainty_summary` of a model's predictions on one image, by seed (more
+    than one: the mean over them, each seed's figures under ``seeds``); None for a model
+    without an uncertainty."""
+    us = {k: getattr(p, "uncertainty", None) for k, p in preds.items()}
+    if not us or any(u is None for u in us.values()):
+        return None
+    per = {k: uncertainty_summary(u) for k, u in us.items()}
+    if len(per) == 1:
+        return next(iter(per.values()))
+    out: dict[str, Any] = {k: _mean([s[k] for s in per.values()]) for k in ("mean", "ge_0p5")}
+    out["seeds"] = per
+    return out
+
+
+def _mean(values: list[Any]) -> float | None:
+    """The mean of the finite values, rounded; None when none is (an AUROC a seed could
+    not compute is left out, not averaged in)."""
+    v = [float(x) for x in values if x is not None and np.isfinite(x)]
+    return round(float(np.mean(v)), 4) if v else None
 
 
 def _frame_runs(
@@ -653,11 +804,18 @@ GEOMETRIC_NAMES = {0: "obstacle", 1: "ground"}
 
 
 def geometric_scores(
-    log: Log, image: NDArray[np.uint8], models: dict[str, list[Path]], cfg: RealConfig
+    log: Log,
+    image: NDArray[np.uint8],
+    models: dict[str, list[Path]],
+    cfg: RealConfig,
+    predict: Predictions | None = None,
 ) -> dict[str, Any]:
     """Every model (and the row reference) scored against frame 0's geometric truth:
-    AUROC / AP of the score, ECE and lethal rates of the calibrated cost (self-supervised
-    runs: the mean over their seeds). A frame whose truth cannot be made says why."""
+    AUROC / AP of the score, ECE and lethal rates of the calibrated cost, and for a model
+    with an uncertainty its error AUROC and its mean on ground and on obstacles
+    (self-supervised runs: the mean over their seeds). A frame whose truth cannot be made
+    says why. ``predict`` shares the predictions with the caller."""
+    predict = predict or Predictions()
     from vstrong.evaluation.evaluate import geometric_traversability
 
     truth = geometric_traversability(log, 0, cfg.geometry)
@@ -678,7 +836,7 @@ def geometric_scores(
     ids = np.where(judged, truth, 0).astype(np.int64)
     for name, runs in models.items():
         per = {
-            str(i): _prediction_metrics(_model_prediction(r, image), truth, ids, GEOMETRIC_NAMES)
+            str(i): _prediction_metrics(predict(r, image), truth, ids, GEOMETRIC_NAMES, False)
             for i, r in enumerate(runs)
         }
         out["models"][name] = seed_summary(per) if len(runs) > 1 else per["0"]
@@ -709,33 +867,42 @@ def evaluate_frame(
     result["reference_rows"] = score_metrics(row_reference(trav.shape), trav)
 
     scores: dict[str, NDArray[np.float32]] = {}
+    uncertainties: dict[str, NDArray[np.float32] | None] = {}
     models: dict[str, dict[str, Any]] = {}
     names = {c.id: c.name for c in log.meta.ontology.classes}
     scored: dict[str, list[Path]] = {}
+    summary: dict[str, dict[str, Any] | None] = {}
     for w in cfg.mask_weights:
         key = f"self-supervised w={w:g}"
         runs = _frame_runs(log, log_stage, out, cfg, w, progress)
-        per_seed: dict[str, dict[str, float]] = {}
-        for seed, run in zip(cfg.seeds, runs, strict=True):
-            pred = _model_prediction(run, image)
-            per_seed[str(seed)] = _prediction_metrics(pred, trav, label_ids, names)
-            scores.setdefault(key, pred.score)  # the picture shows the first seed's model
+        preds = {
+            str(seed): _model_prediction(run, image)
+            for seed, run in zip(cfg.seeds, runs, strict=True)
+        }
+        if not preds:
+            continue  # no seed: nothing trained
+        per_seed = {k: _prediction_metrics(p, trav, label_ids, names) for k, p in preds.items()}
+        first = next(iter(preds.values()))  # the picture shows the first seed's model
+        scores[key], uncertainties[key] = first.score, first.uncertainty
         models[key] = seed_summary(per_seed)
+        summary[key] = uncertainty_of(preds)
         scored[key] = runs
     for ck in cfg.checkpoints:
         key = checkpoint_label(Path(ck), cfg.checkpoints)
         pred = _model_prediction(Path(ck), image)
-        scores[key] = pred.score
+        scores[key], uncertainties[key] = pred.score, pred.uncertainty
         models[key] = _prediction_metrics(pred, trav, label_ids, names)
+        summary[key] = uncertainty_of({"0": pred})
         scored[key] = [Path(ck)]
     result["models"] = models
+    result["uncertainty"] = summary
     # The geometric truth is made at the log's resolution: score the log's image.
     result["geometric"] = geometric_scores(log, log.load_image(0), scored, cfg)
     log_ids = log.load_label(0)  # the human labels at the log's (the truth's) resolution
     assert log_ids is not None  # imported with the frame's label image
     log_trav = log.meta.ontology.traversability(log_ids)
     result["geometric_vs_labels"] = geometric_agreement(log, log_ids, log_trav, names, cfg)
-    atomic_write_bytes(out / "scores.png", _picture(image, trav, scores))
+    atomic_write_bytes(out / "scores.png", _picture(image, trav, scores, uncertainties))
     return result
 
 
@@ -787,7 +954,8 @@ def checkpoint_label(run: Path, runs: tuple[Path, ...]) -> str:
 
 def seed_summary(per_seed: dict[str, dict[str, Any]]) -> dict[str, Any]:
     """Mean AUROC / AP over seeds, their range, and each seed's figures; the mean ECE,
-    lethal rates and per-class shares too when the seeds report them."""
+    lethal rates, per-class shares and uncertainty figures too when the seeds report
+    them."""
     out: dict[str, Any] = {}
     for k in ("auroc", "ap"):
         v = [m[k] for m in per_seed.values()]
@@ -804,14 +972,31 @@ def seed_summary(per_seed: dict[str, dict[str, Any]]) -> dict[str, Any]:
                 c: round(float(np.mean([m[k].get(c, np.nan) for m in per_seed.values()])), 4)
                 for c in classes
             }
+    for k in ("uncertainty_error_auroc", "uncertainty_error_share"):
+        if k in first:
+            out[k] = _mean([m.get(k) for m in per_seed.values()])
+    for k in ("class_mean_uncertainty", "uncertainty_groups", "uncertainty_group_ge_0p5"):
+        if k in first:
+            out[k] = {c: _mean([m[k].get(c) for m in per_seed.values()]) for c in first[k]}
     out["seeds"] = per_seed
     return out
 
 
 def _picture(
-    image: NDArray[np.uint8], trav: NDArray[np.integer], scores: dict[str, NDArray[np.float32]]
+    image: NDArray[np.uint8],
+    trav: NDArray[np.integer],
+    scores: dict[str, NDArray[np.float32]],
+    uncertainties: dict[str, NDArray[np.float32] | None] | None = None,
 ) -> bytes:
-    """Image, ground truth and each model's score side by side (PNG bytes)."""
+    """Image, ground truth and each model's score (PNG bytes). Two tiles a row: with no
+    uncertainty, the image and the truth, then the scores two by two; when a model has an
+    uncertainty, each model is a row of its score and its uncertainty
+    (:func:`vstrong.inference.files.uncertainty_overlay`: black familiar, light yellow
+    unfamiliar; the score's tile on its left names the model), a model without one a
+    blank tile saying so. Every map is (H, W) like
+    ``trav``; ``image`` (H, W, 3) RGB."""
+    from vstrong.inference.files import uncertainty_overlay
+
     h = 240
     w = round(image.shape[1] * h / image.shape[0])
 
@@ -824,10 +1009,21 @@ def _picture(
     gt[trav == 1] = (40, 200, 40)
     gt[trav == 0] = (200, 40, 40)
     tiles = [tile(image, "image"), tile(gt, "ground truth (green drivable)")]
+    uncertainties = uncertainties or {}
+    with_uncertainty = any(uncertainties.get(n) is not None for n in scores)
     for name, s in scores.items():
         v = np.clip((np.asarray(s) + 1) * 127.5, 0, 255).astype(np.uint8)
         rgb = cv2.applyColorMap(v, cv2.COLORMAP_VIRIDIS)[..., ::-1]
         tiles.append(tile(np.ascontiguousarray(rgb), name))
+        if not with_uncertainty:
+            continue
+        u = uncertainties.get(name)
+        if u is None:
+            tiles.append(tile(np.zeros_like(image), "no uncertainty"))
+        else:
+            mean = float(np.nanmean(u)) if np.isfinite(u).any() else float("nan")
+            # The row's score tile names the model; the title must fit a 240 px tile.
+            tiles.append(tile(uncertainty_overlay(image, u), f"uncertainty (mean {mean:.2f})"))
     while len(tiles) % 2:
         tiles.append(np.zeros_like(tiles[0]))
     grid = np.concatenate([np.concatenate(tiles[i : i + 2], 1) for i in range(0, len(tiles), 2)])
@@ -878,7 +1074,12 @@ def tables_markdown(results: list[dict[str, Any]]) -> str:
                 else " (" + " / ".join(str(v["auroc"]) for v in seeds.values()) + ")"
             )
             lines.append(f"| {r['frame']} | {name} | {m['auroc']}{each} | {m['ap']} |")
-    tables = _cost_table(results) + _geometric_tables(results) + _unlabelled_table(results)
+    tables = (
+        _cost_table(results)
+        + _geometric_tables(results)
+        + _uncertainty_tables(results)
+        + _unlabelled_table(results)
+    )
     return "\n".join(lines + tables) + "\n"
 
 
@@ -956,6 +1157,83 @@ def _cost_table(results: list[dict[str, Any]]) -> list[str]:
             lines.append(
                 f"| {r['frame']} | {name} | {m['ece']} | {m['lethal_recall']} | "
                 f"{m['false_lethal_rate']} | {shares} |"
+            )
+    return lines
+
+
+def _fmt(v: Any) -> str:
+    """A table cell: the value, or a dash for a figure that could not be computed."""
+    return "—" if v is None or (isinstance(v, float) and not np.isfinite(v)) else str(v)
+
+
+def _uncertainty_tables(results: list[dict[str, Any]]) -> list[str]:
+    """The uncertainty of every model that has one: on every frame its whole-image mean
+    and share >= 0.5 and, where the frame has a geometric truth, its mean on ground and on
+    obstacles and its error AUROC; on labelled frames the same against the human labels,
+    per group. None when no model has an uncertainty."""
+    rows = [
+        (r, name, u)
+        for r in results
+        for name, u in (r.get("uncertainty") or {}).items()
+        if u is not None
+    ]
+    if not rows:
+        return []
+    lines = [
+        "",
+        "## Uncertainty",
+        "",
+        'Models with a feature memory (`docs/model.md`, "Uncertainty"; self-supervised '
+        "models: mean over seeds). Whole image: the mean uncertainty and the share of pixels "
+        "at >= 0.5, on the image the frame is scored at (a labelled frame's camera image at "
+        "full resolution, else the imported log's image); the geometric columns are on the "
+        "log's image. Error AUROC: how well the uncertainty finds the pixels whose calibrated "
+        "cost is on the wrong side of 0.5 for the truth (0.5 = no better than chance; the "
+        "share of such pixels in brackets).",
+        "",
+        "| frame | what | mean | share >= 0.5 | geometric ground | geometric obstacle "
+        "| error AUROC (geometric) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r, name, u in rows:
+        g = ((r.get("geometric") or {}).get("models") or {}).get(name) or {}
+        cls = g.get("class_mean_uncertainty") or {}
+        err = (
+            f"{_fmt(g.get('uncertainty_error_auroc'))} ({_fmt(g.get('uncertainty_error_share'))})"
+            if "uncertainty_error_auroc" in g
+            else "no geometric truth"
+        )
+        lines.append(
+            f"| {r['frame']} | {name} | {_fmt(u['mean'])} | {_fmt(u['ge_0p5'])} | "
+            f"{_fmt(cls.get('ground'))} | {_fmt(cls.get('obstacle'))} | {err} |"
+        )
+    labelled = [
+        (r, name, m)
+        for r in results
+        for name, m in (r.get("models") or {}).items()
+        if "uncertainty_groups" in m
+    ]
+    if labelled:
+        lines += [
+            "",
+            "### Uncertainty against the human labels",
+            "",
+            "Mean uncertainty per group (share >= 0.5 in brackets): ground = the traversable "
+            "classes, person, bush, other obstacle = every other non-traversable class "
+            "(trees, fences, objects, ...); a group the frame lacks is a dash.",
+            "",
+            "| frame | what | error AUROC (errors) | " + " | ".join(UNCERTAINTY_GROUPS) + " |",
+            "|---|---|---|" + "---|" * len(UNCERTAINTY_GROUPS),
+        ]
+        for r, name, m in labelled:
+            means, high = m["uncertainty_groups"], m["uncertainty_group_ge_0p5"]
+            cells = [
+                f"{_fmt(means[k])} ({_fmt(high[k])})" if k in means else "—"
+                for k in UNCERTAINTY_GROUPS
+            ]
+            lines.append(
+                f"| {r['frame']} | {name} | {_fmt(m['uncertainty_error_auroc'])} "
+                f"({_fmt(m['uncertainty_error_share'])}) | " + " | ".join(cells) + " |"
             )
     return lines
 
