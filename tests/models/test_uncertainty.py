@@ -87,10 +87,11 @@ def test_distance_matches_a_naive_reference(memory, clusters):
 def test_a_bank_entry_is_at_distance_zero(clusters):
     rng = np.random.default_rng(3)
     train = [frame(rng, [clusters["grass"], clusters["trail"]]) for _ in range(2)]
-    # every cell a candidate and in the memory
+    # every cell a candidate and in the memory (a reference frame sets the scale, so no
+    # cell is kept out of the candidates for it)
     n = 2 * (48 + 0)
     cfg = UncertaintyConfig(size=n, dim=C0 + C1, candidates=n)
-    mem = fit_memory(train, [], cfg, levels=1)
+    mem = fit_memory(train, train[1:], cfg, levels=1)
     d = mem.distance([train[0][0][None]])
     assert float(d.max()) < 1e-3
 
@@ -227,3 +228,16 @@ def test_appended_entries_make_cells_familiar_and_the_oldest_go_first() -> None:
     torch.testing.assert_close(mem.bank_sq, (mem.bank**2).sum(1))
     assert mem.info == {"trained_entries": 2, "online_entries": 3, "online_added": 4}
     assert mem.append(torch.zeros(0, 2), online_cap=3) == 0
+
+
+def test_a_memory_larger_than_its_frames_still_gets_a_scale(clusters) -> None:
+    # One frame of 48 cells and room for 64 entries: the memory could hold every cell,
+    # and a scale measured on those cells would be 0 and call all else unfamiliar.
+    rng = np.random.default_rng(3)
+    one = frame(rng, [clusters["grass"], clusters["trail"]])
+    mem = fit_memory([one], [], UncertaintyConfig(size=64, dim=5, candidates=64), levels=2)
+    assert mem.size < 48 and float(mem.scale[0]) > 0
+    again = frame(rng, [clusters["grass"], clusters["trail"]])  # the same scene, new noise
+    strange = frame(rng, [clusters["alien"]])
+    assert float((mem.novelty([f[None] for f in again]) >= 0.5).float().mean()) < 0.2
+    assert float(mem.novelty([f[None] for f in strange]).min()) > 0.9

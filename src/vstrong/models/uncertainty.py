@@ -368,8 +368,9 @@ def fit_memory(
     Args:
         train: per frame, its encoder levels ``(C_l, h_l, w_l)`` (finest first).
         reference: frames of the same drive left out of ``train`` (held-out frames), whose
-            distances set ``d50`` / ``d99``; empty: the training frames' cells left out of
-            the k-center candidates stand in.
+            distances set ``d50`` / ``d99``; empty: the drawn training cells left out of
+            the k-center candidates stand in (at least a quarter of them, so the scale
+            never comes from cells the memory holds).
         config: sizes.
         levels: how many encoder levels the memory reads (the decoder's).
         seed: the draw of candidates.
@@ -404,7 +405,14 @@ def fit_memory(
     b = -((mu / sd * weight + center) @ basis)
     y = (x @ a + b).float()
     order = torch.randperm(y.shape[0], generator=gen)
-    cand, rest = order[: config.candidates], order[config.candidates :]
+    if reference:
+        cand, rest = order[: config.candidates], order[config.candidates :]
+    else:
+        # The scale must come from cells the memory does not hold: a memory holding every
+        # drawn cell (a one-frame log has fewer cells than entries) would measure d = 0
+        # and call everything else unfamiliar. A quarter of the drawn cells stay out.
+        keep = min(config.candidates, max(1, y.shape[0] - max(1, y.shape[0] // 4)))
+        cand, rest = order[:keep], order[keep:]
     bank = y[cand][_k_center(y[cand], config.size)]
     splits = torch.split(a.T.float(), channels, dim=1)  # per level (dim, C_l)
     memory = FeatureMemory(list(splits), b.float(), bank, 0.0, 1.0, info, config.ambiguity_weight)
