@@ -166,6 +166,8 @@ def test_quick_online_experiment(tmp_path) -> None:
         result["offline_uncertainty"]["desert"]["zero-shot"]["uncertainty_ground"], abs=1e-4
     )
     assert "Uncertainty of the same models" in md
+    page = (tmp_path / "index.html").read_text()
+    assert page.count("<svg") == 2 and "Uncertainty on the held-out ground" in page
     from vstrong.methods import load_checkpoint
 
     saved_model = load_checkpoint(tmp_path / "models" / "forest-trail-model-on-desert")

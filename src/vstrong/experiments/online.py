@@ -727,17 +727,25 @@ def _all_times(result: dict[str, Any]) -> list[float]:
 _COLOURS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e")
 
 
-def render_svg(result: dict[str, Any], width: int = 720, height: int = 360) -> str:
-    """The curves as an inline SVG (AUROC 0.5..1 against seconds of driving)."""
+def render_svg(
+    result: dict[str, Any],
+    width: int = 720,
+    height: int = 360,
+    key: str = "auroc",
+    span: tuple[float, float] = (0.5, 1.0),
+    ticks: tuple[float, ...] = (0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 1.0),
+) -> str:
+    """The curves as an inline SVG: the points' ``key`` (AUROC 0.5..1 by default; the
+    ground's uncertainty 0..0.4 in the page's second plot) against seconds of driving."""
     pad_l, pad_r, pad_t, pad_b = 50, 180, 15, 35
     t_max = max([p["t"] for c in result["curves"].values() for p in c["points"]] + [1.0])
-    lo, hi = 0.5, 1.0
+    lo, hi = span
     x = lambda t: pad_l + (width - pad_l - pad_r) * t / t_max  # noqa: E731
     y = lambda a: pad_t + (height - pad_t - pad_b) * (hi - min(max(a, lo), hi)) / (hi - lo)  # noqa: E731
     parts = [
         f'<svg xmlns="http://www.w3.org/2000/svg" width="{width}" height="{height}" font-size="11">'
     ]
-    for a in (0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 1.0):
+    for a in ticks:
         parts.append(
             f'<line x1="{pad_l}" x2="{width - pad_r}" y1="{y(a):.1f}" y2="{y(a):.1f}" '
             'stroke="#ddd"/>'
@@ -752,7 +760,7 @@ def render_svg(result: dict[str, Any], width: int = 720, height: int = 360) -> s
     )
     for i, (name, c) in enumerate(result["curves"].items()):
         col = _COLOURS[i % len(_COLOURS)]
-        pts = [(x(p["t"]), y(p["auroc"])) for p in c["points"] if p["auroc"] is not None]
+        pts = [(x(p["t"]), y(p[key])) for p in c["points"] if p.get(key) is not None]
         if pts:
             d = " ".join(f"{px:.1f},{py:.1f}" for px, py in pts)
             parts.append(f'<polyline fill="none" stroke="{col}" stroke-width="2" points="{d}"/>')
@@ -767,10 +775,26 @@ def render_svg(result: dict[str, Any], width: int = 720, height: int = 360) -> s
 
 
 def render_html(md: str, result: dict[str, Any]) -> str:
+    has_u = any(
+        p.get("uncertainty_ground") is not None
+        for c in result["curves"].values()
+        for p in c["points"]
+    )
+    u_plot = (
+        "<h2>Uncertainty on the held-out ground against seconds of driving</h2>"
+        + render_svg(
+            result,
+            key="uncertainty_ground",
+            span=(0.0, 0.4),
+            ticks=(0.0, 0.05, 0.1, 0.2, 0.3, 0.4),
+        )
+        if has_u
+        else ""
+    )
     return (
         "<!doctype html><html><head><meta charset='utf-8'><title>vstrong online learning</title>"
         "<style>body{font-family:system-ui,sans-serif;margin:24px;max-width:1100px}"
         "pre{background:#f6f6f6;padding:12px;overflow-x:auto}</style></head><body>"
         "<h1>Online learning: held-out AUROC against seconds of driving</h1>"
-        f"{render_svg(result)}<pre>{html.escape(md)}</pre></body></html>"
+        f"{render_svg(result)}{u_plot}<pre>{html.escape(md)}</pre></body></html>"
     )
