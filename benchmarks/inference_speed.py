@@ -131,20 +131,20 @@ def side_by_side(
 
 
 def _with_memory(
-    model: TraversabilityModel, backend: str, img: np.ndarray, label: str
+    model: TraversabilityModel, backend: str, img: np.ndarray, label: str, size: int
 ) -> tuple[str, Predictor]:
-    """A copy of ``model`` with a random feature memory of the default size (its speed
+    """A copy of ``model`` with a random feature memory of ``size`` entries (its speed
     does not depend on the values) behind ``backend``, warmed up, and its row label."""
     cfg = UncertaintyConfig()
     m = copy.deepcopy(model)
     g = torch.Generator().manual_seed(0)
     weights = [torch.randn(cfg.dim, c, generator=g) * 0.05 for c in m.encoder.meta.channels]
-    bank = torch.randn(cfg.size, cfg.dim, generator=g)
+    bank = torch.randn(size, cfg.dim, generator=g)
     m.memory = FeatureMemory(weights, torch.zeros(cfg.dim), bank, 1.0, 2.0)
     pred = Predictor(m, backend=backend)
     for _ in range(3):
         pred(img)
-    return label + "  +uncertainty", pred
+    return label + f"  +uncertainty {size}", pred
 
 
 def checkpoint_parity(run: str, log_path: str, backends: list[str], frames: int) -> None:
@@ -223,7 +223,14 @@ def main() -> None:
     ap.add_argument(
         "--parity-frames", type=int, default=20, help="frames of --log to check (spread)"
     )
+    ap.add_argument(
+        "--memory-sizes",
+        default=f"{UncertaintyConfig().size},{UncertaintyConfig().size + 512}",
+        help="feature-memory entries of the uncertainty rows (default: the trained size, "
+        "and that plus the 512 the online learner may add)",
+    )
     args = ap.parse_args()
+    memory_sizes = [int(v) for v in args.memory_sizes.split(",") if v]
     torch.set_num_threads(args.threads)
     if (args.run is None) != (args.log is None):
         ap.error("--run and --log go together")
@@ -292,8 +299,9 @@ def main() -> None:
                 and threads == nt
             ):
                 default = (m, pred)
-                unc_pairs.append(("torch", label, _with_memory(m, "torch", img, label)))
-                variants.append((unc_pairs[-1][2][0], unc_pairs[-1][2][1], threads))
+                for n in memory_sizes:
+                    unc_pairs.append(("torch", label, _with_memory(m, "torch", img, label, n)))
+                    variants.append((unc_pairs[-1][2][0], unc_pairs[-1][2][1], threads))
                 for backend in [b for b in args.backends.split(",") if b and b != "torch"]:
                     t0 = time.perf_counter()
                     bpred = Predictor(m, backend=backend)
@@ -309,8 +317,11 @@ def main() -> None:
                     blabel = label[:-9] + f" {backend:>8}"
                     variants.append((blabel, bpred, threads))
                     others.append((backend, label, blabel, bpred))
-                    unc_pairs.append((backend, blabel, _with_memory(m, backend, img, blabel)))
-                    variants.append((unc_pairs[-1][2][0], unc_pairs[-1][2][1], threads))
+                    for n in memory_sizes:
+                        unc_pairs.append(
+                            (backend, blabel, _with_memory(m, backend, img, blabel, n))
+                        )
+                        variants.append((unc_pairs[-1][2][0], unc_pairs[-1][2][1], threads))
     # round-robin: one frame of each variant per round, so load from other processes on a
     # shared machine hits all variants alike; the median over rounds is reported
     times: dict[str, list[float]] = {label: [] for label, _, _ in variants}
@@ -326,12 +337,14 @@ def main() -> None:
     torch.set_num_threads(args.threads)
 
     if unc_pairs:
-        size, dim = UncertaintyConfig().size, UncertaintyConfig().dim
-        print(f"\nuncertainty on (a {size} x {dim} feature memory) against off, same run:")
+        dim = UncertaintyConfig().dim
+        print(f"\nuncertainty on (feature memory of N x {dim}) against off, same run:")
         for backend, off, (on, _) in unc_pairs:
             t_off, t_on = statistics.median(times[off]), statistics.median(times[on])
+            n = on.rsplit(" ", 1)[-1]
             print(
-                f"  {backend:>8}: {t_off * 1e3:6.1f} -> {t_on * 1e3:6.1f} ms (x{t_on / t_off:.3f})"
+                f"  {backend:>8} N={n:>5}: {t_off * 1e3:6.1f} -> {t_on * 1e3:6.1f} ms "
+                f"(x{t_on / t_off:.3f})"
             )
     if default is not None and others:
         side_by_side(default[1], others, times, args.frames)
