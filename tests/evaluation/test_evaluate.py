@@ -545,3 +545,34 @@ def test_the_planner_plans_on_the_costmap_the_policy_makes(tiny_forest_log, poli
         assert high.sum() > 20
         assert np.mean(rows >= costmap.shape[0] // 2) > 0.9
         assert np.nanmin(costmap) == pytest.approx(0.1)
+
+
+class _HoodPredictor:
+    """Cost and uncertainty 1 on the own vehicle's pixels, 0.1 and 0 elsewhere."""
+
+    def __init__(self, ego: np.ndarray) -> None:
+        self.ego = ego
+
+    def predict(self, image):
+        from types import SimpleNamespace
+
+        cost = np.where(self.ego, 1.0, 0.1).astype(np.float32)
+        return SimpleNamespace(cost=cost, uncertainty=self.ego.astype(np.float32))
+
+
+@pytest.mark.parametrize("policy", ["ignore", "lethal"])
+def test_the_planning_costmap_leaves_the_own_vehicle_out(tiny_forest_log, policy) -> None:
+    from vstrong.costmap import CostmapConfig
+    from vstrong.evaluation.evaluate import plan_frame
+
+    log = Log.open(tiny_forest_log)
+    ego = log.ego_mask
+    # the hood has depth inside the costmap's height band: it would land ahead of the
+    # vehicle's origin, under its own front, and block every path with "lethal"
+    assert ego.any() and np.isfinite(log.load_depth(0)[ego]).any()
+    cfg = EvalConfig(
+        costmap=CostmapConfig(uncertainty_policy=policy),
+        planning=PlanningEvalConfig(samples=64, horizon=10, max_steps=3),
+    )
+    run = plan_frame(log, _HoodPredictor(ego), 0, cfg)
+    assert np.nanmax(run.costmap) == pytest.approx(0.1) and not run.blocked

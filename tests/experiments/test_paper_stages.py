@@ -35,6 +35,7 @@ def test_other_sizes_recompute_and_an_identical_rerun_reuses(tmp_path):
         ablation_weights=(train.loss.mask_weight,),
         planning_runs=0,
         seeds=(0,),
+        novel_biomes=(),
         train=train,
     )
     run_paper(tmp_path, small, progress=False)
@@ -76,6 +77,25 @@ def test_other_sizes_recompute_and_an_identical_rerun_reuses(tmp_path):
     assert (
         third["runs/vstrong-forest-trail/model.safetensors"]
         != second["runs/vstrong-forest-trail/model.safetensors"]
+    )
+
+
+def test_each_uncertainty_policy_is_an_evaluation_of_its_own(tmp_path):
+    from vstrong.evaluation.stages import eval_stage
+    from vstrong.experiments.paper import _novel_eval_config
+    from vstrong.utils.stages import Stage
+
+    run, log = Stage(tmp_path / "run", {"run": 1}), Stage(tmp_path / "log", {"log": 1})
+    cfg = PaperConfig()
+    keys = {
+        p: eval_stage(tmp_path / "e", run, log, _novel_eval_config(cfg, p)).key
+        for p in ("ignore", "cost", "lethal", "unknown")
+    }
+    assert len(set(keys.values())) == 4
+    assert _novel_eval_config(cfg, "cost").planning.runs == cfg.novel_planning_runs == 16
+    fewer = dataclasses.replace(cfg, novel_planning_runs=4)
+    assert (
+        eval_stage(tmp_path / "e", run, log, _novel_eval_config(fewer, "cost")).key != keys["cost"]
     )
 
 

@@ -10,7 +10,13 @@ DOCS = Path(__file__).resolve().parents[2] / "docs" / "biomes.md"
 
 
 def test_builtins_load_with_expected_content():
-    assert BUILTIN_BIOMES == ("forest-trail", "desert", "grass-hills", "forest-novel")
+    assert BUILTIN_BIOMES == (
+        "forest-trail",
+        "desert",
+        "grass-hills",
+        "forest-novel",
+        "forest-hazards",
+    )
     forest = load_biome("forest-trail")
     assert forest.trail.present and forest.driving.mode == "trail"
     assert {o.kind for o in forest.objects} >= {"tree", "bush"}
@@ -24,6 +30,13 @@ def test_builtins_load_with_expected_content():
     novel = load_biome("forest-novel")
     # the forest-trail world plus object kinds the forest-trail biome never holds
     assert {o.kind for o in novel.objects} > {o.kind for o in forest.objects}
+    hazards = load_biome("forest-hazards")
+    # the forest trail plus boulders beside the wheels and on the driven line
+    assert hazards.driving == forest.driving and hazards.trail == forest.trail
+    rocks = [o for o in hazards.objects if o.kind == "rock"]
+    assert "rock" not in {o.kind for o in forest.objects}
+    assert any(o.close_side > 0 for o in rocks) and any(o.on_path > 0 for o in rocks)
+    assert all(o.density == 0 and o.path_side == 0 for o in rocks)
 
 
 def test_load_by_path(tmp_path):
@@ -76,6 +89,8 @@ def _base() -> dict:
             "0..255",
         ),
         (lambda d: d.pop("objects"), "objects", "required"),
+        (lambda d: d["objects"][2].update(on_path=-1), "objects[2].on_path", ">= 0"),
+        (lambda d: d["objects"][2].update(close_side="x"), "objects[2].close_side", "number"),
         (
             lambda d: d["driving"].update(mode="trail") or d["trail"].update(present=False),
             "driving.mode",

@@ -20,17 +20,21 @@ def paper(
     """Run the V-STRONG paper's experiments on the synthetic biomes.
 
     Table I (pixel metrics per method and biome), Table II (collision rate), Table III
-    (in-domain vs zero-shot vs few-shot from forest-trail), Table IV (mask ablation) and the
-    spread of V-STRONG's AUROC over training seeds, written as tables.md, tables.json and
-    index.html (linking every evaluation report) into --out. About 35 minutes on 2 cores;
-    --quick takes a few minutes. Interrupted runs resume from what is cached in --out; a
-    stage whose settings changed (a --quick run followed by a full one) is recomputed.
+    (in-domain vs zero-shot vs few-shot from forest-trail), Table IV (mask ablation), the
+    spread of V-STRONG's AUROC over training seeds, V-STRONG's in-domain uncertainty per
+    biome and the novel-obstacle table (the forest-trail model on --config.novel-biomes:
+    its uncertainty's AUROC for the obstacle kinds it never saw, and MPPI with each
+    costmap uncertainty policy), written as tables.md, tables.json and index.html
+    (linking every evaluation report) into --out. About 40 minutes on 2 cores; --quick
+    takes a few minutes. Interrupted runs resume from what is cached in --out; a stage
+    whose settings changed (a --quick run followed by a full one) is recomputed.
 
     Args:
         out: output folder.
         quick: small logs and few planning runs (a few minutes): sets
-            --config.train-frames 40, --config.test-frames 20, --config.planning-runs 3 and
-            --config.seeds 0, overriding those four; every other --config field is used.
+            --config.train-frames 40, --config.test-frames 20, --config.planning-runs 3,
+            --config.novel-planning-runs 4 and --config.seeds 0, overriding those five;
+            every other --config field is used.
         config: sizes of the experiment.
         quiet: no progress output.
     """

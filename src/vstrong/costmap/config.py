@@ -60,9 +60,11 @@ class CostmapConfig:
     model with a feature memory; :func:`vstrong.costmap.levels.apply_uncertainty`):
     ``ignore`` (its cost as it is; the uncertainty is published on its own grid),
     ``cost`` (raised toward lethal by the uncertainty), ``lethal`` or ``unknown`` (-1)
-    when the uncertainty reaches ``uncertainty_threshold``. ``ignore``: on the novel-object
-    world no policy lowered the collision rate (0 with each; the model already costs those
-    objects high) and ``lethal`` cut the success rate from 1.0 to 0.25 (docs/model.md)."""
+    when the uncertainty reaches ``uncertainty_threshold``. ``ignore`` is the default: with
+    novel obstacles beside the trail no policy had a collision to prevent; with boulders on
+    the driven line (forest-hazards) ``lethal`` cut collisions from 17 to 10 of 48 runs and
+    blocked 5 against 2, on thin evidence, and zero-shot on the desert ``cost`` and
+    ``lethal`` lowered the success rate with nothing to prevent (docs/model.md)."""
     uncertainty_threshold: float = 0.5
     """Uncertainty at or above which ``lethal`` and ``unknown`` act, in (0, 1]."""
 

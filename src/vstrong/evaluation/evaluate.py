@@ -224,9 +224,11 @@ def _planning_costmap(
     (NaN where the projection left a cell empty): the cost, and for a model with an
     uncertainty the costmap's uncertainty policy applied to it, as the published
     costmap has it; unknown cells are then filled from their neighbours like every cell
-    the projection left empty."""
+    the projection left empty. The own vehicle's pixels (the log's ego mask) are left
+    out: the hood has depth, lands under the vehicle's own front and is not terrain (an
+    uncertain hood made lethal blocked every path)."""
     meta = log.meta
-    depth = log.load_depth(i)
+    depth = np.where(log.ego_mask, np.nan, log.load_depth(i))
 
     def bev(values: np.ndarray) -> NDArray[np.float32]:
         out, _ = project_to_bev(

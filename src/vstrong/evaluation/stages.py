@@ -23,6 +23,9 @@ if TYPE_CHECKING:
 
 __all__ = ["adapt_stage", "eval_stage", "log_stage", "train_stage"]
 
+# Object spec keys newer than the first cached logs, with the default that changes nothing.
+_LATER_OBJECT_KEYS: dict[str, Any] = {"close_side": 0.0, "on_path": 0.0}
+
 # Settings that cannot change a synthetic log's bytes (the simulator leaves them out of
 # the log's own record for the same reason).
 _SIM_EXECUTION = ("backend", "workers")
@@ -35,6 +38,12 @@ def log_stage(folder: str | os.PathLike[str], sim: SimConfig) -> Stage:
 
     spec = dataclasses.asdict(load_biome(sim.biome))
     spec.pop("source", None)
+    for obj in spec["objects"]:
+        # Keys added to the spec later are left out at their default (a world without
+        # them is unchanged), so logs cached before them keep their keys.
+        for key, default in _LATER_OBJECT_KEYS.items():
+            if obj.get(key) == default:
+                del obj[key]
     settings = {k: v for k, v in dataclasses.asdict(sim).items() if k not in _SIM_EXECUTION}
     inputs = {"stage": "synthetic-log", "sim": to_plain(settings), "biome": to_plain(spec)}
     return Stage(folder, inputs, outputs=("log.yaml",))

@@ -6,7 +6,10 @@ Table II  collision rate (and success rate) per method and biome;
 Table III in-domain vs zero-shot (train on forest-trail, test on the other biomes) vs
           few-shot (the forest-trail model adapted on 10 frames for 2 epochs);
 Table IV  the mask ablation: w/o mask (w = 0), with mask (w = 0.05), solely mask (w = 1);
-and the seed spread: V-STRONG's in-domain AUROC for several training seeds.
+the seed spread: V-STRONG's in-domain AUROC for several training seeds;
+the uncertainty: per biome, how V-STRONG's in-domain uncertainty finds its cost's errors,
+and novel obstacles: the source-biome model on worlds with obstacle kinds it never saw,
+its uncertainty's AUROC for them and MPPI with each costmap uncertainty policy.
 
 Every stage is cached in the output folder, keyed by everything that changes it
 (``<stage>.stage.json`` beside each output): an interrupted run resumes, an identical
@@ -22,8 +25,9 @@ import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 
+from vstrong.costmap import CostmapConfig
 from vstrong.evaluation.evaluate import EvalConfig, PlanningEvalConfig, evaluate
 from vstrong.evaluation.report import METRIC_KEYS
 from vstrong.evaluation.stages import adapt_stage, eval_stage, log_stage, train_stage
@@ -65,6 +69,23 @@ class PaperConfig:
     """Training seeds of the in-domain V-STRONG runs behind the seed-spread table (pixel
     metrics only; ``train.seed``'s run is the Table I one, every other table uses it)."""
     planning_runs: int = 8
+    novel_biomes: tuple[str, ...] = ("forest-novel", "forest-hazards")
+    """Worlds with obstacle kinds ``source_biome`` never shows: ``source_biome``'s V-STRONG
+    model is evaluated on a test world of each for the novel-obstacle table (() skips
+    it). forest-novel puts them beside the trail; forest-hazards puts trail-coloured
+    boulders on its edges and on the driven line, where a planner heading for the goal
+    meets them."""
+    novel_planning_runs: int = 16
+    """MPPI runs of each novel-obstacle evaluation, per uncertainty policy."""
+    uncertainty_policies: tuple[Literal["ignore", "cost", "lethal", "unknown"], ...] = (
+        "ignore",
+        "cost",
+        "lethal",
+        "unknown",
+    )
+    """The costmap uncertainty policies the novel-obstacle table plans with
+    (``CostmapConfig.uncertainty_policy``); ``ignore`` is planning without the
+    uncertainty."""
     train: TrainConfig = field(default_factory=TrainConfig)
 
     @staticmethod
@@ -79,6 +100,7 @@ QUICK_SIZES: dict[str, Any] = {
     "train_frames": 40,
     "test_frames": 20,
     "planning_runs": 3,
+    "novel_planning_runs": 4,
     "seeds": (0,),
 }
 """The fields ``--quick`` sets (overriding ``--config``'s values of the same fields)."""
@@ -87,6 +109,16 @@ QUICK_SIZES: dict[str, Any] = {
 def _eval_config(cfg: PaperConfig, planning: bool = True) -> EvalConfig:
     runs = cfg.planning_runs if planning else 0
     return EvalConfig(report_frames=4, planning=PlanningEvalConfig(runs=runs))
+
+
+def _novel_eval_config(cfg: PaperConfig, policy: str) -> EvalConfig:
+    """A novel-obstacle evaluation planning with the costmap uncertainty ``policy`` (part
+    of the eval stage's key, like every EvalConfig field)."""
+    return EvalConfig(
+        report_frames=4,
+        costmap=dataclasses.replace(CostmapConfig(), uncertainty_policy=policy),
+        planning=PlanningEvalConfig(runs=cfg.novel_planning_runs),
+    )
 
 
 class _Runner:
@@ -156,8 +188,17 @@ class _Runner:
             stage.finish()
         return run
 
-    def evaluated(self, run: Path, biome: str, name: str, planning: bool = True) -> dict[str, Any]:
-        config = _eval_config(self.cfg, planning)
+    def evaluated(
+        self,
+        run: Path,
+        biome: str,
+        name: str,
+        planning: bool = True,
+        config: EvalConfig | None = None,
+    ) -> dict[str, Any]:
+        """The metrics of ``run`` on ``biome``'s test log, evaluated with ``config``
+        (default: the tables' own, with or without planning runs)."""
+        config = config or _eval_config(self.cfg, planning)
         stage = eval_stage(
             self.out / "eval" / name, self._runs[run], self._log_stage(biome, "test")[0], config
         )
@@ -207,7 +248,7 @@ class _Runner:
 def run_paper(
     out: str | Path, config: PaperConfig | None = None, progress: bool = True
 ) -> dict[str, Any]:
-    """Run all four tables into ``out`` (tables.md, tables.json, index.html)."""
+    """Run all the tables into ``out`` (tables.md, tables.json, index.html)."""
     cfg = config or PaperConfig()
     out = Path(out)
     r = _Runner(out, cfg, progress)
@@ -260,11 +301,25 @@ def run_paper(
                         planning=False,
                     )
                 spread.setdefault(biome, {})[str(seed)] = m["auroc"]
+    # The source model on worlds with obstacle kinds it never saw: one evaluation per
+    # costmap uncertainty policy (the pixel figures are the same in each; the planning
+    # differs).
+    novel: dict[str, dict[str, Any]] = {}
+    if "vstrong" in cfg.methods:
+        for biome in cfg.novel_biomes:
+            for policy in cfg.uncertainty_policies:
+                novel.setdefault(biome, {})[policy] = r.evaluated(
+                    r.trained("vstrong", cfg.source_biome),
+                    biome,
+                    f"vstrong-{cfg.source_biome}-novel-{biome}-{policy}",
+                    config=_novel_eval_config(cfg, policy),
+                )
     result = {
         "table1": table1,
         "table3": table3,
         "table4": table4,
         "seed_spread": spread,
+        "novel": novel,
         "config": json.loads(json.dumps(dataclasses.asdict(cfg), default=str)),
         "seconds": round(time.perf_counter() - t0, 1),
         "paper_rellis3d": PAPER_RELLIS,
@@ -278,7 +333,14 @@ def run_paper(
 
 def _slim(result: dict[str, Any]) -> dict[str, Any]:
     # The report's headline metrics, how many planning runs they rest on, and the link.
-    keep = (*METRIC_KEYS, *CALIBRATION_COLUMNS, "planning_runs", "report")
+    keep = (
+        *METRIC_KEYS,
+        *CALIBRATION_COLUMNS,
+        *UNCERTAINTY_COLUMNS,
+        "planning_runs",
+        "planning_blocked",
+        "report",
+    )
 
     def walk(v: Any) -> Any:
         if isinstance(v, dict) and "auroc" in v:
@@ -367,6 +429,71 @@ def _calibration_table(t1: dict[str, Any], cfg: PaperConfig) -> list[str]:
     return lines
 
 
+UNCERTAINTY_COLUMNS = (
+    "uncertainty_error_auroc",
+    "uncertainty_novel_auroc",
+    "uncertainty_mean",
+    "uncertainty_high_traversable_share",
+    "novel_pixels",
+)
+"""The uncertainty tables' figures, in ``metrics.json``'s names (None for a model without
+a feature memory)."""
+
+
+def _uncertainty_table(t1: dict[str, Any], cfg: PaperConfig) -> list[str]:
+    """Per biome: V-STRONG's in-domain uncertainty (Table I's evaluations)."""
+    lines = [
+        "## Uncertainty (V-STRONG, in-domain)",
+        "",
+        "The uncertainty's AUROC for the pixels whose calibrated cost is on the wrong side "
+        "of 0.5, its mean, and the share of traversable pixels at uncertainty >= 0.5 "
+        "(what the `lethal` and `unknown` policies would take from the drivable ground).",
+        "",
+    ]
+    lines += _header("biome", ["errors AUROC", "mean uncertainty", "traversable >= 0.5"])
+    for biome in cfg.biomes:
+        m = t1["vstrong"][biome]
+        cells = [
+            _f(m.get("uncertainty_error_auroc")),
+            _f(m.get("uncertainty_mean")),
+            _f(m.get("uncertainty_high_traversable_share")),
+        ]
+        lines.append(f"| {biome} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def _plan_cell(m: dict[str, Any]) -> str:
+    cell = f"{_f(m.get('collision_rate'))} ({_f(m.get('success_rate'))})"
+    blocked = m.get("planning_blocked")
+    return cell + (f", {blocked} blocked" if blocked else "")
+
+
+def _novel_table(novel: dict[str, Any], cfg: PaperConfig) -> list[str]:
+    """Per novel-obstacle world: the uncertainty's AUROCs and MPPI with each policy."""
+    lines = [
+        f"## Novel obstacles: the {cfg.source_biome} V-STRONG model on worlds with obstacle "
+        "kinds it never saw",
+        "",
+        "Novel-object AUROC: the uncertainty's AUROC for the pixels of the classes its "
+        "training frames never showed, against every other judged pixel; errors AUROC: for "
+        "the pixels whose calibrated cost is on the wrong side of 0.5. Then, per costmap "
+        f"uncertainty policy, collision rate (success rate) over {cfg.novel_planning_runs} "
+        "MPPI runs; `ignore` plans without the uncertainty; blocked: runs stopped because "
+        "every sampled path entered a lethal cell.",
+        "",
+    ]
+    lines += _header("world", ["novel-object AUROC", "errors AUROC", *cfg.uncertainty_policies])
+    for biome, per in novel.items():
+        first = per[cfg.uncertainty_policies[0]]
+        cells = [
+            _f(first.get("uncertainty_novel_auroc")),
+            _f(first.get("uncertainty_error_auroc")),
+            *(_plan_cell(per[p]) for p in cfg.uncertainty_policies),
+        ]
+        lines.append(f"| {biome} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def _table3(t3: dict[str, Any], cfg: PaperConfig) -> list[str]:
     lines = [
         f"## Table III: generalisation from {cfg.source_biome} (V-STRONG, AUROC / AP / F1)",
@@ -409,7 +536,8 @@ _LOSS_FORMS_SAID = {
 
 
 def render_markdown(result: dict[str, Any], cfg: PaperConfig) -> str:
-    """``tables.md``: Tables I-IV and the seed spread (the tables that have rows)."""
+    """``tables.md``: Tables I-IV, the seed spread and the uncertainty tables (the tables
+    that have rows)."""
     spread = result.get("seed_spread") or {}
     form = cfg.train.loss.form
     sections = [
@@ -431,6 +559,10 @@ def render_markdown(result: dict[str, Any], cfg: PaperConfig) -> str:
         sections.append(_table4(result["table4"], cfg))
     if spread and len(cfg.seeds) > 1:
         sections.append(_seed_table(spread, cfg))
+    if "vstrong" in result["table1"]:
+        sections.append(_uncertainty_table(result["table1"], cfg))
+    if result.get("novel"):
+        sections.append(_novel_table(result["novel"], cfg))
     sections.append([f"Total time: {result['seconds']:.0f} s."])
     return "\n\n".join("\n".join(lines) for lines in sections) + "\n"
 

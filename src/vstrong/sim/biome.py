@@ -19,7 +19,13 @@ import yaml
 from vstrong.sim.classes import CLASS_NAMES, GROUND_CLASSES
 from vstrong.utils.errors import UserError
 
-BUILTIN_BIOMES: tuple[str, ...] = ("forest-trail", "desert", "grass-hills", "forest-novel")
+BUILTIN_BIOMES: tuple[str, ...] = (
+    "forest-trail",
+    "desert",
+    "grass-hills",
+    "forest-novel",
+    "forest-hazards",
+)
 TEXTURES: tuple[str, ...] = ("grass", "gravel", "sand", "dirt", "bark", "leaves", "rock", "smooth")
 OBJECT_KINDS: tuple[str, ...] = ("tree", "conifer", "bush", "rock", "log", "cactus", "joshua_tree")
 DRIVING_MODES: tuple[str, ...] = ("trail", "off_trail")
@@ -118,6 +124,14 @@ class ObjectSpec:
     """0 = uniform scatter, 1 = tight clumps."""
     path_side: float = 0.0
     """Extra objects per 10 m of driven path, placed just outside its clearance."""
+    close_side: float = 0.0
+    """Extra objects per 10 m of driven path placed right at its clearance, 0.1-0.6 m
+    beyond it (beside the wheels: on a trail they lie on its edge, where ``path_side``
+    puts its objects beyond the trail)."""
+    on_path: float = 0.0
+    """Objects per 10 m of driven path lying on the line the driver would have taken (up
+    to 0.6 m to its side, at least 30 m apart); the driver steers around each, off a
+    trail if need be, clear of it by the clearance (a boulder fallen onto the trail)."""
 
 
 @dataclass(frozen=True)
@@ -319,6 +333,8 @@ def _object(r: _Reader) -> ObjectSpec:
         trunk=_material(r.child("trunk")) if r.get("trunk", None) is not None else None,
         clumping=r.number("clumping", default=0.5, lo=0.0, hi=1.0),
         path_side=r.number("path_side", default=0.0, lo=0.0, hi=20.0),
+        close_side=r.number("close_side", default=0.0, lo=0.0, hi=20.0),
+        on_path=r.number("on_path", default=0.0, lo=0.0, hi=5.0),
     )
     if kind in ("tree", "conifer", "joshua_tree") and spec.trunk is None:
         raise r.err("trunk", f"is required for kind {kind} (the trunk's material)")

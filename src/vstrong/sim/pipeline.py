@@ -46,8 +46,9 @@ class SimConfig:
     """A synthetic driving log: which world, how it is driven and how it is sensed."""
 
     biome: str = "forest-trail"
-    """Built-in biome name (forest-trail, desert, grass-hills, forest-novel: the forest trail
-    with obstacle kinds forest-trail never shows) or path of a YAML spec."""
+    """Built-in biome name (forest-trail, desert, grass-hills; forest-novel and
+    forest-hazards: the forest trail with obstacle kinds forest-trail never shows, beside
+    the trail or on it) or path of a YAML spec."""
     frames: int = 100
     """Number of camera frames."""
     seed: int = 0

@@ -773,6 +773,102 @@ def _path_side_objects(
     return _clear_of(path, side, lambda b: b.footprint + half_body + clearance)
 
 
+SWERVE_RAMP = 9.0
+"""Metres of path over which the driver moves out to pass an ``on_path`` object, and back
+(a lane change of 2-3 m over 9 m: curvature up to about 0.15 /m)."""
+
+
+def _steer_around(
+    spec: BiomeSpec,
+    seed: int,
+    path: FloatArray,
+    half_body: float,
+    build: Callable[[int, FloatArray, float, float], _Built],
+) -> tuple[FloatArray, list[_Built]]:
+    """Objects of the kinds with ``on_path`` on the driven path (P, 2), and the path
+    bent around each: (the new path, 0.1 m spacing; the objects)."""
+    kinds = [(i, o) for i, o in enumerate(spec.objects) if o.on_path > 0]
+    if not kinds:
+        return path, []
+    # A stream of their own: the worlds of biomes without such objects stay the same.
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 0x57EE2]))
+    clearance = spec.driving.clearance
+    s_path = arc_length(path)
+    first, last = SWERVE_RAMP + 4.0, s_path[-1] - SWERVE_RAMP - 4.0
+    draws: list[tuple[float, int]] = []
+    for kind_i, ospec in kinds:
+        n = int(rng.poisson(ospec.on_path * s_path[-1] / 10.0))
+        draws += [(float(si), kind_i) for si in rng.uniform(first, max(first, last), n)]
+    placed: list[_Built] = []
+    for si, kind_i in sorted(draws):
+        # Swerves never overlap: each needs its ramps and its own stretch of path.
+        if placed and si - float(arc_length(path)[_nearest(path, placed[-1].base)]) < 30.0:
+            continue
+        ospec = spec.objects[kind_i]
+        hg, rd = rng.uniform(*ospec.height), rng.uniform(*ospec.radius)
+        side = rng.uniform(-0.6, 0.6)
+        s_now = arc_length(path)
+        normal = _normals(path)
+        i = min(int(np.searchsorted(s_now, si)), len(path) - 1)
+        obj = build(kind_i, path[i] + side * normal[i], float(hg), float(rd))
+        need = obj.footprint + half_body + clearance + 0.3
+        # Out to the side away from the object, flat while passing it, cosine ramps.
+        away = -1.0 if side > 0 else 1.0
+        shift = away * (need - abs(side))
+        d = np.abs(s_now - s_now[i]) - (obj.footprint + 1.0)
+        w = np.where(d <= 0, 1.0, 0.5 * (1 + np.cos(np.pi * np.clip(d / SWERVE_RAMP, 0, 1))))
+        bent = resample(path + (shift * w)[:, None] * normal, 0.1)
+        if _clear_of(bent, [obj], lambda b: b.footprint + half_body + clearance):
+            path = bent
+            placed.append(obj)
+    return path, placed
+
+
+def _nearest(path: FloatArray, p: FloatArray) -> int:
+    """Index of the path's (P, 2) point nearest to ``p`` (2+,)."""
+    return int(np.argmin(np.linalg.norm(path - p[None, :2], axis=1)))
+
+
+def _normals(path: FloatArray) -> FloatArray:
+    """(P, 2) unit left normals of a polyline (P, 2)."""
+    tangent = np.gradient(path, axis=0)
+    tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
+    return np.stack([-tangent[:, 1], tangent[:, 0]], 1)
+
+
+def _close_side_objects(
+    spec: BiomeSpec,
+    seed: int,
+    path: FloatArray,
+    half_body: float,
+    build: Callable[[int, FloatArray, float, float], _Built],
+) -> list[_Built]:
+    """Obstacles of the kinds with ``close_side`` right outside the driven path's (P, 2)
+    clearance, on either side."""
+    kinds = [(i, o) for i, o in enumerate(spec.objects) if o.close_side > 0]
+    if not kinds:
+        return []
+    # A stream of their own: the worlds of biomes without such objects stay the same.
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 0xC105E]))
+    clearance = spec.driving.clearance
+    s_path = arc_length(path)
+    normal = _normals(path)
+    placed: list[_Built] = []
+    for kind_i, ospec in kinds:
+        n = int(rng.poisson(ospec.close_side * s_path[-1] / 10.0))
+        s = rng.uniform(0, s_path[-1], n)
+        sgn = rng.choice([-1.0, 1.0], n)
+        heights = rng.uniform(*ospec.height, size=n)
+        radii = rng.uniform(*ospec.radius, size=n)
+        extra = rng.uniform(0.1, 0.6, n)
+        for si, sg, hg, rd, ex in zip(s, sgn, heights, radii, extra, strict=True):
+            i = min(int(np.searchsorted(s_path, si)), len(path) - 1)
+            # rd * 1.3 stands in for the footprint (as for path_side) until it is built.
+            lateral = half_body + clearance + rd * 1.3 + ex
+            placed.append(build(kind_i, path[i] + sg * lateral * normal[i], float(hg), float(rd)))
+    return _clear_of(path, placed, lambda b: b.footprint + half_body + clearance)
+
+
 def _ground_normals(terrain: Terrain, grid: GridSpec) -> NDArray[np.float32]:
     """(2, R, C) the terrain normal's x, y at the ground grid's cell centres."""
     res = terrain.res
@@ -902,7 +998,14 @@ def _objects_and_drive(
     built = [b for b, di in zip(built, d0, strict=True) if di > b.footprint + 6.0]
     half_body = 0.5 * vehicle.width
     path, built = _drive(rng, spec, lay, built, trail_pts, half_body, path_length + 15.0)
+    path, on_path = _steer_around(spec, seed, path, half_body, build)
+    if on_path:
+        # The bent path keeps the guarantee: what it now passes too close to goes.
+        clearance = spec.driving.clearance
+        built = _clear_of(path, built, lambda b: b.footprint + half_body + clearance)
+        built += on_path
     built += _path_side_objects(rng, spec, path, trail_pts, half_body, build)
+    built += _close_side_objects(spec, seed, path, half_body, build)
     return path, built
 
 
