@@ -201,3 +201,19 @@ def test_missing_rospy_is_a_user_error(monkeypatch):
     monkeypatch.setattr(builtins, "__import__", no_ros)
     with pytest.raises(UserError, match="make ros1"):
         require_rospy()
+
+
+def test_ego_mask_file_is_checked_and_read(tmp_path):
+    import cv2
+
+    with pytest.raises(ConfigFieldError, match="ego_mask.*not a file"):
+        Ros1Config(ego_mask=str(tmp_path / "missing.png"))
+    mask = np.zeros((6, 8), np.uint8)
+    mask[4:] = 255
+    cv2.imwrite(str(tmp_path / "hood.png"), mask)
+    got = Ros1Config(ego_mask=str(tmp_path / "hood.png")).load_ego_mask()
+    assert got is not None and got.dtype == np.bool_ and (got == (mask > 0)).all()
+    assert Ros1Config().load_ego_mask() is None
+    (tmp_path / "broken.png").write_bytes(b"not a png")
+    with pytest.raises(ConfigFieldError, match=r"ego_mask.*broken\.png"):
+        Ros1Config(ego_mask=str(tmp_path / "broken.png")).load_ego_mask()

@@ -198,3 +198,31 @@ def test_costmap_config_policy_reaches_the_runtime_from_plain_keys() -> None:
         RuntimeConfig, {"costmap": {"uncertainty_policy": "unknown", "uncertainty_threshold": 0.3}}
     )
     assert cfg.costmap == CostmapConfig(uncertainty_policy="unknown", uncertainty_threshold=0.3)
+
+
+def test_ego_mask_pixels_stay_out_of_the_costmap() -> None:
+    # The bottom 20 image rows are "the hood": the cells only they reach stay unknown,
+    # in the cost and in the uncertainty, while the cost image keeps them.
+    r, c = down_footprint(ORIGIN, RES)
+    ego = np.zeros((48, 64), dtype=bool)
+    ego[28:] = True
+    pred = UncertainPredictor(unc_fn=lambda img: np.full(img.shape[:2], 0.2, np.float32))
+    rt = Runtime(pred, down_camera(), small_config(), backend="numpy", ego_mask=ego)
+    rt.add_pose(PoseSample(0.0, np.eye(4)))
+    out = rt.process(frame(0.0))
+    assert out is not None
+    seen = np.zeros((16, 16), dtype=bool)
+    seen[r[~ego], c[~ego]] = True
+    grid = out.occupancy.reshape(16, 16)
+    assert (grid[seen] == 30).all() and (grid[~seen] == -1).all()
+    assert ((out.uncertainty_occupancy.reshape(16, 16) >= 0) == seen).all()
+    hood_only = np.zeros((16, 16), dtype=bool)
+    hood_only[r[ego], c[ego]] = True
+    assert (hood_only & ~seen).any()  # the mask did hide cells
+    assert np.isfinite(out.cost_image[ego]).all()
+    # a frame of another size than the mask is skipped, not fused without it
+    rt2 = Runtime(pred, down_camera(), small_config(), backend="numpy", ego_mask=ego[:, :32])
+    rt2.add_pose(PoseSample(0.0, np.eye(4)))
+    assert rt2.process(frame(0.0)) is None and rt2.stats.skipped_ego_mask_size == 1
+    with pytest.raises(ValueError, match="ego_mask"):
+        Runtime(pred, down_camera(), small_config(), ego_mask=np.zeros((48, 64)))

@@ -59,7 +59,12 @@ def library_outputs(source: Path, run_dir: Path, topics: BagTopics | None = None
     """What the library computes for the same drive (runtime + loop, no bag)."""
     src = open_source(source, topics, need_extrinsics=True)
     outs: list = []
-    rt = Runtime(Predictor.from_checkpoint(run_dir), src.T_base_camera, RuntimeConfig())
+    rt = Runtime(
+        Predictor.from_checkpoint(run_dir),
+        src.T_base_camera,
+        RuntimeConfig(),
+        ego_mask=src.ego_mask,
+    )
     run_loop(rt, merged_events(src, 0.25), on_output=outs.append)
     src.close()
     return outs
@@ -225,6 +230,11 @@ def test_replay_bad_input_is_one_line(tmp_path, sim_root, run_dir) -> None:
          "--extrinsics", tmp_path / "broken.yaml"]
     )  # fmt: skip
     assert_one_line_error(r, "broken.yaml", "cannot read extrinsics YAML")
+    r = run_vstrong(
+        ["replay", "--source", log, "--run", run_dir, "--out", tmp_path / "o",
+         "--ego-mask", tmp_path / "hood.png"]
+    )  # fmt: skip
+    assert_one_line_error(r, "hood.png", "--ego-mask")
 
 
 # ---- what replay may write over (its own outputs only) -----------------------------------

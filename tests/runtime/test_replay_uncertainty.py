@@ -172,3 +172,13 @@ def test_cli_bad_uncertainty_flags_are_one_line(tmp_path, flags, names) -> None:
     )
     assert_one_line_error(r, *names)
     assert not out.exists()
+
+
+def test_a_log_source_carries_the_log_ego_mask(tiny_forest_log) -> None:
+    from vstrong.logs import Log
+    from vstrong.runtime.replay import log_source
+
+    mask = Log.open(tiny_forest_log).ego_mask
+    assert mask.any()  # the simulator renders the hood and knows its pixels
+    src = log_source(tiny_forest_log)
+    assert src.ego_mask is not None and (src.ego_mask == mask).all()

@@ -103,6 +103,7 @@ def replay(
     out: Path,
     bag: Annotated[BagFlags, tyro.conf.arg(name="")] = BagFlags(),
     extrinsics: Path | None = None,
+    ego_mask: Path | None = None,
     flat_ground: bool = False,
     costmap: Annotated[MapFlags, tyro.conf.arg(name="")] = MapFlags(),
     autocast: bool = False,
@@ -135,6 +136,10 @@ def replay(
             vstrong replay wrote, or an empty folder; never a recording).
         bag: ROS bag sources: topics and frames.
         extrinsics: YAML with a 4x4 T_base_camera (overrides the source's tf / log.yaml).
+        ego_mask: PNG of the own vehicle's pixels in the camera image (non-zero =
+            vehicle), left out of the costmap and of --learn's labels; default: a vstrong
+            log's own ego mask (a bag has none). A hood seen with depth otherwise lands
+            just ahead of the robot with its own cost.
         flat_ground: ignore the source's depth and intersect camera rays with the ground
             plane of the base frame (the assumption used whenever there is no depth).
         costmap: the rolling costmap.
@@ -153,9 +158,21 @@ def replay(
     """
     with _sigterm_as_interrupt():
         return _replay(
-            source, run, out, bag, extrinsics, flat_ground, costmap, autocast, backend,
-            realtime, learning, overwrite, quiet,
+            source, run, out, bag, extrinsics, ego_mask, flat_ground, costmap, autocast,
+            backend, realtime, learning, overwrite, quiet,
         )  # fmt: skip
+
+
+def _read_ego_mask(path: Path) -> Any:
+    """``--ego-mask``'s PNG as an (H, W) bool array; a one-line error naming the file."""
+    from vstrong.logs.errors import LogError
+    from vstrong.logs.imageio import read_mask
+    from vstrong.utils.errors import UserError
+
+    try:
+        return read_mask(Path(path))
+    except LogError as e:
+        raise UserError(f"--ego-mask: {e}") from None
 
 
 @contextmanager
@@ -183,6 +200,7 @@ def _replay(
     out: Path,
     bag: BagFlags,
     extrinsics: Path | None,
+    ego_mask: Path | None,
     flat_ground: bool,
     costmap: MapFlags,
     autocast: bool,
@@ -212,7 +230,10 @@ def _replay(
     inputs = [("--source", source), ("--run", run)]
     # Refused before the source is read or the model loaded.
     check_replay_outputs(out, overwrite, learn_out if learning.learn else None, inputs)
+    mask = _read_ego_mask(ego_mask) if ego_mask is not None else None
     src = open_source(source, topics, need_extrinsics=T_bc is None, use_depth=not flat_ground)
+    if mask is not None:
+        src.ego_mask = mask
     learner, predictor = _predictor(run, src, T_bc, learning, autocast, backend)
     compiled = getattr(predictor, "encoder_backend", None)
     if compiled is not None:
@@ -357,6 +378,8 @@ def _learner(
     if (root / "log.yaml").is_file():
         log = Log.open(root, check_files=False)
         vehicle, ego = log.meta.vehicle, log.ego_mask
+    if src.ego_mask is not None:
+        ego = src.ego_mask
     T = src.T_base_camera if T_bc is None else T_bc
     if T is None:
         raise ReplayError(src.name, "no camera extrinsics in the source; pass --extrinsics")

@@ -305,7 +305,10 @@ class _Experiment:
             self.say(compiled_line(learner.predictor.encoder_backend))
         src = log_source(path)
         runtime = Runtime(
-            learner.predictor, src.T_base_camera, RuntimeConfig(max_rate_hz=cfg.max_rate_hz)
+            learner.predictor,
+            src.T_base_camera,
+            RuntimeConfig(max_rate_hz=cfg.max_rate_hz),
+            ego_mask=src.ego_mask,
         )
         t0 = float(log.records[0].timestamp)
         kept: dict[float, TraversabilityModel] = {0.0: learner.snapshot()}

@@ -55,6 +55,10 @@ class Ros1Config:
     """4x4 camera optical frame -> base frame (REP 103 optical: z forward, x right); None:
     looked up once from tf (``/tf_static`` and ``/tf``) between ``runtime.base_frame`` and
     camera_info's ``header.frame_id``."""
+    ego_mask: str = ""
+    """PNG of the own vehicle's pixels in the camera image (non-zero = vehicle, the log
+    format's ego mask), left out of the costmap and of the online learner's labels; empty:
+    none. A hood the depth sees lands just ahead of the robot, with its own cost."""
     tf_wait_s: float = 30.0
     """How long to wait for that tf lookup before giving up (error, node exits)."""
     device: str = "cpu"
@@ -99,6 +103,8 @@ class Ros1Config:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ConfigFieldError(name, f"must be a positive number, got {value}")
+        if self.ego_mask and not Path(self.ego_mask).is_file():
+            raise ConfigFieldError("ego_mask", f"{self.ego_mask} is not a file")
         if self.frame_queue < 1:
             raise ConfigFieldError("frame_queue", f"must be at least 1, got {self.frame_queue}")
         if self.T_base_camera is not None:
@@ -125,6 +131,22 @@ class Ros1Config:
         except ConfigFieldError as e:
             raise e.with_prefix("online") from None
         return dataclasses.replace(cfg, device=self.device, backend=self.backend)
+
+    def load_ego_mask(self) -> NDArray[np.bool_] | None:
+        """The ``ego_mask`` file as an (H, W) bool array; None when not set.
+
+        Raises:
+            ConfigFieldError: the file is not a readable image (the message names it).
+        """
+        if not self.ego_mask:
+            return None
+        from vstrong.logs.errors import LogError
+        from vstrong.logs.imageio import read_mask
+
+        try:
+            return read_mask(Path(self.ego_mask))
+        except LogError as e:
+            raise ConfigFieldError("ego_mask", str(e)) from None
 
     def resolved_learn_out(self) -> Path:
         """``learn_out``, or ``MODEL-online`` beside the model folder."""

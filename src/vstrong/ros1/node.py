@@ -45,6 +45,7 @@ from vstrong.runtime import (
     Runtime,
     RuntimeOutput,
 )
+from vstrong.utils.config import ConfigFieldError
 from vstrong.utils.errors import UserError
 from vstrong.utils.optional import MissingDependencyError
 
@@ -313,12 +314,17 @@ class Ros1Node:
                     self.config.log_every_s, "vstrong: waiting for camera_info and extrinsics"
                 )
             return False
+        try:
+            ego = self.config.load_ego_mask()
+        except ConfigFieldError as e:
+            self.fail(f"cannot read the ego mask: {e}")
+            return False
         if self.config.learn:
             from vstrong.utils.atomic import output_lock
 
             try:
                 self._learn_out_lock.enter_context(output_lock(self.config.resolved_learn_out()))
-                self.learner = self._make_learner(T)
+                self.learner = self._make_learner(T, ego)
             except Exception as e:  # e.g. an unreadable model: the node cannot go on
                 self._learn_out_lock.close()
                 self.fail(f"cannot start learning: {e}")
@@ -326,7 +332,7 @@ class Ros1Node:
             self.predictor = self.learner.predictor
             _log_compiled(self.rospy, self.predictor)
         assert self.predictor is not None
-        self.runtime = Runtime(self.predictor, T, self.config.runtime, log=self._log)
+        self.runtime = Runtime(self.predictor, T, self.config.runtime, log=self._log, ego_mask=ego)
         self.rospy.loginfo(f"vstrong: T_base_camera =\n{np.array2string(T, precision=4)}")
         if self.learner is not None:
             self.learner.start()
@@ -336,7 +342,9 @@ class Ros1Node:
             )
         return True
 
-    def _make_learner(self, T_base_camera: np.ndarray) -> OnlineLearner:
+    def _make_learner(
+        self, T_base_camera: np.ndarray, ego_mask: np.ndarray | None = None
+    ) -> OnlineLearner:
         from vstrong.runtime.online import build_learner
 
         cfg = self.config
@@ -346,6 +354,7 @@ class Ros1Node:
             cfg.online_config(),
             from_nothing=cfg.learn_from_nothing,
             autocast=cfg.autocast,
+            ego_mask=ego_mask,
             log=self._log,
         )
 

@@ -296,6 +296,7 @@ _REASON_TEXT = {
     "out_of_order": "not newer than the last processed frame",
     "rate": "within 1 / max_rate_hz of the last processed frame",
     "bad_frame": "image / depth shape or dtype does not match its camera info",
+    "ego_mask_size": "the ego mask's size is not the image's",
 }
 
 
@@ -309,6 +310,11 @@ class Runtime:
         config: frames, fusion and refusal settings.
         log: optional rate-limited log for refusals (skips, camera changes).
         backend: projector backend (``"auto"``, ``"numba"``, ``"numpy"``).
+        ego_mask: (H, W) bool, True on the own vehicle's pixels (the hood, a bumper):
+            they are left out of the costmap. A hood seen with depth lands just ahead of
+            the vehicle and would put its own cost (or, with an uncertainty policy, a
+            lethal wall of unfamiliar pixels) in the robot's path. A frame of another
+            size is skipped (``ego_mask_size``). The per-pixel cost image keeps them.
     """
 
     def __init__(
@@ -318,10 +324,17 @@ class Runtime:
         config: RuntimeConfig | None = None,
         log: RateLimitedLog | None = None,
         backend: str = "auto",
+        ego_mask: ArrayLike | None = None,
     ) -> None:
         problem = extrinsics_problem(T_base_camera)
         if problem is not None:
             raise ValueError(f"T_base_camera {problem}")
+        mask = None if ego_mask is None else np.asarray(ego_mask)
+        if mask is not None and (mask.ndim != 2 or mask.dtype != np.bool_):
+            raise ValueError(
+                f"ego_mask must be an (H, W) bool array, got {mask.dtype} {mask.shape}"
+            )
+        self.ego_mask = mask if mask is not None and mask.any() else None
         T = np.array(T_base_camera, dtype=np.float64)
         self.predictor = predictor
         self.T_base_camera = T
@@ -416,6 +429,11 @@ class Runtime:
             self._pending = None
             self._skip("bad_frame", stamp)
             return None
+        ego = self.ego_mask
+        if ego is not None and ego.shape != frame.image.shape[:2]:
+            self._pending = None
+            self._skip("ego_mask_size", stamp)
+            return None
         reason, T_odom_base = self.poses.lookup(stamp, cfg.max_pose_gap_s)
         if reason == "future":
             return None  # keep it: odometry usually lags the camera a little
@@ -430,6 +448,8 @@ class Runtime:
         cost, unc = self._predict(frame.image, stamp)
         t1 = time.perf_counter()
         depth = frame.depth if frame.depth is not None else self._flat_depth
+        if ego is not None:
+            depth = np.where(ego, np.float32(np.nan), depth)
         T_odom_vehicle = T_odom_base
         self._rolling.update(cost, depth, T_odom_vehicle, uncertainty=unc)
         t2 = time.perf_counter()

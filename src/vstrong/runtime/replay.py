@@ -103,6 +103,8 @@ class ReplaySource:
         frames: a callable returning a fresh iterator of frames in recorded order.
         broken: the bag messages that could not be decoded and were skipped (filled as
             the frames are read).
+        ego_mask: (H, W) bool own-vehicle pixels, left out of the costmap (a log's ego
+            mask); None: none known.
     """
 
     name: str
@@ -114,6 +116,7 @@ class ReplaySource:
     frames: Callable[[], Iterator[ImageFrame]]
     close: Callable[[], None] = lambda: None
     broken: BrokenMessages = field(default_factory=lambda: BrokenMessages())
+    ego_mask: NDArray[np.bool_] | None = None
 
 
 @dataclass
@@ -201,6 +204,7 @@ def log_source(path: Path, use_depth: bool = True) -> ReplaySource:
         pose_times=np.asarray(log.pose_times, dtype=np.float64),
         poses=np.asarray(log.poses, dtype=np.float64),
         frames=frames,
+        ego_mask=log.ego_mask if log.ego_mask.any() else None,
     )
 
 
@@ -1144,7 +1148,7 @@ def replay(
     out = Path(os.path.abspath(out))
     learn_out = None if learner is None or learn_out is None else Path(os.path.abspath(learn_out))
     inputs = [("--source", Path(source.name))] if inputs is None else list(inputs)
-    runtime = Runtime(predictor, T_bc, cfg, log=log or RateLimitedLog())
+    runtime = Runtime(predictor, T_bc, cfg, log=log or RateLimitedLog(), ego_mask=source.ego_mask)
     lookahead = cfg.max_pose_gap_s if pose_lookahead_s is None else pose_lookahead_s
 
     def drive(sink: BagSink) -> ReplaySummary:

@@ -226,7 +226,7 @@ class RuntimeOutput:
     uncertainty_image: NDArray[np.float32] | None = None
 
 
-SKIP_REASONS = ("no_pose", "gap", "future", "out_of_order", "rate", "bad_frame")
+SKIP_REASONS = ("no_pose", "gap", "future", "out_of_order", "rate", "bad_frame", "ego_mask_size")
 """Why a frame was not projected (each counted in :class:`RuntimeStats`)."""
 
 
@@ -247,6 +247,7 @@ class RuntimeStats:
         skipped_out_of_order: stamp not after the last processed frame (duplicates too).
         skipped_rate: dropped by ``max_rate_hz``.
         skipped_bad_frame: image / depth shape or dtype does not match its CameraInfo.
+        skipped_ego_mask_size: the runtime's ego mask is not the image's size.
         nonfinite_pixels: predicted pixels whose cost was not finite (sent as unknown).
         unknown_frames: frames predicted while the predictor had no model yet (online
             learning from nothing, before its first learned model): their whole cost is
@@ -266,6 +267,7 @@ class RuntimeStats:
     skipped_out_of_order: int = 0
     skipped_rate: int = 0
     skipped_bad_frame: int = 0
+    skipped_ego_mask_size: int = 0
     nonfinite_pixels: int = 0
     unknown_frames: int = 0
     poses_dropped: int = 0
