@@ -27,7 +27,7 @@ def replay_calls(monkeypatch) -> list[dict[str, Any]]:
     calls: list[dict[str, Any]] = []
 
     def fake(*args: Any) -> int:
-        calls.append({"autocast": args[7], "backend": args[8], "learning": args[10]})
+        calls.append({"autocast": args[8], "backend": args[9], "learning": args[11]})
         return 0
 
     monkeypatch.setattr(replay_cli, "_replay", fake)
@@ -57,7 +57,7 @@ def test_replay_learn_gives_the_learner_the_backend(tmp_path, monkeypatch) -> No
     seen: list[Any] = []
     monkeypatch.setattr(online, "build_learner", lambda run, T, cfg, **kw: seen.append(cfg))
 
-    src = SimpleNamespace(name=str(tmp_path), T_base_camera=np.eye(4))
+    src = SimpleNamespace(name=str(tmp_path), T_base_camera=np.eye(4), ego_mask=None)
     flags = replay_cli.LearnFlags(learn=True)
     replay_cli._learner(tmp_path, src, None, flags, False, "openvino")
     assert seen[0].backend == "openvino"
