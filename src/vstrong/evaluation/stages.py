@@ -52,9 +52,14 @@ def log_stage(folder: str | os.PathLike[str], sim: SimConfig) -> Stage:
 def _versions() -> dict[str, int]:
     # Algorithm versions that change a model trained from the same config and logs.
     from vstrong.labels.config import LABELS_ALGORITHM_VERSION
+    from vstrong.models.uncertainty import MEMORY_VERSION
     from vstrong.training.features import FEATURES_VERSION
 
-    return {"labels": LABELS_ALGORITHM_VERSION, "features": FEATURES_VERSION}
+    return {
+        "labels": LABELS_ALGORITHM_VERSION,
+        "features": FEATURES_VERSION,
+        "memory": MEMORY_VERSION,
+    }
 
 
 _RUN_OUTPUTS = ("train_summary.json",)

@@ -52,6 +52,11 @@ MAX_MEMORY = 16384
 ``size x dim`` multiply-adds per feature cell, inside the per-frame time budget."""
 
 
+MEMORY_VERSION = 2
+"""How the memory is fitted; part of the cached training stages' keys, so a changed fit
+retrains them (2: the scale never comes from cells the memory holds)."""
+
+
 class UncertaintyError(ValueError):
     """A memory that cannot be used (NaN, wrong shapes, over the size cap)."""
 
