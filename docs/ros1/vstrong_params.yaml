@@ -47,7 +47,7 @@ runtime:
     resolution: 0.2                       # metres per cell
     max_range: 30.0                       # pixels further than this are dropped
     lethal_probability: 0.5               # cost >= this is 100 (lethal) in the grid, in (0, 1]
-    uncertainty_policy: ignore            # uncertain cells in the costmap: ignore, cost
+    uncertainty_policy: cost              # uncertain cells in the costmap: ignore, cost
                                           # (raised toward lethal), lethal, unknown (-1)
     uncertainty_threshold: 0.5            # uncertainty at which lethal / unknown act, (0, 1]
 

@@ -206,7 +206,7 @@ def test_missing_rospy_is_a_user_error(monkeypatch):
 def test_ego_mask_file_is_checked_and_read(tmp_path):
     import cv2
 
-    with pytest.raises(ConfigFieldError, match="ego_mask.*not a file"):
+    with pytest.raises(ConfigFieldError, match=r"ego_mask.*not a file"):
         Ros1Config(ego_mask=str(tmp_path / "missing.png"))
     mask = np.zeros((6, 8), np.uint8)
     mask[4:] = 255

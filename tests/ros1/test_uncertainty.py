@@ -22,7 +22,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 def test_uncertainty_keys_default_parse_and_refuse(tmp_path) -> None:
     assert Ros1Config().uncertainty_topic == "/vstrong/uncertainty"
-    assert Ros1Config().runtime.costmap.uncertainty_policy == "ignore"
+    assert Ros1Config().runtime.costmap.uncertainty_policy == "cost"
     p = tmp_path / "p.yaml"
     p.write_text(
         "model: /m\nuncertainty_topic: /robot/unfamiliar\n"
@@ -46,7 +46,7 @@ def test_the_example_params_file_sets_the_uncertainty_keys() -> None:
     doc = read_params_file(ROOT / "docs" / "ros1" / "vstrong_params.yaml")
     cfg = build_config([("example", doc)])
     assert doc["uncertainty_topic"] == cfg.uncertainty_topic == "/vstrong/uncertainty"
-    assert doc["runtime"]["costmap"]["uncertainty_policy"] == "ignore"
+    assert doc["runtime"]["costmap"]["uncertainty_policy"] == "cost"
     assert cfg.runtime.costmap.uncertainty_threshold == 0.5
 
 

@@ -54,7 +54,7 @@ def test_uncertainty_grid_matches_the_hand_computed_footprint() -> None:
     u_img = (0.01 * k + 0.003).astype(np.float32)
     u_img[:7] = np.nan
     assert set(c[:7].ravel().tolist()) == {9} and 9 not in set(c[7:].ravel().tolist())
-    out = run_one(UncertainPredictor(unc_fn=lambda img: u_img))
+    out = run_one(UncertainPredictor(unc_fn=lambda img: u_img), with_policy("ignore"))
 
     expected = np.full((16, 16), -1)
     known = np.isfinite(u_img)
@@ -72,7 +72,7 @@ def test_uncertainty_grid_matches_the_hand_computed_footprint() -> None:
     occ = out.occupancy.reshape(16, 16)
     assert (occ[cost_seen] == 30).all() and (occ[~cost_seen] == -1).all()
     assert cost_seen[:, 9].any() and (expected[:, 9] == -1).all()
-    plain = run_one(ScriptedPredictor())
+    plain = run_one(ScriptedPredictor(), with_policy("ignore"))
     np.testing.assert_array_equal(out.occupancy, plain.occupancy)
     np.testing.assert_array_equal(out.cost, plain.cost)
     np.testing.assert_array_equal(out.uncertainty_image, u_img)
@@ -207,7 +207,7 @@ def test_ego_mask_pixels_stay_out_of_the_costmap() -> None:
     ego = np.zeros((48, 64), dtype=bool)
     ego[28:] = True
     pred = UncertainPredictor(unc_fn=lambda img: np.full(img.shape[:2], 0.2, np.float32))
-    rt = Runtime(pred, down_camera(), small_config(), backend="numpy", ego_mask=ego)
+    rt = Runtime(pred, down_camera(), with_policy("ignore"), backend="numpy", ego_mask=ego)
     rt.add_pose(PoseSample(0.0, np.eye(4)))
     out = rt.process(frame(0.0))
     assert out is not None

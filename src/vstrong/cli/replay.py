@@ -66,7 +66,7 @@ class MapFlags:
     """What a cell the model is uncertain about becomes in /vstrong/costmap (a model with
     a feature memory): ignore (its cost as it is), cost (raised toward lethal by the
     uncertainty), lethal or unknown (-1) once the uncertainty reaches
-    --uncertainty-threshold. Default: CostmapConfig's (ignore)."""
+    --uncertainty-threshold. Default: CostmapConfig's (cost)."""
     uncertainty_threshold: float | None = None
     """Uncertainty at or above which the lethal and unknown policies act, in (0, 1].
     Default: CostmapConfig's (0.5)."""

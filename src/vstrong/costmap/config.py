@@ -55,16 +55,16 @@ class CostmapConfig:
     as the knee on the synthetic worlds and the real frames (0.4 gains little recall, 0.6
     loses much; docs/deploy.md)."""
 
-    uncertainty_policy: Literal["ignore", "cost", "lethal", "unknown"] = "ignore"
+    uncertainty_policy: Literal["ignore", "cost", "lethal", "unknown"] = "cost"
     """What a cell the model is uncertain about becomes in the published costmap (for a
     model with a feature memory; :func:`vstrong.costmap.levels.apply_uncertainty`):
     ``ignore`` (its cost as it is; the uncertainty is published on its own grid),
     ``cost`` (raised toward lethal by the uncertainty), ``lethal`` or ``unknown`` (-1)
-    when the uncertainty reaches ``uncertainty_threshold``. ``ignore`` is the default: with
-    novel obstacles beside the trail no policy had a collision to prevent; with boulders on
-    the driven line (forest-hazards) ``lethal`` cut collisions from 17 to 10 of 48 runs and
-    blocked 5 against 2, on thin evidence, and zero-shot on the desert ``cost`` and
-    ``lethal`` lowered the success rate with nothing to prevent (docs/model.md)."""
+    when the uncertainty reaches ``uncertainty_threshold``. ``cost`` is the default: on
+    worlds with unfamiliar boulders on the driven line (forest-hazards) it lowered the
+    MPPI collision rate in four measurements of four, at about the same success rate,
+    changed nothing on familiar worlds, and never walls the robot in as ``lethal`` can
+    (docs/model.md)."""
     uncertainty_threshold: float = 0.5
     """Uncertainty at or above which ``lethal`` and ``unknown`` act, in (0, 1]."""
 
