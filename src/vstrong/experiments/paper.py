@@ -301,19 +301,7 @@ def run_paper(
                         planning=False,
                     )
                 spread.setdefault(biome, {})[str(seed)] = m["auroc"]
-    # The source model on worlds with obstacle kinds it never saw: one evaluation per
-    # costmap uncertainty policy (the pixel figures are the same in each; the planning
-    # differs).
-    novel: dict[str, dict[str, Any]] = {}
-    if "vstrong" in cfg.methods:
-        for biome in cfg.novel_biomes:
-            for policy in cfg.uncertainty_policies:
-                novel.setdefault(biome, {})[policy] = r.evaluated(
-                    r.trained("vstrong", cfg.source_biome),
-                    biome,
-                    f"vstrong-{cfg.source_biome}-novel-{biome}-{policy}",
-                    config=_novel_eval_config(cfg, policy),
-                )
+    novel = _novel_evaluations(r, cfg)
     result = {
         "table1": table1,
         "table3": table3,
@@ -329,6 +317,24 @@ def run_paper(
     atomic_write_text(out / "tables.md", md)
     atomic_write_text(out / "index.html", render_html(md, result))
     return result
+
+
+def _novel_evaluations(r: _Runner, cfg: PaperConfig) -> dict[str, dict[str, Any]]:
+    """The source model on worlds with obstacle kinds it never saw: one evaluation per
+    costmap uncertainty policy (the pixel figures are the same in each; the planning
+    differs). Empty without V-STRONG among the methods."""
+    novel: dict[str, dict[str, Any]] = {}
+    if "vstrong" not in cfg.methods:
+        return novel
+    for biome in cfg.novel_biomes:
+        for policy in cfg.uncertainty_policies:
+            novel.setdefault(biome, {})[policy] = r.evaluated(
+                r.trained("vstrong", cfg.source_biome),
+                biome,
+                f"vstrong-{cfg.source_biome}-novel-{biome}-{policy}",
+                config=_novel_eval_config(cfg, policy),
+            )
+    return novel
 
 
 def _slim(result: dict[str, Any]) -> dict[str, Any]:

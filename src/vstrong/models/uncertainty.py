@@ -440,19 +440,22 @@ def fit_memory(
     else:
         left = y[rest] if len(rest) else y
         d = torch.cdist(left, bank).min(1).values
-    d50, d99 = (
-        float(v)
-        for v in torch.quantile(
-            d[: 1 << 24].double(), torch.tensor([0.5, 0.99], dtype=torch.float64)
-        )
-    )
-    if not d99 > d50:
-        d99 = d50 + 1e-6
-    memory.scale.copy_(torch.tensor([d50, d99]))
+    memory.scale.copy_(_scale_of(d))
     memory.info.update(
         {"train_frames": len(train), "reference_frames": len(reference), "candidates": len(cand)}
     )
     return memory
+
+
+def _scale_of(d: Tensor) -> Tensor:
+    """``(2,)`` ``(d50, d99)`` of familiar distances ``d`` (any shape), ``d99 > d50``."""
+    q = torch.quantile(
+        d.flatten()[: 1 << 24].double(), torch.tensor([0.5, 0.99], dtype=torch.float64)
+    )
+    d50, d99 = float(q[0]), float(q[1])
+    if not d99 > d50:
+        d99 = d50 + 1e-6
+    return torch.tensor([d50, d99])
 
 
 def memory_from_tensors(

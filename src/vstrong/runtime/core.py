@@ -416,24 +416,12 @@ class Runtime:
             return None
         cfg = self.config
         stamp = float(frame.stamp)
-        if (
-            cfg.max_rate_hz is not None
-            and self._last_stamp is not None
-            # A nanosecond of slack: 0.3 - 0.1 is 0.19999999999999998 in floats.
-            and stamp - self._last_stamp < 1.0 / cfg.max_rate_hz - 1e-9
-        ):
+        refused = self._refusal(frame, stamp)
+        if refused is not None:
             self._pending = None
-            self._skip("rate", stamp)
-            return None
-        if not self._frame_ok(frame):
-            self._pending = None
-            self._skip("bad_frame", stamp)
+            self._skip(refused, stamp)
             return None
         ego = self.ego_mask
-        if ego is not None and ego.shape != frame.image.shape[:2]:
-            self._pending = None
-            self._skip("ego_mask_size", stamp)
-            return None
         reason, T_odom_base = self.poses.lookup(stamp, cfg.max_pose_gap_s)
         if reason == "future":
             return None  # keep it: odometry usually lags the camera a little
@@ -556,6 +544,23 @@ class Runtime:
 
     def _frame_ok(self, frame: ImageFrame) -> bool:
         return frame_matches_camera(frame)
+
+    def _refusal(self, frame: ImageFrame, stamp: float) -> str | None:
+        """Why the pending frame is skipped before its pose is looked up (a key of
+        ``SKIP_REASONS``), or None."""
+        cfg = self.config
+        if (
+            cfg.max_rate_hz is not None
+            and self._last_stamp is not None
+            # A nanosecond of slack: 0.3 - 0.1 is 0.19999999999999998 in floats.
+            and stamp - self._last_stamp < 1.0 / cfg.max_rate_hz - 1e-9
+        ):
+            return "rate"
+        if not self._frame_ok(frame):
+            return "bad_frame"
+        if self.ego_mask is not None and self.ego_mask.shape != frame.image.shape[:2]:
+            return "ego_mask_size"
+        return None
 
     def _use_camera(self, camera: CameraInfo) -> None:
         """Build (or rebuild, when size / K / distortion changed) the projector; the fused
