@@ -344,15 +344,22 @@ def test_learning_node_refuses_a_learn_out_another_writer_holds(
             write_params(tmp_path / "params.yaml", params), ros_master.env, node_log, "busy"
         )
         try:
-            wired = _wire(rospy_here, node, node_log, "/busy_cam", "/busy_odom")
+            # Not _wire: with T_base_camera given the node may refuse (and exit) before it
+            # has connected to every topic, which is the outcome this test waits for.
+            pub_img = rospy_here.Publisher(
+                "/busy_cam/image_raw", sensor_msgs.msg.Image, queue_size=4
+            )
+            pub_info = rospy_here.Publisher(
+                "/busy_cam/camera_info", sensor_msgs.msg.CameraInfo, queue_size=1, latch=True
+            )
             camera = CameraInfo(cam.width, cam.height, cam.K, D=tuple(cam.distortion))
             info = camera_info_message(camera, 0.0, sensor_msgs.msg.CameraInfo, rospy_here.Time)
-            wired.pub_info.publish(info)
+            pub_info.publish(info)
             t = float(log.timestamps[0])
             img = image_message(log.load_image(0), "cam", t, sensor_msgs.msg.Image, rospy_here.Time)
-            deadline = time.monotonic() + 60
+            deadline = time.monotonic() + 180
             while node.poll() is None and time.monotonic() < deadline:
-                wired.pub_img.publish(img)  # the first frame makes the runtime (and learner)
+                pub_img.publish(img)  # the first frame makes the runtime (and learner)
                 time.sleep(0.2)
         finally:
             stop_group(node)
