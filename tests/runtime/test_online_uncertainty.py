@@ -9,6 +9,7 @@ import pytest
 
 from tests.runtime._helpers import camera, down_camera, small_config
 from tests.runtime._memory import model_with_memory
+from tests.runtime.test_online import learner_for, replay_into
 from vstrong.runtime import ImageFrame, PoseSample, Runtime
 from vstrong.runtime.online import OnlinePredictor
 
@@ -51,30 +52,6 @@ def test_served_predictions_carry_the_uncertainty_of_the_served_model(encoder) -
     assert out.uncertainty_occupancy is None and (out.occupancy == -1).all()
 
 
-def _learner(log, model, **kw):
-    from vstrong.runtime.online import OnlineConfig, OnlineLearner
-
-    cfg = OnlineConfig(mode="sync", label_stride=1, holdout_every=0, publish_every=1, **kw)
-    return OnlineLearner(
-        model, log.meta.T_vehicle_camera, cfg, vehicle=log.meta.vehicle, ego_mask=log.ego_mask
-    )
-
-
-def _replay(learner, path) -> None:
-    from vstrong.runtime.replay import log_source, merged_events, run_loop
-
-    src = log_source(path)
-    rt = Runtime(learner.predictor, src.T_base_camera)
-    run_loop(
-        rt,
-        merged_events(src, 0.25),
-        on_frame=learner.add_frame,
-        on_pose=learner.add_pose,
-        after_frame=lambda f: learner.work(),
-    )
-    learner.work()
-
-
 def test_driving_over_terrain_makes_it_familiar(tiny_forest_log, encoder) -> None:
     import torch
 
@@ -84,8 +61,10 @@ def test_driving_over_terrain_makes_it_familiar(tiny_forest_log, encoder) -> Non
     log = Log.open(tiny_forest_log)
     start = model_with_memory(z=True, encoder=encoder)
     trained = start.memory.size
-    learner = _learner(log, start, memory_per_frame=8, memory_entries=40)
-    _replay(learner, tiny_forest_log)
+    learner = learner_for(
+        log, start, holdout_every=0, publish_every=1, memory_per_frame=8, memory_entries=40
+    )
+    replay_into(learner, tiny_forest_log)
     served = learner.snapshot()
     s = learner.stats
     assert s.memory_added > 0 and served.memory.size == trained + min(s.memory_added, 40)
@@ -112,7 +91,8 @@ def test_no_memory_growth_when_turned_off(tiny_forest_log, encoder) -> None:
     from vstrong.logs import Log
 
     log = Log.open(tiny_forest_log)
-    learner = _learner(log, model_with_memory(z=True, encoder=encoder), memory_per_frame=0)
-    _replay(learner, tiny_forest_log)
+    model = model_with_memory(z=True, encoder=encoder)
+    learner = learner_for(log, model, holdout_every=0, publish_every=1, memory_per_frame=0)
+    replay_into(learner, tiny_forest_log)
     assert learner.stats.memory_added == 0
     assert learner.snapshot().memory.size == learner.start_model.memory.size

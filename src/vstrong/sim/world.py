@@ -738,6 +738,28 @@ def _drive(
     return path, _clear_of(path, built, lambda b: b.footprint + half_body + clearance)
 
 
+def _side_draws(
+    rng: np.random.Generator,
+    ospec: ObjectSpec,
+    per_10m: float,
+    length: float,
+    extra: tuple[float, float],
+) -> list[tuple[float, float, float, float, float]]:
+    """Objects beside a path of ``length`` metres, ``per_10m`` on average: per object its
+    arc length, side (-1 / +1), height, radius and extra lateral distance (uniform in
+    ``extra``). One draw order for every caller, so a world is the same for a seed."""
+    n = int(rng.poisson(per_10m * length / 10.0))
+    s = rng.uniform(0, length, n)
+    sgn = rng.choice([-1.0, 1.0], n)
+    heights = rng.uniform(*ospec.height, size=n)
+    radii = rng.uniform(*ospec.radius, size=n)
+    ex = rng.uniform(*extra, n)
+    return [
+        (float(a), float(b), float(c), float(d), float(e))
+        for a, b, c, d, e in zip(s, sgn, heights, radii, ex, strict=True)
+    ]
+
+
 def _path_side_objects(
     rng: np.random.Generator,
     spec: BiomeSpec,
@@ -753,13 +775,8 @@ def _path_side_objects(
     for kind_i, ospec in enumerate(spec.objects):
         if ospec.path_side <= 0:
             continue
-        n = int(rng.poisson(ospec.path_side * s_path[-1] / 10.0))
-        s = rng.uniform(0, s_path[-1], n)
-        sgn = rng.choice([-1.0, 1.0], n)
-        heights = rng.uniform(*ospec.height, size=n)
-        radii = rng.uniform(*ospec.radius, size=n)
-        extra = rng.uniform(0.3, 4.0, n)
-        for si, sg, hg, rd, ex in zip(s, sgn, heights, radii, extra, strict=True):
+        draws = _side_draws(rng, ospec, ospec.path_side, float(s_path[-1]), (0.3, 4.0))
+        for si, sg, hg, rd, ex in draws:
             i = min(int(np.searchsorted(s_path, si)), len(path) - 2)
             t = path[i + 1] - path[i]
             t /= np.linalg.norm(t)
@@ -855,13 +872,8 @@ def _close_side_objects(
     normal = _normals(path)
     placed: list[_Built] = []
     for kind_i, ospec in kinds:
-        n = int(rng.poisson(ospec.close_side * s_path[-1] / 10.0))
-        s = rng.uniform(0, s_path[-1], n)
-        sgn = rng.choice([-1.0, 1.0], n)
-        heights = rng.uniform(*ospec.height, size=n)
-        radii = rng.uniform(*ospec.radius, size=n)
-        extra = rng.uniform(0.1, 0.6, n)
-        for si, sg, hg, rd, ex in zip(s, sgn, heights, radii, extra, strict=True):
+        draws = _side_draws(rng, ospec, ospec.close_side, float(s_path[-1]), (0.1, 0.6))
+        for si, sg, hg, rd, ex in draws:
             i = min(int(np.searchsorted(s_path, si)), len(path) - 1)
             # rd * 1.3 stands in for the footprint (as for path_side) until it is built.
             lateral = half_body + clearance + rd * 1.3 + ex
