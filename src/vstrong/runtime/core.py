@@ -37,8 +37,8 @@ in the OccupancyGrid data and only such a cell is; below it the cost stays grade
 a model with a feature memory) has it fused per cell beside the cost
 (:meth:`RollingCostmap.update`, same weights). The published cost is the fused cost after
 ``costmap.uncertainty_policy`` (:func:`vstrong.costmap.levels.apply_uncertainty`: with
-the default ``"ignore"`` the fused cost itself, so the costmap is what it was before
-there was an uncertainty), and the fused uncertainty is published on its own grid
+the default ``"cost"`` raised toward lethal by the uncertainty but never lethal by it;
+with ``"ignore"`` the fused cost itself), and the fused uncertainty is published on its own grid
 (``RuntimeOutput.uncertainty_occupancy``: ``round(100 u)``, -1 unknown). A prediction
 without one (``None``: the baselines, older checkpoints) leaves the costmap unchanged
 and has no uncertainty grid. A non-finite uncertainty is unknown (NaN); a frame without

@@ -188,8 +188,8 @@ class RuntimeOutput:
         cost: (height, width) float32 in [0, 1], NaN unknown; row 0 is the row at the
             origin (lowest y), rows grow with +y, columns with +x. The published cost:
             the fused cost after ``costmap.uncertainty_policy``
-            (:func:`vstrong.costmap.levels.apply_uncertainty`; with ``"ignore"``, the
-            default, or a model without uncertainty, the fused cost itself).
+            (:func:`vstrong.costmap.levels.apply_uncertainty`, default ``"cost"``; with
+            ``"ignore"``, or a model without uncertainty, the fused cost itself).
         occupancy: (height * width,) int8 OccupancyGrid data of ``cost``, 0..100, -1
             unknown, row-major from the origin cell.
         cost_image: (H, W) float32 per-pixel cost in [0, 1], NaN unknown (the model's,
