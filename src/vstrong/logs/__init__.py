@@ -11,6 +11,7 @@ from vstrong.logs.errors import (
     OutputExistsError,
     PathOutsideLogError,
     PoseError,
+    RigLogError,
     TableError,
     TimestampError,
 )
@@ -19,22 +20,28 @@ from vstrong.logs.format import (
     FORMAT_VERSION,
     IGNORED,
     NON_TRAVERSABLE,
+    RIG_FORMAT_VERSION,
+    SINGLE_CAMERA_NAME,
     TRAVERSABLE,
     BevMap,
     DepthSpec,
     LogMeta,
     Ontology,
     OntologyClass,
+    RigCamera,
     VehicleGeometry,
 )
 from vstrong.logs.ground import GroundFitConfig, GroundPlane, fit_ground_plane
 from vstrong.logs.log import Frame, Log, ValidationReport, open_log, validate
+from vstrong.logs.rig import FrameGroup, Rig, group_frames, open_cameras, open_rig
 from vstrong.logs.writer import LogWriter
 
 __all__ = [
     "FORMAT_VERSION",
     "IGNORED",
     "NON_TRAVERSABLE",
+    "RIG_FORMAT_VERSION",
+    "SINGLE_CAMERA_NAME",
     "TRAVERSABLE",
     "BevMap",
     "BevMapError",
@@ -42,6 +49,7 @@ __all__ = [
     "DepthSpec",
     "FormatVersionError",
     "Frame",
+    "FrameGroup",
     "GroundFitConfig",
     "GroundPlane",
     "ImageSizeError",
@@ -56,12 +64,18 @@ __all__ = [
     "OutputExistsError",
     "PathOutsideLogError",
     "PoseError",
+    "Rig",
+    "RigCamera",
+    "RigLogError",
     "TableError",
     "TimestampError",
     "ValidationReport",
     "VehicleGeometry",
     "fit_ground_plane",
+    "group_frames",
     "log_fingerprint",
+    "open_cameras",
     "open_log",
+    "open_rig",
     "validate",
 ]

@@ -32,6 +32,11 @@ class FormatVersionError(LogFormatError):
     """log.yaml declares a format version this vstrong cannot read."""
 
 
+class RigLogError(LogError):
+    """A log's cameras do not fit the request: a rig opened as one camera without naming
+    it, an unknown camera name, or cameras whose frames cannot be grouped."""
+
+
 class MissingFileError(LogError):
     """A file the log refers to does not exist."""
 

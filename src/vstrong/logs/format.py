@@ -8,7 +8,7 @@ from __future__ import annotations
 import io
 import zipfile
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -24,7 +24,13 @@ from vstrong.utils.plain import to_plain
 
 FORMAT_NAME = "vstrong-log"
 FORMAT_VERSION = 1
-SUPPORTED_VERSIONS = (1,)
+RIG_FORMAT_VERSION = 2
+"""Logs with several cameras (a ``cameras:`` list) are version 2, so a reader that knows
+only one camera refuses them by their version instead of reading one camera of several."""
+SUPPORTED_VERSIONS = (1, 2)
+SINGLE_CAMERA_NAME = "camera"
+"""The camera name of a one-camera log (its frames table and files stay where they were)."""
+_CAMERA_NAME_CHARS = frozenset("abcdefghijklmnopqrstuvwxyz0123456789_")
 
 Traversability = Literal["traversable", "non_traversable", "ignored"]
 TRAVERSABILITY_KINDS: tuple[str, ...] = ("traversable", "non_traversable", "ignored")
@@ -187,8 +193,50 @@ class Ontology:
 
 
 @dataclass(frozen=True)
+class RigCamera:
+    """One camera of a rig log: its calibration and where its frames are."""
+
+    name: str
+    """Lower-case letters, digits and ``_`` (used in paths, topics and report columns)."""
+    camera: CameraIntrinsics
+    T_vehicle_camera: NDArray[np.float64]
+    frames: str
+    """Relative path of this camera's frame table."""
+    ego_mask: str | None = None
+    """Relative path of this camera's ego mask PNG."""
+
+
+def rig_camera(
+    name: str, camera: CameraIntrinsics, T_vehicle_camera: NDArray[np.float64]
+) -> RigCamera:
+    """A camera with the standard layout: its files under ``cameras/<name>/``."""
+    return RigCamera(
+        check_camera_name(name),
+        camera,
+        np.asarray(T_vehicle_camera, dtype=np.float64),
+        f"cameras/{name}/frames.csv",
+    )
+
+
+def check_camera_name(name: str) -> str:
+    """Return ``name`` if it is a valid camera name, else raise ``ValueError``."""
+    if not name or not set(name) <= _CAMERA_NAME_CHARS or name[0] == "_":
+        raise ValueError(
+            f"camera name {name!r} must be lower-case letters, digits and '_' "
+            "(it names folders, topics and report columns)"
+        )
+    return name
+
+
+@dataclass(frozen=True)
 class LogMeta:
-    """Everything in ``log.yaml``."""
+    """Everything in ``log.yaml``.
+
+    A rig log (several cameras) lists them in ``cameras``; the top-level ``camera``,
+    ``T_vehicle_camera``, ``frames`` and ``ego_mask`` are then those of the camera named
+    ``camera_name`` (the first one unless :meth:`for_camera` chose another), so every
+    consumer of one camera reads a camera view of a rig exactly like a one-camera log.
+    """
 
     camera: CameraIntrinsics
     T_vehicle_camera: NDArray[np.float64]
@@ -205,47 +253,104 @@ class LogMeta:
     source: Mapping[str, Any] = field(default_factory=dict)
     """Free-form provenance (simulator seed, importer, original paths)."""
     format_version: int = FORMAT_VERSION
+    cameras: tuple[RigCamera, ...] = ()
+    """Every camera of a rig log, in order; empty for a one-camera log."""
+    camera_name: str = SINGLE_CAMERA_NAME
+    """The camera the top-level fields describe."""
+    group_tolerance_s: float = 0.05
+    """Frames of different cameras this close in time form one frame group (rig logs)."""
+
+    def __post_init__(self) -> None:
+        if not self.cameras:
+            return
+        names = [c.name for c in self.cameras]
+        for n in names:
+            check_camera_name(n)
+        dup = sorted({n for n in names if names.count(n) > 1})
+        if dup:
+            raise ValueError(f"duplicate camera names {dup}")
+        tables = [c.frames for c in self.cameras]
+        if len(set(tables)) != len(tables):
+            raise ValueError("every camera needs its own frames table")
+        if self.camera_name not in names:
+            raise ValueError(f"camera_name {self.camera_name!r} is not one of {names}")
+        if not (np.isfinite(self.group_tolerance_s) and self.group_tolerance_s >= 0):
+            raise ValueError(f"group_tolerance_s must be >= 0, got {self.group_tolerance_s}")
+
+    @property
+    def is_rig(self) -> bool:
+        """True for a log with a ``cameras:`` list (even of one camera)."""
+        return bool(self.cameras)
+
+    @property
+    def camera_names(self) -> tuple[str, ...]:
+        """Every camera's name, in order (one name for a one-camera log)."""
+        return tuple(c.name for c in self.cameras) if self.cameras else (self.camera_name,)
+
+    def rig_camera(self, name: str) -> RigCamera:
+        """The camera called ``name`` (a one-camera log has one, :data:`SINGLE_CAMERA_NAME`)."""
+        if not self.cameras:
+            if name != self.camera_name:
+                raise KeyError(f"no camera {name!r}: this one-camera log has {self.camera_name!r}")
+            return RigCamera(
+                self.camera_name, self.camera, self.T_vehicle_camera, self.frames, self.ego_mask
+            )
+        for c in self.cameras:
+            if c.name == name:
+                return c
+        raise KeyError(f"no camera {name!r}; the log has {', '.join(self.camera_names)}")
+
+    def for_camera(self, name: str) -> LogMeta:
+        """This metadata with the top-level camera fields set to camera ``name``'s."""
+        c = self.rig_camera(name)
+        return replace(
+            self,
+            camera=c.camera,
+            T_vehicle_camera=c.T_vehicle_camera,
+            frames=c.frames,
+            ego_mask=c.ego_mask,
+            camera_name=c.name,
+        )
 
     def to_yaml(self) -> str:
-        cam = self.camera
         doc: dict[str, Any] = {
             "format": FORMAT_NAME,
-            "format_version": self.format_version,
+            "format_version": RIG_FORMAT_VERSION if self.cameras else self.format_version,
             "name": self.name,
-            "camera": {
-                "width": cam.width,
-                "height": cam.height,
-                "fx": float(cam.fx),
-                "fy": float(cam.fy),
-                "cx": float(cam.cx),
-                "cy": float(cam.cy),
-                "distortion": [float(c) for c in cam.distortion],
-            },
-            "T_vehicle_camera": [
-                [float(v) for v in row] for row in np.asarray(self.T_vehicle_camera)
-            ],
-            "vehicle": {
-                "track_width": self.vehicle.track_width,
-                "wheelbase": self.vehicle.wheelbase,
-                "length": self.vehicle.length,
-                "width": self.vehicle.width,
-                "rear_overhang": self.vehicle.rear_overhang,
-            },
-            "depth": {"encoding": self.depth.encoding, "scale": self.depth.scale},
-            "ontology": [
-                {
-                    "id": c.id,
-                    "name": c.name,
-                    "traversability": c.traversability,
-                    "lethal": c.lethal,
-                    **({"color": list(c.color)} if c.color is not None else {}),
-                }
-                for c in self.ontology.classes
-            ],
-            "frames": self.frames,
-            "poses": self.poses,
         }
-        if self.ego_mask is not None:
+        if self.cameras:
+            doc["cameras"] = [_rig_camera_doc(c) for c in self.cameras]
+            if self.group_tolerance_s != 0.05:
+                doc["group_tolerance_s"] = float(self.group_tolerance_s)
+        else:
+            doc["camera"] = _camera_doc(self.camera)
+            doc["T_vehicle_camera"] = _matrix_doc(self.T_vehicle_camera)
+        doc.update(
+            {
+                "vehicle": {
+                    "track_width": self.vehicle.track_width,
+                    "wheelbase": self.vehicle.wheelbase,
+                    "length": self.vehicle.length,
+                    "width": self.vehicle.width,
+                    "rear_overhang": self.vehicle.rear_overhang,
+                },
+                "depth": {"encoding": self.depth.encoding, "scale": self.depth.scale},
+                "ontology": [
+                    {
+                        "id": c.id,
+                        "name": c.name,
+                        "traversability": c.traversability,
+                        "lethal": c.lethal,
+                        **({"color": list(c.color)} if c.color is not None else {}),
+                    }
+                    for c in self.ontology.classes
+                ],
+            }
+        )
+        if not self.cameras:
+            doc["frames"] = self.frames
+        doc["poses"] = self.poses
+        if self.ego_mask is not None and not self.cameras:
             doc["ego_mask"] = self.ego_mask
         if self.bev_map is not None:
             doc["bev_map"] = self.bev_map
@@ -278,6 +383,34 @@ class LogMeta:
             raise LogFormatError(path, e.located()) from None
 
 
+def _camera_doc(cam: CameraIntrinsics) -> dict[str, Any]:
+    return {
+        "width": cam.width,
+        "height": cam.height,
+        "fx": float(cam.fx),
+        "fy": float(cam.fy),
+        "cx": float(cam.cx),
+        "cy": float(cam.cy),
+        "distortion": [float(c) for c in cam.distortion],
+    }
+
+
+def _matrix_doc(T: NDArray[np.float64]) -> list[list[float]]:
+    return [[float(v) for v in row] for row in np.asarray(T)]
+
+
+def _rig_camera_doc(c: RigCamera) -> dict[str, Any]:
+    doc: dict[str, Any] = {
+        "name": c.name,
+        "camera": _camera_doc(c.camera),
+        "T_vehicle_camera": _matrix_doc(c.T_vehicle_camera),
+        "frames": c.frames,
+    }
+    if c.ego_mask is not None:
+        doc["ego_mask"] = c.ego_mask
+    return doc
+
+
 @dataclass(frozen=True)
 class _LogYaml:
     """The keys of ``log.yaml`` and their types, for the strict builder; the ontology and
@@ -298,7 +431,84 @@ class _LogYaml:
     source: dict[str, Any] = field(default_factory=dict)
 
 
+@dataclass(frozen=True)
+class _RigCameraYaml:
+    name: str
+    camera: CameraIntrinsics
+    T_vehicle_camera: list[list[float]]
+    frames: str
+    ego_mask: str | None = None
+
+
+@dataclass(frozen=True)
+class _RigLogYaml:
+    """``log.yaml`` of a rig (format version 2): ``cameras`` replaces the top-level
+    ``camera``, ``T_vehicle_camera``, ``frames`` and ``ego_mask``."""
+
+    format_version: int
+    cameras: list[_RigCameraYaml]
+    format: str = FORMAT_NAME
+    name: str = ""
+    vehicle: VehicleGeometry = field(default_factory=VehicleGeometry)
+    depth: DepthSpec = field(default_factory=DepthSpec)
+    ontology: list[Any] = field(default_factory=list)
+    poses: str = "poses.csv"
+    bev_map: str | None = None
+    group_tolerance_s: float = 0.05
+    source: dict[str, Any] = field(default_factory=dict)
+
+
+def _rig_from_doc(doc: Mapping[str, Any], version: int) -> LogMeta:
+    d = from_plain(_RigLogYaml, doc)
+    if not d.cameras:
+        raise ConfigFieldError("cameras", "a rig log needs at least one camera")
+    cams = []
+    for i, c in enumerate(d.cameras):
+        try:
+            check_camera_name(c.name)
+        except ValueError as e:
+            raise ConfigFieldError(f"cameras[{i}].name", str(e)) from None
+        cams.append(
+            RigCamera(
+                c.name,
+                c.camera,
+                _rigid_matrix(c.T_vehicle_camera, f"cameras[{i}].T_vehicle_camera"),
+                c.frames,
+                c.ego_mask,
+            )
+        )
+    first = cams[0]
+    try:
+        return LogMeta(
+            camera=first.camera,
+            T_vehicle_camera=first.T_vehicle_camera,
+            ontology=ontology_from_plain(d.ontology),
+            vehicle=d.vehicle,
+            depth=d.depth,
+            name=d.name,
+            ego_mask=first.ego_mask,
+            bev_map=d.bev_map,
+            frames=first.frames,
+            poses=d.poses,
+            source=d.source,
+            format_version=version,
+            cameras=tuple(cams),
+            camera_name=first.name,
+            group_tolerance_s=d.group_tolerance_s,
+        )
+    except ValueError as e:
+        raise ConfigFieldError("cameras", str(e)) from None
+
+
 def _meta_from_doc(doc: Mapping[str, Any], version: int) -> LogMeta:
+    if version >= RIG_FORMAT_VERSION:
+        if "cameras" not in doc:
+            raise ConfigFieldError("cameras", f"format_version {version} needs a cameras list")
+        return _rig_from_doc(doc, version)
+    if "cameras" in doc:
+        raise ConfigFieldError(
+            "cameras", f"a cameras list needs format_version {RIG_FORMAT_VERSION}, not {version}"
+        )
     d = from_plain(_LogYaml, doc)
     return LogMeta(
         camera=d.camera,

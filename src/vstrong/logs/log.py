@@ -18,6 +18,7 @@ from vstrong.logs.errors import (
     LogFormatError,
     MissingFileError,
     PathOutsideLogError,
+    RigLogError,
     TimestampError,
 )
 from vstrong.logs.format import BevMap, LogMeta
@@ -55,6 +56,21 @@ class ValidationReport:
     @property
     def ok(self) -> bool:
         return self.error is None
+
+
+def read_meta(root: Path) -> LogMeta:
+    """Parse ``root/log.yaml``; raises :class:`MissingFileError` or :class:`LogFormatError`."""
+    meta_path = root / META_FILE
+    if not root.is_dir():
+        raise MissingFileError(root, "log folder does not exist")
+    if not meta_path.is_file():
+        raise MissingFileError(meta_path, "not a vstrong log: log.yaml is missing")
+    return LogMeta.from_yaml(read_text_file(meta_path, what="log.yaml"), meta_path)
+
+
+def read_camera_frames(root: Path, meta: LogMeta) -> list[FrameRecord]:
+    """The frame table of camera ``meta.camera_name``."""
+    return read_frames_csv(_resolve_inside(root, meta.frames, root / META_FILE, None, "frames"))
 
 
 def _resolve_inside(root: Path, rel: str, table: Path, line: int | None, what: str) -> Path:
@@ -96,24 +112,61 @@ class Log:
 
     # -- opening -------------------------------------------------------------------
     @classmethod
-    def open(cls, path: str | os.PathLike[str], check_files: bool = True) -> Log:
-        """Open and validate a log folder; raises a :class:`LogError` naming the file and line."""
+    def open(
+        cls, path: str | os.PathLike[str], check_files: bool = True, camera: str | None = None
+    ) -> Log:
+        """Open and validate a log folder; raises a :class:`LogError` naming the file and line.
+
+        A rig log (several cameras) opens one camera at a time: ``camera`` names it, and
+        without it a rig of more than one camera is refused (:class:`RigLogError`) rather
+        than read as its first camera. :func:`vstrong.logs.open_rig` opens every camera.
+        """
         root = Path(path)
+        meta = read_meta(root)
         meta_path = root / META_FILE
-        if not root.is_dir():
-            raise MissingFileError(root, "log folder does not exist")
-        if not meta_path.is_file():
-            raise MissingFileError(meta_path, "not a vstrong log: log.yaml is missing")
-        meta = LogMeta.from_yaml(read_text_file(meta_path, what="log.yaml"), meta_path)
-        frames_path = _resolve_inside(root, meta.frames, meta_path, None, "frames")
+        if camera is None:
+            if len(meta.camera_names) > 1:
+                raise RigLogError(
+                    meta_path,
+                    f"this log has {len(meta.camera_names)} cameras "
+                    f"({', '.join(meta.camera_names)}); choose one (--camera NAME)",
+                )
+            camera = meta.camera_names[0]
+        try:
+            meta = meta.for_camera(camera)
+        except KeyError as e:
+            raise RigLogError(meta_path, str(e.args[0])) from None
+        records = read_camera_frames(root, meta)  # the frame table is checked first
         poses_path = _resolve_inside(root, meta.poses, meta_path, None, "poses")
-        records = read_frames_csv(frames_path)
         pose_times, poses = read_poses_csv(poses_path)
+        return cls.open_camera(root, meta, pose_times, poses, check_files, records)
+
+    @classmethod
+    def open_camera(
+        cls,
+        root: Path,
+        meta: LogMeta,
+        pose_times: NDArray[np.float64],
+        poses: NDArray[np.float64],
+        check_files: bool = True,
+        records: list[FrameRecord] | None = None,
+    ) -> Log:
+        """Open the camera ``meta.camera_name`` of a log whose metadata and poses (and
+        perhaps this camera's frame table) are read."""
+        meta_path = root / META_FILE
+        frames_path = _resolve_inside(root, meta.frames, meta_path, None, "frames")
+        if records is None:
+            records = read_frames_csv(frames_path)
         log = cls(root, meta, records, pose_times, poses)
-        log._check_pose_coverage(frames_path, poses_path)
+        log._check_pose_coverage(frames_path, root / meta.poses)
         if check_files:
             log._check_files(frames_path, meta_path)
         return log
+
+    @property
+    def camera_name(self) -> str:
+        """This camera's name in its rig (:data:`SINGLE_CAMERA_NAME` for one-camera logs)."""
+        return self.meta.camera_name
 
     def _check_pose_coverage(self, frames_path: Path, poses_path: Path) -> None:
         t0, t1 = self.pose_times[0], self.pose_times[-1]
@@ -266,17 +319,26 @@ class Log:
 
 
 def validate(path: str | os.PathLike[str], deep: bool = False) -> ValidationReport:
-    """Run every check of :meth:`Log.open`; with ``deep`` also decode every file.
+    """Run every check of :meth:`Log.open`, for every camera of a rig; with ``deep`` also
+    decode every file.
 
     Never raises for a bad log: the first problem is in ``report.error``.
     """
+    from vstrong.logs.rig import Rig  # the rig reads cameras through this module
+
     report = ValidationReport(Path(path))
     try:
-        log = Log.open(path)
-        report.summary = log.summary()
-        if deep:
-            _deep_check(log, report)
-        _warn(log, report)
+        rig = Rig.open(path)
+        report.summary = rig.summary()
+        for log in rig:
+            start = len(report.warnings)
+            if deep:
+                _deep_check(log, report)
+            _warn(log, report)
+            if rig.meta.is_rig:  # which camera each warning is about
+                report.warnings[start:] = [
+                    f"camera {log.camera_name}: {w}" for w in report.warnings[start:]
+                ]
     except LogError as e:
         report.error = e
     return report

@@ -27,7 +27,8 @@ from vstrong.geometry import rigidity_error
 from vstrong.logs.errors import OutputExistsError
 from vstrong.logs.format import FORMAT_NAME, BevMap, LogMeta
 from vstrong.logs.imageio import encode_depth_png16, encode_jpeg, encode_png
-from vstrong.logs.log import META_FILE, Log
+from vstrong.logs.log import META_FILE
+from vstrong.logs.rig import Rig
 from vstrong.logs.tables import FrameRecord, frames_to_csv, poses_to_csv
 from vstrong.utils.atomic import (
     OutputBusyError,
@@ -112,7 +113,7 @@ class LogWriter:
         self.meta = meta
         self.overwrite = overwrite
         self.image_format = image_format
-        self._records: list[FrameRecord] = []
+        self._records: dict[str, list[FrameRecord]] = {n: [] for n in meta.camera_names}
         self._poses: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
         self._tmp: Path | None = None
         self._held = ExitStack()
@@ -163,12 +164,34 @@ class LogWriter:
             raise RuntimeError("LogWriter is used outside its with-block")
         return self._tmp
 
+    def _camera(self, camera: str | None) -> str:
+        names = self.meta.camera_names
+        if camera is None:
+            if len(names) > 1:
+                raise ValueError(f"this rig has cameras {list(names)}: name one (camera=...)")
+            return names[0]
+        if camera not in names:
+            raise ValueError(f"no camera {camera!r}; the log has {list(names)}")
+        return camera
+
+    def _prefix(self, camera: str) -> str:
+        """Where a camera's files go: the log root for a one-camera log."""
+        return f"cameras/{camera}/" if self.meta.is_rig else ""
+
     def add_frame(
-        self, timestamp: float, image: ArrayLike, depth: ArrayLike, label: ArrayLike | None = None
+        self,
+        timestamp: float,
+        image: ArrayLike,
+        depth: ArrayLike,
+        label: ArrayLike | None = None,
+        camera: str | None = None,
     ) -> None:
-        """Add a frame: (H, W, 3) uint8 RGB, (H, W) depth metres (NaN unknown), optional
-        (H, W) integer labels. Timestamps must strictly increase."""
-        cam = self.meta.camera
+        """Add a frame of ``camera`` (required for a rig of several): (H, W, 3) uint8 RGB,
+        (H, W) depth metres (NaN unknown), optional (H, W) integer labels. Each camera's
+        timestamps must strictly increase."""
+        name = self._camera(camera)
+        records = self._records[name]
+        cam = self.meta.rig_camera(name).camera
         image, depth = np.asarray(image), np.asarray(depth)
         want = (cam.height, cam.width)
         if image.shape != (*want, 3) or image.dtype != np.uint8:
@@ -177,20 +200,20 @@ class LogWriter:
             )
         if depth.shape != want:
             raise ValueError(f"depth must be {want}, got {depth.shape}")
-        if self._records and not timestamp > self._records[-1].timestamp:
+        if records and not timestamp > records[-1].timestamp:
             raise ValueError(
-                f"timestamp {timestamp} does not increase (last {self._records[-1].timestamp})"
+                f"timestamp {timestamp} does not increase (last {records[-1].timestamp})"
             )
-        n = len(self._records)
-        stem = f"{n:06d}"
-        img_rel = f"images/{stem}.{self.image_format}"
+        n = len(records)
+        stem = f"{self._prefix(name)}{{}}/{n:06d}"
+        img_rel = f"{stem.format('images')}.{self.image_format}"
         data = encode_png(image) if self.image_format == "png" else encode_jpeg(image)
         self._write(img_rel, data)
         if self.meta.depth.encoding == "png16":
-            depth_rel = f"depth/{stem}.png"
+            depth_rel = f"{stem.format('depth')}.png"
             self._write(depth_rel, encode_depth_png16(depth, self.meta.depth.scale))
         else:
-            depth_rel = f"depth/{stem}.npy"
+            depth_rel = f"{stem.format('depth')}.npy"
             buf = io.BytesIO()
             np.lib.format.write_array(buf, np.asarray(depth, dtype=np.float32), allow_pickle=False)
             self._write(depth_rel, buf.getvalue())
@@ -201,10 +224,10 @@ class LogWriter:
                 raise ValueError(
                     f"label must be an integer {want} array, got {label.dtype} {label.shape}"
                 )
-            label_rel = f"labels/{stem}.png"
+            label_rel = f"{stem.format('labels')}.png"
             dtype = np.uint8 if label.max(initial=0) < 256 else np.uint16
             self._write(label_rel, encode_png(label.astype(dtype)))
-        self._records.append(FrameRecord(n, float(timestamp), img_rel, depth_rel, label_rel, n + 2))
+        records.append(FrameRecord(n, float(timestamp), img_rel, depth_rel, label_rel, n + 2))
 
     def set_poses(self, timestamps: ArrayLike, T_world_vehicle: ArrayLike) -> None:
         """Set the pose table: (N,) strictly increasing times and (N, 4, 4) rigid poses."""
@@ -218,14 +241,22 @@ class LogWriter:
             raise ValueError("poses must be finite rigid transforms")
         self._poses = (t, T)
 
-    def set_ego_mask(self, mask: ArrayLike) -> None:
-        """(H, W) bool, True on pixels of the own vehicle."""
-        cam = self.meta.camera
+    def set_ego_mask(self, mask: ArrayLike, camera: str | None = None) -> None:
+        """(H, W) bool, True on pixels of the own vehicle seen by ``camera``."""
+        name = self._camera(camera)
+        cam = self.meta.rig_camera(name).camera
         mask = np.asarray(mask, dtype=bool)
         if mask.shape != (cam.height, cam.width):
             raise ValueError(f"ego mask must be {(cam.height, cam.width)}, got {mask.shape}")
-        atomic_write_bytes(self.folder / "ego_mask.png", encode_png(mask.astype(np.uint8) * 255))
-        self.meta = replace(self.meta, ego_mask="ego_mask.png")
+        rel = f"{self._prefix(name)}ego_mask.png"
+        path = self.folder / rel
+        path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_bytes(path, encode_png(mask.astype(np.uint8) * 255))
+        if not self.meta.is_rig:
+            self.meta = replace(self.meta, ego_mask=rel)
+            return
+        cams = tuple(replace(c, ego_mask=rel) if c.name == name else c for c in self.meta.cameras)
+        self.meta = replace(self.meta, cameras=cams).for_camera(self.meta.camera_name)
 
     def set_bev_map(self, bev: BevMap) -> None:
         bev.save(self.folder / "bev_map.npz")
@@ -241,10 +272,17 @@ class LogWriter:
     def _finish(self) -> None:
         if self._poses is None:
             raise ValueError("set_poses() was never called; a log needs a pose table")
-        if not self._records:
-            raise ValueError("a log needs at least one frame")
-        atomic_write_text(self.folder / self.meta.frames, frames_to_csv(self._records))
+        for name, records in self._records.items():
+            if not records:
+                raise ValueError(
+                    f"camera {name!r} has no frame; a log needs at least one per camera"
+                    if self.meta.is_rig
+                    else "a log needs at least one frame"
+                )
+            table = self.folder / self.meta.rig_camera(name).frames
+            table.parent.mkdir(parents=True, exist_ok=True)
+            atomic_write_text(table, frames_to_csv(records))
         atomic_write_text(self.folder / self.meta.poses, poses_to_csv(*self._poses))
         atomic_write_text(self.folder / META_FILE, self.meta.to_yaml())
-        Log.open(self.folder)  # never publish a log that would not open
+        Rig.open(self.folder)  # never publish a log that would not open, in any camera
         os.sync()  # one flush for every file, before the rename publishes them
