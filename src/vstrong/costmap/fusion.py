@@ -100,6 +100,8 @@ class RollingCostmap:
         depth: ArrayLike,
         T_world_vehicle: ArrayLike,
         uncertainty: ArrayLike | None = None,
+        projector: BevProjector | None = None,
+        decay: bool = True,
     ) -> None:
         """Fuse one frame.
 
@@ -110,19 +112,26 @@ class RollingCostmap:
             uncertainty: (H, W) uncertainty in [0, 1] (NaN unknown), fused per cell like
                 the cost (the mean, or with ``aggregation="max"`` the maximum); None: the
                 frame has none.
+            projector: this frame's camera projector (a rig's cameras share one map;
+                each has its own extrinsics and intrinsics); default ``self.projector``.
+                Its grid config must be this map's.
+            decay: apply ``self.decay`` before this frame; False for the second and
+                later frames of one rig step, so a map of several cameras forgets per
+                step, not per camera.
         """
+        proj = self.projector if projector is None else projector
         T = np.asarray(T_world_vehicle, dtype=np.float64)
         self._recentre((float(T[0, 3]), float(T[1, 3])))
-        values, counts = self.projector.accumulate(cost, depth, T_grid_vehicle=T, grid=self.grid)
-        mean = self.projector.config.aggregation == "mean"
+        values, counts = proj.accumulate(cost, depth, T_grid_vehicle=T, grid=self.grid)
+        mean = proj.config.aggregation == "mean"
         w = counts.astype(np.float64) if mean else (counts > 0).astype(np.float64)
-        if self.decay != 1.0:
+        if decay and self.decay != 1.0:
             for a in (self._sum, self._weight, self._usum, self._uweight):
                 a *= self.decay
         self._sum += np.where(counts > 0, values, 0.0) * w
         self._weight += w
         if uncertainty is not None:
-            u_values, u_counts = self.projector.accumulate(
+            u_values, u_counts = proj.accumulate(
                 uncertainty, depth, T_grid_vehicle=T, grid=self.grid
             )
             uw = u_counts.astype(np.float64) if mean else (u_counts > 0).astype(np.float64)

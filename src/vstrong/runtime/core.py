@@ -57,7 +57,7 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from vstrong.costmap.config import vehicle_grid
+from vstrong.costmap.config import CostmapConfig, vehicle_grid
 from vstrong.costmap.export import to_occupancy_grid
 from vstrong.costmap.fusion import RollingCostmap
 from vstrong.costmap.levels import DEFAULT_LETHAL_PROBABILITY, apply_uncertainty
@@ -187,6 +187,24 @@ def flat_ground_depth(
     return np.where(ok, s, np.nan).astype(np.float32)
 
 
+def with_uncertainty(
+    rolling: RollingCostmap, fused: NDArray[np.float32], costmap: CostmapConfig
+) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.int8]]:
+    """The published cost of the (rows, cols) fused cost ``fused`` of ``rolling`` under
+    ``costmap.uncertainty_policy``, the (rows, cols) fused uncertainty and its
+    (rows * cols,) OccupancyGrid data (the one- and the several-camera runtime's rule)."""
+    fused_u = rolling.uncertainty()
+    if costmap.uncertainty_policy != "ignore":  # "ignore" leaves the cost exactly as it was
+        fused = apply_uncertainty(
+            fused,
+            fused_u,
+            costmap.uncertainty_policy,
+            costmap.lethal_probability,
+            costmap.uncertainty_threshold,
+        )
+    return fused, fused_u, occupancy_from_uncertainty(fused_u)
+
+
 class RateLimitedLog:
     """At most one message per reason per ``period_s`` seconds (others are counted).
 
@@ -289,6 +307,19 @@ class PoseBuffer:
         return "ok", T
 
 
+def add_pose_sample(poses: PoseBuffer, stats: RuntimeStats, pose: PoseSample) -> None:
+    """Buffer ``pose`` in ``poses``, counting it in ``stats`` (``poses_in``, and
+    ``poses_dropped`` for a non-finite one, a duplicate stamp or a full buffer's oldest)."""
+    stats.poses_in += 1
+    T = np.asarray(pose.T_odom_base, dtype=np.float64)
+    stamp = float(pose.stamp)
+    if T.shape != (4, 4) or not (math.isfinite(stamp) and np.all(np.isfinite(T))):
+        stats.poses_dropped += 1
+        return
+    if not poses.add(stamp, T.copy()):
+        stats.poses_dropped += 1
+
+
 _REASON_TEXT = {
     "no_pose": "older than every buffered pose",
     "gap": "the poses around it are more than max_pose_gap_s apart",
@@ -356,14 +387,7 @@ class Runtime:
 
     def add_pose(self, pose: PoseSample) -> None:
         """Buffer one odometry sample (any order; non-finite or duplicate stamps dropped)."""
-        self.stats.poses_in += 1
-        T = np.asarray(pose.T_odom_base, dtype=np.float64)
-        stamp = float(pose.stamp)
-        if T.shape != (4, 4) or not (math.isfinite(stamp) and np.all(np.isfinite(T))):
-            self.stats.poses_dropped += 1
-            return
-        if not self.poses.add(stamp, T.copy()):
-            self.stats.poses_dropped += 1
+        add_pose_sample(self.poses, self.stats, pose)
 
     def add_frame(self, frame: ImageFrame) -> None:
         """Make ``frame`` the pending frame (newest wins).
@@ -411,33 +435,19 @@ class Runtime:
             :attr:`last_skip`).
         """
         t_start = time.perf_counter()
-        frame = self._pending
-        if frame is None:
+        ready = self._take_ready()
+        if ready is None:
             return None
+        frame, T_odom_base = ready
         cfg = self.config
         stamp = float(frame.stamp)
-        refused = self._refusal(frame, stamp)
-        if refused is not None:
-            self._pending = None
-            self._skip(refused, stamp)
-            return None
-        ego = self.ego_mask
-        reason, T_odom_base = self.poses.lookup(stamp, cfg.max_pose_gap_s)
-        if reason == "future":
-            return None  # keep it: odometry usually lags the camera a little
-        self._pending = None
-        if T_odom_base is None:
-            self._skip(reason, stamp)
-            return None
         self._use_camera(frame.camera)
         assert self._projector is not None and self._rolling is not None
 
         t0 = time.perf_counter()
         cost, unc = self._predict(frame.image, stamp)
         t1 = time.perf_counter()
-        depth = frame.depth if frame.depth is not None else self._flat_depth
-        if ego is not None:
-            depth = np.where(ego, np.float32(np.nan), depth)
+        depth = self._frame_depth(frame)
         T_odom_vehicle = T_odom_base
         self._rolling.update(cost, depth, T_odom_vehicle, uncertainty=unc)
         t2 = time.perf_counter()
@@ -480,6 +490,37 @@ class Runtime:
 
     # ---- internals -------------------------------------------------------------------------
 
+    def _take_ready(self) -> tuple[ImageFrame, NDArray[np.float64]] | None:
+        """The pending frame and its interpolated pose, taken off the pending slot; None
+        when nothing is pending, it waits for a newer pose (kept pending), or it was
+        refused or has no pose (skipped and counted)."""
+        frame = self._pending
+        if frame is None:
+            return None
+        stamp = float(frame.stamp)
+        refused = self._refusal(frame, stamp)
+        if refused is not None:
+            self._pending = None
+            self._skip(refused, stamp)
+            return None
+        reason, T_odom_base = self.poses.lookup(stamp, self.config.max_pose_gap_s)
+        if reason == "future":
+            return None  # keep it: odometry usually lags the camera a little
+        self._pending = None
+        if T_odom_base is None:
+            self._skip(reason, stamp)
+            return None
+        return frame, T_odom_base
+
+    def _frame_depth(self, frame: ImageFrame) -> NDArray[np.float32]:
+        """(H, W) depth to project ``frame`` with: its own, else flat-ground; NaN on the
+        ego mask (after :meth:`_use_projector` for its camera)."""
+        depth = frame.depth if frame.depth is not None else self._flat_depth
+        assert depth is not None
+        if self.ego_mask is not None:
+            depth = np.where(self.ego_mask, np.float32(np.nan), depth)
+        return depth
+
     def _predict(
         self, image: NDArray[np.uint8], stamp: float
     ) -> tuple[NDArray[np.float32], NDArray[np.float32] | None]:
@@ -487,7 +528,13 @@ class Runtime:
         NaN everywhere when the predictor has no model yet; and its (H, W) float32
         uncertainty (NaN where not finite, everywhere without a model), or None when the
         prediction has none."""
-        pred = self.predictor(image)
+        return self._prediction_arrays(self.predictor(image), stamp)
+
+    def _prediction_arrays(
+        self, pred: Any, stamp: float
+    ) -> tuple[NDArray[np.float32], NDArray[np.float32] | None]:
+        """The (H, W) cost and uncertainty of one prediction ``pred`` as :meth:`_predict`
+        returns them (a rig runtime predicts a batch, then reads each prediction here)."""
         cost = np.array(pred.cost, dtype=np.float32)
         raw_u = getattr(pred, "uncertainty", None)
         unc = None
@@ -524,17 +571,7 @@ class Runtime:
         uncertainty policy, the (rows, cols) fused uncertainty and its (rows * cols,)
         OccupancyGrid data."""
         assert self._rolling is not None
-        fused_u = self._rolling.uncertainty()
-        cm = self.config.costmap
-        if cm.uncertainty_policy != "ignore":  # "ignore" leaves the cost exactly as it was
-            fused = apply_uncertainty(
-                fused,
-                fused_u,
-                cm.uncertainty_policy,
-                cm.lethal_probability,
-                cm.uncertainty_threshold,
-            )
-        return fused, fused_u, occupancy_from_uncertainty(fused_u)
+        return with_uncertainty(self._rolling, fused, self.config.costmap)
 
     def _skip(self, reason: str, stamp: float) -> None:
         setattr(self.stats, f"skipped_{reason}", getattr(self.stats, f"skipped_{reason}") + 1)
@@ -565,8 +602,19 @@ class Runtime:
     def _use_camera(self, camera: CameraInfo) -> None:
         """Build (or rebuild, when size / K / distortion changed) the projector; the fused
         map itself lives in the odom frame and survives a camera change."""
-        if self._camera is not None and self._camera.key() == camera.key():
+        if not self._use_projector(camera):
             return
+        if self._rolling is None:
+            assert self._projector is not None
+            self._rolling = RollingCostmap(self._projector, decay=self.config.decay)
+        else:
+            self._rolling.projector = self._projector
+
+    def _use_projector(self, camera: CameraInfo) -> bool:
+        """Build (or rebuild, when size / K / distortion changed) the projector and the
+        flat-ground depth of ``camera``; whether it was (re)built."""
+        if self._camera is not None and self._camera.key() == camera.key():
+            return False
         cfg = self.config
         if self._camera is not None:
             self.stats.camera_changes += 1
@@ -588,8 +636,5 @@ class Runtime:
         self._flat_depth = flat_ground_depth(
             camera, self.T_base_camera, cfg.ground_z, cfg.flat_ground_max_depth
         )
-        if self._rolling is None:
-            self._rolling = RollingCostmap(self._projector, decay=cfg.decay)
-        else:
-            self._rolling.projector = self._projector
         self._camera = camera
+        return True
