@@ -15,7 +15,7 @@ from torch import Tensor
 
 from vstrong.baselines.config import BaselineConfig
 from vstrong.labels import ensure_labels
-from vstrong.logs import Log
+from vstrong.logs import Log, open_cameras
 from vstrong.models.encoders import Encoder
 from vstrong.models.preprocess import resize_images
 from vstrong.training.data import PreparedLog, Sample, prepare_log
@@ -59,7 +59,7 @@ def load_baseline_data(
         config: the run's config (labels, model input size, caches, max_frames).
         encoder: the frozen encoder whose features are cached.
     """
-    opened = [lg if isinstance(lg, Log) else Log.open(lg) for lg in logs]
+    opened = open_cameras(logs)  # a rig trains on every camera
     if not opened:
         raise ValueError("training needs at least one log")
     mc = config.model

@@ -9,6 +9,7 @@ from typing import Literal
 from vstrong.evaluation.demo import DemoConfig, run_demo
 from vstrong.evaluation.evaluate import EvalConfig
 from vstrong.evaluation.evaluate import evaluate as evaluate_run
+from vstrong.logs.rig import parse_camera_list
 
 
 def _headline(m: dict) -> str:
@@ -62,6 +63,7 @@ def evaluate(
     config: EvalConfig = EvalConfig(),  # noqa: B008 - tyro reads the default as flags
     truth: Literal["labels", "geometric"] | None = None,
     backend: Literal["auto", "torch", "openvino"] | None = None,
+    cameras: str | None = None,
     quiet: bool = False,
 ) -> int:
     """Evaluate a trained model on a log, against its ground-truth labels or (--truth
@@ -94,6 +96,9 @@ def evaluate(
             CPU when it is installed, else torch; VSTRONG_ENCODER_BACKEND pins it), torch,
             or openvino (compiled once for this CPU and cached; pip install
             'vstrong[openvino]'); overrides --config.backend (default auto).
+        cameras: a rig log's cameras to evaluate, separated by commas (default all): the
+            pixel figures pool them, metrics.json's "cameras" has each one's, and the
+            collision protocol drives on the first one's costmap.
         quiet: no progress bars.
     """
     if truth is not None:
@@ -109,10 +114,14 @@ def evaluate(
         config,
         progress=not quiet,
         on_compiled=lambda enc: print(compiled_line(enc)),
+        cameras=parse_camera_list(cameras),
     )
     print(_headline(m))
     for line in _truth_lines(m):
         print(line)
+    for name, cm in (m.get("cameras") or {}).items():
+        auroc = "n/a" if cm.get("auroc") is None else f"{cm['auroc']:.3f}"
+        print(f"camera {name}: AUROC {auroc}  frames {cm['frames_evaluated']}")
     print(f"report: {out / 'report.html'}")
     return 0
 

@@ -14,6 +14,7 @@ from typing import Annotated, Any
 
 import tyro
 
+from vstrong.logs.rig import open_cameras, parse_camera_list
 from vstrong.methods import Method, get_method, method_names
 from vstrong.training import adapt as adapt_run
 from vstrong.utils.errors import ConfigError
@@ -131,6 +132,8 @@ def _help(method: Method) -> str:
         "    out: run folder to write.\n"
         "    config: the method's full configuration (its defaults are the paper's).\n"
         "    proposer: mask proposer: classical, sam or none (--config.labels.proposer.name).\n"
+        "    cameras: a rig log's cameras to train on, separated by commas (default all of "
+        "them; one decoder and z for the rig, batches mixing cameras).\n"
         "    no_resume: start over instead of continuing an interrupted run in --out: its "
         "state/ is deleted, but only if vstrong wrote it.\n"
         "    quiet: no progress bars.\n"
@@ -146,17 +149,21 @@ def _command(method: Method) -> Callable[..., int]:
         out: Path,
         config: cls = cls(),  # type: ignore[valid-type]  # noqa: B008 - tyro reads the default as flags
         proposer: str | None = None,
+        cameras: str | None = None,
         no_resume: bool = False,
         quiet: bool = False,
     ) -> int:
         _refuse_ignored(method, config)
+        # A rig log trains on every camera (or --cameras): one decoder and one z for the
+        # rig, its cameras' frames shuffled into the same batches.
+        logs = open_cameras(log, parse_camera_list(cameras))
         if proposer is not None:
             if "proposer" not in method.flags:
                 raise ConfigError(f"--proposer is not used by method {method.name!r}")
             config = _with_key(config, method.flags["proposer"], proposer)
         # Starting over (deleting out/state, and only a state vstrong wrote) happens inside
         # the run, under the run folder's lock.
-        result = method.fit(config, log, out, resume=not no_resume, progress=not quiet)
+        result = method.fit(config, logs, out, resume=not no_resume, progress=not quiet)
         _report(result, out)
         return 0
 

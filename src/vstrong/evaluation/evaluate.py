@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -20,7 +20,7 @@ from vstrong.geometry import GridSpec, transform_points, yaw_of
 from vstrong.labels.errors import HorizonError
 from vstrong.labels.frame import has_depth
 from vstrong.labels.geometric import GROUND, OBSTACLE, GeometricTruthConfig, frame_geometric_truth
-from vstrong.logs import Log
+from vstrong.logs import Log, Rig
 from vstrong.training.data import evenly_spaced
 from vstrong.utils.atomic import atomic_write_text
 from vstrong.utils.config import to_plain
@@ -434,6 +434,32 @@ class _Scores:
             CalibrationAccumulator(lp, bins, class_names),
         )
 
+    def merge(self, other: _Scores) -> None:
+        """Add another camera's pass (pooled metrics over a rig's cameras)."""
+        self.pixel.merge(other.pixel)
+        self.reference.merge(other.reference)
+        self.calibration.merge(other.calibration)
+        self.frames += other.frames
+        if other.uncertainty is not None:
+            if self.uncertainty is None:
+                self.uncertainty = UncertaintyScores()
+            self.uncertainty.merge(other.uncertainty)
+        self.extra = _merge_extra(self.extra, other.extra)
+
+    def camera_metrics(self) -> dict[str, Any]:
+        """One camera's figures for metrics.json's ``cameras`` table."""
+        out: dict[str, Any] = {
+            **self.pixel.compute().to_dict(),
+            **self.calibration.compute().to_dict(),
+            "row_reference_auroc": self.reference.compute().to_dict()["auroc"],
+        }
+        if self.uncertainty is not None:
+            out.update(self.uncertainty.to_dict(self.extra.get("novel_classes")))
+        for k in ("frames_with_truth", "frames_skipped", "truth_ignored_share"):
+            if k in self.extra:
+                out[k] = self.extra[k]
+        return out
+
     def add(
         self,
         frame: tuple[int, np.ndarray],
@@ -457,6 +483,25 @@ class _Scores:
             self.uncertainty.update(u, pred.cost, trav, valid, novel)
         if shown:
             self.frames.append((frame[0], frame[1], trav, pred.cost, u))
+
+
+def _merge_extra(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
+    """Pool two cameras' truth figures: counts add, the ignored share is re-weighted by
+    frames, anything else (the truth's kind and settings) is the first camera's."""
+    if not a:
+        return dict(b)
+    out = dict(a)
+    if "frames_with_truth" in a and "frames_with_truth" in b:
+        na, nb = a["frames_with_truth"], b["frames_with_truth"]
+        out["frames_with_truth"] = na + nb
+        out["frames_skipped"] = {
+            k: a["frames_skipped"].get(k, 0) + b["frames_skipped"].get(k, 0)
+            for k in a["frames_skipped"]
+        }
+        sa, sb = a.get("truth_ignored_share"), b.get("truth_ignored_share")
+        if sa is not None and sb is not None and na + nb:
+            out["truth_ignored_share"] = (sa * na + sb * nb) / (na + nb)
+    return out
 
 
 ReportFrame = tuple[int, np.ndarray, np.ndarray, np.ndarray, "np.ndarray | None"]
@@ -503,6 +548,15 @@ class UncertaintyScores:
         self.traversable_uncertain += int(np.count_nonzero(t & (u >= 0.5)))
         self.total += float(u[judged].sum())
         self.count += int(np.count_nonzero(judged))
+
+    def merge(self, other: UncertaintyScores) -> None:
+        self.errors.merge(other.errors)
+        self.novel.merge(other.novel)
+        self.novel_pixels += other.novel_pixels
+        self.traversable += other.traversable
+        self.traversable_uncertain += other.traversable_uncertain
+        self.total += other.total
+        self.count += other.count
 
     def to_dict(self, novel_classes: list[str] | None) -> dict[str, Any]:
         """metrics.json's ``uncertainty_*`` entries."""
@@ -662,15 +716,19 @@ def evaluate(
     config: EvalConfig | None = None,
     progress: bool = True,
     on_compiled: Callable[[Any], object] | None = None,
+    cameras: Sequence[str] | None = None,
 ) -> dict[str, Any]:
-    """Evaluate a trained model on a log: against its ground-truth labels
+    """Evaluate a trained model on a log (every camera of a rig, or ``cameras``): against
+    its ground-truth labels
     (``config.truth = "labels"``, the default) or against the geometric truth of its
     depth (``"geometric"``, for a log without labels).
 
     Writes ``metrics.json`` and ``report.html`` into ``out`` and returns the metrics.
     With a compiled encoder, ``on_compiled`` is called once with it (what its first use
     cost). A model with a feature memory also gets the uncertainty's figures
-    (:class:`UncertaintyScores`).
+    (:class:`UncertaintyScores`). On a rig the top-level pixel and calibration figures
+    pool the chosen cameras, ``metrics["cameras"]`` has each camera's own, and the
+    planning evaluation uses the first chosen camera (``planning_camera``).
 
     Raises:
         EvaluationError: no labels (labels), no depth in any frame or no frame with
@@ -682,16 +740,31 @@ def evaluate(
     config = config or EvalConfig()
     config.validate()
     out = Path(out)
-    log = Log.open(log_dir)
-    positions = evenly_spaced(list(range(len(log))), config.max_frames)
-    _check_truth(log, positions, config)
+    rig = Rig.open(log_dir, cameras)
+    chosen = [(lg, evenly_spaced(list(range(len(lg))), config.max_frames)) for lg in rig]
+    for lg, positions in chosen:  # every camera's truth, before the model is loaded
+        _check_truth(lg, positions, config)
     predictor = Predictor.from_checkpoint(
         Path(checkpoint), autocast=config.autocast, backend=config.backend
     )
     if on_compiled is not None and predictor.encoder_backend is not None:
         on_compiled(predictor.encoder_backend)
     score = _score_geometric if config.truth == "geometric" else _score_labels
-    scores = score(log, predictor, positions, config, progress)
+    per_camera: dict[str, _Scores] = {}
+    for lg, positions in chosen:
+        per_camera[lg.camera_name] = score(lg, predictor, positions, config, progress)
+    # The planning evaluation drives on the first chosen camera's costmap (the front one
+    # of the standard rigs); the pixel metrics pool every camera.
+    log, positions = chosen[0]
+    scores = per_camera[log.camera_name]
+    if len(per_camera) > 1:
+        geometric = config.truth == "geometric"
+        onto = log.meta.ontology
+        scores = _Scores.new(
+            config, GEOMETRIC_CLASSES if geometric else {c.id: c.name for c in onto.classes}
+        )
+        for s in per_camera.values():
+            scores.merge(s)
     pixel = scores.pixel.compute()
     cal = scores.calibration.compute()
     reference = scores.reference.compute().to_dict()
@@ -705,12 +778,18 @@ def evaluate(
             "row_reference_ap": reference["ap"],
             **scores.extra,
             "planning_skipped": planning_skip_reason(log, config, runs),
-            "frames_evaluated": len(positions),
+            "frames_evaluated": sum(len(p) for _, p in chosen),
             "checkpoint": str(checkpoint),
             "log": str(log.root),
             "config": to_plain(config),
         }
     )
+    if rig.meta.is_rig:
+        metrics["planning_camera"] = log.camera_name
+        metrics["cameras"] = {
+            name: {**s.camera_metrics(), "frames_evaluated": len(p)}
+            for (_, p), (name, s) in zip(chosen, per_camera.items(), strict=True)
+        }
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2))
     write_report(

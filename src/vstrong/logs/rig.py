@@ -179,6 +179,23 @@ def select_cameras(meta: LogMeta, cameras: Sequence[str] | None, where: Path) ->
     return [c for c in have if c in cameras]
 
 
+def parse_camera_list(text: str | Sequence[str] | None) -> tuple[str, ...] | None:
+    """``"front,left"`` (a CLI flag) -> ``("front", "left")``; None or ``"all"`` -> None.
+
+    Raises:
+        RigLogError: an empty name (``"front,,left"``).
+    """
+    if text is None:
+        return None
+    parts = text.split(",") if isinstance(text, str) else list(text)
+    names = tuple(p.strip() for p in parts)
+    if names == ("all",):
+        return None
+    if not names or any(not n for n in names):
+        raise RigLogError(Path("--cameras"), f"expected names separated by commas, got {text!r}")
+    return names
+
+
 def open_rig(path: str | os.PathLike[str], cameras: Sequence[str] | None = None) -> Rig:
     """Shorthand for :meth:`Rig.open`."""
     return Rig.open(path, cameras)
@@ -207,4 +224,12 @@ def open_cameras(
     return out
 
 
-__all__ = ["FrameGroup", "Rig", "group_frames", "open_cameras", "open_rig", "select_cameras"]
+__all__ = [
+    "FrameGroup",
+    "Rig",
+    "group_frames",
+    "open_cameras",
+    "open_rig",
+    "parse_camera_list",
+    "select_cameras",
+]

@@ -375,6 +375,9 @@ def training_data(prepared: Sequence[PreparedLog]) -> list[dict[str, Any]]:
     return [
         {
             "log": str(p.log.root.resolve()),
+            # A rig's cameras share the folder; one-camera records stay as they were, so
+            # a run from before rigs still resumes.
+            **({"camera": p.log.camera_name} if p.log.meta.is_rig else {}),
             "fingerprint": log_fingerprint(p.log),
             "samples": len(p.samples),
             "frames": [s.position for s in p.samples],

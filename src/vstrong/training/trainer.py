@@ -25,7 +25,7 @@ from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 from torch.nn.parallel import DistributedDataParallel
 
-from vstrong.logs import Log
+from vstrong.logs import Log, open_cameras
 from vstrong.losses import LossForm, combined_loss, pixel_contrastive_loss
 from vstrong.models.calibration import LEGACY, Calibration, model_calibration
 from vstrong.models.checkpoint import (
@@ -488,7 +488,7 @@ class Trainer:
     def setup(self) -> None:
         """Model, labelled samples (labels and features cached), optimiser, step plan."""
         config, ctx, mc = self.config, self._ctx, self.config.model
-        opened = [lg if isinstance(lg, Log) else Log.open(lg) for lg in self.logs]
+        opened = open_cameras(self.logs)  # a rig trains on every camera
         torch.manual_seed(config.seed)
         model = self.model if self.model is not None else TraversabilityModel(mc)
         self.model = model = model.to(config.device)
@@ -775,6 +775,15 @@ class Trainer:
         if self.start_step >= total and ctx.is_main:
             self._write_metrics()
 
+    def _camera_frames(self) -> dict[str, object]:
+        """Training frames per rig camera (``cameras``), for runs on rig logs only."""
+        if not any(p.log.meta.is_rig for p in self.prepared):
+            return {}
+        counts: dict[str, int] = {}
+        for p in self.prepared:
+            counts[p.log.camera_name] = counts.get(p.log.camera_name, 0) + len(p.samples)
+        return {"cameras": counts}
+
     def summary(self) -> TrainResult:
         """Check and save the model, write ``train_summary.json``."""
         ctx = self._ctx
@@ -807,6 +816,7 @@ class Trainer:
                 "resumed_from": result.resumed_from,
                 "seconds": round(result.seconds, 2),
                 "logs": [str(p.log.root) for p in self.prepared],
+                **self._camera_frames(),
                 "world_size": ctx.world_size,
                 **extra,
             }
