@@ -182,11 +182,17 @@ def folder(
     max_frames: int | None = None,
     image_format: Literal["png", "jpg"] = "png",
     ego_mask: Path | None = None,
+    cameras: tuple[str, ...] | None = None,
     name: str | None = None,
     overwrite: bool = False,
     quiet: bool = False,
 ) -> int:
     """Import images with camera_info, extrinsics, poses and optional clouds as a vstrong log.
+
+    With --cameras, several cameras become one rig log (format version 2) sharing the
+    poses: the monoforce layout (IMAGES holds <stamp>_camera_<name>.png, CAMERA_INFO is a
+    folder of camera_<name>.yaml, keys T_base_link__camera_<name>) needs nothing more; other
+    layouts put {name} in --images, --camera-info, --extrinsics-key or --image-glob.
 
     Stamps come from --frames-csv or the names (<sec>_<nsec>_*.png, <sec>.<frac>.jpg).
     Poses: T_world_<frame> of --poses-frame (default: the base), CSV, TUM or KITTI. The
@@ -224,7 +230,9 @@ def folder(
         resample_hz: resample the poses at this rate (for sparse key-frame poses).
         max_frames: import at most this many frames.
         image_format: how the log stores images.
-        ego_mask: PNG, non-zero on the own vehicle's pixels.
+        ego_mask: PNG non-zero on the own vehicle's pixels ({name} per camera), or a
+            polygon YAML per camera (data/ego_masks/tradr-2022.yaml; docs/import-folder.md).
+        cameras: import these cameras as one rig log: names (front,left,...) or all.
         name: log name (default: the image folder's name).
         overwrite: replace an existing log at OUT.
         quiet: no progress bar.

@@ -71,7 +71,7 @@ import itertools
 import re
 import warnings
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -89,8 +89,17 @@ from vstrong.geometry import (
     se3_inverse,
     transform_points,
 )
+from vstrong.logs.egomask import PolygonFile, rasterize_polygons, read_polygon_file
 from vstrong.logs.errors import LogError
-from vstrong.logs.format import DepthSpec, LogMeta, Ontology, VehicleGeometry
+from vstrong.logs.format import (
+    DepthSpec,
+    LogMeta,
+    Ontology,
+    RigCamera,
+    VehicleGeometry,
+    check_camera_name,
+    rig_camera,
+)
 from vstrong.logs.ground import GroundFitConfig, GroundPlane, fit_ground_plane
 from vstrong.logs.imageio import read_image_file
 from vstrong.logs.importing import (
@@ -216,7 +225,18 @@ class FolderImportConfig:
     ontology: Ontology = field(default_factory=Ontology)
     """The folder carries no labels; an ontology only documents later ones."""
     ego_mask: Path | None = None
-    """Optional PNG, non-zero on pixels of the own vehicle (source image size)."""
+    """Optional PNG, non-zero on pixels of the own vehicle (source image size), or a
+    polygon YAML (:mod:`vstrong.logs.egomask`: per camera, e.g. ``data/ego_masks/``)."""
+    cameras: tuple[str, ...] | None = None
+    """Import several cameras as one rig log (format version 2): their names (``front``,
+    ``left``; comma-separated lists are split) or ``all`` (every ``*_camera_<name>.*``
+    name in the image folder). A ``{name}`` in ``images``, ``camera_info``,
+    ``frames_csv``, ``image_glob``, ``extrinsics_key`` or ``ego_mask`` (a PNG) is
+    replaced by each camera's name; the defaults follow the monoforce layout: a
+    ``camera_info`` folder holds ``camera_<name>.yaml``, ``image_glob`` is
+    ``*_camera_<name>.*`` (one folder, one image per camera per stamp) and
+    ``extrinsics_key`` is ``T_base_link__camera_<name>``. The first camera listed is the
+    log's default view and the one ``camera_height`` refers to."""
     name: str | None = None
     """Log name (default: the image folder's name)."""
     overwrite: bool = False
@@ -1424,12 +1444,15 @@ def _ground_report(
 
 
 def _ego_mask(
-    config: FolderImportConfig, camera: _Camera, cam: CameraIntrinsics
+    config: FolderImportConfig, camera: _Camera, cam: CameraIntrinsics, name: str | None = None
 ) -> NDArray[np.bool_] | None:
-    """(H, W) own-vehicle pixels at the log's size, or None without ``ego_mask`` (drawn on
-    the source images: undistorted with them)."""
+    """(H, W) own-vehicle pixels at the log's size, or None without ``ego_mask``: a PNG
+    drawn on the source images (undistorted with them) or a polygon file's camera
+    ``name`` (:mod:`vstrong.logs.egomask`; None: its only camera)."""
     if config.ego_mask is None:
         return None
+    if Path(config.ego_mask).suffix.lower() in (".yaml", ".yml"):
+        return _polygon_mask(read_polygon_file(Path(config.ego_mask)), name, camera, cam)
     m = read_image_file(config.ego_mask, cv2.IMREAD_GRAYSCALE, what="ego mask")
     src = camera.cam
     if (m.shape[1], m.shape[0]) != src.size:
@@ -1438,6 +1461,35 @@ def _ego_mask(
             f"ego mask is {m.shape[1]}x{m.shape[0]}, the camera {src.width}x{src.height}",
         )
     m = camera.undistort(m, cv2.INTER_NEAREST)
+    return cv2.resize(m, cam.size, interpolation=cv2.INTER_NEAREST) > 0
+
+
+def _polygon_mask(
+    polygons: PolygonFile, name: str | None, camera: _Camera, cam: CameraIntrinsics
+) -> NDArray[np.bool_]:
+    """(H, W) mask at the log's size of camera ``name`` of a polygon file: ``log``
+    polygons drawn there, ``source`` ones on the recorded image and then undistorted and
+    resized exactly as the images are."""
+    if name is None:
+        if len(polygons.cameras) != 1:
+            raise FolderImportError(
+                polygons.path,
+                f"holds cameras {', '.join(polygons.cameras)}: choose them with --cameras",
+            )
+        name = next(iter(polygons.cameras))
+    entry = polygons.camera(name)
+    want = cam.size if polygons.coordinates == "log" else camera.cam.size
+    if entry.size != want:
+        raise FolderImportError(
+            polygons.path,
+            f"camera {name}: polygons drawn on {entry.size[0]}x{entry.size[1]} "
+            f"({polygons.coordinates} coordinates), the image is {want[0]}x{want[1]}",
+        )
+    if polygons.coordinates == "log":
+        return rasterize_polygons(entry.polygons, cam.size)
+    m = camera.undistort(
+        rasterize_polygons(entry.polygons, entry.size).astype(np.uint8), cv2.INTER_NEAREST
+    )
     return cv2.resize(m, cam.size, interpolation=cv2.INTER_NEAREST) > 0
 
 
@@ -1527,6 +1579,8 @@ def import_folder(config: FolderImportConfig, out: Path, progress: bool = True) 
     """
     check_import_config(config)
     _check_folder_config(config)
+    if config.cameras is not None:
+        return _import_rig(config, out, progress)
     images_dir = Path(config.images)
     if not images_dir.is_dir():
         raise FolderImportError(images_dir, "image folder does not exist")
@@ -1567,17 +1621,22 @@ def import_folder(config: FolderImportConfig, out: Path, progress: bool = True) 
     )
     ego = _ego_mask(config, camera, cam)
     w = _write(config, out, meta, kept, poses, ext, camera, ego, progress)
-    g = (
-        f"; LiDAR ground fit: base {fit.height:.3f} m above the ground, slope "
-        f"{fit.pitch_deg:.1f} deg along x, {fit.roll_deg:.1f} deg along y"
-        if fit is not None
-        else ""
-    )
+    g = _fit_words(fit)
     extra = "; no trajectory (stand-in poses)" if config.no_trajectory else ""
     w.report(
         dropped.total, f"base height {-T_base_vehicle[2, 3]:.3f} m from {height_source}{g}{extra}"
     )
     return Path(out)
+
+
+def _fit_words(fit: GroundPlane | None) -> str:
+    """The ground fit for the import's summary line (empty without one)."""
+    if fit is None:
+        return ""
+    return (
+        f"; LiDAR ground fit: base {fit.height:.3f} m above the ground, slope "
+        f"{fit.pitch_deg:.1f} deg along x, {fit.roll_deg:.1f} deg along y"
+    )
 
 
 def _vehicle_poses(
@@ -1611,10 +1670,6 @@ def _write(
 ) -> ImportWriter:
     """Write the kept frames, the pose table ((N,) stamps, (N, 4, 4) ``T_world_vehicle``),
     the ego mask and ``folder_frames.csv``."""
-    cam, src_cam = meta.camera, camera.cam
-    fill = config.fill_radius_px * cam.width / src_cam.width
-    T_camera_lidar = se3_inverse(ext.camera) @ ext.lidar if ext.lidar is not None else None
-    rows: list[tuple[int, float, str, str]] = []
     with ImportWriter(
         out,
         meta,
@@ -1624,17 +1679,36 @@ def _write(
         image_format=config.image_format,
         show_progress=progress,
     ) as w:
-        for n, (t, img, cloud) in enumerate(kept):
-            rgb = camera.undistort(_read_rgb(img, src_cam.size), cv2.INTER_LINEAR)
-            if config.resize is not None:
-                rgb = cv2.resize(rgb, cam.size, interpolation=cv2.INTER_AREA)
-            w.add_frame(t, rgb, _frame_depth(config, cloud, T_camera_lidar, cam, fill))
-            rows.append((n, t, img.name, cloud.name if cloud is not None else ""))
+        rows = _write_frames(w, config, kept, ext, camera, meta.camera, None)
         w.set_poses(*poses)
         if ego is not None:
             w.set_ego_mask(ego)
         atomic_write_text(w.folder / "folder_frames.csv", _frames_csv(rows))
     return w
+
+
+def _write_frames(
+    w: ImportWriter,
+    config: FolderImportConfig,
+    kept: Sequence[tuple[float, Path, Path | None]],
+    ext: _Extrinsics,
+    camera: _Camera,
+    cam: CameraIntrinsics,
+    name: str | None,
+) -> list[tuple[int, float, str, str]]:
+    """Write one camera's kept frames (undistorted, resized, with the depth of their
+    clouds projected into that camera); their ``folder_frames.csv`` rows."""
+    src_cam = camera.cam
+    fill = config.fill_radius_px * cam.width / src_cam.width
+    T_camera_lidar = se3_inverse(ext.camera) @ ext.lidar if ext.lidar is not None else None
+    rows: list[tuple[int, float, str, str]] = []
+    for n, (t, img, cloud) in enumerate(kept):
+        rgb = camera.undistort(_read_rgb(img, src_cam.size), cv2.INTER_LINEAR)
+        if config.resize is not None:
+            rgb = cv2.resize(rgb, cam.size, interpolation=cv2.INTER_AREA)
+        w.add_frame(t, rgb, _frame_depth(config, cloud, T_camera_lidar, cam, fill), camera=name)
+        rows.append((n, t, img.name, cloud.name if cloud is not None else ""))
+    return rows
 
 
 def _frames_csv(rows: Iterable[tuple[int, float, str, str]]) -> str:
@@ -1643,4 +1717,249 @@ def _frames_csv(rows: Iterable[tuple[int, float, str, str]]) -> str:
     wr.writerow(["log_frame", "stamp", "image", "cloud"])
     for r in rows:
         wr.writerow([r[0], format(r[1], ".17g"), r[2], r[3]])
+    return buf.getvalue()
+
+
+# -- several cameras (a rig log) ---------------------------------------------------------
+
+_MONOFORCE_NAME = re.compile(r"_camera_([a-z0-9_]+)\.(?:png|jpe?g)$", re.IGNORECASE)
+
+
+def rig_camera_names(config: FolderImportConfig) -> list[str]:
+    """The cameras ``config.cameras`` names (``all``: every ``*_camera_<name>.*`` in the
+    image folder, ``front`` first, then in alphabetical order).
+
+    Raises:
+        ConfigError: an empty list, a name twice or one the log format cannot hold.
+        FolderImportError: ``all`` finds no monoforce-style image name.
+    """
+    names = [n.strip() for c in config.cameras or () for n in c.split(",") if n.strip()]
+    if names == ["all"]:
+        folder = Path(config.images)
+        if "{name}" in str(folder) or not folder.is_dir():
+            raise FolderImportError(
+                folder, "--cameras all needs one image folder of <stamp>_camera_<name>.png"
+            )
+        found = {m.group(1) for p in folder.iterdir() if (m := _MONOFORCE_NAME.search(p.name))}
+        if not found:
+            raise FolderImportError(folder, "--cameras all: no <stamp>_camera_<name>.png image")
+        names = sorted(found, key=lambda n: (n != "front", n))
+    if not names or len(set(names)) != len(names):
+        raise ConfigError(f"--cameras needs distinct camera names, got {config.cameras!r}")
+    for n in names:
+        try:
+            check_camera_name(n)
+        except ValueError as e:
+            raise ConfigError(f"--cameras: {e}") from None
+    return names
+
+
+def camera_config(config: FolderImportConfig, name: str) -> FolderImportConfig:
+    """The one-camera import config of camera ``name`` of a rig import (``{name}``
+    replaced, the monoforce defaults filled in; see ``FolderImportConfig.cameras``)."""
+
+    def sub(value: Any) -> Any:
+        return None if value is None else type(value)(str(value).replace("{name}", name))
+
+    info = Path(sub(config.camera_info))
+    if info.is_dir():
+        info = info / f"camera_{name}.yaml"
+    key = config.extrinsics_key
+    if key is not None and "{name}" not in key:
+        raise ConfigError(
+            f"--extrinsics-key {key!r} names one camera: write it with {{name}} "
+            "(T_base_link__camera_{name}) or leave it out"
+        )
+    one_folder = "{name}" not in str(config.images)
+    glob = sub(config.image_glob) or (f"*_camera_{name}.*" if one_folder else None)
+    ego = config.ego_mask
+    is_png = ego is not None and Path(ego).suffix.lower() not in (".yaml", ".yml")
+    return replace(
+        config,
+        cameras=None,
+        images=Path(sub(config.images)),
+        camera_info=info,
+        frames_csv=sub(config.frames_csv),
+        image_glob=glob if config.frames_csv is None or config.image_glob else None,
+        extrinsics_key=sub(key) if key else f"T_base_link__camera_{name}",
+        ego_mask=sub(ego) if is_png else ego,
+    )
+
+
+@dataclass(frozen=True)
+class _RigPart:
+    """One camera of a rig import: its config, camera, extrinsics and kept frames."""
+
+    name: str
+    config: FolderImportConfig
+    camera: _Camera
+    ext: _Extrinsics
+    frames: list[tuple[float, Path]]
+    kept: list[tuple[float, Path, Path | None]] = field(default_factory=list)
+    dropped: DropCounts | None = None
+
+
+def _rig_parts(config: FolderImportConfig) -> list[_RigPart]:
+    parts = []
+    for name in rig_camera_names(config):
+        cc = camera_config(config, name)
+        if not Path(cc.images).is_dir():
+            raise FolderImportError(cc.images, f"image folder of camera {name} does not exist")
+        parts.append(
+            _RigPart(name, cc, _source_camera(cc), _read_all_extrinsics(cc), _image_files(cc))
+        )
+    return parts
+
+
+def _sync_rig(
+    parts: list[_RigPart], traj: _Trajectory, clouds: Sequence[tuple[float, Path]]
+) -> list[_RigPart]:
+    """Each camera's frames synchronised on its own (cameras may run at other rates)."""
+    out = []
+    for p in parts:
+        kept, dropped = _synchronise(p.config, p.frames, traj.times, clouds)
+        spans = time_spans(images=[t for t, _ in p.frames], poses=traj.times)
+        what = f"{Path(p.config.images).name} camera {p.name}"
+        dropped.warn(what, len(p.frames), FolderSyncWarning, f"; {spans}", stacklevel=4)
+        if not kept:
+            raise FolderImportError(
+                p.config.images,
+                f"camera {p.name}: no image could be synchronised ({dropped.counts}); {spans}"
+                + _no_pose_hint(p.config, np.array([t for t, _ in p.frames]), traj.times),
+            )
+        out.append(replace(p, kept=kept, dropped=dropped))
+    return out
+
+
+def _total_drops(parts: Sequence[_RigPart]) -> DropCounts:
+    """The images every camera dropped, per reason."""
+    counts = [p.dropped.counts for p in parts if p.dropped is not None]
+    return DropCounts({k: sum(c[k] for c in counts) for k in counts[0]})
+
+
+def _rig_cameras(
+    config: FolderImportConfig, parts: Sequence[_RigPart], T_vehicle_base: NDArray[np.float64]
+) -> tuple[RigCamera, ...]:
+    return tuple(
+        rig_camera(
+            p.name,
+            p.camera.cam if config.resize is None else p.camera.cam.scaled(*config.resize),
+            T_vehicle_base @ p.ext.camera,
+        )
+        for p in parts
+    )
+
+
+_PER_CAMERA_SOURCE = (
+    "images",
+    "image_glob",
+    "camera_info",
+    "undistorted",
+    "extrinsics_key",
+    "dropped",
+)
+
+
+def _rig_source(
+    parts: Sequence[_RigPart], T_vehicle_base: NDArray[np.float64], facts: _SourceFacts
+) -> dict[str, Any]:
+    """``source`` of a rig log: the shared inputs once, each camera's under ``cameras``."""
+    cams = {}
+    for p in parts:
+        assert p.dropped is not None
+        one = _source(
+            p.config, p.ext, T_vehicle_base, replace(facts, dropped=p.dropped, camera=p.camera)
+        )
+        cams[p.name] = {k: one[k] for k in _PER_CAMERA_SOURCE if k in one}
+    top = _source(parts[0].config, parts[0].ext, T_vehicle_base, facts)
+    return {
+        **{k: v for k, v in top.items() if k not in _PER_CAMERA_SOURCE},
+        "cameras": cams,
+    }
+
+
+def _import_rig(config: FolderImportConfig, out: Path, progress: bool) -> Path:
+    """:func:`import_folder` of several cameras: one rig log sharing the poses."""
+    if config.clouds is not None and not Path(config.clouds).is_dir():
+        raise FolderImportError(config.clouds, "cloud folder does not exist")
+    parts = _rig_parts(config)
+    all_t = np.unique(np.concatenate([[t for t, _ in p.frames] for p in parts]))
+    traj = _trajectory(config, all_t)
+    clouds = (
+        _stamped_files(Path(config.clouds), CLOUD_SUFFIXES, "cloud")
+        if config.clouds is not None
+        else []
+    )
+    parts = _sync_rig(parts, traj, clouds)
+    first = parts[0]
+    fit, fits = _ground_fit(config, first.kept, first.ext.lidar)
+    T_base_vehicle, height_source = _base_height(
+        config, first.ext.camera, first.ext.vehicle_key, fit
+    )
+    ground_report = _ground_report(fit, fits, T_base_vehicle, first.ext.camera, height_source)
+    poses = _vehicle_poses(config, traj, first.ext, T_base_vehicle)
+    T_vehicle_base = se3_inverse(T_base_vehicle)
+    total = _total_drops(parts)
+    facts = _SourceFacts(height_source, ground_report, total, traj, first.camera)
+    rig = _rig_cameras(config, parts, T_vehicle_base)
+    meta = LogMeta(
+        camera=rig[0].camera,
+        T_vehicle_camera=rig[0].T_vehicle_camera,
+        ontology=config.ontology,
+        vehicle=config.vehicle,
+        depth=config.depth,
+        name=config.name or Path(str(config.images).replace("{name}", first.name)).name,
+        source=_rig_source(parts, T_vehicle_base, facts),
+        cameras=rig,
+        camera_name=first.name,
+    )
+    w, masked = _write_rig(config, out, meta, parts, poses, progress)
+    extra = "; no trajectory (stand-in poses)" if config.no_trajectory else ""
+    w.report(
+        total.total,
+        f"{len(parts)} cameras ({masked} with an ego mask); base height "
+        f"{-T_base_vehicle[2, 3]:.3f} m from {height_source}{_fit_words(fit)}{extra}",
+    )
+    return Path(out)
+
+
+def _write_rig(
+    config: FolderImportConfig,
+    out: Path,
+    meta: LogMeta,
+    parts: Sequence[_RigPart],
+    poses: tuple[NDArray[np.float64], NDArray[np.float64]],
+    progress: bool,
+) -> tuple[ImportWriter, int]:
+    """Write every camera's frames and ego mask, the poses and ``folder_frames.csv``
+    (with a ``camera`` column); the writer and how many cameras got an ego mask."""
+    masked = 0
+    rows: list[tuple[str, tuple[int, float, str, str]]] = []
+    with ImportWriter(
+        out,
+        meta,
+        total=sum(len(p.kept) for p in parts),
+        desc=f"folder {Path(str(config.images).replace('{name}', parts[0].name)).name}",
+        overwrite=config.overwrite,
+        image_format=config.image_format,
+        show_progress=progress,
+    ) as w:
+        for p, rc in zip(parts, meta.cameras, strict=True):
+            got = _write_frames(w, p.config, p.kept, p.ext, p.camera, rc.camera, p.name)
+            rows.extend((p.name, r) for r in got)
+            ego = _ego_mask(p.config, p.camera, rc.camera, p.name)
+            if ego is not None:
+                w.set_ego_mask(ego, camera=p.name)
+                masked += 1
+        w.set_poses(*poses)
+        atomic_write_text(w.folder / "folder_frames.csv", _rig_frames_csv(rows))
+    return w, masked
+
+
+def _rig_frames_csv(rows: Iterable[tuple[str, tuple[int, float, str, str]]]) -> str:
+    buf = io.StringIO()
+    wr = csv.writer(buf, lineterminator="\n")
+    wr.writerow(["camera", "log_frame", "stamp", "image", "cloud"])
+    for name, r in rows:
+        wr.writerow([name, r[0], format(r[1], ".17g"), r[2], r[3]])
     return buf.getvalue()

@@ -248,10 +248,10 @@ class ImportWriter:
         """The writer's temporary log folder (extra files go here)."""
         return self._writer.folder
 
-    def add_frame(self, timestamp: float, *frame_data: Any) -> None:
-        """Write the next frame (arguments as :meth:`LogWriter.add_frame`) and advance the
-        progress bar."""
-        self._writer.add_frame(timestamp, *frame_data)
+    def add_frame(self, timestamp: float, *frame_data: Any, camera: str | None = None) -> None:
+        """Write the next frame of ``camera`` (arguments as :meth:`LogWriter.add_frame`; the
+        camera is needed for a rig of several) and advance the progress bar."""
+        self._writer.add_frame(timestamp, *frame_data, camera=camera)
         self.frames += 1
         self._bar.update(1)
 
@@ -260,9 +260,9 @@ class ImportWriter:
         self._writer.set_poses(timestamps, T)
         self.poses = len(timestamps)
 
-    def set_ego_mask(self, mask: ArrayLike) -> None:
-        """(H, W) bool, True on the own vehicle's pixels."""
-        self._writer.set_ego_mask(mask)
+    def set_ego_mask(self, mask: ArrayLike, camera: str | None = None) -> None:
+        """(H, W) bool, True on the own vehicle's pixels seen by ``camera``."""
+        self._writer.set_ego_mask(mask, camera=camera)
 
     def report(self, dropped: int, details: str) -> None:
         """Print ``"DESC: wrote N frames, P poses to OUT (dropped D; DETAILS)"`` on stderr
