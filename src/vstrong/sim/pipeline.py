@@ -16,6 +16,7 @@ from numpy.typing import NDArray
 
 from vstrong.geometry import interpolate_poses
 from vstrong.logs import DepthSpec, LogMeta, LogWriter, VehicleGeometry
+from vstrong.logs.format import SINGLE_CAMERA_NAME, rig_camera
 from vstrong.logs.imageio import encode_png
 from vstrong.logs.writer import check_output
 from vstrong.sim import kernels, textures
@@ -32,6 +33,16 @@ from vstrong.sim.randomise import (
 )
 from vstrong.sim.raster import Backend, numba_available
 from vstrong.sim.render import Renderer, camera_mount, default_intrinsics
+from vstrong.sim.rig import (
+    DECK_HEIGHT,
+    CameraMount,
+    body_parts,
+    camera_pose,
+    inside_body,
+    is_rig_file,
+    parse_cameras,
+    resolved,
+)
 from vstrong.sim.world import World, generate_world
 from vstrong.utils.atomic import atomic_write_bytes, output_lock
 from vstrong.utils.errors import ConfigError
@@ -74,7 +85,16 @@ class SimConfig:
     camera_pitch_deg: float = 12.0
     """Downward pitch of the camera, degrees."""
     ego_hood: bool = True
-    """Render the own vehicle's bonnet at the bottom of the image (and write its mask)."""
+    """Render the own vehicle at the bottom of the image (and write its ego mask): the
+    bonnet for ``front``, the whole body (bonnet, deck, walls) for a rig's cameras."""
+    cameras: str = "front"
+    """The camera rig: ``front`` (one camera: a one-camera log), a preset (``ring4``:
+    front, left, right, rear; ``ring6``: front, front_left, front_right, rear_left,
+    rear_right, rear), a comma list of those names, or the path of a rig YAML file (a
+    list of cameras with name, x, y, z, yaw_deg, pitch_deg and optionally width, height,
+    hfov_deg; see docs/biomes.md). The front camera is camera_x / camera_height /
+    camera_pitch_deg; a rig writes a rig log (format version 2), every camera rendered
+    at every frame time."""
     depth_noise_px: float = 0.0
     """Stereo disparity noise (std, pixels); depth noise grows as depth^2. 0 = exact depth."""
     stereo_baseline: float = 0.25
@@ -144,6 +164,7 @@ class SimConfig:
         if self.preview_frames < 0:
             raise ConfigError(f"preview_frames must be >= 0, got {self.preview_frames}")
         self.randomisation.check()
+        self.rig()
         drive = self.speed * (self.duration + self.future_s)
         if drive > MAX_DRIVE_M:
             raise ConfigError(
@@ -151,6 +172,30 @@ class SimConfig:
                 f"holds at most {MAX_DRIVE_M:.0f} m: use fewer frames, a lower frame_rate "
                 "or several logs with different seeds"
             )
+
+    @property
+    def is_rig(self) -> bool:
+        """Whether the log is a rig log (any ``cameras`` but the one-camera ``front``)."""
+        return self.cameras.strip() != "front"
+
+    def rig(self) -> tuple[CameraMount, ...]:
+        """Every camera's mount, image size and field of view filled in (raises
+        :class:`ConfigError` naming the problem)."""
+        front = CameraMount("front", self.camera_x, 0.0, self.camera_height, 0.0,
+                            self.camera_pitch_deg)  # fmt: skip
+        vehicle = VehicleGeometry()
+        try:
+            mounts = parse_cameras(self.cameras, front, vehicle)
+        except ValueError as e:  # a CameraMount's own checks
+            raise e if isinstance(e, ConfigError) else ConfigError(f"cameras: {e}") from e
+        where = self.cameras.strip() if is_rig_file(self.cameras.strip()) else "cameras"
+        for m in mounts:
+            if self.is_rig and inside_body(m, vehicle):
+                raise ConfigError(
+                    f"{where}: camera {m.name!r} at z={m.z} m sits inside the vehicle body "
+                    f"(its top is {DECK_HEIGHT} m high): mount it higher or outside the body"
+                )
+        return tuple(resolved(m, self.width, self.height, self.hfov_deg) for m in mounts)
 
     @property
     def duration(self) -> float:
@@ -171,6 +216,15 @@ class Simulation:
     poses: NDArray[np.float64]
     """(N, 4, 4) T_world_vehicle at pose_times."""
     frame_times: NDArray[np.float64]
+    views: tuple[tuple[str, Renderer], ...] = ()
+    """A rig's cameras in order, (name, renderer); empty for a one-camera log, whose one
+    camera is ``renderer`` (a rig's ``renderer`` is its first camera's)."""
+
+    @property
+    def cameras(self) -> tuple[tuple[str, Renderer], ...]:
+        """Every camera, (name, renderer), in order (a one-camera log's is called
+        :data:`~vstrong.logs.format.SINGLE_CAMERA_NAME`)."""
+        return self.views or ((SINGLE_CAMERA_NAME, self.renderer),)
 
     def frame_pose(self, i: int) -> NDArray[np.float64]:
         """T_world_vehicle of frame i, interpolated exactly as a log reader does."""
@@ -234,20 +288,42 @@ def build_simulation(config: SimConfig) -> Simulation:
         vehicle.wheelbase,
         vehicle.track_width,
     )
-    camera = default_intrinsics(config.width, config.height, config.hfov_deg)
-    T_vc = camera_mount(config.camera_x, config.camera_height, config.camera_pitch_deg)
-    renderer = Renderer(
-        world,
-        camera,
-        T_vc,
-        vehicle,
-        ego_hood=config.ego_hood,
-        backend=config.backend,
-        image_noise=config.image_noise,
-        noise_seed=config.seed,
-        patch_tint=config.randomisation.patch_tint if config.randomisation.enabled else 0.0,
-    )
-    return Simulation(config, spec, world, renderer, vehicle, pose_times, poses, frame_times)
+    renderer, views = _renderers(config, world, vehicle)
+    return Simulation(config, spec, world, renderer, vehicle, pose_times, poses, frame_times, views)
+
+
+def _renderers(
+    config: SimConfig, world: World, vehicle: VehicleGeometry
+) -> tuple[Renderer, tuple[tuple[str, Renderer], ...]]:
+    """The renderer of the one camera of ``front`` (no views), or of a rig's first camera
+    and every camera's (name, renderer), sharing one world and the body geometry."""
+    tint = config.randomisation.patch_tint if config.randomisation.enabled else 0.0
+    if not config.is_rig:
+        camera = default_intrinsics(config.width, config.height, config.hfov_deg)
+        T_vc = camera_mount(config.camera_x, config.camera_height, config.camera_pitch_deg)
+        renderer = Renderer(
+            world, camera, T_vc, vehicle, ego_hood=config.ego_hood, backend=config.backend,
+            image_noise=config.image_noise, noise_seed=config.seed, patch_tint=tint,
+        )  # fmt: skip
+        return renderer, ()
+    # The bonnet starts where a one-camera log's does (behind the front camera), whatever
+    # cameras the rig has: the body is the vehicle's, not a camera's.
+    parts = body_parts(vehicle, config.camera_x - 0.1) if config.ego_hood else ()
+    views: list[tuple[str, Renderer]] = []
+    for k, m in enumerate(config.rig()):
+        assert m.width is not None and m.height is not None and m.hfov_deg is not None
+        camera = default_intrinsics(m.width, m.height, m.hfov_deg)
+        T_vc = camera_pose(m.x, m.y, m.z, m.yaw_deg, m.pitch_deg)
+        if views:
+            views.append((m.name, views[0][1].for_camera(camera, T_vc, parts, k)))
+            continue
+        first = Renderer(
+            world, camera, T_vc, vehicle, ego_hood=config.ego_hood, backend=config.backend,
+            image_noise=config.image_noise, noise_seed=config.seed, patch_tint=tint,
+            ego_parts=parts,
+        )  # fmt: skip
+        views.append((m.name, first))
+    return views[0][1], tuple(views)
 
 
 def stereo_depth(
@@ -283,7 +359,7 @@ def stereo_depth(
 def _preview(
     frames: list[tuple[NDArray[np.uint8], NDArray[np.float32], NDArray[np.uint8]]], max_depth: float
 ) -> NDArray[np.uint8]:
-    """Contact sheet: one row per frame, RGB | depth (turbo colour map) | labels."""
+    """Contact sheet: one row per image, RGB | depth (turbo colour map) | labels."""
     pal = SIM_ONTOLOGY.palette()
     rows = []
     for rgb, depth, label in frames:
@@ -293,8 +369,13 @@ def _preview(
         dcol[~np.isfinite(depth)] = 0
         sep = np.full((rgb.shape[0], 4, 3), 255, np.uint8)
         rows.append(np.concatenate([rgb, sep, dcol, sep, pal[label]], axis=1))
-        rows.append(np.full((4, rows[-1].shape[1], 3), 255, np.uint8))
-    return np.concatenate(rows[:-1], axis=0)
+    # A rig's cameras may have images of different sizes: rows are padded white.
+    width = max(r.shape[1] for r in rows)
+    sheet = []
+    for r in rows:
+        sheet.append(np.pad(r, ((0, 0), (0, width - r.shape[1]), (0, 0)), constant_values=255))
+        sheet.append(np.full((4, width, 3), 255, np.uint8))
+    return np.concatenate(sheet[:-1], axis=0)
 
 
 def synthesize(
@@ -324,6 +405,21 @@ def synthesize(
 def _meta(sim: Simulation) -> LogMeta:
     """log.yaml of a simulated log."""
     config = sim.config
+    # Execution settings that cannot change the output are left out, so a log is
+    # byte-identical whichever backend or thread count wrote it; so is the camera setting
+    # of a one-camera log, so it stays the log it was before rigs existed.
+    drop = ("backend", "workers") if config.is_rig else ("backend", "workers", "cameras")
+    source: dict[str, object] = {
+        "simulator": "vstrong.sim",
+        "biome": sim.spec.name,
+        "biome_source": sim.spec.source,
+        "config": {k: v for k, v in asdict(config).items() if k not in drop},
+        "objects": len(sim.world.objects.centre),
+    }
+    cameras = ()
+    if sim.views:
+        source["rig"] = [asdict(m) for m in config.rig()]
+        cameras = tuple(rig_camera(n, r.camera, r.T_vehicle_camera) for n, r in sim.views)
     return LogMeta(
         camera=sim.renderer.camera,
         T_vehicle_camera=sim.renderer.T_vehicle_camera,
@@ -331,55 +427,51 @@ def _meta(sim: Simulation) -> LogMeta:
         vehicle=sim.vehicle,
         depth=DepthSpec("png16", DEPTH_SCALE),
         name=f"sim-{sim.spec.name}-seed{config.seed}",
-        source={
-            "simulator": "vstrong.sim",
-            "biome": sim.spec.name,
-            "biome_source": sim.spec.source,
-            # Execution settings that cannot change the output are left out, so a log
-            # is byte-identical whichever backend or thread count wrote it.
-            "config": {k: v for k, v in asdict(config).items() if k not in ("backend", "workers")},
-            "objects": len(sim.world.objects.centre),
-        },
+        source=source,
+        cameras=cameras,
+        camera_name=sim.cameras[0][0],
     )
 
 
 _FrameData = tuple[NDArray[np.uint8], NDArray[np.float32], NDArray[np.uint8]]
 
 
-def _frame_renderer(sim: Simulation) -> Callable[[int], _FrameData]:
-    """A function from frame position to its (H, W, 3) RGB, (H, W) depth and (H, W) label.
+def _frame_renderer(sim: Simulation) -> Callable[[int, int], _FrameData]:
+    """A function from (frame position, camera position) to that image's (H, W, 3) RGB,
+    (H, W) depth and (H, W) label.
 
-    Each frame's randomness comes from its own seed, so frames can render in any order
+    Each image's randomness comes from its own seed, so images can render in any order
     and on any thread. The texture caches are built first, before threads share them.
+    Every camera sees the frame's look and camera response (one world, one exposure);
+    sensor and depth noise are the camera's own.
     """
     config = sim.config
-    cam = sim.renderer.camera
     # The sky and ground-edge textures too.
     for name in {m.texture for m in sim.renderer.materials} | {"smooth", "dirt"}:
         textures.texture_pyramid(name)
     rand = config.randomisation
     base_spec = load_biome(config.biome) if rand.enabled else sim.spec
+    renderers = [r for _, r in sim.cameras]
 
-    def frame(i: int) -> _FrameData:
+    def frame(i: int, k: int) -> _FrameData:
+        renderer = renderers[k]
         seg = segment_of(i, rand)
         look = (
-            sim.renderer.look(randomise_biome(base_spec, config.seed, rand, seg))
+            renderer.look(randomise_biome(base_spec, config.seed, rand, seg))
             if rand.enabled and seg > 0
             else None
         )
-        r = sim.renderer.render(
-            sim.frame_pose(i), frame_seed=config.seed * 1_000_003 + i, look=look
-        )
+        r = renderer.render(sim.frame_pose(i), frame_seed=config.seed * 1_000_003 + i, look=look)
         rgb = camera_response(
             r.rgb, camera_look(config.seed, rand, seg), frame_rng(config.seed, i), rand
         )
         depth = r.depth
         if config.depth_noise_px > 0 or config.depth_dropout > 0:
-            rng = np.random.default_rng(np.random.SeedSequence([config.seed, 0xD3, i]))
+            key = [config.seed, 0xD3, i] + ([k] if k else [])
             depth = stereo_depth(
                 depth,
-                rng,
-                cam.fx,
+                np.random.default_rng(np.random.SeedSequence(key)),
+                renderer.camera.fx,
                 config.stereo_baseline,
                 config.depth_noise_px,
                 config.depth_dropout,
@@ -392,25 +484,23 @@ def _frame_renderer(sim: Simulation) -> Callable[[int], _FrameData]:
 def write_log(
     sim: Simulation, out: str | os.PathLike[str], overwrite: bool = False, progress: bool = True
 ) -> Path:
-    """Render every frame of a built :class:`Simulation` and write the log (see
-    :func:`synthesize`, which is ``write_log(build_simulation(config), out)``)."""
+    """Render every frame of every camera of a built :class:`Simulation` and write the log
+    (see :func:`synthesize`, which is ``write_log(build_simulation(config), out)``)."""
     from vstrong.utils.progress import progress as progress_bar
 
     out = Path(out)
     config = sim.config
     meta = _meta(sim)
-    n_prev = min(config.preview_frames, config.frames)
-    preview_idx = (
-        set(np.linspace(0, config.frames - 1, n_prev).round().astype(int).tolist())
-        if n_prev
-        else set()
-    )
+    names = [n if sim.views else None for n, _ in sim.cameras]
+    shown_idx = _preview_frames(config.preview_frames if not sim.views else
+                                min(config.preview_frames, 2), config.frames)  # fmt: skip
     shown = []
-    # Frames render on a small thread pool (numpy and the numba kernel release the GIL)
-    # while this thread encodes and writes; results are consumed in frame order, so the
-    # log does not depend on timing.
+    # Images (frame, camera) render on a small thread pool (numpy and the numba kernel
+    # release the GIL) while this thread encodes and writes; results are consumed in
+    # order, so the log does not depend on timing.
     frame = _frame_renderer(sim)
-    workers = max(1, min(config.workers, config.frames))
+    jobs = [(i, k) for i in range(config.frames) for k in range(len(names))]
+    workers = max(1, min(config.workers, len(jobs)))
     with (
         LogWriter(out, meta, overwrite=overwrite, image_format=config.image_format) as w,
         ThreadPoolExecutor(max_workers=workers) as pool,
@@ -419,22 +509,31 @@ def write_log(
             total=config.frames, desc=f"synth {sim.spec.name}", unit="frame", enabled=progress
         )
         ahead = 2 * workers
-        pending = {i: pool.submit(frame, i) for i in range(min(ahead, config.frames))}
-        for i in range(config.frames):
-            rgb, depth, label = pending.pop(i).result()
-            if i + ahead < config.frames:
-                pending[i + ahead] = pool.submit(frame, i + ahead)
-            w.add_frame(float(sim.frame_times[i]), rgb, depth, label)
-            if i in preview_idx:
+        pending = {j: pool.submit(frame, *jobs[j]) for j in range(min(ahead, len(jobs)))}
+        for j, (i, k) in enumerate(jobs):
+            rgb, depth, label = pending.pop(j).result()
+            if j + ahead < len(jobs):
+                pending[j + ahead] = pool.submit(frame, *jobs[j + ahead])
+            w.add_frame(float(sim.frame_times[i]), rgb, depth, label, camera=names[k])
+            if i in shown_idx:
                 shown.append((rgb, depth, label))
-            bar.update(1)
+            if k == len(names) - 1:
+                bar.update(1)
         bar.close()
         w.set_poses(sim.pose_times, sim.poses)
         if config.ego_hood:
-            w.set_ego_mask(sim.renderer.ego_mask())
+            for name, (_, renderer) in zip(names, sim.cameras, strict=True):
+                w.set_ego_mask(renderer.ego_mask(), camera=name)
         w.set_bev_map(sim.world.bev)
         if shown:
             atomic_write_bytes(
                 w.folder / PREVIEW_FILE, encode_png(_preview(shown, sim.spec.view_distance))
             )
     return out
+
+
+def _preview_frames(n: int, frames: int) -> set[int]:
+    """Positions of the ``n`` frames of the preview, spread over the log (a rig shows
+    every camera of each: one row per camera)."""
+    n = min(n, frames)
+    return set(np.linspace(0, frames - 1, n).round().astype(int).tolist()) if n else set()

@@ -9,7 +9,9 @@ identical images; the matrix products and exp stay numpy in both.
 
 from __future__ import annotations
 
+import copy
 import threading
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -207,25 +209,19 @@ class Renderer:
         image_noise: float = 2.0,
         noise_seed: int = 0,
         patch_tint: float = 0.0,
+        ego_parts: Sequence[FloatArray] | None = None,
+        noise_stream: int = 0,
     ) -> None:
-        if camera.has_distortion:
-            raise ValueError("the simulator renders distortion-free pinhole images")
-        self.world, self.camera, self.backend = world, camera, backend
-        self.T_vehicle_camera = np.asarray(T_vehicle_camera, dtype=np.float64)
+        """``ego_parts``: the own vehicle's triangle sets (T, 3, 3) in the vehicle frame
+        (default, with ``ego_hood``: the bonnet ahead of this camera); ``noise_stream``
+        gives each camera of a rig its own sensor noise (0: that of a one-camera log)."""
+        self.world, self.backend, self.vehicle = world, backend, vehicle
+        self.image_noise, self.noise_seed = image_noise, noise_seed
         spec = world.spec
-        W, H = camera.width, camera.height
-        u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
-        self.rays = np.stack(
-            [(u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy, np.ones_like(u)], -1
-        )
-        self.ray_norm = np.linalg.norm(self.rays, axis=-1)
         self._chunk_terrain(world.terrain)
-        self.hood_cam = np.zeros((0, 3, 3))
-        if ego_hood:
-            T_cv = se3_inverse(self.T_vehicle_camera)
-            hv_ = hood_triangles(vehicle, self.T_vehicle_camera[0, 3] - 0.1)
-            self.hood_cam = _xform(hv_, T_cv[:3, :3], T_cv[:3, 3])
-        self.planes = _frustum_planes(camera)
+        if ego_parts is None and ego_hood:
+            ego_parts = [hood_triangles(vehicle, float(T_vehicle_camera[0, 3]) - 0.1)]
+        self._set_camera(camera, T_vehicle_camera, ego_parts or [], noise_stream)
         li_ = spec.lighting
         el, az = np.radians(li_.sun_elevation), np.radians(li_.sun_azimuth)
         # The sun's direction is the world's (its shadows are baked into the ground).
@@ -239,12 +235,51 @@ class Renderer:
         self._tables: _KernelTables | None = None
         self._tables_built = False
         self._tables_lock = threading.Lock()
-        rng = np.random.default_rng(np.random.SeedSequence([noise_seed, 0x1A6E]))
+
+    def _set_camera(
+        self,
+        camera: CameraIntrinsics,
+        T_vehicle_camera: FloatArray,
+        ego_parts: Sequence[FloatArray],
+        noise_stream: int,
+    ) -> None:
+        """Everything that belongs to the camera: rays, frustum, the own vehicle in its
+        frame and its sensor noise."""
+        if camera.has_distortion:
+            raise ValueError("the simulator renders distortion-free pinhole images")
+        self.camera = camera
+        self.T_vehicle_camera = np.asarray(T_vehicle_camera, dtype=np.float64)
+        W, H = camera.width, camera.height
+        u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+        self.rays = np.stack(
+            [(u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy, np.ones_like(u)], -1
+        )
+        self.ray_norm = np.linalg.norm(self.rays, axis=-1)
+        T_cv = se3_inverse(self.T_vehicle_camera)
+        # Part by part: a front camera's bonnet then gets the bits of a one-camera log.
+        parts = [_xform(p, T_cv[:3, :3], T_cv[:3, 3]) for p in ego_parts if len(p)]
+        self.hood_cam = np.concatenate(parts) if parts else np.zeros((0, 3, 3))
+        self.planes = _frustum_planes(camera)
+        key = [self.noise_seed, 0x1A6E] + ([noise_stream] if noise_stream else [])
+        rng = np.random.default_rng(np.random.SeedSequence(key))
         self.noise_field = (
-            np.rint(rng.normal(0, image_noise, (H + 32, W + 32, 3))).astype(np.int16)
-            if image_noise > 0
+            np.rint(rng.normal(0, self.image_noise, (H + 32, W + 32, 3))).astype(np.int16)
+            if self.image_noise > 0
             else None
         )
+
+    def for_camera(
+        self,
+        camera: CameraIntrinsics,
+        T_vehicle_camera: FloatArray,
+        ego_parts: Sequence[FloatArray],
+        noise_stream: int,
+    ) -> Renderer:
+        """A renderer of the same world, look and kernel tables through another camera of
+        the rig (the terrain chunks and materials are shared, not rebuilt)."""
+        other = copy.copy(self)
+        other._set_camera(camera, T_vehicle_camera, ego_parts, noise_stream)
+        return other
 
     def _chunk_terrain(self, ter: Terrain) -> None:
         """Terrain chunks (the culling unit): a vertex template and a triangle template
