@@ -67,3 +67,19 @@ def wheel_points_on_traversable(
         trav_total += int((trav == 1).sum())
         n_total += len(idx)
     return trav_total, n_total
+
+
+def make_two_camera_rig(root: Path, frames: int = 8) -> Path:
+    """One synthetic drive seen by two cameras, joined into a rig: ``front`` (the default
+    mount) and ``low`` (pitched 30 degrees down, so it sees the ground nearer the car)."""
+    from vstrong.logs.combine import combine_logs
+    from vstrong.sim import SimConfig, synthesize
+
+    out = root / f"rig-{frames}f"
+    if out.exists():
+        return out
+    logs = {}
+    for name, pitch in (("front", 12.0), ("low", 30.0)):
+        cfg = SimConfig(frames=frames, seed=0, width=96, height=72, camera_pitch_deg=pitch)
+        logs[name] = synthesize(cfg, root / f"{name}-{frames}f", progress=False)
+    return combine_logs(logs, out)

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tests.support.sim import make_two_camera_rig
 from tests.support.training import small_config
 from vstrong.evaluation.evaluate import EvalConfig, evaluate
 from vstrong.logs import Log, Rig, RigLogError, open_cameras
@@ -19,19 +20,13 @@ from vstrong.training import train
 
 @pytest.fixture(scope="module")
 def two_camera_rig(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """One drive seen by two cameras: the front one, and one pitched further down."""
-    root = tmp_path_factory.mktemp("rig")
-    logs = {}
-    for name, pitch in (("front", 12.0), ("low", 30.0)):
-        cfg = SimConfig(frames=8, seed=0, width=96, height=72, camera_pitch_deg=pitch)
-        logs[name] = synthesize(cfg, root / name, progress=False)
-    return combine_logs(logs, root / "rig")
+    return make_two_camera_rig(tmp_path_factory.mktemp("rig"))
 
 
 def test_combined_rig_keeps_each_camera(two_camera_rig: Path, tmp_path: Path) -> None:
     rig = Rig.open(two_camera_rig)
     assert rig.names == ("front", "low")
-    src = Log.open(two_camera_rig.parent / "low")
+    src = Log.open(two_camera_rig.parent / "low-8f")
     low = rig["low"]
     assert np.array_equal(low.load_image(3), src.load_image(3))
     assert np.array_equal(low.load_label(3), src.load_label(3))
@@ -42,7 +37,7 @@ def test_combined_rig_keeps_each_camera(two_camera_rig: Path, tmp_path: Path) ->
         SimConfig(frames=8, seed=1, width=96, height=72), tmp_path / "other", progress=False
     )
     with pytest.raises(RigLogError, match="poses differ"):
-        combine_logs({"front": two_camera_rig.parent / "front", "b": other}, tmp_path / "x")
+        combine_logs({"front": two_camera_rig.parent / "front-8f", "b": other}, tmp_path / "x")
 
 
 @pytest.mark.slow
@@ -57,7 +52,7 @@ def test_train_on_a_rig_and_evaluate_per_camera(two_camera_rig: Path, tmp_path: 
     cfg = EvalConfig(backend="torch", report_frames=2)
     m = evaluate(run, two_camera_rig, tmp_path / "eval", cfg, progress=False)
     cams = m["cameras"]
-    assert set(cams) == {"front", "low"} and m["planning_camera"] == "front"
+    assert set(cams) == {"front", "low"} and m["planning_cameras"] == ["front", "low"]
     assert m["frames_evaluated"] == 16 and all(c["frames_evaluated"] == 8 for c in cams.values())
     # Pooled pixel counts are the cameras' sums; each camera's AUROC is its own.
     assert m["n_positive"] == sum(c["n_positive"] for c in cams.values())

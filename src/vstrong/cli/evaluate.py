@@ -98,7 +98,7 @@ def evaluate(
             'vstrong[openvino]'); overrides --config.backend (default auto).
         cameras: a rig log's cameras to evaluate, separated by commas (default all): the
             pixel figures pool them, metrics.json's "cameras" has each one's, and the
-            collision protocol drives on the first one's costmap.
+            planner plans on their fused costmap from the first one's frames.
         quiet: no progress bars.
     """
     if truth is not None:

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -217,8 +217,22 @@ def lethal_in_vehicle_grid(
     return np.where(inside, bev.lethal[rc[..., 0], rc[..., 1]], False)
 
 
+@dataclass(frozen=True)
+class PlanningView:
+    """One camera's frame that the planning costmap of a rig adds: a camera view of the
+    log and the frame position in it."""
+
+    log: Log
+    position: int
+
+
 def _planning_costmap(
-    log: Log, pred: Any, i: int, grid: GridSpec, config: EvalConfig
+    log: Log,
+    pred: Any,
+    i: int,
+    grid: GridSpec,
+    config: EvalConfig,
+    others: Sequence[tuple[PlanningView, Any]] = (),
 ) -> NDArray[np.float32]:
     """Frame ``i``'s prediction as the vehicle-frame BEV costmap the planner plans on
     (NaN where the projection left a cell empty): the cost, and for a model with an
@@ -226,40 +240,76 @@ def _planning_costmap(
     costmap has it; unknown cells are then filled from their neighbours like every cell
     the projection left empty. The own vehicle's pixels (the log's ego mask) are left
     out: the hood has depth, lands under the vehicle's own front and is not terrain (an
-    uncertain hood made lethal blocked every path)."""
-    meta = log.meta
-    depth = np.where(log.ego_mask, np.nan, log.load_depth(i))
+    uncertain hood made lethal blocked every path).
 
-    def bev(values: np.ndarray) -> NDArray[np.float32]:
-        out, _ = project_to_bev(
-            values,
-            depth,
-            meta.camera.K,
-            meta.T_vehicle_camera,
-            grid,
-            distortion=meta.camera.distortion or None,
-            config=config.costmap,
-        )
-        return out
+    ``others``: the other cameras' frames of a rig's frame group, with their predictions.
+    Each is projected with its own extrinsic, moved by the vehicle's motion between its
+    stamp and frame ``i``'s, and fused as the rolling costmap fuses frames (pooled pixels
+    for ``aggregation="mean"``, the maximum for ``"max"``)."""
+    t = log.records[i].timestamp
+    views = [(PlanningView(log, i), pred), *others]
+    T_inv = np.linalg.inv(log.pose_at(t)) if others else np.eye(4)
+    costs, uncs, counts = [], [], []
+    for view, p in views:
+        lg, j = view.log, view.position
+        meta = lg.meta
+        depth = np.where(lg.ego_mask, np.nan, lg.load_depth(j))
+        T_vc = meta.T_vehicle_camera
+        if others:
+            T_vc = T_inv @ lg.pose_at(lg.records[j].timestamp) @ T_vc
 
-    cost_bev = bev(pred.cost)
-    unc = getattr(pred, "uncertainty", None)
-    if unc is None or config.costmap.uncertainty_policy == "ignore":
+        def bev(values: np.ndarray, meta: Any = meta, depth: Any = depth, T_vc: Any = T_vc):
+            dist = meta.camera.distortion or None
+            return project_to_bev(
+                values, depth, meta.camera.K, T_vc, grid, distortion=dist, config=config.costmap
+            )
+
+        cost_bev, n = bev(p.cost)
+        costs.append(cost_bev)
+        counts.append(n)
+        unc = getattr(p, "uncertainty", None)
+        uncs.append(None if unc is None else bev(unc)[0])
+    cost_bev = _fuse_views(costs, counts, config.costmap.aggregation)
+    if any(u is None for u in uncs) or config.costmap.uncertainty_policy == "ignore":
         return cost_bev
     return apply_uncertainty(
         cost_bev,
-        bev(unc),
+        _fuse_views(uncs, counts, config.costmap.aggregation),  # type: ignore[arg-type]
         config.costmap.uncertainty_policy,
         config.costmap.lethal_probability,
         config.costmap.uncertainty_threshold,
     )
 
 
+def _fuse_views(
+    maps: Sequence[NDArray[np.float32]], counts: Sequence[NDArray[np.int64]], aggregation: str
+) -> NDArray[np.float32]:
+    """(rows, cols) cameras' BEV maps (NaN empty) fused: NaN only where every one is."""
+    if len(maps) == 1:
+        return maps[0]
+    stack = np.stack(maps)
+    known = np.isfinite(stack)
+    if aggregation == "max":
+        out = np.where(known, stack, -np.inf).max(axis=0)
+        return np.where(known.any(axis=0), out, np.nan).astype(np.float32)
+    w = np.where(known, np.stack(counts), 0).astype(np.float64)
+    total = w.sum(axis=0)
+    s = (np.where(known, stack, 0.0) * w).sum(axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(total > 0, s / total, np.nan).astype(np.float32)
+
+
 def plan_frame(
-    log: Log, predictor: Any, i: int, config: EvalConfig, seed: int | None = None
+    log: Log,
+    predictor: Any,
+    i: int,
+    config: EvalConfig,
+    seed: int | None = None,
+    others: Sequence[PlanningView] = (),
 ) -> PlanRun:
     """One run of the protocol from frame position ``i``: predicted BEV costmap, MPPI
-    towards the expert's position ``goal_distance`` ahead, judged on the GT BEV map."""
+    towards the expert's position ``goal_distance`` ahead, judged on the GT BEV map.
+    ``others``: frames of a rig's other cameras fused into the costmap."""
     import torch
 
     from vstrong.planning import (
@@ -287,7 +337,8 @@ def plan_frame(
     expert, goal = ahead
     T_wv = log.pose_at(t)
     grid = vehicle_grid(config.costmap)
-    cost_bev = _planning_costmap(log, predictor.predict(log.load_image(i)), i, grid, config)
+    extra = [(v, predictor.predict(v.log.load_image(v.position))) for v in others]
+    cost_bev = _planning_costmap(log, predictor.predict(log.load_image(i)), i, grid, config, extra)
     filled = fill_nearest(cost_bev)
     wb, lp = meta.vehicle.wheelbase, config.costmap.lethal_probability  # the map's lethal level
     planner = MPPIPlanner(
@@ -328,10 +379,28 @@ def plan_frame(
     )
 
 
+def group_views(rig: Rig, first: str) -> dict[int, list[PlanningView]]:
+    """For each frame position of camera ``first``, the other cameras' frames of its frame
+    group (a camera missing from the group adds nothing)."""
+    out: dict[int, list[PlanningView]] = {}
+    for g in rig.groups():
+        if first in g.members:
+            out[g.members[first]] = [
+                PlanningView(rig[c], j) for c, j in g.members.items() if c != first
+            ]
+    return out
+
+
 def run_planning(
-    log: Log, predictor: Any, config: EvalConfig, progress: bool = True
+    log: Log,
+    predictor: Any,
+    config: EvalConfig,
+    progress: bool = True,
+    others: Mapping[int, Sequence[PlanningView]] | None = None,
 ) -> list[PlanRun]:
-    """The paper's closed-loop protocol from ``planning.runs`` evenly spaced start frames."""
+    """The paper's closed-loop protocol from ``planning.runs`` evenly spaced start frames.
+    ``others``: frame position -> the rig's other cameras' frames fused into its costmap
+    (:func:`group_views`)."""
     pc = config.planning
     if log.bev_map is None or pc.runs <= 0:
         return []
@@ -346,7 +415,7 @@ def run_planning(
         else []
     )
     return [
-        plan_frame(log, predictor, i, config)
+        plan_frame(log, predictor, i, config, others=(others or {}).get(i, ()))
         for i in progress_bar(starts, desc="planning", unit="run", enabled=progress, leave=False)
     ]
 
@@ -728,7 +797,8 @@ def evaluate(
     cost). A model with a feature memory also gets the uncertainty's figures
     (:class:`UncertaintyScores`). On a rig the top-level pixel and calibration figures
     pool the chosen cameras, ``metrics["cameras"]`` has each camera's own, and the
-    planning evaluation uses the first chosen camera (``planning_camera``).
+    planner plans on the chosen cameras' fused costmap (``planning_cameras``), from the
+    first one's frames.
 
     Raises:
         EvaluationError: no labels (labels), no depth in any frame or no frame with
@@ -753,8 +823,9 @@ def evaluate(
     per_camera: dict[str, _Scores] = {}
     for lg, positions in chosen:
         per_camera[lg.camera_name] = score(lg, predictor, positions, config, progress)
-    # The planning evaluation drives on the first chosen camera's costmap (the front one
-    # of the standard rigs); the pixel metrics pool every camera.
+    # The planning runs start at the first chosen camera's frames (the front one of the
+    # standard rigs) and plan on every chosen camera's costmap of the frame group; the
+    # pixel metrics pool every camera.
     log, positions = chosen[0]
     scores = per_camera[log.camera_name]
     if len(per_camera) > 1:
@@ -768,7 +839,8 @@ def evaluate(
     pixel = scores.pixel.compute()
     cal = scores.calibration.compute()
     reference = scores.reference.compute().to_dict()
-    runs = run_planning(log, predictor, config, progress=progress)
+    others = group_views(rig, log.camera_name) if len(rig) > 1 else None
+    runs = run_planning(log, predictor, config, progress=progress, others=others)
     metrics: dict[str, Any] = {**pixel.to_dict(), **cal.to_dict(), **planning_metrics(runs)}
     if scores.uncertainty is not None:
         metrics.update(scores.uncertainty.to_dict(scores.extra.get("novel_classes")))
@@ -785,7 +857,7 @@ def evaluate(
         }
     )
     if rig.meta.is_rig:
-        metrics["planning_camera"] = log.camera_name
+        metrics["planning_cameras"] = list(rig.names)
         metrics["cameras"] = {
             name: {**s.camera_metrics(), "frames_evaluated": len(p)}
             for (_, p), (name, s) in zip(chosen, per_camera.items(), strict=True)
