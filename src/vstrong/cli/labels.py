@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
-from dataclasses import fields, replace
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Literal
 
@@ -28,8 +28,16 @@ from vstrong.labels.geometric import (
     truth_agreement,
 )
 from vstrong.labels.overlay import geometric_truth_panels
+from vstrong.labels.rig import (
+    EgoFootprintCheck,
+    camera_label_stats,
+    ego_check_plain,
+    ego_footprint_check,
+    ego_mask_warning,
+)
 from vstrong.logs import Log
 from vstrong.logs.imageio import encode_png
+from vstrong.logs.rig import Rig
 from vstrong.utils.atomic import atomic_write_bytes, atomic_write_text, make_temp_dir, replace_dir
 from vstrong.utils.config import to_plain
 from vstrong.utils.errors import ConfigError
@@ -47,6 +55,8 @@ OUTPUT_NAMES = frozenset(
 )
 """Everything ``vstrong labels`` writes into --out; a folder holding anything else is not
 replaced."""
+RIG_SUMMARY = "cameras.json"
+"""A rig's --out holds one folder per camera (the one-camera layout) and this summary."""
 
 
 def labels(
@@ -57,6 +67,8 @@ def labels(
     cache_dir: Path | None = None,
     horizon: float = FootprintConfig.horizon,
     horizon_unit: Literal["samples", "metres", "seconds"] = FootprintConfig.horizon_unit,
+    past_horizon: float = FootprintConfig.past_horizon_s,
+    cameras: str | None = None,
     seed: int = SamplingConfig.seed,
     overlays: int = 20,
     frames: tuple[int, ...] = (),
@@ -76,6 +88,10 @@ def labels(
     ignored per pixel from the depth or LiDAR, docs/labels.md "Geometric truth") of the
     frames: geometric/NNNNNN.png for the overlays' frames and geometric.json (thresholds,
     shares per frame, agreement with the log's ground-truth labels when it has them).
+    A rig log labels every camera (or --cameras): OUT holds one such folder per camera
+    and cameras.json (per camera: shares of frames with future / past footprint
+    positives, pixels per frame, precision, the ego-mask check). A camera whose
+    footprint lands on the robot's body gets a one-line warning.
     OUT is written as a whole (into a hidden folder beside it, then renamed): an
     interrupted run leaves the previous OUT, never half of a new one.
 
@@ -87,9 +103,13 @@ def labels(
         cache_dir: label cache root (default <log>/cache/labels).
         horizon: footprint horizon length, in --horizon-unit.
         horizon_unit: samples (pose-table samples, the paper's T=300), metres or seconds.
+        past_horizon: also label the wheel track driven in this many seconds before
+            each frame (0: none, the default): what cameras looking back see.
+        cameras: a rig log's cameras to label, separated by commas (default all).
         seed: sampling seed.
-        overlays: number of overlay pictures (evenly spread over the labelled frames).
-        frames: compute only these frame positions (default: all).
+        overlays: number of overlay pictures per camera (evenly spread over the labelled
+            frames).
+        frames: compute only these frame positions (default: all; of every camera).
         geometric: also derive the geometric truth of the frames (needs depth or LiDAR).
         ground_tol: geometric truth: ground is at most this high above the local ground (m).
         obstacle_height: geometric truth: obstacles stand at least this high above it (m).
@@ -97,7 +117,12 @@ def labels(
     """
     truth_config = _truth_config(geometric, ground_tol, obstacle_height)
     config = LabelConfig(
-        footprint=replace(FootprintConfig(), horizon=horizon, horizon_unit=horizon_unit),
+        footprint=replace(
+            FootprintConfig(),
+            horizon=horizon,
+            horizon_unit=horizon_unit,
+            past_horizon_s=past_horizon,
+        ),
         proposer=replace(
             ProposerConfig(),
             name=proposer,
@@ -105,16 +130,116 @@ def labels(
         ),
         sampling=replace(SamplingConfig(), seed=seed),
     )
+    if not (np.isfinite(past_horizon) and past_horizon >= 0):
+        raise ConfigError(f"--past-horizon must be seconds >= 0 (finite), got {past_horizon}")
+    rig = Rig.open(log, _camera_list(cameras))
+    run = _Run(config, cache_dir, overlays, list(frames) or None, truth_config, not quiet)
+    if not rig.meta.is_rig:
+        return _label_one(run, out, rig[rig.names[0]])
+    return _label_rig(run, out, rig)
+
+
+@dataclass(frozen=True)
+class _Run:
+    """The settings of one ``vstrong labels`` run, the same for every camera."""
+
+    config: LabelConfig
+    cache_dir: Path | None
+    overlays: int
+    frames: list[int] | None
+    truth_config: GeometricTruthConfig | None
+    progress: bool
+
+    def label(self, lg: Log) -> LabelSet:
+        return ensure_labels(
+            lg, self.config, cache_dir=self.cache_dir, progress=self.progress, frames=self.frames
+        )
+
+
+def _camera_list(text: str | None) -> list[str] | None:
+    """``--cameras "front,left"`` -> ["front", "left"]; None or "all" -> None."""
+    if text is None or text.strip() == "all":
+        return None
+    names = [p.strip() for p in text.split(",")]
+    if not all(names):
+        raise ConfigError(f"--cameras: expected names separated by commas, got {text!r}")
+    return names
+
+
+def _label_one(run: _Run, out: Path, lg: Log) -> int:
+    """A one-camera log: OUT as it always was."""
     _check_out(out)
-    lg = Log.open(log)
-    result = ensure_labels(
-        lg, config, cache_dir=cache_dir, progress=not quiet, frames=list(frames) or None
-    )
-    q, g = _write_out(out, lg, result, overlays, truth_config, not quiet)
+    result = run.label(lg)
+    check = ego_footprint_check(lg, run.config, result.frames)
+    q, g = _write_out(out, lg, result, run.overlays, run.truth_config, run.progress)
     _print_summary(result, q)
+    if run.config.footprint.past_horizon_s > 0:
+        print(_stats_line(camera_label_stats(lg, result)))
     if g is not None:
         print(_geometric_line(g))
+    _warn(check)
     return 0
+
+
+def _label_rig(run: _Run, out: Path, rig: Rig) -> int:
+    """Every chosen camera of a rig: OUT/<camera>/ each, and OUT/cameras.json."""
+    _check_out(out, _rig_output_names(rig))
+    tmp = _temp_out(out)
+    try:
+        report: dict[str, object] = {"config": run.config.to_dict(), "cameras": {}}
+        printed = []
+        for lg in rig:
+            result = run.label(lg)
+            q, g = _write_camera(
+                tmp / lg.camera_name, lg, result, run.overlays, run.truth_config, run.progress
+            )
+            stats = camera_label_stats(lg, result)
+            check = ego_footprint_check(lg, run.config, result.frames)
+            stats["ego_check"] = ego_check_plain(check)
+            report["cameras"][lg.camera_name] = stats  # type: ignore[index]
+            printed.append((lg.camera_name, result, q, g, stats, check))
+        atomic_write_text(tmp / RIG_SUMMARY, json.dumps(report, indent=2))
+        _check_out(out, _rig_output_names(rig))
+        replace_dir(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    for name, result, q, g, stats, check in printed:
+        print(f"camera {name}:")
+        _print_summary(result, q)
+        print(_stats_line(stats))
+        if g is not None:
+            print(_geometric_line(g))
+        _warn(check)
+    return 0
+
+
+def _rig_output_names(rig: Rig) -> frozenset[str]:
+    """Names a rig's --out may hold: every camera's folder (of the whole log, so that
+    labelling fewer cameras may replace a full run) and the summary."""
+    return frozenset(rig.meta.camera_names) | {RIG_SUMMARY}
+
+
+def _stats_line(s: dict[str, object]) -> str:
+    """The summary's line of a camera's future / past footprint statistics."""
+
+    def pct(x: object) -> str:
+        return "-" if x is None else f"{float(x):.0%}"  # type: ignore[arg-type]
+
+    line = (
+        f"  footprint: frames with future positives {pct(s['frames_with_future'])}, "
+        f"with past positives {pct(s['frames_with_past'])}; pixels per frame "
+        f"future {s['future_pixels_per_frame']} past {s['past_pixels_per_frame']}"
+    )
+    if s["future_precision"] is not None or s["past_precision"] is not None:
+        line += f"; precision future {s['future_precision']} past {s['past_precision']}"
+    return line
+
+
+def _warn(check: EgoFootprintCheck) -> None:
+    warning = ego_mask_warning(check)
+    if warning is not None:
+        print(f"warning: {warning}")
 
 
 def _write_out(
@@ -130,30 +255,40 @@ def _write_out(
     when ``truth_config`` is given."""
     tmp = _temp_out(out)
     try:
-        config = result.config
-        atomic_write_text(tmp / "config.yaml", yaml.safe_dump(config.to_dict(), sort_keys=False))
-        summary = result.summary()
-        summary["skipped_frames"] = {
-            str(i): {"reason": s.reason, "detail": s.detail}
-            for i, s in sorted(result.skipped.items())
-        }
-        atomic_write_text(tmp / "summary.json", json.dumps(summary, indent=2))
-        shown = write_overlays(lg, result, tmp / "overlays", overlays)
-        q = label_quality(lg, result) if lg.has_labels and len(result) else None
-        if q is not None:
-            atomic_write_text(tmp / "label_quality.json", json.dumps(q, indent=2))
-        g = None
-        if truth_config is not None:
-            pictures = {int(p.stem) for p in shown}  # the overlays' frames
-            g = geometric_report(
-                lg, result.frames, truth_config, tmp / "geometric", pictures, progress
-            )
-            atomic_write_text(tmp / "geometric.json", json.dumps(g, indent=2))
+        q, g = _write_camera(tmp, lg, result, overlays, truth_config, progress)
         _check_out(out)  # still ours to replace (nothing was put there meanwhile)
         replace_dir(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+    return q, g
+
+
+def _write_camera(
+    tmp: Path,
+    lg: Log,
+    result: LabelSet,
+    overlays: int,
+    truth_config: GeometricTruthConfig | None,
+    progress: bool,
+) -> tuple[dict[str, object] | None, dict[str, object] | None]:
+    """One camera's output files into the folder ``tmp`` (see :func:`_write_out`)."""
+    config = result.config
+    atomic_write_text(tmp / "config.yaml", yaml.safe_dump(config.to_dict(), sort_keys=False))
+    summary = result.summary()
+    summary["skipped_frames"] = {
+        str(i): {"reason": s.reason, "detail": s.detail} for i, s in sorted(result.skipped.items())
+    }
+    atomic_write_text(tmp / "summary.json", json.dumps(summary, indent=2))
+    shown = write_overlays(lg, result, tmp / "overlays", overlays)
+    q = label_quality(lg, result) if lg.has_labels and len(result) else None
+    if q is not None:
+        atomic_write_text(tmp / "label_quality.json", json.dumps(q, indent=2))
+    g = None
+    if truth_config is not None:
+        pictures = {int(p.stem) for p in shown}  # the overlays' frames
+        g = geometric_report(lg, result.frames, truth_config, tmp / "geometric", pictures, progress)
+        atomic_write_text(tmp / "geometric.json", json.dumps(g, indent=2))
     return q, g
 
 
@@ -347,13 +482,13 @@ def _geometric_line(g: dict[str, object]) -> str:
     return line
 
 
-def _check_out(out: Path) -> None:
+def _check_out(out: Path, allowed: frozenset[str] = OUTPUT_NAMES) -> None:
     """Refuse an --out that is a file, or a folder with anything but a previous output
-    (it is replaced as a whole)."""
+    (names in ``allowed``; it is replaced as a whole)."""
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out {out}: is a file, not a folder")
     if out.is_dir():
-        other = sorted(p.name for p in out.iterdir() if p.name not in OUTPUT_NAMES)
+        other = sorted(p.name for p in out.iterdir() if p.name not in allowed)
         if other:
             shown = ", ".join(other[:3]) + (", ..." if len(other) > 3 else "")
             raise ConfigError(

@@ -43,11 +43,18 @@ from vstrong.labels.footprint import (
     footprint_labels,
     horizon_poses,
     occlusion_test,
+    past_poses,
     project_traces,
     rasterize_triangles,
     segment_validity,
 )
-from vstrong.labels.frame import FrameLabels, allowed_pixels, compute_frame_labels
+from vstrong.labels.frame import (
+    FrameFootprints,
+    FrameLabels,
+    allowed_pixels,
+    compute_frame_labels,
+    frame_footprints,
+)
 from vstrong.labels.geometric import (
     GROUND,
     IGNORED,
@@ -74,6 +81,12 @@ from vstrong.labels.proposers import (
     select_mask,
 )
 from vstrong.labels.quality import label_quality
+from vstrong.labels.rig import (
+    EgoFootprintCheck,
+    camera_label_stats,
+    ego_footprint_check,
+    ego_mask_warning,
+)
 from vstrong.labels.sampling import frame_rng, sample_inside_outside, sample_pixels
 
 __all__ = [
@@ -87,8 +100,10 @@ __all__ = [
     "CacheDirError",
     "ClassicalProposer",
     "DepthShapeError",
+    "EgoFootprintCheck",
     "Footprint",
     "FootprintConfig",
+    "FrameFootprints",
     "FrameIndexError",
     "FrameLabels",
     "GeometricTruth",
@@ -112,14 +127,18 @@ __all__ = [
     "allowed_pixels",
     "available_proposers",
     "cache_folder",
+    "camera_label_stats",
     "check_cache_root",
     "check_sam_folder",
     "compute_frame_labels",
     "create_proposer",
     "data_key",
+    "ego_footprint_check",
+    "ego_mask_warning",
     "ensure_labels",
     "fill_trace_segments",
     "footprint_labels",
+    "frame_footprints",
     "frame_geometric_truth",
     "frame_rng",
     "geometric_truth",
@@ -129,6 +148,7 @@ __all__ = [
     "local_ground_surface",
     "occlusion_test",
     "overlay_panels",
+    "past_poses",
     "project_traces",
     "rasterize_triangles",
     "sample_inside_outside",

@@ -164,11 +164,15 @@ def data_key(log: Log, config: LabelConfig) -> str:
     """12 hex digits of what the labels of ``log`` read besides the config: log.yaml, the
     frame and pose tables, the ego mask and the depth files (by size and modification
     time; :func:`vstrong.logs.log_fingerprint`), the image files when the proposer reads
-    images, and the SAM weights' content for the sam proposer."""
+    images, the SAM weights' content for the sam proposer, and a rig camera's name."""
     parts = ["meta", "frames", "poses", "ego_mask", "depth"]
     if config.proposer.name != "none":
         parts.append("images")
     h = hashlib.sha256(log_fingerprint(log, parts).encode())
+    if log.meta.is_rig:
+        # The cameras of a rig share log.yaml; their frame tables differ, and the name
+        # says outright that two views of one log never share labels.
+        h.update(f"camera {log.camera_name}".encode())
     if config.proposer.name == "sam":
         folder = Path(config.proposer.sam_weights or default_sam_folder()).expanduser()
         # A missing folder is reported by the proposer when it is built, with advice.

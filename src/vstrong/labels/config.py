@@ -53,6 +53,11 @@ class FootprintConfig:
     drops them."""
     longitudinal_offset_m: float = 0.0
     """x offset (vehicle frame) of the wheel contact points from the vehicle origin."""
+    past_horizon_s: float = 0.0
+    """Also project the wheel track driven in this many seconds before the frame time
+    (0: none, the paper). The ground just driven over is drivable and the cameras that
+    look back see it; a frame near the start of its log gets the shorter track the pose
+    table has. Off until measured on more rigs (docs/labels.md "Rigs")."""
 
     def validate(self, prefix: str = "--config.labels") -> None:
         """Refuse what labels nothing or nonsense (a horizon or pose gap <= 0, a negative
@@ -66,7 +71,10 @@ class FootprintConfig:
         from vstrong.utils.errors import ConfigError
 
         rules = [("horizon", True), ("max_pose_gap_s", True)]
-        rules += [(k, False) for k in ("min_depth_m", "occlusion_abs_tol_m", "occlusion_rel_tol")]
+        rules += [
+            (k, False)
+            for k in ("min_depth_m", "occlusion_abs_tol_m", "occlusion_rel_tol", "past_horizon_s")
+        ]
         for key, positive in rules:
             v = getattr(self, key)
             ok = isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
@@ -206,6 +214,10 @@ class LabelConfig:
         # the value read back from YAML) are the same config and must give one key.
         doc = LabelConfig.from_dict(self.to_dict()).to_dict()
         doc["proposer"].pop("sam_device", None)
+        if doc["footprint"]["past_horizon_s"] == 0:
+            # Without a past track the labels are those of before the option existed:
+            # the caches written then stay valid.
+            doc["footprint"].pop("past_horizon_s")
         if doc["proposer"]["name"] != "sam":
             doc["proposer"]["sam_weights"] = None
         doc["version"] = LABELS_ALGORITHM_VERSION

@@ -17,6 +17,18 @@ Pipeline for frame t, all vectorised over the horizon:
    or on the boundary), whose union is exact where OpenCV's even-odd fill would cancel
    overlapping segments (tight turns).
 5. The ego-vehicle mask is removed from the result.
+
+With ``FootprintConfig.past_horizon_s > 0`` the same steps run a second time on
+:func:`past_poses`, the track driven in the last seconds before t (newest first): ground
+the vehicle has just driven over is drivable, and cameras looking back (a rear camera)
+see it where the future never appears. Both masks are kept apart so a report can say
+which positives came from where (``FrameLabels.past_mask``).
+
+Any camera works: points with z <= ``min_depth_m`` are BEHIND (never projected, so a
+point behind a side or rear camera cannot wrap round into the image), segments are
+filled only between visible points (a trace that leaves the image and comes back gives
+two pieces, nothing across the gap), and the camera's distortion is applied (points
+beyond its monotonic range are OUTSIDE).
 """
 
 from __future__ import annotations
@@ -70,6 +82,36 @@ def horizon_poses(
         HorizonError: ``t`` lies outside the pose table, or inside a gap between two pose
             samples longer than ``max_pose_gap_s`` (the frame's own pose is missing).
     """
+    times, T, after, T0 = _frame_pose(pose_times, poses, t, config)
+    fut_t, fut_T = times[after:], T[after:]
+    # Stop before the first gap longer than allowed (t -> first future sample included).
+    steps = np.diff(np.concatenate([[t], fut_t]))
+    big = np.nonzero(steps > config.max_pose_gap_s)[0]
+    if big.size:
+        fut_t, fut_T = fut_t[: big[0]], fut_T[: big[0]]
+    if config.horizon_unit == "samples":
+        n = int(config.horizon)
+        fut_t, fut_T = fut_t[:n], fut_T[:n]
+    elif config.horizon_unit == "seconds":
+        keep = fut_t <= t + config.horizon
+        fut_t, fut_T = fut_t[keep], fut_T[keep]
+    elif config.horizon_unit == "metres":
+        xyz = np.concatenate([T0[:, :3, 3], fut_T[:, :3, 3]])
+        dist = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xyz, axis=0), axis=1))])
+        keep = dist[1:] <= config.horizon
+        fut_t, fut_T = fut_t[keep], fut_T[keep]
+    else:
+        raise ValueError(
+            f"horizon_unit must be samples, metres or seconds, got {config.horizon_unit!r}"
+        )
+    return np.concatenate([[t], fut_t]), np.concatenate([T0, fut_T])
+
+
+def _frame_pose(
+    pose_times: ArrayLike, poses: ArrayLike, t: float, config: FootprintConfig
+) -> tuple[FloatArray, FloatArray, int, FloatArray]:
+    """The checked pose table, the position of its first sample strictly after ``t`` and
+    the (1, 4, 4) pose interpolated at ``t``; raises HorizonError as :func:`horizon_poses`."""
     times = np.asarray(pose_times, dtype=np.float64)
     T = np.asarray(poses, dtype=np.float64)
     if times.ndim != 1 or T.shape != (times.shape[0], 4, 4) or times.size == 0:
@@ -93,28 +135,42 @@ def horizon_poses(
     # Interpolate from the two bracketing samples only: the full table can be long.
     lo = max(after - 1, 0)
     T0 = interpolate_poses(times[lo : lo + 2], T[lo : lo + 2], np.array([t]))
-    fut_t, fut_T = times[after:], T[after:]
-    # Stop before the first gap longer than allowed (t -> first future sample included).
-    steps = np.diff(np.concatenate([[t], fut_t]))
+    return times, T, after, T0
+
+
+def past_poses(
+    pose_times: ArrayLike, poses: ArrayLike, t: float, config: FootprintConfig
+) -> tuple[FloatArray, FloatArray]:
+    """Vehicle poses of the track driven before frame time ``t``, newest first.
+
+    The first pose is interpolated at ``t``; then follow the pose-table samples with time
+    strictly before ``t`` and at most ``config.past_horizon_s`` earlier, in descending
+    time. The track stops at the first table gap longer than ``max_pose_gap_s`` (going
+    back in time); at the start of a log it is simply shorter.
+
+    Args:
+        pose_times: (N,) strictly increasing pose times.
+        poses: (N, 4, 4) T_world_vehicle.
+        t: frame time.
+        config: ``past_horizon_s`` and ``max_pose_gap_s``.
+
+    Returns:
+        times: (P,) descending, P >= 1, times[0] == t (P == 1 when past_horizon_s is 0).
+        T_world_vehicle: (P, 4, 4).
+
+    Raises:
+        HorizonError: as :func:`horizon_poses` (the frame's own pose is missing).
+    """
+    times, T, _, T0 = _frame_pose(pose_times, poses, t, config)
+    before = int(np.searchsorted(times, t, side="left"))  # samples strictly before t
+    past_t, past_T = times[:before][::-1], T[:before][::-1]
+    keep = past_t >= t - config.past_horizon_s
+    past_t, past_T = past_t[keep], past_T[keep]
+    steps = -np.diff(np.concatenate([[t], past_t]))
     big = np.nonzero(steps > config.max_pose_gap_s)[0]
     if big.size:
-        fut_t, fut_T = fut_t[: big[0]], fut_T[: big[0]]
-    if config.horizon_unit == "samples":
-        n = int(config.horizon)
-        fut_t, fut_T = fut_t[:n], fut_T[:n]
-    elif config.horizon_unit == "seconds":
-        keep = fut_t <= t + config.horizon
-        fut_t, fut_T = fut_t[keep], fut_T[keep]
-    elif config.horizon_unit == "metres":
-        xyz = np.concatenate([T0[:, :3, 3], fut_T[:, :3, 3]])
-        dist = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xyz, axis=0), axis=1))])
-        keep = dist[1:] <= config.horizon
-        fut_t, fut_T = fut_t[keep], fut_T[keep]
-    else:
-        raise ValueError(
-            f"horizon_unit must be samples, metres or seconds, got {config.horizon_unit!r}"
-        )
-    return np.concatenate([[t], fut_t]), np.concatenate([T0, fut_T])
+        past_t, past_T = past_t[: big[0]], past_T[: big[0]]
+    return np.concatenate([[t], past_t]), np.concatenate([T0, past_T])
 
 
 @dataclass

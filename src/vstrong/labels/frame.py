@@ -21,6 +21,7 @@ from vstrong.labels.footprint import (
     Footprint,
     footprint_labels,
     horizon_poses,
+    past_poses,
 )
 from vstrong.labels.ground import ground_context
 from vstrong.labels.proposers import Proposer, bound_by_ground, select_mask
@@ -70,10 +71,33 @@ class FrameLabels:
     trace_state: NDArray[np.uint8] = field(default_factory=lambda: np.zeros((2, 0), np.uint8))
     """(2, T) per point: 0 visible, 1 behind camera, 2 outside image, 3 occluded. Points in
     state 0 or 3 are the traces before occlusion filtering, state 0 after."""
+    past_mask: BoolArray | None = None
+    """(H, W) footprint of the track driven before the frame (ego vehicle removed), or
+    None without a past track (``FootprintConfig.past_horizon_s`` = 0). With it,
+    ``traj_mask`` is the union of the future and past footprints."""
+    future_mask: BoolArray | None = None
+    """(H, W) future footprint alone; None when there is no past track (then it is
+    ``traj_mask``)."""
+    past_trace_uv: NDArray[np.float32] = field(
+        default_factory=lambda: np.zeros((2, 0, 2), np.float32)
+    )
+    """(2, P, 2) projected left / right past traces, newest first (empty without)."""
+    past_trace_state: NDArray[np.uint8] = field(default_factory=lambda: np.zeros((2, 0), np.uint8))
+    """(2, P) states of the past trace points, as ``trace_state``."""
 
     @property
     def has_mask(self) -> bool:
         return self.mask is not None
+
+    @property
+    def future_footprint(self) -> BoolArray:
+        """(H, W) pixels the future wheel track covers (ego vehicle removed)."""
+        return self.traj_mask if self.future_mask is None else self.future_mask
+
+    @property
+    def past_footprint(self) -> BoolArray:
+        """(H, W) pixels the past wheel track covers (all False without a past track)."""
+        return np.zeros_like(self.traj_mask) if self.past_mask is None else self.past_mask
 
     @property
     def counts(self) -> dict[str, int]:
@@ -113,6 +137,18 @@ class FrameLabels:
             "mask_reason": np.asarray(self.mask_reason),
             "trace_uv": self.trace_uv.astype(np.float32),
             "trace_state": self.trace_state.astype(np.uint8),
+        } | self._past_arrays()
+
+    def _past_arrays(self) -> dict[str, np.ndarray]:
+        """The past track's arrays; none without one, so such a file is byte for byte
+        what it was before the past track existed."""
+        if self.past_mask is None:
+            return {}
+        return {
+            "past_mask": np.packbits(self.past_mask.ravel()),
+            "future_mask": np.packbits(self.future_footprint.ravel()),
+            "past_trace_uv": self.past_trace_uv.astype(np.float32),
+            "past_trace_state": self.past_trace_state.astype(np.uint8),
         }
 
     def save(self, path: str | os.PathLike[str]) -> Path:
@@ -144,9 +180,22 @@ class FrameLabels:
                 mask_reason=str(a["mask_reason"]),
                 trace_uv=a["trace_uv"],
                 trace_state=a["trace_state"],
+                **_load_past(a, unpack),
             )
         except KeyError as e:
             raise LabelError(f"{path}: label file lacks array {e}") from e
+
+
+def _load_past(a: dict[str, np.ndarray], unpack: Any) -> dict[str, Any]:
+    """FrameLabels' past-track fields from a label file's arrays (none when it has none)."""
+    if "past_mask" not in a:
+        return {}
+    return {
+        "past_mask": unpack(a["past_mask"]),
+        "future_mask": unpack(a["future_mask"]),
+        "past_trace_uv": a["past_trace_uv"],
+        "past_trace_state": a["past_trace_state"],
+    }
 
 
 def allowed_pixels(
@@ -169,44 +218,90 @@ def has_depth(depth: NDArray[np.floating], min_fraction: float = 0.01) -> bool:
         return bool(np.mean(np.isfinite(d) & (d > 0)) >= min_fraction)
 
 
-def _frame_footprint(
-    log: Log, i: int, config: LabelConfig
-) -> tuple[NDArray[np.float64], NDArray[np.floating], Footprint]:
-    """The horizon poses (M, 4, 4), the depth (H, W) and the footprint of frame ``i``."""
+@dataclass
+class FrameFootprints:
+    """The footprint stage of one frame: its depth, future and (optional) past tracks."""
+
+    poses: NDArray[np.float64]
+    """(M, 4, 4) horizon poses, the frame's first."""
+    depth: NDArray[np.floating]
+    """(H, W) depth map."""
+    future: Footprint
+    past_poses: NDArray[np.float64] | None = None
+    """(P, 4, 4) past poses, the frame's first, newest first; None without a past track."""
+    past: Footprint | None = None
+
+    @property
+    def ground_poses(self) -> NDArray[np.float64]:
+        """(K, 4, 4) poses on the driven ground, the frame's first: future and past."""
+        if self.past_poses is None:
+            return self.poses
+        return np.concatenate([self.poses, self.past_poses[1:]])
+
+
+def frame_footprints(
+    log: Log, i: int, config: LabelConfig, apply_ego_mask: bool = True
+) -> FrameFootprints:
+    """The horizon poses, the depth and the footprints of frame position ``i``.
+
+    Args:
+        log: an open log (one camera).
+        i: frame position.
+        config: label settings (``footprint.past_horizon_s`` > 0 adds the past track).
+        apply_ego_mask: remove the log's ego mask from the footprint masks (False: the
+            footprint as projected, for checking the ego mask).
+
+    Raises:
+        SkipFrame: "short_horizon", no pose follows the frame time (nor precedes it
+            when the past track is on).
+        HorizonError, DepthShapeError: as :func:`compute_frame_labels`.
+    """
     rec = log.records[i]
+    fc = config.footprint
     try:
-        times, T = horizon_poses(log.pose_times, log.poses, rec.timestamp, config.footprint)
+        times, T = horizon_poses(log.pose_times, log.poses, rec.timestamp, fc)
+        past_t, past_T = (
+            past_poses(log.pose_times, log.poses, rec.timestamp, fc)
+            if fc.past_horizon_s > 0
+            else (None, None)
+        )
     except HorizonError as e:
         raise HorizonError(f"frame {i} (t={rec.timestamp:.6f}): {e}") from None
-    if len(times) < 2:
+    if len(times) < 2 and (past_t is None or len(past_t) < 2):
         raise SkipFrame(
             "short_horizon",
             f"frame {i}: no pose sample follows the frame time "
-            "(end of the log), so there is no trajectory to project",
+            "(end of the log)"
+            + (" nor precedes it" if past_t is not None else "")
+            + ", so there is no trajectory to project",
         )
     depth = log.load_depth(i)
-    try:
-        fp = footprint_labels(
-            T,
-            log.meta.T_vehicle_camera,
-            log.meta.camera,
-            log.meta.vehicle.track_width,
-            depth,
-            log.ego_mask,
-            config.footprint,
-            horizon_times=times,
+    ego = log.ego_mask if apply_ego_mask else None
+
+    def project(poses: NDArray[np.float64], pose_times: NDArray[np.float64]) -> Footprint:
+        m = log.meta
+        return footprint_labels(
+            poses, m.T_vehicle_camera, m.camera, m.vehicle.track_width, depth, ego, fc, pose_times
         )
+
+    try:
+        future = project(T, times)
+        past = None if past_T is None or past_t is None else project(past_T, past_t)
     except LabelError as e:
         raise type(e)(f"frame {i}: {e}") from None
-    return T, depth, fp
+    return FrameFootprints(T, depth, future, past_T, past)
 
 
-def _check_positives(i: int, fp: Footprint, allowed: BoolArray, min_pixels: int) -> None:
+def _check_positives(
+    i: int, traj_mask: BoolArray, fps: FrameFootprints, allowed: BoolArray, min_pixels: int
+) -> None:
     """SkipFrame("few_positives") when the trajectory mask has fewer than ``min_pixels``
-    usable pixels, saying where the trace points went."""
-    usable = int((fp.traj_mask & allowed).sum())
+    usable pixels, saying where the trace points went (future and past together)."""
+    usable = int((traj_mask & allowed).sum())
     if usable < min_pixels:
-        st = fp.traces.state
+        st = fps.future.traces.state
+        if fps.past is not None:
+            st = np.concatenate([st, fps.past.traces.state], axis=1)
         raise SkipFrame(
             "few_positives",
             f"frame {i}: trajectory mask has {usable} usable pixels (< "
@@ -305,27 +400,34 @@ def compute_frame_labels(
             table).
         DepthShapeError: the depth map does not match the camera.
     """
-    T, depth, fp = _frame_footprint(log, i, config)
+    fps = frame_footprints(log, i, config)
+    fp, past = fps.future, fps.past
+    traj_mask = fp.traj_mask if past is None else fp.traj_mask | past.traj_mask
     sc = config.sampling
-    allowed = allowed_pixels(log.ego_mask, depth, sc.exclude_unknown_depth)
-    _check_positives(i, fp, allowed, sc.min_positive_pixels)
+    allowed = allowed_pixels(log.ego_mask, fps.depth, sc.exclude_unknown_depth)
+    _check_positives(i, traj_mask, fps, allowed, sc.min_positive_pixels)
     rng = frame_rng(sc.seed, i)
     traj_pos, traj_neg = sample_inside_outside(
-        fp.traj_mask, allowed, sc.traj_positives, sc.traj_negatives, rng
+        traj_mask, allowed, sc.traj_positives, sc.traj_negatives, rng
     )
     labels = FrameLabels(
         frame=i,
         timestamp=log.records[i].timestamp,
-        traj_mask=fp.traj_mask,
+        traj_mask=traj_mask,
         traj_pos=traj_pos,
         traj_neg=traj_neg,
         trace_uv=fp.traces.uv,
         trace_state=fp.traces.state,
         mask_reason="proposer_none",
     )
+    if past is not None:
+        labels.past_mask, labels.future_mask = past.traj_mask, fp.traj_mask
+        labels.past_trace_uv, labels.past_trace_state = past.traces.uv, past.traces.state
     if proposer is None or proposer.name == "none":
         return labels
-    masks, scores = _propose(log, i, config, proposer, labels, T, depth, image_embeddings)
+    masks, scores = _propose(
+        log, i, config, proposer, labels, fps.ground_poses, fps.depth, image_embeddings
+    )
     pc = config.proposer
     n_px = log.meta.camera.width * log.meta.camera.height
     k, reason = select_mask(

@@ -18,7 +18,7 @@ from vstrong.utils.atomic import atomic_write_bytes
 
 RGB = NDArray[np.uint8]
 GREEN, RED, YELLOW = (40, 220, 40), (230, 30, 30), (255, 230, 0)
-BLUE, MAGENTA = (40, 120, 255), (230, 0, 230)
+BLUE, MAGENTA, CYAN = (40, 120, 255), (230, 0, 230), (0, 230, 230)
 
 
 def _tint(image: RGB, mask: NDArray[np.bool_], color: tuple[int, int, int], alpha: float) -> RGB:
@@ -51,13 +51,30 @@ def _trace(
     return image
 
 
+def _traces(
+    image: RGB,
+    uv: NDArray[np.floating],
+    state: NDArray[np.uint8],
+    colour: tuple[int, int, int],
+    r: int,
+) -> None:
+    """Draw (2, T, 2) traces in place: red before occlusion filtering, ``colour`` after,
+    red dots on the occluded points."""
+    for s in range(state.shape[0]):
+        st, pts = state[s], uv[s]
+        _trace(image, pts, (st == VISIBLE) | (st == OCCLUDED), RED)
+        _trace(image, pts, st == VISIBLE, colour)
+        _dots(image, pts[st == OCCLUDED], RED, r)
+
+
 def overlay_panels(image: RGB, labels: FrameLabels) -> RGB:
     """Three panels side by side, as in the paper's Fig. 2:
 
     (a) the projected traces before occlusion filtering (red: occluded points) and after
-        (yellow); (b) the trajectory mask (green) with its positive (green) and negative
-        (red) samples; (c) the selected mask (blue) with its samples (or the image with
-        the reason there is none).
+        (yellow; the past track's cyan); (b) the trajectory mask (green; where only the
+        past track covers it, cyan) with its positive (green) and negative (red) samples;
+        (c) the selected mask (blue) with its samples (or the image with the reason
+        there is none).
 
     Args:
         image: (H, W, 3) uint8 RGB.
@@ -68,12 +85,12 @@ def overlay_panels(image: RGB, labels: FrameLabels) -> RGB:
     """
     r = 0 if image.shape[1] < 240 else 1  # dot half-size: small images would drown in dots
     a = image.copy()
-    for s in range(labels.trace_state.shape[0]):
-        st, uv = labels.trace_state[s], labels.trace_uv[s]
-        _trace(a, uv, (st == VISIBLE) | (st == OCCLUDED), RED)
-        _trace(a, uv, st == VISIBLE, YELLOW)
-        _dots(a, uv[st == OCCLUDED], RED, r)
+    _traces(a, labels.trace_uv, labels.trace_state, YELLOW, r)
+    _traces(a, labels.past_trace_uv, labels.past_trace_state, CYAN, r)
     b = _tint(image, labels.traj_mask, GREEN, 0.45)
+    if labels.past_mask is not None:
+        only_past = labels.past_mask & ~labels.future_footprint
+        b[only_past] = _tint(image, only_past, CYAN, 0.45)[only_past]
     _dots(b, labels.traj_neg, RED, r)
     _dots(b, labels.traj_pos, GREEN, r)
     if labels.mask is not None:
