@@ -3,12 +3,16 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
+import numpy as np
 import tyro
+from numpy.typing import NDArray
 
 from vstrong.logs import validate
+from vstrong.utils.errors import ConfigError
 
 
 def check(
@@ -54,3 +58,176 @@ def check(
     for w in report.warnings:
         print(f"  warning: {w}")
     return 0
+
+
+def ego_mask(
+    log: Annotated[Path, tyro.conf.Positional],
+    polygons: Path | None = None,
+    png: str | None = None,
+    from_drive: bool = False,
+    cameras: str | None = None,
+    drive_frames: int = 40,
+    threshold: float = 6.0,
+    dry_run: bool = False,
+    overlays: Path | None = None,
+    past_horizon_s: float = 0.0,
+) -> int:
+    """Give a log's cameras ego masks (the robot's own body) and draw them over the images.
+
+    The masks come from a polygon file (data/ego_masks/*.yaml, drawn on the recorded or
+    the log's images; see docs/import-folder.md), PNGs, or the log's own drive: pixels that
+    stay the same while the scene moves past are the robot's body. The log is written
+    again atomically (hard links for the frames); cameras the source has no mask for keep
+    theirs. Prints each camera's masked share and, with --overlays, where the projected
+    footprint falls (on the mask or off it).
+
+    Args:
+        log: the log folder (one camera or a rig).
+        polygons: polygon YAML, per camera (source or log pixel coordinates).
+        png: PNG per camera, {name} standing for the camera name (non-zero: robot).
+        from_drive: find the static pixels of the log's drive (needs a moving robot).
+        cameras: only these cameras (comma-separated; default: every camera).
+        drive_frames: frames spread over the log that --from-drive compares.
+        threshold: --from-drive: grey-level standard deviation below which a pixel is static.
+        dry_run: print the shares and draw the overlays without writing the log.
+        overlays: folder for PNGs of each camera's first frame with the mask and footprint.
+        past_horizon_s: overlays also show the track driven this many seconds before.
+    """
+    from vstrong.logs.egomask import apply_ego_masks
+    from vstrong.logs.rig import parse_camera_list
+
+    if sum([polygons is not None, png is not None, from_drive]) > 1:
+        raise ConfigError("give one of --polygons, --png and --from-drive")
+    names = parse_camera_list(cameras)
+    masks = _compute_masks(log, names, polygons, png, from_drive, drive_frames, threshold)
+    for name, m in masks.items():
+        print(f"  {name:<12} ego mask {m.mean():6.1%} of the image")
+    if masks and not dry_run:
+        apply_ego_masks(log, masks)
+        print(f"OK   {log}: ego masks of {', '.join(masks)} written")
+    if overlays is not None:
+        for line in _write_overlays(log, names, overlays, masks, past_horizon_s):
+            print(line)
+    return 0
+
+
+def _compute_masks(
+    log: Path,
+    names: tuple[str, ...] | None,
+    polygons: Path | None,
+    png: str | None,
+    from_drive: bool,
+    drive_frames: int,
+    threshold: float,
+) -> dict[str, NDArray[np.bool_]]:
+    """camera -> (H, W) mask at the log's size from the chosen source (none: {})."""
+    from vstrong.logs.egomask import (
+        EgoMaskError,
+        StaticMaskConfig,
+        log_mask,
+        read_mask_png,
+        read_polygon_file,
+        static_pixel_mask,
+    )
+    from vstrong.logs.rig import Rig
+
+    rig = Rig.open(log, names)
+    out: dict[str, NDArray[np.bool_]] = {}
+    pf = read_polygon_file(polygons) if polygons is not None else None
+    for lg in rig:
+        name = lg.camera_name
+        if pf is not None and name in pf.cameras:
+            out[name] = log_mask(pf, name, rig.meta, log)
+        elif png is not None:
+            out[name] = read_mask_png(Path(png.replace("{name}", name)), lg.meta.camera.size)
+        elif from_drive:
+            n = min(drive_frames, len(lg))
+            picks = np.unique(np.linspace(0, len(lg) - 1, n).round().astype(int))
+            try:
+                out[name] = static_pixel_mask(
+                    [lg.load_image(int(i)) for i in picks], StaticMaskConfig(threshold=threshold)
+                )
+            except ValueError as e:
+                raise EgoMaskError(log, f"camera {name}: {e}") from None
+    if pf is not None and not out:
+        raise EgoMaskError(
+            pf.path, f"no camera of the log ({', '.join(rig.names)}) is in the polygon file"
+        )
+    return out
+
+
+def footprint_caveat(source: Mapping[str, Any]) -> str | None:
+    """What a projected footprint of a log rests on, in words (None: nothing assumed)."""
+    held = source.get("held_first_pose")
+    if isinstance(held, Mapping):
+        return (
+            f"poses start {held.get('seconds')} s after the image: the footprint assumes "
+            f"the robot stood at the first pose until then (the poses show it still for "
+            f"{held.get('still_after_s')} s after it)"
+        )
+    if source.get("trajectory") == "none":
+        return "no trajectory: stand-in poses, no footprint"
+    return None
+
+
+def _overlay(
+    rgb: NDArray[np.uint8], ego: NDArray[np.bool_], fp: NDArray[np.bool_], lines: list[str]
+) -> NDArray[np.uint8]:
+    """The image with the ego mask (magenta), the footprint off it (green) and on it (red),
+    and ``lines`` of text above, at most 800 pixels on its longer side."""
+    import cv2
+
+    out = rgb.astype(np.float32)
+    for m, colour, a in ((ego, (255, 0, 255), 0.45), (fp & ~ego, (0, 255, 0), 0.55)):
+        out[m] = (1 - a) * out[m] + a * np.array(colour, np.float32)
+    out[fp & ego] = (255, 0, 0)
+    img = out.astype(np.uint8)
+    s = 800 / max(img.shape[:2])
+    img = cv2.resize(img, (round(img.shape[1] * s), round(img.shape[0] * s)), cv2.INTER_AREA)
+    bar = np.zeros((18 * len(lines) + 6, img.shape[1], 3), np.uint8)
+    for k, text in enumerate(lines):
+        cv2.putText(bar, text, (4, 16 + 18 * k), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (255, 255, 255), 1)
+    return np.concatenate([bar, img])
+
+
+def _write_overlays(
+    log: Path,
+    names: tuple[str, ...] | None,
+    folder: Path,
+    masks: Mapping[str, NDArray[np.bool_]],
+    past_horizon_s: float,
+) -> list[str]:
+    """``<folder>/<camera>.png`` of each camera's first frame; one line each."""
+    import textwrap
+
+    from vstrong.labels.config import FootprintConfig, LabelConfig
+    from vstrong.labels.errors import HorizonError, LabelError, SkipFrame
+    from vstrong.labels.frame import frame_footprints
+    from vstrong.logs.imageio import encode_png
+    from vstrong.logs.rig import Rig
+    from vstrong.utils.atomic import atomic_write_bytes
+
+    folder.mkdir(parents=True, exist_ok=True)
+    config = LabelConfig(footprint=FootprintConfig(past_horizon_s=past_horizon_s))
+    lines = []
+    for lg in Rig.open(log, names):
+        name = lg.camera_name
+        ego = masks.get(name, lg.ego_mask)
+        try:
+            fps = frame_footprints(lg, 0, config, apply_ego_mask=False)
+            fp = fps.future.traj_mask | (fps.past.traj_mask if fps.past is not None else False)
+        except (SkipFrame, HorizonError, LabelError):
+            fp = np.zeros_like(ego)
+        on = int((fp & ego).sum())
+        caveat = footprint_caveat(lg.meta.source)
+        head = (
+            f"{lg.meta.name} {name}: ego mask {ego.mean():.1%}; footprint {int(fp.sum())} px, "
+            f"{on} on the mask"
+        )
+        text = [head, *textwrap.wrap(f"caveat: {caveat}", 100)] if caveat else [head]
+        path = folder / f"{name}.png"
+        atomic_write_bytes(path, encode_png(_overlay(lg.load_image(0), ego, fp, text)))
+        lines.append(f"  {name:<12} {head.split(': ', 1)[1]} -> {path}")
+        if caveat:
+            lines.append(f"  {'':<12} caveat: {caveat}")
+    return lines

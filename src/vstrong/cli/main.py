@@ -28,6 +28,7 @@ import vstrong
 COMMANDS: dict[str, tuple[str, str]] = {
     "info": ("vstrong.cli.info:info", "versions, available encoders / proposers, weight locations"),
     "logs check": ("vstrong.cli.logs:check", "validate a driving log folder and print a summary"),
+    "logs ego-mask": ("vstrong.cli.logs:ego_mask", "ego masks of a log's cameras, with overlays"),
     "synth": ("vstrong.cli.synth:synth", "generate a synthetic off-road driving log"),
     "import rellis3d": ("vstrong.cli.importers:rellis3d", "import a RELLIS-3D sequence as a log"),
     "import rosbag": ("vstrong.cli.importers:rosbag", "import a ROS 1 / ROS 2 bag as a log"),
