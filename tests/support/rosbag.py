@@ -230,3 +230,40 @@ def write_bag(
     ]
     msgs.append(b.tf(pose_times[0] - 0.01, "/tf_static", static))
     return b.write(path, kind, msgs)
+
+
+# A second camera for rig bags: another size, rate and mount (looking back).
+REAR_IMAGE = "/rear/image_raw"
+REAR_INFO = "/rear/camera_info"
+REAR_W, REAR_H = 40, 30
+REAR_K = (25.0, 26.0, 19.5, 14.5)
+REAR_T = 100.15 + 0.35 * np.arange(5)  # 5 images at ~2.9 Hz, the front camera's at 5 Hz
+T_BASE_REAR = make_se3(rotation_about_z(np.pi), [-0.4, 0.0, 1.0]) @ T_BODY_OPTICAL
+
+
+def rear_image_at(i: int) -> np.ndarray:
+    rng = np.random.default_rng(1000 + i)
+    return rng.integers(0, 256, (REAR_H, REAR_W, 3), dtype=np.uint8)
+
+
+def write_rig_bag(path: Path, kind: str) -> Path:
+    """The bag of :func:`write_bag` (front camera, odometry, tf) plus a rear camera
+    (``REAR_IMAGE`` / ``REAR_INFO``, frame ``rear_optical`` at ``T_BASE_REAR``) at its own
+    rate, with its own size and intrinsics."""
+    b = Messages(kind == "ros1")
+    msgs: list[Message] = []
+    for i, t in enumerate(IMAGE_T):
+        msgs.append(b.image(t, IMAGE, "camera_optical", image_at(i), "rgb8"))
+        msgs.append(b.camera_info(t, INFO, "camera_optical", (W, H), (FX, FY, CX, CY), DIST))
+    for i, t in enumerate(REAR_T):
+        msgs.append(b.image(t, REAR_IMAGE, "rear_optical", rear_image_at(i), "rgb8"))
+        msgs.append(b.camera_info(t, REAR_INFO, "rear_optical", (REAR_W, REAR_H), REAR_K, [0] * 5))
+    for t, M in zip(POSE_T, world_vehicle(POSE_T), strict=True):
+        msgs.append(b.odometry(t, ODOM, M))
+    static = [
+        b.transform(0.0, "base_link", "camera_link", T_BASE_CAMLINK),
+        b.transform(0.0, "camera_link", "camera_optical", T_BODY_OPTICAL),
+        b.transform(0.0, "base_link", "rear_optical", T_BASE_REAR),
+    ]
+    msgs.append(b.tf(POSE_T[0] - 0.01, "/tf_static", static))
+    return b.write(path, kind, msgs)

@@ -108,10 +108,11 @@ def rellis3d(
 
 def rosbag(
     bag: Annotated[Path, tyro.conf.Positional],
-    image_topic: str,
-    camera_info_topic: str,
     pose_source: str,
     out: Path,
+    image_topic: str | None = None,
+    camera_info_topic: str | None = None,
+    cameras: tuple[str, ...] = (),
     depth_topic: str | None = None,
     camera_frame: str | None = None,
     camera_frame_convention: Literal["optical", "body"] = "optical",
@@ -132,10 +133,13 @@ def rosbag(
 
     Args:
         bag: ROS 1 .bag file or ROS 2 bag folder.
-        image_topic: sensor_msgs/Image or CompressedImage topic.
-        camera_info_topic: sensor_msgs/CameraInfo topic of the camera.
         pose_source: odom:TOPIC (nav_msgs/Odometry) or tf:PARENT:CHILD.
         out: output log folder.
+        image_topic: sensor_msgs/Image or CompressedImage topic (one camera).
+        camera_info_topic: sensor_msgs/CameraInfo topic of the camera.
+        cameras: several cameras into one rig log, each NAME=IMAGE_TOPIC,INFO_TOPIC[,DEPTH]
+            (instead of --image-topic / --camera-info-topic / --depth-topic); each camera
+            keeps its own rate.
         depth_topic: optional depth image topic (16UC1 mm, 32FC1 m), registered to the image.
         camera_frame: tf frame of the camera (default: camera_info's header.frame_id).
         camera_frame_convention: optical (z forward, ROS optical frame) or body (x forward).

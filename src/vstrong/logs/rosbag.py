@@ -41,7 +41,7 @@ from __future__ import annotations
 import warnings
 from collections import deque
 from collections.abc import Iterator, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -51,7 +51,14 @@ from numpy.typing import NDArray
 
 from vstrong.geometry import CameraIntrinsics, interpolate_poses, se3_from_quat_trans, se3_inverse
 from vstrong.logs.errors import LogError
-from vstrong.logs.format import DepthSpec, LogMeta, Ontology, VehicleGeometry
+from vstrong.logs.format import (
+    DepthSpec,
+    LogMeta,
+    Ontology,
+    VehicleGeometry,
+    check_camera_name,
+    rig_camera,
+)
 from vstrong.logs.imageio import decode_image_bytes
 from vstrong.logs.importing import (
     DropCounts,
@@ -63,6 +70,7 @@ from vstrong.logs.importing import (
 )
 from vstrong.logs.writer import check_output
 from vstrong.utils.atomic import output_lock
+from vstrong.utils.errors import ConfigError
 from vstrong.utils.optional import require
 
 # REP-103: T_body_optical for a camera link with x forward, y left, z up.
@@ -85,12 +93,18 @@ class RosbagImportConfig:
 
     bag: Path
     """A ROS 1 ``.bag`` file or a ROS 2 bag folder (or its ``.db3`` / ``.mcap`` file)."""
-    image_topic: str
-    """sensor_msgs/Image or sensor_msgs/CompressedImage topic of the camera."""
-    camera_info_topic: str
+    image_topic: str | None = None
+    """sensor_msgs/Image or sensor_msgs/CompressedImage topic of the camera (one camera;
+    with ``cameras`` leave it out)."""
+    camera_info_topic: str | None = None
     """sensor_msgs/CameraInfo topic of that camera."""
-    pose_source: str
-    """``odom:TOPIC`` (nav_msgs/Odometry) or ``tf:PARENT:CHILD`` (tf chain)."""
+    pose_source: str = ""
+    """``odom:TOPIC`` (nav_msgs/Odometry) or ``tf:PARENT:CHILD`` (tf chain); required."""
+    cameras: tuple[str, ...] = ()
+    """Several cameras into one rig log (format version 2): each
+    ``NAME=IMAGE_TOPIC,INFO_TOPIC[,DEPTH_TOPIC]``. Each camera keeps its own frames (its
+    rate, its stamps; frame groups are formed when the log is read), its intrinsics and
+    its ``T_vehicle_camera`` from its camera_info's frame; the poses are shared."""
     depth_topic: str | None = None
     """Optional registered depth images (16UC1 mm, 32FC1 m, or compressedDepth)."""
     camera_frame: str | None = None
@@ -453,6 +467,7 @@ def import_rosbag(config: RosbagImportConfig, out: Path, progress: bool = True) 
 
     check_import_config(config)
     bag = Path(config.bag)
+    _check_topics(config, bag)
     try:
         src = PoseSource.parse(config.pose_source)
     except ValueError as e:
@@ -469,6 +484,8 @@ def import_rosbag(config: RosbagImportConfig, out: Path, progress: bool = True) 
         # Held for the whole import, so a second import into the same folder stops now
         # rather than after reading the bag.
         with output_lock(out):
+            if config.cameras:
+                return _import_rig(reader, config, src, bag, Path(out), progress)
             return _import(reader, config, src, bag, Path(out), progress)
     finally:
         reader.close()
@@ -807,9 +824,10 @@ def _meta(
     )
 
 
-def _import(
-    reader: Any, config: RosbagImportConfig, src: PoseSource, bag: Path, out: Path, progress: bool
-) -> Path:
+def _scan_camera(
+    reader: Any, config: RosbagImportConfig, src: PoseSource, bag: Path
+) -> tuple[_Topics, _Scan, CameraIntrinsics]:
+    """Pass 1 for one camera (its image / camera_info / depth topics, the poses and tf)."""
     topics = _find_topics(reader, config, src, bag)
     scan = _scan_bag(reader, topics, bag)
     if not scan.image_times:
@@ -819,33 +837,45 @@ def _import(
             bag, f"camera_info topic {config.camera_info_topic!r} has no messages"
         )
     try:
-        camera = camera_from_info(scan.info, config.camera_info_topic)
+        camera = camera_from_info(scan.info, str(config.camera_info_topic))
     except ValueError as e:
         raise RosbagImportError(bag, str(e)) from None
-    poses = _vehicle_poses(scan, src, config, bag)
-    T_vehicle_camera, camera_frame = _camera_extrinsics(scan, poses.vehicle, config, bag)
-    sync = _synchronise(scan, poses.t, config, bool(topics.depth))
+    return topics, scan, camera
+
+
+def _warn_sync(scan: _Scan, sync: _Sync, poses: _Poses, bag: Path, what: str) -> None:
+    """Warn about skipped messages and dropped images (at the caller of import_rosbag)."""
     if scan.broken:
         more = f" (and {len(scan.broken) - 1} more)" if len(scan.broken) > 1 else ""
         warnings.warn(
-            f"{bag.name}: skipped {len(scan.broken)} undecodable message"
+            f"{what}: skipped {len(scan.broken)} undecodable message"
             f"{'s' if len(scan.broken) > 1 else ''}: {scan.broken[0]}{more}",
             RosbagSyncWarning,
-            stacklevel=3,
+            stacklevel=4,
         )
     depth_t = np.array(scan.depth_times)
     sync.dropped.warn(
-        bag.name,
+        what,
         len(sync.img_t),
         RosbagSyncWarning,
         "; "
         + time_spans(
             images=sync.img_t, poses=poses.t[[0, -1]], depth=depth_t[np.isfinite(depth_t)]
         ),
-        stacklevel=3,
+        stacklevel=4,
     )
     if not sync.keep:
         raise RosbagImportError(bag, f"no image could be synchronised ({sync.dropped.counts})")
+
+
+def _import(
+    reader: Any, config: RosbagImportConfig, src: PoseSource, bag: Path, out: Path, progress: bool
+) -> Path:
+    topics, scan, camera = _scan_camera(reader, config, src, bag)
+    poses = _vehicle_poses(scan, src, config, bag)
+    T_vehicle_camera, camera_frame = _camera_extrinsics(scan, poses.vehicle, config, bag)
+    sync = _synchronise(scan, poses.t, config, bool(topics.depth))
+    _warn_sync(scan, sync, poses, bag, bag.name)
     meta = _meta(config, bag, camera, T_vehicle_camera, poses, camera_frame, sync.dropped)
     with ImportWriter(
         out,
@@ -966,3 +996,103 @@ def topics(bag: Path) -> list[Mapping[str, Any]]:
             {"topic": c.topic, "type": c.msgtype, "count": c.msgcount}
             for c in sorted(r.connections, key=lambda c: c.topic)
         ]
+
+
+# -- several cameras (a rig log) ---------------------------------------------------------
+
+
+def parse_camera_specs(specs: Sequence[str]) -> list[tuple[str, str, str, str | None]]:
+    """``NAME=IMAGE_TOPIC,INFO_TOPIC[,DEPTH_TOPIC]`` -> (name, image, info, depth or None).
+
+    Raises:
+        ConfigError: a malformed entry, a bad or repeated name (names the flag).
+    """
+    out = []
+    for spec in specs:
+        name, eq, rest = spec.partition("=")
+        topics = [t.strip() for t in rest.split(",")]
+        if not eq or len(topics) not in (2, 3) or not all(topics):
+            raise ConfigError(
+                f"--cameras {spec!r}: expected NAME=IMAGE_TOPIC,INFO_TOPIC[,DEPTH_TOPIC]"
+            )
+        try:
+            check_camera_name(name.strip())
+        except ValueError as e:
+            raise ConfigError(f"--cameras {spec!r}: {e}") from None
+        out.append((name.strip(), topics[0], topics[1], topics[2] if len(topics) == 3 else None))
+    names = [n for n, *_ in out]
+    if len(set(names)) != len(names):
+        raise ConfigError(f"--cameras names a camera twice: {', '.join(names)}")
+    return out
+
+
+def _check_topics(config: RosbagImportConfig, bag: Path) -> None:
+    """One camera (image + camera_info topics) or ``cameras``, and a pose source."""
+    if not config.pose_source:
+        raise ConfigError("--pose-source is missing (odom:TOPIC or tf:PARENT:CHILD)")
+    if config.cameras:
+        if config.image_topic or config.camera_info_topic or config.depth_topic:
+            raise ConfigError(
+                "--cameras replaces --image-topic, --camera-info-topic and --depth-topic: "
+                "give the topics in each NAME=IMAGE_TOPIC,INFO_TOPIC[,DEPTH_TOPIC]"
+            )
+        parse_camera_specs(config.cameras)
+    elif not (config.image_topic and config.camera_info_topic):
+        raise ConfigError(
+            "give --image-topic and --camera-info-topic (one camera) or --cameras "
+            "NAME=IMAGE_TOPIC,INFO_TOPIC ... (several)"
+        )
+
+
+@dataclass
+class _RigCameraScan:
+    name: str
+    config: RosbagImportConfig
+    topics: _Topics
+    scan: _Scan
+    camera: CameraIntrinsics
+
+
+def _import_rig(
+    reader: Any, config: RosbagImportConfig, src: PoseSource, bag: Path, out: Path, progress: bool
+) -> Path:
+    """:func:`import_rosbag` of several cameras: one rig log sharing the poses."""
+    cams = []
+    for name, image, info, depth in parse_camera_specs(config.cameras):
+        cc = replace(config, image_topic=image, camera_info_topic=info, depth_topic=depth)
+        cams.append(_RigCameraScan(name, cc, *_scan_camera(reader, cc, src, bag)))
+    poses = _vehicle_poses(cams[0].scan, src, config, bag)
+    rig, syncs, per_camera = [], [], {}
+    for c in cams:
+        T_vehicle_camera, frame = _camera_extrinsics(c.scan, poses.vehicle, c.config, bag)
+        sync = _synchronise(c.scan, poses.t, c.config, bool(c.topics.depth))
+        _warn_sync(c.scan, sync, poses, bag, f"{bag.name} camera {c.name}")
+        rig.append(rig_camera(c.name, c.camera, T_vehicle_camera))
+        syncs.append(sync)
+        per_camera[c.name] = {
+            "image_topic": c.config.image_topic,
+            "camera_info_topic": c.config.camera_info_topic,
+            "depth_topic": c.config.depth_topic,
+            "camera_frame": frame,
+            "dropped": sync.dropped.counts,
+        }
+    one = _meta(config, bag, rig[0].camera, rig[0].T_vehicle_camera, poses, "", syncs[0].dropped)
+    drop = ("image_topic", "camera_info_topic", "depth_topic", "camera_frame", "dropped")
+    source = {**{k: v for k, v in one.source.items() if k not in drop}, "cameras": per_camera}
+    meta = replace(one, source=source, cameras=tuple(rig), camera_name=cams[0].name)
+    with ImportWriter(
+        out,
+        meta,
+        total=sum(len(s.keep) for s in syncs),
+        desc=f"rosbag {bag.name}",
+        overwrite=config.overwrite,
+        image_format=config.image_format,
+        show_progress=progress,
+    ) as w:
+        for c, sync in zip(cams, syncs, strict=True):
+            for t, rgb, d in _decoded_frames(reader, c.topics, sync, c.camera, c.config, bag):
+                w.add_frame(t, rgb, d, camera=c.name)
+        w.set_poses(poses.t, poses.T)
+    dropped = sum(s.dropped.total for s in syncs)
+    w.report(dropped, f"{len(cams)} cameras, vehicle frame {poses.vehicle!r}")
+    return out
