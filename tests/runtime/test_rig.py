@@ -240,11 +240,12 @@ def test_batched_prediction_equals_one_by_one(tiny_predictor: object) -> None:
 
 def test_rig_specs_of_a_rig_log(tmp_path: Path) -> None:
     from tests.runtime._rig_logs import write_rig_log
+    from vstrong.logs import Rig
     from vstrong.runtime.rig import rig_specs
 
     path = write_rig_log(tmp_path / "rig")
-    specs, logs = rig_specs(path)
+    specs, logs = rig_specs(Rig.open(path))
     assert [s.name for s in specs] == ["front", "rear"] and set(logs) == {"front", "rear"}
     assert specs[0].ego_mask is not None and specs[1].ego_mask is None
-    specs, _ = rig_specs(path, ["rear"])
+    specs, _ = rig_specs(Rig.open(path, ["rear"]))
     assert [s.name for s in specs] == ["rear"]

@@ -110,6 +110,7 @@ def replay(
     backend: Literal["auto", "torch", "openvino"] = "auto",
     realtime: bool = False,
     learning: Annotated[LearnFlags, tyro.conf.arg(name="")] = LearnFlags(),
+    cameras: str | None = None,
     overwrite: bool = False,
     quiet: bool = False,
 ) -> int:
@@ -153,13 +154,18 @@ def replay(
             get the compute budget a robot would; frames that arrive while the runtime is
             busy replace the pending one. Without it every frame is processed.
         learning: online learning.
+        cameras: a rig log's cameras, separated by commas (default all). Two or more are
+            fused into the one /vstrong/costmap, with /vstrong/<camera>/cost_image,
+            /<camera>/image_raw and /<camera>/camera_info per camera, each camera's
+            extrinsics and ego mask from the log (--extrinsics, --ego-mask and --learn
+            then do not apply); one camera replays with a one-camera log's topics.
         overwrite: replace an existing output bag (and adapted model) replay wrote.
         quiet: no progress bar.
     """
     with _sigterm_as_interrupt():
         return _replay(
             source, run, out, bag, extrinsics, ego_mask, flat_ground, costmap, autocast,
-            backend, realtime, learning, overwrite, quiet,
+            backend, realtime, learning, cameras, overwrite, quiet,
         )  # fmt: skip
 
 
@@ -207,6 +213,7 @@ def _replay(
     backend: str,
     realtime: bool,
     learning: LearnFlags,
+    cameras: str | None,
     overwrite: bool,
     quiet: bool,
 ) -> int:
@@ -230,16 +237,26 @@ def _replay(
     inputs = [("--source", source), ("--run", run)]
     # Refused before the source is read or the model loaded.
     check_replay_outputs(out, overwrite, learn_out if learning.learn else None, inputs)
+    names = _chosen_cameras(source, cameras)
+    if names is not None and len(names) > 1:
+        _refuse_rig_flags(extrinsics, ego_mask, learning)
+        rig_summary = _replay_rig(
+            source, names, run, out, config, flat_ground, autocast, backend, realtime,
+            overwrite, quiet, inputs,
+        )  # fmt: skip
+        return _report(rig_summary, None, learn_out, out)
     mask = _read_ego_mask(ego_mask) if ego_mask is not None else None
-    src = open_source(source, topics, need_extrinsics=T_bc is None, use_depth=not flat_ground)
+    src = open_source(
+        source,
+        topics,
+        need_extrinsics=T_bc is None,
+        use_depth=not flat_ground,
+        camera=names[0] if names else None,
+    )
     if mask is not None:
         src.ego_mask = mask
     learner, predictor = _predictor(run, src, T_bc, learning, autocast, backend)
-    compiled = getattr(predictor, "encoder_backend", None)
-    if compiled is not None:
-        from vstrong.inference.files import compiled_line
-
-        print(compiled_line(compiled))
+    _print_compiled(predictor)
     summary = run_replay(
         src,
         predictor,
@@ -254,6 +271,90 @@ def _replay(
         checkpoint_every_s=learning.checkpoint_every,
         inputs=inputs,
     )
+    return _report(summary, learner, learn_out, out)
+
+
+def _replay_rig(
+    source: Path,
+    names: list[str],
+    run: Path,
+    out: Path,
+    config: Any,
+    flat_ground: bool,
+    autocast: bool,
+    backend: str,
+    realtime: bool,
+    overwrite: bool,
+    quiet: bool,
+    inputs: list[tuple[str, Path]],
+) -> Any:
+    """The replay of several cameras of a rig log into one fused costmap."""
+    from vstrong.inference import Predictor
+    from vstrong.runtime.replay import RealTimePacer
+    from vstrong.runtime.rig_replay import replay_rig, rig_log_source
+
+    src = rig_log_source(source, names, use_depth=not flat_ground)
+    predictor = Predictor.from_checkpoint(run, autocast=autocast, backend=backend)
+    _print_compiled(predictor)
+    return replay_rig(
+        src,
+        predictor,
+        out,
+        config=config,
+        overwrite=overwrite,
+        show_progress=not quiet,
+        pace=RealTimePacer() if realtime else None,
+        inputs=inputs,
+    )
+
+
+def _print_compiled(predictor: Any) -> None:
+    """Say which compiled encoder the predictor runs (and what compiling it cost)."""
+    compiled = getattr(predictor, "encoder_backend", None)
+    if compiled is not None:
+        from vstrong.inference.files import compiled_line
+
+        print(compiled_line(compiled))
+
+
+def _chosen_cameras(source: Path, cameras: str | None) -> list[str] | None:
+    """The cameras of a rig log source to replay (None: a one-camera log or a bag, all
+    cameras not chosen); ``--cameras`` on a bag source is refused."""
+    from vstrong.logs.rig import parse_camera_list, select_cameras
+    from vstrong.runtime.replay import ReplayError
+
+    wanted = parse_camera_list(cameras)
+    if not (source.is_dir() and (source / "log.yaml").is_file()):
+        if wanted is not None:
+            raise ReplayError("--cameras", "chooses cameras of a vstrong rig log, not of a bag")
+        return None
+    from vstrong.logs.log import read_meta
+
+    meta = read_meta(source)
+    if not meta.is_rig and wanted is None:
+        return None
+    return select_cameras(meta, wanted, source / "log.yaml")
+
+
+def _refuse_rig_flags(extrinsics: Path | None, ego_mask: Path | None, learning: LearnFlags) -> None:
+    """The one-camera flags that a replay of several cameras cannot take."""
+    from vstrong.runtime.replay import ReplayError
+
+    for flag, given in (
+        ("--extrinsics", extrinsics is not None),
+        ("--ego-mask", ego_mask is not None),
+        ("--learn", learning.learn),
+    ):
+        if given:
+            raise ReplayError(
+                flag,
+                "applies to one camera; a replay of several cameras takes each camera's "
+                "extrinsics and ego mask from the log (choose one with --cameras NAME)",
+            )
+
+
+def _report(summary: Any, learner: Any, learn_out: Path, out: Path) -> int:
+    """Print the replay's summary; 0."""
     for line in summary.lines():
         print(line)
     if learner is not None:

@@ -173,21 +173,26 @@ def merged_events(source: ReplaySource, pose_lookahead_s: float) -> Iterator[Eve
 # ---- sources -------------------------------------------------------------------------------
 
 
-def log_source(path: Path, use_depth: bool = True) -> ReplaySource:
-    """A vstrong log folder: its camera, T_vehicle_camera, pose table and frames (depth
-    from the log unless ``use_depth`` is off or a frame's depth is all unknown)."""
-    from vstrong.logs import Log
-
-    log = Log.open(path)
-    cam = log.meta.camera
-    info = CameraInfo(
+def camera_info_of(cam: Any, frame_id: str) -> CameraInfo:
+    """The runtime's :class:`CameraInfo` of a log's ``CameraIntrinsics``."""
+    return CameraInfo(
         cam.width,
         cam.height,
         cam.K,
         "plumb_bob" if cam.distortion else "none",
         tuple(cam.distortion),
-        "camera",
+        frame_id,
     )
+
+
+def log_source(path: Path, use_depth: bool = True, camera: str | None = None) -> ReplaySource:
+    """A vstrong log folder: its camera, T_vehicle_camera, pose table and frames (depth
+    from the log unless ``use_depth`` is off or a frame's depth is all unknown). ``camera``
+    chooses one camera of a rig log; it replays with a one-camera log's topics and frame."""
+    from vstrong.logs import Log
+
+    log = Log.open(path, camera=camera)
+    info = camera_info_of(log.meta.camera, "camera")
 
     def frames() -> Iterator[ImageFrame]:
         for i, rec in enumerate(log.records):
@@ -593,12 +598,17 @@ def load_extrinsics(path: Path) -> NDArray[np.float64]:
 
 
 def open_source(
-    path: Path, topics: BagTopics | None, need_extrinsics: bool, use_depth: bool = True
+    path: Path,
+    topics: BagTopics | None,
+    need_extrinsics: bool,
+    use_depth: bool = True,
+    camera: str | None = None,
 ) -> ReplaySource:
-    """A log folder (has ``log.yaml``), else a ROS bag (``topics`` required)."""
+    """A log folder (has ``log.yaml``; ``camera``: one camera of a rig log), else a ROS
+    bag (``topics`` required)."""
     path = Path(path)
     if path.is_dir() and (path / "log.yaml").is_file():
-        return log_source(path, use_depth=use_depth)
+        return log_source(path, use_depth=use_depth, camera=camera)
     if not path.exists():
         raise ReplayError(path, "does not exist (expected a vstrong log folder or a ROS bag)")
     if topics is None:
@@ -756,6 +766,21 @@ class BagSink:
     """
 
     def __init__(self, path: Path, image_topic: str, config: RuntimeConfig) -> None:
+        self._open(path, config)
+        info_topic = image_topic.rsplit("/", 1)[0] + "/camera_info"
+        add = self._add
+        self.conn = {
+            "costmap": add(COSTMAP_TOPIC, "nav_msgs/msg/OccupancyGrid"),
+            "cost_image": add(COST_IMAGE_TOPIC, "sensor_msgs/msg/Image"),
+            "image": add(image_topic, "sensor_msgs/msg/Image"),
+            "camera_info": add(info_topic, "sensor_msgs/msg/CameraInfo"),
+            "tf": add("/tf", "tf2_msgs/msg/TFMessage"),
+            "tf_static": add("/tf_static", "tf2_msgs/msg/TFMessage"),
+        }
+        self.counts = dict.fromkeys(self.conn, 0)
+
+    def _open(self, path: Path, config: RuntimeConfig) -> None:
+        """Open the MCAP writer (no connection yet)."""
         from rosbags.rosbag2 import StoragePlugin, Writer
         from rosbags.typesys import Stores, get_typestore
 
@@ -764,23 +789,16 @@ class BagSink:
         self.config = config
         self.writer = Writer(Path(path), version=9, storage_plugin=StoragePlugin.MCAP)
         self.writer.open()
-        info_topic = image_topic.rsplit("/", 1)[0] + "/camera_info"
-        add = self.writer.add_connection
-        self.conn = {
-            "costmap": add(COSTMAP_TOPIC, "nav_msgs/msg/OccupancyGrid", typestore=self.ts),
-            "cost_image": add(COST_IMAGE_TOPIC, "sensor_msgs/msg/Image", typestore=self.ts),
-            "image": add(image_topic, "sensor_msgs/msg/Image", typestore=self.ts),
-            "camera_info": add(info_topic, "sensor_msgs/msg/CameraInfo", typestore=self.ts),
-            "tf": add("/tf", "tf2_msgs/msg/TFMessage", typestore=self.ts),
-            "tf_static": add("/tf_static", "tf2_msgs/msg/TFMessage", typestore=self.ts),
-        }
-        self.counts = dict.fromkeys(self.conn, 0)
         self._static_done = False
         self.path = Path(path)
         # A picture of the drive (preview.png in the bag folder): the input images of the
         # last few frames are kept so the output of the processed one can be drawn over it.
         self.preview = PreviewSheet()
-        self._recent: dict[float, NDArray[np.uint8]] = {}
+        self._recent: dict[Any, NDArray[np.uint8]] = {}
+        self._keep = 4  # input images kept for the preview
+
+    def _add(self, topic: str, msgtype: str) -> Any:
+        return self.writer.add_connection(topic, msgtype, typestore=self.ts)
 
     def _write(self, key: str, t: float, msg: Any, msgtype: str) -> None:
         self.writer.write(self.conn[key], round(t * 1e9), self.ts.serialize_cdr(msg, msgtype))
@@ -803,24 +821,30 @@ class BagSink:
 
     def frame(self, frame: ImageFrame, T_base_camera: NDArray[np.float64]) -> None:
         """The input image (rgb8) and its camera_info; /tf_static before the first."""
+        if not self._static_done:
+            self._static_tf(frame.stamp, [(frame.camera.frame_id, T_base_camera)])
+        self._input(frame, frame.stamp, "image", "camera_info")
+
+    def _static_tf(self, t: float, cameras: Sequence[tuple[str, NDArray[np.float64]]]) -> None:
+        """/tf_static: base_link -> each (camera frame, T_base_camera), one message."""
+        T = self.T
+        tfs = [self._tf(t, self.config.base_frame, frame_id, M) for frame_id, M in cameras]
+        self._write(
+            "tf_static", t, T["tf2_msgs/msg/TFMessage"](transforms=tfs), "tf2_msgs/msg/TFMessage"
+        )
+        self._static_done = True
+
+    def _input(self, frame: ImageFrame, recent_key: Any, image_key: str, info_key: str) -> None:
+        """One input frame as an rgb8 Image and its CameraInfo, kept for the preview."""
         T = self.T
         cam = frame.camera
-        if not self._static_done:
-            tf = self._tf(frame.stamp, self.config.base_frame, cam.frame_id, T_base_camera)
-            self._write(
-                "tf_static",
-                frame.stamp,
-                T["tf2_msgs/msg/TFMessage"](transforms=[tf]),
-                "tf2_msgs/msg/TFMessage",
-            )
-            self._static_done = True
         img = np.ascontiguousarray(frame.image, dtype=np.uint8)
-        self._recent[frame.stamp] = img
-        while len(self._recent) > 4:
+        self._recent[recent_key] = img
+        while len(self._recent) > self._keep:
             self._recent.pop(next(iter(self._recent)))
         h, w = img.shape[:2]
         self._write(
-            "image",
+            image_key,
             frame.stamp,
             T["sensor_msgs/msg/Image"](
                 header=self._header(frame.stamp, cam.frame_id),
@@ -836,7 +860,7 @@ class BagSink:
         K = cam.K.reshape(-1)
         P = np.concatenate([cam.K, np.zeros((3, 1))], axis=1).reshape(-1)
         self._write(
-            "camera_info",
+            info_key,
             frame.stamp,
             T["sensor_msgs/msg/CameraInfo"](
                 header=self._header(frame.stamp, cam.frame_id),
@@ -881,26 +905,37 @@ class BagSink:
     def output(self, out: RuntimeOutput) -> None:
         """One processed frame: OccupancyGrid, the uncertainty's OccupancyGrid (a model
         with one), 32FC1 cost image, odom -> base_link tf."""
-        T = self.T
+        self._grids(out)
+        self._cost_image("cost_image", out.stamp, out.cost_image, out.camera_frame_id)
+        self._base_tf(out.stamp, out.T_odom_base)
+        image = self._recent.get(out.stamp)
+        if image is not None:
+            self.preview.add(image, out)
+
+    def _grids(self, out: RuntimeOutput) -> None:
+        """The fused costmap and, with one, the uncertainty grid."""
         t = out.stamp
         self._write("costmap", t, self._grid(out, out.occupancy), "nav_msgs/msg/OccupancyGrid")
         if out.uncertainty_occupancy is not None:
             if "uncertainty" not in self.conn:
                 # Added at the first frame that has one: a model without an uncertainty
                 # writes no empty topic (MCAP takes a channel before its first message).
-                self.conn["uncertainty"] = self.writer.add_connection(
-                    UNCERTAINTY_TOPIC, "nav_msgs/msg/OccupancyGrid", typestore=self.ts
+                self.conn["uncertainty"] = self._add(
+                    UNCERTAINTY_TOPIC, "nav_msgs/msg/OccupancyGrid"
                 )
                 self.counts["uncertainty"] = 0
             grid = self._grid(out, out.uncertainty_occupancy)
             self._write("uncertainty", t, grid, "nav_msgs/msg/OccupancyGrid")
-        c = np.ascontiguousarray(out.cost_image, dtype="<f4")
+
+    def _cost_image(self, key: str, t: float, cost: NDArray[np.float32], frame_id: str) -> None:
+        """A (H, W) per-pixel cost as a 32FC1 Image in ``frame_id``."""
+        c = np.ascontiguousarray(cost, dtype="<f4")
         h, w = c.shape
         self._write(
-            "cost_image",
+            key,
             t,
-            T["sensor_msgs/msg/Image"](
-                header=self._header(t, out.camera_frame_id),
+            self.T["sensor_msgs/msg/Image"](
+                header=self._header(t, frame_id),
                 height=h,
                 width=w,
                 encoding="32FC1",
@@ -910,11 +945,12 @@ class BagSink:
             ),
             "sensor_msgs/msg/Image",
         )
-        tf = self._tf(t, self.config.odom_frame, self.config.base_frame, out.T_odom_base)
-        self._write("tf", t, T["tf2_msgs/msg/TFMessage"](transforms=[tf]), "tf2_msgs/msg/TFMessage")
-        image = self._recent.get(out.stamp)
-        if image is not None:
-            self.preview.add(image, out)
+
+    def _base_tf(self, t: float, T_odom_base: NDArray[np.float64]) -> None:
+        """/tf odom -> base_link at stamp ``t``."""
+        tf = self._tf(t, self.config.odom_frame, self.config.base_frame, T_odom_base)
+        msg = self.T["tf2_msgs/msg/TFMessage"](transforms=[tf])
+        self._write("tf", t, msg, "tf2_msgs/msg/TFMessage")
 
     def close(self) -> None:
         """Finish the bag and draw ``preview.png`` beside its storage file."""
@@ -939,6 +975,8 @@ class ReplaySummary:
         counts: messages written per output key (empty without an output bag).
         out: the output bag folder, if any.
         broken: the source's bag messages that could not be decoded (skipped).
+        cameras: a rig replay's counters per camera (empty for one camera).
+        fused: a rig replay's fused maps written (None for one camera).
     """
 
     stats: RuntimeStats
@@ -947,6 +985,8 @@ class ReplaySummary:
     counts: dict[str, int] = field(default_factory=dict)
     out: Path | None = None
     broken: BrokenMessages = field(default_factory=lambda: BrokenMessages())
+    cameras: dict[str, RuntimeStats] = field(default_factory=dict)
+    fused: int | None = None
 
     def percentile(self, stage: str, q: float) -> float:
         """The q-th percentile (0..100) of a stage's latency, NaN without samples."""
@@ -972,6 +1012,14 @@ class ReplaySummary:
                 1,
                 f"frames before the first learned model: {s.unknown_frames} (published as "
                 "unknown: no model to predict with yet)",
+            )
+        if self.fused is not None:
+            rate = self.fused / self.wall_s if self.wall_s > 0 else float("nan")
+            out.append(f"fused maps: {self.fused} ({rate:.1f}/s)")
+        for name, cs in self.cameras.items():
+            out.append(
+                f"camera {name}: {cs.frames_in} in, {cs.processed} processed, "
+                f"{cs.replaced} replaced, {cs.skipped} skipped"
             )
         out += self.broken.lines()
         for stage in ("predict", "project", "fuse", "total", "write"):
@@ -1052,6 +1100,7 @@ def run_loop(
     on_event: Callable[[], None] | None = None,
     on_pose: Callable[[PoseSample], None] | None = None,
     after_frame: Callable[[ImageFrame], None] | None = None,
+    step_after: Callable[[Event], bool] | None = None,
 ) -> ReplaySummary:
     """Feed events to the runtime in order, stepping after each; the replay loop.
 
@@ -1066,6 +1115,9 @@ def run_loop(
         on_pose: called with every pose sample after it is fed.
         after_frame: called with every frame event after the runtime was stepped (a
             synchronous learner works there).
+        step_after: whether to step after this event (default: after every one); a rig
+            replay steps once per frame group, so its cameras' frames are predicted in
+            one batch.
     """
     summary = ReplaySummary(stats=runtime.stats)
     lat: dict[str, list[float]] = {k: [] for k in ("predict", "project", "fuse", "total", "write")}
@@ -1082,7 +1134,8 @@ def run_loop(
             runtime.add_frame(ev)
             if on_event is not None:
                 on_event()
-        out = None if late else runtime.step()
+        hold = step_after is not None and not step_after(ev)
+        out = None if late or hold else runtime.step()
         if after_frame is not None and isinstance(ev, ImageFrame):
             after_frame(ev)
         if out is None:
@@ -1206,16 +1259,21 @@ def _write_bag(
     source: ReplaySource,
     cfg: RuntimeConfig,
     drive: Callable[[BagSink], ReplaySummary],
+    make_sink: Callable[[Path], BagSink] | None = None,
 ) -> tuple[ReplaySummary, BagSink]:
     """``drive`` into a bag in a temporary folder beside ``out``, marked as replay's own
-    and renamed into place when complete (nothing of it is left when ``drive`` fails)."""
+    and renamed into place when complete (nothing of it is left when ``drive`` fails).
+    ``make_sink`` opens the sink of a bag folder (default: one camera's :class:`BagSink`)."""
     import vstrong
     from vstrong.utils.atomic import atomic_write_text, make_temp_dir, replace_dir
 
     tmp = make_temp_dir(out.parent, f".{out.name}{_REPLAY_TMP_INFIX}")
     try:
         bag_dir = tmp / out.name
-        sink = BagSink(bag_dir, source.image_topic, cfg)
+        if make_sink is None:
+            sink = BagSink(bag_dir, source.image_topic, cfg)
+        else:
+            sink = make_sink(bag_dir)
         summary = drive(sink)
         sink.close()
         marker = {

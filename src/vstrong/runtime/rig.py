@@ -30,7 +30,7 @@ Refusals are the one-camera runtime's, counted in that camera's :class:`RuntimeS
 from __future__ import annotations
 
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -351,20 +351,10 @@ class RigRuntime:
         )
 
 
-def rig_specs(
-    path: Path, cameras: Sequence[str] | None = None
-) -> tuple[list[CameraSpec], Mapping[str, Any]]:
-    """The :class:`CameraSpec` of every chosen camera of a log (extrinsics, ego mask, frame
-    id = camera name) and the opened one-camera :class:`~vstrong.logs.Log` views by name.
-
-    Args:
-        path: a log folder (a rig or one camera; a one-camera log is the rig of its one
-            camera ``"camera"``).
-        cameras: camera names to use (default all), in this order.
-    """
-    from vstrong.logs import Rig
-
-    rig = Rig.open(path, cameras=cameras)
+def rig_specs(rig: Any) -> tuple[list[CameraSpec], dict[str, Any]]:
+    """The :class:`CameraSpec` of every camera of an open :class:`vstrong.logs.Rig`
+    (extrinsics, ego mask, frame id = camera name) and its one-camera
+    :class:`~vstrong.logs.Log` views by name."""
     specs = []
     for name in rig.names:
         log = rig[name]
@@ -387,11 +377,12 @@ def rig_runtime_from_checkpoint(
     log: RateLimitedLog | None = None,
     **predictor_kwargs: Any,
 ) -> RigRuntime:
-    """A :class:`RigRuntime` of a checkpoint folder and a rig log's cameras (extrinsics and
-    ego masks from the log); ``predictor_kwargs`` go to
+    """A :class:`RigRuntime` of a checkpoint folder and a rig log's chosen ``cameras``
+    (default all; extrinsics and ego masks from the log); ``predictor_kwargs`` go to
     :meth:`vstrong.inference.Predictor.from_checkpoint` (``backend=``, ...)."""
     from vstrong.inference import Predictor
+    from vstrong.logs import Rig
 
-    specs, _ = rig_specs(log_path, cameras)
+    specs, _ = rig_specs(Rig.open(log_path, cameras))
     predictor = Predictor.from_checkpoint(checkpoint, **predictor_kwargs)
     return RigRuntime(predictor, specs, config, log=log)
