@@ -118,3 +118,54 @@ def make_folder(root: Path, *, extra_image_at: float | None = None) -> dict[str,
         "poses": root / "poses.txt",
         "clouds": cloud_dir,
     }
+
+
+# A second camera for rig folders (monoforce layout): another size, focal length and mount
+# (looking back along -x).
+REAR_W, REAR_H, REAR_F = 40, 30, 30.0
+T_BASE_REAR = make_se3(rotation_about_z(np.pi) @ R_BASE_OPTICAL, [-0.3, 0.0, 0.9])
+
+
+def _camera_yaml(w: int, h: int, f: float) -> str:
+    return yaml.safe_dump(
+        {
+            "image_width": w,
+            "image_height": h,
+            "camera_matrix": {"rows": 3, "cols": 3, "data": [f, 0, w / 2, 0, f, h / 2, 0, 0, 1]},
+            "distortion_model": "plumb_bob",
+            "distortion_coefficients": {"rows": 1, "cols": 5, "data": [0.0] * 5},
+        }
+    )
+
+
+def make_rig_folder(root: Path) -> dict[str, Path]:
+    """:func:`make_folder`'s recording (poses, clouds, extrinsics) in the monoforce layout
+    with two cameras: ``rig_images/<sec>_<nsec>_camera_{front,rear}.png`` (front: the
+    one-camera folder's camera and images; rear: REAR_W x REAR_H, focal REAR_F, at
+    ``T_BASE_REAR``), ``cameras/camera_{front,rear}.yaml`` and the extrinsics with
+    ``T_base_link__camera_{front,rear}``."""
+    paths = make_folder(root)
+    rig, cams = root / "rig_images", root / "cameras"
+    rig.mkdir()
+    cams.mkdir()
+    rng = np.random.default_rng(1)
+    for src in sorted(paths["images"].iterdir()):
+        stem = src.name.removesuffix("_camera.png")
+        (rig / f"{stem}_camera_front.png").write_bytes(src.read_bytes())
+        cv2.imwrite(
+            str(rig / f"{stem}_camera_rear.png"),
+            rng.integers(0, 256, (REAR_H, REAR_W, 3), dtype=np.uint8),
+        )
+    (cams / "camera_front.yaml").write_text(paths["camera_info"].read_text())
+    (cams / "camera_rear.yaml").write_text(_camera_yaml(REAR_W, REAR_H, REAR_F))
+    ext = yaml.safe_load(paths["extrinsics"].read_text())
+    ext["T_base_link__camera_front"] = _matrix_yaml(T_BASE_CAMERA)
+    ext["T_base_link__camera_rear"] = _matrix_yaml(T_BASE_REAR)
+    (root / "transformations.yaml").write_text(yaml.safe_dump(ext))
+    return {
+        **paths,
+        "images": rig,
+        "camera_info": cams,
+        "extrinsics": root / "transformations.yaml",
+        "front_images": paths["images"],
+    }
