@@ -1,4 +1,4 @@
-"""``vstrong experiment paper`` and ``vstrong experiment real``."""
+"""``vstrong experiment paper``, ``online``, ``real`` and ``rig``."""
 
 from __future__ import annotations
 
@@ -9,6 +9,7 @@ from typing import Literal
 from vstrong.experiments import PaperConfig, run_paper
 from vstrong.experiments.online import OnlineExperimentConfig
 from vstrong.experiments.real import RealConfig, run_real
+from vstrong.experiments.rig import RigExperimentConfig
 
 
 def paper(
@@ -121,4 +122,37 @@ def real(
     result = run_real(data, out, config, progress=not quiet)
     print((out / "tables.md").read_text())
     print(f"results: {out / 'results.json'}  ({result['seconds']:.0f} s)")
+    return 0
+
+
+def rig(
+    out: Path,
+    quick: bool = False,
+    config: RigExperimentConfig = RigExperimentConfig(),  # noqa: B008 - tyro reads the default as flags
+    quiet: bool = False,
+) -> int:
+    """What a camera rig buys over the front camera alone, on a synthetic off-trail drive.
+
+    A rig log (--config.cameras, default ring4: front, left, right, rear) of
+    --config.biome is synthesised for training and, on another world, for testing. One
+    V-STRONG model is trained on every camera (and one on the front camera alone) and
+    evaluated per camera on the test world; the BEV coverage within
+    --config.coverage-radius-m of the robot after one frame group is measured for each
+    camera and for the rig; MPPI plans from the same start frames on the front camera's
+    costmap and on the rig's fused costmap. Writes tables.md, tables.json and index.html
+    (linking every evaluation report) into --out; stages are cached there like
+    experiment paper's. About 20 minutes on 2 cores; --quick takes a few minutes.
+
+    Args:
+        out: output folder.
+        quick: tiny drives and images, two planning runs (for tests and a first look).
+        config: sizes of the experiment.
+        quiet: no progress output.
+    """
+    from vstrong.experiments.rig import run_rig
+
+    cfg = RigExperimentConfig.quick(config) if quick else config
+    result = run_rig(out, cfg, progress=not quiet)
+    print((out / "tables.md").read_text())
+    print(f"tables: {out / 'tables.md'}  page: {out / 'index.html'}  ({result['seconds']:.0f} s)")
     return 0

@@ -62,6 +62,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "vstrong.cli.experiment:real",
         "label quality and AUROC on real labelled frames (RELLIS-3D example layout)",
     ),
+    "experiment rig": (
+        "vstrong.cli.experiment:rig",
+        "a camera rig against the front camera: per-camera AUROC, BEV coverage, MPPI",
+    ),
     "ros1": ("vstrong.cli.ros1:ros1", "live ROS 1 node: camera + odometry in, costmap out"),
     "demo": (
         "vstrong.cli.evaluate:demo",

@@ -105,12 +105,21 @@ def adapt_stage(
     return Stage(folder, inputs, outputs=_RUN_OUTPUTS, markers=_RUN_MARKERS)
 
 
-def eval_stage(folder: str | os.PathLike[str], run: Stage, log: Stage, config: EvalConfig) -> Stage:
-    """An evaluation of the run of ``run`` on ``log`` with ``config``."""
-    inputs = {
+def eval_stage(
+    folder: str | os.PathLike[str],
+    run: Stage,
+    log: Stage,
+    config: EvalConfig,
+    cameras: Sequence[str] | None = None,
+) -> Stage:
+    """An evaluation of the run of ``run`` on ``log`` with ``config`` (on a rig, of the
+    ``cameras`` named; None: every camera)."""
+    inputs: dict[str, Any] = {
         "stage": "evaluate",
         "run": run.key,
         "log": log.key,
         "eval": to_plain(config),
     }
+    if cameras is not None:  # absent otherwise, so one-camera evaluations keep their keys
+        inputs["cameras"] = list(cameras)
     return Stage(folder, inputs, outputs=("metrics.json",), markers=("metrics.json", "report.html"))
