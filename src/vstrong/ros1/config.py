@@ -26,6 +26,92 @@ from vstrong.utils.errors import ConfigError
 
 
 @dataclass(frozen=True)
+class CameraTopics:
+    """One camera of a several-camera node (``cameras:``), fused into the one costmap."""
+
+    name: str = ""
+    """The camera's name (lower-case letters, digits, ``_``): its cost image topic and
+    its counters are named by it."""
+    image_topic: str = ""
+    """sensor_msgs/Image topic (a name ending in ``/compressed``: CompressedImage)."""
+    camera_info_topic: str = ""
+    """sensor_msgs/CameraInfo topic; empty: ``camera_info`` beside the image topic."""
+    cost_image_topic: str = ""
+    """Its 32FC1 per-pixel cost output; empty: ``/vstrong/<name>/cost_image``."""
+    T_base_camera: list[list[float]] | None = None
+    """4x4 camera optical frame -> base frame; None: looked up once from tf between
+    ``runtime.base_frame`` and this camera's camera_info ``header.frame_id``."""
+    ego_mask: str = ""
+    """PNG of the own vehicle's pixels in this camera's image (non-zero = vehicle)."""
+
+    def __post_init__(self) -> None:
+        from vstrong.logs.format import check_camera_name
+
+        try:
+            check_camera_name(self.name)
+        except ValueError as e:
+            raise ConfigFieldError("name", str(e)) from None
+        if not self.image_topic:
+            raise ConfigFieldError("image_topic", "must be a topic name, got an empty string")
+        if self.ego_mask and not Path(self.ego_mask).is_file():
+            raise ConfigFieldError("ego_mask", f"{self.ego_mask} is not a file")
+        if self.T_base_camera is not None:
+            problem = extrinsics_problem(self.T_base_camera)
+            if problem is not None:
+                raise ConfigFieldError("T_base_camera", problem)
+
+    @property
+    def compressed(self) -> bool:
+        """Whether the image topic carries sensor_msgs/CompressedImage."""
+        return _compressed(self.image_topic)
+
+    @property
+    def resolved_camera_info_topic(self) -> str:
+        """``camera_info_topic``, or the ``camera_info`` beside the image topic."""
+        return self.camera_info_topic or _info_beside(self.image_topic)
+
+    @property
+    def resolved_cost_image_topic(self) -> str:
+        """``cost_image_topic``, or ``/vstrong/<name>/cost_image``."""
+        return self.cost_image_topic or f"/vstrong/{self.name}/cost_image"
+
+    def extrinsics(self) -> NDArray[np.float64] | None:
+        """``T_base_camera`` as a (4, 4) float64 array, or None (look it up from tf)."""
+        return None if self.T_base_camera is None else np.asarray(self.T_base_camera, np.float64)
+
+    def load_ego_mask(self) -> NDArray[np.bool_] | None:
+        """The ``ego_mask`` file as an (H, W) bool array; None when not set."""
+        return _read_mask(self.ego_mask)
+
+
+def _compressed(image_topic: str) -> bool:
+    return image_topic.rstrip("/").endswith("/compressed")
+
+
+def _info_beside(image_topic: str) -> str:
+    """The ``camera_info`` topic beside an image topic
+    (``/camera/image_raw[/compressed]`` -> ``/camera/camera_info``)."""
+    topic = image_topic.rstrip("/")
+    if _compressed(topic):
+        topic = topic[: -len("/compressed")]
+    parent = topic.rsplit("/", 1)[0] if "/" in topic else ""
+    return f"{parent}/camera_info" if parent or topic.startswith("/") else "camera_info"
+
+
+def _read_mask(path: str) -> NDArray[np.bool_] | None:
+    """An ego mask PNG as an (H, W) bool array (None for ""); ConfigFieldError naming it."""
+    if not path:
+        return None
+    from vstrong.logs.errors import LogError
+    from vstrong.logs.imageio import read_mask
+
+    try:
+        return read_mask(Path(path))
+    except LogError as e:
+        raise ConfigFieldError("ego_mask", str(e)) from None
+
+
+@dataclass(frozen=True)
 class Ros1Config:
     """Everything the live node needs besides the ROS master."""
 
@@ -92,6 +178,12 @@ class Ros1Config:
     online: dict[str, Any] = field(default_factory=dict)
     """The learner's knobs, keys of OnlineConfig (``lr``, ``steps_per_frame``, ``mode``:
     thread or sync, ``labels``, ...); its ``device`` and ``backend`` are the node's."""
+    cameras: list[CameraTopics] = field(default_factory=list)
+    """Several cameras fused into the one costmap (``[{name, image_topic,
+    camera_info_topic, cost_image_topic, T_base_camera, ego_mask}, ...]``); empty: the one
+    camera of ``image_topic``. With cameras, the one-camera keys ``image_topic``,
+    ``camera_info_topic``, ``cost_image_topic``, ``T_base_camera`` and ``ego_mask`` are
+    not used, and ``learn`` is refused (online learning takes one camera)."""
 
     def __post_init__(self) -> None:
         for name in ("image_topic", "costmap_topic", "cost_image_topic", "uncertainty_topic"):
@@ -114,6 +206,19 @@ class Ros1Config:
                 raise ConfigFieldError("T_base_camera", problem)
         if self.learn or self.online:
             self.online_config()  # a bad learner key fails with the rest of the config
+        self._check_cameras()
+
+    def _check_cameras(self) -> None:
+        names = [c.name for c in self.cameras]
+        if len(set(names)) != len(names):
+            raise ConfigFieldError("cameras", f"camera names must differ, got {names}")
+        topics = [c.image_topic for c in self.cameras]
+        if len(set(topics)) != len(topics):
+            raise ConfigFieldError("cameras", f"image topics must differ, got {topics}")
+        if self.cameras and self.learn:
+            raise ConfigFieldError(
+                "learn", "online learning takes one camera; leave out `cameras` to learn"
+            )
 
     def online_config(self) -> Any:
         """The learner's :class:`vstrong.runtime.online.OnlineConfig` (on ``device``, with
@@ -138,15 +243,7 @@ class Ros1Config:
         Raises:
             ConfigFieldError: the file is not a readable image (the message names it).
         """
-        if not self.ego_mask:
-            return None
-        from vstrong.logs.errors import LogError
-        from vstrong.logs.imageio import read_mask
-
-        try:
-            return read_mask(Path(self.ego_mask))
-        except LogError as e:
-            raise ConfigFieldError("ego_mask", str(e)) from None
+        return _read_mask(self.ego_mask)
 
     def resolved_learn_out(self) -> Path:
         """``learn_out``, or ``MODEL-online`` beside the model folder."""
@@ -160,18 +257,12 @@ class Ros1Config:
     @property
     def compressed(self) -> bool:
         """Whether the image topic carries sensor_msgs/CompressedImage."""
-        return self.image_topic.rstrip("/").endswith("/compressed")
+        return _compressed(self.image_topic)
 
     @property
     def resolved_camera_info_topic(self) -> str:
         """``camera_info_topic``, or the ``camera_info`` beside the image topic."""
-        if self.camera_info_topic:
-            return self.camera_info_topic
-        topic = self.image_topic.rstrip("/")
-        if self.compressed:
-            topic = topic[: -len("/compressed")]
-        parent = topic.rsplit("/", 1)[0] if "/" in topic else ""
-        return f"{parent}/camera_info" if parent or topic.startswith("/") else "camera_info"
+        return self.camera_info_topic or _info_beside(self.image_topic)
 
     def extrinsics(self) -> NDArray[np.float64] | None:
         """``T_base_camera`` as a (4, 4) float64 array, or None (look it up from tf)."""

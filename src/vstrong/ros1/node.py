@@ -27,7 +27,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from vstrong.ros1.config import Ros1Config
+from vstrong.ros1.config import CameraTopics, Ros1Config
 from vstrong.ros1.convert import (
     camera_from_info,
     cost_image,
@@ -45,6 +45,7 @@ from vstrong.runtime import (
     Runtime,
     RuntimeOutput,
 )
+from vstrong.runtime.rig import CameraSpec, RigOutput, RigRuntime
 from vstrong.utils.config import ConfigFieldError
 from vstrong.utils.errors import UserError
 from vstrong.utils.optional import MissingDependencyError
@@ -100,7 +101,8 @@ class Ros1Node:
         self.config = config
         self.predictor = predictor
         self.rospy = rospy
-        self.runtime: Runtime | None = None
+        self.runtime: Runtime | RigRuntime | None = None
+        """The one-camera :class:`Runtime`, or with ``cameras`` the :class:`RigRuntime`."""
         self.learner: OnlineLearner | None = None
         """The online learner (``config.learn``), built with the runtime."""
         self.tf = TfTree()
@@ -121,9 +123,12 @@ class Ros1Node:
         so a second node or a replay cannot write the same adapted model meanwhile."""
         self._wake = threading.Event()
         self._stop = threading.Event()
-        self._frames: deque[ImageFrame] = deque()
+        # (camera name, frame); the name is None for the one camera of ``image_topic``
+        self._frames: deque[tuple[str | None, ImageFrame]] = deque()
         self._poses: deque[PoseSample] = deque(maxlen=config.runtime.pose_buffer)
         self._camera: CameraInfo | None = None
+        self._cams: dict[str, CameraInfo] = {}
+        """Each camera's latest camera_info (``cameras``)."""
         self._pose_path: list[str] | None = None
         self._started = time.monotonic()
         self._worker: threading.Thread | None = None
@@ -131,6 +136,8 @@ class Ros1Node:
         self._log = RateLimitedLog(config.log_every_s, sink=rospy.logwarn)
         self.pub_uncertainty: Any = None
         """The uncertainty grid's publisher (made by :meth:`start`)."""
+        self.pub_images: dict[str, Any] = {}
+        """Each camera's cost image publisher (``cameras``; made by :meth:`start`)."""
         self._window: list[RuntimeOutput] = []
         self._window_start = time.monotonic()
 
@@ -149,27 +156,20 @@ class Ros1Node:
         self.pub_image = rospy.Publisher(
             cfg.cost_image_topic, sensor_msgs.msg.Image, queue_size=2, tcp_nodelay=True
         )
+        self.pub_images = {
+            c.name: rospy.Publisher(
+                c.resolved_cost_image_topic, sensor_msgs.msg.Image, queue_size=2, tcp_nodelay=True
+            )
+            for c in cfg.cameras
+        }
         # Advertised up front, whatever the model: whether it predicts an uncertainty is
         # known only at its first frame, and a subscriber that connects then would miss
         # the first grids. A model without one publishes nothing on it.
         self.pub_uncertainty = rospy.Publisher(
             cfg.uncertainty_topic, nav_msgs.msg.OccupancyGrid, queue_size=2, tcp_nodelay=True
         )
-        image_type = sensor_msgs.msg.CompressedImage if cfg.compressed else sensor_msgs.msg.Image
         sub = rospy.Subscriber
-        # A large receive buffer: with the default 64 KiB rospy delivers a queue_size=1
-        # image subscription's messages late, one chunk at a time.
-        self._subs = [
-            sub(
-                cfg.image_topic,
-                image_type,
-                self.on_image,
-                queue_size=2,
-                buff_size=1 << 25,
-                tcp_nodelay=True,
-            ),
-            sub(cfg.resolved_camera_info_topic, sensor_msgs.msg.CameraInfo, self.on_camera_info),
-        ]
+        self._subs = self._camera_subscriptions()
         if cfg.pose_source == "odom":
             self._subs.append(
                 sub(
@@ -189,12 +189,52 @@ class Ros1Node:
             )
         self._worker = threading.Thread(target=self._run, name="vstrong-runtime", daemon=True)
         self._worker.start()
+        images = [cfg.image_topic] if not cfg.cameras else [c.image_topic for c in cfg.cameras]
+        costs = [cfg.cost_image_topic]
+        if cfg.cameras:
+            costs = [c.resolved_cost_image_topic for c in cfg.cameras]
         rospy.loginfo(
-            f"vstrong: {cfg.image_topic} ({image_type._type}) + "
+            f"vstrong: {', '.join(images)} + "
             f"{cfg.odom_topic if cfg.pose_source == 'odom' else '/tf'} -> "
-            f"{cfg.costmap_topic}, {cfg.cost_image_topic}, {cfg.uncertainty_topic} in "
+            f"{cfg.costmap_topic}, {', '.join(costs)}, {cfg.uncertainty_topic} in "
             f"{cfg.runtime.odom_frame}"
         )
+
+    def _camera_subscriptions(self) -> list[Any]:
+        """The image and camera_info subscriptions of the one camera or of each of
+        ``cameras`` (their callbacks get the camera's name)."""
+        import sensor_msgs.msg
+
+        cfg = self.config
+        one = CameraTopics("camera", cfg.image_topic, cfg.camera_info_topic)
+        cams: list[tuple[CameraTopics, str | None]] = (
+            [(c, c.name) for c in cfg.cameras] if cfg.cameras else [(one, None)]
+        )
+        subs = []
+        for cam, name in cams:
+            msg_type = sensor_msgs.msg.CompressedImage if cam.compressed else sensor_msgs.msg.Image
+            # A large receive buffer: with the default 64 KiB rospy delivers a queue_size=1
+            # image subscription's messages late, one chunk at a time.
+            subs.append(
+                self.rospy.Subscriber(
+                    cam.image_topic,
+                    msg_type,
+                    self.on_image,
+                    callback_args=name,
+                    queue_size=2,
+                    buff_size=1 << 25,
+                    tcp_nodelay=True,
+                )
+            )
+            subs.append(
+                self.rospy.Subscriber(
+                    cam.resolved_camera_info_topic,
+                    sensor_msgs.msg.CameraInfo,
+                    self.on_camera_info,
+                    callback_args=name,
+                )
+            )
+        return subs
 
     def stop(self) -> None:
         """Stop the worker and unsubscribe; when learning, save the adapted model."""
@@ -218,34 +258,46 @@ class Ros1Node:
             self.counters["bad_messages"] += 1
         self._log(f"bad_{what}", f"vstrong: ignoring a bad {what} message: {e}")
 
-    def on_camera_info(self, msg: Any) -> None:
+    def on_camera_info(self, msg: Any, camera: str | None = None) -> None:
+        """A camera_info of the one camera, or of camera ``camera`` of ``cameras``."""
         try:
-            camera = camera_from_info(msg)
+            info = camera_from_info(msg)
         except ValueError as e:
             self._bad("camera_info", e)
             return
         with self._lock:
-            self._camera = camera
+            if camera is None:
+                self._camera = info
+            else:
+                self._cams[camera] = info
         self._wake.set()
 
-    def on_image(self, msg: Any) -> None:
-        with self._lock:
-            camera = self._camera
+    def _compressed(self, camera: str | None) -> bool:
         if camera is None:
+            return self.config.compressed
+        return next(c.compressed for c in self.config.cameras if c.name == camera)
+
+    def on_image(self, msg: Any, camera: str | None = None) -> None:
+        """An image of the one camera, or of camera ``camera`` of ``cameras``."""
+        with self._lock:
+            info = self._camera if camera is None else self._cams.get(camera)
+        if info is None:
             with self._lock:
                 self.counters["frames_before_camera_info"] += 1
-            self._log("no_camera_info", "vstrong: dropping images until camera_info arrives")
+            what = "camera_info" if camera is None else f"camera {camera}'s camera_info"
+            self._log(f"no_camera_info/{camera}", f"vstrong: dropping images until {what} arrives")
             return
         try:
-            frame = frame_from_image(msg, self.config.compressed, camera)
+            frame = frame_from_image(msg, self._compressed(camera), info)
         except ValueError as e:
             self._bad("image", e)
             return
         with self._lock:
-            if len(self._frames) >= self.config.frame_queue:
+            # newest wins in the runtime anyway: a few frames per camera are enough
+            if len(self._frames) >= self.config.frame_queue * max(1, len(self.config.cameras)):
                 self._frames.popleft()
                 self.counters["frames_dropped_queue"] += 1
-            self._frames.append(frame)
+            self._frames.append((camera, frame))
         self._wake.set()
 
     def on_odometry(self, msg: Any) -> None:
@@ -298,6 +350,8 @@ class Ros1Node:
             return self.tf.lookup(self.config.runtime.base_frame, camera.frame_id)
 
     def _make_runtime(self) -> bool:
+        if self.config.cameras:
+            return self._make_rig_runtime()
         T = self._extrinsics()
         if T is None:
             waited = time.monotonic() - self._started
@@ -339,6 +393,54 @@ class Ros1Node:
             self.rospy.loginfo(
                 f"vstrong: learning online ({self.learner.config.mode} mode), checkpoints "
                 f"to {self.config.resolved_learn_out()}"
+            )
+        return True
+
+    def _rig_extrinsics(self) -> tuple[dict[str, np.ndarray], list[str]]:
+        """Each camera's T_base_camera (its parameter, else tf from ``runtime.base_frame``
+        to its camera_info's frame) and the cameras still missing one."""
+        found, missing = {}, []
+        with self._lock:
+            for cam in self.config.cameras:
+                T = cam.extrinsics()
+                info = self._cams.get(cam.name)
+                if T is None and info is not None:
+                    T = self.tf.lookup(self.config.runtime.base_frame, info.frame_id)
+                if T is None:
+                    what = info.frame_id if info is not None else "no camera_info yet"
+                    missing.append(f"{cam.name} ({what})")
+                else:
+                    found[cam.name] = T
+        return found, missing
+
+    def _make_rig_runtime(self) -> bool:
+        """The :class:`RigRuntime` of ``cameras``, once every camera has its extrinsics."""
+        found, missing = self._rig_extrinsics()
+        if missing:
+            if time.monotonic() - self._started > self.config.tf_wait_s:
+                self.fail(
+                    f"no tf from {self.config.runtime.base_frame} to the camera frame of "
+                    f"{', '.join(missing)} within {self.config.tf_wait_s:g} s; publish it "
+                    "(e.g. a static_transform_publisher) or set the camera's T_base_camera"
+                )
+            else:
+                self.rospy.loginfo_throttle(
+                    self.config.log_every_s,
+                    f"vstrong: waiting for camera_info and extrinsics of {', '.join(missing)}",
+                )
+            return False
+        try:
+            specs = [
+                CameraSpec(c.name, found[c.name], c.load_ego_mask()) for c in self.config.cameras
+            ]
+        except ConfigFieldError as e:
+            self.fail(f"cannot read the ego mask: {e}")
+            return False
+        assert self.predictor is not None
+        self.runtime = RigRuntime(self.predictor, specs, self.config.runtime, log=self._log)
+        for name, T in found.items():
+            self.rospy.loginfo(
+                f"vstrong: {name} T_base_camera =\n{np.array2string(T, precision=4)}"
             )
         return True
 
@@ -388,8 +490,11 @@ class Ros1Node:
             rt.add_pose(p)
             if learner is not None:
                 learner.add_pose(p)
-        for f in frames:
-            rt.add_frame(f)
+        for name, f in frames:
+            if isinstance(rt, RigRuntime):
+                rt.add_frame(f, name)
+            else:
+                rt.add_frame(f)
             if learner is not None:
                 learner.add_frame(f)
         n = 0
@@ -409,7 +514,7 @@ class Ros1Node:
             self.publish(out)
             n += 1
         if learner is not None:
-            self._learn(frames[-1].stamp if frames else None)
+            self._learn(frames[-1][1].stamp if frames else None)
         self._log_stats()
         return n
 
@@ -457,7 +562,11 @@ class Ros1Node:
 
         rospy = self.rospy
         self.pub_grid.publish(occupancy_grid(out, nav_msgs.msg.OccupancyGrid, rospy.Time))
-        self.pub_image.publish(cost_image(out, sensor_msgs.msg.Image, rospy.Time))
+        if isinstance(out, RigOutput):
+            for name, cam in out.cameras.items():
+                self.pub_images[name].publish(cost_image(cam, sensor_msgs.msg.Image, rospy.Time))  # type: ignore[arg-type]
+        else:
+            self.pub_image.publish(cost_image(out, sensor_msgs.msg.Image, rospy.Time))
         if out.uncertainty_occupancy is not None and self.pub_uncertainty is not None:
             grid = occupancy_grid(
                 out, nav_msgs.msg.OccupancyGrid, rospy.Time, out.uncertainty_occupancy
@@ -492,6 +601,12 @@ class Ros1Node:
             f"{rt.stats.processed}, replaced {rt.stats.replaced}, skipped {skipped or 0}, "
             f"nonfinite px {rt.stats.nonfinite_pixels}, node {node or 0}"
         )
+        if isinstance(rt, RigRuntime):
+            per = ", ".join(
+                f"{n} {st.processed} processed / {st.replaced} replaced / {st.skipped} skipped"
+                for n, st in rt.camera_stats.items()
+            )
+            self.rospy.loginfo(f"vstrong: cameras: {per}; fused maps {rt.steps}")
         if self.learner is not None:
             self.rospy.loginfo("vstrong: " + "; ".join(self.learner.stats.lines()))
 
