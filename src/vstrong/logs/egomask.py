@@ -215,8 +215,9 @@ class StaticMaskConfig:
     """A pixel whose grey level (0..255) varies less than this (standard deviation over
     the frames) is static."""
     min_scene_change: float = 15.0
-    """The median pixel must vary at least this much, else the scene did not move (the
-    robot stood still) and nothing can be told apart."""
+    """The pixel at the 90th percentile of variation must vary at least this much, else
+    the scene did not move (the robot stood still) and nothing can be told apart. (Not
+    the median: the body may fill more than half of a view.)"""
     min_area: float = 0.002
     """Static regions smaller than this share of the image are dropped."""
     close_px: int = 7
@@ -250,10 +251,10 @@ def static_pixel_mask(
         ]
     )
     std = grey.std(axis=0)
-    change = float(np.median(std))
+    change = float(np.percentile(std, 90))
     if change < config.min_scene_change:
         raise ValueError(
-            f"the scene barely changed (median pixel std {change:.1f} grey levels < "
+            f"the scene barely changed (90th percentile pixel std {change:.1f} grey levels < "
             f"{config.min_scene_change:g}): the robot stood still; use frames of a drive"
         )
     static = (std < config.threshold).astype(np.uint8)
@@ -266,7 +267,11 @@ def static_pixel_mask(
         x, y, w, h, area = stats[i]
         border = x == 0 or y == 0 or x + w == W or y + h == H
         keep[i] = border and area >= config.min_area * H * W
-    return keep[labels]
+    # The blur spreads the moving scene about a sigma into the body's outline: grow the
+    # kept regions back by that much.
+    r = int(np.ceil(config.blur_px))
+    grow = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+    return cv2.dilate(keep[labels].astype(np.uint8), grow) > 0
 
 
 def log_mask(
