@@ -35,6 +35,7 @@ from vstrong.geometry import GridSpec
 from vstrong.logs import Log, Rig
 from vstrong.training import TrainConfig
 from vstrong.utils.atomic import atomic_write_text
+from vstrong.utils.config import to_plain
 from vstrong.utils.progress import progress as progress_bar
 from vstrong.utils.stages import Stage
 
@@ -61,6 +62,10 @@ class RigExperimentConfig:
     planning_runs: int = 16
     """MPPI runs per costmap (front only, rig), from the same start frames."""
     coverage_radius_m: float = 10.0
+    past_horizon_s: float = 4.0
+    """The past-footprint variant: a second rig model whose labels also hold the wheel
+    track driven in the last this many seconds (``labels.footprint.past_horizon_s``;
+    0 skips the variant). The default labels have no past track."""
     front_model: bool = True
     """Also train on the front camera alone and evaluate it in every camera."""
     train: TrainConfig = field(default_factory=TrainConfig)
@@ -170,20 +175,29 @@ class _Runner:
             stage.finish()
         return stage.folder
 
-    def trained(self, cameras: tuple[str, ...] | None) -> Path:
+    def train_config(self, past_s: float = 0.0) -> TrainConfig:
+        tc = self.cfg.train
+        if past_s <= 0:
+            return tc
+        fp = dataclasses.replace(tc.labels.footprint, past_horizon_s=past_s)
+        return dataclasses.replace(tc, labels=dataclasses.replace(tc.labels, footprint=fp))
+
+    def trained(self, cameras: tuple[str, ...] | None, past_s: float = 0.0) -> Path:
         from vstrong.logs import open_cameras
         from vstrong.methods import train_method
 
         tag = "rig" if cameras is None else "-".join(cameras)
+        tag += f"-past{past_s:g}" if past_s > 0 else ""
         run = self.out / "runs" / f"vstrong-{tag}"
         extra = {"cameras": list(cameras) if cameras else "all"}
-        stage = train_stage(run, "vstrong", self.cfg.train, [self._log_stage("train")[0]], extra)
+        tc = self.train_config(past_s)
+        stage = train_stage(run, "vstrong", tc, [self._log_stage("train")[0]], extra)
         self._runs[run] = stage
         if not stage.done():
             self.say(f"training on {'every camera' if cameras is None else ', '.join(cameras)}")
             stage.begin()
             logs = open_cameras([self.log("train")], cameras)
-            train_method("vstrong", self.cfg.train, logs, run, progress=self.progress)
+            train_method("vstrong", tc, logs, run, progress=self.progress)
             stage.finish()
         return run
 
@@ -202,6 +216,38 @@ class _Runner:
         m = json.loads((stage.folder / "metrics.json").read_text())
         m["report"] = str(Path("eval") / name / "report.html")
         return m
+
+    def label_stats(self) -> dict[str, Any]:
+        """Per camera of the training drive: the share of frames with future and past
+        footprint pixels and each footprint's precision against the true classes, with
+        the past-footprint variant's labels (the future part is the default labels')."""
+        from vstrong.labels import ensure_labels
+        from vstrong.labels.rig import camera_label_stats
+
+        past = max(self.cfg.past_horizon_s, 0.0)
+        labels = self.train_config(past).labels
+        stage = Stage(
+            self.out / "labels",
+            {
+                "stage": "label-stats",
+                "log": self._log_stage("train")[0].key,
+                "labels": to_plain(labels),
+            },
+            outputs=("labels.json",),
+        )
+        if not stage.done():
+            self.say("labelling every camera of the training drive")
+            stage.begin()
+            rig = Rig.open(self.log("train"))
+            stats = {
+                lg.camera_name: camera_label_stats(
+                    lg, ensure_labels(lg, labels, progress=self.progress)
+                )
+                for lg in rig
+            }
+            atomic_write_text(stage.folder / "labels.json", json.dumps(stats, indent=2))
+            stage.finish()
+        return json.loads((stage.folder / "labels.json").read_text())
 
 
 def label_shares(run: Path) -> dict[str, Any]:
@@ -228,9 +274,14 @@ def run_rig(
         "rig_model_front_only": r.evaluated(rig_run, "rig-model-front-only", (front,)),
         "trained_frames": label_shares(rig_run),
     }
+    if cfg.past_horizon_s > 0:
+        past_run = r.trained(None, cfg.past_horizon_s)
+        result["past_model"] = r.evaluated(past_run, "rig-past-model-all-cameras", None)
+        result["trained_frames_past"] = label_shares(past_run)
     if cfg.front_model:
         front_run = r.trained((front,))
         result["front_model"] = r.evaluated(front_run, "front-model-all-cameras", None)
+    result["labels"] = r.label_stats()
     cstage = Stage(
         out / "coverage",
         {"stage": "coverage", "log": r._log_stage("test")[0].key, "radius": cfg.coverage_radius_m},
@@ -256,6 +307,10 @@ def _f(v: Any) -> str:
     return "n/a" if v is None else f"{v:.3f}"
 
 
+def _n(v: Any) -> str:
+    return "n/a" if v is None else f"{v:.0f}"
+
+
 def _camera_table(result: dict[str, Any]) -> list[str]:
     names = result["cameras"]
     lines = ["## Pixel metrics per camera on the unseen world (AUROC / AP)", ""]
@@ -263,21 +318,48 @@ def _camera_table(result: dict[str, Any]) -> list[str]:
         "| model | " + " | ".join([*names, "pooled"]) + " |",
         "|---|" + "---|" * (len(names) + 1),
     ]
-    for label, key in (("rig model (every camera)", "rig_model"), ("front model", "front_model")):
+    models = (
+        ("rig model (every camera)", "rig_model"),
+        ("rig model, past footprint too", "past_model"),
+        ("front model", "front_model"),
+    )
+    for label, key in models:
         m = result.get(key)
         if m is None:
             continue
         cells = [f"{_f(m['cameras'][n]['auroc'])} / {_f(m['cameras'][n]['ap'])}" for n in names]
         lines.append(f"| {label} | " + " | ".join(cells) + f" | {_f(m['auroc'])} / {_f(m['ap'])} |")
-    frames = result.get("trained_frames") or {}
-    if frames:
-        total = sum(frames.values())
-        lines += [
-            "",
-            "Training frames with trajectory labels per camera (rig model): "
-            + ", ".join(f"{n} {frames.get(n, 0)}" for n in names)
-            + f" (of {total}).",
-        ]
+    for what, key in (("rig model", "trained_frames"), ("past variant", "trained_frames_past")):
+        frames = result.get(key) or {}
+        if frames:
+            lines += [
+                "",
+                f"Training frames with trajectory labels per camera ({what}): "
+                + ", ".join(f"{n} {frames.get(n, 0)}" for n in names)
+                + f" (of {sum(frames.values())}).",
+            ]
+    return lines
+
+
+def _labels_table(result: dict[str, Any], cfg: RigExperimentConfig) -> list[str]:
+    stats = result.get("labels") or {}
+    lines = [
+        f"## Labels per camera, training drive (past footprint: {cfg.past_horizon_s:g} s)",
+        "",
+        "| camera | frames | with future footprint | with past footprint | future precision "
+        "| past precision | future px / frame | past px / frame |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for n in result["cameras"]:
+        s = stats.get(n)
+        if s is None:
+            continue
+        lines.append(
+            f"| {n} | {s['frames']} | {_f(s['frames_with_future'])} | "
+            f"{_f(s['frames_with_past'])} | {_f(s['future_precision'])} | "
+            f"{_f(s['past_precision'])} | {_n(s['future_pixels_per_frame'])} | "
+            f"{_n(s['past_pixels_per_frame'])} |"
+        )
     return lines
 
 
@@ -328,6 +410,7 @@ def render_markdown(result: dict[str, Any], cfg: RigExperimentConfig) -> str:
             f"test frame groups at {cfg.width}x{cfg.height})"
         ],
         _camera_table(result),
+        _labels_table(result, cfg),
         _coverage_table(result),
         _planning_table(result),
         [f"Total time: {result['seconds']:.0f} s."],
