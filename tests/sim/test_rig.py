@@ -223,3 +223,17 @@ def test_synth_help_explains_cameras(capsys):
     assert e.value.code == 0
     text = " ".join(capsys.readouterr().out.split())
     assert "--cameras" in text and "ring4" in text and "YAML" in text
+
+
+def test_synth_command_writes_a_two_camera_rig(tmp_path, capsys):
+    from vstrong.cli.main import main
+
+    out = tmp_path / "two"
+    args = ["synth", "--cameras", "front,left", "--frames", "2", "--width", "32"]
+    rc = main([*args, "--height", "24", "--quiet", "--out", str(out)])
+    assert rc == 0 and "cameras front,left" in capsys.readouterr().out
+    rig = Rig.open(out)
+    assert rig.names == ("front", "left") and validate(out).ok
+    rc = main(["synth", "--cameras", "front,moon", "--frames", "2", "--out", str(tmp_path / "x")])
+    err = capsys.readouterr().err
+    assert rc != 0 and "unknown camera 'moon'" in err and len(err.strip().splitlines()) == 1

@@ -25,6 +25,12 @@ def synth(
     rendered. The log folder also gets preview.png, a contact sheet of RGB / depth /
     labels. The same options always give a byte-identical log.
 
+    --cameras picks the camera rig: front (the default: one camera, a one-camera log),
+    ring4 (front, left, right, rear), ring6, a comma list of camera names (front, left,
+    right, rear, front_left, front_right, rear_left, rear_right) or a rig YAML file; a rig
+    writes one rig log with every camera rendered at every frame time, each with its own
+    exact ego mask (the own vehicle's body as that camera sees it).
+
     Args:
         out: the log folder to write.
         config: what to simulate (biome: forest-trail, desert, grass-hills or a YAML spec).
@@ -35,8 +41,9 @@ def synth(
     # Input mistakes (bad config values or biome, an output that may not be replaced or
     # is busy) are UserErrors, which the dispatcher prints as one line.
     path = synthesize(config, out, overwrite=overwrite, progress=not quiet)
+    rig = f", cameras {config.cameras}" if config.is_rig else ""
     print(
-        f"wrote {path} ({config.frames} frames, biome {config.biome}, seed {config.seed}); "
+        f"wrote {path} ({config.frames} frames{rig}, biome {config.biome}, seed {config.seed}); "
         f"preview: {path / 'preview.png'}"
     )
     return 0
