@@ -237,3 +237,45 @@ def test_synth_command_writes_a_two_camera_rig(tmp_path, capsys):
     rc = main(["synth", "--cameras", "front,moon", "--frames", "2", "--out", str(tmp_path / "x")])
     err = capsys.readouterr().err
     assert rc != 0 and "unknown camera 'moon'" in err and len(err.strip().splitlines()) == 1
+
+
+def test_rig_file_cameras_keep_their_own_image_sizes(tmp_path):
+    rig_file = tmp_path / "mixed.yaml"
+    rig_file.write_text(
+        "- {name: front, x: 2.0, y: 0.0, z: 1.8, yaw_deg: 0, pitch_deg: 12}\n"
+        "- {name: back2, x: 0.1, y: 0.0, z: 1.9, yaw_deg: 180, pitch_deg: 20,\n"
+        "   width: 40, height: 24, hfov_deg: 100}\n"
+    )
+    cfg = SimConfig(cameras=str(rig_file), frames=2, width=48, height=32, preview_frames=1)
+    out = synthesize(cfg, tmp_path / "log", progress=False)
+    rig = Rig.open(out)
+    assert rig.names == ("front", "back2") and validate(out).ok
+    assert rig["front"].load_image(1).shape == (32, 48, 3)
+    assert rig["back2"].load_image(1).shape == (24, 40, 3)
+    back = rig["back2"].meta.camera
+    assert back.fx == pytest.approx(20.0 / np.tan(np.radians(50.0)))
+    doc = yaml.safe_load((out / "log.yaml").read_text())
+    assert doc["source"]["rig"][1] == {
+        "name": "back2", "x": 0.1, "y": 0.0, "z": 1.9, "yaw_deg": 180.0,
+        "pitch_deg": 20.0, "width": 40, "height": 24, "hfov_deg": 100.0,
+    }  # fmt: skip
+    # The preview: one row per camera, the narrower one padded.
+    import cv2
+
+    sheet = cv2.imread(str(out / "preview.png"))
+    assert sheet.shape[:2] == (32 + 4 + 24, 3 * 48 + 8)
+    assert (sheet[36:, 3 * 40 + 8 :] == 255).all()
+
+
+def test_every_known_camera_sees_the_ground_near_the_vehicle():
+    """The image centre of each known camera meets flat ground within 10 m, in the
+    camera's own direction."""
+    for m in SimConfig(cameras="ring6").rig():
+        T = camera_pose(m.x, m.y, m.z, m.yaw_deg, m.pitch_deg)
+        d = T[:3, 2]  # the optical axis in the vehicle frame
+        assert d[2] < 0, m.name
+        p = T[:3, 3] + d * (-T[2, 3] / d[2])
+        reach = np.hypot(p[0] - m.x, p[1] - m.y)
+        assert 1.0 < reach < 10.0, (m.name, reach)
+        yaw = np.radians(m.yaw_deg)
+        assert np.dot(d[:2], [np.cos(yaw), np.sin(yaw)]) > 0.99 * np.hypot(*d[:2]), m.name

@@ -232,8 +232,9 @@ class Renderer:
         self.rut_offset = 0.5 * vehicle.track_width  # the trail driver keeps near the centre
         self.trail_layer = len(world.ground_layers) - 1 if spec.trail.present else -1
         self.default_look = self.look(spec)
-        self._tables: _KernelTables | None = None
-        self._tables_built = False
+        # One holder, shared by the renderers of a rig's cameras (for_camera copies the
+        # reference): the tables depend on the materials only.
+        self._tables: dict[str, _KernelTables | None] = {}
         self._tables_lock = threading.Lock()
 
     def _set_camera(
@@ -375,12 +376,11 @@ class Renderer:
         path shades (see :meth:`use_kernels`, and materials the kernels cannot match)."""
         if not self.use_kernels():
             return None
-        if not self._tables_built:
+        if "built" not in self._tables:
             with self._tables_lock:
-                if not self._tables_built:
-                    self._tables = _kernel_tables(self.materials)
-                    self._tables_built = True
-        return self._tables
+                if "built" not in self._tables:
+                    self._tables["built"] = _kernel_tables(self.materials)
+        return self._tables["built"]
 
     # -- geometry ----------------------------------------------------------------------
     def _visible_spheres(self, spheres: FloatArray, T_cw: FloatArray) -> NDArray[np.bool_]:
