@@ -59,3 +59,38 @@ def test_train_on_a_rig_and_evaluate_per_camera(two_camera_rig: Path, tmp_path: 
     front = evaluate(run, two_camera_rig, tmp_path / "e1", cfg, progress=False, cameras=["front"])
     assert front["auroc"] == pytest.approx(cams["front"]["auroc"])
     assert set(front["cameras"]) == {"front"}
+
+
+def test_cli_names_the_rig_cameras_when_one_is_unknown(two_camera_rig: Path, tmp_path: Path):
+    from tests.cli.bad_input import run_vstrong
+
+    for args in (
+        ["train", "--log", two_camera_rig, "--out", tmp_path / "run", "--cameras", "rear"],
+        [
+            "evaluate",
+            "--checkpoint",
+            tmp_path,
+            "--log",
+            two_camera_rig,
+            "--out",
+            tmp_path / "e",
+            "--cameras",
+            "front,rear",
+        ],
+        [
+            "plan",
+            "--checkpoint",
+            tmp_path,
+            "--log",
+            two_camera_rig,
+            "--frame",
+            "0",
+            "--camera",
+            "rear",
+        ],
+    ):
+        r = run_vstrong(args)
+        assert r.returncode == 1, r.stderr
+        lines = r.stderr.strip().splitlines()
+        assert len(lines) == 1 and "no camera 'rear'" in lines[0], r.stderr
+        assert "front, low" in lines[0] and not (tmp_path / "run").exists()

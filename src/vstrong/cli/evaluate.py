@@ -153,6 +153,7 @@ def plan(
     frame: int,
     out: Path | None = None,
     config: EvalConfig = EvalConfig(),  # noqa: B008 - tyro reads the default as flags
+    camera: str | None = None,
 ) -> int:
     """Predict one frame's BEV costmap and plan over it with MPPI; save a picture.
 
@@ -167,14 +168,17 @@ def plan(
         frame: frame position in the log (0 .. frames - 1).
         out: PNG to write (default: plan_<frame>.png in the current folder).
         config: costmap and planner settings.
+        camera: for a rig log, the camera whose frame position --frame is (default its
+            first); the costmap fuses every camera's frame of that frame group.
     """
     from vstrong.costmap import vehicle_grid
-    from vstrong.evaluation.evaluate import EvaluationError, plan_frame
+    from vstrong.evaluation.evaluate import EvaluationError, group_views, plan_frame
     from vstrong.inference import Predictor
-    from vstrong.logs import Log
+    from vstrong.logs import Rig
     from vstrong.utils.atomic import atomic_write_bytes
 
-    lg = Log.open(log)
+    rig = Rig.open(log)
+    lg = rig[camera or rig.names[0]]
     if not 0 <= frame < len(lg):  # before loading the model: a typo should fail at once
         raise EvaluationError(
             f"--frame {frame} is out of range: {lg.root} has {len(lg)} frames, "
@@ -183,7 +187,8 @@ def plan(
     predictor = Predictor.from_checkpoint(
         checkpoint, autocast=config.autocast, backend=config.backend
     )
-    r = plan_frame(lg, predictor, frame, config)
+    others = group_views(rig, lg.camera_name).get(frame, []) if len(rig) > 1 else []
+    r = plan_frame(lg, predictor, frame, config, others=others)
     png = r.picture(
         vehicle_grid(config.costmap), title=f"{lg.root.name} frame {frame}: {r.verdict}"
     )
