@@ -12,6 +12,19 @@ camera_info_topic: /camera/color/camera_info
 pose_source: odom                         # odom: nav_msgs/Odometry; tf: /tf odom -> base_link
 odom_topic: /odometry/filtered
 
+# Several cameras fused into the one costmap (docs/deploy.md "Several cameras"): with a
+# `cameras` list the one-camera keys image_topic, camera_info_topic, cost_image_topic,
+# T_base_camera and ego_mask are not used. Each camera: name, image_topic, and optionally
+# camera_info_topic (default: beside the image), cost_image_topic (default:
+# /vstrong/<name>/cost_image), T_base_camera (default: from tf to its camera_info frame)
+# and ego_mask.
+# cameras:
+#   - name: front
+#     image_topic: /front/color/image_raw
+#     ego_mask: /opt/vstrong/front_hood.png
+#   - name: rear
+#     image_topic: /rear/color/image_raw
+
 # Outputs
 costmap_topic: /vstrong/costmap           # nav_msgs/OccupancyGrid in runtime.odom_frame
 cost_image_topic: /vstrong/cost_image     # sensor_msgs/Image 32FC1, camera frame, NaN unknown
