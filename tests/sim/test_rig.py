@@ -279,3 +279,21 @@ def test_every_known_camera_sees_the_ground_near_the_vehicle():
         assert 1.0 < reach < 10.0, (m.name, reach)
         yaw = np.radians(m.yaw_deg)
         assert np.dot(d[:2], [np.cos(yaw), np.sin(yaw)]) > 0.99 * np.hypot(*d[:2]), m.name
+
+
+def test_numba_and_numpy_render_every_rig_camera_alike():
+    import copy
+
+    from vstrong.sim.raster import numba_available
+
+    if not numba_available():
+        pytest.skip("numba missing")
+    cfg = SimConfig(frames=2, cameras="ring4", width=48, height=36, backend="numba")
+    sim = build_simulation(cfg)
+    for name, r in sim.cameras:
+        slow = copy.copy(r)
+        slow.backend = "numpy"
+        a, b = (x.render(sim.frame_pose(1), frame_seed=3) for x in (r, slow))
+        for field in ("rgb", "depth", "label"):
+            assert getattr(a, field).tobytes() == getattr(b, field).tobytes(), (name, field)
+        np.testing.assert_array_equal(r.ego_mask(), slow.ego_mask())

@@ -395,7 +395,7 @@ class Renderer:
         self, T_world_camera: FloatArray
     ) -> tuple[FloatArray, NDArray[np.int64], int, int]:
         """Camera-frame triangles (T, 3, 3) of everything possibly visible: terrain, then
-        objects, then the hood; with the object triangle indices and the two counts."""
+        objects, then the own vehicle; with the object triangle indices and the two counts."""
         T_cw = se3_inverse(T_world_camera)
         R, t = T_cw[:3, :3], T_cw[:3, 3]
         chunks = np.nonzero(self._visible_spheres(self.chunk_sphere, T_cw))[0]
@@ -830,7 +830,8 @@ class Renderer:
         return c + 0.4 * glow[:, None] * look.sun_lin[None]
 
     def ego_mask(self) -> NDArray[np.bool_]:
-        """(H, W) True on pixels of the own vehicle (the hood alone, rasterised)."""
+        """(H, W) True on pixels of the own vehicle (its triangles alone, rasterised: the
+        bonnet of a one-camera log, the whole body for a rig's camera)."""
         cam = self.camera
         if len(self.hood_cam) == 0:
             return np.zeros((cam.height, cam.width), bool)
