@@ -3,7 +3,9 @@ camera info, odometry, TF and depth, with the topic names and times they use."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -196,10 +198,12 @@ def write_bag(
     tf_dynamic: bool = True,
     depth_dt: float = 0.01,
     zero_quat_at: int | None = None,
+    more: Callable[[Messages], tuple[list[Message], list[Any]]] | None = None,
 ) -> Path:
     """A bag with images, camera_info, odometry, /tf (odom -> base_link) and /tf_static
     (base_link -> camera_link -> camera_optical, base_link -> base_footprint).
-    ``zero_quat_at``: that odometry message gets the invalid quaternion (0, 0, 0, 0)."""
+    ``zero_quat_at``: that odometry message gets the invalid quaternion (0, 0, 0, 0).
+    ``more(builder)``: further (messages, static transforms) to add (another camera)."""
     b = Messages(kind == "ros1")
     msgs: list[Message] = []
     for i, t in enumerate(image_times):
@@ -228,6 +232,10 @@ def write_bag(
         b.transform(0.0, "camera_link", "camera_optical", T_BODY_OPTICAL),
         b.transform(0.0, "base_link", "base_footprint", T_BASE_FOOTPRINT),
     ]
+    if more is not None:
+        extra, extra_static = more(b)
+        msgs += extra
+        static += extra_static
     msgs.append(b.tf(pose_times[0] - 0.01, "/tf_static", static))
     return b.write(path, kind, msgs)
 
@@ -246,24 +254,16 @@ def rear_image_at(i: int) -> np.ndarray:
     return rng.integers(0, 256, (REAR_H, REAR_W, 3), dtype=np.uint8)
 
 
-def write_rig_bag(path: Path, kind: str) -> Path:
-    """The bag of :func:`write_bag` (front camera, odometry, tf) plus a rear camera
-    (``REAR_IMAGE`` / ``REAR_INFO``, frame ``rear_optical`` at ``T_BASE_REAR``) at its own
-    rate, with its own size and intrinsics."""
-    b = Messages(kind == "ros1")
-    msgs: list[Message] = []
-    for i, t in enumerate(IMAGE_T):
-        msgs.append(b.image(t, IMAGE, "camera_optical", image_at(i), "rgb8"))
-        msgs.append(b.camera_info(t, INFO, "camera_optical", (W, H), (FX, FY, CX, CY), DIST))
+def _rear_camera(b: Messages) -> tuple[list[Message], list[Any]]:
+    msgs = []
     for i, t in enumerate(REAR_T):
         msgs.append(b.image(t, REAR_IMAGE, "rear_optical", rear_image_at(i), "rgb8"))
         msgs.append(b.camera_info(t, REAR_INFO, "rear_optical", (REAR_W, REAR_H), REAR_K, [0] * 5))
-    for t, M in zip(POSE_T, world_vehicle(POSE_T), strict=True):
-        msgs.append(b.odometry(t, ODOM, M))
-    static = [
-        b.transform(0.0, "base_link", "camera_link", T_BASE_CAMLINK),
-        b.transform(0.0, "camera_link", "camera_optical", T_BODY_OPTICAL),
-        b.transform(0.0, "base_link", "rear_optical", T_BASE_REAR),
-    ]
-    msgs.append(b.tf(POSE_T[0] - 0.01, "/tf_static", static))
-    return b.write(path, kind, msgs)
+    return msgs, [b.transform(0.0, "base_link", "rear_optical", T_BASE_REAR)]
+
+
+def write_rig_bag(path: Path, kind: str) -> Path:
+    """The bag of :func:`write_bag` (front camera, odometry, tf_static) plus a rear camera
+    (``REAR_IMAGE`` / ``REAR_INFO``, frame ``rear_optical`` at ``T_BASE_REAR``) at its own
+    rate, with its own size and intrinsics."""
+    return write_bag(path, kind, tf_dynamic=False, more=_rear_camera)

@@ -191,17 +191,10 @@ def folder(
     overwrite: bool = False,
     quiet: bool = False,
 ) -> int:
-    """Import images with camera_info, extrinsics, poses and optional clouds as a vstrong log.
+    """Import images, camera_info, extrinsics, poses and clouds as a log (docs/import-folder.md).
 
-    With --cameras, several cameras become one rig log (format version 2) sharing the
-    poses: the monoforce layout (IMAGES holds <stamp>_camera_<name>.png, CAMERA_INFO is a
-    folder of camera_<name>.yaml, keys T_base_link__camera_<name>) needs nothing more; other
-    layouts put {name} in --images, --camera-info, --extrinsics-key or --image-glob.
-
-    Stamps come from --frames-csv or the names (<sec>_<nsec>_*.png, <sec>.<frac>.jpg).
-    Poses: T_world_<frame> of --poses-frame (default: the base), CSV, TUM or KITTI. The
-    vehicle frame is the base moved down to the ground by --base-height, --camera-height,
-    --vehicle-key or a RANSAC ground fit of the clouds. See docs/import-folder.md.
+    Stamps from --frames-csv or the names; poses of --poses-frame (CSV, TUM, KITTI); the vehicle
+    frame from --base-height, --camera-height, --vehicle-key or a ground fit; --cameras: a rig log.
 
     Args:
         images: folder of the camera images (.png, .jpg).
@@ -234,9 +227,8 @@ def folder(
         resample_hz: resample the poses at this rate (for sparse key-frame poses).
         max_frames: import at most this many frames.
         image_format: how the log stores images.
-        ego_mask: PNG non-zero on the own vehicle's pixels ({name} per camera), or a
-            polygon YAML per camera (data/ego_masks/tradr-2022.yaml; docs/import-folder.md).
-        cameras: import these cameras as one rig log: names (front,left,...) or all.
+        ego_mask: PNG non-zero on the robot ({name}: per camera) or a polygon YAML.
+        cameras: several cameras into one rig log: names (front,left,...) or all (monoforce layout).
         name: log name (default: the image folder's name).
         overwrite: replace an existing log at OUT.
         quiet: no progress bar.

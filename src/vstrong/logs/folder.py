@@ -1670,14 +1670,13 @@ def _write(
 ) -> ImportWriter:
     """Write the kept frames, the pose table ((N,) stamps, (N, 4, 4) ``T_world_vehicle``),
     the ego mask and ``folder_frames.csv``."""
-    with ImportWriter(
+    with ImportWriter.of(
+        config,
         out,
         meta,
         total=len(kept),
         desc=f"folder {Path(config.images).name}",
-        overwrite=config.overwrite,
-        image_format=config.image_format,
-        show_progress=progress,
+        progress=progress,
     ) as w:
         rows = _write_frames(w, config, kept, ext, camera, meta.camera, None)
         w.set_poses(*poses)
@@ -1935,14 +1934,13 @@ def _write_rig(
     (with a ``camera`` column); the writer and how many cameras got an ego mask."""
     masked = 0
     rows: list[tuple[str, tuple[int, float, str, str]]] = []
-    with ImportWriter(
+    with ImportWriter.of(
+        config,
         out,
         meta,
         total=sum(len(p.kept) for p in parts),
         desc=f"folder {Path(str(config.images).replace('{name}', parts[0].name)).name}",
-        overwrite=config.overwrite,
-        image_format=config.image_format,
-        show_progress=progress,
+        progress=progress,
     ) as w:
         for p, rc in zip(parts, meta.cameras, strict=True):
             got = _write_frames(w, p.config, p.kept, p.ext, p.camera, rc.camera, p.name)

@@ -230,6 +230,21 @@ class ImportWriter:
         )
         self._writer = LogWriter(out, meta, overwrite=overwrite, image_format=image_format)
 
+    @classmethod
+    def of(
+        cls, config: Any, out: Path, meta: LogMeta, *, total: int, desc: str, progress: bool
+    ) -> ImportWriter:
+        """The writer of an importer ``config`` (its ``overwrite`` and ``image_format``)."""
+        return cls(
+            out,
+            meta,
+            total=total,
+            desc=desc,
+            overwrite=config.overwrite,
+            image_format=config.image_format,
+            show_progress=progress,
+        )
+
     def __enter__(self) -> ImportWriter:
         self._writer.__enter__()
         return self

@@ -877,14 +877,8 @@ def _import(
     sync = _synchronise(scan, poses.t, config, bool(topics.depth))
     _warn_sync(scan, sync, poses, bag, bag.name)
     meta = _meta(config, bag, camera, T_vehicle_camera, poses, camera_frame, sync.dropped)
-    with ImportWriter(
-        out,
-        meta,
-        total=len(sync.keep),
-        desc=f"rosbag {bag.name}",
-        overwrite=config.overwrite,
-        image_format=config.image_format,
-        show_progress=progress,
+    with ImportWriter.of(
+        config, out, meta, total=len(sync.keep), desc=f"rosbag {bag.name}", progress=progress
     ) as w:
         for t, rgb, depth in _decoded_frames(reader, topics, sync, camera, config, bag):
             w.add_frame(t, rgb, depth)
@@ -1080,14 +1074,13 @@ def _import_rig(
     drop = ("image_topic", "camera_info_topic", "depth_topic", "camera_frame", "dropped")
     source = {**{k: v for k, v in one.source.items() if k not in drop}, "cameras": per_camera}
     meta = replace(one, source=source, cameras=tuple(rig), camera_name=cams[0].name)
-    with ImportWriter(
+    with ImportWriter.of(
+        config,
         out,
         meta,
         total=sum(len(s.keep) for s in syncs),
         desc=f"rosbag {bag.name}",
-        overwrite=config.overwrite,
-        image_format=config.image_format,
-        show_progress=progress,
+        progress=progress,
     ) as w:
         for c, sync in zip(cams, syncs, strict=True):
             for t, rgb, d in _decoded_frames(reader, c.topics, sync, c.camera, c.config, bag):
