@@ -26,10 +26,13 @@ def tilted_camera(yaw: float, height: float = 1.2, pitch: float = 0.5) -> np.nda
     return make_se3(r_yaw @ r_pitch @ body, [0.0, 0.0, height])
 
 
-def write_rig_log(out: Path, n_frames: int = 4, mask_front: bool = True) -> Path:
+def write_rig_log(
+    out: Path, n_frames: int = 4, mask_front: bool = True, tail_s: float = 0.1
+) -> Path:
     """A log of cameras ``front`` (ahead, with an ego mask on its bottom rows) and ``rear``
     (behind), ``n_frames`` frames each 0.1 s apart (rear 0.02 s later), no depth (flat
-    ground), driving forward at 1 m/s."""
+    ground), driving forward at 1 m/s; poses every 0.05 s from 0.1 s before the first frame
+    to about ``tail_s`` after the last front frame."""
     cams = (
         rig_camera("front", CAM, tilted_camera(0.0)),
         rig_camera("rear", CAM, tilted_camera(np.pi)),
@@ -48,7 +51,7 @@ def write_rig_log(out: Path, n_frames: int = 4, mask_front: bool = True) -> Path
             for name, dt in (("front", 0.0), ("rear", 0.02)):
                 img = rng.integers(0, 255, (H, W, 3), dtype=np.uint8)
                 w.add_frame(1.0 + 0.1 * i + dt, img, nan, camera=name)
-        times = np.arange(0.9, 1.0 + 0.1 * n_frames + 0.1, 0.05)
+        times = np.arange(0.9, 1.0 + 0.1 * n_frames + tail_s, 0.05)
         poses = np.stack([make_se3(np.eye(3), [t - 0.9, 0.0, 0.0]) for t in times])
         w.set_poses(times, poses)
         if mask_front:

@@ -157,8 +157,9 @@ def replay(
         cameras: a rig log's cameras, separated by commas (default all). Two or more are
             fused into the one /vstrong/costmap, with /vstrong/<camera>/cost_image,
             /<camera>/image_raw and /<camera>/camera_info per camera, each camera's
-            extrinsics and ego mask from the log (--extrinsics, --ego-mask and --learn
-            then do not apply); one camera replays with a one-camera log's topics.
+            extrinsics and ego mask from the log (--extrinsics and --ego-mask then do not
+            apply; --learn learns from every camera, each labelled with its own
+            geometry); one camera replays with a one-camera log's topics.
         overwrite: replace an existing output bag (and adapted model) replay wrote.
         quiet: no progress bar.
     """
@@ -239,12 +240,12 @@ def _replay(
     check_replay_outputs(out, overwrite, learn_out if learning.learn else None, inputs)
     names = _chosen_cameras(source, cameras)
     if names is not None and len(names) > 1:
-        _refuse_rig_flags(extrinsics, ego_mask, learning)
-        rig_summary = _replay_rig(
+        _refuse_rig_flags(extrinsics, ego_mask)
+        rig_summary, rig_learner = _replay_rig(
             source, names, run, out, config, flat_ground, autocast, backend, realtime,
-            overwrite, quiet, inputs,
+            learning, learn_out, overwrite, quiet, inputs,
         )  # fmt: skip
-        return _report(rig_summary, None, learn_out, out)
+        return _report(rig_summary, rig_learner, learn_out, out)
     mask = _read_ego_mask(ego_mask) if ego_mask is not None else None
     src = open_source(
         source,
@@ -284,19 +285,32 @@ def _replay_rig(
     autocast: bool,
     backend: str,
     realtime: bool,
+    learning: LearnFlags,
+    learn_out: Path,
     overwrite: bool,
     quiet: bool,
     inputs: list[tuple[str, Path]],
-) -> Any:
-    """The replay of several cameras of a rig log into one fused costmap."""
+) -> tuple[Any, Any]:
+    """The replay of several cameras of a rig log into one fused costmap (and, with
+    --learn, online learning from every camera); the summary and the learner."""
     from vstrong.inference import Predictor
+    from vstrong.logs.log import read_meta
     from vstrong.runtime.replay import RealTimePacer
-    from vstrong.runtime.rig_replay import replay_rig, rig_log_source
+    from vstrong.runtime.rig_replay import replay_rig, rig_learner, rig_log_source
 
     src = rig_log_source(source, names, use_depth=not flat_ground)
-    predictor = Predictor.from_checkpoint(run, autocast=autocast, backend=backend)
+    learner = None
+    if learning.learn:
+        vehicle = read_meta(source).vehicle
+        learner = rig_learner(
+            run, src, _online_config(learning, backend), learning.learn_from_nothing,
+            autocast, vehicle,
+        )  # fmt: skip
+        predictor = learner.predictor
+    else:
+        predictor = Predictor.from_checkpoint(run, autocast=autocast, backend=backend)
     _print_compiled(predictor)
-    return replay_rig(
+    summary = replay_rig(
         src,
         predictor,
         out,
@@ -305,7 +319,11 @@ def _replay_rig(
         show_progress=not quiet,
         pace=RealTimePacer() if realtime else None,
         inputs=inputs,
+        learner=learner,
+        learn_out=learn_out if learner is not None else None,
+        checkpoint_every_s=learning.checkpoint_every,
     )
+    return summary, learner
 
 
 def _print_compiled(predictor: Any) -> None:
@@ -336,14 +354,13 @@ def _chosen_cameras(source: Path, cameras: str | None) -> list[str] | None:
     return select_cameras(meta, wanted, source / "log.yaml")
 
 
-def _refuse_rig_flags(extrinsics: Path | None, ego_mask: Path | None, learning: LearnFlags) -> None:
+def _refuse_rig_flags(extrinsics: Path | None, ego_mask: Path | None) -> None:
     """The one-camera flags that a replay of several cameras cannot take."""
     from vstrong.runtime.replay import ReplayError
 
     for flag, given in (
         ("--extrinsics", extrinsics is not None),
         ("--ego-mask", ego_mask is not None),
-        ("--learn", learning.learn),
     ):
         if given:
             raise ReplayError(
@@ -460,20 +477,27 @@ def _predictor(
     return learner, learner.predictor
 
 
-def _learner(
-    run: Path, src: Any, T_bc: Any, learning: LearnFlags, autocast: bool, backend: str
-) -> OnlineLearner:
-    """The online learner of ``vstrong replay --learn``."""
-    from vstrong.logs import Log
-    from vstrong.runtime.online import OnlineConfig, build_learner
-    from vstrong.runtime.replay import ReplayError
+def _online_config(learning: LearnFlags, backend: str) -> Any:
+    """The learner's settings of the learning flags."""
+    from vstrong.runtime.online import OnlineConfig
 
-    cfg = OnlineConfig(
+    return OnlineConfig(
         lr=learning.lr,
         steps_per_frame=learning.steps_per_frame,
         mode="sync" if learning.learn_sync else "thread",
         backend=cast(Any, backend),
     )
+
+
+def _learner(
+    run: Path, src: Any, T_bc: Any, learning: LearnFlags, autocast: bool, backend: str
+) -> OnlineLearner:
+    """The online learner of ``vstrong replay --learn``."""
+    from vstrong.logs import Log
+    from vstrong.runtime.online import build_learner
+    from vstrong.runtime.replay import ReplayError
+
+    cfg = _online_config(learning, backend)
     vehicle, ego = None, None
     root = Path(src.name)
     if (root / "log.yaml").is_file():

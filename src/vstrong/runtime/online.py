@@ -344,6 +344,9 @@ class StoredFrame:
     camera: CameraInfo
     measured_depth: bool = True
     """False when ``depth`` is the made-up flat ground (it cannot show an obstacle)."""
+    camera_name: str | None = None
+    """Its rig camera (``OnlineLearner(cameras=)``), whose extrinsics and ego mask label
+    it; None: the learner's own camera."""
 
     @property
     def nbytes(self) -> int:
@@ -733,6 +736,11 @@ class OnlineLearner:
             on ``config.backend``); its compiled encoder, if any, also gives the features
             of the labelled frames.
         log: optional ``log(reason, message)`` (a :class:`RateLimitedLog`).
+        cameras: several cameras learnt from at once: camera name -> its
+            ``(T_base_camera, ego_mask or None)``. A frame offered with ``camera=NAME``
+            is labelled with that camera's geometry (its footprint projected through its
+            own extrinsics, its own ego mask left out); frames of every camera train the
+            one decoder. Frames without a camera use ``T_base_camera`` / ``ego_mask``.
     """
 
     def __init__(
@@ -744,11 +752,16 @@ class OnlineLearner:
         ego_mask: NDArray[np.bool_] | None = None,
         predictor: OnlinePredictor | None = None,
         log: Callable[[str, str], object] | None = None,
+        cameras: dict[str, tuple[NDArray[np.float64], NDArray[np.bool_] | None]] | None = None,
     ) -> None:
         self.config = cfg = config or OnlineConfig()
         self.T_base_camera = np.asarray(T_base_camera, dtype=np.float64)
         self.vehicle = vehicle or VehicleGeometry()
         self.ego_mask = ego_mask
+        self.cameras = {
+            name: (np.asarray(T, dtype=np.float64), mask)
+            for name, (T, mask) in (cameras or {}).items()
+        }
         self.log = log
         self.stats = OnlineStats()
         self.start_model = frozen_copy(model)
@@ -827,13 +840,22 @@ class OnlineLearner:
             self._collect_ready()
             self._wake.notify_all()
 
-    def add_frame(self, frame: ImageFrame) -> None:
-        """Offer one camera frame (stored every ``label_stride``-th one)."""
+    def geometry(self, camera: str | None) -> tuple[NDArray[np.float64], NDArray[np.bool_] | None]:
+        """``(T_base_camera, ego_mask)`` of rig camera ``camera`` (None: the learner's own)."""
+        if camera is None:
+            return self.T_base_camera, self.ego_mask
+        return self.cameras[camera]
+
+    def add_frame(self, frame: ImageFrame, camera: str | None = None) -> None:
+        """Offer one camera frame (stored every ``label_stride``-th one); ``camera``: its
+        rig camera (``cameras``), whose geometry labels it."""
         with self._lock:
             seq = self._seq
             self._seq += 1
             self.stats.frames_in += 1
-            if not frame_matches_camera(frame):
+            if not frame_matches_camera(frame) or (
+                camera is not None and camera not in self.cameras
+            ):
                 # The runtime skips it too; labelling it would fail on the shapes.
                 self.stats.bad_frames += 1
                 return
@@ -842,10 +864,16 @@ class OnlineLearner:
             depth = frame.depth
             measured = depth is not None
             if depth is None:
-                depth = self._flat_depth(frame.camera)
+                depth = self._flat_depth(frame.camera, camera)
             self.frames.push(
                 StoredFrame(
-                    seq, float(frame.stamp), np.asarray(frame.image), depth, frame.camera, measured
+                    seq,
+                    float(frame.stamp),
+                    np.asarray(frame.image),
+                    depth,
+                    frame.camera,
+                    measured,
+                    camera,
                 )
             )
             self.stats.kept += 1
@@ -853,10 +881,12 @@ class OnlineLearner:
             self._collect_ready()
             self._wake.notify_all()
 
-    def _flat_depth(self, camera: CameraInfo) -> NDArray[np.float32]:
-        key = camera.key()
+    def _flat_depth(self, camera: CameraInfo, name: str | None = None) -> NDArray[np.float32]:
+        key = (camera.key(), name)
         if key not in self._flat:
-            self._flat = {key: flat_ground_depth(camera, self.T_base_camera)}
+            if len(self._flat) > 4 * (len(self.cameras) + 1):
+                self._flat = {}  # camera infos that keep changing: do not grow without end
+            self._flat[key] = flat_ground_depth(camera, self.geometry(name)[0])
         return self._flat[key]
 
     def _collect_ready(self) -> None:
@@ -948,7 +978,8 @@ class OnlineLearner:
         with self._lock:
             times = np.array(self._times)
             poses = np.stack(self._poses)
-        view = StreamLog(frame, times, poses, self.T_base_camera, self.vehicle, self.ego_mask)
+        T_bc, ego = self.geometry(frame.camera_name)
+        view = StreamLog(frame, times, poses, T_bc, self.vehicle, ego)
         t0 = time.perf_counter()
         try:
             fl = compute_frame_labels(cast(Any, view), frame.seq, cfg.labels, self._proposer)
@@ -1034,19 +1065,20 @@ class OnlineLearner:
             _, T = horizon_poses(times, poses, frame.stamp, horizon)
         except HorizonError:
             return None
+        T_bc, ego = self.geometry(frame.camera_name)
         truth = geometric_truth(
             frame.depth,
             camera_intrinsics(frame.camera),
-            self.T_base_camera,
+            T_bc,
             T,
             geometry,
             vehicle=self.vehicle,
-            ignore=self.ego_mask,
+            ignore=ego,
         )
         vouched = np.asarray(fl.traj_mask, dtype=bool)
         if fl.mask is not None:
             vouched = vouched | np.asarray(fl.mask, dtype=bool)
-        allowed = None if self.ego_mask is None else ~np.asarray(self.ego_mask, dtype=bool)
+        allowed = None if ego is None else ~np.asarray(ego, dtype=bool)
         targets = calibration_targets(truth.label, vouched, allowed)
         w, h = self.model.input_size
         return cv2.resize(targets, (w, h), interpolation=cv2.INTER_NEAREST)
@@ -1107,7 +1139,8 @@ class OnlineLearner:
         with self._lock:
             times = np.array(self._times)
             poses = np.stack(self._poses)
-        view = StreamLog(frame, times, poses, self.T_base_camera, self.vehicle, self.ego_mask)
+        T_bc, ego = self.geometry(frame.camera_name)
+        view = StreamLog(frame, times, poses, T_bc, self.vehicle, ego)
         return compute_frame_labels(cast(Any, view), frame.seq, self.config.labels, self._proposer)
 
     def encoder_features(self, image: NDArray[np.uint8]) -> list[torch.Tensor]:
@@ -1366,6 +1399,7 @@ def build_learner(
     ego_mask: NDArray[np.bool_] | None = None,
     log: Callable[[str, str], object] | None = None,
     cache_dir: str | os.PathLike[str] | None = None,
+    cameras: dict[str, tuple[NDArray[np.float64], NDArray[np.bool_] | None]] | None = None,
 ) -> OnlineLearner:
     """The learner of ``vstrong replay --learn`` and of the ROS 1 node's ``learn``.
 
@@ -1376,7 +1410,7 @@ def build_learner(
             predictor's too).
         from_nothing: start from a fresh decoder with RUN's model settings, not its weights.
         autocast: bf16 autocast of the served predictor.
-        vehicle, ego_mask, log: as :class:`OnlineLearner`.
+        vehicle, ego_mask, log, cameras: as :class:`OnlineLearner`.
         cache_dir: compiled-encoder cache root of ``config.backend`` (default
             ``$XDG_CACHE_HOME/vstrong/compiled``).
 
@@ -1396,7 +1430,14 @@ def build_learner(
         model, device=cfg.device, autocast=autocast, backend=cfg.backend, cache_dir=cache_dir
     )
     return OnlineLearner(
-        model, T_base_camera, cfg, vehicle=vehicle, ego_mask=ego_mask, predictor=predictor, log=log
+        model,
+        T_base_camera,
+        cfg,
+        vehicle=vehicle,
+        ego_mask=ego_mask,
+        predictor=predictor,
+        log=log,
+        cameras=cameras,
     )
 
 

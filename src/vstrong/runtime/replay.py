@@ -1304,16 +1304,25 @@ def _drive(
     learner: Any,
     learn_out: Path | None,
     checkpoint_every_s: float | None,
+    step_after: Callable[[Event], bool] | None = None,
+    camera_of: Callable[[ImageFrame], str | None] | None = None,
 ) -> ReplaySummary:
-    """The replay loop into ``sink``, feeding a learner (if any) and saving its model."""
+    """The replay loop into ``sink``, feeding a learner (if any) and saving its model.
+    ``step_after`` as :func:`run_loop`'s; ``camera_of``: a frame's rig camera, given to
+    the learner (a rig replay's)."""
 
     def on_frame(f: ImageFrame) -> None:
         sink.frame(f, T_bc)
         if learner is not None:
-            learner.add_frame(f)
+            if camera_of is None:
+                learner.add_frame(f)
+            else:
+                learner.add_frame(f, camera=camera_of(f))
 
     if learner is None:
-        return run_loop(runtime, events, on_frame, sink.output, pace, on_event)
+        return run_loop(
+            runtime, events, on_frame, sink.output, pace, on_event, step_after=step_after
+        )
     learner.start()
     try:
         summary = run_loop(
@@ -1325,6 +1334,7 @@ def _drive(
             on_event=on_event,
             on_pose=learner.add_pose,
             after_frame=_learner_hooks(learner, learn_out, checkpoint_every_s),
+            step_after=step_after,
         )
         if learner.config.mode == "sync":
             learner.work()  # the frames whose horizon the last poses completed

@@ -32,10 +32,10 @@ from vstrong.runtime.replay import (
     ReplaySource,
     ReplaySummary,
     _claimed_outputs,
+    _drive,
     _write_bag,
     camera_info_of,
     merged_events,
-    run_loop,
 )
 from vstrong.runtime.rig import CameraSpec, RigOutput, RigRuntime, rig_specs
 from vstrong.runtime.types import ImageFrame, RuntimeConfig
@@ -181,9 +181,13 @@ def replay_rig(
     pose_lookahead_s: float | None = None,
     pace: Callable[[float], bool | None] | None = None,
     inputs: Sequence[tuple[str, Path]] | None = None,
+    learner: Any = None,
+    learn_out: Path | None = None,
+    checkpoint_every_s: float | None = None,
 ) -> ReplaySummary:
     """Run the rig runtime over ``source`` and write the bag ``out`` atomically (as
-    :func:`vstrong.runtime.replay.replay`, whose arguments these are).
+    :func:`vstrong.runtime.replay.replay`, whose arguments these are). A ``learner``
+    (:func:`rig_learner`) is fed every camera's frames, each with its camera's name.
 
     Returns:
         the summary: ``stats`` summed over the cameras, ``cameras`` each one's, and
@@ -195,6 +199,7 @@ def replay_rig(
     require("rosbags", "vstrong replay (writing the output bag)")
     cfg = config or RuntimeConfig()
     out = Path(os.path.abspath(out))
+    learn_out = None if learner is None or learn_out is None else Path(os.path.abspath(learn_out))
     inputs = [("--source", Path(source.name))] if inputs is None else list(inputs)
     runtime = RigRuntime(predictor, source.specs, cfg, log=log or RateLimitedLog())
     lookahead = cfg.max_pose_gap_s if pose_lookahead_s is None else pose_lookahead_s
@@ -207,20 +212,24 @@ def replay_rig(
             enabled=show_progress,
         )
         try:
-            return run_loop(
+            return _drive(
                 runtime,  # type: ignore[arg-type]
                 merged_events(source, lookahead),
-                on_frame=sink.frame,  # type: ignore[arg-type]
-                on_output=sink.output,
-                pace=pace,
-                on_event=lambda: bar.update(1),
+                sink,
+                source.T_base_camera,  # type: ignore[arg-type]
+                pace,
+                lambda: bar.update(1),
+                learner,
+                learn_out,
+                checkpoint_every_s,
                 step_after=source.step_after(),
+                camera_of=lambda f: runtime.camera_of(f),
             )
         finally:
             bar.close()
             source.close()
 
-    with _claimed_outputs(out, overwrite, None, inputs):
+    with _claimed_outputs(out, overwrite, learn_out, inputs):
         summary, sink = _write_bag(
             out, source, cfg, drive, lambda d: RigBagSink(d, source.specs, cfg)
         )
@@ -230,3 +239,30 @@ def replay_rig(
     summary.counts = dict(sink.counts)
     summary.out = out
     return summary
+
+
+def rig_learner(
+    run: Path,
+    source: RigSource,
+    config: Any,
+    from_nothing: bool = False,
+    autocast: bool = False,
+    vehicle: Any = None,
+) -> Any:
+    """The online learner of a rig replay: every camera's frames labelled with that
+    camera's extrinsics and ego mask (:class:`vstrong.runtime.online.OnlineLearner`
+    ``cameras``), one decoder trained on them all."""
+    from vstrong.runtime.online import build_learner
+
+    cams = {s.name: (np.asarray(s.T_base_camera, np.float64), s.ego_mask) for s in source.specs}
+    first = source.specs[0]
+    return build_learner(
+        run,
+        cams[first.name][0],
+        config,
+        from_nothing=from_nothing,
+        autocast=autocast,
+        vehicle=vehicle,
+        ego_mask=first.ego_mask,
+        cameras=cams,
+    )
