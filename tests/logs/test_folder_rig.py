@@ -235,3 +235,24 @@ def test_real_tradr_2022_footprint_off_the_body(tradr_2022: Rig) -> None:
     for name in ("left", "right", "rear_left", "rear_right", "up"):
         check = ego_footprint_check(tradr_2022[name])
         assert check.future_on_ego == 0, name
+
+
+def test_one_camera_import_takes_a_polygon_file_of_one_camera(tmp_path: Path) -> None:
+    paths = make_rig_folder(tmp_path / "src")
+    one = dict(
+        cameras=None,
+        camera_info=paths["camera_info"] / "camera_front.yaml",
+        extrinsics_key="T_base_link__camera_front",
+        image_glob="*_camera_front.png",
+    )
+    doc = {
+        "cameras": {"front": {"size": [W, H], "polygons": [[[0, 40], [64, 40], [64, 48], [0, 48]]]}}
+    }
+    (tmp_path / "ego.yaml").write_text(yaml.safe_dump(doc))
+    cfg = rig_config(paths, ego_mask=tmp_path / "ego.yaml", **one)
+    m = Log.open(import_folder(cfg, tmp_path / "log", progress=False)).ego_mask
+    assert m[40:].all() and not m[:40].any()
+    doc["cameras"]["rear"] = {"size": [REAR_W, REAR_H], "polygons": []}
+    (tmp_path / "ego.yaml").write_text(yaml.safe_dump(doc))
+    with pytest.raises(FolderImportError, match="choose them with --cameras"):
+        import_folder(cfg, tmp_path / "log2", progress=False)
