@@ -18,10 +18,12 @@ from vstrong.labels import (
     OUTSIDE,
     VISIBLE,
     FootprintConfig,
+    FrameFootprints,
     LabelConfig,
     ProposerConfig,
     SkipFrame,
     compute_frame_labels,
+    create_proposer,
     ego_footprint_check,
     ego_mask_warning,
     ensure_labels,
@@ -284,6 +286,35 @@ def test_each_camera_gets_what_it_sees(rig_log):
     # wheels at y <= 0.8 < 0.9) lies behind its image plane, culled, not wrapped round.
     with pytest.raises(SkipFrame, match="0 visible"):
         compute_frame_labels(rig["left"], 1, past, None)
+
+
+def test_the_past_track_leaves_a_camera_that_sees_none_of_it_unchanged(rig_log):
+    # Nothing of the option reaches a forward camera's labels, mask proposal included.
+    front = Rig.open(rig_log)
+    cfg = LabelConfig()
+    past = replace(cfg, footprint=FootprintConfig(past_horizon_s=5.0))
+    proposer = create_proposer(cfg.proposer)
+    a = compute_frame_labels(front["front"], 1, cfg, proposer).to_arrays()
+    b = compute_frame_labels(front["front"], 1, past, proposer).to_arrays()
+    assert a["has_mask"] and not np.unpackbits(b.pop("past_mask")).any()
+    assert np.array_equal(np.unpackbits(b.pop("future_mask")), np.unpackbits(a["traj_mask"]))
+    b.pop("past_trace_uv"), b.pop("past_trace_state")
+    assert a.keys() == b.keys()
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+def test_the_ground_plane_takes_the_past_poses_only_where_the_future_is_too_short():
+    t, T = straight_poses(420)
+    cfg = FootprintConfig(past_horizon_s=5.0)
+    _, future = horizon_poses(t, T, 10.0, cfg)
+    _, past = past_poses(t, T, 10.0, cfg)
+    fp = footprint_labels(future, REAR, REAR_CAM, TRACK, flat_depth(REAR_CAM, REAR), None, cfg)
+    long = FrameFootprints(future, np.zeros((1, 1)), fp, past, fp)
+    assert long.ground_poses is future  # 60 m ahead: the future alone
+    short = FrameFootprints(future[:5], np.zeros((1, 1)), fp, past, fp)  # 0.8 m ahead
+    np.testing.assert_array_equal(short.ground_poses, np.concatenate([future[:5], past[1:]]))
+    assert FrameFootprints(future[:5], np.zeros((1, 1)), fp).ground_poses.shape == (5, 4, 4)
 
 
 def test_the_left_camera_never_reuses_the_front_cameras_cache(tmp_path):

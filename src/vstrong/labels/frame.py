@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from vstrong.geometry import se3_inverse
 from vstrong.labels.config import LabelConfig
 from vstrong.labels.errors import HorizonError, LabelError, SkipFrame
 from vstrong.labels.footprint import (
@@ -23,7 +24,7 @@ from vstrong.labels.footprint import (
     horizon_poses,
     past_poses,
 )
-from vstrong.labels.ground import ground_context
+from vstrong.labels.ground import MIN_PLANE_EXTENT_M, ground_context
 from vstrong.labels.proposers import Proposer, bound_by_ground, select_mask
 from vstrong.labels.sampling import frame_rng, sample_inside_outside, sample_pixels
 from vstrong.logs import Log
@@ -233,8 +234,16 @@ class FrameFootprints:
 
     @property
     def ground_poses(self) -> NDArray[np.float64]:
-        """(K, 4, 4) poses on the driven ground, the frame's first: future and past."""
+        """(K, 4, 4) poses on the driven ground, the frame's first: the future ones, and
+        the past too where the future is too short to fit a plane to (the log's end).
+
+        Not the past always: it would move the ground plane of frames whose future
+        suffices, and so change the labels of a camera that sees no past track at all.
+        """
         if self.past_poses is None:
+            return self.poses
+        rel = se3_inverse(self.poses[0]) @ self.poses
+        if np.ptp(rel[:, 0, 3]) >= MIN_PLANE_EXTENT_M:
             return self.poses
         return np.concatenate([self.poses, self.past_poses[1:]])
 
