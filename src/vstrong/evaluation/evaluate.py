@@ -762,6 +762,43 @@ def _score_geometric(
     return scores
 
 
+def _score_cameras(
+    chosen: Sequence[tuple[Log, list[int]]], predictor: Any, config: EvalConfig, progress: bool
+) -> tuple[dict[str, _Scores], _Scores]:
+    """Each camera's scores over its frame positions, and the scores pooled over them."""
+    score = _score_geometric if config.truth == "geometric" else _score_labels
+    per_camera = {
+        lg.camera_name: score(lg, predictor, positions, config, progress)
+        for lg, positions in chosen
+    }
+    if len(per_camera) == 1:
+        return per_camera, next(iter(per_camera.values()))
+    onto = chosen[0][0].meta.ontology
+    names = (
+        GEOMETRIC_CLASSES if config.truth == "geometric" else {c.id: c.name for c in onto.classes}
+    )
+    pooled = _Scores.new(config, names)
+    for s in per_camera.values():
+        pooled.merge(s)
+    return per_camera, pooled
+
+
+def _rig_metrics(
+    chosen: Sequence[tuple[Log, list[int]]], per_camera: Mapping[str, _Scores]
+) -> dict[str, Any]:
+    """metrics.json's rig entries: the cameras planned on and each camera's figures."""
+    return {
+        "planning_cameras": [lg.camera_name for lg, _ in chosen],
+        "cameras": {
+            lg.camera_name: {
+                **per_camera[lg.camera_name].camera_metrics(),
+                "frames_evaluated": len(p),
+            }
+            for lg, p in chosen
+        },
+    }
+
+
 def _check_truth(log: Log, positions: list[int], config: EvalConfig) -> None:
     """Refuse a log that cannot give the asked truth, before the model is loaded."""
     if config.truth == "labels":
@@ -819,23 +856,10 @@ def evaluate(
     )
     if on_compiled is not None and predictor.encoder_backend is not None:
         on_compiled(predictor.encoder_backend)
-    score = _score_geometric if config.truth == "geometric" else _score_labels
-    per_camera: dict[str, _Scores] = {}
-    for lg, positions in chosen:
-        per_camera[lg.camera_name] = score(lg, predictor, positions, config, progress)
+    per_camera, scores = _score_cameras(chosen, predictor, config, progress)
     # The planning runs start at the first chosen camera's frames (the front one of the
-    # standard rigs) and plan on every chosen camera's costmap of the frame group; the
-    # pixel metrics pool every camera.
-    log, positions = chosen[0]
-    scores = per_camera[log.camera_name]
-    if len(per_camera) > 1:
-        geometric = config.truth == "geometric"
-        onto = log.meta.ontology
-        scores = _Scores.new(
-            config, GEOMETRIC_CLASSES if geometric else {c.id: c.name for c in onto.classes}
-        )
-        for s in per_camera.values():
-            scores.merge(s)
+    # standard rigs) and plan on every chosen camera's costmap of the frame group.
+    log = chosen[0][0]
     pixel = scores.pixel.compute()
     cal = scores.calibration.compute()
     reference = scores.reference.compute().to_dict()
@@ -857,11 +881,7 @@ def evaluate(
         }
     )
     if rig.meta.is_rig:
-        metrics["planning_cameras"] = list(rig.names)
-        metrics["cameras"] = {
-            name: {**s.camera_metrics(), "frames_evaluated": len(p)}
-            for (_, p), (name, s) in zip(chosen, per_camera.items(), strict=True)
-        }
+        metrics.update(_rig_metrics(chosen, per_camera))
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2))
     write_report(
