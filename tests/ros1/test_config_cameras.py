@@ -62,7 +62,6 @@ def test_each_camera_gets_its_topics_and_extrinsics() -> None:
             r"cameras\[0\]\.T_base_camera.*determinant -1",
         ),
         (cams({"name": "a", "image_topic": "/x", "ego_mask": "/nonexistent.png"}), "ego_mask"),
-        ({**cams({"name": "a", "image_topic": "/x"}), "learn": True}, "learn.*one camera"),
     ],
 )
 def test_bad_cameras_are_refused_naming_the_key(layer: dict, match: str, tmp_path: Path) -> None:

@@ -183,7 +183,8 @@ class Ros1Config:
     camera_info_topic, cost_image_topic, T_base_camera, ego_mask}, ...]``); empty: the one
     camera of ``image_topic``. With cameras, the one-camera keys ``image_topic``,
     ``camera_info_topic``, ``cost_image_topic``, ``T_base_camera`` and ``ego_mask`` are
-    not used, and ``learn`` is refused (online learning takes one camera)."""
+    not used; ``learn`` learns from every camera, each frame labelled with its camera's
+    extrinsics and ego mask."""
 
     def __post_init__(self) -> None:
         for name in ("image_topic", "costmap_topic", "cost_image_topic", "uncertainty_topic"):
@@ -215,10 +216,6 @@ class Ros1Config:
         topics = [c.image_topic for c in self.cameras]
         if len(set(topics)) != len(topics):
             raise ConfigFieldError("cameras", f"image topics must differ, got {topics}")
-        if self.cameras and self.learn:
-            raise ConfigFieldError(
-                "learn", "online learning takes one camera; leave out `cameras` to learn"
-            )
 
     def online_config(self) -> Any:
         """The learner's :class:`vstrong.runtime.online.OnlineConfig` (on ``device``, with

@@ -373,28 +373,42 @@ class Ros1Node:
         except ConfigFieldError as e:
             self.fail(f"cannot read the ego mask: {e}")
             return False
-        if self.config.learn:
-            from vstrong.utils.atomic import output_lock
-
-            try:
-                self._learn_out_lock.enter_context(output_lock(self.config.resolved_learn_out()))
-                self.learner = self._make_learner(T, ego)
-            except Exception as e:  # e.g. an unreadable model: the node cannot go on
-                self._learn_out_lock.close()
-                self.fail(f"cannot start learning: {e}")
-                return False
-            self.predictor = self.learner.predictor
-            _log_compiled(self.rospy, self.predictor)
+        if self.config.learn and not self._build_learner(T, ego):
+            return False
         assert self.predictor is not None
         self.runtime = Runtime(self.predictor, T, self.config.runtime, log=self._log, ego_mask=ego)
         self.rospy.loginfo(f"vstrong: T_base_camera =\n{np.array2string(T, precision=4)}")
+        self._start_learner()
+        return True
+
+    def _build_learner(
+        self,
+        T: np.ndarray,
+        ego: np.ndarray | None,
+        cameras: dict[str, tuple[np.ndarray, np.ndarray | None]] | None = None,
+    ) -> bool:
+        """The online learner (``learn``) under ``learn_out``'s lock, its served model the
+        predictor; False (the node fails) when it cannot be built."""
+        from vstrong.utils.atomic import output_lock
+
+        try:
+            self._learn_out_lock.enter_context(output_lock(self.config.resolved_learn_out()))
+            self.learner = self._make_learner(T, ego, cameras)
+        except Exception as e:  # e.g. an unreadable model: the node cannot go on
+            self._learn_out_lock.close()
+            self.fail(f"cannot start learning: {e}")
+            return False
+        self.predictor = self.learner.predictor
+        _log_compiled(self.rospy, self.predictor)
+        return True
+
+    def _start_learner(self) -> None:
         if self.learner is not None:
             self.learner.start()
             self.rospy.loginfo(
                 f"vstrong: learning online ({self.learner.config.mode} mode), checkpoints "
                 f"to {self.config.resolved_learn_out()}"
             )
-        return True
 
     def _rig_extrinsics(self) -> tuple[dict[str, np.ndarray], list[str]]:
         """Each camera's T_base_camera (its parameter, else tf from ``runtime.base_frame``
@@ -436,16 +450,24 @@ class Ros1Node:
         except ConfigFieldError as e:
             self.fail(f"cannot read the ego mask: {e}")
             return False
+        if self.config.learn:
+            geometry = {s.name: (np.asarray(s.T_base_camera), s.ego_mask) for s in specs}
+            if not self._build_learner(found[specs[0].name], specs[0].ego_mask, geometry):
+                return False
         assert self.predictor is not None
         self.runtime = RigRuntime(self.predictor, specs, self.config.runtime, log=self._log)
         for name, T in found.items():
             self.rospy.loginfo(
                 f"vstrong: {name} T_base_camera =\n{np.array2string(T, precision=4)}"
             )
+        self._start_learner()
         return True
 
     def _make_learner(
-        self, T_base_camera: np.ndarray, ego_mask: np.ndarray | None = None
+        self,
+        T_base_camera: np.ndarray,
+        ego_mask: np.ndarray | None = None,
+        cameras: dict[str, tuple[np.ndarray, np.ndarray | None]] | None = None,
     ) -> OnlineLearner:
         from vstrong.runtime.online import build_learner
 
@@ -458,6 +480,7 @@ class Ros1Node:
             autocast=cfg.autocast,
             ego_mask=ego_mask,
             log=self._log,
+            cameras=cameras,
         )
 
     def fail(self, message: str) -> None:
@@ -496,7 +519,7 @@ class Ros1Node:
             else:
                 rt.add_frame(f)
             if learner is not None:
-                learner.add_frame(f)
+                learner.add_frame(f, camera=name)
         n = 0
         while not self._stop.is_set():
             try:
