@@ -65,6 +65,17 @@ def wait_until(
         time.sleep(0.05)
 
 
+def wait_connected(parties: Any, proc: subprocess.Popen[bytes], log: Path) -> None:
+    """Until every publisher / subscriber of ``parties`` has a connection (the node's)."""
+    wait_until(
+        lambda: all(p.get_num_connections() > 0 for p in parties),
+        180,
+        "waiting for the node's topics",
+        proc,
+        log,
+    )
+
+
 def tf_message(parent: str, child: str, T: Any, t: float) -> Any:
     """tf2_msgs/TFMessage with one transform T_parent_child (4, 4) at ``t`` seconds."""
     import geometry_msgs.msg

@@ -12,7 +12,14 @@ import numpy as np
 import pytest
 
 from tests.ros1.conftest import ros1_missing, stop_group
-from tests.ros1.helpers import Inbox, start_node, tf_message, wait_until, write_params
+from tests.ros1.helpers import (
+    Inbox,
+    start_node,
+    tf_message,
+    wait_connected,
+    wait_until,
+    write_params,
+)
 from tests.runtime._rig_logs import write_rig_log
 from tests.support.models import save_tiny_checkpoint
 
@@ -126,13 +133,7 @@ def _run_rig_node(rospy, ros_master, tmp_path: Path, extra: dict, tail_s: float 
         pub_odom = rospy.Publisher(f"{ns}/odom", nav_msgs.msg.Odometry, queue_size=500)
         pub_static = rospy.Publisher("/tf_static", tf2_msgs.msg.TFMessage, queue_size=1, latch=True)
         parties = [*subs, *pub_img.values(), *pub_info.values(), pub_odom, pub_static]
-        wait_until(
-            lambda: all(p.get_num_connections() > 0 for p in parties),
-            180,
-            "waiting for the node's topics",
-            node,
-            node_log,
-        )
+        wait_connected(parties, node, node_log)
         static = tf_message("base_link", "rear", T["rear"], 0.0)
         pub_static.publish(static)
         infos = {}

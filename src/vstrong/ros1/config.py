@@ -25,8 +25,26 @@ from vstrong.utils.config import ConfigFieldError, from_plain
 from vstrong.utils.errors import ConfigError
 
 
+class _ImageTopics:
+    """The image topic's kind and its camera_info topic (a camera's ``image_topic`` and
+    ``camera_info_topic`` fields)."""
+
+    image_topic: str
+    camera_info_topic: str
+
+    @property
+    def compressed(self) -> bool:
+        """Whether the image topic carries sensor_msgs/CompressedImage."""
+        return _compressed(self.image_topic)
+
+    @property
+    def resolved_camera_info_topic(self) -> str:
+        """``camera_info_topic``, or the ``camera_info`` beside the image topic."""
+        return self.camera_info_topic or _info_beside(self.image_topic)
+
+
 @dataclass(frozen=True)
-class CameraTopics:
+class CameraTopics(_ImageTopics):
     """One camera of a several-camera node (``cameras:``), fused into the one costmap."""
 
     name: str = ""
@@ -59,16 +77,6 @@ class CameraTopics:
             problem = extrinsics_problem(self.T_base_camera)
             if problem is not None:
                 raise ConfigFieldError("T_base_camera", problem)
-
-    @property
-    def compressed(self) -> bool:
-        """Whether the image topic carries sensor_msgs/CompressedImage."""
-        return _compressed(self.image_topic)
-
-    @property
-    def resolved_camera_info_topic(self) -> str:
-        """``camera_info_topic``, or the ``camera_info`` beside the image topic."""
-        return self.camera_info_topic or _info_beside(self.image_topic)
 
     @property
     def resolved_cost_image_topic(self) -> str:
@@ -112,7 +120,7 @@ def _read_mask(path: str) -> NDArray[np.bool_] | None:
 
 
 @dataclass(frozen=True)
-class Ros1Config:
+class Ros1Config(_ImageTopics):
     """Everything the live node needs besides the ROS master."""
 
     model: str = ""
@@ -250,16 +258,6 @@ class Ros1Config:
         if model.suffix == ".safetensors":
             model = model.parent
         return model.with_name(model.name + "-online")
-
-    @property
-    def compressed(self) -> bool:
-        """Whether the image topic carries sensor_msgs/CompressedImage."""
-        return _compressed(self.image_topic)
-
-    @property
-    def resolved_camera_info_topic(self) -> str:
-        """``camera_info_topic``, or the ``camera_info`` beside the image topic."""
-        return self.camera_info_topic or _info_beside(self.image_topic)
 
     def extrinsics(self) -> NDArray[np.float64] | None:
         """``T_base_camera`` as a (4, 4) float64 array, or None (look it up from tf)."""

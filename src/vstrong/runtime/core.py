@@ -62,7 +62,7 @@ from vstrong.costmap.export import to_occupancy_grid
 from vstrong.costmap.fusion import RollingCostmap
 from vstrong.costmap.levels import DEFAULT_LETHAL_PROBABILITY, apply_uncertainty
 from vstrong.costmap.projection import BevProjector
-from vstrong.geometry import pixel_grid, pixel_rays, rigidity_error
+from vstrong.geometry import GridSpec, pixel_grid, pixel_rays, rigidity_error
 from vstrong.geometry.se3 import interpolate_poses
 from vstrong.runtime.types import (
     CameraInfo,
@@ -185,6 +185,18 @@ def flat_ground_depth(
         s = (ground_z - T[2, 3]) / dz  # rays have camera z = 1, so s is the z-depth
     ok = np.isfinite(s) & (s > 0) & (s <= max_depth)
     return np.where(ok, s, np.nan).astype(np.float32)
+
+
+def grid_fields(grid: GridSpec) -> dict[str, Any]:
+    """A :class:`RuntimeOutput`'s ``resolution``, ``width``, ``height`` and ``origin_xy``
+    of the rolling map's current ``grid``."""
+    rows, cols = grid.shape
+    return {
+        "resolution": float(grid.resolution),
+        "width": int(cols),
+        "height": int(rows),
+        "origin_xy": (float(grid.origin[0]), float(grid.origin[1])),
+    }
 
 
 def with_uncertainty(
@@ -459,14 +471,10 @@ class Runtime:
         t3 = time.perf_counter()
         self._last_stamp = stamp
         self.stats.processed += 1
-        rows, cols = grid.shape
         return RuntimeOutput(
             stamp=stamp,
             frame_id=cfg.odom_frame,
-            resolution=float(grid.resolution),
-            width=int(cols),
-            height=int(rows),
-            origin_xy=(float(grid.origin[0]), float(grid.origin[1])),
+            **grid_fields(grid),
             cost=fused,
             occupancy=occupancy,
             cost_image=cost,

@@ -45,6 +45,7 @@ from vstrong.runtime.core import (
     RateLimitedLog,
     Runtime,
     add_pose_sample,
+    grid_fields,
     occupancy_from_cost,
     with_uncertainty,
 )
@@ -329,14 +330,10 @@ class RigRuntime:
         if any(c.uncertainty_image is not None for c in cams.values()):
             fused, fused_u, u_occ = with_uncertainty(self._rolling, fused, cfg.costmap)
         last = cams[newest]
-        rows, cols = grid.shape
         return RigOutput(
             stamp=last.stamp,
             frame_id=cfg.odom_frame,
-            resolution=float(grid.resolution),
-            width=int(cols),
-            height=int(rows),
-            origin_xy=(float(grid.origin[0]), float(grid.origin[1])),
+            **grid_fields(grid),
             cost=fused,
             occupancy=occupancy_from_cost(fused, cfg.costmap.lethal_probability),
             cost_image=last.cost_image,
