@@ -98,19 +98,38 @@ def make_context(frames: int, seed: int = 0) -> Context:
     R_fwd = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
     R_pitch = np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
     T_base_camera = make_se3(R_pitch @ R_fwd, [0.5, 0.0, 1.4])
-    base = cv2.resize(data.astronaut(), (W, H), interpolation=cv2.INTER_AREA)
-    rng = np.random.default_rng(seed)
-    imgs = [
-        np.clip(base.astype(np.int16) + rng.integers(-8, 9, base.shape), 0, 255).astype(np.uint8)
-        for _ in range(4)
-    ]
+    imgs = noisy_images(W, H, seed)
     fr = [ImageFrame(i / RATE_HZ, imgs[i % len(imgs)], camera) for i in range(frames)]
+    return Context(predictor, camera, T_base_camera, fr, drive_poses(frames), RuntimeConfig())
+
+
+def noisy_images(w: int, h: int, seed: int = 0, n: int = 4) -> list[np.ndarray]:
+    """``n`` (h, w, 3) uint8 copies of a natural image with a little noise each."""
+    base = cv2.resize(data.astronaut(), (w, h), interpolation=cv2.INTER_AREA)
+    rng = np.random.default_rng(seed)
+    return [
+        np.clip(base.astype(np.int16) + rng.integers(-8, 9, base.shape), 0, 255).astype(np.uint8)
+        for _ in range(n)
+    ]
+
+
+def drive_poses(frames: int) -> list[PoseSample]:
+    """Poses at 4x the frame rate over ``frames`` frame periods: 2 m/s while turning."""
     pt = np.arange(-1, 4 * frames + 4) / (4 * RATE_HZ)
-    poses = [
+    return [
         PoseSample(float(t), make_se3(rotation_about_z(0.2 * t), [2.0 * t, 0.1 * t, 0.0]))
         for t in pt
     ]
-    return Context(predictor, camera, T_base_camera, fr, poses, RuntimeConfig())
+
+
+def add_common_args(ap: argparse.ArgumentParser) -> None:
+    """``--threads`` and ``--backends`` (default: torch and the installed backends)."""
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument(
+        "--backends",
+        default=",".join(n for n, ok, _ in available_backends() if ok and n != "auto"),
+        help="encoder backends, side by side (default: torch and those installed)",
+    )
 
 
 def events(ctx: Context) -> Iterator[PoseSample | ImageFrame]:
@@ -250,13 +269,8 @@ def print_table(rows: list[Row]) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--threads", type=int, default=2)
+    add_common_args(ap)
     ap.add_argument("--frames", type=int, default=40)
-    ap.add_argument(
-        "--backends",
-        default=",".join(n for n, ok, _ in available_backends() if ok and n != "auto"),
-        help="encoder backends, side by side (default: torch and those installed)",
-    )
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     ctx = make_context(args.frames)
