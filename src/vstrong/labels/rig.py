@@ -30,7 +30,10 @@ BoolArray = NDArray[np.bool_]
 EGO_MAX_SHARE = 0.05
 #: Frames the ego-mask check projects at most (evenly spread): a few dozen tell the share.
 EGO_CHECK_FRAMES = 30
-EGO_ADVICE = "the footprint lands on the robot's body: draw or fix this camera's ego mask"
+EGO_ADVICE = (
+    "the footprint lands on the robot's body: draw or fix this camera's ego mask, unless "
+    "the body really hides that ground (then these pixels are rightly left out)"
+)
 
 
 def _precision(tp: int, pred: int) -> float | None:
