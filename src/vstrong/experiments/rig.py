@@ -381,9 +381,12 @@ def _coverage_table(result: dict[str, Any]) -> list[str]:
     return lines
 
 
-def _planning_table(result: dict[str, Any]) -> list[str]:
+def _planning_table(result: dict[str, Any], cfg: RigExperimentConfig) -> list[str]:
+    from vstrong.sim.biome import load_biome
+
+    mode = load_biome(cfg.biome).driving.mode.replace("_", "-")
     lines = [
-        "## MPPI on the predicted costmap, off-trail test drive (same start frames)",
+        f"## MPPI on the predicted costmap, {cfg.biome} test drive ({mode}; same start frames)",
         "",
         "| costmap | runs | success rate | collision rate | collisions | blocked |",
         "|---|---|---|---|---|---|",
@@ -412,7 +415,7 @@ def render_markdown(result: dict[str, Any], cfg: RigExperimentConfig) -> str:
         _camera_table(result),
         _labels_table(result, cfg),
         _coverage_table(result),
-        _planning_table(result),
+        _planning_table(result, cfg),
         [f"Total time: {result['seconds']:.0f} s."],
     ]
     return "\n\n".join("\n".join(lines) for lines in sections) + "\n"
