@@ -161,8 +161,8 @@ def footprint_caveat(source: Mapping[str, Any]) -> str | None:
     held = source.get("held_first_pose")
     if isinstance(held, Mapping):
         return (
-            f"poses start {float(held.get('seconds', 0)):.1f} s after the image: the footprint assumes "
-            f"the robot stood at the first pose until then (the poses show it still for "
+            f"poses start {float(held.get('seconds', 0)):.1f} s after the image: the footprint "
+            f"assumes the robot stood at the first pose until then (the poses show it still for "
             f"{held.get('still_after_s')} s after it)"
         )
     if source.get("trajectory") == "none":
