@@ -230,16 +230,16 @@ def score(run: Path, log: Path, out: Path, cameras: list[str]) -> dict[str, Any]
 
 
 def fuse(
-    predictor: Predictor, log: Path, cameras: list[str] | None
+    predictor: Predictor, log: Path, cameras: list[str] | None, lidar: bool = True
 ) -> tuple[RigOutput, dict[str, Any]]:
     """The rig runtime's fused map of the frame group (``cameras``, default all).
 
     Every pose sample of the log goes in first, then every camera's frame (its LiDAR
-    depth; none where the log has no depth), then one step. ``max_pose_gap_s`` is the
-    log's 2 Hz table's spacing, not the runtime's 0.25 s: the table is resampled key-frame
-    SLAM, and an image between two samples 0.5 s apart is what the import kept."""
-    source = rig_log_source(log, cameras)
-    rt = RigRuntime(predictor, source.specs, RuntimeConfig(max_pose_gap_s=0.6))
+    depth; none, so flat ground, where the log has no depth or with ``lidar`` off), then
+    one step, with the runtime's default settings (each rig's table has a pose sample at
+    the image stamp, so the 0.25 s pose-gap limit does not bite)."""
+    source = rig_log_source(log, cameras, use_depth=lidar)
+    rt = RigRuntime(predictor, source.specs, RuntimeConfig())
     for t, T in zip(source.pose_times, source.poses, strict=True):
         rt.add_pose(PoseSample(float(t), T))
     depth_of: dict[str, str] = {}
@@ -420,7 +420,16 @@ def run_rig(rig: RigData, args: argparse.Namespace, repo: Path) -> dict[str, Any
     camera_grid(rig, log, preds, args.images / f"real-rig-{rig.key}.png")
     for label, m in maps.items():
         cover[label] = round(coverage(m), 4)
-    result["coverage_within_10m"] = cover
+    # The LiDAR depth bounds what a camera adds; the flat ground the runtime uses
+    # without depth shows the cameras' own reach.
+    flat = Predictor.from_checkpoint(args.run)
+    result["coverage_within_10m"] = {
+        **cover,
+        f"demo, {names[0]} only, flat ground": round(
+            coverage(fuse(flat, log, [names[0]], lidar=False)[0]), 4
+        ),
+        "demo, all cameras, flat ground": round(coverage(fuse(flat, log, None, False)[0]), 4),
+    }
     vehicle = Rig.open(log)[names[0]].meta.vehicle
     bev_picture(rig, maps, vehicle, cover, args.images / f"real-rig-{rig.key}-bev.png")
     result["caveat"] = rig.caveat
