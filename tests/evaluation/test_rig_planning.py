@@ -66,3 +66,29 @@ def test_rig_costmap_is_the_union_where_cameras_do_not_overlap(tmp_path: Path) -
     assert np.allclose(fused[f & ~lo], 0.2) and np.allclose(fused[lo & ~f], 0.8)
     both = f & lo
     assert both.any() and ((fused[both] > 0.2) & (fused[both] < 0.8)).all()
+
+
+def test_a_camera_without_depth_is_left_out_of_geometric_scoring(tmp_path: Path) -> None:
+    import shutil
+
+    from tests.support.models import save_tiny_checkpoint
+    from vstrong.evaluation.evaluate import EvaluationError, evaluate
+    from vstrong.logs.imageio import encode_depth_png16
+
+    src = make_two_camera_rig(tmp_path / "src")
+    rig_dir = tmp_path / "rig"
+    shutil.copytree(src, rig_dir)
+    low = Rig.open(rig_dir)["low"]
+    empty = encode_depth_png16(np.full((72, 96), np.nan, np.float32), low.meta.depth.scale)
+    for r in low.records:  # the low camera now looks at the sky: no depth anywhere
+        (rig_dir / r.depth).write_bytes(empty)
+    run = save_tiny_checkpoint(tmp_path / "run")
+    cfg = EvalConfig(truth="geometric", backend="torch", report_frames=1)
+    m = evaluate(run, rig_dir, tmp_path / "eval", cfg, progress=False)
+    assert set(m["cameras"]) == {"front"} and set(m["cameras_skipped"]) == {"low"}
+    assert "no frame has depth" in m["cameras_skipped"]["low"]
+    assert m["planning_cameras"] == ["front", "low"] and m["frames_evaluated"] == 8
+    with pytest.raises(
+        EvaluationError, match=r"no camera can be scored \(camera low: no frame has depth"
+    ):
+        evaluate(run, rig_dir, tmp_path / "e2", cfg, progress=False, cameras=["low"])

@@ -783,12 +783,36 @@ def _score_cameras(
     return per_camera, pooled
 
 
+def _cameras_with_truth(
+    rig: Rig, config: EvalConfig
+) -> tuple[list[tuple[Log, list[int]]], dict[str, str]]:
+    """The cameras to score with their frame positions, checked before the model is
+    loaded. A rig camera that cannot give the truth (no labels, or no depth for the
+    geometric truth: a camera looking at the sky) is left out and named with the reason;
+    only when none can is it an error, naming each camera's reason."""
+    chosen: list[tuple[Log, list[int]]] = []
+    skipped: dict[str, str] = {}
+    for lg in rig:
+        positions = evenly_spaced(list(range(len(lg))), config.max_frames)
+        try:
+            _check_truth(lg, positions, config)
+        except EvaluationError as e:
+            if not rig.meta.is_rig:
+                raise
+            skipped[lg.camera_name] = str(e).split(": ", 1)[-1]
+            continue
+        chosen.append((lg, positions))
+    if not chosen:
+        why = "; ".join(f"camera {c}: {r}" for c, r in skipped.items())
+        raise EvaluationError(f"{rig.root}: no camera can be scored ({why})")
+    return chosen, skipped
+
+
 def _rig_metrics(
     chosen: Sequence[tuple[Log, list[int]]], per_camera: Mapping[str, _Scores]
 ) -> dict[str, Any]:
-    """metrics.json's rig entries: the cameras planned on and each camera's figures."""
+    """metrics.json's rig entries: each scored camera's figures."""
     return {
-        "planning_cameras": [lg.camera_name for lg, _ in chosen],
         "cameras": {
             lg.camera_name: {
                 **per_camera[lg.camera_name].camera_metrics(),
@@ -848,9 +872,7 @@ def evaluate(
     config.validate()
     out = Path(out)
     rig = Rig.open(log_dir, cameras)
-    chosen = [(lg, evenly_spaced(list(range(len(lg))), config.max_frames)) for lg in rig]
-    for lg, positions in chosen:  # every camera's truth, before the model is loaded
-        _check_truth(lg, positions, config)
+    chosen, skipped = _cameras_with_truth(rig, config)
     predictor = Predictor.from_checkpoint(
         Path(checkpoint), autocast=config.autocast, backend=config.backend
     )
@@ -882,6 +904,10 @@ def evaluate(
     )
     if rig.meta.is_rig:
         metrics.update(_rig_metrics(chosen, per_camera))
+        # Every camera's costmap is planned on, scored or not (a camera without truth
+        # still sees the ground it sees).
+        metrics["planning_cameras"] = list(rig.names)
+        metrics["cameras_skipped"] = skipped
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2))
     write_report(
