@@ -12,6 +12,13 @@ from vstrong.experiments.real import RealConfig, run_real
 from vstrong.experiments.rig import RigExperimentConfig
 
 
+def _print_tables(out: Path, result: dict) -> int:
+    """Print an experiment's tables.md and where its pages are; the command's exit code."""
+    print((out / "tables.md").read_text())
+    print(f"tables: {out / 'tables.md'}  page: {out / 'index.html'}  ({result['seconds']:.0f} s)")
+    return 0
+
+
 def paper(
     out: Path,
     quick: bool = False,
@@ -41,9 +48,7 @@ def paper(
     """
     cfg = PaperConfig.quick(config) if quick else config
     result = run_paper(out, cfg, progress=not quiet)
-    print((out / "tables.md").read_text())
-    print(f"tables: {out / 'tables.md'}  page: {out / 'index.html'}  ({result['seconds']:.0f} s)")
-    return 0
+    return _print_tables(out, result)
 
 
 def online(
@@ -80,9 +85,7 @@ def online(
     if backend is not None:
         cfg = dataclasses.replace(cfg, online=dataclasses.replace(cfg.online, backend=backend))
     result = run_online(out, cfg, progress=not quiet)
-    print((out / "tables.md").read_text())
-    print(f"tables: {out / 'tables.md'}  page: {out / 'index.html'}  ({result['seconds']:.0f} s)")
-    return 0
+    return _print_tables(out, result)
 
 
 def real(
@@ -153,6 +156,4 @@ def rig(
 
     cfg = RigExperimentConfig.quick(config) if quick else config
     result = run_rig(out, cfg, progress=not quiet)
-    print((out / "tables.md").read_text())
-    print(f"tables: {out / 'tables.md'}  page: {out / 'index.html'}  ({result['seconds']:.0f} s)")
-    return 0
+    return _print_tables(out, result)

@@ -482,19 +482,12 @@ def _rig_from_doc(doc: Mapping[str, Any], version: int) -> LogMeta:
         return LogMeta(
             camera=first.camera,
             T_vehicle_camera=first.T_vehicle_camera,
-            ontology=ontology_from_plain(d.ontology),
-            vehicle=d.vehicle,
-            depth=d.depth,
-            name=d.name,
             ego_mask=first.ego_mask,
-            bev_map=d.bev_map,
             frames=first.frames,
-            poses=d.poses,
-            source=d.source,
-            format_version=version,
             cameras=tuple(cams),
             camera_name=first.name,
             group_tolerance_s=d.group_tolerance_s,
+            **_shared_fields(d, version),
         )
     except ValueError as e:
         raise ConfigFieldError("cameras", str(e)) from None
@@ -513,17 +506,24 @@ def _meta_from_doc(doc: Mapping[str, Any], version: int) -> LogMeta:
     return LogMeta(
         camera=d.camera,
         T_vehicle_camera=_rigid_matrix(d.T_vehicle_camera, "T_vehicle_camera"),
-        ontology=ontology_from_plain(d.ontology),
-        vehicle=d.vehicle,
-        depth=d.depth,
-        name=d.name,
         ego_mask=d.ego_mask,
-        bev_map=d.bev_map,
         frames=d.frames,
-        poses=d.poses,
-        source=d.source,
-        format_version=version,
+        **_shared_fields(d, version),
     )
+
+
+def _shared_fields(d: _LogYaml | _RigLogYaml, version: int) -> dict[str, Any]:
+    """The fields of ``log.yaml`` that one camera and a rig's cameras share."""
+    return {
+        "ontology": ontology_from_plain(d.ontology),
+        "vehicle": d.vehicle,
+        "depth": d.depth,
+        "name": d.name,
+        "bev_map": d.bev_map,
+        "poses": d.poses,
+        "source": d.source,
+        "format_version": version,
+    }
 
 
 def ontology_from_plain(entries: Any, key: str = "ontology") -> Ontology:
