@@ -73,10 +73,10 @@ def vehicle_flags(
 
 
 TRADR = vehicle_flags(0.5, 0.6, 1.0, 0.6, 0.5)
-HUSKY = vehicle_flags(0.55, 0.51, 0.99, 0.67, 0.24)
-# Not in docs/import-folder.md's MARV command (a log without a trajectory needs no
-# footprint), but the geometric truth leaves out the points on the robot's footprint and
-# the costmap draws it: docs/real-images.md's MARV model, not the format's 3.5 m car.
+# The sizes of docs/import-folder.md's commands (Clearpath's Husky A200; MARV with its
+# flippers): the geometric truth leaves out the points on the robot's footprint and the
+# costmap draws it, so the format's 3.5 m car would hide the near ground.
+HUSKY = vehicle_flags(0.571, 0.512, 0.99, 0.67, 0.495)
 MARV = vehicle_flags(0.5, 0.51, 1.33, 0.6, 0.665)
 LIDAR = ["--poses-frame", "T_base_link__os_sensor"]
 HUSKY_CAVEAT = (
