@@ -809,10 +809,17 @@ def _cameras_with_truth(
 
 
 def _rig_metrics(
-    chosen: Sequence[tuple[Log, list[int]]], per_camera: Mapping[str, _Scores]
+    rig: Rig,
+    chosen: Sequence[tuple[Log, list[int]]],
+    per_camera: Mapping[str, _Scores],
+    skipped: dict[str, str],
 ) -> dict[str, Any]:
-    """metrics.json's rig entries: each scored camera's figures."""
+    """metrics.json's rig entries: each scored camera's figures, the cameras left out of
+    the scoring (with why), and the cameras planned on: every one, scored or not (a
+    camera without truth still sees the ground it sees)."""
     return {
+        "planning_cameras": list(rig.names),
+        "cameras_skipped": skipped,
         "cameras": {
             lg.camera_name: {
                 **per_camera[lg.camera_name].camera_metrics(),
@@ -903,11 +910,7 @@ def evaluate(
         }
     )
     if rig.meta.is_rig:
-        metrics.update(_rig_metrics(chosen, per_camera))
-        # Every camera's costmap is planned on, scored or not (a camera without truth
-        # still sees the ground it sees).
-        metrics["planning_cameras"] = list(rig.names)
-        metrics["cameras_skipped"] = skipped
+        metrics.update(_rig_metrics(rig, chosen, per_camera, skipped))
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2))
     write_report(
