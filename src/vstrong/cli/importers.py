@@ -37,7 +37,7 @@ def _run(importer: Callable[[], Path]) -> int:
         return 1
     print(f"OK   {out}")
     for key, value in report.summary.items():
-        print(f"  {key:<15}{value}")
+        print(f"  {key + ' ':<15}{value}")  # a space after a long key
     return 0
 
 

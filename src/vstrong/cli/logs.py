@@ -54,7 +54,7 @@ def check(
         raise report.error
     print(f"OK   {log}")
     for key, value in report.summary.items():
-        print(f"  {key:<15}{value}")
+        print(f"  {key + ' ':<15}{value}")  # a space after a long key
     for w in report.warnings:
         print(f"  warning: {w}")
     return 0

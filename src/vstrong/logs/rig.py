@@ -151,8 +151,10 @@ class Rig:
         out["frame_groups"] = len(self.groups())
         for name, lg in self.logs.items():
             s = lg.summary()
+            rate = f" at {s['frame_rate_hz']} Hz" if s["frame_rate_hz"] else ""
+            count = f"{s['frames']} frame{'s' if s['frames'] != 1 else ''}"
             out[f"camera {name}"] = (
-                f"{s['frames']} frames at {s['frame_rate_hz']} Hz, {s['camera']}"
+                f"{count}{rate}, {s['camera']}"
                 + (", ego mask" if s["ego_mask"] else "")
                 + (", labels" if s["labels"] else "")
             )
