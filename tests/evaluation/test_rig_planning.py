@@ -88,6 +88,9 @@ def test_a_camera_without_depth_is_left_out_of_geometric_scoring(tmp_path: Path)
     assert set(m["cameras"]) == {"front"} and set(m["cameras_skipped"]) == {"low"}
     assert "no frame has depth" in m["cameras_skipped"]["low"]
     assert m["planning_cameras"] == ["front", "low"] and m["frames_evaluated"] == 8
+    report = (tmp_path / "eval" / "report.html").read_text()
+    assert "<h2>Per camera</h2>" in report and "camera low not scored: no frame has depth" in report
+    assert report.count("<td style='text-align:left'>front</td>") == 1
     with pytest.raises(
         EvaluationError, match=r"no camera can be scored \(camera low: no frame has depth"
     ):

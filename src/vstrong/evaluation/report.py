@@ -189,6 +189,34 @@ def _reference_table(metrics: dict[str, Any]) -> str:
     )
 
 
+CAMERA_COLUMNS = ("auroc", "ap", "f1", "ece", "lethal_recall", "row_reference_auroc")
+"""The per-camera table of a rig's report, in ``metrics.json``'s names."""
+
+
+def _camera_table(metrics: dict[str, Any]) -> str:
+    """A rig's figures per camera (the headline table pools them), and the cameras left
+    out of the scoring with why."""
+    cams: dict[str, dict[str, Any]] = metrics["cameras"]
+    head = "".join(f"<th>{html.escape(c)}</th>" for c in ("camera", *CAMERA_COLUMNS, "frames"))
+    body = "".join(
+        f"<tr><td style='text-align:left'>{html.escape(name)}</td>"
+        + "".join(f"<td>{_fmt(m.get(k))}</td>" for k in CAMERA_COLUMNS)
+        + f"<td>{m.get('frames_evaluated')}</td></tr>"
+        for name, m in cams.items()
+    )
+    skipped = metrics.get("cameras_skipped") or {}
+    note = "".join(
+        f"<p>camera {html.escape(c)} not scored: {html.escape(why)}</p>"
+        for c, why in skipped.items()
+    )
+    planned = ", ".join(metrics.get("planning_cameras") or [])
+    return (
+        "<h2>Per camera</h2><p>The metrics above pool the cameras' pixels; the planner plans "
+        f"on the fused costmap of {html.escape(planned)}.</p>"
+        f"<table><tr>{head}</tr>{body}</table>{note}"
+    )
+
+
 def _truth_note(metrics: dict[str, Any]) -> str:
     """What the metrics are measured against, for the report's first paragraph."""
     if metrics.get("truth") != "geometric":
@@ -311,6 +339,7 @@ def write_report(
         "<h2>Metrics</h2>" + _table(metrics, METRIC_KEYS),
         _table(metrics, counts),
         *([_reference_table(metrics)] if "row_reference_auroc" in metrics else []),
+        *([_camera_table(metrics)] if metrics.get("cameras") else []),
         *(_uncertainty_section(metrics) if "uncertainty_error_auroc" in metrics else []),
         "<h2>ROC and precision-recall</h2>",
         _img(
