@@ -6,6 +6,7 @@ import filecmp
 import shutil
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -49,14 +50,22 @@ def write_golden_input(out: Path) -> None:
 
 
 def _same_tree(a: Path, b: Path) -> None:
+    """The same files; the text files (log.yaml and the tables) byte for byte, the PNGs
+    pixel for pixel (their bytes are the PNG encoder's, which another OpenCV may pack
+    differently without changing a pixel)."""
     files_a = sorted(p.relative_to(a) for p in a.rglob("*") if p.is_file())
     files_b = sorted(p.relative_to(b) for p in b.rglob("*") if p.is_file())
     assert files_a == files_b
-    _, mismatch, errors = filecmp.cmpfiles(a, b, [str(p) for p in files_a], shallow=False)
+    text = [str(p) for p in files_a if p.suffix != ".png"]
+    assert sorted(text) == ["frames.csv", "log.yaml", "poses.csv"]
+    _, mismatch, errors = filecmp.cmpfiles(a, b, text, shallow=False)
     assert mismatch == [] and errors == []
+    for rel in (p for p in files_a if p.suffix == ".png"):
+        pa, pb = (cv2.imread(str(root / rel), cv2.IMREAD_UNCHANGED) for root in (a, b))
+        assert pa is not None and pa.dtype == pb.dtype and np.array_equal(pa, pb), rel
 
 
-def test_one_camera_log_is_written_byte_for_byte_as_before(tmp_path: Path) -> None:
+def test_one_camera_log_is_written_as_before(tmp_path: Path) -> None:
     write_golden_input(tmp_path / "log")
     _same_tree(tmp_path / "log", GOLDEN)
 
