@@ -18,7 +18,9 @@ def test_old_checkpoint_predicts_the_stored_costs() -> None:
     cost = predictor.predict(image).cost
     want = np.load(GOLDEN / "checkpoint-v1-cost.npy")
     assert cost.shape == want.shape == image.shape[:2]
-    np.testing.assert_allclose(cost, want, atol=1e-5)
+    # Float kernels may differ in the last bits between CPUs; a changed model or
+    # preprocessing moves costs by far more.
+    np.testing.assert_allclose(cost, want, atol=1e-4)
 
 
 def test_a_new_one_camera_checkpoint_is_written_as_before(tmp_path: Path) -> None:
