@@ -248,27 +248,16 @@ def _planning_costmap(
     for ``aggregation="mean"``, the maximum for ``"max"``)."""
     t = log.records[i].timestamp
     views = [(PlanningView(log, i), pred), *others]
-    T_inv = np.linalg.inv(log.pose_at(t)) if others else np.eye(4)
+    T_ref_inv = np.linalg.inv(log.pose_at(t)) if others else None
     costs, uncs, counts = [], [], []
     for view, p in views:
-        lg, j = view.log, view.position
-        meta = lg.meta
-        depth = np.where(lg.ego_mask, np.nan, lg.load_depth(j))
-        T_vc = meta.T_vehicle_camera
-        if others:
-            T_vc = T_inv @ lg.pose_at(lg.records[j].timestamp) @ T_vc
-
-        def bev(values: np.ndarray, meta: Any = meta, depth: Any = depth, T_vc: Any = T_vc):
-            dist = meta.camera.distortion or None
-            return project_to_bev(
-                values, depth, meta.camera.K, T_vc, grid, distortion=dist, config=config.costmap
-            )
-
-        cost_bev, n = bev(p.cost)
-        costs.append(cost_bev)
-        counts.append(n)
         unc = getattr(p, "uncertainty", None)
-        uncs.append(None if unc is None else bev(unc)[0])
+        maps, n = project_view(
+            view, [p.cost] if unc is None else [p.cost, unc], grid, config.costmap, T_ref_inv
+        )
+        costs.append(maps[0])
+        counts.append(n)
+        uncs.append(maps[1] if unc is not None else None)
     cost_bev = _fuse_views(costs, counts, config.costmap.aggregation)
     if any(u is None for u in uncs) or config.costmap.uncertainty_policy == "ignore":
         return cost_bev
@@ -279,6 +268,39 @@ def _planning_costmap(
         config.costmap.lethal_probability,
         config.costmap.uncertainty_threshold,
     )
+
+
+def project_view(
+    view: PlanningView,
+    values: Sequence[np.ndarray],
+    grid: GridSpec,
+    config: CostmapConfig,
+    T_ref_inv: NDArray[np.float64] | None = None,
+) -> tuple[list[NDArray[np.float32]], NDArray[np.int64]]:
+    """Project (H, W) per-pixel ``values`` of one camera frame into a vehicle-frame grid.
+
+    The frame's depth is read once, with the camera's ego mask left out (the own vehicle
+    is not terrain). ``T_ref_inv``: the inverse of ``T_world_vehicle`` at a reference
+    time, to move a frame taken at another stamp into the vehicle frame of that time
+    (None: the frame's own vehicle frame).
+
+    Returns:
+        One (rows, cols) map per value image (NaN where no pixel landed) and the
+        (rows, cols) pixel counts per cell.
+    """
+    lg, j = view.log, view.position
+    meta = lg.meta
+    depth = np.where(lg.ego_mask, np.nan, lg.load_depth(j))
+    T_vc = meta.T_vehicle_camera
+    if T_ref_inv is not None:
+        T_vc = T_ref_inv @ lg.pose_at(lg.records[j].timestamp) @ T_vc
+    dist = meta.camera.distortion or None
+    maps: list[NDArray[np.float32]] = []
+    counts = np.zeros(grid.shape, dtype=np.int64)
+    for v in values:
+        m, counts = project_to_bev(v, depth, meta.camera.K, T_vc, grid, dist, config)
+        maps.append(m)
+    return maps, counts
 
 
 def _fuse_views(

@@ -28,8 +28,14 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from vstrong.costmap import CostmapConfig, project_to_bev
-from vstrong.evaluation.evaluate import EvalConfig, PlanningEvalConfig, evaluate
+from vstrong.costmap import CostmapConfig
+from vstrong.evaluation.evaluate import (
+    EvalConfig,
+    PlanningEvalConfig,
+    PlanningView,
+    evaluate,
+    project_view,
+)
 from vstrong.evaluation.stages import eval_stage, log_stage, train_stage
 from vstrong.geometry import GridSpec
 from vstrong.logs import Log, Rig
@@ -104,14 +110,9 @@ def known_cells(
     costmap's height band and range; the own vehicle's pixels (ego masks) are left out."""
     known = np.zeros(grid.shape, dtype=bool)
     for lg, j in views:
-        meta = lg.meta
-        depth = np.where(lg.ego_mask, np.nan, lg.load_depth(j))
-        T = np.linalg.inv(lg.pose_at(t)) @ lg.pose_at(lg.records[j].timestamp)
-        ones = np.ones(depth.shape, np.float32)
-        dist = meta.camera.distortion or None
-        _, n = project_to_bev(
-            ones, depth, meta.camera.K, T @ meta.T_vehicle_camera, grid, dist, config
-        )
+        T_ref_inv = np.linalg.inv(lg.pose_at(t))
+        ones = np.ones(lg.meta.camera.size[::-1], np.float32)
+        _, n = project_view(PlanningView(lg, j), [ones], grid, config, T_ref_inv)
         known |= n > 0
     return known
 
