@@ -145,6 +145,12 @@ def test_polygon_file_source_and_log_coordinates(tmp_path: Path) -> None:
     # Drawn on 20x10 source images, the log's rear camera is 10x5: resized with it.
     m = log_mask(read_polygon_file(tmp_path / "p.yaml"), "rear", meta)
     assert m.shape == (5, 10) and m[3:].all() and not m[:3].any()
+    # A drawing of another shape than the log's images would be stretched onto them.
+    doc["cameras"]["rear"]["size"] = [10, 10]
+    (tmp_path / "p.yaml").write_text(yaml.safe_dump(doc))
+    with pytest.raises(EgoMaskError, match="drawn on 10x10, not the shape of the log's 10x5"):
+        log_mask(read_polygon_file(tmp_path / "p.yaml"), "rear", meta)
+    doc["cameras"]["rear"]["size"] = [20, 10]
     doc["coordinates"] = "log"
     (tmp_path / "p.yaml").write_text(yaml.safe_dump(doc))
     with pytest.raises(EgoMaskError, match="drawn on 20x10"):

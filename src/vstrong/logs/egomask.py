@@ -290,6 +290,14 @@ def log_mask(
                 f"image is {cam.width}x{cam.height}",
             )
         return rasterize_polygons(entry.polygons, cam.size)
+    # log.yaml does not keep the recorded size, but an import only scales the images: a
+    # drawing of another shape is of another camera (or a typo) and would be stretched.
+    if abs(entry.size[0] * cam.height - entry.size[1] * cam.width) > max(cam.size + entry.size):
+        raise EgoMaskError(
+            polygons.path,
+            f"camera {name}: polygons drawn on {entry.size[0]}x{entry.size[1]}, not the shape "
+            f"of the log's {cam.width}x{cam.height} image (coordinates: source)",
+        )
     m = rasterize_polygons(entry.polygons, entry.size).astype(np.uint8)
     und = _undistorted_source(meta, name)
     if und is not None:
