@@ -15,7 +15,7 @@ import os
 import shutil
 from contextlib import ExitStack
 from dataclasses import replace
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from types import TracebackType
 from typing import Literal
 
@@ -175,8 +175,10 @@ class LogWriter:
         return camera
 
     def _prefix(self, camera: str) -> str:
-        """Where a camera's files go: the log root for a one-camera log."""
-        return f"cameras/{camera}/" if self.meta.is_rig else ""
+        """Where a camera's files go: beside its frame table (the log root for a one-camera
+        log, ``cameras/<name>/`` for the standard rig layout)."""
+        folder = PurePosixPath(self.meta.rig_camera(camera).frames).parent
+        return "" if folder == PurePosixPath(".") else f"{folder}/"
 
     def add_frame(
         self,
