@@ -186,6 +186,9 @@ def test_cli_ego_mask_from_polygons_and_from_the_drive(tmp_path: Path, capsys) -
     share = float(capsys.readouterr().out.split("ego mask")[1].split("%")[0])
     assert share == pytest.approx(60.0, abs=6.0)
     assert Rig.open(log)["front"].ego_mask[8:].all()  # --dry-run left the log as it was
+    # Neither a source nor --overlays: nothing to do is a mistake, not a silent success.
+    assert main(["logs", "ego-mask", str(log)]) == 1
+    assert "give --polygons, --png or --from-drive" in capsys.readouterr().err
 
 
 def test_committed_polygon_files_cover_the_real_robots() -> None:

@@ -93,13 +93,25 @@ def ego_mask(
         overlays: folder for PNGs of each camera's first frame with the mask and footprint.
         past_horizon_s: overlays also show the track driven this many seconds before.
     """
-    from vstrong.logs.egomask import apply_ego_masks
+    from vstrong.logs.egomask import StaticMaskConfig, apply_ego_masks, ego_masks
     from vstrong.logs.rig import parse_camera_list
 
-    if sum([polygons is not None, png is not None, from_drive]) > 1:
+    given = sum([polygons is not None, png is not None, from_drive])
+    if given > 1:
         raise ConfigError("give one of --polygons, --png and --from-drive")
+    if not given and overlays is None:
+        raise ConfigError(
+            "give --polygons, --png or --from-drive (or --overlays to draw the log's masks)"
+        )
     names = parse_camera_list(cameras)
-    masks = _compute_masks(log, names, polygons, png, from_drive, drive_frames, threshold)
+    masks = ego_masks(
+        log,
+        names,
+        polygons=polygons,
+        png=png,
+        drive=StaticMaskConfig(threshold=threshold) if from_drive else None,
+        drive_frames=drive_frames,
+    )
     for name, m in masks.items():
         print(f"  {name:<12} ego mask {m.mean():6.1%} of the image")
     if masks and not dry_run:
@@ -109,51 +121,6 @@ def ego_mask(
         for line in _write_overlays(log, names, overlays, masks, past_horizon_s):
             print(line)
     return 0
-
-
-def _compute_masks(
-    log: Path,
-    names: tuple[str, ...] | None,
-    polygons: Path | None,
-    png: str | None,
-    from_drive: bool,
-    drive_frames: int,
-    threshold: float,
-) -> dict[str, NDArray[np.bool_]]:
-    """camera -> (H, W) mask at the log's size from the chosen source (none: {})."""
-    from vstrong.logs.egomask import (
-        EgoMaskError,
-        StaticMaskConfig,
-        log_mask,
-        read_mask_png,
-        read_polygon_file,
-        static_pixel_mask,
-    )
-    from vstrong.logs.rig import Rig
-
-    rig = Rig.open(log, names)
-    out: dict[str, NDArray[np.bool_]] = {}
-    pf = read_polygon_file(polygons) if polygons is not None else None
-    for lg in rig:
-        name = lg.camera_name
-        if pf is not None and name in pf.cameras:
-            out[name] = log_mask(pf, name, rig.meta, log)
-        elif png is not None:
-            out[name] = read_mask_png(Path(png.replace("{name}", name)), lg.meta.camera.size)
-        elif from_drive:
-            n = min(drive_frames, len(lg))
-            picks = np.unique(np.linspace(0, len(lg) - 1, n).round().astype(int))
-            try:
-                out[name] = static_pixel_mask(
-                    [lg.load_image(int(i)) for i in picks], StaticMaskConfig(threshold=threshold)
-                )
-            except ValueError as e:
-                raise EgoMaskError(log, f"camera {name}: {e}") from None
-    if pf is not None and not out:
-        raise EgoMaskError(
-            pf.path, f"no camera of the log ({', '.join(rig.names)}) is in the polygon file"
-        )
-    return out
 
 
 def footprint_caveat(source: Mapping[str, Any]) -> str | None:

@@ -274,9 +274,7 @@ def static_pixel_mask(
     return cv2.dilate(keep[labels].astype(np.uint8), grow) > 0
 
 
-def log_mask(
-    polygons: PolygonFile, name: str, meta: LogMeta, log_root: Path | None = None
-) -> NDArray[np.bool_]:
+def log_mask(polygons: PolygonFile, name: str, meta: LogMeta) -> NDArray[np.bool_]:
     """(H, W) mask of camera ``name`` at the log camera's size: ``log`` polygons drawn
     there directly; ``source`` ones rasterised at the source size, undistorted as the
     import did (``source.undistorted`` in log.yaml) and resized."""
@@ -333,6 +331,47 @@ def read_mask_png(path: Path, size: tuple[int, int]) -> NDArray[np.bool_]:
             path, f"ego mask is {m.shape[1]}x{m.shape[0]}, the camera {size[0]}x{size[1]}"
         )
     return m > 0
+
+
+def ego_masks(
+    log: Path,
+    cameras: Sequence[str] | None = None,
+    *,
+    polygons: Path | None = None,
+    png: str | None = None,
+    drive: StaticMaskConfig | None = None,
+    drive_frames: int = 40,
+) -> dict[str, NDArray[np.bool_]]:
+    """camera -> (H, W) ego mask at the log's size of each of ``cameras`` (None: all) of
+    ``log``, from one source: a polygon file (the cameras it has), PNGs (``{name}`` is the
+    camera's name) or, with ``drive``, :func:`static_pixel_mask` of ``drive_frames`` frames
+    spread over each camera's drive. No source: {}.
+
+    Raises:
+        EgoMaskError: a bad source, a polygon file with none of the log's cameras, or a
+            drive that does not move.
+    """
+    rig = Rig.open(log, cameras)
+    out: dict[str, NDArray[np.bool_]] = {}
+    pf = read_polygon_file(polygons) if polygons is not None else None
+    for lg in rig:
+        name = lg.camera_name
+        if pf is not None and name in pf.cameras:
+            out[name] = log_mask(pf, name, rig.meta)
+        elif png is not None:
+            out[name] = read_mask_png(Path(png.replace("{name}", name)), lg.meta.camera.size)
+        elif drive is not None:
+            n = min(drive_frames, len(lg))
+            picks = np.unique(np.linspace(0, len(lg) - 1, n).round().astype(int))
+            try:
+                out[name] = static_pixel_mask([lg.load_image(int(i)) for i in picks], drive)
+            except ValueError as e:
+                raise EgoMaskError(log, f"camera {name}: {e}") from None
+    if pf is not None and not out:
+        raise EgoMaskError(
+            pf.path, f"no camera of the log ({', '.join(rig.names)}) is in the polygon file"
+        )
+    return out
 
 
 def _link_tree(src: Path, dst: Path) -> None:
