@@ -165,7 +165,7 @@ def test_camera_names_and_templates(tmp_path: Path) -> None:
             rig_camera_names(rig_config(paths, cameras=bad))
     with pytest.raises(ConfigError, match="names one camera"):
         camera_config(rig_config(paths, extrinsics_key="T_base_link__camera_front"), "rear")
-    with pytest.raises(FolderImportError, match=r"camera_side\.yaml"):
+    with pytest.raises(FolderImportError, match=r"camera_side\.yaml: .* \(it has front, rear\)"):
         import_folder(rig_config(paths, cameras=("front,side",)), tmp_path / "x", progress=False)
 
 

@@ -1762,7 +1762,12 @@ def camera_config(config: FolderImportConfig, name: str) -> FolderImportConfig:
 
     info = Path(sub(config.camera_info))
     if info.is_dir():
-        info = info / f"camera_{name}.yaml"
+        info, folder = info / f"camera_{name}.yaml", info
+        if not info.is_file():
+            have = sorted(p.stem.removeprefix("camera_") for p in folder.glob("camera_*.yaml"))
+            raise FolderImportError(
+                info, f"--cameras {name}: no such camera_info (it has {', '.join(have) or 'none'})"
+            )
     key = config.extrinsics_key
     if key is not None and "{name}" not in key:
         raise ConfigError(
