@@ -372,3 +372,6 @@ def test_cli_labels_every_camera_of_a_rig(rig_log, tmp_path, capsys):
     assert rear["labelled"] == 0 and rear["frames_with_past"] == 0.0
     assert main([*args, "--past-horizon", "-1"]) == 1
     assert "--past-horizon must be seconds >= 0" in capsys.readouterr().err
+    for bad in ("-1", "0", "nan"):  # one line naming the flag, before any work
+        assert main([*args, "--horizon", bad]) == 1
+        assert "--horizon must be a positive finite number" in capsys.readouterr().err

@@ -130,13 +130,21 @@ def labels(
         ),
         sampling=replace(SamplingConfig(), seed=seed),
     )
-    if not (np.isfinite(past_horizon) and past_horizon >= 0):
-        raise ConfigError(f"--past-horizon must be seconds >= 0 (finite), got {past_horizon}")
+    _check_horizons(horizon, past_horizon)
     rig = Rig.open(log, _camera_list(cameras))
     run = _Run(config, cache_dir, overlays, list(frames) or None, truth_config, not quiet)
     if not rig.meta.is_rig:
         return _label_one(run, out, rig[rig.names[0]])
     return _label_rig(run, out, rig)
+
+
+def _check_horizons(horizon: float, past_horizon: float) -> None:
+    """Refuse a horizon that labels nothing or nonsense before any work, naming the flag
+    (a NaN would otherwise surface later as the cache key's unreadable config value)."""
+    if not (np.isfinite(horizon) and horizon > 0):
+        raise ConfigError(f"--horizon must be a positive finite number, got {horizon}")
+    if not (np.isfinite(past_horizon) and past_horizon >= 0):
+        raise ConfigError(f"--past-horizon must be seconds >= 0 (finite), got {past_horizon}")
 
 
 @dataclass(frozen=True)
