@@ -94,3 +94,14 @@ def test_cli_names_the_rig_cameras_when_one_is_unknown(two_camera_rig: Path, tmp
         lines = r.stderr.strip().splitlines()
         assert len(lines) == 1 and "no camera 'rear'" in lines[0], r.stderr
         assert "front, low" in lines[0] and not (tmp_path / "run").exists()
+
+
+@pytest.mark.slow
+def test_adapt_on_a_rig_takes_the_frames_from_every_camera(two_camera_rig: Path, tmp_path: Path):
+    from vstrong.training import adapt
+
+    run = tmp_path / "run"
+    train(small_config(), open_cameras([two_camera_rig], ["front"]), run, progress=False)
+    adapt(run, two_camera_rig, tmp_path / "adapted", frames=2, epochs=1, progress=False)
+    summary = json.loads((tmp_path / "adapted" / "train_summary.json").read_text())
+    assert summary["cameras"] == {"front": 2, "low": 2}

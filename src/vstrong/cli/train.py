@@ -154,13 +154,13 @@ def _command(method: Method) -> Callable[..., int]:
         quiet: bool = False,
     ) -> int:
         _refuse_ignored(method, config)
-        # A rig log trains on every camera (or --cameras): one decoder and one z for the
-        # rig, its cameras' frames shuffled into the same batches.
-        logs = open_cameras(log, parse_camera_list(cameras))
         if proposer is not None:
             if "proposer" not in method.flags:
                 raise ConfigError(f"--proposer is not used by method {method.name!r}")
             config = _with_key(config, method.flags["proposer"], proposer)
+        # A rig log trains on every camera (or --cameras): one decoder and one z for the
+        # rig, its cameras' frames shuffled into the same batches.
+        logs = open_cameras(log, parse_camera_list(cameras))
         # Starting over (deleting out/state, and only a state vstrong wrote) happens inside
         # the run, under the run folder's lock.
         result = method.fit(config, logs, out, resume=not no_resume, progress=not quiet)
@@ -213,9 +213,9 @@ def adapt(
 
     Args:
         checkpoint: run folder of the trained model.
-        log: log folder of the new environment.
+        log: log folder of the new environment (a rig adapts on every camera).
         out: run folder to write the adapted model to.
-        frames: number of labelled frames to adapt on.
+        frames: number of labelled frames to adapt on (per camera of a rig).
         epochs: passes over those frames.
         lr: learning rate (default: the checkpoint's).
         keep_z: continue the checkpoint's traversability vector (with the constant EMA

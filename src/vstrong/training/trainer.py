@@ -847,7 +847,8 @@ def train(
         out: the run folder: ``model.safetensors`` + ``model.yaml`` (the model),
             ``config.yaml``, ``metrics.jsonl``, ``state/`` (resumable checkpoint).
         model: start from this model (few-shot adaptation) instead of a fresh decoder.
-        frames: per log (by position in ``logs``), the frame positions to use.
+        frames: per log (by position in ``logs``, a rig counting one position per camera,
+            in order), the frame positions to use.
         resume: continue from ``out/state`` when present (refused unless it was made
             with the same config and data, see :func:`runfolder.check_resumable`);
             False starts over, deleting ``out/state`` only if vstrong wrote it.
