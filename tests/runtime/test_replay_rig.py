@@ -119,6 +119,27 @@ def test_one_camera_of_a_rig_replays_with_the_one_camera_topics(
     assert len(bag["/vstrong/costmap"]) == len(Rig.open(rig_log)["rear"])
 
 
+def test_one_camera_of_a_rig_learns_with_that_cameras_ego_mask(
+    rig_log: Path, run_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import vstrong.runtime.online as online
+
+    masks = []
+    real = online.build_learner
+
+    def recording(*args: object, **kwargs: object) -> object:
+        masks.append(kwargs["ego_mask"])
+        return real(*args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(online, "build_learner", recording)
+    out = tmp_path / "bag"
+    args = ["replay", "--source", str(rig_log), "--run", str(run_dir), "--out", str(out)]
+    assert main([*args, "--cameras", "front", "--learn", "--learn-sync", "--quiet"]) == 0
+    assert (tmp_path / "bag-model").is_dir()
+    (mask,) = masks
+    np.testing.assert_array_equal(mask, Rig.open(rig_log)["front"].ego_mask)
+
+
 def test_rig_replay_refuses_unknown_cameras_and_one_camera_flags(
     rig_log: Path, run_dir: Path, tmp_path: Path
 ) -> None:

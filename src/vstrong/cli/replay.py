@@ -493,18 +493,15 @@ def _learner(
     run: Path, src: Any, T_bc: Any, learning: LearnFlags, autocast: bool, backend: str
 ) -> OnlineLearner:
     """The online learner of ``vstrong replay --learn``."""
-    from vstrong.logs import Log
+    from vstrong.logs.log import read_meta
     from vstrong.runtime.online import build_learner
     from vstrong.runtime.replay import ReplayError
 
     cfg = _online_config(learning, backend)
-    vehicle, ego = None, None
     root = Path(src.name)
-    if (root / "log.yaml").is_file():
-        log = Log.open(root, check_files=False)
-        vehicle, ego = log.meta.vehicle, log.ego_mask
-    if src.ego_mask is not None:
-        ego = src.ego_mask
+    # The vehicle is the whole log's (one for every camera of a rig); the source already
+    # holds the chosen camera's ego mask (or --ego-mask's).
+    vehicle = read_meta(root).vehicle if (root / "log.yaml").is_file() else None
     T = src.T_base_camera if T_bc is None else T_bc
     if T is None:
         raise ReplayError(src.name, "no camera extrinsics in the source; pass --extrinsics")
@@ -515,5 +512,5 @@ def _learner(
         from_nothing=learning.learn_from_nothing,
         autocast=autocast,
         vehicle=vehicle,
-        ego_mask=ego,
+        ego_mask=src.ego_mask,
     )
