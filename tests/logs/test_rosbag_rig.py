@@ -31,7 +31,12 @@ from tests.support.rosbag import (
 )
 from vstrong.cli.main import main
 from vstrong.logs import Log, Rig, validate
-from vstrong.logs.rosbag import RosbagImportConfig, import_rosbag, parse_camera_specs
+from vstrong.logs.rosbag import (
+    RosbagImportConfig,
+    RosbagImportError,
+    import_rosbag,
+    parse_camera_specs,
+)
 from vstrong.utils.errors import ConfigError
 
 CAMERAS = (f"front={IMAGE},{INFO}", f"rear={REAR_IMAGE},{REAR_INFO}")
@@ -90,3 +95,12 @@ def test_camera_specs_are_checked() -> None:
             ),
             Path("out"),
         )
+
+
+def test_a_missing_rig_topic_names_the_cameras_flag(tmp_path: Path) -> None:
+    bag = write_rig_bag(tmp_path / "rig.bag", "ros1")
+    config = RosbagImportConfig(
+        bag=bag, pose_source=f"odom:{ODOM}", cameras=(CAMERAS[0], "side=/side/image,/side/info")
+    )
+    with pytest.raises(RosbagImportError, match=r"'/side/image' \(--cameras\) is not in the bag"):
+        import_rosbag(config, tmp_path / "log", progress=False)

@@ -500,9 +500,10 @@ _FLAGS = {
 }
 
 
-def _connections(reader: Any, topic: str, bag: Path, what: str, types: Sequence[str]) -> list[Any]:
+def _connections(
+    reader: Any, topic: str, bag: Path, what: str, types: Sequence[str], flag: str
+) -> list[Any]:
     conns = [c for c in reader.connections if c.topic == topic]
-    flag = _FLAGS[what]
     if not conns:
         raise RosbagImportError(
             bag,
@@ -532,20 +533,18 @@ class _Topics:
 def _find_topics(reader: Any, config: RosbagImportConfig, src: PoseSource, bag: Path) -> _Topics:
     """Every topic the import needs, with the expected types, or an error listing the bag's."""
     image_types = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
+
+    def find(topic: str, what: str, types: Sequence[str]) -> list[Any]:
+        # A rig's camera topics come from --cameras, not the one-camera flags.
+        flag = "--cameras" if config.cameras and what != "odometry" else _FLAGS[what]
+        return _connections(reader, topic, bag, what, types, flag)
+
     topics = _Topics(
-        images=_connections(reader, config.image_topic, bag, "image", image_types),
-        info=_connections(
-            reader, config.camera_info_topic, bag, "camera_info", ("sensor_msgs/msg/CameraInfo",)
-        ),
-        depth=(
-            []
-            if config.depth_topic is None
-            else _connections(reader, config.depth_topic, bag, "depth", image_types)
-        ),
+        images=find(str(config.image_topic), "image", image_types),
+        info=find(str(config.camera_info_topic), "camera_info", ("sensor_msgs/msg/CameraInfo",)),
+        depth=[] if config.depth_topic is None else find(config.depth_topic, "depth", image_types),
         odom=(
-            []
-            if src.kind != "odom"
-            else _connections(reader, src.topic, bag, "odometry", ("nav_msgs/msg/Odometry",))
+            [] if src.kind != "odom" else find(src.topic, "odometry", ("nav_msgs/msg/Odometry",))
         ),
         tf=[c for c in reader.connections if c.topic in ("/tf", "tf")],
         static=[c for c in reader.connections if c.topic in ("/tf_static", "tf_static")],
