@@ -504,6 +504,12 @@ def _layer_from_material(r: _Reader) -> GroundLayer:
     return GroundLayer(name="trail", class_name=cls, material=mat)
 
 
+def names_a_file(text: str) -> bool:
+    """Whether a setting that takes a built-in name or a YAML path (``biome``, the
+    simulator's ``cameras``) names a file: a .yaml / .yml name or anything with a slash."""
+    return Path(text).suffix in (".yaml", ".yml") or os.sep in text or "/" in text
+
+
 def load_biome(name_or_path: str | os.PathLike[str]) -> BiomeSpec:
     """A built-in biome by name (see BUILTIN_BIOMES) or any spec by YAML path.
 
@@ -516,8 +522,7 @@ def load_biome(name_or_path: str | os.PathLike[str]) -> BiomeSpec:
         res = resources.files("vstrong.sim").joinpath("biomes", f"{text_name}.yaml")
         return _load_text(res.read_text(encoding="utf-8"), f"built-in biome {text_name}")
     path = Path(text_name)
-    looks_like_path = path.suffix in (".yaml", ".yml") or os.sep in text_name or "/" in text_name
-    if not looks_like_path:
+    if not names_a_file(text_name):
         raise BiomeError(
             text_name,
             "",

@@ -21,6 +21,7 @@ from numpy.typing import NDArray
 from vstrong.geometry import make_se3
 from vstrong.logs import VehicleGeometry
 from vstrong.logs.format import check_camera_name
+from vstrong.sim.biome import names_a_file
 from vstrong.sim.render import hood_triangles
 from vstrong.utils.config import ConfigFieldError, from_plain
 from vstrong.utils.errors import ConfigError
@@ -142,7 +143,7 @@ def _unknown(name: str) -> str:
 
 def is_rig_file(spec: str) -> bool:
     """Whether ``cameras`` names a rig YAML file rather than a preset or camera list."""
-    return Path(spec).suffix in (".yaml", ".yml") or os.sep in spec or "/" in spec
+    return names_a_file(spec)
 
 
 def load_rig_file(path: str | os.PathLike[str]) -> tuple[CameraMount, ...]:
