@@ -19,6 +19,7 @@ from vstrong.labels import (
     VISIBLE,
     FootprintConfig,
     FrameFootprints,
+    FrameIndexError,
     LabelConfig,
     ProposerConfig,
     SkipFrame,
@@ -326,6 +327,8 @@ def test_the_left_camera_never_reuses_the_front_cameras_cache(tmp_path):
     assert front.folder != left.folder and left.computed == len(rig["left"]) == 3
     again = ensure_labels(rig["left"], NONE, cache_dir=tmp_path / "cache", progress=False)
     assert again.folder == left.folder and again.computed == 0
+    with pytest.raises(FrameIndexError, match=r"out of range for .*log camera left with 3"):
+        ensure_labels(rig["left"], NONE, cache_dir=tmp_path / "cache", frames=[3])
 
 
 def test_ego_mask_check_names_the_camera_whose_footprint_lands_on_its_body(tmp_path):

@@ -259,8 +259,10 @@ def _wanted_frames(log: Log, frames: Iterable[int] | None) -> list[int]:
     wanted = sorted(set(range(len(log)) if frames is None else (int(i) for i in frames)))
     bad = [i for i in wanted if not 0 <= i < len(log)]
     if bad:
+        # A rig's cameras may have different frame counts: say whose count this is.
+        where = f"{log.root} camera {log.camera_name}" if log.meta.is_rig else f"{log.root}"
         raise FrameIndexError(
-            f"frame positions {bad[:5]} out of range for {log.root} with {len(log)} frames "
+            f"frame positions {bad[:5]} out of range for {where} with {len(log)} frames "
             f"(positions 0..{len(log) - 1})"
         )
     return wanted
