@@ -215,5 +215,6 @@ def test_ego_mask_file_is_checked_and_read(tmp_path):
     assert got is not None and got.dtype == np.bool_ and (got == (mask > 0)).all()
     assert Ros1Config().load_ego_mask() is None
     (tmp_path / "broken.png").write_bytes(b"not a png")
+    # refused with the config, not when the node reads it once tf has arrived
     with pytest.raises(ConfigFieldError, match=r"ego_mask.*broken\.png"):
-        Ros1Config(ego_mask=str(tmp_path / "broken.png")).load_ego_mask()
+        Ros1Config(ego_mask=str(tmp_path / "broken.png"))

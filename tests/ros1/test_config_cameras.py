@@ -62,8 +62,20 @@ def test_each_camera_gets_its_topics_and_extrinsics() -> None:
             r"cameras\[0\]\.T_base_camera.*determinant -1",
         ),
         (cams({"name": "a", "image_topic": "/x", "ego_mask": "/nonexistent.png"}), "ego_mask"),
+        (
+            cams({"name": "a", "image_topic": "/x", "ego_mask": "BROKEN"}),
+            r"cameras\[0\]\.ego_mask: .*broken\.png",
+        ),
     ],
 )
 def test_bad_cameras_are_refused_naming_the_key(layer: dict, match: str, tmp_path: Path) -> None:
+    broken = tmp_path / "broken.png"
+    broken.write_bytes(b"not a png")
+    if "cameras" in layer:
+        entries = [
+            {**c, "ego_mask": str(broken)} if c.get("ego_mask") == "BROKEN" else c
+            for c in layer["cameras"]
+        ]
+        layer = {**layer, "cameras": entries}
     with pytest.raises(ConfigFieldError, match=match):
         build_config([("params.yaml", {"model": str(tmp_path), **layer})])

@@ -71,8 +71,7 @@ class CameraTopics(_ImageTopics):
             raise ConfigFieldError("name", str(e)) from None
         if not self.image_topic:
             raise ConfigFieldError("image_topic", "must be a topic name, got an empty string")
-        if self.ego_mask and not Path(self.ego_mask).is_file():
-            raise ConfigFieldError("ego_mask", f"{self.ego_mask} is not a file")
+        _check_mask(self.ego_mask)
         if self.T_base_camera is not None:
             problem = extrinsics_problem(self.T_base_camera)
             if problem is not None:
@@ -104,6 +103,14 @@ def _info_beside(image_topic: str) -> str:
         topic = topic[: -len("/compressed")]
     parent = topic.rsplit("/", 1)[0] if "/" in topic else ""
     return f"{parent}/camera_info" if parent or topic.startswith("/") else "camera_info"
+
+
+def _check_mask(path: str) -> None:
+    """Refuse an ``ego_mask`` that is not a readable image now: the node reads it only
+    once camera_info and tf have arrived, and would fail there."""
+    if path and not Path(path).is_file():
+        raise ConfigFieldError("ego_mask", f"{path} is not a file")
+    _read_mask(path)
 
 
 def _read_mask(path: str) -> NDArray[np.bool_] | None:
@@ -204,8 +211,7 @@ class Ros1Config(_ImageTopics):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ConfigFieldError(name, f"must be a positive number, got {value}")
-        if self.ego_mask and not Path(self.ego_mask).is_file():
-            raise ConfigFieldError("ego_mask", f"{self.ego_mask} is not a file")
+        _check_mask(self.ego_mask)
         if self.frame_queue < 1:
             raise ConfigFieldError("frame_queue", f"must be at least 1, got {self.frame_queue}")
         if self.T_base_camera is not None:
