@@ -213,6 +213,10 @@ def test_camera_lists_and_presets():
                         ("left,left", "distinct")):  # fmt: skip
         with pytest.raises(ConfigError, match=needle):
             SimConfig(cameras=bad).check()
+    # The front camera of a rig is the camera_* settings: one line naming them.
+    with pytest.raises(ConfigError, match=r"camera_x / camera_height.*within 20 m"):
+        SimConfig(cameras="ring4", camera_x=30.0).check()
+    SimConfig(camera_x=30.0).check()  # a one-camera log accepts it, as it always did
 
 
 def test_synth_help_explains_cameras(capsys):

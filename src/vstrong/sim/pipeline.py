@@ -164,7 +164,8 @@ class SimConfig:
         if self.preview_frames < 0:
             raise ConfigError(f"preview_frames must be >= 0, got {self.preview_frames}")
         self.randomisation.check()
-        self.rig()
+        if self.is_rig:  # a one-camera log's camera is checked as it always was
+            self.rig()
         drive = self.speed * (self.duration + self.future_s)
         if drive > MAX_DRIVE_M:
             raise ConfigError(
@@ -181,8 +182,11 @@ class SimConfig:
     def rig(self) -> tuple[CameraMount, ...]:
         """Every camera's mount, image size and field of view filled in (raises
         :class:`ConfigError` naming the problem)."""
-        front = CameraMount("front", self.camera_x, 0.0, self.camera_height, 0.0,
-                            self.camera_pitch_deg)  # fmt: skip
+        try:
+            front = CameraMount("front", self.camera_x, 0.0, self.camera_height, 0.0,
+                                self.camera_pitch_deg)  # fmt: skip
+        except ValueError as e:
+            raise ConfigError(f"camera_x / camera_height / camera_pitch_deg: {e}") from None
         vehicle = VehicleGeometry()
         try:
             mounts = parse_cameras(self.cameras, front, vehicle)
