@@ -26,8 +26,6 @@ Targets on 2 cores with 4 cameras: >= 4 fused maps/s and median <= 250 ms per gr
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -44,7 +42,14 @@ from vstrong.models.encoders import DEFAULT_ENCODER, create_encoder
 from vstrong.runtime import CameraInfo, ImageFrame, PoseSample, Runtime, RuntimeConfig
 from vstrong.runtime.rig import CameraSpec, RigRuntime
 
-from runtime_latency import RATE_HZ, add_common_args, drive_poses, noisy_images  # isort: skip
+from runtime_latency import (  # isort: skip
+    RATE_HZ,
+    add_common_args,
+    drive_poses,
+    latency_row,
+    noisy_images,
+    round_robin,
+)
 
 W, H = 320, 240
 
@@ -133,36 +138,12 @@ def measure(
     rows: dict[tuple[str, str, int], Process], drive: list[list[ImageFrame]], warmup: int = 3
 ) -> list[Row]:
     """Time each row over the groups, round-robin (one group of every row per round)."""
-    for group in drive[:warmup]:
-        for process in rows.values():
-            process(group)
-    lat: dict[tuple[str, str, int], list[float]] = {k: [] for k in rows}
-    busy = dict.fromkeys(rows, 0.0)
-    for group in drive[warmup:]:
-        for key, process in rows.items():
-            t0 = time.perf_counter()
-            ok = process(group)
-            dt = time.perf_counter() - t0
-            busy[key] += dt
-            if ok:
-                lat[key].append(dt)
+    lat, busy = round_robin(rows, drive, warmup)
     out = []
-    for (label, backend, n), v in lat.items():
-        if not v:
-            out.append(Row(label, backend, n, float("nan"), float("nan"), 0.0, 0))
-            continue
-        wall = busy[(label, backend, n)]
-        out.append(
-            Row(
-                label,
-                backend,
-                n,
-                1e3 * statistics.median(v),
-                1e3 * float(np.percentile(v, 90)),
-                len(v) / wall,
-                len(v),
-            )
-        )
+    for key in rows:
+        label, backend, n = key
+        r = latency_row(label, lat[key], busy[key], backend)
+        out.append(Row(label, backend, n, r.median_ms, r.p90_ms, r.fps, r.processed))
     return out
 
 

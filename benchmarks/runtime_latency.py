@@ -37,9 +37,10 @@ import dataclasses
 import statistics
 import tempfile
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TypeVar
 
 import cv2
 import numpy as np
@@ -59,6 +60,10 @@ from vstrong.runtime.replay import BagSink, run_loop
 W, H = 640, 480
 RATE_HZ = 10.0
 """Stamp spacing of the synthetic frames (a 10 Hz camera); poses come at 4x that."""
+
+
+Key = TypeVar("Key")
+Item = TypeVar("Item")
 
 
 @dataclass
@@ -167,24 +172,34 @@ def measure(
     frames over the summed time of the row's calls. A key is a label, or ``(label,
     backend)``.
     """
-    for f in ctx.frames[:warmup]:
-        for process in rows.values():
-            process(f)
-    lat: dict[str, list[float]] = {k: [] for k in rows}
-    busy = dict.fromkeys(rows, 0.0)
-    for f in ctx.frames[warmup:]:
-        for label, process in rows.items():
-            t0 = time.perf_counter()
-            ok = process(f)
-            dt = time.perf_counter() - t0
-            busy[label] += dt
-            if ok:
-                lat[label].append(dt)
+    lat, busy = round_robin(rows, ctx.frames, warmup)
     out = []
     for k in rows:
         label, backend = k if isinstance(k, tuple) else (k, "")
         out.append(latency_row(label, lat[k], busy[k], backend))
     return out
+
+
+def round_robin(
+    rows: Mapping[Key, Callable[[Item], bool]], items: Sequence[Item], warmup: int = 3
+) -> tuple[dict[Key, list[float]], dict[Key, float]]:
+    """Run every row's ``process(item)`` over ``items``, one item of every row per round
+    (the first ``warmup`` untimed); each row's latencies of the calls that returned True
+    and its summed time of all its timed calls."""
+    for item in items[:warmup]:
+        for process in rows.values():
+            process(item)
+    lat: dict[Key, list[float]] = {k: [] for k in rows}
+    busy = dict.fromkeys(rows, 0.0)
+    for item in items[warmup:]:
+        for key, process in rows.items():
+            t0 = time.perf_counter()
+            ok = process(item)
+            dt = time.perf_counter() - t0
+            busy[key] += dt
+            if ok:
+                lat[key].append(dt)
+    return lat, busy
 
 
 def latency_row(label: str, lat: list[float], wall: float, backend: str = "") -> Row:
