@@ -75,6 +75,8 @@ class RigRun:
     costs: dict[str, Inbox]
     static: Any
     log: str
+    published: set[str]
+    """The topics the node advertised."""
 
 
 def _run_rig_node(rospy, ros_master, tmp_path: Path, extra: dict, tail_s: float = 0.1) -> RigRun:
@@ -82,6 +84,7 @@ def _run_rig_node(rospy, ros_master, tmp_path: Path, extra: dict, tail_s: float 
     parameters; rear: extrinsics from /tf_static), every odometry message first, then each
     frame group, waiting for each camera's cost image; the node stopped, its log read."""
     import nav_msgs.msg
+    import rosgraph
     import sensor_msgs.msg
     import tf2_msgs.msg
 
@@ -163,14 +166,20 @@ def _run_rig_node(rospy, ros_master, tmp_path: Path, extra: dict, tail_s: float 
                     raise AssertionError(f"no {n} cost image:\n{node_log.read_text()}")
         last = groups[-1][-1][1].header.stamp.to_nsec()
         wait_until(lambda: last in grids.by_stamp, 30, "waiting for the last map", node, node_log)
+        published = {
+            topic
+            for topic, nodes in rosgraph.Master("/vstrong_test").getSystemState()[0]
+            if any(n.endswith("/vstrong_rig") for n in nodes)
+        }
     finally:
         stop_group(node)
         for sub in subs:
             sub.unregister()
     assert node.returncode == 0, node_log.read_text()
     return RigRun(
-        rig, T, mask_png, infos, odoms, groups, grids, costs, static, node_log.read_text()
-    )
+        rig, T, mask_png, infos, odoms, groups, grids, costs, static, node_log.read_text(),
+        published,
+    )  # fmt: skip
 
 
 @pytest.mark.slow
@@ -221,6 +230,9 @@ def test_node_with_two_cameras_fuses_them_into_one_costmap(ros_master, rospy_her
     np.testing.assert_array_equal(data, fused[-1].occupancy)
     assert (data >= 0).sum() > 50
     assert "cameras: front 4 processed" in run.log and "rear 4 processed" in run.log, run.log
+    # each camera's cost image topic; the one-camera one is not advertised
+    assert {"/vstrong/front/cost_image", "/vstrong/rear/cost_image"} <= run.published
+    assert "/vstrong/cost_image" not in run.published
 
 
 @pytest.mark.slow

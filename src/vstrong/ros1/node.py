@@ -153,8 +153,14 @@ class Ros1Node:
         self.pub_grid = rospy.Publisher(
             cfg.costmap_topic, nav_msgs.msg.OccupancyGrid, queue_size=2, tcp_nodelay=True
         )
-        self.pub_image = rospy.Publisher(
-            cfg.cost_image_topic, sensor_msgs.msg.Image, queue_size=2, tcp_nodelay=True
+        # With cameras each has its own cost image topic; the one camera's is not
+        # advertised, so nothing waits on a topic that never carries a message.
+        self.pub_image = (
+            None
+            if cfg.cameras
+            else rospy.Publisher(
+                cfg.cost_image_topic, sensor_msgs.msg.Image, queue_size=2, tcp_nodelay=True
+            )
         )
         self.pub_images = {
             c.name: rospy.Publisher(
@@ -588,7 +594,7 @@ class Ros1Node:
         if isinstance(out, RigOutput):
             for name, cam in out.cameras.items():
                 self.pub_images[name].publish(cost_image(cam, sensor_msgs.msg.Image, rospy.Time))  # type: ignore[arg-type]
-        else:
+        elif self.pub_image is not None:
             self.pub_image.publish(cost_image(out, sensor_msgs.msg.Image, rospy.Time))
         if out.uncertainty_occupancy is not None and self.pub_uncertainty is not None:
             grid = occupancy_grid(
