@@ -32,7 +32,6 @@ from __future__ import annotations
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field, fields
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -364,22 +363,3 @@ def rig_specs(rig: Any) -> tuple[list[CameraSpec], dict[str, Any]]:
             )
         )
     return specs, {n: rig[n] for n in rig.names}
-
-
-def rig_runtime_from_checkpoint(
-    checkpoint: Path,
-    log_path: Path,
-    cameras: Sequence[str] | None = None,
-    config: RuntimeConfig | None = None,
-    log: RateLimitedLog | None = None,
-    **predictor_kwargs: Any,
-) -> RigRuntime:
-    """A :class:`RigRuntime` of a checkpoint folder and a rig log's chosen ``cameras``
-    (default all; extrinsics and ego masks from the log); ``predictor_kwargs`` go to
-    :meth:`vstrong.inference.Predictor.from_checkpoint` (``backend=``, ...)."""
-    from vstrong.inference import Predictor
-    from vstrong.logs import Rig
-
-    specs, _ = rig_specs(Rig.open(log_path, cameras))
-    predictor = Predictor.from_checkpoint(checkpoint, **predictor_kwargs)
-    return RigRuntime(predictor, specs, config, log=log)
