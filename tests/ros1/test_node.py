@@ -201,6 +201,7 @@ def test_node_costmaps_equal_runtime_and_replay(
     assert node.returncode == 0, node_log.read_text()
     text = node_log.read_text()
     assert "costmaps/s" in text and "processed 12" in text, text
+    assert "vstrong: /test_cam/image_raw (sensor_msgs/Image) + " in text, text
     # Only rosmaster and rosout are left against this master (the node is gone).
     assert node.pid not in processes_with_env(ros_master.marker)
 

@@ -230,6 +230,7 @@ def test_node_with_two_cameras_fuses_them_into_one_costmap(ros_master, rospy_her
     np.testing.assert_array_equal(data, fused[-1].occupancy)
     assert (data >= 0).sum() > 50
     assert "cameras: front 4 processed" in run.log and "rear 4 processed" in run.log, run.log
+    assert "front/image_raw (sensor_msgs/Image), " in run.log, run.log
     # each camera's cost image topic; the one-camera one is not advertised
     assert {"/vstrong/front/cost_image", "/vstrong/rear/cost_image"} <= run.published
     assert "/vstrong/cost_image" not in run.published

@@ -195,10 +195,11 @@ class Ros1Node:
             )
         self._worker = threading.Thread(target=self._run, name="vstrong-runtime", daemon=True)
         self._worker.start()
-        images = [cfg.image_topic] if not cfg.cameras else [c.image_topic for c in cfg.cameras]
-        costs = [cfg.cost_image_topic]
-        if cfg.cameras:
-            costs = [c.resolved_cost_image_topic for c in cfg.cameras]
+        inputs = [(c.image_topic, c.compressed) for c in cfg.cameras]
+        images = [
+            f"{t} ({_image_type(z)})" for t, z in inputs or [(cfg.image_topic, cfg.compressed)]
+        ]
+        costs = [c.resolved_cost_image_topic for c in cfg.cameras] or [cfg.cost_image_topic]
         rospy.loginfo(
             f"vstrong: {', '.join(images)} + "
             f"{cfg.odom_topic if cfg.pose_source == 'odom' else '/tf'} -> "
@@ -646,6 +647,10 @@ def _private_params(rospy: ModuleType) -> Mapping[str, Any]:
     except KeyError:
         return {}
     return params if isinstance(params, Mapping) else {}
+
+
+def _image_type(compressed: bool) -> str:
+    return "sensor_msgs/CompressedImage" if compressed else "sensor_msgs/Image"
 
 
 def _log_compiled(rospy: ModuleType, predictor: Any) -> None:
