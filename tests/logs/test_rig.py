@@ -200,3 +200,14 @@ def test_frame_groups_with_a_missing_camera_and_another_rate() -> None:
         {"front": 3},
     ]
     assert [g.timestamp for g in groups] == [0.0, 0.1, 0.2, 0.3]
+
+
+def test_camera_lists_from_the_command_line() -> None:
+    from vstrong.logs.rig import parse_camera_list
+
+    assert parse_camera_list("front, rear") == ("front", "rear")
+    assert parse_camera_list("all") is None and parse_camera_list(None) is None
+    with pytest.raises(RigLogError, match=r"^--cameras: expected names"):
+        parse_camera_list("front,,rear")
+    with pytest.raises(RigLogError, match=r"^--cameras: front named twice"):
+        parse_camera_list("front,rear,front")

@@ -195,6 +195,9 @@ def parse_camera_list(text: str | Sequence[str] | None) -> tuple[str, ...] | Non
         return None
     if not names or any(not n for n in names):
         raise RigLogError(Path("--cameras"), f"expected names separated by commas, got {text!r}")
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:
+        raise RigLogError(Path("--cameras"), f"{', '.join(twice)} named twice in {text!r}")
     return names
 
 
